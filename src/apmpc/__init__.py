@@ -1,0 +1,80 @@
+"""apmpc: aperiodic (event- and self-triggered) model predictive control for networked control
+systems.
+
+The user's flow is model -> strategy -> simulate::
+
+    import numpy as np
+    import apmpc
+
+    plant = apmpc.cart_pendulum(l=2.0)
+    strategy = apmpc.PeriodicLinearMPC(plant, Q=np.eye(4), R=[[0.1]], horizon=10.0, delta=0.1,
+                                       constraints=apmpc.Constraints(4, 1, u_min=-10, u_max=10))
+    result = apmpc.simulate(plant, strategy, x0=[1, 0, 0, 0], duration=30.0)
+    print(result.metrics["transmissions"], result.metrics["convergence_time"])
+
+Scenario files (TOML) describe the same objects; see :func:`load_scenario`.
+"""
+
+__version__ = "0.1.0"
+
+from .channel import Channel
+from .constraints import Constraints
+from .errors import ApmpcError, InfeasibleProblem, InputError, SolverFailure
+from .models import (
+    ConstantDisturbance,
+    InputAffineModel,
+    LinearModel,
+    NonlinearModel,
+    SinusoidDisturbance,
+    UniformDisturbance,
+    cart_pendulum,
+    spring_mass_damper,
+    unicycle,
+)
+from .scenario import load_scenario, scenario_from_dict
+from .simulate import Result, simulate
+from .strategies import (
+    EventTriggeredFeedback,
+    PeriodicLinearMPC,
+    PeriodicNonlinearMPC,
+    SelfTriggeredFeedback,
+    Strategy,
+)
+from .terminal import (
+    TerminalIngredients,
+    continuous_terminal,
+    discrete_terminal,
+    w_hat_max,
+)
+
+__all__ = [
+    "ApmpcError",
+    "Channel",
+    "ConstantDisturbance",
+    "Constraints",
+    "EventTriggeredFeedback",
+    "InfeasibleProblem",
+    "InputAffineModel",
+    "InputError",
+    "LinearModel",
+    "NonlinearModel",
+    "PeriodicLinearMPC",
+    "PeriodicNonlinearMPC",
+    "Result",
+    "SelfTriggeredFeedback",
+    "SinusoidDisturbance",
+    "SolverFailure",
+    "Strategy",
+    "TerminalIngredients",
+    "UniformDisturbance",
+    "__version__",
+    "cart_pendulum",
+    "continuous_terminal",
+    "discrete_terminal",
+    "load_scenario",
+    "scenario_from_dict",
+    "simulate",
+    "spring_mass_damper",
+    "unicycle",
+    "w_hat_max",
+]

@@ -1,0 +1,147 @@
+"""Input checks shared by the public constructors (scipy style: check early, say what is wrong).
+
+Every function raises :class:`apmpc.errors.InputError` with ``key`` set to the argument's name;
+scenario loading adds the file and the TOML section.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .errors import InputError
+
+Array = NDArray[np.float64]
+
+
+def _describe_shape(a: np.ndarray) -> str:
+    return "x".join(str(s) for s in a.shape) if a.ndim else "a scalar"
+
+
+def as_float_array(value: ArrayLike, key: str) -> Array:
+    """Convert to a float array, refusing text, ragged lists, NaN and inf."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"expected numbers, got {value!r}", key=key) from None
+    if not np.all(np.isfinite(arr)):
+        raise InputError("contains NaN or inf; every entry must be a finite number", key=key)
+    return arr
+
+
+def as_matrix(value: ArrayLike, key: str, shape: tuple[int | None, int | None] = (None, None)
+              ) -> Array:
+    """A finite 2-D float array; scalars become 1x1. ``shape`` entries of None are free."""
+    arr = as_float_array(value, key)
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    if arr.ndim != 2:
+        raise InputError(f"expected a matrix (list of rows), got an array of shape "
+                         f"{_describe_shape(arr)}", key=key)
+    rows, cols = shape
+    if (rows is not None and arr.shape[0] != rows) or (cols is not None and arr.shape[1] != cols):
+        want = "x".join("?" if s is None else str(s) for s in shape)
+        raise InputError(f"expected shape {want}, got {_describe_shape(arr)}", key=key)
+    return arr
+
+
+def as_vector(value: ArrayLike, key: str, size: int | None = None) -> Array:
+    """A finite 1-D float array; a scalar is broadcast when ``size`` is given."""
+    arr = as_float_array(value, key)
+    if arr.ndim == 0 and size is not None:
+        arr = np.full(size, float(arr))
+    arr = arr.reshape(-1) if arr.ndim == 2 and 1 in arr.shape else arr
+    if arr.ndim != 1:
+        raise InputError(f"expected a vector, got an array of shape {_describe_shape(arr)}",
+                         key=key)
+    if size is not None and arr.size != size:
+        raise InputError(f"expected {size} entries, got {arr.size}", key=key)
+    return arr
+
+
+def as_bound_vector(value: ArrayLike, key: str, size: int) -> Array:
+    """Like :func:`as_vector` but infinite entries are allowed (an absent bound)."""
+    try:
+        arr = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"expected numbers, got {value!r}", key=key) from None
+    if np.any(np.isnan(arr)):
+        raise InputError("contains NaN", key=key)
+    if arr.ndim == 0:
+        arr = np.full(size, float(arr))
+    arr = arr.reshape(-1)
+    if arr.size != size:
+        raise InputError(f"expected {size} entries, got {arr.size}", key=key)
+    return arr
+
+
+def positive_scalar(value: object, key: str, *, allow_zero: bool = False) -> float:
+    """A finite number > 0 (or >= 0)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise InputError(f"expected a number, got {value!r}", key=key)
+    v = float(value)
+    if not np.isfinite(v):
+        raise InputError("must be finite", key=key)
+    if v < 0 or (v == 0 and not allow_zero):
+        raise InputError(f"expected a number {'>=' if allow_zero else '>'} 0, got {v:g}", key=key)
+    return v
+
+
+def in_interval(value: object, key: str, low: float, high: float, *, closed: str = "[]") -> float:
+    """A finite number in an interval; ``closed`` is one of "[]", "[)", "(]", "()"."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise InputError(f"expected a number, got {value!r}", key=key)
+    v = float(value)
+    lo_ok = v >= low if closed[0] == "[" else v > low
+    hi_ok = v <= high if closed[1] == "]" else v < high
+    if not (np.isfinite(v) and lo_ok and hi_ok):
+        raise InputError(f"expected a number in {closed[0]}{low:g}, {high:g}{closed[1]}, "
+                         f"got {v:g}", key=key)
+    return v
+
+
+def positive_int(value: object, key: str, *, minimum: int = 1) -> int:
+    """An integer >= minimum."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise InputError(f"expected an integer, got {value!r}", key=key)
+    if value < minimum:
+        raise InputError(f"expected an integer >= {minimum}, got {value}", key=key)
+    return int(value)
+
+
+def symmetric_psd(value: ArrayLike, key: str, n: int, *, definite: bool) -> Array:
+    """A symmetric positive (semi-)definite n x n matrix; scalars mean multiples of I_n and
+    1-D arrays of length n mean diagonal matrices."""
+    arr = as_float_array(value, key)
+    if arr.ndim == 0:
+        arr = float(arr) * np.eye(n)
+    elif arr.ndim == 1 and arr.size == n:
+        arr = np.diag(arr)
+    arr = as_matrix(arr, key, (n, n))
+    scale = max(1.0, float(np.max(np.abs(arr))))
+    if not np.allclose(arr, arr.T, rtol=0.0, atol=1e-10 * scale):
+        i, j = np.unravel_index(np.argmax(np.abs(arr - arr.T)), arr.shape)
+        raise InputError(f"must be symmetric, but entry ({i + 1},{j + 1}) = {arr[i, j]:g} "
+                         f"differs from ({j + 1},{i + 1}) = {arr[j, i]:g}", key=key)
+    arr = 0.5 * (arr + arr.T)
+    lam_min = float(np.linalg.eigvalsh(arr)[0])
+    if definite and lam_min <= 1e-12 * scale:
+        raise InputError(f"must be positive definite, but its smallest eigenvalue is "
+                         f"{lam_min:.3g}", key=key)
+    if not definite and lam_min < -1e-10 * scale:
+        raise InputError(f"must be positive semi-definite, but it is indefinite (smallest "
+                         f"eigenvalue {lam_min:.3g})", key=key)
+    return arr
+
+
+def choice(value: object, key: str, options: Sequence[str]) -> str:
+    """One of a list of names."""
+    if not isinstance(value, str) or value not in options:
+        raise InputError(f"expected one of {', '.join(repr(o) for o in options)}, got {value!r}",
+                         key=key)
+    return value

@@ -1,0 +1,274 @@
+"""The ``apmpc`` command: run scenarios, list what exists, reproduce the thesis.
+
+Exit status: 0 success; 2 bad input (one line naming the file, the key and what was expected;
+no traceback); 1 a failure at run time (the results computed so far are still written).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.markup import escape
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from . import __version__
+from .errors import InputError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Aperiodic (event- and self-triggered) MPC for networked control "
+                       "systems.")
+out = Console()
+err = Console(stderr=True)
+
+
+class _LazyProgress:
+    """A progress bar that appears only when a run takes more than ``delay`` seconds."""
+
+    def __init__(self, label: str, delay: float = 2.0, enabled: bool = True):
+        self.label = label
+        self.delay = delay
+        self.enabled = enabled and err.is_terminal
+        self.t0 = time.perf_counter()
+        self.progress: Progress | None = None
+        self.task: Any = None
+
+    def __call__(self, t: float, total: float) -> None:
+        if not self.enabled:
+            return
+        if self.progress is None:
+            if time.perf_counter() - self.t0 < self.delay:
+                return
+            self.progress = Progress(TextColumn("{task.description}"), BarColumn(),
+                                     TextColumn("t = {task.completed:.2f} / {task.total:g}"),
+                                     TimeElapsedColumn(), console=err, transient=True)
+            self.progress.start()
+            self.task = self.progress.add_task(self.label, total=total)
+        self.progress.update(self.task, completed=t)
+
+    def close(self) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+
+
+def _fail_input(exc: InputError) -> None:
+    err.print(f"error: {exc.one_line()}", markup=False, highlight=False, soft_wrap=True)
+    raise typer.Exit(2)
+
+
+def _check_writable(path: Path | None, option: str, directory: bool = False) -> None:
+    if path is None:
+        return
+    target = path if directory else path.parent
+    if directory:
+        try:
+            target.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise InputError(f"cannot create directory {str(path)!r}: {exc.strerror}",
+                             key=option) from None
+    elif not target.exists() or not target.is_dir():
+        raise InputError(f"directory {str(target)!r} does not exist", key=option)
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            return "-"
+        return f"{v:.4g}" if abs(v) < 1e4 else f"{v:.3e}"
+    if isinstance(v, dict):
+        return ", ".join(f"{k} {_fmt(x)}" for k, x in v.items())
+    return str(v)
+
+
+def _metrics_table(metrics: dict[str, Any], title: str) -> Table:
+    table = Table(title=title, show_header=True, header_style="bold")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for key, val in metrics.items():
+        if isinstance(val, dict):
+            val = {k: (None if v is None else f"{1e3 * v:.3g} ms") for k, v in val.items()}
+            table.add_row(key, ", ".join(f"{k} {v}" for k, v in val.items()))
+        else:
+            table.add_row(key, escape(_fmt(val)))
+    return table
+
+
+@app.command()
+def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
+        json_out: Annotated[Path | None, typer.Option("--json", help="Write the result as "
+                                                      "JSON.")] = None,
+        plot: Annotated[Path | None, typer.Option("--plot", help="Write a PNG of states, "
+                                                  "inputs and transmissions.")] = None,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table, no progress "
+                                            "bar.")] = False) -> None:
+    """Run one closed-loop simulation and print its metrics."""
+    from .plotting import plot_run
+    from .scenario import load_scenario
+    try:
+        _check_writable(json_out, "--json")
+        _check_writable(plot, "--plot")
+        sc = load_scenario(scenario)
+        progress = _LazyProgress(f"{sc.name} ({sc.strategy.name})", enabled=not quiet)
+        try:
+            result = sc.run(progress=progress)
+        finally:
+            progress.close()
+    except InputError as exc:
+        _fail_input(exc)
+        return
+    if json_out is not None:
+        result.to_json(str(json_out))
+    if plot is not None:
+        plot_run(result, str(plot), state_names=sc.model.state_names,
+                 input_names=sc.model.input_names)
+    if not quiet:
+        out.print(_metrics_table(result.metrics, f"{sc.name}: {result.strategy}"))
+        led = result.ledger
+        out.print(f"ledger: {led.reports_sent} reports ({led.reports_lost} lost), "
+                  f"{led.packets_sent} packets ({led.packets_lost} lost), "
+                  f"{led.bytes_up + led.bytes_down} bytes", markup=False)
+    for f in result.failures:
+        err.print(f"failure at t = {f['t']:.4g}: {f['reason']} -> {f['fallback']}",
+                  markup=False)
+    if result.failures or not result.completed:
+        raise typer.Exit(1)
+
+
+@app.command("list")
+def list_cmd() -> None:
+    """List the strategies, the thesis targets and the example scenarios."""
+    from . import strategies, thesis
+    from .thesis.examples import EXAMPLES
+    t = Table(title="strategies (\\[controller] strategy = ...)", header_style="bold")
+    t.add_column("name")
+    t.add_column("aliases")
+    t.add_column("what it is")
+    for info in strategies.available():
+        t.add_row(info.name, ", ".join(info.aliases), escape(info.summary))
+    out.print(t)
+    t = Table(title="thesis targets (apmpc reproduce TARGET, or all)", header_style="bold")
+    t.add_column("target")
+    t.add_column("what it reproduces")
+    for target in thesis.targets():
+        t.add_row(target.name, escape(target.title))
+    out.print(t)
+    t = Table(title="example scenarios", header_style="bold")
+    t.add_column("scenario")
+    t.add_column("description")
+    for name, table in EXAMPLES.items():
+        t.add_row(f"thesis {name}", escape(table["description"]))
+    for path in sorted(Path("examples").glob("*.toml")) if Path("examples").is_dir() else []:
+        t.add_row(str(path), escape(_first_comment(path)))
+    out.print(t)
+
+
+def _first_comment(path: Path) -> str:
+    for line in path.read_text(encoding="utf-8").splitlines():
+        if line.startswith("#"):
+            return line.lstrip("# ").strip()
+    return ""
+
+
+def _print_target(res: Any) -> None:
+    if res.kind == "table":
+        table = Table(title=escape(res.title), header_style="bold")
+        table.add_column("")
+        cols: list[str] = []
+        for row in list(res.thesis.values()) + list(res.results.values()):
+            for c in row:
+                if c not in cols:
+                    cols.append(c)
+        for c in cols:
+            table.add_column(f"{c}\n(computed)", justify="right")
+            table.add_column(f"{c}\n(thesis)", justify="right")
+        rows = list(res.results)
+        rows += [r for r in res.thesis if r not in rows]
+        for row in rows:
+            ours = res.results.get(row, {})
+            theirs = res.thesis.get(row.split(" [")[0], {})
+            cells = []
+            for c in cols:
+                cells += [_fmt(ours.get(c)), _fmt(theirs.get(c))]
+            table.add_row(escape(row), *(escape(c) for c in cells))
+        out.print(table)
+    else:
+        out.print(f"[bold]{escape(res.title)}[/bold]")
+        for key, vals in res.results.items():
+            out.print(f"  computed {key}: {vals}", markup=False)
+        for key, vals in res.thesis.items():
+            out.print(f"  thesis   {key}: {vals}", markup=False)
+    for note in res.notes:
+        out.print(f"  note: {note}", markup=False)
+    for fig in res.figures:
+        out.print(f"  figure: {fig}", markup=False)
+
+
+@app.command()
+def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see apmpc list) "
+                                                    "or all.")],
+              json_out: Annotated[Path | None, typer.Option("--json", help="Write the "
+                                                            "reproduced values as JSON.")] = None,
+              plots: Annotated[Path | None, typer.Option("--plots", help="Directory for "
+                                                         "the PNG figures.")] = None,
+              runs: Annotated[Path | None, typer.Option("--runs", help="Directory for every "
+                                                        "underlying run result.")] = None) -> None:
+    """Reproduce a table or figure of the thesis and print it next to the thesis's values."""
+    from . import thesis
+    try:
+        chosen = thesis.targets() if target == "all" else [thesis.lookup_target(target)]
+        _check_writable(json_out, "--json")
+        _check_writable(plots, "--plots", directory=True)
+        _check_writable(runs, "--runs", directory=True)
+    except InputError as exc:
+        _fail_input(exc)
+        return
+    opts = thesis.TargetOptions(plots=plots, progress=lambda s: err.print(f"  running {s}",
+                                                                          markup=False))
+    collected = []
+    failed = False
+    for tg in chosen:
+        t0 = time.perf_counter()
+        try:
+            res = tg.run(opts)
+        except InputError as exc:
+            _fail_input(exc)
+            return
+        res.title = res.title or tg.title
+        res.settings["wall_time_s"] = round(time.perf_counter() - t0, 3)
+        _print_target(res)
+        collected.append(res)
+        if runs is not None:
+            for label, r in res.runs.items():
+                safe = "".join(ch if ch.isalnum() or ch in "-._" else "_" for ch in label)
+                r.to_json(str(runs / f"{tg.name}-{safe}.json"))
+        failed |= any(r.failures for r in res.runs.values())
+    if json_out is not None:
+        payload: Any = collected[0].to_dict() if len(collected) == 1 else \
+            {"targets": [r.to_dict() for r in collected]}
+        json_out.write_text(json.dumps(payload, indent=1, default=str), encoding="utf-8")
+    if failed:
+        raise typer.Exit(1)
+
+
+@app.command()
+def version() -> None:
+    """Print the version."""
+    out.print(__version__)
+
+
+def main() -> None:
+    """Entry point of the console script."""
+    try:
+        app()
+    except KeyboardInterrupt:
+        err.print("interrupted")
+        sys.exit(130)

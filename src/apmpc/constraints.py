@@ -1,0 +1,137 @@
+"""State and input constraints x in X, u in U (eqs. (2.6), (3.25)-(3.26)) and the input-slope
+bound ||du/dt|| <= K_u of eq. (4.7)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ._validation import Array, as_bound_vector, as_matrix, as_vector, positive_scalar
+from .errors import InputError
+
+
+def _polytope(value: Any, dim: int, key: str) -> tuple[Array, Array] | None:
+    if value is None:
+        return None
+    if isinstance(value, dict):
+        H, h = value.get("H"), value.get("h")
+    else:
+        H, h = value
+    if H is None or h is None:
+        raise InputError("an H-polytope is given as {H = [[...]], h = [...]} (H x <= h)", key=key)
+    H = as_matrix(H, f"{key}.H", (None, dim))
+    h = as_vector(h, f"{key}.h", H.shape[0])
+    return H, h
+
+
+class Constraints:
+    """Box and polytopic constraints on states and inputs.
+
+    Parameters
+    ----------
+    n, m : int
+        Numbers of states and inputs.
+    u_min, u_max : array_like, optional
+        Input bounds (scalars are broadcast; +-inf means unbounded).
+    x_min, x_max : array_like, optional
+        State bounds.
+    X, U : (H, h) or {"H": ..., "h": ...}, optional
+        Extra polytopic constraints H x <= h (resp. H u <= h).
+    du_max : float, optional
+        Bound K_u on the 2-norm of the input's slope, ||du/dt|| <= K_u (Problem 4.1).
+    """
+
+    def __init__(self, n: int, m: int, *, u_min: ArrayLike | None = None,
+                 u_max: ArrayLike | None = None, x_min: ArrayLike | None = None,
+                 x_max: ArrayLike | None = None, X: Any = None, U: Any = None,
+                 du_max: float | None = None):
+        self.n, self.m = n, m
+        self.u_min = as_bound_vector(-np.inf if u_min is None else u_min, "u_min", m)
+        self.u_max = as_bound_vector(np.inf if u_max is None else u_max, "u_max", m)
+        self.x_min = as_bound_vector(-np.inf if x_min is None else x_min, "x_min", n)
+        self.x_max = as_bound_vector(np.inf if x_max is None else x_max, "x_max", n)
+        for lo, hi, name in ((self.u_min, self.u_max, "u"), (self.x_min, self.x_max, "x")):
+            bad = np.nonzero(lo >= hi)[0]
+            if bad.size:
+                j = int(bad[0])
+                raise InputError(f"{name}_min[{j + 1}] = {lo[j]:g} must be below "
+                                 f"{name}_max[{j + 1}] = {hi[j]:g}", key=f"{name}_min")
+        self.X = _polytope(X, n, "X")
+        self.U = _polytope(U, m, "U")
+        self.du_max = None if du_max is None else positive_scalar(du_max, "du_max")
+
+    @property
+    def has_input_constraints(self) -> bool:
+        return bool(np.isfinite(self.u_min).any() or np.isfinite(self.u_max).any()
+                    or self.U is not None)
+
+    @property
+    def has_state_constraints(self) -> bool:
+        return bool(np.isfinite(self.x_min).any() or np.isfinite(self.x_max).any()
+                    or self.X is not None)
+
+    @staticmethod
+    def _rows(lo: Array, hi: Array, poly: tuple[Array, Array] | None, dim: int
+              ) -> tuple[Array, Array, Array]:
+        keep = np.isfinite(lo) | np.isfinite(hi)
+        C = np.eye(dim)[keep]
+        low, high = lo[keep], hi[keep]
+        if poly is not None:
+            H, h = poly
+            C = np.vstack([C, H])
+            low = np.concatenate([low, np.full(h.size, -np.inf)])
+            high = np.concatenate([high, h])
+        return C, low, high
+
+    def input_rows(self) -> tuple[Array, Array, Array]:
+        """(C, lo, hi) with U = {u : lo <= C u <= hi} (two-sided rows, infinite ends allowed)."""
+        return self._rows(self.u_min, self.u_max, self.U, self.m)
+
+    def state_rows(self) -> tuple[Array, Array, Array]:
+        """(C, lo, hi) with X = {x : lo <= C x <= hi}."""
+        return self._rows(self.x_min, self.x_max, self.X, self.n)
+
+    @staticmethod
+    def _one_sided(C: Array, lo: Array, hi: Array) -> tuple[Array, Array]:
+        H = np.vstack([C[np.isfinite(hi)], -C[np.isfinite(lo)]])
+        h = np.concatenate([hi[np.isfinite(hi)], -lo[np.isfinite(lo)]])
+        return H, h
+
+    def input_polytope(self) -> tuple[Array, Array]:
+        """(H, h) with U = {u : H u <= h}."""
+        return self._one_sided(*self.input_rows())
+
+    def state_polytope(self) -> tuple[Array, Array]:
+        """(H, h) with X = {x : H x <= h}."""
+        return self._one_sided(*self.state_rows())
+
+    def state_violation(self, x: ArrayLike) -> float:
+        """How far x lies outside X (0 inside)."""
+        H, h = self.state_polytope()
+        return float(max(0.0, np.max(H @ np.asarray(x, float) - h))) if h.size else 0.0
+
+    def input_violation(self, u: ArrayLike) -> float:
+        """How far u lies outside U (0 inside)."""
+        H, h = self.input_polytope()
+        return float(max(0.0, np.max(H @ np.asarray(u, float) - h))) if h.size else 0.0
+
+    def bounds(self) -> dict[str, Array | None]:
+        """Finite box bounds for the violation metric (None where absent)."""
+        def fin(v: Array) -> Array | None:
+            return v if np.isfinite(v).any() else None
+        return {"u_min": fin(self.u_min), "u_max": fin(self.u_max),
+                "x_min": fin(self.x_min), "x_max": fin(self.x_max)}
+
+    def as_dict(self) -> dict[str, Any]:
+        def lst(v: Array) -> list[float | None]:
+            return [float(a) if np.isfinite(a) else None for a in v]
+        out: dict[str, Any] = {"u_min": lst(self.u_min), "u_max": lst(self.u_max),
+                               "x_min": lst(self.x_min), "x_max": lst(self.x_max),
+                               "du_max": self.du_max}
+        if self.X is not None:
+            out["X"] = {"H": self.X[0].tolist(), "h": self.X[1].tolist()}
+        if self.U is not None:
+            out["U"] = {"H": self.U[0].tolist(), "h": self.U[1].tolist()}
+        return out

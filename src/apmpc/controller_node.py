@@ -1,0 +1,93 @@
+"""The controller node: runs a strategy on every report it receives, times it, and never lets
+a failing optimiser stop the loop."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from ._validation import Array
+from .errors import InfeasibleProblem, SolverFailure
+from .ledger import Ledger
+from .protocol import ControlPacket, StateReport
+from .strategies.base import Strategy
+
+
+class InitialInfeasible(InfeasibleProblem):
+    """The OCP has no solution at the initial state (a bad scenario, not a run-time failure)."""
+
+
+@dataclass
+class Decision:
+    """One decision of the controller, as recorded in the result."""
+
+    t: float
+    x: Array
+    received_at: float
+    packet: ControlPacket
+    decision_time: float
+    solve_times: list[float] = field(default_factory=list)
+    failure: str | None = None
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"t": self.t, "x": self.x.tolist(), "received_at": self.received_at,
+                "interval": self.packet.interval(), "mode": self.packet.mode,
+                "certificate": self.packet.certificate, "decision_time": self.decision_time,
+                "ocp_solves": len(self.solve_times), "failure": self.failure}
+
+
+class ControllerNode:
+    """Controller side of the loop.
+
+    Reports older than the newest one processed are dropped (``ledger.reports_stale``).  A
+    :class:`SolverFailure`, an :class:`InfeasibleProblem` after the first decision, or any other
+    exception raised by the strategy is recorded in ``failures``; the plant then gets the
+    strategy's failure packet (its fallback for one base interval) and the loop goes on.  An
+    infeasible problem at the very first decision raises :class:`InitialInfeasible`.
+    """
+
+    def __init__(self, strategy: Strategy, ledger: Ledger):
+        self.strategy = strategy
+        self.ledger = ledger
+        self.decisions: list[Decision] = []
+        self.failures: list[dict[str, Any]] = []
+        self._last_seq = -1
+        self._seq = 0
+
+    def receive(self, report: StateReport, t: float) -> ControlPacket | None:
+        """Answer a report that arrived at ``t``; None if it is stale."""
+        if report.seq <= self._last_seq:
+            self.ledger.reports_stale += 1
+            return None
+        self._last_seq = report.seq
+        failure = None
+        t0 = time.perf_counter()
+        try:
+            packet = self.strategy.decide(report.t, report.x)
+        except (InfeasibleProblem, SolverFailure, ArithmeticError, ValueError,
+                RuntimeError) as exc:
+            if not self.decisions and isinstance(exc, InfeasibleProblem):
+                raise InitialInfeasible(str(exc)) from exc
+            failure = f"{type(exc).__name__}: {exc}"
+            packet = self.strategy.failure_packet(report.t, report.x)
+            self.strategy.reset()
+        elapsed = time.perf_counter() - t0
+        solves = self.strategy.solves.drain()
+        self.ledger.ocp_solves += len(solves)
+        packet = dataclasses.replace(packet, reply_to=report.seq, seq=self._seq)
+        self._seq += 1
+        if failure is not None:
+            self.failures.append({"t": report.t, "reason": failure,
+                                  "fallback": _describe(packet)})
+        self.decisions.append(Decision(report.t, report.x, t, packet, elapsed, solves, failure))
+        return packet
+
+
+def _describe(packet: ControlPacket) -> str:
+    s = packet.schedule
+    name = type(s).__name__
+    if name == "LocalFeedback":
+        return f"local feedback u = K x for {s.duration:g} s, then report again"
+    return f"hold the last input for {packet.schedule.length:g} s, then report again"

@@ -1,0 +1,71 @@
+"""The plants of the reference thesis, as functions of their physical parameters."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+
+from .._validation import positive_scalar
+from .linear import LinearModel
+from .nonlinear import InputAffineModel
+
+
+def spring_mass_damper(m: float = 1.0, k: float = 1.0, c: float = 0.2) -> LinearModel:
+    """Spring-mass-damper, eq. (3.19): x = (position, velocity), u = force.
+
+    ``x' = [[0, 1], [-k/m, -c/m]] x + [[0], [1/m]] u`` (Examples 3.1 and 3.3: m = 1, k = 1,
+    c = 0.2).
+    """
+    m = positive_scalar(m, "m")
+    k = positive_scalar(k, "k", allow_zero=True)
+    c = positive_scalar(c, "c", allow_zero=True)
+    A = np.array([[0.0, 1.0], [-k / m, -c / m]])
+    B = np.array([[0.0], [1.0 / m]])
+    return LinearModel(A, B, name="spring-mass-damper", state_names=["position", "velocity"],
+                       input_names=["force"])
+
+
+def cart_pendulum(m: float = 1.0, M: float = 5.0, l: float = 2.0, g: float = 9.8) -> LinearModel:
+    """Inverted pendulum on a cart linearised about the upright position, eq. (3.21).
+
+    x = (cart position, cart velocity, rod angle, angular velocity), u = force on the cart;
+    m is the point mass, M the cart's mass, l the rod length and g the gravity.  The thesis uses
+    l = 2 in Examples 3.2 and 5.1 and l = 3 in Examples 3.4 and 4.1.
+    """
+    m = positive_scalar(m, "m")
+    M = positive_scalar(M, "M")
+    l = positive_scalar(l, "l")
+    g = positive_scalar(g, "g")
+    A = np.array([[0.0, 1.0, 0.0, 0.0],
+                  [0.0, 0.0, -m * g / M, 0.0],
+                  [0.0, 0.0, 0.0, 1.0],
+                  [0.0, 0.0, g / l, 0.0]])
+    B = np.array([[0.0], [1.0 / M], [0.0], [-1.0 / (M * l)]])
+    return LinearModel(A, B, name="cart-pendulum",
+                       state_names=["cart position", "cart velocity", "angle", "angular velocity"],
+                       input_names=["force"])
+
+
+def unicycle_drift(x: ca.SX) -> ca.SX:
+    """Drift of the unicycle, f(x) = 0."""
+    return ca.SX.zeros(3)
+
+
+def unicycle_input_matrix(x: ca.SX) -> ca.SX:
+    """g(x) of the unicycle (4.45): [[cos th, 0], [sin th, 0], [0, 1]]."""
+    return ca.vertcat(ca.horzcat(ca.cos(x[2]), 0), ca.horzcat(ca.sin(x[2]), 0), ca.horzcat(0, 1))
+
+
+def unicycle_dynamics(x: ca.SX, u: ca.SX) -> ca.SX:
+    """The unicycle's vector field f(x, u) = g(x) u, eq. (4.45), for scenario files."""
+    return ca.mtimes(unicycle_input_matrix(x), u)
+
+
+def unicycle() -> InputAffineModel:
+    """Non-holonomic vehicle in the plane, eq. (4.45): chi = (x, y, theta), u = (v, omega).
+
+    Its linearisation at the origin is not stabilisable (the lateral direction cannot be moved
+    to first order), so the local controller of Examples 4.2 / 5.2 is not a linear LQR.
+    """
+    return InputAffineModel(unicycle_drift, unicycle_input_matrix, 3, 2, name="unicycle",
+                            state_names=["x", "y", "theta"], input_names=["v", "omega"])

@@ -1,0 +1,327 @@
+"""Problem 3.1: the sampled-data OCP of an LTI plant under sampling pattern i, as a condensed,
+pre-stabilised QP solved by DAQP, with the terminal constraint x'P_f x <= epsilon handled
+exactly.
+
+Pattern i (eq. (3.3)) holds the first input for i*delta and every later one for delta:
+N_i = N_p - i + 1 inputs u_0..u_{N_i-1} on the steps tau_0 = i delta, tau_j = delta.  With
+(A_tau, B_tau, Gamma(tau)) of :mod:`apmpc.discretization` the cost of Section 3.1 is
+
+    J_i(x, u) = sum_j [x_j; u_j]' Gamma(tau_j) [x_j; u_j] + x_N' P_f x_N,
+
+subject to (3.5)-(3.6) x_{j+1} = A_{tau_j} x_j + B_{tau_j} u_j, u_j in U (3.8), x_j in X for
+j >= 1 (3.7) and x_N' P_f x_N <= epsilon (3.9).
+
+**Conditioning.**  The inputs are written u_j = K x_j + v_j with the terminal gain K, so the
+condensed prediction x_j = Phi_j x_0 + S_j v is built with the stable closed loop
+A_tau + B_tau K instead of powers of A_delta (for Example 3.2, A_delta^100 has entries near
+1e6).  The QP is parametric in x_0 only through its linear term and constraint bounds, so it is
+set up once per pattern and warm-started (DAQP keeps its working set between solves).
+
+**Terminal constraint.**  The QP is first solved without (3.9).  If the optimum satisfies it,
+it is optimal for Problem 3.1.  Otherwise (3.9) is active at the optimum, with a multiplier
+mu > 0 for which v*(mu) = argmin J + mu (x_N'P_f x_N - epsilon) over the linear constraints
+gives x_N'P_f x_N = epsilon exactly (KKT conditions of the convex QCQP); mu is found by a
+bracketing root search on the decreasing map mu -> x_N(mu)' P_f x_N(mu).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import daqp
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.optimize import brentq
+
+from .._validation import Array
+from ..constraints import Constraints
+from ..discretization import SampledData
+from ..errors import InfeasibleProblem, SolverFailure
+
+_DAQP_SETTINGS = {"primal_tol": 1e-9, "iter_limit": 5000}
+_TERMINAL_RTOL = 1e-9
+
+
+@dataclass
+class QPSolution:
+    """Optimum of Problem 3.1 for one pattern.
+
+    Attributes
+    ----------
+    cost : float
+        J_i*(x_0).
+    u : ndarray, shape (N_i, m)
+        u_i*(t_k), u_i*(t_k + i delta), ...
+    x : ndarray, shape (N_i + 1, n)
+        The predicted states x_i*(t_k), x_i*(t_k + i delta), ..., x_i*(t_k + N_p delta).
+    terminal_value : float
+        x_N' P_f x_N.
+    terminal_active : bool
+        Whether (3.9) is active (solved with its multiplier).
+    multiplier : float
+        The multiplier mu of (3.9) (0 when inactive).
+    qp_solves : int
+        Number of DAQP solves used.
+    """
+
+    cost: float
+    u: Array
+    x: Array
+    terminal_value: float
+    terminal_active: bool
+    multiplier: float
+    qp_solves: int
+
+
+class SampledDataQP:
+    """Problem 3.1 for one sampling pattern, set up once and re-used (parametric in x_0).
+
+    Parameters
+    ----------
+    sampled : SampledData
+        Discretisation cache of the plant and the stage cost (Q, R).
+    P_f : array_like
+        Terminal weight.
+    K : array_like
+        Pre-stabilising gain (the terminal gain of Assumption 3.1).
+    delta : float
+        Base interval delta = T_p / N_p.
+    N_p : int
+        Number of base intervals in the horizon.
+    pattern : int
+        i in {1, ..., N_p}: the first input is held for i * delta.
+    constraints : Constraints, optional
+        U and X.
+    terminal_level : float or None
+        epsilon of (3.9); None drops the terminal constraint.
+    """
+
+    def __init__(self, sampled: SampledData, P_f: ArrayLike, K: ArrayLike, delta: float,
+                 N_p: int, pattern: int = 1, constraints: Constraints | None = None,
+                 terminal_level: float | None = None):
+        if not 1 <= pattern <= N_p:
+            raise ValueError(f"pattern must lie in 1..{N_p}, got {pattern}")
+        self.pattern = pattern
+        self.delta = delta
+        self.N_p = N_p
+        self.N = N_p - pattern + 1
+        n, m = sampled.A.shape[0], sampled.B.shape[1]
+        self.n, self.m = n, m
+        self.P = np.asarray(P_f, float)
+        self.K = np.atleast_2d(np.asarray(K, float))
+        self.terminal_level = None if terminal_level is None else float(terminal_level)
+        self.taus = np.array([pattern * delta] + [delta] * (self.N - 1))
+        self._build(sampled, constraints)
+        self._model = daqp.Model()
+        self._setup(self._model, self.H)
+        self._penalised: daqp.Model | None = None
+
+    # ---- construction ----------------------------------------------------------------------
+    def _build(self, sd: SampledData, constraints: Constraints | None) -> None:
+        n, m, N, K = self.n, self.m, self.N, self.K
+        nv = N * m
+        Phi = np.eye(n)                 # x_j = Phi x0 + S v
+        S = np.zeros((n, nv))
+        H = np.zeros((nv, nv))
+        F = np.zeros((nv, n))
+        C = np.zeros((n, n))
+        Phi_x = [Phi]
+        S_x = [S]
+        Phi_u, S_u = [], []
+        for j, tau in enumerate(self.taus):
+            A, B, G = sd(tau)
+            E = np.zeros((m, nv))
+            E[:, j * m:(j + 1) * m] = np.eye(m)
+            Pu, Su = K @ Phi, K @ S + E
+            Pz, Sz = np.vstack([Phi, Pu]), np.vstack([S, Su])
+            H += Sz.T @ G @ Sz
+            F += Sz.T @ G @ Pz
+            C += Pz.T @ G @ Pz
+            Phi_u.append(Pu)
+            S_u.append(Su)
+            Acl = A + B @ K
+            Phi, S = Acl @ Phi, Acl @ S + B @ E
+            Phi_x.append(Phi)
+            S_x.append(S)
+        H += S.T @ self.P @ S
+        F += S.T @ self.P @ Phi
+        C += Phi.T @ self.P @ Phi
+        self.H = 2.0 * 0.5 * (H + H.T)         # J = 1/2 v'Hv + x0'F'v... with H, F doubled
+        self.F = 2.0 * F
+        self.C = 0.5 * (C + C.T)
+        self.Phi_x = np.array(Phi_x)            # (N+1, n, n)
+        self.S_x = np.array(S_x)                # (N+1, n, nv)
+        self.Phi_u = np.array(Phi_u)            # (N, m, n)
+        self.S_u = np.array(S_u)                # (N, m, nv)
+        # linear constraints  lo - D x0 <= A v <= hi - D x0
+        rows_A, rows_D, lo, hi = [], [], [], []
+        if constraints is not None:
+            Cu, ulo, uhi = constraints.input_rows()
+            if Cu.size:
+                for j in range(N):
+                    rows_A.append(Cu @ self.S_u[j])
+                    rows_D.append(Cu @ self.Phi_u[j])
+                    lo.append(ulo)
+                    hi.append(uhi)
+            Cx, xlo, xhi = constraints.state_rows()
+            if Cx.size:
+                for j in range(1, N + 1):
+                    rows_A.append(Cx @ self.S_x[j])
+                    rows_D.append(Cx @ self.Phi_x[j])
+                    lo.append(xlo)
+                    hi.append(xhi)
+        if rows_A:
+            self.A_con = np.vstack(rows_A)
+            self.D_con = np.vstack(rows_D)
+            self.lo = np.concatenate(lo)
+            self.hi = np.concatenate(hi)
+        else:   # DAQP needs at least one row: an inactive one
+            self.A_con = np.zeros((1, nv))
+            self.D_con = np.zeros((1, n))
+            self.lo, self.hi = np.array([-1.0]), np.array([1.0])
+        self.S_N = self.S_x[-1]
+        self.Phi_N = self.Phi_x[-1]
+        self.H_terminal = 2.0 * self.S_N.T @ self.P @ self.S_N
+        self.F_terminal = 2.0 * self.S_N.T @ self.P @ self.Phi_N
+
+    def _setup(self, model: daqp.Model, H: Array) -> None:
+        nv = H.shape[0]
+        flag, _ = model.setup(H, np.zeros(nv), self.A_con, self.hi.copy(), self.lo.copy(),
+                              np.zeros(self.hi.size, dtype=np.int32))
+        if flag < 0:
+            raise SolverFailure(f"DAQP setup failed (flag {flag}) for pattern {self.pattern}")
+        model.settings = dict(_DAQP_SETTINGS)
+
+    @property
+    def num_variables(self) -> int:
+        """Decision variables of the condensed QP (inputs only)."""
+        return self.N * self.m
+
+    @property
+    def num_sparse_variables(self) -> int:
+        """Decision variables of the same problem written with states (one state and one input
+        per step, as counted in Table 3.3): N_i (n + m)."""
+        return self.N * (self.n + self.m)
+
+    # ---- solving ---------------------------------------------------------------------------
+    def _solve(self, model: daqp.Model, f: Array, lo: Array, hi: Array) -> Array:
+        model.update(f=f, bupper=hi, blower=lo)
+        v, _, flag, _ = model.solve()
+        if flag == -1:
+            raise InfeasibleProblem(f"Problem 3.1 (pattern {self.pattern}) has no solution at "
+                                    "this state within the input and state constraints")
+        if flag < 0:
+            raise SolverFailure(f"DAQP failed with exit flag {flag} (pattern {self.pattern})")
+        return np.asarray(v, float)
+
+    def solve(self, x0: ArrayLike) -> QPSolution:
+        """Solve Problem 3.1 at x(t_k) = x0.
+
+        Raises
+        ------
+        InfeasibleProblem
+            If the constraints, or the terminal constraint, cannot be met from x0.
+        SolverFailure
+            If DAQP fails otherwise.
+        """
+        x0 = np.asarray(x0, float)
+        f = self.F @ x0
+        shift = self.D_con @ x0
+        lo, hi = self.lo - shift, self.hi - shift
+        v = self._solve(self._model, f, lo, hi)
+        solves, mu = 1, 0.0
+        level = self.terminal_level
+        xN = self.Phi_N @ x0 + self.S_N @ v
+        q = float(xN @ self.P @ xN)
+        active = bool(level is not None and q > level * (1 + _TERMINAL_RTOL))
+        if active:
+            v, mu, solves_mu = self._terminal_active(x0, f, lo, hi, level, q, v)
+            solves += solves_mu
+            xN = self.Phi_N @ x0 + self.S_N @ v
+            q = float(xN @ self.P @ xN)
+        cost = float(0.5 * v @ self.H @ v + f @ v + x0 @ self.C @ x0)
+        xs = np.einsum("jab,b->ja", self.Phi_x, x0) + np.einsum("jab,b->ja", self.S_x, v)
+        us = np.einsum("jab,b->ja", self.Phi_u, x0) + np.einsum("jab,b->ja", self.S_u, v)
+        return QPSolution(cost, us, xs, q, active, mu, solves)
+
+    def _terminal_active(self, x0: Array, f: Array, lo: Array, hi: Array, level: float,
+                         q0: float, v0: Array) -> tuple[Array, float, int]:
+        """Find mu > 0 with x_N(mu)' P_f x_N(mu) = level (see the module docstring)."""
+        if self._penalised is None:
+            self._penalised = daqp.Model()
+            self._setup(self._penalised, self.H)
+        model = self._penalised
+        ft = self.F_terminal @ x0
+        memo: dict[float, tuple[float, Array]] = {0.0: (q0 / level - 1.0, v0)}
+
+        unreachable = InfeasibleProblem(
+            f"the terminal set x'P_f x <= {level:g} cannot be reached within the horizon "
+            f"T_p = {self.N_p * self.delta:g} from this state (pattern {self.pattern}); a "
+            "longer horizon may help")
+
+        def excess(mu: float) -> float:
+            if mu not in memo:
+                model.update(H=self.H + mu * self.H_terminal)
+                try:
+                    v = self._solve(model, f + mu * ft, lo, hi)
+                except (InfeasibleProblem, SolverFailure):
+                    raise unreachable from None
+                xN = self.Phi_N @ x0 + self.S_N @ v
+                memo[mu] = (float(xN @ self.P @ xN) / level - 1.0, v)
+            return memo[mu][0]
+
+        scale = float(np.trace(self.H)) / max(float(np.trace(self.H_terminal)), 1e-300)
+        mu_lo, mu_hi = 0.0, scale
+        while excess(mu_hi) > 0:
+            if mu_hi > 1e12 * scale:
+                raise unreachable
+            mu_lo, mu_hi = mu_hi, 10.0 * mu_hi
+        mu = brentq(excess, mu_lo, mu_hi, xtol=1e-14 * mu_hi, rtol=4 * np.finfo(float).eps,
+                    maxiter=200)
+        excess(mu)
+        v = memo[mu][1]
+        count = len(memo) - 1
+        # brentq stops within its tolerance of the root: accept only a (numerically) feasible end
+        xN = self.Phi_N @ x0 + self.S_N @ v
+        if float(xN @ self.P @ xN) > level * (1 + 1e-7):
+            raise SolverFailure("the terminal multiplier search did not converge")
+        return v, mu, count
+
+
+class SampledDataProblem:
+    """The data Problem 3.1 shares across sampling patterns: plant, cost, constraints, terminal
+    ingredients, delta and N_p; builds (once) and keeps the QP of each pattern.
+
+    Parameters
+    ----------
+    sampled : SampledData
+        Discretisation cache of (A, B, Q, R).
+    terminal : TerminalIngredients
+        P_f, K and epsilon of Assumption 3.1.
+    delta : float
+        Base interval.
+    N_p : int
+        Horizon in base intervals (T_p = N_p delta).
+    constraints : Constraints, optional
+    """
+
+    def __init__(self, sampled: SampledData, terminal, delta: float, N_p: int,
+                 constraints: Constraints | None = None):
+        self.sampled = sampled
+        self.terminal = terminal
+        self.delta = delta
+        self.N_p = N_p
+        self.constraints = constraints
+        self._qps: dict[int, SampledDataQP] = {}
+
+    def qp(self, pattern: int) -> SampledDataQP:
+        """The (cached) QP of sampling pattern i."""
+        if pattern not in self._qps:
+            self._qps[pattern] = SampledDataQP(self.sampled, self.terminal.P, self.terminal.K,
+                                               self.delta, self.N_p, pattern, self.constraints,
+                                               self.terminal.level)
+        return self._qps[pattern]
+
+    def stage_cost(self, x: ArrayLike, u: ArrayLike, pattern: int) -> float:
+        """F(x, u, i delta) = [x; u]' Gamma(i delta) [x; u]."""
+        return self.sampled.stage_cost(x, u, pattern * self.delta)

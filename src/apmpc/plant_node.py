@@ -1,0 +1,244 @@
+"""The plant node: applies the schedules it receives and decides itself when to report.
+
+It knows the packets it received, its own measurements and nothing else.  Its rules:
+
+* A packet is applied from its start time (``packet.start``, default the measurement time it
+  answers).  One that arrives after its start is applied from its arrival; one that arrives
+  before waits.  A packet that answers an older report than the packet being applied is
+  dropped as stale.
+* The plant reports when the packet's next-report rule says so: at a time (self-triggered), or
+  at the first of its own check times at which the event rule fires (event-triggered; the
+  checks that do not fire count as plant-side measurements).
+* When the schedule runs out before a newer packet arrives, the plant applies the packet's
+  fallback (local feedback ``u = K x``, sampled every ``period`` at the plant, or hold the last
+  input) and, unless it has already reported under this packet, reports ("schedule-end").
+* A report that gets no packet within ``timeout`` is repeated with a fresh measurement
+  ("retry") every ``timeout`` until a packet arrives.
+
+A state sample taken for a report is also used by a sampled local controller due at the same
+instant; every other sample (event checks, local-controller samples) is counted in
+``ledger.measurements``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ._validation import Array
+from .ledger import Ledger
+from .protocol import (
+    ControlPacket,
+    Fallback,
+    Feedback,
+    GridTrajectory,
+    Hold,
+    InputLaw,
+    LocalFeedback,
+    NoReport,
+    RelativeErrorRule,
+    ReportAt,
+    SampleAndHold,
+    StateReport,
+)
+
+_EPS = 1e-10
+
+
+@dataclass
+class _Pieces:
+    """Open-loop pieces (t_a, t_b, law) of a schedule."""
+
+    pieces: list[tuple[float, float, InputLaw]]
+    end: float
+    index: int = 0
+
+
+@dataclass
+class _Feedback:
+    """u = K x at the plant, continuously (period None) or sampled every period."""
+
+    K: Array
+    period: float | None
+    end: float
+    next_tick: float
+    held: Array | None = None
+
+
+@dataclass
+class _HoldSource:
+    u: Array
+    end: float = field(default=math.inf)
+
+
+_Source = _Pieces | _Feedback | _HoldSource
+
+
+class PlantNode:
+    """Plant-side logic of the networked loop.
+
+    Parameters
+    ----------
+    n, m : int
+        Numbers of states and inputs.
+    ledger : Ledger
+        Where measurements and retries are counted.
+    u_initial : array_like, optional
+        Input applied before the first packet arrives (default zero).
+    timeout : float
+        Retransmission timeout of an unanswered report (inf: never repeat).
+    """
+
+    def __init__(self, n: int, m: int, ledger: Ledger, *, u_initial: Array | None = None,
+                 timeout: float = math.inf):
+        self.n, self.m = n, m
+        self.ledger = ledger
+        self.timeout = timeout
+        self.last_u = np.zeros(m) if u_initial is None else np.asarray(u_initial, float)
+        self.packet: ControlPacket | None = None
+        self._pending: ControlPacket | None = None
+        self._source: _Source = _HoldSource(self.last_u)
+        self._in_fallback = True
+        self._activated_at = -math.inf
+        self._reported = True          # reported since the active packet was activated
+        self._next_check = math.inf
+        self._seq = 0
+        self._awaiting_seq: int | None = None
+        self._last_report_t = -math.inf
+        self.reports: list[StateReport] = []
+
+    # ---- receiving -----------------------------------------------------------------------
+    def receive(self, packet: ControlPacket, t: float) -> bool:
+        """Accept a packet arriving at ``t``; returns False if it is dropped as stale."""
+        newest = max((p.reply_to for p in (self.packet, self._pending) if p is not None),
+                     default=-1)
+        if packet.reply_to <= newest:
+            self.ledger.packets_stale += 1
+            return False
+        if self._awaiting_seq is not None and packet.reply_to >= self._awaiting_seq:
+            self._awaiting_seq = None
+        if packet.schedule_start > t + _EPS:
+            self._pending = packet
+        else:
+            self._activate(packet, t)
+        return True
+
+    def _activate(self, packet: ControlPacket, t: float) -> None:
+        self._pending = None
+        self.packet = packet
+        self._activated_at = t
+        self._reported = False
+        self._in_fallback = False
+        start, end = packet.schedule_start, packet.schedule_end
+        sched = packet.schedule
+        if isinstance(sched, SampleAndHold | GridTrajectory):
+            self._source = _Pieces([p for p in sched.pieces(start) if p[1] > t + _EPS], end)
+        elif isinstance(sched, LocalFeedback):
+            self._source = _Feedback(sched.K, sched.period, end, t)
+        rule = packet.next_report
+        if isinstance(rule, RelativeErrorRule):
+            j = max(1, math.floor((t - start) / rule.check_period + _EPS) + 1)
+            self._next_check = start + j * rule.check_period
+        else:
+            self._next_check = math.inf
+
+    def _start_fallback(self, t: float, fallback: Fallback) -> None:
+        self._in_fallback = True
+        if isinstance(fallback, LocalFeedback):
+            self._source = _Feedback(fallback.K, fallback.period, t + fallback.duration, t)
+        else:
+            self._source = _HoldSource(self.last_u)
+
+    # ---- what is applied ------------------------------------------------------------------
+    def law(self, t: float) -> tuple[InputLaw, float]:
+        """The input law applied from ``t`` on and the time until which it stays unchanged."""
+        src = self._source
+        if isinstance(src, _Pieces):
+            while src.index < len(src.pieces) and src.pieces[src.index][1] <= t + _EPS:
+                src.index += 1
+            if src.index < len(src.pieces):
+                _, tb, law = src.pieces[src.index]
+                return law, tb
+            return Hold(self.last_u), src.end
+        if isinstance(src, _Feedback):
+            if src.period is None:
+                return Feedback(src.K), src.end
+            return Hold(self.last_u if src.held is None else src.held), min(src.next_tick,
+                                                                              src.end)
+        return Hold(src.u), src.end
+
+    def applied(self, u: Array) -> None:
+        """Told by the simulator which input was applied last."""
+        self.last_u = np.asarray(u, float)
+
+    # ---- when the plant acts -------------------------------------------------------------
+    def next_action(self) -> float:
+        """The next time at which the plant must measure, switch or report."""
+        times = [self._next_check, self._source.end]
+        if self._pending is not None:
+            times.append(self._pending.schedule_start)
+        if isinstance(self._source, _Feedback) and self._source.period is not None:
+            times.append(self._source.next_tick)
+        if self.packet is not None and not self._reported:
+            rule = self.packet.next_report
+            if isinstance(rule, ReportAt):
+                times.append(max(rule.t, self._activated_at))
+        if self._awaiting_seq is not None and math.isfinite(self.timeout):
+            times.append(self._last_report_t + self.timeout)
+        return min(times)
+
+    def act(self, t: float, x: Array) -> StateReport | None:
+        """Do what is due at ``t`` with the measured state ``x``; maybe return a report."""
+        if self._pending is not None and t >= self._pending.schedule_start - _EPS:
+            self._activate(self._pending, t)
+        report = self._due_report(t, x)
+        measured = abs(t - self._last_report_t) <= _EPS     # a report at this instant sampled x
+        # the schedule (or a finite fallback) ran out
+        if t >= self._source.end - _EPS:
+            if not self._in_fallback and self.packet is not None:
+                self._start_fallback(t, self.packet.fallback)
+            else:
+                self._source = _HoldSource(self.last_u)
+        src = self._source
+        if isinstance(src, _Feedback) and src.period is not None \
+                and t >= src.next_tick - _EPS:
+            src.held = src.K @ x
+            src.next_tick = t + src.period
+            if not measured:
+                self.ledger.measurements += 1
+        return report
+
+    def _due_report(self, t: float, x: Array) -> StateReport | None:
+        packet = self.packet
+        if packet is not None and not self._reported:
+            rule = packet.next_report
+            if isinstance(rule, ReportAt) and t >= max(rule.t, self._activated_at) - _EPS:
+                return self._report(t, x, "scheduled")
+            if isinstance(rule, RelativeErrorRule) and t >= self._next_check - _EPS:
+                if rule.violated(t, packet.schedule_start, x):
+                    return self._report(t, x, "event")
+                self.ledger.measurements += 1
+                self._next_check += rule.check_period
+            if not isinstance(rule, NoReport) and not self._in_fallback \
+                    and t >= self._source.end - _EPS:
+                return self._report(t, x, "schedule-end")
+        if self._awaiting_seq is not None and t >= self._last_report_t + self.timeout - _EPS:
+            self.ledger.report_retries += 1
+            return self._report(t, x, "retry")
+        return None
+
+    def initial_report(self, t: float, x: Array) -> StateReport:
+        """The report that starts the loop at t_0."""
+        return self._report(t, x, "initial")
+
+    def _report(self, t: float, x: Array, reason: str) -> StateReport:
+        report = StateReport(self._seq, t, np.array(x, float), reason)
+        self._seq += 1
+        self._awaiting_seq = report.seq
+        self._last_report_t = t
+        self._reported = True
+        self._next_check = math.inf
+        self.reports.append(report)
+        return report

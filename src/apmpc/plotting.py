@@ -1,0 +1,92 @@
+"""matplotlib figures of runs: states, inputs, and a mark at every transmission."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from .simulate import Result
+
+_COLORS = ("tab:blue", "tab:red", "tab:green", "tab:orange", "tab:purple", "tab:brown")
+_STYLES = ("-", ":", "--", "-.")
+
+
+def plot_run(result: Result, path: str, *, state_names: Sequence[str] | None = None,
+             input_names: Sequence[str] | None = None, title: str | None = None) -> None:
+    """States and inputs of one run; a tick on the time axis at every transmission t_k."""
+    plot_comparison({result.strategy: result}, path, state_names=state_names,
+                    input_names=input_names, title=title or f"{result.scenario}: "
+                    f"{result.strategy}")
+
+
+def plot_comparison(results: Mapping[str, Result], path: str, *,
+                    state_names: Sequence[str] | None = None,
+                    input_names: Sequence[str] | None = None, title: str | None = None,
+                    states: Sequence[int] | None = None) -> None:
+    """Several runs overlaid (the thesis's blue solid / red dotted figures)."""
+    first = next(iter(results.values()))
+    n, m = first.x.shape[1], first.u.shape[1]
+    idx = list(range(n)) if states is None else list(states)
+    snames = list(state_names) if state_names else [f"x{i + 1}" for i in range(n)]
+    unames = list(input_names) if input_names else [f"u{j + 1}" for j in range(m)]
+    rows = len(idx) + m
+    fig, axes = plt.subplots(rows, 1, figsize=(8, 1.9 * rows + 0.6), sharex=True,
+                             squeeze=False)
+    axes = axes[:, 0]
+    for k, (label, res) in enumerate(results.items()):
+        color, style = _COLORS[k % len(_COLORS)], _STYLES[k % len(_STYLES)]
+        for a, i in enumerate(idx):
+            axes[a].plot(res.t, res.x[:, i], style, color=color, lw=1.3,
+                         label=label if a == 0 else None)
+        for j in range(m):
+            axes[len(idx) + j].step(res.t, res.u[:, j], where="post", ls=style, color=color,
+                                    lw=1.2)
+        tk = np.asarray(res.report_times)
+        tk = tk[tk <= res.t[-1] + 1e-9] if res.t.size else tk
+        for ax in axes:
+            ax.plot(tk, np.zeros_like(tk), "|", color=color, ms=7, mew=1.0,
+                    transform=ax.get_xaxis_transform(), clip_on=False)
+    for a, i in enumerate(idx):
+        axes[a].set_ylabel(snames[i])
+    for j in range(m):
+        axes[len(idx) + j].set_ylabel(unames[j])
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    axes[-1].set_xlabel("time t (ticks on the axis: transmission instants t_k)")
+    axes[0].legend(loc="upper right", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_series(x: Sequence[float], series: Mapping[str, Sequence[float]], path: str, *,
+                xlabel: str, ylabel: str, title: str | None = None, bars: bool = False,
+                log: bool = False) -> None:
+    """A figure of one or more series against a parameter (Figs. 3.6, 3.10, 4.13, ...)."""
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    xs = np.asarray(x, float)
+    width = 0.8 * (np.min(np.diff(xs)) if xs.size > 1 else 1.0) / max(len(series), 1)
+    for k, (label, ys) in enumerate(series.items()):
+        if bars:
+            ax.bar(xs + (k - (len(series) - 1) / 2) * width, ys, width=width, label=label,
+                   color=_COLORS[k % len(_COLORS)])
+        else:
+            ax.plot(xs, ys, "o-", color=_COLORS[k % len(_COLORS)], label=label)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    if log:
+        ax.set_yscale("log")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

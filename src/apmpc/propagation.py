@@ -1,0 +1,241 @@
+"""Propagation of the true plant between events, and the trajectory recorder.
+
+* LTI plants are propagated **exactly**: on an interval where the input law and the disturbance
+  are fixed, the plant and its input generator form an autonomous linear system z' = F z, so
+  z(t) = e^{F t} z(0) and the running cost int x'Qx + u'Ru is z(0)' G z(0) with G from one Van
+  Loan exponential (:func:`apmpc.discretization.van_loan`).
+* Nonlinear plants are integrated with CasADi's CVODES (BDF, variable step) at the tolerances in
+  :data:`NONLINEAR_TOLERANCES`, with the running cost as a quadrature state.
+
+Both record the state and the applied input at the start of every interval and at every point of
+a global output grid ``j * output_step`` inside it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+import numpy as np
+
+from ._validation import Array
+from .discretization import van_loan
+from .models import LinearModel, NonlinearModel
+from .protocol import Feedback, Hold, InputLaw, Ramp
+
+NONLINEAR_TOLERANCES = {"abstol": 1e-10, "reltol": 1e-9}
+_CACHE_LIMIT = 20000
+
+
+class Recorder:
+    """Growable buffers (capacity doubling) of the sampled trajectory t, x(t), u(t).
+
+    ``u[j]`` is the input applied from ``t[j]`` on (plot with ``drawstyle="steps-post"``).
+    """
+
+    def __init__(self, n: int, m: int, capacity: int = 1024):
+        self.n, self.m = n, m
+        self._t = np.empty(capacity)
+        self._x = np.empty((capacity, n))
+        self._u = np.empty((capacity, m))
+        self.size = 0
+        self.cost = 0.0
+
+    def append(self, t: float, x: Array, u: Array) -> None:
+        if self.size and t <= self._t[self.size - 1] + 1e-12:
+            # same instant as the last sample: the newer input replaces the older
+            self._x[self.size - 1] = x
+            self._u[self.size - 1] = u
+            return
+        if self.size == self._t.size:
+            cap = 2 * self._t.size
+            self._t = np.resize(self._t, cap)
+            self._x = np.resize(self._x, (cap, self.n))
+            self._u = np.resize(self._u, (cap, self.m))
+        self._t[self.size] = t
+        self._x[self.size] = x
+        self._u[self.size] = u
+        self.size += 1
+
+    @property
+    def t(self) -> Array:
+        return self._t[:self.size].copy()
+
+    @property
+    def x(self) -> Array:
+        return self._x[:self.size].copy()
+
+    @property
+    def u(self) -> Array:
+        return self._u[:self.size].copy()
+
+
+def _grid_points(t0: float, t1: float, step: float) -> Array:
+    """Global grid points j * step strictly inside (t0, t1)."""
+    j0 = math.floor(t0 / step + 1e-9) + 1
+    j1 = math.ceil(t1 / step - 1e-9) - 1
+    if j1 < j0:
+        return np.empty(0)
+    pts = np.arange(j0, j1 + 1) * step
+    return pts[(pts > t0 + 1e-12) & (pts < t1 - 1e-12)]
+
+
+class LinearPropagator:
+    """Exact propagation of x' = A x + B u + w under a fixed input law and constant w.
+
+    Parameters
+    ----------
+    model : LinearModel
+    Q, R : ndarray
+        Weights of the running cost recorded in the result.
+    output_step : float
+        Step of the output grid.
+    """
+
+    def __init__(self, model: LinearModel, Q: Array, R: Array, output_step: float):
+        self.A, self.B = model.A, model.B
+        self.n, self.m = model.n, model.m
+        self.Q, self.R = Q, R
+        self.output_step = output_step
+        self._systems: dict[tuple, tuple[Array, Array]] = {}
+        self._expm: dict[tuple, Array] = {}
+        self._gram: dict[tuple, tuple[Array, Array]] = {}
+
+    def _system(self, law: InputLaw) -> tuple[tuple, Array, Array]:
+        n, m = self.n, self.m
+        if isinstance(law, Hold):
+            key: tuple = ("hold",)
+        elif isinstance(law, Ramp):
+            key = ("ramp",)
+        else:
+            key = ("fb", law.K.tobytes())
+        if key not in self._systems:
+            A, B, Q, R = self.A, self.B, self.Q, self.R
+            if key[0] == "hold":      # z = [x; u; w]
+                p = n + m + n
+                F = np.zeros((p, p))
+                F[:n, :n], F[:n, n:n + m], F[:n, n + m:] = A, B, np.eye(n)
+                W = np.zeros((p, p))
+                W[:n, :n], W[n:n + m, n:n + m] = Q, R
+            elif key[0] == "ramp":    # z = [x; u; du/dt; w]
+                p = n + 2 * m + n
+                F = np.zeros((p, p))
+                F[:n, :n], F[:n, n:n + m], F[:n, n + 2 * m:] = A, B, np.eye(n)
+                F[n:n + m, n + m:n + 2 * m] = np.eye(m)
+                W = np.zeros((p, p))
+                W[:n, :n], W[n:n + m, n:n + m] = Q, R
+            else:                     # z = [x; w], u = K x
+                K = law.K
+                p = 2 * n
+                F = np.zeros((p, p))
+                F[:n, :n], F[:n, n:] = A + B @ K, np.eye(n)
+                W = np.zeros((p, p))
+                W[:n, :n] = Q + K.T @ R @ K
+            self._systems[key] = (F, W)
+        F, W = self._systems[key]
+        return key, F, W
+
+    def _phi(self, key: tuple, F: Array, tau: float) -> Array:
+        k = (key, round(tau, 12))
+        out = self._expm.get(k)
+        if out is None:
+            out = van_loan(F, np.zeros_like(F), tau)[0]
+            if len(self._expm) < _CACHE_LIMIT:
+                self._expm[k] = out
+        return out
+
+    def _cost(self, key: tuple, F: Array, W: Array, tau: float) -> Array:
+        k = (key, round(tau, 12))
+        out = self._gram.get(k)
+        if out is None:
+            out = van_loan(F, W, tau)
+            if len(self._gram) < _CACHE_LIMIT:
+                self._gram[k] = out
+        return out[1]
+
+    @staticmethod
+    def _lift(law: InputLaw, t0: float, x0: Array, w: Array) -> Array:
+        if isinstance(law, Hold):
+            return np.concatenate([x0, law.u, w])
+        if isinstance(law, Ramp):
+            return np.concatenate([x0, law.value(t0, x0), law.slope, w])
+        return np.concatenate([x0, w])
+
+    def advance(self, t0: float, x0: Array, t1: float, law: InputLaw, w: Array,
+                recorder: Recorder) -> Array:
+        """x(t1) from x(t0) = x0; records the samples in [t0, t1) and adds the cost."""
+        key, F, W = self._system(law)
+        z0 = self._lift(law, t0, x0, w)
+        n = self.n
+        recorder.append(t0, x0, law.value(t0, x0))
+        z, t = z0, t0
+        for tg in _grid_points(t0, t1, self.output_step):
+            z = self._phi(key, F, tg - t) @ z
+            t = tg
+            xg = z[:n]
+            recorder.append(tg, xg, law.value(tg, xg))
+        z = self._phi(key, F, t1 - t) @ z
+        recorder.cost += float(z0 @ self._cost(key, F, W, t1 - t0) @ z0)
+        return z[:n]
+
+
+class NonlinearPropagator:
+    """CVODES integration of x' = f(x, u) + w under a fixed input law and constant w."""
+
+    def __init__(self, model: NonlinearModel, Q: Array, R: Array, output_step: float):
+        self.n, self.m = model.n, model.m
+        self.output_step = output_step
+        n, m = self.n, self.m
+        x = ca.SX.sym("x", n)
+        w = ca.SX.sym("w", n)
+        tau = ca.SX.sym("tau")
+        s = ca.SX.sym("s")
+        f = model.casadi_function
+        opts = dict(NONLINEAR_TOLERANCES)
+        # open-loop law: u = u0 + slope * (tau * s)
+        u0 = ca.SX.sym("u0", m)
+        slope = ca.SX.sym("slope", m)
+        u = u0 + slope * tau * s
+        dae = {"x": x, "t": s, "p": ca.vertcat(u0, slope, w, tau),
+               "ode": tau * (f(x, u) + w),
+               "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, u, u))}
+        self._open = ca.integrator("plant_open", "cvodes", dae, 0.0, 1.0, opts)
+        # closed-loop law: u = K x
+        K = ca.SX.sym("K", m, n)
+        ufb = ca.mtimes(K, x)
+        dae_fb = {"x": x, "p": ca.vertcat(ca.vec(K), w, tau),
+                  "ode": tau * (f(x, ufb) + w),
+                  "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, ufb, ufb))}
+        self._closed = ca.integrator("plant_feedback", "cvodes", dae_fb, 0.0, 1.0, opts)
+
+    def _step(self, law: InputLaw, ta: float, xa: Array, tb: float, w: Array
+              ) -> tuple[Array, float]:
+        tau = tb - ta
+        if isinstance(law, Feedback):
+            p = np.concatenate([law.K.ravel(order="F"), w, [tau]])
+            out = self._closed(x0=xa, p=p)
+        else:
+            u0 = law.value(ta, xa)
+            slope = law.slope if isinstance(law, Ramp) else np.zeros(self.m)
+            out = self._open(x0=xa, p=np.concatenate([u0, slope, w, [tau]]))
+        return np.asarray(out["xf"]).ravel(), float(out["qf"])
+
+    def advance(self, t0: float, x0: Array, t1: float, law: InputLaw, w: Array,
+                recorder: Recorder) -> Array:
+        recorder.append(t0, x0, law.value(t0, x0))
+        x, t = x0, t0
+        for tg in [*_grid_points(t0, t1, self.output_step), t1]:
+            x, c = self._step(law, t, x, tg, w)
+            recorder.cost += c
+            t = tg
+            if tg < t1:
+                recorder.append(tg, x, law.value(tg, x))
+        return x
+
+
+def make_propagator(model: LinearModel | NonlinearModel, Q: Array, R: Array,
+                    output_step: float) -> LinearPropagator | NonlinearPropagator:
+    """The exact propagator for an LTI plant, CVODES otherwise."""
+    if isinstance(model, LinearModel):
+        return LinearPropagator(model, Q, R, output_step)
+    return NonlinearPropagator(model, Q, R, output_step)

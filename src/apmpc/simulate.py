@@ -1,0 +1,317 @@
+"""The closed loop: plant node, channels and controller node wired together.
+
+:func:`simulate` is a discrete-event simulation.  Between two events (a report, a packet
+arrival, a plant-side check or sample, a breakpoint of the schedule or of the disturbance grid)
+the input law and the disturbance are fixed, and the plant is propagated exactly (LTI) or with
+CVODES (nonlinear) by :mod:`apmpc.propagation`.  Everything that happens at one instant
+(a report, the controller's answer over a zero-delay channel, the plant applying it) is settled
+before time moves on.
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from ._validation import Array, as_vector, positive_scalar
+from .channel import Channel, default_timeout
+from .controller_node import ControllerNode
+from .ledger import Ledger
+from .metrics import compute_metrics
+from .models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
+from .plant_node import PlantNode
+from .propagation import NONLINEAR_TOLERANCES, Recorder, make_propagator
+from .protocol import ControlPacket, StateReport
+from .strategies.base import Strategy
+from .wire import encode
+
+_EPS = 1e-10
+
+
+@dataclass
+class Result:
+    """Everything a run produced (DESIGN.md, "Run result").
+
+    Attributes
+    ----------
+    metrics : dict
+        transmissions, measurements, ocp_solves, convergence_time, terminal_entry_time, cost,
+        max_constraint_violation, mean_interval, decision_time, solve_time.
+    decisions : list of dict
+        One per controller decision: t, x, interval, mode, certificate, ...
+    t, x, u : ndarray
+        The sampled trajectory (u[j] is applied from t[j] on).
+    report_times : list of float
+        Every instant the plant reported.
+    ledger : Ledger
+        Message, measurement and solve counts.
+    failures : list of dict
+        Decisions at which the strategy failed and what the loop did instead.
+    """
+
+    scenario: str
+    strategy: str
+    metrics: dict[str, Any]
+    decisions: list[dict[str, Any]]
+    t: Array
+    x: Array
+    u: Array
+    report_times: list[float]
+    ledger: Ledger
+    failures: list[dict[str, Any]]
+    terminal: dict[str, Any] | None = None
+    constants: dict[str, Any] = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)
+    completed: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "scenario": self.scenario,
+            "strategy": self.strategy,
+            "metrics": self.metrics,
+            "decisions": self.decisions,
+            "trajectory": {"t": self.t.tolist(), "x": self.x.tolist(), "u": self.u.tolist()},
+            "report_times": self.report_times,
+            "ledger": self.ledger.as_dict(),
+            "terminal": self.terminal,
+            "constants": self.constants,
+            "failures": self.failures,
+            "settings": self.settings,
+            "completed": self.completed,
+        }
+
+    def to_json(self, path: str | None = None, *, indent: int | None = 1) -> str:
+        """The result as JSON (written to ``path`` when given)."""
+        text = json.dumps(self.to_dict(), indent=indent, default=_json_default, allow_nan=False)
+        if path is not None:
+            with open(path, "w", encoding="utf-8") as fh:
+                fh.write(text)
+        return text
+
+
+def _json_default(o: object) -> object:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.floating | np.integer | np.bool_):
+        return o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def _sanitize(obj: Any) -> Any:
+    """Replace non-finite floats by None (JSON has no inf or NaN)."""
+    if isinstance(obj, dict):
+        return {k: _sanitize(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_sanitize(v) for v in obj]
+    if isinstance(obj, float | np.floating) and not math.isfinite(float(obj)):
+        return None
+    if isinstance(obj, np.ndarray):
+        return _sanitize(obj.tolist())
+    return obj
+
+
+def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayLike,
+             duration: float, *, disturbance: Disturbance | None = None,
+             uplink: Channel | None = None, downlink: Channel | None = None,
+             timeout: float | None = None, output_step: float = 0.01,
+             convergence_radius: float = 1e-3, Q: ArrayLike | None = None,
+             R: ArrayLike | None = None, bounds: dict[str, Any] | None = None,
+             scenario: str = "", settings: dict[str, Any] | None = None,
+             progress: Callable[[float, float], None] | None = None) -> Result:
+    """Run the networked closed loop from ``x0`` over ``[0, duration]``.
+
+    Parameters
+    ----------
+    model : LinearModel or NonlinearModel
+        The true plant (the strategy has its own copy of the model).
+    strategy : Strategy
+        The controller-side scheme.
+    x0 : array_like
+        Initial state x(t_0), t_0 = 0.
+    duration : float
+        End of the run.
+    disturbance : Disturbance, optional
+        Additive w(t) acting on the true plant (default none).
+    uplink, downlink : Channel, optional
+        Plant -> controller and controller -> plant channels (default ideal).
+    timeout : float, optional
+        Retransmission timeout of an unanswered report (default: the strategy's base interval,
+        and at least twice the worst round trip, when a channel can lose or delay; never
+        otherwise).
+    output_step : float
+        Step of the recorded output grid (event times are recorded too).
+    convergence_radius : float
+        ||x|| <= this counts as converged.
+    Q, R : array_like, optional
+        Weights of the recorded cost int x'Qx + u'Ru (default the strategy's).
+    bounds : dict, optional
+        ``u_min``, ``u_max``, ``x_min``, ``x_max`` for the constraint-violation metric (default
+        the strategy's constraints).
+    progress : callable, optional
+        Called as ``progress(t, duration)`` while the run advances.
+
+    Returns
+    -------
+    Result
+        Metrics, decisions, trajectory, ledger and failures.  A run interrupted by an exception
+        inside the loop still returns everything computed so far (``completed`` is False and
+        the exception is listed in ``failures``).
+    """
+    x = as_vector(x0, "x0", model.n).copy()
+    duration = positive_scalar(duration, "duration")
+    output_step = positive_scalar(output_step, "output_step")
+    disturbance = disturbance or NoDisturbance(model.n)
+    uplink = uplink or Channel()
+    downlink = downlink or Channel()
+    if timeout is None:
+        lossy = not (uplink.is_ideal and downlink.is_ideal)
+        timeout = default_timeout(uplink, downlink, strategy.base_interval) if lossy else math.inf
+    Qw = np.asarray(strategy.Q if Q is None else Q, float)
+    Rw = np.asarray(strategy.R if R is None else R, float)
+    if bounds is None:
+        cons = getattr(strategy, "constraints", None)
+        bounds = cons.bounds() if cons is not None else {}
+
+    strategy.reset()
+    ledger = Ledger()
+    plant = PlantNode(model.n, model.m, ledger, timeout=timeout)
+    controller = ControllerNode(strategy, ledger)
+    propagator = make_propagator(model, Qw, Rw, output_step)
+    rec = Recorder(model.n, model.m)
+    queue: list[tuple[float, int, str, StateReport | ControlPacket]] = []
+    order = 0
+
+    def send_report(r: StateReport) -> None:
+        nonlocal order
+        ledger.reports_sent += 1
+        ledger.bytes_up += len(encode(r))
+        ta = uplink.transmit(r.t)
+        if ta is None:
+            ledger.reports_lost += 1
+        else:
+            heapq.heappush(queue, (ta, order, "report", r))
+            order += 1
+
+    def send_packet(p: ControlPacket, t_send: float) -> None:
+        nonlocal order
+        ledger.packets_sent += 1
+        ledger.bytes_down += len(encode(p))
+        ta = downlink.transmit(t_send)
+        if ta is None:
+            ledger.packets_lost += 1
+        else:
+            heapq.heappush(queue, (ta, order, "packet", p))
+            order += 1
+
+    def deliver(t_now: float, kind: str, msg: StateReport | ControlPacket, apply: bool) -> None:
+        if kind == "report":
+            ledger.reports_received += 1
+            packet = controller.receive(msg, t_now)  # type: ignore[arg-type]
+            if packet is not None:
+                send_packet(packet, t_now)
+        else:
+            ledger.packets_received += 1
+            if apply:
+                plant.receive(msg, t_now)  # type: ignore[arg-type]
+
+    def settle(t_now: float, x_now: Array) -> None:
+        """Everything due at t_now, until nothing more happens at that instant."""
+        for _ in range(100000):
+            moved = False
+            while queue and queue[0][0] <= t_now + _EPS:
+                _, _, kind, msg = heapq.heappop(queue)
+                deliver(t_now, kind, msg, apply=True)
+                moved = True
+            r = plant.act(t_now, x_now)
+            if r is not None:
+                send_report(r)
+                moved = True
+            if not moved:
+                return
+        raise RuntimeError(f"the loop does not settle at t = {t_now:g}")
+
+    failures: list[dict[str, Any]] = []
+    completed = True
+    t = 0.0
+    law = None
+    try:
+        send_report(plant.initial_report(t, x))
+        while True:
+            settle(t, x)
+            if t >= duration - _EPS:
+                break
+            law, t_law = plant.law(t)
+            t_next = min(t_law, plant.next_action(), queue[0][0] if queue else math.inf,
+                         duration)
+            t_next = max(t_next, t)
+            if t_next > t + _EPS:
+                a = t
+                for b in [*disturbance.breakpoints(t, t_next), t_next]:
+                    x = propagator.advance(a, x, b, law, disturbance.value(a), rec)
+                    a = b
+                if not np.all(np.isfinite(x)):
+                    raise FloatingPointError(f"the plant's state became non-finite at t = "
+                                             f"{t_next:g}")
+                plant.applied(law.value(t_next, x))
+            t = t_next
+            if progress is not None:
+                progress(t, duration)
+    except KeyboardInterrupt:
+        completed = False
+        failures.append({"t": t, "reason": "interrupted by the user", "fallback": "run stopped"})
+    except Exception as exc:
+        from .controller_node import InitialInfeasible
+        if isinstance(exc, InitialInfeasible) or not controller.decisions:
+            raise
+        completed = False
+        failures.append({"t": t, "reason": f"{type(exc).__name__}: {exc}",
+                         "fallback": "run stopped; the trajectory up to t is kept"})
+    if np.all(np.isfinite(x)):
+        u_end = law.value(t, x) if law is not None else plant.last_u
+        rec.append(t, x, u_end)
+    # deliver what is still in flight, so that sent = received + lost
+    while queue:
+        ta, _, kind, msg = heapq.heappop(queue)
+        try:
+            deliver(ta, kind, msg, apply=False)
+        except Exception as exc:  # a failing late decision must not lose the run
+            failures.append({"t": ta, "reason": f"{type(exc).__name__}: {exc}",
+                             "fallback": "message in flight at the end dropped"})
+
+    ts, xs, us = rec.t, rec.x, rec.u
+    report_times = [r.t for r in plant.reports]
+    terminal = getattr(strategy, "terminal", None)
+    inside = terminal.contains if terminal is not None and hasattr(terminal, "contains") else None
+    decision_times = [d.decision_time for d in controller.decisions if d.failure is None]
+    solve_times = [s for d in controller.decisions for s in d.solve_times]
+    metrics = compute_metrics(t=ts, x=xs, u=us, cost=rec.cost, report_times=report_times,
+                              duration=duration, radius=convergence_radius, bounds=bounds,
+                              decision_times=decision_times, solve_times=solve_times,
+                              ledger=ledger.as_dict(), inside_terminal=inside)
+    run_settings = {
+        "x0": as_vector(x0, "x0", model.n).tolist(), "duration": duration,
+        "output_step": output_step, "convergence_radius": convergence_radius,
+        "timeout": timeout, "uplink": uplink.describe(), "downlink": downlink.describe(),
+        "disturbance": disturbance.describe(),
+        "integrator": ("exact (matrix exponential)" if isinstance(model, LinearModel)
+                       else {"method": "CVODES (casadi)", **NONLINEAR_TOLERANCES}),
+        "strategy": strategy.settings(),
+        **(settings or {}),
+    }
+    return Result(
+        scenario=scenario or model.name, strategy=strategy.name, metrics=_sanitize(metrics),
+        decisions=_sanitize([d.as_dict() for d in controller.decisions]), t=ts, x=xs, u=us,
+        report_times=report_times, ledger=ledger,
+        failures=_sanitize(controller.failures + failures),
+        terminal=_sanitize(terminal.as_dict()) if terminal is not None else None,
+        constants=_sanitize(strategy.constants()), settings=_sanitize(run_settings),
+        completed=completed)

@@ -1,0 +1,98 @@
+"""The controller-side strategy interface: ``decide(t, x) -> ControlPacket``."""
+
+from __future__ import annotations
+
+import time
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+
+from .._validation import Array
+from ..protocol import ControlPacket, Fallback, HoldLast, LocalFeedback, ReportAt, SampleAndHold
+
+
+class SolveLog:
+    """Wall times of the OCP solves made by a strategy since the last :meth:`drain`."""
+
+    def __init__(self) -> None:
+        self._times: list[float] = []
+
+    def record(self, seconds: float) -> None:
+        self._times.append(seconds)
+
+    def timed(self):
+        """Context manager that records the time of the block it wraps."""
+        return _Timer(self)
+
+    def drain(self) -> list[float]:
+        out, self._times = self._times, []
+        return out
+
+
+class _Timer:
+    def __init__(self, log: SolveLog):
+        self.log = log
+
+    def __enter__(self) -> _Timer:
+        self.t0 = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.log.record(time.perf_counter() - self.t0)
+
+
+class Strategy(ABC):
+    """A controller-side scheme with one job: turn a reported state into a ControlPacket.
+
+    Subclasses set ``name``, ``model`` and ``base_interval`` (the shortest interval the scheme
+    uses, delta), may set ``terminal`` (terminal ingredients; used for the fallback and for the
+    terminal-entry metric) and ``Q``, ``R`` (the stage cost), and implement :meth:`decide`.
+    A strategy never sees the plant's state except through :meth:`decide`.
+    """
+
+    name: str = "strategy"
+    base_interval: float
+    terminal: Any = None
+
+    def __init__(self) -> None:
+        self.solves = SolveLog()
+        self._last_u: Array | None = None
+
+    def reset(self) -> None:
+        """Forget everything learnt in a previous run."""
+        self.solves.drain()
+        self._last_u = None
+
+    @abstractmethod
+    def decide(self, t: float, x: Array) -> ControlPacket:
+        """The packet answering the state ``x`` measured at ``t``."""
+
+    def fallback(self) -> Fallback:
+        """What the plant applies when a schedule runs out: the local controller of the terminal
+        ingredients, sampled every ``base_interval``, when there is one; else hold the input."""
+        K = getattr(self.terminal, "K", None)
+        if K is not None:
+            return LocalFeedback(K, period=self.base_interval)
+        return HoldLast()
+
+    def failure_packet(self, t: float, x: Array) -> ControlPacket:
+        """The packet sent when :meth:`decide` failed: the fallback for one base interval, then
+        report again.  The strategy restarts from its initialisation at the next decision."""
+        fb = self.fallback()
+        interval = self.base_interval
+        if isinstance(fb, LocalFeedback):
+            schedule = LocalFeedback(fb.K, fb.period, duration=interval)
+        else:
+            u = self._last_u if self._last_u is not None else np.zeros(self.model.m)
+            schedule = SampleAndHold(u[None, :], [interval])
+        return ControlPacket(t=t, schedule=schedule, next_report=ReportAt(t + interval),
+                             fallback=fb, mode="local", certificate={"failure": True})
+
+    def settings(self) -> dict[str, Any]:
+        """Every parameter of the strategy as resolved (for results)."""
+        return {}
+
+    def constants(self) -> dict[str, Any]:
+        """Derived constants the strategy uses (Lipschitz constants, bounds...)."""
+        return {}

@@ -1,0 +1,95 @@
+"""The thesis's examples as scenario tables (the same schema as the TOML files).
+
+``example(name, **overrides)`` returns a fresh, deep-copied table; ``overrides`` maps
+"section.key" to a value, e.g. ``{"controller.strategy": "periodic", "controller.delta": 0.2}``.
+Where the thesis is ambiguous the choice is made here and written into the table's
+``description`` (and into docs/reproduction.md).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import Any
+
+# Example 3.1: spring-mass-damper (3.19), P_f (3.20), epsilon = 1, no input bound stated.
+EXAMPLE_3_1: dict[str, Any] = {
+    "name": "example-3.1",
+    "description": "Spring-mass-damper (3.19), m = 1, k = 1, c = 0.2; Q = I2, R = 0.1, T_p = 10; "
+                   "P_f (3.20) and epsilon = 1 as printed (they satisfy Assumption 3.1); no "
+                   "input constraint is stated. delta is 0.2 as printed, 0.1 in the second "
+                   "reading (thesis-notes).",
+    "plant": {"model": "spring-mass-damper", "parameters": {"m": 1.0, "k": 1.0, "c": 0.2}},
+    "cost": {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[0.1]]},
+    "terminal": {"P": [[6.82, 1.23], [1.23, 2.43]], "epsilon": 1.0},
+    "controller": {"strategy": "periodic", "horizon": 10.0, "delta": 0.2},
+    "simulation": {"x0": [2.5, 2.0], "duration": 50.0},
+}
+
+# Example 3.2: cart-pendulum (3.21), l = 2, |u| <= 10, epsilon = 0.01.
+EXAMPLE_3_2: dict[str, Any] = {
+    "name": "example-3.2",
+    "description": "Inverted pendulum on a cart (3.21), m = 1, M = 5, l = 2, g = 9.8; |u| <= 10; "
+                   "Q = I4 (printed I2), R = 0.1, T_p = 10, delta = 0.1, epsilon = 0.01. The "
+                   "printed P_f (3.22) violates Assumption 3.1 (its decrease residual has an "
+                   "eigenvalue of +16.5), so P_f is the sampled-data LQR solution.",
+    "plant": {"model": "cart-pendulum", "parameters": {"m": 1.0, "M": 5.0, "l": 2.0, "g": 9.8}},
+    "constraints": {"u_min": [-10.0], "u_max": [10.0]},
+    "cost": {"Q": [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]], "R": [[0.1]]},
+    "terminal": {"epsilon": 0.01},
+    "controller": {"strategy": "periodic", "horizon": 10.0, "delta": 0.1},
+    "simulation": {"x0": [1.0, 0.0, 0.0, 0.0], "duration": 30.0},
+}
+
+P_F_PRINTED = [[29.9, 38.3, 139.0, 89.6], [38.3, 85.0, 320.0, 207.0],
+               [139.0, 320.0, 1600.0, 959.0], [89.6, 207.0, 959.0, 592.0]]
+
+# Example 4.1: the cart-pendulum with l = 3 under the continuous-time OCP of Problem 4.1.
+EXAMPLE_4_1: dict[str, Any] = {
+    "name": "example-4.1",
+    "description": "Cart-pendulum (4.43), l = 3, |u| <= 10, Q = I4, R = 0.1, T_p = 10, "
+                   "P_f (4.44), epsilon = 0.43, epsilon_f = 0.2, K_u = 1.0; the continuous-time "
+                   "OCP of Problem 4.1 on a grid of 0.1 with a piecewise-linear input.",
+    "plant": {"model": "cart-pendulum", "parameters": {"m": 1.0, "M": 5.0, "l": 3.0, "g": 9.8}},
+    "constraints": {"u_min": [-10.0], "u_max": [10.0], "du_max": 1.0},
+    "cost": {"Q": [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]], "R": [[0.1]]},
+    "terminal": {"P": P_F_PRINTED, "epsilon": 0.43, "epsilon_f": 0.2},
+    "controller": {"strategy": "periodic", "ocp": "continuous", "horizon": 10.0, "delta": 0.1},
+    "simulation": {"x0": [1.0, 0.0, 0.0, 0.0], "duration": 30.0},
+}
+
+# Example 4.2: the unicycle (4.45).
+EXAMPLE_4_2: dict[str, Any] = {
+    "name": "example-4.2",
+    "description": "Unicycle (4.45), |v| <= 2, |omega| <= 1, Q = I3, R = I2, T_p = 6, "
+                   "V_f = chi'chi, epsilon = 0.8, epsilon_f = 0.4, K_u = 1.5, x0 = "
+                   "(-10, -5, pi/2); OCP grid 0.1 with a piecewise-linear input.",
+    "plant": {"model": "unicycle"},
+    "constraints": {"u_min": [-2.0, -1.0], "u_max": [2.0, 1.0], "du_max": 1.5},
+    "cost": {"Q": [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], "R": [[1.0, 0], [0, 1.0]]},
+    "terminal": {"P": [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], "epsilon": 0.8,
+                 "epsilon_f": 0.4},
+    "controller": {"strategy": "periodic", "horizon": 6.0, "delta": 0.1},
+    "simulation": {"x0": [-10.0, -5.0, math.pi / 2], "duration": 20.0},
+}
+
+EXAMPLES: dict[str, dict[str, Any]] = {
+    "example-3.1": EXAMPLE_3_1,
+    "example-3.2": EXAMPLE_3_2,
+    "example-4.1": EXAMPLE_4_1,
+    "example-4.2": EXAMPLE_4_2,
+}
+
+
+def example(name: str, overrides: dict[str, Any] | None = None) -> dict[str, Any]:
+    """A copy of a thesis example's scenario table with ``{"section.key": value}`` changes
+    (a value of None removes the key)."""
+    table = copy.deepcopy(EXAMPLES[name])
+    for path, value in (overrides or {}).items():
+        sec, key = path.split(".", 1)
+        target = table.setdefault(sec, {})
+        if value is None:
+            target.pop(key, None)
+        else:
+            target[key] = value
+    return table

@@ -1,0 +1,103 @@
+"""Problem 4.1 by multiple shooting: checked against the exact sampled-data QP on a linear
+plant, its constraints on the unicycle, warm starts, and Theorem 2.2 along a closed loop."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from apmpc import Constraints, NonlinearModel, cart_pendulum, simulate, unicycle
+from apmpc.discretization import SampledData
+from apmpc.ocp import SampledDataQP
+from apmpc.ocp.nonlinear import ContinuousOCP
+from apmpc.strategies import PeriodicNonlinearMPC
+from apmpc.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
+
+
+def test_matches_exact_qp_on_linear_plant() -> None:
+    """With a held input, the RK4 multiple-shooting OCP of a linear plant is Problem 3.1 up to
+    the integration error: same optimal cost (1e-7 relative) and inputs."""
+    plant = cart_pendulum(l=2.0)
+    Q, R = np.eye(4), np.array([[0.1]])
+    cons = Constraints(4, 1, u_min=-10, u_max=10)
+    term = discrete_terminal(plant, Q, R, 0.1, cons, epsilon=0.01)
+    for N in (40, 100):    # terminal constraint active (40) and inactive (100)
+        qp = SampledDataQP(SampledData(plant.A, plant.B, Q, R), term.P, term.K, 0.1, N, 1,
+                           cons, term.level).solve([1, 0, 0, 0])
+        ocp = ContinuousOCP(plant, Q, R, term.P, horizon=0.1 * N, intervals=N,
+                            constraints=cons, terminal_level=term.level, substeps=8)
+        sol = ocp.solve([1, 0, 0, 0])
+        assert sol.cost == pytest.approx(qp.cost, rel=1e-7)
+        assert np.max(np.abs(sol.u - qp.u)) < 1e-4
+        assert np.max(np.abs(sol.x - qp.x)) < 1e-6
+
+
+@pytest.fixture(scope="module")
+def unicycle_ocp() -> ContinuousOCP:
+    cons = Constraints(3, 2, u_min=[-2, -1], u_max=[2, 1], du_max=1.5)
+    return ContinuousOCP(unicycle(), np.eye(3), np.eye(2), np.eye(3), horizon=6.0,
+                         intervals=60, constraints=cons, terminal_level=0.4,
+                         parametrization="linear")
+
+
+def test_unicycle_constraints_hold(unicycle_ocp: ContinuousOCP) -> None:
+    """Example 4.2's OCP: input bounds, the slope bound K_u (4.7) on the piecewise-linear input,
+    the terminal constraint V_f <= epsilon_f (4.6), and a consistent fine grid."""
+    sol = unicycle_ocp.solve([-10.0, -5.0, np.pi / 2])
+    assert sol.status in ("Solve_Succeeded", "Solved_To_Acceptable_Level")
+    assert np.all(np.abs(sol.u[:, 0]) <= 2 + 1e-7) and np.all(np.abs(sol.u[:, 1]) <= 1 + 1e-7)
+    slopes = np.linalg.norm(np.diff(sol.u, axis=0), axis=1) / 0.1
+    assert slopes.max() <= 1.5 * (1 + 1e-6)
+    assert sol.x[-1] @ sol.x[-1] <= 0.4 * (1 + 1e-6)
+    assert sol.cost_fine[-1] + sol.x[-1] @ sol.x[-1] == pytest.approx(sol.cost, rel=1e-9)
+    # the fine grid goes through the nodes, and x* follows the dynamics between them
+    assert np.allclose(sol.state_at(sol.nodes), sol.x, atol=1e-6)
+
+
+def test_warm_start_finds_the_same_optimum(unicycle_ocp: ContinuousOCP) -> None:
+    """A solve warm-started from the shifted previous solution reaches the cold optimum."""
+    x0 = np.array([-10.0, -5.0, np.pi / 2])
+    unicycle_ocp.reset()
+    first = unicycle_ocp.solve(x0)
+    x1 = first.state_at(0.5)
+    unicycle_ocp.reset()
+    cold = unicycle_ocp.solve(x1)
+    unicycle_ocp.warm_start(first, 0.5)
+    warm = unicycle_ocp.solve(x1)
+    assert warm.cost == pytest.approx(cold.cost, rel=1e-6)
+    assert warm.iterations <= cold.iterations
+
+
+def pendulum() -> NonlinearModel:
+    return NonlinearModel(lambda x, u: ca.vertcat(x[1], 9.8 * ca.sin(x[0]) - 0.1 * x[1] + u[0]),
+                          2, 1, name="pendulum")
+
+
+def test_theorem_2_2_cost_decreases_along_periodic_nmpc() -> None:
+    """Theorem 2.2: when the optimal trajectory is applied, J*(x(t_{k+1})) <= J*(x(t_k)) -
+    int_{t_k}^{t_{k+1}} F, so J* decreases at every update; the loop converges."""
+    plant = pendulum()
+    Q, R = np.eye(2), np.array([[0.1]])
+    cons = Constraints(2, 1, u_min=-5, u_max=5)
+    term = continuous_terminal(plant, Q, R, cons, decrease=1.0, convention="x'Px <= epsilon")
+    term.level_f = 0.5 * term.level
+    mpc = PeriodicNonlinearMPC(plant, Q, R, horizon=3.0, delta=0.1, constraints=cons,
+                               terminal=term, apply="trajectory", substeps=6)
+    res = simulate(plant, mpc, [0.3, 0.0], 6.0)     # 9.8 sin(0.3) < 5: recoverable
+    costs = np.array([d["certificate"]["cost"] for d in res.decisions])
+    assert np.all(np.diff(costs) <= 1e-6 * costs[0])
+    assert np.all(np.diff(costs) < 0)
+    assert np.linalg.norm(res.x[-1]) < 1e-2
+    assert res.metrics["max_constraint_violation"] <= 1e-7
+
+
+def test_given_terminal_region_without_gain_is_taken_as_given() -> None:
+    """A terminal region with P and epsilon but no linear K (the unicycle) is used as given."""
+    term = TerminalIngredients(P=np.eye(3), K=None, level=0.8, level_f=0.4)
+    mpc = PeriodicNonlinearMPC(unicycle(), np.eye(3), np.eye(2), horizon=6.0, delta=0.5,
+                               constraints=Constraints(3, 2, u_min=[-2, -1], u_max=[2, 1]),
+                               terminal=term)
+    res = simulate(unicycle(), mpc, [-10.0, -5.0, np.pi / 2], 8.0)
+    assert res.completed and not res.failures
+    assert res.metrics["terminal_entry_time"] is not None
