@@ -58,5 +58,8 @@ def test_reproduce_table_3_2(tmp_path: Path) -> None:
     assert data["results"]["Periodic (0.1)"]["Transmission instants"] == 301
     assert data["thesis"]["Periodic (0.1)"] == {"Convergence time": 17.8,
                                                 "Transmission instants": 301}
-    assert "scenario" in data["settings"]
+    assert data["results"]["Algorithm 3.1 [printed P_f]"]["Transmission instants"] <= 20
+    assert data["thesis"]["Algorithm 3.1"] == {"Convergence time": 20.1,
+                                               "Transmission instants": 15}
+    assert {"algorithm_3_1", "periodic", "printed_P_f"} <= set(data["settings"])
     assert list((tmp_path / "plots").glob("*.png"))

@@ -35,7 +35,8 @@ class Decision:
         return {"t": self.t, "x": self.x.tolist(), "received_at": self.received_at,
                 "interval": self.packet.interval(), "mode": self.packet.mode,
                 "certificate": self.packet.certificate, "decision_time": self.decision_time,
-                "ocp_solves": len(self.solve_times), "failure": self.failure}
+                "ocp_solves": len(self.solve_times), "solve_time": float(sum(self.solve_times)),
+                "failure": self.failure}
 
 
 class ControllerNode:

@@ -61,7 +61,7 @@ PLANT_KEYS = ("kind", "model", "parameters", "A", "B", "dynamics", "state_dim", 
               "input_affine", "state_names", "input_names")
 CONSTRAINT_KEYS = ("u_min", "u_max", "x_min", "x_max", "du_max", "X", "U")
 COST_KEYS = ("Q", "R")
-TERMINAL_KEYS = ("P", "K", "epsilon", "epsilon_f")
+TERMINAL_KEYS = ("P", "K", "epsilon", "epsilon_f", "verify")
 DISTURBANCE_KEYS = ("kind", "bound", "norm", "seed", "step", "direction", "frequency", "phase")
 CHANNEL_KEYS = ("delay", "loss", "seed", "timeout", "uplink", "downlink")
 LINK_KEYS = ("delay", "loss", "seed")
@@ -244,8 +244,12 @@ class BuildContext:
             if not isinstance(self.model, LinearModel):
                 raise InputError("the Chapter 3 strategies need a linear plant",
                                  key="[plant] kind")
+            verify = t.get("verify", True)
+            if not isinstance(verify, bool):
+                raise InputError("expected true or false", key="verify")
             return discrete_terminal(self.model, self.Q, self.R, delta, self.constraints,
-                                     P=t.get("P"), K=t.get("K"), epsilon=t.get("epsilon"))
+                                     P=t.get("P"), K=t.get("K"), epsilon=t.get("epsilon"),
+                                     verify=verify)
 
     def continuous_terminal(self, *, decrease: float, convention: str) -> TerminalIngredients:
         """Assumption 2.2 / 4.2 (decrease = 1) or Lemma 5.1 (decrease = 1/2) ingredients.
@@ -264,6 +268,9 @@ class BuildContext:
             return v * v if sq else v
 
         with section("terminal"):
+            if "verify" in t:
+                raise InputError("is defined for the Chapter 3 terminal check only",
+                                 key="verify")
             eps, eps_f = level("epsilon"), level("epsilon_f")
             if "P" in t and "K" not in t:
                 P = symmetric_psd(t["P"], "P", self.model.n, definite=True)

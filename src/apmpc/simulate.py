@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ._json import json_default
 from ._validation import Array, as_vector, positive_scalar
 from .channel import Channel, default_timeout
 from .controller_node import ControllerNode
@@ -89,21 +90,11 @@ class Result:
 
     def to_json(self, path: str | None = None, *, indent: int | None = 1) -> str:
         """The result as JSON (written to ``path`` when given)."""
-        text = json.dumps(self.to_dict(), indent=indent, default=_json_default, allow_nan=False)
+        text = json.dumps(self.to_dict(), indent=indent, default=json_default, allow_nan=False)
         if path is not None:
             with open(path, "w", encoding="utf-8") as fh:
                 fh.write(text)
         return text
-
-
-def _json_default(o: object) -> object:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.floating | np.integer | np.bool_):
-        return o.item()
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def _sanitize(obj: Any) -> Any:

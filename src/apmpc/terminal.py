@@ -113,8 +113,8 @@ def _level_for_constraints(K: Array | None, P: Array, constraints: Constraints |
 
 def discrete_terminal(model: LinearModel, Q: ArrayLike, R: ArrayLike, delta: float,
                       constraints: Constraints | None = None, *, P: ArrayLike | None = None,
-                      K: ArrayLike | None = None, epsilon: float | None = None
-                      ) -> TerminalIngredients:
+                      K: ArrayLike | None = None, epsilon: float | None = None,
+                      verify: bool = True) -> TerminalIngredients:
     """Terminal ingredients of Assumption 3.1 for the sampled-data cost with hold delta.
 
     K and P default to the sampled-data LQR (the DARE of (A_delta, B_delta) with the blocks of
@@ -123,6 +123,10 @@ def discrete_terminal(model: LinearModel, Q: ArrayLike, R: ArrayLike, delta: flo
     residual of :func:`apmpc.lqr.riccati_residual` must be negative semi-definite.
     epsilon defaults to the largest value with K x in U (and x in X) on
     Phi = {x'P x <= epsilon}, computed in closed form; a given epsilon may not exceed it.
+
+    ``verify=False`` accepts a given P that violates (3.10) (to reproduce a printed P_f); the
+    violation is recorded in the certificate (``assumption_3_1`` False), and Theorem 3.1's
+    guarantees then do not hold.
     """
     n = model.n
     require_stabilizable(model.A, model.B)
@@ -143,7 +147,8 @@ def discrete_terminal(model: LinearModel, Q: ArrayLike, R: ArrayLike, delta: flo
     res = riccati_residual(Pd, Ad, Bd, Qd, Rd, Nd, Kd)
     worst = float(np.linalg.eigvalsh(res)[-1])
     tol = 1e-8 * max(1.0, float(np.abs(Pd).max()))
-    if worst > tol:
+    cert["assumption_3_1"] = worst <= tol
+    if worst > tol and (verify or P is None):
         raise InputError(f"P does not satisfy Assumption 3.1: (3.10) fails for the local gain K "
                          f"(largest eigenvalue of the decrease residual {worst:.3g} > 0); omit "
                          "[terminal] P to compute one that does", key="[terminal] P")

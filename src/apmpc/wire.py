@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from ._json import json_default
 from .protocol import (
     ControlPacket,
     GridTrajectory,
@@ -155,7 +156,7 @@ def encode(msg: StateReport | ControlPacket, *, include_certificate: bool = Fals
         body += _encode_schedule(msg.schedule) + _encode_rule(msg.next_report)
         body += _encode_schedule(msg.fallback)
         if include_certificate:
-            cert = json.dumps(msg.certificate, default=_json_default).encode()
+            cert = json.dumps(msg.certificate, default=json_default).encode()
             body += struct.pack("<I", len(cert)) + cert
         return head + body
     raise TypeError(f"cannot encode {type(msg).__name__}")
@@ -205,10 +206,3 @@ def decode(data: bytes) -> StateReport | ControlPacket:
         raise DecodeError("trailing bytes")
     return msg
 
-
-def _json_default(o: object) -> object:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.floating | np.integer | np.bool_):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

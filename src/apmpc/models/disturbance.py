@@ -175,6 +175,15 @@ class UniformDisturbance(Disturbance):
         return {**super().describe(), "seed": self.seed}
 
 
+def _unit(direction: ArrayLike, n: int, norm: str, P: Array | None) -> Array:
+    """``direction`` scaled to size 1 in the given norm."""
+    d = as_vector(direction, "direction", n)
+    size = weighted_norm(d, norm, P)
+    if size == 0:
+        raise InputError("must not be the zero vector", key="direction")
+    return d / size
+
+
 class ConstantDisturbance(Disturbance):
     """A constant w(t) = w_c of size ``bound`` along ``direction`` (the worst case when the
     direction is chosen by :func:`worst_case_direction`)."""
@@ -187,11 +196,7 @@ class ConstantDisturbance(Disturbance):
         self.bound = positive_scalar(bound, "bound", allow_zero=True)
         self.norm = norm
         self.P = _check_norm(n, norm, P)
-        d = as_vector(direction, "direction", n)
-        size = weighted_norm(d, norm, self.P)
-        if size == 0:
-            raise InputError("must not be the zero vector", key="direction")
-        self.vector = self.bound * d / size
+        self.vector = self.bound * _unit(direction, n, norm, self.P)
         self.step = math.inf
 
     def cell(self, j: int) -> Array:
@@ -213,11 +218,7 @@ class SinusoidDisturbance(Disturbance):
         self.bound = positive_scalar(bound, "bound", allow_zero=True)
         self.norm = norm
         self.P = _check_norm(n, norm, P)
-        d = as_vector(direction, "direction", n)
-        size = weighted_norm(d, norm, self.P)
-        if size == 0:
-            raise InputError("must not be the zero vector", key="direction")
-        self.direction = d / size
+        self.direction = _unit(direction, n, norm, self.P)
         self.frequency = positive_scalar(frequency, "frequency")
         self.phase = float(phase)
         self.step = positive_scalar(step, "step")

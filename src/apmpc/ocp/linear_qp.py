@@ -11,10 +11,11 @@ N_i = N_p - i + 1 inputs u_0..u_{N_i-1} on the steps tau_0 = i delta, tau_j = de
 subject to (3.5)-(3.6) x_{j+1} = A_{tau_j} x_j + B_{tau_j} u_j, u_j in U (3.8), x_j in X for
 j >= 1 (3.7) and x_N' P_f x_N <= epsilon (3.9).
 
-**Conditioning.**  The inputs are written u_j = K x_j + v_j with the terminal gain K, so the
-condensed prediction x_j = Phi_j x_0 + S_j v is built with the stable closed loop
-A_tau + B_tau K instead of powers of A_delta (for Example 3.2, A_delta^100 has entries near
-1e6).  The QP is parametric in x_0 only through its linear term and constraint bounds, so it is
+**Conditioning.**  The inputs are written u_j = K x_j + v_j with the terminal gain K (for the
+delta steps; the first hold of a pattern i > 1 keeps u_0 = v_0, since K is designed for
+delta), so the condensed prediction x_j = Phi_j x_0 + S_j v is built with the stable closed
+loop A_delta + B_delta K instead of powers of A_delta (for Example 3.2, A_delta^100 has entries
+near 1e6).  The QP is parametric in x_0 only through its linear term and constraint bounds, so it is
 set up once per pattern and warm-started (DAQP keeps its working set between solves).
 
 **Terminal constraint.**  The QP is first solved without (3.9).  If the optimum satisfies it,
@@ -26,12 +27,13 @@ bracketing root search on the decreasing map mu -> x_N(mu)' P_f x_N(mu).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import daqp
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import brentq
 
 from .._validation import Array
 from ..constraints import Constraints
@@ -50,10 +52,8 @@ class QPSolution:
     ----------
     cost : float
         J_i*(x_0).
-    u : ndarray, shape (N_i, m)
-        u_i*(t_k), u_i*(t_k + i delta), ...
-    x : ndarray, shape (N_i + 1, n)
-        The predicted states x_i*(t_k), x_i*(t_k + i delta), ..., x_i*(t_k + N_p delta).
+    u0 : ndarray, shape (m,)
+        The first input u_i*(t_k) (the one that is transmitted).
     terminal_value : float
         x_N' P_f x_N.
     terminal_active : bool
@@ -62,15 +62,49 @@ class QPSolution:
         The multiplier mu of (3.9) (0 when inactive).
     qp_solves : int
         Number of DAQP solves used.
+    x0, v : ndarray
+        The initial state and the optimal decision vector (u_j = K x_j + v_j).
+    exact : bool
+        False when ``cost`` is only the lower bound of ``cost_cap`` (see
+        :meth:`SampledDataQP.solve`); u, x then belong to the relaxed problem.
+
+    The whole predicted sequences are computed on first access: ``u`` (shape (N_i, m):
+    u_i*(t_k), u_i*(t_k + i delta), ...) and ``x`` (shape (N_i + 1, n): x_i*(t_k),
+    x_i*(t_k + i delta), ..., x_i*(t_k + N_p delta)).
     """
 
     cost: float
-    u: Array
-    x: Array
+    u0: Array
     terminal_value: float
     terminal_active: bool
     multiplier: float
     qp_solves: int
+    x0: Array
+    v: Array
+    lam: Array
+    _qp: SampledDataQP
+    exact: bool = True
+
+    def value_gradient(self) -> Array:
+        """grad J_i*(x_0): F'v + 2 C x_0 + D'lambda (+ mu grad of x_N'P_f x_N when (3.9) is
+        active), from the KKT conditions of the parametric QP.  J_i* is convex in x_0, so
+        J_i*(y) >= J_i*(x_0) + grad' (y - x_0) for every feasible y."""
+        qp = self._qp
+        g = qp.F.T @ self.v + 2.0 * qp.C @ self.x0 + qp.D_con.T @ self.lam
+        if self.multiplier > 0:
+            xN = qp.Phi_N @ self.x0 + qp.S_N @ self.v
+            g = g + 2.0 * self.multiplier * qp.Phi_N.T @ qp.P @ xN
+        return g
+
+    @cached_property
+    def u(self) -> Array:
+        qp = self._qp
+        return (qp.Phi_u_flat @ self.x0 + qp.S_u_flat @ self.v).reshape(qp.N, qp.m)
+
+    @cached_property
+    def x(self) -> Array:
+        qp = self._qp
+        return (qp.Phi_x_flat @ self.x0 + qp.S_x_flat @ self.v).reshape(qp.N + 1, qp.n)
 
 
 class SampledDataQP:
@@ -113,8 +147,10 @@ class SampledDataQP:
         self.taus = np.array([pattern * delta] + [delta] * (self.N - 1))
         self._build(sampled, constraints)
         self._model = daqp.Model()
-        self._setup(self._model, self.H)
+        self._setup(self._model)
         self._penalised: daqp.Model | None = None
+        self._reach: daqp.Model | None = None
+        self._mu_hint = 0.0
 
     # ---- construction ----------------------------------------------------------------------
     def _build(self, sd: SampledData, constraints: Constraints | None) -> None:
@@ -132,14 +168,17 @@ class SampledDataQP:
             A, B, G = sd(tau)
             E = np.zeros((m, nv))
             E[:, j * m:(j + 1) * m] = np.eye(m)
-            Pu, Su = K @ Phi, K @ S + E
+            # the long first hold (i delta) is not pre-stabilised: K is designed for delta, and
+            # A_{i delta} + B_{i delta} K can be far more unstable than A_{i delta} itself
+            Kj = K if j > 0 or self.pattern == 1 else np.zeros_like(K)
+            Pu, Su = Kj @ Phi, Kj @ S + E
             Pz, Sz = np.vstack([Phi, Pu]), np.vstack([S, Su])
             H += Sz.T @ G @ Sz
             F += Sz.T @ G @ Pz
             C += Pz.T @ G @ Pz
             Phi_u.append(Pu)
             S_u.append(Su)
-            Acl = A + B @ K
+            Acl = A + B @ Kj
             Phi, S = Acl @ Phi, Acl @ S + B @ E
             Phi_x.append(Phi)
             S_x.append(S)
@@ -153,6 +192,10 @@ class SampledDataQP:
         self.S_x = np.array(S_x)                # (N+1, n, nv)
         self.Phi_u = np.array(Phi_u)            # (N, m, n)
         self.S_u = np.array(S_u)                # (N, m, nv)
+        self.Phi_x_flat = self.Phi_x.reshape(-1, n)
+        self.S_x_flat = self.S_x.reshape(-1, nv)
+        self.Phi_u_flat = self.Phi_u.reshape(-1, n)
+        self.S_u_flat = self.S_u.reshape(-1, nv)
         # linear constraints  lo - D x0 <= A v <= hi - D x0
         rows_A, rows_D, lo, hi = [], [], [], []
         if constraints is not None:
@@ -183,10 +226,21 @@ class SampledDataQP:
         self.Phi_N = self.Phi_x[-1]
         self.H_terminal = 2.0 * self.S_N.T @ self.P @ self.S_N
         self.F_terminal = 2.0 * self.S_N.T @ self.P @ self.Phi_N
+        # Jacobi scaling: v = d * w with unit diagonal of the Hessian in w, constraint rows of
+        # unit norm.  A long first hold of an unstable plant makes H's first column dominate
+        # (cond(H) ~ 1e11 for Example 3.2 at i = 53); scaled, cond(H) is ~30.
+        self._d = 1.0 / np.sqrt(np.diag(self.H))
+        As = self.A_con * self._d[None, :]
+        norms = np.linalg.norm(As, axis=1)
+        self._r = np.where(norms > 0, 1.0 / np.where(norms > 0, norms, 1.0), 1.0)
+        self._A_scaled = As * self._r[:, None]
+        self._H_scaled = self.H * self._d[:, None] * self._d[None, :]
+        self._Ht_scaled = self.H_terminal * self._d[:, None] * self._d[None, :]
 
-    def _setup(self, model: daqp.Model, H: Array) -> None:
-        nv = H.shape[0]
-        flag, _ = model.setup(H, np.zeros(nv), self.A_con, self.hi.copy(), self.lo.copy(),
+    def _setup(self, model: daqp.Model) -> None:
+        nv = self._H_scaled.shape[0]
+        flag, _ = model.setup(self._H_scaled, np.zeros(nv), self._A_scaled,
+                              self._r * self.hi, self._r * self.lo,
                               np.zeros(self.hi.size, dtype=np.int32))
         if flag < 0:
             raise SolverFailure(f"DAQP setup failed (flag {flag}) for pattern {self.pattern}")
@@ -204,18 +258,30 @@ class SampledDataQP:
         return self.N * (self.n + self.m)
 
     # ---- solving ---------------------------------------------------------------------------
-    def _solve(self, model: daqp.Model, f: Array, lo: Array, hi: Array) -> Array:
-        model.update(f=f, bupper=hi, blower=lo)
-        v, _, flag, _ = model.solve()
+    def _solve(self, model: daqp.Model, f: Array, lo: Array, hi: Array) -> tuple[Array, Array]:
+        """(v, lambda) of the (scaled) QP with linear term f and bounds lo <= A v <= hi."""
+        r = self._r
+        model.update(f=self._d * f, bupper=r * hi, blower=r * lo)
+        w, _, flag, info = model.solve()
         if flag == -1:
             raise InfeasibleProblem(f"Problem 3.1 (pattern {self.pattern}) has no solution at "
                                     "this state within the input and state constraints")
         if flag < 0:
             raise SolverFailure(f"DAQP failed with exit flag {flag} (pattern {self.pattern})")
-        return np.asarray(v, float)
+        return self._d * np.asarray(w, float), r * np.asarray(info["lam"], float)
 
-    def solve(self, x0: ArrayLike) -> QPSolution:
+    def solve(self, x0: ArrayLike, cost_cap: float = np.inf) -> QPSolution:
         """Solve Problem 3.1 at x(t_k) = x0.
+
+        Parameters
+        ----------
+        x0 : array_like
+            The state x(t_k).
+        cost_cap : float, optional
+            When the optimum without the terminal constraint (3.9) violates it and its cost
+            already exceeds ``cost_cap``, that cost is returned as a lower bound of J_i*
+            (``exact`` False) instead of solving with (3.9) active.  Used by Algorithm 3.1,
+            whose conditions (3.17)-(3.18) are upper bounds on J_i*.
 
         Raises
         ------
@@ -228,64 +294,130 @@ class SampledDataQP:
         f = self.F @ x0
         shift = self.D_con @ x0
         lo, hi = self.lo - shift, self.hi - shift
-        v = self._solve(self._model, f, lo, hi)
+        v, lam = self._solve(self._model, f, lo, hi)
         solves, mu = 1, 0.0
         level = self.terminal_level
         xN = self.Phi_N @ x0 + self.S_N @ v
         q = float(xN @ self.P @ xN)
         active = bool(level is not None and q > level * (1 + _TERMINAL_RTOL))
-        if active:
-            v, mu, solves_mu = self._terminal_active(x0, f, lo, hi, level, q, v)
+        exact = True
+        if active and float(0.5 * v @ self.H @ v + f @ v + x0 @ self.C @ x0) > cost_cap:
+            exact, active = False, True
+        elif active:
+            v, lam, mu, solves_mu = self._terminal_active(x0, f, lo, hi, level, q, v, lam)
             solves += solves_mu
             xN = self.Phi_N @ x0 + self.S_N @ v
             q = float(xN @ self.P @ xN)
         cost = float(0.5 * v @ self.H @ v + f @ v + x0 @ self.C @ x0)
-        xs = np.einsum("jab,b->ja", self.Phi_x, x0) + np.einsum("jab,b->ja", self.S_x, v)
-        us = np.einsum("jab,b->ja", self.Phi_u, x0) + np.einsum("jab,b->ja", self.S_u, v)
-        return QPSolution(cost, us, xs, q, active, mu, solves)
+        u0 = self.Phi_u[0] @ x0 + self.S_u[0] @ v
+        return QPSolution(cost, u0, q, active, float(mu), solves, x0, v, lam, self, exact)
 
     def _terminal_active(self, x0: Array, f: Array, lo: Array, hi: Array, level: float,
-                         q0: float, v0: Array) -> tuple[Array, float, int]:
-        """Find mu > 0 with x_N(mu)' P_f x_N(mu) = level (see the module docstring)."""
+                         q0: float, v0: Array, lam0: Array) -> tuple[Array, Array, float, int]:
+        """Find mu > 0 with x_N(mu)' P_f x_N(mu) = level (see the module docstring).
+
+        The root is searched on psi(mu) = 1/sqrt(q(mu)) - 1/sqrt(level), which is increasing
+        and nearly linear in mu (as in trust-region subproblems), starting from the multiplier
+        of the previous solve; reachability is decided first by the smallest x_N'P_f x_N the
+        linear constraints allow (one QP)."""
         if self._penalised is None:
             self._penalised = daqp.Model()
-            self._setup(self._penalised, self.H)
+            self._setup(self._penalised)
         model = self._penalised
         ft = self.F_terminal @ x0
-        memo: dict[float, tuple[float, Array]] = {0.0: (q0 / level - 1.0, v0)}
-
+        target = 1.0 / np.sqrt(level)
+        memo: dict[float, tuple[float, Array, Array]] = {0.0: (1.0 / np.sqrt(q0) - target,
+                                                               v0, lam0)}
         unreachable = InfeasibleProblem(
             f"the terminal set x'P_f x <= {level:g} cannot be reached within the horizon "
             f"T_p = {self.N_p * self.delta:g} from this state (pattern {self.pattern}); a "
             "longer horizon may help")
+        solves = 0
 
-        def excess(mu: float) -> float:
+        def psi(mu: float) -> float:
+            nonlocal solves
             if mu not in memo:
-                model.update(H=self.H + mu * self.H_terminal)
+                model.update(H=self._H_scaled + mu * self._Ht_scaled)
                 try:
-                    v = self._solve(model, f + mu * ft, lo, hi)
+                    v, lam = self._solve(model, f + mu * ft, lo, hi)
                 except (InfeasibleProblem, SolverFailure):
                     raise unreachable from None
+                solves += 1
                 xN = self.Phi_N @ x0 + self.S_N @ v
-                memo[mu] = (float(xN @ self.P @ xN) / level - 1.0, v)
+                memo[mu] = (1.0 / np.sqrt(max(float(xN @ self.P @ xN), 1e-300)) - target,
+                            v, lam)
             return memo[mu][0]
 
         scale = float(np.trace(self.H)) / max(float(np.trace(self.H_terminal)), 1e-300)
-        mu_lo, mu_hi = 0.0, scale
-        while excess(mu_hi) > 0:
-            if mu_hi > 1e12 * scale:
-                raise unreachable
-            mu_lo, mu_hi = mu_hi, 10.0 * mu_hi
-        mu = brentq(excess, mu_lo, mu_hi, xtol=1e-14 * mu_hi, rtol=4 * np.finfo(float).eps,
-                    maxiter=200)
-        excess(mu)
-        v = memo[mu][1]
-        count = len(memo) - 1
+        mu = self._mu_hint if self._mu_hint > 0 else scale
+        if self._min_terminal_value(x0, lo, hi) > level * (1 + 1e-9):
+            raise unreachable
+        solves = 1
+        if psi(mu) < 0:                      # below the root: the multiplier must grow
+            mu_lo = mu
+            while psi(mu) < 0:
+                mu_lo, mu = mu, 4.0 * mu
+                if mu > 1e14 * scale:
+                    raise unreachable
+            mu_hi = mu
+        else:                                # above: shrink towards 0 (psi(0) < 0 is known)
+            mu_hi = mu
+            mu_lo = mu / 4.0
+            while mu_lo > 1e-12 * scale and psi(mu_lo) >= 0:
+                mu_hi, mu_lo = mu_lo, mu_lo / 4.0
+            if psi(mu_lo) >= 0:
+                mu_lo = 0.0
+        mu = _illinois(psi, mu_lo, mu_hi, tol=_TERMINAL_RTOL * 0.5 * target)
+        _, v, lam = memo[mu]
         # brentq stops within its tolerance of the root: accept only a (numerically) feasible end
         xN = self.Phi_N @ x0 + self.S_N @ v
         if float(xN @ self.P @ xN) > level * (1 + 1e-7):
             raise SolverFailure("the terminal multiplier search did not converge")
-        return v, mu, count
+        self._mu_hint = mu
+        return v, lam, mu, solves
+
+    def _min_terminal_value(self, x0: Array, lo: Array, hi: Array) -> float:
+        """min x_N' P_f x_N over the linear constraints (reachability of the terminal set)."""
+        if self._reach is None:
+            self._reach = daqp.Model()
+            nv = self._Ht_scaled.shape[0]
+            Hr = self._Ht_scaled + 1e-10 * max(float(np.trace(self._Ht_scaled)), 1.0) \
+                / nv * np.eye(nv)
+            flag, _ = self._reach.setup(Hr, np.zeros(nv), self._A_scaled, self._r * self.hi,
+                                        self._r * self.lo, np.zeros(self.hi.size, np.int32))
+            if flag < 0:
+                raise SolverFailure(f"DAQP setup failed (flag {flag})")
+            self._reach.settings = dict(_DAQP_SETTINGS)
+        v, _ = self._solve(self._reach, self.F_terminal @ x0, lo, hi)
+        xN = self.Phi_N @ x0 + self.S_N @ v
+        return float(xN @ self.P @ xN)
+
+
+def _illinois(fun: Callable[[float], float], a: float, b: float, tol: float,
+              maxiter: int = 100) -> float:
+    """Root of an increasing ``fun`` with fun(a) < 0 <= fun(b), by regula falsi with the
+    Illinois modification, stopping when |fun| <= tol; returns the last point with
+    fun <= tol."""
+    fa, fb = fun(a), fun(b)
+    side = 0
+    for _ in range(maxiter):
+        c = b - fb * (b - a) / (fb - fa) if fb != fa else 0.5 * (a + b)
+        if not a < c < b:
+            c = 0.5 * (a + b)
+        fc = fun(c)
+        if abs(fc) <= tol:
+            return c
+        if fc < 0:
+            a, fa = c, fc
+            if side == -1:
+                fb *= 0.5
+            side = -1
+        else:
+            b, fb = c, fc
+            if side == 1:
+                fa *= 0.5
+            side = 1
+    return b
 
 
 class SampledDataProblem:

@@ -10,6 +10,7 @@ from ..models import LinearModel
 from . import StrategyInfo, register
 from .base import Strategy
 from .feedback_triggers import EventTriggeredFeedback, SelfTriggeredFeedback
+from .multiple_discretizations import MultipleDiscretizations
 from .periodic import PeriodicLinearMPC, PeriodicNonlinearMPC
 
 if TYPE_CHECKING:
@@ -93,4 +94,38 @@ register(StrategyInfo(
     name="self-triggered-feedback", aliases=(),
     summary="Chapter 2: u = K x(t_k), t_{k+1} = t_k + Gamma(x(t_k)) (2.4)",
     keys=_TRIGGER_KEYS, build=_trigger_builder(SelfTriggeredFeedback),  # type: ignore[arg-type]
+))
+
+
+def _build_multiple_discretizations(ctx: BuildContext) -> Strategy:
+    delta = ctx.value("delta", positive_scalar, required=True)
+    w_max = ctx.value("w_max", None, None)
+    if w_max is None and ctx.disturbance.get("bound") not in (None, "auto"):
+        if str(ctx.disturbance.get("norm", "2")) != "2":
+            raise InputError("Remark 3.3's term is derived for the 2-norm of w; give w_max "
+                             "(the 2-norm bound of w) in [controller]",
+                             key="[disturbance] norm")
+        w_max = ctx.disturbance["bound"]
+    tau_d = ctx.value("tau_d", None, ctx.delay_bound)
+    return MultipleDiscretizations(
+        ctx.model, ctx.Q, ctx.R, horizon=ctx.value("horizon", positive_scalar, required=True),
+        delta=delta, M=ctx.value("M", required=True), beta=ctx.value("beta", None, 1.0),
+        gamma=ctx.value("gamma", None, 0.5),
+        selection=ctx.value("selection", None, "bisection"),
+        constraints=ctx.constraints, terminal=ctx.discrete_terminal(delta), tau_d=tau_d,
+        w_max=0.0 if w_max is None else w_max, L_v=ctx.value("L_v"))
+
+
+register(StrategyInfo(
+    name="multiple-discretizations", aliases=("alg3.1",),
+    summary="Algorithm 3.1: Problem 3.1 for patterns i = 1..M, the longest hold with "
+            "(3.17)-(3.18)",
+    keys={**_OCP_KEYS, "M": "number of sampling patterns",
+          "beta": "performance margin of (3.17) (default 1)",
+          "gamma": "decrease factor of (3.18), 0 < gamma <= 1 (default 0.5)",
+          "selection": "\"bisection\" (default) or \"scan\" over the patterns",
+          "tau_d": "delay bound of Remark 3.2 (default: the channel's worst round trip)",
+          "w_max": "disturbance bound of Remark 3.3 (default: [disturbance] bound)",
+          "L_v": "constant of Remark 3.3 (default: computed at every decision)"},
+    build=_build_multiple_discretizations,
 ))

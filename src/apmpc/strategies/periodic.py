@@ -58,6 +58,7 @@ class LinearMPCBase(Strategy):
         self.sampled = SampledData(model.A, model.B, self.Q, self.R)
         self.problem = SampledDataProblem(self.sampled, self.terminal, self.delta, self.N_p,
                                           self.constraints)
+        self.problem.qp(1)
 
     def settings(self) -> dict[str, Any]:
         return {"name": self.name, "horizon": self.horizon, "delta": self.delta,
@@ -90,7 +91,7 @@ class PeriodicLinearMPC(LinearMPCBase):
         qp = self.problem.qp(1)
         with self.solves.timed():
             sol = qp.solve(x)
-        u0 = sol.u[0]
+        u0 = sol.u0
         self._last_u = u0
         cert = {"pattern": 1, "cost": sol.cost, "stage_cost": self.problem.stage_cost(x, u0, 1),
                 "terminal_value": sol.terminal_value, "terminal_active": sol.terminal_active}

@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-from ..plotting import plot_comparison
 from . import TargetOptions, TargetResult, register_target
-from .common import round_or_none, run_table, transmissions_until
+from .common import comparison_figure, round_or_none, run_table, transmissions_until
 from .examples import example
 
 NOT_YET = "not implemented yet"
@@ -36,11 +35,9 @@ def table_4_1(opts: TargetOptions) -> TargetResult:
         "both the count in [0, 30] and the count until convergence are given.",
         "The Algorithm 3.1 column of the thesis repeats Table 3.2 (l = 2).",
     ]
-    figures = []
-    if opts.plots is not None:
-        path = str(opts.plots / "table-4.1-periodic.png")
-        plot_comparison({"Periodic (0.1)": res}, path, title="Example 4.1: periodic MPC")
-        figures.append(path)
+    figures = comparison_figure(
+        opts, "table-4.1-periodic.png", {"Periodic (0.1)": res},
+        title="Example 4.1: periodic MPC")
     return TargetResult("table-4.1", "", "table", results, thesis, settings={"scenario": table},
                         notes=notes, figures=figures, runs={"Periodic (0.1)": res})
 
@@ -70,11 +67,9 @@ def table_4_2(opts: TargetOptions) -> TargetResult:
         "slowly inside Phi (a unicycle cannot be moved sideways cheaply), so ||chi|| <= 1e-3 "
         "may not be reached within the run; the entry time into Phi is given as well.",
     ]
-    figures = []
-    if opts.plots is not None:
-        path = str(opts.plots / "table-4.2-periodic.png")
-        plot_comparison({"Periodic (0.1)": res}, path, title="Example 4.2: periodic MPC",
-                        state_names=["x", "y", "theta"], input_names=["v", "omega"])
-        figures.append(path)
+    figures = comparison_figure(
+        opts, "table-4.2-periodic.png", {"Periodic (0.1)": res},
+        title="Example 4.2: periodic MPC", state_names=["x", "y", "theta"],
+        input_names=["v", "omega"])
     return TargetResult("table-4.2", "", "table", results, thesis, settings={"scenario": table},
                         notes=notes, figures=figures, runs={"Periodic (0.1)": res})

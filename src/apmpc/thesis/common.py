@@ -2,18 +2,41 @@
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
+import numpy as np
+
+from ..plotting import plot_comparison
 from ..scenario import scenario_from_dict
 from ..simulate import Result
 from . import TargetOptions
 
+_RUNS: dict[str, Result] = {}
+
 
 def run_table(table: dict[str, Any], opts: TargetOptions, label: str) -> Result:
-    """Build and run a scenario table, reporting progress."""
-    if opts.progress is not None:
-        opts.progress(label)
-    return scenario_from_dict(table, source=f"<{table['name']}>").run()
+    """Build and run a scenario table, reporting progress.  Runs are remembered for the life
+    of the process, so targets that share a run (a table and its figures) compute it once."""
+    key = json.dumps(table, sort_keys=True)
+    if key not in _RUNS:
+        if opts.progress is not None:
+            opts.progress(label)
+        _RUNS[key] = scenario_from_dict(table, source=f"<{table['name']}>").run()
+    return _RUNS[key]
+
+
+def series(res: Result, step: float = 0.05) -> dict[str, list[float]]:
+    """The trajectory of a run resampled on a grid of ``step`` (for figure targets' JSON)."""
+    grid = np.arange(0.0, res.t[-1] + 1e-9, step)
+    out: dict[str, list[float]] = {"t": grid.round(10).tolist()}
+    for i in range(res.x.shape[1]):
+        out[f"x{i + 1}"] = np.interp(grid, res.t, res.x[:, i]).tolist()
+    idx = np.clip(np.searchsorted(res.t, grid, side="right") - 1, 0, res.t.size - 1)
+    for j in range(res.u.shape[1]):
+        out[f"u{j + 1}"] = res.u[idx, j].tolist()
+    out["t_k"] = sorted(set(res.report_times))
+    return out
 
 
 def transmissions_until(result: Result, t_end: float | None) -> int | None:
@@ -25,3 +48,13 @@ def transmissions_until(result: Result, t_end: float | None) -> int | None:
 
 def round_or_none(v: float | None, digits: int = 2) -> float | None:
     return None if v is None else round(float(v), digits)
+
+
+def comparison_figure(opts: TargetOptions, filename: str, runs: dict[str, Result], title: str,
+                      **kwargs: Any) -> list[str]:
+    """Overlay the runs in ``plots/filename`` (nothing when no plot directory was given)."""
+    if opts.plots is None:
+        return []
+    path = str(opts.plots / filename)
+    plot_comparison(runs, path, title=title, **kwargs)
+    return [path]

@@ -1,0 +1,37 @@
+"""Shared helpers of the benchmarks: robust summaries and the machine's facts."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import platform
+import sys
+from collections.abc import Sequence
+from importlib import metadata
+
+import numpy as np
+
+
+def summary(samples: Sequence[float]) -> dict[str, float]:
+    """median, p10, p90, max and count of wall times in seconds."""
+    a = np.asarray(samples, float)
+    return {"n": int(a.size), "median": float(np.median(a)), "p10": float(np.percentile(a, 10)),
+            "p90": float(np.percentile(a, 90)), "max": float(a.max()), "mean": float(a.mean())}
+
+
+def ms(stats: dict[str, float]) -> str:
+    """'median 0.052 ms (p10 0.041, p90 0.083, max 0.31; n = 301)'."""
+    return (f"median {1e3 * stats['median']:.3g} ms (p10 {1e3 * stats['p10']:.3g}, "
+            f"p90 {1e3 * stats['p90']:.3g}, max {1e3 * stats['max']:.3g}; n = {stats['n']})")
+
+
+def machine() -> dict[str, object]:
+    """Python, platform, cores and the versions of the numerical packages."""
+    versions = {}
+    for pkg in ("numpy", "scipy", "casadi", "daqp", "osqp", "piqp", "clarabel", "highspy",
+                "cvxpy", "apmpc"):
+        with contextlib.suppress(metadata.PackageNotFoundError):
+            versions[pkg] = metadata.version(pkg)
+    return {"python": sys.version.split()[0], "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cores": os.cpu_count(), "versions": versions}

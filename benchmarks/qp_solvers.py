@@ -1,0 +1,712 @@
+"""Per-decision solve time of Problem 3.1 (Example 3.2) with DAQP and the other QP solvers.
+
+What is solved
+--------------
+Example 3.2 of the thesis: the cart-pendulum (l = 2), Q = I, R = 0.1, |u| <= 10, delta = 0.1,
+N_p = 100 (T_p = 10), sampling pattern i = 1, the terminal constraint dropped
+(``terminal_level=None``; the terminal weight P_f and the pre-stabilising gain K are those of
+``discrete_terminal``).  The same QP is written in two formulations:
+
+* **condensed** -- the project's own, pre-stabilised form of :class:`apmpc.ocp.SampledDataQP`:
+  100 variables v (u_j = K x_j + v_j), J = 1/2 v'Hv + (F x0)'v + x0'C x0, 100 dense
+  two-sided rows lo - D x0 <= A_con v <= hi - D x0;
+* **sparse** -- states as variables, z = (x_0, u_0, x_1, u_1, ..., u_99, x_100) (504 variables),
+  J = sum_j [x_j; u_j]' Gamma(delta) [x_j; u_j] + x_100' P_f x_100 (block diagonal), the
+  dynamics x_{j+1} = A_d x_j + B_d u_j and x_0 = x(t_k) as 404 equality rows, |u_j| <= 10 as
+  bounds.  Only the right-hand side of x_0 = x(t_k) depends on the state.
+
+The states x(t_k) are those reported along closed loops of ``PeriodicLinearMPC`` (301 decisions
+each, 30 s): sequence ``x0=1`` starts at [1, 0, 0, 0] (no input constraint is ever active there),
+the second starts at a larger cart offset (default 10, ``--offset``) where |u| = 10 is active in
+the first decisions.  (The offset 4 suggested in the brief converges but never reaches
+|u| = 10: max |u| = 9.57; the script prints how many decisions have an active bound.)
+
+How it is measured
+------------------
+Every candidate is set up ONCE (its set-up time is reported separately) and then, for each
+decision in order, updated parametrically and solved -- warm-started where the solver can be.
+The parametric data (F x0, lo - D x0, ... per formulation) are computed before timing, so the
+timed region, ``time.perf_counter`` around the solver's update + solve calls, holds the solver
+only (for the condensed form that data costs ~2 us more per decision).  CVXPY is timed around
+``x0.value = ...; problem.solve(...)`` (the whole call: parameter canonicalisation, the
+Clarabel set-up and solve, unpacking); Clarabel's own solve time inside it is a second row.
+
+Before timing, every candidate sweeps both sequences once untimed (warm-up and the reference
+solutions); then the timed sweeps run in rounds, each round sweeping every candidate through
+both sequences in turn, so drifts of the machine hit all candidates alike.  Fast candidates are
+swept more often than slow ones: the number of sweeps (``reps``) comes from a per-candidate
+time budget, see the table.  Garbage collection is off inside a sweep.
+
+How to read the table
+---------------------
+For every decision the median over the timed sweeps is its solve time; median / p90 / max are
+over the 301 decisions of a sequence (max is therefore the hardest decision, not an OS hiccup of
+one sweep; ``max_raw_us`` in the JSON is the largest single sample).  ``ratio`` is the median
+over the median of DAQP measured in the same process.  ``du`` is max |u - u_daqp| over all
+decisions, all timed sweeps and the whole input sequence (u in [-10, 10]); ``dJ`` is the largest
+|J - J_daqp| / max(J_daqp, 1e-9 x0'P_f x0) with J the optimal value evaluated from the solver's
+own primal solution in its own formulation (condensed: 1/2 v'Hv + f'v + x0'Cx0; sparse: the
+block-diagonal quadratic form of z).  A candidate is flagged ``DISAGREES`` when du > 1e-6 or
+dJ > 1e-6, and ``FAILED`` when a solve did not report success.
+
+Usage:  ``python benchmarks/qp_solvers.py [--quick] [--offset 10]``; the results also go to
+benchmarks/results/qp_solvers.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import clarabel
+import cvxpy as cp
+import daqp
+import highspy
+import numpy as np
+import osqp
+import piqp
+import scipy.sparse as sp
+from _stats import machine
+
+from apmpc import Constraints, PeriodicLinearMPC, cart_pendulum, simulate
+from apmpc.discretization import SampledData
+from apmpc.ocp import SampledDataQP
+from apmpc.terminal import discrete_terminal
+
+TOL = 1e-9                 # tolerance asked of every solver that has one
+AGREE_U = 1e-6             # flag when max |u - u_daqp| exceeds this
+AGREE_J = 1e-6             # ... or the relative cost difference this
+U_MAX = 10.0
+DELTA, N_P = 0.1, 100
+
+
+# ---- the problem --------------------------------------------------------------------------
+class Problem:
+    """Example 3.2: the condensed QP of the library and the same QP in sparse form."""
+
+    def __init__(self) -> None:
+        self.plant = cart_pendulum(l=2.0)
+        self.Q, self.R = np.eye(4), np.array([[0.1]])
+        self.cons = Constraints(4, 1, u_min=-U_MAX, u_max=U_MAX)
+        self.term = discrete_terminal(self.plant, self.Q, self.R, DELTA, self.cons,
+                                      epsilon=0.01)
+        sd = SampledData(self.plant.A, self.plant.B, self.Q, self.R)
+        self.qp = SampledDataQP(sd, self.term.P, self.term.K, DELTA, N_P, 1, self.cons, None)
+        self.n, self.m, self.N = self.qp.n, self.qp.m, self.qp.N
+        self._sparse(*sd(DELTA))
+
+    def _sparse(self, Ad: np.ndarray, Bd: np.ndarray, Gamma: np.ndarray) -> None:
+        n, m, N = self.n, self.m, self.N
+        self.Ad, self.Bd, self.Gamma = Ad, Bd, Gamma
+        nz = N * (n + m) + n
+        self.nz = nz
+        self.ix = np.array([[j * (n + m) + a for a in range(n)] for j in range(N + 1)])
+        self.iu = np.array([[j * (n + m) + n + a for a in range(m)] for j in range(N)])
+        # J = z' W z  ->  1/2 z' P z with P = 2 W (block diagonal in this ordering)
+        W = sp.block_diag([Gamma] * N + [self.term.P], format="csc")
+        self.P_sparse = (2.0 * W).tocsc()
+        # equalities: x_0 = x(t_k);  x_{j+1} - A_d x_j - B_d u_j = 0
+        E = sp.lil_matrix((n * (N + 1), nz))
+        for a in range(n):
+            E[a, self.ix[0, a]] = 1.0
+        for j in range(N):
+            r = n * (j + 1)
+            E[r:r + n, self.ix[j + 1]] = np.eye(n)
+            E[r:r + n, self.ix[j]] = -Ad
+            E[r:r + n, self.iu[j]] = -Bd
+        self.A_eq = E.tocsc()
+        # input bounds as rows (for the solvers without native bounds)
+        self.A_box = sp.csc_matrix((np.ones(N * m), (np.arange(N * m), self.iu.ravel())),
+                                   shape=(N * m, nz))
+        self.z_lo = np.full(nz, -np.inf)
+        self.z_hi = np.full(nz, np.inf)
+        self.z_lo[self.iu.ravel()] = -U_MAX
+        self.z_hi[self.iu.ravel()] = U_MAX
+
+    def b_eq(self, x0: np.ndarray) -> np.ndarray:
+        b = np.zeros(self.n * (self.N + 1))
+        b[:self.n] = x0
+        return b
+
+    def condensed_data(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """f, lower, upper of the condensed QP at x0."""
+        shift = self.qp.D_con @ x0
+        return self.qp.F @ x0, self.qp.lo - shift, self.qp.hi - shift
+
+    def u_of_v(self, x0: np.ndarray, v: np.ndarray) -> np.ndarray:
+        return (np.einsum("jab,b->ja", self.qp.Phi_u, x0)
+                + np.einsum("jab,b->ja", self.qp.S_u, v)).ravel()
+
+    def cost_condensed(self, x0: np.ndarray, v: np.ndarray) -> float:
+        qp = self.qp
+        return float(0.5 * v @ qp.H @ v + (qp.F @ x0) @ v + x0 @ qp.C @ x0)
+
+    def cost_sparse(self, z: np.ndarray) -> float:
+        return float(0.5 * z @ (self.P_sparse @ z))
+
+
+def closed_loop_states(prob: Problem, offset: float) -> np.ndarray:
+    mpc = PeriodicLinearMPC(prob.plant, prob.Q, prob.R, horizon=N_P * DELTA, delta=DELTA,
+                            constraints=prob.cons, terminal=prob.term)
+    res = simulate(prob.plant, mpc, [offset, 0.0, 0.0, 0.0], 30.0)
+    if not res.completed or res.failures:
+        raise SystemExit(f"the closed loop from cart offset {offset} did not complete")
+    states = np.array([d["x"] for d in res.decisions])
+    if np.linalg.norm(states[-1]) > 1e-3:
+        raise SystemExit(f"the closed loop from cart offset {offset} does not converge")
+    return states
+
+
+# ---- the candidates -----------------------------------------------------------------------
+class Candidate:
+    """One solver in one formulation: ``setup()`` once, ``load(x0)`` (untimed: the parametric
+    data), ``step(data)`` (timed: update + solve), ``ok()``, ``result(x0)`` -> (u, J)."""
+
+    name = ""
+    formulation = ""
+    note = ""
+
+    def __init__(self, prob: Problem) -> None:
+        self.prob = prob
+
+    def setup(self) -> None:
+        raise NotImplementedError
+
+    def load(self, x0: np.ndarray) -> tuple:
+        raise NotImplementedError
+
+    def step(self, data: tuple) -> None:
+        raise NotImplementedError
+
+    def ok(self) -> bool:
+        raise NotImplementedError
+
+    def result(self, x0: np.ndarray) -> tuple[np.ndarray, float]:
+        raise NotImplementedError
+
+
+class CondensedMixin:
+    prob: Problem
+
+    def load(self, x0: np.ndarray) -> tuple:
+        return self.prob.condensed_data(x0)
+
+    def _result_v(self, x0: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, float]:
+        v = np.asarray(v, float)
+        return self.prob.u_of_v(x0, v), self.prob.cost_condensed(x0, v)
+
+
+class SparseMixin:
+    prob: Problem
+
+    def _result_z(self, z: np.ndarray) -> tuple[np.ndarray, float]:
+        z = np.asarray(z, float)
+        return z[self.prob.iu.ravel()], self.prob.cost_sparse(z)
+
+
+class DAQP(CondensedMixin, Candidate):
+    name, formulation = "DAQP", "condensed"
+    note = "daqp.Model: setup once, update(f, bupper, blower), solve (keeps its working set)"
+
+    def setup(self) -> None:
+        qp = self.prob.qp
+        self.model = daqp.Model()
+        flag, _ = self.model.setup(qp.H, np.zeros(qp.H.shape[0]), qp.A_con, qp.hi.copy(),
+                                   qp.lo.copy(), np.zeros(qp.hi.size, dtype=np.int32))
+        assert flag >= 0, flag
+        # the library's settings (apmpc.ocp.linear_qp._DAQP_SETTINGS)
+        self.model.settings = {"primal_tol": TOL, "iter_limit": 5000}
+
+    def step(self, data: tuple) -> None:
+        f, lo, hi = data
+        self.model.update(f=f, bupper=hi, blower=lo)
+        self.out = self.model.solve()
+
+    def ok(self) -> bool:
+        return self.out[2] > 0
+
+    def result(self, x0):
+        return self._result_v(x0, self.out[0])
+
+
+class OSQPCondensed(CondensedMixin, Candidate):
+    name, formulation = "OSQP", "condensed"
+    note = "dense H, A_con passed as CSC; update(q, l, u); warm_starting, polishing on"
+
+    def setup(self) -> None:
+        qp = self.prob.qp
+        self.solver = osqp.OSQP()
+        self.solver.setup(sp.triu(sp.csc_matrix(qp.H), format="csc"), np.zeros(qp.H.shape[0]),
+                          sp.csc_matrix(qp.A_con), qp.lo.copy(), qp.hi.copy(),
+                          **osqp_settings())
+
+    def step(self, data: tuple) -> None:
+        f, lo, hi = data
+        self.solver.update(q=f, l=lo, u=hi)
+        self.out = self.solver.solve(raise_error=False)
+
+    def ok(self) -> bool:
+        return self.out.info.status_val == osqp.constant("OSQP_SOLVED")
+
+    def result(self, x0):
+        return self._result_v(x0, self.out.x)
+
+
+class OSQPSparse(SparseMixin, Candidate):
+    name, formulation = "OSQP", "sparse"
+    note = "states as variables; update(l, u) of the x_0 rows; warm_starting, polishing on"
+
+    def setup(self) -> None:
+        p = self.prob
+        A = sp.vstack([p.A_eq, p.A_box], format="csc")
+        beq = p.b_eq(np.zeros(p.n))
+        self.l0 = np.concatenate([beq, np.full(p.N * p.m, -U_MAX)])
+        self.u0 = np.concatenate([beq, np.full(p.N * p.m, U_MAX)])
+        self.solver = osqp.OSQP()
+        self.solver.setup(sp.triu(p.P_sparse, format="csc"), np.zeros(p.nz), A, self.l0.copy(),
+                          self.u0.copy(), **osqp_settings())
+
+    def load(self, x0):
+        lo, hi = self.l0.copy(), self.u0.copy()
+        lo[:self.prob.n] = x0
+        hi[:self.prob.n] = x0
+        return lo, hi
+
+    def step(self, data: tuple) -> None:
+        lo, hi = data
+        self.solver.update(l=lo, u=hi)
+        self.out = self.solver.solve(raise_error=False)
+
+    def ok(self) -> bool:
+        return self.out.info.status_val == osqp.constant("OSQP_SOLVED")
+
+    def result(self, x0):
+        return self._result_z(self.out.x)
+
+
+def osqp_settings() -> dict:
+    return {"eps_abs": TOL, "eps_rel": TOL, "polishing": True, "warm_starting": True,
+            "max_iter": 200_000, "verbose": False}
+
+
+def piqp_settings(settings) -> None:
+    settings.eps_abs = TOL
+    settings.eps_rel = TOL
+    settings.verbose = False
+
+
+class PIQPDense(CondensedMixin, Candidate):
+    name, formulation = "PIQP", "condensed"
+    note = "piqp.DenseSolver, G = A_con with h_l, h_u; update(c, h_l, h_u); IPM, no warm start"
+
+    def setup(self) -> None:
+        qp = self.prob.qp
+        self.solver = piqp.DenseSolver()
+        piqp_settings(self.solver.settings)
+        self.solver.setup(np.asfortranarray(qp.H), np.zeros(qp.H.shape[0]),
+                          G=np.asfortranarray(qp.A_con), h_l=qp.lo.copy(), h_u=qp.hi.copy())
+
+    def step(self, data: tuple) -> None:
+        f, lo, hi = data
+        self.solver.update(c=f, h_l=lo, h_u=hi)
+        self.status = self.solver.solve()
+
+    def ok(self) -> bool:
+        return self.status == piqp.PIQP_SOLVED
+
+    def result(self, x0):
+        return self._result_v(x0, self.solver.result.x)
+
+
+class PIQPSparse(SparseMixin, Candidate):
+    name, formulation = "PIQP", "sparse"
+    note = "piqp.SparseSolver, A z = b (dynamics), |u| <= 10 as x_l, x_u; update(b); IPM"
+
+    def setup(self) -> None:
+        p = self.prob
+        self.solver = piqp.SparseSolver()
+        piqp_settings(self.solver.settings)
+        self.solver.setup(sp.triu(p.P_sparse, format="csc"), np.zeros(p.nz), A=p.A_eq,
+                          b=p.b_eq(np.zeros(p.n)), x_l=p.z_lo, x_u=p.z_hi)
+
+    def load(self, x0):
+        return (self.prob.b_eq(x0),)
+
+    def step(self, data: tuple) -> None:
+        self.solver.update(b=data[0])
+        self.status = self.solver.solve()
+
+    def ok(self) -> bool:
+        return self.status == piqp.PIQP_SOLVED
+
+    def result(self, x0):
+        return self._result_z(self.solver.result.x)
+
+
+def clarabel_settings() -> clarabel.DefaultSettings:
+    s = clarabel.DefaultSettings()
+    s.verbose = False
+    s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = TOL
+    s.presolve_enable = False        # data updates are refused after presolve removed rows
+    return s
+
+
+class ClarabelCondensed(CondensedMixin, Candidate):
+    name, formulation = "Clarabel", "condensed"
+    note = "[A_con; -A_con] v + s = [hi; -lo], s >= 0; solver.update(q, b); IPM, no warm start"
+
+    def setup(self) -> None:
+        qp = self.prob.qp
+        A = sp.csc_matrix(np.vstack([qp.A_con, -qp.A_con]))
+        b = np.concatenate([qp.hi, -qp.lo])
+        self.solver = clarabel.DefaultSolver(sp.triu(sp.csc_matrix(qp.H), format="csc"),
+                                             np.zeros(qp.H.shape[0]), A, b,
+                                             [clarabel.NonnegativeConeT(b.size)],
+                                             clarabel_settings())
+        assert self.solver.is_data_update_allowed()
+
+    def load(self, x0):
+        f, lo, hi = self.prob.condensed_data(x0)
+        return f, np.concatenate([hi, -lo])
+
+    def step(self, data: tuple) -> None:
+        f, b = data
+        self.solver.update(q=f, b=b)
+        self.out = self.solver.solve()
+
+    def ok(self) -> bool:
+        return self.out.status == clarabel.SolverStatus.Solved
+
+    def result(self, x0):
+        return self._result_v(x0, self.out.x)
+
+
+class ClarabelSparse(SparseMixin, Candidate):
+    name, formulation = "Clarabel", "sparse"
+    note = "dynamics in the zero cone, |u| <= 10 as 200 nonnegative rows; solver.update(b); IPM"
+
+    def setup(self) -> None:
+        p = self.prob
+        A = sp.vstack([p.A_eq, p.A_box, -p.A_box], format="csc")
+        self.b0 = np.concatenate([p.b_eq(np.zeros(p.n)), np.full(2 * p.N * p.m, U_MAX)])
+        cones = [clarabel.ZeroConeT(p.A_eq.shape[0]), clarabel.NonnegativeConeT(2 * p.N * p.m)]
+        self.solver = clarabel.DefaultSolver(sp.triu(p.P_sparse, format="csc"), np.zeros(p.nz),
+                                             A, self.b0.copy(), cones, clarabel_settings())
+        assert self.solver.is_data_update_allowed()
+
+    def load(self, x0):
+        b = self.b0.copy()
+        b[:self.prob.n] = x0
+        return (b,)
+
+    def step(self, data: tuple) -> None:
+        self.solver.update(b=data[0])
+        self.out = self.solver.solve()
+
+    def ok(self) -> bool:
+        return self.out.status == clarabel.SolverStatus.Solved
+
+    def result(self, x0):
+        return self._result_z(self.out.x)
+
+
+def quiet(factory):
+    """Call ``factory()`` with the C-level stdout muted (HiGHS prints a banner)."""
+    fd = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            return factory()
+    finally:
+        os.dup2(fd, 1)
+        os.close(fd)
+
+
+class HiGHSCondensed(CondensedMixin, Candidate):
+    name, formulation = "HiGHS", "condensed"
+    note = "highspy QP (active set): changeColsCost + changeRowsBounds, run"
+
+    def setup(self) -> None:
+        qp = self.prob.qp
+        nv, nr = qp.H.shape[0], qp.A_con.shape[0]
+        h = quiet(highspy.Highs)
+        h.setOptionValue("output_flag", False)
+        for opt in ("primal_feasibility_tolerance", "dual_feasibility_tolerance"):
+            h.setOptionValue(opt, TOL)
+        lp = highspy.HighsLp()
+        lp.num_col_, lp.num_row_ = nv, nr
+        lp.col_cost_ = np.zeros(nv)
+        lp.col_lower_ = np.full(nv, -highspy.kHighsInf)
+        lp.col_upper_ = np.full(nv, highspy.kHighsInf)
+        lp.row_lower_, lp.row_upper_ = qp.lo.copy(), qp.hi.copy()
+        Acsc = sp.csc_matrix(qp.A_con)
+        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
+        lp.a_matrix_.start_ = Acsc.indptr
+        lp.a_matrix_.index_ = Acsc.indices
+        lp.a_matrix_.value_ = Acsc.data
+        lp.a_matrix_.num_col_, lp.a_matrix_.num_row_ = nv, nr
+        model = highspy.HighsModel()
+        model.lp_ = lp
+        L = sp.tril(sp.csc_matrix(qp.H), format="csc")       # HiGHS: lower triangle, by column
+        model.hessian_.dim_ = nv
+        model.hessian_.format_ = highspy.HessianFormat.kTriangular
+        model.hessian_.start_ = L.indptr
+        model.hessian_.index_ = L.indices
+        model.hessian_.value_ = L.data
+        status = h.passModel(model)
+        # kWarning: HiGHS drops the ~1e-16 round-off off the diagonal of H (H is 0.035 I)
+        assert status in (highspy.HighsStatus.kOk, highspy.HighsStatus.kWarning), status
+        self.h = h
+        self.cols = np.arange(nv, dtype=np.int32)
+        self.rows = np.arange(nr, dtype=np.int32)
+
+    def step(self, data: tuple) -> None:
+        f, lo, hi = data
+        h = self.h
+        h.changeColsCost(self.cols.size, self.cols, f)
+        h.changeRowsBounds(self.rows.size, self.rows, lo, hi)
+        h.run()
+
+    def ok(self) -> bool:
+        return self.h.getModelStatus() == highspy.HighsModelStatus.kOptimal
+
+    def result(self, x0):
+        return self._result_v(x0, np.array(self.h.getSolution().col_value))
+
+
+class CVXPYSparse(SparseMixin, Candidate):
+    name, formulation = "CVXPY+Clarabel", "sparse"
+    note = ("cp.Parameter x0, per-stage quad_form costs, vectorised dynamics; "
+            "problem.solve(solver=CLARABEL, warm_start=True); timed: the whole solve call")
+    inner = False
+
+    def setup(self) -> None:
+        p = self.prob
+        n, m, N = p.n, p.m, p.N
+        self.x0 = cp.Parameter(n)
+        self.x = cp.Variable((N + 1, n))
+        self.u = cp.Variable((N, m))
+        cost = sum(cp.quad_form(cp.hstack([self.x[j], self.u[j]]), p.Gamma) for j in range(N))
+        cost += cp.quad_form(self.x[N], p.term.P)
+        constraints = [self.x[0] == self.x0,
+                       p.Ad @ self.x[:-1].T + p.Bd @ self.u.T == self.x[1:].T,
+                       self.u >= -U_MAX, self.u <= U_MAX]
+        self.problem = cp.Problem(cp.Minimize(cost), constraints)
+        assert self.problem.is_dpp()
+        self.x0.value = np.zeros(n)
+        self.problem.solve(**self.kwargs())       # the DPP compilation happens here
+
+    @staticmethod
+    def kwargs() -> dict:
+        return {"solver": cp.CLARABEL, "warm_start": True, "tol_gap_abs": TOL,
+                "tol_gap_rel": TOL, "tol_feas": TOL}
+
+    def load(self, x0):
+        return (x0,)
+
+    def step(self, data: tuple) -> None:
+        self.x0.value = data[0]
+        self.problem.solve(**self.kwargs())
+
+    def ok(self) -> bool:
+        return self.problem.status == cp.OPTIMAL
+
+    def result(self, x0):
+        z = np.zeros(self.prob.nz)
+        z[self.prob.ix.ravel()] = self.x.value.ravel()
+        z[self.prob.iu.ravel()] = self.u.value.ravel()
+        return self._result_z(z)
+
+    def inner_time(self) -> float:
+        return float(self.problem.solver_stats.solve_time)
+
+
+CANDIDATES = [DAQP, OSQPCondensed, OSQPSparse, PIQPDense, PIQPSparse, ClarabelCondensed,
+              ClarabelSparse, HiGHSCondensed, CVXPYSparse]
+
+
+# ---- the measurement ----------------------------------------------------------------------
+class Record:
+    """Per-candidate, per-sequence samples and agreement with DAQP."""
+
+    def __init__(self, n_decisions: int) -> None:
+        self.samples: list[np.ndarray] = []
+        self.inner: list[np.ndarray] = []
+        self.du = 0.0
+        self.du0 = 0.0
+        self.dJ = 0.0
+        self.viol = 0.0
+        self.failures = 0
+        self.n = n_decisions
+
+
+def sweep(cand: Candidate, data: list[tuple], states: np.ndarray, rec: Record,
+          ref: list[tuple[np.ndarray, float]] | None, J_floor: np.ndarray, timed: bool
+          ) -> list[tuple[np.ndarray, float]]:
+    """One pass of ``cand`` through the sequence; returns its (u, J) per decision."""
+    times = np.empty(len(data))
+    inner = np.empty(len(data))
+    out = []
+    perf = time.perf_counter
+    gc.disable()
+    try:
+        for k, d in enumerate(data):
+            t0 = perf()
+            cand.step(d)
+            times[k] = perf() - t0
+            if isinstance(cand, CVXPYSparse):
+                inner[k] = cand.inner_time()
+            if not cand.ok():
+                rec.failures += 1
+                out.append((np.full(cand.prob.N * cand.prob.m, np.nan), np.nan))
+                continue
+            u, J = cand.result(states[k])
+            out.append((u, J))
+            rec.viol = max(rec.viol, float(np.max(np.abs(u))) - U_MAX)
+            if ref is not None:
+                u_ref, J_ref = ref[k]
+                rec.du = max(rec.du, float(np.max(np.abs(u - u_ref))))
+                rec.du0 = max(rec.du0, float(np.max(np.abs(u[0] - u_ref[0]))))
+                rec.dJ = max(rec.dJ, abs(J - J_ref) / max(J_ref, J_floor[k]))
+    finally:
+        gc.enable()
+    if timed:
+        rec.samples.append(times)
+        if isinstance(cand, CVXPYSparse):
+            rec.inner.append(inner)
+    return out
+
+
+def stats_us(per_decision: np.ndarray) -> dict[str, float]:
+    return {"median_us": 1e6 * float(np.median(per_decision)),
+            "p90_us": 1e6 * float(np.percentile(per_decision, 90)),
+            "max_us": 1e6 * float(per_decision.max())}
+
+
+def nproc() -> int:
+    try:
+        return int(subprocess.run(["nproc"], capture_output=True, text=True, check=True).stdout)
+    except (OSError, ValueError, subprocess.CalledProcessError):
+        return len(os.sched_getaffinity(0))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer timed sweeps (~30 s)")
+    ap.add_argument("--offset", type=float, default=10.0,
+                    help="cart offset of the second sequence (default 10)")
+    ap.add_argument("--out", type=Path,
+                    default=Path(__file__).parent / "results" / "qp_solvers.json")
+    args = ap.parse_args()
+    # per-candidate budget of timed sweeps (s) and the bounds on their number
+    budget, min_reps, max_reps = (1.5, 1, 5) if args.quick else (9.0, 3, 40)
+
+    prob = Problem()
+    seqs = {"x0=1": closed_loop_states(prob, 1.0),
+            f"x0={args.offset:g}": closed_loop_states(prob, args.offset)}
+    print(f"Example 3.2, pattern 1: condensed {prob.qp.H.shape[0]} variables x "
+          f"{prob.qp.A_con.shape[0]} rows; sparse {prob.nz} variables, "
+          f"{prob.A_eq.shape[0]} equalities + {prob.N * prob.m} bounds")
+
+    cands = [cls(prob) for cls in CANDIDATES]
+    setup_s = {}
+    for c in cands:
+        t0 = time.perf_counter()
+        c.setup()
+        setup_s[c] = time.perf_counter() - t0
+
+    records = {c: {s: Record(len(x)) for s, x in seqs.items()} for c in cands}
+    data = {c: {s: [c.load(x0) for x0 in x] for s, x in seqs.items()} for c in cands}
+    # J floor for the relative cost difference: 1e-9 x0'P_f x0
+    floors = {s: 1e-9 * np.einsum("ka,ab,kb->k", x, prob.term.P, x) for s, x in seqs.items()}
+
+    # warm-up and the reference: one untimed sweep (DAQP first: its solutions are the reference)
+    refs, active, sweep_s = {}, {}, {}
+    for c in cands:
+        t0 = time.perf_counter()
+        for s, x in seqs.items():
+            for d in data[c][s][:5]:
+                c.step(d)
+            out = sweep(c, data[c][s], x, records[c][s], refs.get(s), floors[s], timed=False)
+            if c is cands[0]:
+                refs[s] = out
+                active[s] = int(sum(np.any(np.abs(u) > U_MAX - 1e-7) for u, _ in out))
+        sweep_s[c] = time.perf_counter() - t0
+    for s in seqs:
+        print(f"sequence {s}: {len(seqs[s])} decisions, |u| = {U_MAX:g} active in {active[s]}")
+
+    reps = {c: int(np.clip(budget // max(sweep_s[c], 1e-9), min_reps, max_reps)) for c in cands}
+    t_start = time.perf_counter()
+    for r in range(max(reps.values())):
+        for s, x in seqs.items():
+            for c in cands:
+                if r < reps[c]:
+                    sweep(c, data[c][s], x, records[c][s], refs[s], floors[s], timed=True)
+    timed_s = time.perf_counter() - t_start
+
+    # ---- report ----------------------------------------------------------------------------
+    rows = []
+    for s in seqs:
+        daqp_med = float(np.median(np.median(records[cands[0]][s].samples, axis=0)))
+        for c in cands:
+            rec = records[c][s]
+            per_dec = np.median(np.array(rec.samples), axis=0)
+            variants = [("", per_dec)]
+            if rec.inner:
+                variants.append((" (Clarabel inside)", np.median(np.array(rec.inner), axis=0)))
+            for suffix, times in variants:
+                st = stats_us(times)
+                flag = ("FAILED" if rec.failures else
+                        "DISAGREES" if rec.du > AGREE_U or rec.dJ > AGREE_J else "ok")
+                rows.append({"sequence": s, "solver": c.name + suffix,
+                             "formulation": c.formulation, **st,
+                             "max_raw_us": 1e6 * float(np.max(rec.samples)),
+                             "ratio_to_daqp": 1e-6 * st["median_us"] / daqp_med,
+                             "max_abs_du": rec.du, "max_abs_du0": rec.du0,
+                             "max_rel_dJ": rec.dJ, "max_bound_violation": max(rec.viol, 0.0),
+                             "failures": rec.failures, "agreement": flag,
+                             "reps": reps[c], "setup_ms": 1e3 * setup_s[c], "note": c.note})
+
+    facts = machine()
+    facts["nproc"] = nproc()
+    hdr = (f"{'solver':<30} {'form':<9} {'median us':>10} {'p90':>9} {'max':>9} {'ratio':>7} "
+           f"{'max|du|':>9} {'max dJ':>9} {'reps':>4}  agree")
+    for s in seqs:
+        print(f"\n== sequence {s} ({len(seqs[s])} decisions, |u| = 10 active in "
+              f"{active[s]}) ==")
+        print(hdr)
+        for row in rows:
+            if row["sequence"] == s:
+                print(f"{row['solver']:<30} {row['formulation']:<9} {row['median_us']:>10.1f} "
+                      f"{row['p90_us']:>9.1f} {row['max_us']:>9.1f} "
+                      f"{row['ratio_to_daqp']:>7.1f} {row['max_abs_du']:>9.1e} "
+                      f"{row['max_rel_dJ']:>9.1e} {row['reps']:>4}  {row['agreement']}")
+    print("\nset-up (once) in ms: " + ", ".join(
+        f"{c.name} {c.formulation} {1e3 * setup_s[c]:.1f}" for c in cands))
+    print(f"timed sweeps took {timed_s:.1f} s")
+    print("machine: python {python}, nproc {nproc}, {platform}".format(**facts))
+    print("versions: " + ", ".join(f"{k} {v}" for k, v in facts["versions"].items()))
+
+    result = {"problem": {"example": "3.2", "pattern": 1, "N_p": N_P, "delta": DELTA,
+                          "u_max": U_MAX, "terminal_constraint": "dropped",
+                          "condensed": {"variables": int(prob.qp.H.shape[0]),
+                                        "rows": int(prob.qp.A_con.shape[0])},
+                          "sparse": {"variables": int(prob.nz),
+                                     "equalities": int(prob.A_eq.shape[0]),
+                                     "bounds": int(prob.N * prob.m)}},
+              "sequences": {s: {"x0": seqs[s][0].tolist(), "decisions": len(seqs[s]),
+                                "decisions_with_active_bound": active[s]} for s in seqs},
+              "tolerance": TOL, "agreement_thresholds": {"du": AGREE_U, "dJ_rel": AGREE_J},
+              "quick": args.quick, "timed_seconds": timed_s, "rows": rows, "machine": facts}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,239 @@
+"""Algorithm 3.1: self-triggered MPC by multiple discretizations (Section 3.1).
+
+At every transmission time t_k the controller solves Problem 3.1 for sampling patterns
+i = 1..M (first input held for i delta, the rest for delta; :mod:`apmpc.ocp.linear_qp`) and
+sends only u*_{i_k}(t_k), to be held for i_k delta, with
+
+    i_k = max i  subject to  J_i*(x_k) <= J_1*(x_k) + beta                          (3.16)-(3.17)
+                              J_i*(x_k) <= J*_{i_{k-1}}(x_{k-1})
+                                           - gamma F(x_{k-1}, u*_{i_{k-1}}(t_{k-1}), i_{k-1} delta)
+                                           + L_v w_max                                 (3.18)
+
+(the stage cost in (3.18) is taken at t_{k-1}, see thesis-notes; L_v w_max is Remark 3.3's
+term, zero without a disturbance bound).  At t_0 only pattern 1 is solved (i_0 = 1).
+
+**Selection.**  By Lemma 3.1, J_1* <= J_2* <= ... and a feasible pattern makes every smaller
+one feasible; both (3.17) and (3.18) bound J_i* from above, so the patterns that satisfy them
+form a prefix {1, ..., i_max} and ``selection = "bisection"`` finds i_max with O(log M) QP
+solves instead of M, giving the same i_k as ``selection = "scan"``, which solves all M (for
+figures and cross-checks).  Theorem 3.1 (i): pattern 1 always satisfies both conditions.
+
+**Delay (Remark 3.2).**  With a delay bound tau_d the controller sends the packet to start at
+t_k + d delta, d = ceil(tau_d / delta), predicting x(t_k + d delta) with the model and the input
+still held from the previous packet; the effective pattern is then i + d, so i is restricted to
+i + d < N_p, i.e. i < (T_p - tau_d) / delta.  The plant reports at (start + i delta) and keeps
+holding the input until the next packet starts d delta later.
+
+**Disturbance (Remark 3.3).**  With ||w|| <= w_max the state at the next decision may differ
+from its nominal prediction by at most w_max int_0^{(i+d) delta} ||e^{As}|| ds; J_1* is convex
+(a parametric QP's value function), so J_1*(x) - J_1*(x_nominal) <= ||grad J_1*(x)|| ||x -
+x_nominal||.  The controller computes L_v = ||grad J_1*(x_k)|| int ||e^{As}|| ds at each
+decision from the QP's multipliers (a sound bound for the measured state), or uses a given
+constant L_v.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.integrate import quad
+from scipy.linalg import expm
+
+from .._validation import Array, choice, in_interval, positive_int, positive_scalar
+from ..constraints import Constraints
+from ..discretization import zoh
+from ..errors import InfeasibleProblem, InputError, SolverFailure
+from ..models import LinearModel
+from ..ocp.linear_qp import QPSolution
+from ..protocol import ControlPacket, ReportAt, SampleAndHold
+from ..terminal import TerminalIngredients
+from .periodic import LinearMPCBase
+
+_TOL = 1e-9
+
+
+class MultipleDiscretizations(LinearMPCBase):
+    """Algorithm 3.1 (self-triggered MPC via multiple discretizations).
+
+    Parameters
+    ----------
+    model : LinearModel
+    Q, R : array_like
+        Stage-cost weights of (3.2).
+    horizon, delta : float
+        T_p and delta = T_p / N_p.
+    M : int
+        Number of sampling patterns.
+    beta : float
+        Performance margin of (3.17), beta >= 0.
+    gamma : float
+        Decrease factor of (3.18), 0 < gamma <= 1.
+    selection : {"bisection", "scan"}
+        How i_k is found (same result, see the module docstring).
+    constraints : Constraints, optional
+    terminal : TerminalIngredients, optional
+        Assumption 3.1's P_f, K, epsilon (default: :func:`apmpc.terminal.discrete_terminal`).
+    tau_d : float
+        Delay bound of Remark 3.2 (0: no compensation).
+    w_max : float
+        Disturbance bound of Remark 3.3 (2-norm of w); 0 drops the term.
+    L_v : float, optional
+        A given constant of Remark 3.3 (default: computed at every decision).
+    """
+
+    name = "multiple-discretizations"
+
+    def __init__(self, model: LinearModel, Q: ArrayLike, R: ArrayLike, *, horizon: float,
+                 delta: float, M: int, beta: float = 1.0, gamma: float = 0.5,
+                 selection: str = "bisection", constraints: Constraints | None = None,
+                 terminal: TerminalIngredients | None = None, tau_d: float = 0.0,
+                 w_max: float = 0.0, L_v: float | None = None):
+        super().__init__(model, Q, R, horizon=horizon, delta=delta, constraints=constraints,
+                         terminal=terminal)
+        self.beta = positive_scalar(beta, "[controller] beta", allow_zero=True)
+        self.gamma = in_interval(gamma, "[controller] gamma", 0.0, 1.0, closed="(]")
+        self.selection = choice(selection, "[controller] selection", ("bisection", "scan"))
+        self.tau_d = positive_scalar(tau_d, "[controller] tau_d", allow_zero=True)
+        self.d = math.ceil(self.tau_d / self.delta - 1e-9)
+        M = positive_int(M, "[controller] M")
+        largest = self.N_p - 1 - self.d
+        if largest < 1:
+            raise InputError(f"no pattern satisfies i < (T_p - tau_d)/delta = "
+                             f"{(self.horizon - self.tau_d) / self.delta:g} (Remark 3.2); "
+                             "lengthen the horizon or shorten the delay bound",
+                             key="[controller] tau_d")
+        if largest < M:
+            raise InputError(f"M = {M} patterns do not fit the horizon: i + ceil(tau_d/delta) "
+                             f"< N_p = {self.N_p} allows M <= {largest}", key="[controller] M")
+        self.M = M
+        self.w_max = positive_scalar(w_max, "[controller] w_max", allow_zero=True)
+        self.L_v = None if L_v is None else positive_scalar(L_v, "[controller] L_v",
+                                                            allow_zero=True)
+        self._growth = {i: self._deviation_gain((i + self.d) * self.delta)
+                        for i in range(1, M + 1)} if self.w_max > 0 else {}
+        self._A_d, self._B_d = zoh(model.A, model.B, self.d * self.delta)
+        self._previous: tuple[float, float, float, int] | None = None   # t_next, J, F, i
+        for i in range(1, M + 1):   # every pattern's QP is set up once, here
+            self._qp(i)
+
+    def _deviation_gain(self, tau: float) -> float:
+        """int_0^tau ||e^{A s}||_2 ds: ||x(tau) - x_nominal(tau)|| <= this * w_max."""
+        A = self.model.A
+        return float(quad(lambda s: np.linalg.norm(expm(A * s), 2), 0.0, tau, limit=200)[0])
+
+    def reset(self) -> None:
+        super().reset()
+        self._previous = None
+
+    # ---- the decision ------------------------------------------------------------------------
+    def _qp(self, i: int) -> Any:
+        return self.problem.qp(i + self.d)
+
+    def decide(self, t: float, x: Array) -> ControlPacket:
+        u_held = self._last_u if self._last_u is not None else np.zeros(self.model.m)
+        x_start = self._A_d @ x + self._B_d @ u_held if self.d else np.asarray(x, float)
+        start = t + self.d * self.delta
+        sols: dict[int, QPSolution | None] = {}
+        unsolved: dict[str, str] = {}
+
+        cap = [np.inf]
+
+        def solve(i: int) -> QPSolution | None:
+            """Pattern i's optimum; None when it is infeasible (or, for i > 1, when the solver
+            fails: such a pattern is simply not admissible, pattern 1 is guaranteed).  With a
+            cost cap (the tighter of the bounds (3.17)-(3.18)) the exact optimum with an active
+            terminal constraint is computed only if its lower bound does not already exceed
+            the cap."""
+            if i not in sols:
+                try:
+                    with self.solves.timed():
+                        sols[i] = self._qp(i).solve(x_start, cost_cap=cap[0])
+                except (InfeasibleProblem, SolverFailure) as exc:
+                    if i == 1:
+                        raise
+                    sols[i] = None
+                    if isinstance(exc, SolverFailure):
+                        unsolved[str(i)] = str(exc)
+            return sols[i]
+
+        J1 = solve(1).cost  # type: ignore[union-attr]
+        prev = self._previous
+        initial = prev is None or abs(t - prev[0]) > 1e-9 * max(1.0, abs(t))
+        bound = math.inf
+        disturbance_term = 0.0
+        gaps: list[int] = []
+        if initial:
+            i_k = 1
+        else:
+            _, J_prev, F_prev, i_prev = prev  # type: ignore[misc]
+            if self.w_max > 0:
+                L_v = (self.L_v if self.L_v is not None else
+                       float(np.linalg.norm(sols[1].value_gradient()))  # type: ignore[union-attr]
+                       * self._growth[i_prev])
+                disturbance_term = L_v * self.w_max
+            bound = J_prev - self.gamma * F_prev + disturbance_term
+            tol = _TOL * max(1.0, abs(J1))
+            cap[0] = min(J1 + self.beta, bound) + tol
+
+            def admissible(i: int) -> bool:
+                sol = solve(i)
+                return sol is not None and sol.exact and sol.cost <= J1 + self.beta + tol \
+                    and sol.cost <= bound + tol
+
+            i_k, gaps = self._select(admissible)
+        sol = solve(i_k)
+        assert sol is not None
+        u = sol.u0
+        self._last_u = u
+        F = self.problem.stage_cost(x_start, u, i_k + self.d)
+        t_next = start + i_k * self.delta
+        self._previous = (t_next, sol.cost, F, i_k)
+        cert = {"pattern": i_k,
+                "costs": {str(i): s.cost for i, s in sorted(sols.items())
+                          if s is not None and s.exact},
+                "cost_lower_bounds": {str(i): s.cost for i, s in sorted(sols.items())
+                                      if s is not None and not s.exact},
+                "infeasible": [i for i, s in sorted(sols.items()) if s is None],
+                "cost": sol.cost, "stage_cost": F, "bound": None if initial else bound,
+                "initial": initial, "selection": self.selection,
+                "disturbance_term": disturbance_term,
+                "terminal_active": sol.terminal_active}
+        if unsolved:
+            cert["solver_failures"] = unsolved
+        if gaps:
+            cert["non_prefix_admissible"] = gaps
+        if not initial and sols[1] is not None and sols[1].cost > bound + _TOL * max(1.0, J1):
+            cert["theorem_3_1_violation"] = sols[1].cost - bound
+        hold = (i_k + self.d) * self.delta
+        return ControlPacket(t=t, start=start if self.d else None,
+                             schedule=SampleAndHold(u[None, :], [hold]),
+                             next_report=ReportAt(t_next), fallback=self.fallback(),
+                             certificate=cert)
+
+    def _select(self, admissible: Any) -> tuple[int, list[int]]:
+        """(i_k, gaps): the largest i of the prefix {1..i} of admissible patterns (pattern 1 by
+        Theorem 3.1 (i)).  ``scan`` evaluates every pattern and also returns the admissible
+        patterns beyond the first inadmissible one (empty when Lemma 3.1's prefix structure
+        holds numerically, as it must)."""
+        if self.selection == "scan":
+            ok = [admissible(i) for i in range(1, self.M + 1)]
+            first_bad = ok.index(False) if False in ok else self.M
+            gaps = [i + 1 for i in range(first_bad, self.M) if ok[i]]
+            return max(first_bad, 1), gaps
+        lo, hi = 1, self.M          # admissible(lo) is assumed (Theorem 3.1), hi may fail
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            if admissible(mid):
+                lo = mid
+            else:
+                hi = mid - 1
+        return lo, []
+
+    def settings(self) -> dict[str, Any]:
+        return {**super().settings(), "M": self.M, "beta": self.beta, "gamma": self.gamma,
+                "selection": self.selection, "tau_d": self.tau_d, "delay_steps": self.d,
+                "w_max": self.w_max, "L_v": self.L_v if self.L_v is not None else
+                "computed per decision: ||grad J_1*(x_k)|| int_0^{(i+d) delta} ||e^{As}|| ds"}
