@@ -16,38 +16,51 @@ N_p = 100 (T_p = 10), sampling pattern i = 1, the terminal constraint dropped
   bounds.  Only the right-hand side of x_0 = x(t_k) depends on the state.
 
 The states x(t_k) are those reported along closed loops of ``PeriodicLinearMPC`` (301 decisions
-each, 30 s): sequence ``x0=1`` starts at [1, 0, 0, 0] (no input constraint is ever active there),
-the second starts at a larger cart offset (default 10, ``--offset``) where |u| = 10 is active in
-the first decisions.  (The offset 4 suggested in the brief converges but never reaches
-|u| = 10: max |u| = 9.57; the script prints how many decisions have an active bound.)
+each, 30 s): sequence ``x0=1`` starts at [1, 0, 0, 0] (no input constraint is ever active), the
+second at a larger cart offset (default 10, ``--offset``): |u| = 10 is then active in the first
+20 decisions (2 s).  The offset 4 suggested in the brief converges but never reaches the bound
+(max |u| = 9.57); the bound becomes active from an offset of about 4.2, and the loop still
+converges from 30.
 
 How it is measured
 ------------------
-Every candidate is set up ONCE (its set-up time is reported separately) and then, for each
-decision in order, updated parametrically and solved -- warm-started where the solver can be.
-The parametric data (F x0, lo - D x0, ... per formulation) are computed before timing, so the
+Every candidate is set up ONCE (the set-up time is reported separately), solved WARMUP = 10
+times untimed on each sequence, and then, for each decision in order, updated parametrically
+and solved -- warm-started where the solver can be (DAQP keeps its working set, OSQP its
+iterates; PIQP and Clarabel are interior-point methods without warm start; HiGHS's QP solver
+does not hot-start; CVXPY re-uses its cached Clarabel solver through ``solver.update``).  The
+parametric data (F x0, lo - D x0, ... in each formulation) are computed before timing, so the
 timed region, ``time.perf_counter`` around the solver's update + solve calls, holds the solver
 only (for the condensed form that data costs ~2 us more per decision).  CVXPY is timed around
-``x0.value = ...; problem.solve(...)`` (the whole call: parameter canonicalisation, the
-Clarabel set-up and solve, unpacking); Clarabel's own solve time inside it is a second row.
+``x0.value = ...; problem.solve(...)`` -- the whole call: parameter canonicalisation, the
+Clarabel update and solve, unpacking; Clarabel's own solve time inside it is a second row.
+Every solver gets the tolerance 1e-9 (OSQP eps_abs = eps_rel = 1e-9 with polishing, at most
+20000 iterations; PIQP eps_abs = eps_rel; Clarabel tol_gap_abs/rel, tol_feas; DAQP
+primal_tol; HiGHS primal/dual feasibility) and runs single-threaded.
 
-Before timing, every candidate sweeps both sequences once untimed (warm-up and the reference
-solutions); then the timed sweeps run in rounds, each round sweeping every candidate through
-both sequences in turn, so drifts of the machine hit all candidates alike.  Fast candidates are
-swept more often than slow ones: the number of sweeps (``reps``) comes from a per-candidate
-time budget, see the table.  Garbage collection is off inside a sweep.
+The timed sweeps run in rounds, each round sweeping every candidate through both sequences in
+turn, so drifts of the machine hit all candidates alike.  Round 0 fixes how many sweeps
+(``reps``) a candidate gets: as many as fit a time budget (12 s, --quick 1 s), at least 2
+(--quick 1) and at most 40 (--quick 3).  Garbage collection is off inside a sweep, and the
+C-level stdout is muted around the sweeps (OSQP prints "Polishing not needed" even when quiet).
 
 How to read the table
 ---------------------
 For every decision the median over the timed sweeps is its solve time; median / p90 / max are
-over the 301 decisions of a sequence (max is therefore the hardest decision, not an OS hiccup of
-one sweep; ``max_raw_us`` in the JSON is the largest single sample).  ``ratio`` is the median
-over the median of DAQP measured in the same process.  ``du`` is max |u - u_daqp| over all
-decisions, all timed sweeps and the whole input sequence (u in [-10, 10]); ``dJ`` is the largest
-|J - J_daqp| / max(J_daqp, 1e-9 x0'P_f x0) with J the optimal value evaluated from the solver's
-own primal solution in its own formulation (condensed: 1/2 v'Hv + f'v + x0'Cx0; sparse: the
-block-diagonal quadratic form of z).  A candidate is flagged ``DISAGREES`` when du > 1e-6 or
-dJ > 1e-6, and ``FAILED`` when a solve did not report success.
+over the 301 decisions of a sequence (max is the hardest decision, not an OS hiccup of one
+sweep; ``max_raw_us`` in the JSON is the largest single sample).  ``ratio`` is the median over
+DAQP's median in the same process.  The reference is DAQP's solution of the same decision:
+``du`` is max |u - u_daqp| over all decisions, sweeps and the whole input sequence (u in
+[-10, 10]; ``du0`` the first input only, the one a periodic MPC applies); ``dJ`` is the largest
+|J - J_daqp| / max(J_daqp, 1e-6) with J the optimal value evaluated from the solver's own primal
+solution in its own formulation (condensed: 1/2 v'Hv + f'v + x0'Cx0; sparse: the block-diagonal
+quadratic form of z).  The floor 1e-6 keeps the comparison absolute once the loop has
+converged (J falls to 1e-14).  Agreement: ``ok`` if du <= 1e-7 and dJ <= 1e-9, ``close`` if
+du <= 1e-5 (1e-6 of the input range) and dJ <= 1e-6 -- what the interior-point solutions reach: they
+stop up to ~2e-7 inside an active bound, which moves the inputs after the active stretch by up
+to ~4e-6 --,
+``DISAGREES`` otherwise, ``FAILED`` when a solve did not report success (those solves are timed,
+but left out of du and dJ).
 
 Usage:  ``python benchmarks/qp_solvers.py [--quick] [--offset 10]``; the results also go to
 benchmarks/results/qp_solvers.json.
@@ -60,7 +73,9 @@ import gc
 import json
 import os
 import subprocess
+import sys
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import clarabel
@@ -79,10 +94,14 @@ from apmpc.ocp import SampledDataQP
 from apmpc.terminal import discrete_terminal
 
 TOL = 1e-9                 # tolerance asked of every solver that has one
-AGREE_U = 1e-6             # flag when max |u - u_daqp| exceeds this
-AGREE_J = 1e-6             # ... or the relative cost difference this
+# agreement with DAQP: "ok" within the first pair, "close" within the second, else DISAGREES
+AGREE_OK = {"du": 1e-7, "dJ": 1e-9}
+AGREE_CLOSE = {"du": 1e-5, "dJ": 1e-6}     # 1e-6 of the input range |u| <= 10
+J_FLOOR = 1e-6             # denominator floor of the relative cost difference
 U_MAX = 10.0
+HIGHS_V_BOUND = 1e6        # column bounds HiGHS needs (see HiGHSCondensed)
 DELTA, N_P = 0.1, 100
+WARMUP = 10               # untimed solves per sequence before timing
 
 
 # ---- the problem --------------------------------------------------------------------------
@@ -165,7 +184,8 @@ def closed_loop_states(prob: Problem, offset: float) -> np.ndarray:
 # ---- the candidates -----------------------------------------------------------------------
 class Candidate:
     """One solver in one formulation: ``setup()`` once, ``load(x0)`` (untimed: the parametric
-    data), ``step(data)`` (timed: update + solve), ``ok()``, ``result(x0)`` -> (u, J)."""
+    data), ``step(data)`` (timed: update + solve), ``ok()`` / ``status_text()``,
+    ``result(x0)`` -> (u, J)."""
 
     name = ""
     formulation = ""
@@ -184,6 +204,9 @@ class Candidate:
         raise NotImplementedError
 
     def ok(self) -> bool:
+        raise NotImplementedError
+
+    def status_text(self) -> str:
         raise NotImplementedError
 
     def result(self, x0: np.ndarray) -> tuple[np.ndarray, float]:
@@ -230,6 +253,9 @@ class DAQP(CondensedMixin, Candidate):
     def ok(self) -> bool:
         return self.out[2] > 0
 
+    def status_text(self) -> str:
+        return f"exitflag {self.out[2]}"
+
     def result(self, x0):
         return self._result_v(x0, self.out[0])
 
@@ -252,6 +278,9 @@ class OSQPCondensed(CondensedMixin, Candidate):
 
     def ok(self) -> bool:
         return self.out.info.status_val == osqp.constant("OSQP_SOLVED")
+
+    def status_text(self) -> str:
+        return str(self.out.info.status)
 
     def result(self, x0):
         return self._result_v(x0, self.out.x)
@@ -285,19 +314,23 @@ class OSQPSparse(SparseMixin, Candidate):
     def ok(self) -> bool:
         return self.out.info.status_val == osqp.constant("OSQP_SOLVED")
 
+    def status_text(self) -> str:
+        return str(self.out.info.status)
+
     def result(self, x0):
         return self._result_z(self.out.x)
 
 
 def osqp_settings() -> dict:
     return {"eps_abs": TOL, "eps_rel": TOL, "polishing": True, "warm_starting": True,
-            "max_iter": 200_000, "verbose": False}
+            "max_iter": 20_000, "verbose": False}
 
 
 def piqp_settings(settings) -> None:
     settings.eps_abs = TOL
     settings.eps_rel = TOL
     settings.verbose = False
+    settings.num_threads = 1
 
 
 class PIQPDense(CondensedMixin, Candidate):
@@ -318,6 +351,9 @@ class PIQPDense(CondensedMixin, Candidate):
 
     def ok(self) -> bool:
         return self.status == piqp.PIQP_SOLVED
+
+    def status_text(self) -> str:
+        return str(self.status)
 
     def result(self, x0):
         return self._result_v(x0, self.solver.result.x)
@@ -344,6 +380,9 @@ class PIQPSparse(SparseMixin, Candidate):
     def ok(self) -> bool:
         return self.status == piqp.PIQP_SOLVED
 
+    def status_text(self) -> str:
+        return str(self.status)
+
     def result(self, x0):
         return self._result_z(self.solver.result.x)
 
@@ -353,6 +392,8 @@ def clarabel_settings() -> clarabel.DefaultSettings:
     s.verbose = False
     s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = TOL
     s.presolve_enable = False        # data updates are refused after presolve removed rows
+    s.direct_solve_method = "qdldl"  # "auto" picks faer, 30 % slower here
+    s.max_threads = 1
     return s
 
 
@@ -381,6 +422,9 @@ class ClarabelCondensed(CondensedMixin, Candidate):
 
     def ok(self) -> bool:
         return self.out.status == clarabel.SolverStatus.Solved
+
+    def status_text(self) -> str:
+        return str(self.out.status)
 
     def result(self, x0):
         return self._result_v(x0, self.out.x)
@@ -411,6 +455,9 @@ class ClarabelSparse(SparseMixin, Candidate):
     def ok(self) -> bool:
         return self.out.status == clarabel.SolverStatus.Solved
 
+    def status_text(self) -> str:
+        return str(self.out.status)
+
     def result(self, x0):
         return self._result_z(self.out.x)
 
@@ -429,20 +476,24 @@ def quiet(factory):
 
 class HiGHSCondensed(CondensedMixin, Candidate):
     name, formulation = "HiGHS", "condensed"
-    note = "highspy QP (active set): changeColsCost + changeRowsBounds, run"
+    note = ("highspy QP (active set): changeColsCost + changeRowsBounds, run; needs the "
+            "inactive bounds |v| <= 1e6; no hot start (same iterations when re-solved)")
 
     def setup(self) -> None:
         qp = self.prob.qp
         nv, nr = qp.H.shape[0], qp.A_con.shape[0]
         h = quiet(highspy.Highs)
         h.setOptionValue("output_flag", False)
+        h.setOptionValue("threads", 1)
         for opt in ("primal_feasibility_tolerance", "dual_feasibility_tolerance"):
             h.setOptionValue(opt, TOL)
         lp = highspy.HighsLp()
         lp.num_col_, lp.num_row_ = nv, nr
         lp.col_cost_ = np.zeros(nv)
-        lp.col_lower_ = np.full(nv, -highspy.kHighsInf)
-        lp.col_upper_ = np.full(nv, highspy.kHighsInf)
+        # with free columns HiGHS's QP solver stops with "Non-convex" / kSolveError on every
+        # decision; the (never active) bounds |v| <= 1e6 make it work
+        lp.col_lower_ = np.full(nv, -HIGHS_V_BOUND)
+        lp.col_upper_ = np.full(nv, HIGHS_V_BOUND)
         lp.row_lower_, lp.row_upper_ = qp.lo.copy(), qp.hi.copy()
         Acsc = sp.csc_matrix(qp.A_con)
         lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
@@ -475,6 +526,9 @@ class HiGHSCondensed(CondensedMixin, Candidate):
     def ok(self) -> bool:
         return self.h.getModelStatus() == highspy.HighsModelStatus.kOptimal
 
+    def status_text(self) -> str:
+        return str(self.h.getModelStatus())
+
     def result(self, x0):
         return self._result_v(x0, np.array(self.h.getSolution().col_value))
 
@@ -503,8 +557,10 @@ class CVXPYSparse(SparseMixin, Candidate):
 
     @staticmethod
     def kwargs() -> dict:
+        # warm_start=True: CVXPY re-uses its cached Clarabel solver through solver.update
         return {"solver": cp.CLARABEL, "warm_start": True, "tol_gap_abs": TOL,
-                "tol_gap_rel": TOL, "tol_feas": TOL}
+                "tol_gap_rel": TOL, "tol_feas": TOL, "max_threads": 1,
+                "direct_solve_method": "qdldl"}
 
     def load(self, x0):
         return (x0,)
@@ -515,6 +571,9 @@ class CVXPYSparse(SparseMixin, Candidate):
 
     def ok(self) -> bool:
         return self.problem.status == cp.OPTIMAL
+
+    def status_text(self) -> str:
+        return str(self.problem.status)
 
     def result(self, x0):
         z = np.zeros(self.prob.nz)
@@ -534,23 +593,40 @@ CANDIDATES = [DAQP, OSQPCondensed, OSQPSparse, PIQPDense, PIQPSparse, ClarabelCo
 class Record:
     """Per-candidate, per-sequence samples and agreement with DAQP."""
 
-    def __init__(self, n_decisions: int) -> None:
+    def __init__(self) -> None:
         self.samples: list[np.ndarray] = []
         self.inner: list[np.ndarray] = []
         self.du = 0.0
         self.du0 = 0.0
         self.dJ = 0.0
         self.viol = 0.0
-        self.failures = 0
-        self.n = n_decisions
+        self.failures = 0           # over all sweeps
+        self.failed: set[int] = set()   # decisions that failed at least once
+        self.statuses: dict[str, int] = {}  # status of the failed solves
+
+
+@contextmanager
+def muted():
+    """Send the C-level stdout to /dev/null (OSQP prints "Polishing not needed ..." even with
+    verbose off).  Set up once around whole sweeps, never inside a timed region."""
+    sys.stdout.flush()
+    fd = os.dup(1)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            yield
+    finally:
+        os.dup2(fd, 1)
+        os.close(fd)
 
 
 def sweep(cand: Candidate, data: list[tuple], states: np.ndarray, rec: Record,
-          ref: list[tuple[np.ndarray, float]] | None, J_floor: np.ndarray, timed: bool
+          ref: list[tuple[np.ndarray, float]] | None, timed: bool
           ) -> list[tuple[np.ndarray, float]]:
     """One pass of ``cand`` through the sequence; returns its (u, J) per decision."""
     times = np.empty(len(data))
     inner = np.empty(len(data))
+    is_cvxpy = isinstance(cand, CVXPYSparse)
     out = []
     perf = time.perf_counter
     gc.disable()
@@ -559,10 +635,13 @@ def sweep(cand: Candidate, data: list[tuple], states: np.ndarray, rec: Record,
             t0 = perf()
             cand.step(d)
             times[k] = perf() - t0
-            if isinstance(cand, CVXPYSparse):
+            if is_cvxpy:
                 inner[k] = cand.inner_time()
             if not cand.ok():
                 rec.failures += 1
+                rec.failed.add(k)
+                st = cand.status_text()
+                rec.statuses[st] = rec.statuses.get(st, 0) + 1
                 out.append((np.full(cand.prob.N * cand.prob.m, np.nan), np.nan))
                 continue
             u, J = cand.result(states[k])
@@ -572,12 +651,12 @@ def sweep(cand: Candidate, data: list[tuple], states: np.ndarray, rec: Record,
                 u_ref, J_ref = ref[k]
                 rec.du = max(rec.du, float(np.max(np.abs(u - u_ref))))
                 rec.du0 = max(rec.du0, float(np.max(np.abs(u[0] - u_ref[0]))))
-                rec.dJ = max(rec.dJ, abs(J - J_ref) / max(J_ref, J_floor[k]))
+                rec.dJ = max(rec.dJ, abs(J - J_ref) / max(J_ref, J_FLOOR))
     finally:
         gc.enable()
     if timed:
         rec.samples.append(times)
-        if isinstance(cand, CVXPYSparse):
+        if is_cvxpy:
             rec.inner.append(inner)
     return out
 
@@ -595,6 +674,44 @@ def nproc() -> int:
         return len(os.sched_getaffinity(0))
 
 
+def measure(prob: Problem, seqs: dict[str, np.ndarray], quick: bool) -> dict:
+    """Set up, warm up, sweep; returns everything the report needs."""
+    # per-candidate budget of timed sweeps (s) and the bounds on their number
+    budget, min_reps, max_reps = (1.0, 1, 3) if quick else (12.0, 2, 40)
+    cands = [cls(prob) for cls in CANDIDATES]
+    setup_s = {}
+    for c in cands:
+        t0 = time.perf_counter()
+        c.setup()
+        setup_s[c] = time.perf_counter() - t0
+    records = {c: {s: Record() for s in seqs} for c in cands}
+    data = {c: {s: [c.load(x0) for x0 in x] for s, x in seqs.items()} for c in cands}
+    daqp_c = cands[0]
+    # warm-up: a few solves per sequence, then DAQP's untimed reference sweep
+    for c in cands:
+        for s in seqs:
+            for d in data[c][s][:WARMUP]:
+                c.step(d)
+    refs = {s: sweep(daqp_c, data[daqp_c][s], x, Record(), None, timed=False)
+            for s, x in seqs.items()}
+    # round 0 (timed) for everyone gives the sweep time that fixes the number of sweeps
+    reps: dict[Candidate, int] = {}
+    t_start = time.perf_counter()
+    r = 0
+    while r == 0 or r < max(reps.values()):
+        for c in cands:
+            if r and r >= reps[c]:
+                continue
+            t0 = time.perf_counter()
+            for s, x in seqs.items():
+                sweep(c, data[c][s], x, records[c][s], refs[s], timed=True)
+            if r == 0:
+                reps[c] = int(np.clip(budget // (time.perf_counter() - t0), min_reps, max_reps))
+        r += 1
+    return {"cands": cands, "setup_s": setup_s, "records": records, "refs": refs,
+            "reps": reps, "timed_s": time.perf_counter() - t_start}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer timed sweeps (~30 s)")
@@ -603,51 +720,25 @@ def main() -> None:
     ap.add_argument("--out", type=Path,
                     default=Path(__file__).parent / "results" / "qp_solvers.json")
     args = ap.parse_args()
-    # per-candidate budget of timed sweeps (s) and the bounds on their number
-    budget, min_reps, max_reps = (1.5, 1, 5) if args.quick else (9.0, 3, 40)
+    t_all = time.perf_counter()
 
     prob = Problem()
     seqs = {"x0=1": closed_loop_states(prob, 1.0),
             f"x0={args.offset:g}": closed_loop_states(prob, args.offset)}
-    print(f"Example 3.2, pattern 1: condensed {prob.qp.H.shape[0]} variables x "
-          f"{prob.qp.A_con.shape[0]} rows; sparse {prob.nz} variables, "
-          f"{prob.A_eq.shape[0]} equalities + {prob.N * prob.m} bounds")
+    H = prob.qp.H
+    print(f"Example 3.2, pattern 1: condensed {H.shape[0]} variables x "
+          f"{prob.qp.A_con.shape[0]} dense rows (H = {H[0, 0]:.4g} I up to "
+          f"{np.abs(H - np.diag(np.diag(H))).max():.0e}: K, P_f are the sampled-data LQR); "
+          f"sparse {prob.nz} variables, {prob.A_eq.shape[0]} equalities + "
+          f"{prob.N * prob.m} bounds", flush=True)
 
-    cands = [cls(prob) for cls in CANDIDATES]
-    setup_s = {}
-    for c in cands:
-        t0 = time.perf_counter()
-        c.setup()
-        setup_s[c] = time.perf_counter() - t0
-
-    records = {c: {s: Record(len(x)) for s, x in seqs.items()} for c in cands}
-    data = {c: {s: [c.load(x0) for x0 in x] for s, x in seqs.items()} for c in cands}
-    # J floor for the relative cost difference: 1e-9 x0'P_f x0
-    floors = {s: 1e-9 * np.einsum("ka,ab,kb->k", x, prob.term.P, x) for s, x in seqs.items()}
-
-    # warm-up and the reference: one untimed sweep (DAQP first: its solutions are the reference)
-    refs, active, sweep_s = {}, {}, {}
-    for c in cands:
-        t0 = time.perf_counter()
-        for s, x in seqs.items():
-            for d in data[c][s][:5]:
-                c.step(d)
-            out = sweep(c, data[c][s], x, records[c][s], refs.get(s), floors[s], timed=False)
-            if c is cands[0]:
-                refs[s] = out
-                active[s] = int(sum(np.any(np.abs(u) > U_MAX - 1e-7) for u, _ in out))
-        sweep_s[c] = time.perf_counter() - t0
-    for s in seqs:
-        print(f"sequence {s}: {len(seqs[s])} decisions, |u| = {U_MAX:g} active in {active[s]}")
-
-    reps = {c: int(np.clip(budget // max(sweep_s[c], 1e-9), min_reps, max_reps)) for c in cands}
-    t_start = time.perf_counter()
-    for r in range(max(reps.values())):
-        for s, x in seqs.items():
-            for c in cands:
-                if r < reps[c]:
-                    sweep(c, data[c][s], x, records[c][s], refs[s], floors[s], timed=True)
-    timed_s = time.perf_counter() - t_start
+    with muted():
+        m = measure(prob, seqs, args.quick)
+    cands, records, refs, reps = m["cands"], m["records"], m["refs"], m["reps"]
+    active = {s: int(sum(np.any(np.abs(u) > U_MAX - 1e-7) for u, _ in refs[s])) for s in seqs}
+    S_u = prob.qp.S_u.reshape(prob.N * prob.m, -1)      # u = Phi_u x0 + S_u v
+    v_max = max(float(np.max(np.abs(np.linalg.solve(S_u, u - prob.u_of_v(x0, 0 * u)))))
+                for s in seqs for (u, _), x0 in zip(refs[s], seqs[s], strict=True))
 
     # ---- report ----------------------------------------------------------------------------
     rows = []
@@ -655,54 +746,79 @@ def main() -> None:
         daqp_med = float(np.median(np.median(records[cands[0]][s].samples, axis=0)))
         for c in cands:
             rec = records[c][s]
-            per_dec = np.median(np.array(rec.samples), axis=0)
-            variants = [("", per_dec)]
+            variants = [(c.name, np.median(np.array(rec.samples), axis=0))]
             if rec.inner:
-                variants.append((" (Clarabel inside)", np.median(np.array(rec.inner), axis=0)))
-            for suffix, times in variants:
+                variants.append(("  Clarabel inside CVXPY", np.median(np.array(rec.inner),
+                                                                       axis=0)))
+            for label, times in variants:
                 st = stats_us(times)
                 flag = ("FAILED" if rec.failures else
-                        "DISAGREES" if rec.du > AGREE_U or rec.dJ > AGREE_J else "ok")
-                rows.append({"sequence": s, "solver": c.name + suffix,
-                             "formulation": c.formulation, **st,
-                             "max_raw_us": 1e6 * float(np.max(rec.samples)),
+                        "ok" if rec.du <= AGREE_OK["du"] and rec.dJ <= AGREE_OK["dJ"] else
+                        "close" if rec.du <= AGREE_CLOSE["du"] and rec.dJ <= AGREE_CLOSE["dJ"]
+                        else "DISAGREES")
+                rows.append({"sequence": s, "solver": label, "formulation": c.formulation,
+                             **st, "max_raw_us": 1e6 * float(np.max(rec.samples)),
                              "ratio_to_daqp": 1e-6 * st["median_us"] / daqp_med,
                              "max_abs_du": rec.du, "max_abs_du0": rec.du0,
                              "max_rel_dJ": rec.dJ, "max_bound_violation": max(rec.viol, 0.0),
-                             "failures": rec.failures, "agreement": flag,
-                             "reps": reps[c], "setup_ms": 1e3 * setup_s[c], "note": c.note})
+                             "failed_solves": rec.failures,
+                             "failed_decisions": sorted(rec.failed),
+                             "failed_statuses": rec.statuses, "agreement": flag,
+                             "reps": reps[c], "setup_ms": 1e3 * m["setup_s"][c],
+                             "note": c.note})
 
     facts = machine()
     facts["nproc"] = nproc()
-    hdr = (f"{'solver':<30} {'form':<9} {'median us':>10} {'p90':>9} {'max':>9} {'ratio':>7} "
-           f"{'max|du|':>9} {'max dJ':>9} {'reps':>4}  agree")
+    hdr = (f"{'solver':<24} {'form':<9} {'median us':>10} {'p90':>9} {'max':>9} {'ratio':>7} "
+           f"{'max|du|':>8} {'max|du0|':>8} {'max dJ':>8} {'reps':>4}  agreement")
     for s in seqs:
-        print(f"\n== sequence {s} ({len(seqs[s])} decisions, |u| = 10 active in "
-              f"{active[s]}) ==")
+        print(f"\n== sequence {s}: {len(seqs[s])} decisions, |u| = {U_MAX:g} active in "
+              f"{active[s]} ==")
         print(hdr)
         for row in rows:
-            if row["sequence"] == s:
-                print(f"{row['solver']:<30} {row['formulation']:<9} {row['median_us']:>10.1f} "
-                      f"{row['p90_us']:>9.1f} {row['max_us']:>9.1f} "
-                      f"{row['ratio_to_daqp']:>7.1f} {row['max_abs_du']:>9.1e} "
-                      f"{row['max_rel_dJ']:>9.1e} {row['reps']:>4}  {row['agreement']}")
-    print("\nset-up (once) in ms: " + ", ".join(
-        f"{c.name} {c.formulation} {1e3 * setup_s[c]:.1f}" for c in cands))
-    print(f"timed sweeps took {timed_s:.1f} s")
+            if row["sequence"] != s:
+                continue
+            flag = row["agreement"]
+            if row["failed_solves"]:
+                dec = row["failed_decisions"]
+                flag += (f" ({row['failed_solves']} solves {row['failed_statuses']}, "
+                         f"decisions {dec[:8]}{' ...' if len(dec) > 8 else ''})")
+            print(f"{row['solver']:<24} {row['formulation']:<9} {row['median_us']:>10.1f} "
+                  f"{row['p90_us']:>9.1f} {row['max_us']:>9.1f} "
+                  f"{row['ratio_to_daqp']:>7.1f} {row['max_abs_du']:>8.1e} "
+                  f"{row['max_abs_du0']:>8.1e} {row['max_rel_dJ']:>8.1e} {row['reps']:>4}  "
+                  f"{flag}")
+    print("\ntimes: per decision the median over its sweeps, then median / p90 / max "
+          "over the decisions; ratio = median / DAQP's median (same sequence, same process)\n"
+          "du = max |u - u_daqp| over decisions, sweeps and the 100 inputs (du0: first input "
+          f"only); dJ = max |J - J_daqp| / max(J_daqp, {J_FLOOR:g})\n"
+          f"agreement: ok if du <= {AGREE_OK['du']:g} and dJ <= {AGREE_OK['dJ']:g}, close if "
+          f"du <= {AGREE_CLOSE['du']:g} and dJ <= {AGREE_CLOSE['dJ']:g}, else DISAGREES; FAILED "
+          "if a solve did not report success (those are timed but left out of du, dJ)")
+    print("set-up (once), ms: " + ", ".join(
+        f"{c.name} {c.formulation} {1e3 * m['setup_s'][c]:.1f}" for c in cands))
+    print(f"largest |v| of DAQP's solutions {v_max:.3g} (HiGHS column bounds "
+          f"{HIGHS_V_BOUND:g} inactive)")
+    total = time.perf_counter() - t_all
+    print(f"timed sweeps {m['timed_s']:.1f} s, whole run {total:.1f} s")
     print("machine: python {python}, nproc {nproc}, {platform}".format(**facts))
     print("versions: " + ", ".join(f"{k} {v}" for k, v in facts["versions"].items()))
 
     result = {"problem": {"example": "3.2", "pattern": 1, "N_p": N_P, "delta": DELTA,
                           "u_max": U_MAX, "terminal_constraint": "dropped",
-                          "condensed": {"variables": int(prob.qp.H.shape[0]),
+                          "condensed": {"variables": int(H.shape[0]),
                                         "rows": int(prob.qp.A_con.shape[0])},
                           "sparse": {"variables": int(prob.nz),
                                      "equalities": int(prob.A_eq.shape[0]),
                                      "bounds": int(prob.N * prob.m)}},
               "sequences": {s: {"x0": seqs[s][0].tolist(), "decisions": len(seqs[s]),
                                 "decisions_with_active_bound": active[s]} for s in seqs},
-              "tolerance": TOL, "agreement_thresholds": {"du": AGREE_U, "dJ_rel": AGREE_J},
-              "quick": args.quick, "timed_seconds": timed_s, "rows": rows, "machine": facts}
+              "tolerance": TOL,
+              "agreement_thresholds": {"ok": AGREE_OK, "close": AGREE_CLOSE,
+                                       "dJ_denominator_floor": J_FLOOR},
+              "warmup_solves_per_sequence": WARMUP, "quick": args.quick,
+              "timed_seconds": m["timed_s"], "total_seconds": total, "rows": rows,
+              "machine": facts}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")
