@@ -259,6 +259,47 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
         raise typer.Exit(1)
 
 
+@app.command("contractive-set")
+def contractive_set(
+        scenario: Annotated[Path, typer.Argument(help="A linear scenario (X, U, delta).")],
+        lam: Annotated[float | None, typer.Option("--lambda", help="Contraction factor "
+                                                  "(default: [controller] lambda).")] = None,
+        json_out: Annotated[Path | None, typer.Option("--json", help="Export H, h, vertices, "
+                                                      "lambda, lambda_bar, delta.")] = None,
+        plot: Annotated[Path | None, typer.Option("--plot", help="PNG of the set (2-D "
+                                                  "projections for n > 2).")] = None) -> None:
+    """Compute (or load from the cache) the lambda-contractive set of a scenario and export it."""
+    from .scenario import contractive_set_of
+    try:
+        _check_writable(json_out, "--json")
+        _check_writable(plot, "--plot")
+        bar = _LazyProgress("lambda-contractive set", delay=1.0)
+
+        def progress(j: int, facets: int) -> None:
+            if bar.enabled and time.perf_counter() - bar.t0 > 1.0:
+                err.print(f"  iteration {j}: {facets} facets", markup=False)
+
+        cs = contractive_set_of(scenario, lam, progress=progress)
+    except InputError as exc:
+        _fail_input(exc)
+        return
+    table = Table(title=f"lambda-contractive set of {scenario}", header_style="bold")
+    table.add_column("")
+    table.add_column("value", justify="right")
+    for key, val in (("lambda", cs.lam), ("lambda_bar (verified at the vertices)", cs.lam_bar),
+                     ("delta", cs.delta), ("facets", cs.S.n_facets),
+                     ("vertices", len(cs.S.vertices)), ("iterations of (3.31)", cs.iterations),
+                     ("converged", cs.converged), ("seconds", cs.seconds),
+                     ("from cache", cs.from_cache)):
+        table.add_row(escape(key), escape(_fmt(val)))
+    out.print(table)
+    if json_out is not None:
+        json_out.write_text(json.dumps(cs.to_dict(), indent=1), encoding="utf-8")
+    if plot is not None:
+        from .plotting import plot_sets
+        plot_sets({f"S (lambda = {cs.lam:g})": cs.S}, str(plot))
+
+
 @app.command()
 def version() -> None:
     """Print the version."""

@@ -90,3 +90,34 @@ def plot_series(x: Sequence[float], series: Mapping[str, Sequence[float]], path:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def plot_sets(sets: Mapping[str, object], path: str, *, outer: object | None = None,
+              title: str | None = None) -> None:
+    """Nested polytopes (Fig. 3.11): filled in 2-D; for n > 2 the projections onto
+    (x1, x2) and (x3, x4)."""
+    first = next(iter(sets.values()))
+    n = first.dim  # type: ignore[attr-defined]
+    pairs = [(0, 1)] if n == 2 else [(0, 1), (2, 3)] if n >= 4 else [(0, 1), (1, 2)]
+    fig, axes = plt.subplots(1, len(pairs), figsize=(5.2 * len(pairs), 4.6), squeeze=False)
+    blues = plt.cm.Blues(np.linspace(0.35, 0.85, max(len(sets), 1)))
+    for ax, (a, b) in zip(axes[0], pairs, strict=True):
+        if outer is not None:
+            _shadow(outer, n, a, b).plot(ax, color="0.85", label="X")  # type: ignore[attr-defined]
+        for (label, P), color in zip(sets.items(), blues, strict=True):
+            _shadow(P, n, a, b).plot(ax, color=color, alpha=0.9,  # type: ignore[attr-defined]
+                                     label=label)
+        ax.set_xlabel(f"x{a + 1}")
+        ax.set_ylabel(f"x{b + 1}")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def _shadow(P: object, n: int, a: int, b: int) -> object:
+    """P itself in 2-D, else its projection onto (x_a, x_b)."""
+    return P if n == 2 else P.project([a, b], method="vertices")  # type: ignore[attr-defined]

@@ -403,25 +403,15 @@ class Scenario:
                             settings={"scenario_file": self.source, "scenario": self.data},
                             progress=progress)
         except InitialInfeasible as exc:
-            raise InputError(f"the optimal control problem is infeasible at x0 ({exc}); try a "
-                             "longer horizon or a smaller initial state",
-                             key="[controller] horizon", source=self.source) from None
+            key, advice = self.strategy.infeasible_start_hint()
+            raise InputError(f"the first decision is infeasible at x0 ({exc}); {advice}",
+                             key=key, source=self.source) from None
 
 
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file."""
-    p = Path(path)
-    source = str(path)
-    if not p.is_file():
-        raise InputError("no such file", source=source)
-    try:
-        with p.open("rb") as fh:
-            data = tomllib.load(fh)
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"not valid TOML: {exc}", source=source) from None
-    except OSError as exc:
-        raise InputError(f"cannot read the file: {exc.strerror}", source=source) from None
-    return scenario_from_dict(data, source=source, base=p.parent)
+    data, source, base = _read(path)
+    return scenario_from_dict(data, source=source, base=base)
 
 
 def scenario_from_dict(data: dict[str, Any], *, source: str = "<scenario>",
@@ -433,17 +423,77 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<scenario>",
         raise exc.located(source=source) from None
 
 
-def _build(data: dict[str, Any], source: str, base: Path | None) -> Scenario:
+def _read(path: str | Path) -> tuple[dict[str, Any], str, Path]:
+    p = Path(path)
+    source = str(path)
+    if not p.is_file():
+        raise InputError("no such file", source=source)
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh), source, p.parent
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"not valid TOML: {exc}", source=source) from None
+    except OSError as exc:
+        raise InputError(f"cannot read the file: {exc.strerror}", source=source) from None
+
+
+def _plant_and_constraints(data: dict[str, Any], base: Path | None, required: tuple[str, ...]
+                           ) -> tuple[LinearModel | NonlinearModel, Constraints]:
     _check_keys(data, TOP_LEVEL, "(top level)")
     _check_finite(data, "")
-    name = data.get("name", Path(source).stem)
-    if not isinstance(name, str):
-        raise InputError("expected a string", key="name")
-    for sec in ("plant", "controller", "simulation"):
+    for sec in required:
         if sec not in data:
             raise InputError("this section is required", key=f"[{sec}]")
     with section("plant"):
         model = build_model(data["plant"], base)
+    with section("constraints"):
+        c = _check_keys(data.get("constraints"), CONSTRAINT_KEYS, "[constraints]")
+        constraints = Constraints(model.n, model.m, **c)
+    return model, constraints
+
+
+def contractive_set_of(path: str | Path, lam: float | None = None, *,
+                       progress: Callable[[int, int], None] | None = None) -> Any:
+    """The lambda-contractive set of a linear scenario's X and U for its [controller] delta
+    (``lam`` overrides [controller] lambda); computed, or loaded from the cache."""
+    from .discretization import zoh
+    from .sets import Polytope
+    from .sets.contractive import lambda_contractive_set
+    data, source, base = _read(path)
+    try:
+        model, constraints = _plant_and_constraints(data, base, ("plant", "controller"))
+        if not isinstance(model, LinearModel):
+            raise InputError("the lambda-contractive set needs a linear plant",
+                             key="[plant] kind")
+        ctl = data["controller"]
+        delta = positive_scalar(ctl.get("delta"), "[controller] delta") \
+            if "delta" in ctl else None
+        if delta is None:
+            raise InputError("is required", key="[controller] delta")
+        if lam is None:
+            if "lambda" not in ctl:
+                raise InputError("is required (or give --lambda)", key="[controller] lambda")
+            lam = ctl["lambda"]
+        lam = float(lam)
+        Hx, hx = constraints.state_polytope()
+        if hx.size == 0:
+            raise InputError("a compact state constraint set X is needed", key="[constraints] X")
+        A, B = zoh(model.A, model.B, delta)
+        return lambda_contractive_set(A, B, Polytope(Hx, hx),
+                                      Polytope(*constraints.input_polytope()), lam,
+                                      delta=delta, progress=progress,
+                                      max_iterations=int(ctl.get("max_iterations", 200)),
+                                      max_facets=int(ctl.get("max_facets", 4000)))
+    except InputError as exc:
+        raise exc.located(source=source) from None
+
+
+def _build(data: dict[str, Any], source: str, base: Path | None) -> Scenario:
+    model, constraints = _plant_and_constraints(data, base, ("plant", "controller",
+                                                             "simulation"))
+    name = data.get("name", Path(source).stem)
+    if not isinstance(name, str):
+        raise InputError("expected a string", key="name")
     n, m = model.n, model.m
     with section("cost"):
         cost = _check_keys(data.get("cost"), COST_KEYS, "[cost]")
@@ -451,9 +501,6 @@ def _build(data: dict[str, Any], source: str, base: Path | None) -> Scenario:
             raise InputError("both Q and R are required", key="[cost]")
         Q = symmetric_psd(cost["Q"], "Q", n, definite=False)
         R = symmetric_psd(cost["R"], "R", m, definite=True)
-    with section("constraints"):
-        c = _check_keys(data.get("constraints"), CONSTRAINT_KEYS, "[constraints]")
-        constraints = Constraints(n, m, **c)
     with section("simulation"):
         sim = _check_keys(data["simulation"], SIMULATION_KEYS, "[simulation]")
         for key in ("x0", "duration"):

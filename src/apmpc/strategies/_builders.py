@@ -129,3 +129,34 @@ register(StrategyInfo(
           "L_v": "constant of Remark 3.3 (default: computed at every decision)"},
     build=_build_multiple_discretizations,
 ))
+
+
+def _build_contractive_set(ctx: BuildContext) -> Strategy:
+    from .contractive_set import ContractiveSetMPC
+    if ctx.terminal:
+        raise InputError("is not used by the contractive-set strategy (the set S takes the "
+                         "place of the terminal region)", key="[terminal]")
+    return ContractiveSetMPC(
+        ctx.model, ctx.Q, ctx.R, delta=ctx.value("delta", positive_scalar, required=True),
+        M=ctx.value("M", required=True), lam=ctx.value("lambda", required=True),
+        beta2=ctx.value("beta2", None, 1.0), gamma2=ctx.value("gamma2", None, 0.9),
+        constraints=ctx.constraints,
+        max_iterations=ctx.value("max_iterations", lambda v, k: positive_int(v, k, minimum=0), 200),
+        max_facets=ctx.value("max_facets", positive_int, 4000),
+        set_method=ctx.value("set_method", None, "outside-in"))
+
+
+register(StrategyInfo(
+    name="contractive-set", aliases=("alg3.2",),
+    summary="Algorithm 3.2: one-step LPs (Problem 3.2) on a lambda-contractive set S, the "
+            "gauge of S as Lyapunov function",
+    keys={"delta": "sampling interval", "M": "number of candidate intervals i delta",
+          "lambda": "contraction factor of S, 0 <= lambda < 1",
+          "beta2": "weight of (3.43), >= 1 (default 1)",
+          "gamma2": "decrease factor of (3.44), lambda <= gamma2 < 1 (default 0.9)",
+          "max_iterations": "budget of the iteration (3.31) (default 200)",
+          "max_facets": "facet budget of the iteration (default 4000)",
+          "set_method": "\"outside-in\" (the iteration (3.31) from X, default) or "
+                        "\"inside-out\" (from a lambda-contractive seed)"},
+    build=_build_contractive_set,
+))

@@ -93,6 +93,10 @@ class Strategy(ABC):
         """Every parameter of the strategy as resolved (for results)."""
         return {}
 
+    def infeasible_start_hint(self) -> tuple[str, str]:
+        """(scenario key, advice) reported when the first decision is infeasible."""
+        return "[controller] horizon", "try a longer horizon or a smaller initial state"
+
     def constants(self) -> dict[str, Any]:
         """Derived constants the strategy uses (Lipschitz constants, bounds...)."""
         return {}

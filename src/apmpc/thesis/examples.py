@@ -73,9 +73,43 @@ EXAMPLE_4_2: dict[str, Any] = {
     "simulation": {"x0": [-10.0, -5.0, math.pi / 2], "duration": 20.0},
 }
 
+# Example 3.3: the contractive sets of the spring-mass-damper (Fig. 3.11).
+EXAMPLE_3_3: dict[str, Any] = {
+    "name": "example-3.3",
+    "description": "Spring-mass-damper (3.33) sampled with delta = 0.2; X = {||x||_inf <= 4}, "
+                   "U = {|u| <= 2}; lambda-contractive sets for lambda = 1.0, 0.9, 0.8.",
+    "plant": {"model": "spring-mass-damper", "parameters": {"m": 1.0, "k": 1.0, "c": 0.2}},
+    "constraints": {"u_min": [-2.0], "u_max": [2.0], "x_min": [-4.0, -4.0],
+                    "x_max": [4.0, 4.0]},
+    "cost": {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[0.1]]},
+    "controller": {"strategy": "contractive-set", "delta": 0.2, "lambda": 0.9, "M": 10,
+                   "beta2": 1.0, "gamma2": 0.95},
+    "simulation": {"x0": [2.0, 1.0], "duration": 30.0},
+}
+
+# Example 3.4: the cart-pendulum with l = 3 under Algorithm 3.2 (and 3.1 for comparison).
+X_3_4 = [2.0, 2.0, 0.5, 2.0]
+EXAMPLE_3_4: dict[str, Any] = {
+    "name": "example-3.4",
+    "description": "Cart-pendulum (3.46), l = 3, |u| <= 10, delta = 0.1; lambda = 0.98, "
+                   "beta2 = 1, gamma2 = 0.9.  X is not given in the thesis: the box "
+                   "|x1| <= 2, |x2| <= 2, |x3| <= 0.5, |x4| <= 2 is chosen; x0 = (1, 0, 0, 0) "
+                   "as in Example 3.2; M = 30 for Table 3.4.",
+    "plant": {"model": "cart-pendulum", "parameters": {"m": 1.0, "M": 5.0, "l": 3.0, "g": 9.8}},
+    "constraints": {"u_min": [-10.0], "u_max": [10.0], "x_min": [-v for v in X_3_4],
+                    "x_max": list(X_3_4)},
+    "cost": {"Q": [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]], "R": [[1.0]]},
+    "controller": {"strategy": "contractive-set", "delta": 0.1, "lambda": 0.98, "M": 30,
+                   "beta2": 1.0, "gamma2": 0.9, "set_method": "inside-out",
+                   "max_iterations": 2},
+    "simulation": {"x0": [1.0, 0.0, 0.0, 0.0], "duration": 30.0},
+}
+
 EXAMPLES: dict[str, dict[str, Any]] = {
     "example-3.1": EXAMPLE_3_1,
     "example-3.2": EXAMPLE_3_2,
+    "example-3.3": EXAMPLE_3_3,
+    "example-3.4": EXAMPLE_3_4,
     "example-4.1": EXAMPLE_4_1,
     "example-4.2": EXAMPLE_4_2,
 }
