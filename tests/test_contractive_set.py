@@ -133,8 +133,9 @@ def test_problem_3_2_matches_an_independent_lp() -> None:
         w = rng.dirichlet(np.ones(V.shape[0]) * 0.2)
         x = (w @ V) * rng.uniform(0.05, 1.0)
         gx = float(S.gauge(x))
+        inputs, eps = st.problem_3_2(x)
         for lp in st.lps[::7]:
-            got = lp.solve(x, gx, st.lam_eff)
+            got = (inputs[lp.i], eps[lp.i]) if lp.i in eps else None
             Ai, Bi = zoh(st.model.A, st.model.B, lp.i * st.delta)
             rows = [np.hstack([S.H @ Bi, -gx * S.h[:, None]])]
             rhs = [-S.H @ Ai @ x]

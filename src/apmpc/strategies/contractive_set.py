@@ -45,63 +45,73 @@ _BIG = 1e30
 
 
 class OneStepLP:
-    """Problem 3.2 for one interval i delta, as an LP in (u, e), e = eps Psi_S(x)."""
+    """Problem 3.2 for one interval i delta, as an LP in (u~, eps) in normalised variables.
 
-    def __init__(self, A: Array, B: Array, i: int, S: Polytope, X: Polytope, U: Polytope,
-                 steps: list[tuple[Array, Array]]):
-        m = B.shape[1]
-        self.m = m
-        self.i = i
+    ``rows_x`` selects the form of (3.37)-(3.38): True keeps them as LP rows (any m); False
+    (single input) passes them as simple bounds on u~ that :class:`ContractiveSetMPC`
+    computes for all intervals at once, so that the LP keeps only the rows of S.
+    """
+
+    def __init__(self, i: int, S: Polytope, X: Polytope, U: Polytope,
+                 steps: list[tuple[Array, Array]], rows_x: bool):
         Ai, Bi = steps[i - 1]
+        m = Bi.shape[1]
+        self.m, self.i = m, i
         rows = [np.hstack([S.H @ Bi, -S.h[:, None]])]
-        self._offsets = [S.H @ Ai]
-        self._rhs = [np.zeros(S.h.size)]           # the S rows do not scale with Psi_S(x)
-        for j in range(1, i + 1):                   # (3.37): x at every delta of the hold in X
-            Aj, Bj = steps[j - 1]
-            rows.append(np.hstack([X.H @ Bj, np.zeros((X.h.size, 1))]))
-            self._offsets.append(X.H @ Aj)
-            self._rhs.append(X.h)
-        rows.append(np.hstack([U.H, np.zeros((U.h.size, 1))]))
-        self._offsets.append(np.zeros((U.h.size, A.shape[0])))
-        self._rhs.append(U.h)
+        offsets = [S.H @ Ai]
+        rhs = [np.zeros(S.h.size)]                  # the S rows do not scale with Psi_S(x)
+        if rows_x:
+            for j in range(1, i + 1):               # (3.37): x at every delta of the hold in X
+                Aj, Bj = steps[j - 1]
+                rows.append(np.hstack([X.H @ Bj, np.zeros((X.h.size, 1))]))
+                offsets.append(X.H @ Aj)
+                rhs.append(X.h)
+            rows.append(np.hstack([U.H, np.zeros((U.h.size, 1))]))
+            offsets.append(np.zeros((U.h.size, Ai.shape[0])))
+            rhs.append(U.h)
         self.rows = np.vstack(rows)
-        self.offset = np.vstack(self._offsets)
-        self.rhs = np.concatenate(self._rhs)
+        self.offset = np.vstack(offsets)
+        self.rhs = np.concatenate(rhs)
         self.n_rows = self.rows.shape[0]
         c = np.zeros(m + 1)
         c[-1] = 1.0
+        self._upper = np.concatenate([np.full(m, _BIG), [1.0], np.zeros(self.n_rows)])
+        self._lower = np.concatenate([np.full(m, -_BIG), [0.0], np.full(self.n_rows, -_BIG)])
         self._lp = daqp.Model()
-        upper, lower = self._bounds(np.zeros(A.shape[0]), 1.0, 1.0)
-        flag, _ = self._lp.setup(np.zeros((m + 1, m + 1)), c, self.rows, upper, lower,
-                                 np.zeros(upper.size, dtype=np.int32))
+        flag, _ = self._lp.setup(np.zeros((m + 1, m + 1)), c, self.rows, self._upper,
+                                 self._lower, np.zeros(self._upper.size, dtype=np.int32))
         if flag < 0:
             raise InputError(f"the LP of Problem 3.2 (i = {i}) could not be set up",
                              key="[controller] M")
         self._lp.settings = {**self._lp.settings, "eta_prox": 1e-12, "primal_tol": 1e-10}
-        self._cold = np.zeros(upper.size, dtype=np.int32)
+        self._cold = np.zeros(self._upper.size, dtype=np.int32)
 
     @property
     def num_variables(self) -> int:
         """Decision variables: u and eps (the thesis's count per LP is 2 for m = 1)."""
         return self.m + 1
 
-    def _bounds(self, x_tilde: Array, scale: float, lam: float) -> tuple[Array, Array]:
-        rhs = np.minimum(self.rhs * scale, _BIG) - self.offset @ x_tilde
-        upper = np.concatenate([np.full(self.m, _BIG), [lam], rhs])
-        lower = np.concatenate([np.full(self.m, -_BIG), [0.0], np.full(self.n_rows, -_BIG)])
-        return upper, lower
-
-    def solve(self, x: Array, gauge: float, lam: float) -> tuple[Array, float] | None:
-        """(u_i*, eps_i*) of Problem 3.2 at x with Psi_S(x) = gauge > 0, or None if
-        infeasible."""
-        upper, lower = self._bounds(x / gauge, 1.0 / gauge, lam)
+    def solve(self, x_tilde: Array, scale: float, lam: float,
+              u_bounds: tuple[Array, Array] | None = None,
+              row_bounds: Array | None = None) -> tuple[Array, float] | None:
+        """(u~*, eps*) at the normalised state x~ = x / Psi_S(x), scale = 1 / Psi_S(x);
+        None when infeasible.  ``u_bounds`` are the simple bounds of the single-input form;
+        ``row_bounds`` the right-hand sides of the rows when the caller computed them."""
+        m = self.m
+        up, lo = self._upper, self._lower
+        if row_bounds is None:
+            row_bounds = np.minimum(self.rhs * scale, _BIG) - self.offset @ x_tilde
+        up[m + 1:] = row_bounds
+        up[m] = lam
+        if u_bounds is not None:
+            lo[:m], up[:m] = u_bounds
         # a cold working set each time: warm-started proximal-point LPs stop up to ~1e-8 off
         # the optimum, cold ones within ~1e-10 (about 5 us dearer)
-        self._lp.update(bupper=upper, blower=lower, sense=self._cold)
+        self._lp.update(bupper=up, blower=lo, sense=self._cold)
         z, _, flag, _ = self._lp.solve()
         if flag != 1:
             return None
-        return gauge * z[:self.m], max(float(z[-1]), 0.0)
+        return z[:m], max(float(z[-1]), 0.0)
 
 
 class ContractiveSetMPC(Strategy):
@@ -175,8 +185,20 @@ class ContractiveSetMPC(Strategy):
         # Psi_S(x_{k+1}) <= lambda Psi_S(x_k) by (3.38).
         self.gamma2_below_lambda = self.gamma2 < self.lam_eff - 1e-12
         steps = [zoh(model.A, model.B, j * self.delta) for j in range(1, self.M + 1)]
-        self.lps = [OneStepLP(A, B, i, self.S, self.X, self.U, steps)
+        self._single_input = model.m == 1
+        self.lps = [OneStepLP(i, self.S, self.X, self.U, steps, rows_x=not self._single_input)
                     for i in range(1, self.M + 1)]
+        if self._single_input:
+            # (3.37)-(3.38) as intervals of u: row r of step j reads b_jr u <= c_jr - a_jr' x
+            self._b = np.concatenate([(self.X.H @ Bj).ravel() for _, Bj in steps]
+                                     + [self.U.H.ravel()])
+            self._a = np.vstack([self.X.H @ Aj for Aj, _ in steps]
+                                + [np.zeros((self.U.h.size, model.n))])
+            self._c = np.concatenate([self.X.h] * self.M + [self.U.h])
+            self._step = np.concatenate([np.repeat(np.arange(self.M), self.X.h.size),
+                                         np.full(self.U.h.size, -1)])
+            # the S rows of every interval, stacked: one product gives all their bounds
+            self._S_offsets = np.vstack([lp.offset for lp in self.lps])
         self._decided = False
 
     def reset(self) -> None:
@@ -199,13 +221,7 @@ class ContractiveSetMPC(Strategy):
             self._last_u = u
             return hold_packet(t, u, self.M * self.delta,
                                certificate={"pattern": self.M, "gauge": gx, "epsilons": {}})
-        eps: dict[int, float] = {}
-        inputs: dict[int, Array] = {}
-        for lp in self.lps:
-            with self.solves.timed():
-                sol = lp.solve(x, gx, self.lam_eff)
-            if sol is not None:
-                inputs[lp.i], eps[lp.i] = sol
+        inputs, eps = self.problem_3_2(x, gx)
         if 1 not in eps:
             raise InfeasibleProblem(f"Problem 3.2 is infeasible for i = 1 at Psi_S(x) = {gx:.4g}"
                                     " (Lemma 3.4 fails: S is not contractive here)")
@@ -220,6 +236,51 @@ class ContractiveSetMPC(Strategy):
         if not admissible:
             cert["no_admissible_interval"] = True
         return hold_packet(t, u, i_k * self.delta, certificate=cert)
+
+    def problem_3_2(self, x: Array, gx: float | None = None
+                    ) -> tuple[dict[int, Array], dict[int, float]]:
+        """Problem 3.2 for i = 1..M at x: ({i: u_i*}, {i: eps_i*}) over the feasible i."""
+        gx = float(self.S.gauge(x)) if gx is None else gx
+        eps: dict[int, float] = {}
+        inputs: dict[int, Array] = {}
+        xt, scale = x / gx, 1.0 / gx
+        bounds = self._input_intervals(xt, scale) if self._single_input else None
+        all_rows = -(self._S_offsets @ xt) if self._single_input else None
+        F = self.S.n_facets
+        for k, lp in enumerate(self.lps):
+            ub = rb = None
+            if bounds is not None:
+                ub = (bounds[0][k:k + 1], bounds[1][k:k + 1])
+                if ub[0][0] > ub[1][0]:
+                    continue                        # (3.37)-(3.38) infeasible for this i
+                rb = all_rows[k * F:(k + 1) * F]  # type: ignore[index]
+            with self.solves.timed():
+                sol = lp.solve(xt, scale, self.lam_eff, ub, rb)
+            if sol is not None:
+                inputs[lp.i], eps[lp.i] = gx * sol[0], sol[1]
+        return inputs, eps
+
+    def _input_intervals(self, xt: Array, scale: float) -> tuple[Array, Array]:
+        """For a single input: the interval of u~ allowed by (3.37)-(3.38) for every interval
+        i delta, i.e. the intersection over the steps j <= i of the X rows and of U."""
+        rhs = self._c * scale - self._a @ xt
+        b = self._b
+        with np.errstate(divide="ignore", invalid="ignore"):
+            bound = rhs / b
+        hi = np.where(b > 0, bound, np.inf)
+        lo = np.where(b < 0, bound, -np.inf)
+        never = (b == 0) & (rhs < 0)                  # a row no input can satisfy
+        lo = np.where(never, np.inf, lo)
+        M = self.M
+        step_hi = np.full(M, np.inf)
+        step_lo = np.full(M, -np.inf)
+        rows = self._step >= 0
+        np.minimum.at(step_hi, self._step[rows], hi[rows])
+        np.maximum.at(step_lo, self._step[rows], lo[rows])
+        u_hi = min(np.min(hi[~rows], initial=np.inf), _BIG)
+        u_lo = max(np.max(lo[~rows], initial=-np.inf), -_BIG)
+        return (np.maximum(np.maximum.accumulate(step_lo), u_lo),
+                np.minimum(np.minimum.accumulate(step_hi), u_hi))
 
     def infeasible_start_hint(self) -> tuple[str, str]:
         return "[simulation] x0", ("start inside S (Assumption 3.2), or enlarge X or lambda; "
