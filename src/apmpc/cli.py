@@ -116,7 +116,13 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
     try:
         _check_writable(json_out, "--json")
         _check_writable(plot, "--plot")
-        sc = load_scenario(scenario)
+        t_load = time.perf_counter()
+
+        def offline(msg: str) -> None:
+            if not quiet and time.perf_counter() - t_load > 1.0:
+                err.print(f"  {msg}", markup=False)
+
+        sc = load_scenario(scenario, progress=offline)
         progress = _LazyProgress(f"{sc.name} ({sc.strategy.name})", enabled=not quiet)
         try:
             result = sc.run(progress=progress)

@@ -19,7 +19,7 @@ import math
 import tomllib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -221,7 +221,7 @@ class BuildContext:
     terminal: dict[str, Any]
     disturbance: dict[str, Any]
     delay_bound: float = 0.0
-    used: set[str] = field(default_factory=set)
+    progress: Callable[[str], None] | None = None
 
     def value(self, key: str, validator: Callable[[Any, str], Any] | None = None,
               default: Any = None, *, required: bool = False) -> Any:
@@ -408,17 +408,20 @@ class Scenario:
                              key=key, source=self.source) from None
 
 
-def load_scenario(path: str | Path) -> Scenario:
-    """Read and validate a scenario file."""
+def load_scenario(path: str | Path, *, progress: Callable[[str], None] | None = None
+                  ) -> Scenario:
+    """Read and validate a scenario file (``progress`` receives one-line reports of long
+    off-line computations, such as the iterations of a contractive set)."""
     data, source, base = _read(path)
-    return scenario_from_dict(data, source=source, base=base)
+    return scenario_from_dict(data, source=source, base=base, progress=progress)
 
 
 def scenario_from_dict(data: dict[str, Any], *, source: str = "<scenario>",
-                       base: Path | None = None) -> Scenario:
+                       base: Path | None = None,
+                       progress: Callable[[str], None] | None = None) -> Scenario:
     """Validate a parsed scenario table and build the model, strategy and run settings."""
     try:
-        return _build(data, source, base)
+        return _build(data, source, base, progress)
     except InputError as exc:
         raise exc.located(source=source) from None
 
@@ -488,7 +491,8 @@ def contractive_set_of(path: str | Path, lam: float | None = None, *,
         raise exc.located(source=source) from None
 
 
-def _build(data: dict[str, Any], source: str, base: Path | None) -> Scenario:
+def _build(data: dict[str, Any], source: str, base: Path | None,
+           progress: Callable[[str], None] | None = None) -> Scenario:
     model, constraints = _plant_and_constraints(data, base, ("plant", "controller",
                                                              "simulation"))
     name = data.get("name", Path(source).stem)
@@ -527,7 +531,7 @@ def _build(data: dict[str, Any], source: str, base: Path | None) -> Scenario:
     _check_keys(controller, ("strategy", *info.keys), "[controller]")
     ctx = BuildContext(source=source, model=model, Q=Q, R=R, constraints=constraints,
                        controller=controller, terminal=terminal, disturbance=disturbance_table,
-                       delay_bound=uplink.delay_max + downlink.delay_max)
+                       delay_bound=uplink.delay_max + downlink.delay_max, progress=progress)
     with section("controller"):
         strategy = info.build(ctx)
     with section("disturbance"):

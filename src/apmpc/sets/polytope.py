@@ -423,13 +423,11 @@ def _irredundant(Hn: np.ndarray, hn: np.ndarray, method: str,
     if interior is not None:
         ci = np.asarray(interior, float)
         ri = float((hd - Hd @ ci).min())
-        if ri > itol:
+        if ri > max(itol, 1e-6 * max(1.0, float(np.abs(hd).max()))):
             c, r = ci, ri
-    cheb = None
     if c is None:
         c, r = _chebyshev(Hd, hd)
-        cheb = (c, r)
-        out["chebyshev"] = cheb
+        out["chebyshev"] = (c, r)
         if r < -itol:
             out["empty"] = True
             return out
@@ -585,6 +583,8 @@ class Polytope:
         scale = max(1.0, float(np.abs(V).max()))
         _, sv, Wt = np.linalg.svd(V - centre, full_matrices=False)
         rank = int(np.sum(sv > VERTEX_MERGE_TOL * scale))
+        if Wt.shape[0] < n:                                  # fewer points than dimensions
+            Wt = np.vstack([Wt, null_space(Wt).T])
         if rank == n:
             hull = ConvexHull(V)
             eq = hull.equations
@@ -593,7 +593,7 @@ class Polytope:
             Hh, hh = Hh / nrm[:, None], hh / nrm
             keep = _dedupe(Hh, hh)
             P = cls(Hh[keep], hh[keep])
-            P._V = V[np.sort(hull.vertices)]
+            P._V = _unique_points(V[np.sort(hull.vertices)], VERTEX_MERGE_TOL * scale)
             P._minimal = True
             return P
         B, C = Wt[:rank], Wt[rank:]
@@ -691,7 +691,7 @@ class Polytope:
     # ---------------------------------------------------------------- representations
 
     def minimal(self, method: str = "auto") -> Polytope:
-        """The same set without duplicate or redundant rows (rows normalised to unit norm).
+        """The same set without duplicate or redundant rows (unit-norm rows).
 
         Parameters
         ----------
@@ -711,9 +711,11 @@ class Polytope:
         -------
         Polytope
             Irredundant; an empty set gives :meth:`empty`.  Vertices are cached when the qhull
-            path was used.
+            path was used.  With ``method="auto"`` a polytope already known to be irredundant
+            (built by :meth:`from_bounds`, :meth:`from_vertices`, :meth:`minimal`,
+            :meth:`project`, or scaled / mapped from one) is returned as it is.
         """
-        if self._minimal:
+        if self._minimal and method == "auto":
             return self
         Hn, hn, empty = self._normalised()
         if empty:
@@ -787,7 +789,12 @@ class Polytope:
         except QhullError as err:
             if not self.is_bounded():
                 raise ValueError("the polytope is unbounded: no V-representation") from None
-            raise ValueError(f"vertex enumeration failed in qhull: {err}") from None
+            # Near-degenerate redundant rows are the usual cause: retry on the LP-minimal rows.
+            keep = _minimal_lp(Hn, hn, c, r)
+            try:
+                V = _hsi(Hn[keep], hn[keep], c).V
+            except QhullError:
+                raise ValueError(f"vertex enumeration failed in qhull: {err}") from None
         if np.abs(V - c).max() > 1e10 * max(1.0, r) and not self.is_bounded():
             raise ValueError("the polytope is unbounded: no V-representation")
         return V

@@ -26,6 +26,11 @@ rows are merged and redundant rows removed (the ``prune`` callback, normally
 :meth:`apmpc.sets.Polytope.minimal`'s machinery: by LP, one small LP per row, or by qhull on the
 dual points, O(M log M) in low dimension).  The variable eliminated next is the one that
 minimises |P| |N| - |P| - |N| (the growth of the row count), a standard greedy ordering.
+
+When the vertices of the current set are known (the qhull pruning computes them), only pairs of
+facets that share a ridge are combined (:func:`eliminate_variable`): every facet of the
+projection comes from such a pair or from a facet parallel to the eliminated axis, so this is
+still exact, and the number of combinations drops from |P| |N| to about the number of ridges.
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 
 import numpy as np
-from scipy.sparse import csc_matrix
+from scipy.sparse import csc_matrix, vstack
 
 #: A coefficient |H_ik| <= COEF_TOL of a unit-norm row is treated as an exact zero when the
 #: variable k is eliminated (it is round-off of a zero; the error is COEF_TOL * |z_k|).
@@ -75,7 +80,9 @@ def adjacent_pairs(H: np.ndarray, h: np.ndarray, V: np.ndarray, pos: np.ndarray,
     """
     d = H.shape[1]
     scale = max(1.0, float(np.abs(V).max()))
-    A = csc_matrix(np.abs(V @ H.T - h) <= INCIDENCE_TOL * scale, dtype=np.int32)
+    step = max(1, 2_000_000 // max(H.shape[0], 1))          # bounded memory: chunks of V
+    A = vstack([csc_matrix(np.abs(V[s:s + step] @ H.T - h) <= INCIDENCE_TOL * scale,
+                           dtype=np.int32) for s in range(0, V.shape[0], step)], format="csc")
     common = (A[:, np.flatnonzero(pos)].T @ A[:, np.flatnonzero(neg)]).toarray()
     return common >= d - 1
 

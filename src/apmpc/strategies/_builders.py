@@ -143,7 +143,9 @@ def _build_contractive_set(ctx: BuildContext) -> Strategy:
         constraints=ctx.constraints,
         max_iterations=ctx.value("max_iterations", lambda v, k: positive_int(v, k, minimum=0), 200),
         max_facets=ctx.value("max_facets", positive_int, 4000),
-        set_method=ctx.value("set_method", None, "outside-in"))
+        set_method=ctx.value("set_method", None, "outside-in"),
+        progress=None if ctx.progress is None else
+        (lambda j, f: ctx.progress(f"lambda-contractive set: iteration {j}, {f} facets")))
 
 
 register(StrategyInfo(
