@@ -23,6 +23,7 @@ from _stats import machine, ms, summary
 
 from apmpc import cart_pendulum, scenario_from_dict, spring_mass_damper
 from apmpc.discretization import zoh
+from apmpc.errors import InputError
 from apmpc.sets import Polytope
 from apmpc.sets.contractive import lambda_contractive_set
 from apmpc.thesis.examples import X_3_4, example
@@ -67,6 +68,11 @@ def sets_3_4(budget_s: float) -> list[dict]:
         out.append({"method": "outside-in (3.31)", "seconds": sec, "facets": facets,
                     "lambda_bar": None, "iterations": j,
                     "note": f"stopped by the {budget_s:g} s budget before lambda_bar < 1"})
+    except InputError as exc:                 # the facet budget ran out first
+        j, facets, sec = trace[-1]
+        out.append({"method": "outside-in (3.31)", "seconds": time.perf_counter() - t0,
+                    "facets": facets, "lambda_bar": None, "iterations": j,
+                    "note": f"refused: {exc.message}"})
     for steps in (0, 2):
         t0 = time.perf_counter()
         cs = lambda_contractive_set(A, B, X, U, 0.98, delta=0.1, cache=False,
