@@ -89,6 +89,17 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
+def _brief(v: Any, limit: int = 12) -> str:
+    """A value for the terminal: long series are summarised (they are in --json in full)."""
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k}: {_brief(x, limit)}" for k, x in v.items()) + "}"
+    if isinstance(v, (list, tuple)) and len(v) > limit:
+        nums = [x for x in v if isinstance(x, (int, float)) and math.isfinite(x)]
+        span = f", from {_fmt(float(min(nums)))} to {_fmt(float(max(nums)))}" if nums else ""
+        return f"<{len(v)} values{span}; see --json>"
+    return str(v)
+
+
 def _metrics_table(metrics: dict[str, Any], title: str) -> Table:
     table = Table(title=title, show_header=True, header_style="bold")
     table.add_column("metric")
@@ -193,25 +204,33 @@ def _print_target(res: Any) -> None:
             for c in row:
                 if c not in cols:
                     cols.append(c)
+        printed = {c for row in res.thesis.values() for c in row}
         for c in cols:
             table.add_column(f"{c}\n(computed)", justify="right")
-            table.add_column(f"{c}\n(thesis)", justify="right")
+            if c in printed:
+                table.add_column(f"{c}\n(thesis)", justify="right")
         rows = list(res.results)
-        rows += [r for r in res.thesis if r not in rows]
+        rows += [r for r in res.thesis if r not in {q.split(" [")[0] for q in rows}]
+        shown: set[str] = set()
         for row in rows:
             ours = res.results.get(row, {})
-            theirs = res.thesis.get(row.split(" [")[0], {})
+            # the thesis's values go next to the first computed row of that name
+            name = row.split(" [")[0]
+            theirs = res.thesis.get(name, {}) if name not in shown else {}
+            shown.add(name)
             cells = []
             for c in cols:
-                cells += [_fmt(ours.get(c)), _fmt(theirs.get(c))]
+                cells.append(_fmt(ours.get(c)))
+                if c in printed:
+                    cells.append(_fmt(theirs.get(c)))
             table.add_row(escape(row), *(escape(c) for c in cells))
         out.print(table)
     else:
         out.print(f"[bold]{escape(res.title)}[/bold]")
         for key, vals in res.results.items():
-            out.print(f"  computed {key}: {vals}", markup=False)
+            out.print(f"  computed {key}: {_brief(vals)}", markup=False)
         for key, vals in res.thesis.items():
-            out.print(f"  thesis   {key}: {vals}", markup=False)
+            out.print(f"  thesis   {key}: {_brief(vals)}", markup=False)
     for note in res.notes:
         out.print(f"  note: {note}", markup=False)
     for fig in res.figures:

@@ -23,6 +23,7 @@ instant; every other sample (event checks, local-controller samples) is counted 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -58,13 +59,19 @@ class _Pieces:
 
 @dataclass
 class _Feedback:
-    """u = K x at the plant, continuously (period None) or sampled every period."""
+    """u = K x (or a named plant-side kappa) at the plant, continuously (period None) or
+    sampled every period."""
 
-    K: Array
+    K: Array | None
     period: float | None
     end: float
     next_tick: float
     held: Array | None = None
+    fn: Callable[[Array], Array] | None = None
+    name: str | None = None
+
+    def __call__(self, x: Array) -> Array:
+        return self.fn(x) if self.fn is not None else self.K @ x  # type: ignore[operator]
 
 
 @dataclass
@@ -89,10 +96,14 @@ class PlantNode:
         Input applied before the first packet arrives (default zero).
     timeout : float
         Retransmission timeout of an unanswered report (inf: never repeat).
+    local_laws : dict, optional
+        The nonlinear local controllers installed at the plant, by name (x -> u).
     """
 
     def __init__(self, n: int, m: int, ledger: Ledger, *, u_initial: Array | None = None,
-                 timeout: float = math.inf):
+                 timeout: float = math.inf,
+                 local_laws: dict[str, Callable[[Array], Array]] | None = None):
+        self.local_laws = dict(local_laws or {})
         self.n, self.m = n, m
         self.ledger = ledger
         self.timeout = timeout
@@ -136,7 +147,7 @@ class PlantNode:
         if isinstance(sched, SampleAndHold | GridTrajectory):
             self._source = _Pieces([p for p in sched.pieces(start) if p[1] > t + _EPS], end)
         elif isinstance(sched, LocalFeedback):
-            self._source = _Feedback(sched.K, sched.period, end, t)
+            self._source = self._feedback_source(sched, end, t)
         rule = packet.next_report
         if isinstance(rule, RelativeErrorRule):
             j = max(1, math.floor((t - start) / rule.check_period + _EPS) + 1)
@@ -144,10 +155,18 @@ class PlantNode:
         else:
             self._next_check = math.inf
 
+    def _feedback_source(self, fb: LocalFeedback, end: float, t: float) -> _Feedback:
+        fn = None
+        if fb.law is not None:
+            if fb.law not in self.local_laws:
+                raise ValueError(f"the plant has no local controller named {fb.law!r}")
+            fn = self.local_laws[fb.law]
+        return _Feedback(fb.K, fb.period, end, t, fn=fn, name=fb.law)
+
     def _start_fallback(self, t: float, fallback: Fallback) -> None:
         self._in_fallback = True
         if isinstance(fallback, LocalFeedback):
-            self._source = _Feedback(fallback.K, fallback.period, t + fallback.duration, t)
+            self._source = self._feedback_source(fallback, t + fallback.duration, t)
         else:
             self._source = _HoldSource(self.last_u)
 
@@ -164,7 +183,7 @@ class PlantNode:
             return Hold(self.last_u), src.end
         if isinstance(src, _Feedback):
             if src.period is None:
-                return Feedback(src.K), src.end
+                return Feedback(src.K, src.fn, src.name), src.end
             return Hold(self.last_u if src.held is None else src.held), min(src.next_tick,
                                                                               src.end)
         return Hold(src.u), src.end
@@ -204,7 +223,7 @@ class PlantNode:
         src = self._source
         if isinstance(src, _Feedback) and src.period is not None \
                 and t >= src.next_tick - _EPS:
-            src.held = src.K @ x
+            src.held = src(x)
             src.next_tick = t + src.period
             if not measured:
                 self.ledger.measurements += 1

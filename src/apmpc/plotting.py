@@ -121,3 +121,30 @@ def plot_sets(sets: Mapping[str, object], path: str, *, outer: object | None = N
 def _shadow(P: object, n: int, a: int, b: int) -> object:
     """P itself in 2-D, else its projection onto (x_a, x_b)."""
     return P if n == 2 else P.project([a, b], method="vertices")  # type: ignore[attr-defined]
+
+
+def plot_vehicle_path(results: Mapping[str, Result], path: str, *, title: str | None = None
+                      ) -> None:
+    """Paths of a unicycle in the plane (Figs. 4.9, 4.11, 4.12, 5.7): a triangle at every
+    transmission, pointing along the heading."""
+    fig, ax = plt.subplots(figsize=(6.4, 5.6))
+    for k, (label, res) in enumerate(results.items()):
+        color, style = _COLORS[k % len(_COLORS)], _STYLES[k % len(_STYLES)]
+        ax.plot(res.x[:, 0], res.x[:, 1], style, color=color, lw=1.2, label=label)
+        tk = np.array(sorted(set(res.report_times)))
+        idx = np.clip(np.searchsorted(res.t, tk), 0, res.t.size - 1)
+        for j in idx:
+            x, y, th = res.x[j]
+            ax.plot(x, y, marker=(3, 0, np.degrees(th) - 90.0), ms=10, color=color,
+                    mfc="none", mew=1.2)
+    ax.plot(0, 0, "k+", ms=12)
+    ax.set_xlabel("x")
+    ax.set_ylabel("y")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

@@ -107,6 +107,9 @@ class LinearPropagator:
             key: tuple = ("hold",)
         elif isinstance(law, Ramp):
             key = ("ramp",)
+        elif law.name is not None:
+            raise NotImplementedError(f"the exact LTI propagation has no nonlinear local "
+                                      f"controller ({law.name!r}); use a linear gain K")
         else:
             key = ("fb", law.K.tobytes())
         if key not in self._systems:
@@ -180,9 +183,13 @@ class LinearPropagator:
 
 
 class NonlinearPropagator:
-    """CVODES integration of x' = f(x, u) + w under a fixed input law and constant w."""
+    """CVODES integration of x' = f(x, u) + w under a fixed input law and constant w.
 
-    def __init__(self, model: NonlinearModel, Q: Array, R: Array, output_step: float):
+    ``local_laws`` maps names of nonlinear local controllers kappa (casadi Functions x -> u)
+    to closed-loop integrators, for plant-side dual mode (Remark 4.1)."""
+
+    def __init__(self, model: NonlinearModel, Q: Array, R: Array, output_step: float,
+                 local_laws: dict[str, ca.Function] | None = None):
         self.n, self.m = model.n, model.m
         self.output_step = output_step
         n, m = self.n, self.m
@@ -207,11 +214,19 @@ class NonlinearPropagator:
                   "ode": tau * (f(x, ufb) + w),
                   "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, ufb, ufb))}
         self._closed = ca.integrator("plant_feedback", "cvodes", dae_fb, 0.0, 1.0, opts)
+        self._laws: dict[str, ca.Function] = {}
+        for name, kappa in (local_laws or {}).items():
+            uk = kappa(x)
+            dae_k = {"x": x, "p": ca.vertcat(w, tau), "ode": tau * (f(x, uk) + w),
+                     "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, uk, uk))}
+            self._laws[name] = ca.integrator(f"plant_{name}", "cvodes", dae_k, 0.0, 1.0, opts)
 
     def _step(self, law: InputLaw, ta: float, xa: Array, tb: float, w: Array
               ) -> tuple[Array, float]:
         tau = tb - ta
-        if isinstance(law, Feedback):
+        if isinstance(law, Feedback) and law.name is not None:
+            out = self._laws[law.name](x0=xa, p=np.concatenate([w, [tau]]))
+        elif isinstance(law, Feedback):
             p = np.concatenate([law.K.ravel(order="F"), w, [tau]])
             out = self._closed(x0=xa, p=p)
         else:
@@ -234,8 +249,9 @@ class NonlinearPropagator:
 
 
 def make_propagator(model: LinearModel | NonlinearModel, Q: Array, R: Array,
-                    output_step: float) -> LinearPropagator | NonlinearPropagator:
+                    output_step: float, local_laws: dict[str, ca.Function] | None = None
+                    ) -> LinearPropagator | NonlinearPropagator:
     """The exact propagator for an LTI plant, CVODES otherwise."""
     if isinstance(model, LinearModel):
         return LinearPropagator(model, Q, R, output_step)
-    return NonlinearPropagator(model, Q, R, output_step)
+    return NonlinearPropagator(model, Q, R, output_step, local_laws)

@@ -21,6 +21,7 @@ The plant side turns a schedule into *input laws* over time intervals: :class:`H
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -57,12 +58,15 @@ class Ramp:
 
 @dataclass(frozen=True, eq=False)
 class Feedback:
-    """u(t) = K x(t), evaluated continuously at the plant (Remark 4.1, second option)."""
+    """u(t) = K x(t), or u(t) = kappa(x(t)) for a plant-side controller ``name`` with the
+    numeric map ``fn``, evaluated continuously at the plant (Remark 4.1, second option)."""
 
-    K: Array
+    K: Array | None
+    fn: Callable[[Array], Array] | None = None
+    name: str | None = None
 
     def value(self, t: float, x: Array) -> Array:
-        return self.K @ x
+        return self.fn(x) if self.fn is not None else self.K @ x  # type: ignore[operator]
 
 
 InputLaw = Hold | Ramp | Feedback
@@ -157,21 +161,28 @@ class LocalFeedback:
 
     Parameters
     ----------
-    K : array_like, shape (m, n)
-        The local gain.
+    K : array_like, shape (m, n), or None
+        The local gain (None when ``law`` names a nonlinear local controller).
     period : float or None
         Sample-and-hold period delta_l of the plant-side controller (each sample is a plant-side
         measurement, no communication); None applies ``u = K x`` continuously.
     duration : float
         How long the schedule lasts (inf: until a newer packet arrives).
+    law : str, optional
+        Name of a nonlinear local controller kappa installed at the plant (the packet carries
+        the name, the plant its implementation), used instead of K.
     """
 
-    K: Array
+    K: Array | None
     period: float | None = None
     duration: float = math.inf
+    law: str | None = None
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "K", np.atleast_2d(np.asarray(self.K, float)))
+        if self.K is None and self.law is None:
+            raise ValueError("a local feedback needs a gain K or a named law")
+        if self.K is not None:
+            object.__setattr__(self, "K", np.atleast_2d(np.asarray(self.K, float)))
 
     @property
     def length(self) -> float:

@@ -110,6 +110,11 @@ def _sanitize(obj: Any) -> Any:
     return obj
 
 
+def _numeric(fn: Any) -> Callable[[Array], Array]:
+    """A casadi Function x -> u as a numpy map."""
+    return lambda x: np.asarray(fn(x), float).ravel()
+
+
 def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayLike,
              duration: float, *, disturbance: Disturbance | None = None,
              uplink: Channel | None = None, downlink: Channel | None = None,
@@ -174,9 +179,11 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
 
     strategy.reset()
     ledger = Ledger()
-    plant = PlantNode(model.n, model.m, ledger, timeout=timeout)
+    laws = strategy.local_laws()
+    plant = PlantNode(model.n, model.m, ledger, timeout=timeout,
+                      local_laws={k: _numeric(f) for k, f in laws.items()})
     controller = ControllerNode(strategy, ledger)
-    propagator = make_propagator(model, Qw, Rw, output_step)
+    propagator = make_propagator(model, Qw, Rw, output_step, laws)
     rec = Recorder(model.n, model.m)
     queue: list[tuple[float, int, str, StateReport | ControlPacket]] = []
     order = 0

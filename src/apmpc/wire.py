@@ -83,6 +83,10 @@ def _encode_schedule(s: object) -> bytes:
         K, m = s.values.shape
         interp = 0 if s.interpolation == "linear" else 1
         return struct.pack("<BHHB", 2, K, m, interp) + _floats(s.times) + _floats(s.values)
+    if isinstance(s, LocalFeedback) and s.law is not None:
+        name = s.law.encode()
+        return (struct.pack("<BH", 5, len(name)) + name
+                + struct.pack("<dd", _nan_if_none(s.period), s.duration))
     if isinstance(s, LocalFeedback):
         m, n = s.K.shape
         return (struct.pack("<BHH", 3, m, n) + _floats(s.K)
@@ -114,6 +118,17 @@ def _decode_schedule(r: _Reader, allowed: tuple[int, ...]) -> Any:
         return LocalFeedback(K, None if math.isnan(period) else period, duration)
     if tag == 4:
         return HoldLast()
+    if tag == 5:
+        (size,) = r.unpack("<H")
+        if r.pos + size > len(r.data):
+            raise DecodeError("message truncated")
+        try:
+            name = r.data[r.pos:r.pos + size].decode()
+        except UnicodeDecodeError as exc:
+            raise DecodeError("bad local-law name") from exc
+        r.pos += size
+        period, duration = r.unpack("<dd")
+        return LocalFeedback(None, None if math.isnan(period) else period, duration, law=name)
     raise DecodeError(f"unknown schedule tag {tag}")
 
 
@@ -181,9 +196,9 @@ def decode(data: bytes) -> StateReport | ControlPacket:
         reply_to, start, mode, flags = r.unpack("<idBB")
         if mode > 1 or flags > 1:
             raise DecodeError("bad mode or flags")
-        schedule = _decode_schedule(r, (1, 2, 3))
+        schedule = _decode_schedule(r, (1, 2, 3, 5))
         rule = _decode_rule(r)
-        fallback = _decode_schedule(r, (3, 4))
+        fallback = _decode_schedule(r, (3, 4, 5))
         cert: dict[str, Any] = {}
         if flags & 1:
             (size,) = r.unpack("<I")

@@ -69,3 +69,24 @@ def unicycle() -> InputAffineModel:
     """
     return InputAffineModel(unicycle_drift, unicycle_input_matrix, 3, 2, name="unicycle",
                             state_names=["x", "y", "theta"], input_names=["v", "omega"])
+
+
+def unicycle_local_controller(k1: float = 2.0, k2: float = 1.1) -> ca.Function:
+    """A local controller kappa(chi) for the unicycle's dual mode (Examples 4.2, 5.2).
+
+    No smooth kappa satisfies Assumption 4.2 with V_f = chi'chi: at chi = (0, y, 0), y != 0,
+    dV_f/dt = 2 x v + 2 theta omega = 0 for every input, while (4.9) asks for
+    <= -(chi'Q chi + kappa'R kappa) < 0 (Brockett's obstruction; the thesis takes its local
+    controller from [68] without stating it).  This law,
+
+        v = -k1 (x cos(theta) + y sin(theta)),   omega = -k2 theta,
+
+    gives dV_f/dt = -2 k1 (x cos(theta) + y sin(theta))^2 - 2 k2 theta^2 <= 0, so every
+    Phi = {chi'chi <= epsilon} is positively invariant, and on Phi with epsilon = 0.8 the
+    defaults keep |v| <= 2 and |omega| <= 1.  It does not steer a lateral offset to zero: it
+    converges to the set {theta = 0, x = 0}.
+    """
+    chi = ca.SX.sym("chi", 3)
+    x, y, th = chi[0], chi[1], chi[2]
+    u = ca.vertcat(-k1 * (x * ca.cos(th) + y * ca.sin(th)), -k2 * th)
+    return ca.Function("unicycle_local", [chi], [u])

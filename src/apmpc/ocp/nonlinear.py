@@ -14,17 +14,44 @@ variables tied by continuity constraints.  The input bounds hold at the nodes an
 the whole (piecewise linear) input; state bounds are imposed at the nodes.  The terminal
 constraint is V_f(x_N) = x_N' P x_N <= level_f ((4.6), (5.11)).
 
-The NLP is written in CasADi SX and solved by IPOPT (or another CasADi ``nlpsol`` plugin),
-built once per problem and warm-started from the previous solution shifted by the time that
-has elapsed.  The horizon T is a parameter, so Problem 5.1's shrinking horizon re-uses the same
-solver.  The solution carries the state, input and cumulative cost on the fine grid of all RK
-sub-steps (``OCPSolution``), so u*(t), x*(t) and int_0^t F(x*, u*) can be evaluated at any t.
+How it is solved fast (``benchmarks/ocp_unicycle.py`` has the measurements):
+
+* **Structured derivatives.**  The NLP is separable by interval, so its derivatives are built
+  from one interval's: the Jacobian of the RK4 map Phi(x_j, u_j, u_{j+1}) and the (upper
+  triangle of the) Hessian of sigma q_j - lambda_j' Phi_j, both small exact SX expressions, are
+  evaluated on all N intervals and scattered into the sparse Jacobian / Lagrangian Hessian of the
+  NLP (the slope, terminal and polytope constraints add their closed-form blocks).  IPOPT gets
+  these as its ``grad_f``, ``jac_g`` and ``hess_lag``; no AD of the full NLP graph is needed.
+* **Compiled and cached** (``jit=True``).  These functions (the N intervals as a loop, not
+  inlined) are generated as C, compiled once with the system C compiler (``$CC``, gcc, cc or
+  clang; ``-O2``) into a shared library whose name is the hash of the generated code, kept in
+  ``$APMPC_CACHE_DIR/ocp`` (default ``~/.cache/apmpc/ocp``), and loaded with
+  ``casadi.external``; a second construction of the same problem loads the library.  Without a
+  working compiler the same functions run in CasADi's virtual machine (SX, inlined).
+* **Primal-dual warm start.**  :meth:`ContinuousOCP.warm_start` shifts the previous solution's
+  states, inputs *and* multipliers (continuity constraints, bounds, slope and terminal
+  constraints) by the elapsed time; the next solve starts IPOPT from that primal-dual point
+  (``warm_start_init_point``, a small barrier parameter mu_init = 1e-6 and tiny bound pushes,
+  see ``_IPOPT_WARM``).  A warm solve that does not succeed is repeated from the same primal
+  guess with IPOPT's default initialisation, so warm starting never loses a solution the cold
+  settings would find.
+
+The horizon T is a parameter, so Problem 5.1's shrinking horizon re-uses the same solver.  The
+solution carries the state, input and cumulative cost on the fine grid of all RK sub-steps
+(``OCPSolution``), so u*(t), x*(t) and int_0^t F(x*, u*) can be evaluated at any t.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Literal
 
 import casadi as ca
@@ -36,6 +63,7 @@ from ..constraints import Constraints
 from ..errors import InfeasibleProblem, SolverFailure
 
 Parametrization = Literal["hold", "linear"]
+Derivatives = Literal["structured", "ad"]
 
 _IPOPT_DEFAULTS: dict[str, Any] = {
     "ipopt.print_level": 0,
@@ -44,8 +72,25 @@ _IPOPT_DEFAULTS: dict[str, Any] = {
     "ipopt.tol": 1e-8,
     "ipopt.max_iter": 500,
 }
+# IPOPT's own final values are the solution; CasADi need not re-evaluate the gradient of the
+# Lagrangian after the solve (it would need AD of the compiled functions).
+_IPOPT_NO_REEVAL: dict[str, Any] = {
+    "calc_lam_p": False, "calc_lam_x": False, "calc_f": False, "calc_g": False,
+    "no_nlp_grad": True,
+}
+# Options of a solve started from a shifted primal-dual solution.
+_IPOPT_WARM: dict[str, Any] = {
+    "ipopt.warm_start_init_point": "yes",
+    "ipopt.mu_init": 1e-6,
+    "ipopt.warm_start_bound_push": 1e-9,
+    "ipopt.warm_start_bound_frac": 1e-9,
+    "ipopt.warm_start_slack_bound_push": 1e-9,
+    "ipopt.warm_start_slack_bound_frac": 1e-9,
+    "ipopt.warm_start_mult_bound_push": 1e-9,
+}
 _SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
 _INFEASIBLE = {"Infeasible_Problem_Detected", "Restoration_Failed"}
+_CODE_VERSION = "1"        # bump when the generated functions change meaning
 
 
 @dataclass
@@ -70,8 +115,13 @@ class OCPSolution:
     status : str
         The solver's return status.
     iterations : int
+        Solver iterations (of every attempt, when a warm solve was repeated cold).
     solve_time : float
-        Wall time of the solver call.
+        Wall time of the solver call(s).
+    raw : dict
+        ``w`` (the NLP variables), ``lam_g``, ``lam_x`` (multipliers), ``attempts`` (the
+        solver attempts: "warm", "cold") and ``warm_duals`` (whether the first attempt started
+        from shifted multipliers).
     """
 
     cost: float
@@ -103,10 +153,116 @@ class OCPSolution:
         return np.stack([np.interp(t, self.t_fine, self.x_fine[:, i])
                          for i in range(self.x_fine.shape[1])], axis=-1)
 
+    @property
+    def value_gradient(self) -> Array:
+        """grad J*(x0): the sensitivity of the optimal cost to the initial state, from the
+        multiplier of the constraint x(0) = x0 (the first n rows of g, X_0 - x0 = 0)."""
+        n = self.x.shape[1]
+        return -np.asarray(self.raw["lam_g"][:n], float)
+
     def running_cost(self, t: float | ArrayLike) -> Array:
         """int_0^t F(x*(s), u*(s)) ds."""
         return np.interp(np.clip(np.asarray(t, float), 0.0, self.horizon), self.t_fine,
                          self.cost_fine)
+
+
+# ---- compiled code ---------------------------------------------------------------------------
+def default_cache_dir() -> Path:
+    """Where compiled OCP functions are kept: ``$APMPC_CACHE_DIR/ocp``, else
+    ``$XDG_CACHE_HOME/apmpc/ocp``, else ``~/.cache/apmpc/ocp``."""
+    base = os.environ.get("APMPC_CACHE_DIR")
+    if base:
+        return Path(base) / "ocp"
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    return (Path(xdg) if xdg else Path.home() / ".cache") / "apmpc" / "ocp"
+
+
+def _find_compiler() -> str | None:
+    for cand in (os.environ.get("CC"), "gcc", "cc", "clang"):
+        if cand and shutil.which(cand):
+            return cand
+    return None
+
+
+def _compile_functions(functions: Sequence[ca.Function], cache_dir: Path | None,
+                       flags: Sequence[str]) -> tuple[list[ca.Function], dict[str, Any]]:
+    """Generate C for ``functions``, compile it into a shared library named by the hash of the
+    code (reused when it exists) and load every function from it with ``casadi.external``."""
+    compiler = _find_compiler()
+    if compiler is None:
+        raise RuntimeError("no C compiler found ($CC, gcc, cc, clang)")
+    cg = ca.CodeGenerator("apmpc_ocp.c", {"with_header": False})
+    for fn in functions:
+        cg.add(fn)
+    source = cg.dump()
+    key = hashlib.sha256("\0".join([_CODE_VERSION, ca.__version__, compiler, *flags,
+                                    source]).encode()).hexdigest()[:24]
+    directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError:
+        directory = Path(tempfile.gettempdir()) / f"apmpc-ocp-{os.getuid()}"
+        directory.mkdir(parents=True, exist_ok=True)
+    library = directory / f"ocp-{key}.so"
+    info: dict[str, Any] = {"library": str(library), "compiler": compiler,
+                            "flags": list(flags), "cached": library.is_file(),
+                            "compile_time": 0.0}
+    if not library.is_file():
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory(dir=directory) as tmp:
+            src = Path(tmp) / "apmpc_ocp.c"
+            src.write_text(source)
+            out = Path(tmp) / library.name
+            res = subprocess.run([compiler, *flags, "-fPIC", "-shared", str(src), "-o", str(out),
+                                  "-lm"], capture_output=True, text=True, check=False)
+            if res.returncode != 0 or not out.is_file():
+                raise RuntimeError(f"{compiler} failed: {res.stderr.strip()[:500]}")
+            os.replace(out, library)                # atomic: concurrent builds are safe
+        info["compile_time"] = time.perf_counter() - t0
+    return [ca.external(fn.name(), str(library)) for fn in functions], info
+
+
+# ---- the problem -----------------------------------------------------------------------------
+class _Scatter:
+    """Triplets (row, col, k) meaning "entry (row, col) of a sparse matrix gets value k" of a
+    value vector; the matrix is M @ values with a constant 0/1 matrix M (duplicates add up)."""
+
+    def __init__(self) -> None:
+        self.rows: list[Array] = []
+        self.cols: list[Array] = []
+        self.src: list[Array] = []
+        self.values: list[Any] = []
+        self.count = 0
+
+    def add(self, rows: ArrayLike, cols: ArrayLike, value: Any, size: int | None = None,
+            src: ArrayLike | None = None) -> None:
+        """Append the entries (rows[i], cols[i]) = value[src[i]] (src defaults to 0..len-1)."""
+        rows, cols = np.atleast_1d(np.asarray(rows, int)), np.atleast_1d(np.asarray(cols, int))
+        size = rows.size if size is None else size
+        s = np.arange(rows.size) if src is None else np.asarray(src, int)
+        self.rows.append(rows)
+        self.cols.append(cols)
+        self.src.append(self.count + s)
+        self.values.append(value)
+        self.count += size
+
+    def matrix(self, shape: tuple[int, int], triu: bool = False) -> Any:
+        r = np.concatenate(self.rows) if self.rows else np.zeros(0, int)
+        c = np.concatenate(self.cols) if self.cols else np.zeros(0, int)
+        s = np.concatenate(self.src) if self.src else np.zeros(0, int)
+        if triu:
+            r, c = np.minimum(r, c), np.maximum(r, c)
+        sp = ca.Sparsity.triplet(shape[0], shape[1], r.tolist(), c.tolist())
+        if sp.nnz() == 0:
+            return None, sp
+        # position of every triplet among the nonzeros of sp (column-major)
+        colind = np.asarray(sp.colind())
+        row = np.asarray(sp.row())
+        lookup = {(int(row[k]), int(cj)): k
+                  for cj in range(shape[1]) for k in range(colind[cj], colind[cj + 1])}
+        pos = [lookup[(int(a), int(b))] for a, b in zip(r, c, strict=True)]
+        M = ca.DM.triplet(pos, s.tolist(), ca.DM.ones(len(pos)), sp.nnz(), self.count)
+        return M, sp
 
 
 class ContinuousOCP:
@@ -133,16 +289,54 @@ class ContinuousOCP:
     substeps : int
         RK4 steps per shooting interval.
     solver : str
-        CasADi nlpsol plugin (default "ipopt").
+        CasADi nlpsol plugin (default "ipopt").  The structured derivatives, the compiled code
+        and the primal-dual warm start are used with IPOPT; another plugin gets the same NLP
+        with CasADi's own derivatives.
     solver_options : dict, optional
-        Options passed to ``casadi.nlpsol`` (merged with quiet IPOPT defaults).
+        Options passed to ``casadi.nlpsol`` (merged with quiet IPOPT defaults); they apply to
+        cold and warm-started solves.
+    derivatives : {"structured", "ad"}
+        "structured" (default): the interval-wise exact derivatives described in the module
+        docstring; "ad": CasADi's AD of the whole inlined NLP (the original formulation, slower).
+    jit : bool
+        Compile the structured NLP functions to C (default True; cached, see
+        :func:`default_cache_dir`).  Falls back silently to CasADi's virtual machine when no
+        compiler is available or compilation fails (``jit_info`` says why).
+    jit_flags : sequence of str
+        Compiler flags (default ``("-O2",)``).
+    jit_cache : str or Path, optional
+        Directory of the compiled libraries (default :func:`default_cache_dir`).
+    warm_start_duals : bool
+        Warm-start the multipliers too (default True): :meth:`warm_start` shifts the previous
+        multipliers and the next solve uses IPOPT's warm-start initialisation.  False: only the
+        primal guess is shifted and IPOPT initialises as for a cold start.
+    warm_start_options : dict, optional
+        IPOPT options of warm-started solves, over ``_IPOPT_WARM`` (mu_init 1e-6, bound pushes
+        1e-9).
+
+    Attributes
+    ----------
+    jit_active : bool
+        Whether compiled code is in use.
+    jit_info : dict
+        The library, compiler, flags, whether it came from the cache, compile time, or the
+        reason compilation was skipped.
+    build_time : float
+        Wall time of the construction (including a compilation).
+    counters : dict
+        Solves, warm-started solves and warm solves repeated cold ("fallbacks").
     """
 
     def __init__(self, model: Any, Q: ArrayLike, R: ArrayLike, P: ArrayLike | None, *,
                  horizon: float, intervals: int, constraints: Constraints | None = None,
                  terminal_weight: ArrayLike | None = None, terminal_level: float | None = None,
                  parametrization: Parametrization = "hold", substeps: int = 4,
-                 solver: str = "ipopt", solver_options: dict[str, Any] | None = None):
+                 solver: str = "ipopt", solver_options: dict[str, Any] | None = None,
+                 derivatives: Derivatives = "structured", jit: bool = True,
+                 jit_flags: Sequence[str] = ("-O2",), jit_cache: str | os.PathLike | None = None,
+                 warm_start_duals: bool = True,
+                 warm_start_options: dict[str, Any] | None = None):
+        t_build = time.perf_counter()
         self.model = model
         self.n, self.m = model.n, model.m
         self.Q = np.asarray(Q, float)
@@ -153,6 +347,8 @@ class ContinuousOCP:
         self.constraints = constraints or Constraints(self.n, self.m)
         if self.constraints.du_max is not None and parametrization != "linear":
             raise ValueError("a slope bound du_max needs the piecewise-linear parametrization")
+        if derivatives not in ("structured", "ad"):
+            raise ValueError(f"derivatives must be 'structured' or 'ad', got {derivatives!r}")
         self.parametrization = parametrization
         self.substeps = int(substeps)
         self.W = (self.P if terminal_weight is None else np.asarray(terminal_weight, float))
@@ -160,29 +356,86 @@ class ContinuousOCP:
         if terminal_level is not None and self.W is None:
             raise ValueError("a terminal constraint needs a terminal weight")
         self.solver_name = solver
+        self.derivatives = derivatives if solver == "ipopt" else "ad"
         opts = dict(_IPOPT_DEFAULTS) if solver == "ipopt" else {}
         opts.update(solver_options or {})
         self.solver_options = opts
-        self._build()
-        self._warm: dict[str, Array] | None = None
+        self.warm_start_duals = bool(warm_start_duals) and solver == "ipopt"
+        self.warm_start_options = {**_IPOPT_WARM, **(warm_start_options or {})}
+        self.jit_requested = bool(jit)
+        self.jit_active = False
+        self.jit_info: dict[str, Any] = {}
+        self.counters = {"solves": 0, "warm": 0, "fallbacks": 0}
+        self._layout()
+        self._build(tuple(jit_flags), jit_cache)
+        self._warm: dict[str, Any] | None = None
+        self.build_time = time.perf_counter() - t_build
 
     # ---- construction ----------------------------------------------------------------------
-    def _build(self) -> None:
-        n, m, N, S = self.n, self.m, self.N, self.substeps
+    def _layout(self) -> None:
+        """Index maps of the NLP variables w = [vec(X); vec(U)] and constraint rows."""
+        n, m, N = self.n, self.m, self.N
+        linear = self.parametrization == "linear"
+        self._nu_nodes = nu = N + 1 if linear else N
+        self._nx, self._nu = n * (N + 1), m * nu
+        self._nz = n + (2 * m if linear else m)
+        ix = np.arange(self._nx).reshape(N + 1, n)
+        iu = self._nx + np.arange(self._nu).reshape(nu, m)
+        self._ix, self._iu = ix, iu
+        # the stage vector z_j = (x_j, u_j[, u_{j+1}]) of interval j in w
+        self._zidx = np.array([np.concatenate([ix[j], iu[j], iu[j + 1]]) if linear
+                               else np.concatenate([ix[j], iu[j]]) for j in range(N)])
+        c = self.constraints
+        rows: dict[str, slice] = {}
+        r = 0
+
+        def block(name: str, size: int) -> None:
+            nonlocal r
+            rows[name] = slice(r, r + size)
+            r += size
+
+        block("x0", n)
+        block("gap", n * N)
+        if c.du_max is not None:
+            block("slope", N)
+        if c.U is not None:
+            block("U", c.U[1].size * nu)
+        if c.X is not None:
+            block("X", c.X[1].size * N)
+        if self.terminal_level is not None:
+            block("terminal", 1)
+        self._rows, self._ng = rows, r
+        lbg, ubg = np.zeros(r), np.zeros(r)
+        if "slope" in rows:
+            lbg[rows["slope"]] = -np.inf          # ubg = (K_u h)^2 is set per solve
+        if "U" in rows:
+            lbg[rows["U"]], ubg[rows["U"]] = -np.inf, np.tile(c.U[1], nu)
+        if "X" in rows:
+            lbg[rows["X"]], ubg[rows["X"]] = -np.inf, np.tile(c.X[1], N)
+        if "terminal" in rows:
+            lbg[rows["terminal"]], ubg[rows["terminal"]] = -np.inf, self.terminal_level
+        self._lbg, self._ubg = lbg, ubg
+        lbx = np.concatenate([np.tile(c.x_min, N + 1), np.tile(c.u_min, nu)])
+        ubx = np.concatenate([np.tile(c.x_max, N + 1), np.tile(c.u_max, nu)])
+        lbx[:n], ubx[:n] = -np.inf, np.inf          # x_0 is fixed by the equality
+        self._lbx, self._ubx = lbx, ubx
+
+    def _interval(self) -> dict[str, Any]:
+        """One shooting interval in SX: RK4 on [x; cost] with u(s) = ua + (ub - ua) s / h."""
+        n, m, S = self.n, self.m, self.substeps
+        linear = self.parametrization == "linear"
         f = self.model.casadi_function
         Q, R = ca.DM(self.Q), ca.DM(self.R)
-        nu = N + 1 if self.parametrization == "linear" else N
-        X = ca.SX.sym("X", n, N + 1)
-        U = ca.SX.sym("U", m, nu)
-        x0 = ca.SX.sym("x0", n)
-        T = ca.SX.sym("T")
-        h = T / N
-
-        # one shooting interval: RK4 on [x; cost] with u(s) = ua + (ub - ua) s / h
-        xs, ua, ub, hs = ca.SX.sym("x", n), ca.SX.sym("ua", m), ca.SX.sym("ub", m), ca.SX.sym("h")
+        z = ca.SX.sym("z", self._nz)
+        hs = ca.SX.sym("h")
+        xs, ua = z[:n], z[n:n + m]
+        ub = z[n + m:] if linear else ua
         dts = hs / S
 
-        def rhs(x: ca.SX, u: ca.SX) -> tuple[ca.SX, ca.SX]:
+        def u_at(s: Any) -> Any:
+            return ua + (ub - ua) * s / hs
+
+        def rhs(x: Any, u: Any) -> tuple[Any, Any]:
             return f(x, u), ca.bilin(Q, x, x) + ca.bilin(R, u, u)
 
         xk, qk = xs, ca.SX(0)
@@ -190,10 +443,6 @@ class ContinuousOCP:
         for i in range(S):
             s0, s1 = i * dts, (i + 1) * dts
             sm = 0.5 * (s0 + s1)
-
-            def u_at(s: ca.SX) -> ca.SX:
-                return ua + (ub - ua) * s / hs
-
             k1, l1 = rhs(xk, u_at(s0))
             k2, l2 = rhs(xk + 0.5 * dts * k1, u_at(sm))
             k3, l3 = rhs(xk + 0.5 * dts * k2, u_at(sm))
@@ -202,57 +451,173 @@ class ContinuousOCP:
             qk = qk + dts / 6 * (l1 + 2 * l2 + 2 * l3 + l4)
             traj_x.append(xk)
             traj_q.append(qk)
-        self._interval = ca.Function("interval", [xs, ua, ub, hs], [xk, qk])
-        traj = ca.Function("interval_traj", [xs, ua, ub, hs],
-                           [ca.horzcat(*traj_x), ca.horzcat(*traj_q)])
-        self._fine_map = traj.map(self.N, "serial")
+        return {"z": z, "h": hs, "xe": xk, "qe": qk, "traj_x": ca.horzcat(*traj_x),
+                "traj_q": ca.horzcat(*traj_q)}
 
-        cost = ca.SX(0)
-        g, lbg, ubg = [X[:, 0] - x0], [np.zeros(n)], [np.zeros(n)]
-        for j in range(N):
-            ua_j = U[:, j]
-            ub_j = U[:, j + 1] if self.parametrization == "linear" else U[:, j]
-            xe, qe = self._interval(X[:, j], ua_j, ub_j, h)
-            cost += qe
-            g.append(X[:, j + 1] - xe)
-            lbg.append(np.zeros(n))
-            ubg.append(np.zeros(n))
-        if self.P is not None:
-            cost += ca.bilin(ca.DM(self.P), X[:, N], X[:, N])
+    def _functions(self, sym: type) -> dict[str, ca.Function]:
+        """nlp (w, p) -> (f, g), grad_f, jac_g, hess_lag (IPOPT's signatures) and fine, from the
+        interval's exact derivatives.  ``sym`` is ca.MX (a loop over the intervals, for code
+        generation) or ca.SX (everything inlined, for CasADi's virtual machine)."""
+        n, m, N = self.n, self.m, self.N
+        iv = self._interval()
+        z, hs, xe, qe = iv["z"], iv["h"], iv["xe"], iv["qe"]
+        nz = self._nz
+        lam = ca.SX.sym("lam", n)
+        sig = ca.SX.sym("sigma")
+        Jx = ca.jacobian(xe, z)
+        Jq = ca.jacobian(qe, z)
+        Hz = ca.triu(ca.hessian(sig * qe - ca.dot(lam, xe), z)[0])
+        nzs = lambda e: ca.vertcat(*e.nonzeros()) if e.nnz() else ca.SX(0, 1)  # noqa: E731
+        phi = ca.Function("apmpc_phi", [z, hs], [xe, qe])
+        dphi = ca.Function("apmpc_dphi", [z, hs], [nzs(Jx), nzs(Jq)])
+        d2phi = ca.Function("apmpc_d2phi", [z, hs, sig, lam], [nzs(Hz)])
+        traj = ca.Function("apmpc_traj", [z, hs], [iv["traj_x"], iv["traj_q"]])
+        mapped = "serial" if sym is ca.MX else None
+
+        def over_intervals(fn: ca.Function, *args: Any) -> list[Any]:
+            if mapped is None:
+                outs = [fn(*[a[:, j] if a.size2() == N else a for a in args])
+                        for j in range(N)]
+                outs = [o if isinstance(o, tuple | list) else (o,) for o in outs]
+                return [ca.horzcat(*[o[k] for o in outs]) for k in range(len(outs[0]))]
+            full = [a if a.size2() == N else ca.repmat(a, 1, N) for a in args]
+            res = fn.map(N, mapped)(*full)
+            return list(res) if isinstance(res, tuple | list) else [res]
+
+        w = sym.sym("w", self._nx + self._nu)
+        p = sym.sym("p", n + 1)
+        x0, T = p[:n], p[n]
+        h = T / N
+        Z = ca.reshape(w[self._zidx.ravel().tolist()], nz, N)
+        Xm = ca.reshape(w[:self._nx], n, N + 1)
+        Um = ca.reshape(w[self._nx:], m, self._nu_nodes)
+        XN = Xm[:, N]
         c = self.constraints
-        if c.du_max is not None:
-            for j in range(N):
-                d = U[:, j + 1] - U[:, j]
-                g.append(ca.dot(d, d) - (c.du_max * h) ** 2)
-                lbg.append([-np.inf])
-                ubg.append([0.0])
-        if c.U is not None:
-            H, hv = c.U
-            for j in range(nu):
-                g.append(ca.mtimes(ca.DM(H), U[:, j]))
-                lbg.append(np.full(hv.size, -np.inf))
-                ubg.append(hv)
-        if c.X is not None:
-            H, hv = c.X
-            for j in range(1, N + 1):
-                g.append(ca.mtimes(ca.DM(H), X[:, j]))
-                lbg.append(np.full(hv.size, -np.inf))
-                ubg.append(hv)
-        if self.terminal_level is not None:
-            g.append(ca.bilin(ca.DM(self.W), X[:, N], X[:, N]))
-            lbg.append([-np.inf])
-            ubg.append([self.terminal_level])
-        w = ca.vertcat(ca.vec(X), ca.vec(U))
-        self._nx, self._nu = n * (N + 1), m * nu
-        lbx = np.concatenate([np.tile(c.x_min, N + 1), np.tile(c.u_min, nu)])
-        ubx = np.concatenate([np.tile(c.x_max, N + 1), np.tile(c.u_max, nu)])
-        lbx[:n], ubx[:n] = -np.inf, np.inf          # x_0 is fixed by the equality
-        self._lbx, self._ubx = lbx, ubx
-        self._lbg = np.concatenate([np.atleast_1d(a) for a in lbg])
-        self._ubg = np.concatenate([np.atleast_1d(a) for a in ubg])
-        nlp = {"x": w, "p": ca.vertcat(x0, T), "f": cost, "g": ca.vertcat(*g)}
-        self._solver = ca.nlpsol("ocp", self.solver_name, nlp, self.solver_options)
-        self._nu_nodes = nu
+        rows = self._rows
+        XE, QE = over_intervals(phi, Z, h)
+        f = ca.sum2(QE)
+        if self.P is not None:
+            f += ca.bilin(ca.DM(self.P), XN, XN)
+        g = [Xm[:, 0] - x0, ca.vec(Xm[:, 1:] - XE)]
+        if "slope" in rows:
+            D = Um[:, 1:] - Um[:, :-1]
+            g.append(ca.sum1(D * D).T)
+        if "U" in rows:
+            g.append(ca.vec(ca.mtimes(ca.DM(c.U[0]), Um)))
+        if "X" in rows:
+            g.append(ca.vec(ca.mtimes(ca.DM(c.X[0]), Xm[:, 1:])))
+        if "terminal" in rows:
+            g.append(ca.bilin(ca.DM(self.W), XN, XN))
+        g = ca.vertcat(*g)
+        nw, ng = self._nx + self._nu, self._ng
+        JXv, JQv = over_intervals(dphi, Z, h)
+        zidx, ix, iu = self._zidx, self._ix, self._iu
+
+        def local(sp: ca.Sparsity) -> tuple[Array, Array]:
+            r, cc = sp.get_triplet()
+            return np.asarray(r, int), np.asarray(cc, int)
+
+        # gradient of f
+        sc = _Scatter()
+        _, jq_c = local(Jq.sparsity())
+        sc.add(np.zeros(N * jq_c.size), zidx[:, jq_c].ravel(), ca.vec(JQv))
+        if self.P is not None:
+            sc.add(np.zeros(n), ix[N], 2 * ca.mtimes(ca.DM(self.P), XN))
+        M, sp = sc.matrix((1, nw))
+        grad = ca.densify(ca.sparsity_cast(ca.mtimes(M, ca.vertcat(*sc.values)), sp).T)
+        # Jacobian of g
+        sc = _Scatter()
+        r0 = rows["gap"].start
+        sc.add(np.arange(n), ix[0], ca.DM.ones(n))
+        jx_r, jx_c = local(Jx.sparsity())
+        sc.add((r0 + n * np.arange(N)[:, None] + jx_r).ravel(), zidx[:, jx_c].ravel(),
+               -ca.vec(JXv))
+        sc.add(r0 + np.arange(n * N), ix[1:].ravel(), ca.DM.ones(n * N))
+        if "slope" in rows:
+            rs = rows["slope"].start + np.repeat(np.arange(N), m)
+            sc.add(rs, iu[1:].ravel(), ca.vec(2 * D))
+            sc.add(rs, iu[:-1].ravel(), ca.vec(-2 * D))
+        for name, poly, idx in (("U", c.U, iu), ("X", c.X, ix[1:])):
+            if name in rows:
+                H = np.asarray(poly[0], float)
+                hr, hc = np.nonzero(H)
+                k = H.shape[0]
+                blocks = np.arange(idx.shape[0])
+                sc.add((rows[name].start + k * blocks[:, None] + hr).ravel(),
+                       idx[:, hc].ravel(), ca.DM(np.tile(H[hr, hc], idx.shape[0])))
+        if "terminal" in rows:
+            sc.add(np.full(n, rows["terminal"].start), ix[N],
+                   2 * ca.mtimes(ca.DM(self.W), XN))
+        M, sp = sc.matrix((ng, nw))
+        jac = ca.sparsity_cast(ca.mtimes(M, ca.vertcat(*sc.values)), sp)
+        # Hessian of the Lagrangian (upper triangle)
+        lam_f = sym.sym("lam_f")
+        lam_g = sym.sym("lam_g", ng)
+        LG = ca.reshape(lam_g[rows["gap"]], n, N)
+        (HV,) = over_intervals(d2phi, Z, h, lam_f, LG)
+        sc = _Scatter()
+        h_r, h_c = local(Hz.sparsity())
+        if h_r.size:
+            sc.add(zidx[:, h_r].ravel(), zidx[:, h_c].ravel(), ca.vec(HV))
+        if "slope" in rows:
+            mu2 = ca.vec(ca.repmat(2 * lam_g[rows["slope"]].T, m, 1))    # (m N): 2 mu_j
+            a, b = iu[:-1].ravel(), iu[1:].ravel()
+            sc.add(np.concatenate([a, b, a]), np.concatenate([a, b, b]), ca.vertcat(mu2, -mu2),
+                   size=2 * m * N, src=np.concatenate([np.arange(m * N), np.arange(m * N),
+                                                       m * N + np.arange(m * N)]))
+        if self.P is not None or "terminal" in rows:
+            tr, tc = np.triu_indices(n)
+            term = 0
+            if self.P is not None:
+                term = term + 2 * lam_f * ca.DM(self.P[tr, tc])
+            if "terminal" in rows:
+                term = term + 2 * lam_g[rows["terminal"].start] * ca.DM(self.W[tr, tc])
+            sc.add(ix[N][tr], ix[N][tc], term)
+        M, sp = sc.matrix((nw, nw), triu=True)
+        hess = (ca.sparsity_cast(ca.mtimes(M, ca.vertcat(*sc.values)), sp) if M is not None
+                else sym(sp))
+        TX, TQ = over_intervals(traj, Z, h)
+        return {
+            "nlp": ca.Function("apmpc_nlp", [w, p], [f, g], ["x", "p"], ["f", "g"]),
+            "grad_f": ca.Function("apmpc_grad_f", [w, p], [f, grad], ["x", "p"],
+                                  ["f", "grad_f_x"]),
+            "jac_g": ca.Function("apmpc_jac_g", [w, p], [g, jac], ["x", "p"],
+                                 ["g", "jac_g_x"]),
+            "hess_lag": ca.Function("apmpc_hess_lag", [w, p, lam_f, lam_g], [hess],
+                                    ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]),
+            "fine": ca.Function("apmpc_fine", [w, p], [TX, TQ]),
+            "_sx": (w, p, f, g) if sym is ca.SX else None,
+        }
+
+    def _build(self, jit_flags: tuple[str, ...], jit_cache: Any) -> None:
+        fns: dict[str, Any] | None = None
+        if self.derivatives == "structured" and self.jit_requested:
+            try:
+                names = ("nlp", "grad_f", "jac_g", "hess_lag", "fine")
+                mx = self._functions(ca.MX)
+                compiled, info = _compile_functions([mx[k] for k in names], jit_cache,
+                                                    jit_flags)
+                fns = dict(zip(names, compiled, strict=True))
+                self.jit_active, self.jit_info = True, info
+            except Exception as exc:   # no compiler, unwritable cache, ...: run uncompiled
+                self.jit_info = {"error": f"{type(exc).__name__}: {exc}"}
+        elif self.jit_requested:
+            self.jit_info = {"error": "compiled code needs derivatives='structured' and IPOPT"}
+        if fns is None:
+            fns = self._functions(ca.SX)
+        self._fine_fn = fns["fine"]
+        if self.derivatives == "ad":
+            w, p, f, g = fns["_sx"]
+            nlp = {"x": w, "p": p, "f": f, "g": g}
+            self._solver = ca.nlpsol("ocp", self.solver_name, nlp, self.solver_options)
+            self._solver_warm = None
+            return
+        opts = {**self.solver_options, **_IPOPT_NO_REEVAL, "grad_f": fns["grad_f"],
+                "jac_g": fns["jac_g"], "hess_lag": fns["hess_lag"]}
+        self._solver = ca.nlpsol("ocp", "ipopt", fns["nlp"], opts)
+        self._solver_warm = (ca.nlpsol("ocp_warm", "ipopt", fns["nlp"],
+                                       {**opts, **self.warm_start_options})
+                             if self.warm_start_duals else None)
 
     @property
     def num_variables(self) -> int:
@@ -270,9 +635,51 @@ class ContinuousOCP:
         U = np.clip(U, self.constraints.u_min, self.constraints.u_max)
         return X, U
 
+    @staticmethod
+    def _shift(values: Array, shift: float, tail: float | None = None) -> Array:
+        """values[i + shift] along axis 0 (linear interpolation; beyond the end: the last
+        value, or ``tail``)."""
+        k = values.shape[0]
+        pos = np.arange(k) + shift
+        i0 = np.clip(np.floor(pos).astype(int), 0, k - 1)
+        i1 = np.minimum(i0 + 1, k - 1)
+        a = np.clip(pos - i0, 0.0, 1.0)
+        if values.ndim > 1:
+            a = a[:, None]
+        out = (1 - a) * values[i0] + a * values[i1]
+        if tail is not None:
+            out[pos > k - 1] = tail
+        return out
+
+    def _shift_duals(self, solution: OCPSolution, shift: float) -> dict[str, Array] | None:
+        lam_g = solution.raw.get("lam_g")
+        lam_x = solution.raw.get("lam_x")
+        if (lam_g is None or lam_x is None or lam_g.size != self._ng
+                or lam_x.size != self.num_variables):
+            return None
+        n, m, N, rows = self.n, self.m, self.N, self._rows
+        lg, lx = np.array(lam_g, float), np.array(lam_x, float)
+        # node co-states: row block "x0" is node 0, gap j is node j + 1
+        costate = np.vstack([lg[rows["x0"]], lg[rows["gap"]].reshape(N, n)])
+        costate = self._shift(costate, shift)
+        lg[rows["x0"]] = costate[0]
+        lg[rows["gap"]] = costate[1:].ravel()
+        if "slope" in rows:                        # the held tail has slope 0: inactive
+            lg[rows["slope"]] = self._shift(lg[rows["slope"]], shift, tail=0.0)
+        if "U" in rows:
+            blk = lg[rows["U"]].reshape(self._nu_nodes, -1)
+            lg[rows["U"]] = self._shift(blk, shift).ravel()
+        if "X" in rows:
+            blk = lg[rows["X"]].reshape(N, -1)
+            lg[rows["X"]] = self._shift(blk, shift).ravel()
+        lx[:self._nx] = self._shift(lx[:self._nx].reshape(N + 1, n), shift).ravel()
+        lx[:n] = 0.0
+        lx[self._nx:] = self._shift(lx[self._nx:].reshape(self._nu_nodes, m), shift).ravel()
+        return {"lam_g": lg, "lam_x": lx}
+
     def warm_start(self, solution: OCPSolution, elapsed: float) -> None:
         """Use ``solution`` shifted by ``elapsed`` as the next initial guess (the tail is held
-        at its last value)."""
+        at its last value); with ``warm_start_duals`` its multipliers are shifted too."""
         T = solution.horizon
         h = T / self.N
         tn = np.minimum(np.arange(self.N + 1) * h + elapsed, T)
@@ -282,10 +689,20 @@ class ContinuousOCP:
         else:
             U = solution.input_at(np.minimum(np.arange(self.N) * h + elapsed, T))
         self._warm = {"X": X, "U": U}
+        if self.warm_start_duals:
+            duals = self._shift_duals(solution, elapsed / h)
+            if duals is not None:
+                self._warm.update(duals)
 
     def reset(self) -> None:
         """Forget the warm start."""
         self._warm = None
+
+    def _call(self, solver: ca.Function, args: dict[str, Any]) -> tuple[dict, dict, float]:
+        t0 = time.perf_counter()
+        out = solver(**args)
+        elapsed = time.perf_counter() - t0
+        return out, solver.stats(), elapsed
 
     def solve(self, x0: ArrayLike, horizon: float | None = None) -> OCPSolution:
         """Solve from x(t_k) = x0 over the horizon T (default the constructor's).
@@ -300,18 +717,41 @@ class ContinuousOCP:
         """
         x0 = np.asarray(x0, float)
         T = self.horizon if horizon is None else float(horizon)
-        if self._warm is not None:
-            X, U = self._warm["X"].copy(), self._warm["U"].copy()
+        warm = self._warm
+        if warm is not None:
+            X, U = warm["X"].copy(), warm["U"].copy()
             X[0] = x0
         else:
             X, U = self._initial_guess(x0)
         w0 = np.concatenate([X.ravel(), U.ravel()])
-        t0 = time.perf_counter()
-        out = self._solver(x0=w0, p=np.concatenate([x0, [T]]), lbx=self._lbx, ubx=self._ubx,
-                           lbg=self._lbg, ubg=self._ubg)
-        elapsed = time.perf_counter() - t0
-        stats = self._solver.stats()
-        status = str(stats.get("return_status", "unknown"))
+        ubg = self._ubg
+        if "slope" in self._rows:
+            ubg = ubg.copy()
+            ubg[self._rows["slope"]] = (self.constraints.du_max * T / self.N) ** 2
+        args = {"x0": w0, "p": np.concatenate([x0, [T]]), "lbx": self._lbx, "ubx": self._ubx,
+                "lbg": self._lbg, "ubg": ubg}
+        attempts: list[str] = []
+        iterations, solve_time = 0, 0.0
+        self.counters["solves"] += 1
+        use_duals = (warm is not None and "lam_g" in warm and self._solver_warm is not None)
+        status = "unknown"
+        if use_duals:
+            self.counters["warm"] += 1
+            out, stats, dt = self._call(self._solver_warm,
+                                        {**args, "lam_g0": warm["lam_g"], "lam_x0": warm["lam_x"]})
+            attempts.append("warm")
+            iterations += int(stats.get("iter_count", 0))
+            solve_time += dt
+            status = str(stats.get("return_status", "unknown"))
+            if not (stats.get("success", False) or status in _SUCCESS):
+                self.counters["fallbacks"] += 1
+                use_duals = False
+        if not use_duals:
+            out, stats, dt = self._call(self._solver, args)
+            attempts.append("cold" if warm is None else "primal-warm")
+            iterations += int(stats.get("iter_count", 0))
+            solve_time += dt
+            status = str(stats.get("return_status", "unknown"))
         if status in _INFEASIBLE:
             raise InfeasibleProblem(f"the OCP has no solution at this state ({status}): the "
                                     f"terminal set may not be reachable within T = {T:g}")
@@ -319,22 +759,21 @@ class ContinuousOCP:
             raise SolverFailure(f"{self.solver_name} returned '{status}'")
         w = np.asarray(out["x"]).ravel()
         X, U = self._unpack(w)
-        t_fine, x_fine, c_fine = self._fine(X, U, T)
+        t_fine, x_fine, c_fine = self._fine(w, x0, T)
         return OCPSolution(cost=float(out["f"]), horizon=T, nodes=np.linspace(0.0, T, self.N + 1),
                            x=X, u=U, t_fine=t_fine, x_fine=x_fine, cost_fine=c_fine,
                            parametrization=self.parametrization, status=status,
-                           iterations=int(stats.get("iter_count", -1)), solve_time=elapsed,
+                           iterations=iterations, solve_time=solve_time,
                            raw={"w": w, "lam_g": np.asarray(out["lam_g"]).ravel(),
-                                "lam_x": np.asarray(out["lam_x"]).ravel()})
+                                "lam_x": np.asarray(out["lam_x"]).ravel(),
+                                "attempts": attempts, "warm_duals": attempts[0] == "warm"})
 
-    def _fine(self, X: Array, U: Array, T: float) -> tuple[Array, Array, Array]:
+    def _fine(self, w: Array, x0: Array, T: float) -> tuple[Array, Array, Array]:
         N, S, n = self.N, self.substeps, self.n
-        h = T / N
-        UB = U[1:] if self.parametrization == "linear" else U
-        tx, tq = self._fine_map(X[:-1].T, U[:N].T, UB.T, h)
+        tx, tq = self._fine_fn(w, np.concatenate([x0, [T]]))
         tx = np.asarray(tx).reshape(n, N, S + 1)     # (state, interval, sub-step)
         tq = np.asarray(tq).reshape(N, S + 1)
-        x_fine = np.vstack([X[:1], tx[:, :, 1:].transpose(1, 2, 0).reshape(N * S, n)])
+        x_fine = np.vstack([w[:n][None, :], tx[:, :, 1:].transpose(1, 2, 0).reshape(N * S, n)])
         acc = np.concatenate([[0.0], np.cumsum(tq[:, -1])[:-1]])
         c_fine = np.concatenate([[0.0], (acc[:, None] + tq[:, 1:]).ravel()])
         t_fine = np.linspace(0.0, T, N * S + 1)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from .._validation import choice, positive_int, positive_scalar
 from ..errors import InputError
 from ..models import LinearModel
@@ -161,4 +163,75 @@ register(StrategyInfo(
           "set_method": "\"outside-in\" (the iteration (3.31) from X, default) or "
                         "\"inside-out\" (from a lambda-contractive seed)"},
     build=_build_contractive_set,
+))
+
+
+def _build_adaptive_samples(ctx: BuildContext) -> Strategy:
+    from ..lipschitz import chapter4_constants
+    from ..models.plants import unicycle_local_controller
+    from .adaptive_samples import CONSTANT_NAMES, AdaptiveSamples
+    horizon = ctx.value("horizon", positive_scalar, required=True)
+    terminal = ctx.continuous_terminal(decrease=1.0, convention="x'Px <= epsilon")
+    given = {k: ctx.controller[k] for k in CONSTANT_NAMES if k in ctx.controller}
+    constants: dict = dict(given)
+    record: dict = {"given": sorted(given)}
+    if not all(k in given for k in ("L_phi", "L_G", "L_F", "L_Vf")):
+        region = ctx.value("region")
+        if region is None and not np.all(np.isfinite(ctx.constraints.x_min)
+                                         & np.isfinite(ctx.constraints.x_max)):
+            raise InputError("the Lipschitz constants of (4.17) are bounded over a state box: "
+                             "give region = {x_min = [...], x_max = [...]} (or the constants "
+                             "L_phi, L_G, L_F, L_Vf)", key="[controller] region")
+        computed = chapter4_constants(ctx.model, ctx.Q, terminal.P, ctx.constraints, horizon,
+                                      region)
+        record["computed"] = computed
+        for k in CONSTANT_NAMES:
+            constants.setdefault(k, computed[k])
+        if "L_J" not in given:
+            constants.pop("L_J", None)       # recomputed from the (possibly given) others
+    law = ctx.value("local_law")
+    local_law = None
+    if law is not None:
+        if law != "unicycle":
+            raise InputError("the built-in local law is \"unicycle\" "
+                             "(apmpc.models.plants.unicycle_local_controller)",
+                             key="[controller] local_law")
+        local_law = unicycle_local_controller()
+    options = ctx.value("solver_options", default={})
+    strategy = AdaptiveSamples(
+        ctx.model, ctx.Q, ctx.R, horizon=horizon,
+        delta=ctx.value("delta", positive_scalar, required=True), constraints=ctx.constraints,
+        terminal=terminal, constants=constants, N=ctx.value("N", None, 1),
+        sigma=ctx.value("sigma", None, 0.9), local_mode=ctx.value("local_mode", None, "plant"),
+        delta_l=ctx.value("delta_l"), tau_d=ctx.value("tau_d", None, ctx.delay_bound),
+        w_max=ctx.value("w_max", None, ctx.disturbance.get("bound", 0.0)
+                        if str(ctx.disturbance.get("norm", "2")) == "2"
+                        and ctx.disturbance.get("bound") != "auto" else 0.0),
+        adaptive_K_u=ctx.value("adaptive_K_u", None, False), local_law=local_law,
+        grid=ctx.value("grid", None, 1e-3),
+        ocp_options={"substeps": ctx.value("substeps", positive_int, 4),
+                     "solver": ctx.value("solver", default="ipopt"),
+                     "solver_options": options})
+    strategy.constants_record = record
+    return strategy
+
+
+register(StrategyInfo(
+    name="adaptive-samples", aliases=("alg4.2",),
+    summary="Algorithm 4.2: continuous-time OCP (Problem 4.1), N samples with hold intervals "
+            "from Algorithm 4.1 and the self-triggered condition (4.26)",
+    keys={"horizon": "prediction horizon T_p", "delta": "grid of the OCP",
+          "N": "samples per packet (default 1)", "sigma": "margin of (4.26), 0 < sigma < 1",
+          "local_mode": "dual mode: \"plant\" (kappa at the plant, default) or \"network\"",
+          "delta_l": "period of kappa over the network", "tau_d": "delay bound of Remark 4.4",
+          "w_max": "disturbance bound of Remark 4.5",
+          "adaptive_K_u": "use Remark 4.3's K_u*(t_k)", "region": "state box of the constants",
+          "L_phi": "Lipschitz constant of phi (4.2)", "L_G": "bound on ||g(x)||",
+          "L_F": "Lipschitz constant of F", "L_Vf": "Lipschitz constant of V_f",
+          "L_J": "Lipschitz constant of J* (default (4.17))",
+          "local_law": "\"unicycle\": the unicycle's local controller",
+          "grid": "resolution of Algorithm 4.1's search (default 1e-3)",
+          **{k: v for k, v in _NONLINEAR_OCP_KEYS.items() if k in ("substeps", "solver",
+                                                                  "solver_options")}},
+    build=_build_adaptive_samples,
 ))

@@ -93,6 +93,11 @@ class Strategy(ABC):
         """Every parameter of the strategy as resolved (for results)."""
         return {}
 
+    def local_laws(self) -> dict[str, Any]:
+        """Nonlinear local controllers the plant must have installed, by name (casadi
+        Functions x -> u); empty for strategies whose local controller is u = K x."""
+        return {}
+
     def infeasible_start_hint(self) -> tuple[str, str]:
         """(scenario key, advice) reported when the first decision is infeasible."""
         return "[controller] horizon", "try a longer horizon or a smaller initial state"

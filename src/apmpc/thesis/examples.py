@@ -48,15 +48,23 @@ P_F_PRINTED = [[29.9, 38.3, 139.0, 89.6], [38.3, 85.0, 320.0, 207.0],
 EXAMPLE_4_1: dict[str, Any] = {
     "name": "example-4.1",
     "description": "Cart-pendulum (4.43), l = 3, |u| <= 10, Q = I4, R = 0.1, T_p = 10, "
-                   "P_f (4.44), epsilon = 0.43, epsilon_f = 0.2, K_u = 1.0; the continuous-time "
-                   "OCP of Problem 4.1 on a grid of 0.1 with a piecewise-linear input.",
+                   "K_u = 1.0, sigma = 0.9, N = 1; the continuous-time OCP of Problem 4.1 on a "
+                   "grid of 0.1 with a piecewise-linear input.  The printed P_f (4.44) violates "
+                   "Assumption 4.2 for this plant (residual eigenvalue +7028), so K is the LQR "
+                   "gain and P solves A_K'P + P A_K = -2 (Q + K'RK); epsilon = 4.0 (<= 4.18, the "
+                   "largest with K x in U) and epsilon_f = 1.86 keep the printed ratio 0.2/0.43.",
     "plant": {"model": "cart-pendulum", "parameters": {"m": 1.0, "M": 5.0, "l": 3.0, "g": 9.8}},
     "constraints": {"u_min": [-10.0], "u_max": [10.0], "du_max": 1.0},
     "cost": {"Q": [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]], "R": [[0.1]]},
-    "terminal": {"P": P_F_PRINTED, "epsilon": 0.43, "epsilon_f": 0.2},
+    "terminal": {"epsilon": 4.0, "epsilon_f": 1.86},
     "controller": {"strategy": "periodic", "ocp": "continuous", "horizon": 10.0, "delta": 0.1},
     "simulation": {"x0": [1.0, 0.0, 0.0, 0.0], "duration": 30.0},
 }
+
+ALG_4_2_EX_4_1 = {"controller.strategy": "adaptive-samples", "controller.ocp": None,
+                  "controller.N": 1, "controller.sigma": 0.9,
+                  "controller.region": {"x_min": [-1.5, -1.0, -0.3, -0.6],
+                                        "x_max": [1.5, 1.0, 0.3, 0.6]}}
 
 # Example 4.2: the unicycle (4.45).
 EXAMPLE_4_2: dict[str, Any] = {
@@ -72,6 +80,11 @@ EXAMPLE_4_2: dict[str, Any] = {
     "controller": {"strategy": "periodic", "horizon": 6.0, "delta": 0.1},
     "simulation": {"x0": [-10.0, -5.0, math.pi / 2], "duration": 20.0},
 }
+
+ALG_4_2_EX_4_2 = {"controller.strategy": "adaptive-samples", "controller.N": 1,
+                  "controller.sigma": 0.99, "controller.local_law": "unicycle",
+                  "controller.region": {"x_min": [-11.0, -6.0, -3.2],
+                                        "x_max": [1.0, 1.0, 3.2]}}
 
 # Example 3.3: the contractive sets of the spring-mass-damper (Fig. 3.11).
 EXAMPLE_3_3: dict[str, Any] = {

@@ -1,0 +1,219 @@
+"""Algorithm 4.1: choosing the N hold intervals delta_1*, ..., delta_N* of the self-triggered
+condition (4.26) (Section 4.3).
+
+Given the optimal trajectory of Problem 4.1 at t_k, the right-hand side of (4.26) is
+
+    R(t) = sigma / L_J * int_{t_k}^{t_k + t} F(x*(s), u*(s)) ds,
+
+and the left-hand side is the bound E_x on ||x*(t) - x(t)|| when the samples u*(t_k),
+u*(t_k + delta_1), ... are held (Lemmas 4.3-4.4):
+
+    h_x(t) = 2 K_u L_G / L_phi^2 (e^{L_phi t} - 1) - 2 K_u L_G / L_phi t              (4.24)
+    E_x(delta_1) = h_x(delta_1)
+    E_x(delta_1..delta_n) = E_x(delta_1..delta_{n-1}) e^{L_phi delta_n} + h_x(delta_n)  (4.23)
+
+plus, with a disturbance ||w|| <= w_max (Remark 4.5), w_max / L_phi (e^{L_phi Delta_n} - 1).
+Algorithm 4.1: tau_n is the time after t_k + Delta_{n-1} at which (4.26) would fail if the next
+sample were held to the end; for n < N the n-th interval is the maximiser of (4.33), the root
+delta_n* in (0, tau_n) of e^{L_phi (tau_n - delta)} = 1 / (1 - L_phi delta) (4.31, Lemma 4.5);
+the last interval is tau_N.  The next transmission is t_{k+1} = t_k + sum_n delta_n* (4.27).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+from scipy.optimize import brentq
+
+
+def h_x(t: float | np.ndarray, K_u: float, L_G: float, L_phi: float) -> float | np.ndarray:
+    """(4.24): the error bound of one sample held for t (Lemma 4.3).  For L_phi -> 0 it tends to
+    K_u L_G t^2 (the bound of a drift-free plant)."""
+    t = np.asarray(t, float)
+    c = 2.0 * K_u * L_G
+    if L_phi * float(np.max(t, initial=0.0)) < 1e-6:
+        return c * (t * t / 2.0 + L_phi * t ** 3 / 6.0)
+    return c / L_phi ** 2 * np.expm1(L_phi * t) - c / L_phi * t
+
+
+def error_bound(deltas: list[float] | np.ndarray, K_u: float, L_G: float, L_phi: float,
+                w_max: float = 0.0) -> float:
+    """E_x(delta_1, ..., delta_n) of (4.23), plus Remark 4.5's disturbance term."""
+    E = 0.0
+    for d in deltas:
+        E = E * math.exp(L_phi * d) + float(h_x(d, K_u, L_G, L_phi))
+    total = float(np.sum(deltas))
+    return E + disturbance_term(total, w_max, L_phi)
+
+
+def error_bound_at(s: float | ArrayLike, deltas: list[float] | np.ndarray, K_u: float,
+                   L_G: float, L_phi: float, w_max: float = 0.0) -> np.ndarray:
+    """The bound on ||x(t_k + s) - x*(t_k + s)|| at any s in [0, Delta_N] while the samples
+    are held for deltas: (4.23) up to the sample that is active at s, then (4.24) for the part
+    of its interval that has elapsed (Lemma 4.4), plus Remark 4.5's disturbance term."""
+    s = np.atleast_1d(np.asarray(s, float))
+    ends = np.cumsum(deltas)
+    starts = ends - np.asarray(deltas, float)
+    E_start = np.zeros(len(ends))           # E_x at the start of each interval
+    for n in range(1, len(ends)):
+        E_start[n] = error_bound(deltas[:n], K_u, L_G, L_phi)
+    idx = np.clip(np.searchsorted(ends, s, side="left"), 0, len(ends) - 1)
+    r = s - starts[idx]
+    out = E_start[idx] * np.exp(L_phi * r) + h_x(r, K_u, L_G, L_phi)
+    return out + np.array([disturbance_term(float(v), w_max, L_phi) for v in s])
+
+
+def disturbance_term(total: float, w_max: float, L_phi: float) -> float:
+    """w_max / L_phi (e^{L_phi Delta} - 1) of Remark 4.5 (w_max Delta for L_phi -> 0)."""
+    if w_max <= 0.0:
+        return 0.0
+    return w_max * total if L_phi * total < 1e-9 else w_max / L_phi * math.expm1(L_phi * total)
+
+
+def optimal_split(tau: float, L_phi: float) -> float:
+    """delta* in (0, tau) maximising (4.33), (2 K_u L_G / L_phi) delta (e^{L_phi (tau - delta)}
+    - 1): the root of (4.31), found by a bracketing root finder (Lemma 4.5).  For
+    L_phi -> 0 the maximiser is tau / 2."""
+    if tau <= 0.0:
+        raise ValueError("tau must be positive")
+    if L_phi * tau < 1e-8:
+        return 0.5 * tau
+
+    # with y = -log(1 - L_phi delta), (4.31) reads k(y) = L_phi tau - 1 + e^{-y} - y = 0; k
+    # decreases from L_phi tau > 0 at y = 0 to e^{-L_phi tau} - 1 < 0 at y = L_phi tau, and
+    # delta = (1 - e^{-y}) / L_phi stays accurate when delta is within rounding of 1 / L_phi
+    a = L_phi * tau
+
+    def k(y: float) -> float:
+        return a - 1.0 + math.exp(-y) - y
+
+    y = brentq(k, 0.0, a, xtol=1e-15 * a, rtol=8 * np.finfo(float).eps)
+    return -math.expm1(-y) / L_phi
+
+
+@dataclass
+class Intervals:
+    """The result of Algorithm 4.1 at t_k.
+
+    Attributes
+    ----------
+    deltas : list of float
+        delta_1*, ..., delta_N* (fewer when the horizon ends first).
+    taus : list of float
+        tau_1, ..., tau_N.
+    error_bound : float
+        E_x (or E_x-hat with a disturbance) at t_{k+1} = t_k + sum(deltas).
+    rhs : float
+        R(sum(deltas)), the right-hand side of (4.26) there.
+    capped : bool
+        Whether the horizon limit (T_p, or T_p - tau_d by Remark 4.4) shortened the last
+        interval.
+    """
+
+    deltas: list[float]
+    taus: list[float]
+    error_bound: float
+    rhs: float
+    capped: bool
+
+    @property
+    def total(self) -> float:
+        return float(np.sum(self.deltas))
+
+
+def first_violation(E_prev: float, start: float, R: Callable[[np.ndarray], np.ndarray],
+                    K_u: float, L_G: float, L_phi: float, t_max: float, *,
+                    w_max: float = 0.0, grid: float = 1e-3) -> tuple[float, bool]:
+    """tau: the smallest s > 0 with E_prev e^{L_phi s} + h_x(s) (+ Remark 4.5) >= R(start + s),
+    i.e. where (4.26) fails when one sample is held from t_k + start; capped at t_max - start.
+
+    The crossing is located on a grid of step ``grid`` and refined by bisection.
+
+    Returns
+    -------
+    tau : float
+    capped : bool
+        True when no violation occurs before t_max.
+    """
+    span = t_max - start
+    if span <= 0:
+        return 0.0, True
+    s = np.linspace(0.0, span, max(math.ceil(span / grid), 2) + 1)
+
+    def lhs(v: np.ndarray) -> np.ndarray:
+        val = E_prev * np.exp(L_phi * v) + h_x(v, K_u, L_G, L_phi)
+        if w_max > 0:
+            tot = start + v
+            val = val + (w_max * tot if L_phi * t_max < 1e-9
+                         else w_max / L_phi * np.expm1(L_phi * tot))
+        return val
+
+    def gap(v: float) -> float:
+        return float(lhs(np.array(v)) - R(np.array(start + v)))
+
+    gaps = lhs(s) - R(start + s)
+    bad = np.nonzero(gaps[1:] >= 0.0)[0]
+    if bad.size == 0:
+        return span, True
+    j = int(bad[0]) + 1
+    lo, hi = float(s[j - 1]), float(s[j])
+    if j == 1:
+        # the crossing lies in the first cell; with very conservative constants it can be many
+        # orders of magnitude below the grid, so bracket it geometrically first
+        lo = hi
+        while gap(lo) >= 0.0:
+            hi, lo = lo, 0.5 * lo
+            if lo < 1e-300:
+                return 0.0, False
+    if gap(lo) >= 0.0:
+        return lo, False
+    root = brentq(gap, lo, hi, xtol=1e-14 * hi, rtol=8 * np.finfo(float).eps)
+    # an s just below the root where (4.26) still holds strictly (lo always does)
+    for cand in (root, root * (1.0 - 1e-12)):
+        if gap(cand) < 0.0:
+            return cand, False
+    return lo, False
+
+
+def choose_intervals(N: int, R: Callable[[np.ndarray], np.ndarray], K_u: float, L_G: float,
+                     L_phi: float, t_max: float, *, w_max: float = 0.0,
+                     grid: float = 1e-3) -> Intervals:
+    """Algorithm 4.1 for N samples (see the module docstring).
+
+    Parameters
+    ----------
+    N : int
+        Number of samples to transmit.
+    R : callable
+        s -> R(s), the right-hand side of (4.26) at t_k + s (vectorised).
+    K_u, L_G, L_phi : float
+        The slope bound and the constants of Assumption 4.1.
+    t_max : float
+        Latest allowed t_{k+1} - t_k (T_p, or T_p - tau_d for Remark 4.4's (4.35)).
+    w_max : float
+        Disturbance bound of Remark 4.5 (2-norm).
+    grid : float
+        Resolution of the search for each tau_n.
+    """
+    deltas: list[float] = []
+    taus: list[float] = []
+    E_prev, start, capped = 0.0, 0.0, False
+    for n in range(1, N + 1):
+        tau, capped = first_violation(E_prev, start, R, K_u, L_G, L_phi, t_max,
+                                      w_max=w_max, grid=grid)
+        taus.append(tau)
+        if tau <= 0.0:
+            break
+        d = tau if (n == N or capped) else optimal_split(tau, L_phi)
+        deltas.append(d)
+        E_prev = E_prev * math.exp(L_phi * d) + float(h_x(d, K_u, L_G, L_phi))
+        start += d
+        if capped:
+            break
+    total = float(np.sum(deltas))
+    return Intervals(deltas, taus, E_prev + disturbance_term(total, w_max, L_phi),
+                     float(R(np.array(total))), capped)
