@@ -3,6 +3,8 @@ plant, its constraints on the unicycle, warm starts, and Theorem 2.2 along a clo
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -101,3 +103,127 @@ def test_given_terminal_region_without_gain_is_taken_as_given() -> None:
     res = simulate(unicycle(), mpc, [-10.0, -5.0, np.pi / 2], 8.0)
     assert res.completed and not res.failures
     assert res.metrics["terminal_entry_time"] is not None
+
+
+# ---- the fast formulation: structured derivatives, compiled code, primal-dual warm start -------
+UNICYCLE_CONS = Constraints(3, 2, u_min=[-2, -1], u_max=[2, 1], du_max=1.5)
+
+
+def unicycle_problem(**options) -> ContinuousOCP:
+    return ContinuousOCP(unicycle(), np.eye(3), np.eye(2), np.eye(3), horizon=6.0,
+                         intervals=60, constraints=UNICYCLE_CONS, terminal_level=0.4,
+                         parametrization="linear", **options)
+
+
+@pytest.mark.parametrize("parametrization", ["hold", "linear"])
+def test_structured_derivatives_are_casadis_ad(parametrization: str) -> None:
+    """The interval-wise gradient, constraint Jacobian and Lagrangian Hessian, scattered into
+    the NLP's sparse matrices, equal CasADi's AD of the inlined NLP -- with every kind of
+    constraint row (x0, continuity, slope, polytopic U and X, terminal)."""
+    cons = Constraints(3, 2, u_min=[-2, -1], u_max=[2, 1], x_min=[-20, -20, -10],
+                       x_max=[20, 20, 10], U=([[1.0, 1.0], [1.0, -0.5]], [2.5, 2.0]),
+                       X=([[1.0, 0.0, 0.3]], [15.0]),
+                       du_max=1.5 if parametrization == "linear" else None)
+    P = np.array([[2.0, 0.3, 0.0], [0.3, 1.0, 0.1], [0.0, 0.1, 1.5]])
+    ocp = ContinuousOCP(unicycle(), np.diag([1.0, 2.0, 0.5]), np.diag([0.5, 1.0]), P,
+                        horizon=3.0, intervals=7, constraints=cons, terminal_level=0.4,
+                        terminal_weight=np.eye(3), parametrization=parametrization,
+                        substeps=3, jit=False)
+    fns = ocp._functions(ca.SX)
+    w, p, f, g = fns["_sx"]
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        wv = rng.normal(size=w.numel())
+        pv = np.r_[rng.normal(size=3), 3.0]
+        sigma, lam = 0.7, rng.normal(size=g.numel())
+        grad = ca.Function("g", [w, p], [ca.gradient(f, w)])(wv, pv)
+        jac = ca.Function("j", [w, p], [ca.jacobian(g, w)])(wv, pv)
+        hess = ca.Function("h", [w, p], [ca.triu(ca.hessian(sigma * f + ca.dot(ca.DM(lam), g),
+                                                             w)[0])])(wv, pv)
+        assert np.allclose(fns["grad_f"](wv, pv)[1].full(), grad.full(), rtol=1e-12,
+                           atol=1e-12)
+        assert np.allclose(fns["jac_g"](wv, pv)[1].full(), jac.full(), rtol=1e-12, atol=1e-12)
+        assert np.allclose(fns["hess_lag"](wv, pv, sigma, lam).full(), hess.full(),
+                           rtol=1e-11, atol=1e-11)
+
+
+def test_jit_vm_and_ad_give_the_same_optimum() -> None:
+    """Compiled code, CasADi's virtual machine and CasADi's AD of the inlined NLP solve the
+    same NLP: the same optimum to 1e-8."""
+    x0 = np.array([-10.0, -5.0, np.pi / 2])
+    compiled = unicycle_problem()
+    if not compiled.jit_active:
+        pytest.skip(f"no compiled code: {compiled.jit_info.get('error')}")
+    sols = [ocp.solve(x0) for ocp in (compiled, unicycle_problem(jit=False),
+                                       unicycle_problem(derivatives="ad"))]
+    for sol in sols[1:]:
+        assert sol.cost == pytest.approx(sols[0].cost, rel=1e-8)
+        assert np.max(np.abs(sol.raw["w"] - sols[0].raw["w"])) < 1e-6
+        assert np.max(np.abs(sol.value_gradient - sols[0].value_gradient)) < 1e-5
+
+
+def test_jit_cache_reuses_the_compiled_library(tmp_path) -> None:
+    """The generated code is compiled once per problem; a second construction loads it."""
+    first = unicycle_problem(jit_cache=tmp_path)
+    if not first.jit_active:
+        pytest.skip(f"no compiled code: {first.jit_info.get('error')}")
+    second = unicycle_problem(jit_cache=tmp_path)
+    assert not first.jit_info["cached"] and first.jit_info["compile_time"] > 0
+    assert second.jit_info["cached"] and second.jit_info["library"] == first.jit_info["library"]
+    assert list(tmp_path.glob("*.so")) == [Path(first.jit_info["library"])]
+
+
+def test_without_a_compiler_the_ocp_runs_uncompiled(monkeypatch) -> None:
+    from apmpc.ocp import nonlinear
+    monkeypatch.setattr(nonlinear, "_find_compiler", lambda: None)
+    ocp = unicycle_problem()
+    assert not ocp.jit_active and "compiler" in ocp.jit_info["error"]
+    assert ocp.solve([-10.0, -5.0, np.pi / 2]).status in ("Solve_Succeeded",
+                                                          "Solved_To_Acceptable_Level")
+
+
+@pytest.mark.parametrize("elapsed", [0.5, 0.37])
+def test_warm_start_with_duals_reaches_the_cold_optimum(unicycle_ocp: ContinuousOCP,
+                                                        elapsed: float) -> None:
+    """The shifted primal-dual guess (a whole and a fractional number of intervals) is used by
+    the warm solve, which reaches the cold optimum in fewer iterations."""
+    x0 = np.array([-10.0, -5.0, np.pi / 2])
+    unicycle_ocp.reset()
+    first = unicycle_ocp.solve(x0)
+    x1 = first.state_at(elapsed) + np.array([0.02, -0.01, 0.005])
+    unicycle_ocp.reset()
+    cold = unicycle_ocp.solve(x1)
+    unicycle_ocp.warm_start(first, elapsed)
+    warm = unicycle_ocp.solve(x1)
+    assert warm.raw["attempts"] == ["warm"] and warm.raw["warm_duals"]
+    assert warm.cost == pytest.approx(cold.cost, rel=1e-8)
+    assert np.max(np.abs(warm.u - cold.u)) < 1e-5
+    assert np.max(np.abs(warm.value_gradient - cold.value_gradient)) < 1e-4
+    assert warm.iterations < cold.iterations
+
+
+def test_a_failed_warm_solve_is_repeated_cold() -> None:
+    ocp = unicycle_problem(warm_start_options={"ipopt.max_iter": 1})
+    x0 = np.array([-10.0, -5.0, np.pi / 2])
+    first = ocp.solve(x0)
+    x1 = first.state_at(0.5) + np.array([0.3, -0.2, 0.1])
+    ocp.warm_start(first, 0.5)
+    sol = ocp.solve(x1)
+    assert sol.raw["attempts"] == ["warm", "primal-warm"]
+    assert ocp.counters["fallbacks"] == 1
+    ocp.reset()
+    assert sol.cost == pytest.approx(ocp.solve(x1).cost, rel=1e-8)
+
+
+def test_horizon_passed_to_solve_is_a_parameter(unicycle_ocp: ContinuousOCP) -> None:
+    """Problem 5.1's shrinking horizon: T given to solve equals an OCP built with that T (the
+    slope bound K_u h scales with T / N)."""
+    x0 = np.array([-3.0, 2.0, 0.3])
+    unicycle_ocp.reset()
+    sol = unicycle_ocp.solve(x0, horizon=5.0)
+    other = ContinuousOCP(unicycle(), np.eye(3), np.eye(2), np.eye(3), horizon=5.0,
+                          intervals=60, constraints=UNICYCLE_CONS, terminal_level=0.4,
+                          parametrization="linear")
+    ref = other.solve(x0)
+    assert sol.cost == pytest.approx(ref.cost, rel=1e-8)
+    assert np.max(np.linalg.norm(np.diff(sol.u, axis=0), axis=1)) <= 1.5 * 5.0 / 60 * (1 + 1e-6)

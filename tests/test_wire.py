@@ -17,6 +17,7 @@ from apmpc.protocol import (
     HoldLast,
     LocalFeedback,
     NoReport,
+    PredictionErrorRule,
     RelativeErrorRule,
     ReportAt,
     SampleAndHold,
@@ -37,6 +38,8 @@ RULES = {
     "no-report": NoReport(),
     "relative-error": RelativeErrorRule([1.0, -0.5, 0.0, 2.0], 0.3, 0.01, max_interval=10.0),
     "relative-error-unbounded": RelativeErrorRule([0.5, 0.5], 0.1, 0.02),
+    "prediction-error": PredictionErrorRule(0.25, [[1.0, 0.0, 0.1], [0.5, -0.2, 0.05]],
+                                            np.diag([1.0, 2.0, 3.0]), 1.5e-3),
 }
 FALLBACKS = {"hold-last": HoldLast(), "local": LocalFeedback(K, 0.1)}
 CERTIFICATE = {"pattern": 3, "costs": {"1": 3.16, "2": 3.17}, "cost": 3.17, "active": True,
@@ -70,6 +73,9 @@ def _same_rule(a, b):
     if isinstance(a, RelativeErrorRule):
         return (_same_array(a.x_ref, b.x_ref) and a.sigma == b.sigma
                 and a.check_period == b.check_period and a.max_interval == b.max_interval)
+    if isinstance(a, PredictionErrorRule):
+        return (_same_array(a.predicted, b.predicted) and _same_array(a.W, b.W)
+                and a.check_period == b.check_period and a.threshold == b.threshold)
     return isinstance(a, NoReport)
 
 

@@ -39,6 +39,7 @@ from .protocol import (
     InputLaw,
     LocalFeedback,
     NoReport,
+    PredictionErrorRule,
     RelativeErrorRule,
     ReportAt,
     SampleAndHold,
@@ -149,7 +150,7 @@ class PlantNode:
         elif isinstance(sched, LocalFeedback):
             self._source = self._feedback_source(sched, end, t)
         rule = packet.next_report
-        if isinstance(rule, RelativeErrorRule):
+        if isinstance(rule, RelativeErrorRule | PredictionErrorRule):
             j = max(1, math.floor((t - start) / rule.check_period + _EPS) + 1)
             self._next_check = start + j * rule.check_period
         else:
@@ -235,7 +236,8 @@ class PlantNode:
             rule = packet.next_report
             if isinstance(rule, ReportAt) and t >= max(rule.t, self._activated_at) - _EPS:
                 return self._report(t, x, "scheduled")
-            if isinstance(rule, RelativeErrorRule) and t >= self._next_check - _EPS:
+            if isinstance(rule, RelativeErrorRule | PredictionErrorRule) \
+                    and t >= self._next_check - _EPS:
                 if rule.violated(t, packet.schedule_start, x):
                     return self._report(t, x, "event")
                 self.ledger.measurements += 1

@@ -237,7 +237,51 @@ class RelativeErrorRule:
         return bool(np.linalg.norm(x - self.x_ref) > self.sigma * np.linalg.norm(self.x_ref))
 
 
-EventRule = RelativeErrorRule
+@dataclass(frozen=True, eq=False)
+class PredictionErrorRule:
+    """Algorithm 5.1 (iii): intermittent checks of the feasibility conditions (5.24)-(5.25).
+
+    The plant measures x at ``start + m * check_period`` (delta_k*), m = 1, 2, ..., and reports
+    at the first check where ``||x - predicted[m - 1]||_W >= threshold`` (5.24 violated; W =
+    P_f), or at check ``len(predicted)`` = floor(T_k* / delta_k*), the last m with
+    m delta_k* <= T_k*, where (5.25), (m + 1) delta_k* <= T_k*, fails.
+
+    Attributes
+    ----------
+    check_period : float
+        delta_k* = gamma Delta_k^min.
+    predicted : ndarray, shape (M, n)
+        The optimal prediction x^*(t_k + m delta_k*), m = 1..M.
+    W : ndarray, shape (n, n)
+        The weight of the norm (P_f).
+    threshold : float
+        The right-hand side of (5.24).
+    """
+
+    check_period: float
+    predicted: Array
+    W: Array
+    threshold: float
+    kind: str = field(default="prediction-error", init=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "predicted", np.atleast_2d(np.asarray(self.predicted, float)))
+        object.__setattr__(self, "W", np.asarray(self.W, float))
+
+    @property
+    def max_interval(self) -> float:
+        return self.check_period * len(self.predicted)
+
+    def violated(self, t: float, start: float, x: Array) -> bool:
+        """True if the plant must report at this check time."""
+        m = round((t - start) / self.check_period)
+        if m >= len(self.predicted) or m < 1:
+            return True
+        e = np.asarray(x, float) - self.predicted[m - 1]
+        return bool(math.sqrt(max(float(e @ self.W @ e), 0.0)) >= self.threshold)
+
+
+EventRule = RelativeErrorRule | PredictionErrorRule
 NextReport = ReportAt | NoReport | EventRule
 
 # --------------------------------------------------------------------------------------------

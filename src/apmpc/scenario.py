@@ -222,6 +222,7 @@ class BuildContext:
     disturbance: dict[str, Any]
     delay_bound: float = 0.0
     progress: Callable[[str], None] | None = None
+    x0: np.ndarray | None = None
 
     def value(self, key: str, validator: Callable[[Any, str], Any] | None = None,
               default: Any = None, *, required: bool = False) -> Any:
@@ -531,7 +532,8 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
     _check_keys(controller, ("strategy", *info.keys), "[controller]")
     ctx = BuildContext(source=source, model=model, Q=Q, R=R, constraints=constraints,
                        controller=controller, terminal=terminal, disturbance=disturbance_table,
-                       delay_bound=uplink.delay_max + downlink.delay_max, progress=progress)
+                       delay_bound=uplink.delay_max + downlink.delay_max, progress=progress,
+                       x0=x0)
     with section("controller"):
         strategy = info.build(ctx)
     with section("disturbance"):

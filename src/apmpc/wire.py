@@ -29,6 +29,7 @@ from .protocol import (
     HoldLast,
     LocalFeedback,
     NoReport,
+    PredictionErrorRule,
     RelativeErrorRule,
     ReportAt,
     SampleAndHold,
@@ -140,6 +141,10 @@ def _encode_rule(rule: object) -> bytes:
     if isinstance(rule, RelativeErrorRule):
         return (struct.pack("<BH", 3, rule.x_ref.size) + _floats(rule.x_ref)
                 + struct.pack("<ddd", rule.sigma, rule.check_period, rule.max_interval))
+    if isinstance(rule, PredictionErrorRule):
+        M, n = rule.predicted.shape
+        return (struct.pack("<BHH", 4, M, n) + _floats(rule.predicted) + _floats(rule.W)
+                + struct.pack("<dd", rule.check_period, rule.threshold))
     raise TypeError(f"cannot encode next-report rule {type(rule).__name__}")
 
 
@@ -154,6 +159,12 @@ def _decode_rule(r: _Reader) -> Any:
         x_ref = r.floats(n)
         sigma, check, max_interval = r.unpack("<ddd")
         return RelativeErrorRule(x_ref, sigma, check, max_interval)
+    if tag == 4:
+        M, n = r.unpack("<HH")
+        predicted = r.floats(M * n).reshape(M, n)
+        W = r.floats(n * n).reshape(n, n)
+        check, threshold = r.unpack("<dd")
+        return PredictionErrorRule(check, predicted, W, threshold)
     raise DecodeError(f"unknown next-report tag {tag}")
 
 

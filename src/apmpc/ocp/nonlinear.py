@@ -29,12 +29,17 @@ How it is solved fast (``benchmarks/ocp_unicycle.py`` has the measurements):
   ``casadi.external``; a second construction of the same problem loads the library.  Without a
   working compiler the same functions run in CasADi's virtual machine (SX, inlined).
 * **Primal-dual warm start.**  :meth:`ContinuousOCP.warm_start` shifts the previous solution's
-  states, inputs *and* multipliers (continuity constraints, bounds, slope and terminal
-  constraints) by the elapsed time; the next solve starts IPOPT from that primal-dual point
-  (``warm_start_init_point``, a small barrier parameter mu_init = 1e-6 and tiny bound pushes,
-  see ``_IPOPT_WARM``).  A warm solve that does not succeed is repeated from the same primal
-  guess with IPOPT's default initialisation, so warm starting never loses a solution the cold
-  settings would find.
+  states, inputs *and* multipliers (continuity constraints, bounds, slope, polytope and
+  terminal constraints) by the elapsed time; the next solve starts IPOPT from that primal-dual
+  point (``warm_start_init_point``, mu_init = 1e-6 with the adaptive barrier update, bound
+  pushes 1e-9: ``_IPOPT_WARM``) and typically needs 2-5 iterations instead of 14.
+* **Attempts.**  A solve without multipliers (the first of a loop, or after :meth:`reset`)
+  starts with the adaptive barrier update (``_IPOPT_COLD``: about half the iterations from a
+  poor guess).  An attempt that does not succeed is repeated with IPOPT's defaults from the
+  same primal guess -- the formulation's original behaviour -- so the faster settings never
+  lose a solution the default ones find (``OCPSolution.raw["attempts"]``, ``counters``).
+* The solver and the fine-grid function are called through CasADi's buffer interface on
+  numpy arrays (the DM conversions of a plain call cost about 0.3 ms per solve).
 
 The horizon T is a parameter, so Problem 5.1's shrinking horizon re-uses the same solver.  The
 solution carries the state, input and cumulative cost on the fine grid of all RK sub-steps
@@ -78,9 +83,14 @@ _IPOPT_NO_REEVAL: dict[str, Any] = {
     "calc_lam_p": False, "calc_lam_x": False, "calc_f": False, "calc_g": False,
     "no_nlp_grad": True,
 }
+# First attempt of a solve without multipliers: IPOPT's adaptive barrier update needs about
+# half the iterations of the monotone default from a poor guess (the first solve of a closed
+# loop); a failure is repeated with IPOPT's defaults.
+_IPOPT_COLD: dict[str, Any] = {"ipopt.mu_strategy": "adaptive"}
 # Options of a solve started from a shifted primal-dual solution.
 _IPOPT_WARM: dict[str, Any] = {
     "ipopt.warm_start_init_point": "yes",
+    "ipopt.mu_strategy": "adaptive",
     "ipopt.mu_init": 1e-6,
     "ipopt.warm_start_bound_push": 1e-9,
     "ipopt.warm_start_bound_frac": 1e-9,
@@ -222,6 +232,33 @@ def _compile_functions(functions: Sequence[ca.Function], cache_dir: Path | None,
     return [ca.external(fn.name(), str(library)) for fn in functions], info
 
 
+class _FastCall:
+    """Evaluate a CasADi Function on numpy arrays through its buffer interface: no conversion
+    to and from DM (which costs more than a compiled evaluation of the NLP functions)."""
+
+    def __init__(self, fn: ca.Function):
+        self.fn = fn
+        self.names_in, self.names_out = fn.name_in(), fn.name_out()
+        self._default = [fn.default_in(i) for i in range(fn.n_in())]
+        self._in = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+        self._out = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
+        self._buf, self._trigger = fn.buffer()
+        for i, a in enumerate(self._in):
+            self._buf.set_arg(i, memoryview(a))
+        for i, a in enumerate(self._out):
+            self._buf.set_res(i, memoryview(a))
+
+    def __call__(self, **kwargs: Any) -> dict[str, Array]:
+        for i, name in enumerate(self.names_in):
+            value = kwargs.get(name)
+            self._in[i][:] = self._default[i] if value is None else np.ravel(value)
+        self._trigger()
+        return {name: out.copy() for name, out in zip(self.names_out, self._out, strict=True)}
+
+    def stats(self) -> dict[str, Any]:
+        return self._buf.stats()
+
+
 # ---- the problem -----------------------------------------------------------------------------
 class _Scatter:
     """Triplets (row, col, k) meaning "entry (row, col) of a sparse matrix gets value k" of a
@@ -294,7 +331,7 @@ class ContinuousOCP:
         with CasADi's own derivatives.
     solver_options : dict, optional
         Options passed to ``casadi.nlpsol`` (merged with quiet IPOPT defaults); they apply to
-        cold and warm-started solves.
+        every attempt (an ``ipopt.mu_strategy`` given here replaces the adaptive first attempt).
     derivatives : {"structured", "ad"}
         "structured" (default): the interval-wise exact derivatives described in the module
         docstring; "ad": CasADi's AD of the whole inlined NLP (the original formulation, slower).
@@ -311,8 +348,8 @@ class ContinuousOCP:
         multipliers and the next solve uses IPOPT's warm-start initialisation.  False: only the
         primal guess is shifted and IPOPT initialises as for a cold start.
     warm_start_options : dict, optional
-        IPOPT options of warm-started solves, over ``_IPOPT_WARM`` (mu_init 1e-6, bound pushes
-        1e-9).
+        IPOPT options of warm-started solves, over ``solver_options`` and ``_IPOPT_WARM``
+        (warm_start_init_point, adaptive mu, mu_init 1e-6, bound pushes 1e-9).
 
     Attributes
     ----------
@@ -324,7 +361,8 @@ class ContinuousOCP:
     build_time : float
         Wall time of the construction (including a compilation).
     counters : dict
-        Solves, warm-started solves and warm solves repeated cold ("fallbacks").
+        Solves, solves started from shifted multipliers ("warm") and attempts repeated with
+        IPOPT's defaults ("fallbacks").
     """
 
     def __init__(self, model: Any, Q: ArrayLike, R: ArrayLike, P: ArrayLike | None, *,
@@ -357,8 +395,9 @@ class ContinuousOCP:
             raise ValueError("a terminal constraint needs a terminal weight")
         self.solver_name = solver
         self.derivatives = derivatives if solver == "ipopt" else "ad"
+        self._user_options = dict(solver_options or {})
         opts = dict(_IPOPT_DEFAULTS) if solver == "ipopt" else {}
-        opts.update(solver_options or {})
+        opts.update(self._user_options)
         self.solver_options = opts
         self.warm_start_duals = bool(warm_start_duals) and solver == "ipopt"
         self.warm_start_options = {**_IPOPT_WARM, **(warm_start_options or {})}
@@ -366,6 +405,7 @@ class ContinuousOCP:
         self.jit_active = False
         self.jit_info: dict[str, Any] = {}
         self.counters = {"solves": 0, "warm": 0, "fallbacks": 0}
+        self._fast_calls: dict[int, tuple[ca.Function, _FastCall | None]] = {}
         self._layout()
         self._build(tuple(jit_flags), jit_cache)
         self._warm: dict[str, Any] | None = None
@@ -469,7 +509,7 @@ class ContinuousOCP:
         Hz = ca.triu(ca.hessian(sig * qe - ca.dot(lam, xe), z)[0])
         nzs = lambda e: ca.vertcat(*e.nonzeros()) if e.nnz() else ca.SX(0, 1)  # noqa: E731
         phi = ca.Function("apmpc_phi", [z, hs], [xe, qe])
-        dphi = ca.Function("apmpc_dphi", [z, hs], [nzs(Jx), nzs(Jq)])
+        dphi = ca.Function("apmpc_dphi", [z, hs], [xe, qe, nzs(Jx), nzs(Jq)])
         d2phi = ca.Function("apmpc_d2phi", [z, hs, sig, lam], [nzs(Hz)])
         traj = ca.Function("apmpc_traj", [z, hs], [iv["traj_x"], iv["traj_q"]])
         mapped = "serial" if sym is ca.MX else None
@@ -494,23 +534,30 @@ class ContinuousOCP:
         XN = Xm[:, N]
         c = self.constraints
         rows = self._rows
-        XE, QE = over_intervals(phi, Z, h)
-        f = ca.sum2(QE)
-        if self.P is not None:
-            f += ca.bilin(ca.DM(self.P), XN, XN)
-        g = [Xm[:, 0] - x0, ca.vec(Xm[:, 1:] - XE)]
-        if "slope" in rows:
-            D = Um[:, 1:] - Um[:, :-1]
-            g.append(ca.sum1(D * D).T)
-        if "U" in rows:
-            g.append(ca.vec(ca.mtimes(ca.DM(c.U[0]), Um)))
-        if "X" in rows:
-            g.append(ca.vec(ca.mtimes(ca.DM(c.X[0]), Xm[:, 1:])))
-        if "terminal" in rows:
-            g.append(ca.bilin(ca.DM(self.W), XN, XN))
-        g = ca.vertcat(*g)
+        Ps = None if self.P is None else 0.5 * (self.P + self.P.T)
+        Ws = None if self.W is None else 0.5 * (self.W + self.W.T)
+        D = Um[:, 1:] - Um[:, :-1] if "slope" in rows else None
+
+        def cost_and_constraints(XE: Any, QE: Any) -> tuple[Any, Any]:
+            f = ca.sum2(QE)
+            if Ps is not None:
+                f += ca.bilin(ca.DM(Ps), XN, XN)
+            g = [Xm[:, 0] - x0, ca.vec(Xm[:, 1:] - XE)]
+            if D is not None:
+                g.append(ca.sum1(D * D).T)
+            if "U" in rows:
+                g.append(ca.vec(ca.mtimes(ca.DM(c.U[0]), Um)))
+            if "X" in rows:
+                g.append(ca.vec(ca.mtimes(ca.DM(c.X[0]), Xm[:, 1:])))
+            if "terminal" in rows:
+                g.append(ca.bilin(ca.DM(Ws), XN, XN))
+            return f, ca.vertcat(*g)
+
+        f, g = cost_and_constraints(*over_intervals(phi, Z, h))
+        # the derivative functions evaluate the interval once for values and Jacobians
+        XE, QE, JXv, JQv = over_intervals(dphi, Z, h)
+        f_d, g_d = cost_and_constraints(XE, QE)
         nw, ng = self._nx + self._nu, self._ng
-        JXv, JQv = over_intervals(dphi, Z, h)
         zidx, ix, iu = self._zidx, self._ix, self._iu
 
         def local(sp: ca.Sparsity) -> tuple[Array, Array]:
@@ -521,10 +568,11 @@ class ContinuousOCP:
         sc = _Scatter()
         _, jq_c = local(Jq.sparsity())
         sc.add(np.zeros(N * jq_c.size), zidx[:, jq_c].ravel(), ca.vec(JQv))
-        if self.P is not None:
-            sc.add(np.zeros(n), ix[N], 2 * ca.mtimes(ca.DM(self.P), XN))
+        if Ps is not None:
+            sc.add(np.zeros(n), ix[N], 2 * ca.mtimes(ca.DM(Ps), XN))
         M, sp = sc.matrix((1, nw))
-        grad = ca.densify(ca.sparsity_cast(ca.mtimes(M, ca.vertcat(*sc.values)), sp).T)
+        grad = (ca.densify(ca.sparsity_cast(ca.mtimes(M, ca.vertcat(*sc.values)), sp).T)
+                if M is not None else sym(nw, 1))
         # Jacobian of g
         sc = _Scatter()
         r0 = rows["gap"].start
@@ -547,7 +595,7 @@ class ContinuousOCP:
                        idx[:, hc].ravel(), ca.DM(np.tile(H[hr, hc], idx.shape[0])))
         if "terminal" in rows:
             sc.add(np.full(n, rows["terminal"].start), ix[N],
-                   2 * ca.mtimes(ca.DM(self.W), XN))
+                   2 * ca.mtimes(ca.DM(Ws), XN))
         M, sp = sc.matrix((ng, nw))
         jac = ca.sparsity_cast(ca.mtimes(M, ca.vertcat(*sc.values)), sp)
         # Hessian of the Lagrangian (upper triangle)
@@ -565,27 +613,34 @@ class ContinuousOCP:
             sc.add(np.concatenate([a, b, a]), np.concatenate([a, b, b]), ca.vertcat(mu2, -mu2),
                    size=2 * m * N, src=np.concatenate([np.arange(m * N), np.arange(m * N),
                                                        m * N + np.arange(m * N)]))
-        if self.P is not None or "terminal" in rows:
+        if Ps is not None or "terminal" in rows:
             tr, tc = np.triu_indices(n)
             term = 0
-            if self.P is not None:
-                term = term + 2 * lam_f * ca.DM(self.P[tr, tc])
+            if Ps is not None:
+                term = term + 2 * lam_f * ca.DM(Ps[tr, tc])
             if "terminal" in rows:
-                term = term + 2 * lam_g[rows["terminal"].start] * ca.DM(self.W[tr, tc])
+                term = term + 2 * lam_g[rows["terminal"].start] * ca.DM(Ws[tr, tc])
             sc.add(ix[N][tr], ix[N][tc], term)
         M, sp = sc.matrix((nw, nw), triu=True)
         hess = (ca.sparsity_cast(ca.mtimes(M, ca.vertcat(*sc.values)), sp) if M is not None
                 else sym(sp))
+        # the fine grid: x at every RK sub-step and the cumulative cost int_0^t F
         TX, TQ = over_intervals(traj, Z, h)
+        S = self.substeps
+        sub = (np.arange(N)[:, None] * (S + 1) + np.arange(1, S + 1)).ravel().tolist()
+        ends = (np.arange(N) * (S + 1) + S).tolist()
+        XF = ca.horzcat(Xm[:, 0], TX[:, sub])
+        acc = ca.horzcat(0, ca.cumsum(TQ[:, ends][:, :-1], 1)) if N > 1 else sym(1, 1)
+        CF = ca.horzcat(0, ca.vec(ca.reshape(TQ[:, sub], S, N) + ca.repmat(acc, S, 1)).T)
         return {
             "nlp": ca.Function("apmpc_nlp", [w, p], [f, g], ["x", "p"], ["f", "g"]),
-            "grad_f": ca.Function("apmpc_grad_f", [w, p], [f, grad], ["x", "p"],
+            "grad_f": ca.Function("apmpc_grad_f", [w, p], [f_d, grad], ["x", "p"],
                                   ["f", "grad_f_x"]),
-            "jac_g": ca.Function("apmpc_jac_g", [w, p], [g, jac], ["x", "p"],
+            "jac_g": ca.Function("apmpc_jac_g", [w, p], [g_d, jac], ["x", "p"],
                                  ["g", "jac_g_x"]),
             "hess_lag": ca.Function("apmpc_hess_lag", [w, p, lam_f, lam_g], [hess],
                                     ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]),
-            "fine": ca.Function("apmpc_fine", [w, p], [TX, TQ]),
+            "fine": ca.Function("apmpc_fine", [w, p], [XF, CF]),
             "_sx": (w, p, f, g) if sym is ca.SX else None,
         }
 
@@ -606,17 +661,29 @@ class ContinuousOCP:
         if fns is None:
             fns = self._functions(ca.SX)
         self._fine_fn = fns["fine"]
+        user = self._user_options
         if self.derivatives == "ad":
             w, p, f, g = fns["_sx"]
-            nlp = {"x": w, "p": p, "f": f, "g": g}
-            self._solver = ca.nlpsol("ocp", self.solver_name, nlp, self.solver_options)
-            self._solver_warm = None
-            return
-        opts = {**self.solver_options, **_IPOPT_NO_REEVAL, "grad_f": fns["grad_f"],
-                "jac_g": fns["jac_g"], "hess_lag": fns["hess_lag"]}
-        self._solver = ca.nlpsol("ocp", "ipopt", fns["nlp"], opts)
-        self._solver_warm = (ca.nlpsol("ocp_warm", "ipopt", fns["nlp"],
-                                       {**opts, **self.warm_start_options})
+            oracle: Any = {"x": w, "p": p, "f": f, "g": g}
+            self._solver = ca.nlpsol("ocp", self.solver_name, oracle, self.solver_options)
+            self._solver_first = self._solver_warm = None
+            if self.solver_name != "ipopt":
+                return
+            # the other attempts share the derivative functions CasADi generated once
+            derivs = {"grad_f": self._solver.get_function("nlp_grad_f"),
+                      "jac_g": self._solver.get_function("nlp_jac_g")}
+            if self._solver.has_function("nlp_hess_l"):
+                derivs["hess_lag"] = self._solver.get_function("nlp_hess_l")
+        else:
+            oracle = fns["nlp"]
+            derivs = {"grad_f": fns["grad_f"], "jac_g": fns["jac_g"],
+                      "hess_lag": fns["hess_lag"], **_IPOPT_NO_REEVAL}
+            self._solver = ca.nlpsol("ocp", "ipopt", oracle, {**self.solver_options, **derivs})
+        first = {**_IPOPT_DEFAULTS, **_IPOPT_COLD, **user}
+        self._solver_first = (ca.nlpsol("ocp_first", "ipopt", oracle, {**first, **derivs})
+                              if first != self.solver_options else None)
+        warm = {**self.solver_options, **self.warm_start_options}
+        self._solver_warm = (ca.nlpsol("ocp_warm", "ipopt", oracle, {**warm, **derivs})
                              if self.warm_start_duals else None)
 
     @property
@@ -636,11 +703,19 @@ class ContinuousOCP:
         return X, U
 
     @staticmethod
-    def _shift(values: Array, shift: float, tail: float | None = None) -> Array:
-        """values[i + shift] along axis 0 (linear interpolation; beyond the end: the last
-        value, or ``tail``)."""
+    def _shift(values: Array, shift: float, tail: float | None = None,
+               scale: float = 1.0) -> Array:
+        """values[scale i + shift] along axis 0 (linear interpolation; beyond the end: the
+        last value, or ``tail``).  ``scale`` != 1 resamples onto a grid of another spacing."""
         k = values.shape[0]
-        pos = np.arange(k) + shift
+        whole = round(shift)
+        if abs(shift - whole) < 1e-9 and whole >= 0 and scale == 1.0:   # delta = j h
+            s = min(int(whole), k)
+            out = np.empty_like(values)
+            out[:k - s] = values[s:]
+            out[k - s:] = values[-1] if tail is None else tail
+            return out
+        pos = np.arange(k) * scale + shift
         i0 = np.clip(np.floor(pos).astype(int), 0, k - 1)
         i1 = np.minimum(i0 + 1, k - 1)
         a = np.clip(pos - i0, 0.0, 1.0)
@@ -651,7 +726,8 @@ class ContinuousOCP:
             out[pos > k - 1] = tail
         return out
 
-    def _shift_duals(self, solution: OCPSolution, shift: float) -> dict[str, Array] | None:
+    def _shift_duals(self, solution: OCPSolution, shift: float,
+                     scale: float = 1.0) -> dict[str, Array] | None:
         lam_g = solution.raw.get("lam_g")
         lam_x = solution.raw.get("lam_x")
         if (lam_g is None or lam_x is None or lam_g.size != self._ng
@@ -661,36 +737,43 @@ class ContinuousOCP:
         lg, lx = np.array(lam_g, float), np.array(lam_x, float)
         # node co-states: row block "x0" is node 0, gap j is node j + 1
         costate = np.vstack([lg[rows["x0"]], lg[rows["gap"]].reshape(N, n)])
-        costate = self._shift(costate, shift)
+        costate = self._shift(costate, shift, scale=scale)
         lg[rows["x0"]] = costate[0]
         lg[rows["gap"]] = costate[1:].ravel()
         if "slope" in rows:                        # the held tail has slope 0: inactive
-            lg[rows["slope"]] = self._shift(lg[rows["slope"]], shift, tail=0.0)
+            lg[rows["slope"]] = self._shift(lg[rows["slope"]], shift, tail=0.0,
+                                            scale=scale)
         if "U" in rows:
             blk = lg[rows["U"]].reshape(self._nu_nodes, -1)
-            lg[rows["U"]] = self._shift(blk, shift).ravel()
+            lg[rows["U"]] = self._shift(blk, shift, scale=scale).ravel()
         if "X" in rows:
             blk = lg[rows["X"]].reshape(N, -1)
-            lg[rows["X"]] = self._shift(blk, shift).ravel()
-        lx[:self._nx] = self._shift(lx[:self._nx].reshape(N + 1, n), shift).ravel()
+            lg[rows["X"]] = self._shift(blk, shift, scale=scale).ravel()
+        lx[:self._nx] = self._shift(lx[:self._nx].reshape(N + 1, n), shift,
+                                  scale=scale).ravel()
         lx[:n] = 0.0
-        lx[self._nx:] = self._shift(lx[self._nx:].reshape(self._nu_nodes, m), shift).ravel()
+        lx[self._nx:] = self._shift(lx[self._nx:].reshape(self._nu_nodes, m), shift,
+                                  scale=scale).ravel()
         return {"lam_g": lg, "lam_x": lx}
 
-    def warm_start(self, solution: OCPSolution, elapsed: float) -> None:
+    def warm_start(self, solution: OCPSolution, elapsed: float,
+                   horizon: float | None = None) -> None:
         """Use ``solution`` shifted by ``elapsed`` as the next initial guess (the tail is held
-        at its last value); with ``warm_start_duals`` its multipliers are shifted too."""
+        at its last value); with ``warm_start_duals`` its multipliers are shifted too.  With a
+        ``horizon`` different from the solution's (the shrinking horizon of Chapter 5) the
+        guess is resampled onto the new grid."""
         T = solution.horizon
         h = T / self.N
-        tn = np.minimum(np.arange(self.N + 1) * h + elapsed, T)
+        h_new = (T if horizon is None else float(horizon)) / self.N
+        tn = np.minimum(np.arange(self.N + 1) * h_new + elapsed, T)
         X = solution.state_at(tn)
         if self.parametrization == "linear":
             U = solution.input_at(tn)
         else:
-            U = solution.input_at(np.minimum(np.arange(self.N) * h + elapsed, T))
+            U = solution.input_at(np.minimum(np.arange(self.N) * h_new + elapsed, T))
         self._warm = {"X": X, "U": U}
         if self.warm_start_duals:
-            duals = self._shift_duals(solution, elapsed / h)
+            duals = self._shift_duals(solution, elapsed / h, scale=h_new / h)
             if duals is not None:
                 self._warm.update(duals)
 
@@ -698,8 +781,24 @@ class ContinuousOCP:
         """Forget the warm start."""
         self._warm = None
 
+    def _fast(self, fn: ca.Function) -> _FastCall | None:
+        """The buffered evaluator of ``fn`` (created at its first use), or None when CasADi
+        offers no buffer interface (then ``fn`` is called plainly)."""
+        key = id(fn)
+        if key not in self._fast_calls:
+            try:
+                self._fast_calls[key] = (fn, _FastCall(fn))
+            except Exception:
+                self._fast_calls[key] = (fn, None)
+        return self._fast_calls[key][1]
+
     def _call(self, solver: ca.Function, args: dict[str, Any]) -> tuple[dict, dict, float]:
+        fast = self._fast(solver)
         t0 = time.perf_counter()
+        if fast is not None:
+            out = fast(**args)
+            elapsed = time.perf_counter() - t0
+            return out, fast.stats(), elapsed
         out = solver(**args)
         elapsed = time.perf_counter() - t0
         return out, solver.stats(), elapsed
@@ -730,51 +829,52 @@ class ContinuousOCP:
             ubg[self._rows["slope"]] = (self.constraints.du_max * T / self.N) ** 2
         args = {"x0": w0, "p": np.concatenate([x0, [T]]), "lbx": self._lbx, "ubx": self._ubx,
                 "lbg": self._lbg, "ubg": ubg}
+        self.counters["solves"] += 1
+        plan: list[tuple[str, ca.Function, dict[str, Any]]] = []
+        if warm is not None and "lam_g" in warm and self._solver_warm is not None:
+            self.counters["warm"] += 1
+            plan.append(("warm", self._solver_warm,
+                         {**args, "lam_g0": warm["lam_g"], "lam_x0": warm["lam_x"]}))
+        elif self._solver_first is not None:
+            plan.append(("adaptive", self._solver_first, args))
+        plan.append(("cold" if warm is None else "primal-warm", self._solver, args))
         attempts: list[str] = []
         iterations, solve_time = 0, 0.0
-        self.counters["solves"] += 1
-        use_duals = (warm is not None and "lam_g" in warm and self._solver_warm is not None)
-        status = "unknown"
-        if use_duals:
-            self.counters["warm"] += 1
-            out, stats, dt = self._call(self._solver_warm,
-                                        {**args, "lam_g0": warm["lam_g"], "lam_x0": warm["lam_x"]})
-            attempts.append("warm")
+        for k, (name, solver, solver_args) in enumerate(plan):
+            out, stats, dt = self._call(solver, solver_args)
+            attempts.append(name)
             iterations += int(stats.get("iter_count", 0))
             solve_time += dt
             status = str(stats.get("return_status", "unknown"))
-            if not (stats.get("success", False) or status in _SUCCESS):
+            if stats.get("success", False) or status in _SUCCESS:
+                break
+            if k + 1 < len(plan):
                 self.counters["fallbacks"] += 1
-                use_duals = False
-        if not use_duals:
-            out, stats, dt = self._call(self._solver, args)
-            attempts.append("cold" if warm is None else "primal-warm")
-            iterations += int(stats.get("iter_count", 0))
-            solve_time += dt
-            status = str(stats.get("return_status", "unknown"))
         if status in _INFEASIBLE:
             raise InfeasibleProblem(f"the OCP has no solution at this state ({status}): the "
                                     f"terminal set may not be reachable within T = {T:g}")
         if not stats.get("success", False) and status not in _SUCCESS:
             raise SolverFailure(f"{self.solver_name} returned '{status}'")
-        w = np.asarray(out["x"]).ravel()
+        w = np.asarray(out["x"], float).ravel()
         X, U = self._unpack(w)
         t_fine, x_fine, c_fine = self._fine(w, x0, T)
-        return OCPSolution(cost=float(out["f"]), horizon=T, nodes=np.linspace(0.0, T, self.N + 1),
-                           x=X, u=U, t_fine=t_fine, x_fine=x_fine, cost_fine=c_fine,
+        return OCPSolution(cost=float(np.ravel(out["f"])[0]), horizon=T,
+                           nodes=np.linspace(0.0, T, self.N + 1), x=X, u=U, t_fine=t_fine,
+                           x_fine=x_fine, cost_fine=c_fine,
                            parametrization=self.parametrization, status=status,
                            iterations=iterations, solve_time=solve_time,
-                           raw={"w": w, "lam_g": np.asarray(out["lam_g"]).ravel(),
-                                "lam_x": np.asarray(out["lam_x"]).ravel(),
+                           raw={"w": w, "lam_g": np.asarray(out["lam_g"], float).ravel(),
+                                "lam_x": np.asarray(out["lam_x"], float).ravel(),
                                 "attempts": attempts, "warm_duals": attempts[0] == "warm"})
 
     def _fine(self, w: Array, x0: Array, T: float) -> tuple[Array, Array, Array]:
-        N, S, n = self.N, self.substeps, self.n
-        tx, tq = self._fine_fn(w, np.concatenate([x0, [T]]))
-        tx = np.asarray(tx).reshape(n, N, S + 1)     # (state, interval, sub-step)
-        tq = np.asarray(tq).reshape(N, S + 1)
-        x_fine = np.vstack([w[:n][None, :], tx[:, :, 1:].transpose(1, 2, 0).reshape(N * S, n)])
-        acc = np.concatenate([[0.0], np.cumsum(tq[:, -1])[:-1]])
-        c_fine = np.concatenate([[0.0], (acc[:, None] + tq[:, 1:]).ravel()])
-        t_fine = np.linspace(0.0, T, N * S + 1)
-        return t_fine, x_fine, c_fine
+        fast = self._fast(self._fine_fn)
+        p = np.concatenate([x0, [T]])
+        if fast is not None:
+            out = fast(i0=w, i1=p)
+            xf, cf = out["o0"].reshape(-1, self.n), out["o1"]
+        else:
+            res = self._fine_fn(w, p)
+            xf, cf = np.asarray(res[0]).T, np.asarray(res[1]).ravel()
+        t_fine = np.linspace(0.0, T, self.N * self.substeps + 1)
+        return t_fine, xf, cf

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -14,6 +15,7 @@ from .base import Strategy
 from .feedback_triggers import EventTriggeredFeedback, SelfTriggeredFeedback
 from .multiple_discretizations import MultipleDiscretizations
 from .periodic import PeriodicLinearMPC, PeriodicNonlinearMPC
+from .variable_horizon import IntermittentEventMPC, SelfTriggeredVariableHorizonMPC
 
 if TYPE_CHECKING:
     from ..scenario import BuildContext
@@ -166,9 +168,21 @@ register(StrategyInfo(
 ))
 
 
+def _local_law(ctx: BuildContext) -> object | None:
+    """``local_law``: a built-in nonlinear local controller kappa for the dual mode."""
+    from ..models.plants import unicycle_local_controller
+    law = ctx.value("local_law")
+    if law is None:
+        return None
+    if law != "unicycle":
+        raise InputError("the built-in local law is \"unicycle\" "
+                         "(apmpc.models.plants.unicycle_local_controller)",
+                         key="[controller] local_law")
+    return unicycle_local_controller()
+
+
 def _build_adaptive_samples(ctx: BuildContext) -> Strategy:
     from ..lipschitz import chapter4_constants
-    from ..models.plants import unicycle_local_controller
     from .adaptive_samples import CONSTANT_NAMES, AdaptiveSamples
     horizon = ctx.value("horizon", positive_scalar, required=True)
     terminal = ctx.continuous_terminal(decrease=1.0, convention="x'Px <= epsilon")
@@ -189,14 +203,7 @@ def _build_adaptive_samples(ctx: BuildContext) -> Strategy:
             constants.setdefault(k, computed[k])
         if "L_J" not in given:
             constants.pop("L_J", None)       # recomputed from the (possibly given) others
-    law = ctx.value("local_law")
-    local_law = None
-    if law is not None:
-        if law != "unicycle":
-            raise InputError("the built-in local law is \"unicycle\" "
-                             "(apmpc.models.plants.unicycle_local_controller)",
-                             key="[controller] local_law")
-        local_law = unicycle_local_controller()
+    local_law = _local_law(ctx)
     options = ctx.value("solver_options", default={})
     strategy = AdaptiveSamples(
         ctx.model, ctx.Q, ctx.R, horizon=horizon,
@@ -235,3 +242,94 @@ register(StrategyInfo(
                                                                   "solver_options")}},
     build=_build_adaptive_samples,
 ))
+
+
+def _state_box(ctx: BuildContext) -> tuple[np.ndarray, np.ndarray]:
+    """``region = {x_min, x_max}`` (or the state bounds): the box of the sound constants."""
+    from .._validation import as_vector
+    region = ctx.value("region")
+    if region is None:
+        lo, hi = ctx.constraints.x_min, ctx.constraints.x_max
+        if not np.all(np.isfinite(lo) & np.isfinite(hi)):
+            raise InputError("the Lipschitz constant of (5.8) is bounded over a state box: "
+                             "give region = {x_min = [...], x_max = [...]} (or L_phi)",
+                             key="[controller] region")
+        return lo, hi
+    if not isinstance(region, dict) or set(region) != {"x_min", "x_max"}:
+        raise InputError("expected a table {x_min = [...], x_max = [...]}",
+                         key="[controller] region")
+    lo = as_vector(region["x_min"], "[controller] region.x_min", ctx.model.n)
+    hi = as_vector(region["x_max"], "[controller] region.x_max", ctx.model.n)
+    if not np.all(lo < hi):
+        raise InputError("expected x_min < x_max componentwise", key="[controller] region")
+    return lo, hi
+
+
+def _build_variable_horizon(cls: type) -> Callable[[BuildContext], Strategy]:
+    def build(ctx: BuildContext) -> Strategy:
+        from ..errors import InfeasibleProblem
+        from ..lipschitz import lipschitz_phi
+        terminal = ctx.continuous_terminal(decrease=0.5, convention="x'Px <= epsilon^2")
+        L_phi = ctx.value("L_phi")
+        record: dict = {"L_phi": "given"} if L_phi is not None else {}
+        if L_phi is None:
+            # an LTI plant has the global constant ||A||_P; a nonlinear one needs the region
+            lo, hi = ((-np.ones(ctx.model.n), np.ones(ctx.model.n))
+                      if isinstance(ctx.model, LinearModel) and ctx.value("region") is None
+                      else _state_box(ctx))
+            c = ctx.constraints
+            bound = lipschitz_phi(ctx.model, lo, hi, c.u_min, c.u_max, norm="P", P=terminal.P)
+            L_phi = bound.value
+            record = {"L_phi": bound.method, "L_phi_lower": bound.lower}
+            if not isinstance(ctx.model, LinearModel):
+                record["region"] = {"x_min": lo.tolist(), "x_max": hi.tolist()}
+        strategy = cls(
+            ctx.model, ctx.Q, ctx.R, T0=ctx.value("T0", positive_scalar, required=True),
+            delta=ctx.value("delta", positive_scalar, required=True),
+            constraints=ctx.constraints, terminal=terminal,
+            alpha=ctx.value("alpha", None, 0.8), L_phi=L_phi,
+            gamma=ctx.value("gamma", None, 0.5), lambda_min=ctx.value("lambda_min"),
+            local_mode=ctx.value("local_mode", None, "plant"), delta_l=ctx.value("delta_l"),
+            local_law=_local_law(ctx),
+            parametrization=ctx.value("parametrization", None, "linear"),
+            ocp_options={"substeps": ctx.value("substeps", positive_int, 4),
+                         "solver": ctx.value("solver", default="ipopt"),
+                         "solver_options": ctx.value("solver_options", default={})})
+        strategy.constants_record = record
+        if ctx.x0 is not None:
+            try:
+                strategy.calibrate(ctx.x0)
+            except InfeasibleProblem as exc:
+                raise InputError(f"Problem 5.1 is infeasible at x0 ({exc}); x0 must reach "
+                                 "Phi_f within T0", key="[controller] T0") from None
+        return strategy
+    return build
+
+
+_VARIABLE_HORIZON_KEYS = {
+    "T0": "initial prediction horizon T_0", "delta": "OCP grid at t_0 (N = T_0 / delta)",
+    "alpha": "horizon shrinking factor, 0 < alpha < 1 (default 0.8)",
+    "L_phi": "Lipschitz constant of phi in the P_f-norm (5.8)",
+    "region": "state box over which L_phi is bounded when not given",
+    "lambda_min": "lambda_min(Q^_P) of Lemma 5.1 (default computed)",
+    "local_mode": "dual mode: \"plant\" (default) or \"network\"",
+    "delta_l": "period of kappa over the network",
+    "local_law": "\"unicycle\": the unicycle's local controller",
+    "parametrization": "u* between OCP nodes: \"linear\" (default) or \"hold\"",
+    **{k: v for k, v in _NONLINEAR_OCP_KEYS.items() if k in ("substeps", "solver",
+                                                            "solver_options")},
+}
+
+
+register(StrategyInfo(
+    name="intermittent-event", aliases=("alg5.1",),
+    summary="Algorithm 5.1: shrinking-horizon OCP (Problem 5.1); the plant checks (5.24)-(5.25) "
+            "every delta_k* = gamma Delta_k^min and reports when they fail",
+    keys={**_VARIABLE_HORIZON_KEYS, "gamma": "delta_k* = gamma Delta_k^min (default 0.5)"},
+    build=_build_variable_horizon(IntermittentEventMPC)))
+register(StrategyInfo(
+    name="variable-horizon", aliases=("alg5.2",),
+    summary="Algorithm 5.2: shrinking-horizon OCP (Problem 5.1), next report at "
+            "t_k + min(Delta_k^min, T_k*) (5.27)",
+    keys=dict(_VARIABLE_HORIZON_KEYS),
+    build=_build_variable_horizon(SelfTriggeredVariableHorizonMPC)))

@@ -32,16 +32,17 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, choice, in_interval, positive_int, positive_scalar, symmetric_psd
+from .._validation import Array, in_interval, positive_int, positive_scalar, symmetric_psd
 from ..constraints import Constraints
 from ..errors import InputError, SolverFailure
 from ..models import LinearModel, NonlinearModel
 from ..ocp.nonlinear import ContinuousOCP, OCPSolution
 from ..propagation import NONLINEAR_TOLERANCES
-from ..protocol import ControlPacket, LocalFeedback, NoReport, ReportAt, SampleAndHold
+from ..protocol import ControlPacket, ReportAt, SampleAndHold
 from ..sample_selection import choose_intervals
 from ..terminal import TerminalIngredients
 from .base import Strategy
+from .dual_mode import DualMode
 
 CONSTANT_NAMES = ("L_phi", "L_G", "L_F", "L_Vf", "L_J")
 
@@ -116,16 +117,11 @@ class AdaptiveSamples(Strategy):
         if terminal.level_f is None or not terminal.level_f < terminal.level:
             raise InputError("Phi_f must lie inside Phi: give epsilon_f < epsilon",
                              key="[terminal] epsilon_f")
-        if terminal.K is None and local_law is None:
-            raise InputError("the dual mode needs a local controller: a gain K or a local law",
-                             key="[terminal] K")
         self.terminal = terminal
-        self.local_law = local_law
+        self.dual = DualMode(terminal, local_mode,
+                             delta_l if delta_l is not None else self.delta, local_law)
         self.N = positive_int(N, "[controller] N")
         self.sigma = in_interval(sigma, "[controller] sigma", 0.0, 1.0, closed="()")
-        self.local_mode = choice(local_mode, "[controller] local_mode", ("plant", "network"))
-        self.delta_l = positive_scalar(delta_l if delta_l is not None else self.delta,
-                                       "[controller] delta_l")
         self.tau_d = positive_scalar(tau_d, "[controller] tau_d", allow_zero=True)
         if self.tau_d >= self.horizon:
             raise InputError("(4.35) needs tau_d < T_p", key="[controller] tau_d")
@@ -206,21 +202,17 @@ class AdaptiveSamples(Strategy):
         return None if self._previous is None else self._previous[1]
 
     def local_laws(self) -> dict[str, Any]:
-        return {"kappa": self.local_law} if self.local_law is not None else {}
+        return self.dual.laws()
 
     def fallback(self) -> Any:
-        if self.local_law is not None:
-            return LocalFeedback(None, period=self.delta_l, law="kappa")
-        return super().fallback()
-
-    def _kappa(self, x: Array) -> Array:
-        if self.local_law is not None:
-            return np.asarray(self.local_law(x), float).ravel()
-        return self.terminal.K @ x
+        return self.dual.fallback()
 
     def decide(self, t: float, x: Array) -> ControlPacket:
-        if bool(self.terminal.contains(x)):
-            return self._local(t, x)
+        if self.dual.contains(x):
+            packet, u = self.dual.packet(t, x)
+            if u is not None:
+                self._last_u = u
+            return packet
         start = t + self.tau_d
         if self._predict is not None:
             held = self._last_u if self._last_u is not None else np.zeros(self.model.m)
@@ -264,25 +256,10 @@ class AdaptiveSamples(Strategy):
                              next_report=ReportAt(start + iv.total), fallback=self.fallback(),
                              certificate=cert)
 
-    def _local(self, t: float, x: Array) -> ControlPacket:
-        """Dual mode inside Phi (Remark 4.1)."""
-        cert = {"local": True, "V_f": float(self.terminal.value(x))}
-        if self.local_mode == "plant":
-            law = "kappa" if self.local_law is not None else None
-            sched = LocalFeedback(self.terminal.K if law is None else None, None, math.inf,
-                                  law=law)
-            return ControlPacket(t=t, schedule=sched, next_report=NoReport(),
-                                 fallback=sched, mode="local", certificate=cert)
-        u = self._kappa(x)
-        self._last_u = u
-        return ControlPacket(t=t, schedule=SampleAndHold(u[None, :], [self.delta_l]),
-                             next_report=ReportAt(t + self.delta_l), fallback=self.fallback(),
-                             mode="local", certificate=cert)
-
     def settings(self) -> dict[str, Any]:
         return {"name": self.name, "horizon": self.horizon, "delta": self.delta, "N": self.N,
-                "sigma": self.sigma, "K_u": self.K_u, "local_mode": self.local_mode,
-                "delta_l": self.delta_l, "tau_d": self.tau_d, "w_max": self.w_max,
+                "sigma": self.sigma, "K_u": self.K_u, **self.dual.settings(),
+                "tau_d": self.tau_d, "w_max": self.w_max,
                 "adaptive_K_u": self.adaptive_K_u, "grid": self.grid,
                 "solver": self.ocp.solver_name, "constraints": self.constraints.as_dict()}
 

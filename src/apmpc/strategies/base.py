@@ -82,7 +82,7 @@ class Strategy(ABC):
         fb = self.fallback()
         interval = self.base_interval
         if isinstance(fb, LocalFeedback):
-            schedule = LocalFeedback(fb.K, fb.period, duration=interval)
+            schedule = LocalFeedback(fb.K, fb.period, duration=interval, law=fb.law)
         else:
             u = self._last_u if self._last_u is not None else np.zeros(self.model.m)
             schedule = SampleAndHold(u[None, :], [interval])

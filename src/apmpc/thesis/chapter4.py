@@ -12,11 +12,14 @@ trajectories the trigger compares -- not a bound.
 from __future__ import annotations
 
 import itertools
+import math
 from typing import Any
 
 import numpy as np
 
+from ..lipschitz import lipschitz_value_function
 from ..plotting import plot_series, plot_vehicle_path
+from ..sample_selection import h_x
 from ..scenario import scenario_from_dict
 from ..simulate import Result
 from . import TargetOptions, TargetResult, register_target
@@ -174,6 +177,37 @@ def _ex42(opts: TargetOptions, N: int = 1, duration: float | None = None) -> dic
     return {"periodic": periodic, "alg42": alg, "L_J": _estimated(alg)}
 
 
+# Example 4.2's printed constants and the first transmission the text reports (t = 1.1)
+PRINTED_EX_4_2 = {"L_phi": 2.0 * math.sqrt(2.0), "L_G": 1.0, "first transmission": 1.1}
+
+
+def _implied_LJ() -> tuple[float, float]:
+    """The L_J for which (4.26) with Example 4.2's printed L_phi = sqrt(2) v_max and L_G = 1
+    places the first transmission at 1.1: sigma int_0^1.1 F(x*, u*) / E_x(1.1); and (4.17)
+    with the printed L_phi and the sound L_F, L_Vf, for comparison."""
+    sc = scenario_from_dict(_alg42("example-4.2", ALG_4_2_EX_4_2), source="<example-4.2>")
+    s = sc.strategy
+    t1 = PRINTED_EX_4_2["first transmission"]
+    E = float(h_x(t1, s.K_u, PRINTED_EX_4_2["L_G"], PRINTED_EX_4_2["L_phi"]))
+    c = s.lipschitz
+    formula = lipschitz_value_function(c["L_F"], c["L_Vf"], PRINTED_EX_4_2["L_phi"], s.horizon)
+    return s.sigma * float(s.ocp.solve(sc.x0).running_cost(t1)) / E, formula
+
+
+def _ex42_printed(opts: TargetOptions, LJ: float, N: int) -> Result:
+    return run_table(example("example-4.2", {
+        **ALG_4_2_EX_4_2, "controller.N": N, "controller.L_J": LJ,
+        "controller.L_phi": PRINTED_EX_4_2["L_phi"], "controller.L_G": PRINTED_EX_4_2["L_G"]}),
+        opts, f"Example 4.2, Algorithm 4.2, N = {N}, printed L_phi, L_G, implied L_J")
+
+
+def _printed_note(LJ: tuple[float, float]) -> str:
+    return (f"[printed constants]: L_phi = {PRINTED_EX_4_2['L_phi']:.4g} and L_G = 1 as printed, "
+            f"and L_J = {LJ[0]:.4g}, the value for which (4.26) puts the first transmission at "
+            "1.1 as the text of Fig. 4.10 reports (computed from this OCP at x0); the thesis "
+            f"does not print its L_J, and (4.17) with the printed L_phi gives {LJ[1]:.2g}.")
+
+
 def _row_until(res: Result) -> dict[str, Any]:
     conv = res.metrics["convergence_time"]
     entry = res.metrics["terminal_entry_time"]
@@ -198,7 +232,12 @@ def table_4_2(opts: TargetOptions) -> TargetResult:
                "Periodic (0.88)": {**_row_until(p088),
                                    "final ||chi||": float(np.linalg.norm(p088.x[-1]))},
                "Algorithm 4.2 [sound constants]": sound_row}
-    notes = [ESTIMATE_NOTE + f"  Estimated L_J = {r['L_J']:.4g}.", sound,
+    LJ = _implied_LJ()
+    printed = _ex42_printed(opts, LJ[0], 1)
+    results["Algorithm 4.2 [printed constants]"] = {
+        **_row_until(printed), "first interval": float(
+            printed.decisions[0]["certificate"]["intervals"][0])}
+    notes = [ESTIMATE_NOTE + f"  Estimated L_J = {r['L_J']:.4g}.", sound, _printed_note(LJ),
              "Counts until the convergence time, as the thesis counts them; '-' where "
              "||chi|| <= 1e-3 is not reached.  The unicycle's local controller "
              "(apmpc.models.plants.unicycle_local_controller) keeps Phi invariant but cannot "
@@ -229,16 +268,19 @@ def table_4_3(opts: TargetOptions) -> TargetResult:
               "Algorithm 4.2 (N = 5)": {"Convergence time": 9.8, "Transmission instants": 7}}
     results = {}
     runs = {}
+    LJ = _implied_LJ()
     for N in (1, 5):
-        res = _ex42(opts, N=N)["alg42"]
-        label = f"Algorithm 4.2 (N = {N})"
-        runs[label] = res
-        results[label] = {"Convergence time": round_or_none(res.metrics["convergence_time"]),
-                          "Transmission instants": sum(1 for t in set(res.report_times)
-                                                       if t <= 10.0 + 1e-9),
-                          "entry into Phi": round_or_none(res.metrics["terminal_entry_time"])}
+        for tag, res in (("estimated L_J", _ex42(opts, N=N)["alg42"]),
+                         ("printed constants", _ex42_printed(opts, LJ[0], N))):
+            label = f"Algorithm 4.2 (N = {N}) [{tag}]"
+            runs[label] = res
+            results[label] = {
+                "Convergence time": round_or_none(res.metrics["convergence_time"]),
+                "Transmission instants": sum(1 for t in set(res.report_times)
+                                             if t <= 10.0 + 1e-9),
+                "entry into Phi": round_or_none(res.metrics["terminal_entry_time"])}
     return TargetResult("table-4.3", "", "table", results, thesis,
-                        notes=[ESTIMATE_NOTE], runs=runs)
+                        notes=[ESTIMATE_NOTE, _printed_note(LJ)], runs=runs)
 
 
 @register_target("fig-4.13", "Fig. 4.13 (Example 4.2): transmission instants in [0, 100] "

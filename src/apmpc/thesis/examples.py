@@ -118,6 +118,44 @@ EXAMPLE_3_4: dict[str, Any] = {
     "simulation": {"x0": [1.0, 0.0, 0.0, 0.0], "duration": 30.0},
 }
 
+# Example 5.1: the linearised cart-pendulum (5.28), l = 2, under Algorithm 5.1.  Q and R are not
+# printed for this example; those of Examples 3.2 and 4.1 are used.
+EXAMPLE_5_1: dict[str, Any] = {
+    "name": "example-5.1",
+    "description": "Linearised cart-pendulum (5.28), l = 2, |u| <= 10, Q = I4, R = 0.1 (not "
+                   "printed; as in Examples 3.2 and 4.1), epsilon = 0.08, epsilon_f = 0.05 "
+                   "(Phi = {x'P_f x <= epsilon^2}), alpha = 0.8, gamma = 0.5, T_0 = 10 on a 0.1 "
+                   "grid (piecewise-linear u*), x0 = (1, 0, 0, 0), w uniform in "
+                   "||w||_{P_f} <= 8.3e-4.",
+    "plant": {"model": "cart-pendulum", "parameters": {"m": 1.0, "M": 5.0, "l": 2.0, "g": 9.8}},
+    "constraints": {"u_min": [-10.0], "u_max": [10.0]},
+    "cost": {"Q": [[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]], "R": [[0.1]]},
+    "terminal": {"epsilon": 0.08, "epsilon_f": 0.05},
+    "controller": {"strategy": "intermittent-event", "T0": 10.0, "delta": 0.1, "alpha": 0.8,
+                   "gamma": 0.5},
+    "disturbance": {"kind": "uniform", "bound": 8.3e-4, "norm": "P", "seed": 0},
+    "simulation": {"x0": [1.0, 0.0, 0.0, 0.0], "duration": 30.0},
+}
+
+# Example 5.2: the unicycle (5.29) under Algorithm 5.1, with the local controller of Example 4.2.
+EXAMPLE_5_2: dict[str, Any] = {
+    "name": "example-5.2",
+    "description": "Unicycle (5.29), |v| <= 2, |omega| <= 1, Q = I3, R = I2, V_f = chi'chi, "
+                   "epsilon = 0.8, epsilon_f = 0.4 (Phi = {chi'chi <= epsilon^2}), alpha = 0.8, "
+                   "gamma = 0.5, T_0 = 10 on a 0.1 grid, x0 = (-10, -5, pi/2), w uniform in "
+                   "||w||_{P_f} <= 1.5e-3.",
+    "plant": {"model": "unicycle"},
+    "constraints": {"u_min": [-2.0, -1.0], "u_max": [2.0, 1.0]},
+    "cost": {"Q": [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], "R": [[1.0, 0], [0, 1.0]]},
+    "terminal": {"P": [[1.0, 0, 0], [0, 1.0, 0], [0, 0, 1.0]], "epsilon": 0.8,
+                 "epsilon_f": 0.4},
+    "controller": {"strategy": "intermittent-event", "T0": 10.0, "delta": 0.1, "alpha": 0.8,
+                   "gamma": 0.5, "local_law": "unicycle",
+                   "region": {"x_min": [-11.0, -6.0, -3.2], "x_max": [1.0, 1.0, 3.2]}},
+    "disturbance": {"kind": "uniform", "bound": 1.5e-3, "norm": "P", "seed": 0},
+    "simulation": {"x0": [-10.0, -5.0, math.pi / 2], "duration": 20.0},
+}
+
 EXAMPLES: dict[str, dict[str, Any]] = {
     "example-3.1": EXAMPLE_3_1,
     "example-3.2": EXAMPLE_3_2,
@@ -125,6 +163,8 @@ EXAMPLES: dict[str, dict[str, Any]] = {
     "example-3.4": EXAMPLE_3_4,
     "example-4.1": EXAMPLE_4_1,
     "example-4.2": EXAMPLE_4_2,
+    "example-5.1": EXAMPLE_5_1,
+    "example-5.2": EXAMPLE_5_2,
 }
 
 

@@ -1,0 +1,87 @@
+"""The dual mode of Chapters 4 and 5: once x(t_k) is in Phi the local controller kappa takes
+over, in one of the two ways of Remark 4.1.
+
+* ``"plant"``: kappa runs at the plant, continuously, and nothing is transmitted any more.
+* ``"network"``: the controller sends kappa(x(t_k)) to be held for delta_l and asks for the
+  next report after delta_l (sample-and-hold over the network).
+
+kappa is the gain K of the terminal ingredients (u = K x) or a nonlinear law (a casadi Function
+x -> u, installed at the plant under the name ``"kappa"``).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from .._validation import Array, choice, positive_scalar
+from ..errors import InputError
+from ..protocol import ControlPacket, LocalFeedback, NoReport, ReportAt, SampleAndHold
+from ..terminal import TerminalIngredients
+
+LAW_NAME = "kappa"
+
+
+class DualMode:
+    """Local control inside Phi (one job: the packets of the dual mode).
+
+    Parameters
+    ----------
+    terminal : TerminalIngredients
+        Phi = {x'Px <= level} and the gain K.
+    local_mode : {"plant", "network"}
+    delta_l : float
+        Sample-and-hold period of kappa over the network, and of the plant-side fallback.
+    local_law : casadi.Function, optional
+        A nonlinear kappa (used instead of K).
+    """
+
+    def __init__(self, terminal: TerminalIngredients, local_mode: str, delta_l: float,
+                 local_law: Any = None):
+        if terminal.K is None and local_law is None:
+            raise InputError("the dual mode needs a local controller: a gain K or a local law",
+                             key="[terminal] K")
+        self.terminal = terminal
+        self.local_mode = choice(local_mode, "[controller] local_mode", ("plant", "network"))
+        self.delta_l = positive_scalar(delta_l, "[controller] delta_l")
+        self.local_law = local_law
+
+    def contains(self, x: Array) -> bool:
+        """x in Phi."""
+        return bool(self.terminal.contains(x))
+
+    def laws(self) -> dict[str, Any]:
+        """The nonlinear local law to install at the plant, if any."""
+        return {LAW_NAME: self.local_law} if self.local_law is not None else {}
+
+    def kappa(self, x: Array) -> Array:
+        if self.local_law is not None:
+            return np.asarray(self.local_law(x), float).ravel()
+        return self.terminal.K @ np.asarray(x, float)
+
+    def fallback(self) -> LocalFeedback:
+        """kappa sampled every delta_l at the plant (for schedules that run out)."""
+        if self.local_law is not None:
+            return LocalFeedback(None, period=self.delta_l, law=LAW_NAME)
+        return LocalFeedback(self.terminal.K, period=self.delta_l)
+
+    def packet(self, t: float, x: Array) -> tuple[ControlPacket, Array | None]:
+        """The dual-mode packet at x(t_k) in Phi, and the input it holds (None for plant-side
+        feedback)."""
+        cert = {"local": True, "V_f": float(self.terminal.value(x))}
+        if self.local_mode == "plant":
+            law = LAW_NAME if self.local_law is not None else None
+            sched = LocalFeedback(self.terminal.K if law is None else None, None, math.inf,
+                                  law=law)
+            return ControlPacket(t=t, schedule=sched, next_report=NoReport(), fallback=sched,
+                                 mode="local", certificate=cert), None
+        u = self.kappa(x)
+        return ControlPacket(t=t, schedule=SampleAndHold(u[None, :], [self.delta_l]),
+                             next_report=ReportAt(t + self.delta_l), fallback=self.fallback(),
+                             mode="local", certificate=cert), u
+
+    def settings(self) -> dict[str, Any]:
+        return {"local_mode": self.local_mode, "delta_l": self.delta_l,
+                "local_law": LAW_NAME if self.local_law is not None else "K x"}

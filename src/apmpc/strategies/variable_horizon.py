@@ -1,0 +1,307 @@
+"""Algorithms 5.1 and 5.2: event- and self-triggered MPC with a shrinking horizon for nonlinear
+plants under bounded disturbances (Chapter 5).
+
+At t_k, outside Phi = {x : x'P_f x <= epsilon^2}, the controller solves Problem 5.1: the cost
+(5.4) over the horizon
+
+    T_k = T*_{k-1} - alpha Delta_{k-1}     (T_0 given at t_0),
+
+without terminal cost, with the terminal constraint x(t_k + T_k) in Phi_f = {x'P_f x <=
+epsilon_f^2} (5.11).  T_k* is the first time the optimal prediction reaches Phi_f (resolved on
+the dense output of the prediction, :class:`apmpc.prediction.DensePrediction`).  The packet
+carries u*(.) on [t_k, t_k + T_k*] and the rule for the next report:
+
+* **Algorithm 5.2** (self-triggered): t_{k+1} = t_k + min(Delta_k^min, T_k*) (5.27), with
+  Delta_k^min of (5.22).
+* **Algorithm 5.1** (event-triggered with intermittent sampling): (a) if T_k* >= Delta_k^min,
+  the plant measures x at t_k + m delta_k*, delta_k* = gamma Delta_k^min, and reports at the
+  first check where (5.24) or (5.25) fails (the packet carries x*(t_k + m delta_k*) and the
+  threshold of (5.24), :class:`apmpc.protocol.PredictionErrorRule`); (b) otherwise t_{k+1} =
+  t_k + T_k*.
+
+Inside Phi the local controller takes over (:class:`apmpc.strategies.dual_mode.DualMode`).
+
+Constants: L_phi in the P_f-norm (5.8); lambda_min(Q^_P), Q^_P = P_f^{-1/2} (Q + K'RK)
+P_f^{-1/2} (the proof's lambda_min, see thesis-notes; with a nonlinear local law, Q alone,
+which only lowers it); w^_max = epsilon lambda_min / 4 (Lemma 5.1); w~_max of (5.16) with T_0*,
+the T* of the first decision (:meth:`VariableHorizonMPC.calibrate`).  Theorem 5.2 bounds the
+time to reach Phi by T_0*/alpha for ||w||_{P_f} <= min(w^_max, w~_max).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike
+
+from .._validation import Array, choice, in_interval, positive_scalar, symmetric_psd
+from ..constraints import Constraints
+from ..errors import InfeasibleProblem, InputError
+from ..lipschitz import delta_min, w_tilde_max
+from ..models import LinearModel, NonlinearModel
+from ..ocp.nonlinear import ContinuousOCP, OCPSolution
+from ..prediction import DensePrediction
+from ..protocol import ControlPacket, GridTrajectory, PredictionErrorRule, ReportAt
+from ..terminal import TerminalIngredients
+from .base import Strategy
+from .dual_mode import DualMode
+
+
+@dataclass
+class _Decision:
+    """What the next decision needs from this one."""
+
+    t: float
+    T_star: float
+    prediction: DensePrediction
+    solution: OCPSolution
+
+
+class VariableHorizonMPC(Strategy):
+    """Problem 5.1 with Algorithm 5.1 (``trigger = "event"``) or 5.2 (``"self"``).
+
+    Use :class:`IntermittentEventMPC` or :class:`SelfTriggeredVariableHorizonMPC`.
+
+    Parameters
+    ----------
+    model : LinearModel or NonlinearModel
+        The plant phi(x, u) of (5.1) (not necessarily input-affine).
+    Q, R : array_like
+        Stage cost of (5.4).
+    T0 : float
+        The initial horizon T_0 (x(t_0) must be able to reach Phi_f within it).
+    delta : float
+        The OCP grid at t_0: the horizon T_k is split into N = round(T_0 / delta) intervals,
+        so the grid refines as T_k shrinks.
+    constraints : Constraints
+        Input bounds U (5.10) (and state bounds at the nodes).
+    terminal : TerminalIngredients
+        P_f, K and Phi = {x'P_f x <= epsilon^2} (``level`` = epsilon^2), Phi_f (``level_f`` =
+        epsilon_f^2), Lemma 5.1.
+    alpha : float
+        Horizon shrinking factor, 0 < alpha < 1.
+    L_phi : float
+        Lipschitz constant of phi in the P_f-norm (5.8).
+    gamma : float
+        delta_k* = gamma Delta_k^min (Algorithm 5.1), 0 < gamma <= 1.
+    lambda_min : float, optional
+        lambda_min(Q^_P), computed from Q, R, K and P_f when not given.
+    local_mode, delta_l, local_law
+        The dual mode (Remark 4.1's two options; see :class:`DualMode`).
+    parametrization : {"linear", "hold"}
+        The OCP's input between grid points; the plant applies exactly that trajectory.
+    ocp_options : dict
+        Passed to :class:`ContinuousOCP` (substeps, solver, solver_options).
+    """
+
+    trigger = "self"
+
+    def __init__(self, model: LinearModel | NonlinearModel, Q: ArrayLike, R: ArrayLike, *,
+                 T0: float, delta: float, constraints: Constraints,
+                 terminal: TerminalIngredients, alpha: float, L_phi: float, gamma: float = 0.5,
+                 lambda_min: float | None = None, local_mode: str = "plant",
+                 delta_l: float | None = None, local_law: Any = None,
+                 parametrization: str = "linear", ocp_options: dict[str, Any] | None = None):
+        super().__init__()
+        self.model = model
+        self.Q = symmetric_psd(Q, "[cost] Q", model.n, definite=True)
+        self.R = symmetric_psd(R, "[cost] R", model.m, definite=True)
+        self.T0 = positive_scalar(T0, "[controller] T0")
+        self.delta = positive_scalar(delta, "[controller] delta")
+        if self.delta > self.T0:
+            raise InputError("must not exceed T0", key="[controller] delta")
+        self.base_interval = self.delta
+        self.alpha = in_interval(alpha, "[controller] alpha", 0.0, 1.0, closed="()")
+        self.gamma = in_interval(gamma, "[controller] gamma", 0.0, 1.0, closed="(]")
+        self.L_phi = positive_scalar(L_phi, "[controller] L_phi", allow_zero=True)
+        if terminal.level_f is None or not terminal.level_f < terminal.level:
+            raise InputError("Phi_f must lie inside Phi: give epsilon_f < epsilon",
+                             key="[terminal] epsilon_f")
+        self.terminal = terminal
+        self.eps, self.eps_f = math.sqrt(terminal.level), math.sqrt(terminal.level_f)
+        self.dual = DualMode(terminal, local_mode,
+                             delta_l if delta_l is not None else self.delta, local_law)
+        self.lambda_min = (self._lambda_min() if lambda_min is None else
+                           positive_scalar(lambda_min, "[controller] lambda_min"))
+        self.constraints = constraints
+        self.parametrization = choice(parametrization, "[controller] parametrization",
+                                      ("linear", "hold"))
+        self.intervals = max(1, round(self.T0 / self.delta))
+        self.ocp = ContinuousOCP(model, self.Q, self.R, None, horizon=self.T0,
+                                 intervals=self.intervals, constraints=constraints,
+                                 terminal_level=terminal.level_f, terminal_weight=terminal.P,
+                                 parametrization=self.parametrization, **(ocp_options or {}))
+        self._f = model.casadi_function
+        self._prev: _Decision | None = None
+        self._calibration: tuple[Array, float] | None = None
+        self.T0_star: float | None = None
+
+    # ---- constants -------------------------------------------------------------------------
+    def _lambda_min(self) -> float:
+        """lambda_min(P_f^{-1/2} (Q + K'RK) P_f^{-1/2}) (Q alone without a gain K)."""
+        K = self.terminal.K
+        M = self.Q if K is None or self.dual.local_law is not None else self.Q + K.T @ self.R @ K
+        return float(scipy.linalg.eigh(M, self.terminal.P, eigvals_only=True)[0])
+
+    @property
+    def w_hat_max(self) -> float:
+        """Lemma 5.1: Phi is invariant under kappa for ||w||_{P_f} <= epsilon lambda_min / 4."""
+        return self.eps * self.lambda_min / 4.0
+
+    @property
+    def w_tilde_max(self) -> float | None:
+        """(5.16), known once T_0* is (after :meth:`calibrate` or the first decision)."""
+        if self.T0_star is None:
+            return None
+        return w_tilde_max(self.lambda_min, self.L_phi, self.T0_star, self.alpha, self.eps_f)
+
+    def calibrate(self, x0: ArrayLike) -> float:
+        """Solve Problem 5.1 at t_0 from x0 and return T_0* (which fixes w~_max (5.16) and the
+        convergence-time bound T_0*/alpha of Theorem 5.2)."""
+        x0 = np.asarray(x0, float)
+        self.ocp.reset()
+        sol = self.ocp.solve(x0, horizon=self.T0)
+        self.ocp.reset()
+        self.T0_star = DensePrediction(sol, self._f).first_entry(self.terminal.P,
+                                                                 self.terminal.level_f)
+        self._calibration = (x0.copy(), self.T0_star)
+        return self.T0_star
+
+    def disturbance_bound(self, norm: str) -> float:
+        """min(w^_max, w~_max) of Theorem 5.2, as a bound in ``norm`` ("P", "2" or "inf")
+        that implies ||w||_{P_f} <= min(w^_max, w~_max)."""
+        if self.T0_star is None:
+            raise InputError("needs T_0*: calibrate the strategy at x0 first",
+                             key="[disturbance] bound")
+        b = min(self.w_hat_max, float(self.w_tilde_max))
+        if norm == "P":
+            return b
+        lam_max = float(np.linalg.eigvalsh(self.terminal.P)[-1])
+        b2 = b / math.sqrt(lam_max)            # ||w||_P <= sqrt(lam_max) ||w||_2
+        return b2 if norm == "2" else b2 / math.sqrt(self.model.n)
+
+    def Delta_min(self, T_star: float) -> float:
+        """Delta_k^min of (5.22) for T_k* = T_star."""
+        return delta_min(self.L_phi, self.eps, self.eps_f, self.lambda_min, self.alpha,
+                         float(self.T0_star), T_star)
+
+    def feasibility_threshold(self, T_star: float) -> float:
+        """The right-hand side of (5.13), (epsilon - epsilon_f) e^{-L_phi T_k*}."""
+        return (self.eps - self.eps_f) * math.exp(-self.L_phi * T_star)
+
+    def event_threshold(self, T_star: float, check: float) -> float:
+        """The right-hand side of (5.24) for T_k* and delta_k*."""
+        L = self.L_phi
+        w_term = (self.lambda_min * (1 - self.alpha) * self.eps_f
+                  / (4.0 * math.exp(L * float(self.T0_star))) * -math.expm1(-L * check))
+        return self.feasibility_threshold(T_star + check) - w_term
+
+    # ---- the loop --------------------------------------------------------------------------
+    def reset(self) -> None:
+        super().reset()
+        self.ocp.reset()
+        self._prev = None
+
+    def local_laws(self) -> dict[str, Any]:
+        return self.dual.laws()
+
+    def fallback(self) -> Any:
+        return self.dual.fallback()
+
+    def decide(self, t: float, x: Array) -> ControlPacket:
+        if self.dual.contains(x):
+            packet, u = self.dual.packet(t, x)
+            if u is not None:
+                self._last_u = u
+            return packet
+        cert: dict[str, Any] = {}
+        prev = self._prev
+        if prev is None:
+            T_k = self.T0
+            cert["initial"] = True
+        else:
+            Delta = t - prev.t
+            T_k = prev.T_star - self.alpha * Delta
+            e = x - prev.prediction.at(Delta)
+            error = math.sqrt(max(float(e @ self.terminal.P @ e), 0.0))
+            bound = self.feasibility_threshold(prev.T_star)
+            cert["theorem_5_1"] = {"error": error, "bound": bound, "interval": Delta,
+                                   "previous_T_star": prev.T_star,
+                                   "holds": bool(error <= bound and Delta <= prev.T_star)}
+            if T_k <= 0:
+                raise InfeasibleProblem(f"the horizon T_k = {T_k:.4g} is not positive "
+                                        "(Delta_(k-1) > T*_(k-1) / alpha)")
+            self.ocp.warm_start(prev.solution, Delta, horizon=T_k)
+        with self.solves.timed():
+            sol = self.ocp.solve(x, horizon=T_k)
+        pred = DensePrediction(sol, self._f)
+        T_star = pred.first_entry(self.terminal.P, self.terminal.level_f)
+        if prev is None and (self._calibration is None
+                             or not np.array_equal(self._calibration[0], x)):
+            self.T0_star = T_star
+            self._calibration = (np.asarray(x, float).copy(), T_star)
+        Dmin = self.Delta_min(T_star)
+        self._prev = _Decision(t, T_star, pred, sol)
+        cert |= {"horizon": T_k, "time_to_terminal": T_star, "delta_min": Dmin,
+                 "cost": sol.cost, "status": sol.status, "iterations": sol.iterations}
+        rule: Any
+        if self.trigger == "self":
+            rule = ReportAt(t + min(Dmin, T_star))
+        elif T_star >= Dmin:                              # Algorithm 5.1 (ii)(a)
+            check = self.gamma * Dmin
+            M = max(1, math.floor(T_star / check + 1e-9))
+            threshold = self.event_threshold(T_star, check)
+            rule = PredictionErrorRule(check, pred.at(check * np.arange(1, M + 1)),
+                                       self.terminal.P, threshold)
+            cert |= {"case": "a", "check_period": check, "checks": M, "threshold": threshold}
+        else:                                             # Algorithm 5.1 (ii)(b)
+            rule = ReportAt(t + T_star)
+            cert["case"] = "b"
+        schedule = self._schedule(sol, T_star)
+        self._last_u = schedule.values[-1]
+        return ControlPacket(t=t, schedule=schedule, next_report=rule,
+                             fallback=self.fallback(), certificate=cert)
+
+    def _schedule(self, sol: OCPSolution, T_star: float) -> GridTrajectory:
+        """u*(.) on [0, T_k*] (the OCP's nodes up to T_k* and T_k* itself)."""
+        nodes = sol.nodes[sol.nodes < T_star - 1e-12]
+        times = np.append(nodes, T_star)
+        return GridTrajectory(times, np.atleast_2d(sol.input_at(times)),
+                              "linear" if self.parametrization == "linear" else "hold")
+
+    # ---- reporting -------------------------------------------------------------------------
+    def settings(self) -> dict[str, Any]:
+        return {"name": self.name, "T0": self.T0, "delta": self.delta,
+                "intervals": self.intervals, "alpha": self.alpha,
+                **({"gamma": self.gamma} if self.trigger == "event" else {}),
+                "parametrization": self.parametrization, **self.dual.settings(),
+                "solver": self.ocp.solver_name, "constraints": self.constraints.as_dict()}
+
+    def constants(self) -> dict[str, Any]:
+        """L_phi, lambda_min, w^_max, w~_max, T_0* and the bound T_0*/alpha of Theorem 5.2."""
+        return {"L_phi": self.L_phi, "lambda_min": self.lambda_min, "epsilon": self.eps,
+                "epsilon_f": self.eps_f, "w_hat_max": self.w_hat_max,
+                "w_tilde_max": self.w_tilde_max, "T0_star": self.T0_star,
+                "convergence_bound": (None if self.T0_star is None
+                                      else self.T0_star / self.alpha)}
+
+    def infeasible_start_hint(self) -> tuple[str, str]:
+        return "[controller] T0", "x0 must reach Phi_f within T0: try a longer T0"
+
+
+class IntermittentEventMPC(VariableHorizonMPC):
+    """Algorithm 5.1 (event-triggered strategy via intermittent sampling)."""
+
+    name = "intermittent-event"
+    trigger = "event"
+
+
+class SelfTriggeredVariableHorizonMPC(VariableHorizonMPC):
+    """Algorithm 5.2 (self-triggered strategy)."""
+
+    name = "variable-horizon"
+    trigger = "self"
