@@ -16,3 +16,16 @@ def json_default(o: object) -> object:
         v = o.item()
         return None if isinstance(v, float) and not math.isfinite(v) else v
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def sanitize(obj: object) -> object:
+    """Replace non-finite floats by None, recursively (JSON has no inf or NaN)."""
+    if isinstance(obj, dict):
+        return {k: sanitize(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [sanitize(v) for v in obj]
+    if isinstance(obj, float | np.floating) and not math.isfinite(float(obj)):
+        return None
+    if isinstance(obj, np.ndarray):
+        return sanitize(obj.tolist())
+    return obj

@@ -147,12 +147,19 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
     if plot is not None:
         plot_run(result, str(plot), state_names=sc.model.state_names,
                  input_names=sc.model.input_names)
+    _print_result(result, f"{sc.name}: {result.strategy}", quiet)
+
+
+def _print_result(result: Any, title: str, quiet: bool) -> None:
+    """The metrics table, the ledger and the failures of a run; exit 1 if it failed."""
     if not quiet:
-        out.print(_metrics_table(result.metrics, f"{sc.name}: {result.strategy}"))
+        out.print(_metrics_table(result.metrics, title))
         led = result.ledger
-        out.print(f"ledger: {led.reports_sent} reports ({led.reports_lost} lost), "
-                  f"{led.packets_sent} packets ({led.packets_lost} lost), "
-                  f"{led.bytes_up + led.bytes_down} bytes", markup=False)
+        out.print(f"ledger: {led.reports_sent} reports ({led.reports_lost} lost, "
+                  f"{led.report_retries} retries), {led.packets_sent} packets sent, "
+                  f"{led.packets_received} received ({led.packets_lost} lost, "
+                  f"{led.packets_stale} stale), {led.bytes_up + led.bytes_down} bytes",
+                  markup=False)
     for f in result.failures:
         err.print(f"failure at t = {f['t']:.4g}: {f['reason']} -> {f['fallback']}",
                   markup=False)
@@ -323,6 +330,185 @@ def contractive_set(
     if plot is not None:
         from .plotting import plot_sets
         plot_sets({f"S (lambda = {cs.lam:g})": cs.S}, str(plot))
+
+
+class _StatusLine:
+    """A live status line on stderr: rewritten in place on a terminal (at most every 0.2 s),
+    a line every ``every`` seconds otherwise; the last state is printed by :meth:`close`."""
+
+    def __init__(self, enabled: bool = True, every: float = 5.0):
+        self.enabled = enabled
+        self.tty = err.is_terminal
+        self.every = 0.2 if self.tty else every
+        self._last = -math.inf
+        self._text = ""
+
+    def __call__(self, status: Any) -> None:
+        if not self.enabled:
+            return
+        self._text = status.line()
+        now = time.monotonic()
+        if now - self._last >= self.every:
+            self._last = now
+            self._show()
+
+    def _show(self) -> None:
+        if self.tty:
+            sys.stderr.write("\r\x1b[2K" + self._text)
+            sys.stderr.flush()
+        else:
+            err.print(self._text, markup=False, highlight=False)
+
+    def close(self) -> None:
+        if self.enabled and self._text:
+            self._show()
+            if self.tty:
+                sys.stderr.write("\n")
+
+
+_KEY_FILE = typer.Option("--key-file", help="File holding the shared key (default: the "
+                         "file named by $APMPC_KEY_FILE).")
+_LOG = typer.Option("--log", help="Append every event to this JSON-lines file.")
+_QUIET = typer.Option("--quiet", "-q", help="No status line.")
+
+
+@app.command()
+def controller(
+        scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
+        listen: Annotated[str, typer.Option("--listen", help="HOST:PORT to bind (port 0: any "
+                                            "free port, printed).")] = "127.0.0.1:47800",
+        key_file: Annotated[Path | None, _KEY_FILE] = None,
+        log: Annotated[Path | None, _LOG] = None,
+        idle_timeout: Annotated[float | None, typer.Option(
+            "--idle-timeout", help="Stop after this many seconds without a report.")] = None,
+        quiet: Annotated[bool, _QUIET] = False) -> None:
+    """Serve the scenario's controller over authenticated UDP (see also apmpc plant)."""
+    import asyncio
+
+    from .net import ControllerProcess, EventLog, load_key, parse_address
+    from .scenario import load_scenario
+    try:
+        key = load_key(key_file)
+        address = parse_address(listen, "--listen")
+        _check_writable(log, "--log")
+        if idle_timeout is not None and not idle_timeout > 0:
+            raise InputError(f"expected a positive number of seconds, got {idle_timeout}",
+                             key="--idle-timeout")
+        sc = load_scenario(scenario)
+    except InputError as exc:
+        _fail_input(exc)
+        return
+    status = _StatusLine(enabled=not quiet)
+    events = EventLog(log)
+    proc = ControllerProcess(sc, address, key, log=events, idle_timeout=idle_timeout,
+                             status=status)
+
+    async def main() -> None:
+        task = asyncio.create_task(proc.serve())
+        await proc.ready.wait()
+        host, port = proc.address
+        err.print(f"controller of {sc.name} ({sc.strategy.name}) listening on {host}:{port}",
+                  markup=False)
+        await task
+
+    try:
+        asyncio.run(main())
+    except OSError as exc:
+        _fail_input(InputError(f"cannot listen on {listen}: {exc.strerror}", key="--listen"))
+    finally:
+        status.close()
+        events.close()
+
+
+@app.command()
+def plant(
+        scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
+        controller_addr: Annotated[str, typer.Option("--controller", help="HOST:PORT of the "
+                                                     "controller process.")],
+        time_scale: Annotated[float, typer.Option(
+            "--time-scale", help="Scenario seconds per wall-clock second.")] = 1.0,
+        key_file: Annotated[Path | None, _KEY_FILE] = None,
+        log: Annotated[Path | None, _LOG] = None,
+        adapter: Annotated[str | None, typer.Option(
+            "--adapter", help="module:factory or file.py:factory returning a PlantAdapter "
+                              "(real hardware in place of the model).")] = None,
+        json_out: Annotated[Path | None, typer.Option("--json", help="Write the result (from "
+                                                      "the plant's side) as JSON.")] = None,
+        quiet: Annotated[bool, _QUIET] = False) -> None:
+    """Run the scenario's plant in real time against a controller process over UDP."""
+    import asyncio
+
+    from .net import EventLog, PlantProcess, load_key, parse_address, summarize
+    from .scenario import load_callable, load_scenario
+    try:
+        key = load_key(key_file)
+        address = parse_address(controller_addr, "--controller")
+        if not (math.isfinite(time_scale) and time_scale > 0):
+            raise InputError(f"expected a positive number, got {time_scale}",
+                             key="--time-scale")
+        _check_writable(log, "--log")
+        _check_writable(json_out, "--json")
+        sc = load_scenario(scenario)
+        hw = None
+        if adapter is not None:
+            hw = load_callable(adapter, Path.cwd(), key="--adapter")(sc)
+    except InputError as exc:
+        _fail_input(exc)
+        return
+    status = _StatusLine(enabled=not quiet)
+    log_path = log
+    if log_path is None:
+        import tempfile
+        log_path = Path(tempfile.mkstemp(prefix="apmpc-plant-", suffix=".jsonl")[1])
+    events = EventLog(log_path)
+    proc = PlantProcess(sc, address, key, time_scale=time_scale, log=events, adapter=hw,
+                        status=status)
+    try:
+        asyncio.run(proc.run())
+    finally:
+        status.close()
+        events.close()
+    result = summarize(log_path)
+    if log is None:
+        log_path.unlink()
+    if json_out is not None:
+        result.to_json(str(json_out))
+    _print_result(result, f"{sc.name}: {result.strategy} over the network", quiet)
+
+
+@app.command()
+def summarize(
+        log: Annotated[Path, typer.Argument(help="The plant's log (apmpc plant --log).")],
+        controller_log: Annotated[Path | None, typer.Option(
+            "--controller-log", help="The controller's log: adds decisions, solves and "
+                                     "losses.")] = None,
+        json_out: Annotated[Path | None, typer.Option("--json", help="Write the result as "
+                                                      "JSON.")] = None,
+        plot: Annotated[Path | None, typer.Option("--plot", help="Write a PNG of states, "
+                                                  "inputs and transmissions.")] = None,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
+) -> None:
+    """Turn the logs of a run over the network into the metrics and plots of a simulated run."""
+    from .net import summarize as summarize_logs
+    from .plotting import plot_run
+    try:
+        _check_writable(json_out, "--json")
+        _check_writable(plot, "--plot")
+        result = summarize_logs(log, controller_log)
+    except InputError as exc:
+        _fail_input(exc)
+        return
+    if json_out is not None:
+        result.to_json(str(json_out))
+    if plot is not None:
+        plot_run(result, str(plot))
+    if not quiet:
+        net = result.settings["network"]
+        out.print(f"dropped datagrams: plant {net['plant_dropped']}"
+                  + (f", controller {net['controller_dropped']}, controller restarts "
+                     f"{net['controller_restarts']}" if "controller_dropped" in net else ""),
+                  markup=False)
+    _print_result(result, f"{result.scenario}: {result.strategy} (from {log})", quiet)
 
 
 @app.command()

@@ -12,8 +12,11 @@ It knows the packets it received, its own measurements and nothing else.  Its ru
 * When the schedule runs out before a newer packet arrives, the plant applies the packet's
   fallback (local feedback ``u = K x``, sampled every ``period`` at the plant, or hold the last
   input) and, unless it has already reported under this packet, reports ("schedule-end").
+* When the fallback itself runs out and still no packet has arrived, it starts again (local
+  feedback keeps running; "hold" keeps holding).
 * A report that gets no packet within ``timeout`` is repeated with a fresh measurement
-  ("retry") every ``timeout`` until a packet arrives.
+  ("retry"); each further retry waits ``backoff`` times longer, up to ``max_backoff`` times
+  ``timeout``, until a packet arrives.
 
 A state sample taken for a report is also used by a sampled local controller due at the same
 instant; every other sample (event checks, local-controller samples) is counted in
@@ -97,14 +100,22 @@ class PlantNode:
         Input applied before the first packet arrives (default zero).
     timeout : float
         Retransmission timeout of an unanswered report (inf: never repeat).
+    backoff : float
+        Factor by which the wait grows from one retry to the next (1: a constant timeout).
+    max_backoff : float
+        The wait never exceeds ``max_backoff * timeout``.
     local_laws : dict, optional
         The nonlinear local controllers installed at the plant, by name (x -> u).
     """
 
     def __init__(self, n: int, m: int, ledger: Ledger, *, u_initial: Array | None = None,
-                 timeout: float = math.inf,
+                 timeout: float = math.inf, backoff: float = 1.0, max_backoff: float = 8.0,
                  local_laws: dict[str, Callable[[Array], Array]] | None = None):
+        if not (backoff >= 1.0 and max_backoff >= 1.0):
+            raise ValueError("backoff and max_backoff must be at least 1")
         self.local_laws = dict(local_laws or {})
+        self.backoff, self.max_backoff = float(backoff), float(max_backoff)
+        self._retry_wait = timeout
         self.n, self.m = n, m
         self.ledger = ledger
         self.timeout = timeout
@@ -206,7 +217,7 @@ class PlantNode:
             if isinstance(rule, ReportAt):
                 times.append(max(rule.t, self._activated_at))
         if self._awaiting_seq is not None and math.isfinite(self.timeout):
-            times.append(self._last_report_t + self.timeout)
+            times.append(self._last_report_t + self._retry_wait)
         return min(times)
 
     def act(self, t: float, x: Array) -> StateReport | None:
@@ -217,7 +228,7 @@ class PlantNode:
         measured = abs(t - self._last_report_t) <= _EPS     # a report at this instant sampled x
         # the schedule (or a finite fallback) ran out
         if t >= self._source.end - _EPS:
-            if not self._in_fallback and self.packet is not None:
+            if self.packet is not None:
                 self._start_fallback(t, self.packet.fallback)
             else:
                 self._source = _HoldSource(self.last_u)
@@ -245,7 +256,8 @@ class PlantNode:
             if not isinstance(rule, NoReport) and not self._in_fallback \
                     and t >= self._source.end - _EPS:
                 return self._report(t, x, "schedule-end")
-        if self._awaiting_seq is not None and t >= self._last_report_t + self.timeout - _EPS:
+        if self._awaiting_seq is not None \
+                and t >= self._last_report_t + self._retry_wait - _EPS:
             self.ledger.report_retries += 1
             return self._report(t, x, "retry")
         return None
@@ -256,6 +268,8 @@ class PlantNode:
 
     def _report(self, t: float, x: Array, reason: str) -> StateReport:
         report = StateReport(self._seq, t, np.array(x, float), reason)
+        self._retry_wait = (min(self._retry_wait * self.backoff, self.max_backoff * self.timeout)
+                            if reason == "retry" else self.timeout)
         self._seq += 1
         self._awaiting_seq = report.seq
         self._last_report_t = t

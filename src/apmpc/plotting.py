@@ -45,11 +45,11 @@ def plot_comparison(results: Mapping[str, Result], path: str, *,
                          label=label if a == 0 else None)
         for j in range(m):
             axes[len(idx) + j].step(res.t, res.u[:, j], where="post", ls=style, color=color,
-                                    lw=1.2)
+                                    lw=1.2, label=label if not idx and j == 0 else None)
         tk = np.asarray(res.report_times)
         tk = tk[tk <= res.t[-1] + 1e-9] if res.t.size else tk
         for ax in axes:
-            ax.plot(tk, np.zeros_like(tk), "|", color=color, ms=7, mew=1.0,
+            ax.plot(tk, np.full_like(tk, 0.06 * k), "|", color=color, ms=7, mew=1.0,
                     transform=ax.get_xaxis_transform(), clip_on=False)
     for a, i in enumerate(idx):
         axes[a].set_ylabel(snames[i])
@@ -57,7 +57,7 @@ def plot_comparison(results: Mapping[str, Result], path: str, *,
         axes[len(idx) + j].set_ylabel(unames[j])
     for ax in axes:
         ax.grid(True, alpha=0.3)
-    axes[-1].set_xlabel("time t (ticks on the axis: transmission instants t_k)")
+    axes[-1].set_xlabel("time t (ticks at the bottom: transmission instants t_k, a row per run)")
     axes[0].legend(loc="upper right", fontsize=8)
     if title:
         fig.suptitle(title)

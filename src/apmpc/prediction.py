@@ -40,16 +40,16 @@ class DensePrediction:
         fm = f.map(self.t.size)
         self.dx = np.asarray(fm(self.x.T, u.T), float).T
 
-    def _hermite(self, j: int, s: float | Array) -> Array:
-        """The cubic on [t_j, t_{j+1}] at the fractions s in [0, 1]."""
-        h = self.t[j + 1] - self.t[j]
+    def _hermite(self, j: int | Array, s: float | Array) -> Array:
+        """The cubic on [t_j, t_{j+1}] at the fractions s in [0, 1] (j and s broadcast)."""
+        h = np.asarray(self.t[np.add(j, 1)] - self.t[j], float)[..., None]
         s = np.asarray(s, float)[..., None]
         h00 = (1 + 2 * s) * (1 - s) ** 2
         h10 = s * (1 - s) ** 2
         h01 = s * s * (3 - 2 * s)
         h11 = s * s * (s - 1)
-        return (h00 * self.x[j] + h10 * h * self.dx[j] + h01 * self.x[j + 1]
-                + h11 * h * self.dx[j + 1])
+        return (h00 * self.x[j] + h10 * h * self.dx[j] + h01 * self.x[np.add(j, 1)]
+                + h11 * h * self.dx[np.add(j, 1)])
 
     def at(self, times: float | ArrayLike) -> Array:
         """x*(t) for t in [0, T] (clipped), shape (len(times), n) or (n,)."""
@@ -58,7 +58,7 @@ class DensePrediction:
         j = np.clip(np.searchsorted(self.t, flat, side="right") - 1, 0, self.t.size - 2)
         h = self.t[j + 1] - self.t[j]
         s = np.where(h > 0, (flat - self.t[j]) / np.where(h > 0, h, 1.0), 0.0)
-        out = np.stack([self._hermite(int(jj), ss) for jj, ss in zip(j, s, strict=True)])
+        out = self._hermite(j, s)
         return out if np.ndim(tt) else out[0]
 
     def first_entry(self, W: ArrayLike, level: float) -> float:

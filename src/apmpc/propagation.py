@@ -5,7 +5,8 @@
   z(t) = e^{F t} z(0) and the running cost int x'Qx + u'Ru is z(0)' G z(0) with G from one Van
   Loan exponential (:func:`apmpc.discretization.van_loan`).
 * Nonlinear plants are integrated with CasADi's CVODES (BDF, variable step) at the tolerances in
-  :data:`NONLINEAR_TOLERANCES`, with the running cost as a quadrature state.
+  :data:`NONLINEAR_TOLERANCES` (or a relative tolerance ``reltol`` given per run, absolute
+  tolerance ``reltol / 10``), with the running cost as a quadrature state.
 
 Both record the state and the applied input at the start of every interval and at every point of
 a global output grid ``j * output_step`` inside it.
@@ -189,7 +190,8 @@ class NonlinearPropagator:
     to closed-loop integrators, for plant-side dual mode (Remark 4.1)."""
 
     def __init__(self, model: NonlinearModel, Q: Array, R: Array, output_step: float,
-                 local_laws: dict[str, ca.Function] | None = None):
+                 local_laws: dict[str, ca.Function] | None = None,
+                 reltol: float | None = None):
         self.n, self.m = model.n, model.m
         self.output_step = output_step
         n, m = self.n, self.m
@@ -198,7 +200,8 @@ class NonlinearPropagator:
         tau = ca.SX.sym("tau")
         s = ca.SX.sym("s")
         f = model.casadi_function
-        opts = dict(NONLINEAR_TOLERANCES)
+        opts = (dict(NONLINEAR_TOLERANCES) if reltol is None
+                else {"abstol": reltol / 10.0, "reltol": reltol})
         # open-loop law: u = u0 + slope * (tau * s)
         u0 = ca.SX.sym("u0", m)
         slope = ca.SX.sym("slope", m)
@@ -249,9 +252,10 @@ class NonlinearPropagator:
 
 
 def make_propagator(model: LinearModel | NonlinearModel, Q: Array, R: Array,
-                    output_step: float, local_laws: dict[str, ca.Function] | None = None
-                    ) -> LinearPropagator | NonlinearPropagator:
-    """The exact propagator for an LTI plant, CVODES otherwise."""
+                    output_step: float, local_laws: dict[str, ca.Function] | None = None,
+                    reltol: float | None = None) -> LinearPropagator | NonlinearPropagator:
+    """The exact propagator for an LTI plant, CVODES otherwise (``reltol``: its relative
+    tolerance, default :data:`NONLINEAR_TOLERANCES`)."""
     if isinstance(model, LinearModel):
         return LinearPropagator(model, Q, R, output_step)
-    return NonlinearPropagator(model, Q, R, output_step, local_laws)
+    return NonlinearPropagator(model, Q, R, output_step, local_laws, reltol)

@@ -30,6 +30,7 @@ from . import strategies
 from ._validation import (
     as_vector,
     choice,
+    in_interval,
     positive_int,
     positive_scalar,
     symmetric_psd,
@@ -65,7 +66,7 @@ TERMINAL_KEYS = ("P", "K", "epsilon", "epsilon_f", "verify")
 DISTURBANCE_KEYS = ("kind", "bound", "norm", "seed", "step", "direction", "frequency", "phase")
 CHANNEL_KEYS = ("delay", "loss", "seed", "timeout", "uplink", "downlink")
 LINK_KEYS = ("delay", "loss", "seed")
-SIMULATION_KEYS = ("x0", "duration", "convergence_radius", "output_step")
+SIMULATION_KEYS = ("x0", "duration", "convergence_radius", "output_step", "reltol")
 PRESETS: dict[str, Callable[..., Any]] = {
     "spring-mass-damper": spring_mass_damper,
     "cart-pendulum": cart_pendulum,
@@ -125,33 +126,34 @@ def _key_path(section_name: str, key: str) -> str:
 # plant
 
 
-def _load_callable(spec: str, base: Path | None) -> Callable[..., Any]:
+def load_callable(spec: str, base: Path | None, key: str = "dynamics") -> Callable[..., Any]:
+    """``package.module:function`` or ``file.py:function`` (relative to ``base``)."""
     if not isinstance(spec, str) or ":" not in spec:
         raise InputError(f"expected 'package.module:function' or 'file.py:function', got "
-                         f"{spec!r}", key="dynamics")
+                         f"{spec!r}", key=key)
     target, func = spec.rsplit(":", 1)
     if target.endswith(".py"):
         path = Path(target)
         if not path.is_absolute() and base is not None:
             path = base / path
         if not path.is_file():
-            raise InputError(f"file {str(path)!r} not found", key="dynamics")
+            raise InputError(f"file {str(path)!r} not found", key=key)
         mod_spec = importlib.util.spec_from_file_location(path.stem, path)
         if mod_spec is None or mod_spec.loader is None:
-            raise InputError(f"cannot import {str(path)!r}", key="dynamics")
+            raise InputError(f"cannot import {str(path)!r}", key=key)
         module = importlib.util.module_from_spec(mod_spec)
         try:
             mod_spec.loader.exec_module(module)
         except Exception as exc:
-            raise InputError(f"importing {str(path)!r} failed: {exc}", key="dynamics") from None
+            raise InputError(f"importing {str(path)!r} failed: {exc}", key=key) from None
     else:
         try:
             module = importlib.import_module(target)
         except ImportError as exc:
-            raise InputError(f"cannot import module {target!r}: {exc}", key="dynamics") from None
+            raise InputError(f"cannot import module {target!r}: {exc}", key=key) from None
     fn = getattr(module, func, None)
     if not callable(fn):
-        raise InputError(f"{target!r} has no function {func!r}", key="dynamics")
+        raise InputError(f"{target!r} has no function {func!r}", key=key)
     return fn
 
 
@@ -182,7 +184,7 @@ def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | Nonli
     for key in ("dynamics", "state_dim", "input_dim"):
         if key not in plant:
             raise InputError("is required for a nonlinear plant", key=key)
-    fn = _load_callable(plant["dynamics"], base)
+    fn = load_callable(plant["dynamics"], base)
     n = positive_int(plant["state_dim"], "state_dim")
     m = positive_int(plant["input_dim"], "input_dim")
     name = plant["dynamics"].rsplit(":", 1)[-1]
@@ -374,6 +376,8 @@ class Scenario:
     uplink, downlink : Channel
     timeout : float or None
     convergence_radius, output_step : float
+    reltol : float or None
+        Relative tolerance of the nonlinear plant's integrator (None: the default).
     data : dict
         The parsed table as given.
     """
@@ -391,6 +395,7 @@ class Scenario:
     convergence_radius: float
     output_step: float
     data: dict[str, Any]
+    reltol: float | None = None
 
     def run(self, progress: Callable[[float, float], None] | None = None) -> Result:
         """Simulate the closed loop."""
@@ -400,7 +405,8 @@ class Scenario:
                             disturbance=self.disturbance, uplink=self.uplink,
                             downlink=self.downlink, timeout=self.timeout,
                             output_step=self.output_step,
-                            convergence_radius=self.convergence_radius, scenario=self.name,
+                            convergence_radius=self.convergence_radius, reltol=self.reltol,
+                            scenario=self.name,
                             settings={"scenario_file": self.source, "scenario": self.data},
                             progress=progress)
         except InitialInfeasible as exc:
@@ -515,6 +521,8 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
         duration = positive_scalar(sim["duration"], "duration")
         radius = positive_scalar(sim.get("convergence_radius", 1e-3), "convergence_radius")
         output_step = positive_scalar(sim.get("output_step", 0.01), "output_step")
+        reltol = (None if "reltol" not in sim else
+                  in_interval(sim["reltol"], "reltol", 1e-15, 1e-3, closed="[]"))
         viol = constraints.state_violation(x0)
         if viol > 0:
             raise InputError(f"x0 = {x0.tolist()} violates the state constraints (by "
@@ -541,5 +549,5 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
     return Scenario(name=name, source=source, model=model, strategy=strategy, x0=x0,
                     duration=duration, disturbance=disturbance, uplink=uplink,
                     downlink=downlink, timeout=timeout, convergence_radius=radius,
-                    output_step=output_step, data=data)
+                    output_step=output_step, data=data, reltol=reltol)
 

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._json import json_default
+from ._json import json_default, sanitize
 from ._validation import Array, as_vector, positive_scalar
 from .channel import Channel, default_timeout
 from .controller_node import ControllerNode
@@ -97,20 +97,7 @@ class Result:
         return text
 
 
-def _sanitize(obj: Any) -> Any:
-    """Replace non-finite floats by None (JSON has no inf or NaN)."""
-    if isinstance(obj, dict):
-        return {k: _sanitize(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_sanitize(v) for v in obj]
-    if isinstance(obj, float | np.floating) and not math.isfinite(float(obj)):
-        return None
-    if isinstance(obj, np.ndarray):
-        return _sanitize(obj.tolist())
-    return obj
-
-
-def _numeric(fn: Any) -> Callable[[Array], Array]:
+def numeric_law(fn: Any) -> Callable[[Array], Array]:
     """A casadi Function x -> u as a numpy map."""
     return lambda x: np.asarray(fn(x), float).ravel()
 
@@ -119,7 +106,8 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
              duration: float, *, disturbance: Disturbance | None = None,
              uplink: Channel | None = None, downlink: Channel | None = None,
              timeout: float | None = None, output_step: float = 0.01,
-             convergence_radius: float = 1e-3, Q: ArrayLike | None = None,
+             convergence_radius: float = 1e-3, reltol: float | None = None,
+             Q: ArrayLike | None = None,
              R: ArrayLike | None = None, bounds: dict[str, Any] | None = None,
              scenario: str = "", settings: dict[str, Any] | None = None,
              progress: Callable[[float, float], None] | None = None) -> Result:
@@ -147,6 +135,10 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         Step of the recorded output grid (event times are recorded too).
     convergence_radius : float
         ||x|| <= this counts as converged.
+    reltol : float, optional
+        Relative tolerance of the nonlinear plant's integrator (CVODES; absolute tolerance
+        reltol / 10; default 1e-9).  Tighten it when a scheme's thresholds are finer than
+        the plant's integration error (the Chapter 5 examples).
     Q, R : array_like, optional
         Weights of the recorded cost int x'Qx + u'Ru (default the strategy's).
     bounds : dict, optional
@@ -181,9 +173,9 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
     ledger = Ledger()
     laws = strategy.local_laws()
     plant = PlantNode(model.n, model.m, ledger, timeout=timeout,
-                      local_laws={k: _numeric(f) for k, f in laws.items()})
+                      local_laws={k: numeric_law(f) for k, f in laws.items()})
     controller = ControllerNode(strategy, ledger)
-    propagator = make_propagator(model, Qw, Rw, output_step, laws)
+    propagator = make_propagator(model, Qw, Rw, output_step, laws, reltol)
     rec = Recorder(model.n, model.m)
     queue: list[tuple[float, int, str, StateReport | ControlPacket]] = []
     order = 0
@@ -285,31 +277,47 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
             failures.append({"t": ta, "reason": f"{type(exc).__name__}: {exc}",
                              "fallback": "message in flight at the end dropped"})
 
-    ts, xs, us = rec.t, rec.x, rec.u
-    report_times = [r.t for r in plant.reports]
     terminal = getattr(strategy, "terminal", None)
-    inside = terminal.contains if terminal is not None and hasattr(terminal, "contains") else None
-    decision_times = [d.decision_time for d in controller.decisions if d.failure is None]
-    solve_times = [s for d in controller.decisions for s in d.solve_times]
-    metrics = compute_metrics(t=ts, x=xs, u=us, cost=rec.cost, report_times=report_times,
-                              duration=duration, radius=convergence_radius, bounds=bounds,
-                              decision_times=decision_times, solve_times=solve_times,
-                              ledger=ledger.as_dict(), inside_terminal=inside)
     run_settings = {
         "x0": as_vector(x0, "x0", model.n).tolist(), "duration": duration,
         "output_step": output_step, "convergence_radius": convergence_radius,
         "timeout": timeout, "uplink": uplink.describe(), "downlink": downlink.describe(),
         "disturbance": disturbance.describe(),
         "integrator": ("exact (matrix exponential)" if isinstance(model, LinearModel)
-                       else {"method": "CVODES (casadi)", **NONLINEAR_TOLERANCES}),
+                       else {"method": "CVODES (casadi)", **(
+                           NONLINEAR_TOLERANCES if reltol is None
+                           else {"abstol": reltol / 10.0, "reltol": reltol})}),
         "strategy": strategy.settings(),
         **(settings or {}),
     }
+    return build_result(
+        scenario=scenario or model.name, strategy=strategy.name, t=rec.t, x=rec.x, u=rec.u,
+        cost=rec.cost, report_times=[r.t for r in plant.reports], duration=duration,
+        radius=convergence_radius, bounds=bounds,
+        decisions=[d.as_dict() for d in controller.decisions],
+        solve_times=[s for d in controller.decisions for s in d.solve_times], ledger=ledger,
+        failures=controller.failures + failures,
+        terminal=terminal.as_dict() if terminal is not None else None,
+        inside=getattr(terminal, "contains", None),
+        constants=strategy.constants(), settings=run_settings, completed=completed)
+
+
+def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, cost: float,
+                 report_times: list[float], duration: float, radius: float,
+                 bounds: dict[str, Any], decisions: list[dict[str, Any]],
+                 solve_times: list[float], ledger: Ledger, failures: list[dict[str, Any]],
+                 terminal: dict[str, Any] | None, inside: Callable[[Array], Array] | None,
+                 constants: dict[str, Any], settings: dict[str, Any],
+                 completed: bool) -> Result:
+    """A :class:`Result` with its metrics, from what a run recorded (the simulator's loop, or
+    the logs of a run over a real network, :func:`apmpc.net.log.summarize`)."""
+    decision_times = [d["decision_time"] for d in decisions if d.get("failure") is None]
+    metrics = compute_metrics(t=t, x=x, u=u, cost=cost, report_times=report_times,
+                              duration=duration, radius=radius, bounds=bounds,
+                              decision_times=decision_times, solve_times=solve_times,
+                              ledger=ledger.as_dict(), inside_terminal=inside)
     return Result(
-        scenario=scenario or model.name, strategy=strategy.name, metrics=_sanitize(metrics),
-        decisions=_sanitize([d.as_dict() for d in controller.decisions]), t=ts, x=xs, u=us,
-        report_times=report_times, ledger=ledger,
-        failures=_sanitize(controller.failures + failures),
-        terminal=_sanitize(terminal.as_dict()) if terminal is not None else None,
-        constants=_sanitize(strategy.constants()), settings=_sanitize(run_settings),
-        completed=completed)
+        scenario=scenario, strategy=strategy, metrics=sanitize(metrics),
+        decisions=sanitize(decisions), t=t, x=x, u=u, report_times=list(report_times),
+        ledger=ledger, failures=sanitize(failures), terminal=sanitize(terminal),
+        constants=sanitize(constants), settings=sanitize(settings), completed=completed)

@@ -262,6 +262,9 @@ def _state_box(ctx: BuildContext) -> tuple[np.ndarray, np.ndarray]:
     hi = as_vector(region["x_max"], "[controller] region.x_max", ctx.model.n)
     if not np.all(lo < hi):
         raise InputError("expected x_min < x_max componentwise", key="[controller] region")
+    if ctx.x0 is not None and not np.all((lo <= ctx.x0) & (ctx.x0 <= hi)):
+        raise InputError(f"x0 = {ctx.x0.tolist()} lies outside the region: L_phi would not "
+                         "bound phi along the run", key="[controller] region")
     return lo, hi
 
 
@@ -288,7 +291,8 @@ def _build_variable_horizon(cls: type) -> Callable[[BuildContext], Strategy]:
             delta=ctx.value("delta", positive_scalar, required=True),
             constraints=ctx.constraints, terminal=terminal,
             alpha=ctx.value("alpha", None, 0.8), L_phi=L_phi,
-            gamma=ctx.value("gamma", None, 0.5), lambda_min=ctx.value("lambda_min"),
+            gamma=ctx.value("gamma", None, 0.5), period=ctx.value("period"),
+            lambda_min=ctx.value("lambda_min"),
             local_mode=ctx.value("local_mode", None, "plant"), delta_l=ctx.value("delta_l"),
             local_law=_local_law(ctx),
             parametrization=ctx.value("parametrization", None, "linear"),
@@ -331,5 +335,6 @@ register(StrategyInfo(
     name="variable-horizon", aliases=("alg5.2",),
     summary="Algorithm 5.2: shrinking-horizon OCP (Problem 5.1), next report at "
             "t_k + min(Delta_k^min, T_k*) (5.27)",
-    keys=dict(_VARIABLE_HORIZON_KEYS),
+    keys={**_VARIABLE_HORIZON_KEYS, "period": "a fixed interval in place of Delta_k^min: "
+                                              "periodic Problem 5.1 (the baseline)"},
     build=_build_variable_horizon(SelfTriggeredVariableHorizonMPC)))

@@ -88,6 +88,10 @@ class VariableHorizonMPC(Strategy):
         Lipschitz constant of phi in the P_f-norm (5.8).
     gamma : float
         delta_k* = gamma Delta_k^min (Algorithm 5.1), 0 < gamma <= 1.
+    period : float, optional
+        Algorithm 5.2 only: a fixed interval in place of Delta_k^min in (5.27),
+        t_{k+1} = t_k + min(period, T_k*): Problem 5.1 solved periodically (the thesis's
+        periodic baselines of Chapter 5; feasibility is then not guaranteed by Theorem 5.1).
     lambda_min : float, optional
         lambda_min(Q^_P), computed from Q, R, K and P_f when not given.
     local_mode, delta_l, local_law
@@ -103,8 +107,8 @@ class VariableHorizonMPC(Strategy):
     def __init__(self, model: LinearModel | NonlinearModel, Q: ArrayLike, R: ArrayLike, *,
                  T0: float, delta: float, constraints: Constraints,
                  terminal: TerminalIngredients, alpha: float, L_phi: float, gamma: float = 0.5,
-                 lambda_min: float | None = None, local_mode: str = "plant",
-                 delta_l: float | None = None, local_law: Any = None,
+                 period: float | None = None, lambda_min: float | None = None,
+                 local_mode: str = "plant", delta_l: float | None = None, local_law: Any = None,
                  parametrization: str = "linear", ocp_options: dict[str, Any] | None = None):
         super().__init__()
         self.model = model
@@ -118,6 +122,10 @@ class VariableHorizonMPC(Strategy):
         self.alpha = in_interval(alpha, "[controller] alpha", 0.0, 1.0, closed="()")
         self.gamma = in_interval(gamma, "[controller] gamma", 0.0, 1.0, closed="(]")
         self.L_phi = positive_scalar(L_phi, "[controller] L_phi", allow_zero=True)
+        if period is not None and self.trigger != "self":
+            raise InputError("is an option of Algorithm 5.2 (strategy = \"variable-horizon\")",
+                             key="[controller] period")
+        self.period = None if period is None else positive_scalar(period, "[controller] period")
         if terminal.level_f is None or not terminal.level_f < terminal.level:
             raise InputError("Phi_f must lie inside Phi: give epsilon_f < epsilon",
                              key="[terminal] epsilon_f")
@@ -137,7 +145,7 @@ class VariableHorizonMPC(Strategy):
                                  parametrization=self.parametrization, **(ocp_options or {}))
         self._f = model.casadi_function
         self._prev: _Decision | None = None
-        self._calibration: tuple[Array, float] | None = None
+        self._calibration: tuple[Array, OCPSolution] | None = None
         self.T0_star: float | None = None
 
     # ---- constants -------------------------------------------------------------------------
@@ -168,7 +176,7 @@ class VariableHorizonMPC(Strategy):
         self.ocp.reset()
         self.T0_star = DensePrediction(sol, self._f).first_entry(self.terminal.P,
                                                                  self.terminal.level_f)
-        self._calibration = (x0.copy(), self.T0_star)
+        self._calibration = (x0.copy(), sol)
         return self.T0_star
 
     def disturbance_bound(self, norm: str) -> float:
@@ -223,6 +231,9 @@ class VariableHorizonMPC(Strategy):
         if prev is None:
             T_k = self.T0
             cert["initial"] = True
+            cal = self._calibration
+            if cal is not None and np.array_equal(cal[0], x):   # solved there by calibrate
+                self.ocp.warm_start(cal[1], 0.0, horizon=T_k)
         else:
             Delta = t - prev.t
             T_k = prev.T_star - self.alpha * Delta
@@ -243,14 +254,14 @@ class VariableHorizonMPC(Strategy):
         if prev is None and (self._calibration is None
                              or not np.array_equal(self._calibration[0], x)):
             self.T0_star = T_star
-            self._calibration = (np.asarray(x, float).copy(), T_star)
+            self._calibration = (np.asarray(x, float).copy(), sol)
         Dmin = self.Delta_min(T_star)
         self._prev = _Decision(t, T_star, pred, sol)
         cert |= {"horizon": T_k, "time_to_terminal": T_star, "delta_min": Dmin,
                  "cost": sol.cost, "status": sol.status, "iterations": sol.iterations}
         rule: Any
         if self.trigger == "self":
-            rule = ReportAt(t + min(Dmin, T_star))
+            rule = ReportAt(t + min(Dmin if self.period is None else self.period, T_star))
         elif T_star >= Dmin:                              # Algorithm 5.1 (ii)(a)
             check = self.gamma * Dmin
             M = max(1, math.floor(T_star / check + 1e-9))
@@ -278,6 +289,7 @@ class VariableHorizonMPC(Strategy):
         return {"name": self.name, "T0": self.T0, "delta": self.delta,
                 "intervals": self.intervals, "alpha": self.alpha,
                 **({"gamma": self.gamma} if self.trigger == "event" else {}),
+                **({"period": self.period} if self.period is not None else {}),
                 "parametrization": self.parametrization, **self.dual.settings(),
                 "solver": self.ocp.solver_name, "constraints": self.constraints.as_dict()}
 

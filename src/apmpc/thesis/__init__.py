@@ -92,4 +92,4 @@ def _order(name: str) -> tuple:
 
 
 def _load() -> None:
-    from . import chapter3, chapter3_sets, chapter4  # noqa: F401  (register their targets)
+    from . import chapter3, chapter3_sets, chapter4, chapter5  # noqa: F401  (register targets)

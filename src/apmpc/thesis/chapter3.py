@@ -10,7 +10,7 @@ import numpy as np
 
 from ..plotting import plot_series
 from . import TargetOptions, TargetResult, register_target
-from .common import comparison_figure, round_or_none, run_table, series
+from .common import comparison_figure, round_or_none, run_table, trajectory_target
 from .examples import P_F_PRINTED, example
 
 ALG31 = {"controller.strategy": "multiple-discretizations", "controller.M": 30,
@@ -73,20 +73,6 @@ def table_3_1(opts: TargetOptions) -> TargetResult:
                         notes=notes, figures=figures, runs=runs)
 
 
-def _trajectory_target(name: str, runs: dict[str, Any], states: list[int] | None,
-                       inputs: bool, opts: TargetOptions, title: str, notes: list[str],
-                       thesis: dict[str, Any]) -> TargetResult:
-    results = {label: series(res) for label, res in runs.items()}
-    keep = ([f"x{i + 1}" for i in states] if states is not None else []) + (
-        [k for k in next(iter(results.values())) if k.startswith("u")] if inputs else [])
-    results = {label: {k: v for k, v in s.items() if k in keep or k in ("t", "t_k")}
-               for label, s in results.items()}
-    figures = comparison_figure(opts, f"{name}.png", runs, title=title,
-                                states=states if states is not None else [])
-    return TargetResult(name, "", "figure", results, thesis, notes=notes, figures=figures,
-                        runs=runs)
-
-
 def _ex31_runs(opts: TargetOptions) -> dict[str, Any]:
     return {"Algorithm 3.1": run_table(_ex31(0.1, True), opts, "Example 3.1, Algorithm 3.1"),
             "Periodic (0.1)": run_table(_ex31(0.1, False), opts, "Example 3.1, periodic")}
@@ -95,7 +81,7 @@ def _ex31_runs(opts: TargetOptions) -> dict[str, Any]:
 @register_target("fig-3.4", "Fig. 3.4 (Example 3.1): state trajectories, Algorithm 3.1 and "
                             "periodic MPC (delta = 0.1)")
 def fig_3_4(opts: TargetOptions) -> TargetResult:
-    return _trajectory_target("fig-3.4", _ex31_runs(opts), [0, 1], False, opts,
+    return trajectory_target("fig-3.4", _ex31_runs(opts), [0, 1], False, opts,
                               "Fig. 3.4: Example 3.1, Algorithm 3.1 vs periodic", [DELTA_NOTE],
                               {})
 
@@ -104,7 +90,7 @@ def fig_3_4(opts: TargetOptions) -> TargetResult:
                             "interval after t = 6")
 def fig_3_5(opts: TargetOptions) -> TargetResult:
     runs = _ex31_runs(opts)
-    res = _trajectory_target("fig-3.5", runs, None, True, opts,
+    res = trajectory_target("fig-3.5", runs, None, True, opts,
                              "Fig. 3.5: Example 3.1, inputs", [DELTA_NOTE],
                              {"interval after t = 6": 3.0})
     res.results["interval after t = 6"] = _tail_interval(runs["Algorithm 3.1"], 6.0)
@@ -192,19 +178,19 @@ def _ex32_runs(opts: TargetOptions) -> dict[str, Any]:
 
 @register_target("fig-3.7", "Fig. 3.7 (Example 3.2): x1 and x2, Algorithm 3.1 and periodic")
 def fig_3_7(opts: TargetOptions) -> TargetResult:
-    return _trajectory_target("fig-3.7", _ex32_runs(opts), [0, 1], False, opts,
+    return trajectory_target("fig-3.7", _ex32_runs(opts), [0, 1], False, opts,
                               "Fig. 3.7: Example 3.2, x1 and x2", [PF_NOTE], {})
 
 
 @register_target("fig-3.8", "Fig. 3.8 (Example 3.2): x3 and x4, Algorithm 3.1 and periodic")
 def fig_3_8(opts: TargetOptions) -> TargetResult:
-    return _trajectory_target("fig-3.8", _ex32_runs(opts), [2, 3], False, opts,
+    return trajectory_target("fig-3.8", _ex32_runs(opts), [2, 3], False, opts,
                               "Fig. 3.8: Example 3.2, x3 and x4", [PF_NOTE], {})
 
 
 @register_target("fig-3.9", "Fig. 3.9 (Example 3.2): applied inputs")
 def fig_3_9(opts: TargetOptions) -> TargetResult:
-    return _trajectory_target("fig-3.9", _ex32_runs(opts), None, True, opts,
+    return trajectory_target("fig-3.9", _ex32_runs(opts), None, True, opts,
                               "Fig. 3.9: Example 3.2, inputs", [PF_NOTE], {})
 
 

@@ -23,7 +23,13 @@ from ..sample_selection import h_x
 from ..scenario import scenario_from_dict
 from ..simulate import Result
 from . import TargetOptions, TargetResult, register_target
-from .common import comparison_figure, round_or_none, run_table, transmissions_until
+from .common import (
+    comparison_figure,
+    round_or_none,
+    run_table,
+    trajectory_target,
+    transmissions_until,
+)
 from .examples import ALG_4_2_EX_4_1, ALG_4_2_EX_4_2, example
 
 ESTIMATE_NOTE = ("L_J is estimated as the largest ||grad J*(x)|| along the first optimal "
@@ -101,9 +107,8 @@ def table_4_1(opts: TargetOptions) -> TargetResult:
 
 def _traj41(name: str, states: list[int] | None, opts: TargetOptions, title: str
             ) -> TargetResult:
-    from .chapter3 import _trajectory_target
     r = _ex41(opts)
-    return _trajectory_target(name, {"Algorithm 4.2": r["alg42"],
+    return trajectory_target(name, {"Algorithm 4.2": r["alg42"],
                                      "Periodic (0.1)": r["periodic"]},
                               states, states is None, opts, title, [ESTIMATE_NOTE], {})
 

@@ -10,7 +10,7 @@ import numpy as np
 from ..plotting import plot_comparison
 from ..scenario import scenario_from_dict
 from ..simulate import Result
-from . import TargetOptions
+from . import TargetOptions, TargetResult
 
 _RUNS: dict[str, Result] = {}
 
@@ -58,3 +58,19 @@ def comparison_figure(opts: TargetOptions, filename: str, runs: dict[str, Result
     path = str(opts.plots / filename)
     plot_comparison(runs, path, title=title, **kwargs)
     return [path]
+
+
+def trajectory_target(name: str, runs: dict[str, Any], states: list[int] | None,
+                       inputs: bool, opts: TargetOptions, title: str, notes: list[str],
+                       thesis: dict[str, Any]) -> TargetResult:
+    """A figure target: the runs' states (indices ``states``) and inputs resampled for the
+    JSON, and their comparison figure."""
+    results = {label: series(res) for label, res in runs.items()}
+    keep = ([f"x{i + 1}" for i in states] if states is not None else []) + (
+        [k for k in next(iter(results.values())) if k.startswith("u")] if inputs else [])
+    results = {label: {k: v for k, v in s.items() if k in keep or k in ("t", "t_k")}
+               for label, s in results.items()}
+    figures = comparison_figure(opts, f"{name}.png", runs, title=title,
+                                states=states if states is not None else [])
+    return TargetResult(name, "", "figure", results, thesis, notes=notes, figures=figures,
+                        runs=runs)

@@ -1,0 +1,201 @@
+"""The event logs of a run over a real network, and their summary.
+
+Both processes append one JSON object per line, flushed per event, so that a crash loses
+nothing written before it.  Every line has ``event``, ``wall`` (Unix time) and, where it
+applies, ``t`` (the plant's scenario time).  Plant events::
+
+    start    scenario, strategy, n, m, x0, duration, time_scale, output_step,
+             convergence_radius, Q, R, bounds, terminal {P, level}, local, controller, session
+    report   seq, reason, x, bytes                  (every report sent, retries included)
+    packet   seq, reply_to, start, bytes, applied   (every authenticated packet received;
+                                                     applied = false: dropped as stale)
+    fallback                                        (the schedule ran out: fallback started)
+    sample   t, x, u                                (the output grid and every event time)
+    drop     reason, peer, bytes                    (a datagram refused, see apmpc.net.secure)
+    end      ledger, dropped, completed, max_lag, failures, cost (exact, model plants)
+
+Controller events::
+
+    start    scenario, strategy, listen, session
+    report   seq, t, session, stale                 (every authenticated report received)
+    decision the decision record of the simulator's result, and solve_times
+    packet   seq, reply_to, bytes                   (every packet sent)
+    restart  session                                (a new plant session: the node restarts)
+    drop     reason, peer, bytes
+    end      ledger, dropped
+
+:func:`summarize` turns the plant's log (and the controller's, when given) into the same
+:class:`apmpc.simulate.Result` as a simulated run.  Counts are taken from the events, not from
+``end``, so a log cut short by a crash still summarises.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from .._json import json_default, sanitize
+from ..errors import InputError
+from ..ledger import Ledger
+from ..simulate import Result, build_result
+
+
+class EventLog:
+    """A JSON-lines file, one flushed line per event (``path=None``: events are dropped)."""
+
+    def __init__(self, path: str | os.PathLike[str] | None):
+        self.path = None if path is None else Path(path)
+        self._fh: IO[str] | None = None
+        if self.path is not None:
+            self._fh = self.path.open("w", encoding="utf-8")
+
+    def write(self, event: str, **fields: Any) -> None:
+        if self._fh is None:
+            return
+        line = json.dumps(sanitize({"event": event, "wall": time.time(), **fields}),
+                          default=json_default, allow_nan=False)
+        self._fh.write(line + "\n")
+        self._fh.flush()
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+            self._fh = None
+
+
+def read_log(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """The events of a log; a last line cut short by a crash is ignored."""
+    p = Path(path)
+    try:
+        lines = p.read_text(encoding="utf-8").splitlines()
+    except OSError as exc:
+        raise InputError(f"cannot read the log: {exc.strerror}", source=str(p)) from None
+    events = []
+    for i, line in enumerate(lines):
+        try:
+            ev = json.loads(line)
+        except ValueError:
+            if i == len(lines) - 1:
+                break
+            raise InputError(f"line {i + 1} is not JSON", source=str(p)) from None
+        if not isinstance(ev, dict) or "event" not in ev:
+            raise InputError(f"line {i + 1} is not an event object", source=str(p))
+        events.append(ev)
+    if not events or events[0]["event"] != "start":
+        raise InputError("expected a log that begins with a 'start' event (the file "
+                         "`apmpc plant --log` writes)", source=str(p))
+    return events
+
+
+def _of(events: list[dict[str, Any]], kind: str) -> list[dict[str, Any]]:
+    return [e for e in events if e["event"] == kind]
+
+
+def summarize(plant_log: str | os.PathLike[str],
+              controller_log: str | os.PathLike[str] | None = None) -> Result:
+    """The run result of a run over a real network, from its logs.
+
+    Parameters
+    ----------
+    plant_log : path
+        The log of ``apmpc plant --log``.
+    controller_log : path, optional
+        The log of ``apmpc controller --log``: adds the decisions, the OCP solves and the
+        counts the plant cannot know (reports received, packets sent; lost = sent -
+        received in each direction).
+
+    Returns
+    -------
+    Result
+        As :func:`apmpc.simulate`, with ``settings["network"]`` holding the drop counts of
+        both sides and the plant's largest lag behind its clock.
+    """
+    plant = read_log(plant_log)
+    start = plant[0]
+    if "n" not in start:
+        raise InputError("this is not a plant log (use it as --controller-log)",
+                         source=str(plant_log))
+    samples = _of(plant, "sample")
+    n, m = int(start["n"]), int(start["m"])
+    t = np.array([s["t"] for s in samples], float)
+    x = np.array([s["x"] for s in samples], float).reshape(-1, n)
+    u = np.array([s["u"] for s in samples], float).reshape(-1, m)
+    Q, R = np.asarray(start["Q"], float), np.asarray(start["R"], float)
+    reports, packets = _of(plant, "report"), _of(plant, "packet")
+    end = next(iter(_of(plant, "end")), None)
+    cost = (float(end["cost"]) if end and end.get("cost") is not None
+            else _trapezoid_cost(t, x, u, Q, R))
+    led = Ledger(reports_sent=len(reports),
+                 report_retries=sum(1 for r in reports if r["reason"] == "retry"),
+                 packets_received=len(packets),
+                 packets_stale=sum(1 for p in packets if not p["applied"]),
+                 measurements=int(end["ledger"]["measurements"]) if end else 0,
+                 bytes_up=sum(int(r["bytes"]) for r in reports),
+                 bytes_down=sum(int(p["bytes"]) for p in packets))
+    network: dict[str, Any] = {"plant_dropped": _dropped(plant), "time_scale":
+                               start["time_scale"], "max_lag": end["max_lag"] if end else None}
+    decisions: list[dict[str, Any]] = []
+    solve_times: list[float] = []
+    failures = list(end["failures"]) if end else []
+    if controller_log is not None:
+        ctrl = read_log(controller_log)
+        creports, cpackets = _of(ctrl, "report"), _of(ctrl, "packet")
+        led.reports_received = len(creports)
+        led.reports_stale = sum(1 for r in creports if r["stale"])
+        led.packets_sent = len(cpackets)
+        for ev in _of(ctrl, "decision"):
+            d = {k: v for k, v in ev.items() if k not in ("event", "wall", "solve_times")}
+            solve_times += ev["solve_times"]
+            decisions.append(d)
+        led.ocp_solves = len(solve_times)
+        led.reports_lost = max(led.reports_sent - led.reports_received, 0)
+        led.packets_lost = max(led.packets_sent - led.packets_received, 0)
+        network["controller_dropped"] = _dropped(ctrl)
+        network["controller_restarts"] = len(_of(ctrl, "restart"))
+        failures += [{"t": d["t"], "reason": d["failure"], "fallback": "failure packet"}
+                     for d in decisions if d.get("failure")]
+    term = start.get("terminal")
+    inside = None
+    if term is not None:
+        P, level = np.asarray(term["P"], float), float(term["level"])
+
+        def inside(X: np.ndarray) -> np.ndarray:
+            X = np.atleast_2d(X)
+            return np.einsum("ij,jk,ik->i", X, P, X) <= level * (1 + 1e-9)
+
+    return build_result(
+        scenario=start["scenario"], strategy=start["strategy"], t=t, x=x, u=u, cost=cost,
+        report_times=[r["t"] for r in reports], duration=float(start["duration"]),
+        radius=float(start["convergence_radius"]),
+        bounds={k: None if v is None else np.asarray(v, float)
+                for k, v in start["bounds"].items()},
+        decisions=decisions, solve_times=solve_times, ledger=led, failures=failures,
+        terminal=term, inside=inside, constants={},
+        settings={"x0": start["x0"], "duration": start["duration"],
+                  "output_step": start["output_step"], "network": network,
+                  "plant_log": str(plant_log),
+                  "controller_log": None if controller_log is None else str(controller_log)},
+        completed=bool(end["completed"]) if end else False)
+
+
+def _dropped(events: list[dict[str, Any]]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for d in _of(events, "drop"):
+        out[d["reason"]] = out.get(d["reason"], 0) + 1
+    return out
+
+
+def _trapezoid_cost(t: np.ndarray, x: np.ndarray, u: np.ndarray, Q: np.ndarray,
+                    R: np.ndarray) -> float:
+    """int x'Qx + u'Ru dt over the samples (u piecewise constant from each sample on)."""
+    if t.size < 2:
+        return 0.0
+    fx = np.einsum("ij,jk,ik->i", x, Q, x)
+    fu = np.einsum("ij,jk,ik->i", u, R, u)
+    dt = np.diff(t)
+    return float(np.sum(0.5 * (fx[:-1] + fx[1:]) * dt + fu[:-1] * dt))

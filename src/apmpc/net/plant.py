@@ -1,0 +1,382 @@
+"""The plant process: the plant node of the loop on its own clock, talking to a controller
+process over authenticated UDP.
+
+Scenario time runs with the wall clock, ``t = time_scale * (monotonic() - start)``.  The logic
+is the simulator's :class:`apmpc.plant_node.PlantNode` (schedules applied by the plant's own
+clock from their stamped start time, next-report rules, fallback when a schedule runs out,
+retries with back-off), driven by real arrivals instead of a queue of events.
+
+What is driven is either the scenario's model (:class:`ModelDrive`: the plant is simulated in
+real time, exactly between events, with the scenario's disturbance) or the user's hardware
+through a :class:`PlantAdapter` (:class:`AdapterDrive`: the state is read and the input
+written every ``actuation_step`` of scenario time).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+from .._validation import Array
+from ..channel import default_timeout
+from ..ledger import Ledger
+from ..models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
+from ..plant_node import PlantNode
+from ..propagation import Recorder, make_propagator
+from ..protocol import ControlPacket, InputLaw, StateReport
+from ..scenario import Scenario
+from ..simulate import numeric_law
+from .log import EventLog
+from .secure import MAX_DATAGRAM
+from .transport import Endpoint, open_endpoint
+
+_EPS = 1e-10
+
+
+@runtime_checkable
+class PlantAdapter(Protocol):
+    """Real hardware (or any external plant) standing in for the scenario's model.
+
+    ``apmpc plant SCENARIO --adapter module:factory`` calls ``factory(scenario)`` and drives
+    what it returns.  The plant process reads the state and writes the input every
+    ``actuation_step`` seconds of scenario time (and at every report); the input follows the
+    received schedules, fallbacks and local controllers exactly as the simulator's plant node
+    applies them.
+
+    Example
+    -------
+    ::
+
+        class Rig:
+            def read_state(self) -> np.ndarray:      # x, shape (n,)
+                return np.array(sensors.read())
+            def write_input(self, u: np.ndarray) -> None:   # u, shape (m,)
+                actuator.set(u)
+            def close(self) -> None:                  # optional
+                actuator.set(np.zeros(1))
+
+        def make(scenario):
+            return Rig()
+    """
+
+    def read_state(self) -> Array: ...
+
+    def write_input(self, u: Array) -> None: ...
+
+
+class ModelDrive:
+    """The scenario's model, propagated exactly from event to event under the applied law."""
+
+    def __init__(self, model: LinearModel | NonlinearModel, x0: Array, Q: Array, R: Array,
+                 output_step: float, disturbance: Disturbance | None,
+                 local_laws: dict[str, Any], reltol: float | None = None):
+        self.x = np.array(x0, float)
+        self.t = 0.0
+        self.disturbance = disturbance or NoDisturbance(model.n)
+        self.recorder = Recorder(model.n, model.m)
+        self._prop = make_propagator(model, Q, R, output_step, local_laws, reltol)
+        self.law: InputLaw | None = None
+        self.exact_cost = True
+
+    def next_wake(self, t: float) -> float:
+        return math.inf
+
+    def set_law(self, t: float, law: InputLaw) -> None:
+        self.law = law
+
+    def advance(self, t: float) -> Array:
+        """x(t), the law set last applied since the previous call."""
+        if t > self.t + _EPS and self.law is not None:
+            a = self.t
+            for b in [*self.disturbance.breakpoints(a, t), t]:
+                self.x = self._prop.advance(a, self.x, b, self.law,
+                                            self.disturbance.value(a), self.recorder)
+                a = b
+            if not np.all(np.isfinite(self.x)):
+                raise FloatingPointError(f"the plant's state became non-finite at t = {t:g}")
+        self.t = max(self.t, t)
+        return self.x
+
+    def close(self) -> None:
+        if self.law is not None:
+            self.recorder.append(self.t, self.x, self.law.value(self.t, self.x))
+
+
+class AdapterDrive:
+    """A :class:`PlantAdapter`, sampled and actuated every ``step`` of scenario time."""
+
+    def __init__(self, adapter: PlantAdapter, n: int, m: int, step: float):
+        self.adapter = adapter
+        self.n, self.m = n, m
+        self.step = step
+        self.t = 0.0
+        self.recorder = Recorder(n, m)
+        self.law: InputLaw | None = None
+        self.x = self._read()
+        self.exact_cost = False
+
+    def _read(self) -> Array:
+        x = np.asarray(self.adapter.read_state(), float).ravel()
+        if x.shape != (self.n,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"the adapter's read_state() returned {x!r}; expected {self.n} "
+                             "finite numbers")
+        return x
+
+    def next_wake(self, t: float) -> float:
+        return (math.floor(t / self.step + 1e-9) + 1) * self.step
+
+    def set_law(self, t: float, law: InputLaw) -> None:
+        self.law = law
+        self._actuate(t)
+
+    def _actuate(self, t: float) -> None:
+        u = np.asarray(self.law.value(t, self.x), float).ravel()  # type: ignore[union-attr]
+        self.adapter.write_input(u)
+        self.recorder.append(t, self.x, u)
+
+    def advance(self, t: float) -> Array:
+        self.t = max(self.t, t)
+        self.x = self._read()
+        if self.law is not None:
+            self._actuate(t)
+        return self.x
+
+    def close(self) -> None:
+        closer = getattr(self.adapter, "close", None)
+        if callable(closer):
+            closer()
+
+
+@dataclass
+class PlantStatus:
+    """What the live status line shows."""
+
+    t: float = 0.0
+    duration: float = 0.0
+    norm_x: float = 0.0
+    ledger: Ledger = field(default_factory=Ledger)
+    dropped: int = 0
+    in_fallback: bool = False
+
+    def line(self) -> str:
+        led = self.ledger
+        return (f"plant t = {self.t:7.2f} / {self.duration:g}  ||x|| = {self.norm_x:.3g}  "
+                f"reports {led.reports_sent} (retries {led.report_retries})  "
+                f"packets {led.packets_received} (stale {led.packets_stale})  "
+                f"dropped {self.dropped}{'  FALLBACK' if self.in_fallback else ''}")
+
+
+class PlantProcess:
+    """One run of the plant over the network.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The loaded scenario (model, x0, duration, disturbance, the strategy's local laws and
+        weights; its ``[channel]`` tables give the expected delay, which sets the retry
+        timeout).
+    controller : (host, port)
+        Where the controller process listens.
+    key : bytes
+        The shared key.
+    time_scale : float
+        Scenario seconds per wall-clock second (> 1 runs faster than real time).
+    log : EventLog, optional
+    adapter : PlantAdapter, optional
+        Hardware in place of the model.
+    actuation_step : float, optional
+        With an adapter: scenario time between two reads and writes (default the scenario's
+        output step).
+    timeout, backoff, max_backoff : float, optional
+        Retries of an unanswered report (default timeout: ``[channel] timeout``, else the
+        strategy's base interval, at least twice the scenario's worst round trip and twice
+        the delay bound tau_d the strategy compensates; back-off 2, at most 8 times).
+    status : callable, optional
+        Receives the :class:`PlantStatus` after every event.
+    """
+
+    def __init__(self, scenario: Scenario, controller: tuple[str, int], key: bytes, *,
+                 time_scale: float = 1.0, log: EventLog | None = None,
+                 adapter: PlantAdapter | None = None, actuation_step: float | None = None,
+                 timeout: float | None = None, backoff: float = 2.0, max_backoff: float = 8.0,
+                 max_size: int = MAX_DATAGRAM, local: tuple[str, int] = ("0.0.0.0", 0),
+                 status: Callable[[PlantStatus], None] | None = None):
+        self.scenario = scenario
+        self.controller = controller
+        self.key = key
+        self.time_scale = float(time_scale)
+        self.log = log or EventLog(None)
+        self.max_size = max_size
+        self.local = local
+        self.status_cb = status
+        strategy = scenario.strategy
+        model = scenario.model
+        self.Q, self.R = np.asarray(strategy.Q, float), np.asarray(strategy.R, float)
+        self.ledger = Ledger()
+        laws = strategy.local_laws()
+        if timeout is None:
+            timeout = (scenario.timeout if scenario.timeout is not None else
+                       max(default_timeout(scenario.uplink, scenario.downlink,
+                                           strategy.base_interval),
+                           2.0 * float(getattr(strategy, "tau_d", 0.0))))
+        self.node = PlantNode(model.n, model.m, self.ledger, timeout=timeout, backoff=backoff,
+                              max_backoff=max_backoff,
+                              local_laws={k: numeric_law(f) for k, f in laws.items()})
+        if adapter is None:
+            self.drive: ModelDrive | AdapterDrive = ModelDrive(
+                model, scenario.x0, self.Q, self.R, scenario.output_step,
+                scenario.disturbance, laws, scenario.reltol)
+        else:
+            self.drive = AdapterDrive(adapter, model.n, model.m,
+                                      actuation_step or scenario.output_step)
+        self.status = PlantStatus(duration=scenario.duration, ledger=self.ledger)
+        self.failures: list[dict[str, Any]] = []
+        self.max_lag = 0.0
+        self._inbox: list[tuple[float, ControlPacket, int]] = []
+        self._wake = asyncio.Event()
+        self._logged = 0
+        self._t0 = 0.0
+        self.endpoint: Endpoint | None = None
+
+    # ---- clock -----------------------------------------------------------------------------
+    def now(self) -> float:
+        """The scenario time of the wall clock."""
+        return self.time_scale * (time.monotonic() - self._t0)
+
+    # ---- messages --------------------------------------------------------------------------
+    def _on_packet(self, msg: StateReport | ControlPacket, peer: tuple[str, int],
+                   size: int) -> None:
+        if not isinstance(msg, ControlPacket):
+            self.endpoint.count_drop("unexpected", peer, size)   # type: ignore[union-attr]
+            return
+        self._inbox.append((self.now(), msg, size))
+        self._wake.set()
+
+    def _on_drop(self, reason: str, peer: tuple[str, int], size: int) -> None:
+        self.status.dropped += 1
+        self.log.write("drop", t=self.now(), reason=reason, peer=list(peer), bytes=size)
+
+    def _send(self, report: StateReport) -> None:
+        size = self.endpoint.send(report, self.controller)        # type: ignore[union-attr]
+        self.ledger.reports_sent += 1
+        self.ledger.bytes_up += size
+        self.log.write("report", t=report.t, seq=report.seq, reason=report.reason,
+                       x=report.x, bytes=size)
+
+    # ---- the loop --------------------------------------------------------------------------
+    def _log_samples(self) -> None:
+        rec = self.drive.recorder
+        for j in range(self._logged, rec.size):
+            self.log.write("sample", t=float(rec._t[j]), x=rec._x[j], u=rec._u[j])
+        # the last sample may still be replaced by a newer input at the same instant
+        self._logged = max(self._logged, rec.size - 1)
+
+    def _settle(self, t: float, x: Array) -> None:
+        for _ in range(10000):
+            moved = False
+            due = [item for item in self._inbox if item[0] <= t + _EPS]
+            self._inbox = [item for item in self._inbox if item[0] > t + _EPS]
+            for _ta, packet, size in due:
+                self.ledger.packets_received += 1
+                applied = self.node.receive(packet, t)
+                self.ledger.bytes_down += size
+                self.log.write("packet", t=t, seq=packet.seq, reply_to=packet.reply_to,
+                               start=packet.schedule_start, bytes=size, applied=applied)
+                moved = True
+            was_fallback = self.node._in_fallback
+            report = self.node.act(t, x)
+            if self.node._in_fallback and not was_fallback:
+                self.log.write("fallback", t=t)
+            if report is not None:
+                self._send(report)
+                moved = True
+            if not moved:
+                return
+        raise RuntimeError(f"the plant does not settle at t = {t:g}")
+
+    async def _sleep_until(self, t_next: float) -> float:
+        """Wait until scenario time t_next or the next packet; the scenario time reached."""
+        while True:
+            now = self.now()
+            if self._inbox:
+                return min(max(now, self.drive.t), t_next)
+            if now >= t_next:
+                self.max_lag = max(self.max_lag, (now - t_next) / self.time_scale)
+                return t_next
+            self._wake.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._wake.wait(),
+                                       timeout=(t_next - now) / self.time_scale)
+
+    async def run(self) -> Ledger:
+        """Run the loop over the scenario's duration; returns the plant's ledger."""
+        self.endpoint = await open_endpoint(self.key, self.local, on_message=self._on_packet,
+                                            on_drop=self._on_drop, max_size=self.max_size)
+        sc, strategy = self.scenario, self.scenario.strategy
+        terminal = getattr(strategy, "terminal", None)
+        cons = getattr(strategy, "constraints", None)
+        self.log.write(
+            "start", scenario=sc.name, source=sc.source, strategy=strategy.name,
+            n=sc.model.n, m=sc.model.m, x0=sc.x0, duration=sc.duration,
+            time_scale=self.time_scale, output_step=sc.output_step,
+            convergence_radius=sc.convergence_radius, Q=self.Q, R=self.R,
+            bounds=cons.bounds() if cons is not None else {},
+            terminal=({"P": terminal.P, "level": terminal.level}
+                      if terminal is not None and hasattr(terminal, "level") else None),
+            local=list(self.endpoint.address), controller=list(self.controller),
+            session=self.endpoint.sealer.session, timeout=self.node.timeout,
+            drive="model" if isinstance(self.drive, ModelDrive) else "adapter")
+        completed = True
+        t = 0.0
+        x = self.drive.x
+        self._t0 = time.monotonic()
+        try:
+            self._send(self.node.initial_report(0.0, x))
+            while True:
+                self._settle(t, x)
+                self._update_status(t, x)
+                if t >= sc.duration - _EPS:
+                    break
+                law, t_law = self.node.law(t)
+                self.drive.set_law(t, law)
+                t_next = min(t_law, self.node.next_action(), self.drive.next_wake(t),
+                             sc.duration)
+                t_next = await self._sleep_until(max(t_next, t))
+                x = self.drive.advance(t_next)
+                self.node.applied(law.value(t_next, x))
+                t = t_next
+                self._log_samples()
+        except (asyncio.CancelledError, KeyboardInterrupt):
+            completed = False
+            self.failures.append({"t": t, "reason": "interrupted",
+                                  "fallback": "run stopped; the log up to t is kept"})
+        except Exception as exc:
+            completed = False
+            self.failures.append({"t": t, "reason": f"{type(exc).__name__}: {exc}",
+                                  "fallback": "run stopped; the log up to t is kept"})
+        finally:
+            self.drive.close()
+            self._logged = min(self._logged, self.drive.recorder.size)
+            self._log_samples()
+            self._logged = self.drive.recorder.size
+            self.log.write("end", t=t, ledger=self.ledger.as_dict(),
+                           dropped=self.endpoint.dropped, completed=completed,
+                           max_lag=self.max_lag, failures=self.failures,
+                           cost=self.drive.recorder.cost if self.drive.exact_cost else None)
+            self.endpoint.close()
+        return self.ledger
+
+    def _update_status(self, t: float, x: Array) -> None:
+        if self.status_cb is None:
+            return
+        self.status.t = t
+        self.status.norm_x = float(np.linalg.norm(x))
+        self.status.in_fallback = self.node._in_fallback and self.node.packet is not None
+        self.status_cb(self.status)

@@ -1,0 +1,129 @@
+"""UDP endpoints with asyncio: authenticated, size-limited datagrams carrying the wire
+encoding of :class:`StateReport` and :class:`ControlPacket`.
+
+Whatever cannot be accepted -- oversized, malformed, unauthenticated, replayed, out of the time
+window (:mod:`apmpc.net.secure`), or authenticated but not a valid message ("undecodable") or
+not the kind this side expects ("unexpected") -- is dropped, counted by reason and reported to
+``on_drop``; it never reaches the loop and never raises.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from typing import Any
+
+from ..protocol import ControlPacket, StateReport
+from ..wire import DecodeError, decode, encode
+from .secure import MAX_DATAGRAM, REASONS, Envelope, Opener, Rejected, Sealer
+
+Message = StateReport | ControlPacket
+Address = tuple[str, int]
+DROP_REASONS = (*REASONS, "undecodable", "unexpected")
+
+
+class Endpoint(asyncio.DatagramProtocol):
+    """One side's socket: seals what it sends, opens and decodes what it receives.
+
+    Parameters
+    ----------
+    key : bytes
+        The shared key.
+    on_message : callable
+        ``on_message(msg, peer, size)`` for every accepted message (``size``: its wire
+        bytes, without the envelope).
+    on_drop : callable, optional
+        ``on_drop(reason, peer, size)`` for every dropped datagram.
+    max_size : int
+        Size limit of a datagram, both ways.
+    window : float
+        Accepted clock difference of a datagram's send time, seconds.
+    """
+
+    def __init__(self, key: bytes, on_message: Callable[[Message, Address, int], None], *,
+                 on_drop: Callable[[str, Address, int], None] | None = None,
+                 max_size: int = MAX_DATAGRAM, window: float = 30.0):
+        self.sealer = Sealer(key)
+        self.opener = Opener(key, window=window, max_size=max_size)
+        self.max_size = max_size
+        self.on_message = on_message
+        self.on_drop = on_drop
+        self.dropped: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
+        self.last_envelope: Envelope | None = None
+        self.transport: asyncio.DatagramTransport | None = None
+
+    # ---- asyncio.DatagramProtocol ----------------------------------------------------------
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        peer = (str(addr[0]), int(addr[1]))
+        try:
+            payload, env = self.opener.open(data)
+        except Rejected as exc:
+            self._dropped(exc.reason, peer, len(data))
+            return
+        try:
+            msg = decode(payload)
+        except DecodeError:
+            self._dropped("undecodable", peer, len(data))
+            return
+        self.last_envelope = env
+        self.on_message(msg, peer, len(payload))
+
+    def error_received(self, exc: Exception) -> None:   # ICMP port unreachable and the like
+        self._dropped("unexpected", ("", 0), 0)
+
+    # ---- use -------------------------------------------------------------------------------
+    def count_drop(self, reason: str, peer: Address, size: int) -> None:
+        """Drop an accepted message the receiver does not want (``"unexpected"``)."""
+        self._dropped(reason, peer, size)
+
+    def _dropped(self, reason: str, peer: Address, size: int) -> None:
+        self.dropped[reason] += 1
+        if self.on_drop is not None:
+            self.on_drop(reason, peer, size)
+
+    def send(self, msg: Message, peer: Address) -> int:
+        """Send a message; returns its wire size (what the ledger counts, without the
+        envelope).  A message too large for ``max_size`` raises ValueError."""
+        payload = encode(msg)
+        datagram = self.sealer.seal(payload)
+        if len(datagram) > self.max_size:
+            raise ValueError(f"a {type(msg).__name__} of {len(datagram)} bytes exceeds the "
+                             f"datagram limit of {self.max_size} bytes")
+        if self.transport is not None:
+            self.transport.sendto(datagram, peer)
+        return len(payload)
+
+    @property
+    def address(self) -> Address:
+        """The local (host, port) the socket is bound to."""
+        host, port = self.transport.get_extra_info("sockname")[:2]  # type: ignore[union-attr]
+        return str(host), int(port)
+
+    def close(self) -> None:
+        if self.transport is not None:
+            self.transport.close()
+
+
+async def open_endpoint(key: bytes, local: Address, *,
+                        on_message: Callable[[Message, Address, int], None],
+                        on_drop: Callable[[str, Address, int], None] | None = None,
+                        max_size: int = MAX_DATAGRAM) -> Endpoint:
+    """Bind a UDP socket at ``local`` and return its :class:`Endpoint`."""
+    loop = asyncio.get_running_loop()
+    _, proto = await loop.create_datagram_endpoint(
+        lambda: Endpoint(key, on_message, on_drop=on_drop, max_size=max_size),
+        local_addr=local)
+    return proto
+
+
+def parse_address(text: str, key: str) -> Address:
+    """``HOST:PORT`` (IPv4 or a name; ``[v6]:PORT`` for IPv6)."""
+    from ..errors import InputError
+    host, sep, port = text.rpartition(":")
+    host = host.strip("[]")
+    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise InputError(f"expected HOST:PORT, got {text!r}", key=key)
+    return host, int(port)
