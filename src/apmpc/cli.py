@@ -122,7 +122,6 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table, no progress "
                                             "bar.")] = False) -> None:
     """Run one closed-loop simulation and print its metrics."""
-    from .plotting import plot_run
     from .scenario import load_scenario
     try:
         _check_writable(json_out, "--json")
@@ -142,12 +141,20 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
     except InputError as exc:
         _fail_input(exc)
         return
+    _write_result(result, json_out, plot, sc.model)
+    _print_result(result, f"{sc.name}: {result.strategy}", quiet)
+
+
+def _write_result(result: Any, json_out: Path | None, plot: Path | None,
+                  model: Any = None) -> None:
+    """--json and --plot of a run result."""
     if json_out is not None:
         result.to_json(str(json_out))
     if plot is not None:
-        plot_run(result, str(plot), state_names=sc.model.state_names,
-                 input_names=sc.model.input_names)
-    _print_result(result, f"{sc.name}: {result.strategy}", quiet)
+        from .plotting import plot_run
+        names = {} if model is None else {"state_names": model.state_names,
+                                          "input_names": model.input_names}
+        plot_run(result, str(plot), **names)
 
 
 def _print_result(result: Any, title: str, quiet: bool) -> None:
@@ -366,6 +373,14 @@ class _StatusLine:
                 sys.stderr.write("\n")
 
 
+def _one_blas_thread() -> None:
+    """Keep BLAS to one thread in the network processes: their matrices are tiny, and idle
+    OpenBLAS workers spin a whole core each (measured: the plant used 1.96 s of CPU per 2 s of
+    wall time with two threads, 0.16 s with one), which delays datagrams on small machines."""
+    from threadpoolctl import threadpool_limits
+    threadpool_limits(limits=1, user_api="blas")
+
+
 _KEY_FILE = typer.Option("--key-file", help="File holding the shared key (default: the "
                          "file named by $APMPC_KEY_FILE).")
 _LOG = typer.Option("--log", help="Append every event to this JSON-lines file.")
@@ -387,6 +402,7 @@ def controller(
 
     from .net import ControllerProcess, EventLog, load_key, parse_address
     from .scenario import load_scenario
+    _one_blas_thread()
     try:
         key = load_key(key_file)
         address = parse_address(listen, "--listen")
@@ -408,7 +424,7 @@ def controller(
         await proc.ready.wait()
         host, port = proc.address
         err.print(f"controller of {sc.name} ({sc.strategy.name}) listening on {host}:{port}",
-                  markup=False)
+                  markup=False, soft_wrap=True)
         await task
 
     try:
@@ -440,6 +456,7 @@ def plant(
 
     from .net import EventLog, PlantProcess, load_key, parse_address, summarize
     from .scenario import load_callable, load_scenario
+    _one_blas_thread()
     try:
         key = load_key(key_file)
         address = parse_address(controller_addr, "--controller")
@@ -471,8 +488,7 @@ def plant(
     result = summarize(log_path)
     if log is None:
         log_path.unlink()
-    if json_out is not None:
-        result.to_json(str(json_out))
+    _write_result(result, json_out, None, sc.model)
     _print_result(result, f"{sc.name}: {result.strategy} over the network", quiet)
 
 
@@ -490,7 +506,6 @@ def summarize(
 ) -> None:
     """Turn the logs of a run over the network into the metrics and plots of a simulated run."""
     from .net import summarize as summarize_logs
-    from .plotting import plot_run
     try:
         _check_writable(json_out, "--json")
         _check_writable(plot, "--plot")
@@ -498,10 +513,7 @@ def summarize(
     except InputError as exc:
         _fail_input(exc)
         return
-    if json_out is not None:
-        result.to_json(str(json_out))
-    if plot is not None:
-        plot_run(result, str(plot))
+    _write_result(result, json_out, plot)
     if not quiet:
         net = result.settings["network"]
         out.print(f"dropped datagrams: plant {net['plant_dropped']}"

@@ -14,6 +14,7 @@ from __future__ import annotations
 import asyncio
 import statistics
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -21,7 +22,7 @@ from ..controller_node import ControllerNode
 from ..ledger import Ledger
 from ..protocol import ControlPacket, StateReport
 from ..scenario import Scenario
-from .log import EventLog
+from .log import DropLog, EventLog
 from .secure import MAX_DATAGRAM
 from .transport import Address, Endpoint, open_endpoint
 
@@ -35,11 +36,11 @@ class ControllerStatus:
     failures: int = 0
     dropped: int = 0
     restarts: int = 0
-    decision_times: list[float] = field(default_factory=list)
+    decision_times: deque[float] = field(default_factory=lambda: deque(maxlen=200))
     peer: Address | None = None
 
     def line(self) -> str:
-        med = (statistics.median(self.decision_times[-200:]) * 1e3
+        med = (statistics.median(self.decision_times) * 1e3
                if self.decision_times else float("nan"))
         return (f"controller reports {self.ledger.reports_received} "
                 f"(stale {self.ledger.reports_stale})  decisions {self.decisions} "
@@ -85,6 +86,7 @@ class ControllerProcess:
         self._last_activity = time.monotonic()
         self.endpoint: Endpoint | None = None
         self.ready = asyncio.Event()
+        self._drops = DropLog(self.log)
 
     @property
     def address(self) -> Address:
@@ -117,7 +119,9 @@ class ControllerProcess:
             self.status.decisions += 1
             self.status.failures += d.failure is not None
             self.status.decision_times.append(d.decision_time)
-            self.log.write("decision", **d.as_dict(), solve_times=d.solve_times)
+            if self.log.path is not None:
+                self.log.write("decision", **d.as_dict(), solve_times=d.solve_times)
+            del self._node.decisions[:-1]    # logged: a long-running process keeps the last
             nbytes = ep.send(packet, peer)
             self.ledger.packets_sent += 1
             self.ledger.bytes_down += nbytes
@@ -127,7 +131,7 @@ class ControllerProcess:
 
     def _on_drop(self, reason: str, peer: Address, size: int) -> None:
         self.status.dropped += 1
-        self.log.write("drop", reason=reason, peer=list(peer), bytes=size)
+        self._drops.drop(reason, peer, size)
         self._update()
 
     def _update(self) -> None:
@@ -154,7 +158,9 @@ class ControllerProcess:
                     break
                 await asyncio.sleep(min(self.idle_timeout - idle, 0.5))
         finally:
+            self._drops.flush()
             self.log.write("end", ledger=self.ledger.as_dict(), dropped=self.endpoint.dropped,
                            decisions=self.status.decisions)
             self.endpoint.close()
         return self.ledger
+

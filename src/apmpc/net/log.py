@@ -8,10 +8,13 @@ applies, ``t`` (the plant's scenario time).  Plant events::
              convergence_radius, Q, R, bounds, terminal {P, level}, local, controller, session
     report   seq, reason, x, bytes                  (every report sent, retries included)
     packet   seq, reply_to, start, bytes, applied   (every authenticated packet received;
-                                                     applied = false: dropped as stale)
+                                                     applied = false: dropped as stale;
+             late = true: arrived after the end, counted and not applied)
     fallback                                        (the schedule ran out: fallback started)
     sample   t, x, u                                (the output grid and every event time)
-    drop     reason, peer, bytes                    (a datagram refused, see apmpc.net.secure)
+    drop     reason, peer, bytes, count             (datagrams refused, see apmpc.net.secure;
+                                                     at most a line per reason and second,
+                                                     standing for ``count`` drops)
     end      ledger, dropped, completed, max_lag, failures, cost (exact, model plants)
 
 Controller events::
@@ -21,8 +24,8 @@ Controller events::
     decision the decision record of the simulator's result, and solve_times
     packet   seq, reply_to, bytes                   (every packet sent)
     restart  session                                (a new plant session: the node restarts)
-    drop     reason, peer, bytes
-    end      ledger, dropped
+    drop     reason, peer, bytes, count
+    end      ledger, dropped, decisions
 
 :func:`summarize` turns the plant's log (and the controller's, when given) into the same
 :class:`apmpc.simulate.Result` as a simulated run.  Counts are taken from the events, not from
@@ -32,6 +35,7 @@ Controller events::
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -57,8 +61,11 @@ class EventLog:
     def write(self, event: str, **fields: Any) -> None:
         if self._fh is None:
             return
-        line = json.dumps(sanitize({"event": event, "wall": time.time(), **fields}),
-                          default=json_default, allow_nan=False)
+        record = {"event": event, "wall": time.time(), **fields}
+        try:        # sanitize (a recursive copy) only when a float is not finite
+            line = json.dumps(record, default=json_default, allow_nan=False)
+        except ValueError:
+            line = json.dumps(sanitize(record), default=json_default, allow_nan=False)
         self._fh.write(line + "\n")
         self._fh.flush()
 
@@ -66,6 +73,33 @@ class EventLog:
         if self._fh is not None:
             self._fh.close()
             self._fh = None
+
+
+class DropLog:
+    """Drop events, at most one line per reason and ``interval`` seconds: a line stands for
+    ``count`` drops (itself and those suppressed since the previous line of its reason), so
+    that a flood of bad datagrams cannot turn into a flood of log lines."""
+
+    def __init__(self, log: EventLog, interval: float = 1.0):
+        self.log, self.interval = log, interval
+        self._last: dict[str, float] = {}
+        self._pending: dict[str, tuple[int, dict[str, Any]]] = {}
+
+    def drop(self, reason: str, peer: tuple[str, int], size: int, **fields: Any) -> None:
+        now = time.monotonic()
+        count = self._pending.pop(reason, (0, {}))[0] + 1
+        line = {**fields, "reason": reason, "peer": list(peer), "bytes": size}
+        if now - self._last.get(reason, -math.inf) >= self.interval:
+            self._last[reason] = now
+            self.log.write("drop", **line, count=count)
+        else:
+            self._pending[reason] = (count, line)
+
+    def flush(self) -> None:
+        """Write the suppressed drops (before the end event)."""
+        for count, line in self._pending.values():
+            self.log.write("drop", **line, count=count)
+        self._pending.clear()
 
 
 def read_log(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
@@ -133,7 +167,8 @@ def summarize(plant_log: str | os.PathLike[str],
     led = Ledger(reports_sent=len(reports),
                  report_retries=sum(1 for r in reports if r["reason"] == "retry"),
                  packets_received=len(packets),
-                 packets_stale=sum(1 for p in packets if not p["applied"]),
+                 packets_stale=sum(1 for p in packets
+                                   if not p["applied"] and not p.get("late")),
                  measurements=int(end["ledger"]["measurements"]) if end else 0,
                  bytes_up=sum(int(r["bytes"]) for r in reports),
                  bytes_down=sum(int(p["bytes"]) for p in packets))
@@ -185,8 +220,8 @@ def summarize(plant_log: str | os.PathLike[str],
 
 def _dropped(events: list[dict[str, Any]]) -> dict[str, int]:
     out: dict[str, int] = {}
-    for d in _of(events, "drop"):
-        out[d["reason"]] = out.get(d["reason"], 0) + 1
+    for d in _of(events, "drop"):            # a line stands for ``count`` drops (default 1)
+        out[d["reason"]] = out.get(d["reason"], 0) + int(d.get("count", 1))
     return out
 
 

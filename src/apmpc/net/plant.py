@@ -33,7 +33,7 @@ from ..propagation import Recorder, make_propagator
 from ..protocol import ControlPacket, InputLaw, StateReport
 from ..scenario import Scenario
 from ..simulate import numeric_law
-from .log import EventLog
+from .log import DropLog, EventLog
 from .secure import MAX_DATAGRAM
 from .transport import Endpoint, open_endpoint
 
@@ -213,6 +213,7 @@ class PlantProcess:
         self.key = key
         self.time_scale = float(time_scale)
         self.log = log or EventLog(None)
+        self._drops = DropLog(self.log)
         self.max_size = max_size
         self.local = local
         self.status_cb = status
@@ -243,6 +244,8 @@ class PlantProcess:
         self._wake = asyncio.Event()
         self._logged = 0
         self._t0 = 0.0
+        self._last_report = -1      # seq of the last report sent
+        self._answered = -1         # newest report a received packet answers
         self.endpoint: Endpoint | None = None
 
     # ---- clock -----------------------------------------------------------------------------
@@ -261,22 +264,25 @@ class PlantProcess:
 
     def _on_drop(self, reason: str, peer: tuple[str, int], size: int) -> None:
         self.status.dropped += 1
-        self.log.write("drop", t=self.now(), reason=reason, peer=list(peer), bytes=size)
+        self._drops.drop(reason, peer, size, t=self.now())
 
     def _send(self, report: StateReport) -> None:
         size = self.endpoint.send(report, self.controller)        # type: ignore[union-attr]
         self.ledger.reports_sent += 1
         self.ledger.bytes_up += size
+        self._last_report = report.seq
         self.log.write("report", t=report.t, seq=report.seq, reason=report.reason,
                        x=report.x, bytes=size)
 
     # ---- the loop --------------------------------------------------------------------------
-    def _log_samples(self) -> None:
+    def _log_samples(self, final: bool = False) -> None:
         rec = self.drive.recorder
-        for j in range(self._logged, rec.size):
+        # the last sample may still be replaced by a newer input at the same instant: it is
+        # logged once a later one exists, or at the end
+        stop = rec.size if final else rec.size - 1
+        for j in range(self._logged, stop):
             self.log.write("sample", t=float(rec._t[j]), x=rec._x[j], u=rec._u[j])
-        # the last sample may still be replaced by a newer input at the same instant
-        self._logged = max(self._logged, rec.size - 1)
+        self._logged = max(self._logged, stop)
 
     def _settle(self, t: float, x: Array) -> None:
         for _ in range(10000):
@@ -285,6 +291,7 @@ class PlantProcess:
             self._inbox = [item for item in self._inbox if item[0] > t + _EPS]
             for _ta, packet, size in due:
                 self.ledger.packets_received += 1
+                self._answered = max(self._answered, packet.reply_to)
                 applied = self.node.receive(packet, t)
                 self.ledger.bytes_down += size
                 self.log.write("packet", t=t, seq=packet.seq, reply_to=packet.reply_to,
@@ -353,6 +360,7 @@ class PlantProcess:
                 self.node.applied(law.value(t_next, x))
                 t = t_next
                 self._log_samples()
+            await self._drain(t)
         except (asyncio.CancelledError, KeyboardInterrupt):
             completed = False
             self.failures.append({"t": t, "reason": "interrupted",
@@ -364,14 +372,36 @@ class PlantProcess:
         finally:
             self.drive.close()
             self._logged = min(self._logged, self.drive.recorder.size)
-            self._log_samples()
-            self._logged = self.drive.recorder.size
+            self._log_samples(final=True)
+            self._drops.flush()
             self.log.write("end", t=t, ledger=self.ledger.as_dict(),
                            dropped=self.endpoint.dropped, completed=completed,
                            max_lag=self.max_lag, failures=self.failures,
                            cost=self.drive.recorder.cost if self.drive.exact_cost else None)
             self.endpoint.close()
         return self.ledger
+
+    async def _drain(self, t: float) -> None:
+        """After the end, count (not apply) the packets still arriving: those waiting in the
+        inbox and those that arrive within one retry timeout (at most 1 s of wall time) while
+        the last report is unanswered -- as the simulator delivers what is in flight at the
+        end, so that sent = received + lost."""
+        deadline = time.monotonic() + min(self.node.timeout / self.time_scale, 1.0)
+        while True:
+            for _ta, packet, size in self._inbox:
+                self.ledger.packets_received += 1
+                self.ledger.bytes_down += size
+                self._answered = max(self._answered, packet.reply_to)
+                self.log.write("packet", t=t, seq=packet.seq, reply_to=packet.reply_to,
+                               start=packet.schedule_start, bytes=size, applied=False,
+                               late=True)
+            self._inbox = []
+            left = deadline - time.monotonic()
+            if self._answered >= self._last_report or left <= 0:
+                return
+            self._wake.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._wake.wait(), timeout=left)
 
     def _update_status(self, t: float, x: Array) -> None:
         if self.status_cb is None:

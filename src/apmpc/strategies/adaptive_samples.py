@@ -41,13 +41,12 @@ from ..propagation import NONLINEAR_TOLERANCES
 from ..protocol import ControlPacket, ReportAt, SampleAndHold
 from ..sample_selection import choose_intervals
 from ..terminal import TerminalIngredients
-from .base import Strategy
-from .dual_mode import DualMode
+from .dual_mode import DualMode, DualModeStrategy
 
 CONSTANT_NAMES = ("L_phi", "L_G", "L_F", "L_Vf", "L_J")
 
 
-class AdaptiveSamples(Strategy):
+class AdaptiveSamples(DualModeStrategy):
     """Algorithm 4.2 (self-triggered strategy via adaptive control samples selection).
 
     Parameters
@@ -201,18 +200,10 @@ class AdaptiveSamples(Strategy):
         that decision), for inspection and plots of the prediction."""
         return None if self._previous is None else self._previous[1]
 
-    def local_laws(self) -> dict[str, Any]:
-        return self.dual.laws()
-
-    def fallback(self) -> Any:
-        return self.dual.fallback()
-
     def decide(self, t: float, x: Array) -> ControlPacket:
-        if self.dual.contains(x):
-            packet, u = self.dual.packet(t, x)
-            if u is not None:
-                self._last_u = u
-            return packet
+        local = self.local_packet(t, x)
+        if local is not None:
+            return local
         start = t + self.tau_d
         if self._predict is not None:
             held = self._last_u if self._last_u is not None else np.zeros(self.model.m)

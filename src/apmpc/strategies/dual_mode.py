@@ -20,6 +20,7 @@ from .._validation import Array, choice, positive_scalar
 from ..errors import InputError
 from ..protocol import ControlPacket, LocalFeedback, NoReport, ReportAt, SampleAndHold
 from ..terminal import TerminalIngredients
+from .base import Strategy
 
 LAW_NAME = "kappa"
 
@@ -85,3 +86,25 @@ class DualMode:
     def settings(self) -> dict[str, Any]:
         return {"local_mode": self.local_mode, "delta_l": self.delta_l,
                 "local_law": LAW_NAME if self.local_law is not None else "K x"}
+
+
+class DualModeStrategy(Strategy):
+    """A strategy with a dual mode ``self.dual``: its local laws and fallback, and the switch
+    to kappa inside Phi at the top of ``decide`` (Algorithms 4.2, 5.1 and 5.2)."""
+
+    dual: DualMode
+
+    def local_laws(self) -> dict[str, Any]:
+        return self.dual.laws()
+
+    def fallback(self) -> Any:
+        return self.dual.fallback()
+
+    def local_packet(self, t: float, x: Array) -> ControlPacket | None:
+        """The dual mode's packet when x is in Phi (None outside)."""
+        if not self.dual.contains(x):
+            return None
+        packet, u = self.dual.packet(t, x)
+        if u is not None:
+            self._last_u = u
+        return packet

@@ -47,8 +47,7 @@ from ..ocp.nonlinear import ContinuousOCP, OCPSolution
 from ..prediction import DensePrediction
 from ..protocol import ControlPacket, GridTrajectory, PredictionErrorRule, ReportAt
 from ..terminal import TerminalIngredients
-from .base import Strategy
-from .dual_mode import DualMode
+from .dual_mode import DualMode, DualModeStrategy
 
 
 @dataclass
@@ -61,7 +60,7 @@ class _Decision:
     solution: OCPSolution
 
 
-class VariableHorizonMPC(Strategy):
+class VariableHorizonMPC(DualModeStrategy):
     """Problem 5.1 with Algorithm 5.1 (``trigger = "event"``) or 5.2 (``"self"``).
 
     Use :class:`IntermittentEventMPC` or :class:`SelfTriggeredVariableHorizonMPC`.
@@ -214,18 +213,10 @@ class VariableHorizonMPC(Strategy):
         self.ocp.reset()
         self._prev = None
 
-    def local_laws(self) -> dict[str, Any]:
-        return self.dual.laws()
-
-    def fallback(self) -> Any:
-        return self.dual.fallback()
-
     def decide(self, t: float, x: Array) -> ControlPacket:
-        if self.dual.contains(x):
-            packet, u = self.dual.packet(t, x)
-            if u is not None:
-                self._last_u = u
-            return packet
+        local = self.local_packet(t, x)
+        if local is not None:
+            return local
         cert: dict[str, Any] = {}
         prev = self._prev
         if prev is None:
