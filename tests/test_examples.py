@@ -63,3 +63,16 @@ def test_reproduce_table_3_2(tmp_path: Path) -> None:
                                                "Transmission instants": 15}
     assert {"algorithm_3_1", "periodic", "printed_P_f"} <= set(data["settings"])
     assert list((tmp_path / "plots").glob("*.png"))
+
+
+@pytest.mark.parametrize("target", ["fig-3.4", "fig-3.13", "fig-4.5", "fig-5.4", "fig-5.10"])
+def test_figure_targets_of_every_chapter_run(tmp_path: Path, target: str) -> None:
+    """One figure or table target per chapter module runs end to end from the CLI and writes
+    its figure: the targets share helpers (apmpc.thesis.common) that a table test alone would
+    not exercise."""
+    res = CliRunner().invoke(app, ["reproduce", target, "--json", str(tmp_path / "t.json"),
+                                   "--plots", str(tmp_path / "plots")])
+    assert res.exit_code == 0, res.output
+    data = json.loads((tmp_path / "t.json").read_text())
+    assert data["target"] == target and data["results"]
+    assert list((tmp_path / "plots").glob("*.png"))

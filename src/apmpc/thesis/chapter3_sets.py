@@ -19,7 +19,7 @@ from ..sets import Polytope
 from ..sets.contractive import lambda_contractive_set
 from ..terminal import discrete_terminal
 from . import TargetOptions, TargetResult, register_target
-from .common import comparison_figure, round_or_none, run_table
+from .common import comparison_figure, round_or_none, run_table, trajectory_target
 from .examples import example
 
 X_NOTE = ("Example 3.4 states no state constraint set X; the box |x1| <= 2, |x2| <= 2, "
@@ -144,9 +144,8 @@ def table_3_4(opts: TargetOptions) -> TargetResult:
 
 def _traj(name: str, states: list[int] | None, opts: TargetOptions, title: str
           ) -> TargetResult:
-    from .chapter3 import _trajectory_target
-    return _trajectory_target(name, _runs_3_4(opts), states, states is None, opts, title,
-                              [X_NOTE], {})
+    return trajectory_target(name, _runs_3_4(opts), states, states is None, opts, title,
+                             [X_NOTE], {})
 
 
 @register_target("fig-3.13", "Fig. 3.13 (Example 3.4): x1 and x2, Algorithms 3.2 and 3.1")
