@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import platform
 import sys
 from collections.abc import Sequence
 from importlib import metadata
+from pathlib import Path
 
 import numpy as np
 
@@ -35,3 +37,11 @@ def machine() -> dict[str, object]:
     return {"python": sys.version.split()[0], "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
             "cores": os.cpu_count(), "versions": versions}
+
+
+def write_results(name: str, out: dict[str, object]) -> Path:
+    """Write a benchmark's figures to results/NAME.json and say where."""
+    path = Path(__file__).parent / "results" / f"{name}.json"
+    path.write_text(json.dumps(out, indent=1, default=float))
+    print(f"written {path}")
+    return path

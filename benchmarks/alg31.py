@@ -19,14 +19,12 @@ Run: ``python benchmarks/alg31.py [--quick]``; results in benchmarks/results/alg
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 from types import SimpleNamespace
 
 import cvxpy as cp
 import numpy as np
-from _stats import machine, ms, summary
+from _stats import machine, ms, summary, write_results
 
 from apmpc import Constraints, cart_pendulum, simulate
 from apmpc.strategies.multiple_discretizations import MultipleDiscretizations
@@ -125,9 +123,7 @@ def main() -> None:
         "cvxpy_ratio_ge_50": all(r["ratio_median"] >= 50 for r in out["rows"]),
     }
     print("targets:", out["targets"])
-    path = Path(__file__).parent / "results" / "alg31.json"
-    path.write_text(json.dumps(out, indent=1))
-    print(f"written {path}")
+    write_results("alg31", out)
 
 
 if __name__ == "__main__":

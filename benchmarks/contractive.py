@@ -14,12 +14,10 @@ Run: ``python benchmarks/contractive.py [--quick]``; results in results/contract
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 import numpy as np
-from _stats import machine, ms, summary
+from _stats import machine, ms, summary, write_results
 
 from apmpc import cart_pendulum, scenario_from_dict, spring_mass_damper
 from apmpc.discretization import zoh
@@ -134,9 +132,7 @@ def main() -> None:
             s["seconds"] <= 60 for s in out["example_3_4_sets"] if "inside" in s["method"]),
         "alg32_M90_median_le_2ms": m90["alg32"]["median"] <= 2e-3}
     print("targets:", out["targets"])
-    path = Path(__file__).parent / "results" / "contractive.json"
-    path.write_text(json.dumps(out, indent=1))
-    print(f"written {path}")
+    write_results("contractive", out)
 
 
 if __name__ == "__main__":

@@ -75,7 +75,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
-from _stats import machine, summary
+from _stats import machine, summary, write_results
 
 from apmpc._json import json_default, sanitize
 from apmpc.controller_node import ControllerNode
@@ -727,9 +727,7 @@ def main() -> None:
                              "other_processes_cores": (busy - own) / wall,
                              "stolen_cpu_s": steal}
     report(out)
-    path = Path(__file__).parent / "results" / "network.json"
-    path.write_text(json.dumps(out, indent=1, default=float))
-    print(f"written {path}")
+    write_results("network", out)
 
 
 def report(out: dict) -> None:

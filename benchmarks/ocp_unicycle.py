@@ -58,16 +58,14 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
-import json
 import tempfile
 import time
 import warnings
 from importlib import metadata
-from pathlib import Path
 
 import casadi as ca
 import numpy as np
-from _stats import machine, ms, summary
+from _stats import machine, ms, summary, write_results
 
 from apmpc import Constraints, PeriodicNonlinearMPC, simulate, unicycle
 from apmpc.ocp.nonlinear import _IPOPT_WARM, ContinuousOCP
@@ -347,9 +345,7 @@ def main() -> None:
     t = out["targets"]
     print(f"targets: median <= 5 ms {'met' if t['meets_median'] else 'NOT met'}; >= 3x faster "
           f"than do-mpc {'met' if t['meets_ratio'] else 'NOT met'}")
-    path = Path(__file__).parent / "results" / "ocp_unicycle.json"
-    path.write_text(json.dumps(out, indent=1, default=float))
-    print(f"written {path}")
+    write_results("ocp_unicycle", out)
 
 
 if __name__ == "__main__":

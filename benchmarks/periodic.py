@@ -16,13 +16,11 @@ Run:  ``python benchmarks/periodic.py [--quick]``; results go to benchmarks/resu
 from __future__ import annotations
 
 import argparse
-import json
 import time
-from pathlib import Path
 
 import daqp
 import numpy as np
-from _stats import machine, ms, summary
+from _stats import machine, ms, summary, write_results
 
 from apmpc import (
     Constraints,
@@ -106,9 +104,7 @@ def main() -> None:
     print("  cold solve (baseline): ", ms(nl["baseline_cold"]),
           f"; IPOPT iterations median {nl['iterations_cold_median']:g}")
     print(f"  ratio cold / warm: {nl['ratio_cold_over_warm']:.2f}")
-    path = Path(__file__).parent / "results" / "periodic.json"
-    path.write_text(json.dumps(out, indent=1))
-    print(f"written {path}")
+    write_results("periodic", out)
 
 
 if __name__ == "__main__":

@@ -46,7 +46,6 @@ benchmarks/results/variable_horizon.json.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 import warnings
@@ -55,7 +54,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _stats import machine, ms, summary
+from _stats import machine, ms, summary, write_results
 
 from apmpc import simulate
 from apmpc.errors import InfeasibleProblem, SolverFailure
@@ -359,9 +358,7 @@ def main() -> None:
         t = res["target"]
         print(f"  target median <= 10 ms: warm-started {'met' if t['meets_warm'] else 'NOT met'}"
               f", all MPC-mode decisions {'met' if t['meets_all'] else 'NOT met'}")
-    path = Path(__file__).parent / "results" / "variable_horizon.json"
-    path.write_text(json.dumps(out, indent=1, default=float))
-    print(f"written {path}")
+    write_results("variable_horizon", out)
 
 
 if __name__ == "__main__":
