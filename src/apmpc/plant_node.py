@@ -132,6 +132,11 @@ class PlantNode:
         self._last_report_t = -math.inf
         self.reports: list[StateReport] = []
 
+    @property
+    def in_fallback(self) -> bool:
+        """True while the plant applies a fallback (or the initial input before any packet)."""
+        return self._in_fallback
+
     # ---- receiving -----------------------------------------------------------------------
     def receive(self, packet: ControlPacket, t: float) -> bool:
         """Accept a packet arriving at ``t``; returns False if it is dropped as stale."""

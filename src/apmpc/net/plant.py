@@ -119,6 +119,7 @@ class AdapterDrive:
         self.t = 0.0
         self.recorder = Recorder(n, m)
         self.law: InputLaw | None = None
+        self._written: tuple[float, Array] | None = None
         self.x = self._read()
         self.exact_cost = False
 
@@ -138,7 +139,11 @@ class AdapterDrive:
 
     def _actuate(self, t: float) -> None:
         u = np.asarray(self.law.value(t, self.x), float).ravel()  # type: ignore[union-attr]
+        last = self._written
+        if last is not None and abs(t - last[0]) <= _EPS and np.array_equal(u, last[1]):
+            return                                   # already written at this instant
         self.adapter.write_input(u)
+        self._written = (t, u)
         self.recorder.append(t, self.x, u)
 
     def advance(self, t: float) -> Array:
@@ -297,9 +302,9 @@ class PlantProcess:
                 self.log.write("packet", t=t, seq=packet.seq, reply_to=packet.reply_to,
                                start=packet.schedule_start, bytes=size, applied=applied)
                 moved = True
-            was_fallback = self.node._in_fallback
+            was_fallback = self.node.in_fallback
             report = self.node.act(t, x)
-            if self.node._in_fallback and not was_fallback:
+            if self.node.in_fallback and not was_fallback:
                 self.log.write("fallback", t=t)
             if report is not None:
                 self._send(report)
@@ -408,5 +413,5 @@ class PlantProcess:
             return
         self.status.t = t
         self.status.norm_x = float(np.linalg.norm(x))
-        self.status.in_fallback = self.node._in_fallback and self.node.packet is not None
+        self.status.in_fallback = self.node.in_fallback and self.node.packet is not None
         self.status_cb(self.status)
