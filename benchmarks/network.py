@@ -259,7 +259,7 @@ def server(cmd: list[str]) -> Iterator[Server]:
 def controller_cmd(scenario: Path, key_file: Path, log: Path | None) -> list[str]:
     cmd = [sys.executable, "-m", "apmpc", "controller", str(scenario), "--listen", f"{HOST}:0",
            "--key-file", str(key_file), "-q", "--idle-timeout", "300"]
-    return cmd + (["--log", str(log)] if log is not None else [])
+    return cmd + (["--log", str(log)] if log is not None else ["--no-log"])
 
 
 def udp_rcvbuf_errors() -> int:

@@ -383,7 +383,20 @@ def _one_blas_thread() -> None:
 
 _KEY_FILE = typer.Option("--key-file", help="File holding the shared key (default: the "
                          "file named by $APMPC_KEY_FILE).")
-_LOG = typer.Option("--log", help="Append every event to this JSON-lines file.")
+_LOG = typer.Option("--log", help="The JSON-lines event log (default: apmpc-ROLE-SCENARIO-"
+                    "TIME.jsonl in the current directory).")
+_NO_LOG = typer.Option("--no-log", help="Write no event log.")
+
+
+def _log_path(log: Path | None, no_log: bool, role: str, scenario: Any) -> Path | None:
+    """--log, or the default log file of this process (None with --no-log)."""
+    if no_log:
+        return None
+    if log is not None:
+        return log
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return Path.cwd() / f"apmpc-{role}-{scenario.name}-{stamp}.jsonl"
+
 _QUIET = typer.Option("--quiet", "-q", help="No status line.")
 
 
@@ -394,6 +407,7 @@ def controller(
                                             "free port, printed).")] = "127.0.0.1:47800",
         key_file: Annotated[Path | None, _KEY_FILE] = None,
         log: Annotated[Path | None, _LOG] = None,
+        no_log: Annotated[bool, _NO_LOG] = False,
         idle_timeout: Annotated[float | None, typer.Option(
             "--idle-timeout", help="Stop after this many seconds without a report.")] = None,
         quiet: Annotated[bool, _QUIET] = False) -> None:
@@ -411,6 +425,7 @@ def controller(
             raise InputError(f"expected a positive number of seconds, got {idle_timeout}",
                              key="--idle-timeout")
         sc = load_scenario(scenario)
+        log = _log_path(log, no_log, "controller", sc)
     except InputError as exc:
         _fail_input(exc)
         return
@@ -425,6 +440,8 @@ def controller(
         host, port = proc.address
         err.print(f"controller of {sc.name} ({sc.strategy.name}) listening on {host}:{port}",
                   markup=False, soft_wrap=True)
+        if log is not None:
+            err.print(f"log: {log}", markup=False, soft_wrap=True)
         await task
 
     try:
@@ -445,6 +462,8 @@ def plant(
             "--time-scale", help="Scenario seconds per wall-clock second.")] = 1.0,
         key_file: Annotated[Path | None, _KEY_FILE] = None,
         log: Annotated[Path | None, _LOG] = None,
+        no_log: Annotated[bool, typer.Option("--no-log", help="Keep no event log (a temporary "
+                                             "one gives the summary).")] = False,
         adapter: Annotated[str | None, typer.Option(
             "--adapter", help="module:factory or file.py:factory returning a PlantAdapter "
                               "(real hardware in place of the model).")] = None,
@@ -466,6 +485,7 @@ def plant(
         _check_writable(log, "--log")
         _check_writable(json_out, "--json")
         sc = load_scenario(scenario)
+        log = _log_path(log, no_log, "plant", sc)
         hw = None
         if adapter is not None:
             hw = load_callable(adapter, Path.cwd(), key="--adapter")(sc)
@@ -477,6 +497,8 @@ def plant(
     if log_path is None:
         import tempfile
         log_path = Path(tempfile.mkstemp(prefix="apmpc-plant-", suffix=".jsonl")[1])
+    elif not quiet:
+        err.print(f"log: {log_path}", markup=False, soft_wrap=True)
     events = EventLog(log_path)
     proc = PlantProcess(sc, address, key, time_scale=time_scale, log=events, adapter=hw,
                         status=status)
