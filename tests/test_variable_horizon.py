@@ -604,3 +604,50 @@ def test_bad_inputs_exit_2_naming_file_and_key(tmp_path: Path, strategy: str, ol
     assert str(path) in message
     for fragment in fragments:
         assert fragment in message, (fragment, message)
+
+
+def _slow_plant(strategy: str) -> Scenario:
+    """x' = 0.5 x + u + w: L_phi = 0.5 < 1, where (5.24) as printed would not be sufficient."""
+    return scenario_from_dict({
+        "name": "slow", "plant": {"kind": "linear", "A": [[0.5]], "B": [[1.0]]},
+        "constraints": {"u_min": [-5.0], "u_max": [5.0]},
+        "cost": {"Q": [[1.0]], "R": [[0.1]]},
+        "terminal": {"epsilon": 0.5, "epsilon_f": 0.3},
+        "controller": {"strategy": strategy, "T0": 5.0, "delta": 0.1, "alpha": 0.5,
+                       **({"gamma": 0.5} if strategy == "intermittent-event" else {})},
+        "simulation": {"x0": [2.0], "duration": 6.0}}, source="<slow>")
+
+
+def test_5_24_keeps_feasibility_one_check_ahead_for_L_phi_below_one() -> None:
+    """(5.23)-(5.24): an error just below the event threshold at a check, grown over one check
+    period by the Gronwall bound with the largest disturbance w~_max, stays below the
+    feasibility threshold (5.19) of the next check -- for every T_k* and delta_k*, with
+    L_phi = 0.5 < 1 (the printed (5.24) drops a 1/L_phi that matters there)."""
+    s = _slow_plant("intermittent-event").strategy
+    L, w = s.L_phi, s.w_tilde_max
+    assert abs(L - 0.5) < 1e-12 and w > 0
+    for T_star in (0.5, 1.0, 2.0, float(s.T0_star)):
+        for check in (0.01, 0.1, 0.5, 1.0):
+            e0 = s.event_threshold(T_star, check)
+            if e0 <= 0:
+                continue
+            grown = math.exp(L * check) * e0 + w / L * math.expm1(L * check)
+            assert grown <= s.feasibility_threshold(T_star) * (1 + 1e-12)
+            # and the printed form would have been too loose
+            printed = s.feasibility_threshold(T_star + check) - w * -math.expm1(-L * check)
+            assert printed > e0
+
+
+def test_a_restart_keeps_the_runs_T0_star() -> None:
+    """After a failure the strategy restarts from T_0 at the current state; T_0* (and w~_max,
+    the bound T_0*/alpha) stays that of t_0, and the decision records its own bound."""
+    sc = _slow_plant("variable-horizon")
+    s = sc.strategy
+    T0_star = s.T0_star
+    s.decide(0.0, sc.x0)
+    s.restart()
+    packet = s.decide(1.0, np.array([1.5]))
+    assert s.T0_star == T0_star
+    cert = packet.certificate
+    assert cert["restart"] and cert["restart_bound"] == pytest.approx(
+        1.0 + cert["time_to_terminal"] / s.alpha)

@@ -161,6 +161,16 @@ def _print_result(result: Any, title: str, quiet: bool) -> None:
     """The metrics table, the ledger and the failures of a run; exit 1 if it failed."""
     if not quiet:
         out.print(_metrics_table(result.metrics, title))
+        if result.constants:
+            out.print("constants: " + _fmt({k: v for k, v in result.constants.items()
+                                            if not isinstance(v, dict)}), markup=False)
+        dist = result.settings.get("disturbance") or {}
+        if dist.get("bound") and dist.get("kind") != "none":
+            given = (result.settings.get("scenario") or {}).get("disturbance", {}).get("bound")
+            out.print(f"disturbance: {dist['kind']}, ||w||_{dist.get('norm', '2')} <= "
+                      f"{_fmt(dist['bound'])}"
+                      + (" (bound = \"auto\": min(w^_max, w~_max))" if given == "auto" else ""),
+                      markup=False)
         led = result.ledger
         out.print(f"ledger: {led.reports_sent} reports ({led.reports_lost} lost, "
                   f"{led.report_retries} retries), {led.packets_sent} packets sent, "

@@ -73,7 +73,7 @@ class ControllerNode:
                 raise InitialInfeasible(str(exc)) from exc
             failure = f"{type(exc).__name__}: {exc}"
             packet = self.strategy.failure_packet(report.t, report.x)
-            self.strategy.reset()
+            self.strategy.restart()
         elapsed = time.perf_counter() - t0
         solves = self.strategy.solves.drain()
         self.ledger.ocp_solves += len(solves)

@@ -64,6 +64,12 @@ class Strategy(ABC):
         self.solves.drain()
         self._last_u = None
 
+    def restart(self) -> None:
+        """Start again from the initialisation within the same run (after a failure).  By
+        default the same as :meth:`reset`; a strategy whose run-wide constants are fixed at
+        t_0 (Chapter 5's T_0*) keeps them."""
+        self.reset()
+
     @abstractmethod
     def decide(self, t: float, x: Array) -> ControlPacket:
         """The packet answering the state ``x`` measured at ``t``."""

@@ -146,6 +146,7 @@ class VariableHorizonMPC(DualModeStrategy):
         self._prev: _Decision | None = None
         self._calibration: tuple[Array, OCPSolution] | None = None
         self.T0_star: float | None = None
+        self._restarting = False
 
     # ---- constants -------------------------------------------------------------------------
     def _lambda_min(self) -> float:
@@ -201,10 +202,19 @@ class VariableHorizonMPC(DualModeStrategy):
         return (self.eps - self.eps_f) * math.exp(-self.L_phi * T_star)
 
     def event_threshold(self, T_star: float, check: float) -> float:
-        """The right-hand side of (5.24) for T_k* and delta_k*."""
+        """The right-hand side of (5.24) for T_k* and delta_k*.
+
+        (5.23) bounds the disturbance's contribution over one check by w~_max / L_phi
+        (e^{L_phi delta_k*} - 1); (5.24) as printed drops the 1 / L_phi, which is sound only
+        for L_phi >= 1.  The term used is w~_max max(1, 1/L_phi) (1 - e^{-L_phi delta_k*}):
+        the printed one for L_phi >= 1, the one (5.23) gives below (w~_max delta_k* as
+        L_phi -> 0).
+        """
         L = self.L_phi
-        w_term = (self.lambda_min * (1 - self.alpha) * self.eps_f
-                  / (4.0 * math.exp(L * float(self.T0_star))) * -math.expm1(-L * check))
+        w_tilde = (self.lambda_min * (1 - self.alpha) * self.eps_f
+                   / (4.0 * math.exp(L * float(self.T0_star))))
+        decay = -math.expm1(-L * check)                  # 1 - e^{-L delta}
+        w_term = w_tilde * (decay if L >= 1.0 else (decay / L if L > 0.0 else check))
         return self.feasibility_threshold(T_star + check) - w_term
 
     # ---- the loop --------------------------------------------------------------------------
@@ -212,6 +222,14 @@ class VariableHorizonMPC(DualModeStrategy):
         super().reset()
         self.ocp.reset()
         self._prev = None
+        self._restarting = False
+
+    def restart(self) -> None:
+        """After a failure: Problem 5.1 again with T_0 from the current state; the run's T_0*
+        (and with it w~_max and the bound T_0*/alpha) stays that of t_0, and the decision
+        records its own bound t + T*/alpha (Theorem 5.2 applied from the restart)."""
+        self.reset()
+        self._restarting = True
 
     def decide(self, t: float, x: Array) -> ControlPacket:
         local = self.local_packet(t, x)
@@ -233,7 +251,8 @@ class VariableHorizonMPC(DualModeStrategy):
             bound = self.feasibility_threshold(prev.T_star)
             cert["theorem_5_1"] = {"error": error, "bound": bound, "interval": Delta,
                                    "previous_T_star": prev.T_star,
-                                   "holds": bool(error <= bound and Delta <= prev.T_star)}
+                                   "holds": bool(error <= bound
+                                                 and Delta <= prev.T_star * (1 + 1e-12))}
             if T_k <= 0:
                 raise InfeasibleProblem(f"the horizon T_k = {T_k:.4g} is not positive "
                                         "(Delta_(k-1) > T*_(k-1) / alpha)")
@@ -242,8 +261,11 @@ class VariableHorizonMPC(DualModeStrategy):
             sol = self.ocp.solve(x, horizon=T_k)
         pred = DensePrediction(sol, self._f)
         T_star = pred.first_entry(self.terminal.P, self.terminal.level_f)
-        if prev is None and (self._calibration is None
-                             or not np.array_equal(self._calibration[0], x)):
+        if prev is None and self._restarting and self.T0_star is not None:
+            cert |= {"restart": True, "restart_bound": t + T_star / self.alpha}
+            self._restarting = False
+        elif prev is None and (self._calibration is None
+                               or not np.array_equal(self._calibration[0], x)):
             self.T0_star = T_star
             self._calibration = (np.asarray(x, float).copy(), sol)
         Dmin = self.Delta_min(T_star)

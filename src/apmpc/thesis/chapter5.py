@@ -76,6 +76,7 @@ def _row(res: Result, T0_over_alpha: float, *, until_entry: bool,
     else:
         row["Transmission instants"] = sum(1 for t in set(res.report_times)
                                            if t <= float(window) + 1e-9)
+        row["until the entry into Phi"] = transmissions_until(res, entry)
     row["OCP solves"] = res.metrics["ocp_solves"]
     row["Theorem 5.1 holds"] = _theorem_5_1(res)
     return row
@@ -204,14 +205,18 @@ def fig_5_10(opts: TargetOptions) -> TargetResult:
     runs = {f"||w|| <= {b:g}": _ex52(opts, **{"disturbance.bound": b, "simulation.duration":
                                               30.0}) for b in (6e-3, 1e-2)}
     results = {label: {"entry into Phi": round_or_none(res.metrics["terminal_entry_time"]),
-                       "transmissions": res.metrics["transmissions"],
+                       "transmissions until then": transmissions_until(
+                           res, res.metrics["terminal_entry_time"]),
                        "failures": len(res.failures),
                        "final ||chi||": float(np.linalg.norm(res.x[-1]))}
                for label, res in runs.items()}
     thesis = {"||w|| <= 0.006": "enters Phi", "||w|| <= 0.01": "does not enter Phi in finite time"}
     figures = _paths(opts, {"fig-5.10": runs})
-    notes = ["Both bounds exceed w~_max; a failed OCP (infeasible horizon) is recorded and the "
-             "strategy restarts from T_0 at the next report."]
+    notes = ["Both bounds exceed w~_max.  A failed OCP (an infeasible horizon) would be "
+             "recorded and the strategy would restart from T_0 at the next report (keeping "
+             "the run's T_0*); 'failures' counts them.",
+             "Transmissions are counted until the entry into Phi, as in Table 5.2 (the report "
+             "after the entry, at which the controller switches to kappa, is not counted)."]
     return TargetResult("fig-5.10", "", "figure", results, thesis, notes=notes,
                         figures=figures, runs=runs)
 
