@@ -124,7 +124,7 @@ async def main():
         template = decode(bytes.fromhex(sys.argv[3]))
         seq = [0]
 
-        def answer(msg, peer, size):
+        def answer(msg, peer, size, envelope):
             last[0] = time.monotonic()
             if isinstance(msg, StateReport):
                 ep.send(dataclasses.replace(template, t=msg.t, reply_to=msg.seq, seq=seq[0]),
@@ -282,7 +282,7 @@ class Client:
         self.endpoint = await open_endpoint(key, (HOST, 0), on_message=self._on_message)
         return self
 
-    def _on_message(self, msg, peer, size) -> None:
+    def _on_message(self, msg, peer, size, envelope) -> None:
         now = time.perf_counter()
         if isinstance(msg, ControlPacket):
             self.received.setdefault(msg.reply_to, now)

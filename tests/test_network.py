@@ -584,8 +584,10 @@ def test_controller_killed_plant_falls_back_and_loop_resumes(procs, tmp_path, ke
     # bounded throughout, and converging after the new controller took over
     norms = np.linalg.norm([s["x"] for s in of(P, "sample")], axis=1)
     assert norms.max() <= 1.5, norms.max()
-    res = summarize(plog, clog2)
+    res = summarize(plog, [clog1, clog2])          # both controllers' logs: the whole run
     assert res.completed and np.linalg.norm(res.x[-1]) < 1e-3
+    assert res.ledger.packets_sent == len(of(C1, "packet")) + len(of(C2, "packet"))
+    assert res.ledger.reports_lost >= 0 and res.ledger.packets_lost >= 0
     assert res.metrics["convergence_time"] is not None
     # the new controller started fresh: its own session, no 'restart' (it never knew the
     # plant), packets numbered from 0, the first answering a retry of the plant's session
@@ -1050,8 +1052,11 @@ def test_forgotten_sessions_and_the_time_window_bound_replays() -> None:
 
 def test_time_window_and_size_limit() -> None:
     clock = Clock()
-    opener = Opener(KEY, window=30.0, max_size=200, clock=clock)
-    sealer = Sealer(KEY, clock=clock)
+    # a receiver refuses what was sent before it started (its predecessor's traffic)
+    fresh, sealer = Opener(KEY, clock=clock), Sealer(KEY, clock=clock)
+    assert rejected(fresh, sealer.seal(b"0", sent_at=clock.t - 3.0)) == "out-of-window"
+    assert fresh.open(sealer.seal(b"1", sent_at=clock.t - 1.0))
+    opener = Opener(KEY, window=30.0, max_size=200, max_skew=math.inf, clock=clock)
     assert opener.open(sealer.seal(b"a", sent_at=clock.t + 30.0))
     assert opener.open(sealer.seal(b"b", sent_at=clock.t - 30.0))
     assert rejected(opener, sealer.seal(b"c", sent_at=clock.t + 30.5)) == "out-of-window"
@@ -1079,7 +1084,7 @@ def test_endpoint_survives_authenticated_garbage(tmp_path: Path) -> None:
     seeds = [encode(packet), encode(StateReport(5, 0.5, sc.x0, "retry"))]
     got: list[Any] = []
     dropped: list[str] = []
-    ep = Endpoint(KEY, lambda msg, peer, size: got.append(msg),
+    ep = Endpoint(KEY, lambda msg, peer, size, envelope: got.append(msg),
                   on_drop=lambda reason, peer, size: dropped.append(reason))
     sealer = Sealer(KEY)
     rng = np.random.default_rng(3)
@@ -1265,3 +1270,71 @@ def test_plant_adapter_against_a_controller(procs, tmp_path, key) -> None:
     assert np.linalg.norm(res.x[-1]) < 1e-2, res.x[-1]
     assert res.metrics["convergence_time"] is not None or np.linalg.norm(res.x[-1]) < 1e-2
     assert res.ledger.reports_sent == res.ledger.packets_received >= 0.9 * 12.0 / 0.2
+
+
+# ---- 7. authenticated but unusable traffic ------------------------------------------------------
+def _bad_packets(good: Any, report: StateReport) -> list[tuple[str, Any]]:
+    """Packets a controller holding the key could send that this plant cannot apply."""
+    from apmpc.protocol import GridTrajectory, LocalFeedback, SampleAndHold
+    ans = replace(good, reply_to=report.seq, t=report.t, start=None)
+    return [
+        ("invalid", replace(ans, schedule=SampleAndHold(np.array([[np.nan]]), [0.1]))),
+        ("invalid", replace(ans, schedule=SampleAndHold(np.zeros((1, 2)), [0.1]))),
+        ("invalid", replace(ans, fallback=LocalFeedback(np.zeros((1, 4)), duration=0.0))),
+        ("invalid", replace(ans, fallback=LocalFeedback(np.zeros((1, 4)), period=0.0))),
+        ("invalid", replace(ans, schedule=GridTrajectory(np.zeros(1), np.zeros((1, 1))))),
+        ("invalid", replace(ans, t=math.nan)),
+        ("unexpected", replace(ans, reply_to=2**31 - 1)),     # answers no report sent
+    ]
+
+
+def test_unusable_authenticated_packets_and_reports_are_dropped(tmp_path: Path) -> None:
+    """A peer holding the key but sending what the other side cannot use (NaN inputs, the
+    wrong input width, a zero-length or zero-period fallback, a one-point grid, a NaN time,
+    an answer to a report never sent; a report with the wrong state size or NaN): each is
+    dropped as "invalid" or "unexpected", none is applied, and the plant's run completes
+    with its end event (no hang, no crash)."""
+    import asyncio
+
+    from apmpc.net import EventLog, PlantProcess
+    sc = load_scenario(scenario_file(tmp_path, "periodic", duration=1.0))
+    good = sc.strategy.decide(0.0, sc.x0)
+    expected: dict[str, int] = {}
+
+    async def main() -> dict[str, int]:
+        ctrl: dict[str, Any] = {}
+
+        def answer(msg: Any, peer: Any, size: int, envelope: Any) -> None:
+            if isinstance(msg, StateReport) and not ctrl.get("done"):
+                ctrl["done"] = True                 # answer the first report only, badly
+                for reason, bad in _bad_packets(good, msg):
+                    expected[reason] = expected.get(reason, 0) + 1
+                    ctrl["ep"].send(bad, peer)
+
+        from apmpc.net import open_endpoint
+        ctrl["ep"] = await open_endpoint(KEY, ("127.0.0.1", 0), on_message=answer)
+        log = EventLog(tmp_path / "plant.jsonl")
+        plant = PlantProcess(sc, ctrl["ep"].address, KEY, time_scale=10.0, log=log)
+        await asyncio.wait_for(plant.run(), 30.0)
+        log.close()
+        # reports of the wrong size or with NaN, to a controller endpoint's handler
+        from apmpc.net import ControllerProcess
+        cp = ControllerProcess(sc, ("127.0.0.1", 0), KEY)
+        task = asyncio.create_task(cp.serve())
+        await cp.ready.wait()
+        for x in (np.zeros(3), np.full(4, np.nan)):
+            cp.endpoint.datagram_received(Sealer(KEY).seal(encode(StateReport(0, 0.0, x))),
+                                          ("127.0.0.1", 9))
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        assert cp.endpoint.dropped["invalid"] == 2 and cp.status.decisions == 0
+        ctrl["ep"].close()
+        return plant.endpoint.dropped
+
+    dropped = asyncio.run(main())
+    assert {k: dropped[k] for k in expected} == expected
+    P = events(tmp_path / "plant.jsonl")
+    assert not of(P, "packet")                       # nothing applied, nothing counted
+    end = of(P, "end")[-1]
+    assert end["completed"] and end["t"] == pytest.approx(1.0)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -359,17 +360,19 @@ class _StatusLine:
         self.every = 0.2 if self.tty else every
         self._last = -math.inf
         self._text = ""
+        self._status: Any = None
 
     def __call__(self, status: Any) -> None:
         if not self.enabled:
             return
-        self._text = status.line()
+        self._status = status
         now = time.monotonic()
         if now - self._last >= self.every:
             self._last = now
             self._show()
 
     def _show(self) -> None:
+        self._text = self._status.line()
         if self.tty:
             sys.stderr.write("\r\x1b[2K" + self._text)
             sys.stderr.flush()
@@ -377,7 +380,7 @@ class _StatusLine:
             err.print(self._text, markup=False, highlight=False)
 
     def close(self) -> None:
-        if self.enabled and self._text:
+        if self.enabled and self._status is not None:
             self._show()
             if self.tty:
                 sys.stderr.write("\n")
@@ -405,7 +408,8 @@ def _log_path(log: Path | None, no_log: bool, role: str, scenario: Any) -> Path 
     if log is not None:
         return log
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    return Path.cwd() / f"apmpc-{role}-{scenario.name}-{stamp}.jsonl"
+    name = "".join(ch if ch.isalnum() or ch in "-._" else "_" for ch in scenario.name)
+    return Path.cwd() / f"apmpc-{role}-{name}-{stamp}-{os.getpid()}.jsonl"
 
 _QUIET = typer.Option("--quiet", "-q", help="No status line.")
 
@@ -507,19 +511,23 @@ def plant(
     if log_path is None:
         import tempfile
         log_path = Path(tempfile.mkstemp(prefix="apmpc-plant-", suffix=".jsonl")[1])
-    elif not quiet:
-        err.print(f"log: {log_path}", markup=False, soft_wrap=True)
     events = EventLog(log_path)
-    proc = PlantProcess(sc, address, key, time_scale=time_scale, log=events, adapter=hw,
-                        status=status)
     try:
+        try:
+            proc = PlantProcess(sc, address, key, time_scale=time_scale, log=events,
+                                adapter=hw, status=status)
+        except ValueError as exc:       # e.g. an adapter whose read_state() has a wrong shape
+            _fail_input(InputError(str(exc), key="--adapter" if adapter else None))
+            return
+        if log is not None and not quiet:
+            err.print(f"log: {log_path}", markup=False, soft_wrap=True)
         asyncio.run(proc.run())
+        result = summarize(log_path)
     finally:
         status.close()
         events.close()
-    result = summarize(log_path)
-    if log is None:
-        log_path.unlink()
+        if log is None:
+            log_path.unlink(missing_ok=True)
     _write_result(result, json_out, None, sc.model)
     _print_result(result, f"{sc.name}: {result.strategy} over the network", quiet)
 
@@ -527,9 +535,9 @@ def plant(
 @app.command()
 def summarize(
         log: Annotated[Path, typer.Argument(help="The plant's log (apmpc plant --log).")],
-        controller_log: Annotated[Path | None, typer.Option(
+        controller_log: Annotated[list[Path] | None, typer.Option(
             "--controller-log", help="The controller's log: adds decisions, solves and "
-                                     "losses.")] = None,
+                                     "losses (repeat it for a restarted controller).")] = None,
         json_out: Annotated[Path | None, typer.Option("--json", help="Write the result as "
                                                       "JSON.")] = None,
         plot: Annotated[Path | None, typer.Option("--plot", help="Write a PNG of states, "
@@ -541,7 +549,7 @@ def summarize(
     try:
         _check_writable(json_out, "--json")
         _check_writable(plot, "--plot")
-        result = summarize_logs(log, controller_log)
+        result = summarize_logs(log, controller_log or None)
     except InputError as exc:
         _fail_input(exc)
         return

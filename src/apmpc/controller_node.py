@@ -57,6 +57,16 @@ class ControllerNode:
         self._last_seq = -1
         self._seq = 0
 
+    @property
+    def last_decision(self) -> Decision:
+        """The latest decision."""
+        return self.decisions[-1]
+
+    def forget_decisions(self) -> None:
+        """Keep only the latest decision (a long-running controller that logs them)."""
+        del self.decisions[:-1]
+        del self.failures[:]
+
     def receive(self, report: StateReport, t: float) -> ControlPacket | None:
         """Answer a report that arrived at ``t``; None if it is stale."""
         if report.seq <= self._last_seq:

@@ -21,7 +21,7 @@ The plant side turns a schedule into *input laws* over time intervals: :class:`H
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -367,3 +367,59 @@ def hold_packet(t: float, u: ArrayLike, interval: float, *, fallback: Fallback |
     return ControlPacket(t=t, schedule=SampleAndHold(u[None, :], [interval]),
                          next_report=ReportAt(t + interval), fallback=fallback or HoldLast(),
                          certificate=certificate or {}, mode=mode)
+
+
+def _finite(*values: Any) -> bool:
+    return all(bool(np.all(np.isfinite(np.asarray(v, float)))) for v in values)
+
+
+def packet_problem(packet: ControlPacket, n: int, m: int, laws: Collection[str] = ()
+                   ) -> str | None:
+    """Why a plant with n states, m inputs and the local controllers ``laws`` cannot apply
+    ``packet`` (None: it can).  A plant must check this for packets from a network: an
+    authenticated packet can still be inconsistent (a controller running another scenario, a
+    strategy that returned NaN)."""
+    if not _finite(packet.t) or (packet.start is not None and not _finite(packet.start)):
+        return "non-finite time"
+    for s in (packet.schedule, packet.fallback):
+        if isinstance(s, SampleAndHold):
+            k = s.durations.size
+            if k == 0 or s.values.shape != (k, m) or not _finite(s.values, s.durations) \
+                    or np.any(s.durations <= 0):
+                return "bad sample-and-hold schedule"
+        elif isinstance(s, GridTrajectory):
+            k = s.times.size
+            if k < 2 or s.values.shape != (k, m) or not _finite(s.times, s.values) \
+                    or s.times[0] != 0 or np.any(np.diff(s.times) < 0):
+                return "bad grid trajectory"
+        elif isinstance(s, LocalFeedback):
+            if s.law is not None and s.law not in laws:
+                return f"no local controller named {s.law!r}"
+            if s.law is None and (s.K is None or s.K.shape != (m, n) or not _finite(s.K)):
+                return "bad local gain"
+            if s.period is not None and not (math.isfinite(s.period) and s.period > 0):
+                return "bad local period"
+            if not s.duration > 0:                       # inf allowed; NaN and <= 0 not
+                return "bad local duration"
+    r = packet.next_report
+    if isinstance(r, ReportAt) and not _finite(r.t):
+        return "non-finite report time"
+    if isinstance(r, RelativeErrorRule | PredictionErrorRule):
+        if not (math.isfinite(r.check_period) and r.check_period > 0):
+            return "bad check period"
+        if isinstance(r, RelativeErrorRule) and np.shape(r.x_ref) != (n,):
+            return "bad reference state"
+        if isinstance(r, PredictionErrorRule) and (np.shape(r.predicted)[1:] != (n,)
+                                                   or np.shape(r.W) != (n, n)
+                                                   or not _finite(r.predicted, r.W)):
+            return "bad prediction"
+    return None
+
+
+def report_problem(report: StateReport, n: int) -> str | None:
+    """Why a controller of an n-state plant cannot use ``report`` (None: it can)."""
+    if not _finite(report.t):
+        return "non-finite time"
+    if np.shape(report.x) != (n,) or not _finite(report.x):
+        return f"expected {n} finite state components"
+    return None

@@ -14,16 +14,16 @@ from __future__ import annotations
 import asyncio
 import statistics
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from ..controller_node import ControllerNode
 from ..ledger import Ledger
-from ..protocol import ControlPacket, StateReport
+from ..protocol import ControlPacket, StateReport, report_problem
 from ..scenario import Scenario
 from .log import DropLog, EventLog
-from .secure import MAX_DATAGRAM
+from .secure import MAX_DATAGRAM, Envelope
 from .transport import Address, Endpoint, open_endpoint
 
 
@@ -83,6 +83,7 @@ class ControllerProcess:
         self.ledger = self.status.ledger
         self._node = ControllerNode(scenario.strategy, self.ledger)
         self._session: int | None = None
+        self._retired: OrderedDict[int, None] = OrderedDict()
         self._last_activity = time.monotonic()
         self.endpoint: Endpoint | None = None
         self.ready = asyncio.Event()
@@ -92,16 +93,24 @@ class ControllerProcess:
     def address(self) -> Address:
         return self.endpoint.address  # type: ignore[union-attr]
 
-    def _on_report(self, msg: StateReport | ControlPacket, peer: Address, size: int) -> None:
+    def _on_report(self, msg: StateReport | ControlPacket, peer: Address, size: int,
+                   envelope: Envelope) -> None:
         ep = self.endpoint
         assert ep is not None
         if not isinstance(msg, StateReport):
             ep.count_drop("unexpected", peer, size)
             return
+        if report_problem(msg, self.scenario.model.n) is not None:
+            ep.count_drop("invalid", peer, size)
+            return
+        session = envelope.session
+        if session in self._retired:          # a late datagram of a replaced plant session
+            ep.count_drop("stale-session", peer, size)
+            return
         self._last_activity = time.monotonic()
-        session = ep.last_envelope.session if ep.last_envelope is not None else None
         if session != self._session:
             if self._session is not None:
+                self._retire(self._session)
                 self.status.restarts += 1
                 self.log.write("restart", session=session, peer=list(peer))
                 self.scenario.strategy.reset()
@@ -111,23 +120,44 @@ class ControllerProcess:
         self.ledger.reports_received += 1
         self.ledger.bytes_up += size
         stale_before = self.ledger.reports_stale
-        packet = self._node.receive(msg, msg.t)
+        try:
+            packet = self._node.receive(msg, msg.t)
+        except Exception as exc:       # an infeasible start, or what the node does not handle
+            self.log.write("report", t=msg.t, seq=msg.seq, session=session, reason=msg.reason,
+                           stale=False, error=f"{type(exc).__name__}: {exc}")
+            self.status.failures += 1
+            self.scenario.strategy.reset()
+            self._node = ControllerNode(self.scenario.strategy, self.ledger)
+            self._update()
+            return
         self.log.write("report", t=msg.t, seq=msg.seq, session=session, reason=msg.reason,
                        stale=self.ledger.reports_stale > stale_before)
         if packet is not None:
-            d = self._node.decisions[-1]
+            d = self._node.last_decision
             self.status.decisions += 1
             self.status.failures += d.failure is not None
             self.status.decision_times.append(d.decision_time)
             if self.log.path is not None:
-                self.log.write("decision", **d.as_dict(), solve_times=d.solve_times)
-            del self._node.decisions[:-1]    # logged: a long-running process keeps the last
-            nbytes = ep.send(packet, peer)
-            self.ledger.packets_sent += 1
-            self.ledger.bytes_down += nbytes
-            self.log.write("packet", t=msg.t, seq=packet.seq, reply_to=packet.reply_to,
-                           bytes=nbytes)
+                self.log.write("decision", **d.as_dict(), solve_times=d.solve_times,
+                               session=session)
+            self._node.forget_decisions()     # logged: a long-running process keeps the last
+            try:
+                nbytes = ep.send(packet, peer)
+            except ValueError as exc:         # larger than the datagram limit
+                self.log.write("send-error", t=msg.t, seq=packet.seq, session=session,
+                               error=str(exc))
+            else:
+                self.ledger.packets_sent += 1
+                self.ledger.bytes_down += nbytes
+                self.log.write("packet", t=msg.t, seq=packet.seq, reply_to=packet.reply_to,
+                               bytes=nbytes, session=session)
         self._update()
+
+    def _retire(self, session: int) -> None:
+        """Remember a replaced plant session (bounded), so its late datagrams are dropped."""
+        self._retired[session] = None
+        while len(self._retired) > 64:
+            self._retired.popitem(last=False)
 
     def _on_drop(self, reason: str, peer: Address, size: int) -> None:
         self.status.dropped += 1

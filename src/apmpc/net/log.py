@@ -20,9 +20,11 @@ applies, ``t`` (the plant's scenario time).  Plant events::
 Controller events::
 
     start    scenario, strategy, listen, session
-    report   seq, t, session, stale                 (every authenticated report received)
-    decision the decision record of the simulator's result, and solve_times
-    packet   seq, reply_to, bytes                   (every packet sent)
+    report   seq, t, session, stale[, error]        (every valid report received; error:
+                                                     the strategy raised, nothing was sent)
+    decision the decision record of the simulator's result, solve_times, session
+    packet   seq, reply_to, bytes, session          (every packet sent)
+    send-error seq, session, error                  (a packet too large to send)
     restart  session                                (a new plant session: the node restarts)
     drop     reason, peer, bytes, count
     end      ledger, dropped, decisions
@@ -38,6 +40,7 @@ import json
 import math
 import os
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import IO, Any
 
@@ -131,17 +134,20 @@ def _of(events: list[dict[str, Any]], kind: str) -> list[dict[str, Any]]:
 
 
 def summarize(plant_log: str | os.PathLike[str],
-              controller_log: str | os.PathLike[str] | None = None) -> Result:
+              controller_log: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]
+              | None = None) -> Result:
     """The run result of a run over a real network, from its logs.
 
     Parameters
     ----------
     plant_log : path
         The log of ``apmpc plant --log``.
-    controller_log : path, optional
-        The log of ``apmpc controller --log``: adds the decisions, the OCP solves and the
-        counts the plant cannot know (reports received, packets sent; lost = sent -
-        received in each direction).
+    controller_log : path or sequence of paths, optional
+        The log(s) of ``apmpc controller --log`` (several when the controller was restarted
+        during the run): adds the decisions, the OCP solves and the counts the plant cannot
+        know (reports received, packets sent; lost = sent - received in each direction).
+        Only the events of this plant's session count: one controller log may serve several
+        plant runs.
 
     Returns
     -------
@@ -177,8 +183,11 @@ def summarize(plant_log: str | os.PathLike[str],
     decisions: list[dict[str, Any]] = []
     solve_times: list[float] = []
     failures = list(end["failures"]) if end else []
-    if controller_log is not None:
-        ctrl = read_log(controller_log)
+    logs = ([] if controller_log is None else [controller_log]
+            if isinstance(controller_log, str | os.PathLike) else list(controller_log))
+    if logs:
+        ctrl = [e for path in logs for e in read_log(path)
+                if e["event"] in ("drop", "restart") or e.get("session") == start["session"]]
         creports, cpackets = _of(ctrl, "report"), _of(ctrl, "packet")
         led.reports_received = len(creports)
         led.reports_stale = sum(1 for r in creports if r["stale"])
@@ -188,8 +197,14 @@ def summarize(plant_log: str | os.PathLike[str],
             solve_times += ev["solve_times"]
             decisions.append(d)
         led.ocp_solves = len(solve_times)
-        led.reports_lost = max(led.reports_sent - led.reports_received, 0)
-        led.packets_lost = max(led.packets_sent - led.packets_received, 0)
+        led.reports_lost = led.reports_sent - led.reports_received
+        led.packets_lost = led.packets_sent - led.packets_received
+        if led.reports_lost < 0 or led.packets_lost < 0:
+            raise InputError(f"the controller log(s) received {led.reports_received} reports "
+                             f"and sent {led.packets_sent} packets of this plant session, the "
+                             f"plant sent {led.reports_sent} and received "
+                             f"{led.packets_received}: not the logs of one run",
+                             key="--controller-log")
         network["controller_dropped"] = _dropped(ctrl)
         network["controller_restarts"] = len(_of(ctrl, "restart"))
         failures += [{"t": d["t"], "reason": d["failure"], "fallback": "failure packet"}
@@ -214,7 +229,7 @@ def summarize(plant_log: str | os.PathLike[str],
         settings={"x0": start["x0"], "duration": start["duration"],
                   "output_step": start["output_step"], "network": network,
                   "plant_log": str(plant_log),
-                  "controller_log": None if controller_log is None else str(controller_log)},
+                  "controller_log": [str(p) for p in logs] or None},
         completed=bool(end["completed"]) if end else False)
 
 

@@ -30,11 +30,11 @@ from ..ledger import Ledger
 from ..models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
 from ..plant_node import PlantNode
 from ..propagation import Recorder, make_propagator
-from ..protocol import ControlPacket, InputLaw, StateReport
+from ..protocol import ControlPacket, InputLaw, StateReport, packet_problem
 from ..scenario import Scenario
 from ..simulate import numeric_law
 from .log import DropLog, EventLog
-from .secure import MAX_DATAGRAM
+from .secure import MAX_DATAGRAM, Envelope
 from .transport import Endpoint, open_endpoint
 
 _EPS = 1e-10
@@ -214,6 +214,7 @@ class PlantProcess:
                  max_size: int = MAX_DATAGRAM, local: tuple[str, int] = ("0.0.0.0", 0),
                  status: Callable[[PlantStatus], None] | None = None):
         self.scenario = scenario
+        self.n, self.m = scenario.model.n, scenario.model.m
         self.controller = controller
         self.key = key
         self.time_scale = float(time_scale)
@@ -260,9 +261,14 @@ class PlantProcess:
 
     # ---- messages --------------------------------------------------------------------------
     def _on_packet(self, msg: StateReport | ControlPacket, peer: tuple[str, int],
-                   size: int) -> None:
-        if not isinstance(msg, ControlPacket):
-            self.endpoint.count_drop("unexpected", peer, size)   # type: ignore[union-attr]
+                   size: int, envelope: Envelope) -> None:
+        ep = self.endpoint
+        assert ep is not None
+        if not isinstance(msg, ControlPacket) or msg.reply_to > self._last_report:
+            ep.count_drop("unexpected", peer, size)   # a report, or answering none we sent
+            return
+        if packet_problem(msg, self.n, self.m, self.node.local_laws) is not None:
+            ep.count_drop("invalid", peer, size)
             return
         self._inbox.append((self.now(), msg, size))
         self._wake.set()
@@ -321,6 +327,7 @@ class PlantProcess:
                 return min(max(now, self.drive.t), t_next)
             if now >= t_next:
                 self.max_lag = max(self.max_lag, (now - t_next) / self.time_scale)
+                await asyncio.sleep(0)      # let datagrams and signals in, even when late
                 return t_next
             self._wake.clear()
             with contextlib.suppress(TimeoutError):
@@ -375,7 +382,12 @@ class PlantProcess:
             self.failures.append({"t": t, "reason": f"{type(exc).__name__}: {exc}",
                                   "fallback": "run stopped; the log up to t is kept"})
         finally:
-            self.drive.close()
+            try:
+                self.drive.close()
+            except Exception as exc:        # e.g. an adapter's close(): the log still ends
+                completed = False
+                self.failures.append({"t": t, "reason": f"{type(exc).__name__}: {exc}",
+                                      "fallback": "closing the plant failed"})
             self._logged = min(self._logged, self.drive.recorder.size)
             self._log_samples(final=True)
             self._drops.flush()

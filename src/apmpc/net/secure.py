@@ -12,8 +12,9 @@ Every process draws a random 64-bit ``session`` when it starts and numbers its d
 1. it is not longer than ``max_size`` ("oversized");
 2. it has a header and a tag ("malformed");
 3. its tag verifies under the shared key ("unauthenticated"; compared in constant time);
-4. its ``sent_at`` lies within ``window`` seconds of the receiver's clock ("out-of-window":
-   from the future, or too old to be checked against the replay state);
+4. its ``sent_at`` lies within ``window`` seconds of the receiver's clock, and is not older
+   than the receiver itself (less ``max_skew``) ("out-of-window": from the future, too old to
+   be checked against the replay state, or sent to a predecessor of a restarted receiver);
 5. its ``(session, seq)`` has not been accepted before ("replayed"): per session, the
    highest ``seq`` and a 64-bit bitmap of the ones below it, as in IPsec's anti-replay
    window; anything older than the bitmap is refused.
@@ -67,10 +68,14 @@ def load_key(path: str | os.PathLike[str] | None = None) -> bytes:
                          "the shared key", key="--key-file")
     p = Path(path)
     try:
-        key = p.read_bytes().strip()
+        with p.open("rb") as fh:
+            key = fh.read(4097).strip()
     except OSError as exc:
         raise InputError(f"cannot read the key file: {exc.strerror}", key=key_name,
                          source=str(p)) from None
+    if len(key) > 4096:
+        raise InputError("the key file holds more than 4096 bytes; expected a key",
+                         key=key_name, source=str(p))
     if len(key) < 16:
         raise InputError(f"the key has {len(key)} bytes; expected at least 16", key=key_name,
                          source=str(p))
@@ -81,6 +86,7 @@ def new_key_file(path: str | os.PathLike[str]) -> Path:
     """Write a fresh random key (64 hex characters) to ``path``, readable by the owner only."""
     p = Path(path)
     fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    os.fchmod(fd, 0o600)                         # also when the file existed
     with os.fdopen(fd, "w") as fh:
         fh.write(secrets.token_hex(32) + "\n")
     return p
@@ -161,17 +167,23 @@ class Opener:
         Largest accepted datagram, bytes.
     max_sessions : int
         Peers' sessions remembered (the oldest is forgotten first).
+    max_skew : float
+        Datagrams sent more than this before the receiver was created are refused (a restarted
+        receiver has no replay state of its predecessor's sessions; lost genuine ones are
+        covered by the peer's retries).
     clock : callable
         The receiver's clock (Unix time).
     """
 
     def __init__(self, key: bytes, *, window: float = 30.0, max_size: int = MAX_DATAGRAM,
-                 max_sessions: int = 64, clock: Callable[[], float] = time.time):
+                 max_sessions: int = 64, max_skew: float = 2.0,
+                 clock: Callable[[], float] = time.time):
         self._key = key
         self.window = float(window)
         self.max_size = int(max_size)
         self.max_sessions = int(max_sessions)
         self._clock = clock
+        self.not_before = clock() - float(max_skew)
         self._sessions: OrderedDict[int, _Window] = OrderedDict()
         self.dropped: dict[str, int] = dict.fromkeys(REASONS, 0)
 
@@ -198,6 +210,8 @@ class Opener:
         if not abs(self._clock() - sent_at) <= self.window:      # also refuses NaN
             raise Rejected("out-of-window", f"sent_at {sent_at:.3f} is more than "
                                             f"{self.window:g} s from this clock")
+        if sent_at < self.not_before:
+            raise Rejected("out-of-window", "sent before this receiver started")
         w = self._sessions.get(session)
         if w is None:
             self._sessions[session] = _Window(seq)

@@ -2,9 +2,13 @@
 encoding of :class:`StateReport` and :class:`ControlPacket`.
 
 Whatever cannot be accepted -- oversized, malformed, unauthenticated, replayed, out of the time
-window (:mod:`apmpc.net.secure`), or authenticated but not a valid message ("undecodable") or
-not the kind this side expects ("unexpected") -- is dropped, counted by reason and reported to
-``on_drop``; it never reaches the loop and never raises.
+window (:mod:`apmpc.net.secure`), or authenticated but not a valid message ("undecodable"),
+not the kind this side expects or answering nothing it sent ("unexpected"), inconsistent with
+this side's plant ("invalid", :func:`apmpc.protocol.packet_problem`), from a peer session
+that has been replaced ("stale-session") -- is dropped, counted by reason and reported to
+``on_drop``; it never reaches the loop.  An exception of the receiving side's handler is
+counted as "handler-error" and never escapes into the event loop.  The UDP source address is
+not authenticated: answers go to the address an authenticated report came from.
 """
 
 from __future__ import annotations
@@ -19,7 +23,8 @@ from .secure import MAX_DATAGRAM, REASONS, Envelope, Opener, Rejected, Sealer
 
 Message = StateReport | ControlPacket
 Address = tuple[str, int]
-DROP_REASONS = (*REASONS, "undecodable", "unexpected")
+DROP_REASONS = (*REASONS, "undecodable", "unexpected", "invalid", "stale-session",
+                "handler-error")
 
 
 class Endpoint(asyncio.DatagramProtocol):
@@ -30,8 +35,9 @@ class Endpoint(asyncio.DatagramProtocol):
     key : bytes
         The shared key.
     on_message : callable
-        ``on_message(msg, peer, size)`` for every accepted message (``size``: its wire
-        bytes, without the envelope).
+        ``on_message(msg, peer, size, envelope)`` for every accepted message (``size``: its
+        wire bytes, without the envelope; ``envelope``: its authenticated session, seq and
+        send time).
     on_drop : callable, optional
         ``on_drop(reason, peer, size)`` for every dropped datagram.
     max_size : int
@@ -40,7 +46,8 @@ class Endpoint(asyncio.DatagramProtocol):
         Accepted clock difference of a datagram's send time, seconds.
     """
 
-    def __init__(self, key: bytes, on_message: Callable[[Message, Address, int], None], *,
+    def __init__(self, key: bytes,
+                 on_message: Callable[[Message, Address, int, Envelope], None], *,
                  on_drop: Callable[[str, Address, int], None] | None = None,
                  max_size: int = MAX_DATAGRAM, window: float = 30.0):
         self.sealer = Sealer(key)
@@ -49,7 +56,7 @@ class Endpoint(asyncio.DatagramProtocol):
         self.on_message = on_message
         self.on_drop = on_drop
         self.dropped: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
-        self.last_envelope: Envelope | None = None
+        self.send_errors = 0
         self.transport: asyncio.DatagramTransport | None = None
 
     # ---- asyncio.DatagramProtocol ----------------------------------------------------------
@@ -68,11 +75,13 @@ class Endpoint(asyncio.DatagramProtocol):
         except DecodeError:
             self._dropped("undecodable", peer, len(data))
             return
-        self.last_envelope = env
-        self.on_message(msg, peer, len(payload))
+        try:
+            self.on_message(msg, peer, len(payload), env)
+        except Exception:               # a bug of the handler must not stop the socket
+            self._dropped("handler-error", peer, len(data))
 
     def error_received(self, exc: Exception) -> None:   # ICMP port unreachable and the like
-        self._dropped("unexpected", ("", 0), 0)
+        self.send_errors += 1
 
     # ---- use -------------------------------------------------------------------------------
     def count_drop(self, reason: str, peer: Address, size: int) -> None:
@@ -108,7 +117,7 @@ class Endpoint(asyncio.DatagramProtocol):
 
 
 async def open_endpoint(key: bytes, local: Address, *,
-                        on_message: Callable[[Message, Address, int], None],
+                        on_message: Callable[[Message, Address, int, Envelope], None],
                         on_drop: Callable[[str, Address, int], None] | None = None,
                         max_size: int = MAX_DATAGRAM) -> Endpoint:
     """Bind a UDP socket at ``local`` and return its :class:`Endpoint`."""
