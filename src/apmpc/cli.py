@@ -521,7 +521,12 @@ def plant(
             return
         if log is not None and not quiet:
             err.print(f"log: {log_path}", markup=False, soft_wrap=True)
-        asyncio.run(proc.run())
+        try:
+            asyncio.run(proc.run())
+        except OSError as exc:          # the controller's name does not resolve, and the like
+            _fail_input(InputError(f"cannot reach {controller_addr}: {exc}",
+                                   key="--controller"))
+            return
         result = summarize(log_path)
     finally:
         status.close()

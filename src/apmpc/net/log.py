@@ -155,6 +155,18 @@ def summarize(plant_log: str | os.PathLike[str],
         As :func:`apmpc.simulate`, with ``settings["network"]`` holding the drop counts of
         both sides and the plant's largest lag behind its clock.
     """
+    try:
+        return _summarize(plant_log, controller_log)
+    except InputError:
+        raise
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise InputError(f"not a complete apmpc log ({type(exc).__name__}: {exc})",
+                         source=str(plant_log)) from None
+
+
+def _summarize(plant_log: str | os.PathLike[str],
+               controller_log: str | os.PathLike[str] | Sequence[str | os.PathLike[str]]
+               | None) -> Result:
     plant = read_log(plant_log)
     start = plant[0]
     if "n" not in start:

@@ -17,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
+import socket
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -203,6 +204,9 @@ class PlantProcess:
         Retries of an unanswered report (default timeout: ``[channel] timeout``, else the
         strategy's base interval, at least twice the scenario's worst round trip and twice
         the delay bound tau_d the strategy compensates; back-off 2, at most 8 times).
+    local : (host, port), optional
+        Where the plant's socket binds (default: any port, in the controller's address
+        family).
     status : callable, optional
         Receives the :class:`PlantStatus` after every event.
     """
@@ -211,7 +215,7 @@ class PlantProcess:
                  time_scale: float = 1.0, log: EventLog | None = None,
                  adapter: PlantAdapter | None = None, actuation_step: float | None = None,
                  timeout: float | None = None, backoff: float = 2.0, max_backoff: float = 8.0,
-                 max_size: int = MAX_DATAGRAM, local: tuple[str, int] = ("0.0.0.0", 0),
+                 max_size: int = MAX_DATAGRAM, local: tuple[str, int] | None = None,
                  status: Callable[[PlantStatus], None] | None = None):
         self.scenario = scenario
         self.n, self.m = scenario.model.n, scenario.model.m
@@ -336,7 +340,13 @@ class PlantProcess:
 
     async def run(self) -> Ledger:
         """Run the loop over the scenario's duration; returns the plant's ledger."""
-        self.endpoint = await open_endpoint(self.key, self.local, on_message=self._on_packet,
+        loop = asyncio.get_running_loop()
+        # resolve the controller once (sendto would resolve a name at every report), and
+        # bind the plant's socket in the controller's address family
+        family, *_, addr = (await loop.getaddrinfo(*self.controller, type=socket.SOCK_DGRAM))[0]
+        self.controller = (str(addr[0]), int(addr[1]))
+        local = self.local or (("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0))
+        self.endpoint = await open_endpoint(self.key, local, on_message=self._on_packet,
                                             on_drop=self._on_drop, max_size=self.max_size)
         sc, strategy = self.scenario, self.scenario.strategy
         terminal = getattr(strategy, "terminal", None)
