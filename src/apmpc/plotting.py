@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import Any
 
 import matplotlib
 
@@ -61,9 +62,7 @@ def plot_comparison(results: Mapping[str, Result], path: str, *,
     axes[0].legend(loc="upper right", fontsize=8)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_series(x: Sequence[float], series: Mapping[str, Sequence[float]], path: str, *,
@@ -87,9 +86,7 @@ def plot_series(x: Sequence[float], series: Mapping[str, Sequence[float]], path:
     ax.legend(fontsize=8)
     if title:
         ax.set_title(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def plot_sets(sets: Mapping[str, object], path: str, *, outer: object | None = None,
@@ -113,9 +110,7 @@ def plot_sets(sets: Mapping[str, object], path: str, *, outer: object | None = N
         ax.legend(fontsize=8)
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _save(fig, path)
 
 
 def _shadow(P: object, n: int, a: int, b: int) -> object:
@@ -145,6 +140,11 @@ def plot_vehicle_path(results: Mapping[str, Result], path: str, *, title: str | 
     ax.legend(fontsize=8)
     if title:
         ax.set_title(title)
+    _save(fig, path)
+
+
+def _save(fig: Any, path: str) -> None:
+    """Lay out, write the PNG and free the figure."""
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
