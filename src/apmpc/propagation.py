@@ -58,6 +58,10 @@ class Recorder:
         self._u[self.size] = u
         self.size += 1
 
+    def row(self, j: int) -> tuple[float, Array, Array]:
+        """Sample j: (t, x, u), without copying the buffers."""
+        return float(self._t[j]), self._x[j], self._u[j]
+
     @property
     def t(self) -> Array:
         return self._t[:self.size].copy()

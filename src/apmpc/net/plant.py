@@ -296,7 +296,8 @@ class PlantProcess:
         # logged once a later one exists, or at the end
         stop = rec.size if final else rec.size - 1
         for j in range(self._logged, stop):
-            self.log.write("sample", t=float(rec._t[j]), x=rec._x[j], u=rec._u[j])
+            tj, xj, uj = rec.row(j)
+            self.log.write("sample", t=tj, x=xj, u=uj)
         self._logged = max(self._logged, stop)
 
     def _settle(self, t: float, x: Array) -> None:
@@ -305,12 +306,7 @@ class PlantProcess:
             due = [item for item in self._inbox if item[0] <= t + _EPS]
             self._inbox = [item for item in self._inbox if item[0] > t + _EPS]
             for _ta, packet, size in due:
-                self.ledger.packets_received += 1
-                self._answered = max(self._answered, packet.reply_to)
-                applied = self.node.receive(packet, t)
-                self.ledger.bytes_down += size
-                self.log.write("packet", t=t, seq=packet.seq, reply_to=packet.reply_to,
-                               start=packet.schedule_start, bytes=size, applied=applied)
+                self._count_packet(t, packet, size, applied=self.node.receive(packet, t))
                 moved = True
             was_fallback = self.node.in_fallback
             report = self.node.act(t, x)
@@ -408,6 +404,17 @@ class PlantProcess:
             self.endpoint.close()
         return self.ledger
 
+    def _count_packet(self, t: float, packet: ControlPacket, size: int, *, applied: bool,
+                      late: bool = False) -> None:
+        """A received packet in the ledger and the log (``late``: after the end, not
+        applied)."""
+        self.ledger.packets_received += 1
+        self.ledger.bytes_down += size
+        self._answered = max(self._answered, packet.reply_to)
+        self.log.write("packet", t=t, seq=packet.seq, reply_to=packet.reply_to,
+                       start=packet.schedule_start, bytes=size, applied=applied,
+                       **({"late": True} if late else {}))
+
     async def _drain(self, t: float) -> None:
         """After the end, count (not apply) the packets still arriving: those waiting in the
         inbox and those that arrive within one retry timeout (at most 1 s of wall time) while
@@ -416,12 +423,7 @@ class PlantProcess:
         deadline = time.monotonic() + min(self.node.timeout / self.time_scale, 1.0)
         while True:
             for _ta, packet, size in self._inbox:
-                self.ledger.packets_received += 1
-                self.ledger.bytes_down += size
-                self._answered = max(self._answered, packet.reply_to)
-                self.log.write("packet", t=t, seq=packet.seq, reply_to=packet.reply_to,
-                               start=packet.schedule_start, bytes=size, applied=False,
-                               late=True)
+                self._count_packet(t, packet, size, applied=False, late=True)
             self._inbox = []
             left = deadline - time.monotonic()
             if self._answered >= self._last_report or left <= 0:
