@@ -1,9 +1,10 @@
 """Algorithms 4.1 and 4.2: Lemma 4.5, the error bound of Lemmas 4.3-4.4 against the realised
 error, Theorem 4.1's decrease of J*, constraints, the dual mode, and N on Example 4.2.
 
-The closed loops use an estimated L_J (``L_J = "estimate"``): with the sound constant of (4.17)
-the intervals are about 1e-20 s (see docs/reproduction.md).  Theorem 4.1's decrease is then a
-property to be checked, not one that is guaranteed, and that is what these tests do.
+The closed loops use the default local L_J (per decision, from the OCP's costates, apmpc.
+value_bounds): with the sound constant of (4.17) the intervals are about 1e-20 s (see
+docs/reproduction.md).  Theorem 4.1's decrease is then a property to be checked, not one that
+is guaranteed: the strategy checks it after the fact, and these tests check it independently.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ import pytest
 
 from apmpc.errors import InputError
 from apmpc.sample_selection import (
+    ERROR_BOUNDS,
     choose_intervals,
     error_bound,
     error_bound_at,
@@ -32,6 +34,7 @@ from apmpc.thesis.examples import ALG_4_2_EX_4_1, ALG_4_2_EX_4_2, example
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 PENDULUM = EXAMPLES / "pendulum-adaptive-samples.toml"
+CARTPOLE = EXAMPLES / "cartpole-adaptive-samples.toml"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -57,12 +60,19 @@ def test_lemma_4_5_split_maximises_4_33(tau: float, L_phi: float) -> None:
 
 def test_h_x_and_error_bound_recursion() -> None:
     """(4.24) matches its series near L_phi = 0 and solves the comparison ODE
-    e' = L_phi e + 2 K_u L_G t; (4.23) chains the samples; error_bound_at agrees with both at
+    e' = L_phi e + 2 K_u L_G t; the sharp bound (factor 1) solves e' = L_phi e + K_u L_G t, the
+    comparison equation of (4.21); (4.23) chains the samples; error_bound_at agrees with both at
     the sample instants and grows between them."""
     K_u, L_G = 1.5, 1.05
     t = np.linspace(0, 2, 9)
     assert np.allclose(h_x(t, K_u, L_G, 1e-7), 2 * K_u * L_G * t**2 / 2, rtol=1e-5)
+    assert np.allclose(h_x(t, K_u, L_G, 1e-7, ERROR_BOUNDS["sharp"]), K_u * L_G * t**2 / 2,
+                       rtol=1e-5)
     L = 2.1
+    tf_ = np.linspace(0, 2, 4001)
+    hs = h_x(tf_, K_u, L_G, L, ERROR_BOUNDS["sharp"])
+    dhs = np.gradient(hs, tf_, edge_order=2)
+    assert np.allclose(dhs[1:-1], L * hs[1:-1] + K_u * L_G * tf_[1:-1], rtol=1e-5, atol=1e-6)
     # e(t) = 2 K_u L_G (e^{Lt} - 1 - Lt) / L^2 solves e' = L e + 2 K_u L_G t, e(0) = 0
     tf = np.linspace(0, 2, 4001)
     h = h_x(tf, K_u, L_G, L)
@@ -85,31 +95,60 @@ def test_first_violation_resolves_tiny_and_ordinary_crossings() -> None:
     when it lies twenty orders of magnitude below the search grid (sound constants)."""
     K_u, L_G = 1.0, 0.25
     for slope in (1e-17, 1e-3, 0.4):
-        def R(s: np.ndarray, slope: float = slope) -> np.ndarray:
+        def R(s: np.ndarray, E: np.ndarray, slope: float = slope) -> np.ndarray:
             return slope * np.asarray(s)
         tau, capped = first_violation(0.0, 0.0, R, K_u, L_G, 1e-12, 10.0)
         assert not capped
         # with L_phi -> 0, E_x = K_u L_G tau^2 = slope tau at tau = slope / (K_u L_G)
         assert tau == pytest.approx(slope / (K_u * L_G), rel=1e-6)
-        assert h_x(tau, K_u, L_G, 1e-12) < R(tau)
+        assert h_x(tau, K_u, L_G, 1e-12) < R(tau, 0.0)
+
+
+def test_first_violation_with_a_state_dependent_rhs() -> None:
+    """With R(s, E) = sigma int F / (L(s) + H E) (a local L_J) the crossing is where
+    E (L + H E) = sigma int F, the exact condition, found to the solver's tolerance."""
+    K_u, L_G, L_phi, H = 1.0, 0.5, 0.7, 3.0
+
+    def R(s: np.ndarray, E: np.ndarray) -> np.ndarray:
+        s = np.asarray(s)
+        return 0.2 * s / (2.0 - s / 10.0 + H * np.asarray(E))
+
+    tau, capped = first_violation(0.0, 0.0, R, K_u, L_G, L_phi, 10.0, factor=1.0)
+    assert not capped
+    E = float(h_x(tau, K_u, L_G, L_phi, 1.0))
+    assert float(R(tau, E)) > E
+    E2 = float(h_x(tau * (1 + 1e-6), K_u, L_G, L_phi, 1.0))
+    assert float(R(tau * (1 + 1e-6), E2)) <= E2
 
 
 def test_choose_intervals_keeps_4_26_and_grows_with_N() -> None:
     """The intervals keep (4.26) at t_{k+1}, each of tau_n is where it would fail, and more
     samples never shorten the time to the next transmission."""
     K_u, L_G, L_phi = 1.5, 1.05, 2.1
-    def R(s: np.ndarray) -> np.ndarray:           # the integral of a decaying stage cost
+    def R(s: np.ndarray, E: np.ndarray) -> np.ndarray:   # the integral of a decaying cost
         return 0.05 * (1 - np.exp(-np.asarray(s)))
-    totals = []
-    for N in (1, 2, 3, 5, 10):
-        iv = choose_intervals(N, R, K_u, L_G, L_phi, 6.0)
-        assert len(iv.deltas) == N and all(d > 0 for d in iv.deltas)
-        assert iv.error_bound < iv.rhs
-        assert iv.error_bound == pytest.approx(error_bound(iv.deltas, K_u, L_G, L_phi))
-        s = np.linspace(0, iv.total, 400)
-        assert np.all(error_bound_at(s, iv.deltas, K_u, L_G, L_phi) <= R(s) + 1e-12)
-        totals.append(iv.total)
-    assert all(b >= a * (1 - 1e-9) for a, b in itertools.pairwise(totals))
+    for factor in ERROR_BOUNDS.values():
+        totals = []
+        for N in (1, 2, 3, 5, 10):
+            iv = choose_intervals(N, R, K_u, L_G, L_phi, 6.0, factor=factor)
+            assert len(iv.deltas) == N and all(d > 0 for d in iv.deltas)
+            assert iv.error_bound < iv.rhs
+            assert iv.error_bound == pytest.approx(error_bound(iv.deltas, K_u, L_G, L_phi,
+                                                               factor=factor))
+            s = np.linspace(0, iv.total, 400)
+            assert np.all(error_bound_at(s, iv.deltas, K_u, L_G, L_phi, factor=factor)
+                          <= R(s, 0.0) + 1e-12)
+            totals.append(iv.total)
+        assert all(b >= a * (1 - 1e-9) for a, b in itertools.pairwise(totals))
+
+
+def test_floor_lengthens_the_last_interval_and_says_so() -> None:
+    iv = choose_intervals(2, lambda s, E: 1e-6 * np.asarray(s), 1.0, 1.0, 1.0, 5.0)
+    floored = iv.with_floor(0.05)
+    assert floored.floored and not iv.floored
+    assert floored.total == pytest.approx(0.05) and floored.requested == pytest.approx(iv.total)
+    assert floored.deltas[:-1] == iv.deltas[:-1]
+    assert iv.with_floor(iv.total / 2) is iv
 
 
 # ---------------------------------------------------------------------------------------------
@@ -156,7 +195,8 @@ class Replay:
             xo = self.advance(xo, samples[n], np.zeros_like(samples[n]), b - a)   # held samples
             if np.any(np.isclose(b, times)):
                 E = float(error_bound_at(b, deltas, cert["K_u"], self.s.lipschitz["L_G"],
-                                         self.s.lipschitz["L_phi"])[0])
+                                         self.s.lipschitz["L_phi"],
+                                         factor=ERROR_BOUNDS[self.s.error_bound])[0])
                 worst = max(worst, float(np.linalg.norm(xo - xs)) / E)
         return xo, worst
 
@@ -181,13 +221,18 @@ def replay(table: dict, decisions: int) -> tuple[AdaptiveSamples, list[dict]]:
     return s, rows
 
 
+def _example_file(path: Path, module: str) -> dict:
+    table = tomllib.loads(path.read_text()) | {"name": path.stem}
+    table["plant"]["dynamics"] = str(EXAMPLES / module)
+    return table
+
+
 CASES = {
-    "example-4.1": example("example-4.1", {**ALG_4_2_EX_4_1, "controller.L_J": "estimate"}),
-    "example-4.2 (N = 3)": example("example-4.2", {**ALG_4_2_EX_4_2, "controller.N": 3,
-                                                   "controller.L_J": "estimate"}),
-    "pendulum": tomllib.loads(PENDULUM.read_text()) | {"name": "pendulum"},
+    "example-4.1": example("example-4.1", ALG_4_2_EX_4_1),
+    "example-4.2 (N = 3)": example("example-4.2", {**ALG_4_2_EX_4_2, "controller.N": 3}),
+    "pendulum": _example_file(PENDULUM, "pendulum.py:pendulum"),
+    "cart-pole": _example_file(CARTPOLE, "cartpole.py:cartpole"),
 }
-CASES["pendulum"]["plant"]["dynamics"] = str(EXAMPLES / "pendulum.py") + ":pendulum"
 
 
 @pytest.fixture(scope="module", params=list(CASES))
@@ -254,8 +299,7 @@ def test_more_samples_fewer_transmissions_on_example_4_2() -> None:
     """Example 4.2: the number of transmissions does not increase with N (Fig. 4.13)."""
     counts = []
     for N in (1, 2, 5, 20):
-        table = example("example-4.2", {**ALG_4_2_EX_4_2, "controller.N": N,
-                                        "controller.L_J": "estimate"})
+        table = example("example-4.2", {**ALG_4_2_EX_4_2, "controller.N": N})
         counts.append(scenario_from_dict(table, source="<ex-4.2>").run().metrics["transmissions"])
     assert all(b <= a for a, b in itertools.pairwise(counts)), counts
     assert counts[-1] < counts[0]
@@ -264,7 +308,7 @@ def test_more_samples_fewer_transmissions_on_example_4_2() -> None:
 def test_network_dual_mode_samples_kappa() -> None:
     """Remark 4.1, first option: inside Phi, kappa(x) is sent every delta_l; with a small
     delta_l (0.1) the state stays in Phi and the MPC is not needed again."""
-    table = example("example-4.1", {**ALG_4_2_EX_4_1, "controller.L_J": "estimate",
+    table = example("example-4.1", {**ALG_4_2_EX_4_1,
                                      "controller.local_mode": "network",
                                      "controller.delta_l": 0.1, "simulation.duration": 20.0})
     sc = scenario_from_dict(table, source="<ex-4.1>")
@@ -287,16 +331,19 @@ def test_pendulum_scenario_file_loads() -> None:
 def test_bad_inputs_are_named() -> None:
     for key, value, needle in (("controller.sigma", 1.5, "sigma"),
                                ("constraints.du_max", None, "du_max"),
-                               ("terminal.epsilon_f", 5.0, "epsilon_f"),
-                               ("controller.L_J", "guess", "L_J")):
+                               ("terminal.epsilon_f", 5.0, r"epsilon_f.*epsilon = 4\b"),
+                               ("controller.L_J", "guess", "L_J"),
+                               ("controller.L_J_factor", 0.0, "L_J_factor"),
+                               ("controller.error_bound", "loose", "error_bound"),
+                               ("controller.min_interval", 10.0, "min_interval")):
         table = example("example-4.1", {**ALG_4_2_EX_4_1, key: value})
         with pytest.raises(InputError, match=needle):
             scenario_from_dict(table, source="<bad>")
 
 
 def test_value_gradient_matches_finite_differences() -> None:
-    """grad J* from the OCP's multipliers (used by L_J = "estimate") against central
-    differences of J* (re-solved at x0 +- h e_i)."""
+    """grad J* from the OCP's multipliers (used by the local and the estimated L_J) against
+    central differences of J* (re-solved at x0 +- h e_i)."""
     sc = scenario_from_dict(CASES["example-4.2 (N = 3)"], source="<ex-4.2>")
     ocp = sc.strategy.ocp
     x0 = np.array([-3.0, -1.5, 1.0])
@@ -314,7 +361,7 @@ def test_remark_4_4_delay_compensation() -> None:
     """With a channel delay (0.02 each way, tau_d = 0.04 by default), each packet starts at
     t_k + tau_d from the predicted state; J* still decreases at every decision, the state enters
     Phi, and every interval respects (4.35), Delta_N < T_p - tau_d."""
-    table = example("example-4.1", {**ALG_4_2_EX_4_1, "controller.L_J": "estimate",
+    table = example("example-4.1", {**ALG_4_2_EX_4_1,
                                      "channel.delay": 0.02, "simulation.duration": 20.0})
     sc = scenario_from_dict(table, source="<ex-4.1 delayed>")
     assert sc.strategy.tau_d == pytest.approx(0.04)
@@ -332,7 +379,7 @@ def test_remark_4_5_disturbed_run_still_decreases() -> None:
     """With ||w|| <= w_max = 0.002 (uniform in the 2-ball, piecewise constant) the error bound
     becomes E_x-hat: the intervals are shorter than undisturbed ones and J* still decreases at
     every decision."""
-    base = {**ALG_4_2_EX_4_1, "controller.L_J": "estimate", "simulation.duration": 20.0}
+    base = {**ALG_4_2_EX_4_1, "simulation.duration": 20.0}
     table = example("example-4.1", {**base, "disturbance.bound": 0.002,
                                      "disturbance.norm": "2", "disturbance.seed": 3})
     sc = scenario_from_dict(table, source="<ex-4.1 disturbed>")
@@ -341,6 +388,168 @@ def test_remark_4_5_disturbed_run_still_decreases() -> None:
     assert not res.failures
     costs = [d["certificate"]["cost"] for d in res.decisions if d["mode"] == "mpc"]
     assert len(costs) >= 5 and np.all(np.diff(costs) < 0)
-    first = res.decisions[0]["certificate"]["intervals"][0]
+    first = _requested(res.decisions[0]["certificate"])
     calm = scenario_from_dict(example("example-4.1", base), source="<ex-4.1>").strategy
-    assert first < calm.decide(0.0, sc.x0).certificate["intervals"][0]
+    assert first < _requested(calm.decide(0.0, sc.x0).certificate)
+
+
+def _requested(cert: dict) -> float:
+    """t_{k+1} - t_k as (4.26) admits it (before a floor)."""
+    return cert["floor"]["requested"] if "floor" in cert else float(np.sum(cert["intervals"]))
+
+
+# ---------------------------------------------------------------------------------------------
+# The local L_J, the decrease check, the floor
+
+
+def _checks(res) -> list[dict]:
+    return [d["certificate"]["decrease_check"] for d in res.decisions
+            if d["certificate"].get("decrease_check") is not None]
+
+
+def test_costates_are_the_gradient_of_J_star_along_the_prediction() -> None:
+    """The costates lambda_j (multipliers of the shooting constraints) against central
+    differences of J* re-solved over the full horizon at x*(t_j): the local L_J reads
+    ||grad J*(x*(t_{k+1}))|| from them without another solve."""
+    sc = scenario_from_dict(CASES["pendulum"], source="<pendulum>")
+    ocp = sc.strategy.ocp
+    sol = ocp.solve(sc.x0)
+    assert sol.costates.shape == (len(sol.nodes), 2)
+    assert np.allclose(sol.costates[0], sol.value_gradient)
+    for j in (2, 8, 16):
+        xj = sol.x[j]
+        fd = np.zeros(2)
+        for i in range(2):
+            e = np.zeros(2)
+            e[i] = 1e-5
+            ocp.reset()
+            fd[i] = (ocp.solve(xj + e).cost - ocp.solve(xj - e).cost) / 2e-5
+        assert np.linalg.norm(sol.costates[j] - fd) <= 0.03 * np.linalg.norm(fd), (j, fd)
+
+
+def test_local_L_J_bounds_grad_J_star_on_the_ball() -> None:
+    """At each of the first decisions, ||grad J*(x)|| (re-solved, independent of the costates)
+    at points of the ball of radius E_x around x*(t_{k+1}) stays below the L_J the decision
+    used: the Lipschitz constant that (4.16) needs holds where it is needed."""
+    sc = scenario_from_dict(CASES["example-4.1"], source="<ex-4.1>")
+    s = sc.strategy
+    rng = np.random.default_rng(0)
+    x, t = np.asarray(sc.x0, float), 0.0
+    probe = AdaptiveSamples(s.model, s.Q, s.R, horizon=s.horizon, delta=s.delta,
+                            constraints=s.constraints, terminal=s.terminal,
+                            constants=dict(s.lipschitz))
+    for _ in range(4):
+        packet = s.decide(t, x)
+        cert = packet.certificate
+        sol = s.last_solution
+        total = float(np.sum(cert["intervals"]))
+        centre = sol.state_at(total)
+        for _ in range(6):
+            d = rng.normal(size=s.model.n)
+            pt = centre + cert["error_bound"] * rng.uniform() * d / np.linalg.norm(d)
+            probe.ocp.reset()
+            g = np.linalg.norm(probe.ocp.solve(pt).value_gradient)
+            assert g <= cert["L_J"], (t, g, cert["L_J"])
+        t += total
+        x = centre          # the nominal continuation is enough to walk along the run
+
+
+@pytest.mark.parametrize("case,x0s", [
+    ("pendulum", [[1.0, 0.0], [-1.2, 0.5], [0.6, -1.5]]),
+    ("example-4.1", [[1.0, 0.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.7, 0.2, 0.0, 0.0]]),
+])
+def test_theorem_4_1_decrease_check_holds_with_the_default_L_J(case: str, x0s: list) -> None:
+    """The after-the-fact check of Theorem 4.1's decrease, J*(x(t_{k+1})) <= J*(x(t_k)) -
+    (1 - sigma) int F, holds at every decision from several initial states with the default
+    local L_J; the run enters Phi and the factor never had to grow."""
+    for x0 in x0s:
+        table = {**CASES[case], "simulation": {**CASES[case]["simulation"], "x0": x0}}
+        res = scenario_from_dict(table, source=f"<{case}>").run()
+        assert not res.failures
+        checks = _checks(res)
+        assert len(checks) >= 1
+        assert all(c["holds"] for c in checks), [c for c in checks if not c["holds"]]
+        for c in checks:       # recomputed from the recorded costs
+            assert c["cost"] <= c["cost_k"] - c["required_decrease"] + 1e-6 * c["cost_k"]
+        mpc = [d["certificate"] for d in res.decisions if d["mode"] == "mpc"]
+        assert all(c["L_J_method"] == "local" and c["L_J_factor"] == 1.0 for c in mpc)
+        assert res.metrics["terminal_entry_time"] is not None
+
+
+def test_adaptation_reacts_when_the_factor_is_forced_too_small() -> None:
+    """With gamma_0 = 0.001 the intervals outgrow what the decrease allows: a check fails, is
+    recorded, the run warns, and the decision that found it already uses twice the factor."""
+    table = example("example-4.1", {**ALG_4_2_EX_4_1, "controller.L_J_factor": 0.001})
+    res = scenario_from_dict(table, source="<ex-4.1 small factor>").run()
+    mpc = [d for d in res.decisions if d["mode"] == "mpc"]
+    failed = [k for k, d in enumerate(mpc) if (d["certificate"]["decrease_check"] or {})
+              .get("holds") is False]
+    assert failed, [d["certificate"]["decrease_check"] for d in mpc]
+    k = failed[0]
+    check = mpc[k]["certificate"]["decrease_check"]
+    assert check["factor_next"] == pytest.approx(2 * mpc[k - 1]["certificate"]["L_J_factor"])
+    assert mpc[k]["certificate"]["L_J_factor"] == pytest.approx(check["factor_next"])
+    assert any("decrease did not hold" in w for w in res.warnings)
+
+
+def test_sound_L_J_ends_quickly_with_the_floor_recorded() -> None:
+    """L_J = "sound" (4.17): (4.26) admits intervals of microseconds; the floor (the OCP grid)
+    is applied at every decision, recorded, warned about once, and the run is bounded by
+    duration / floor decisions."""
+    table = example("example-4.2", {**ALG_4_2_EX_4_2, "controller.L_J": "sound",
+                                     "simulation.duration": 3.0})
+    res = scenario_from_dict(table, source="<ex-4.2 sound>").run()
+    assert res.completed and not res.failures
+    mpc = [d["certificate"] for d in res.decisions if d["mode"] == "mpc"]
+    assert len(mpc) <= 3.0 / 0.1 + 2
+    assert all(c["floor"]["requested"] < 1e-3 and c["floor"]["applied"] == pytest.approx(0.1)
+               for c in mpc)
+    assert all(c["L_J_method"] == "sound" for c in mpc)
+    assert [w for w in res.warnings if "floor" in w] and len(res.warnings) == 1
+
+
+def test_decision_rate_guard_stops_collapsing_intervals() -> None:
+    """Without a floor (min_interval = 0) and with the sound L_J, Algorithm 4.2 asks for
+    intervals of 1e-6 s: the loop stops after a bounded number of decisions, records why, and
+    keeps the trajectory."""
+    table = example("example-4.2", {**ALG_4_2_EX_4_2, "controller.L_J": "sound",
+                                     "controller.min_interval": 0.0})
+    res = scenario_from_dict(table, source="<ex-4.2 no floor>").run()
+    assert not res.completed
+    assert "DecisionRateExceeded" in res.failures[-1]["reason"]
+    assert "min_interval" in res.failures[-1]["reason"]
+    assert len(res.decisions) <= 101
+    assert len(res.t) >= 1 and res.t[-1] < 0.1
+
+
+def test_epsilon_f_defaults_to_half_epsilon() -> None:
+    table = example("example-4.1", {**ALG_4_2_EX_4_1, "terminal.epsilon_f": None})
+    s = scenario_from_dict(table, source="<ex-4.1>").strategy
+    assert s.terminal.level_f == pytest.approx(s.terminal.level / 2)
+
+
+def test_cartpole_and_pendulum_save_two_thirds_of_periodic_transmissions() -> None:
+    """The two example plants that are not in the thesis, with the default settings: Algorithm
+    4.2 converges with at most a third of periodic MPC's transmissions over the same duration,
+    J* decreases at every decision (checked), the inputs keep their bounds and slope bound."""
+    for case in ("pendulum", "cart-pole"):
+        table = CASES[case]
+        sc = scenario_from_dict(table, source=f"<{case}>")
+        res = sc.run()
+        assert not res.failures and res.completed
+        assert res.metrics["convergence_time"] is not None
+        checks = _checks(res)
+        assert checks and all(c["holds"] for c in checks)
+        assert res.metrics["max_constraint_violation"] <= 1e-6
+        u = res.u
+        K_u = sc.strategy.K_u
+        for d in res.decisions:
+            if d["mode"] == "mpc":
+                assert d["certificate"]["K_u"] <= K_u * (1 + 1e-9)
+        assert np.all(u >= sc.strategy.constraints.u_min - 1e-7)
+        assert np.all(u <= sc.strategy.constraints.u_max + 1e-7)
+        periodic = {**table, "controller": {"strategy": "periodic", "ocp": "continuous",
+                                            "horizon": table["controller"]["horizon"],
+                                            "delta": table["controller"]["delta"]}}
+        base = scenario_from_dict(periodic, source=f"<{case} periodic>").run()
+        assert res.metrics["transmissions"] * 3 <= base.metrics["transmissions"], case

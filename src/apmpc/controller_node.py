@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -17,6 +18,17 @@ from .strategies.base import Strategy
 
 class InitialInfeasible(InfeasibleProblem):
     """The OCP has no solution at the initial state (a bad scenario, not a run-time failure)."""
+
+
+class DecisionRateExceeded(RuntimeError):
+    """A strategy asked for more decisions per unit of scenario time than the loop allows: its
+    intervals collapse (for example a self-triggered condition that admits no interval).  The
+    run stops; what was computed is kept."""
+
+
+MAX_DECISIONS_PER_INTERVAL = 100
+"""Default of :class:`ControllerNode`'s guard: decisions allowed within one base interval of
+scenario time."""
 
 
 @dataclass
@@ -47,15 +59,34 @@ class ControllerNode:
     exception raised by the strategy is recorded in ``failures``; the plant then gets the
     strategy's failure packet (its fallback for one base interval) and the loop goes on.  An
     infeasible problem at the very first decision raises :class:`InitialInfeasible`.
+
+    The guard against collapsing intervals: more than ``max_decisions`` decisions on reports
+    whose times lie within one ``strategy.base_interval`` of each other raise
+    :class:`DecisionRateExceeded` (the loop stops with a recorded failure instead of spinning
+    at one instant).
     """
 
-    def __init__(self, strategy: Strategy, ledger: Ledger):
+    def __init__(self, strategy: Strategy, ledger: Ledger, *,
+                 max_decisions: int = MAX_DECISIONS_PER_INTERVAL):
         self.strategy = strategy
         self.ledger = ledger
         self.decisions: list[Decision] = []
         self.failures: list[dict[str, Any]] = []
         self._last_seq = -1
         self._seq = 0
+        self.max_decisions = int(max_decisions)
+        self._recent: deque[float] = deque()
+
+    def _guard(self, t: float) -> None:
+        window = self.strategy.base_interval
+        self._recent.append(t)
+        while self._recent and self._recent[0] < t - window:
+            self._recent.popleft()
+        if len(self._recent) > self.max_decisions:
+            raise DecisionRateExceeded(
+                f"{len(self._recent)} decisions within one base interval ({window:g} s of "
+                f"scenario time) up to t = {t:g}: the strategy's intervals collapse (for a "
+                "self-triggered strategy, keep a floor [controller] min_interval > 0)")
 
     @property
     def last_decision(self) -> Decision:
@@ -73,6 +104,7 @@ class ControllerNode:
             self.ledger.reports_stale += 1
             return None
         self._last_seq = report.seq
+        self._guard(report.t)
         failure = None
         t0 = time.perf_counter()
         try:

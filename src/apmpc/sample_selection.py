@@ -17,6 +17,17 @@ Algorithm 4.1: tau_n is the time after t_k + Delta_{n-1} at which (4.26) would f
 sample were held to the end; for n < N the n-th interval is the maximiser of (4.33), the root
 delta_n* in (0, tau_n) of e^{L_phi (tau_n - delta)} = 1 / (1 - L_phi delta) (4.31, Lemma 4.5);
 the last interval is tau_N.  The next transmission is t_{k+1} = t_k + sum_n delta_n* (4.27).
+
+**The factor 2 of (4.24).**  (4.21) bounds e(t) = ||x(t) - x*(t)|| by
+int_0^t L_phi e + L_G K_u t^2 / 2, whose comparison equation e' = L_phi e + L_G K_u t, e(0) = 0,
+has the exact solution K_u L_G / L_phi^2 (e^{L_phi t} - 1) - K_u L_G / L_phi t: half of (4.24).
+``factor`` is the coefficient in front of K_u L_G: 2 reproduces (4.24) as printed
+(``"printed"``), 1 is the sharp bound of the same lemma (``"sharp"``, :data:`ERROR_BOUNDS`).
+
+**L_J that depends on the state.**  The right-hand side R is called as R(s, E) with E the
+left-hand side at s, so that a Lipschitz constant of J* taken locally around x*(t_k + s) and
+over the ball of radius E_x (:mod:`apmpc.value_bounds`) enters (4.26) exactly; a global
+constant simply ignores E.
 """
 
 from __future__ import annotations
@@ -29,29 +40,38 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.optimize import brentq
 
+ERROR_BOUNDS = {"printed": 2.0, "sharp": 1.0}
+"""The coefficient of h_x (4.24) by name: as printed, or the sharp solution of (4.21)."""
 
-def h_x(t: float | np.ndarray, K_u: float, L_G: float, L_phi: float) -> float | np.ndarray:
-    """(4.24): the error bound of one sample held for t (Lemma 4.3).  For L_phi -> 0 it tends to
-    K_u L_G t^2 (the bound of a drift-free plant)."""
+RHS = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""R(s, E): the right-hand side of (4.26) at t_k + s when the left-hand side there is E."""
+
+
+def h_x(t: float | np.ndarray, K_u: float, L_G: float, L_phi: float,
+        factor: float = 2.0) -> float | np.ndarray:
+    """(4.24): the error bound of one sample held for t (Lemma 4.3), with ``factor`` in place
+    of the printed 2 (1 is the sharp bound, see the module docstring).  For L_phi -> 0 it tends
+    to factor K_u L_G t^2 / 2 (the bound of a drift-free plant)."""
     t = np.asarray(t, float)
-    c = 2.0 * K_u * L_G
+    c = factor * K_u * L_G
     if L_phi * float(np.max(t, initial=0.0)) < 1e-6:
         return c * (t * t / 2.0 + L_phi * t ** 3 / 6.0)
     return c / L_phi ** 2 * np.expm1(L_phi * t) - c / L_phi * t
 
 
 def error_bound(deltas: list[float] | np.ndarray, K_u: float, L_G: float, L_phi: float,
-                w_max: float = 0.0) -> float:
+                w_max: float = 0.0, factor: float = 2.0) -> float:
     """E_x(delta_1, ..., delta_n) of (4.23), plus Remark 4.5's disturbance term."""
     E = 0.0
     for d in deltas:
-        E = E * math.exp(L_phi * d) + float(h_x(d, K_u, L_G, L_phi))
+        E = E * math.exp(L_phi * d) + float(h_x(d, K_u, L_G, L_phi, factor))
     total = float(np.sum(deltas))
     return E + disturbance_term(total, w_max, L_phi)
 
 
 def error_bound_at(s: float | ArrayLike, deltas: list[float] | np.ndarray, K_u: float,
-                   L_G: float, L_phi: float, w_max: float = 0.0) -> np.ndarray:
+                   L_G: float, L_phi: float, w_max: float = 0.0,
+                   factor: float = 2.0) -> np.ndarray:
     """The bound on ||x(t_k + s) - x*(t_k + s)|| at any s in [0, Delta_N] while the samples
     are held for deltas: (4.23) up to the sample that is active at s, then (4.24) for the part
     of its interval that has elapsed (Lemma 4.4), plus Remark 4.5's disturbance term."""
@@ -60,10 +80,10 @@ def error_bound_at(s: float | ArrayLike, deltas: list[float] | np.ndarray, K_u: 
     starts = ends - np.asarray(deltas, float)
     E_start = np.zeros(len(ends))           # E_x at the start of each interval
     for n in range(1, len(ends)):
-        E_start[n] = error_bound(deltas[:n], K_u, L_G, L_phi)
+        E_start[n] = error_bound(deltas[:n], K_u, L_G, L_phi, factor=factor)
     idx = np.clip(np.searchsorted(ends, s, side="left"), 0, len(ends) - 1)
     r = s - starts[idx]
-    out = E_start[idx] * np.exp(L_phi * r) + h_x(r, K_u, L_G, L_phi)
+    out = E_start[idx] * np.exp(L_phi * r) + h_x(r, K_u, L_G, L_phi, factor)
     return out + np.array([disturbance_term(float(v), w_max, L_phi) for v in s])
 
 
@@ -112,6 +132,9 @@ class Intervals:
     capped : bool
         Whether the horizon limit (T_p, or T_p - tau_d by Remark 4.4) shortened the last
         interval.
+    requested : float
+        sum(deltas) as (4.26) gives it; it differs from :attr:`total` when a floor lengthened
+        the last interval (:meth:`with_floor`).
     """
 
     deltas: list[float]
@@ -119,17 +142,39 @@ class Intervals:
     error_bound: float
     rhs: float
     capped: bool
+    requested: float = math.nan
 
+    def __post_init__(self) -> None:
+        if math.isnan(self.requested):
+            self.requested = self.total
+
+    @property
+    def floored(self) -> bool:
+        """Whether a floor lengthened the intervals beyond what (4.26) admits."""
+        return self.total > self.requested
     @property
     def total(self) -> float:
         return float(np.sum(self.deltas))
 
+    def with_floor(self, floor: float) -> Intervals:
+        """These intervals, the last one lengthened so that the total is at least ``floor``
+        (a self-triggered interval never shorter than, for example, the OCP grid).  The
+        guarantee of (4.26) then no longer covers [t_k + requested, t_k + floor]: the decrease
+        is checked after the fact instead."""
+        if self.total >= floor:
+            return self
+        deltas = list(self.deltas) or [0.0]
+        deltas[-1] += floor - float(np.sum(deltas))
+        return Intervals(deltas, self.taus, self.error_bound, self.rhs, self.capped,
+                         requested=self.total)
 
-def first_violation(E_prev: float, start: float, R: Callable[[np.ndarray], np.ndarray],
-                    K_u: float, L_G: float, L_phi: float, t_max: float, *,
-                    w_max: float = 0.0, grid: float = 1e-3) -> tuple[float, bool]:
-    """tau: the smallest s > 0 with E_prev e^{L_phi s} + h_x(s) (+ Remark 4.5) >= R(start + s),
-    i.e. where (4.26) fails when one sample is held from t_k + start; capped at t_max - start.
+
+def first_violation(E_prev: float, start: float, R: RHS, K_u: float, L_G: float, L_phi: float,
+                    t_max: float, *, w_max: float = 0.0, grid: float = 1e-3,
+                    factor: float = 2.0) -> tuple[float, bool]:
+    """tau: the smallest s > 0 with E(s) = E_prev e^{L_phi s} + h_x(s) (+ Remark 4.5) >=
+    R(start + s, E(s)), i.e. where (4.26) fails when one sample is held from t_k + start;
+    capped at t_max - start.
 
     The crossing is located on a grid of step ``grid`` and refined by bisection.
 
@@ -145,7 +190,7 @@ def first_violation(E_prev: float, start: float, R: Callable[[np.ndarray], np.nd
     s = np.linspace(0.0, span, max(math.ceil(span / grid), 2) + 1)
 
     def lhs(v: np.ndarray) -> np.ndarray:
-        val = E_prev * np.exp(L_phi * v) + h_x(v, K_u, L_G, L_phi)
+        val = E_prev * np.exp(L_phi * v) + h_x(v, K_u, L_G, L_phi, factor)
         if w_max > 0:
             tot = start + v
             val = val + (w_max * tot if L_phi * t_max < 1e-9
@@ -153,9 +198,11 @@ def first_violation(E_prev: float, start: float, R: Callable[[np.ndarray], np.nd
         return val
 
     def gap(v: float) -> float:
-        return float(lhs(np.array(v)) - R(np.array(start + v)))
+        E = lhs(np.array(v))
+        return float(E - R(np.array(start + v), E))
 
-    gaps = lhs(s) - R(start + s)
+    E_grid = lhs(s)
+    gaps = E_grid - R(start + s, E_grid)
     bad = np.nonzero(gaps[1:] >= 0.0)[0]
     if bad.size == 0:
         return span, True
@@ -179,9 +226,8 @@ def first_violation(E_prev: float, start: float, R: Callable[[np.ndarray], np.nd
     return lo, False
 
 
-def choose_intervals(N: int, R: Callable[[np.ndarray], np.ndarray], K_u: float, L_G: float,
-                     L_phi: float, t_max: float, *, w_max: float = 0.0,
-                     grid: float = 1e-3) -> Intervals:
+def choose_intervals(N: int, R: RHS, K_u: float, L_G: float, L_phi: float, t_max: float, *,
+                     w_max: float = 0.0, grid: float = 1e-3, factor: float = 2.0) -> Intervals:
     """Algorithm 4.1 for N samples (see the module docstring).
 
     Parameters
@@ -189,7 +235,8 @@ def choose_intervals(N: int, R: Callable[[np.ndarray], np.ndarray], K_u: float, 
     N : int
         Number of samples to transmit.
     R : callable
-        s -> R(s), the right-hand side of (4.26) at t_k + s (vectorised).
+        (s, E) -> R(s, E), the right-hand side of (4.26) at t_k + s when the left-hand side
+        there is E (vectorised; a global L_J ignores E).
     K_u, L_G, L_phi : float
         The slope bound and the constants of Assumption 4.1.
     t_max : float
@@ -198,22 +245,24 @@ def choose_intervals(N: int, R: Callable[[np.ndarray], np.ndarray], K_u: float, 
         Disturbance bound of Remark 4.5 (2-norm).
     grid : float
         Resolution of the search for each tau_n.
+    factor : float
+        The coefficient of h_x (2 as printed in (4.24), 1 sharp; :data:`ERROR_BOUNDS`).
     """
     deltas: list[float] = []
     taus: list[float] = []
     E_prev, start, capped = 0.0, 0.0, False
     for n in range(1, N + 1):
         tau, capped = first_violation(E_prev, start, R, K_u, L_G, L_phi, t_max,
-                                      w_max=w_max, grid=grid)
+                                      w_max=w_max, grid=grid, factor=factor)
         taus.append(tau)
         if tau <= 0.0:
             break
         d = tau if (n == N or capped) else optimal_split(tau, L_phi)
         deltas.append(d)
-        E_prev = E_prev * math.exp(L_phi * d) + float(h_x(d, K_u, L_G, L_phi))
+        E_prev = E_prev * math.exp(L_phi * d) + float(h_x(d, K_u, L_G, L_phi, factor))
         start += d
         if capped:
             break
     total = float(np.sum(deltas))
-    return Intervals(deltas, taus, E_prev + disturbance_term(total, w_max, L_phi),
-                     float(R(np.array(total))), capped)
+    E = E_prev + disturbance_term(total, w_max, L_phi)
+    return Intervals(deltas, taus, E, float(R(np.array(total), np.array(E))), capped)

@@ -13,6 +13,7 @@ reports ``epsilon`` in the convention it was built for.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -80,6 +81,27 @@ class TerminalIngredients:
     def contains(self, x: ArrayLike) -> Array:
         """x in Phi, for one state or many."""
         return self.value(x) <= self.level * (1 + 1e-9)
+
+    def with_phi_f(self) -> TerminalIngredients:
+        """These ingredients with Phi_f inside Phi, as Chapters 4 and 5 need it: epsilon_f
+        defaults to epsilon / 2 (in this chapter's convention).
+
+        Raises
+        ------
+        InputError
+            When a given epsilon_f is not below epsilon (the message gives epsilon, which may
+            have been computed)."""
+        how = "given" if self.certificate.get("kind") == "given" else "as built"
+        if self.level_f is None:
+            eps_f = 0.5 * self.epsilon
+            level_f = eps_f if self.convention == "x'Px <= epsilon" else eps_f * eps_f
+            return dataclasses.replace(self, level_f=level_f, certificate={
+                **self.certificate, "epsilon_f": "default epsilon / 2"})
+        if not self.level_f < self.level:
+            raise InputError(f"Phi_f must lie inside Phi: expected epsilon_f < epsilon = "
+                             f"{self.epsilon:.6g} ({how}), got {self.epsilon_f:.6g}",
+                             key="[terminal] epsilon_f")
+        return self
 
     def as_dict(self) -> dict[str, Any]:
         return {"P": self.P.tolist(), "K": None if self.K is None else self.K.tolist(),
@@ -250,11 +272,15 @@ def continuous_terminal(model: LinearModel | NonlinearModel, Q: ArrayLike, R: Ar
         final = res.level
         cert["decrease_check"] = {"method": "interval arithmetic, branch and bound over Phi",
                                   **res.as_dict()}
+    ingredients = TerminalIngredients(P=Pc, K=Kc, level=final, level_f=level_f,
+                                      convention=convention, certificate=cert)
     if level_f is not None and not 0 < level_f < final:
-        raise InputError("epsilon_f must satisfy 0 < epsilon_f < epsilon (Phi_f inside Phi)",
+        how = "given" if level is not None else "computed"
+        raise InputError(f"epsilon_f must satisfy 0 < epsilon_f < epsilon = "
+                         f"{ingredients.epsilon:.6g} ({how}; Phi_f inside Phi), got "
+                         f"{ingredients.epsilon_f:.6g}",
                          key="[terminal] epsilon_f")
-    return TerminalIngredients(P=Pc, K=Kc, level=final, level_f=level_f, convention=convention,
-                               certificate=cert)
+    return ingredients
 
 
 def w_hat_max(terminal: TerminalIngredients, Q: ArrayLike, R: ArrayLike) -> float:

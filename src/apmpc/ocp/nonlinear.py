@@ -132,6 +132,10 @@ class OCPSolution:
         ``w`` (the NLP variables), ``lam_g``, ``lam_x`` (multipliers), ``attempts`` (the
         solver attempts: "warm", "cold") and ``warm_duals`` (whether the first attempt started
         from shifted multipliers).
+    costates : ndarray, shape (N + 1, n), optional
+        lambda_j = dJ/dx_j, the sensitivity of the optimal cost-to-go to the state at node j:
+        minus the multipliers of x_0 = x(t_k) (node 0, :attr:`value_gradient`) and of the
+        shooting constraints x_{j+1} = phi_h(x_j, u_j) (nodes 1..N).
     """
 
     cost: float
@@ -147,6 +151,7 @@ class OCPSolution:
     iterations: int
     solve_time: float
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
+    costates: Array | None = field(default=None, repr=False)
 
     def input_at(self, t: float | ArrayLike) -> Array:
         """u*(t) (t relative to the start of the horizon)."""
@@ -858,14 +863,18 @@ class ContinuousOCP:
         w = np.asarray(out["x"], float).ravel()
         X, U = self._unpack(w)
         t_fine, x_fine, c_fine = self._fine(w, x0, T)
+        lam_g = np.asarray(out["lam_g"], float).ravel()
+        costates = -np.concatenate([lam_g[self._rows["x0"]],
+                                    lam_g[self._rows["gap"]]]).reshape(self.N + 1, self.n)
         return OCPSolution(cost=float(np.ravel(out["f"])[0]), horizon=T,
                            nodes=np.linspace(0.0, T, self.N + 1), x=X, u=U, t_fine=t_fine,
                            x_fine=x_fine, cost_fine=c_fine,
                            parametrization=self.parametrization, status=status,
                            iterations=iterations, solve_time=solve_time,
-                           raw={"w": w, "lam_g": np.asarray(out["lam_g"], float).ravel(),
+                           raw={"w": w, "lam_g": lam_g,
                                 "lam_x": np.asarray(out["lam_x"], float).ravel(),
-                                "attempts": attempts, "warm_duals": attempts[0] == "warm"})
+                                "attempts": attempts, "warm_duals": attempts[0] == "warm"},
+                           costates=costates)
 
     def _fine(self, w: Array, x0: Array, T: float) -> tuple[Array, Array, Array]:
         fast = self._fast(self._fine_fn)

@@ -14,8 +14,27 @@ ways of Remark 4.1: ``local_mode = "network"`` sends kappa(x(t_k)) to be held fo
 asks for a report after delta_l; ``"plant"`` hands the loop to kappa running at the plant, with
 no further communication.
 
+**L_J** (:mod:`apmpc.value_bounds`).  ``"local"`` (the default): at every decision, the
+Lipschitz constant of J* on the ball of radius E_x around the predicted x*(t_{k+1}), from the
+OCP's costates, times an adaptive safety factor gamma_k.  ``"estimate"``: one global estimate,
+the largest ||grad J*|| along the first prediction.  ``"sound"``: Lemma 4.2's bound (4.17),
+which grows like e^{L_phi T_p}.  A number is used as given.  Every decision records the L_J it
+used and how it was obtained.
+
+**The decrease check.**  At each report after an MPC decision, Theorem 4.1's decrease
+J*(x(t_{k+1})) <= J*(x(t_k)) - (1 - sigma) int F(x*, u*) is checked with the realised state and
+recorded in the certificate (``decrease_check``).  With an estimated L_J a violation doubles
+gamma for the next decisions; gamma relaxes towards its initial value only while the checks
+keep a margin.
+
+**Floor.**  An interval that (4.26) makes shorter than ``min_interval`` (default the OCP grid
+delta) is lengthened to it; the certificate records both (``floor``), the run warns once, and
+the decrease check covers the lengthened interval.
+
 Options: Remark 4.3's K_u*(t_k) = max ||du*/dt|| over the horizon in place of K_u
-(``adaptive_K_u``); Remark 4.5's disturbance bound w_max (the error bound becomes E_x-hat).
+(``adaptive_K_u``, default True: the bound (4.22) holds with the slope of the u* actually
+computed); the sharp error bound (half of (4.24), ``error_bound = "sharp"``, default) or the
+printed one (``"printed"``); Remark 4.5's disturbance bound w_max (E_x becomes E_x-hat).
 
 **Delay (Remark 4.4).**  With a delay bound tau_d the packet answering the report of t_k starts
 at t_k + tau_d: the controller predicts x(t_k + tau_d) with the model (CVODES) under the last
@@ -25,25 +44,42 @@ tau_d longer), solves Problem 4.1 from the prediction, and caps Delta_N < T_p - 
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, in_interval, positive_int, positive_scalar, symmetric_psd
+from .._validation import (
+    Array,
+    choice,
+    in_interval,
+    positive_int,
+    positive_scalar,
+    symmetric_psd,
+)
 from ..constraints import Constraints
-from ..errors import InputError, SolverFailure
+from ..errors import InfeasibleProblem, InputError, SolverFailure
+from ..lipschitz import lipschitz_value_function
 from ..models import LinearModel, NonlinearModel
 from ..ocp.nonlinear import ContinuousOCP, OCPSolution
 from ..propagation import NONLINEAR_TOLERANCES
 from ..protocol import ControlPacket, ReportAt, SampleAndHold
-from ..sample_selection import choose_intervals
+from ..sample_selection import ERROR_BOUNDS, RHS, Intervals, choose_intervals
 from ..terminal import TerminalIngredients
+from ..value_bounds import L_J_METHODS, DecreaseCheck, LocalValueLipschitz, SafetyFactor
 from .dual_mode import DualMode, DualModeStrategy
 
 CONSTANT_NAMES = ("L_phi", "L_G", "L_F", "L_Vf", "L_J")
+
+L_J_LABELS = {
+    "local": "local: gamma_k (max ||grad J*|| along the prediction to t_k+1, from the OCP's "
+             "costates, + 2 lambda_max(P) E_x), an estimate checked after the fact",
+    "estimate": "global estimate: the largest ||grad J*|| along the first optimal prediction "
+                "(not a bound), checked after the fact",
+    "sound": "sound: Lemma 4.2's bound (4.17) from L_F, L_Vf, L_phi",
+    "given": "given as a number",
+}
 
 
 class AdaptiveSamples(DualModeStrategy):
@@ -62,11 +98,13 @@ class AdaptiveSamples(DualModeStrategy):
     constraints : Constraints
         Input bounds and the slope bound du_max = K_u of (4.7).
     terminal : TerminalIngredients
-        V_f = x'Px, Phi = {V_f <= level} (epsilon) and Phi_f = {V_f <= level_f} (epsilon_f),
-        and the local controller: the gain K, or ``local_law`` (a casadi Function x -> u).
+        V_f = x'Px, Phi = {V_f <= level} (epsilon) and Phi_f = {V_f <= level_f} (epsilon_f,
+        default epsilon / 2), and the local controller: the gain K, or ``local_law`` (a
+        casadi Function x -> u).
     constants : dict
-        L_phi, L_G, L_F, L_Vf and L_J of Assumption 4.1, Lemma 4.1 and (4.17); L_J defaults to
-        (4.17) from the others.
+        L_phi and L_G of Assumption 4.1 (required), L_F and L_Vf of Lemma 4.1 (required for
+        ``L_J = "sound"``), and ``L_J``: ``"local"`` (default), ``"estimate"``, ``"sound"``
+        or a positive number (see the module docstring).
     N : int
         Number of samples per packet.
     sigma : float
@@ -80,11 +118,17 @@ class AdaptiveSamples(DualModeStrategy):
     w_max : float
         Disturbance bound of Remark 4.5 (2-norm).
     adaptive_K_u : bool
-        Use Remark 4.3's K_u*(t_k).
+        Use Remark 4.3's K_u*(t_k) (default True).
     local_law : casadi.Function, optional
         A nonlinear local controller kappa (installed at the plant as ``"kappa"``).
     grid : float
         Resolution of the search for each tau_n (refined by bisection).
+    min_interval : float, optional
+        Floor of t_{k+1} - t_k (default ``delta``; 0 disables the floor).
+    L_J_factor : float
+        gamma_0, the initial and smallest safety factor of an estimated L_J (default 1).
+    error_bound : {"sharp", "printed"}
+        h_x of (4.24) as its sharp solution (default) or as printed (twice as large).
     ocp_options : dict
         Passed to :class:`apmpc.ocp.nonlinear.ContinuousOCP` (substeps, solver,
         solver_options).
@@ -94,10 +138,11 @@ class AdaptiveSamples(DualModeStrategy):
 
     def __init__(self, model: LinearModel | NonlinearModel, Q: ArrayLike, R: ArrayLike, *,
                  horizon: float, delta: float, constraints: Constraints,
-                 terminal: TerminalIngredients, constants: dict[str, float], N: int = 1,
+                 terminal: TerminalIngredients, constants: dict[str, Any], N: int = 1,
                  sigma: float = 0.9, local_mode: str = "plant", delta_l: float | None = None,
-                 tau_d: float = 0.0, w_max: float = 0.0, adaptive_K_u: bool = False,
-                 local_law: Any = None, grid: float = 1e-3,
+                 tau_d: float = 0.0, w_max: float = 0.0, adaptive_K_u: bool = True,
+                 local_law: Any = None, grid: float = 1e-3, min_interval: float | None = None,
+                 L_J_factor: float = 1.0, error_bound: str = "sharp",
                  ocp_options: dict[str, Any] | None = None):
         super().__init__()
         if not model.is_input_affine:
@@ -113,9 +158,7 @@ class AdaptiveSamples(DualModeStrategy):
             raise InputError("Algorithm 4.2 needs the slope bound K_u of (4.7)",
                              key="[constraints] du_max")
         self.K_u = constraints.du_max
-        if terminal.level_f is None or not terminal.level_f < terminal.level:
-            raise InputError("Phi_f must lie inside Phi: give epsilon_f < epsilon",
-                             key="[terminal] epsilon_f")
+        terminal = terminal.with_phi_f()
         self.terminal = terminal
         self.dual = DualMode(terminal, local_mode,
                              delta_l if delta_l is not None else self.delta, local_law)
@@ -127,7 +170,15 @@ class AdaptiveSamples(DualModeStrategy):
         self.w_max = positive_scalar(w_max, "[controller] w_max", allow_zero=True)
         self.adaptive_K_u = bool(adaptive_K_u)
         self.grid = positive_scalar(grid, "[controller] grid")
-        self.lipschitz = self._check_constants(constants)
+        self.min_interval = (self.delta if min_interval is None else
+                             positive_scalar(min_interval, "[controller] min_interval",
+                                             allow_zero=True))
+        if self.min_interval >= self.horizon - self.tau_d:
+            raise InputError(f"expected a floor below T_p - tau_d = "
+                             f"{self.horizon - self.tau_d:g}", key="[controller] min_interval")
+        self.error_bound = choice(error_bound, "[controller] error_bound", tuple(ERROR_BOUNDS))
+        self.factor = SafetyFactor(positive_scalar(L_J_factor, "[controller] L_J_factor"))
+        self.lipschitz, self.L_J_method = self._check_constants(constants)
         self.base_interval = self.delta
         intervals = round(self.horizon / self.delta)
         opts = dict(ocp_options or {})
@@ -135,7 +186,10 @@ class AdaptiveSamples(DualModeStrategy):
                                  intervals=intervals, constraints=constraints,
                                  terminal_level=terminal.level_f, parametrization="linear",
                                  **opts)
+        self.local_L_J = LocalValueLipschitz(terminal.P)
+        self.check = DecreaseCheck(self.sigma)
         self._previous: tuple[float, OCPSolution] | None = None
+        self._global_L_J: float | None = None
         self._predict = self._hold_integrator() if self.tau_d > 0 else None
         self.constants_record: dict[str, Any] = {"given": sorted(constants)}
 
@@ -147,36 +201,36 @@ class AdaptiveSamples(DualModeStrategy):
         return ca.integrator("delay_prediction", "cvodes", dae, 0.0, self.tau_d,
                              NONLINEAR_TOLERANCES)
 
-    def _check_constants(self, c: dict[str, float]) -> dict[str, float]:
+    def _check_constants(self, c: dict[str, Any]) -> tuple[dict[str, float], str]:
+        """The constants as numbers, and how L_J is obtained ("local", "estimate", "sound",
+        "given")."""
         out: dict[str, float] = {}
+        L_J = c.get("L_J", "local")
+        L_J = "local" if L_J is None else L_J
+        method = (choice(L_J, "[controller] L_J", L_J_METHODS) if isinstance(L_J, str)
+                  else "given")
+        needed = ("L_phi", "L_G", "L_F", "L_Vf") if method == "sound" else ("L_phi", "L_G")
         for key in ("L_phi", "L_G", "L_F", "L_Vf"):
-            if key not in c:
-                raise InputError("is required (a sound bound, see apmpc.lipschitz)",
-                                 key=f"[controller] {key}")
+            if key not in c or c[key] is None:
+                if key in needed:
+                    raise InputError("is required (a sound bound, see apmpc.lipschitz)",
+                                     key=f"[controller] {key}")
+                continue
             out[key] = positive_scalar(c[key], f"[controller] {key}", allow_zero=True)
-        if c.get("L_J") == "estimate":
-            out["L_J"] = math.nan          # estimated at the first decision
-        elif "L_J" in c and c["L_J"] is not None:
-            if isinstance(c["L_J"], str):
-                raise InputError(f"expected a positive number or \"estimate\", got "
-                                 f"{c['L_J']!r}", key="[controller] L_J")
-            out["L_J"] = positive_scalar(c["L_J"], "[controller] L_J")
-        else:
-            L_phi, L_F, L_Vf = out["L_phi"], out["L_F"], out["L_Vf"]
-            out["L_J"] = (L_F * self.horizon + L_Vf if L_phi * self.horizon < 1e-12 else
-                          (L_F / L_phi + L_Vf) * math.exp(L_phi * self.horizon) - L_F / L_phi)
-        if not out["L_J"] > 0 and not math.isnan(out["L_J"]):
-            raise InputError("must be positive", key="[controller] L_J")
-        return out
+        if method == "given":
+            out["L_J"] = positive_scalar(L_J, "[controller] L_J")
+        elif method == "sound":
+            out["L_J"] = lipschitz_value_function(out["L_F"], out["L_Vf"], out["L_phi"],
+                                                  self.horizon)
+        return out, method
 
     def estimate_L_J(self, sol: OCPSolution, points: int = 21) -> float:
         """An *estimate* of L_J (not a bound): the largest ||grad J*(x)|| over ``points``
-        states of the optimal prediction x*(t), 0 <= t <= T_p, from ``sol``.
+        states of the optimal prediction x*(t), 0 <= t <= T_p, from ``sol`` (``L_J =
+        "estimate"``).
 
         grad J*(x) is the multiplier of the initial-state constraint of Problem 4.1 (the
-        sensitivity of the optimal cost to x(t_k)).  J* is locally Lipschitz with this
-        constant near the states the loop visits, which is what (4.26) compares; the sound
-        (4.17) is usually many orders of magnitude larger (e^{L_phi T_p})."""
+        sensitivity of the optimal cost to x(t_k))."""
         best = 0.0
         for t in np.linspace(0.0, sol.horizon, points):
             x = sol.state_at(t)
@@ -192,7 +246,10 @@ class AdaptiveSamples(DualModeStrategy):
     def reset(self) -> None:
         super().reset()
         self.ocp.reset()
+        self.check.reset()
+        self.factor.reset()
         self._previous = None
+        self._global_L_J = None
 
     @property
     def last_solution(self) -> OCPSolution | None:
@@ -200,51 +257,131 @@ class AdaptiveSamples(DualModeStrategy):
         that decision), for inspection and plots of the prediction."""
         return None if self._previous is None else self._previous[1]
 
-    def decide(self, t: float, x: Array) -> ControlPacket:
-        local = self.local_packet(t, x)
-        if local is not None:
-            return local
-        start = t + self.tau_d
-        if self._predict is not None:
-            held = self._last_u if self._last_u is not None else np.zeros(self.model.m)
-            x = np.asarray(self._predict(x0=x, p=held)["xf"], float).ravel()
+    def _predicted(self, x: Array) -> Array:
+        """x(t_k + tau_d) under the sample the plant keeps holding (Remark 4.4)."""
+        if self._predict is None:
+            return x
+        held = self._last_u if self._last_u is not None else np.zeros(self.model.m)
+        return np.asarray(self._predict(x0=x, p=held)["xf"], float).ravel()
+
+    def _solve(self, x: Array, start: float) -> OCPSolution:
         if self._previous is not None:
             self.ocp.warm_start(self._previous[1], start - self._previous[0])
         with self.solves.timed():
             sol = self.ocp.solve(x)
-        if math.isnan(self.lipschitz["L_J"]):
-            self.lipschitz["L_J"] = self.estimate_L_J(sol)
-            self.constants_record["L_J"] = (
-                f"estimated at t = {t:g}: max ||grad J*|| along the optimal prediction")
         self._previous = (start, sol)
+        return sol
+
+    def _verify(self, t: float, cost: float) -> dict[str, Any] | None:
+        """Theorem 4.1's decrease for the previous decision; an estimated L_J adapts."""
+        rec = self.check.verify(t, cost)
+        if rec is None:
+            return None
+        if self.L_J_method in ("local", "estimate"):
+            self.factor.update(rec)
+            rec["factor_next"] = self.factor.value
+        if rec["holds"] is False:
+            self.warn_once("decrease", f"Theorem 4.1's decrease did not hold at t = {t:g} "
+                           f"(decision of t = {rec['t_k']:g}); see the certificates' "
+                           "decrease_check")
+        return rec
+
+    def _verify_in_phi(self, t: float, x: Array) -> dict[str, Any] | None:
+        """The check of the last MPC decision at the report that entered Phi: one more solve
+        of Problem 4.1 (its failure leaves the dual mode untouched and the check open)."""
+        try:
+            sol = self._solve(self._predicted(x), t + self.tau_d)
+        except (SolverFailure, InfeasibleProblem) as exc:
+            self.check.reset()
+            return {"holds": None, "reason": f"J* at the entry into Phi not available: {exc}"}
+        return self._verify(t, sol.cost)
+
+    def _rhs(self, t: float, sol: OCPSolution) -> tuple[RHS, dict[str, Any]]:
+        """R(s, E) of (4.26) for this decision, and what the certificate records of L_J."""
+        gamma = self.factor.value
+        if self.L_J_method == "local":
+            L_J = self.local_L_J.along(sol.nodes, sol.costates, gamma)
+            info: dict[str, Any] = {"L_J_method": "local", "L_J_factor": gamma,
+                                    "curvature": self.local_L_J.curvature}
+        else:
+            if self.L_J_method == "estimate" and self._global_L_J is None:
+                self._global_L_J = self.estimate_L_J(sol)
+                self.constants_record["L_J"] = (
+                    f"estimated at t = {t:g}: max ||grad J*|| along the optimal prediction")
+            base = (self._global_L_J if self.L_J_method == "estimate"
+                    else self.lipschitz["L_J"])
+            scale = gamma if self.L_J_method == "estimate" else 1.0
+            value = scale * base
+
+            def L_J(s: Array, E: Array) -> Array:
+                return np.full(np.shape(s), value)
+
+            info = {"L_J_method": self.L_J_method}
+            if self.L_J_method == "estimate":
+                info["L_J_factor"] = gamma
+        sigma = self.sigma
+
+        def rhs(s: Array, E: Array) -> Array:
+            return sigma * sol.running_cost(s) / L_J(s, E)
+
+        info["L_J_at"] = L_J
+        return rhs, info
+
+    def _intervals(self, t: float, x: Array, sol: OCPSolution, K_u: float, rhs: RHS
+                   ) -> Intervals:
         c = self.lipschitz
+        iv = choose_intervals(self.N, rhs, K_u, c["L_G"], c["L_phi"], self.horizon - self.tau_d,
+                              w_max=self.w_max, grid=self.grid,
+                              factor=ERROR_BOUNDS[self.error_bound])
+        if iv.total < self.min_interval:
+            iv = iv.with_floor(self.min_interval)
+            self.warn_once("floor", f"(4.26) admitted only {iv.requested:.3g} s at t = {t:g}; "
+                           f"the floor min_interval = {self.min_interval:g} s was applied "
+                           "(every floored decision is marked in its certificate, and the "
+                           "decrease check covers it)")
+        if not iv.deltas or iv.total <= 0.0:
+            raise SolverFailure(f"(4.26) admits no positive interval at t = {t:g}: the optimal "
+                                f"stage cost vanishes at x = {np.array2string(x, precision=4)}")
+        return iv
+
+    def decide(self, t: float, x: Array) -> ControlPacket:
+        local = self.local_packet(t, x)
+        if local is not None:
+            if self.check.pending:        # close the check of the decision that led here
+                local.certificate["decrease_check"] = self._verify_in_phi(t, x)
+            return local
+        start = t + self.tau_d
+        x = self._predicted(x)
+        sol = self._solve(x, start)
+        check = self._verify(t, sol.cost)
         K_u = self.K_u
         if self.adaptive_K_u:
             slopes = np.linalg.norm(np.diff(sol.u, axis=0), axis=1) / np.diff(sol.nodes)
             K_u = float(min(self.K_u, max(float(np.max(slopes, initial=0.0)), 1e-12)))
-        scale = self.sigma / c["L_J"]
-
-        def rhs(s: np.ndarray) -> np.ndarray:
-            return scale * sol.running_cost(s)
-
-        iv = choose_intervals(self.N, rhs, K_u, c["L_G"], c["L_phi"],
-                              self.horizon - self.tau_d, w_max=self.w_max, grid=self.grid)
-        if not iv.deltas or iv.total <= 0.0:
-            raise SolverFailure(f"(4.26) admits no positive interval at t = {t:g}: the optimal "
-                                f"stage cost vanishes at x = {np.array2string(x, precision=4)}")
+        rhs, info = self._rhs(t, sol)
+        iv = self._intervals(t, x, sol, K_u, rhs)
+        L_J_at = info.pop("L_J_at")
+        total = iv.total
+        integral = float(sol.running_cost(total))
+        self.check.expect(t, sol.cost, integral, start + total)
         starts = np.concatenate([[0.0], np.cumsum(iv.deltas)[:-1]])
         samples = sol.input_at(starts)
         self._last_u = samples[-1]
-        cert = {"cost": sol.cost, "intervals": iv.deltas, "error_bound": iv.error_bound,
-                "rhs": iv.rhs, "taus": iv.taus, "K_u": K_u, "capped": iv.capped,
-                "status": sol.status, "iterations": sol.iterations}
+        cert: dict[str, Any] = {
+            "cost": sol.cost, "intervals": iv.deltas, "error_bound": iv.error_bound,
+            "rhs": iv.rhs, "taus": iv.taus, "K_u": K_u, "capped": iv.capped,
+            "L_J": float(np.ravel(L_J_at(np.array(total), np.array(iv.error_bound)))[0]),
+            **info, "stage_integral": integral, "decrease_check": check,
+            "status": sol.status, "iterations": sol.iterations}
+        if iv.floored:
+            cert["floor"] = {"requested": iv.requested, "applied": total}
         durations = list(iv.deltas)
         if self.tau_d > 0:
             cert["predicted_state"] = x
             durations[-1] += self.tau_d       # held until the next packet starts
         return ControlPacket(t=t, start=start if self.tau_d > 0 else None,
                              schedule=SampleAndHold(samples, durations),
-                             next_report=ReportAt(start + iv.total), fallback=self.fallback(),
+                             next_report=ReportAt(start + total), fallback=self.fallback(),
                              certificate=cert)
 
     def settings(self) -> dict[str, Any]:
@@ -252,8 +389,14 @@ class AdaptiveSamples(DualModeStrategy):
                 "sigma": self.sigma, "K_u": self.K_u, **self.dual.settings(),
                 "tau_d": self.tau_d, "w_max": self.w_max,
                 "adaptive_K_u": self.adaptive_K_u, "grid": self.grid,
+                "min_interval": self.min_interval, "L_J": self.L_J_method,
+                "L_J_factor": self.factor.initial, "error_bound": self.error_bound,
                 "solver": self.ocp.solver_name, "constraints": self.constraints.as_dict()}
 
     def constants(self) -> dict[str, Any]:
-        """L_phi, L_G, L_F, L_Vf and L_J as used by (4.26), and how they were obtained."""
-        return {**self.lipschitz, "how": self.constants_record}
+        """L_phi, L_G, L_F, L_Vf and L_J as used by (4.26), and how they were obtained (a
+        local L_J is per decision: see the certificates)."""
+        L_J: Any = {"local": "per decision (certificate L_J)",
+                    "estimate": self._global_L_J}.get(self.L_J_method, self.lipschitz.get("L_J"))
+        return {**self.lipschitz, "L_J": L_J,
+                "how": {**self.constants_record, "L_J_method": L_J_LABELS[self.L_J_method]}}

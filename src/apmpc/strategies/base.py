@@ -58,11 +58,23 @@ class Strategy(ABC):
     def __init__(self) -> None:
         self.solves = SolveLog()
         self._last_u: Array | None = None
+        self._warnings: dict[str, str] = {}
 
     def reset(self) -> None:
         """Forget everything learnt in a previous run."""
         self.solves.drain()
         self._last_u = None
+        self._warnings = {}
+
+    def warn_once(self, key: str, message: str) -> None:
+        """Record a warning for the run result, once per ``key`` and run (for example: a floor
+        applied to a self-triggered interval)."""
+        self._warnings.setdefault(key, message)
+
+    @property
+    def warnings(self) -> list[str]:
+        """The warnings recorded since the last :meth:`reset`, in order."""
+        return list(self._warnings.values())
 
     def restart(self) -> None:
         """Start again from the initialisation within the same run (after a failure).  By

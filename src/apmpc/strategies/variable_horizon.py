@@ -125,9 +125,7 @@ class VariableHorizonMPC(DualModeStrategy):
             raise InputError("is an option of Algorithm 5.2 (strategy = \"variable-horizon\")",
                              key="[controller] period")
         self.period = None if period is None else positive_scalar(period, "[controller] period")
-        if terminal.level_f is None or not terminal.level_f < terminal.level:
-            raise InputError("Phi_f must lie inside Phi: give epsilon_f < epsilon",
-                             key="[terminal] epsilon_f")
+        terminal = terminal.with_phi_f()
         self.terminal = terminal
         self.eps, self.eps_f = math.sqrt(terminal.level), math.sqrt(terminal.level_f)
         self.dual = DualMode(terminal, local_mode,
