@@ -25,6 +25,13 @@ tol = 1e-8, max_iter = 500, print_level 0.  The states are those of the periodic
   IPOPT call alone.  A second do-mpc run uses apmpc's
   warm-start IPOPT options from its second solve on, to show how much of the gap is options.
 
+**Algorithm 4.2's decision** (``--alg42``, also part of the full run): ``AdaptiveSamples.decide``
+on Example 4.2 (N = 1, sigma = 0.99), the whole decision -- Problem 4.1, L_J, Algorithm 4.1, the
+decrease check and the packet -- with the local L_J (the default) and with the global estimate
+(the previous default), in one process, on the same sequence of reported states (those of the
+default closed loop), repeated; the first decision of each repeat is excluded (cold solve; the
+global estimate's 21 extra solves).
+
 The optimal costs of the two discretisations agree to about 1e-5 (reported).  Also reported:
 the first solve (construction, code generation and compilation, and the solve from x0), with an
 empty and with a filled cache, and (full run) variants of apmpc's options.
@@ -58,10 +65,12 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import json
 import tempfile
 import time
 import warnings
 from importlib import metadata
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
@@ -254,12 +263,73 @@ def line(name: str, s: dict) -> str:
             f"{1e3 * s['p90']:.2f} ms | {1e3 * s['max']:.1f} ms |")
 
 
+def time_algorithm_4_2(repeats: int) -> dict:
+    """Wall times of Algorithm 4.2's decisions with the local and the global-estimate L_J."""
+    from apmpc.scenario import scenario_from_dict
+    from apmpc.thesis.examples import ALG_4_2_EX_4_2, example
+
+    def strategy(L_J: str):
+        table = example("example-4.2", {**ALG_4_2_EX_4_2, "controller.L_J": L_J})
+        return scenario_from_dict(table, source="<example-4.2>")
+
+    sc = strategy("local")
+    res = sc.run()
+    seq = [(d["t"], np.asarray(d["x"])) for d in res.decisions if d["mode"] == "mpc"]
+    out: dict = {"decisions_per_loop": len(seq), "repeats": repeats,
+                 "transmissions_local": res.metrics["transmissions"]}
+    samples: dict[str, list[float]] = {"local": [], "estimate": []}
+    overhead: dict[str, list[float]] = {"local": [], "estimate": []}
+    strategies = {name: strategy(name).strategy for name in samples}
+    for _ in range(repeats):
+        for name, s in strategies.items():       # interleaved: the same machine state
+            s.reset()
+            for k, (t, x) in enumerate(seq):
+                t0 = time.perf_counter()
+                s.decide(t, x)
+                wall = time.perf_counter() - t0
+                if k > 0:
+                    samples[name].append(wall)
+                    overhead[name].append(wall - s.last_solution.solve_time)
+    for name, v in samples.items():
+        out[name] = summary(v)
+        out[f"{name}_beyond_ipopt"] = summary(overhead[name])
+    out["ratio_local_over_estimate"] = {k: out["local"][k] / out["estimate"][k]
+                                        for k in ("median", "p90")}
+    out["target"] = {"within": 0.2, "met": out["ratio_local_over_estimate"]["median"] <= 1.2}
+    return out
+
+
+def print_algorithm_4_2(a: dict) -> None:
+    print(f"Algorithm 4.2 decisions (Example 4.2, {a['decisions_per_loop']} per loop x "
+          f"{a['repeats']}, first of each excluded):")
+    print("| decide (wall) | median | p10 | p90 | max |")
+    print("| --- | --- | --- | --- | --- |")
+    print(line("local L_J (default)", a["local"]))
+    print(line("global estimate of L_J (previous default)", a["estimate"]))
+    print(line("local L_J: decide minus the IPOPT call", a["local_beyond_ipopt"]))
+    print(line("global estimate: decide minus the IPOPT call", a["estimate_beyond_ipopt"]))
+    r = a["ratio_local_over_estimate"]
+    print(f"ratio local / estimate: median {r['median']:.2f}, p90 {r['p90']:.2f}; target "
+          f"within 20 % {'met' if a['target']['met'] else 'NOT met'}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true",
                     help="a 3 s loop, one repeat, no variants")
+    ap.add_argument("--alg42", action="store_true",
+                    help="only Algorithm 4.2's decisions (local against estimated L_J)")
     args = ap.parse_args()
     warnings.filterwarnings("ignore")
+    if args.alg42:
+        a = time_algorithm_4_2(40)
+        print_algorithm_4_2(a)
+        path = Path(__file__).parent / "results" / "ocp_unicycle.json"
+        old = json.loads(path.read_text()) if path.exists() else {}
+        old["algorithm_4_2"] = a
+        old.setdefault("machine", machine())
+        write_results("ocp_unicycle", old)
+        return
     duration, repeats = (3.0, 1) if args.quick else (10.0, 3)
     with contextlib.redirect_stdout(io.StringIO()):          # do-mpc's import chatter
         import do_mpc  # noqa: F401
@@ -342,6 +412,8 @@ def main() -> None:
           f"without JIT {first['no_jit']['construction_s']:.2f} s + "
           f"{1e3 * first['no_jit']['first_solve_s']:.0f} ms; do-mpc setup "
           f"{dm_res['setup_s']:.2f} s + first make_step {1e3 * dm_res['first_make_step_s']:.0f} ms")
+    out["algorithm_4_2"] = a = time_algorithm_4_2(10 if args.quick else 40)
+    print_algorithm_4_2(a)
     t = out["targets"]
     print(f"targets: median <= 5 ms {'met' if t['meets_median'] else 'NOT met'}; >= 3x faster "
           f"than do-mpc {'met' if t['meets_ratio'] else 'NOT met'}")

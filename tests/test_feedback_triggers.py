@@ -142,3 +142,21 @@ def test_self_triggered_near_sigma_max_still_decreases(plant):
     assert np.all(np.diff(V) <= 1e-12 * V[0])
     _, default = _run(plant, "self")
     assert res.metrics["transmissions"] <= default.metrics["transmissions"]
+
+
+def test_self_triggered_floor_is_applied_recorded_and_warned_once():
+    """With a floor above Gamma(x) the interval is the floor, the certificate keeps what (2.4)
+    asked for, the run warns once; the default floor (check_period) leaves these runs alone."""
+    model, x0 = PLANTS["unstable"]
+    plain = SelfTriggeredFeedback(model, np.eye(2), 0.1)
+    assert plain.min_interval == plain.check_period
+    first = plain.interval(x0)
+    floored = SelfTriggeredFeedback(model, np.eye(2), 0.1, min_interval=2 * first)
+    res = simulate(model, floored, x0, 1.0)
+    cert = res.decisions[0]["certificate"]
+    assert cert["interval"] == pytest.approx(2 * first)
+    assert cert["floor"] == {"requested": pytest.approx(first), "applied": pytest.approx(2 * first)}
+    assert len(res.warnings) == 1 and "floor" in res.warnings[0]
+    _, default = _run("unstable", "self")
+    assert not default.warnings
+    assert all("floor" not in d["certificate"] for d in default.decisions)

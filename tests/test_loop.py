@@ -314,3 +314,33 @@ def test_plant_node_reports_at_schedule_end_and_reuses_that_sample():
     assert [t for t, _, _ in events] == pytest.approx([0.1, 0.15, 0.2, 0.25])
     assert all(r is None for _, r, _ in events[1:])
     assert ledger.measurements == 3
+
+
+class _CollapsesAfterTenthDecision(PeriodicLinearMPC):
+    """Periodic MPC that, from its 10th decision on, asks for the next report at once."""
+
+    calls = 0
+
+    def decide(self, t, x):
+        self.calls += 1
+        packet = super().decide(t, x)
+        if self.calls < 10:
+            return packet
+        return ControlPacket(t=t, schedule=packet.schedule, next_report=ReportAt(t),
+                             fallback=packet.fallback, certificate=packet.certificate)
+
+
+def test_decision_rate_guard_stops_a_strategy_that_asks_for_zero_intervals(cart,
+                                                                          cart_constraints):
+    """A strategy whose intervals collapse to zero cannot spin at one instant: the loop stops
+    after 100 decisions within one base interval, says why, keeps the trajectory up to then,
+    and the result is marked incomplete."""
+    strategy = _periodic(cart, cart_constraints, _CollapsesAfterTenthDecision)
+    res = simulate(cart, strategy, X0, DURATION)
+    assert not res.completed
+    reason = res.failures[-1]["reason"]
+    assert reason.startswith("DecisionRateExceeded") and "collapse" in reason
+    assert 9 + 98 <= len(res.decisions) <= 9 + 100     # the window holds 100 decisions
+    assert res.t[-1] == pytest.approx(0.9)
+    assert np.all(np.isfinite(res.x)) and res.x.shape[0] == res.t.shape[0]
+    assert len(set(res.report_times)) == 10

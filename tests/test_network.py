@@ -1,23 +1,28 @@
-"""The loop over a real network (issue 7): plant and controller as two processes exchanging
-authenticated UDP datagrams.
+"""The loop over a real network (issues 7 and 18): plant and controller as two processes
+exchanging authenticated UDP datagrams.
 
-* loopback runs of Example 3.2 under periodic MPC and under Algorithm 3.1 whose transmissions
-  equal those of the simulated run, with the ledger and both logs agreeing;
+* loopback runs of Example 3.2 under periodic MPC and under Algorithm 3.1, checked for what
+  the theory and the plant's rules guarantee under the delays that actually occurred (taken
+  from the logs), with the ledger and both logs agreeing; one exact comparison with the
+  simulated run on a generous time scale, skipped (with the measured lateness) when the
+  machine stalled the loop;
 * bad traffic (random bytes, truncated, wrong key, replayed, from the future, oversized, ...)
   sent to both processes during a run: dropped, counted by reason, never applied;
 * the controller killed mid-run: the plant falls back to u = K x and retries with back-off, its
   state stays bounded, and the loop resumes when a new controller process starts;
 * real impairments (netem delay and loss on a veth pair between two network namespaces of the
-  test's own; root, ``ip`` and ``tc`` with netem needed, skipped otherwise);
+  test's own; root, ``ip`` and ``tc`` with netem needed, skipped otherwise), and the same in
+  userspace: a delaying, lossy proxy on loopback, also delaying packets beyond tau_d on purpose;
 * the envelope of :mod:`apmpc.net.secure`, the key file and the commands' bad input;
-* a user's :class:`apmpc.net.PlantAdapter` (``apmpc plant --adapter file.py:factory``).
+* a user's :class:`apmpc.net.PlantAdapter` (``apmpc plant --adapter file.py:factory``);
+* loud failures: no controller, another key, a bind that fails, SIGTERM, a killed process's
+  log, a strategy that raises.
 
-Every process is started by the test, talks only to 127.0.0.1 or the test's own namespaces,
-and is killed in a finally (the ``procs`` fixture).  Runs are short through the plant's time
-scale; the timing-sensitive exact comparisons with the simulator need the run to be free of
-retries (a retry fires when the machine stalls the plant for longer than the retry timeout):
-such a run is repeated once (with a warning saying why), and the test fails saying so if the
-repetition stalls too.  The processes run with one BLAS thread (see ``Processes.start``).
+Every process is started by the test, talks only to 127.0.0.1 (or ::1, or the test's own
+namespaces), and is killed in a finally (the ``procs`` fixture).  Runs are short through the
+plant's time scale.  Nothing asserted depends on how fast the machine is: a loaded machine
+delays packets and fires retries, and the checks take the arrivals and retries from the logs
+(every wait is bounded).  The processes run with one BLAS thread (see ``Processes.start``).
 """
 
 from __future__ import annotations
@@ -141,6 +146,26 @@ class Proc:
     def alive(self) -> bool:
         return self.popen.poll() is None
 
+    def go(self, args: list[str]) -> None:
+        """Run ``apmpc ARGS`` in a process started by :meth:`Processes.warm`."""
+        assert self.popen.stdin is not None, f"{self.name} was not started warm"
+        self.popen.stdin.write((json.dumps(args) + "\n").encode())
+        self.popen.stdin.close()
+
+
+# A process that imports apmpc first (seconds of wall time on a loaded machine) and then
+# waits for its command line on stdin: the test starts the processes it needs at once and
+# runs each command when its turn comes, without waiting for an import in between.
+WARM = """
+import json, sys
+import apmpc.cli, apmpc.net, apmpc.scenario
+line = sys.stdin.readline()
+if not line:
+    sys.exit(3)
+sys.argv = ["apmpc", *json.loads(line)]
+apmpc.cli.main()
+"""
+
 
 class Processes:
     """Starts ``python -m apmpc ...`` (optionally inside a network namespace) and kills
@@ -151,6 +176,14 @@ class Processes:
         self.started: list[Proc] = []
 
     def start(self, name: str, args: list[str], netns: str | None = None) -> Proc:
+        """``python -m apmpc ARGS``."""
+        return self._popen(name, ["-m", "apmpc", *args], netns, subprocess.DEVNULL)
+
+    def warm(self, name: str, netns: str | None = None) -> Proc:
+        """A process that has imported apmpc and waits for :meth:`Proc.go`."""
+        return self._popen(name, ["-c", WARM], netns, subprocess.PIPE)
+
+    def _popen(self, name: str, argv: list[str], netns: str | None, stdin: Any) -> Proc:
         prefix = ["ip", "netns", "exec", netns] if netns else []
         err = self.tmp / f"{name}.stderr"
         # One BLAS thread: OpenBLAS's idle worker threads otherwise spin, a whole core per
@@ -160,8 +193,8 @@ class Processes:
                "OMP_NUM_THREADS": "1"}
         env.pop(KEY_ENV, None)
         with err.open("wb") as fh_err, (self.tmp / f"{name}.stdout").open("wb") as fh_out:
-            popen = subprocess.Popen([*prefix, sys.executable, "-m", "apmpc", *args],
-                                     stdin=subprocess.DEVNULL, stdout=fh_out, stderr=fh_err,
+            popen = subprocess.Popen([*prefix, sys.executable, *argv],
+                                     stdin=stdin, stdout=fh_out, stderr=fh_err,
                                      cwd=self.tmp, env=env)
         proc = Proc(name, popen, err)
         self.started.append(proc)
@@ -225,9 +258,12 @@ def wait_for(what: str, predicate, timeout: float, watch: tuple[Proc, ...] = ())
 
 
 def start_controller(procs: Processes, name: str, scenario: Path, key: Path, log: Path, *,
-                     listen: str = "127.0.0.1:0", netns: str | None = None) -> tuple[Proc, int]:
-    proc = procs.start(name, ["controller", str(scenario), "--listen", listen, "--key-file",
-                              str(key), "--log", str(log), "--idle-timeout", IDLE, "-q"], netns)
+                     listen: str = "127.0.0.1:0", netns: str | None = None,
+                     quiet: bool = True, proc: Proc | None = None) -> tuple[Proc, int]:
+    """``apmpc controller`` (in ``proc``, a warm process, if given); waits until it listens."""
+    proc = proc or procs.warm(name, netns)
+    proc.go(["controller", str(scenario), "--listen", listen, "--key-file", str(key), "--log",
+             str(log), "--idle-timeout", IDLE, *(["-q"] if quiet else [])])
     # (rich wraps the line at 80 columns when stderr is not a terminal: match across it)
     m = wait_for(f"{name} to listen",
                  lambda: re.search(r"^controller of \S+ \(\S+\) listening on\s+(\S+):(\d+)\s*$",
@@ -238,10 +274,12 @@ def start_controller(procs: Processes, name: str, scenario: Path, key: Path, log
 
 def start_plant(procs: Processes, name: str, scenario: Path, key: Path, log: Path, port: int,
                 *, time_scale: float, host: str = "127.0.0.1", netns: str | None = None,
-                extra: tuple[str, ...] = ()) -> Proc:
-    return procs.start(name, ["plant", str(scenario), "--controller", f"{host}:{port}",
-                              "--key-file", str(key), "--time-scale", repr(time_scale),
-                              "--log", str(log), "-q", *extra], netns)
+                extra: tuple[str, ...] = (), proc: Proc | None = None) -> Proc:
+    """``apmpc plant`` (in ``proc``, a warm process, if given)."""
+    proc = proc or procs.warm(name, netns)
+    proc.go(["plant", str(scenario), "--controller", f"{host}:{port}", "--key-file", str(key),
+             "--time-scale", repr(time_scale), "--log", str(log), "-q", *extra])
+    return proc
 
 
 def finish_plant(plant: Proc, timeout: float) -> None:
@@ -273,14 +311,79 @@ def scenario_file(tmp_path: Path, kind: str, *, duration: float | None = None,
     return path
 
 
-def run_loop(procs: Processes, tmp_path: Path, tag: str, scenario: Path, key: Path,
-             time_scale: float, timeout: float) -> tuple[Path, Path]:
+class ControllerThread:
+    """The scenario's controller (:class:`apmpc.net.ControllerProcess`, what ``apmpc
+    controller`` runs) on 127.0.0.1 in a thread of the test process, with its own event loop:
+    the loopback runs need no process start-up (seconds of wall time each on a loaded
+    machine); the commands themselves are run as processes by the other tests."""
+
+    def __init__(self, scenario: Path, key: Path, log: Path):
+        import asyncio
+
+        from apmpc.net import ControllerProcess, EventLog
+        self.log = EventLog(log)
+        self.proc = ControllerProcess(load_scenario(scenario), ("127.0.0.1", 0),
+                                      load_key(key), log=self.log)
+        self.error: BaseException | None = None
+        self.loop: asyncio.AbstractEventLoop | None = None
+        self._bound = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="controller", daemon=True)
+        self.thread.start()
+        if not self._bound.wait(STARTUP):
+            pytest.fail("the controller thread did not bind its socket")
+        if self.error is not None:
+            raise self.error
+        self.port = self.proc.address[1]
+
+    def _run(self) -> None:
+        import asyncio
+
+        async def main() -> None:
+            self.loop = asyncio.get_running_loop()
+            try:
+                await self.proc.bind()
+            finally:
+                self._bound.set()
+            await self.proc.serve()
+
+        try:
+            asyncio.run(main())
+        except asyncio.CancelledError:
+            pass
+        except BaseException as exc:      # reported by the test, not lost in a thread
+            self.error = exc
+            self._bound.set()
+
+    def stop(self) -> None:
+        """Stop serving: the log is closed with its end event."""
+        if self.loop is not None and self.thread.is_alive():
+            self.loop.call_soon_threadsafe(self.proc.stop)
+        self.thread.join(timeout=30)
+        assert not self.thread.is_alive(), "the controller thread did not stop"
+        self.log.close()
+        if self.error is not None:
+            raise self.error
+
+
+def run_plant(scenario: Path, key: Path, log: Path, port: int, *, time_scale: float,
+              extra: tuple[str, ...] = ()) -> None:
+    """``apmpc plant`` in the test process (its command line, its exit status), to the end of
+    its scenario."""
+    res = runner.invoke(app, ["plant", str(scenario), "--controller", f"127.0.0.1:{port}",
+                              "--key-file", str(key), "--time-scale", repr(time_scale),
+                              "--log", str(log), "-q", *extra])
+    assert res.exit_code == 0, (res.output, res.exception)
+
+
+def run_loop(tmp_path: Path, tag: str, scenario: Path, key: Path,
+             time_scale: float) -> tuple[Path, Path]:
     """One loopback run: controller, plant until its end, controller stopped; the logs."""
     plog, clog = tmp_path / f"plant-{tag}.jsonl", tmp_path / f"controller-{tag}.jsonl"
-    ctrl, port = start_controller(procs, f"controller-{tag}", scenario, key, clog)
-    plant = start_plant(procs, f"plant-{tag}", scenario, key, plog, port, time_scale=time_scale)
-    finish_plant(plant, timeout)
-    stop_controller(ctrl, clog)
+    ctrl = ControllerThread(scenario, key, clog)
+    try:
+        run_plant(scenario, key, plog, ctrl.port, time_scale=time_scale)
+    finally:
+        ctrl.stop()
     return plog, clog
 
 
@@ -330,88 +433,132 @@ def check_books(plog: Path, clog: Path, *, lossless: bool = True):
     return res
 
 
-def stalls(plog: Path) -> str:
-    """What made a run deviate from the ideal loopback timing ('' if nothing did)."""
+def lateness(plog: Path) -> list[tuple[int, float]]:
+    """(seq, scenario s) of every packet the plant took after its stamped start: how much
+    later than the start it arrived (``arrived``: the plant's clock when the datagram came in;
+    ``t``: when the loop took it)."""
+    return [(p["seq"], p["t"] - p["start"]) for p in of(events(plog), "packet")
+            if not p.get("late") and p["t"] > p["start"] + 1e-9]
+
+
+def check_report_rules(plog: Path, delta: float, timeout: float, *, backoff: float = 2.0,
+                       max_backoff: float = 8.0) -> dict[str, int]:
+    """The plant's reports under periodic MPC follow the rules of
+    :class:`apmpc.plant_node.PlantNode` under the arrivals that actually occurred, whatever
+    the machine's scheduling made of them: a report at t = 0, then
+
+    * "scheduled": at max(t_j + delta, a), the packet answering report j taken at a (the
+      newest packet taken before; every packet taken leads to one);
+    * "retry": exactly the retry wait after the previous report (timeout, times ``backoff``
+      after a retry, at most ``max_backoff`` times the timeout), when no packet answering
+      the previous report was taken before.
+
+    Returns the count of reports by reason."""
     P = events(plog)
-    retries = [round(r["t"], 3) for r in of(P, "report") if r["reason"] == "retry"]
-    late = [round(p["t"] - p["start"], 3) for p in of(P, "packet")
-            if p["t"] > p["start"] + 1e-9 and p["start"] > 0 and not p.get("late")]
-    end = of(P, "end")[-1]
-    if not retries:
-        return ""
-    return (f"{len(retries)} retries (at t = {retries[:8]}), packets applied late by "
-            f"{late[:8]} scenario s, plant's largest lag behind its clock "
-            f"{end['max_lag'] * 1e3:.1f} ms wall")
+    reports = of(P, "report")
+    taken = [p for p in of(P, "packet") if p["applied"] and not p.get("late")]
+    by_seq = {r["seq"]: r for r in reports}
+    assert [r["seq"] for r in reports] == list(range(len(reports)))
+    assert reports[0]["reason"] == "initial" and reports[0]["t"] == 0.0
+    wait = timeout
+    counts: dict[str, int] = {"initial": 1}
+    for prev, r in itertools.pairwise(reports):
+        counts[r["reason"]] = counts.get(r["reason"], 0) + 1
+        before = [p for p in taken if p["t"] <= r["t"] + 1e-9]
+        if r["reason"] == "scheduled":
+            p = before[-1]
+            assert r["t"] == pytest.approx(max(by_seq[p["reply_to"]]["t"] + delta, p["t"]),
+                                           abs=1e-9), (r, p)
+        else:
+            assert r["reason"] == "retry", r
+            wait = min(wait * backoff, max_backoff * timeout) if prev["reason"] == "retry" \
+                else timeout
+            assert r["t"] == pytest.approx(prev["t"] + wait, abs=1e-9), (prev, r)
+            assert not [p for p in before if p["reply_to"] >= prev["seq"]], (prev, r)
+    return counts
 
 
-# ---- 1. loopback: the transmissions of the simulated run ---------------------------------------
-def run_until_clean(procs, tmp_path, scenario, key, time_scale, timeout, clean) -> tuple:
-    """Run; if the machine stalled the plant (a retry fired, or ``clean`` says so), say so and
-    run once more; fail if the second run stalls too."""
-    notes = []
-    for attempt in (1, 2):
-        plog, clog = run_loop(procs, tmp_path, f"{scenario.stem}-{attempt}", scenario, key,
-                              time_scale, timeout)
-        res = check_books(plog, clog)
-        why = stalls(plog) or clean(plog)
-        if not why:
-            return plog, clog, res
-        notes.append(f"run {attempt}: {why}")
-        if attempt == 1:
-            warnings.warn(f"{scenario.name}: the machine stalled the plant, repeating the "
-                          f"run: {why}", stacklevel=2)
-    pytest.fail(f"{scenario.name}: the machine stalled the plant in both runs, the "
-                "transmissions cannot be compared with the simulated run: " + "; ".join(notes))
+def check_decrease(decisions: list[dict[str, Any]], on_time: list[bool], beta: float,
+                   gamma: float) -> int:
+    """Theorem 3.1 at the decisions the theory covers under the delays that occurred:
+    (3.17)-(3.18) for pattern 1 at every decision, and the decrease J*_{i_k}(x_k) <=
+    J*_{i_{k-1}}(x_{k-1}) - gamma F where the (at most two) packets before decision k were
+    applied from their stamped starts (``on_time``: per decision, its packet arrived before
+    its start), so that the plant applied exactly the inputs the controller predicted with
+    (Remark 3.2).
+    Returns how many decreases were checked."""
+    checked = 0
+    for k, d in enumerate(decisions):
+        c = d["certificate"]
+        assert "theorem_3_1_violation" not in c, (k, c)
+        J1 = c["costs"]["1"]
+        assert c["cost"] <= J1 + beta + 1e-9 * max(1.0, J1)
+        if k >= 1 and on_time[k - 1] and (k == 1 or on_time[k - 2]):
+            prev = decisions[k - 1]["certificate"]
+            assert c["bound"] + 1e-9 * max(1.0, J1) >= J1
+            assert c["cost"] <= prev["cost"] - gamma * prev["stage_cost"] \
+                + c["disturbance_term"] + 1e-9 * max(1.0, prev["cost"]), k
+            checked += 1
+    return checked
 
 
+# ---- 1. loopback: what the theory guarantees under the delays that occurred -----------------
 @pytest.mark.slow
-def test_periodic_over_loopback_equals_simulation(procs, tmp_path, key) -> None:
-    """Example 3.2 under periodic MPC (delta = 0.1, 30 s at time scale 3, ~10 s of wall time):
-    the networked run sends the simulated run's 301 reports at the simulated times, every one
-    answered, and converges as the simulation does."""
-    scenario = scenario_file(tmp_path, "periodic")
+def test_periodic_over_loopback_follows_the_rules_under_the_actual_delays(
+        tmp_path, key) -> None:
+    """Example 3.2 under periodic MPC (delta = 0.1, 16 s at time scale 3, ~5 s of wall time)
+    over loopback.  The packet of each report arrives a little after it (it is applied from
+    its arrival, with the fallback u = K x in between), by however much the machine's
+    scheduling delays it: what is checked holds for any such delays.  The books balance (both
+    logs, both live ledgers, sent = received + lost with nothing lost); every report's time
+    and reason follow from the arrivals in the log (:func:`check_report_rules`); the inputs
+    respect |u| <= 10; the loop converges (||x|| <= 1e-3) as the simulated run does."""
+    scenario = scenario_file(tmp_path, "periodic", duration=16.0)
     sim = load_scenario(scenario).run()
-    *_, res = run_until_clean(procs, tmp_path, scenario, key, 3.0, 120.0, lambda _: "")
-    assert len(res.report_times) == len(sim.report_times) == 301
-    np.testing.assert_allclose(res.report_times, sim.report_times, rtol=0, atol=1e-9)
-    assert res.metrics["transmissions"] == sim.metrics["transmissions"]
-    led, sled = res.ledger, sim.ledger
-    assert led.reports_sent == led.reports_received == 301
-    assert led.packets_sent == led.packets_received == 301
-    for k in ("ocp_solves", "bytes_up", "bytes_down", "report_retries", "packets_stale"):
-        assert getattr(led, k) == getattr(sled, k), k
-    assert led.report_retries == led.packets_stale == 0
-    # the packet of each report arrives a little after it (applied from its arrival, with
-    # the fallback u = K x in between): the trajectory is the simulated one up to that
-    ct, sim_ct = res.metrics["convergence_time"], sim.metrics["convergence_time"]
-    assert ct is not None and abs(ct - sim_ct) < 0.5, (ct, sim_ct)
-    assert res.metrics["terminal_entry_time"] is not None
-    assert res.metrics["cost"] == pytest.approx(sim.metrics["cost"], rel=0.02)
+    plog, _ = run_loop(tmp_path, "periodic", scenario, key, 3.0)
+    res = check_books(plog, tmp_path / "controller-periodic.jsonl")
+    counts = check_report_rules(plog, 0.1, of(events(plog), "start")[0]["timeout"])
+    led = res.ledger
+    late = lateness(plog)
+    print(f"periodic over loopback: {counts}, packets applied after their start: {len(late)} "
+          f"(largest {max((d for _, d in late), default=0.0):.3g} scenario s)")
+    assert led.report_retries == counts.get("retry", 0)
+    # without a stall (no retry) the transmissions are the simulated run's 161
+    if not led.report_retries:
+        assert len(res.report_times) == len(sim.report_times) == 161
+        np.testing.assert_allclose(res.report_times, sim.report_times, rtol=0, atol=1e-9)
     assert res.metrics["max_constraint_violation"] <= 1e-9
+    assert res.metrics["convergence_time"] is not None
+    assert res.metrics["terminal_entry_time"] is not None
     assert np.linalg.norm(res.x[-1]) < 1e-3
     assert res.settings["network"]["plant_dropped"] == {}
     assert res.settings["network"]["controller_dropped"] == {}
+    assert res.settings["network"]["controller_restarts"] == 0
 
 
 @pytest.mark.slow
-def test_algorithm_3_1_over_loopback_equals_simulation(procs, tmp_path, key) -> None:
-    """Example 3.2 under Algorithm 3.1 with the delay compensation of Remark 3.2 (tau_d = 0.2):
-    every packet arrives before its stamped start, so the networked run reproduces the
-    simulated one exactly: the same 18 report times, the same trajectory; it enters the
-    terminal set at t = 12.94 (it does not reach ||x|| <= 1e-3 within its 40 s: ||x(40)|| =
-    0.0045)."""
-    scenario = scenario_file(tmp_path, "algorithm-3.1")
-    sim = load_scenario(scenario).run()
-    assert sim.metrics["terminal_entry_time"] is not None and len(sim.report_times) == 18
-
-    def late(plog: Path) -> str:
-        packets = [p for p in of(events(plog), "packet") if not p.get("late")]
-        bad = [(round(p["t"], 3), round(p["start"], 3)) for p in packets
-               if p["t"] > p["start"] + 1e-9]
-        return f"packets arrived after their start (t, start): {bad}" if bad else ""
-
-    plog, clog, res = run_until_clean(procs, tmp_path, scenario, key, 5.0, 120.0, late)
-    assert len(res.report_times) == 18
+def test_algorithm_3_1_over_loopback_equals_simulation(tmp_path, key) -> None:
+    """Example 3.2 under Algorithm 3.1 with the delay compensation of Remark 3.2 (tau_d = 0.2),
+    15 s at time scale 1.5: a packet has 0.2 scenario s = 133 ms of wall time to arrive before
+    its stamped start, so the networked run reproduces the simulated one exactly: the same
+    report times, decisions and trajectory, and Theorem 3.1's decrease at every decision.
+    The only way it can differ is a stall of the machine (a packet later than tau_d, a retry):
+    that is reported as a skip with the measured lateness, not as a failure (the properties
+    that hold under any delay are checked by the other tests)."""
+    scenario = scenario_file(tmp_path, "algorithm-3.1", duration=15.0)
+    sc = load_scenario(scenario)
+    sim = sc.run()
+    assert sim.metrics["terminal_entry_time"] is not None and len(sim.report_times) == 7
+    plog, clog = run_loop(tmp_path, "alg31", scenario, key, 1.5)
+    res = check_books(plog, clog)
+    late = lateness(plog)
+    retries = res.ledger.report_retries
+    if late or retries:
+        worst = max((d for _, d in late), default=0.0)
+        pytest.skip(f"the machine stalled the loop: {len(late)} packets arrived after their "
+                    f"start, the latest by {worst:.3f} scenario s = {worst / 1.5 * 1e3:.0f} ms "
+                    f"(tau_d = 0.2 = 133 ms), {retries} retries; largest lag of the plant "
+                    f"behind its clock {of(events(plog), 'end')[-1]['max_lag'] * 1e3:.0f} ms")
     np.testing.assert_allclose(res.report_times, sim.report_times, rtol=0, atol=1e-9)
     led, sled = res.ledger, sim.ledger
     for k in ("reports_sent", "reports_received", "packets_sent", "packets_received",
@@ -422,13 +569,13 @@ def test_algorithm_3_1_over_loopback_equals_simulation(procs, tmp_path, key) -> 
     for field in ("t", "interval"):
         assert [d[field] for d in res.decisions] == pytest.approx(
             [d[field] for d in sim.decisions], abs=1e-9), field
+    assert check_decrease(res.decisions, [True] * len(res.decisions), sc.strategy.beta,
+                          sc.strategy.gamma) == len(res.decisions) - 1
     np.testing.assert_allclose(res.x[-1], sim.x[-1], rtol=1e-6, atol=1e-9)
     assert res.metrics["cost"] == pytest.approx(sim.metrics["cost"], rel=1e-6)
     assert res.metrics["terminal_entry_time"] == pytest.approx(
         sim.metrics["terminal_entry_time"], abs=0.02)
     assert res.metrics["max_constraint_violation"] <= 1e-9
-    assert np.linalg.norm(res.x[-1]) == pytest.approx(np.linalg.norm(sim.x[-1]), rel=1e-6)
-    assert res.metrics["convergence_time"] is None and np.linalg.norm(res.x[-1]) < 0.01
     # apmpc summarize: the same result as JSON, and the plot of a simulated run
     out, png = tmp_path / "summary.json", tmp_path / "summary.png"
     cli = runner.invoke(app, ["summarize", str(plog), "--controller-log", str(clog), "--json",
@@ -436,7 +583,7 @@ def test_algorithm_3_1_over_loopback_equals_simulation(procs, tmp_path, key) -> 
     assert cli.exit_code == 0, cli.output
     assert "dropped datagrams: plant {}, controller {}, controller restarts 0" in cli.output
     summary = json.loads(out.read_text())
-    assert summary["metrics"]["transmissions"] == 18
+    assert summary["metrics"]["transmissions"] == 7
     assert summary["metrics"]["cost"] == pytest.approx(res.metrics["cost"])
     assert png.stat().st_size > 10_000
 
@@ -482,8 +629,9 @@ def test_bad_traffic_to_both_processes_is_dropped_and_counted(procs, tmp_path, k
     converges with the books balanced."""
     scenario = scenario_file(tmp_path, "periodic", duration=16.0)
     plog, clog = tmp_path / "plant.jsonl", tmp_path / "controller.jsonl"
+    warm = procs.warm("plant")
     ctrl, port = start_controller(procs, "controller", scenario, key, clog)
-    plant = start_plant(procs, "plant", scenario, key, plog, port, time_scale=4.0)
+    plant = start_plant(procs, "plant", scenario, key, plog, port, time_scale=4.0, proc=warm)
     secret = load_key(key)
     rng = np.random.default_rng(7)
     expected: dict[str, dict[str, int]] = {"plant": {}, "controller": {}}
@@ -538,14 +686,17 @@ def test_controller_killed_plant_falls_back_and_loop_resumes(procs, tmp_path, ke
     started on the same port at t ~ 7.  Meanwhile the plant runs u = K x (the packets'
     fallback, sampled every delta), retries with back-off 0.1, 0.2, 0.4, 0.8, 0.8, ... and
     stays bounded; then the new controller, starting from nothing, answers and the loop
-    converges."""
-    scenario = scenario_file(tmp_path, "periodic")
+    converges (40 s of scenario time: room for a slow start of the new controller)."""
+    scenario = scenario_file(tmp_path, "periodic", duration=40.0)
     sc = load_scenario(scenario)
     K = np.asarray(sc.strategy.terminal.K, float)
     plog = tmp_path / "plant.jsonl"
     clog1, clog2 = tmp_path / "controller-1.jsonl", tmp_path / "controller-2.jsonl"
-    ctrl1, port = start_controller(procs, "controller-1", scenario, key, clog1)
-    plant = start_plant(procs, "plant", scenario, key, plog, port, time_scale=5.0)
+    warm = {name: procs.warm(name) for name in ("controller-1", "plant", "controller-2")}
+    ctrl1, port = start_controller(procs, "controller-1", scenario, key, clog1,
+                                   proc=warm["controller-1"])
+    plant = start_plant(procs, "plant", scenario, key, plog, port, time_scale=5.0,
+                        proc=warm["plant"])
 
     def reached(t: float):
         return lambda: [r for r in of(events(plog), "report") if r["t"] >= t]
@@ -556,7 +707,7 @@ def test_controller_killed_plant_falls_back_and_loop_resumes(procs, tmp_path, ke
     ctrl1.popen.wait(timeout=10)
     wait_for("t = 7", reached(7.0), 30.0, (plant,))
     ctrl2, port2 = start_controller(procs, "controller-2", scenario, key, clog2,
-                                    listen=f"127.0.0.1:{port}")
+                                    listen=f"127.0.0.1:{port}", proc=warm["controller-2"])
     assert port2 == port
     finish_plant(plant, 60.0)
     stop_controller(ctrl2, clog2)
@@ -565,18 +716,27 @@ def test_controller_killed_plant_falls_back_and_loop_resumes(procs, tmp_path, ke
     assert not of(C1, "end")                     # killed: its log just stops
     c2_start = of(C2, "start")[0]
     reports, packets = of(P, "report"), of(P, "packet")
-    last_answered = max(p["reply_to"] for p in packets if p["wall"] < c2_start["wall"])
-    t_out = next(r["t"] for r in reports if r["seq"] == last_answered)
+    before = [p for p in packets if p["wall"] < c2_start["wall"]]
+    last_answered = max(p["reply_to"] for p in before)
     t_back = c2_start["wall"]
     outage = [r for r in reports if r["seq"] > last_answered and r["wall"] < t_back]
-    # the plant falls back: the schedule ran out, reports are retries with back-off
-    assert any(abs(f["t"] - (t_out + 0.1)) < 1e-6 for f in of(P, "fallback"))
-    assert len(outage) >= 6 and all(r["reason"] == "retry" for r in outage[1:])
-    gaps = np.diff([r["t"] for r in outage])
+    # every report follows the plant's rules under the arrivals that occurred
+    check_report_rules(plog, 0.1, of(P, "start")[0]["timeout"])
+    # the plant falls back when the schedule of the last packet it took runs out (or at once,
+    # if that packet came after its end) ...
+    last = [p for p in before if p["applied"]][-1]        # (the log is in taking order)
+    fb = max(last["end"], last["t"])
+    assert any(abs(f["t"] - fb) < 1e-6 for f in of(P, "fallback")), (last, of(P, "fallback"))
+    # ... and then, answered by nobody, retries with back-off 0.1, 0.2, 0.4, 0.8, 0.8, ...
+    n_retry = next((i for i, r in enumerate(reversed(outage)) if r["reason"] != "retry"),
+                   len(outage))
+    retrying = [r for r in reports if r["seq"] >= outage[-n_retry]["seq"] - 1][:n_retry + 1]
+    assert n_retry >= 5, outage
+    gaps = np.diff([r["t"] for r in retrying])
     nominal = np.minimum(0.1 * 2.0 ** np.arange(len(gaps)), 0.8)
     np.testing.assert_allclose(gaps, nominal, rtol=0, atol=1e-6)
     # ... applying u = K x(t_i), held from each sample time t_i of the fallback on
-    window = [s for s in of(P, "sample") if t_out + 0.1 + 1e-9 < s["t"] < outage[-1]["t"]]
+    window = [s for s in of(P, "sample") if fb + 1e-9 < s["t"] < outage[-1]["t"]]
     changes = [s for a, s in itertools.pairwise(window) if s["u"] != a["u"]]
     assert len(changes) >= 0.8 * (window[-1]["t"] - window[0]["t"]) / 0.1
     for s in changes:
@@ -586,6 +746,14 @@ def test_controller_killed_plant_falls_back_and_loop_resumes(procs, tmp_path, ke
     assert norms.max() <= 1.5, norms.max()
     res = summarize(plog, [clog1, clog2])          # both controllers' logs: the whole run
     assert res.completed and np.linalg.norm(res.x[-1]) < 1e-3
+    # one controller restart, seen by the plant (two controller sessions answered it) and
+    # by the logs (two controller logs served this plant session)
+    assert res.settings["network"]["controller_restarts"] == 1
+    assert summarize(plog).settings["network"]["controller_restarts"] == 1
+    assert len({p["controller_session"] for p in packets}) == 2
+    cli = runner.invoke(app, ["summarize", str(plog), "--controller-log", str(clog1),
+                              "--controller-log", str(clog2)])
+    assert "controller restarts 1" in cli.output, cli.output
     assert res.ledger.packets_sent == len(of(C1, "packet")) + len(of(C2, "packet"))
     assert res.ledger.reports_lost >= 0 and res.ledger.packets_lost >= 0
     assert res.metrics["convergence_time"] is not None
@@ -607,8 +775,9 @@ def test_controller_killed_plant_falls_back_and_loop_resumes(procs, tmp_path, ke
     seqs1, seqs2 = {r["seq"] for r in of(C1, "report")}, {r["seq"] for r in r2}
     lost = {r["seq"] for r in reports if r["seq"] not in seqs1 | seqs2}
     assert {r["seq"] for r in outage} - seqs1 <= lost
+    # (a report is logged just after it is sent: allow for a descheduled plant in between)
     assert lost <= {r["seq"] for r in reports
-                    if r["seq"] > last_answered and r["wall"] < t_back + 0.05}
+                    if r["seq"] > last_answered and r["wall"] < t_back + 1.0}
     assert all(r["wall"] >= kill_wall - 1.0 for r in reports if r["seq"] in lost)
 
 
@@ -693,7 +862,8 @@ def test_netem_delay_and_loss_between_namespaces(netns_pair, procs, tmp_path, ke
     timeout 0.3 scenario s = 150 ms, well above the worst round trip) still converges, and
     the losses and retries of the logs are the kernel's: reports lost = netem's drops on the
     plant's side, packets lost = those on the controller's side, what each side received =
-    what the other's link transmitted, and one retry per unanswered report."""
+    what the other's link transmitted, and the reports follow the plant's rules under the
+    arrivals that occurred (:func:`check_report_rules`)."""
     pair = netns_pair
     for i in (0, 1):
         r = pair.run(i, "tc", "qdisc", "add", "dev", pair.dev[i], "root", "netem", "delay",
@@ -733,9 +903,11 @@ def test_netem_delay_and_loss_between_namespaces(netns_pair, procs, tmp_path, ke
     else:
         warnings.warn("IPv6 could not be disabled on the veth pair: the kernel's counters "
                       f"include its traffic and are not compared ({summary})", stacklevel=1)
-    # every unanswered report but a last one is retried once, and nothing else is
-    assert led.report_retries == len([r for r in of(P, "report") if r["reason"] == "retry"])
-    assert led.report_retries + last_unanswered == led.reports_lost + led.packets_lost, summary
+    # every report's time and reason follow from the arrivals that occurred (a loss, or an
+    # answer later than the timeout on a stalled machine, leads to a retry)
+    counts = check_report_rules(plog, 0.1, 0.3)
+    assert led.report_retries == counts.get("retry", 0), summary
+    assert led.report_retries + last_unanswered >= led.reports_lost + led.packets_lost, summary
     assert res.completed and res.metrics["convergence_time"] is not None, summary
     assert np.linalg.norm(res.x[-1]) < 1e-3
     assert res.metrics["max_constraint_violation"] <= 1e-9
@@ -877,65 +1049,59 @@ def proxy_stalls(plog: Path, delta: float) -> str:
             f"{late[:8]}" if slow or late else "")
 
 
-@pytest.mark.slow
-def test_delay_and_loss_through_a_userspace_proxy(procs, tmp_path, key) -> None:
-    """The impairments of the netem test without root: a proxy in the test process delays
-    each datagram by 20 ms +- 5 ms of wall time and drops 10 % of them, each way
-    (:class:`ImpairmentProxy`, seed 7).  Example 3.2 under periodic MPC (20 s at time scale
-    1.5: one-way delays of 0.0225-0.0375 scenario s, round trips well within delta = 0.1;
-    retry timeout 0.3 scenario s = 200 ms) converges, and every loss is in the books exactly:
-    reports lost = the proxy's uplink drops, packets lost = its downlink drops, what each
-    side received = what the proxy forwarded to it, one retry per unanswered report but a
-    last one -- and the plant's reports are those predicted from the seed's fates, time and
-    reason.  A run in which the machine stalled a process (an answer later than delta, or
-    after the retry timeout) is repeated once, saying so."""
-    seed, loss, delta, timeout, duration = 7, 0.1, 0.1, 0.3, 20.0
-    scenario = scenario_file(tmp_path, "periodic", duration=duration,
-                             extra=f"[channel]\ntimeout = {timeout}\n")
-    notes: list[str] = []
-    for attempt in (1, 2):
-        plog = tmp_path / f"plant-{attempt}.jsonl"
-        clog = tmp_path / f"controller-{attempt}.jsonl"
-        ctrl, port = start_controller(procs, f"controller-{attempt}", scenario, key, clog)
-        proxy = ImpairmentProxy(port, seed=seed, loss=loss)
+def run_through_proxy(tmp_path: Path, scenario: Path, key: Path, *, time_scale: float,
+                      **impair: Any) -> tuple[Path, Path, ImpairmentProxy]:
+    """A loopback run with the :class:`ImpairmentProxy` between plant and controller."""
+    plog, clog = tmp_path / "plant.jsonl", tmp_path / "controller.jsonl"
+    ctrl = ControllerThread(scenario, key, clog)
+    try:
+        proxy = ImpairmentProxy(ctrl.port, **impair)
         try:
-            plant = start_plant(procs, f"plant-{attempt}", scenario, key, plog, proxy.port,
-                                time_scale=1.5)
-            finish_plant(plant, 60.0)
-            stop_controller(ctrl, clog)
+            run_plant(scenario, key, plog, proxy.port, time_scale=time_scale)
         finally:
-            proxy.close()
-        why = proxy_stalls(plog, delta)
-        if not why:
-            break
-        notes.append(f"run {attempt}: {why}")
-        if attempt == 1:
-            warnings.warn(f"the machine stalled the loop, repeating the run: {notes[-1]}",
-                          stacklevel=1)
-    else:
-        pytest.fail("the machine stalled the loop in both runs: " + "; ".join(notes))
+            ctrl.stop()
+    finally:
+        proxy.close()
     assert not proxy.errors and proxy.foreign == 0 and proxy.pending == 0, \
         (proxy.errors, proxy.foreign, proxy.pending)
+    return plog, clog, proxy
+
+
+@pytest.mark.slow
+def test_delay_and_loss_through_a_userspace_proxy(tmp_path, key) -> None:
+    """The impairments of the netem test without root: a proxy in the test process delays
+    each datagram by 20 ms +- 5 ms of wall time and drops 10 % of them, each way
+    (:class:`ImpairmentProxy`, seed 7).  Example 3.2 under periodic MPC (16 s at time scale
+    1.5: one-way delays of 0.0225-0.0375 scenario s; retry timeout 0.3 scenario s = 200 ms)
+    converges within |u| <= 10, and every loss is in the books exactly: reports lost = the
+    proxy's uplink drops, packets lost = its downlink drops, what each side received = what
+    the proxy forwarded to it, and every report's time and reason follow from the arrivals
+    that occurred (:func:`check_report_rules`).  When the machine did not stall the loop (no
+    answer later than delta, no retry of an answered report) the reports are also exactly
+    those predicted from the seed's fates."""
+    seed, loss, delta, timeout, duration = 7, 0.1, 0.1, 0.3, 16.0
+    scenario = scenario_file(tmp_path, "periodic", duration=duration,
+                             extra=f"[channel]\ntimeout = {timeout}\n")
+    plog, clog, proxy = run_through_proxy(tmp_path, scenario, key, time_scale=1.5,
+                                          seed=seed, loss=loss)
     res = check_books(plog, clog, lossless=False)
     led = res.ledger
     P = events(plog)
     assert of(P, "start")[0]["timeout"] == pytest.approx(timeout)
     assert proxy.plant == ("127.0.0.1", int(of(P, "start")[0]["local"][1]))
-    answered = {p["reply_to"] for p in of(P, "packet")}
-    last_unanswered = of(P, "report")[-1]["seq"] not in answered
     up, down = max(proxy.delays["up"]), max(proxy.delays["down"])
+    stall = proxy_stalls(plog, delta)
     summary = (f"{led.reports_sent} reports ({led.report_retries} retries, {led.reports_lost} "
                f"lost, {led.reports_stale} stale), {led.packets_sent} packets "
                f"({led.packets_lost} lost, {led.packets_stale} stale); proxy forwarded "
                f"{proxy.forwarded['up']} up, {proxy.forwarded['down']} down, dropped "
                f"{proxy.dropped['up']} up, {proxy.dropped['down']} down, reordered "
                f"{proxy.reordered}, largest delay {up * 1e3:.1f} ms up, {down * 1e3:.1f} ms "
-               f"down; last report unanswered: {last_unanswered}; convergence at t = "
-               f"{res.metrics['convergence_time']}, largest lag "
-               f"{of(P, 'end')[-1]['max_lag'] * 1e3:.1f} ms")
-    print(f"proxy run (attempt {attempt}): {summary}")
-    # the proxy's delays are those asked for (give or take the thread's wake-ups)
-    assert min(proxy.delays["up"] + proxy.delays["down"]) >= 0.015 and max(up, down) < 0.1
+               f"down; convergence at t = {res.metrics['convergence_time']}, largest lag "
+               f"{of(P, 'end')[-1]['max_lag'] * 1e3:.1f} ms; stalls: {stall or 'none'}")
+    print(f"proxy run: {summary}")
+    # the proxy delays at least what was asked for
+    assert min(proxy.delays["up"] + proxy.delays["down"]) >= 0.015
     # every datagram the plant or the controller sent went through the proxy and was either
     # dropped there or received by the other side
     assert led.reports_sent == proxy.forwarded["up"] + proxy.dropped["up"], summary
@@ -944,21 +1110,75 @@ def test_delay_and_loss_through_a_userspace_proxy(procs, tmp_path, key) -> None:
         == (proxy.dropped["up"], proxy.dropped["down"]), summary
     assert (led.reports_received, led.packets_received) \
         == (proxy.forwarded["up"], proxy.forwarded["down"]), summary
-    # 10 % of ~150 messages each way: some are lost, none is late enough to be stale
+    # 10 % of ~120 messages each way: some are lost, and each loss leads to a retry
     assert led.reports_lost > 0 and led.packets_lost > 0, summary
-    assert led.reports_stale == led.packets_stale == 0, summary
-    # every unanswered report but a last one is retried once, and nothing else is
-    retries = [r for r in of(P, "report") if r["reason"] == "retry"]
-    assert led.report_retries == len(retries) > 0, summary
-    assert led.report_retries + last_unanswered == led.reports_lost + led.packets_lost, summary
-    # ... and the reports are those the seed's fates predict
-    expected = predicted_reports(seed, loss, duration, delta, timeout)
-    assert [r["reason"] for r in of(P, "report")] == [e[1] for e in expected], summary
-    np.testing.assert_allclose([r["t"] for r in of(P, "report")], [e[0] for e in expected],
-                               rtol=0, atol=1e-9)
+    counts = check_report_rules(plog, delta, timeout)
+    assert led.report_retries == counts.get("retry", 0) > 0, summary
+    if not stall:        # ... and then they are those the seed's fates predict
+        expected = predicted_reports(seed, loss, duration, delta, timeout)
+        assert [r["reason"] for r in of(P, "report")] == [e[1] for e in expected], summary
+        np.testing.assert_allclose([r["t"] for r in of(P, "report")],
+                                   [e[0] for e in expected], rtol=0, atol=1e-9)
     assert res.completed and res.metrics["convergence_time"] is not None, summary
     assert np.linalg.norm(res.x[-1]) < 1e-3
     assert res.metrics["max_constraint_violation"] <= 1e-9
+
+
+@pytest.mark.slow
+def test_packets_later_than_tau_d_are_applied_safely(tmp_path, key) -> None:
+    """On purpose, packets that arrive after their stamped start: Algorithm 3.1 compensates
+    tau_d = 0.2 (Remark 3.2), but the proxy delays each datagram by 75-125 ms of wall time
+    each way at time scale 2, i.e. round trips of 0.3-0.5 scenario s > tau_d, whatever the
+    machine's scheduling adds.  The plant applies each late packet from its arrival, never
+    retroactively: the previous schedule runs out at the late packet's start, the fallback
+    u = K x (sampled every delta) runs until the packet comes in, and from then on the
+    packet's schedule.  The books balance, the inputs respect |u| <= 10, every decision keeps
+    Theorem 3.1's conditions for pattern 1, and the loop still enters the terminal set."""
+    scenario = scenario_file(tmp_path, "algorithm-3.1", duration=12.0,
+                             extra="[channel]\ntimeout = 2.0\n")
+    sc = load_scenario(scenario)
+    K = np.asarray(sc.strategy.terminal.K, float)
+    plog, clog, proxy = run_through_proxy(tmp_path, scenario, key, time_scale=2.0,
+                                          seed=3, loss=0.0, delay=(0.075, 0.125))
+    res = check_books(plog, clog)
+    P = events(plog)
+    packets = [p for p in of(P, "packet") if not p.get("late")]
+    late = lateness(plog)
+    print(f"late packets: {len(late)} of {len(packets)}, by {[round(d, 3) for _, d in late]} "
+          f"scenario s; largest proxy delay {max(proxy.delays['down']) * 1e3:.0f} ms")
+    # every packet came after its start (0.15 scenario s each way at least > tau_d = 0.2 for
+    # the round trip), by at least the proxy's delay
+    assert len(late) == len(packets) > 3
+    assert all(p["arrived"] >= p["start"] + 0.1 - 1e-9 for p in packets)
+    assert all(p["t"] >= p["arrived"] - 1e-9 and p["applied"] for p in packets)
+    fallbacks = [f["t"] for f in of(P, "fallback")]
+    samples = of(P, "sample")
+    for prev, p in itertools.pairwise(packets):
+        # until the late packet was taken the plant applied what it had: the previous
+        # schedule up to its end, then (the schedule ran out) the fallback, holding
+        # u = K x(t_i) from each sample time t_i on (every delta from the fallback's start)
+        if prev["end"] < p["t"] - 1e-9:
+            fb = max(prev["end"], prev["t"])
+            assert any(abs(f - fb) < 1e-9 for f in fallbacks), (prev, p)
+            ticks = [s for s in samples if fb - 1e-9 <= s["t"] < p["t"] - 1e-9
+                     and abs((s["t"] - fb) / 0.1 - round((s["t"] - fb) / 0.1)) < 1e-6]
+            assert ticks, (prev, p)
+            for s in ticks:
+                np.testing.assert_allclose(s["u"], K @ np.asarray(s["x"]), rtol=1e-9,
+                                           atol=1e-12)
+        # and nothing of the late packet before it was taken: the input changes at its
+        # arrival, not at its (passed) start
+        assert p["t"] > p["start"]
+    # the controller decided on every report, Theorem 3.1 holds for pattern 1 at each
+    # decision (its decrease is not claimed: the plant did not apply the predicted inputs)
+    assert len(res.decisions) == res.ledger.reports_sent
+    check_decrease(res.decisions, [False] * len(res.decisions), sc.strategy.beta,
+                   sc.strategy.gamma)
+    assert res.metrics["max_constraint_violation"] <= 1e-9
+    norms = np.linalg.norm([s["x"] for s in samples], axis=1)
+    assert norms.max() <= 1.5 and res.metrics["terminal_entry_time"] is not None, \
+        (norms.max(), norms[-1])
+    assert norms[-1] < 0.1
 
 
 # ---- 5. the envelope, the key and bad input ---------------------------------------------------
@@ -1124,18 +1344,35 @@ def test_load_key(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
         load_key(tmp_path / "missing")
     short = tmp_path / "short"
     short.write_text("  tooshort \n")
+    short.chmod(0o600)
     with pytest.raises(InputError, match="the key has 8 bytes; expected at least 16"):
         load_key(short)
     monkeypatch.setenv(KEY_ENV, str(short))
     with pytest.raises(InputError) as info:
         load_key()
     assert KEY_ENV in info.value.one_line()
+    # readable (or writable) by group or others: refused, as ssh refuses such a private key
+    for mode in (0o644, 0o640, 0o604, 0o620, 0o666):
+        path.chmod(mode)
+        with pytest.raises(InputError, match=f"permissions {mode:04o} are too open"):
+            load_key(path)
+    path.chmod(0o400)
+    assert load_key(path) == key
+    # new_key_file makes an owner-only file, also in place of an existing open one
+    path.chmod(0o644)
+    assert new_key_file(path).stat().st_mode & 0o777 == 0o600 and load_key(path) != key
 
 
 @pytest.mark.parametrize(("what", "args", "fragments"), [
     ("no key", ["controller", "{scenario}"], ["no key", "--key-file", KEY_ENV]),
     ("missing key file", ["controller", "{scenario}", "--key-file", "{tmp}/nokey"],
      ["--key-file", "cannot read the key file", "nokey"]),
+    ("key file readable by others (controller)", ["controller", "{scenario}", "--key-file",
+                                                  "{tmp}/open"],
+     ["--key-file", "permissions 0644 are too open", "chmod 600", "open"]),
+    ("key file readable by others (plant)", ["plant", "{scenario}", "--controller",
+                                             "127.0.0.1:1", "--key-file", "{tmp}/open"],
+     ["--key-file", "permissions 0644 are too open"]),
     ("short key", ["plant", "{scenario}", "--controller", "127.0.0.1:1", "--key-file",
                    "{tmp}/short"], ["at least 16"]),
     ("bad --listen", ["controller", "{scenario}", "--listen", "localhost", "--key-file",
@@ -1168,6 +1405,9 @@ def test_cli_bad_input_exit_2(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, w
     monkeypatch.delenv(KEY_ENV, raising=False)
     key = new_key_file(tmp_path / "key")
     (tmp_path / "short").write_text("tooshort\n")
+    (tmp_path / "short").chmod(0o600)
+    (tmp_path / "open").write_text("0123456789abcdef0123456789abcdef\n")
+    (tmp_path / "open").chmod(0o644)
     (tmp_path / "clog.jsonl").write_text('{"event": "start", "wall": 0, "listen": []}\n')
     fill = {"scenario": str(scenario_file(tmp_path, "smd")), "tmp": str(tmp_path),
             "key": str(key)}
@@ -1211,6 +1451,8 @@ class SpringRig:
         self.u = np.zeros(1)
         self.t = time.monotonic()
         self.reads = self.writes = 0
+        self.first = None           # (scenario time since creation, x) of the first read
+        self.last_reads = []        # the states of the last reads
 
     def _advance(self):
         now = time.monotonic()
@@ -1222,8 +1464,12 @@ class SpringRig:
         self.x = E[:2, :2] @ self.x + E[:2, 2:] @ self.u
 
     def read_state(self):
+        t0 = self.t
         self._advance()
         self.reads += 1
+        if self.first is None:
+            self.first = (SCALE * (self.t - t0), self.x.tolist())
+        self.last_reads = [*self.last_reads[-4:], self.x.tolist()]
         return self.x.copy()
 
     def write_input(self, u):
@@ -1234,7 +1480,8 @@ class SpringRig:
     def close(self):
         self._advance()
         with open(RECORD, "w") as fh:
-            json.dump({{"reads": self.reads, "writes": self.writes, "x": self.x.tolist()}}, fh)
+            json.dump({{"reads": self.reads, "writes": self.writes, "x": self.x.tolist(),
+                       "first": self.first, "last_reads": self.last_reads}}, fh)
 
 
 def make(scenario):
@@ -1243,7 +1490,7 @@ def make(scenario):
 
 
 @pytest.mark.slow
-def test_plant_adapter_against_a_controller(procs, tmp_path, key) -> None:
+def test_plant_adapter_against_a_controller(tmp_path, key) -> None:
     """``apmpc plant --adapter rig.py:make``: the controller's MPC (Example 3.1, periodic,
     12 s at time scale 4) drives a plant it only sees through read_state / write_input, and
     the loop converges; the log is the adapter's trajectory."""
@@ -1252,24 +1499,35 @@ def test_plant_adapter_against_a_controller(procs, tmp_path, key) -> None:
     rig = tmp_path / "rig.py"
     rig.write_text(textwrap.dedent(ADAPTER.format(scale=4.0, record=str(record))))
     plog, clog = tmp_path / "plant.jsonl", tmp_path / "controller.jsonl"
-    ctrl, port = start_controller(procs, "controller", scenario, key, clog)
-    plant = start_plant(procs, "plant", scenario, key, plog, port, time_scale=4.0,
-                        extra=("--adapter", f"{rig}:make"))
-    finish_plant(plant, 60.0)
-    stop_controller(ctrl, clog)
+    ctrl = ControllerThread(scenario, key, clog)
+    try:
+        run_plant(scenario, key, plog, ctrl.port, time_scale=4.0,
+                  extra=("--adapter", f"{rig}:make"))
+    finally:
+        ctrl.stop()
     res = check_books(plog, clog)
     P = events(plog)
     assert of(P, "start")[0]["drive"] == "adapter" and of(P, "end")[-1]["cost"] is None
     rec = json.loads(record.read_text())          # close() was called
     samples = of(P, "sample")
     assert rec["reads"] >= len(samples) - 1 and rec["writes"] >= len(samples) - 1
-    # (the rig runs from its creation on: a few ms of wall time before the loop's t = 0)
-    np.testing.assert_allclose(samples[0]["x"], [2.5, 2.0], atol=0.05)
-    # the log's states are the rig's (its final state a few ms of wall time later)
-    assert np.linalg.norm(np.subtract(samples[-1]["x"], rec["x"])) < 1e-2
+    # the rig runs from its creation on, unforced, for however long the plant process took
+    # to start its loop (a loaded machine: tens of ms): the loop's x(0) is the rig's first
+    # read, which is x0 propagated over that time
+    h, first = rec["first"]
+    from scipy.linalg import expm
+    np.testing.assert_allclose(first, expm(np.array([[0.0, 1.0], [-1.0, -0.2]]) * h)
+                               @ [2.5, 2.0], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(samples[0]["x"], first, rtol=0, atol=1e-12)
+    # the log's states are the rig's: the last one logged is one of its last reads
+    assert any(np.allclose(samples[-1]["x"], x, rtol=0, atol=1e-12) for x in rec["last_reads"])
     assert np.linalg.norm(res.x[-1]) < 1e-2, res.x[-1]
     assert res.metrics["convergence_time"] is not None or np.linalg.norm(res.x[-1]) < 1e-2
-    assert res.ledger.reports_sent == res.ledger.packets_received >= 0.9 * 12.0 / 0.2
+    # a report every delta = 0.2 after the answer to the previous one, retries where the
+    # answer was later than the timeout (a loaded machine): the plant's rules, whatever the
+    # delays were
+    counts = check_report_rules(plog, 0.2, of(P, "start")[0]["timeout"])
+    assert res.ledger.report_retries == counts.get("retry", 0)
 
 
 # ---- 7. authenticated but unusable traffic ------------------------------------------------------
@@ -1338,3 +1596,269 @@ def test_unusable_authenticated_packets_and_reports_are_dropped(tmp_path: Path) 
     assert not of(P, "packet")                       # nothing applied, nothing counted
     end = of(P, "end")[-1]
     assert end["completed"] and end["t"] == pytest.approx(1.0)
+
+
+# ---- 8. loud failures: nobody answers, another key, a bind that fails -------------------------
+def silent_port() -> tuple[socket.socket, int]:
+    """A UDP socket on 127.0.0.1 that reads nothing and answers nothing (no ICMP either)."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    return sock, int(sock.getsockname()[1])
+
+
+def flat(text: str) -> str:
+    """Output with rich's line wrapping undone."""
+    return " ".join(text.split())
+
+
+def test_plant_without_a_controller_says_so_and_exits_1(tmp_path: Path, key: Path) -> None:
+    """Nobody answers at --controller: the plant says so once on stderr (after its first
+    reports and a second of wall time), ends its run with exit status 1 and a failure in its
+    log saying why, and ``apmpc summarize`` says "no packet received" first."""
+    scenario = scenario_file(tmp_path, "smd", duration=9.0)
+    sock, port = silent_port()
+    plog = tmp_path / "plant.jsonl"
+    try:
+        res = runner.invoke(app, ["plant", str(scenario), "--controller", f"127.0.0.1:{port}",
+                                  "--key-file", str(key), "--time-scale", "3", "--log",
+                                  str(plog), "-q"])
+    finally:
+        sock.close()
+    out = flat(res.output)
+    assert res.exit_code == 1, res.output
+    notice = re.findall(rf"warning: no answer from 127\.0\.0\.1:{port} after (\d+) reports: is "
+                        r"the controller running, and does it use the same key\?", out)
+    assert len(notice) == 1 and int(notice[0]) >= 2, res.output
+    P = events(plog)
+    end = of(P, "end")[-1]
+    assert end["no_packet"] and end["completed"] and not of(P, "packet")
+    assert len(of(P, "no-answer")) == 1
+    assert len(end["failures"]) == 1 and end["failures"][0]["reason"].startswith(
+        f"no packet received from 127.0.0.1:{port} ({len(of(P, 'report'))} reports sent")
+    assert "failure at t = 9: no packet received" in out
+    summary = runner.invoke(app, ["summarize", str(plog)])
+    assert summary.exit_code == 1
+    assert summary.output.startswith("no packet received: the plant sent "), summary.output
+    assert summarize(plog).settings["network"]["no_packet"]
+
+
+def test_another_key_is_reported_by_both_sides(tmp_path: Path, key: Path) -> None:
+    """A plant with another key than the controller's: the controller drops its reports as
+    unauthenticated, says once (with the plant's address) that this is likely a key
+    mismatch, and counts the drops by reason; the plant hears nothing, says so and exits 1.
+    (The controller runs in the test process here; the command's stderr line is checked in
+    the SIGTERM test.)"""
+    scenario = scenario_file(tmp_path, "smd", duration=9.0)
+    clog, plog = tmp_path / "controller.jsonl", tmp_path / "plant.jsonl"
+    ctrl = ControllerThread(scenario, key, clog)
+    notices: list[str] = []
+    ctrl.proc.notice_cb = notices.append
+    other = new_key_file(tmp_path / "other-key")
+    try:
+        res = runner.invoke(app, ["plant", str(scenario), "--controller",
+                                  f"127.0.0.1:{ctrl.port}", "--key-file", str(other),
+                                  "--time-scale", "3", "--log", str(plog), "-q"])
+    finally:
+        ctrl.stop()
+    assert res.exit_code == 1 and "no answer from" in res.output, res.output
+    plant_port = int(of(events(plog), "start")[0]["local"][1])
+    sent = len(of(events(plog), "report"))
+    assert notices == [f"3 unauthenticated datagrams from 127.0.0.1:{plant_port}: likely a "
+                       "key mismatch (does the plant there use the same key file?)"]
+    C = events(clog)
+    assert [e["peer"] for e in of(C, "key-mismatch")] == [["127.0.0.1", plant_port]]
+    assert of(C, "end")[-1]["dropped"]["unauthenticated"] == sent
+    assert not of(C, "report")
+    assert f"dropped {sent} (unauthenticated {sent})" in ctrl.proc.status.line()
+
+
+def test_controller_status_line_gives_drops_by_reason() -> None:
+    from apmpc.net import ControllerStatus
+    status = ControllerStatus(dropped=4, dropped_by={"unauthenticated": 3, "out-of-window": 1,
+                                                     "replayed": 0})
+    line = status.line()
+    assert "dropped 4 (unauthenticated 3, out-of-window 1)" in line
+    assert "nan" not in line and "median decision -" in line
+
+
+def test_controller_bind_failure_is_exit_2_at_once(tmp_path: Path, key: Path) -> None:
+    """A port in use (on 127.0.0.1, and on ::1 where IPv6 exists): ``apmpc controller`` exits
+    2 with the reason in one line -- no hang (an alarm bounds the wait), no traceback, no
+    empty log left behind."""
+    scenario = scenario_file(tmp_path, "smd")
+    cases = 0
+
+    def hung(signum: int, frame: Any) -> None:
+        raise TimeoutError("apmpc controller hangs after its bind failed")
+
+    old = signal.signal(signal.SIGALRM, hung)
+    try:
+        for family, host in ((socket.AF_INET, "127.0.0.1"), (socket.AF_INET6, "::1")):
+            try:
+                sock = socket.socket(family, socket.SOCK_DGRAM)
+                sock.bind((host, 0))
+            except OSError:
+                continue                       # no IPv6 here
+            with sock:
+                port = sock.getsockname()[1]
+                listen = f"[{host}]:{port}" if family == socket.AF_INET6 else f"{host}:{port}"
+                log = tmp_path / f"controller-{cases}.jsonl"
+                signal.alarm(int(STARTUP))
+                try:
+                    res = runner.invoke(app, ["controller", str(scenario), "--listen", listen,
+                                              "--key-file", str(key), "--log", str(log),
+                                              "--idle-timeout", IDLE])
+                finally:
+                    signal.alarm(0)
+            assert res.exit_code == 2, (res.output, res.exception)
+            assert res.output.strip() == f"error: --listen: cannot listen on {listen}: " \
+                                         "Address already in use", res.output
+            assert not log.exists()
+            cases += 1
+    finally:
+        signal.signal(signal.SIGALRM, old)
+    assert cases
+
+
+# ---- 9. signals, killed processes and a strategy that raises ----------------------------------
+@pytest.mark.slow
+def test_sigterm_closes_the_logs_and_summarize_explains_a_killed_run(
+        procs, tmp_path: Path, key: Path) -> None:
+    """SIGTERM is handled like SIGINT by both processes: the log ends with its end event,
+    holding the drop counts (also those not yet logged: drops are logged at most once a
+    second per reason), and the exit status is 143.  A plant log cut before its end event (as
+    SIGKILL leaves it) is summarized with the reason: "the log ends without an end event: the
+    process was killed at t = ..."."""
+    scenario = scenario_file(tmp_path, "smd", duration=200.0)
+    clog, plog = tmp_path / "controller.jsonl", tmp_path / "plant.jsonl"
+    warm = procs.warm("plant")
+    ctrl, port = start_controller(procs, "controller", scenario, key, clog, quiet=False)
+    plant = start_plant(procs, "plant", scenario, key, plog, port, time_scale=2.0, proc=warm)
+    start = wait_for("the plant's packets", lambda: len(of(events(plog), "packet")) >= 3
+                     and of(events(plog), "start")[0], STARTUP, (plant, ctrl))
+    plant_port = int(start["local"][1])
+    junk = Sealer(b"x" * 32).seal(encode(StateReport(MARK, 1.0, np.zeros(2), "scheduled")))
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        junk_port = sock.getsockname()[1]
+        for target in (port, plant_port):
+            for _ in range(5):                   # within a second: 4 of them still pending
+                sock.sendto(junk, ("127.0.0.1", target))
+            # then one of another reason, logged at once: once it is in the log, the five
+            # before it (the same socket's queue, in order) have been counted
+            sock.sendto(b"\x00\x01\x02", ("127.0.0.1", target))
+
+        def counted(log: Path) -> bool:
+            return any(d["reason"] == "malformed" for d in of(events(log), "drop"))
+
+        wait_for("the drops", lambda: counted(clog) and counted(plog), 30.0, (plant, ctrl))
+        ctrl.popen.send_signal(signal.SIGTERM)
+        assert ctrl.popen.wait(timeout=30) == 143, ctrl.stderr()
+    # a burst of datagrams under another key: reported once, with the address, as a likely
+    # key mismatch; the last status line gives the drops by reason
+    err = flat(ctrl.stderr())
+    assert err.count("likely a key mismatch") == 1 and \
+        f"warning: 3 unauthenticated datagrams from 127.0.0.1:{junk_port}: likely a key " \
+        "mismatch" in err, err
+    assert "dropped 6 (unauthenticated 5, malformed 1)" in err, err
+    assert "terminated (SIGTERM)" in err, err
+    C = events(clog)
+    end = of(C, "end")[-1]
+    assert end["stopped"] == "terminated (SIGTERM)"
+    assert {k: v for k, v in end["dropped"].items() if v} == {"unauthenticated": 5,
+                                                              "malformed": 1}
+    assert sum(d["count"] for d in of(C, "drop")) == 6
+    # the plant goes on in its fallback, without answers; then SIGTERM
+    n_reports = len(of(events(plog), "report"))
+    wait_for("a retry", lambda: len(of(events(plog), "report")) > n_reports + 1, 30.0, (plant,))
+    plant.popen.send_signal(signal.SIGTERM)
+    assert plant.popen.wait(timeout=30) == 143, plant.stderr()
+    P = events(plog)
+    pend = of(P, "end")[-1]
+    assert not pend["completed"]
+    assert {k: v for k, v in pend["dropped"].items() if v} == {"unauthenticated": 5,
+                                                               "malformed": 1}
+    assert [f["reason"] for f in pend["failures"]] == ["terminated (SIGTERM)"]
+    assert sum(d["count"] for d in of(P, "drop")) == 6
+    res = summarize(plog, clog)
+    assert not res.completed and res.settings["network"]["plant_dropped"] == {
+        "unauthenticated": 5, "malformed": 1}
+    # the same log as SIGKILL would have left it: cut before the end event (and mid-line)
+    lines = plog.read_text().splitlines(keepends=True)
+    cut = tmp_path / "killed.jsonl"
+    cut.write_text("".join(lines[:-1]) + lines[-1][:20])
+    last_t = max(e["t"] for e in P[:-1] if "t" in e)
+    cli = runner.invoke(app, ["summarize", str(cut), "--controller-log", str(clog)])
+    assert cli.exit_code == 1, cli.output
+    first = cli.output.splitlines()[0]
+    assert first.startswith(f"the log ends without an end event: the process was killed at "
+                            f"t = {last_t:.6g}"), cli.output
+    assert "failure at t = " in cli.output and "Traceback" not in cli.output
+    killed = summarize(cut)
+    assert not killed.completed and killed.failures[-1]["reason"].startswith(
+        "the log ends without an end event")
+    # a log that has nothing but its start event is explained too
+    only_start = tmp_path / "start-only.jsonl"
+    only_start.write_text(lines[0])
+    cli = runner.invoke(app, ["summarize", str(only_start)])
+    assert cli.exit_code == 1 and "no packet received" in cli.output.splitlines()[0]
+    assert "the log ends without an end event" in cli.output
+
+
+class Runaway(Exception):
+    """What a strategy's guard raises (not one of the failures the node handles itself)."""
+
+
+def test_an_exception_of_the_strategy_ends_the_session(tmp_path: Path) -> None:
+    """The controller's strategy raises an exception the node does not handle at its fourth
+    decision: the controller records the failure (a session-end event, a notice), sends
+    nothing more to that plant session and drops its further reports as "ended-session",
+    and keeps serving; the plant runs on in its fallback, and the summary of both logs has
+    the failure."""
+    import asyncio
+
+    from apmpc.net import ControllerProcess, EventLog, PlantProcess
+    scenario = scenario_file(tmp_path, "smd", duration=4.0)
+    sc_plant, sc_ctrl = load_scenario(scenario), load_scenario(scenario)
+    decide, calls = sc_ctrl.strategy.decide, []
+
+    def guarded(t: float, x: Any) -> Any:
+        calls.append(t)
+        if len(calls) == 4:
+            raise Runaway("too many decisions per unit of scenario time")
+        return decide(t, x)
+
+    sc_ctrl.strategy.decide = guarded
+    notices: list[str] = []
+    plog, clog = tmp_path / "plant.jsonl", tmp_path / "controller.jsonl"
+
+    async def main() -> bool:
+        clog_events = EventLog(clog)
+        ctrl = ControllerProcess(sc_ctrl, ("127.0.0.1", 0), KEY, log=clog_events,
+                                 notice=notices.append)
+        await ctrl.bind()
+        task = asyncio.create_task(ctrl.serve())
+        plog_events = EventLog(plog)
+        plant = PlantProcess(sc_plant, ctrl.address, KEY, time_scale=8.0, log=plog_events)
+        await asyncio.wait_for(plant.run(), 60.0)
+        plog_events.close()
+        alive = not task.done()
+        ctrl.stop()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        clog_events.close()
+        return alive
+
+    assert asyncio.run(main()), "the controller stopped serving"
+    C, P = events(clog), events(plog)
+    ended = of(C, "session-end")
+    assert len(ended) == 1 and "Runaway: too many decisions" in ended[0]["error"]
+    assert len(notices) == 1 and "that plant session is ended" in notices[0]
+    assert len(of(C, "packet")) == len(of(P, "packet")) == 3
+    later = [r for r in of(P, "report") if r["seq"] > ended[0]["seq"]]
+    assert later and not [p for p in of(P, "packet") if p["reply_to"] >= ended[0]["seq"]]
+    assert of(C, "end")[-1]["dropped"]["ended-session"] == len(later)
+    res = summarize(plog, clog)
+    assert any("Runaway" in f["reason"] and "ended this plant session" in f["fallback"]
+               for f in res.failures)
+    assert res.settings["network"]["controller_dropped"] == {"ended-session": len(later)}

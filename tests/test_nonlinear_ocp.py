@@ -227,3 +227,32 @@ def test_horizon_passed_to_solve_is_a_parameter(unicycle_ocp: ContinuousOCP) -> 
     ref = other.solve(x0)
     assert sol.cost == pytest.approx(ref.cost, rel=1e-8)
     assert np.max(np.linalg.norm(np.diff(sol.u, axis=0), axis=1)) <= 1.5 * 5.0 / 60 * (1 + 1e-6)
+
+
+def test_slope_bound_per_input() -> None:
+    """du_max = [K_1, K_2] bounds each input's slope (|du_i/dt| <= K_i, active for omega),
+    the structured derivatives agree with CasADi's AD, a warm start keeps the bound, and
+    K_u = ||(K_1, K_2)||_2 bounds the 2-norm used by (4.22)."""
+    c = Constraints(3, 2, u_min=[-2, -1], u_max=[2, 1], du_max=[1.5, 0.3])
+    assert c.du_max == pytest.approx(np.hypot(1.5, 0.3))
+    assert c.as_dict()["du_max"] == [1.5, 0.3]
+    kw = dict(horizon=6.0, intervals=60, constraints=c, terminal_level=0.4,
+              parametrization="linear")
+    ocp = ContinuousOCP(unicycle(), np.eye(3), np.eye(2), np.eye(3), **kw)
+    x0 = np.array([-3.0, -1.5, 1.0])
+    sol = ocp.solve(x0)
+    slopes = np.abs(np.diff(sol.u, axis=0)) / 0.1
+    assert np.all(slopes <= np.array([1.5, 0.3]) * (1 + 1e-5))
+    assert slopes[:, 1].max() == pytest.approx(0.3, rel=1e-4)       # the bound is active
+    ad = ContinuousOCP(unicycle(), np.eye(3), np.eye(2), np.eye(3), derivatives="ad", **kw)
+    assert ad.solve(x0).cost == pytest.approx(sol.cost, rel=1e-7)
+    ocp.warm_start(sol, 0.25)
+    again = ocp.solve(sol.state_at(0.25))
+    assert np.all(np.abs(np.diff(again.u, axis=0)) / 0.1 <= np.array([1.5, 0.3]) * (1 + 1e-5))
+
+
+def test_slope_bound_per_input_is_validated() -> None:
+    from apmpc.errors import InputError
+    for bad in ([1.0, 2.0, 3.0], [1.0, 0.0], [1.0, float("inf")]):
+        with pytest.raises(InputError, match="du_max"):
+            Constraints(3, 2, du_max=bad)

@@ -6,6 +6,7 @@ scenario loading adds the file and the TOML section.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -20,12 +21,47 @@ def _describe_shape(a: np.ndarray) -> str:
     return "x".join(str(s) for s in a.shape) if a.ndim else "a scalar"
 
 
-def as_float_array(value: ArrayLike, key: str) -> Array:
-    """Convert to a float array, refusing text, ragged lists, NaN and inf."""
+def _numeric_array(value: ArrayLike, key: str) -> np.ndarray:
+    """``value`` as an array of real numbers: text (even numeric text), booleans, tables and
+    ragged lists are refused; float conversion happens here only."""
+    if isinstance(value, str | bytes | dict | bool | np.bool_):
+        raise InputError(f"expected numbers, got {_short(value)}", key=key)
+    if isinstance(value, list | tuple):       # numpy would turn True into 1.0 silently
+        stack: list[object] = [value]
+        while stack:
+            item = stack.pop()
+            if isinstance(item, list | tuple):
+                stack.extend(item)
+            elif isinstance(item, bool | np.bool_ | str | bytes | dict) or item is None:
+                raise InputError(f"expected numbers, got {_short(value)}", key=key)
     try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"expected numbers, got {value!r}", key=key) from None
+        raw = np.asarray(value)
+    except (TypeError, ValueError, OverflowError, RecursionError):
+        raise InputError(f"expected numbers (a number, a list or a list of equally long "
+                         f"rows), got {_short(value)}", key=key) from None
+    if raw.dtype.kind == "O":
+        flat = raw.reshape(-1)
+        if not all(isinstance(v, int | float | np.integer | np.floating)
+                   and not isinstance(v, bool) for v in flat):
+            raise InputError(f"expected numbers (a number, a list or a list of equally long "
+                             f"rows), got {_short(value)}", key=key)
+    elif raw.dtype.kind not in "iuf":
+        raise InputError(f"expected numbers, got {_short(value)}", key=key)
+    try:
+        return raw.astype(float)
+    except (TypeError, ValueError, OverflowError):
+        raise InputError(f"expected numbers representable as floats, got {_short(value)}",
+                         key=key) from None
+
+
+def _short(value: object, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def as_float_array(value: ArrayLike, key: str) -> Array:
+    """Convert to a float array, refusing text, booleans, ragged lists, NaN and inf."""
+    arr = _numeric_array(value, key)
     if not np.all(np.isfinite(arr)):
         raise InputError("contains NaN or inf; every entry must be a finite number", key=key)
     return arr
@@ -63,15 +99,15 @@ def as_vector(value: ArrayLike, key: str, size: int | None = None) -> Array:
 
 def as_bound_vector(value: ArrayLike, key: str, size: int) -> Array:
     """Like :func:`as_vector` but infinite entries are allowed (an absent bound)."""
-    try:
-        arr = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
-        raise InputError(f"expected numbers, got {value!r}", key=key) from None
+    arr = _numeric_array(value, key)
     if np.any(np.isnan(arr)):
         raise InputError("contains NaN", key=key)
     if arr.ndim == 0:
         arr = np.full(size, float(arr))
-    arr = arr.reshape(-1)
+    arr = arr.reshape(-1) if arr.ndim == 2 and 1 in arr.shape else arr
+    if arr.ndim != 1:
+        raise InputError(f"expected a vector, got an array of shape {_describe_shape(arr)}",
+                         key=key)
     if arr.size != size:
         raise InputError(f"expected {size} entries, got {arr.size}", key=key)
     return arr
@@ -79,11 +115,7 @@ def as_bound_vector(value: ArrayLike, key: str, size: int) -> Array:
 
 def positive_scalar(value: object, key: str, *, allow_zero: bool = False) -> float:
     """A finite number > 0 (or >= 0)."""
-    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
-        raise InputError(f"expected a number, got {value!r}", key=key)
-    v = float(value)
-    if not np.isfinite(v):
-        raise InputError("must be finite", key=key)
+    v = finite_number(value, key)
     if v < 0 or (v == 0 and not allow_zero):
         raise InputError(f"expected a number {'>=' if allow_zero else '>'} 0, got {v:g}", key=key)
     return v
@@ -92,8 +124,11 @@ def positive_scalar(value: object, key: str, *, allow_zero: bool = False) -> flo
 def in_interval(value: object, key: str, low: float, high: float, *, closed: str = "[]") -> float:
     """A finite number in an interval; ``closed`` is one of "[]", "[)", "(]", "()"."""
     if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
-        raise InputError(f"expected a number, got {value!r}", key=key)
-    v = float(value)
+        raise InputError(f"expected a number, got {_short(value)}", key=key)
+    try:
+        v = float(value)
+    except OverflowError:
+        v = math.inf
     lo_ok = v >= low if closed[0] == "[" else v > low
     hi_ok = v <= high if closed[1] == "]" else v < high
     if not (np.isfinite(v) and lo_ok and hi_ok):
@@ -108,7 +143,7 @@ def positive_int(value: object, key: str, *, minimum: int = 1) -> int:
         if isinstance(value, float) and value.is_integer():
             value = int(value)
         else:
-            raise InputError(f"expected an integer, got {value!r}", key=key)
+            raise InputError(f"expected an integer, got {_short(value)}", key=key)
     if value < minimum:
         raise InputError(f"expected an integer >= {minimum}, got {value}", key=key)
     return int(value)
@@ -142,6 +177,46 @@ def symmetric_psd(value: ArrayLike, key: str, n: int, *, definite: bool) -> Arra
 def choice(value: object, key: str, options: Sequence[str]) -> str:
     """One of a list of names."""
     if not isinstance(value, str) or value not in options:
-        raise InputError(f"expected one of {', '.join(repr(o) for o in options)}, got {value!r}",
-                         key=key)
+        raise InputError(f"expected one of {', '.join(repr(o) for o in options)}, got "
+                         f"{_short(value)}", key=key)
     return value
+
+
+def seed(value: object, key: str) -> int:
+    """A random seed: an integer in [0, 2**63)."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise InputError(f"expected a non-negative integer seed, got {_short(value)}", key=key)
+    if not 0 <= int(value) < 2**63:
+        raise InputError(f"expected a non-negative integer seed below 2**63, got {value}",
+                         key=key)
+    return int(value)
+
+
+def boolean(value: object, key: str) -> bool:
+    """true or false (no other value stands for one)."""
+    if not isinstance(value, bool | np.bool_):
+        raise InputError(f"expected true or false, got {_short(value)}", key=key)
+    return bool(value)
+
+
+def names(value: object, key: str, size: int) -> list[str]:
+    """A list of ``size`` labels (strings)."""
+    if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
+        raise InputError(f"expected a list of {size} strings, got {_short(value)}", key=key)
+    if len(value) != size:
+        raise InputError(f"expected {size} names, got {len(value)}", key=key)
+    return list(value)
+
+
+def finite_number(value: object, key: str) -> float:
+    """A finite real number (not a boolean, not text)."""
+    if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):
+        raise InputError(f"expected a number, got {_short(value)}", key=key)
+    try:
+        v = float(value)
+    except OverflowError:
+        raise InputError(f"expected a number representable as a float, got {value}",
+                         key=key) from None
+    if not math.isfinite(v):
+        raise InputError("must be finite", key=key)
+    return v

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ._validation import in_interval, positive_scalar
+from ._validation import seed as seed_value
 from .errors import InputError
 
 
@@ -42,7 +43,7 @@ class Channel:
             lo = hi = positive_scalar(delay, "delay", allow_zero=True)
         self.delay_min, self.delay_max = lo, hi
         self.loss = in_interval(loss, "loss", 0.0, 1.0, closed="[)")
-        self.seed = int(seed)
+        self.seed = seed_value(seed, "seed")
         self._rng = np.random.default_rng(self.seed)
 
     @property

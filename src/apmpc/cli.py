@@ -6,7 +6,7 @@ no traceback); 1 a failure at run time (the results computed so far are still wr
 
 from __future__ import annotations
 
-import json
+import contextlib
 import math
 import os
 import sys
@@ -64,18 +64,114 @@ def _fail_input(exc: InputError) -> None:
     raise typer.Exit(2)
 
 
-def _check_writable(path: Path | None, option: str, directory: bool = False) -> None:
+def _figure_formats() -> dict[str, str]:
+    """The file formats matplotlib can write here (extension -> description)."""
+    from matplotlib.backend_bases import FigureCanvasBase
+    return dict(FigureCanvasBase.get_supported_filetypes())
+
+
+def _check_writable(path: Path | None, option: str, directory: bool = False,
+                    figure: bool | None = None) -> None:
+    """Refuse an output path before any computation: it must be creatable or writable (tried
+    for real: a file is opened for appending, or created and removed again; a directory is
+    created and takes a temporary file) and, for a figure (``--plot``), end in an extension
+    matplotlib writes."""
     if path is None:
         return
-    target = path if directory else path.parent
+    text = str(path)
+    if text in ("", "."):
+        raise InputError("expected a file name, got an empty path", key=option)
     if directory:
-        try:
-            target.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise InputError(f"cannot create directory {str(path)!r}: {exc.strerror}",
-                             key=option) from None
-    elif not target.exists() or not target.is_dir():
-        raise InputError(f"directory {str(target)!r} does not exist", key=option)
+        _check_directory(path, option)
+        return
+    if figure if figure is not None else option == "--plot":
+        formats = _figure_formats()
+        ext = path.suffix.lower().lstrip(".")
+        if ext not in formats:
+            raise InputError(f"cannot tell the figure format of {text!r}: expected a file name "
+                             f"ending in one of {', '.join('.' + f for f in sorted(formats))}",
+                             key=option)
+    if path.is_dir():
+        raise InputError(f"{text!r} is a directory; expected a file name", key=option)
+    parent = path.parent
+    if not parent.is_dir():
+        raise InputError(f"directory {str(parent)!r} does not exist", key=option)
+    existed = path.exists()
+    try:
+        if existed:
+            with open(path, "a", encoding="utf-8"):
+                pass
+        else:
+            with open(path, "x", encoding="utf-8"):
+                pass
+    except OSError as exc:
+        raise InputError(f"cannot write {text!r}: {exc.strerror or exc}", key=option) from None
+    finally:
+        if not existed:
+            with contextlib.suppress(OSError):
+                path.unlink()
+
+
+def _check_directory(path: Path, option: str) -> None:
+    import tempfile
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{str(path)!r} exists and is not a directory", key=option)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=path):
+            pass
+    except OSError as exc:
+        raise InputError(f"cannot write into directory {str(path)!r}: "
+                         f"{exc.strerror or exc}", key=option) from None
+
+
+class _Interrupts:
+    """SIGINT and SIGTERM while a command computes: the first one raises ``exc`` in the main
+    thread (KeyboardInterrupt: a run stops and keeps its partial result; StopRequested: a
+    reproduction stops at once) and is remembered in ``signum``; the previous handlers are
+    restored at the end."""
+
+    def __init__(self, exc: type[KeyboardInterrupt] = KeyboardInterrupt):
+        self.exc = exc
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        from .errors import StopRequested, request_stop
+        self.signum = signum
+        if issubclass(self.exc, StopRequested):
+            request_stop()
+        raise self.exc()
+
+    def __enter__(self) -> _Interrupts:
+        import signal
+        import threading
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                with contextlib.suppress(ValueError, OSError):
+                    self._old[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        import signal
+
+        from .errors import clear_stop
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
+        clear_stop()
+
+    @property
+    def interrupted(self) -> bool:
+        return self.signum is not None
+
+
+def _exit_interrupted(what: str, signals: _Interrupts) -> None:
+    """One line, then exit 128 + the signal's number (130 for Ctrl-C, 143 for SIGTERM)."""
+    import signal
+    signum = signals.signum if signals.signum is not None else int(signal.SIGINT)
+    err.print(f"interrupted: {what}", markup=False, highlight=False, soft_wrap=True)
+    raise typer.Exit(128 + signum)
 
 
 def _fmt(v: Any) -> str:
@@ -124,38 +220,81 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
                                             "bar.")] = False) -> None:
     """Run one closed-loop simulation and print its metrics."""
     from .scenario import load_scenario
-    try:
-        _check_writable(json_out, "--json")
-        _check_writable(plot, "--plot")
-        t_load = time.perf_counter()
-
-        def offline(msg: str) -> None:
-            if not quiet and time.perf_counter() - t_load > 1.0:
-                err.print(f"  {msg}", markup=False)
-
-        sc = load_scenario(scenario, progress=offline)
-        progress = _LazyProgress(f"{sc.name} ({sc.strategy.name})", enabled=not quiet)
+    with _Interrupts() as signals:
         try:
-            result = sc.run(progress=progress)
-        finally:
-            progress.close()
-    except InputError as exc:
-        _fail_input(exc)
-        return
-    _write_result(result, json_out, plot, sc.model)
+            try:
+                _check_writable(json_out, "--json")
+                _check_writable(plot, "--plot")
+                if json_out is not None and plot is not None and \
+                        json_out.resolve() == plot.resolve():
+                    raise InputError("--json and --plot name the same file", key="--plot")
+                t_load = time.perf_counter()
+
+                def offline(msg: str) -> None:   # progress of long set computations, for
+                    # a person at a terminal (never mixed into a piped error message)
+                    if not quiet and err.is_terminal and time.perf_counter() - t_load > 1.0:
+                        err.print(f"  {msg}", markup=False)
+
+                sc = load_scenario(scenario, progress=offline)
+                progress = _LazyProgress(f"{sc.name} ({sc.strategy.name})", enabled=not quiet)
+                try:
+                    result = sc.run(progress=progress)
+                finally:
+                    progress.close()
+            except InputError as exc:
+                _fail_input(exc)
+                return
+        except KeyboardInterrupt:
+            _exit_interrupted("stopped before the run started; nothing written", signals)
+            return
+        try:
+            if signals.interrupted or (not result.completed and any(
+                    "KeyboardInterrupt" in str(f.get("reason")) for f in result.failures)):
+                _write_result(result, json_out, None, sc.model)
+                _OUTPUT_FAILED.clear()
+                t_end = float(result.t[-1]) if len(result.t) else 0.0
+                _exit_interrupted(f"the run stopped at t = {t_end:.4g} of {sc.duration:g}"
+                                  + (f"; the partial result (completed = false) is in "
+                                     f"{json_out}" if json_out is not None
+                                     else "; nothing written"), signals)
+            _write_result(result, json_out, plot, sc.model)
+        except KeyboardInterrupt:      # a second signal while writing: files are whole or absent
+            _OUTPUT_FAILED.clear()
+            _exit_interrupted("while writing the results", signals)
     _print_result(result, f"{sc.name}: {result.strategy}", quiet)
+
+
+_OUTPUT_FAILED: list[str] = []
 
 
 def _write_result(result: Any, json_out: Path | None, plot: Path | None,
                   model: Any = None) -> None:
-    """--json and --plot of a run result."""
+    """--json and --plot of a run result.  The JSON is written first and a failing figure
+    does not lose it; a failing output is reported in one line and makes the command exit 1
+    (in :func:`_print_result`)."""
+    from ._json import write_json
     if json_out is not None:
-        result.to_json(str(json_out))
+        try:
+            write_json(json_out, result.to_dict())
+        except (OSError, TypeError, ValueError) as exc:
+            _output_failed("--json", f"cannot write {str(json_out)!r}: "
+                           f"{getattr(exc, 'strerror', None) or exc}")
     if plot is not None:
         from .plotting import plot_run
         names = {} if model is None else {"state_names": model.state_names,
                                           "input_names": model.input_names}
-        plot_run(result, str(plot), **names)
+        try:
+            plot_run(result, str(plot), **names)
+        except Exception as exc:       # matplotlib: unwritable path, an unplottable run, ...
+            _output_failed("--plot", f"cannot write the figure {str(plot)!r}: "
+                           f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
+                           + ("; the JSON result was written" if json_out is not None
+                              and not _OUTPUT_FAILED else ""))
+
+
+def _output_failed(option: str, message: str) -> None:
+    _OUTPUT_FAILED.append(option)
+    err.print(f"error: {option}: {message}", markup=False, highlight=False, soft_wrap=True)
 
 
 def _print_result(result: Any, title: str, quiet: bool) -> None:
@@ -178,10 +317,14 @@ def _print_result(result: Any, title: str, quiet: bool) -> None:
                   f"{led.packets_received} received ({led.packets_lost} lost, "
                   f"{led.packets_stale} stale), {led.bytes_up + led.bytes_down} bytes",
                   markup=False)
+    for w in result.warnings:
+        err.print(f"warning: {w}", markup=False, highlight=False, soft_wrap=True)
     for f in result.failures:
         err.print(f"failure at t = {f['t']:.4g}: {f['reason']} -> {f['fallback']}",
                   markup=False)
-    if result.failures or not result.completed:
+    output_failed = bool(_OUTPUT_FAILED)
+    _OUTPUT_FAILED.clear()
+    if result.failures or not result.completed or output_failed:
         raise typer.Exit(1)
 
 
@@ -273,6 +416,8 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
                                                         "underlying run result.")] = None) -> None:
     """Reproduce a table or figure of the thesis and print it next to the thesis's values."""
     from . import thesis
+    from ._json import write_json
+    from .errors import StopRequested
     try:
         chosen = thesis.targets() if target == "all" else [thesis.lookup_target(target)]
         _check_writable(json_out, "--json")
@@ -285,26 +430,44 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
                                                                           markup=False))
     collected = []
     failed = False
-    for tg in chosen:
-        t0 = time.perf_counter()
+    current = ""
+    # Ctrl-C / SIGTERM stop the whole reproduction (StopRequested is not caught by simulate
+    # as one run's failure): exit 130 and no --json of an unfinished reproduction
+    with _Interrupts(StopRequested) as signals:
         try:
-            res = tg.run(opts)
-        except InputError as exc:
-            _fail_input(exc)
+            for tg in chosen:
+                current = tg.name
+                t0 = time.perf_counter()
+                try:
+                    res = tg.run(opts)
+                except InputError as exc:
+                    _fail_input(exc)
+                    return
+                res.title = res.title or tg.title
+                res.settings["wall_time_s"] = round(time.perf_counter() - t0, 3)
+                _print_target(res)
+                collected.append(res)
+                if runs is not None:
+                    for label, r in res.runs.items():
+                        safe = "".join(ch if ch.isalnum() or ch in "-._" else "_"
+                                       for ch in label)
+                        write_json(runs / f"{tg.name}-{safe}.json", r.to_dict())
+                failed |= any(r.failures for r in res.runs.values())
+            if json_out is not None:
+                payload: Any = collected[0].to_dict() if len(collected) == 1 else \
+                    {"targets": [r.to_dict() for r in collected]}
+                write_json(json_out, payload, lenient=True)
+        except KeyboardInterrupt:
+            done = ", ".join(r.target for r in collected) or "none"
+            _exit_interrupted(f"reproduction stopped during {current or 'start-up'} "
+                              f"(finished targets: {done}); "
+                              + ("--json not written" if json_out is not None
+                                 else "no result written"), signals)
             return
-        res.title = res.title or tg.title
-        res.settings["wall_time_s"] = round(time.perf_counter() - t0, 3)
-        _print_target(res)
-        collected.append(res)
-        if runs is not None:
-            for label, r in res.runs.items():
-                safe = "".join(ch if ch.isalnum() or ch in "-._" else "_" for ch in label)
-                r.to_json(str(runs / f"{tg.name}-{safe}.json"))
-        failed |= any(r.failures for r in res.runs.values())
-    if json_out is not None:
-        payload: Any = collected[0].to_dict() if len(collected) == 1 else \
-            {"targets": [r.to_dict() for r in collected]}
-        json_out.write_text(json.dumps(payload, indent=1, default=str), encoding="utf-8")
+        except OSError as exc:
+            err.print(f"error: cannot write the results: {exc}", markup=False,
+                      highlight=False, soft_wrap=True)
+            raise typer.Exit(1) from None
     if failed:
         raise typer.Exit(1)
 
@@ -319,20 +482,27 @@ def contractive_set(
         plot: Annotated[Path | None, typer.Option("--plot", help="PNG of the set (2-D "
                                                   "projections for n > 2).")] = None) -> None:
     """Compute (or load from the cache) the lambda-contractive set of a scenario and export it."""
+    from ._json import write_json
+    from .errors import StopRequested
     from .scenario import contractive_set_of
-    try:
-        _check_writable(json_out, "--json")
-        _check_writable(plot, "--plot")
-        bar = _LazyProgress("lambda-contractive set", delay=1.0)
+    with _Interrupts(StopRequested) as signals:
+        try:
+            try:
+                _check_writable(json_out, "--json")
+                _check_writable(plot, "--plot")
+                bar = _LazyProgress("lambda-contractive set", delay=1.0)
 
-        def progress(j: int, facets: int) -> None:
-            if bar.enabled and time.perf_counter() - bar.t0 > 1.0:
-                err.print(f"  iteration {j}: {facets} facets", markup=False)
+                def progress(j: int, facets: int) -> None:
+                    if bar.enabled and time.perf_counter() - bar.t0 > 1.0:
+                        err.print(f"  iteration {j}: {facets} facets", markup=False)
 
-        cs = contractive_set_of(scenario, lam, progress=progress)
-    except InputError as exc:
-        _fail_input(exc)
-        return
+                cs = contractive_set_of(scenario, lam, progress=progress)
+            except InputError as exc:
+                _fail_input(exc)
+                return
+        except KeyboardInterrupt:
+            _exit_interrupted("the set computation stopped; nothing written", signals)
+            return
     table = Table(title=f"lambda-contractive set of {scenario}", header_style="bold")
     table.add_column("")
     table.add_column("value", justify="right")
@@ -343,11 +513,24 @@ def contractive_set(
                      ("from cache", cs.from_cache)):
         table.add_row(escape(key), escape(_fmt(val)))
     out.print(table)
+    failed = False
     if json_out is not None:
-        json_out.write_text(json.dumps(cs.to_dict(), indent=1), encoding="utf-8")
+        try:
+            write_json(json_out, cs.to_dict())
+        except (OSError, TypeError, ValueError) as exc:
+            _output_failed("--json", f"cannot write {str(json_out)!r}: {exc}")
+            failed = True
     if plot is not None:
         from .plotting import plot_sets
-        plot_sets({f"S (lambda = {cs.lam:g})": cs.S}, str(plot))
+        try:
+            plot_sets({f"S (lambda = {cs.lam:g})": cs.S}, str(plot))
+        except Exception as exc:
+            _output_failed("--plot", f"cannot write the figure {str(plot)!r}: "
+                           f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}")
+            failed = True
+    _OUTPUT_FAILED.clear()
+    if failed:
+        raise typer.Exit(1)
 
 
 class _StatusLine:
@@ -385,6 +568,41 @@ class _StatusLine:
             if self.tty:
                 sys.stderr.write("\n")
 
+    def notice(self, text: str) -> None:
+        """A message an operator must see (also with --quiet), on a line of its own."""
+        if self.enabled and self.tty and self._text:
+            sys.stderr.write("\r\x1b[2K")
+            sys.stderr.flush()
+        err.print(f"warning: {text}", markup=False, highlight=False, soft_wrap=True)
+        if self.enabled and self.tty and self._text:
+            sys.stderr.write(self._text)
+            sys.stderr.flush()
+
+
+_SIGNAL_EXIT = {"SIGTERM": 143}
+
+
+def _on_sigterm(stop: Any, seen: list[str]) -> None:
+    """Handle SIGTERM like SIGINT in the running event loop: ``stop("terminated (SIGTERM)")``
+    ends the run with its log's end event; ``seen`` records it for the exit status."""
+    import asyncio
+    import contextlib
+    import signal
+
+    def handler() -> None:
+        seen.append("SIGTERM")
+        stop("terminated (SIGTERM)")
+
+    # (no signal handlers on Windows or outside the main thread: SIGTERM keeps its default)
+    with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, handler)
+
+
+def _exit_on_signal(seen: list[str]) -> None:
+    if seen:
+        err.print(f"terminated ({seen[0]})", markup=False)
+        raise typer.Exit(_SIGNAL_EXIT[seen[0]])
+
 
 def _one_blas_thread() -> None:
     """Keep BLAS to one thread in the network processes: their matrices are tiny, and idle
@@ -412,6 +630,10 @@ def _log_path(log: Path | None, no_log: bool, role: str, scenario: Any) -> Path 
     return Path.cwd() / f"apmpc-{role}-{name}-{stamp}-{os.getpid()}.jsonl"
 
 _QUIET = typer.Option("--quiet", "-q", help="No status line.")
+
+
+class _BindError(Exception):
+    """The controller's socket cannot be bound (exit 2)."""
 
 
 @app.command()
@@ -446,25 +668,35 @@ def controller(
     status = _StatusLine(enabled=not quiet)
     events = EventLog(log)
     proc = ControllerProcess(sc, address, key, log=events, idle_timeout=idle_timeout,
-                             status=status)
+                             status=status, notice=status.notice)
+    seen: list[str] = []
 
     async def main() -> None:
-        task = asyncio.create_task(proc.serve())
-        await proc.ready.wait()
-        host, port = proc.address
+        try:
+            host, port = await proc.bind()
+        except OSError as exc:
+            # (errno texts of names that do not resolve come in exc.strerror too)
+            raise _BindError(f"cannot listen on {listen}: "
+                             f"{exc.strerror or exc}") from None
         err.print(f"controller of {sc.name} ({sc.strategy.name}) listening on {host}:{port}",
                   markup=False, soft_wrap=True)
         if log is not None:
             err.print(f"log: {log}", markup=False, soft_wrap=True)
-        await task
+        _on_sigterm(lambda reason: proc.stop(reason), seen)
+        await proc.serve()
 
     try:
         asyncio.run(main())
-    except OSError as exc:
-        _fail_input(InputError(f"cannot listen on {listen}: {exc.strerror}", key="--listen"))
+    except _BindError as exc:
+        events.close()
+        _fail_input(InputError(str(exc), key="--listen"))
+    except asyncio.CancelledError:
+        if not seen:
+            raise
     finally:
         status.close()
         events.close()
+    _exit_on_signal(seen)
 
 
 @app.command()
@@ -512,17 +744,22 @@ def plant(
         import tempfile
         log_path = Path(tempfile.mkstemp(prefix="apmpc-plant-", suffix=".jsonl")[1])
     events = EventLog(log_path)
+    seen: list[str] = []
     try:
         try:
             proc = PlantProcess(sc, address, key, time_scale=time_scale, log=events,
-                                adapter=hw, status=status)
+                                adapter=hw, status=status, notice=status.notice)
         except ValueError as exc:       # e.g. an adapter whose read_state() has a wrong shape
             _fail_input(InputError(str(exc), key="--adapter" if adapter else None))
             return
         if log is not None and not quiet:
             err.print(f"log: {log_path}", markup=False, soft_wrap=True)
+        async def main() -> None:
+            _on_sigterm(proc.stop, seen)
+            await proc.run()
+
         try:
-            asyncio.run(proc.run())
+            asyncio.run(main())
         except OSError as exc:          # the controller's name does not resolve, and the like
             _fail_input(InputError(f"cannot reach {controller_addr}: {exc}",
                                    key="--controller"))
@@ -533,6 +770,7 @@ def plant(
         events.close()
         if log is None:
             log_path.unlink(missing_ok=True)
+    _exit_on_signal(seen)
     _write_result(result, json_out, None, sc.model)
     _print_result(result, f"{sc.name}: {result.strategy} over the network", quiet)
 
@@ -558,13 +796,15 @@ def summarize(
     except InputError as exc:
         _fail_input(exc)
         return
+    net = result.settings["network"]
+    for note in net.get("notes") or []:   # no packet received, no end event: said first
+        err.print(note, markup=False, highlight=False, soft_wrap=True)
     _write_result(result, json_out, plot)
     if not quiet:
-        net = result.settings["network"]
         out.print(f"dropped datagrams: plant {net['plant_dropped']}"
-                  + (f", controller {net['controller_dropped']}, controller restarts "
-                     f"{net['controller_restarts']}" if "controller_dropped" in net else ""),
-                  markup=False)
+                  + (f", controller {net['controller_dropped']}"
+                     if "controller_dropped" in net else "")
+                  + f", controller restarts {net['controller_restarts']}", markup=False)
     _print_result(result, f"{result.scenario}: {result.strategy} (from {log})", quiet)
 
 
@@ -579,5 +819,5 @@ def main() -> None:
     try:
         app()
     except KeyboardInterrupt:
-        err.print("interrupted")
+        err.print("interrupted", markup=False)
         sys.exit(130)

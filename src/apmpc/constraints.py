@@ -15,13 +15,24 @@ from .errors import InputError
 def _polytope(value: Any, dim: int, key: str) -> tuple[Array, Array] | None:
     if value is None:
         return None
+    shape = "an H-polytope is given as {H = [[...]], h = [...]} (H x <= h)"
     if isinstance(value, dict):
+        unknown = sorted(set(value) - {"H", "h"})
+        if unknown:
+            raise InputError(f"unknown key {unknown[0]!r}; {shape}", key=f"{key}.{unknown[0]}")
         H, h = value.get("H"), value.get("h")
-    else:
+    elif isinstance(value, list | tuple) and len(value) == 2:
         H, h = value
+    else:
+        raise InputError(f"{shape}, got {type(value).__name__}", key=key)
     if H is None or h is None:
-        raise InputError("an H-polytope is given as {H = [[...]], h = [...]} (H x <= h)", key=key)
+        raise InputError(shape, key=key)
+    if not isinstance(H, list | tuple | np.ndarray):
+        raise InputError(f"expected a matrix (list of rows) with {dim} columns; {shape}",
+                         key=f"{key}.H")
     H = as_matrix(H, f"{key}.H", (None, dim))
+    if H.shape[0] == 0:
+        raise InputError("expected at least one row", key=f"{key}.H")
     h = as_vector(h, f"{key}.h", H.shape[0])
     return H, h
 
@@ -39,15 +50,19 @@ class Constraints:
         State bounds.
     X, U : (H, h) or {"H": ..., "h": ...}, optional
         Extra polytopic constraints H x <= h (resp. H u <= h).
-    du_max : float, optional
-        Bound K_u on the 2-norm of the input's slope, ||du/dt|| <= K_u (Problem 4.1).
+    du_max : float or array_like, optional
+        Slope bound of Problem 4.1 (4.7): one number K_u bounds the 2-norm, ||du/dt|| <= K_u;
+        one number per input bounds each, |du_i/dt| <= K_i, and then K_u = ||(K_1..K_m)||_2
+        bounds the 2-norm (attribute ``du_max``; the per-input bounds are ``du_bounds``).
     """
 
     def __init__(self, n: int, m: int, *, u_min: ArrayLike | None = None,
                  u_max: ArrayLike | None = None, x_min: ArrayLike | None = None,
                  x_max: ArrayLike | None = None, X: Any = None, U: Any = None,
-                 du_max: float | None = None):
-        self.n, self.m = n, m
+                 du_max: float | ArrayLike | None = None):
+        from ._validation import positive_int
+        self.n = positive_int(n, "n")
+        self.m = positive_int(m, "m")
         self.u_min = as_bound_vector(-np.inf if u_min is None else u_min, "u_min", m)
         self.u_max = as_bound_vector(np.inf if u_max is None else u_max, "u_max", m)
         self.x_min = as_bound_vector(-np.inf if x_min is None else x_min, "x_min", n)
@@ -60,7 +75,23 @@ class Constraints:
                                  f"{name}_max[{j + 1}] = {hi[j]:g}", key=f"{name}_min")
         self.X = _polytope(X, n, "X")
         self.U = _polytope(U, m, "U")
-        self.du_max = None if du_max is None else positive_scalar(du_max, "du_max")
+        self.du_bounds: Array | None = None
+        if du_max is None:
+            self.du_max = None
+        elif np.ndim(du_max) == 0:
+            self.du_max = positive_scalar(du_max, "du_max")
+        else:
+            self.du_bounds = as_vector(du_max, "du_max", m)
+            if not np.all(np.isfinite(self.du_bounds) & (self.du_bounds > 0)):
+                raise InputError(f"expected one positive finite number, or one per input, got "
+                                 f"{self.du_bounds.tolist()}", key="du_max")
+            self.du_max = float(np.linalg.norm(self.du_bounds))
+
+    def check_dimensions(self, n: int, m: int, key: str = "constraints") -> None:
+        """Raise InputError unless these constraints are for n states and m inputs."""
+        if (self.n, self.m) != (n, m):
+            raise InputError(f"are for n = {self.n} states and m = {self.m} inputs, but the "
+                             f"model has n = {n}, m = {m}", key=key)
 
     @property
     def has_input_constraints(self) -> bool:
@@ -129,7 +160,8 @@ class Constraints:
             return [float(a) if np.isfinite(a) else None for a in v]
         out: dict[str, Any] = {"u_min": lst(self.u_min), "u_max": lst(self.u_max),
                                "x_min": lst(self.x_min), "x_max": lst(self.x_max),
-                               "du_max": self.du_max}
+                               "du_max": (self.du_max if self.du_bounds is None
+                                          else self.du_bounds.tolist())}
         if self.X is not None:
             out["X"] = {"H": self.X[0].tolist(), "h": self.X[1].tolist()}
         if self.U is not None:

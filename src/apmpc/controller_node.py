@@ -16,7 +16,16 @@ from .protocol import ControlPacket, StateReport
 from .strategies.base import Strategy
 
 
-class InitialInfeasible(InfeasibleProblem):
+class InitialDecisionFailed(Exception):
+    """The very first decision failed (a bad scenario, not a run-time failure); ``cause`` is
+    the strategy's exception."""
+
+    def __init__(self, cause: BaseException):
+        super().__init__(str(cause))
+        self.cause = cause
+
+
+class InitialInfeasible(InitialDecisionFailed, InfeasibleProblem):
     """The OCP has no solution at the initial state (a bad scenario, not a run-time failure)."""
 
 
@@ -58,7 +67,9 @@ class ControllerNode:
     :class:`SolverFailure`, an :class:`InfeasibleProblem` after the first decision, or any other
     exception raised by the strategy is recorded in ``failures``; the plant then gets the
     strategy's failure packet (its fallback for one base interval) and the loop goes on.  An
-    infeasible problem at the very first decision raises :class:`InitialInfeasible`.
+    infeasible problem at the very first decision raises :class:`InitialInfeasible`; with
+    ``strict_start`` any failure of the first decision raises :class:`InitialDecisionFailed`
+    (a scenario whose first decision fails is bad input).
 
     The guard against collapsing intervals: more than ``max_decisions`` decisions on reports
     whose times lie within one ``strategy.base_interval`` of each other raise
@@ -67,7 +78,7 @@ class ControllerNode:
     """
 
     def __init__(self, strategy: Strategy, ledger: Ledger, *,
-                 max_decisions: int = MAX_DECISIONS_PER_INTERVAL):
+                 max_decisions: int = MAX_DECISIONS_PER_INTERVAL, strict_start: bool = False):
         self.strategy = strategy
         self.ledger = ledger
         self.decisions: list[Decision] = []
@@ -75,6 +86,7 @@ class ControllerNode:
         self._last_seq = -1
         self._seq = 0
         self.max_decisions = int(max_decisions)
+        self.strict_start = bool(strict_start)
         self._recent: deque[float] = deque()
 
     def _guard(self, t: float) -> None:
@@ -112,7 +124,9 @@ class ControllerNode:
         except (InfeasibleProblem, SolverFailure, ArithmeticError, ValueError,
                 RuntimeError) as exc:
             if not self.decisions and isinstance(exc, InfeasibleProblem):
-                raise InitialInfeasible(str(exc)) from exc
+                raise InitialInfeasible(exc) from exc
+            if not self.decisions and self.strict_start:
+                raise InitialDecisionFailed(exc) from exc
             failure = f"{type(exc).__name__}: {exc}"
             packet = self.strategy.failure_packet(report.t, report.x)
             self.strategy.restart()

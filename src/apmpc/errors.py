@@ -11,6 +11,8 @@ Two families matter to users:
 
 from __future__ import annotations
 
+import threading
+
 
 class ApmpcError(Exception):
     """Base class of every error raised on purpose by apmpc."""
@@ -54,3 +56,32 @@ class InfeasibleProblem(ApmpcError):
 
 class SolverFailure(ApmpcError):
     """An optimiser did not return a usable solution (iteration limit, numerical trouble...)."""
+
+
+class StopRequested(KeyboardInterrupt):
+    """Stop the whole job now (Ctrl-C or SIGTERM during ``apmpc reproduce``).
+
+    A plain :class:`KeyboardInterrupt` inside :func:`apmpc.simulate` ends that run and returns
+    its partial result (``completed`` False); this subclass is not caught there, so a sequence
+    of runs (a thesis target) stops at once instead of going on to its next run.
+    """
+
+
+_STOP = threading.Event()
+
+
+def request_stop() -> None:
+    """Ask every run of this process to stop (set by the command line on Ctrl-C / SIGTERM
+    during ``apmpc reproduce``); :func:`apmpc.simulate` then re-raises any KeyboardInterrupt
+    instead of returning a partial result, and scenario runs stop at their next step."""
+    _STOP.set()
+
+
+def clear_stop() -> None:
+    """Forget a :func:`request_stop`."""
+    _STOP.clear()
+
+
+def stop_requested() -> bool:
+    """Whether :func:`request_stop` was called (and not cleared)."""
+    return _STOP.is_set()

@@ -28,16 +28,26 @@ import numpy as np
 
 from . import strategies
 from ._validation import (
+    as_matrix,
     as_vector,
+    boolean,
     choice,
+    finite_number,
     in_interval,
     positive_int,
     positive_scalar,
+    seed,
     symmetric_psd,
 )
 from .channel import Channel
 from .constraints import Constraints
-from .errors import InputError
+from .errors import (
+    InfeasibleProblem,
+    InputError,
+    SolverFailure,
+    StopRequested,
+    stop_requested,
+)
 from .models import (
     ConstantDisturbance,
     Disturbance,
@@ -66,7 +76,21 @@ TERMINAL_KEYS = ("P", "K", "epsilon", "epsilon_f", "verify")
 DISTURBANCE_KEYS = ("kind", "bound", "norm", "seed", "step", "direction", "frequency", "phase")
 CHANNEL_KEYS = ("delay", "loss", "seed", "timeout", "uplink", "downlink")
 LINK_KEYS = ("delay", "loss", "seed")
-SIMULATION_KEYS = ("x0", "duration", "convergence_radius", "output_step", "reltol")
+SIMULATION_KEYS = ("x0", "duration", "convergence_radius", "output_step", "reltol",
+                   "allow_large")
+#: Size budget of a scenario (docs/design.md, "Scenario validation"): runs predicted to need
+#: more are refused as bad input unless ``[simulation] allow_large = true``.
+BUDGET = {
+    "ocp_steps": 2000,          # intervals of one OCP: horizon / delta, T0 / delta, intervals
+    "patterns": 1000,           # M
+    "search_points": 10**7,     # horizon / grid (Algorithm 4.1's search)
+    "recorded_points": 2 * 10**6,  # duration / output_step
+    "events": 10**6,            # duration / (delta, check_period, delta_l, disturbance step)
+}
+#: Largest magnitude of a number in a scenario file (larger ones overflow products).
+MAX_MAGNITUDE = 1e100
+#: Largest scenario file read.
+MAX_FILE_BYTES = 10 * 2**20
 PRESETS: dict[str, Callable[..., Any]] = {
     "spring-mass-damper": spring_mass_damper,
     "cart-pendulum": cart_pendulum,
@@ -101,21 +125,35 @@ def _check_keys(table: Any, allowed: tuple[str, ...], where: str) -> dict[str, A
 
 
 def _check_finite(obj: Any, path: str) -> None:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        raise InputError("is NaN or inf; every number must be finite (leave a bound out "
-                         "instead of writing inf)", key=path)
-    if isinstance(obj, dict):
-        for k, v in obj.items():
-            if not path:
-                sub = f"[{k}]"
-            elif path.endswith("]"):
-                sub = f"{path} {k}"
-            else:
-                sub = f"{path}.{k}"
-            _check_finite(v, sub)
-    elif isinstance(obj, list):
-        for v in obj:
-            _check_finite(v, path)
+    """Every number of the parsed file: finite, |v| <= MAX_MAGNITUDE, not subnormal."""
+    stack: list[tuple[Any, str]] = [(obj, path)]
+    while stack:
+        item, where = stack.pop()
+        if isinstance(item, float):
+            if not math.isfinite(item):
+                raise InputError("is NaN or inf; every number must be finite (leave a bound out "
+                                 "instead of writing inf)", key=where or None)
+            if abs(item) > MAX_MAGNITUDE or 0 < abs(item) < np.finfo(float).tiny:
+                raise InputError(f"contains {item:g}; numbers must be 0 or between 2.2e-308 "
+                                 f"and {MAX_MAGNITUDE:g} in magnitude (larger or subnormal "
+                                 "values overflow or make the matrices singular)",
+                                 key=where or None)
+        elif isinstance(item, int) and not isinstance(item, bool):
+            if abs(item) > MAX_MAGNITUDE:
+                raise InputError(f"contains an integer of {len(str(abs(item)))} digits; numbers "
+                                 f"must be at most {MAX_MAGNITUDE:g} in magnitude",
+                                 key=where or None)
+        elif isinstance(item, dict):
+            for k, v in item.items():
+                if not where:
+                    sub = f"[{k}]"
+                elif where.endswith("]"):
+                    sub = f"{where} {k}"
+                else:
+                    sub = f"{where}.{k}"
+                stack.append((v, sub))
+        elif isinstance(item, list):
+            stack.extend((v, where) for v in item)
 
 
 def _key_path(section_name: str, key: str) -> str:
@@ -142,19 +180,29 @@ def load_callable(spec: str, base: Path | None, key: str = "dynamics") -> Callab
         if mod_spec is None or mod_spec.loader is None:
             raise InputError(f"cannot import {str(path)!r}", key=key)
         module = importlib.util.module_from_spec(mod_spec)
+        # a scenario's dynamics file is run like a Python script (docs/design.md): whatever
+        # it raises at import, SystemExit included, is bad input
         try:
             mod_spec.loader.exec_module(module)
-        except Exception as exc:
-            raise InputError(f"importing {str(path)!r} failed: {exc}", key=key) from None
+        except (Exception, SystemExit) as exc:
+            raise InputError(f"importing {str(path)!r} failed: {_describe(exc)}",
+                             key=key) from None
     else:
         try:
             module = importlib.import_module(target)
-        except ImportError as exc:
-            raise InputError(f"cannot import module {target!r}: {exc}", key=key) from None
+        except (Exception, SystemExit) as exc:
+            raise InputError(f"cannot import module {target!r}: {_describe(exc)}",
+                             key=key) from None
     fn = getattr(module, func, None)
     if not callable(fn):
         raise InputError(f"{target!r} has no function {func!r}", key=key)
     return fn
+
+
+def _describe(exc: BaseException) -> str:
+    if isinstance(exc, SystemExit):
+        return f"it called sys.exit({exc.code!r})"
+    return f"{type(exc).__name__}: {exc}"
 
 
 def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | NonlinearModel:
@@ -166,10 +214,14 @@ def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | Nonli
         params = plant.get("parameters", {})
         if not isinstance(params, dict):
             raise InputError("expected a table of the model's parameters", key="parameters")
+        params = {k: finite_number(v, f"parameters.{k}") for k, v in params.items()}
         try:
             model = PRESETS[preset](**params)
         except TypeError as exc:
             raise InputError(f"{exc}", key="parameters") from None
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+            raise InputError(f"the model cannot be built from these parameters: {exc}",
+                             key="parameters") from None
         kind = plant.get("kind")
         expect = "nonlinear" if preset == "unicycle" else "linear"
         if kind is not None and kind != expect:
@@ -184,12 +236,13 @@ def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | Nonli
     for key in ("dynamics", "state_dim", "input_dim"):
         if key not in plant:
             raise InputError("is required for a nonlinear plant", key=key)
-    fn = load_callable(plant["dynamics"], base)
     n = positive_int(plant["state_dim"], "state_dim")
     m = positive_int(plant["input_dim"], "input_dim")
+    input_affine = boolean(plant.get("input_affine", False), "input_affine")
+    fn = load_callable(plant["dynamics"], base)
     name = plant["dynamics"].rsplit(":", 1)[-1]
     model: NonlinearModel = NonlinearModel(fn, n, m, name=name, **names)
-    if plant.get("input_affine", False):
+    if input_affine:
         x, u = ca.SX.sym("x", n), ca.SX.sym("u", m)
         xdot = model.casadi_function(x, u)
         g = ca.jacobian(xdot, u)
@@ -199,6 +252,74 @@ def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | Nonli
         gf = ca.Function("g", [x], [g])
         model = InputAffineModel(lambda z: f0(z), lambda z: gf(z), n, m, name=name, **names)
     return model
+
+
+# ---------------------------------------------------------------------------------------------
+# [controller] keys shared by several strategies: one rule each, applied by BuildContext.value
+
+
+def solver_name(value: Any, key: str) -> str:
+    """A CasADi nlpsol plugin that is available here."""
+    if not isinstance(value, str) or not value:
+        raise InputError(f"expected the name of a CasADi NLP solver (e.g. \"ipopt\"), got "
+                         f"{value!r}", key=key)
+    try:
+        ok = bool(ca.has_nlpsol(value))
+    except Exception:
+        ok = False
+    if not ok:
+        raise InputError(f"unknown NLP solver {value!r}: CasADi has no nlpsol plugin of that "
+                         "name here (e.g. \"ipopt\")", key=key)
+    return value
+
+
+def solver_options(value: Any, key: str) -> dict[str, Any]:
+    """A table of solver options: names to numbers, strings, booleans or lists of them.
+    Sub-tables are flattened to dotted names ({ipopt = {max_iter = 50}} is "ipopt.max_iter");
+    CasADi checks the names and types when the solver is built."""
+    if not isinstance(value, dict):
+        raise InputError(f"expected a table of solver options, got {value!r}", key=key)
+    flat: dict[str, Any] = {}
+
+    def walk(v: Any, name: str) -> None:
+        where = f"{key}.{name}"
+        if isinstance(v, dict):
+            for k, w in v.items():
+                walk(w, f"{name}.{k}")
+            return
+        if isinstance(v, list):
+            if not all(isinstance(w, bool | int | float | str) for w in v):
+                raise InputError("expected a list of numbers or strings", key=where)
+        elif not isinstance(v, bool | int | float | str):
+            raise InputError(f"expected a number, string or boolean, got {v!r}", key=where)
+        if "." not in name and _is_plugin(name):
+            raise InputError(f"the options of the {name!r} plugin are a table, e.g. "
+                             f"{name} = {{max_iter = 100}}, got {v!r}", key=where)
+        if name in flat:
+            raise InputError("is given twice (as a dotted name and in a sub-table)", key=where)
+        flat[name] = v
+
+    for k, v in value.items():
+        walk(v, str(k))
+    return flat
+
+
+def _is_plugin(name: str) -> bool:
+    try:
+        return bool(ca.has_nlpsol(name))
+    except Exception:
+        return False
+
+
+def _ocp_choice(value: Any, key: str) -> str:
+    return choice(value, key, ("sampled-data", "continuous"))
+
+
+COMMON_KEYS: dict[str, Callable[[Any, str], Any]] = {
+    "solver": solver_name,
+    "solver_options": solver_options,
+    "ocp": _ocp_choice,
+}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -236,6 +357,8 @@ class BuildContext:
                                  f"{self.controller.get('strategy')!r}", key=label)
             return default
         raw = self.controller[key]
+        if validator is None:
+            validator = COMMON_KEYS.get(key)
         return validator(raw, label) if validator is not None else raw
 
     def discrete_terminal(self, delta: float) -> TerminalIngredients:
@@ -285,6 +408,8 @@ class BuildContext:
                 return TerminalIngredients(P=P, K=None, level=eps, level_f=eps_f,
                                            convention=convention,  # type: ignore[arg-type]
                                            certificate={"kind": "given", "verified": False})
+            if self.progress is not None and not isinstance(self.model, LinearModel):
+                self.progress("certifying the terminal region (interval branch and bound)")
             return continuous_terminal(self.model, self.Q, self.R, self.constraints,
                                        decrease=decrease, K=t.get("K"), P=t.get("P"),
                                        level=eps, level_f=eps_f,
@@ -304,7 +429,10 @@ def build_disturbance(table: dict[str, Any], n: int, strategy: Strategy) -> Dist
                                                          "none"))
     if kind == "none":
         return None
-    norm = choice(str(table.get("norm", "2")), "norm", ("2", "inf", "P"))
+    raw_norm = table.get("norm", "2")
+    if isinstance(raw_norm, int) and not isinstance(raw_norm, bool):
+        raw_norm = str(raw_norm)            # norm = 2 means "2"
+    norm = choice(raw_norm, "norm", ("2", "inf", "P"))
     terminal = getattr(strategy, "terminal", None)
     P = terminal.P if (norm == "P" and terminal is not None) else None
     if "bound" not in table:
@@ -320,7 +448,10 @@ def build_disturbance(table: dict[str, Any], n: int, strategy: Strategy) -> Dist
     bound = positive_scalar(bound, "bound", allow_zero=True)
     step = positive_scalar(table.get("step", 0.01), "step")
     if kind == "uniform":
-        return UniformDisturbance(n, bound, norm, P=P, seed=int(table.get("seed", 0)), step=step)
+        return UniformDisturbance(n, bound, norm, P=P, seed=seed(table.get("seed", 0), "seed"),
+                                  step=step)
+    if "seed" in table:
+        seed(table["seed"], "seed")
     if "direction" in table:
         direction = as_vector(table["direction"], "direction", n)
     else:
@@ -333,22 +464,24 @@ def build_disturbance(table: dict[str, Any], n: int, strategy: Strategy) -> Dist
     if kind == "constant":
         return ConstantDisturbance(n, bound, direction, norm, P=P)
     return SinusoidDisturbance(n, bound, direction, norm, P=P,
-                               frequency=table.get("frequency", 0.5),
-                               phase=float(table.get("phase", 0.0)), step=step)
+                               frequency=positive_scalar(table.get("frequency", 0.5),
+                                                         "frequency"),
+                               phase=finite_number(table.get("phase", 0.0), "phase"), step=step)
 
 
 def build_channels(table: dict[str, Any]) -> tuple[Channel, Channel, float | None]:
     """(uplink, downlink, timeout) of a ``[channel]`` table."""
     _check_keys(table, CHANNEL_KEYS, "[channel]")
-    seed = int(table.get("seed", 0))
+    base_seed = seed(table.get("seed", 0), "seed")
     common = {k: table[k] for k in ("delay", "loss") if k in table}
     links = []
     for i, direction in enumerate(("uplink", "downlink")):
         sub = _check_keys(table.get(direction), LINK_KEYS, f"[channel.{direction}]")
         spec = {**common, **{k: sub[k] for k in ("delay", "loss") if k in sub}}
         with section(f"channel.{direction}" if sub else "channel"):
-            links.append(Channel(spec.get("delay", 0.0), spec.get("loss", 0.0),
-                                 int(sub.get("seed", seed + i))))
+            link_seed = (seed(sub["seed"], "seed") if "seed" in sub
+                         else (base_seed + i) % 2**63)
+            links.append(Channel(spec.get("delay", 0.0), spec.get("loss", 0.0), link_seed))
     timeout = None
     if "timeout" in table:
         timeout = positive_scalar(table["timeout"], "timeout")
@@ -398,21 +531,40 @@ class Scenario:
     reltol: float | None = None
 
     def run(self, progress: Callable[[float, float], None] | None = None) -> Result:
-        """Simulate the closed loop."""
-        from .controller_node import InitialInfeasible
+        """Simulate the closed loop.  A first decision that fails (infeasible, or a solver
+        failure such as DAQP's or IPOPT's at x0) is bad input: InputError before the run."""
+        from .controller_node import InitialDecisionFailed, InitialInfeasible
+        strategy = self.strategy
+
+        def checked_progress(t: float, total: float) -> None:
+            # a stop requested by a signal also ends a run whose solver swallowed the
+            # KeyboardInterrupt (recorded as a failed decision): at the next step
+            if stop_requested():
+                raise StopRequested()
+            if progress is not None:
+                progress(t, total)
+
         try:
-            return simulate(self.model, self.strategy, self.x0, self.duration,
+            return simulate(self.model, strategy, self.x0, self.duration,
                             disturbance=self.disturbance, uplink=self.uplink,
                             downlink=self.downlink, timeout=self.timeout,
                             output_step=self.output_step,
                             convergence_radius=self.convergence_radius, reltol=self.reltol,
                             scenario=self.name,
                             settings={"scenario_file": self.source, "scenario": self.data},
-                            progress=progress)
+                            progress=checked_progress, strict_start=True)
         except InitialInfeasible as exc:
-            key, advice = self.strategy.infeasible_start_hint()
+            key, advice = strategy.infeasible_start_hint()
             raise InputError(f"the first decision is infeasible at x0 ({exc}); {advice}",
                              key=key, source=self.source) from None
+        except InitialDecisionFailed as exc:
+            cause = exc.cause
+            key, advice = strategy.infeasible_start_hint()
+            if "solver_options" in self.data.get("controller", {}):
+                advice += "; or check [controller] solver_options"
+            raise InputError(f"the first decision failed at x0 ({type(cause).__name__}: "
+                             f"{_first_line(cause)}); {advice}", key=key,
+                             source=self.source) from None
 
 
 def load_scenario(path: str | Path, *, progress: Callable[[str], None] | None = None
@@ -436,15 +588,34 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<scenario>",
 def _read(path: str | Path) -> tuple[dict[str, Any], str, Path]:
     p = Path(path)
     source = str(path)
-    if not p.is_file():
+    if p.is_dir():
+        raise InputError("is a directory; expected a scenario file (TOML)", source=source)
+    if not p.exists():
         raise InputError("no such file", source=source)
+    if not p.is_file():
+        raise InputError("is not a regular file; expected a scenario file (TOML)",
+                         source=source)
     try:
-        with p.open("rb") as fh:
-            return tomllib.load(fh), source, p.parent
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"not valid TOML: {exc}", source=source) from None
+        raw = p.read_bytes()
     except OSError as exc:
         raise InputError(f"cannot read the file: {exc.strerror}", source=source) from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise InputError(f"is {len(raw)} bytes; a scenario file is at most {MAX_FILE_BYTES} "
+                         "bytes", source=source)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise InputError(f"is not UTF-8 text (byte {exc.start}); a scenario file is TOML "
+                         "text", source=source) from None
+    if "\x00" in text:
+        raise InputError("contains NUL bytes; a scenario file is TOML text", source=source)
+    try:
+        return tomllib.loads(text), source, p.parent
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"not valid TOML: {exc}", source=source) from None
+    except RecursionError:
+        raise InputError("not valid TOML here: arrays or tables nested too deep",
+                         source=source) from None
 
 
 def _plant_and_constraints(data: dict[str, Any], base: Path | None, required: tuple[str, ...]
@@ -454,12 +625,75 @@ def _plant_and_constraints(data: dict[str, Any], base: Path | None, required: tu
     for sec in required:
         if sec not in data:
             raise InputError("this section is required", key=f"[{sec}]")
-    with section("plant"):
+    with section("plant"), _numerics("[plant]"):
         model = build_model(data["plant"], base)
     with section("constraints"):
         c = _check_keys(data.get("constraints"), CONSTRAINT_KEYS, "[constraints]")
         constraints = Constraints(model.n, model.m, **c)
     return model, constraints
+
+
+def _positive_number(table: dict[str, Any], key: str) -> float | None:
+    v = table.get(key)
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return None
+    return float(v) if math.isfinite(v) and v > 0 else None
+
+
+def check_budget(controller: dict[str, Any], simulation: dict[str, Any],
+                 disturbance: dict[str, Any]) -> None:
+    """Refuse scenarios predicted to exhaust memory or time (:data:`BUDGET`), unless
+    ``[simulation] allow_large = true``.  Values that are not positive numbers are left to
+    the validation of their own key."""
+    if boolean(simulation.get("allow_large", False), "[simulation] allow_large"):
+        return
+    ctl, sim = controller, simulation
+    checks: list[tuple[float, str, str, str]] = []
+    delta = _positive_number(ctl, "delta")
+    for hk in ("horizon", "T0"):
+        h = _positive_number(ctl, hk)
+        if h is not None and delta is not None:
+            checks.append((h / delta, "ocp_steps", "[controller] delta", f"{hk} / delta"))
+    for key, budget in (("intervals", "ocp_steps"), ("M", "patterns"), ("N", "ocp_steps")):
+        v = _positive_number(ctl, key)
+        if v is not None:
+            checks.append((v, budget, f"[controller] {key}", key))
+    horizon, grid = _positive_number(ctl, "horizon"), _positive_number(ctl, "grid")
+    if horizon is not None and grid is not None:
+        checks.append((horizon / grid, "search_points", "[controller] grid", "horizon / grid"))
+    duration = _positive_number(sim, "duration")
+    if duration is not None:
+        step = _positive_number(sim, "output_step") or 0.01
+        checks.append((duration / step, "recorded_points", "[simulation] duration",
+                       "duration / output_step"))
+        for key in ("delta", "check_period", "delta_l", "period"):
+            v = _positive_number(ctl, key)
+            if v is not None:
+                checks.append((duration / v, "events", "[simulation] duration",
+                               f"duration / [controller] {key}"))
+        if disturbance and disturbance.get("kind", "uniform") != "none":
+            v = _positive_number(disturbance, "step") or 0.01
+            checks.append((duration / v, "events", "[simulation] duration",
+                           "duration / [disturbance] step"))
+    for value, budget, key, what in checks:
+        limit = BUDGET[budget]
+        if value > limit:
+            label = budget.replace("_", " ")
+            raise InputError(f"{what} = {value:.3g} exceeds the size budget ({label} "
+                             f"<= {limit:g}), which keeps a run within memory and time; "
+                             "set [simulation] allow_large = true to run it anyway", key=key)
+
+
+def _check_terminal_shapes(terminal: dict[str, Any], n: int, m: int) -> None:
+    """[terminal] P and K have the plant's sizes (checked before any computation uses them)."""
+    with section("terminal"):
+        if "P" in terminal:
+            symmetric_psd(terminal["P"], "P", n, definite=True)
+        if "K" in terminal:
+            as_matrix(terminal["K"], "K", (m, n))
+        for key in ("epsilon", "epsilon_f"):
+            if key in terminal:
+                positive_scalar(terminal[key], key)
 
 
 def contractive_set_of(path: str | Path, lam: float | None = None, *,
@@ -469,6 +703,7 @@ def contractive_set_of(path: str | Path, lam: float | None = None, *,
     from .discretization import zoh
     from .sets import Polytope
     from .sets.contractive import lambda_contractive_set
+    from .strategies._builders import contractive_set_options
     data, source, base = _read(path)
     try:
         model, constraints = _plant_and_constraints(data, base, ("plant", "controller"))
@@ -476,26 +711,61 @@ def contractive_set_of(path: str | Path, lam: float | None = None, *,
             raise InputError("the lambda-contractive set needs a linear plant",
                              key="[plant] kind")
         ctl = data["controller"]
-        delta = positive_scalar(ctl.get("delta"), "[controller] delta") \
-            if "delta" in ctl else None
-        if delta is None:
-            raise InputError("is required", key="[controller] delta")
-        if lam is None:
-            if "lambda" not in ctl:
-                raise InputError("is required (or give --lambda)", key="[controller] lambda")
-            lam = ctl["lambda"]
-        lam = float(lam)
+        if not isinstance(ctl, dict):
+            raise InputError("expected a table", key="[controller]")
+        if lam is not None:
+            lam = in_interval(lam, "--lambda", 0.0, 1.0, closed="[)")
+            ctl = {**ctl, "lambda": lam}
+        elif "lambda" not in ctl:
+            raise InputError("is required (or give --lambda)", key="[controller] lambda")
+        ctx = BuildContext(source=source, model=model, Q=np.eye(model.n), R=np.eye(model.m),
+                           constraints=constraints, controller=ctl, terminal={},
+                           disturbance={})
+        opts = contractive_set_options(ctx)
         Hx, hx = constraints.state_polytope()
         if hx.size == 0:
             raise InputError("a compact state constraint set X is needed", key="[constraints] X")
-        A, B = zoh(model.A, model.B, delta)
-        return lambda_contractive_set(A, B, Polytope(Hx, hx),
-                                      Polytope(*constraints.input_polytope()), lam,
-                                      delta=delta, progress=progress,
-                                      max_iterations=int(ctl.get("max_iterations", 200)),
-                                      max_facets=int(ctl.get("max_facets", 4000)))
+        with _numerics("[controller]"):
+            A, B = zoh(model.A, model.B, opts["delta"])
+            return lambda_contractive_set(A, B, Polytope(Hx, hx),
+                                          Polytope(*constraints.input_polytope()), opts["lam"],
+                                          delta=opts["delta"], progress=progress,
+                                          max_iterations=opts["max_iterations"],
+                                          max_facets=opts["max_facets"],
+                                          method=opts["set_method"])
     except InputError as exc:
         raise exc.located(source=source) from None
+
+
+@contextmanager
+def _numerics(key: str) -> Iterator[None]:
+    """Numerical breakdowns while building from (validated) input are bad input: overflow,
+    singular matrices, exhausted memory, a solver plugin refusing its options."""
+    import warnings
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            yield
+    except (InputError, KeyboardInterrupt):
+        raise
+    except MemoryError:
+        raise InputError("not enough memory to build this controller; reduce the problem's "
+                         "size (horizon / delta, M, the number of states)", key=key) from None
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError, RecursionError) as exc:
+        raise InputError(f"numerical failure while building the controller "
+                         f"({type(exc).__name__}: {_first_line(exc)}); check the magnitudes of "
+                         "the plant, cost and controller values", key=key) from None
+    except (SolverFailure, InfeasibleProblem) as exc:
+        raise InputError(f"the solver failed before the run ({_first_line(exc)}); check the "
+                         "solver options, the horizon and x0", key=key) from None
+    except RuntimeError as exc:           # CasADi: unknown options, plugin errors
+        raise InputError(f"the solver could not be set up: {_first_line(exc)}",
+                         key=key) from None
+
+
+def _first_line(exc: BaseException, limit: int = 200) -> str:
+    text = " ".join(str(exc).split())
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def _build(data: dict[str, Any], source: str, base: Path | None,
@@ -538,13 +808,15 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
         raise InputError("is required", key="[controller] strategy")
     info = strategies.lookup(controller["strategy"])
     _check_keys(controller, ("strategy", *info.keys), "[controller]")
+    _check_terminal_shapes(terminal, n, m)
+    check_budget(controller, sim, disturbance_table)
     ctx = BuildContext(source=source, model=model, Q=Q, R=R, constraints=constraints,
                        controller=controller, terminal=terminal, disturbance=disturbance_table,
                        delay_bound=uplink.delay_max + downlink.delay_max, progress=progress,
                        x0=x0)
-    with section("controller"):
+    with section("controller"), _numerics("[controller]"):
         strategy = info.build(ctx)
-    with section("disturbance"):
+    with section("disturbance"), _numerics("[disturbance]"):
         disturbance = build_disturbance(disturbance_table, n, strategy)
     return Scenario(name=name, source=source, model=model, strategy=strategy, x0=x0,
                     duration=duration, disturbance=disturbance, uplink=uplink,

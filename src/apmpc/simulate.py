@@ -11,7 +11,6 @@ before time moves on.
 from __future__ import annotations
 
 import heapq
-import json
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -20,10 +19,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._json import json_default, sanitize
+from ._json import dumps, sanitize, write_text_atomic
 from ._validation import Array, as_vector, positive_scalar
 from .channel import Channel, default_timeout
-from .controller_node import ControllerNode
+from .controller_node import ControllerNode, InitialDecisionFailed
 from .ledger import Ledger
 from .metrics import compute_metrics
 from .models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
@@ -55,6 +54,8 @@ class Result:
         Message, measurement and solve counts.
     failures : list of dict
         Decisions at which the strategy failed and what the loop did instead.
+    warnings : list of str
+        What the strategy reported once per run (a floor applied to its intervals, ...).
     """
 
     scenario: str
@@ -71,6 +72,7 @@ class Result:
     constants: dict[str, Any] = field(default_factory=dict)
     settings: dict[str, Any] = field(default_factory=dict)
     completed: bool = True
+    warnings: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -86,20 +88,60 @@ class Result:
             "failures": self.failures,
             "settings": self.settings,
             "completed": self.completed,
+            "warnings": self.warnings,
         }
 
     def to_json(self, path: str | None = None, *, indent: int | None = 1) -> str:
-        """The result as JSON (written to ``path`` when given)."""
-        text = json.dumps(self.to_dict(), indent=indent, default=json_default, allow_nan=False)
+        """The result as JSON (written whole to ``path`` when given); non-finite numbers are
+        written as null (docs/design.md, "JSON encoding")."""
+        text = dumps(self.to_dict(), indent=indent)
         if path is not None:
-            with open(path, "w", encoding="utf-8") as fh:
-                fh.write(text)
+            write_text_atomic(path, text)
         return text
 
 
 def numeric_law(fn: Any) -> Callable[[Array], Array]:
     """A casadi Function x -> u as a numpy map."""
     return lambda x: np.asarray(fn(x), float).ravel()
+
+
+def _check_arguments(model: Any, strategy: Any, disturbance: Any, uplink: Any, downlink: Any,
+                     timeout: Any, convergence_radius: Any, reltol: Any, progress: Any) -> None:
+    """simulate()'s arguments, checked before anything runs (InputError, key = the argument)."""
+    from ._validation import in_interval
+    from .errors import InputError
+    if not isinstance(model, LinearModel | NonlinearModel):
+        raise InputError(f"expected a LinearModel or NonlinearModel, got "
+                         f"{type(model).__name__}", key="model", source="argument")
+    if not isinstance(strategy, Strategy):
+        raise InputError(f"expected an apmpc Strategy, got {type(strategy).__name__}",
+                         key="strategy", source="argument")
+    own = getattr(strategy, "model", None)
+    if own is not None and (own.n, own.m) != (model.n, model.m):
+        raise InputError(f"the strategy controls a plant with n = {own.n}, m = {own.m}, but "
+                         f"the model has n = {model.n}, m = {model.m}", key="strategy",
+                         source="argument")
+    cons = getattr(strategy, "constraints", None)
+    if cons is not None and hasattr(cons, "check_dimensions"):
+        cons.check_dimensions(model.n, model.m, key="strategy.constraints")
+    if disturbance is not None and not isinstance(disturbance, Disturbance):
+        raise InputError(f"expected an apmpc Disturbance, got {type(disturbance).__name__}",
+                         key="disturbance", source="argument")
+    if disturbance is not None and getattr(disturbance, "n", model.n) != model.n:
+        raise InputError(f"acts on {disturbance.n} states, the model has {model.n}",
+                         key="disturbance", source="argument")
+    for name, ch in (("uplink", uplink), ("downlink", downlink)):
+        if ch is not None and not isinstance(ch, Channel):
+            raise InputError(f"expected an apmpc Channel, got {type(ch).__name__}", key=name,
+                             source="argument")
+    if timeout is not None:
+        positive_scalar(timeout, "timeout")
+    positive_scalar(convergence_radius, "convergence_radius")
+    if reltol is not None:
+        in_interval(reltol, "reltol", 1e-15, 1e-3)
+    if progress is not None and not callable(progress):
+        raise InputError("expected a callable progress(t, duration)", key="progress",
+                         source="argument")
 
 
 def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayLike,
@@ -110,7 +152,8 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
              Q: ArrayLike | None = None,
              R: ArrayLike | None = None, bounds: dict[str, Any] | None = None,
              scenario: str = "", settings: dict[str, Any] | None = None,
-             progress: Callable[[float, float], None] | None = None) -> Result:
+             progress: Callable[[float, float], None] | None = None,
+             strict_start: bool = False) -> Result:
     """Run the networked closed loop from ``x0`` over ``[0, duration]``.
 
     Parameters
@@ -146,6 +189,10 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         the strategy's constraints).
     progress : callable, optional
         Called as ``progress(t, duration)`` while the run advances.
+    strict_start : bool
+        Raise :class:`apmpc.controller_node.InitialDecisionFailed` when the first decision
+        fails for any reason (default: only when it is infeasible; other failures are
+        recorded and the fallback applies, as at any later decision).
 
     Returns
     -------
@@ -154,6 +201,8 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         inside the loop still returns everything computed so far (``completed`` is False and
         the exception is listed in ``failures``).
     """
+    _check_arguments(model, strategy, disturbance, uplink, downlink, timeout, convergence_radius,
+                     reltol, progress)
     x = as_vector(x0, "x0", model.n).copy()
     duration = positive_scalar(duration, "duration")
     output_step = positive_scalar(output_step, "output_step")
@@ -174,7 +223,7 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
     laws = strategy.local_laws()
     plant = PlantNode(model.n, model.m, ledger, timeout=timeout,
                       local_laws={k: numeric_law(f) for k, f in laws.items()})
-    controller = ControllerNode(strategy, ledger)
+    controller = ControllerNode(strategy, ledger, strict_start=strict_start)
     propagator = make_propagator(model, Qw, Rw, output_step, laws, reltol)
     rec = Recorder(model.n, model.m)
     queue: list[tuple[float, int, str, StateReport | ControlPacket]] = []
@@ -255,12 +304,15 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
             t = t_next
             if progress is not None:
                 progress(t, duration)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:
+        from .errors import StopRequested, stop_requested
+        if isinstance(exc, StopRequested) or stop_requested():  # stop the whole job
+            raise
         completed = False
-        failures.append({"t": t, "reason": "interrupted by the user", "fallback": "run stopped"})
+        failures.append({"t": t, "reason": "interrupted (Ctrl-C or SIGTERM: KeyboardInterrupt)",
+                         "fallback": "run stopped; the trajectory up to t is kept"})
     except Exception as exc:
-        from .controller_node import InitialInfeasible
-        if isinstance(exc, InitialInfeasible) or not controller.decisions:
+        if isinstance(exc, InitialDecisionFailed) or not controller.decisions:
             raise
         completed = False
         failures.append({"t": t, "reason": f"{type(exc).__name__}: {exc}",
@@ -299,7 +351,8 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         failures=controller.failures + failures,
         terminal=terminal.as_dict() if terminal is not None else None,
         inside=getattr(terminal, "contains", None),
-        constants=strategy.constants(), settings=run_settings, completed=completed)
+        constants=strategy.constants(), settings=run_settings, completed=completed,
+        warnings=strategy.warnings)
 
 
 def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, cost: float,
@@ -308,7 +361,7 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
                  solve_times: list[float], ledger: Ledger, failures: list[dict[str, Any]],
                  terminal: dict[str, Any] | None, inside: Callable[[Array], Array] | None,
                  constants: dict[str, Any], settings: dict[str, Any],
-                 completed: bool) -> Result:
+                 completed: bool, warnings: list[str] | None = None) -> Result:
     """A :class:`Result` with its metrics, from what a run recorded (the simulator's loop, or
     the logs of a run over a real network, :func:`apmpc.net.log.summarize`)."""
     decision_times = [d["decision_time"] for d in decisions if d.get("failure") is None]
@@ -320,4 +373,5 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
         scenario=scenario, strategy=strategy, metrics=sanitize(metrics),
         decisions=sanitize(decisions), t=t, x=x, u=u, report_times=list(report_times),
         ledger=ledger, failures=sanitize(failures), terminal=sanitize(terminal),
-        constants=sanitize(constants), settings=sanitize(settings), completed=completed)
+        constants=sanitize(constants), settings=sanitize(settings), completed=completed,
+        warnings=list(warnings or []))

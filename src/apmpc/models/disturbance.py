@@ -19,6 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._validation import Array, as_vector, choice, positive_scalar
+from .._validation import seed as seed_value
 from ..errors import InputError
 
 NORMS = ("2", "inf", "P")
@@ -147,7 +148,7 @@ class UniformDisturbance(Disturbance):
         self.bound = positive_scalar(bound, "bound", allow_zero=True)
         self.norm = norm
         self.P = _check_norm(n, norm, P)
-        self.seed = int(seed)
+        self.seed = seed_value(seed, "seed")
         self.step = positive_scalar(step, "step")
         self._map = _sqrt_inv(self.P) if self.P is not None else None
         self._blocks: dict[int, Array] = {}

@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, as_matrix
+from .._validation import Array, as_matrix, names
 from ..errors import InputError
 
 
@@ -45,14 +45,19 @@ class LinearModel:
         if self.A.shape[1] != n:
             raise InputError(f"must be square, got shape {self.A.shape[0]}x{self.A.shape[1]}",
                              key="A")
+        if n == 0:
+            raise InputError("expected at least one state (A is 0x0)", key="A")
         self.B: Array = as_matrix(B, "B", (n, None))
+        if self.B.shape[1] == 0:
+            raise InputError("expected at least one input (B has no columns)", key="B")
+        if not np.any(self.B):
+            raise InputError("is zero: the input does not act on the plant", key="B")
         self.name = name
-        self.state_names = (list(state_names) if state_names
+        self.state_names = (names(state_names, "state_names", n) if state_names is not None
                             else [f"x{i + 1}" for i in range(n)])
-        self.input_names = (list(input_names) if input_names
+        self.input_names = (names(input_names, "input_names", self.m)
+                            if input_names is not None
                             else [f"u{j + 1}" for j in range(self.m)])
-        _check_names(self.state_names, n, "state_names")
-        _check_names(self.input_names, self.m, "input_names")
         x = ca.SX.sym("x", n)
         u = ca.SX.sym("u", self.m)
         xdot = ca.mtimes(self.A, x) + ca.mtimes(self.B, u)
@@ -92,8 +97,3 @@ def _from_state_space(sys: Any) -> tuple[ArrayLike, ArrayLike]:
         raise InputError(f"the StateSpace is discrete-time (dt = {dt}); apmpc models continuous "
                          "plants and discretises them itself", key="A")
     return np.asarray(sys.A, float), np.asarray(sys.B, float)
-
-
-def _check_names(names: list[str], size: int, key: str) -> None:
-    if len(names) != size:
-        raise InputError(f"expected {size} names, got {len(names)}", key=key)

@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, positive_int
+from .._validation import Array, names, positive_int
 from ..errors import InputError
 
 
@@ -57,7 +57,7 @@ class NonlinearModel:
             xdot = _as_column(f(x, u), n, "f(x, u)")
         except InputError:
             raise
-        except Exception as exc:  # the user's function could not be traced
+        except (Exception, SystemExit) as exc:  # the user's function could not be traced
             raise InputError(f"f(x, u) could not be evaluated on CasADi symbols ({exc}); write it "
                              "with casadi operations", key="dynamics") from None
         self._init_common(x, u, xdot, name, state_names, input_names)
@@ -67,9 +67,11 @@ class NonlinearModel:
         self.n = x.numel()
         self.m = u.numel()
         self.name = name
-        self.state_names = (list(state_names) if state_names
+        self.state_names = (names(state_names, "state_names", self.n)
+                            if state_names is not None
                             else [f"x{i + 1}" for i in range(self.n)])
-        self.input_names = (list(input_names) if input_names
+        self.input_names = (names(input_names, "input_names", self.m)
+                            if input_names is not None
                             else [f"u{j + 1}" for j in range(self.m)])
         self.casadi_function = ca.Function("f", [x, u], [xdot], ["x", "u"], ["xdot"])
         self._jac = ca.Function("jacobians", [x, u],
@@ -118,12 +120,18 @@ class InputAffineModel(NonlinearModel):
         m = positive_int(m, "input_dim")
         x = ca.SX.sym("x", n)
         u = ca.SX.sym("u", m)
-        drift = _as_column(f(x), n, "f(x)")
-        gx = g(x)
-        if isinstance(gx, list | tuple):
-            gx = ca.vertcat(*[ca.horzcat(*row) if isinstance(row, list | tuple) else row
-                              for row in gx])
-        gx = ca.SX(gx)
+        try:
+            drift = _as_column(f(x), n, "f(x)")
+            gx = g(x)
+            if isinstance(gx, list | tuple):
+                gx = ca.vertcat(*[ca.horzcat(*row) if isinstance(row, list | tuple) else row
+                                  for row in gx])
+            gx = ca.SX(gx)
+        except InputError:
+            raise
+        except (Exception, SystemExit) as exc:
+            raise InputError(f"f(x) or g(x) could not be evaluated on CasADi symbols ({exc}); "
+                             "write them with casadi operations", key="dynamics") from None
         if gx.shape != (n, m):
             raise InputError(f"g(x) must be {n}x{m}, got {gx.shape[0]}x{gx.shape[1]}",
                              key="dynamics")

@@ -7,31 +7,42 @@ applies, ``t`` (the plant's scenario time).  Plant events::
     start    scenario, strategy, n, m, x0, duration, time_scale, output_step,
              convergence_radius, Q, R, bounds, terminal {P, level}, local, controller, session
     report   seq, reason, x, bytes                  (every report sent, retries included)
-    packet   seq, reply_to, start, bytes, applied   (every authenticated packet received;
-                                                     applied = false: dropped as stale;
-             late = true: arrived after the end, counted and not applied)
+    packet   seq, reply_to, start, end, bytes,      (every authenticated packet received;
+             applied, arrived, controller_session    applied = false: dropped as stale;
+             late = true: arrived after the end, counted and not applied; arrived: the
+             scenario time of the clock when it came in, t: when the loop took it, so
+             t > start is a packet applied after its start; start, end: its schedule's
+             span; controller_session: the sending controller process's session)
     fallback                                        (the schedule ran out: fallback started)
+    no-answer reports, wall_seconds                 (no packet yet: said once on stderr)
     sample   t, x, u                                (the output grid and every event time)
     drop     reason, peer, bytes, count             (datagrams refused, see apmpc.net.secure;
                                                      at most a line per reason and second,
                                                      standing for ``count`` drops)
-    end      ledger, dropped, completed, max_lag, failures, cost (exact, model plants)
+    end      ledger, dropped, completed, max_lag, failures, no_packet, cost (exact, model
+             plants); written on SIGINT and SIGTERM too (failures: how the run stopped)
 
 Controller events::
 
     start    scenario, strategy, listen, session
     report   seq, t, session, stale[, error]        (every valid report received; error:
                                                      the strategy raised, nothing was sent)
+    session-end seq, t, session, peer, error        (the strategy raised what the node does
+                                                     not handle: the session is ended)
+    key-mismatch peer, count                        (a burst of unauthenticated datagrams from
+                                                     one address, once per address)
     decision the decision record of the simulator's result, solve_times, session
     packet   seq, reply_to, bytes, session          (every packet sent)
     send-error seq, session, error                  (a packet too large to send)
     restart  session                                (a new plant session: the node restarts)
     drop     reason, peer, bytes, count
-    end      ledger, dropped, decisions
+    end      ledger, dropped, decisions, failures,  (also on SIGINT and SIGTERM; stopped:
+             ended_sessions[, stopped]               the signal that stopped it)
 
 :func:`summarize` turns the plant's log (and the controller's, when given) into the same
 :class:`apmpc.simulate.Result` as a simulated run.  Counts are taken from the events, not from
-``end``, so a log cut short by a crash still summarises.
+``end``, so a log cut short by a crash still summarises: the result is then incomplete and
+its failures say where the log stops.
 """
 
 from __future__ import annotations
@@ -58,12 +69,15 @@ class EventLog:
     def __init__(self, path: str | os.PathLike[str] | None):
         self.path = None if path is None else Path(path)
         self._fh: IO[str] | None = None
-        if self.path is not None:
-            self._fh = self.path.open("w", encoding="utf-8")
+        self._closed = False
 
     def write(self, event: str, **fields: Any) -> None:
+        """Append an event (the file is created at the first one: a process that fails
+        before its first event leaves no empty log behind)."""
         if self._fh is None:
-            return
+            if self.path is None or self._closed:
+                return
+            self._fh = self.path.open("w", encoding="utf-8")
         record = {"event": event, "wall": time.time(), **fields}
         try:        # sanitize (a recursive copy) only when a float is not finite
             line = json.dumps(record, default=json_default, allow_nan=False)
@@ -73,6 +87,7 @@ class EventLog:
         self._fh.flush()
 
     def close(self) -> None:
+        self._closed = True
         if self._fh is not None:
             self._fh.close()
             self._fh = None
@@ -153,7 +168,11 @@ def summarize(plant_log: str | os.PathLike[str],
     -------
     Result
         As :func:`apmpc.simulate`, with ``settings["network"]`` holding the drop counts of
-        both sides and the plant's largest lag behind its clock.
+        both sides, the plant's largest lag behind its clock, ``controller_restarts`` (the
+        controller processes that answered this plant, less one), ``no_packet`` (the plant
+        received nothing) and ``notes`` (what the command prints first: no packet received,
+        the log ends without an end event).  A log without an end event gives an incomplete
+        result whose failures say where the log stops.
     """
     try:
         return _summarize(plant_log, controller_log)
@@ -180,6 +199,22 @@ def _summarize(plant_log: str | os.PathLike[str],
     Q, R = np.asarray(start["Q"], float), np.asarray(start["R"], float)
     reports, packets = _of(plant, "report"), _of(plant, "packet")
     end = next(iter(_of(plant, "end")), None)
+    notes: list[str] = []
+    failures = list(end["failures"]) if end else []
+    if not packets:
+        notes.append(f"no packet received: the plant sent {len(reports)} reports to "
+                     f"{_address(start.get('controller'))} and none was answered (is the "
+                     "controller running, and does it use the same key?)")
+    if end is None:
+        t_last = max((float(e["t"]) for e in plant if isinstance(e.get("t"), int | float)),
+                     default=0.0)
+        when = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(float(plant[-1]["wall"])))
+        why = (f"the log ends without an end event: the process was killed at t = "
+               f"{t_last:.6g} (its last event was written at {when}); the run up to there is "
+               "summarized")
+        notes.append(why)
+        failures.append({"t": t_last, "reason": why.split(";")[0],
+                         "fallback": "the run is summarized up to its last event"})
     cost = (float(end["cost"]) if end and end.get("cost") is not None
             else _trapezoid_cost(t, x, u, Q, R))
     led = Ledger(reports_sent=len(reports),
@@ -191,15 +226,22 @@ def _summarize(plant_log: str | os.PathLike[str],
                  bytes_up=sum(int(r["bytes"]) for r in reports),
                  bytes_down=sum(int(p["bytes"]) for p in packets))
     network: dict[str, Any] = {"plant_dropped": _dropped(plant), "time_scale":
-                               start["time_scale"], "max_lag": end["max_lag"] if end else None}
+                               start["time_scale"], "max_lag": end["max_lag"] if end else None,
+                               "no_packet": not packets, "notes": notes}
     decisions: list[dict[str, Any]] = []
     solve_times: list[float] = []
-    failures = list(end["failures"]) if end else []
+    # controller processes that answered (a restarted controller has a new session)
+    answered_by = {p["controller_session"] for p in packets if "controller_session" in p}
+    restarts = max(len(answered_by) - 1, 0)
     logs = ([] if controller_log is None else [controller_log]
             if isinstance(controller_log, str | os.PathLike) else list(controller_log))
     if logs:
-        ctrl = [e for path in logs for e in read_log(path)
-                if e["event"] in ("drop", "restart") or e.get("session") == start["session"]]
+        per_log = [[e for e in read_log(path)
+                    if e["event"] == "drop" or e.get("session") == start["session"]]
+                   for path in logs]
+        restarts = max(restarts, sum(1 for evs in per_log
+                                     if any(e["event"] == "report" for e in evs)) - 1)
+        ctrl = [e for evs in per_log for e in evs]
         creports, cpackets = _of(ctrl, "report"), _of(ctrl, "packet")
         led.reports_received = len(creports)
         led.reports_stale = sum(1 for r in creports if r["stale"])
@@ -218,9 +260,12 @@ def _summarize(plant_log: str | os.PathLike[str],
                              f"{led.packets_received}: not the logs of one run",
                              key="--controller-log")
         network["controller_dropped"] = _dropped(ctrl)
-        network["controller_restarts"] = len(_of(ctrl, "restart"))
         failures += [{"t": d["t"], "reason": d["failure"], "fallback": "failure packet"}
                      for d in decisions if d.get("failure")]
+        failures += [{"t": e["t"], "reason": f"the controller's strategy raised {e['error']}",
+                      "fallback": "the controller ended this plant session and sent nothing "
+                                  "more"} for e in _of(ctrl, "session-end")]
+    network["controller_restarts"] = restarts
     term = start.get("terminal")
     inside = None
     if term is not None:
@@ -243,6 +288,13 @@ def _summarize(plant_log: str | os.PathLike[str],
                   "plant_log": str(plant_log),
                   "controller_log": [str(p) for p in logs] or None},
         completed=bool(end["completed"]) if end else False)
+
+
+def _address(addr: Any) -> str:
+    if not isinstance(addr, list | tuple) or len(addr) != 2:
+        return "the controller"
+    host, port = addr
+    return f"[{host}]:{port}" if ":" in str(host) else f"{host}:{port}"
 
 
 def _dropped(events: list[dict[str, Any]]) -> dict[str, int]:

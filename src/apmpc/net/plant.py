@@ -39,6 +39,10 @@ from .secure import MAX_DATAGRAM, Envelope
 from .transport import Endpoint, open_endpoint
 
 _EPS = 1e-10
+NO_ANSWER_REPORTS = 3
+"""Reports without any packet back after which the plant says that nobody answers ..."""
+NO_ANSWER_WALL = 1.0
+"""... once at least this many wall-clock seconds have passed since its first report."""
 
 
 @runtime_checkable
@@ -209,6 +213,11 @@ class PlantProcess:
         family).
     status : callable, optional
         Receives the :class:`PlantStatus` after every event.
+    notice : callable, optional
+        Receives a one-line message once when no packet has come back from the controller
+        after :data:`NO_ANSWER_REPORTS` reports and :data:`NO_ANSWER_WALL` seconds of wall
+        time (is the controller running, does it use the same key?).  A run that ends without
+        any packet received records that as a failure.
     """
 
     def __init__(self, scenario: Scenario, controller: tuple[str, int], key: bytes, *,
@@ -216,7 +225,8 @@ class PlantProcess:
                  adapter: PlantAdapter | None = None, actuation_step: float | None = None,
                  timeout: float | None = None, backoff: float = 2.0, max_backoff: float = 8.0,
                  max_size: int = MAX_DATAGRAM, local: tuple[str, int] | None = None,
-                 status: Callable[[PlantStatus], None] | None = None):
+                 status: Callable[[PlantStatus], None] | None = None,
+                 notice: Callable[[str], None] | None = None):
         self.scenario = scenario
         self.n, self.m = scenario.model.n, scenario.model.m
         self.controller = controller
@@ -227,6 +237,11 @@ class PlantProcess:
         self.max_size = max_size
         self.local = local
         self.status_cb = status
+        self.notice_cb = notice
+        self.no_answer_noticed = False
+        self._first_report_wall: float | None = None
+        self._task: asyncio.Task[Any] | None = None
+        self._stop_reason = "interrupted"
         strategy = scenario.strategy
         model = scenario.model
         self.Q, self.R = np.asarray(strategy.Q, float), np.asarray(strategy.R, float)
@@ -250,7 +265,7 @@ class PlantProcess:
         self.status = PlantStatus(duration=scenario.duration, ledger=self.ledger)
         self.failures: list[dict[str, Any]] = []
         self.max_lag = 0.0
-        self._inbox: list[tuple[float, ControlPacket, int]] = []
+        self._inbox: list[tuple[float, ControlPacket, int, int]] = []
         self._wake = asyncio.Event()
         self._logged = 0
         self._t0 = 0.0
@@ -274,14 +289,43 @@ class PlantProcess:
         if packet_problem(msg, self.n, self.m, self.node.local_laws) is not None:
             ep.count_drop("invalid", peer, size)
             return
-        self._inbox.append((self.now(), msg, size))
+        self._inbox.append((self.now(), msg, size, envelope.session))
         self._wake.set()
 
     def _on_drop(self, reason: str, peer: tuple[str, int], size: int) -> None:
         self.status.dropped += 1
         self._drops.drop(reason, peer, size, t=self.now())
 
+    def _peer(self) -> str:
+        host, port = self.controller
+        return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"
+
+    def _check_answered(self) -> None:
+        """Say once that the controller does not answer (before another report goes out)."""
+        now = time.monotonic()
+        if self._first_report_wall is None:
+            self._first_report_wall = now
+        if self.no_answer_noticed or self.ledger.packets_received \
+                or self.ledger.reports_sent < NO_ANSWER_REPORTS \
+                or now - self._first_report_wall < NO_ANSWER_WALL:
+            return
+        self.no_answer_noticed = True
+        text = (f"no answer from {self._peer()} after {self.ledger.reports_sent} reports: is "
+                "the controller running, and does it use the same key?")
+        self.log.write("no-answer", t=self.now(), reports=self.ledger.reports_sent,
+                       wall_seconds=now - self._first_report_wall)
+        if self.notice_cb is not None:
+            self.notice_cb(text)
+
+    def stop(self, reason: str = "interrupted") -> None:
+        """End the run now (a signal): the log is closed with its ``end`` event, the run's
+        failures say ``reason``."""
+        self._stop_reason = reason
+        if self._task is not None and not self._task.done():
+            self._task.cancel()
+
     def _send(self, report: StateReport) -> None:
+        self._check_answered()
         size = self.endpoint.send(report, self.controller)        # type: ignore[union-attr]
         self.ledger.reports_sent += 1
         self.ledger.bytes_up += size
@@ -305,8 +349,9 @@ class PlantProcess:
             moved = False
             due = [item for item in self._inbox if item[0] <= t + _EPS]
             self._inbox = [item for item in self._inbox if item[0] > t + _EPS]
-            for _ta, packet, size in due:
-                self._count_packet(t, packet, size, applied=self.node.receive(packet, t))
+            for ta, packet, size, session in due:
+                self._count_packet(t, packet, size, session,
+                                   applied=self.node.receive(packet, t), arrived=ta)
                 moved = True
             was_fallback = self.node.in_fallback
             report = self.node.act(t, x)
@@ -337,6 +382,7 @@ class PlantProcess:
     async def run(self) -> Ledger:
         """Run the loop over the scenario's duration; returns the plant's ledger."""
         loop = asyncio.get_running_loop()
+        self._task = asyncio.current_task()
         # resolve the controller once (sendto would resolve a name at every report), and
         # bind the plant's socket in the controller's address family
         family, *_, addr = (await loop.getaddrinfo(*self.controller, type=socket.SOCK_DGRAM))[0]
@@ -381,7 +427,7 @@ class PlantProcess:
             await self._drain(t)
         except (asyncio.CancelledError, KeyboardInterrupt):
             completed = False
-            self.failures.append({"t": t, "reason": "interrupted",
+            self.failures.append({"t": t, "reason": self._stop_reason,
                                   "fallback": "run stopped; the log up to t is kept"})
         except Exception as exc:
             completed = False
@@ -397,33 +443,45 @@ class PlantProcess:
             self._logged = min(self._logged, self.drive.recorder.size)
             self._log_samples(final=True)
             self._drops.flush()
+            if not self.ledger.packets_received and self.ledger.reports_sent:
+                self.failures.append({
+                    "t": t, "reason": f"no packet received from {self._peer()} "
+                    f"({self.ledger.reports_sent} reports sent, none answered): is the "
+                    "controller running, and does it use the same key?",
+                    "fallback": "the initial input was applied throughout"})
             self.log.write("end", t=t, ledger=self.ledger.as_dict(),
                            dropped=self.endpoint.dropped, completed=completed,
                            max_lag=self.max_lag, failures=self.failures,
+                           no_packet=not self.ledger.packets_received,
                            cost=self.drive.recorder.cost if self.drive.exact_cost else None)
             self.endpoint.close()
         return self.ledger
 
-    def _count_packet(self, t: float, packet: ControlPacket, size: int, *, applied: bool,
-                      late: bool = False) -> None:
+    def _count_packet(self, t: float, packet: ControlPacket, size: int, session: int, *,
+                      applied: bool, arrived: float | None = None, late: bool = False) -> None:
         """A received packet in the ledger and the log (``late``: after the end, not
-        applied)."""
+        applied; ``arrived``: the scenario time of the wall clock when it came in)."""
         self.ledger.packets_received += 1
         self.ledger.bytes_down += size
         self._answered = max(self._answered, packet.reply_to)
         self.log.write("packet", t=t, seq=packet.seq, reply_to=packet.reply_to,
-                       start=packet.schedule_start, bytes=size, applied=applied,
+                       start=packet.schedule_start, end=packet.schedule_end, bytes=size,
+                       applied=applied,
+                       arrived=t if arrived is None else arrived, controller_session=session,
                        **({"late": True} if late else {}))
 
     async def _drain(self, t: float) -> None:
         """After the end, count (not apply) the packets still arriving: those waiting in the
-        inbox and those that arrive within one retry timeout (at most 1 s of wall time) while
-        the last report is unanswered -- as the simulator delivers what is in flight at the
-        end, so that sent = received + lost."""
-        deadline = time.monotonic() + min(self.node.timeout / self.time_scale, 1.0)
+        inbox and those that arrive within one retry timeout (at least 1 s and at most 2 s of
+        wall time: a loaded machine may take that long to answer) while the last report is
+        unanswered -- as the simulator delivers what is in flight at the end, so that sent =
+        received + lost."""
+        wait = min(max(self.node.timeout / self.time_scale, 1.0), 2.0)
+        deadline = time.monotonic() + wait
         while True:
-            for _ta, packet, size in self._inbox:
-                self._count_packet(t, packet, size, applied=False, late=True)
+            for ta, packet, size, session in self._inbox:
+                self._count_packet(t, packet, size, session, applied=False, arrived=ta,
+                                   late=True)
             self._inbox = []
             left = deadline - time.monotonic()
             if self._answered >= self._last_report or left <= 0:

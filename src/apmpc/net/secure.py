@@ -52,12 +52,15 @@ REASONS = ("oversized", "malformed", "unauthenticated", "out-of-window", "replay
 def load_key(path: str | os.PathLike[str] | None = None) -> bytes:
     """The shared key from ``path``, or from the file named by ``$APMPC_KEY_FILE``.
 
-    The file holds the key itself (surrounding whitespace is ignored); at least 16 bytes.
+    The file holds the key itself (surrounding whitespace is ignored); at least 16 bytes.  On
+    POSIX systems it must be accessible by its owner only (mode 0600 or stricter, as ssh
+    requires of a private key): a key others can read is refused.
 
     Raises
     ------
     InputError
-        No file given, the file cannot be read, or the key is too short.
+        No file given, the file cannot be read or is accessible by group or others, or the
+        key is too short.
     """
     key_name = "--key-file"
     if path is None:
@@ -69,6 +72,12 @@ def load_key(path: str | os.PathLike[str] | None = None) -> bytes:
     p = Path(path)
     try:
         with p.open("rb") as fh:
+            mode = os.fstat(fh.fileno()).st_mode
+            if os.name == "posix" and mode & 0o077:
+                # as ssh refuses a private key others can read: the key is a shared secret
+                raise InputError(f"the key file's permissions {mode & 0o777:04o} are too "
+                                 "open: it must not be accessible by group or others "
+                                 f"(chmod 600 {p})", key=key_name, source=str(p))
             key = fh.read(4097).strip()
     except OSError as exc:
         raise InputError(f"cannot read the key file: {exc.strerror}", key=key_name,

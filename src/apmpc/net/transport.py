@@ -5,7 +5,8 @@ Whatever cannot be accepted -- oversized, malformed, unauthenticated, replayed, 
 window (:mod:`apmpc.net.secure`), or authenticated but not a valid message ("undecodable"),
 not the kind this side expects or answering nothing it sent ("unexpected"), inconsistent with
 this side's plant ("invalid", :func:`apmpc.protocol.packet_problem`), from a peer session
-that has been replaced ("stale-session") -- is dropped, counted by reason and reported to
+that has been replaced ("stale-session"), from a peer session the controller ended after a
+failure of its strategy ("ended-session") -- is dropped, counted by reason and reported to
 ``on_drop``; it never reaches the loop.  An exception of the receiving side's handler is
 counted as "handler-error" and never escapes into the event loop.  The UDP source address is
 not authenticated: answers go to the address an authenticated report came from.
@@ -24,7 +25,7 @@ from .secure import MAX_DATAGRAM, REASONS, Envelope, Opener, Rejected, Sealer
 Message = StateReport | ControlPacket
 Address = tuple[str, int]
 DROP_REASONS = (*REASONS, "undecodable", "unexpected", "invalid", "stale-session",
-                "handler-error")
+                "ended-session", "handler-error")
 
 
 class Endpoint(asyncio.DatagramProtocol):

@@ -441,8 +441,8 @@ class ContinuousOCP:
 
         block("x0", n)
         block("gap", n * N)
-        if c.du_max is not None:
-            block("slope", N)
+        if c.du_max is not None:         # ||u_{j+1} - u_j||^2 <= (K_u h)^2, or per input
+            block("slope", N if c.du_bounds is None else m * N)
         if c.U is not None:
             block("U", c.U[1].size * nu)
         if c.X is not None:
@@ -549,7 +549,7 @@ class ContinuousOCP:
                 f += ca.bilin(ca.DM(Ps), XN, XN)
             g = [Xm[:, 0] - x0, ca.vec(Xm[:, 1:] - XE)]
             if D is not None:
-                g.append(ca.sum1(D * D).T)
+                g.append(ca.sum1(D * D).T if c.du_bounds is None else ca.vec(D * D))
             if "U" in rows:
                 g.append(ca.vec(ca.mtimes(ca.DM(c.U[0]), Um)))
             if "X" in rows:
@@ -587,7 +587,8 @@ class ContinuousOCP:
                -ca.vec(JXv))
         sc.add(r0 + np.arange(n * N), ix[1:].ravel(), ca.DM.ones(n * N))
         if "slope" in rows:
-            rs = rows["slope"].start + np.repeat(np.arange(N), m)
+            rs = rows["slope"].start + (np.repeat(np.arange(N), m) if c.du_bounds is None
+                                        else np.arange(m * N))
             sc.add(rs, iu[1:].ravel(), ca.vec(2 * D))
             sc.add(rs, iu[:-1].ravel(), ca.vec(-2 * D))
         for name, poly, idx in (("U", c.U, iu), ("X", c.X, ix[1:])):
@@ -613,7 +614,9 @@ class ContinuousOCP:
         if h_r.size:
             sc.add(zidx[:, h_r].ravel(), zidx[:, h_c].ravel(), ca.vec(HV))
         if "slope" in rows:
-            mu2 = ca.vec(ca.repmat(2 * lam_g[rows["slope"]].T, m, 1))    # (m N): 2 mu_j
+            mu = lam_g[rows["slope"]]
+            mu2 = (ca.vec(ca.repmat(2 * mu.T, m, 1)) if c.du_bounds is None   # (m N): 2 mu_j
+                   else 2 * mu)
             a, b = iu[:-1].ravel(), iu[1:].ravel()
             sc.add(np.concatenate([a, b, a]), np.concatenate([a, b, b]), ca.vertcat(mu2, -mu2),
                    size=2 * m * N, src=np.concatenate([np.arange(m * N), np.arange(m * N),
@@ -746,8 +749,8 @@ class ContinuousOCP:
         lg[rows["x0"]] = costate[0]
         lg[rows["gap"]] = costate[1:].ravel()
         if "slope" in rows:                        # the held tail has slope 0: inactive
-            lg[rows["slope"]] = self._shift(lg[rows["slope"]], shift, tail=0.0,
-                                            scale=scale)
+            blk = lg[rows["slope"]].reshape(N, -1)
+            lg[rows["slope"]] = self._shift(blk, shift, tail=0.0, scale=scale).ravel()
         if "U" in rows:
             blk = lg[rows["U"]].reshape(self._nu_nodes, -1)
             lg[rows["U"]] = self._shift(blk, shift, scale=scale).ravel()
@@ -831,7 +834,9 @@ class ContinuousOCP:
         ubg = self._ubg
         if "slope" in self._rows:
             ubg = ubg.copy()
-            ubg[self._rows["slope"]] = (self.constraints.du_max * T / self.N) ** 2
+            c = self.constraints
+            K = c.du_max if c.du_bounds is None else np.tile(c.du_bounds, self.N)
+            ubg[self._rows["slope"]] = (K * T / self.N) ** 2
         args = {"x0": w0, "p": np.concatenate([x0, [T]]), "lbx": self._lbx, "ubx": self._ubx,
                 "lbg": self._lbg, "ubg": ubg}
         self.counters["solves"] += 1

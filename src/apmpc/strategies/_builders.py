@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .._validation import choice, positive_int, positive_scalar
+from .._validation import choice, in_interval, positive_int, positive_scalar
 from ..errors import InputError
 from ..models import LinearModel
 from . import StrategyInfo, register
@@ -33,11 +33,52 @@ _NONLINEAR_OCP_KEYS = {
 }
 
 
+#: Smallest ||B|| delta of a sampled-data scheme: below it B_delta ~ delta B is lost in the
+#: rounding of the discretisation (and the plant looks uncontrollable).
+MIN_SAMPLED_INPUT_GAIN = 1e-7
+
+
+def sampling_delta(value: object, key: str, model: LinearModel) -> float:
+    """The hold interval delta of a sampled-data (Chapter 3) scheme on a linear plant."""
+    delta = positive_scalar(value, key)
+    gain = delta * float(np.linalg.norm(model.B, 2))
+    if gain < MIN_SAMPLED_INPUT_GAIN:
+        raise InputError(f"delta = {delta:g} is too small for this plant: the sampled input "
+                         f"matrix B_delta ~ delta B has norm {gain:.2g} < "
+                         f"{MIN_SAMPLED_INPUT_GAIN:g} and is lost in rounding", key=key)
+    return delta
+
+
+def _discrete_delta(ctx: BuildContext) -> float:
+    if not isinstance(ctx.model, LinearModel):
+        return ctx.value("delta", positive_scalar, required=True)
+    model = ctx.model
+    return ctx.value("delta", lambda v, k: sampling_delta(v, k, model), required=True)
+
+
+def contractive_set_options(ctx: BuildContext) -> dict:
+    """The [controller] keys of the lambda-contractive set (Algorithm 3.2 and `apmpc
+    contractive-set` read them with the same rules)."""
+    return {
+        "delta": _discrete_delta(ctx),
+        "lam": ctx.value("lambda", lambda v, k: in_interval(v, k, 0.0, 1.0, closed="[)"),
+                         required=True),
+        "max_iterations": ctx.value("max_iterations",
+                                    lambda v, k: positive_int(v, k, minimum=0), 200),
+        "max_facets": ctx.value("max_facets", positive_int, 4000),
+        "set_method": ctx.value("set_method",
+                                lambda v, k: choice(v, k, ("outside-in", "inside-out")),
+                                "outside-in"),
+    }
+
+
 def _build_periodic(ctx: BuildContext) -> Strategy:
     horizon = ctx.value("horizon", positive_scalar, required=True)
-    delta = ctx.value("delta", positive_scalar, required=True)
-    if isinstance(ctx.model, LinearModel) and ctx.value("ocp", default="sampled-data") \
-            == "sampled-data":
+    sampled = isinstance(ctx.model, LinearModel) and \
+        ctx.value("ocp", default="sampled-data") == "sampled-data"
+    delta = _discrete_delta(ctx) if sampled else \
+        ctx.value("delta", positive_scalar, required=True)
+    if sampled:
         extra = set(ctx.controller) & (set(_NONLINEAR_OCP_KEYS) | {"apply"})
         if extra:
             raise InputError("is a key of the continuous-time OCP; set ocp = "
@@ -83,9 +124,11 @@ _TRIGGER_KEYS = {
 
 def _trigger_builder(cls: type) -> object:
     def build(ctx: BuildContext) -> Strategy:
+        floor = ({"min_interval": ctx.value("min_interval")}
+                 if cls is SelfTriggeredFeedback else {})
         return cls(ctx.model, ctx.Q, ctx.R, K=ctx.value("K"), Q_V=ctx.value("Q_V"),
                    sigma=ctx.value("sigma"), check_period=ctx.value("check_period", None, 0.01),
-                   max_interval=ctx.value("max_interval", None, 10.0))
+                   max_interval=ctx.value("max_interval", None, 10.0), **floor)
     return build
 
 
@@ -97,12 +140,13 @@ register(StrategyInfo(
 register(StrategyInfo(
     name="self-triggered-feedback", aliases=(),
     summary="Chapter 2: u = K x(t_k), t_{k+1} = t_k + Gamma(x(t_k)) (2.4)",
-    keys=_TRIGGER_KEYS, build=_trigger_builder(SelfTriggeredFeedback),  # type: ignore[arg-type]
+    keys={**_TRIGGER_KEYS, "min_interval": "floor of Gamma(x) (default check_period; 0: none)"},
+    build=_trigger_builder(SelfTriggeredFeedback),  # type: ignore[arg-type]
 ))
 
 
 def _build_multiple_discretizations(ctx: BuildContext) -> Strategy:
-    delta = ctx.value("delta", positive_scalar, required=True)
+    delta = _discrete_delta(ctx)
     w_max = ctx.value("w_max", None, None)
     if w_max is None and ctx.disturbance.get("bound") not in (None, "auto"):
         if str(ctx.disturbance.get("norm", "2")) != "2":
@@ -140,14 +184,13 @@ def _build_contractive_set(ctx: BuildContext) -> Strategy:
     if ctx.terminal:
         raise InputError("is not used by the contractive-set strategy (the set S takes the "
                          "place of the terminal region)", key="[terminal]")
+    opts = contractive_set_options(ctx)
     return ContractiveSetMPC(
-        ctx.model, ctx.Q, ctx.R, delta=ctx.value("delta", positive_scalar, required=True),
-        M=ctx.value("M", required=True), lam=ctx.value("lambda", required=True),
+        ctx.model, ctx.Q, ctx.R, delta=opts["delta"],
+        M=ctx.value("M", required=True), lam=opts["lam"],
         beta2=ctx.value("beta2", None, 1.0), gamma2=ctx.value("gamma2", None, 0.9),
-        constraints=ctx.constraints,
-        max_iterations=ctx.value("max_iterations", lambda v, k: positive_int(v, k, minimum=0), 200),
-        max_facets=ctx.value("max_facets", positive_int, 4000),
-        set_method=ctx.value("set_method", None, "outside-in"),
+        constraints=ctx.constraints, max_iterations=opts["max_iterations"],
+        max_facets=opts["max_facets"], set_method=opts["set_method"],
         progress=None if ctx.progress is None else
         (lambda j, f: ctx.progress(f"lambda-contractive set: iteration {j}, {f} facets")))
 
@@ -193,16 +236,18 @@ def _build_adaptive_samples(ctx: BuildContext) -> Strategy:
         region = ctx.value("region")
         if region is None and not np.all(np.isfinite(ctx.constraints.x_min)
                                          & np.isfinite(ctx.constraints.x_max)):
-            raise InputError("the Lipschitz constants of (4.17) are bounded over a state box: "
-                             "give region = {x_min = [...], x_max = [...]} (or the constants "
-                             "L_phi, L_G, L_F, L_Vf)", key="[controller] region")
+            raise InputError("the Lipschitz constants L_phi and L_G of (4.24) are bounded over "
+                             "a state box: give region = {x_min = [...], x_max = [...]}, "
+                             "finite state bounds [constraints] x_min and x_max (the default "
+                             "region), or the constants L_phi, L_G, L_F, L_Vf",
+                             key="[controller] region")
+        if ctx.progress is not None:
+            ctx.progress("bounding L_phi and L_G over the region (interval branch and bound)")
         computed = chapter4_constants(ctx.model, ctx.Q, terminal.P, ctx.constraints, horizon,
                                       region)
         record["computed"] = computed
-        for k in CONSTANT_NAMES:
+        for k in ("L_phi", "L_G", "L_F", "L_Vf"):
             constants.setdefault(k, computed[k])
-        if "L_J" not in given:
-            constants.pop("L_J", None)       # recomputed from the (possibly given) others
     local_law = _local_law(ctx)
     options = ctx.value("solver_options", default={})
     strategy = AdaptiveSamples(
@@ -214,8 +259,10 @@ def _build_adaptive_samples(ctx: BuildContext) -> Strategy:
         w_max=ctx.value("w_max", None, ctx.disturbance.get("bound", 0.0)
                         if str(ctx.disturbance.get("norm", "2")) == "2"
                         and ctx.disturbance.get("bound") != "auto" else 0.0),
-        adaptive_K_u=ctx.value("adaptive_K_u", None, False), local_law=local_law,
-        grid=ctx.value("grid", None, 1e-3),
+        adaptive_K_u=ctx.value("adaptive_K_u", None, True), local_law=local_law,
+        grid=ctx.value("grid", None, 1e-3), min_interval=ctx.value("min_interval"),
+        L_J_factor=ctx.value("L_J_factor", None, 1.0),
+        error_bound=ctx.value("error_bound", None, "sharp"),
         ocp_options={"substeps": ctx.value("substeps", positive_int, 4),
                      "solver": ctx.value("solver", default="ipopt"),
                      "solver_options": options})
@@ -232,10 +279,15 @@ register(StrategyInfo(
           "local_mode": "dual mode: \"plant\" (kappa at the plant, default) or \"network\"",
           "delta_l": "period of kappa over the network", "tau_d": "delay bound of Remark 4.4",
           "w_max": "disturbance bound of Remark 4.5",
-          "adaptive_K_u": "use Remark 4.3's K_u*(t_k)", "region": "state box of the constants",
+          "adaptive_K_u": "use Remark 4.3's K_u*(t_k) (default true)",
+          "region": "state box of the constants (default the state bounds)",
           "L_phi": "Lipschitz constant of phi (4.2)", "L_G": "bound on ||g(x)||",
           "L_F": "Lipschitz constant of F", "L_Vf": "Lipschitz constant of V_f",
-          "L_J": "Lipschitz constant of J* (default (4.17))",
+          "L_J": "\"local\" (default, per decision, checked), \"estimate\", \"sound\" "
+                 "(4.17) or a number",
+          "L_J_factor": "initial safety factor of an estimated L_J (default 1)",
+          "min_interval": "floor of the interval (default delta; 0: none)",
+          "error_bound": "h_x of (4.24): \"sharp\" (default) or \"printed\" (twice as large)",
           "local_law": "\"unicycle\": the unicycle's local controller",
           "grid": "resolution of Algorithm 4.1's search (default 1e-3)",
           **{k: v for k, v in _NONLINEAR_OCP_KEYS.items() if k in ("substeps", "solver",
@@ -296,6 +348,7 @@ def _build_variable_horizon(cls: type) -> Callable[[BuildContext], Strategy]:
             local_mode=ctx.value("local_mode", None, "plant"), delta_l=ctx.value("delta_l"),
             local_law=_local_law(ctx),
             parametrization=ctx.value("parametrization", None, "linear"),
+            min_interval=ctx.value("min_interval"),
             ocp_options={"substeps": ctx.value("substeps", positive_int, 4),
                          "solver": ctx.value("solver", default="ipopt"),
                          "solver_options": ctx.value("solver_options", default={})})
@@ -336,5 +389,6 @@ register(StrategyInfo(
     summary="Algorithm 5.2: shrinking-horizon OCP (Problem 5.1), next report at "
             "t_k + min(Delta_k^min, T_k*) (5.27)",
     keys={**_VARIABLE_HORIZON_KEYS, "period": "a fixed interval in place of Delta_k^min: "
-                                              "periodic Problem 5.1 (the baseline)"},
+                                              "periodic Problem 5.1 (the baseline)",
+          "min_interval": "floor of the interval (default delta; 0: none)"},
     build=_build_variable_horizon(SelfTriggeredVariableHorizonMPC)))

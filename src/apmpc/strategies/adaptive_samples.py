@@ -153,7 +153,7 @@ class AdaptiveSamples(DualModeStrategy):
         self.R = symmetric_psd(R, "[cost] R", model.m, definite=True)
         self.horizon = positive_scalar(horizon, "[controller] horizon")
         self.delta = positive_scalar(delta, "[controller] delta")
-        self.constraints = constraints
+        self.constraints = constraints = self.own_constraints(model, constraints)
         if constraints.du_max is None:
             raise InputError("Algorithm 4.2 needs the slope bound K_u of (4.7)",
                              key="[constraints] du_max")
@@ -333,12 +333,9 @@ class AdaptiveSamples(DualModeStrategy):
         iv = choose_intervals(self.N, rhs, K_u, c["L_G"], c["L_phi"], self.horizon - self.tau_d,
                               w_max=self.w_max, grid=self.grid,
                               factor=ERROR_BOUNDS[self.error_bound])
-        if iv.total < self.min_interval:
-            iv = iv.with_floor(self.min_interval)
-            self.warn_once("floor", f"(4.26) admitted only {iv.requested:.3g} s at t = {t:g}; "
-                           f"the floor min_interval = {self.min_interval:g} s was applied "
-                           "(every floored decision is marked in its certificate, and the "
-                           "decrease check covers it)")
+        applied, floor = self.apply_floor(t, iv.total)
+        if floor is not None:
+            iv = iv.with_floor(applied)
         if not iv.deltas or iv.total <= 0.0:
             raise SolverFailure(f"(4.26) admits no positive interval at t = {t:g}: the optimal "
                                 f"stage cost vanishes at x = {np.array2string(x, precision=4)}")
@@ -374,7 +371,7 @@ class AdaptiveSamples(DualModeStrategy):
             **info, "stage_integral": integral, "decrease_check": check,
             "status": sol.status, "iterations": sol.iterations}
         if iv.floored:
-            cert["floor"] = {"requested": iv.requested, "applied": total}
+            cert["floor"] = {"requested": iv.requested, "applied": total}   # apply_floor's
         durations = list(iv.deltas)
         if self.tau_d > 0:
             cert["predicted_state"] = x

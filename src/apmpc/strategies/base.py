@@ -9,6 +9,8 @@ from typing import Any
 import numpy as np
 
 from .._validation import Array
+from ..constraints import Constraints
+from ..errors import InputError
 from ..protocol import ControlPacket, Fallback, HoldLast, LocalFeedback, ReportAt, SampleAndHold
 
 
@@ -54,6 +56,8 @@ class Strategy(ABC):
     name: str = "strategy"
     base_interval: float
     terminal: Any = None
+    min_interval: float = 0.0
+    """Floor of a self-triggered interval t_{k+1} - t_k (see :meth:`apply_floor`)."""
 
     def __init__(self) -> None:
         self.solves = SolveLog()
@@ -70,6 +74,27 @@ class Strategy(ABC):
         """Record a warning for the run result, once per ``key`` and run (for example: a floor
         applied to a self-triggered interval)."""
         self._warnings.setdefault(key, message)
+
+    @staticmethod
+    def own_constraints(model: Any, constraints: Constraints | None) -> Constraints:
+        """``constraints`` (or none) checked against the model's sizes, for a constructor."""
+        c = Constraints(model.n, model.m) if constraints is None else constraints
+        if not isinstance(c, Constraints):
+            raise InputError(f"expected apmpc.Constraints, got {type(c).__name__}",
+                             key="constraints")
+        c.check_dimensions(model.n, model.m)
+        return c
+
+    def apply_floor(self, t: float, requested: float) -> tuple[float, dict[str, float] | None]:
+        """A self-triggered interval after the floor :attr:`min_interval`: the interval to use,
+        and the certificate's ``floor`` record {requested, applied} when the floor lengthened
+        it (warned about once per run)."""
+        if requested >= self.min_interval:
+            return requested, None
+        self.warn_once("floor", f"the self-triggered condition admitted only {requested:.3g} s "
+                       f"at t = {t:g}; the floor min_interval = {self.min_interval:g} s was "
+                       "applied (every floored decision is marked in its certificate)")
+        return self.min_interval, {"requested": requested, "applied": self.min_interval}
 
     @property
     def warnings(self) -> list[str]:

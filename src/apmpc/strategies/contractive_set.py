@@ -165,7 +165,7 @@ class ContractiveSetMPC(Strategy):
         self.beta2 = positive_scalar(beta2, "[controller] beta2")
         if self.beta2 < 1.0:
             raise InputError(f"must be >= 1, got {self.beta2:g}", key="[controller] beta2")
-        self.constraints = constraints
+        self.constraints = constraints = self.own_constraints(model, constraints)
         Hx, hx = constraints.state_polytope()
         Hu, hu = constraints.input_polytope()
         if hx.size == 0:

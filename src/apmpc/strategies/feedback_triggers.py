@@ -132,8 +132,11 @@ class SelfTriggeredFeedback(_FeedbackTrigger):
 
     name = "self-triggered-feedback"
 
-    def __init__(self, *args: Any, **kwargs: Any):
+    def __init__(self, *args: Any, min_interval: float | None = None, **kwargs: Any):
         super().__init__(*args, **kwargs)
+        self.min_interval = (self.check_period if min_interval is None else
+                             positive_scalar(min_interval, "[controller] min_interval",
+                                             allow_zero=True))
         steps = math.ceil(self.max_interval / self.check_period)
         self._grid = np.minimum(np.arange(1, steps + 1) * self.check_period, self.max_interval)
         n = self.model.n
@@ -141,6 +144,9 @@ class SelfTriggeredFeedback(_FeedbackTrigger):
         for j, s in enumerate(self._grid):
             As, Bs = zoh(self.model.A, self.model.B, s)
             self._M[j] = As + Bs @ self.K - np.eye(n)
+
+    def settings(self) -> dict[str, Any]:
+        return {**super().settings(), "min_interval": self.min_interval}
 
     def interval(self, x: ArrayLike) -> float:
         """Gamma(x) of (2.4)."""
@@ -168,7 +174,9 @@ class SelfTriggeredFeedback(_FeedbackTrigger):
     def decide(self, t: float, x: Array) -> ControlPacket:
         u = self.K @ x
         self._last_u = u
-        gamma = self.interval(x)
+        gamma, floor = self.apply_floor(t, self.interval(x))
+        cert: dict[str, Any] = {"V": float(self.lyapunov(x)), "interval": gamma}
+        if floor is not None:
+            cert["floor"] = floor
         return ControlPacket(t=t, schedule=SampleAndHold(u[None, :], [gamma]),
-                             next_report=ReportAt(t + gamma),
-                             certificate={"V": float(self.lyapunov(x)), "interval": gamma})
+                             next_report=ReportAt(t + gamma), certificate=cert)

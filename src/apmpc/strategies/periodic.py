@@ -52,7 +52,7 @@ class LinearMPCBase(Strategy):
         self.horizon = positive_scalar(horizon, "[controller] horizon")
         self.N_p = horizon_steps(self.horizon, self.delta)
         self.base_interval = self.delta
-        self.constraints = constraints or Constraints(model.n, model.m)
+        self.constraints = self.own_constraints(model, constraints)
         self.terminal = terminal or discrete_terminal(model, self.Q, self.R, self.delta,
                                                       self.constraints)
         self.sampled = SampledData(model.A, model.B, self.Q, self.R)
@@ -142,7 +142,7 @@ class PeriodicNonlinearMPC(Strategy):
         self.delta = positive_scalar(delta, "[controller] delta")
         self.horizon = positive_scalar(horizon, "[controller] horizon")
         self.base_interval = self.delta
-        self.constraints = constraints or Constraints(model.n, model.m)
+        self.constraints = self.own_constraints(model, constraints)
         self.apply = choice(apply, "[controller] apply", ("hold", "trajectory"))
         if terminal is None:
             terminal = continuous_terminal(model, self.Q, self.R, self.constraints, decrease=1.0,

@@ -108,7 +108,8 @@ class VariableHorizonMPC(DualModeStrategy):
                  terminal: TerminalIngredients, alpha: float, L_phi: float, gamma: float = 0.5,
                  period: float | None = None, lambda_min: float | None = None,
                  local_mode: str = "plant", delta_l: float | None = None, local_law: Any = None,
-                 parametrization: str = "linear", ocp_options: dict[str, Any] | None = None):
+                 parametrization: str = "linear", ocp_options: dict[str, Any] | None = None,
+                 min_interval: float | None = None):
         super().__init__()
         self.model = model
         self.Q = symmetric_psd(Q, "[cost] Q", model.n, definite=True)
@@ -118,6 +119,13 @@ class VariableHorizonMPC(DualModeStrategy):
         if self.delta > self.T0:
             raise InputError("must not exceed T0", key="[controller] delta")
         self.base_interval = self.delta
+        if min_interval is not None and self.trigger != "self":
+            raise InputError("is an option of Algorithm 5.2 (strategy = \"variable-horizon\")",
+                             key="[controller] min_interval")
+        if self.trigger == "self":
+            self.min_interval = (self.delta if min_interval is None else
+                                 positive_scalar(min_interval, "[controller] min_interval",
+                                                 allow_zero=True))
         self.alpha = in_interval(alpha, "[controller] alpha", 0.0, 1.0, closed="()")
         self.gamma = in_interval(gamma, "[controller] gamma", 0.0, 1.0, closed="(]")
         self.L_phi = positive_scalar(L_phi, "[controller] L_phi", allow_zero=True)
@@ -132,7 +140,7 @@ class VariableHorizonMPC(DualModeStrategy):
                              delta_l if delta_l is not None else self.delta, local_law)
         self.lambda_min = (self._lambda_min() if lambda_min is None else
                            positive_scalar(lambda_min, "[controller] lambda_min"))
-        self.constraints = constraints
+        self.constraints = constraints = self.own_constraints(model, constraints)
         self.parametrization = choice(parametrization, "[controller] parametrization",
                                       ("linear", "hold"))
         self.intervals = max(1, round(self.T0 / self.delta))
@@ -272,7 +280,11 @@ class VariableHorizonMPC(DualModeStrategy):
                  "cost": sol.cost, "status": sol.status, "iterations": sol.iterations}
         rule: Any
         if self.trigger == "self":
-            rule = ReportAt(t + min(Dmin if self.period is None else self.period, T_star))
+            interval, floor = self.apply_floor(
+                t, min(Dmin if self.period is None else self.period, T_star))
+            if floor is not None:
+                cert["floor"] = floor
+            rule = ReportAt(t + interval)
         elif T_star >= Dmin:                              # Algorithm 5.1 (ii)(a)
             check = self.gamma * Dmin
             M = max(1, math.floor(T_star / check + 1e-9))
@@ -301,6 +313,7 @@ class VariableHorizonMPC(DualModeStrategy):
                 "intervals": self.intervals, "alpha": self.alpha,
                 **({"gamma": self.gamma} if self.trigger == "event" else {}),
                 **({"period": self.period} if self.period is not None else {}),
+                **({"min_interval": self.min_interval} if self.trigger == "self" else {}),
                 "parametrization": self.parametrization, **self.dual.settings(),
                 "solver": self.ocp.solver_name, "constraints": self.constraints.as_dict()}
 

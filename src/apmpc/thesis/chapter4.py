@@ -3,10 +3,13 @@ Algorithm 4.2, the periodic baseline, and Algorithm 3.1 (Tables 4.1-4.3, Figs. 4
 
 **L_J.**  Sound constants make (4.26) extremely conservative here: L_J of (4.17) grows like
 e^{L_phi T_p} (1e20 for Example 4.1, 1e7 for Example 4.2), and the first interval of
-Algorithm 4.2 shrinks accordingly (reported as "[sound constants]").  The closed loops are
-therefore run with ``L_J = "estimate"``: the largest ||grad J*(x)|| along the first optimal
-prediction (the gradient from the OCP's multipliers), a local Lipschitz constant of J* near the
-trajectories the trigger compares -- not a bound.
+Algorithm 4.2 shrinks accordingly (reported as "[sound constants]": the intervals are then the
+floor, the OCP grid).  The closed loops run with the default ``L_J = "local"``
+(:mod:`apmpc.value_bounds`): at every decision the largest ||grad J*|| along the prediction up
+to t_{k+1} (from the OCP's multipliers) plus the ball of radius E_x, with Theorem 4.1's decrease
+checked at the next report.  The global estimate of the previous releases (one value along the
+first prediction, ``"estimate"``) is kept as a row, so that each choice's effect on the count is
+visible.
 """
 
 from __future__ import annotations
@@ -32,37 +35,59 @@ from .common import (
 )
 from .examples import ALG_4_2_EX_4_1, ALG_4_2_EX_4_2, example
 
-ESTIMATE_NOTE = ("L_J is estimated as the largest ||grad J*(x)|| along the first optimal "
-                 "prediction (L_J = \"estimate\", see the module docstring); with the sound "
-                 "constants of (4.17) the first interval of Algorithm 4.2 is the one reported in "
-                 "the row [sound constants].")
+LOCAL_NOTE = ("Algorithm 4.2 runs with its defaults: L_J local per decision (the largest "
+              "||grad J*|| along the prediction to t_k+1 from the OCP's multipliers, plus the "
+              "ball of radius E_x), Theorem 4.1's decrease checked at every report, Remark "
+              "4.3's K_u*(t_k), the sharp error bound (half of (4.24) as printed), and the "
+              "floor min_interval = delta.  [global estimate] is the previous default (one "
+              "L_J, the largest ||grad J*|| along the first prediction); [printed (4.24)] uses "
+              "the printed factor 2; [sound constants] uses (4.17).")
 
 
-def _sound_first_interval(table: dict[str, Any]) -> tuple[dict[str, Any], str]:
-    """Algorithm 4.2 with the sound constants: the first interval at x0 (a table row) and a
-    note with the constants."""
-    sc = scenario_from_dict(table, source=f"<{table['name']}>")
-    packet = sc.strategy.decide(0.0, sc.x0)
-    c = sc.strategy.lipschitz
-    note = ("Sound constants over the region " + str(table["controller"]["region"]) + ": "
-            + ", ".join(f"{k} = {c[k]:.4g}" for k in ("L_phi", "L_G", "L_F", "L_Vf", "L_J")))
-    return {"first interval": float(packet.certificate["intervals"][0])}, note
+# the settings of Algorithm 4.2 before the local L_J: one global estimate of L_J, (4.24) as
+# printed, the constant K_u and no floor (the thesis's algorithm with an estimated L_J)
+PREVIOUS_DEFAULT = {"controller.L_J": "estimate", "controller.error_bound": "printed",
+                    "controller.adaptive_K_u": False, "controller.min_interval": 0.0}
 
 
 def _alg42(name: str, over: dict[str, Any], **extra: Any) -> dict[str, Any]:
-    return example(name, {**over, "controller.L_J": "estimate", **extra})
+    return example(name, {**over, **extra})
 
 
-def _estimated(res: Result) -> float:
-    return float(res.constants["L_J"])
+def _sound(table: dict[str, Any], opts: TargetOptions, label: str
+           ) -> tuple[dict[str, Any], str]:
+    """Algorithm 4.2 with the sound constants of (4.17): the first interval (4.26) admits at
+    x0, the transmissions of the closed loop (at the floor), and a note with the constants."""
+    sound = {**table, "controller": {**table["controller"], "L_J": "sound"}}
+    res = run_table(sound, opts, label + " [sound constants]")
+    first = res.decisions[0]["certificate"]
+    c = res.constants
+    note = ("Sound constants over the region " + str(table["controller"]["region"]) + ": "
+            + ", ".join(f"{k} = {c[k]:.4g}" for k in ("L_phi", "L_G", "L_F", "L_Vf", "L_J"))
+            + f"; (4.26) admits {first['floor']['requested']:.3g} s at x0, and every interval "
+              "is the floor.")
+    return {"first interval (4.26)": float(first["floor"]["requested"]),
+            **_row_until(res)}, note
+
+
+def decrease_summary(res: Result) -> dict[str, Any]:
+    """The decrease checks of a run of Algorithm 4.2: how many, how many held, the range of
+    the L_J used, and the decisions at the floor."""
+    mpc = [d["certificate"] for d in res.decisions if d["mode"] == "mpc"]
+    checks = [d["certificate"]["decrease_check"] for d in res.decisions
+              if d["certificate"].get("decrease_check") is not None]
+    L_J = [c["L_J"] for c in mpc]
+    return {"decrease checks": len(checks),
+            "checks held": sum(1 for c in checks if c["holds"]),
+            "L_J range": [round(min(L_J), 4), round(max(L_J), 4)] if L_J else None,
+            "floored decisions": sum(1 for c in mpc if "floor" in c)}
 
 
 def _ex41(opts: TargetOptions) -> dict[str, Any]:
     periodic = run_table(example("example-4.1"), opts, "Example 4.1, periodic, delta = 0.1")
     alg = run_table(_alg42("example-4.1", ALG_4_2_EX_4_1), opts,
-                    "Example 4.1, Algorithm 4.2 (estimated L_J)")
-    return {"periodic": periodic, "alg42": alg, "L_J": _estimated(alg),
-            "periodic_table": example("example-4.1")}
+                    "Example 4.1, Algorithm 4.2")
+    return {"periodic": periodic, "alg42": alg, "periodic_table": example("example-4.1")}
 
 
 @register_target("table-4.1", "Table 4.1 (Example 4.1, cart-pendulum l = 3): convergence time "
@@ -77,32 +102,51 @@ def table_4_1(opts: TargetOptions) -> TargetResult:
         "controller.M": 30, "controller.beta": 1.0, "controller.gamma": 0.5,
         "constraints.du_max": None, "terminal.epsilon": 0.01, "terminal.epsilon_f": None})
     alg31 = run_table(alg31_t, opts, "Example 4.1's plant, Algorithm 3.1")
+    variants = {
+        "Algorithm 4.2 [printed epsilon = 0.43, epsilon_f = 0.2]": {
+            "terminal.epsilon": 0.43, "terminal.epsilon_f": 0.2},
+        "Algorithm 4.2 [global estimate of L_J]": {"controller.L_J": "estimate"},
+        "Algorithm 4.2 [printed (4.24)]": {"controller.error_bound": "printed"},
+        "Algorithm 4.2 [constant K_u]": {"controller.adaptive_K_u": False},
+        "Algorithm 4.2 [previous default]": PREVIOUS_DEFAULT,
+        "Algorithm 4.2 [previous default, printed epsilon]": {
+            **PREVIOUS_DEFAULT, "terminal.epsilon": 0.43, "terminal.epsilon_f": 0.2},
+    }
+    runs: dict[str, Result] = {"Algorithm 4.2": r["alg42"], "Periodic (0.1)": r["periodic"],
+                               "Algorithm 3.1": alg31}
+    for row, over in variants.items():
+        runs[row] = run_table(_alg42("example-4.1", {**ALG_4_2_EX_4_1, **over}), opts,
+                              f"Example 4.1, {row}")
     results: dict[str, Any] = {}
-    for row, res in (("Algorithm 4.2 [estimated L_J]", r["alg42"]),
-                     ("Periodic (0.1)", r["periodic"]), ("Algorithm 3.1", alg31)):
+    for row, res in runs.items():
         conv = res.metrics["convergence_time"]
         results[row] = {"Convergence time": round_or_none(conv),
                         "Transmission instants": res.metrics["transmissions"],
-                        "until convergence": transmissions_until(res, conv)}
-    results["Algorithm 4.2 [sound constants]"], sound = _sound_first_interval(
-        example("example-4.1", ALG_4_2_EX_4_1))
-    notes = [ESTIMATE_NOTE + f"  Estimated L_J = {r['L_J']:.4g}.", sound,
+                        "until convergence": transmissions_until(res, conv),
+                        "entry into Phi": round_or_none(res.metrics["terminal_entry_time"])}
+        if res.strategy == "adaptive-samples":
+            results[row] |= decrease_summary(res)
+    results["Algorithm 4.2 [sound constants]"], sound = _sound(
+        _alg42("example-4.1", ALG_4_2_EX_4_1), opts, "Example 4.1, Algorithm 4.2")
+    notes = [LOCAL_NOTE, sound,
              "thesis-notes: 201 instants 'during [0, 30]' does not fit sampling every 0.1 "
              "(301 in [0, 30]); the count until convergence is given too.",
              "The dual mode runs K x at the plant once x is in Phi (Remark 4.1, second option): "
              "no transmissions follow.",
              "The printed P_f (4.44) violates Assumption 4.2 for l = 3; see the scenario's "
-             "description.  Algorithm 3.1 runs on the same plant (l = 3; the thesis's column "
-             "repeats Table 3.2, l = 2)."]
+             "description.  The default run uses that P (A_K'P + P A_K = -2 (Q + K'RK)) with "
+             "epsilon = 4.0; [printed epsilon] keeps the same P with the printed epsilon = 0.43 "
+             "and epsilon_f = 0.2: Phi is entered later, so more transmissions precede it.",
+             "Algorithm 3.1 runs on the same plant (l = 3; the thesis's column repeats Table "
+             "3.2, l = 2)."]
     figures = comparison_figure(opts, "table-4.1.png", {"Algorithm 4.2": r["alg42"],
                                                         "Periodic (0.1)": r["periodic"]},
                                 title="Example 4.1")
     return TargetResult("table-4.1", "", "table", results, thesis, notes=notes,
-                        figures=figures, runs={"Algorithm 4.2": r["alg42"],
-                                               "Periodic (0.1)": r["periodic"],
-                                               "Algorithm 3.1": alg31},
+                        figures=figures, runs=runs,
                         settings={"algorithm_4_2": _alg42("example-4.1", ALG_4_2_EX_4_1),
-                                  "periodic": r["periodic_table"], "algorithm_3_1": alg31_t})
+                                  "periodic": r["periodic_table"], "algorithm_3_1": alg31_t,
+                                  "variants": variants})
 
 
 def _traj41(name: str, states: list[int] | None, opts: TargetOptions, title: str
@@ -110,7 +154,7 @@ def _traj41(name: str, states: list[int] | None, opts: TargetOptions, title: str
     r = _ex41(opts)
     return trajectory_target(name, {"Algorithm 4.2": r["alg42"],
                                      "Periodic (0.1)": r["periodic"]},
-                              states, states is None, opts, title, [ESTIMATE_NOTE], {})
+                              states, states is None, opts, title, [LOCAL_NOTE], {})
 
 
 @register_target("fig-4.5", "Fig. 4.5 (Example 4.1): x1 and x2, Algorithm 4.2 and periodic")
@@ -179,7 +223,7 @@ def _ex42(opts: TargetOptions, N: int = 1, duration: float | None = None) -> dic
         extra |= {"simulation.duration": duration, "simulation.output_step": 0.05}
     alg = run_table(_alg42("example-4.2", ALG_4_2_EX_4_2, **extra), opts,
                     f"Example 4.2, Algorithm 4.2, N = {N}")
-    return {"periodic": periodic, "alg42": alg, "L_J": _estimated(alg)}
+    return {"periodic": periodic, "alg42": alg}
 
 
 # Example 4.2's printed constants and the first transmission the text reports (t = 1.1)
@@ -202,14 +246,16 @@ def _implied_LJ() -> tuple[float, float]:
 def _ex42_printed(opts: TargetOptions, LJ: float, N: int) -> Result:
     return run_table(example("example-4.2", {
         **ALG_4_2_EX_4_2, "controller.N": N, "controller.L_J": LJ,
-        "controller.L_phi": PRINTED_EX_4_2["L_phi"], "controller.L_G": PRINTED_EX_4_2["L_G"]}),
+        "controller.L_phi": PRINTED_EX_4_2["L_phi"], "controller.L_G": PRINTED_EX_4_2["L_G"],
+        "controller.error_bound": "printed", "controller.adaptive_K_u": False}),
         opts, f"Example 4.2, Algorithm 4.2, N = {N}, printed L_phi, L_G, implied L_J")
 
 
 def _printed_note(LJ: tuple[float, float]) -> str:
     return (f"[printed constants]: L_phi = {PRINTED_EX_4_2['L_phi']:.4g} and L_G = 1 as printed, "
             f"and L_J = {LJ[0]:.4g}, the value for which (4.26) puts the first transmission at "
-            "1.1 as the text of Fig. 4.10 reports (computed from this OCP at x0); the thesis "
+            "1.1 as the text of Fig. 4.10 reports (computed from this OCP at x0, with (4.24) as "
+            "printed and the constant K_u); the thesis "
             f"does not print its L_J, and (4.17) with the printed L_phi gives {LJ[1]:.2g}.")
 
 
@@ -231,18 +277,28 @@ def table_4_2(opts: TargetOptions) -> TargetResult:
     p088 = run_table(example("example-4.2", {"controller.delta": 0.88,
                                              "controller.intervals": 60}), opts,
                      "Example 4.2, periodic, delta = 0.88")
-    sound_row, sound = _sound_first_interval(example("example-4.2", ALG_4_2_EX_4_2))
-    results = {"Algorithm 4.2 [estimated L_J]": _row_until(r["alg42"]),
+    estimate = run_table(_alg42("example-4.2", {**ALG_4_2_EX_4_2, "controller.L_J": "estimate"}),
+                         opts, "Example 4.2, Algorithm 4.2 [global estimate of L_J]")
+    printed_bound = run_table(_alg42("example-4.2", {**ALG_4_2_EX_4_2,
+                                                     "controller.error_bound": "printed"}),
+                              opts, "Example 4.2, Algorithm 4.2 [printed (4.24)]")
+    sound_row, sound = _sound(_alg42("example-4.2", ALG_4_2_EX_4_2), opts,
+                              "Example 4.2, Algorithm 4.2")
+    results = {"Algorithm 4.2": _row_until(r["alg42"]) | decrease_summary(r["alg42"]),
                "Periodic (0.1)": _row_until(r["periodic"]),
                "Periodic (0.88)": {**_row_until(p088),
                                    "final ||chi||": float(np.linalg.norm(p088.x[-1]))},
+               "Algorithm 4.2 [global estimate of L_J]": _row_until(estimate)
+               | decrease_summary(estimate),
+               "Algorithm 4.2 [printed (4.24)]": _row_until(printed_bound)
+               | decrease_summary(printed_bound),
                "Algorithm 4.2 [sound constants]": sound_row}
     LJ = _implied_LJ()
     printed = _ex42_printed(opts, LJ[0], 1)
     results["Algorithm 4.2 [printed constants]"] = {
         **_row_until(printed), "first interval": float(
             printed.decisions[0]["certificate"]["intervals"][0])}
-    notes = [ESTIMATE_NOTE + f"  Estimated L_J = {r['L_J']:.4g}.", sound, _printed_note(LJ),
+    notes = [LOCAL_NOTE, sound, _printed_note(LJ),
              "Counts until the convergence time, as the thesis counts them; '-' where "
              "||chi|| <= 1e-3 is not reached.  The unicycle's local controller "
              "(apmpc.models.plants.unicycle_local_controller) keeps Phi invariant but cannot "
@@ -263,7 +319,12 @@ def table_4_2(opts: TargetOptions) -> TargetResult:
     return TargetResult("table-4.2", "", "table", results, thesis, notes=notes,
                         figures=figures, runs={"Algorithm 4.2": r["alg42"],
                                                "Periodic (0.1)": r["periodic"],
-                                               "Periodic (0.88)": p088})
+                                               "Periodic (0.88)": p088,
+                                               "Algorithm 4.2 [global estimate of L_J]":
+                                                   estimate,
+                                               "Algorithm 4.2 [printed (4.24)]": printed_bound},
+                        settings={"algorithm_4_2": _alg42("example-4.2", ALG_4_2_EX_4_2),
+                                  "periodic": example("example-4.2")})
 
 
 @register_target("table-4.3", "Table 4.3 (Example 4.2): convergence time and transmission "
@@ -275,9 +336,9 @@ def table_4_3(opts: TargetOptions) -> TargetResult:
     runs = {}
     LJ = _implied_LJ()
     for N in (1, 5):
-        for tag, res in (("estimated L_J", _ex42(opts, N=N)["alg42"]),
-                         ("printed constants", _ex42_printed(opts, LJ[0], N))):
-            label = f"Algorithm 4.2 (N = {N}) [{tag}]"
+        for tag, res in (("", _ex42(opts, N=N)["alg42"]),
+                         (" [printed constants]", _ex42_printed(opts, LJ[0], N))):
+            label = f"Algorithm 4.2 (N = {N}){tag}"
             runs[label] = res
             results[label] = {
                 "Convergence time": round_or_none(res.metrics["convergence_time"]),
@@ -285,7 +346,9 @@ def table_4_3(opts: TargetOptions) -> TargetResult:
                                              if t <= 10.0 + 1e-9),
                 "entry into Phi": round_or_none(res.metrics["terminal_entry_time"])}
     return TargetResult("table-4.3", "", "table", results, thesis,
-                        notes=[ESTIMATE_NOTE, _printed_note(LJ)], runs=runs)
+                        notes=[LOCAL_NOTE, _printed_note(LJ)], runs=runs,
+                        settings={"algorithm_4_2": _alg42("example-4.2", ALG_4_2_EX_4_2),
+                                  "N": [1, 5]})
 
 
 @register_target("fig-4.13", "Fig. 4.13 (Example 4.2): transmission instants in [0, 100] "
@@ -303,7 +366,7 @@ def fig_4_13(opts: TargetOptions) -> TargetResult:
                     ylabel="transmission instants in [0, 100]", bars=True)
         figures.append(path)
     increases = sum(1 for a, b in itertools.pairwise(counts) if b > a)
-    notes = [ESTIMATE_NOTE, f"The count increases from N to N + 1 at {increases} of 99 steps "
+    notes = [LOCAL_NOTE, f"The count increases from N to N + 1 at {increases} of 99 steps "
              "(the thesis: it tends to decrease with N)."]
     return TargetResult("fig-4.13", "", "figure", {"N": Ns, "transmissions": counts},
                         {"trend": "fewer transmissions for larger N"}, notes=notes,

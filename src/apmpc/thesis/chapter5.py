@@ -233,12 +233,12 @@ def table_5_3(opts: TargetOptions) -> TargetResult:
     a52 = _ex52(opts, "variable-horizon")
     dist = example("example-5.2")["disturbance"]
     a42 = run_table(example("example-4.2", {
-        **ALG_4_2_EX_4_2, "controller.L_J": "estimate", "controller.w_max": dist["bound"],
+        **ALG_4_2_EX_4_2, "controller.w_max": dist["bound"],
         **{f"disturbance.{k}": v for k, v in dist.items()}}), opts,
         "Example 4.2, Algorithm 4.2 with Remark 4.5")
     results = {"Algorithm 5.1": _row(a51, 12.5, until_entry=True),
                "Algorithm 5.2": _row(a52, 12.5, until_entry=True),
-               "Algorithm 4.2 [estimated L_J]": {
+               "Algorithm 4.2": {
                    "Convergence time": round_or_none(a42.metrics["terminal_entry_time"]),
                    "Transmission instants": transmissions_until(
                        a42, a42.metrics["terminal_entry_time"]),
@@ -247,7 +247,7 @@ def table_5_3(opts: TargetOptions) -> TargetResult:
              "T_0*/alpha with T_0* the time the first prediction reaches Phi_f.",
              "Algorithm 4.2 runs Example 4.2's set-up (T_p = 6, K_u = 1.5, sigma = 0.99, N = 1, "
              "Phi = {chi'chi <= 0.8}) with w_max = 1.5e-3 in E_x-hat (Remark 4.5) and the same "
-             "disturbance; its L_J is estimated (see Table 4.1).",
+             "disturbance; its L_J is local, per decision (see Table 4.1).",
              _constants_note(a51, PRINTED_5_2)]
     return TargetResult("table-5.3", "", "table", results, thesis, notes=notes,
                         runs={"Algorithm 5.1": a51, "Algorithm 5.2": a52, "Algorithm 4.2": a42})
