@@ -8,8 +8,9 @@ session, so the controller never restarts its node), with the same key.  The rep
 the states of the scenario's simulated closed loop (``Scenario.run``) in order and cyclically,
 with increasing ``seq`` and with ``t`` shifted by a constant per cycle (so Algorithm 3.1 sees
 the report times it asked for and takes the same non-initial path as in the simulation).  Scenarios:
-examples/cart-pendulum-periodic.toml (Example 3.2, periodic MPC, N_p = 100) and
-examples/cart-pendulum-self-triggered.toml (Example 3.2, Algorithm 3.1, M = 30, bisection).
+src/apmpc/examples/cart-pendulum-periodic.toml (Example 3.2, periodic MPC, N_p = 100) and
+src/apmpc/examples/cart-pendulum-self-triggered.toml (Example 3.2, Algorithm 3.1, M = 30,
+bisection).
 
 * **Round trip** -- one report outstanding at a time: ``time.perf_counter`` just before
   ``Endpoint.send`` and again when the answering packet (``reply_to == seq``) has been opened
@@ -86,7 +87,7 @@ from apmpc.protocol import ControlPacket, StateReport
 from apmpc.scenario import load_scenario
 from apmpc.wire import decode, encode
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+EXAMPLES = Path(__file__).resolve().parents[1] / "src" / "apmpc" / "examples"
 SCENARIOS = {"periodic": EXAMPLES / "cart-pendulum-periodic.toml",
              "alg31": EXAMPLES / "cart-pendulum-self-triggered.toml"}
 LABELS = {"periodic": "periodic MPC, Example 3.2 (N_p = 100)",

@@ -263,8 +263,9 @@ def line(name: str, s: dict) -> str:
             f"{1e3 * s['p90']:.2f} ms | {1e3 * s['max']:.1f} ms |")
 
 
-def time_algorithm_4_2(repeats: int) -> dict:
-    """Wall times of Algorithm 4.2's decisions with the local and the global-estimate L_J."""
+def time_algorithm_4_2(repeats: int, periodic_states: np.ndarray) -> dict:
+    """Wall times of Algorithm 4.2's decisions with the local and the global-estimate L_J: on
+    the reports of its own closed loop, and on the periodic loop's states (every delta)."""
     from apmpc.scenario import scenario_from_dict
     from apmpc.thesis.examples import ALG_4_2_EX_4_2, example
 
@@ -274,9 +275,21 @@ def time_algorithm_4_2(repeats: int) -> dict:
 
     sc = strategy("local")
     res = sc.run()
-    seq = [(d["t"], np.asarray(d["x"])) for d in res.decisions if d["mode"] == "mpc"]
-    out: dict = {"decisions_per_loop": len(seq), "repeats": repeats,
-                 "transmissions_local": res.metrics["transmissions"]}
+    own = [(d["t"], np.asarray(d["x"])) for d in res.decisions if d["mode"] == "mpc"]
+    inside = sc.strategy.terminal.contains
+    grid = [(DELTA * k, x) for k, x in enumerate(periodic_states) if not inside(x)]
+    out = {"transmissions_local": res.metrics["transmissions"],
+           "own_loop": _decide_times(strategy, own, repeats),
+           "periodic_states": _decide_times(strategy, grid, max(1, repeats // 8))}
+    out["target"] = {"within": 0.2, "met": all(
+        out[k]["ratio_local_over_estimate"]["median"] <= 1.2
+        for k in ("own_loop", "periodic_states"))}
+    return out
+
+
+def _decide_times(strategy, seq: list, repeats: int) -> dict:
+    """decide() on the sequence of (t, x), both L_J methods interleaved, first excluded."""
+    out: dict = {"decisions_per_pass": len(seq), "repeats": repeats}
     samples: dict[str, list[float]] = {"local": [], "estimate": []}
     overhead: dict[str, list[float]] = {"local": [], "estimate": []}
     strategies = {name: strategy(name).strategy for name in samples}
@@ -295,22 +308,24 @@ def time_algorithm_4_2(repeats: int) -> dict:
         out[f"{name}_beyond_ipopt"] = summary(overhead[name])
     out["ratio_local_over_estimate"] = {k: out["local"][k] / out["estimate"][k]
                                         for k in ("median", "p90")}
-    out["target"] = {"within": 0.2, "met": out["ratio_local_over_estimate"]["median"] <= 1.2}
     return out
 
 
 def print_algorithm_4_2(a: dict) -> None:
-    print(f"Algorithm 4.2 decisions (Example 4.2, {a['decisions_per_loop']} per loop x "
-          f"{a['repeats']}, first of each excluded):")
-    print("| decide (wall) | median | p10 | p90 | max |")
-    print("| --- | --- | --- | --- | --- |")
-    print(line("local L_J (default)", a["local"]))
-    print(line("global estimate of L_J (previous default)", a["estimate"]))
-    print(line("local L_J: decide minus the IPOPT call", a["local_beyond_ipopt"]))
-    print(line("global estimate: decide minus the IPOPT call", a["estimate_beyond_ipopt"]))
-    r = a["ratio_local_over_estimate"]
-    print(f"ratio local / estimate: median {r['median']:.2f}, p90 {r['p90']:.2f}; target "
-          f"within 20 % {'met' if a['target']['met'] else 'NOT met'}")
+    for key, what in (("own_loop", "the reports of its own closed loop"),
+                      ("periodic_states", "the periodic loop's states, every delta = 0.1")):
+        b = a[key]
+        print(f"Algorithm 4.2 decisions (Example 4.2) on {what}: {b['decisions_per_pass']} "
+              f"per pass x {b['repeats']}, the first of each pass excluded")
+        print("| decide (wall) | median | p10 | p90 | max |")
+        print("| --- | --- | --- | --- | --- |")
+        print(line("local L_J (default)", b["local"]))
+        print(line("global estimate of L_J (previous default)", b["estimate"]))
+        print(line("local L_J: decide minus the IPOPT call", b["local_beyond_ipopt"]))
+        print(line("global estimate: decide minus the IPOPT call", b["estimate_beyond_ipopt"]))
+        r = b["ratio_local_over_estimate"]
+        print(f"ratio local / estimate: median {r['median']:.2f}, p90 {r['p90']:.2f}")
+    print(f"target: within 20 % {'met' if a['target']['met'] else 'NOT met'}")
 
 
 def main() -> None:
@@ -322,7 +337,7 @@ def main() -> None:
     args = ap.parse_args()
     warnings.filterwarnings("ignore")
     if args.alg42:
-        a = time_algorithm_4_2(40)
+        a = time_algorithm_4_2(40, closed_loop(10.0)[0])
         print_algorithm_4_2(a)
         path = Path(__file__).parent / "results" / "ocp_unicycle.json"
         old = json.loads(path.read_text()) if path.exists() else {}
@@ -412,7 +427,7 @@ def main() -> None:
           f"without JIT {first['no_jit']['construction_s']:.2f} s + "
           f"{1e3 * first['no_jit']['first_solve_s']:.0f} ms; do-mpc setup "
           f"{dm_res['setup_s']:.2f} s + first make_step {1e3 * dm_res['first_make_step_s']:.0f} ms")
-    out["algorithm_4_2"] = a = time_algorithm_4_2(10 if args.quick else 40)
+    out["algorithm_4_2"] = a = time_algorithm_4_2(10 if args.quick else 40, states)
     print_algorithm_4_2(a)
     t = out["targets"]
     print(f"targets: median <= 5 ms {'met' if t['meets_median'] else 'NOT met'}; >= 3x faster "

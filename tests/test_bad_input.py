@@ -19,7 +19,7 @@ from apmpc.errors import InputError, SolverFailure
 from apmpc.scenario import BUDGET, check_budget, load_scenario
 
 runner = CliRunner()
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+EXAMPLES = Path(__file__).resolve().parents[1] / "src" / "apmpc" / "examples"
 
 BASE = probe_scenario(2.0)
 
@@ -358,3 +358,25 @@ def test_seeds_are_integers_everywhere() -> None:
         with pytest.raises(InputError, match="seed"):
             apmpc.models.UniformDisturbance(2, 0.1, seed=bad)  # type: ignore[arg-type]
     assert apmpc.Channel(seed=np.int64(3)).seed == 3
+
+
+def test_decide_refuses_a_state_it_cannot_read() -> None:
+    """Strategy.decide validates the report for every strategy: a NaN or wrongly sized state,
+    or a non-finite time, is an InputError naming it (no packet full of NaN)."""
+    plant = apmpc.cart_pendulum()
+    mpc = apmpc.PeriodicLinearMPC(plant, Q=np.eye(4), R=[[0.1]], horizon=2.0, delta=0.1,
+                                  constraints=apmpc.Constraints(4, 1, u_min=-10, u_max=10))
+    for t, x, key in ((0.0, [math.nan, 0, 0, 0], "x"), (0.0, [1.0, 0.0], "x"),
+                      (math.inf, [1.0, 0, 0, 0], "t"), ("0", [1.0, 0, 0, 0], "t")):
+        with pytest.raises(InputError) as info:
+            mpc.decide(t, x)  # type: ignore[arg-type]
+        assert info.value.key == key
+    assert np.all(np.isfinite(mpc.decide(0.0, [1.0, 0, 0, 0]).schedule.values))
+
+
+def test_simulate_checks_the_cost_weights() -> None:
+    plant = apmpc.cart_pendulum()
+    mpc = apmpc.PeriodicLinearMPC(plant, Q=np.eye(4), R=[[0.1]], horizon=2.0, delta=0.1,
+                                  constraints=apmpc.Constraints(4, 1, u_min=-10, u_max=10))
+    with pytest.raises(InputError, match="Q"):
+        apmpc.simulate(plant, mpc, [1.0, 0, 0, 0], 1.0, Q=np.eye(3))

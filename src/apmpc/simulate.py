@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from ._json import dumps, sanitize, write_text_atomic
-from ._validation import Array, as_vector, positive_scalar
+from ._validation import Array, as_vector, positive_scalar, symmetric_psd
 from .channel import Channel, default_timeout
 from .controller_node import ControllerNode, InitialDecisionFailed
 from .ledger import Ledger
@@ -212,8 +212,8 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
     if timeout is None:
         lossy = not (uplink.is_ideal and downlink.is_ideal)
         timeout = default_timeout(uplink, downlink, strategy.base_interval) if lossy else math.inf
-    Qw = np.asarray(strategy.Q if Q is None else Q, float)
-    Rw = np.asarray(strategy.R if R is None else R, float)
+    Qw = symmetric_psd(strategy.Q if Q is None else Q, "Q", model.n, definite=False)
+    Rw = symmetric_psd(strategy.R if R is None else R, "R", model.m, definite=False)
     if bounds is None:
         cons = getattr(strategy, "constraints", None)
         bounds = cons.bounds() if cons is not None else {}
@@ -340,6 +340,7 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
                            NONLINEAR_TOLERANCES if reltol is None
                            else {"abstol": reltol / 10.0, "reltol": reltol})}),
         "strategy": strategy.settings(),
+        "state_names": list(model.state_names), "input_names": list(model.input_names),
         **(settings or {}),
     }
     return build_result(

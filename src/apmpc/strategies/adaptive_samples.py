@@ -341,7 +341,7 @@ class AdaptiveSamples(DualModeStrategy):
                                 f"stage cost vanishes at x = {np.array2string(x, precision=4)}")
         return iv
 
-    def decide(self, t: float, x: Array) -> ControlPacket:
+    def _decide(self, t: float, x: Array) -> ControlPacket:
         local = self.local_packet(t, x)
         if local is not None:
             if self.check.pending:        # close the check of the decision that led here

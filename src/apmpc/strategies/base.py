@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
 import time
 from abc import ABC, abstractmethod
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
-from .._validation import Array
+from .._validation import Array, as_vector
 from ..constraints import Constraints
 from ..errors import InputError
 from ..protocol import ControlPacket, Fallback, HoldLast, LocalFeedback, ReportAt, SampleAndHold
@@ -49,7 +51,8 @@ class Strategy(ABC):
 
     Subclasses set ``name``, ``model`` and ``base_interval`` (the shortest interval the scheme
     uses, delta), may set ``terminal`` (terminal ingredients; used for the fallback and for the
-    terminal-entry metric) and ``Q``, ``R`` (the stage cost), and implement :meth:`decide`.
+    terminal-entry metric) and ``Q``, ``R`` (the stage cost), and implement :meth:`_decide`
+    (:meth:`decide` validates the report and calls it).
     A strategy never sees the plant's state except through :meth:`decide`.
     """
 
@@ -107,9 +110,25 @@ class Strategy(ABC):
         t_0 (Chapter 5's T_0*) keeps them."""
         self.reset()
 
+    def decide(self, t: float, x: ArrayLike) -> ControlPacket:
+        """The packet answering the state ``x`` measured at ``t``.
+
+        Raises
+        ------
+        InputError
+            When ``t`` is not a finite number or ``x`` is not a finite state of the model's
+            size (key ``t`` or ``x``); a strategy never answers a state it cannot read.
+        """
+        if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+            raise InputError(f"expected a finite time, got {t!r}", key="t")
+        state = as_vector(x, "x", self.model.n)
+        if not np.all(np.isfinite(state)):
+            raise InputError(f"expected a finite state, got {state.tolist()}", key="x")
+        return self._decide(float(t), state)
+
     @abstractmethod
-    def decide(self, t: float, x: Array) -> ControlPacket:
-        """The packet answering the state ``x`` measured at ``t``."""
+    def _decide(self, t: float, x: Array) -> ControlPacket:
+        """The strategy's decision at a validated (t, x): what :meth:`decide` returns."""
 
     def fallback(self) -> Fallback:
         """What the plant applies when a schedule runs out: the local controller of the terminal

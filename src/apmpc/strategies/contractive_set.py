@@ -209,7 +209,7 @@ class ContractiveSetMPC(Strategy):
         """Psi_S(x)."""
         return self.S.gauge(x)
 
-    def decide(self, t: float, x: Array) -> ControlPacket:
+    def _decide(self, t: float, x: Array) -> ControlPacket:
         gx = float(self.S.gauge(x))
         if gx > 1.0 + 1e-9:
             what = ("x0 lies outside the lambda-contractive set S (Assumption 3.2)"

@@ -116,7 +116,7 @@ class EventTriggeredFeedback(_FeedbackTrigger):
 
     name = "event-triggered-feedback"
 
-    def decide(self, t: float, x: Array) -> ControlPacket:
+    def _decide(self, t: float, x: Array) -> ControlPacket:
         u = self.K @ x
         self._last_u = u
         rule = RelativeErrorRule(x, self.sigma, self.check_period, self.max_interval)
@@ -171,7 +171,7 @@ class SelfTriggeredFeedback(_FeedbackTrigger):
                 lo = mid
         return lo
 
-    def decide(self, t: float, x: Array) -> ControlPacket:
+    def _decide(self, t: float, x: Array) -> ControlPacket:
         u = self.K @ x
         self._last_u = u
         gamma, floor = self.apply_floor(t, self.interval(x))

@@ -132,7 +132,7 @@ class MultipleDiscretizations(LinearMPCBase):
     def _qp(self, i: int) -> Any:
         return self.problem.qp(i + self.d)
 
-    def decide(self, t: float, x: Array) -> ControlPacket:
+    def _decide(self, t: float, x: Array) -> ControlPacket:
         u_held = self._last_u if self._last_u is not None else np.zeros(self.model.m)
         x_start = self._A_d @ x + self._B_d @ u_held if self.d else np.asarray(x, float)
         start = t + self.d * self.delta

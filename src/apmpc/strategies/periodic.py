@@ -87,7 +87,7 @@ class PeriodicLinearMPC(LinearMPCBase):
 
     name = "periodic"
 
-    def decide(self, t: float, x: Array) -> ControlPacket:
+    def _decide(self, t: float, x: Array) -> ControlPacket:
         qp = self.problem.qp(1)
         with self.solves.timed():
             sol = qp.solve(x)
@@ -166,7 +166,7 @@ class PeriodicNonlinearMPC(Strategy):
         self.ocp.reset()
         self._previous = None
 
-    def decide(self, t: float, x: Array) -> ControlPacket:
+    def _decide(self, t: float, x: Array) -> ControlPacket:
         if self._previous is not None:
             self.ocp.warm_start(self._previous[1], t - self._previous[0])
         with self.solves.timed():

@@ -237,7 +237,7 @@ class VariableHorizonMPC(DualModeStrategy):
         self.reset()
         self._restarting = True
 
-    def decide(self, t: float, x: Array) -> ControlPacket:
+    def _decide(self, t: float, x: Array) -> ControlPacket:
         local = self.local_packet(t, x)
         if local is not None:
             return local
