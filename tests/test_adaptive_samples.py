@@ -32,7 +32,7 @@ from apmpc.scenario import load_scenario, scenario_from_dict
 from apmpc.strategies.adaptive_samples import AdaptiveSamples
 from apmpc.thesis.examples import ALG_4_2_EX_4_1, ALG_4_2_EX_4_2, example
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+EXAMPLES = Path(__file__).resolve().parents[1] / "src" / "apmpc" / "examples"
 PENDULUM = EXAMPLES / "pendulum-adaptive-samples.toml"
 CARTPOLE = EXAMPLES / "cartpole-adaptive-samples.toml"
 

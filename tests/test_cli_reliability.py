@@ -33,7 +33,7 @@ from apmpc.strategies.periodic import PeriodicLinearMPC
 
 runner = CliRunner()
 ROOT = Path(__file__).resolve().parent.parent
-EXAMPLES = ROOT / "examples"
+EXAMPLES = ROOT / "src" / "apmpc" / "examples"
 
 SCENARIO = probe_scenario(4.0)
 
@@ -259,7 +259,7 @@ def test_non_finite_numbers_are_written_as_null() -> None:
 
 def test_run_json_with_non_finite_values(good: Path, tmp_path: Path,
                                          monkeypatch: pytest.MonkeyPatch) -> None:
-    from apmpc.simulate import Result
+    from apmpc.simulation import Result
     original = Result.to_dict
 
     def to_dict(self: Result) -> dict:

@@ -155,8 +155,9 @@ def test_problem_3_2_matches_an_independent_lp() -> None:
 
 
 def test_example_not_in_the_thesis() -> None:
-    """examples/unstable-contractive-set.toml (unstable 2-state plant): Theorem 3.2, bounds."""
-    sc = load_scenario(ROOT / "examples" / "unstable-contractive-set.toml")
+    """src/apmpc/examples/unstable-contractive-set.toml (unstable 2-state plant): Theorem 3.2,
+    bounds."""
+    sc = load_scenario(ROOT / "src" / "apmpc" / "examples" / "unstable-contractive-set.toml")
     res = sc.run()
     check_theorem_3_2(res, sc.strategy)
     assert res.metrics["convergence_time"] is not None

@@ -14,12 +14,13 @@ from apmpc import load_scenario
 from apmpc.cli import app
 from apmpc.thesis.examples import example
 
-EXAMPLES = sorted((Path(__file__).parent.parent / "examples").glob("*.toml"))
+DIR = Path(__file__).resolve().parents[1] / "src" / "apmpc" / "examples"
+EXAMPLES = sorted(DIR.glob("*.toml"))
 
 
 @pytest.mark.parametrize("path", EXAMPLES, ids=[p.stem for p in EXAMPLES])
 def test_example_scenario_runs(path: Path) -> None:
-    """Every scenario in examples/ loads and runs (shortened to 4 s) without failures."""
+    """Every scenario in src/apmpc/examples/ loads and runs (shortened to 4 s) without failures."""
     sc = load_scenario(path)
     sc.duration = min(sc.duration, 4.0)
     res = sc.run()
@@ -34,8 +35,9 @@ def test_example_scenario_runs(path: Path) -> None:
     ("unicycle-periodic.toml", "example-4.2"),
 ])
 def test_thesis_examples_agree_with_code(file: str, name: str) -> None:
-    """examples/*.toml of thesis plants say the same as apmpc.thesis.examples (one truth)."""
-    data = tomllib.loads((Path(__file__).parent.parent / "examples" / file).read_text())
+    """src/apmpc/examples/*.toml of thesis plants say the same as apmpc.thesis.examples (one
+    truth)."""
+    data = tomllib.loads((DIR / file).read_text())
     ref = example(name)
     for sec in ("plant", "constraints", "cost", "terminal", "controller", "simulation"):
         got, want = data.get(sec, {}), ref.get(sec, {})

@@ -10,7 +10,7 @@ from scipy.signal import cont2discrete
 
 from apmpc.errors import InputError
 from apmpc.models import LinearModel, spring_mass_damper
-from apmpc.simulate import simulate
+from apmpc.simulation import simulate
 from apmpc.strategies.feedback_triggers import EventTriggeredFeedback, SelfTriggeredFeedback
 
 DURATION = 10.0

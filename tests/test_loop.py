@@ -19,7 +19,7 @@ from apmpc.protocol import (
     ReportAt,
     SampleAndHold,
 )
-from apmpc.simulate import simulate
+from apmpc.simulation import simulate
 from apmpc.strategies.periodic import PeriodicLinearMPC
 
 Q4, R = np.eye(4), np.array([[0.1]])

@@ -58,7 +58,7 @@ def test_nonlinear_model_checks() -> None:
     """f(0, 0) must vanish (Assumption 2.1); wrong output sizes are refused."""
     with pytest.raises(InputError, match="equilibrium"):
         NonlinearModel(lambda x, u: ca.vertcat(x[1] + 1, u[0]), 2, 1)
-    with pytest.raises(InputError, match="expected 2"):
+    with pytest.raises(InputError, match="returned 1 value but state_dim = 2"):
         NonlinearModel(lambda x, u: x[0], 2, 1)
     m = InputAffineModel(lambda x: ca.vertcat(x[1], ca.sin(x[0])),
                          lambda x: ca.vertcat(0, 1 + x[0] ** 2), 2, 1)

@@ -166,9 +166,11 @@ def test_remark_3_3_disturbed_run_still_decreases() -> None:
 
 
 def test_three_state_example_not_in_the_thesis() -> None:
-    """examples/three-state-multiple-discretizations.toml (unstable, 3 states, 2 inputs, input
-    and state constraints): Theorem 3.1, bisection = scan, constraints, convergence."""
-    sc = load_scenario(ROOT / "examples" / "three-state-multiple-discretizations.toml")
+    """src/apmpc/examples/three-state-multiple-discretizations.toml (unstable, 3 states, 2
+    inputs, input and state constraints): Theorem 3.1, bisection = scan, constraints,
+    convergence."""
+    sc = load_scenario(ROOT / "src" / "apmpc" / "examples"
+                       / "three-state-multiple-discretizations.toml")
     res = sc.run()
     check_theorem_3_1(res, sc.strategy)
     assert res.metrics["convergence_time"] is not None

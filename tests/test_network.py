@@ -69,7 +69,7 @@ from apmpc.protocol import StateReport, hold_packet
 from apmpc.scenario import load_scenario
 from apmpc.wire import encode
 
-# The thesis's examples as in examples/ (written out here, so that the exact comparisons do
+# The thesis's examples of src/apmpc/examples/ (written out here, so that the exact comparisons do
 # not move with edits of the example files)
 CART = """
 name = "{name}"
@@ -581,7 +581,7 @@ def test_algorithm_3_1_over_loopback_equals_simulation(tmp_path, key) -> None:
     cli = runner.invoke(app, ["summarize", str(plog), "--controller-log", str(clog), "--json",
                               str(out), "--plot", str(png)])
     assert cli.exit_code == 0, cli.output
-    assert "dropped datagrams: plant {}, controller {}, controller restarts 0" in cli.output
+    assert "dropped datagrams: plant none, controller none, controller restarts 0" in cli.output
     summary = json.loads(out.read_text())
     assert summary["metrics"]["transmissions"] == 7
     assert summary["metrics"]["cost"] == pytest.approx(res.metrics["cost"])

@@ -3,7 +3,7 @@ shrinking horizons, Theorem 5.2's entry time, Lemma 5.1's invariance of Phi, the
 checks (5.24)-(5.25) of Algorithm 5.1, T_k* against an independent integration, bad inputs, and
 what the packet carries.
 
-Most closed loops run on the forced Van der Pol oscillator of examples/vanderpol-*.toml (not in
+Most closed loops run on the forced Van der Pol of src/apmpc/examples/vanderpol-*.toml (not in
 the thesis), from three initial states, with [disturbance] bound = "auto" (min(w^_max, w~_max)
 of Theorem 5.2) drawn uniformly from the P_f-ball (three seeds) and as the constant worst case.
 There L_phi T_0* is about 4.6, so w~_max (5.16) is about 3e-4: small, but the constant worst
@@ -48,10 +48,10 @@ from apmpc.protocol import (
     StateReport,
 )
 from apmpc.scenario import Scenario, scenario_from_dict
-from apmpc.simulate import Result, simulate
+from apmpc.simulation import Result, simulate
 from apmpc.wire import encode
 
-EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+EXAMPLES = Path(__file__).resolve().parents[1] / "src" / "apmpc" / "examples"
 STRATEGIES = ("intermittent-event", "variable-horizon")
 SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
 TIGHT = {"abstol": 1e-13, "reltol": 1e-12}
@@ -62,7 +62,7 @@ PREDICTION_ACCURACY = 2e-7
 
 def vdp_table(strategy: str, x0: list[float] | None = None,
               disturbance: dict[str, Any] | None = None, **controller: Any) -> dict[str, Any]:
-    """examples/vanderpol-<strategy>.toml, with changes."""
+    """src/apmpc/examples/vanderpol-<strategy>.toml, with changes."""
     table = tomllib.loads((EXAMPLES / f"vanderpol-{strategy}.toml").read_text())
     table["plant"]["dynamics"] = f"{EXAMPLES / 'vanderpol.py'}:vanderpol"
     if x0 is not None:
@@ -651,3 +651,15 @@ def test_a_restart_keeps_the_runs_T0_star() -> None:
     cert = packet.certificate
     assert cert["restart"] and cert["restart_bound"] == pytest.approx(
         1.0 + cert["time_to_terminal"] / s.alpha)
+
+
+@pytest.mark.parametrize("strategy", ["intermittent-event", "variable-horizon"])
+def test_constants_say_how_L_phi_was_obtained(strategy: str) -> None:
+    """The sound bound of L_phi over the region, its method and the region reach the run
+    result's constants (``how``), and a given L_phi is recorded as given."""
+    s = scenario_from_dict(vdp_table(strategy), source="<vdp>").strategy
+    how = s.constants()["how"]
+    assert "region" in how and how["L_phi_lower"] <= s.L_phi
+    assert isinstance(how["L_phi"], str) and how["L_phi"] != "given"
+    given = scenario_from_dict(vdp_table(strategy, L_phi=2.5), source="<vdp>").strategy
+    assert given.constants()["how"] == {"L_phi": "given"} and given.L_phi == 2.5

@@ -32,7 +32,7 @@ from .models import (
     unicycle,
 )
 from .scenario import load_scenario, scenario_from_dict
-from .simulate import Result, simulate
+from .simulation import Result, simulate
 from .strategies import (
     EventTriggeredFeedback,
     PeriodicLinearMPC,

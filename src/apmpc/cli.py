@@ -7,7 +7,9 @@ no traceback); 1 a failure at run time (the results computed so far are still wr
 from __future__ import annotations
 
 import contextlib
+import importlib.metadata
 import math
+import numbers
 import os
 import sys
 import time
@@ -17,17 +19,46 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from . import __version__
 from .errors import InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Aperiodic (event- and self-triggered) MPC for networked control "
                        "systems.")
-out = Console()
-err = Console(stderr=True)
+#: The width of tables written to a pipe or a file (rich's default there is 80 columns,
+#: which cuts the headers of the thesis tables to "Convergen...").
+PIPE_WIDTH = 200
+
+
+def _console(stderr: bool = False) -> Console:
+    """A console of the terminal's width, or of :data:`PIPE_WIDTH` when not a terminal."""
+    console = Console(stderr=stderr)
+    return console if console.is_terminal else Console(stderr=stderr, width=PIPE_WIDTH)
+
+
+out = _console()
+err = _console(stderr=True)
+STDOUT = "-"
+"""The ``--json`` value that means standard output (the tables then go to stderr)."""
+
+
+def _version() -> str:
+    return importlib.metadata.version("apmpc")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        out.print(_version(), markup=False, highlight=False)
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(show_version: Annotated[bool, typer.Option(
+        "--version", callback=_print_version, is_eager=True,
+        help="Print the version and exit.")] = False) -> None:
+    """Aperiodic (event- and self-triggered) MPC for networked control systems."""
 
 
 class _LazyProgress:
@@ -59,6 +90,39 @@ class _LazyProgress:
             self.progress.stop()
 
 
+class _Activity:
+    """What a long command is doing, with the elapsed time, on stderr: a live line (spinner,
+    text, elapsed time) on a terminal, plain lines "  [  12.3 s] label: text" otherwise."""
+
+    def __init__(self, label: str):
+        self.label = label
+        self.t0 = time.perf_counter()
+        self.progress: Progress | None = None
+        if err.is_terminal:
+            self.progress = Progress(SpinnerColumn(), TextColumn("{task.description}"),
+                                     TimeElapsedColumn(), console=err, transient=True)
+            self.task = self.progress.add_task(escape(label), total=None)
+            self.progress.start()
+
+    def __call__(self, text: str) -> None:
+        if self.progress is not None:
+            self.progress.update(self.task, description=escape(f"{self.label}: {text}"))
+        else:
+            self._line(text)
+
+    def _line(self, text: str) -> None:
+        err.print(f"  [{time.perf_counter() - self.t0:7.1f} s] {self.label}: {text}",
+                  markup=False, highlight=False, soft_wrap=True)
+
+    def close(self, summary: str | None = None) -> None:
+        """Remove the live line; ``summary`` is printed as a last plain line."""
+        if self.progress is not None:
+            self.progress.stop()
+            self.progress = None
+        if summary is not None:
+            self._line(summary)
+
+
 def _fail_input(exc: InputError) -> None:
     err.print(f"error: {exc.one_line()}", markup=False, highlight=False, soft_wrap=True)
     raise typer.Exit(2)
@@ -75,12 +139,14 @@ def _check_writable(path: Path | None, option: str, directory: bool = False,
     """Refuse an output path before any computation: it must be creatable or writable (tried
     for real: a file is opened for appending, or created and removed again; a directory is
     created and takes a temporary file) and, for a figure (``--plot``), end in an extension
-    matplotlib writes."""
+    matplotlib writes.  ``--json -`` is standard output."""
     if path is None:
         return
     text = str(path)
     if text in ("", "."):
         raise InputError("expected a file name, got an empty path", key=option)
+    if text == STDOUT and option == "--json":
+        return
     if directory:
         _check_directory(path, option)
         return
@@ -174,15 +240,27 @@ def _exit_interrupted(what: str, signals: _Interrupts) -> None:
     raise typer.Exit(128 + signum)
 
 
-def _fmt(v: Any) -> str:
+#: How a table prints a value that is missing: a time never reached (None), an entry the
+#: thesis does not print.
+NOT_REACHED, NOT_IN_THESIS = "not reached", "n/a"
+
+
+def _fmt(v: Any, none: str = "none") -> str:
+    """A value in plain words: numbers (numpy's too) to 4 significant digits, None as
+    ``none``, an empty table as "none", a table as "key value, ..."."""
     if v is None:
-        return "-"
-    if isinstance(v, float):
+        return none
+    if isinstance(v, bool):
+        return str(v)
+    if isinstance(v, numbers.Integral):
+        return str(int(v))
+    if isinstance(v, numbers.Real):
+        v = float(v)
         if not math.isfinite(v):
-            return "-"
+            return str(v)
         return f"{v:.4g}" if abs(v) < 1e4 else f"{v:.3e}"
     if isinstance(v, dict):
-        return ", ".join(f"{k} {_fmt(x)}" for k, x in v.items())
+        return ", ".join(f"{k} {_fmt(x, none)}" for k, x in v.items()) or "none"
     return str(v)
 
 
@@ -190,11 +268,14 @@ def _brief(v: Any, limit: int = 12) -> str:
     """A value for the terminal: long series are summarised (they are in --json in full)."""
     if isinstance(v, dict):
         return "{" + ", ".join(f"{k}: {_brief(x, limit)}" for k, x in v.items()) + "}"
-    if isinstance(v, (list, tuple)) and len(v) > limit:
-        nums = [x for x in v if isinstance(x, (int, float)) and math.isfinite(x)]
-        span = f", from {_fmt(float(min(nums)))} to {_fmt(float(max(nums)))}" if nums else ""
-        return f"<{len(v)} values{span}; see --json>"
-    return str(v)
+    if isinstance(v, list | tuple):
+        nums = [float(x) for x in v if isinstance(x, numbers.Real)
+                and not isinstance(x, bool) and math.isfinite(x)]
+        if len(v) > limit:
+            span = f", from {_fmt(min(nums))} to {_fmt(max(nums))}" if nums else ""
+            return f"<{len(v)} values{span}; see --json>"
+        return "[" + ", ".join(_brief(x, limit) for x in v) + "]"
+    return _fmt(v)
 
 
 def _metrics_table(metrics: dict[str, Any], title: str) -> Table:
@@ -202,18 +283,34 @@ def _metrics_table(metrics: dict[str, Any], title: str) -> Table:
     table.add_column("metric")
     table.add_column("value", justify="right")
     for key, val in metrics.items():
-        if isinstance(val, dict):
-            val = {k: (None if v is None else f"{1e3 * v:.3g} ms") for k, v in val.items()}
-            table.add_row(key, ", ".join(f"{k} {v}" for k, v in val.items()))
+        if isinstance(val, dict):          # wall times: in ms, "none" when nothing was timed
+            text = "none" if all(v is None for v in val.values()) else ", ".join(
+                f"{k} {'-' if v is None else f'{1e3 * v:.3g} ms'}" for k, v in val.items())
         else:
-            table.add_row(key, escape(_fmt(val)))
+            text = _fmt(val, NOT_REACHED if key.endswith("_time") else "none")
+        table.add_row(key, escape(text))
     return table
+
+
+def _tables(json_out: Path | None) -> Console:
+    """Where the tables go: stdout, or stderr when ``--json -`` writes JSON to stdout."""
+    return err if json_out is not None and str(json_out) == STDOUT else out
+
+
+def _dump_json(path: Path, obj: Any, *, lenient: bool = False) -> None:
+    """``--json``: written whole to the file, or to stdout for ``-``."""
+    from ._json import dumps, write_json
+    if str(path) == STDOUT:
+        sys.stdout.write(dumps(obj, lenient=lenient) + "\n")
+        sys.stdout.flush()
+    else:
+        write_json(path, obj, lenient=lenient)
 
 
 @app.command()
 def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
         json_out: Annotated[Path | None, typer.Option("--json", help="Write the result as "
-                                                      "JSON.")] = None,
+                                                      "JSON (- for stdout).")] = None,
         plot: Annotated[Path | None, typer.Option("--plot", help="Write a PNG of states, "
                                                   "inputs and transmissions.")] = None,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table, no progress "
@@ -250,41 +347,38 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
         try:
             if signals.interrupted or (not result.completed and any(
                     "KeyboardInterrupt" in str(f.get("reason")) for f in result.failures)):
-                _write_result(result, json_out, None, sc.model)
+                _write_result(result, json_out, None)
                 _OUTPUT_FAILED.clear()
                 t_end = float(result.t[-1]) if len(result.t) else 0.0
                 _exit_interrupted(f"the run stopped at t = {t_end:.4g} of {sc.duration:g}"
-                                  + (f"; the partial result (completed = false) is in "
-                                     f"{json_out}" if json_out is not None
-                                     else "; nothing written"), signals)
-            _write_result(result, json_out, plot, sc.model)
+                                  + ("; nothing written" if json_out is None else
+                                     "; the partial result (completed = false) is "
+                                     + ("on stdout" if str(json_out) == STDOUT
+                                        else f"in {json_out}")), signals)
+            _write_result(result, json_out, plot)
         except KeyboardInterrupt:      # a second signal while writing: files are whole or absent
             _OUTPUT_FAILED.clear()
             _exit_interrupted("while writing the results", signals)
-    _print_result(result, f"{sc.name}: {result.strategy}", quiet)
+    _print_result(result, f"{sc.name}: {result.strategy}", quiet, _tables(json_out))
 
 
 _OUTPUT_FAILED: list[str] = []
 
 
-def _write_result(result: Any, json_out: Path | None, plot: Path | None,
-                  model: Any = None) -> None:
+def _write_result(result: Any, json_out: Path | None, plot: Path | None) -> None:
     """--json and --plot of a run result.  The JSON is written first and a failing figure
     does not lose it; a failing output is reported in one line and makes the command exit 1
     (in :func:`_print_result`)."""
-    from ._json import write_json
     if json_out is not None:
         try:
-            write_json(json_out, result.to_dict())
+            _dump_json(json_out, result.to_dict())
         except (OSError, TypeError, ValueError) as exc:
             _output_failed("--json", f"cannot write {str(json_out)!r}: "
                            f"{getattr(exc, 'strerror', None) or exc}")
     if plot is not None:
         from .plotting import plot_run
-        names = {} if model is None else {"state_names": model.state_names,
-                                          "input_names": model.input_names}
         try:
-            plot_run(result, str(plot), **names)
+            plot_run(result, str(plot))
         except Exception as exc:       # matplotlib: unwritable path, an unplottable run, ...
             _output_failed("--plot", f"cannot write the figure {str(plot)!r}: "
                            f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
@@ -297,26 +391,27 @@ def _output_failed(option: str, message: str) -> None:
     err.print(f"error: {option}: {message}", markup=False, highlight=False, soft_wrap=True)
 
 
-def _print_result(result: Any, title: str, quiet: bool) -> None:
-    """The metrics table, the ledger and the failures of a run; exit 1 if it failed."""
+def _print_result(result: Any, title: str, quiet: bool, console: Console) -> None:
+    """The metrics table and the ledger of a run on ``console``, the warnings and failures on
+    stderr; exit 1 if it failed."""
     if not quiet:
-        out.print(_metrics_table(result.metrics, title))
+        console.print(_metrics_table(result.metrics, title))
         if result.constants:
-            out.print("constants: " + _fmt({k: v for k, v in result.constants.items()
-                                            if not isinstance(v, dict)}), markup=False)
+            console.print("constants: " + _fmt({k: v for k, v in result.constants.items()
+                                                if not isinstance(v, dict)}), markup=False)
         dist = result.settings.get("disturbance") or {}
         if dist.get("bound") and dist.get("kind") != "none":
             given = (result.settings.get("scenario") or {}).get("disturbance", {}).get("bound")
-            out.print(f"disturbance: {dist['kind']}, ||w||_{dist.get('norm', '2')} <= "
-                      f"{_fmt(dist['bound'])}"
-                      + (" (bound = \"auto\": min(w^_max, w~_max))" if given == "auto" else ""),
-                      markup=False)
+            console.print(f"disturbance: {dist['kind']}, ||w||_{dist.get('norm', '2')} <= "
+                          f"{_fmt(dist['bound'])}"
+                          + (" (bound = \"auto\": min(w^_max, w~_max))" if given == "auto"
+                             else ""), markup=False)
         led = result.ledger
-        out.print(f"ledger: {led.reports_sent} reports ({led.reports_lost} lost, "
-                  f"{led.report_retries} retries), {led.packets_sent} packets sent, "
-                  f"{led.packets_received} received ({led.packets_lost} lost, "
-                  f"{led.packets_stale} stale), {led.bytes_up + led.bytes_down} bytes",
-                  markup=False)
+        console.print(f"ledger: {led.reports_sent} reports ({led.reports_lost} lost, "
+                      f"{led.report_retries} retries), {led.packets_sent} packets sent, "
+                      f"{led.packets_received} received ({led.packets_lost} lost, "
+                      f"{led.packets_stale} stale), {led.bytes_up + led.bytes_down} bytes",
+                      markup=False)
     for w in result.warnings:
         err.print(f"warning: {w}", markup=False, highlight=False, soft_wrap=True)
     for f in result.failures:
@@ -330,8 +425,10 @@ def _print_result(result: Any, title: str, quiet: bool) -> None:
 
 @app.command("list")
 def list_cmd() -> None:
-    """List the strategies, the thesis targets and the example scenarios."""
+    """List the strategies, the thesis targets and the example scenarios (each target and
+    scenario with the command that runs it, from any directory)."""
     from . import strategies, thesis
+    from .scenario import example_scenarios, thesis_scenarios
     from .thesis.examples import EXAMPLES
     t = Table(title="strategies (\\[controller] strategy = ...)", header_style="bold")
     t.add_column("name")
@@ -340,19 +437,22 @@ def list_cmd() -> None:
     for info in strategies.available():
         t.add_row(info.name, ", ".join(info.aliases), escape(info.summary))
     out.print(t)
-    t = Table(title="thesis targets (apmpc reproduce TARGET, or all)", header_style="bold")
-    t.add_column("target")
+    t = Table(title="thesis targets", header_style="bold")
+    t.add_column("command")
     t.add_column("what it reproduces")
     for target in thesis.targets():
-        t.add_row(target.name, escape(target.title))
+        t.add_row(f"apmpc reproduce {target.name}", escape(target.title))
+    t.add_row("apmpc reproduce all", "every target above")
     out.print(t)
-    t = Table(title="example scenarios", header_style="bold")
-    t.add_column("scenario")
+    t = Table(title="example scenarios (also for apmpc controller, plant, contractive-set)",
+              header_style="bold")
+    t.add_column("command")
     t.add_column("description")
-    for name, table in EXAMPLES.items():
-        t.add_row(f"thesis {name}", escape(table["description"]))
-    for path in sorted(Path("examples").glob("*.toml")) if Path("examples").is_dir() else []:
-        t.add_row(str(path), escape(_first_comment(path)))
+    for name in thesis_scenarios():
+        t.add_row(f"apmpc run {name}",
+                  escape(EXAMPLES[name.split(":", 1)[1]]["description"]))
+    for name, path in example_scenarios().items():
+        t.add_row(f"apmpc run {name}", escape(_first_comment(path)))
     out.print(t)
 
 
@@ -363,7 +463,9 @@ def _first_comment(path: Path) -> str:
     return ""
 
 
-def _print_target(res: Any) -> None:
+def _print_target(res: Any, console: Console) -> None:
+    """A reproduced table next to the thesis's values (a computed value of None is a time
+    never reached, a value the thesis does not print is "n/a"), or a figure's series."""
     if res.kind == "table":
         table = Table(title=escape(res.title), header_style="bold")
         table.add_column("")
@@ -388,28 +490,30 @@ def _print_target(res: Any) -> None:
             shown.add(name)
             cells = []
             for c in cols:
-                cells.append(_fmt(ours.get(c)))
+                cells.append(_fmt(ours[c], NOT_REACHED) if c in ours else NOT_IN_THESIS)
                 if c in printed:
-                    cells.append(_fmt(theirs.get(c)))
+                    cells.append(_fmt(theirs[c], NOT_REACHED) if c in theirs
+                                 else NOT_IN_THESIS)
             table.add_row(escape(row), *(escape(c) for c in cells))
-        out.print(table)
+        console.print(table)
     else:
-        out.print(f"[bold]{escape(res.title)}[/bold]")
+        console.print(f"[bold]{escape(res.title)}[/bold]")
         for key, vals in res.results.items():
-            out.print(f"  computed {key}: {_brief(vals)}", markup=False)
+            console.print(f"  computed {key}: {_brief(vals)}", markup=False)
         for key, vals in res.thesis.items():
-            out.print(f"  thesis   {key}: {_brief(vals)}", markup=False)
+            console.print(f"  thesis   {key}: {_brief(vals)}", markup=False)
     for note in res.notes:
-        out.print(f"  note: {note}", markup=False)
+        console.print(f"  note: {note}", markup=False)
     for fig in res.figures:
-        out.print(f"  figure: {fig}", markup=False)
+        console.print(f"  figure: {fig}", markup=False)
 
 
 @app.command()
 def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see apmpc list) "
                                                     "or all.")],
               json_out: Annotated[Path | None, typer.Option("--json", help="Write the "
-                                                            "reproduced values as JSON.")] = None,
+                                                            "reproduced values as JSON (- for "
+                                                            "stdout).")] = None,
               plots: Annotated[Path | None, typer.Option("--plots", help="Directory for "
                                                          "the PNG figures.")] = None,
               runs: Annotated[Path | None, typer.Option("--runs", help="Directory for every "
@@ -426,8 +530,8 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
     except InputError as exc:
         _fail_input(exc)
         return
-    opts = thesis.TargetOptions(plots=plots, progress=lambda s: err.print(f"  running {s}",
-                                                                          markup=False))
+    console = _tables(json_out)
+    opts = thesis.TargetOptions(plots=plots)
     collected = []
     failed = False
     current = ""
@@ -438,14 +542,23 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
             for tg in chosen:
                 current = tg.name
                 t0 = time.perf_counter()
+                activity = _Activity(tg.name)
+                opts.progress = lambda label, activity=activity: activity(f"running {label}")
                 try:
                     res = tg.run(opts)
                 except InputError as exc:
                     _fail_input(exc)
                     return
+                finally:
+                    activity.close()
+                wall = time.perf_counter() - t0
+                activity.close(f"done in {wall:.1f} s")
                 res.title = res.title or tg.title
-                res.settings["wall_time_s"] = round(time.perf_counter() - t0, 3)
-                _print_target(res)
+                res.settings["wall_time_s"] = round(wall, 3)
+                if plots is not None and not res.figures:
+                    err.print(f"{tg.name}: no figure for this target", markup=False,
+                              highlight=False)
+                _print_target(res, console)
                 collected.append(res)
                 if runs is not None:
                     for label, r in res.runs.items():
@@ -456,7 +569,7 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
             if json_out is not None:
                 payload: Any = collected[0].to_dict() if len(collected) == 1 else \
                     {"targets": [r.to_dict() for r in collected]}
-                write_json(json_out, payload, lenient=True)
+                _dump_json(json_out, payload, lenient=True)
         except KeyboardInterrupt:
             done = ", ".join(r.target for r in collected) or "none"
             _exit_interrupted(f"reproduction stopped during {current or 'start-up'} "
@@ -476,13 +589,13 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
 def contractive_set(
         scenario: Annotated[Path, typer.Argument(help="A linear scenario (X, U, delta).")],
         lam: Annotated[float | None, typer.Option("--lambda", help="Contraction factor "
-                                                  "(default: [controller] lambda).")] = None,
+                                                  "(default: \\[controller] lambda).")] = None,
         json_out: Annotated[Path | None, typer.Option("--json", help="Export H, h, vertices, "
-                                                      "lambda, lambda_bar, delta.")] = None,
+                                                      "lambda, lambda_bar, delta (- for "
+                                                      "stdout).")] = None,
         plot: Annotated[Path | None, typer.Option("--plot", help="PNG of the set (2-D "
                                                   "projections for n > 2).")] = None) -> None:
     """Compute (or load from the cache) the lambda-contractive set of a scenario and export it."""
-    from ._json import write_json
     from .errors import StopRequested
     from .scenario import contractive_set_of
     with _Interrupts(StopRequested) as signals:
@@ -490,40 +603,44 @@ def contractive_set(
             try:
                 _check_writable(json_out, "--json")
                 _check_writable(plot, "--plot")
-                bar = _LazyProgress("lambda-contractive set", delay=1.0)
-
-                def progress(j: int, facets: int) -> None:
-                    if bar.enabled and time.perf_counter() - bar.t0 > 1.0:
-                        err.print(f"  iteration {j}: {facets} facets", markup=False)
-
-                cs = contractive_set_of(scenario, lam, progress=progress)
+                activity = _Activity("lambda-contractive set")
+                try:
+                    cs = contractive_set_of(scenario, lam, progress=lambda j, facets: activity(
+                        f"iteration {j} of (3.31): {facets} facets"))
+                finally:
+                    activity.close()
             except InputError as exc:
                 _fail_input(exc)
                 return
         except KeyboardInterrupt:
             _exit_interrupted("the set computation stopped; nothing written", signals)
             return
+    if cs.from_cache:
+        seconds = f"{cs.seconds:.2g} (from the cache; " + (
+            "computing time not recorded)" if cs.computed_seconds is None
+            else f"computed in {_fmt(cs.computed_seconds)} s)")
+    else:
+        seconds = _fmt(cs.seconds)
     table = Table(title=f"lambda-contractive set of {scenario}", header_style="bold")
     table.add_column("")
     table.add_column("value", justify="right")
     for key, val in (("lambda", cs.lam), ("lambda_bar (verified at the vertices)", cs.lam_bar),
                      ("delta", cs.delta), ("facets", cs.S.n_facets),
                      ("vertices", len(cs.S.vertices)), ("iterations of (3.31)", cs.iterations),
-                     ("converged", cs.converged), ("seconds", cs.seconds),
-                     ("from cache", cs.from_cache)):
+                     ("converged", cs.converged), ("seconds", seconds)):
         table.add_row(escape(key), escape(_fmt(val)))
-    out.print(table)
+    _tables(json_out).print(table)
     failed = False
     if json_out is not None:
         try:
-            write_json(json_out, cs.to_dict())
+            _dump_json(json_out, cs.to_dict())
         except (OSError, TypeError, ValueError) as exc:
             _output_failed("--json", f"cannot write {str(json_out)!r}: {exc}")
             failed = True
     if plot is not None:
         from .plotting import plot_sets
         try:
-            plot_sets({f"S (lambda = {cs.lam:g})": cs.S}, str(plot))
+            plot_sets({f"S (lambda = {cs.lam:g})": cs.S}, str(plot), state_names=cs.state_names)
         except Exception as exc:
             _output_failed("--plot", f"cannot write the figure {str(plot)!r}: "
                            f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}")
@@ -714,7 +831,8 @@ def plant(
             "--adapter", help="module:factory or file.py:factory returning a PlantAdapter "
                               "(real hardware in place of the model).")] = None,
         json_out: Annotated[Path | None, typer.Option("--json", help="Write the result (from "
-                                                      "the plant's side) as JSON.")] = None,
+                                                      "the plant's side) as JSON (- for "
+                                                      "stdout).")] = None,
         quiet: Annotated[bool, _QUIET] = False) -> None:
     """Run the scenario's plant in real time against a controller process over UDP."""
     import asyncio
@@ -771,8 +889,9 @@ def plant(
         if log is None:
             log_path.unlink(missing_ok=True)
     _exit_on_signal(seen)
-    _write_result(result, json_out, None, sc.model)
-    _print_result(result, f"{sc.name}: {result.strategy} over the network", quiet)
+    _write_result(result, json_out, None)
+    _print_result(result, f"{sc.name}: {result.strategy} over the network", quiet,
+                  _tables(json_out))
 
 
 @app.command()
@@ -782,7 +901,7 @@ def summarize(
             "--controller-log", help="The controller's log: adds decisions, solves and "
                                      "losses (repeat it for a restarted controller).")] = None,
         json_out: Annotated[Path | None, typer.Option("--json", help="Write the result as "
-                                                      "JSON.")] = None,
+                                                      "JSON (- for stdout).")] = None,
         plot: Annotated[Path | None, typer.Option("--plot", help="Write a PNG of states, "
                                                   "inputs and transmissions.")] = None,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
@@ -800,18 +919,19 @@ def summarize(
     for note in net.get("notes") or []:   # no packet received, no end event: said first
         err.print(note, markup=False, highlight=False, soft_wrap=True)
     _write_result(result, json_out, plot)
+    console = _tables(json_out)
     if not quiet:
-        out.print(f"dropped datagrams: plant {net['plant_dropped']}"
-                  + (f", controller {net['controller_dropped']}"
-                     if "controller_dropped" in net else "")
-                  + f", controller restarts {net['controller_restarts']}", markup=False)
-    _print_result(result, f"{result.scenario}: {result.strategy} (from {log})", quiet)
+        console.print(f"dropped datagrams: plant {_fmt(net['plant_dropped'])}"
+                      + (f", controller {_fmt(net['controller_dropped'])}"
+                         if "controller_dropped" in net else "")
+                      + f", controller restarts {net['controller_restarts']}", markup=False)
+    _print_result(result, f"{result.scenario}: {result.strategy} (from {log})", quiet, console)
 
 
 @app.command()
 def version() -> None:
-    """Print the version."""
-    out.print(__version__)
+    """Print the version (as apmpc --version)."""
+    out.print(_version(), markup=False, highlight=False)
 
 
 def main() -> None:

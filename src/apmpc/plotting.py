@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from .simulate import Result
+from .simulation import Result
 
 _COLORS = ("tab:blue", "tab:red", "tab:green", "tab:orange", "tab:purple", "tab:brown")
 _STYLES = ("-", ":", "--", "-.")
@@ -19,7 +19,9 @@ _STYLES = ("-", ":", "--", "-.")
 
 def plot_run(result: Result, path: str, *, state_names: Sequence[str] | None = None,
              input_names: Sequence[str] | None = None, title: str | None = None) -> None:
-    """States and inputs of one run; a tick on the time axis at every transmission t_k."""
+    """States and inputs of one run; a tick on the time axis at every transmission t_k.  The
+    axes are labelled with ``state_names`` and ``input_names``, by default the model's (as
+    recorded in ``result.settings``)."""
     plot_comparison({result.strategy: result}, path, state_names=state_names,
                     input_names=input_names, title=title or f"{result.scenario}: "
                     f"{result.strategy}")
@@ -29,12 +31,15 @@ def plot_comparison(results: Mapping[str, Result], path: str, *,
                     state_names: Sequence[str] | None = None,
                     input_names: Sequence[str] | None = None, title: str | None = None,
                     states: Sequence[int] | None = None) -> None:
-    """Several runs overlaid (the thesis's blue solid / red dotted figures)."""
+    """Several runs overlaid (the thesis's blue solid / red dotted figures); axes labelled as
+    :func:`plot_run`'s, by default with the first run's model's names."""
     first = next(iter(results.values()))
     n, m = first.x.shape[1], first.u.shape[1]
     idx = list(range(n)) if states is None else list(states)
-    snames = list(state_names) if state_names else [f"x{i + 1}" for i in range(n)]
-    unames = list(input_names) if input_names else [f"u{j + 1}" for j in range(m)]
+    snames = list(state_names or first.settings.get("state_names")
+                  or [f"x{i + 1}" for i in range(n)])
+    unames = list(input_names or first.settings.get("input_names")
+                  or [f"u{j + 1}" for j in range(m)])
     rows = len(idx) + m
     fig, axes = plt.subplots(rows, 1, figsize=(8, 1.9 * rows + 0.6), sharex=True,
                              squeeze=False)
@@ -90,9 +95,10 @@ def plot_series(x: Sequence[float], series: Mapping[str, Sequence[float]], path:
 
 
 def plot_sets(sets: Mapping[str, object], path: str, *, outer: object | None = None,
-              title: str | None = None) -> None:
+              title: str | None = None, state_names: Sequence[str] | None = None) -> None:
     """Nested polytopes (Fig. 3.11): filled in 2-D; for n > 2 the projections onto
-    (x1, x2) and (x3, x4)."""
+    (x1, x2) and (x3, x4).  The axes are labelled with ``state_names`` (default x1, x2,
+    ...)."""
     first = next(iter(sets.values()))
     n = first.dim  # type: ignore[attr-defined]
     pairs = [(0, 1)] if n == 2 else [(0, 1), (2, 3)] if n >= 4 else [(0, 1), (1, 2)]
@@ -104,8 +110,8 @@ def plot_sets(sets: Mapping[str, object], path: str, *, outer: object | None = N
         for (label, P), color in zip(sets.items(), blues, strict=True):
             _shadow(P, n, a, b).plot(ax, color=color, alpha=0.9,  # type: ignore[attr-defined]
                                      label=label)
-        ax.set_xlabel(f"x{a + 1}")
-        ax.set_ylabel(f"x{b + 1}")
+        ax.set_xlabel(state_names[a] if state_names else f"x{a + 1}")
+        ax.set_ylabel(state_names[b] if state_names else f"x{b + 1}")
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=8)
     if title:

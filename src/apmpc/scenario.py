@@ -61,7 +61,7 @@ from .models import (
     unicycle,
     worst_case_direction,
 )
-from .simulate import Result, simulate
+from .simulation import Result, simulate
 from .strategies import Strategy
 from .terminal import TerminalIngredients, continuous_terminal, discrete_terminal
 
@@ -91,6 +91,10 @@ BUDGET = {
 MAX_MAGNITUDE = 1e100
 #: Largest scenario file read.
 MAX_FILE_BYTES = 10 * 2**20
+#: The example scenarios shipped with the package: ``example:NAME`` is ``EXAMPLES_DIR/NAME.toml``.
+EXAMPLES_DIR = Path(__file__).resolve().parent / "examples"
+#: The prefixes of scenarios that are not file names: a shipped example, a thesis example.
+EXAMPLE_PREFIX, THESIS_PREFIX = "example:", "thesis:"
 PRESETS: dict[str, Callable[..., Any]] = {
     "spring-mass-damper": spring_mass_damper,
     "cart-pendulum": cart_pendulum,
@@ -567,10 +571,25 @@ class Scenario:
                              source=self.source) from None
 
 
+def example_scenarios() -> dict[str, Path]:
+    """The example scenarios shipped with the package: ``{"example:NAME": path}``."""
+    return {f"{EXAMPLE_PREFIX}{p.stem}": p for p in sorted(EXAMPLES_DIR.glob("*.toml"))}
+
+
+def thesis_scenarios() -> list[str]:
+    """The thesis's examples as scenarios: ``["thesis:example-3.1", ...]``."""
+    from .thesis.examples import EXAMPLES
+    return [f"{THESIS_PREFIX}{name}" for name in EXAMPLES]
+
+
 def load_scenario(path: str | Path, *, progress: Callable[[str], None] | None = None
                   ) -> Scenario:
     """Read and validate a scenario file (``progress`` receives one-line reports of long
-    off-line computations, such as the iterations of a contractive set)."""
+    off-line computations, such as the iterations of a contractive set).
+
+    ``path`` is a TOML file, ``example:NAME`` (a scenario shipped with the package, see
+    :func:`example_scenarios`) or ``thesis:NAME`` (a thesis example, see
+    :func:`thesis_scenarios`)."""
     data, source, base = _read(path)
     return scenario_from_dict(data, source=source, base=base, progress=progress)
 
@@ -585,9 +604,23 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<scenario>",
         raise exc.located(source=source) from None
 
 
-def _read(path: str | Path) -> tuple[dict[str, Any], str, Path]:
-    p = Path(path)
+def _read(path: str | Path) -> tuple[dict[str, Any], str, Path | None]:
+    """The parsed table of a scenario, its name for messages and the directory its relative
+    paths start from (None for a thesis example)."""
     source = str(path)
+    if source.startswith(THESIS_PREFIX):
+        from .thesis.examples import example
+        if source not in thesis_scenarios():
+            raise InputError(f"no such thesis example; expected one of "
+                             f"{', '.join(thesis_scenarios())}", source=source)
+        return example(source[len(THESIS_PREFIX):]), source, None
+    p = Path(path)
+    if source.startswith(EXAMPLE_PREFIX):
+        shipped = example_scenarios()
+        if source not in shipped:
+            raise InputError(f"no such example scenario; expected one of "
+                             f"{', '.join(shipped)}", source=source)
+        p = shipped[source]
     if p.is_dir():
         raise InputError("is a directory; expected a scenario file (TOML)", source=source)
     if not p.exists():
@@ -727,12 +760,14 @@ def contractive_set_of(path: str | Path, lam: float | None = None, *,
             raise InputError("a compact state constraint set X is needed", key="[constraints] X")
         with _numerics("[controller]"):
             A, B = zoh(model.A, model.B, opts["delta"])
-            return lambda_contractive_set(A, B, Polytope(Hx, hx),
-                                          Polytope(*constraints.input_polytope()), opts["lam"],
-                                          delta=opts["delta"], progress=progress,
-                                          max_iterations=opts["max_iterations"],
-                                          max_facets=opts["max_facets"],
-                                          method=opts["set_method"])
+            cs = lambda_contractive_set(A, B, Polytope(Hx, hx),
+                                        Polytope(*constraints.input_polytope()), opts["lam"],
+                                        delta=opts["delta"], progress=progress,
+                                        max_iterations=opts["max_iterations"],
+                                        max_facets=opts["max_facets"],
+                                        method=opts["set_method"])
+        cs.state_names = list(model.state_names)
+        return cs
     except InputError as exc:
         raise exc.located(source=source) from None
 

@@ -1,8 +1,10 @@
-"""Nonlinear plants x' = f(x, u) written with CasADi operations (eq. (2.5)), and the
-input-affine class x' = f(x) + g(x) u of Chapter 4 (eq. (4.1))."""
+"""Nonlinear plants x' = f(x, u) written with CasADi operations (or numpy functions CasADi
+maps onto its own; eq. (2.5)), and the input-affine class x' = f(x) + g(x) u of Chapter 4
+(eq. (4.1))."""
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 
 import casadi as ca
@@ -12,15 +14,59 @@ from numpy.typing import ArrayLike
 from .._validation import Array, names, positive_int
 from ..errors import InputError
 
+#: Spare entries of the symbols a failing function is traced again on, to tell a wrong
+#: ``state_dim`` or ``input_dim`` (it reads x[n] or u[m]) from other errors.
+_SPARE = 8
+_LETTER = {"state_dim": "x", "input_dim": "u"}
+
+
+def _trace(fn: Callable[..., object], *args: ca.SX) -> object:
+    """``fn(*args)`` on CasADi symbols.  numpy functions applied to them (``np.sin(x[0])``,
+    ``np.array([...])``) give CasADi values, as with casadi operations; CasADi's FutureWarning
+    about them is not shown."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"\s*casadi: a numpy function was called",
+                                category=FutureWarning)
+        return fn(*args)
+
+
+def _sx(expr: object) -> ca.SX:
+    """A returned expression as an SX (a list is stacked, a list of rows is a matrix)."""
+    if isinstance(expr, np.ndarray) and expr.dtype == object:
+        expr = expr.tolist()
+    if isinstance(expr, list | tuple):
+        expr = ca.vertcat(*[ca.horzcat(*row) if isinstance(row, list | tuple) else row
+                            for row in expr])
+    return ca.SX(expr) if not isinstance(expr, ca.SX) else expr
+
 
 def _as_column(expr: object, size: int, what: str) -> ca.SX:
-    if isinstance(expr, list | tuple):
-        expr = ca.vertcat(*expr)
-    expr = ca.SX(expr) if not isinstance(expr, ca.SX) else expr
+    expr = _sx(expr)
     if expr.numel() != size:
-        raise InputError(f"{what} returned {expr.numel()} entries, expected {size}",
-                         key="dynamics")
+        count = expr.numel()
+        raise InputError(f"{what} returned {count} value{'' if count == 1 else 's'} but "
+                         f"state_dim = {size}", key="state_dim")
     return ca.reshape(expr, size, 1)
+
+
+def _size_error(what: str, fn: Callable[..., object], dims: dict[str, int],
+                exc: BaseException) -> InputError:
+    """Why ``fn`` could not be traced: the entry beyond ``state_dim`` / ``input_dim`` it reads
+    (found by tracing it on longer symbols), else the error itself."""
+    spare = {key: ca.SX.sym(_LETTER[key], size + _SPARE) for key, size in dims.items()}
+    try:
+        wide = _sx(_trace(fn, *spare.values()))
+    except (Exception, SystemExit):
+        wide = None
+    if wide is not None:
+        for key, sym in spare.items():
+            used = [i for i in range(sym.numel()) if ca.depends_on(wide, sym[i])]
+            if used and used[-1] >= dims[key]:
+                return InputError(f"{what} reads {_LETTER[key]}[{used[-1]}] but {key} = "
+                                  f"{dims[key]}", key=key)
+    return InputError(f"{what} could not be evaluated on CasADi symbols "
+                      f"({type(exc).__name__}: {exc}); write it with casadi or numpy "
+                      "operations", key="dynamics")
 
 
 class NonlinearModel:
@@ -30,7 +76,8 @@ class NonlinearModel:
     ----------
     f : callable
         ``f(x, u)`` returning the state derivative; ``x`` and ``u`` are CasADi column
-        vectors, so ``f`` must use CasADi operations (``casadi.sin``, ``casadi.vertcat``...).
+        vectors, so ``f`` must use CasADi operations (``casadi.sin``, ``casadi.vertcat``...)
+        or numpy functions that CasADi maps onto its own (``numpy.sin``, ``numpy.array``).
         A list of expressions is accepted as return value.
     n, m : int
         Numbers of states and inputs.
@@ -54,12 +101,10 @@ class NonlinearModel:
         x = ca.SX.sym("x", n)
         u = ca.SX.sym("u", m)
         try:
-            xdot = _as_column(f(x, u), n, "f(x, u)")
-        except InputError:
-            raise
+            xdot = _trace(f, x, u)
         except (Exception, SystemExit) as exc:  # the user's function could not be traced
-            raise InputError(f"f(x, u) could not be evaluated on CasADi symbols ({exc}); write it "
-                             "with casadi operations", key="dynamics") from None
+            raise _size_error("f(x, u)", f, {"state_dim": n, "input_dim": m}, exc) from None
+        xdot = _as_column(xdot, n, "f(x, u)")
         self._init_common(x, u, xdot, name, state_names, input_names)
 
     def _init_common(self, x: ca.SX, u: ca.SX, xdot: ca.SX, name: str,
@@ -120,18 +165,14 @@ class InputAffineModel(NonlinearModel):
         m = positive_int(m, "input_dim")
         x = ca.SX.sym("x", n)
         u = ca.SX.sym("u", m)
-        try:
-            drift = _as_column(f(x), n, "f(x)")
-            gx = g(x)
-            if isinstance(gx, list | tuple):
-                gx = ca.vertcat(*[ca.horzcat(*row) if isinstance(row, list | tuple) else row
-                                  for row in gx])
-            gx = ca.SX(gx)
-        except InputError:
-            raise
-        except (Exception, SystemExit) as exc:
-            raise InputError(f"f(x) or g(x) could not be evaluated on CasADi symbols ({exc}); "
-                             "write them with casadi operations", key="dynamics") from None
+        traced = {}
+        for what, fn in (("f(x)", f), ("g(x)", g)):
+            try:
+                traced[what] = _sx(_trace(fn, x))
+            except (Exception, SystemExit) as exc:
+                raise _size_error(what, fn, {"state_dim": n}, exc) from None
+        drift = _as_column(traced["f(x)"], n, "f(x)")
+        gx = traced["g(x)"]
         if gx.shape != (n, m):
             raise InputError(f"g(x) must be {n}x{m}, got {gx.shape[0]}x{gx.shape[1]}",
                              key="dynamics")

@@ -40,7 +40,7 @@ Controller events::
              ended_sessions[, stopped]               the signal that stopped it)
 
 :func:`summarize` turns the plant's log (and the controller's, when given) into the same
-:class:`apmpc.simulate.Result` as a simulated run.  Counts are taken from the events, not from
+:class:`apmpc.simulation.Result` as a simulated run.  Counts are taken from the events, not from
 ``end``, so a log cut short by a crash still summarises: the result is then incomplete and
 its failures say where the log stops.
 """
@@ -60,7 +60,7 @@ import numpy as np
 from .._json import json_default, sanitize
 from ..errors import InputError
 from ..ledger import Ledger
-from ..simulate import Result, build_result
+from ..simulation import Result, build_result
 
 
 class EventLog:

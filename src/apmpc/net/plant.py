@@ -33,7 +33,7 @@ from ..plant_node import PlantNode
 from ..propagation import Recorder, make_propagator
 from ..protocol import ControlPacket, InputLaw, StateReport, packet_problem
 from ..scenario import Scenario
-from ..simulate import numeric_law
+from ..simulation import numeric_law
 from .log import DropLog, EventLog
 from .secure import MAX_DATAGRAM, Envelope
 from .transport import Endpoint, open_endpoint

@@ -72,8 +72,13 @@ class ContractiveSet:
     converged : bool
         Whether Omega_{j+1} = Omega_j was reached.
     seconds : float
-        Computation time (0 when loaded from the cache).
+        Computation time, or the time to load it when loaded from the cache.
     from_cache : bool
+        Whether it was loaded from the on-disk cache.
+    computed_seconds : float or None
+        The computation time the cache recorded (None: not recorded, or not from the cache).
+    state_names : list of str or None
+        The names of the state coordinates (the scenario's ``state_names``), for figures.
     """
 
     S: Polytope
@@ -84,6 +89,8 @@ class ContractiveSet:
     converged: bool
     seconds: float = 0.0
     from_cache: bool = False
+    computed_seconds: float | None = None
+    state_names: list[str] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """DESIGN.md's export: S = {x : H x <= h}, its vertices, lambda, lambda_bar, delta."""
@@ -91,7 +98,8 @@ class ContractiveSet:
                 "vertices": self.S.vertices.tolist(), "lambda": self.lam,
                 "lambda_bar": self.lam_bar, "delta": self.delta, "iterations": self.iterations,
                 "converged": self.converged, "facets": int(self.S.n_facets),
-                "seconds": self.seconds}
+                "seconds": self.seconds, "from_cache": self.from_cache,
+                "computed_seconds": self.computed_seconds}
 
 
 def contraction_factors(S: Polytope, A: ArrayLike, B: ArrayLike, U: Polytope
@@ -262,15 +270,17 @@ def lambda_contractive_set(A: ArrayLike, B: ArrayLike, X: Polytope, U: Polytope,
         key = hashlib.sha256((key + repr(np.asarray(seed_gain).tolist() if seed_gain is not None
                                          else "lqr")).encode()).hexdigest()[:32]
     path = _cache_dir() / f"contractive-{key}.npz"
+    t0 = time.perf_counter()
     if cache and path.is_file():
         try:
             data = np.load(path)
             meta = json.loads(str(data["meta"]))
             return ContractiveSet(Polytope(data["H"], data["h"]), lam, meta["lam_bar"],
-                                  delta, meta["iterations"], meta["converged"], 0.0, True)
+                                  delta, meta["iterations"], meta["converged"],
+                                  time.perf_counter() - t0, True, meta.get("seconds"))
         except (OSError, ValueError, KeyError):
             pass                                     # a broken cache entry is recomputed
-    t0 = time.perf_counter()
+        t0 = time.perf_counter()
     n, m = B.shape
     X = X.minimal()
     if method == "inside-out":
@@ -322,7 +332,8 @@ def lambda_contractive_set(A: ArrayLike, B: ArrayLike, X: Polytope, U: Polytope,
     if cache:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
-            meta = json.dumps({"lam_bar": lam_bar, "iterations": j, "converged": converged})
+            meta = json.dumps({"lam_bar": lam_bar, "iterations": j, "converged": converged,
+                               "seconds": out.seconds})
             np.savez(path, H=omega.H, h=omega.h, meta=np.array(meta))
         except OSError:
             pass                                     # a read-only cache is no error

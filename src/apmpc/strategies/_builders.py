@@ -265,8 +265,8 @@ def _build_adaptive_samples(ctx: BuildContext) -> Strategy:
         error_bound=ctx.value("error_bound", None, "sharp"),
         ocp_options={"substeps": ctx.value("substeps", positive_int, 4),
                      "solver": ctx.value("solver", default="ipopt"),
-                     "solver_options": options})
-    strategy.constants_record = record
+                     "solver_options": options},
+        provenance=record)
     return strategy
 
 
@@ -351,8 +351,8 @@ def _build_variable_horizon(cls: type) -> Callable[[BuildContext], Strategy]:
             min_interval=ctx.value("min_interval"),
             ocp_options={"substeps": ctx.value("substeps", positive_int, 4),
                          "solver": ctx.value("solver", default="ipopt"),
-                         "solver_options": ctx.value("solver_options", default={})})
-        strategy.constants_record = record
+                         "solver_options": ctx.value("solver_options", default={})},
+            provenance=record)
         if ctx.x0 is not None:
             try:
                 strategy.calibrate(ctx.x0)

@@ -132,6 +132,9 @@ class AdaptiveSamples(DualModeStrategy):
     ocp_options : dict
         Passed to :class:`apmpc.ocp.nonlinear.ContinuousOCP` (substeps, solver,
         solver_options).
+    provenance : dict, optional
+        How the constants were obtained (given, or bounded over a region), recorded under
+        ``constants()["how"]`` (default: the names given).
     """
 
     name = "adaptive-samples"
@@ -143,7 +146,8 @@ class AdaptiveSamples(DualModeStrategy):
                  tau_d: float = 0.0, w_max: float = 0.0, adaptive_K_u: bool = True,
                  local_law: Any = None, grid: float = 1e-3, min_interval: float | None = None,
                  L_J_factor: float = 1.0, error_bound: str = "sharp",
-                 ocp_options: dict[str, Any] | None = None):
+                 ocp_options: dict[str, Any] | None = None,
+                 provenance: dict[str, Any] | None = None):
         super().__init__()
         if not model.is_input_affine:
             raise InputError("Algorithm 4.2 needs an input-affine plant x' = f(x) + g(x) u "
@@ -191,7 +195,8 @@ class AdaptiveSamples(DualModeStrategy):
         self._previous: tuple[float, OCPSolution] | None = None
         self._global_L_J: float | None = None
         self._predict = self._hold_integrator() if self.tau_d > 0 else None
-        self.constants_record: dict[str, Any] = {"given": sorted(constants)}
+        self.constants_record: dict[str, Any] = dict(provenance or
+                                                     {"given": sorted(constants)})
 
     def _hold_integrator(self) -> Any:
         """x(tau_d) from x(0) under a held input u (the forward prediction of Remark 4.4)."""

@@ -99,6 +99,11 @@ class VariableHorizonMPC(DualModeStrategy):
         The OCP's input between grid points; the plant applies exactly that trajectory.
     ocp_options : dict
         Passed to :class:`ContinuousOCP` (substeps, solver, solver_options).
+    min_interval : float, optional
+        Algorithm 5.2 only: the floor of t_{k+1} - t_k (default ``delta``; 0: none).
+    provenance : dict, optional
+        How the constants were obtained (L_phi given, or bounded over a region), recorded
+        under ``constants()["how"]``.
     """
 
     trigger = "self"
@@ -109,7 +114,7 @@ class VariableHorizonMPC(DualModeStrategy):
                  period: float | None = None, lambda_min: float | None = None,
                  local_mode: str = "plant", delta_l: float | None = None, local_law: Any = None,
                  parametrization: str = "linear", ocp_options: dict[str, Any] | None = None,
-                 min_interval: float | None = None):
+                 min_interval: float | None = None, provenance: dict[str, Any] | None = None):
         super().__init__()
         self.model = model
         self.Q = symmetric_psd(Q, "[cost] Q", model.n, definite=True)
@@ -119,6 +124,7 @@ class VariableHorizonMPC(DualModeStrategy):
         if self.delta > self.T0:
             raise InputError("must not exceed T0", key="[controller] delta")
         self.base_interval = self.delta
+        self.provenance = dict(provenance or {"L_phi": "given"})
         if min_interval is not None and self.trigger != "self":
             raise InputError("is an option of Algorithm 5.2 (strategy = \"variable-horizon\")",
                              key="[controller] min_interval")
@@ -217,8 +223,7 @@ class VariableHorizonMPC(DualModeStrategy):
         L_phi -> 0).
         """
         L = self.L_phi
-        w_tilde = (self.lambda_min * (1 - self.alpha) * self.eps_f
-                   / (4.0 * math.exp(L * float(self.T0_star))))
+        w_tilde = float(self.w_tilde_max)                # (5.16) with the run's T_0*
         decay = -math.expm1(-L * check)                  # 1 - e^{-L delta}
         w_term = w_tilde * (decay if L >= 1.0 else (decay / L if L > 0.0 else check))
         return self.feasibility_threshold(T_star + check) - w_term
@@ -323,7 +328,8 @@ class VariableHorizonMPC(DualModeStrategy):
                 "epsilon_f": self.eps_f, "w_hat_max": self.w_hat_max,
                 "w_tilde_max": self.w_tilde_max, "T0_star": self.T0_star,
                 "convergence_bound": (None if self.T0_star is None
-                                      else self.T0_star / self.alpha)}
+                                      else self.T0_star / self.alpha),
+                "how": self.provenance}
 
     def infeasible_start_hint(self) -> tuple[str, str]:
         return "[controller] T0", "x0 must reach Phi_f within T0: try a longer T0"

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
-from ..simulate import Result
+from ..simulation import Result
 
 
 @dataclass

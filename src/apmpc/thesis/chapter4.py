@@ -24,7 +24,7 @@ from ..lipschitz import lipschitz_value_function
 from ..plotting import plot_series, plot_vehicle_path
 from ..sample_selection import h_x
 from ..scenario import scenario_from_dict
-from ..simulate import Result
+from ..simulation import Result
 from . import TargetOptions, TargetResult, register_target
 from .common import (
     comparison_figure,

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from ..plotting import plot_vehicle_path
-from ..simulate import Result
+from ..simulation import Result
 from . import TargetOptions, TargetResult, register_target
 from .common import (
     comparison_figure,

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..plotting import plot_comparison
 from ..scenario import scenario_from_dict
-from ..simulate import Result
+from ..simulation import Result
 from . import TargetOptions, TargetResult
 
 _RUNS: dict[str, Result] = {}
