@@ -348,13 +348,18 @@ def test_value_gradient_matches_finite_differences() -> None:
     ocp = sc.strategy.ocp
     x0 = np.array([-3.0, -1.5, 1.0])
     g = ocp.solve(x0).value_gradient
-    fd = np.zeros(3)
-    for i in range(3):
-        e = np.zeros(3)
-        e[i] = 1e-4
+    assert np.allclose(g, _fd_gradient(ocp, x0, 1e-4), rtol=1e-4, atol=1e-6)
+
+
+def _fd_gradient(ocp, x: np.ndarray, h: float) -> np.ndarray:
+    """grad J*(x) by central differences of cold re-solves of the OCP."""
+    fd = np.zeros(x.size)
+    for i in range(x.size):
+        e = np.zeros(x.size)
+        e[i] = h
         ocp.reset()
-        fd[i] = (ocp.solve(x0 + e).cost - ocp.solve(x0 - e).cost) / 2e-4
-    assert np.allclose(g, fd, rtol=1e-4, atol=1e-6)
+        fd[i] = (ocp.solve(x + e).cost - ocp.solve(x - e).cost) / (2 * h)
+    return fd
 
 
 def test_remark_4_4_delay_compensation() -> None:
@@ -417,13 +422,7 @@ def test_costates_are_the_gradient_of_J_star_along_the_prediction() -> None:
     assert sol.costates.shape == (len(sol.nodes), 2)
     assert np.allclose(sol.costates[0], sol.value_gradient)
     for j in (2, 8, 16):
-        xj = sol.x[j]
-        fd = np.zeros(2)
-        for i in range(2):
-            e = np.zeros(2)
-            e[i] = 1e-5
-            ocp.reset()
-            fd[i] = (ocp.solve(xj + e).cost - ocp.solve(xj - e).cost) / 2e-5
+        fd = _fd_gradient(ocp, sol.x[j], 1e-5)
         assert np.linalg.norm(sol.costates[j] - fd) <= 0.03 * np.linalg.norm(fd), (j, fd)
 
 
