@@ -165,15 +165,16 @@ class ControllerProcess:
                                session=session)
             self._node.forget_decisions()     # logged: a long-running process keeps the last
             try:
-                nbytes = ep.send(packet, peer)
+                datagram, nbytes = ep.seal(packet)
             except ValueError as exc:         # larger than the datagram limit
                 self.log.write("send-error", t=msg.t, seq=packet.seq, session=session,
                                error=str(exc))
-            else:
+            else:                             # logged before it leaves (Endpoint.seal)
                 self.ledger.packets_sent += 1
                 self.ledger.bytes_down += nbytes
                 self.log.write("packet", t=msg.t, seq=packet.seq, reply_to=packet.reply_to,
                                bytes=nbytes, session=session)
+                ep.send_sealed(datagram, peer)
         self._update()
 
     def _end_session(self, session: int, peer: Address, msg: StateReport, error: str) -> None:

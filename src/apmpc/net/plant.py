@@ -326,12 +326,13 @@ class PlantProcess:
 
     def _send(self, report: StateReport) -> None:
         self._check_answered()
-        size = self.endpoint.send(report, self.controller)        # type: ignore[union-attr]
+        datagram, size = self.endpoint.seal(report)               # type: ignore[union-attr]
         self.ledger.reports_sent += 1
         self.ledger.bytes_up += size
         self._last_report = report.seq
         self.log.write("report", t=report.t, seq=report.seq, reason=report.reason,
-                       x=report.x, bytes=size)
+                       x=report.x, bytes=size)      # logged before it leaves (Endpoint.seal)
+        self.endpoint.send_sealed(datagram, self.controller)     # type: ignore[union-attr]
 
     # ---- the loop --------------------------------------------------------------------------
     def _log_samples(self, final: bool = False) -> None:

@@ -94,17 +94,30 @@ class Endpoint(asyncio.DatagramProtocol):
         if self.on_drop is not None:
             self.on_drop(reason, peer, size)
 
-    def send(self, msg: Message, peer: Address) -> int:
-        """Send a message; returns its wire size (what the ledger counts, without the
-        envelope).  A message too large for ``max_size`` raises ValueError."""
+    def seal(self, msg: Message) -> tuple[bytes, int]:
+        """The authenticated datagram of a message and its wire size (what the ledger counts,
+        without the envelope).  A message too large for ``max_size`` raises ValueError.
+
+        Sealing first lets a process log a message before it leaves (write-ahead): a process
+        killed in between then shows a message sent and lost, never one received that its
+        sender's log does not know."""
         payload = encode(msg)
         datagram = self.sealer.seal(payload)
         if len(datagram) > self.max_size:
             raise ValueError(f"a {type(msg).__name__} of {len(datagram)} bytes exceeds the "
                              f"datagram limit of {self.max_size} bytes")
+        return datagram, len(payload)
+
+    def send_sealed(self, datagram: bytes, peer: Address) -> None:
+        """Send a datagram made by :meth:`seal`."""
         if self.transport is not None:
             self.transport.sendto(datagram, peer)
-        return len(payload)
+
+    def send(self, msg: Message, peer: Address) -> int:
+        """:meth:`seal` and :meth:`send_sealed` in one step; returns the wire size."""
+        datagram, size = self.seal(msg)
+        self.send_sealed(datagram, peer)
+        return size
 
     @property
     def address(self) -> Address:
