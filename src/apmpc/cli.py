@@ -345,8 +345,7 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
             _exit_interrupted("stopped before the run started; nothing written", signals)
             return
         try:
-            if signals.interrupted or (not result.completed and any(
-                    "KeyboardInterrupt" in str(f.get("reason")) for f in result.failures)):
+            if signals.interrupted or result.interrupted:
                 _write_result(result, json_out, None)
                 _OUTPUT_FAILED.clear()
                 t_end = float(result.t[-1]) if len(result.t) else 0.0

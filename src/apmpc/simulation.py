@@ -56,6 +56,8 @@ class Result:
         Decisions at which the strategy failed and what the loop did instead.
     warnings : list of str
         What the strategy reported once per run (a floor applied to its intervals, ...).
+    interrupted : bool
+        The run was stopped by Ctrl-C or SIGTERM (KeyboardInterrupt); ``completed`` is False.
     """
 
     scenario: str
@@ -73,6 +75,7 @@ class Result:
     settings: dict[str, Any] = field(default_factory=dict)
     completed: bool = True
     warnings: list[str] = field(default_factory=list)
+    interrupted: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -88,6 +91,7 @@ class Result:
             "failures": self.failures,
             "settings": self.settings,
             "completed": self.completed,
+            "interrupted": self.interrupted,
             "warnings": self.warnings,
         }
 
@@ -279,7 +283,7 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         raise RuntimeError(f"the loop does not settle at t = {t_now:g}")
 
     failures: list[dict[str, Any]] = []
-    completed = True
+    completed, interrupted = True, False
     t = 0.0
     law = None
     try:
@@ -308,7 +312,7 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         from .errors import StopRequested, stop_requested
         if isinstance(exc, StopRequested) or stop_requested():  # stop the whole job
             raise
-        completed = False
+        completed, interrupted = False, True
         failures.append({"t": t, "reason": "interrupted (Ctrl-C or SIGTERM: KeyboardInterrupt)",
                          "fallback": "run stopped; the trajectory up to t is kept"})
     except Exception as exc:
@@ -353,7 +357,7 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         terminal=terminal.as_dict() if terminal is not None else None,
         inside=getattr(terminal, "contains", None),
         constants=strategy.constants(), settings=run_settings, completed=completed,
-        warnings=strategy.warnings)
+        warnings=strategy.warnings, interrupted=interrupted)
 
 
 def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, cost: float,
@@ -362,7 +366,8 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
                  solve_times: list[float], ledger: Ledger, failures: list[dict[str, Any]],
                  terminal: dict[str, Any] | None, inside: Callable[[Array], Array] | None,
                  constants: dict[str, Any], settings: dict[str, Any],
-                 completed: bool, warnings: list[str] | None = None) -> Result:
+                 completed: bool, warnings: list[str] | None = None,
+                 interrupted: bool = False) -> Result:
     """A :class:`Result` with its metrics, from what a run recorded (the simulator's loop, or
     the logs of a run over a real network, :func:`apmpc.net.log.summarize`)."""
     decision_times = [d["decision_time"] for d in decisions if d.get("failure") is None]
@@ -375,4 +380,4 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
         decisions=sanitize(decisions), t=t, x=x, u=u, report_times=list(report_times),
         ledger=ledger, failures=sanitize(failures), terminal=sanitize(terminal),
         constants=sanitize(constants), settings=sanitize(settings), completed=completed,
-        warnings=list(warnings or []))
+        warnings=list(warnings or []), interrupted=interrupted)
