@@ -27,8 +27,8 @@ import numpy as np
 from _stats import machine, ms, summary, write_results
 
 from apmpc import Constraints, cart_pendulum, simulate
+from apmpc.numerics.terminal import discrete_terminal
 from apmpc.strategies.multiple_discretizations import MultipleDiscretizations
-from apmpc.terminal import discrete_terminal
 
 THESIS_TABLE_3_5 = {10: 1.70, 30: 5.42, 50: 9.55, 70: 13.0, 90: 16.3}   # seconds
 

@@ -20,11 +20,11 @@ import numpy as np
 from _stats import machine, ms, summary, write_results
 
 from apmpc import cart_pendulum, scenario_from_dict, spring_mass_damper
-from apmpc.discretization import zoh
 from apmpc.errors import InputError
+from apmpc.numerics.discretization import zoh
+from apmpc.scenario.thesis_examples import X_3_4, example
 from apmpc.sets import Polytope
 from apmpc.sets.contractive import lambda_contractive_set
-from apmpc.thesis.examples import X_3_4, example
 
 
 def sets_3_3() -> list[dict]:

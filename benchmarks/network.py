@@ -79,13 +79,13 @@ import numpy as np
 from _stats import machine, summary, write_results
 
 from apmpc._json import json_default, sanitize
-from apmpc.controller_node import ControllerNode
-from apmpc.ledger import Ledger
+from apmpc.loop.controller_node import ControllerNode
+from apmpc.loop.ledger import Ledger
+from apmpc.loop.protocol import ControlPacket, StateReport
+from apmpc.loop.wire import decode, encode
 from apmpc.net import EventLog, Opener, Sealer, load_key, new_key_file, open_endpoint
 from apmpc.net import secure as _secure
-from apmpc.protocol import ControlPacket, StateReport
-from apmpc.scenario import load_scenario
-from apmpc.wire import decode, encode
+from apmpc.scenario.loading import load_scenario
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "src" / "apmpc" / "examples"
 SCENARIOS = {"periodic": EXAMPLES / "cart-pendulum-periodic.toml",
@@ -120,8 +120,8 @@ async def main():
         port = tr.get_extra_info("sockname")[1]
     else:
         from apmpc.net import load_key, open_endpoint
-        from apmpc.protocol import StateReport
-        from apmpc.wire import decode
+        from apmpc.loop.protocol import StateReport
+        from apmpc.loop.wire import decode
         template = decode(bytes.fromhex(sys.argv[3]))
         seq = [0]
 

@@ -77,8 +77,8 @@ import numpy as np
 from _stats import machine, ms, summary, write_results
 
 from apmpc import Constraints, PeriodicNonlinearMPC, simulate, unicycle
+from apmpc.numerics.terminal import TerminalIngredients
 from apmpc.ocp.nonlinear import _IPOPT_WARM, ContinuousOCP
-from apmpc.terminal import TerminalIngredients
 
 T_P, N, DELTA, K_U, LEVEL_F = 6.0, 60, 0.1, 1.5, 0.4
 X0 = [-10.0, -5.0, np.pi / 2]
@@ -266,8 +266,8 @@ def line(name: str, s: dict) -> str:
 def time_algorithm_4_2(repeats: int, periodic_states: np.ndarray) -> dict:
     """Wall times of Algorithm 4.2's decisions with the local and the global-estimate L_J: on
     the reports of its own closed loop, and on the periodic loop's states (every delta)."""
-    from apmpc.scenario import scenario_from_dict
-    from apmpc.thesis.examples import ALG_4_2_EX_4_2, example
+    from apmpc.scenario.loading import scenario_from_dict
+    from apmpc.scenario.thesis_examples import ALG_4_2_EX_4_2, example
 
     def strategy(L_J: str):
         table = example("example-4.2", {**ALG_4_2_EX_4_2, "controller.L_J": L_J})

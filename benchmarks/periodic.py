@@ -30,7 +30,7 @@ from apmpc import (
     simulate,
     unicycle,
 )
-from apmpc.terminal import TerminalIngredients, discrete_terminal
+from apmpc.numerics.terminal import TerminalIngredients, discrete_terminal
 
 
 def linear(repeats: int) -> dict:

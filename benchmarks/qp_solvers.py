@@ -89,9 +89,9 @@ import scipy.sparse as sp
 from _stats import machine
 
 from apmpc import Constraints, PeriodicLinearMPC, cart_pendulum, simulate
-from apmpc.discretization import SampledData
+from apmpc.numerics.discretization import SampledData
+from apmpc.numerics.terminal import discrete_terminal
 from apmpc.ocp import SampledDataQP
-from apmpc.terminal import discrete_terminal
 
 TOL = 1e-9                 # tolerance asked of every solver that has one
 # agreement with DAQP: "ok" within the first pair, "close" within the second, else DISAGREES

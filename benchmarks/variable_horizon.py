@@ -1,8 +1,8 @@
 """Decision times of Algorithms 5.1 and 5.2 on Example 5.2 (the disturbed unicycle) along
 their closed loops, next to the same OCPs solved cold from the same states, in one process.
 
-Scenario: ``apmpc.thesis.examples.example("example-5.2")`` built by
-``apmpc.scenario.scenario_from_dict`` exactly as the Chapter 5 targets build it (``strategy =
+Scenario: ``apmpc.scenario.thesis_examples.example("example-5.2")`` built by
+``apmpc.scenario_from_dict`` exactly as the Chapter 5 targets build it (``strategy =
 "intermittent-event"`` for Algorithm 5.1, ``"variable-horizon"`` without gamma for Algorithm
 5.2): unicycle (5.29), Q = I3, R = I2, T_0 = 10 on N = 100 intervals (the grid refines as T_k
 shrinks), alpha = 0.8, gamma = 0.5, piecewise-linear input, |v| <= 2, |omega| <= 1, Phi_f =
@@ -58,9 +58,9 @@ from _stats import machine, ms, summary, write_results
 
 from apmpc import simulate
 from apmpc.errors import InfeasibleProblem, SolverFailure
-from apmpc.prediction import DensePrediction
-from apmpc.scenario import build_disturbance, scenario_from_dict
-from apmpc.thesis.examples import example
+from apmpc.numerics.prediction import DensePrediction
+from apmpc.scenario.loading import build_disturbance, scenario_from_dict
+from apmpc.scenario.thesis_examples import example
 
 ALGORITHMS = {"Algorithm 5.1": "intermittent-event", "Algorithm 5.2": "variable-horizon"}
 TARGET_S = 10e-3

@@ -8,8 +8,8 @@ from scipy.integrate import quad_vec
 from scipy.linalg import expm
 from scipy.signal import cont2discrete
 
-from apmpc.constraints import Constraints
 from apmpc.models import cart_pendulum, spring_mass_damper
+from apmpc.models.constraints import Constraints
 
 
 def _reference_sampled(A, B, Q, R, tau):

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from apmpc.errors import InputError
-from apmpc.sample_selection import (
+from apmpc.numerics.sample_selection import (
     ERROR_BOUNDS,
     choose_intervals,
     error_bound,
@@ -28,9 +28,9 @@ from apmpc.sample_selection import (
     h_x,
     optimal_split,
 )
-from apmpc.scenario import load_scenario, scenario_from_dict
+from apmpc.scenario.loading import load_scenario, scenario_from_dict
+from apmpc.scenario.thesis_examples import ALG_4_2_EX_4_1, ALG_4_2_EX_4_2, example
 from apmpc.strategies.adaptive_samples import AdaptiveSamples
-from apmpc.thesis.examples import ALG_4_2_EX_4_1, ALG_4_2_EX_4_2, example
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "src" / "apmpc" / "examples"
 PENDULUM = EXAMPLES / "pendulum-adaptive-samples.toml"

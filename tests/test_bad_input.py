@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 import apmpc
 from apmpc.cli import app
 from apmpc.errors import InputError, SolverFailure
-from apmpc.scenario import BUDGET, check_budget, load_scenario
+from apmpc.scenario.loading import BUDGET, check_budget, load_scenario
 
 runner = CliRunner()
 EXAMPLES = Path(__file__).resolve().parents[1] / "src" / "apmpc" / "examples"

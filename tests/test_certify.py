@@ -1,5 +1,5 @@
-"""Tests of the interval extension (apmpc.intervals) and the sound certification of the
-terminal-region decrease condition (apmpc.certify, (2.11), (4.9), (5.6))."""
+"""Tests of the interval extension (apmpc.numerics.intervals) and the sound certification of the
+terminal-region decrease condition (apmpc.numerics.certify, (2.11), (4.9), (5.6))."""
 
 from __future__ import annotations
 
@@ -9,13 +9,13 @@ import pytest
 from scipy import linalg
 from scipy.optimize import brentq
 
-from apmpc.certify import (
+from apmpc.numerics.certify import (
     CertifyResult,
     DecreaseCondition,
     certify_decrease,
     largest_certified_level,
 )
-from apmpc.intervals import interval_eval
+from apmpc.numerics.intervals import interval_eval
 
 RHO, C = 1.0, 0.5  # Lemma 5.1: P from A_K'P + P A_K = -Q*, decrease -1/2 x'Q*x (5.6)
 
@@ -65,7 +65,7 @@ def _in_ellipsoid(P: np.ndarray, level: float, count: int, rng: np.random.Genera
 
 
 def _lambda_max_T(f, K, P, Q_star, z: np.ndarray) -> np.ndarray:
-    """lambda_max(T(z)) computed independently of apmpc.certify (scipy sqrtm, casadi jacobian)."""
+    """lambda_max(T(z)) independent of apmpc.numerics.certify (scipy sqrtm, casadi jacobian)."""
     n = P.shape[0]
     xs = ca.SX.sym("xs", n)
     J = ca.Function("J", [xs], [ca.jacobian(f(xs, ca.DM(K) @ xs), xs)])

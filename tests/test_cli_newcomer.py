@@ -22,7 +22,7 @@ from typer.testing import CliRunner
 import apmpc
 from apmpc import InputError, thesis
 from apmpc.cli import _fmt, _metrics_table, app
-from apmpc.scenario import load_scenario
+from apmpc.scenario.loading import load_scenario
 
 runner = CliRunner()
 
@@ -275,7 +275,7 @@ def test_numpy_dynamics_without_warnings() -> None:
 
 
 def test_simulate_is_the_function_and_simulation_the_module() -> None:
-    from apmpc import simulation
+    from apmpc.loop import simulation
     assert apmpc.simulate is simulation.simulate and callable(apmpc.simulate)
     assert apmpc.Result is simulation.Result
     assert importlib.util.find_spec("apmpc.simulate") is None

@@ -153,8 +153,8 @@ def no_computation(monkeypatch: pytest.MonkeyPatch) -> None:
     """Fail the test if a run or a target starts computing."""
     def boom(*a: Any, **k: Any) -> None:
         raise AssertionError("the computation started before the output paths were checked")
-    monkeypatch.setattr("apmpc.scenario.Scenario.run", boom)
-    monkeypatch.setattr("apmpc.scenario.contractive_set_of", boom)
+    monkeypatch.setattr("apmpc.scenario.loading.Scenario.run", boom)
+    monkeypatch.setattr("apmpc.scenario.loading.contractive_set_of", boom)
 
 
 @pytest.mark.parametrize("option,value,fragment", [
@@ -259,7 +259,7 @@ def test_non_finite_numbers_are_written_as_null() -> None:
 
 def test_run_json_with_non_finite_values(good: Path, tmp_path: Path,
                                          monkeypatch: pytest.MonkeyPatch) -> None:
-    from apmpc.simulation import Result
+    from apmpc.loop.simulation import Result
     original = Result.to_dict
 
     def to_dict(self: Result) -> dict:

@@ -16,11 +16,11 @@ from typer.testing import CliRunner
 
 from apmpc import cart_pendulum, load_scenario, scenario_from_dict, spring_mass_damper
 from apmpc.cli import app
-from apmpc.discretization import zoh
 from apmpc.errors import InputError
+from apmpc.numerics.discretization import zoh
+from apmpc.scenario.thesis_examples import example
 from apmpc.sets import Polytope
 from apmpc.sets.contractive import lambda_contractive_set
-from apmpc.thesis.examples import example
 
 ROOT = Path(__file__).parent.parent
 

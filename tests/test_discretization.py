@@ -14,8 +14,8 @@ from scipy.integrate import solve_ivp
 from scipy.linalg import expm
 from scipy.signal import cont2discrete
 
-from apmpc.discretization import SampledData, cost_matrix, van_loan, zoh, zoh_with_cost
 from apmpc.models import cart_pendulum, spring_mass_damper
+from apmpc.numerics.discretization import SampledData, cost_matrix, van_loan, zoh, zoh_with_cost
 
 TAUS = [0.05, 0.1, 0.2, 1.0, 3.0]
 

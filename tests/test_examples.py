@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from apmpc import load_scenario
 from apmpc.cli import app
-from apmpc.thesis.examples import example
+from apmpc.scenario.thesis_examples import example
 
 DIR = Path(__file__).resolve().parents[1] / "src" / "apmpc" / "examples"
 EXAMPLES = sorted(DIR.glob("*.toml"))
@@ -35,7 +35,7 @@ def test_example_scenario_runs(path: Path) -> None:
     ("unicycle-periodic.toml", "example-4.2"),
 ])
 def test_thesis_examples_agree_with_code(file: str, name: str) -> None:
-    """src/apmpc/examples/*.toml of thesis plants say the same as apmpc.thesis.examples (one
+    """src/apmpc/examples/*.toml of thesis plants say what apmpc.scenario.thesis_examples says (one
     truth)."""
     data = tomllib.loads((DIR / file).read_text())
     ref = example(name)

@@ -9,8 +9,8 @@ import pytest
 from scipy.signal import cont2discrete
 
 from apmpc.errors import InputError
+from apmpc.loop.simulation import simulate
 from apmpc.models import LinearModel, spring_mass_damper
-from apmpc.simulation import simulate
 from apmpc.strategies.feedback_triggers import EventTriggeredFeedback, SelfTriggeredFeedback
 
 DURATION = 10.0

@@ -12,10 +12,10 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from apmpc.discretization import SampledData, zoh
 from apmpc.errors import InfeasibleProblem
+from apmpc.numerics.discretization import SampledData, zoh
+from apmpc.numerics.terminal import discrete_terminal
 from apmpc.ocp import SampledDataProblem, SampledDataQP
-from apmpc.terminal import discrete_terminal
 
 Q4, R = np.eye(4), np.array([[0.1]])
 DELTA = 0.1

@@ -1,4 +1,4 @@
-"""Tests of the sound Lipschitz bounds (apmpc.lipschitz): L_phi of (4.2) / (5.8), L_G of
+"""Tests of the sound Lipschitz bounds (apmpc.numerics.lipschitz): L_phi of (4.2) / (5.8), L_G of
 Assumption 4.1, L_F and L_Vf of Lemma 4.1, L_J of (4.17), and the Chapter 5 formulas (5.16),
 (5.22).
 
@@ -21,7 +21,7 @@ from scipy.linalg import sqrtm
 
 from apmpc import Constraints, InputAffineModel, NonlinearModel, cart_pendulum, unicycle
 from apmpc.errors import InputError
-from apmpc.lipschitz import (
+from apmpc.numerics.lipschitz import (
     Bound,
     bound_input_gain,
     chapter4_constants,

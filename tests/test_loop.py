@@ -7,11 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from apmpc.channel import Channel
 from apmpc.errors import SolverFailure
-from apmpc.ledger import Ledger
-from apmpc.plant_node import PlantNode
-from apmpc.protocol import (
+from apmpc.loop.channel import Channel
+from apmpc.loop.ledger import Ledger
+from apmpc.loop.plant_node import PlantNode
+from apmpc.loop.protocol import (
     ControlPacket,
     Hold,
     LocalFeedback,
@@ -19,7 +19,7 @@ from apmpc.protocol import (
     ReportAt,
     SampleAndHold,
 )
-from apmpc.simulation import simulate
+from apmpc.loop.simulation import simulate
 from apmpc.strategies.periodic import PeriodicLinearMPC
 
 Q4, R = np.eye(4), np.array([[0.1]])

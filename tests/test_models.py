@@ -22,9 +22,9 @@ from apmpc import (
     spring_mass_damper,
     unicycle,
 )
+from apmpc.loop.propagation import LinearPropagator, NonlinearPropagator, Recorder
+from apmpc.loop.protocol import Hold, Ramp
 from apmpc.models import weighted_norm, worst_case_direction
-from apmpc.propagation import LinearPropagator, NonlinearPropagator, Recorder
-from apmpc.protocol import Hold, Ramp
 
 
 def test_statespace_is_accepted_without_depending_on_python_control() -> None:

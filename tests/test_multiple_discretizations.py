@@ -19,9 +19,9 @@ from apmpc import (
     spring_mass_damper,
 )
 from apmpc.errors import InfeasibleProblem, InputError
+from apmpc.numerics.terminal import discrete_terminal
+from apmpc.scenario.thesis_examples import example
 from apmpc.strategies.multiple_discretizations import MultipleDiscretizations
-from apmpc.terminal import discrete_terminal
-from apmpc.thesis.examples import example
 
 ROOT = Path(__file__).parent.parent
 

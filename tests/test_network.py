@@ -54,6 +54,8 @@ from typer.testing import CliRunner
 
 from apmpc.cli import app
 from apmpc.errors import InputError
+from apmpc.loop.protocol import StateReport, hold_packet
+from apmpc.loop.wire import encode
 from apmpc.net import (
     Endpoint,
     Envelope,
@@ -65,9 +67,7 @@ from apmpc.net import (
     summarize,
 )
 from apmpc.net.secure import HEADER, KEY_ENV, MAX_DATAGRAM, REPLAY_BITS, TAG_SIZE
-from apmpc.protocol import StateReport, hold_packet
-from apmpc.scenario import load_scenario
-from apmpc.wire import encode
+from apmpc.scenario.loading import load_scenario
 
 # The thesis's examples of src/apmpc/examples/ (written out here, so that the exact comparisons do
 # not move with edits of the example files)
@@ -158,7 +158,7 @@ class Proc:
 # runs each command when its turn comes, without waiting for an import in between.
 WARM = """
 import json, sys
-import apmpc.cli, apmpc.net, apmpc.scenario
+import apmpc.cli, apmpc.net, apmpc.scenario.loading
 line = sys.stdin.readline()
 if not line:
     sys.exit(3)
@@ -444,7 +444,7 @@ def lateness(plog: Path) -> list[tuple[int, float]]:
 def check_report_rules(plog: Path, delta: float, timeout: float, *, backoff: float = 2.0,
                        max_backoff: float = 8.0) -> dict[str, int]:
     """The plant's reports under periodic MPC follow the rules of
-    :class:`apmpc.plant_node.PlantNode` under the arrivals that actually occurred, whatever
+    :class:`apmpc.loop.plant_node.PlantNode` under the arrivals that actually occurred, whatever
     the machine's scheduling made of them: a report at t = 0, then
 
     * "scheduled": at max(t_j + delta, a), the packet answering report j taken at a (the
@@ -1022,7 +1022,7 @@ def predicted_reports(seed: int, loss: float, duration: float, delta: float, tim
     delta and the k-th datagram each way meets the k-th fate of :func:`impairment`: a report
     answered is followed by the next one delta later; one lost (or its packet lost) is
     retried after the timeout, growing by ``backoff`` from retry to retry up to
-    ``max_backoff`` times the timeout (the rules of :class:`apmpc.plant_node.PlantNode`)."""
+    ``max_backoff`` times the timeout (the rules of :class:`apmpc.loop.plant_node.PlantNode`)."""
     up, down = (impairment(seed, d, loss, (0.0, 0.0)) for d in ("up", "down"))
     out: list[tuple[float, str]] = []
     t, reason, wait = 0.0, "initial", timeout
@@ -1533,7 +1533,7 @@ def test_plant_adapter_against_a_controller(tmp_path, key) -> None:
 # ---- 7. authenticated but unusable traffic ------------------------------------------------------
 def _bad_packets(good: Any, report: StateReport) -> list[tuple[str, Any]]:
     """Packets a controller holding the key could send that this plant cannot apply."""
-    from apmpc.protocol import GridTrajectory, LocalFeedback, SampleAndHold
+    from apmpc.loop.protocol import GridTrajectory, LocalFeedback, SampleAndHold
     ans = replace(good, reply_to=report.seq, t=report.t, start=None)
     return [
         ("invalid", replace(ans, schedule=SampleAndHold(np.array([[np.nan]]), [0.1]))),

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 
 from apmpc import Constraints, NonlinearModel, cart_pendulum, simulate, unicycle
-from apmpc.discretization import SampledData
+from apmpc.numerics.discretization import SampledData
+from apmpc.numerics.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
 from apmpc.ocp import SampledDataQP
 from apmpc.ocp.nonlinear import ContinuousOCP
 from apmpc.strategies import PeriodicNonlinearMPC
-from apmpc.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
 
 
 def test_matches_exact_qp_on_linear_plant() -> None:

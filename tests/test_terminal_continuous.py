@@ -18,9 +18,9 @@ from apmpc import (
     continuous_terminal,
     w_hat_max,
 )
+from apmpc.loop.propagation import NonlinearPropagator, Recorder
+from apmpc.loop.protocol import Feedback
 from apmpc.models import worst_case_direction
-from apmpc.propagation import NonlinearPropagator, Recorder
-from apmpc.protocol import Feedback
 
 Q, R = np.eye(2), np.array([[0.1]])
 

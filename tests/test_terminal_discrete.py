@@ -12,7 +12,7 @@ import pytest
 
 from apmpc.errors import InputError
 from apmpc.models import LinearModel
-from apmpc.terminal import discrete_terminal
+from apmpc.numerics.terminal import discrete_terminal
 
 Q2, Q4, R = np.eye(2), np.eye(4), np.array([[0.1]])
 # printed in the thesis

@@ -34,11 +34,8 @@ from scipy.optimize import brentq
 from typer.testing import CliRunner
 
 from apmpc.cli import app
-from apmpc.lipschitz import delta_min, w_tilde_max
-from apmpc.models import ConstantDisturbance, UniformDisturbance, worst_case_direction
-from apmpc.prediction import DensePrediction
-from apmpc.propagation import NONLINEAR_TOLERANCES
-from apmpc.protocol import (
+from apmpc.loop.propagation import NONLINEAR_TOLERANCES
+from apmpc.loop.protocol import (
     ControlPacket,
     GridTrajectory,
     LocalFeedback,
@@ -47,9 +44,12 @@ from apmpc.protocol import (
     ReportAt,
     StateReport,
 )
-from apmpc.scenario import Scenario, scenario_from_dict
-from apmpc.simulation import Result, simulate
-from apmpc.wire import encode
+from apmpc.loop.simulation import Result, simulate
+from apmpc.loop.wire import encode
+from apmpc.models import ConstantDisturbance, UniformDisturbance, worst_case_direction
+from apmpc.numerics.lipschitz import delta_min, w_tilde_max
+from apmpc.numerics.prediction import DensePrediction
+from apmpc.scenario.loading import Scenario, scenario_from_dict
 
 EXAMPLES = Path(__file__).resolve().parents[1] / "src" / "apmpc" / "examples"
 STRATEGIES = ("intermittent-event", "variable-horizon")
@@ -75,7 +75,7 @@ def vdp_table(strategy: str, x0: list[float] | None = None,
 
 def ex52_table(strategy: str, disturbance: dict[str, Any]) -> dict[str, Any]:
     """Example 5.2 with w~_max of its own Theorem 5.2, over [0, 9] (T_0*/alpha = 8.1)."""
-    from apmpc.thesis.examples import example
+    from apmpc.scenario.thesis_examples import example
     table = example("example-5.2", {"controller.strategy": strategy,
                                     "simulation.duration": 9.0})
     if strategy == "variable-horizon":
@@ -490,7 +490,7 @@ def test_dense_T_star_matches_independent_integration() -> None:
     and two horizons of the Van der Pol plant and from Example 5.2's x0; the difference is the
     RK4 error of the OCP's prediction: eight sub-steps instead of four shrink it at least
     eightfold (fourth order: sixteenfold)."""
-    from apmpc.thesis.examples import example
+    from apmpc.scenario.thesis_examples import example
     cases = []
     sc = scenario_from_dict(vdp_table("variable-horizon"), source="<vdp>")
     states = [sc.x0, [1.2, 1.0], [-1.5, -0.5], [0.8, -0.6], [0.0, -1.5]]

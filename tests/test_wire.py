@@ -1,4 +1,4 @@
-"""The binary wire format (apmpc.wire): lossless round trips and DecodeError on anything else."""
+"""The binary wire format (apmpc.loop.wire): lossless round trips, DecodeError on anything else."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import struct
 import numpy as np
 import pytest
 
-from apmpc import wire
-from apmpc.protocol import (
+from apmpc.loop import wire
+from apmpc.loop.protocol import (
     ControlPacket,
     GridTrajectory,
     HoldLast,
@@ -169,7 +169,7 @@ def test_bad_magic_wrong_version_and_trailing_bytes_raise_decode_error():
 
 
 def _packet_bytes(schedule, rule, fallback, *, mode=0, cert=None):
-    """A packet laid out by hand (module docstring of apmpc.wire), to craft invalid fields."""
+    """A packet laid out by hand (module docstring of apmpc.loop.wire), to craft invalid fields."""
     head = struct.pack("<2sBBId", wire.MAGIC, wire.VERSION, 2, 1, 0.0)
     body = struct.pack("<idBB", 0, math.nan, mode, 0 if cert is None else 1)
     body += schedule + rule + fallback

@@ -17,9 +17,9 @@ Scenario files (TOML) describe the same objects; see :func:`load_scenario`.
 
 __version__ = "0.1.0"
 
-from .channel import Channel
-from .constraints import Constraints
 from .errors import ApmpcError, InfeasibleProblem, InputError, SolverFailure
+from .loop.channel import Channel
+from .loop.simulation import Result, simulate
 from .models import (
     ConstantDisturbance,
     InputAffineModel,
@@ -31,20 +31,20 @@ from .models import (
     spring_mass_damper,
     unicycle,
 )
-from .scenario import load_scenario, scenario_from_dict
-from .simulation import Result, simulate
+from .models.constraints import Constraints
+from .numerics.terminal import (
+    TerminalIngredients,
+    continuous_terminal,
+    discrete_terminal,
+    w_hat_max,
+)
+from .scenario.loading import load_scenario, scenario_from_dict
 from .strategies import (
     EventTriggeredFeedback,
     PeriodicLinearMPC,
     PeriodicNonlinearMPC,
     SelfTriggeredFeedback,
     Strategy,
-)
-from .terminal import (
-    TerminalIngredients,
-    continuous_terminal,
-    discrete_terminal,
-    w_hat_max,
 )
 
 __all__ = [

@@ -316,7 +316,7 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table, no progress "
                                             "bar.")] = False) -> None:
     """Run one closed-loop simulation and print its metrics."""
-    from .scenario import load_scenario
+    from .scenario.loading import load_scenario
     with _Interrupts() as signals:
         try:
             try:
@@ -426,14 +426,15 @@ def _print_result(result: Any, title: str, quiet: bool, console: Console) -> Non
 def list_cmd() -> None:
     """List the strategies, the thesis targets and the example scenarios (each target and
     scenario with the command that runs it, from any directory)."""
-    from . import strategies, thesis
-    from .scenario import example_scenarios, thesis_scenarios
-    from .thesis.examples import EXAMPLES
+    from . import thesis
+    from .scenario import registry
+    from .scenario.loading import example_scenarios, thesis_scenarios
+    from .scenario.thesis_examples import EXAMPLES
     t = Table(title="strategies (\\[controller] strategy = ...)", header_style="bold")
     t.add_column("name")
     t.add_column("aliases")
     t.add_column("what it is")
-    for info in strategies.available():
+    for info in registry.available():
         t.add_row(info.name, ", ".join(info.aliases), escape(info.summary))
     out.print(t)
     t = Table(title="thesis targets", header_style="bold")
@@ -596,7 +597,7 @@ def contractive_set(
                                                   "projections for n > 2).")] = None) -> None:
     """Compute (or load from the cache) the lambda-contractive set of a scenario and export it."""
     from .errors import StopRequested
-    from .scenario import contractive_set_of
+    from .scenario.loading import contractive_set_of
     with _Interrupts(StopRequested) as signals:
         try:
             try:
@@ -767,7 +768,7 @@ def controller(
     import asyncio
 
     from .net import ControllerProcess, EventLog, load_key, parse_address
-    from .scenario import load_scenario
+    from .scenario.loading import load_scenario
     _one_blas_thread()
     try:
         key = load_key(key_file)
@@ -837,7 +838,7 @@ def plant(
     import asyncio
 
     from .net import EventLog, PlantProcess, load_key, parse_address, summarize
-    from .scenario import load_callable, load_scenario
+    from .scenario.loading import load_callable, load_scenario
     _one_blas_thread()
     try:
         key = load_key(key_file)

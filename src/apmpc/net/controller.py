@@ -25,10 +25,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..controller_node import ControllerNode
-from ..ledger import Ledger
-from ..protocol import ControlPacket, StateReport, report_problem
-from ..scenario import Scenario
+from ..loop.controller_node import ControllerNode
+from ..loop.ledger import Ledger
+from ..loop.protocol import ControlPacket, StateReport, report_problem
+from ..scenario.loading import Scenario
 from .log import DropLog, EventLog
 from .secure import MAX_DATAGRAM, Envelope
 from .transport import Address, Endpoint, open_endpoint

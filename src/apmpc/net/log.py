@@ -59,8 +59,8 @@ import numpy as np
 
 from .._json import json_default, sanitize
 from ..errors import InputError
-from ..ledger import Ledger
-from ..simulation import Result, build_result
+from ..loop.ledger import Ledger
+from ..loop.simulation import Result, build_result
 
 
 class EventLog:

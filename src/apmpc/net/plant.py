@@ -26,14 +26,14 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from .._validation import Array
-from ..channel import default_timeout
-from ..ledger import Ledger
+from ..loop.channel import default_timeout
+from ..loop.ledger import Ledger
+from ..loop.plant_node import PlantNode
+from ..loop.propagation import Recorder, make_propagator
+from ..loop.protocol import ControlPacket, InputLaw, StateReport, packet_problem
+from ..loop.simulation import numeric_law
 from ..models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
-from ..plant_node import PlantNode
-from ..propagation import Recorder, make_propagator
-from ..protocol import ControlPacket, InputLaw, StateReport, packet_problem
-from ..scenario import Scenario
-from ..simulation import numeric_law
+from ..scenario.loading import Scenario
 from .log import DropLog, EventLog
 from .secure import MAX_DATAGRAM, Envelope
 from .transport import Endpoint, open_endpoint

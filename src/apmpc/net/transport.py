@@ -18,8 +18,8 @@ import asyncio
 from collections.abc import Callable
 from typing import Any
 
-from ..protocol import ControlPacket, StateReport
-from ..wire import DecodeError, decode, encode
+from ..loop.protocol import ControlPacket, StateReport
+from ..loop.wire import DecodeError, decode, encode
 from .secure import MAX_DATAGRAM, REASONS, Envelope, Opener, Rejected, Sealer
 
 Message = StateReport | ControlPacket

@@ -36,9 +36,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._validation import Array
-from ..constraints import Constraints
-from ..discretization import SampledData
 from ..errors import InfeasibleProblem, SolverFailure
+from ..models.constraints import Constraints
+from ..numerics.discretization import SampledData
 
 _DAQP_SETTINGS = {"primal_tol": 1e-9, "iter_limit": 5000}
 _TERMINAL_RTOL = 1e-9

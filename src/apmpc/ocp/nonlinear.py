@@ -64,8 +64,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._validation import Array
-from ..constraints import Constraints
 from ..errors import InfeasibleProblem, SolverFailure
+from ..models.constraints import Constraints
 
 Parametrization = Literal["hold", "linear"]
 Derivatives = Literal["structured", "ad"]

@@ -285,7 +285,7 @@ def lambda_contractive_set(A: ArrayLike, B: ArrayLike, X: Polytope, U: Polytope,
     X = X.minimal()
     if method == "inside-out":
         if seed_gain is None:
-            from ..lqr import dlqr
+            from ..numerics.lqr import dlqr
             seed_gain = dlqr(A / max(lam, 1e-12), B / max(lam, 1e-12), np.eye(n), np.eye(m))[0]
         omega = admissible_contractive_set(A, B, seed_gain, X, U, lam)
     else:

@@ -1,88 +1,36 @@
-"""Controller-side strategies and their registry (names used in scenario files).
+"""The controller-side strategies, one module per algorithm of the thesis.
 
-Each entry says which ``[controller]`` keys the strategy accepts and how to build it from a
-scenario; later issues add entries with :func:`register`.
+Every strategy is a :class:`apmpc.loop.strategy.Strategy`: it turns a reported state into a
+:class:`apmpc.loop.protocol.ControlPacket`.  The names used in scenario files are registered in
+:mod:`apmpc.scenario.registry`.
 """
 
-from __future__ import annotations
-
-from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
-
-from ..errors import InputError
-from .base import SolveLog, Strategy
+from ..loop.strategy import SolveLog, Strategy
+from .adaptive_samples import AdaptiveSamples
+from .contractive_set import ContractiveSetMPC
+from .dual_mode import DualModeStrategy
 from .feedback_triggers import EventTriggeredFeedback, SelfTriggeredFeedback
-from .periodic import PeriodicLinearMPC, PeriodicNonlinearMPC
-
-if TYPE_CHECKING:
-    from ..scenario import BuildContext
-
-
-@dataclass(frozen=True)
-class StrategyInfo:
-    """A registered strategy.
-
-    Attributes
-    ----------
-    name : str
-        The name used in ``[controller] strategy``.
-    aliases : tuple of str
-        Accepted alternatives (the thesis's algorithm numbers).
-    summary : str
-        One line for ``apmpc list``.
-    keys : dict
-        Accepted ``[controller]`` keys and what they mean.
-    build : callable
-        ``build(context) -> Strategy``.
-    """
-
-    name: str
-    aliases: tuple[str, ...]
-    summary: str
-    keys: dict[str, str]
-    build: Callable[[BuildContext], Strategy] = field(repr=False)
-
-
-_REGISTRY: dict[str, StrategyInfo] = {}
-
-
-def register(info: StrategyInfo) -> StrategyInfo:
-    """Add a strategy to the registry."""
-    _REGISTRY[info.name] = info
-    return info
-
-
-def available() -> list[StrategyInfo]:
-    """Every registered strategy."""
-    return list(_REGISTRY.values())
-
-
-def lookup(name: Any, key: str = "[controller] strategy") -> StrategyInfo:
-    """The strategy registered under a name or alias."""
-    for info in _REGISTRY.values():
-        if name == info.name or name in info.aliases:
-            return info
-    valid = ", ".join(f"{i.name}" + (f" ({', '.join(i.aliases)})" if i.aliases else "")
-                      for i in _REGISTRY.values())
-    raise InputError(f"unknown strategy {name!r}; valid strategies: {valid}", key=key)
-
-
-def _register_builtin() -> None:
-    from . import _builders  # noqa: F401  (registers the built-in strategies)
-
-
-_register_builtin()
+from .multiple_discretizations import MultipleDiscretizations
+from .periodic import LinearMPCBase, PeriodicLinearMPC, PeriodicNonlinearMPC
+from .variable_horizon import (
+    IntermittentEventMPC,
+    SelfTriggeredVariableHorizonMPC,
+    VariableHorizonMPC,
+)
 
 __all__ = [
+    "AdaptiveSamples",
+    "ContractiveSetMPC",
+    "DualModeStrategy",
     "EventTriggeredFeedback",
+    "IntermittentEventMPC",
+    "LinearMPCBase",
+    "MultipleDiscretizations",
     "PeriodicLinearMPC",
     "PeriodicNonlinearMPC",
     "SelfTriggeredFeedback",
+    "SelfTriggeredVariableHorizonMPC",
     "SolveLog",
     "Strategy",
-    "StrategyInfo",
-    "available",
-    "lookup",
-    "register",
+    "VariableHorizonMPC",
 ]

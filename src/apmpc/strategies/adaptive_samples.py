@@ -58,16 +58,16 @@ from .._validation import (
     positive_scalar,
     symmetric_psd,
 )
-from ..constraints import Constraints
 from ..errors import InfeasibleProblem, InputError, SolverFailure
-from ..lipschitz import lipschitz_value_function
+from ..loop.propagation import NONLINEAR_TOLERANCES
+from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
 from ..models import LinearModel, NonlinearModel
+from ..models.constraints import Constraints
+from ..numerics.lipschitz import lipschitz_value_function
+from ..numerics.sample_selection import ERROR_BOUNDS, RHS, Intervals, choose_intervals
+from ..numerics.terminal import TerminalIngredients
+from ..numerics.value_bounds import L_J_METHODS, DecreaseCheck, LocalValueLipschitz, SafetyFactor
 from ..ocp.nonlinear import ContinuousOCP, OCPSolution
-from ..propagation import NONLINEAR_TOLERANCES
-from ..protocol import ControlPacket, ReportAt, SampleAndHold
-from ..sample_selection import ERROR_BOUNDS, RHS, Intervals, choose_intervals
-from ..terminal import TerminalIngredients
-from ..value_bounds import L_J_METHODS, DecreaseCheck, LocalValueLipschitz, SafetyFactor
 from .dual_mode import DualMode, DualModeStrategy
 
 CONSTANT_NAMES = ("L_phi", "L_G", "L_F", "L_Vf", "L_J")

@@ -32,14 +32,14 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._validation import Array, in_interval, positive_int, positive_scalar, symmetric_psd
-from ..constraints import Constraints
-from ..discretization import zoh
 from ..errors import InfeasibleProblem, InputError
+from ..loop.protocol import ControlPacket, hold_packet
+from ..loop.strategy import Strategy
 from ..models import LinearModel
-from ..protocol import ControlPacket, hold_packet
+from ..models.constraints import Constraints
+from ..numerics.discretization import zoh
 from ..sets import Polytope
 from ..sets.contractive import ContractiveSet, lambda_contractive_set
-from .base import Strategy
 
 _BIG = 1e30
 

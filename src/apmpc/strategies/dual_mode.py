@@ -18,9 +18,9 @@ import numpy as np
 
 from .._validation import Array, choice, positive_scalar
 from ..errors import InputError
-from ..protocol import ControlPacket, LocalFeedback, NoReport, ReportAt, SampleAndHold
-from ..terminal import TerminalIngredients
-from .base import Strategy
+from ..loop.protocol import ControlPacket, LocalFeedback, NoReport, ReportAt, SampleAndHold
+from ..loop.strategy import Strategy
+from ..numerics.terminal import TerminalIngredients
 
 LAW_NAME = "kappa"
 

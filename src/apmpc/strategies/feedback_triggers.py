@@ -30,12 +30,12 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._validation import Array, in_interval, positive_scalar, symmetric_psd
-from ..discretization import zoh
 from ..errors import InputError
-from ..lqr import lqr, lyap
+from ..loop.protocol import ControlPacket, RelativeErrorRule, ReportAt, SampleAndHold
+from ..loop.strategy import Strategy
 from ..models import LinearModel
-from ..protocol import ControlPacket, RelativeErrorRule, ReportAt, SampleAndHold
-from .base import Strategy
+from ..numerics.discretization import zoh
+from ..numerics.lqr import lqr, lyap
 
 
 def sigma_bound(A: ArrayLike, B: ArrayLike, K: ArrayLike, P: ArrayLike, Q_V: ArrayLike) -> float:

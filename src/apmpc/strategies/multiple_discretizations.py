@@ -43,13 +43,13 @@ from scipy.integrate import quad
 from scipy.linalg import expm
 
 from .._validation import Array, choice, in_interval, positive_int, positive_scalar
-from ..constraints import Constraints
-from ..discretization import zoh
 from ..errors import InfeasibleProblem, InputError, SolverFailure
+from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
 from ..models import LinearModel
+from ..models.constraints import Constraints
+from ..numerics.discretization import zoh
+from ..numerics.terminal import TerminalIngredients
 from ..ocp.linear_qp import QPSolution
-from ..protocol import ControlPacket, ReportAt, SampleAndHold
-from ..terminal import TerminalIngredients
 from .periodic import LinearMPCBase
 
 _TOL = 1e-9

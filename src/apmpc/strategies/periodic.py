@@ -14,15 +14,15 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._validation import Array, choice, positive_int, positive_scalar, symmetric_psd
-from ..constraints import Constraints
-from ..discretization import SampledData
 from ..errors import InputError
+from ..loop.protocol import ControlPacket, GridTrajectory, ReportAt, hold_packet
+from ..loop.strategy import Strategy
 from ..models import LinearModel, NonlinearModel
+from ..models.constraints import Constraints
+from ..numerics.discretization import SampledData
+from ..numerics.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
 from ..ocp import SampledDataProblem
 from ..ocp.nonlinear import ContinuousOCP, OCPSolution
-from ..protocol import ControlPacket, GridTrajectory, ReportAt, hold_packet
-from ..terminal import TerminalIngredients, continuous_terminal, discrete_terminal
-from .base import Strategy
 
 
 def horizon_steps(horizon: float, delta: float, key: str = "[controller] horizon") -> int:

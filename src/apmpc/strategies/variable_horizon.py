@@ -39,14 +39,14 @@ import scipy.linalg
 from numpy.typing import ArrayLike
 
 from .._validation import Array, choice, in_interval, positive_scalar, symmetric_psd
-from ..constraints import Constraints
 from ..errors import InfeasibleProblem, InputError
-from ..lipschitz import delta_min, w_tilde_max
+from ..loop.protocol import ControlPacket, GridTrajectory, PredictionErrorRule, ReportAt
 from ..models import LinearModel, NonlinearModel
+from ..models.constraints import Constraints
+from ..numerics.lipschitz import delta_min, w_tilde_max
+from ..numerics.prediction import DensePrediction
+from ..numerics.terminal import TerminalIngredients
 from ..ocp.nonlinear import ContinuousOCP, OCPSolution
-from ..prediction import DensePrediction
-from ..protocol import ControlPacket, GridTrajectory, PredictionErrorRule, ReportAt
-from ..terminal import TerminalIngredients
 from .dual_mode import DualMode, DualModeStrategy
 
 

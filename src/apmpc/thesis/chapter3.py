@@ -9,9 +9,9 @@ from typing import Any
 import numpy as np
 
 from ..plotting import plot_series
+from ..scenario.thesis_examples import P_F_PRINTED, example
 from . import TargetOptions, TargetResult, register_target
 from .common import comparison_figure, round_or_none, run_table, trajectory_target
-from .examples import P_F_PRINTED, example
 
 ALG31 = {"controller.strategy": "multiple-discretizations", "controller.M": 30,
          "controller.beta": 1.0, "controller.gamma": 0.5}

@@ -10,17 +10,17 @@ from typing import Any
 
 import numpy as np
 
-from ..discretization import SampledData, zoh
 from ..models import cart_pendulum, spring_mass_damper
+from ..numerics.discretization import SampledData, zoh
+from ..numerics.terminal import discrete_terminal
 from ..ocp import SampledDataQP
 from ..plotting import plot_series, plot_sets
-from ..scenario import scenario_from_dict
+from ..scenario.loading import scenario_from_dict
+from ..scenario.thesis_examples import example
 from ..sets import Polytope
 from ..sets.contractive import lambda_contractive_set
-from ..terminal import discrete_terminal
 from . import TargetOptions, TargetResult, register_target
 from .common import comparison_figure, round_or_none, run_table, trajectory_target
-from .examples import example
 
 X_NOTE = ("Example 3.4 states no state constraint set X; the box |x1| <= 2, |x2| <= 2, "
           "|x3| <= 0.5, |x4| <= 2 is chosen (compact, contains x0 = (1, 0, 0, 0) in S).")

@@ -20,11 +20,12 @@ from typing import Any
 
 import numpy as np
 
-from ..lipschitz import lipschitz_value_function
+from ..loop.simulation import Result
+from ..numerics.lipschitz import lipschitz_value_function
+from ..numerics.sample_selection import h_x
 from ..plotting import plot_series, plot_vehicle_path
-from ..sample_selection import h_x
-from ..scenario import scenario_from_dict
-from ..simulation import Result
+from ..scenario.loading import scenario_from_dict
+from ..scenario.thesis_examples import ALG_4_2_EX_4_1, ALG_4_2_EX_4_2, example
 from . import TargetOptions, TargetResult, register_target
 from .common import (
     comparison_figure,
@@ -33,7 +34,6 @@ from .common import (
     trajectory_target,
     transmissions_until,
 )
-from .examples import ALG_4_2_EX_4_1, ALG_4_2_EX_4_2, example
 
 LOCAL_NOTE = ("Algorithm 4.2 runs with its defaults: L_J local per decision (the largest "
               "||grad J*|| along the prediction to t_k+1 from the OCP's multipliers, plus the "

@@ -21,8 +21,9 @@ from typing import Any
 
 import numpy as np
 
+from ..loop.simulation import Result
 from ..plotting import plot_vehicle_path
-from ..simulation import Result
+from ..scenario.thesis_examples import ALG_4_2_EX_4_2, example
 from . import TargetOptions, TargetResult, register_target
 from .common import (
     comparison_figure,
@@ -31,7 +32,6 @@ from .common import (
     trajectory_target,
     transmissions_until,
 )
-from .examples import ALG_4_2_EX_4_2, example
 
 PERIODIC_NOTE = ("Periodic (delta): Problem 5.1 solved every delta with the same dual mode (the "
                  "thesis does not define its baseline; its 84 transmissions in [0, 30] at 0.1 "

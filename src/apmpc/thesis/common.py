@@ -7,9 +7,9 @@ from typing import Any
 
 import numpy as np
 
+from ..loop.simulation import Result
 from ..plotting import plot_comparison
-from ..scenario import scenario_from_dict
-from ..simulation import Result
+from ..scenario.loading import scenario_from_dict
 from . import TargetOptions, TargetResult
 
 _RUNS: dict[str, Result] = {}

@@ -45,7 +45,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import Array, positive_scalar
+from .._validation import Array, positive_scalar
 
 L_J_METHODS = ("local", "estimate", "sound")
 """How (4.26)'s L_J is obtained: locally per decision (default), one global estimate along the

@@ -11,9 +11,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._validation import Array, as_vector
-from ..constraints import Constraints
 from ..errors import InputError
-from ..protocol import ControlPacket, Fallback, HoldLast, LocalFeedback, ReportAt, SampleAndHold
+from ..models.constraints import Constraints
+from .protocol import ControlPacket, Fallback, HoldLast, LocalFeedback, ReportAt, SampleAndHold
 
 
 class SolveLog:

@@ -19,9 +19,9 @@ import math
 import casadi as ca
 import numpy as np
 
-from ._validation import Array
-from .discretization import van_loan
-from .models import LinearModel, NonlinearModel
+from .._validation import Array
+from ..models import LinearModel, NonlinearModel
+from ..numerics.discretization import van_loan
 from .protocol import Feedback, Hold, InputLaw, Ramp
 
 NONLINEAR_TOLERANCES = {"abstol": 1e-10, "reltol": 1e-9}

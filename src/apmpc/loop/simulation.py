@@ -19,17 +19,17 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._json import dumps, sanitize, write_text_atomic
-from ._validation import Array, as_vector, positive_scalar, symmetric_psd
+from .._json import dumps, sanitize, write_text_atomic
+from .._validation import Array, as_vector, positive_scalar, symmetric_psd
+from ..models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
 from .channel import Channel, default_timeout
 from .controller_node import ControllerNode, InitialDecisionFailed
 from .ledger import Ledger
 from .metrics import compute_metrics
-from .models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
 from .plant_node import PlantNode
 from .propagation import NONLINEAR_TOLERANCES, Recorder, make_propagator
 from .protocol import ControlPacket, StateReport
-from .strategies.base import Strategy
+from .strategy import Strategy
 from .wire import encode
 
 _EPS = 1e-10
@@ -112,8 +112,8 @@ def numeric_law(fn: Any) -> Callable[[Array], Array]:
 def _check_arguments(model: Any, strategy: Any, disturbance: Any, uplink: Any, downlink: Any,
                      timeout: Any, convergence_radius: Any, reltol: Any, progress: Any) -> None:
     """simulate()'s arguments, checked before anything runs (InputError, key = the argument)."""
-    from ._validation import in_interval
-    from .errors import InputError
+    from .._validation import in_interval
+    from ..errors import InputError
     if not isinstance(model, LinearModel | NonlinearModel):
         raise InputError(f"expected a LinearModel or NonlinearModel, got "
                          f"{type(model).__name__}", key="model", source="argument")
@@ -309,7 +309,7 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
             if progress is not None:
                 progress(t, duration)
     except KeyboardInterrupt as exc:
-        from .errors import StopRequested, stop_requested
+        from ..errors import StopRequested, stop_requested
         if isinstance(exc, StopRequested) or stop_requested():  # stop the whole job
             raise
         completed, interrupted = False, True

@@ -11,8 +11,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy import linalg
 
-from ._validation import Array
-from .errors import InputError
+from .._validation import Array
+from ..errors import InputError
 
 
 def _arr(a: ArrayLike) -> Array:

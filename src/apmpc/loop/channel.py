@@ -12,9 +12,9 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ._validation import in_interval, positive_scalar
-from ._validation import seed as seed_value
-from .errors import InputError
+from .._validation import in_interval, positive_scalar
+from .._validation import seed as seed_value
+from ..errors import InputError
 
 
 class Channel:

@@ -28,7 +28,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._validation import Array
+from .._validation import Array
 
 # --------------------------------------------------------------------------------------------
 # Input laws: what the plant's actuator does on an interval on which nothing else changes.

@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import expm
 
-from ._validation import Array
+from .._validation import Array
 
 
 def van_loan(F: ArrayLike, W: ArrayLike, tau: float) -> tuple[Array, Array]:

@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.optimize import brentq
 
-from ._validation import Array
+from .._validation import Array
 
 
 class DensePrediction:

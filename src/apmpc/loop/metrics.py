@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from ._validation import Array
+from .._validation import Array
 
 
 def timing_stats(samples: Sequence[float]) -> dict[str, float | None]:

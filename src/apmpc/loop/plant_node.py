@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._validation import Array
+from .._validation import Array
 from .ledger import Ledger
 from .protocol import (
     ControlPacket,

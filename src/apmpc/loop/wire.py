@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from ._json import json_default
+from .._json import json_default
 from .protocol import (
     ControlPacket,
     GridTrajectory,

@@ -22,12 +22,12 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import eigh
 
-from ._validation import Array, positive_scalar, symmetric_psd
-from .constraints import Constraints
+from .._validation import Array, positive_scalar, symmetric_psd
+from ..errors import InputError
+from ..models import LinearModel, NonlinearModel
+from ..models.constraints import Constraints
 from .discretization import SampledData
-from .errors import InputError
 from .lqr import dlqr, lqr, lyap, optimal_gain, require_stabilizable, riccati_residual
-from .models import LinearModel, NonlinearModel
 
 Convention = Literal["x'Px <= epsilon", "x'Px <= epsilon^2"]
 

@@ -9,11 +9,11 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-from ._validation import Array
-from .errors import InfeasibleProblem, SolverFailure
+from .._validation import Array
+from ..errors import InfeasibleProblem, SolverFailure
 from .ledger import Ledger
 from .protocol import ControlPacket, StateReport
-from .strategies.base import Strategy
+from .strategy import Strategy
 
 
 class InitialDecisionFailed(Exception):

@@ -9,16 +9,16 @@ import numpy as np
 
 from .._validation import choice, in_interval, positive_int, positive_scalar
 from ..errors import InputError
+from ..loop.strategy import Strategy
 from ..models import LinearModel
-from . import StrategyInfo, register
-from .base import Strategy
-from .feedback_triggers import EventTriggeredFeedback, SelfTriggeredFeedback
-from .multiple_discretizations import MultipleDiscretizations
-from .periodic import PeriodicLinearMPC, PeriodicNonlinearMPC
-from .variable_horizon import IntermittentEventMPC, SelfTriggeredVariableHorizonMPC
+from ..strategies.feedback_triggers import EventTriggeredFeedback, SelfTriggeredFeedback
+from ..strategies.multiple_discretizations import MultipleDiscretizations
+from ..strategies.periodic import PeriodicLinearMPC, PeriodicNonlinearMPC
+from ..strategies.variable_horizon import IntermittentEventMPC, SelfTriggeredVariableHorizonMPC
+from .registry import StrategyInfo, register
 
 if TYPE_CHECKING:
-    from ..scenario import BuildContext
+    from .loading import BuildContext
 
 _OCP_KEYS = {
     "horizon": "prediction horizon T_p",
@@ -180,7 +180,7 @@ register(StrategyInfo(
 
 
 def _build_contractive_set(ctx: BuildContext) -> Strategy:
-    from .contractive_set import ContractiveSetMPC
+    from ..strategies.contractive_set import ContractiveSetMPC
     if ctx.terminal:
         raise InputError("is not used by the contractive-set strategy (the set S takes the "
                          "place of the terminal region)", key="[terminal]")
@@ -225,8 +225,8 @@ def _local_law(ctx: BuildContext) -> object | None:
 
 
 def _build_adaptive_samples(ctx: BuildContext) -> Strategy:
-    from ..lipschitz import chapter4_constants
-    from .adaptive_samples import CONSTANT_NAMES, AdaptiveSamples
+    from ..numerics.lipschitz import chapter4_constants
+    from ..strategies.adaptive_samples import CONSTANT_NAMES, AdaptiveSamples
     horizon = ctx.value("horizon", positive_scalar, required=True)
     terminal = ctx.continuous_terminal(decrease=1.0, convention="x'Px <= epsilon")
     given = {k: ctx.controller[k] for k in CONSTANT_NAMES if k in ctx.controller}
@@ -323,7 +323,7 @@ def _state_box(ctx: BuildContext) -> tuple[np.ndarray, np.ndarray]:
 def _build_variable_horizon(cls: type) -> Callable[[BuildContext], Strategy]:
     def build(ctx: BuildContext) -> Strategy:
         from ..errors import InfeasibleProblem
-        from ..lipschitz import lipschitz_phi
+        from ..numerics.lipschitz import lipschitz_phi
         terminal = ctx.continuous_terminal(decrease=0.5, convention="x'Px <= epsilon^2")
         L_phi = ctx.value("L_phi")
         record: dict = {"L_phi": "given"} if L_phi is not None else {}

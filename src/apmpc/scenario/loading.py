@@ -26,8 +26,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from . import strategies
-from ._validation import (
+from .._validation import (
     as_matrix,
     as_vector,
     boolean,
@@ -39,16 +38,16 @@ from ._validation import (
     seed,
     symmetric_psd,
 )
-from .channel import Channel
-from .constraints import Constraints
-from .errors import (
+from ..errors import (
     InfeasibleProblem,
     InputError,
     SolverFailure,
     StopRequested,
     stop_requested,
 )
-from .models import (
+from ..loop.channel import Channel
+from ..loop.simulation import Result, simulate
+from ..models import (
     ConstantDisturbance,
     Disturbance,
     InputAffineModel,
@@ -61,9 +60,10 @@ from .models import (
     unicycle,
     worst_case_direction,
 )
-from .simulation import Result, simulate
-from .strategies import Strategy
-from .terminal import TerminalIngredients, continuous_terminal, discrete_terminal
+from ..models.constraints import Constraints
+from ..numerics.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
+from ..strategies import Strategy
+from . import registry
 
 SECTIONS = ("plant", "constraints", "cost", "terminal", "controller", "disturbance", "channel",
             "simulation")
@@ -92,7 +92,7 @@ MAX_MAGNITUDE = 1e100
 #: Largest scenario file read.
 MAX_FILE_BYTES = 10 * 2**20
 #: The example scenarios shipped with the package: ``example:NAME`` is ``EXAMPLES_DIR/NAME.toml``.
-EXAMPLES_DIR = Path(__file__).resolve().parent / "examples"
+EXAMPLES_DIR = Path(__file__).resolve().parent.parent / "examples"
 #: The prefixes of scenarios that are not file names: a shipped example, a thesis example.
 EXAMPLE_PREFIX, THESIS_PREFIX = "example:", "thesis:"
 PRESETS: dict[str, Callable[..., Any]] = {
@@ -537,7 +537,7 @@ class Scenario:
     def run(self, progress: Callable[[float, float], None] | None = None) -> Result:
         """Simulate the closed loop.  A first decision that fails (infeasible, or a solver
         failure such as DAQP's or IPOPT's at x0) is bad input: InputError before the run."""
-        from .controller_node import InitialDecisionFailed, InitialInfeasible
+        from ..loop.controller_node import InitialDecisionFailed, InitialInfeasible
         strategy = self.strategy
 
         def checked_progress(t: float, total: float) -> None:
@@ -578,7 +578,7 @@ def example_scenarios() -> dict[str, Path]:
 
 def thesis_scenarios() -> list[str]:
     """The thesis's examples as scenarios: ``["thesis:example-3.1", ...]``."""
-    from .thesis.examples import EXAMPLES
+    from .thesis_examples import EXAMPLES
     return [f"{THESIS_PREFIX}{name}" for name in EXAMPLES]
 
 
@@ -609,7 +609,7 @@ def _read(path: str | Path) -> tuple[dict[str, Any], str, Path | None]:
     paths start from (None for a thesis example)."""
     source = str(path)
     if source.startswith(THESIS_PREFIX):
-        from .thesis.examples import example
+        from .thesis_examples import example
         if source not in thesis_scenarios():
             raise InputError(f"no such thesis example; expected one of "
                              f"{', '.join(thesis_scenarios())}", source=source)
@@ -733,10 +733,10 @@ def contractive_set_of(path: str | Path, lam: float | None = None, *,
                        progress: Callable[[int, int], None] | None = None) -> Any:
     """The lambda-contractive set of a linear scenario's X and U for its [controller] delta
     (``lam`` overrides [controller] lambda); computed, or loaded from the cache."""
-    from .discretization import zoh
-    from .sets import Polytope
-    from .sets.contractive import lambda_contractive_set
-    from .strategies._builders import contractive_set_options
+    from ..numerics.discretization import zoh
+    from ..sets import Polytope
+    from ..sets.contractive import lambda_contractive_set
+    from .builders import contractive_set_options
     data, source, base = _read(path)
     try:
         model, constraints = _plant_and_constraints(data, base, ("plant", "controller"))
@@ -841,7 +841,7 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
         raise InputError("expected a table", key="[controller]")
     if "strategy" not in controller:
         raise InputError("is required", key="[controller] strategy")
-    info = strategies.lookup(controller["strategy"])
+    info = registry.lookup(controller["strategy"])
     _check_keys(controller, ("strategy", *info.keys), "[controller]")
     _check_terminal_shapes(terminal, n, m)
     check_budget(controller, sim, disturbance_table)

@@ -72,11 +72,11 @@ from numpy.typing import ArrayLike
 from scipy.linalg import solve_triangular
 from scipy.optimize import minimize
 
-from ._validation import Array
-from .constraints import Constraints
-from .errors import InputError
+from .._validation import Array
+from ..errors import InputError
+from ..models.constraints import Constraints
+from ..models.linear import LinearModel
 from .intervals import interval_eval
-from .models.linear import LinearModel
 
 __all__ = [
     "Bound",

@@ -8,8 +8,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from ._validation import Array, as_bound_vector, as_matrix, as_vector, positive_scalar
-from .errors import InputError
+from .._validation import Array, as_bound_vector, as_matrix, as_vector, positive_scalar
+from ..errors import InputError
 
 
 def _polytope(value: Any, dim: int, key: str) -> tuple[Array, Array] | None:
@@ -60,7 +60,7 @@ class Constraints:
                  u_max: ArrayLike | None = None, x_min: ArrayLike | None = None,
                  x_max: ArrayLike | None = None, X: Any = None, U: Any = None,
                  du_max: float | ArrayLike | None = None):
-        from ._validation import positive_int
+        from .._validation import positive_int
         self.n = positive_int(n, "n")
         self.m = positive_int(m, "m")
         self.u_min = as_bound_vector(-np.inf if u_min is None else u_min, "u_min", m)
