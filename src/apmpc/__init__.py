@@ -40,28 +40,38 @@ from .numerics.terminal import (
 )
 from .scenario.loading import load_scenario, scenario_from_dict
 from .strategies import (
+    AdaptiveSamples,
+    ContractiveSetMPC,
     EventTriggeredFeedback,
+    IntermittentEventMPC,
+    MultipleDiscretizations,
     PeriodicLinearMPC,
     PeriodicNonlinearMPC,
     SelfTriggeredFeedback,
+    SelfTriggeredVariableHorizonMPC,
     Strategy,
 )
 
 __all__ = [
+    "AdaptiveSamples",
     "ApmpcError",
     "Channel",
     "ConstantDisturbance",
     "Constraints",
+    "ContractiveSetMPC",
     "EventTriggeredFeedback",
     "InfeasibleProblem",
     "InputAffineModel",
     "InputError",
+    "IntermittentEventMPC",
     "LinearModel",
+    "MultipleDiscretizations",
     "NonlinearModel",
     "PeriodicLinearMPC",
     "PeriodicNonlinearMPC",
     "Result",
     "SelfTriggeredFeedback",
+    "SelfTriggeredVariableHorizonMPC",
     "SinusoidDisturbance",
     "SolverFailure",
     "Strategy",

@@ -109,6 +109,7 @@ class SampleAndHold:
         return out
 
     def last_input(self) -> Array:
+        """The input held at the end of the schedule."""
         return self.values[-1]
 
 
@@ -152,6 +153,7 @@ class GridTrajectory:
         return out
 
     def last_input(self) -> Array:
+        """The input held at the end of the schedule."""
         return self.values[-1]
 
 
@@ -187,6 +189,10 @@ class LocalFeedback:
     @property
     def length(self) -> float:
         return self.duration
+
+    def last_input(self) -> None:
+        """None: the input at the end depends on the state (computed at the plant)."""
+        return None
 
 
 @dataclass(frozen=True)

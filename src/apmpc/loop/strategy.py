@@ -12,7 +12,9 @@ from numpy.typing import ArrayLike
 
 from .._validation import Array, as_vector
 from ..errors import InputError
+from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
+from ..numerics.terminal import TerminalIngredients
 from .protocol import ControlPacket, Fallback, HoldLast, LocalFeedback, ReportAt, SampleAndHold
 
 
@@ -49,23 +51,58 @@ class _Timer:
 class Strategy(ABC):
     """A controller-side scheme with one job: turn a reported state into a ControlPacket.
 
-    Subclasses set ``name``, ``model`` and ``base_interval`` (the shortest interval the scheme
-    uses, delta), may set ``terminal`` (terminal ingredients; used for the fallback and for the
-    terminal-entry metric) and ``Q``, ``R`` (the stage cost), and implement :meth:`_decide`
-    (:meth:`decide` validates the report and calls it).
+    This class is the whole contract between a strategy and the loop (the simulator, the
+    network's plant and controller processes, the scenario layer): they read nothing else.
+
+    A subclass sets the attributes below in its constructor and implements :meth:`_decide`
+    (:meth:`decide` validates the report, calls it, and keeps the last input it scheduled).
     A strategy never sees the plant's state except through :meth:`decide`.
+
+    Attributes
+    ----------
+    name : str
+        The registered name (``[controller] strategy``).
+    model : LinearModel or NonlinearModel
+        The strategy's own model of the plant (n states, m inputs).
+    Q, R : ndarray
+        The stage cost x'Qx + u'Ru of the scheme (also the recorded cost of a run).
+    constraints : Constraints
+        The state and input constraints the scheme keeps (also the constraint-violation
+        metric of a run).
+    base_interval : float
+        The shortest interval the scheme uses, delta (the fallback's period, the retry
+        timeout's default, the decision-rate guard's window).
+    terminal : TerminalIngredients or None
+        Terminal ingredients (P_f, K, Phi), when the scheme has them: the fallback u = K x and
+        the terminal-entry metric.
+    tau_d : float
+        The delay bound the scheme compensates by forward prediction (Remarks 3.2 and 4.4);
+        the plant waits at least 2 tau_d before repeating a report.
+    min_interval : float
+        Floor of a self-triggered interval t_{k+1} - t_k (see :meth:`apply_floor`).
     """
 
     name: str = "strategy"
+    model: LinearModel | NonlinearModel
+    Q: Array
+    R: Array
+    constraints: Constraints
     base_interval: float
-    terminal: Any = None
+    terminal: TerminalIngredients | None = None
+    tau_d: float = 0.0
     min_interval: float = 0.0
-    """Floor of a self-triggered interval t_{k+1} - t_k (see :meth:`apply_floor`)."""
 
     def __init__(self) -> None:
         self.solves = SolveLog()
         self._last_u: Array | None = None
         self._warnings: dict[str, str] = {}
+
+    @property
+    def last_input(self) -> Array | None:
+        """The input the plant holds at the end of the last schedule this strategy sent (the
+        last sample of a sample-and-hold or grid schedule; unchanged by a local-feedback
+        schedule; None before the first decision)."""
+        return self._last_u
 
     def reset(self) -> None:
         """Forget everything learnt in a previous run."""
@@ -124,7 +161,14 @@ class Strategy(ABC):
         state = as_vector(x, "x", self.model.n)
         if not np.all(np.isfinite(state)):
             raise InputError(f"expected a finite state, got {state.tolist()}", key="x")
-        return self._decide(float(t), state)
+        packet = self._decide(float(t), state)
+        self._remember(packet)
+        return packet
+
+    def _remember(self, packet: ControlPacket) -> None:
+        u = packet.schedule.last_input()
+        if u is not None:
+            self._last_u = np.asarray(u, float)
 
     @abstractmethod
     def _decide(self, t: float, x: Array) -> ControlPacket:
@@ -133,7 +177,7 @@ class Strategy(ABC):
     def fallback(self) -> Fallback:
         """What the plant applies when a schedule runs out: the local controller of the terminal
         ingredients, sampled every ``base_interval``, when there is one; else hold the input."""
-        K = getattr(self.terminal, "K", None)
+        K = self.terminal.K if self.terminal is not None else None
         if K is not None:
             return LocalFeedback(K, period=self.base_interval)
         return HoldLast()
@@ -146,10 +190,21 @@ class Strategy(ABC):
         if isinstance(fb, LocalFeedback):
             schedule = LocalFeedback(fb.K, fb.period, duration=interval, law=fb.law)
         else:
-            u = self._last_u if self._last_u is not None else np.zeros(self.model.m)
+            u = self.last_input if self.last_input is not None else np.zeros(self.model.m)
             schedule = SampleAndHold(u[None, :], [interval])
         return ControlPacket(t=t, schedule=schedule, next_report=ReportAt(t + interval),
                              fallback=fb, mode="local", certificate={"failure": True})
+
+    def calibrate(self, x0: ArrayLike) -> float | None:
+        """Fix the run-wide constants at the initial state before a run (Chapter 5's T_0*,
+        which it returns); by default there are none (None).  The scenario layer calls it with
+        the scenario's x0."""
+        return None
+
+    def disturbance_bound(self, norm: str) -> float | None:
+        """The largest disturbance bound ||w|| (in ``norm``: "2", "inf" or "P") for which the
+        scheme's theory holds, or None when it states none (``[disturbance] bound = "auto"``)."""
+        return None
 
     def settings(self) -> dict[str, Any]:
         """Every parameter of the strategy as resolved (for results)."""
