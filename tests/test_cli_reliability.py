@@ -259,7 +259,7 @@ def test_non_finite_numbers_are_written_as_null() -> None:
 
 def test_run_json_with_non_finite_values(good: Path, tmp_path: Path,
                                          monkeypatch: pytest.MonkeyPatch) -> None:
-    from apmpc.loop.simulation import Result
+    from apmpc.loop.result import Result
     original = Result.to_dict
 
     def to_dict(self: Result) -> dict:

@@ -44,7 +44,8 @@ from apmpc.loop.protocol import (
     ReportAt,
     StateReport,
 )
-from apmpc.loop.simulation import Result, simulate
+from apmpc.loop.result import Result
+from apmpc.loop.simulation import simulate
 from apmpc.loop.wire import encode
 from apmpc.models import ConstantDisturbance, UniformDisturbance, worst_case_direction
 from apmpc.numerics.lipschitz import delta_min, w_tilde_max

@@ -19,7 +19,8 @@ __version__ = "0.1.0"
 
 from .errors import ApmpcError, InfeasibleProblem, InputError, SolverFailure
 from .loop.channel import Channel
-from .loop.simulation import Result, simulate
+from .loop.result import Result
+from .loop.simulation import simulate
 from .models import (
     ConstantDisturbance,
     InputAffineModel,

@@ -60,7 +60,7 @@ import numpy as np
 from .._json import json_default, sanitize
 from ..errors import InputError
 from ..loop.ledger import Ledger
-from ..loop.simulation import Result, build_result
+from ..loop.result import Result, build_result
 
 
 class EventLog:

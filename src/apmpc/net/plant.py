@@ -1,15 +1,16 @@
 """The plant process: the plant node of the loop on its own clock, talking to a controller
 process over authenticated UDP.
 
-Scenario time runs with the wall clock, ``t = time_scale * (monotonic() - start)``.  The logic
-is the simulator's :class:`apmpc.plant_node.PlantNode` (schedules applied by the plant's own
-clock from their stamped start time, next-report rules, fallback when a schedule runs out,
-retries with back-off), driven by real arrivals instead of a queue of events.
+Scenario time runs with the wall clock, ``t = time_scale * (monotonic() - start)``.  The loop
+is the simulator's: the event engine :class:`apmpc.loop.engine.PlantLoop` around the plant node
+(schedules applied by the plant's own clock from their stamped start time, next-report rules,
+fallback when a schedule runs out, retries with back-off), driven by the wall clock and real
+arrivals instead of a virtual clock and a queue of events.
 
-What is driven is either the scenario's model (:class:`ModelDrive`: the plant is simulated in
-real time, exactly between events, with the scenario's disturbance) or the user's hardware
-through a :class:`PlantAdapter` (:class:`AdapterDrive`: the state is read and the input
-written every ``actuation_step`` of scenario time).
+What is driven is either the scenario's model (:class:`apmpc.loop.engine.ModelDrive`: the plant
+is simulated in real time, exactly between events, with the scenario's disturbance) or the
+user's hardware through a :class:`PlantAdapter` (:class:`AdapterDrive`: the state is read and
+the input written every ``actuation_step`` of scenario time).
 """
 
 from __future__ import annotations
@@ -26,13 +27,11 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from .._validation import Array
-from ..loop.channel import default_timeout
+from ..loop.engine import ModelDrive, PlantLoop, numeric_law, retry_timeout
 from ..loop.ledger import Ledger
 from ..loop.plant_node import PlantNode
-from ..loop.propagation import Recorder, make_propagator
+from ..loop.propagation import Recorder
 from ..loop.protocol import ControlPacket, InputLaw, StateReport, packet_problem
-from ..loop.simulation import numeric_law
-from ..models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
 from ..scenario.loading import Scenario
 from .log import DropLog, EventLog
 from .secure import MAX_DATAGRAM, Envelope
@@ -74,44 +73,6 @@ class PlantAdapter(Protocol):
     def read_state(self) -> Array: ...
 
     def write_input(self, u: Array) -> None: ...
-
-
-class ModelDrive:
-    """The scenario's model, propagated exactly from event to event under the applied law."""
-
-    def __init__(self, model: LinearModel | NonlinearModel, x0: Array, Q: Array, R: Array,
-                 output_step: float, disturbance: Disturbance | None,
-                 local_laws: dict[str, Any], reltol: float | None = None):
-        self.x = np.array(x0, float)
-        self.t = 0.0
-        self.disturbance = disturbance or NoDisturbance(model.n)
-        self.recorder = Recorder(model.n, model.m)
-        self._prop = make_propagator(model, Q, R, output_step, local_laws, reltol)
-        self.law: InputLaw | None = None
-        self.exact_cost = True
-
-    def next_wake(self, t: float) -> float:
-        return math.inf
-
-    def set_law(self, t: float, law: InputLaw) -> None:
-        self.law = law
-
-    def advance(self, t: float) -> Array:
-        """x(t), the law set last applied since the previous call."""
-        if t > self.t + _EPS and self.law is not None:
-            a = self.t
-            for b in [*self.disturbance.breakpoints(a, t), t]:
-                self.x = self._prop.advance(a, self.x, b, self.law,
-                                            self.disturbance.value(a), self.recorder)
-                a = b
-            if not np.all(np.isfinite(self.x)):
-                raise FloatingPointError(f"the plant's state became non-finite at t = {t:g}")
-        self.t = max(self.t, t)
-        return self.x
-
-    def close(self) -> None:
-        if self.law is not None:
-            self.recorder.append(self.t, self.x, self.law.value(self.t, self.x))
 
 
 class AdapterDrive:
@@ -158,7 +119,8 @@ class AdapterDrive:
             self._actuate(t)
         return self.x
 
-    def close(self) -> None:
+    def close(self, u_last: Array) -> None:
+        """Close the adapter (its optional ``close()``: e.g. a safe input)."""
         closer = getattr(self.adapter, "close", None)
         if callable(closer):
             closer()
@@ -249,9 +211,7 @@ class PlantProcess:
         laws = strategy.local_laws()
         if timeout is None:
             timeout = (scenario.timeout if scenario.timeout is not None else
-                       max(default_timeout(scenario.uplink, scenario.downlink,
-                                           strategy.base_interval),
-                           2.0 * float(getattr(strategy, "tau_d", 0.0))))
+                       retry_timeout(scenario.uplink, scenario.downlink, strategy))
         self.node = PlantNode(model.n, model.m, self.ledger, timeout=timeout, backoff=backoff,
                               max_backoff=max_backoff,
                               local_laws={k: numeric_law(f) for k, f in laws.items()})
@@ -345,25 +305,19 @@ class PlantProcess:
             self.log.write("sample", t=tj, x=xj, u=uj)
         self._logged = max(self._logged, stop)
 
-    def _settle(self, t: float, x: Array) -> None:
-        for _ in range(10000):
-            moved = False
-            due = [item for item in self._inbox if item[0] <= t + _EPS]
-            self._inbox = [item for item in self._inbox if item[0] > t + _EPS]
-            for ta, packet, size, session in due:
-                self._count_packet(t, packet, size, session,
-                                   applied=self.node.receive(packet, t), arrived=ta)
-                moved = True
-            was_fallback = self.node.in_fallback
-            report = self.node.act(t, x)
-            if self.node.in_fallback and not was_fallback:
-                self.log.write("fallback", t=t)
-            if report is not None:
-                self._send(report)
-                moved = True
-            if not moved:
-                return
-        raise RuntimeError(f"the plant does not settle at t = {t:g}")
+    # ---- the plant's link (the engine's PlantLink) ----------------------------------------
+    def send(self, report: StateReport) -> None:
+        self._send(report)
+
+    def deliver(self, t: float, receive: Callable[[ControlPacket], bool]) -> bool:
+        due = [item for item in self._inbox if item[0] <= t + _EPS]
+        self._inbox = [item for item in self._inbox if item[0] > t + _EPS]
+        for ta, packet, size, session in due:
+            self._count_packet(t, packet, size, session, applied=receive(packet), arrived=ta)
+        return bool(due)
+
+    def next_arrival(self) -> float:
+        return math.inf          # packets arrive when they arrive: _sleep_until wakes up
 
     async def _sleep_until(self, t_next: float) -> float:
         """Wait until scenario time t_next or the next packet; the scenario time reached."""
@@ -392,65 +346,57 @@ class PlantProcess:
         self.endpoint = await open_endpoint(self.key, local, on_message=self._on_packet,
                                             on_drop=self._on_drop, max_size=self.max_size)
         sc, strategy = self.scenario, self.scenario.strategy
-        terminal = getattr(strategy, "terminal", None)
-        cons = getattr(strategy, "constraints", None)
+        terminal, cons = strategy.terminal, strategy.constraints
         self.log.write(
             "start", scenario=sc.name, source=sc.source, strategy=strategy.name,
             n=sc.model.n, m=sc.model.m, x0=sc.x0, duration=sc.duration,
             time_scale=self.time_scale, output_step=sc.output_step,
             convergence_radius=sc.convergence_radius, Q=self.Q, R=self.R,
-            bounds=cons.bounds() if cons is not None else {},
+            bounds=cons.bounds(),
             terminal=({"P": terminal.P, "level": terminal.level}
-                      if terminal is not None and hasattr(terminal, "level") else None),
+                      if terminal is not None else None),
             local=list(self.endpoint.address), controller=list(self.controller),
             session=self.endpoint.sealer.session, timeout=self.node.timeout,
             drive="model" if isinstance(self.drive, ModelDrive) else "adapter")
         completed = True
-        t = 0.0
-        x = self.drive.x
+        engine = PlantLoop(self.node, self.drive, self, sc.duration,
+                           on_fallback=lambda t: self.log.write("fallback", t=t))
         self._t0 = time.monotonic()
         try:
-            self._send(self.node.initial_report(0.0, x))
+            engine.start()
             while True:
-                self._settle(t, x)
-                self._update_status(t, x)
-                if t >= sc.duration - _EPS:
+                engine.settle()
+                self._update_status(engine.t, engine.x)
+                if engine.done:
                     break
-                law, t_law = self.node.law(t)
-                self.drive.set_law(t, law)
-                t_next = min(t_law, self.node.next_action(), self.drive.next_wake(t),
-                             sc.duration)
-                t_next = await self._sleep_until(max(t_next, t))
-                x = self.drive.advance(t_next)
-                self.node.applied(law.value(t_next, x))
-                t = t_next
+                engine.advance(await self._sleep_until(engine.plan()))
                 self._log_samples()
-            await self._drain(t)
+            await self._drain(engine.t)
         except (asyncio.CancelledError, KeyboardInterrupt):
             completed = False
-            self.failures.append({"t": t, "reason": self._stop_reason,
+            self.failures.append({"t": engine.t, "reason": self._stop_reason,
                                   "fallback": "run stopped; the log up to t is kept"})
         except Exception as exc:
             completed = False
-            self.failures.append({"t": t, "reason": f"{type(exc).__name__}: {exc}",
+            self.failures.append({"t": engine.t, "reason": f"{type(exc).__name__}: {exc}",
                                   "fallback": "run stopped; the log up to t is kept"})
         finally:
             try:
-                self.drive.close()
+                self.drive.close(self.node.last_u)
             except Exception as exc:        # e.g. an adapter's close(): the log still ends
                 completed = False
-                self.failures.append({"t": t, "reason": f"{type(exc).__name__}: {exc}",
+                self.failures.append({"t": engine.t, "reason": f"{type(exc).__name__}: {exc}",
                                       "fallback": "closing the plant failed"})
             self._logged = min(self._logged, self.drive.recorder.size)
             self._log_samples(final=True)
             self._drops.flush()
             if not self.ledger.packets_received and self.ledger.reports_sent:
                 self.failures.append({
-                    "t": t, "reason": f"no packet received from {self._peer()} "
+                    "t": engine.t, "reason": f"no packet received from {self._peer()} "
                     f"({self.ledger.reports_sent} reports sent, none answered): is the "
                     "controller running, and does it use the same key?",
                     "fallback": "the initial input was applied throughout"})
-            self.log.write("end", t=t, ledger=self.ledger.as_dict(),
+            self.log.write("end", t=engine.t, ledger=self.ledger.as_dict(),
                            dropped=self.endpoint.dropped, completed=completed,
                            max_lag=self.max_lag, failures=self.failures,
                            no_packet=not self.ledger.packets_received,

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import InputError
-from ..loop.simulation import Result
+from ..loop.result import Result
 
 
 @dataclass

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ..loop.simulation import Result
+from ..loop.result import Result
 from ..numerics.lipschitz import lipschitz_value_function
 from ..numerics.sample_selection import h_x
 from ..plotting import plot_series, plot_vehicle_path

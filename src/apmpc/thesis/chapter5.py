@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from ..loop.simulation import Result
+from ..loop.result import Result
 from ..plotting import plot_vehicle_path
 from ..scenario.thesis_examples import ALG_4_2_EX_4_2, example
 from . import TargetOptions, TargetResult, register_target

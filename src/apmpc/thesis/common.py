@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-from ..loop.simulation import Result
+from ..loop.result import Result
 from ..plotting import plot_comparison
 from ..scenario.loading import scenario_from_dict
 from . import TargetOptions, TargetResult
