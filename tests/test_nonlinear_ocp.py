@@ -174,8 +174,8 @@ def test_jit_cache_reuses_the_compiled_library(tmp_path) -> None:
 
 
 def test_without_a_compiler_the_ocp_runs_uncompiled(monkeypatch) -> None:
-    from apmpc.ocp import nonlinear
-    monkeypatch.setattr(nonlinear, "_find_compiler", lambda: None)
+    from apmpc.ocp import codegen
+    monkeypatch.setattr(codegen, "_find_compiler", lambda: None)
     ocp = unicycle_problem()
     assert not ocp.jit_active and "compiler" in ocp.jit_info["error"]
     assert ocp.solve([-10.0, -5.0, np.pi / 2]).status in ("Solve_Succeeded",

@@ -83,6 +83,14 @@ def as_matrix(value: ArrayLike, key: str, shape: tuple[int | None, int | None] =
     return arr
 
 
+def square_matrix(value: ArrayLike, key: str) -> Array:
+    """A finite square float matrix (see :func:`as_matrix`); scalars become 1x1."""
+    arr = as_matrix(value, key)
+    if arr.shape[0] != arr.shape[1]:
+        raise InputError(f"expected a square matrix, got shape {_describe_shape(arr)}", key=key)
+    return arr
+
+
 def as_vector(value: ArrayLike, key: str, size: int | None = None) -> Array:
     """A finite 1-D float array; a scalar is broadcast when ``size`` is given."""
     arr = as_float_array(value, key)
@@ -111,6 +119,19 @@ def as_bound_vector(value: ArrayLike, key: str, size: int) -> Array:
     if arr.size != size:
         raise InputError(f"expected {size} entries, got {arr.size}", key=key)
     return arr
+
+
+def finite_box(lo: ArrayLike, hi: ArrayLike, size: int, lo_key: str, hi_key: str
+               ) -> tuple[Array, Array]:
+    """A bounded box ``lo <= hi``: two finite vectors of ``size`` entries (see
+    :func:`as_vector`; scalars are broadcast), ``lo`` checked first."""
+    lo_a, hi_a = as_vector(lo, lo_key, size), as_vector(hi, hi_key, size)
+    bad = np.nonzero(lo_a > hi_a)[0]
+    if bad.size:
+        j = int(bad[0])
+        raise InputError(f"{lo_key}[{j + 1}] = {lo_a[j]:g} is above {hi_key}[{j + 1}] = "
+                         f"{hi_a[j]:g}", key=lo_key)
+    return lo_a, hi_a
 
 
 def positive_scalar(value: object, key: str, *, allow_zero: bool = False) -> float:
