@@ -78,7 +78,8 @@ from _stats import machine, ms, summary, write_results
 
 from apmpc import Constraints, PeriodicNonlinearMPC, simulate, unicycle
 from apmpc.numerics.terminal import TerminalIngredients
-from apmpc.ocp.nonlinear import _IPOPT_WARM, ContinuousOCP
+from apmpc.ocp.nonlinear import ContinuousOCP
+from apmpc.ocp.warm_start import IPOPT_WARM
 
 T_P, N, DELTA, K_U, LEVEL_F = 6.0, 60, 0.1, 1.5, 0.4
 X0 = [-10.0, -5.0, np.pi / 2]
@@ -360,7 +361,7 @@ def main() -> None:
     ocp = apmpc_ocp()
     ap_res = time_apmpc(ocp, states, repeats)
     dm_res = time_dompc(states, repeats)
-    dm_warm = time_dompc(states, repeats, warm_options=_IPOPT_WARM)
+    dm_warm = time_dompc(states, repeats, warm_options=IPOPT_WARM)
     rel = np.abs(ap_res["costs"] - dm_res["costs"]) / np.abs(ap_res["costs"])
     agreement = {"cost_rel_diff_median": float(np.median(rel)),
                  "cost_rel_diff_max": float(rel.max()),

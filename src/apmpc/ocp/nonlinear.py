@@ -21,8 +21,9 @@ How it is solved fast (``benchmarks/ocp_unicycle.py`` has the measurements):
   so its gradient, constraint Jacobian and Lagrangian Hessian are assembled from one interval's
   exact derivatives; IPOPT gets them as its ``grad_f``, ``jac_g`` and ``hess_lag``.
 * **Compiled and cached** (``jit=True``, :mod:`apmpc.ocp.codegen`).  These functions are
-  compiled to C once and the library is cached on disk (:func:`default_cache_dir`).  Without a
-  working compiler the same functions run in CasADi's virtual machine (SX, inlined).
+  compiled to C once and the library is cached on disk
+  (:func:`~apmpc.ocp.codegen.default_cache_dir`).  Without a working compiler the same
+  functions run in CasADi's virtual machine (SX, inlined).
 * **Primal-dual warm start** (:mod:`apmpc.ocp.warm_start`).  :meth:`ContinuousOCP.warm_start`
   shifts the previous solution's states, inputs *and* multipliers by the elapsed time; the next
   solve starts IPOPT from that primal-dual point and typically needs 2-5 iterations instead of
@@ -55,16 +56,12 @@ from numpy.typing import ArrayLike
 from .._validation import Array
 from ..errors import InfeasibleProblem, SolverFailure
 from ..models.constraints import Constraints
-from .codegen import CodegenOptions, FastCalls, compile_functions, default_cache_dir
+from .codegen import CodegenOptions, FastCalls, compile_functions
 from .layout import ShootingLayout
 from .structured import ShootingInterval, nlp_functions
-from .warm_start import IPOPT_WARM as _IPOPT_WARM
 from .warm_start import WarmStart
 
-# default_cache_dir and _IPOPT_WARM (benchmarks/ocp_unicycle.py) are re-exported from their
-# modules, apmpc.ocp.codegen and apmpc.ocp.warm_start.
-__all__ = ["_IPOPT_WARM", "ContinuousOCP", "Derivatives", "OCPSolution", "Parametrization",
-           "default_cache_dir"]
+__all__ = ["ContinuousOCP", "Derivatives", "OCPSolution", "Parametrization"]
 
 Parametrization = Literal["hold", "linear"]
 Derivatives = Literal["structured", "ad"]
@@ -204,13 +201,14 @@ class ContinuousOCP:
         formulation, slower).
     jit : bool
         Compile the structured NLP functions to C (default True; cached, see
-        :func:`default_cache_dir`).  Falls back silently to CasADi's virtual machine when no
-        compiler is available or compilation fails (``jit_info`` says why).
+        :func:`~apmpc.ocp.codegen.default_cache_dir`).  Falls back silently to CasADi's
+        virtual machine when no compiler is available or compilation fails (``jit_info`` says why).
     jit_flags : sequence of str
         Compiler flags (default ``("-O2",)``).
     jit_cache : str or Path, optional
-        Directory of the compiled libraries (default :func:`default_cache_dir`).  The three
-        ``jit*`` keywords make :attr:`codegen`.
+        Directory of the compiled libraries (default
+        :func:`~apmpc.ocp.codegen.default_cache_dir`).  The three ``jit*`` keywords make
+        :attr:`codegen`.
     warm_start_duals : bool
         Warm-start the multipliers too (default True): :meth:`warm_start` shifts the previous
         multipliers and the next solve uses IPOPT's warm-start initialisation.  False: only the
