@@ -137,14 +137,6 @@ class ControllerNode:
         self._seq += 1
         if failure is not None:
             self.failures.append({"t": report.t, "reason": failure,
-                                  "fallback": _describe(packet)})
+                                  "fallback": packet.schedule.describe()})
         self.decisions.append(Decision(report.t, report.x, t, packet, elapsed, solves, failure))
         return packet
-
-
-def _describe(packet: ControlPacket) -> str:
-    s = packet.schedule
-    name = type(s).__name__
-    if name == "LocalFeedback":
-        return f"local feedback u = K x for {s.duration:g} s, then report again"
-    return f"hold the last input for {packet.schedule.length:g} s, then report again"

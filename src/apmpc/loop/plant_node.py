@@ -6,12 +6,16 @@ It knows the packets it received, its own measurements and nothing else.  Its ru
   answers).  One that arrives after its start is applied from its arrival; one that arrives
   before waits.  A packet that answers an older report than the packet being applied is
   dropped as stale.
-* The plant reports when the packet's next-report rule says so: at a time (self-triggered), or
-  at the first of its own check times at which the event rule fires (event-triggered; the
-  checks that do not fire count as plant-side measurements).
+* The plant reports when the packet's next-report rule says so: at a time (self-triggered,
+  ``rule.report_time``), or at the first of its own check times (``rule.first_check``, then
+  every ``rule.check_period``) at which the event rule fires (``rule.violated``;
+  event-triggered; the checks that do not fire count as plant-side measurements).  The node
+  knows the rules only through these methods of :class:`~apmpc.loop.protocol.NextReport`.
 * When the schedule runs out before a newer packet arrives, the plant applies the packet's
   fallback (local feedback ``u = K x``, sampled every ``period`` at the plant, or hold the last
-  input) and, unless it has already reported under this packet, reports ("schedule-end").
+  input) and, unless it has already reported under this packet or the rule expects no report
+  (``rule.expects_report``, false for :class:`~apmpc.loop.protocol.NoReport`), reports
+  ("schedule-end").
 * When the fallback itself runs out and still no packet has arrived, it starts again (local
   feedback keeps running; "hold" keeps holding).
 * A report that gets no packet within ``timeout`` is repeated with a fresh measurement
@@ -28,28 +32,27 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import cast
 
 import numpy as np
 
 from .._validation import Array
 from .ledger import Ledger
 from .protocol import (
+    TIME_TOLERANCE,
     ControlPacket,
+    EventRule,
     Fallback,
     Feedback,
-    GridTrajectory,
     Hold,
     InputLaw,
+    InputPlan,
     LocalFeedback,
-    NoReport,
-    PredictionErrorRule,
-    RelativeErrorRule,
-    ReportAt,
-    SampleAndHold,
+    OpenLoopSchedule,
     StateReport,
 )
 
-_EPS = 1e-10
+_EPS = TIME_TOLERANCE
 
 
 @dataclass
@@ -159,33 +162,29 @@ class PlantNode:
         self._activated_at = t
         self._reported = False
         self._in_fallback = False
-        start, end = packet.schedule_start, packet.schedule_end
-        sched = packet.schedule
-        if isinstance(sched, SampleAndHold | GridTrajectory):
-            self._source = _Pieces([p for p in sched.pieces(start) if p[1] > t + _EPS], end)
-        elif isinstance(sched, LocalFeedback):
-            self._source = self._feedback_source(sched, end, t)
-        rule = packet.next_report
-        if isinstance(rule, RelativeErrorRule | PredictionErrorRule):
-            j = max(1, math.floor((t - start) / rule.check_period + _EPS) + 1)
-            self._next_check = start + j * rule.check_period
-        else:
-            self._next_check = math.inf
+        start = packet.schedule_start
+        self._source = self._source_of(packet.schedule, start, packet.schedule_end, t)
+        self._next_check = packet.next_report.first_check(start, t)
 
-    def _feedback_source(self, fb: LocalFeedback, end: float, t: float) -> _Feedback:
-        fn = None
-        if fb.law is not None:
-            if fb.law not in self.local_laws:
-                raise ValueError(f"the plant has no local controller named {fb.law!r}")
-            fn = self.local_laws[fb.law]
-        return _Feedback(fb.K, fb.period, end, t, fn=fn, name=fb.law)
+    def _source_of(self, plan: InputPlan, start: float, end: float, t: float) -> _Source:
+        """The input source of a schedule or fallback that starts at ``start``, ends at
+        ``end`` and is activated at ``t``.  The one place where the plant tells its kinds of
+        input apart: the pieces of an open-loop schedule still ahead, plant-side feedback, or
+        holding the last input (:class:`~apmpc.loop.protocol.HoldLast`)."""
+        if isinstance(plan, OpenLoopSchedule):
+            return _Pieces([p for p in plan.pieces(start) if p[1] > t + _EPS], end)
+        if isinstance(plan, LocalFeedback):
+            fn = None
+            if plan.law is not None:
+                if plan.law not in self.local_laws:
+                    raise ValueError(f"the plant has no local controller named {plan.law!r}")
+                fn = self.local_laws[plan.law]
+            return _Feedback(plan.K, plan.period, end, t, fn=fn, name=plan.law)
+        return _HoldSource(self.last_u, end)
 
     def _start_fallback(self, t: float, fallback: Fallback) -> None:
         self._in_fallback = True
-        if isinstance(fallback, LocalFeedback):
-            self._source = self._feedback_source(fallback, t + fallback.duration, t)
-        else:
-            self._source = _HoldSource(self.last_u)
+        self._source = self._source_of(fallback, t, t + fallback.length, t)
 
     # ---- what is applied ------------------------------------------------------------------
     def law(self, t: float) -> tuple[InputLaw, float]:
@@ -218,9 +217,7 @@ class PlantNode:
         if isinstance(self._source, _Feedback) and self._source.period is not None:
             times.append(self._source.next_tick)
         if self.packet is not None and not self._reported:
-            rule = self.packet.next_report
-            if isinstance(rule, ReportAt):
-                times.append(max(rule.t, self._activated_at))
+            times.append(self.packet.next_report.report_time(self._activated_at))
         if self._awaiting_seq is not None and math.isfinite(self.timeout):
             times.append(self._last_report_t + self._retry_wait)
         return min(times)
@@ -250,16 +247,15 @@ class PlantNode:
         packet = self.packet
         if packet is not None and not self._reported:
             rule = packet.next_report
-            if isinstance(rule, ReportAt) and t >= max(rule.t, self._activated_at) - _EPS:
+            if t >= rule.report_time(self._activated_at) - _EPS:
                 return self._report(t, x, "scheduled")
-            if isinstance(rule, RelativeErrorRule | PredictionErrorRule) \
-                    and t >= self._next_check - _EPS:
-                if rule.violated(t, packet.schedule_start, x):
+            if t >= self._next_check - _EPS:
+                event = cast(EventRule, rule)           # only event rules have check times
+                if event.violated(t, packet.schedule_start, x):
                     return self._report(t, x, "event")
                 self.ledger.measurements += 1
-                self._next_check += rule.check_period
-            if not isinstance(rule, NoReport) and not self._in_fallback \
-                    and t >= self._source.end - _EPS:
+                self._next_check += event.check_period
+            if rule.expects_report and not self._in_fallback and t >= self._source.end - _EPS:
                 return self._report(t, x, "schedule-end")
         if self._awaiting_seq is not None \
                 and t >= self._last_report_t + self._retry_wait - _EPS:

@@ -7,12 +7,23 @@ A packet carries only what a real packet could carry (DESIGN.md):
   :class:`GridTrajectory` of the input on a grid (Algorithms 5.x), or :class:`LocalFeedback`
   (dual mode: ``u = K x`` computed at the plant);
 * a **next-report rule** -- :class:`ReportAt` (self-triggered), an event rule the plant
-  evaluates itself at its check times (:class:`RelativeErrorRule`, eq. (2.3)), or
-  :class:`NoReport` (the plant runs its local controller without communication);
+  evaluates itself at its check times (:class:`RelativeErrorRule`, eq. (2.3);
+  :class:`PredictionErrorRule`, (5.24)-(5.25)), or :class:`NoReport` (the plant runs its local
+  controller without communication);
 * a **fallback** -- what the plant applies when the schedule runs out before a newer packet
   arrives (local feedback where the strategy has one, else hold the last input);
 * a **certificate** -- the numbers that justify the decision (kept with the decision; see
-  :mod:`apmpc.wire` for what is encoded on the wire).
+  :mod:`apmpc.loop.wire` for what is encoded on the wire).
+
+Every schedule, fallback and rule is a class that carries its own behaviour: it validates
+itself (``problem``), writes and reads its wire body (``encode``, ``decode``, under its
+``wire_tags``) and tells the plant node what it needs (:class:`NextReport`, :class:`EventRule`).
+The classes are registered in :data:`SCHEDULES` (schedules and fallbacks share one tag space;
+which tags may stand where follows from the bases :class:`Schedule` and :class:`Fallback`) and
+:data:`NEXT_REPORTS`.  A new next-report rule is one subclass of :class:`NextReport` (or of
+:class:`EventRule`, for a rule checked at the plant's check times) decorated with
+``@NEXT_REPORTS.register``; the wire format, the plant node and :func:`packet_problem` need no
+change.
 
 The plant side turns a schedule into *input laws* over time intervals: :class:`Hold` (constant),
 :class:`Ramp` (affine in time) and :class:`Feedback` (``u = K x`` continuously).
@@ -21,14 +32,21 @@ The plant side turns a schedule into *input laws* over time intervals: :class:`H
 from __future__ import annotations
 
 import math
+import struct
+from abc import abstractmethod
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from .._validation import Array
+from .codec import DecodeError, Reader, Registry, Tagged, nan_if_none, none_if_nan, pack_floats
+
+TIME_TOLERANCE = 1e-10
+"""Times closer than this are the same instant (for the plant node and the rules' check
+times)."""
 
 # --------------------------------------------------------------------------------------------
 # Input laws: what the plant's actuator does on an interval on which nothing else changes.
@@ -71,12 +89,63 @@ class Feedback:
 
 InputLaw = Hold | Ramp | Feedback
 
+
+def _finite(*values: Any) -> bool:
+    return all(bool(np.all(np.isfinite(np.asarray(v, float)))) for v in values)
+
+
 # --------------------------------------------------------------------------------------------
-# Schedules
+# Schedules and fallbacks
 
 
+class InputPlan(Tagged):
+    """What the plant applies over a span of time: a :class:`Schedule`, a :class:`Fallback`
+    or both (:class:`LocalFeedback`).  Encoded under a tag of :data:`SCHEDULES`."""
+
+    @property
+    @abstractmethod
+    def length(self) -> float:
+        """Total time covered (inf: until a newer packet arrives)."""
+
+    @abstractmethod
+    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
+        """Why a plant with n states, m inputs and the local controllers ``laws`` cannot apply
+        this (None: it can)."""
+
+
+class Schedule(InputPlan):
+    """What a packet tells the plant to apply from the packet's start on."""
+
+    @abstractmethod
+    def last_input(self) -> Array | None:
+        """The input held at the end of the schedule (None: computed at the plant)."""
+
+    def describe(self) -> str:
+        """What the plant does under this schedule, in words (for the failure log)."""
+        return f"hold the last input for {self.length:g} s, then report again"
+
+
+class OpenLoopSchedule(Schedule):
+    """A schedule that fixes the input as a function of time alone, known in advance: the plant
+    applies its :meth:`pieces`."""
+
+    @abstractmethod
+    def pieces(self, start: float) -> list[tuple[float, float, InputLaw]]:
+        """[(t_a, t_b, law)] covering [start, start + length]."""
+
+
+class Fallback(InputPlan):
+    """What the plant applies when the schedule runs out before a newer packet arrives."""
+
+
+SCHEDULES: Registry[InputPlan] = Registry("schedule", InputPlan)
+"""The schedules and fallbacks by wire tag: 1 :class:`SampleAndHold`, 2 :class:`GridTrajectory`,
+3 and 5 :class:`LocalFeedback` (gain K, named law), 4 :class:`HoldLast`."""
+
+
+@SCHEDULES.register
 @dataclass(frozen=True, eq=False)
-class SampleAndHold:
+class SampleAndHold(OpenLoopSchedule):
     """Input samples ``values[j]`` held for ``durations[j]``, one after the other (eq. (4.34)).
 
     Parameters
@@ -89,6 +158,8 @@ class SampleAndHold:
 
     values: Array
     durations: Array
+
+    wire_tags = (1,)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "values", np.atleast_2d(np.asarray(self.values, float)))
@@ -112,9 +183,28 @@ class SampleAndHold:
         """The input held at the end of the schedule."""
         return self.values[-1]
 
+    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
+        k = self.durations.size
+        if k == 0 or self.values.shape != (k, m) or not _finite(self.values, self.durations) \
+                or np.any(self.durations <= 0):
+            return "bad sample-and-hold schedule"
+        return None
 
+    def encode(self) -> bytes:
+        """N u16, m u16, values f64[N m], durations f64[N]."""
+        N, m = self.values.shape
+        return struct.pack("<HH", N, m) + pack_floats(self.values) + pack_floats(self.durations)
+
+    @classmethod
+    def decode(cls, r: Reader, tag: int) -> Self:
+        N, m = r.unpack("<HH")
+        values = r.floats(N * m).reshape(N, m)
+        return cls(values, r.floats(N))
+
+
+@SCHEDULES.register
 @dataclass(frozen=True, eq=False)
-class GridTrajectory:
+class GridTrajectory(OpenLoopSchedule):
     """An input trajectory on a grid: u(start + times[j]) = values[j], linear or held between.
 
     Parameters
@@ -131,6 +221,8 @@ class GridTrajectory:
     values: Array
     interpolation: Literal["linear", "hold"] = "linear"
 
+    wire_tags = (2,)
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "times", np.asarray(self.times, float).ravel())
         object.__setattr__(self, "values", np.atleast_2d(np.asarray(self.values, float)))
@@ -140,6 +232,7 @@ class GridTrajectory:
         return float(self.times[-1])
 
     def pieces(self, start: float) -> list[tuple[float, float, InputLaw]]:
+        """[(t_a, t_b, law)] covering [start, start + length] (empty grid intervals skipped)."""
         out: list[tuple[float, float, InputLaw]] = []
         for j in range(self.times.size - 1):
             ta, tb = start + self.times[j], start + self.times[j + 1]
@@ -156,9 +249,32 @@ class GridTrajectory:
         """The input held at the end of the schedule."""
         return self.values[-1]
 
+    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
+        k = self.times.size
+        if k < 2 or self.values.shape != (k, m) or not _finite(self.times, self.values) \
+                or self.times[0] != 0 or np.any(np.diff(self.times) < 0):
+            return "bad grid trajectory"
+        return None
 
+    def encode(self) -> bytes:
+        """K u16, m u16, interpolation u8 (0 linear, 1 hold), times f64[K], values f64[K m]."""
+        K, m = self.values.shape
+        interp = 0 if self.interpolation == "linear" else 1
+        return struct.pack("<HHB", K, m, interp) + pack_floats(self.times) \
+            + pack_floats(self.values)
+
+    @classmethod
+    def decode(cls, r: Reader, tag: int) -> Self:
+        K, m, interp = r.unpack("<HHB")
+        if interp > 1:
+            raise DecodeError("bad interpolation code")
+        times = r.floats(K)
+        return cls(times, r.floats(K * m).reshape(K, m), "linear" if interp == 0 else "hold")
+
+
+@SCHEDULES.register
 @dataclass(frozen=True, eq=False)
-class LocalFeedback:
+class LocalFeedback(Schedule, Fallback):
     """The local controller kappa(x) = K x run at the plant (dual mode, Remark 4.1).
 
     Parameters
@@ -180,6 +296,10 @@ class LocalFeedback:
     duration: float = math.inf
     law: str | None = None
 
+    _TAG_GAIN = 3
+    _TAG_LAW = 5
+    wire_tags = (_TAG_GAIN, _TAG_LAW)
+
     def __post_init__(self) -> None:
         if self.K is None and self.law is None:
             raise ValueError("a local feedback needs a gain K or a named law")
@@ -194,33 +314,202 @@ class LocalFeedback:
         """None: the input at the end depends on the state (computed at the plant)."""
         return None
 
+    def describe(self) -> str:
+        return f"local feedback u = K x for {self.duration:g} s, then report again"
 
+    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
+        if self.law is not None and self.law not in laws:
+            return f"no local controller named {self.law!r}"
+        if self.law is None and (self.K is None or self.K.shape != (m, n)
+                                 or not _finite(self.K)):
+            return "bad local gain"
+        if self.period is not None and not (math.isfinite(self.period) and self.period > 0):
+            return "bad local period"
+        if not self.duration > 0:                       # inf allowed; NaN and <= 0 not
+            return "bad local duration"
+        return None
+
+    @property
+    def wire_tag(self) -> int:
+        """3 for a gain K, 5 for a named law."""
+        return self._TAG_GAIN if self.law is None else self._TAG_LAW
+
+    def encode(self) -> bytes:
+        """Tag 3: m u16, n u16, K f64[m n]; tag 5: name length u16, UTF-8 name; then period f64
+        (NaN: continuous), duration f64."""
+        tail = struct.pack("<dd", nan_if_none(self.period), self.duration)
+        if self.law is not None:
+            name = self.law.encode()
+            return struct.pack("<H", len(name)) + name + tail
+        K = np.asarray(self.K)                          # not None without a law
+        m, n = K.shape
+        return struct.pack("<HH", m, n) + pack_floats(K) + tail
+
+    @classmethod
+    def decode(cls, r: Reader, tag: int) -> Self:
+        K, law = None, None
+        if tag == cls._TAG_LAW:
+            (size,) = r.unpack("<H")
+            try:
+                law = r.raw(size).decode()
+            except UnicodeDecodeError as exc:
+                raise DecodeError("bad local-law name") from exc
+        else:
+            m, n = r.unpack("<HH")
+            K = r.floats(m * n).reshape(m, n)
+        period, duration = r.unpack("<dd")
+        return cls(K, none_if_nan(period), duration, law=law)
+
+
+@SCHEDULES.register
 @dataclass(frozen=True)
-class HoldLast:
+class HoldLast(Fallback):
     """Fallback: keep applying the last input the plant applied."""
 
+    wire_tags = (4,)
 
-Schedule = SampleAndHold | GridTrajectory | LocalFeedback
-Fallback = LocalFeedback | HoldLast
+    @property
+    def length(self) -> float:
+        """inf: held until a newer packet arrives."""
+        return math.inf
+
+    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
+        return None
+
+    def encode(self) -> bytes:
+        """No body."""
+        return b""
+
+    @classmethod
+    def decode(cls, r: Reader, tag: int) -> Self:
+        return cls()
+
 
 # --------------------------------------------------------------------------------------------
 # Next-report rules
 
 
+class NextReport(Tagged):
+    """When the plant must report again.  Encoded under a tag of :data:`NEXT_REPORTS`.
+
+    A rule tells the plant node a report time (:meth:`report_time`), or check times at which the
+    plant measures x and evaluates the rule (:meth:`first_check`; such rules are
+    :class:`EventRule`), or neither (:class:`NoReport`).
+
+    Attributes
+    ----------
+    expects_report : bool
+        Whether the controller expects a report under this rule; if so, the plant also reports
+        when the schedule runs out before the rule fired ("schedule-end").
+    """
+
+    expects_report: ClassVar[bool] = True
+
+    def report_time(self, activated_at: float) -> float:
+        """When the plant reports, for a packet activated at ``activated_at`` (inf: the rule
+        sets no time)."""
+        return math.inf
+
+    def first_check(self, start: float, t: float) -> float:
+        """The first check time of a packet whose schedule starts at ``start``, activated at
+        ``t`` (inf: the rule has no check times)."""
+        return math.inf
+
+    def interval(self, t: float) -> float | None:
+        """The self-triggered interval from the measurement time ``t`` (None: the rule sets
+        none)."""
+        return None
+
+    @abstractmethod
+    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
+        """Why a plant with n states and m inputs cannot evaluate this rule (None: it can)."""
+
+
+NEXT_REPORTS: Registry[NextReport] = Registry("next-report rule", NextReport)
+"""The next-report rules by wire tag: 1 :class:`ReportAt`, 2 :class:`NoReport`,
+3 :class:`RelativeErrorRule`, 4 :class:`PredictionErrorRule`."""
+
+
+class EventRule(NextReport):
+    """A rule the plant evaluates itself at its check times ``start + j * check_period``,
+    j >= 1: the first check at which :meth:`violated` is true triggers the report ("event"); the
+    others count as plant-side measurements.
+
+    Attributes
+    ----------
+    check_period : float
+        The time between two checks (> 0).
+    """
+
+    check_period: float
+
+    def first_check(self, start: float, t: float) -> float:
+        """The first check time ``start + j * check_period`` (j >= 1) not before ``t``."""
+        j = max(1, math.floor((t - start) / self.check_period + TIME_TOLERANCE) + 1)
+        return start + j * self.check_period
+
+    @abstractmethod
+    def violated(self, t: float, start: float, x: Array) -> bool:
+        """True if the plant must report at the check time ``t`` (schedule start ``start``,
+        measured state ``x``)."""
+
+    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
+        if not (math.isfinite(self.check_period) and self.check_period > 0):
+            return "bad check period"
+        return None
+
+
+@NEXT_REPORTS.register
 @dataclass(frozen=True)
-class ReportAt:
+class ReportAt(NextReport):
     """Self-triggered: report x(t) at the absolute time ``t`` (eq. (2.4), Algorithms 3.x, 4.2)."""
 
     t: float
 
+    wire_tags = (1,)
 
+    def report_time(self, activated_at: float) -> float:
+        """``t``, or the activation time of a packet that arrived after ``t``."""
+        return max(self.t, activated_at)
+
+    def interval(self, t: float) -> float:
+        return self.t - t
+
+    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
+        return None if _finite(self.t) else "non-finite report time"
+
+    def encode(self) -> bytes:
+        """t f64."""
+        return struct.pack("<d", self.t)
+
+    @classmethod
+    def decode(cls, r: Reader, tag: int) -> Self:
+        return cls(r.unpack("<d")[0])
+
+
+@NEXT_REPORTS.register
 @dataclass(frozen=True)
-class NoReport:
+class NoReport(NextReport):
     """Do not report again (the plant runs its local controller with no communication)."""
 
+    wire_tags = (2,)
+    expects_report = False
 
+    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
+        return None
+
+    def encode(self) -> bytes:
+        """No body."""
+        return b""
+
+    @classmethod
+    def decode(cls, r: Reader, tag: int) -> Self:
+        return cls()
+
+
+@NEXT_REPORTS.register
 @dataclass(frozen=True, eq=False)
-class RelativeErrorRule:
+class RelativeErrorRule(EventRule):
     """Event-triggered rule (2.3): report when ``||x(t) - x_ref|| > sigma ||x_ref||``.
 
     The plant measures x at ``start + j * check_period`` (j >= 1) and reports at the first check
@@ -233,6 +522,8 @@ class RelativeErrorRule:
     max_interval: float = math.inf
     kind: str = field(default="relative-error", init=False)
 
+    wire_tags = (3,)
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "x_ref", np.asarray(self.x_ref, float))
 
@@ -242,9 +533,28 @@ class RelativeErrorRule:
             return True
         return bool(np.linalg.norm(x - self.x_ref) > self.sigma * np.linalg.norm(self.x_ref))
 
+    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
+        period = super().problem(n, m, laws)
+        if period is not None:
+            return period
+        return "bad reference state" if np.shape(self.x_ref) != (n,) else None
 
+    def encode(self) -> bytes:
+        """n u16, x_ref f64[n], sigma f64, check_period f64, max_interval f64."""
+        return (struct.pack("<H", self.x_ref.size) + pack_floats(self.x_ref)
+                + struct.pack("<ddd", self.sigma, self.check_period, self.max_interval))
+
+    @classmethod
+    def decode(cls, r: Reader, tag: int) -> Self:
+        (n,) = r.unpack("<H")
+        x_ref = r.floats(n)
+        sigma, check, max_interval = r.unpack("<ddd")
+        return cls(x_ref, sigma, check, max_interval)
+
+
+@NEXT_REPORTS.register
 @dataclass(frozen=True, eq=False)
-class PredictionErrorRule:
+class PredictionErrorRule(EventRule):
     """Algorithm 5.1 (iii): intermittent checks of the feasibility conditions (5.24)-(5.25).
 
     The plant measures x at ``start + m * check_period`` (delta_k*), m = 1, 2, ..., and reports
@@ -270,6 +580,8 @@ class PredictionErrorRule:
     threshold: float
     kind: str = field(default="prediction-error", init=False)
 
+    wire_tags = (4,)
+
     def __post_init__(self) -> None:
         object.__setattr__(self, "predicted", np.atleast_2d(np.asarray(self.predicted, float)))
         object.__setattr__(self, "W", np.asarray(self.W, float))
@@ -286,9 +598,29 @@ class PredictionErrorRule:
         e = np.asarray(x, float) - self.predicted[m - 1]
         return bool(math.sqrt(max(float(e @ self.W @ e), 0.0)) >= self.threshold)
 
+    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
+        period = super().problem(n, m, laws)
+        if period is not None:
+            return period
+        if np.shape(self.predicted)[1:] != (n,) or np.shape(self.W) != (n, n) \
+                or not _finite(self.predicted, self.W):
+            return "bad prediction"
+        return None
 
-EventRule = RelativeErrorRule | PredictionErrorRule
-NextReport = ReportAt | NoReport | EventRule
+    def encode(self) -> bytes:
+        """M u16, n u16, predicted f64[M n], W f64[n n], check_period f64, threshold f64."""
+        M, n = self.predicted.shape
+        return (struct.pack("<HH", M, n) + pack_floats(self.predicted) + pack_floats(self.W)
+                + struct.pack("<dd", self.check_period, self.threshold))
+
+    @classmethod
+    def decode(cls, r: Reader, tag: int) -> Self:
+        M, n = r.unpack("<HH")
+        predicted = r.floats(M * n).reshape(M, n)
+        W = r.floats(n * n).reshape(n, n)
+        check, threshold = r.unpack("<dd")
+        return cls(check, predicted, W, threshold)
+
 
 # --------------------------------------------------------------------------------------------
 # Messages
@@ -359,9 +691,7 @@ class ControlPacket:
 
     def interval(self) -> float | None:
         """The self-triggered interval t_{k+1} - t_k, or None for an event rule."""
-        if isinstance(self.next_report, ReportAt):
-            return self.next_report.t - self.t
-        return None
+        return self.next_report.interval(self.t)
 
 
 def hold_packet(t: float, u: ArrayLike, interval: float, *, fallback: Fallback | None = None,
@@ -375,10 +705,6 @@ def hold_packet(t: float, u: ArrayLike, interval: float, *, fallback: Fallback |
                          certificate=certificate or {}, mode=mode)
 
 
-def _finite(*values: Any) -> bool:
-    return all(bool(np.all(np.isfinite(np.asarray(v, float)))) for v in values)
-
-
 def packet_problem(packet: ControlPacket, n: int, m: int, laws: Collection[str] = ()
                    ) -> str | None:
     """Why a plant with n states, m inputs and the local controllers ``laws`` cannot apply
@@ -387,38 +713,10 @@ def packet_problem(packet: ControlPacket, n: int, m: int, laws: Collection[str] 
     strategy that returned NaN)."""
     if not _finite(packet.t) or (packet.start is not None and not _finite(packet.start)):
         return "non-finite time"
-    for s in (packet.schedule, packet.fallback):
-        if isinstance(s, SampleAndHold):
-            k = s.durations.size
-            if k == 0 or s.values.shape != (k, m) or not _finite(s.values, s.durations) \
-                    or np.any(s.durations <= 0):
-                return "bad sample-and-hold schedule"
-        elif isinstance(s, GridTrajectory):
-            k = s.times.size
-            if k < 2 or s.values.shape != (k, m) or not _finite(s.times, s.values) \
-                    or s.times[0] != 0 or np.any(np.diff(s.times) < 0):
-                return "bad grid trajectory"
-        elif isinstance(s, LocalFeedback):
-            if s.law is not None and s.law not in laws:
-                return f"no local controller named {s.law!r}"
-            if s.law is None and (s.K is None or s.K.shape != (m, n) or not _finite(s.K)):
-                return "bad local gain"
-            if s.period is not None and not (math.isfinite(s.period) and s.period > 0):
-                return "bad local period"
-            if not s.duration > 0:                       # inf allowed; NaN and <= 0 not
-                return "bad local duration"
-    r = packet.next_report
-    if isinstance(r, ReportAt) and not _finite(r.t):
-        return "non-finite report time"
-    if isinstance(r, RelativeErrorRule | PredictionErrorRule):
-        if not (math.isfinite(r.check_period) and r.check_period > 0):
-            return "bad check period"
-        if isinstance(r, RelativeErrorRule) and np.shape(r.x_ref) != (n,):
-            return "bad reference state"
-        if isinstance(r, PredictionErrorRule) and (np.shape(r.predicted)[1:] != (n,)
-                                                   or np.shape(r.W) != (n, n)
-                                                   or not _finite(r.predicted, r.W)):
-            return "bad prediction"
+    for part in (packet.schedule, packet.fallback, packet.next_report):
+        problem = part.problem(n, m, laws)
+        if problem is not None:
+            return problem
     return None
 
 
