@@ -27,7 +27,9 @@ class InputError(ApmpcError, ValueError):
     message : str
         What was expected and what was found.
     key : str, optional
-        The entry at fault, e.g. ``"[cost] Q"`` or ``"Q"`` for a Python argument.
+        The entry at fault.  The library names its Python parameter, e.g. ``"Q"``,
+        ``"delta"`` or ``"constants.L_phi"``; the scenario layer replaces it by the entry's
+        place in the file, e.g. ``"[cost] Q"`` (``apmpc.scenario.loading.PARAMETER_LOCATIONS``).
     source : str, optional
         The scenario file (or ``"argument"`` when the value came from Python).
     """

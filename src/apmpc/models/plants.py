@@ -1,6 +1,10 @@
-"""The plants of the reference thesis, as functions of their physical parameters."""
+"""The plants of the reference thesis, as functions of their physical parameters, and the
+registry of the built-in plants (:data:`BUILTIN_PLANTS`) that scenario files name."""
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -90,3 +94,37 @@ def unicycle_local_controller(k1: float = 2.0, k2: float = 1.1) -> ca.Function:
     x, y, th = chi[0], chi[1], chi[2]
     u = ca.vertcat(-k1 * (x * ca.cos(th) + y * ca.sin(th)), -k2 * th)
     return ca.Function("unicycle_local", [chi], [u])
+
+
+@dataclass(frozen=True)
+class BuiltinPlant:
+    """A plant of the thesis available by name (the name scenario files give it).
+
+    Attributes
+    ----------
+    name : str
+        The name scenario files use.
+    build : callable
+        ``build(**parameters) -> LinearModel | NonlinearModel``, keyword arguments being the
+        physical parameters.
+    local_law : callable, optional
+        ``local_law() -> casadi.Function``: the plant's built-in nonlinear local controller
+        kappa for the dual mode, when it has one (named by the plant's name).
+    """
+
+    name: str
+    build: Callable[..., LinearModel | InputAffineModel]
+    local_law: Callable[[], ca.Function] | None = None
+
+
+#: The built-in plants by name; a new one (with its local law, if any) is one entry here.
+BUILTIN_PLANTS: dict[str, BuiltinPlant] = {p.name: p for p in (
+    BuiltinPlant("spring-mass-damper", spring_mass_damper),
+    BuiltinPlant("cart-pendulum", cart_pendulum),
+    BuiltinPlant("unicycle", unicycle, local_law=unicycle_local_controller),
+)}
+
+
+def builtin_local_laws() -> dict[str, Callable[[], ca.Function]]:
+    """The built-in nonlinear local laws, by the name of their plant."""
+    return {p.name: p.local_law for p in BUILTIN_PLANTS.values() if p.local_law is not None}

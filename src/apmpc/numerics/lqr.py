@@ -47,8 +47,8 @@ def uncontrollable_modes(A: ArrayLike, B: ArrayLike, *, continuous: bool = True,
 
 
 def require_stabilizable(A: ArrayLike, B: ArrayLike, *, continuous: bool = True,
-                         key: str = "[plant] A, B", what: str = "(A, B)") -> None:
-    """Raise :class:`InputError` naming the first uncontrollable unstable mode."""
+                         key: str = "A, B", what: str = "(A, B)") -> None:
+    """Raise :class:`InputError` (key ``key``) naming the first uncontrollable unstable mode."""
     modes = uncontrollable_modes(A, B, continuous=continuous)
     if modes:
         lam, w = modes[0]

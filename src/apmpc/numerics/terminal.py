@@ -100,7 +100,7 @@ class TerminalIngredients:
         if not self.level_f < self.level:
             raise InputError(f"Phi_f must lie inside Phi: expected epsilon_f < epsilon = "
                              f"{self.epsilon:.6g} ({how}), got {self.epsilon_f:.6g}",
-                             key="[terminal] epsilon_f")
+                             key="epsilon_f")
         return self
 
     def as_dict(self) -> dict[str, Any]:
@@ -159,10 +159,10 @@ def discrete_terminal(model: LinearModel, Q: ArrayLike, R: ArrayLike, delta: flo
     if P is None:
         Kd, Pd = dlqr(Ad, Bd, Qd, Rd, Nd)
         if K is not None:
-            raise InputError("give P together with K (or neither)", key="[terminal] K")
+            raise InputError("give P together with K (or neither)", key="K")
         cert["P"] = "sampled-data LQR (DARE of A_delta, B_delta, Gamma(delta))"
     else:
-        Pd = symmetric_psd(P, "[terminal] P", n, definite=True)
+        Pd = symmetric_psd(P, "P", n, definite=True)
         Kd = (optimal_gain(Pd, Ad, Bd, Rd, Nd) if K is None
               else np.atleast_2d(np.asarray(K, float)))
         cert["P"] = "given"
@@ -173,21 +173,20 @@ def discrete_terminal(model: LinearModel, Q: ArrayLike, R: ArrayLike, delta: flo
     if worst > tol and (verify or P is None):
         raise InputError(f"P does not satisfy Assumption 3.1: (3.10) fails for the local gain K "
                          f"(largest eigenvalue of the decrease residual {worst:.3g} > 0); omit "
-                         "[terminal] P to compute one that does", key="[terminal] P")
+                         "P to compute one that does", key="P")
     cert["decrease_residual_max_eig"] = worst
     level_max, why = _level_for_constraints(Kd, Pd, constraints)
     if epsilon is None:
         if not math.isfinite(level_max):
             raise InputError("with no input or state constraint the terminal set is unbounded; "
-                             "give [terminal] epsilon", key="[terminal] epsilon")
+                             "give epsilon", key="epsilon")
         level = level_max
         cert["epsilon"] = f"largest with K x in U and x in X on Phi (limited by the {why})"
     else:
-        level = positive_scalar(epsilon, "[terminal] epsilon")
+        level = positive_scalar(epsilon, "epsilon")
         if level > level_max * (1 + 1e-9):
             raise InputError(f"epsilon = {level:g} is too large: K x leaves the constraints on "
-                             f"Phi beyond epsilon = {level_max:.4g} ({why})",
-                             key="[terminal] epsilon")
+                             f"Phi beyond epsilon = {level_max:.4g} ({why})", key="epsilon")
         cert["epsilon"] = f"given (largest admissible {level_max:.6g})"
     cert["epsilon_max"] = level_max if math.isfinite(level_max) else None
     return TerminalIngredients(P=Pd, K=Kd, level=level, certificate=cert)
@@ -214,8 +213,8 @@ def continuous_terminal(model: LinearModel | NonlinearModel, Q: ArrayLike, R: Ar
     For an LTI plant the first condition holds everywhere.  A given ``level`` is checked.
     """
     n = model.n
-    Qm = symmetric_psd(Q, "[cost] Q", n, definite=False)
-    Rm = symmetric_psd(R, "[cost] R", model.m, definite=True)
+    Qm = symmetric_psd(Q, "Q", n, definite=False)
+    Rm = symmetric_psd(R, "R", model.m, definite=True)
     Af, Bf = model.linearization()
     cert: dict[str, Any] = {"kind": "continuous (Assumption 2.2 / 4.2, Lemma 5.1)",
                             "decrease": decrease}
@@ -223,7 +222,7 @@ def continuous_terminal(model: LinearModel | NonlinearModel, Q: ArrayLike, R: Ar
         if isinstance(model, LinearModel):
             require_stabilizable(Af, Bf)
         else:
-            require_stabilizable(Af, Bf, key="[plant] dynamics",
+            require_stabilizable(Af, Bf, key="model.linearization",
                                  what="the linearisation (A_f, B_f) at the origin")
         Kc, _ = lqr(Af, Bf, Qm, Rm)
         cert["K"] = "LQR of the linearisation"
@@ -236,25 +235,25 @@ def continuous_terminal(model: LinearModel | NonlinearModel, Q: ArrayLike, R: Ar
         Pc = lyap(Af + Bf @ Kc, rho * Qstar)
         cert["P"] = f"Lyapunov equation A_K'P + P A_K = -{rho:g} (Q + K'RK)"
     else:
-        Pc = symmetric_psd(P, "[terminal] P", n, definite=True)
+        Pc = symmetric_psd(P, "P", n, definite=True)
         # largest rho with -(A_K'P + P A_K) >= rho (Q + K'RK): the margin the certificate uses
         M = -((Af + Bf @ Kc).T @ Pc + Pc @ (Af + Bf @ Kc))
         rho = float(eigh(0.5 * (M + M.T), Qstar, eigvals_only=True)[0])
         if rho <= decrease:
             raise InputError(f"P gives too little decrease along the linearisation: "
                              f"-(A_K'P + P A_K) >= rho (Q + K'RK) only for rho = {rho:.3g}, "
-                             f"which must exceed {decrease:g}", key="[terminal] P")
+                             f"which must exceed {decrease:g}", key="P")
         cert["P"] = "given"
     cap, why = _level_for_constraints(Kc, Pc, constraints)
     cert["epsilon_max_constraints"] = cap if math.isfinite(cap) else None
-    target = cap if level is None else positive_scalar(level, "[terminal] epsilon")
+    target = cap if level is None else positive_scalar(level, "level")
     if level is not None and level > cap * (1 + 1e-9):
         raise InputError(f"the terminal region is too large: K x leaves the constraints beyond "
-                         f"x'Px = {cap:.4g} ({why})", key="[terminal] epsilon")
+                         f"x'Px = {cap:.4g} ({why})", key="level")
     if isinstance(model, LinearModel):
         if not math.isfinite(target):
             raise InputError("with no input or state constraint the terminal set is unbounded; "
-                             "give [terminal] epsilon", key="[terminal] epsilon")
+                             "give its level", key="level")
         final = target
         cert["decrease_check"] = "exact: LTI plant, the Lyapunov equation gives the decrease"
     else:
@@ -268,7 +267,7 @@ def continuous_terminal(model: LinearModel | NonlinearModel, Q: ArrayLike, R: Ar
                                    max_boxes=max_boxes)
         if not res.ok or res.level <= 0:
             raise InputError(f"the decrease condition could not be certified on Phi "
-                             f"({res.reason}); give a smaller epsilon", key="[terminal] epsilon")
+                             f"({res.reason}); give a smaller terminal region", key="level")
         final = res.level
         cert["decrease_check"] = {"method": "interval arithmetic, branch and bound over Phi",
                                   **res.as_dict()}
@@ -278,8 +277,7 @@ def continuous_terminal(model: LinearModel | NonlinearModel, Q: ArrayLike, R: Ar
         how = "given" if level is not None else "computed"
         raise InputError(f"epsilon_f must satisfy 0 < epsilon_f < epsilon = "
                          f"{ingredients.epsilon:.6g} ({how}; Phi_f inside Phi), got "
-                         f"{ingredients.epsilon_f:.6g}",
-                         key="[terminal] epsilon_f")
+                         f"{ingredients.epsilon_f:.6g}", key="level_f")
     return ingredients
 
 
@@ -289,7 +287,7 @@ def w_hat_max(terminal: TerminalIngredients, Q: ArrayLike, R: ArrayLike) -> floa
     proof's lambda_min (thesis-notes; (5.7) prints lambda_max) and epsilon the P-norm radius of
     Phi (Phi = {x'Px <= epsilon^2})."""
     if terminal.K is None:
-        raise InputError("w_hat_max needs a linear local gain K", key="[terminal] K")
+        raise InputError("w_hat_max needs a linear local gain K", key="terminal.K")
     Qs = np.asarray(Q, float) + terminal.K.T @ np.asarray(R, float) @ terminal.K
     lam, V = np.linalg.eigh(terminal.P)
     Pmh = (V / np.sqrt(lam)) @ V.T

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -11,10 +11,15 @@ from .._validation import choice, in_interval, positive_int, positive_scalar
 from ..errors import InputError
 from ..loop.strategy import Strategy
 from ..models import LinearModel
+from ..models.plants import builtin_local_laws
 from ..strategies.feedback_triggers import EventTriggeredFeedback, SelfTriggeredFeedback
 from ..strategies.multiple_discretizations import MultipleDiscretizations
 from ..strategies.periodic import PeriodicLinearMPC, PeriodicNonlinearMPC
-from ..strategies.variable_horizon import IntermittentEventMPC, SelfTriggeredVariableHorizonMPC
+from ..strategies.variable_horizon import (
+    IntermittentEventMPC,
+    SelfTriggeredVariableHorizonMPC,
+    VariableHorizonMPC,
+)
 from .registry import StrategyInfo, register
 
 if TYPE_CHECKING:
@@ -212,16 +217,23 @@ register(StrategyInfo(
 
 
 def _local_law(ctx: BuildContext) -> object | None:
-    """``local_law``: a built-in nonlinear local controller kappa for the dual mode."""
-    from ..models.plants import unicycle_local_controller
+    """``local_law``: a built-in nonlinear local controller kappa for the dual mode, named by
+    its plant (:data:`apmpc.models.plants.BUILTIN_PLANTS`)."""
     law = ctx.value("local_law")
     if law is None:
         return None
-    if law != "unicycle":
-        raise InputError("the built-in local law is \"unicycle\" "
-                         "(apmpc.models.plants.unicycle_local_controller)",
-                         key="[controller] local_law")
-    return unicycle_local_controller()
+    laws = builtin_local_laws()
+    if law not in laws:
+        named = ", ".join(f"\"{name}\" ({f.__module__}.{f.__name__})"
+                          for name, f in laws.items())
+        raise InputError(f"the built-in local law{' is' if len(laws) == 1 else 's are'} "
+                         f"{named}", key="[controller] local_law")
+    return laws[law]()
+
+
+#: What ``local_law`` accepts, for the registered keys.
+_LOCAL_LAW_HELP = ", ".join(f"\"{name}\": the {name}'s local controller"
+                            for name in builtin_local_laws())
 
 
 def _build_adaptive_samples(ctx: BuildContext) -> Strategy:
@@ -288,7 +300,7 @@ register(StrategyInfo(
           "L_J_factor": "initial safety factor of an estimated L_J (default 1)",
           "min_interval": "floor of the interval (default delta; 0: none)",
           "error_bound": "h_x of (4.24): \"sharp\" (default) or \"printed\" (twice as large)",
-          "local_law": "\"unicycle\": the unicycle's local controller",
+          "local_law": _LOCAL_LAW_HELP,
           "grid": "resolution of Algorithm 4.1's search (default 1e-3)",
           **{k: v for k, v in _NONLINEAR_OCP_KEYS.items() if k in ("substeps", "solver",
                                                                   "solver_options")}},
@@ -320,7 +332,11 @@ def _state_box(ctx: BuildContext) -> tuple[np.ndarray, np.ndarray]:
     return lo, hi
 
 
-def _build_variable_horizon(cls: type) -> Callable[[BuildContext], Strategy]:
+def _build_variable_horizon(cls: type[VariableHorizonMPC],
+                            rule: Callable[[BuildContext], dict[str, Any]]
+                            ) -> Callable[[BuildContext], Strategy]:
+    """The builder of Algorithm 5.1 or 5.2 (``cls``); ``rule`` reads the keys of its next-report
+    rule."""
     def build(ctx: BuildContext) -> Strategy:
         from ..errors import InfeasibleProblem
         from ..numerics.lipschitz import lipschitz_phi
@@ -342,13 +358,11 @@ def _build_variable_horizon(cls: type) -> Callable[[BuildContext], Strategy]:
             ctx.model, ctx.Q, ctx.R, T0=ctx.value("T0", positive_scalar, required=True),
             delta=ctx.value("delta", positive_scalar, required=True),
             constraints=ctx.constraints, terminal=terminal,
-            alpha=ctx.value("alpha", None, 0.8), L_phi=L_phi,
-            gamma=ctx.value("gamma", None, 0.5), period=ctx.value("period"),
+            alpha=ctx.value("alpha", None, 0.8), L_phi=L_phi, **rule(ctx),
             lambda_min=ctx.value("lambda_min"),
             local_mode=ctx.value("local_mode", None, "plant"), delta_l=ctx.value("delta_l"),
             local_law=_local_law(ctx),
             parametrization=ctx.value("parametrization", None, "linear"),
-            min_interval=ctx.value("min_interval"),
             ocp_options={"substeps": ctx.value("substeps", positive_int, 4),
                          "solver": ctx.value("solver", default="ipopt"),
                          "solver_options": ctx.value("solver_options", default={})},
@@ -371,7 +385,7 @@ _VARIABLE_HORIZON_KEYS = {
     "lambda_min": "lambda_min(Q^_P) of Lemma 5.1 (default computed)",
     "local_mode": "dual mode: \"plant\" (default) or \"network\"",
     "delta_l": "period of kappa over the network",
-    "local_law": "\"unicycle\": the unicycle's local controller",
+    "local_law": _LOCAL_LAW_HELP,
     "parametrization": "u* between OCP nodes: \"linear\" (default) or \"hold\"",
     **{k: v for k, v in _NONLINEAR_OCP_KEYS.items() if k in ("substeps", "solver",
                                                             "solver_options")},
@@ -383,7 +397,8 @@ register(StrategyInfo(
     summary="Algorithm 5.1: shrinking-horizon OCP (Problem 5.1); the plant checks (5.24)-(5.25) "
             "every delta_k* = gamma Delta_k^min and reports when they fail",
     keys={**_VARIABLE_HORIZON_KEYS, "gamma": "delta_k* = gamma Delta_k^min (default 0.5)"},
-    build=_build_variable_horizon(IntermittentEventMPC)))
+    build=_build_variable_horizon(IntermittentEventMPC,
+                                  lambda ctx: {"gamma": ctx.value("gamma", None, 0.5)})))
 register(StrategyInfo(
     name="variable-horizon", aliases=("alg5.2",),
     summary="Algorithm 5.2: shrinking-horizon OCP (Problem 5.1), next report at "
@@ -391,4 +406,6 @@ register(StrategyInfo(
     keys={**_VARIABLE_HORIZON_KEYS, "period": "a fixed interval in place of Delta_k^min: "
                                               "periodic Problem 5.1 (the baseline)",
           "min_interval": "floor of the interval (default delta; 0: none)"},
-    build=_build_variable_horizon(SelfTriggeredVariableHorizonMPC)))
+    build=_build_variable_horizon(SelfTriggeredVariableHorizonMPC,
+                                  lambda ctx: {"period": ctx.value("period"),
+                                               "min_interval": ctx.value("min_interval")})))

@@ -17,7 +17,7 @@ import importlib
 import importlib.util
 import math
 import tomllib
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Collection, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +46,8 @@ from ..errors import (
     stop_requested,
 )
 from ..loop.channel import Channel
-from ..loop.simulation import Result, simulate
+from ..loop.result import Result
+from ..loop.simulation import simulate
 from ..models import (
     ConstantDisturbance,
     Disturbance,
@@ -55,12 +56,10 @@ from ..models import (
     NonlinearModel,
     SinusoidDisturbance,
     UniformDisturbance,
-    cart_pendulum,
-    spring_mass_damper,
-    unicycle,
     worst_case_direction,
 )
 from ..models.constraints import Constraints
+from ..models.plants import BUILTIN_PLANTS
 from ..numerics.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
 from ..strategies import Strategy
 from . import registry
@@ -95,16 +94,70 @@ MAX_FILE_BYTES = 10 * 2**20
 EXAMPLES_DIR = Path(__file__).resolve().parent.parent / "examples"
 #: The prefixes of scenarios that are not file names: a shipped example, a thesis example.
 EXAMPLE_PREFIX, THESIS_PREFIX = "example:", "thesis:"
-PRESETS: dict[str, Callable[..., Any]] = {
-    "spring-mass-damper": spring_mass_damper,
-    "cart-pendulum": cart_pendulum,
-    "unicycle": unicycle,
+#: Where the parameters of the library live in a scenario file.  The key of an InputError
+#: raised by a strategy, the terminal ingredients or the lambda-contractive set names a Python
+#: parameter; this table gives its location, ``"[section] key"``, or ``"[section]"`` for a
+#: parameter whose entries are keys of that section (``constraints.du_max`` is
+#: ``[constraints] du_max``, ``constants.L_phi`` is ``[controller] L_phi``; the entries of
+#: ``ocp_options`` are ``[controller]`` keys too).  A parameter not listed, and every
+#: parameter that is a ``[controller]`` key of the strategy being built (the feedback gain K
+#: of Chapter 2), is the ``[controller]`` key of the same name; a dotted parameter not listed
+#: as a whole is located by its first part (``region.x_min`` is ``[controller] region.x_min``).
+PARAMETER_LOCATIONS: dict[str, str] = {
+    "Q": "[cost] Q", "R": "[cost] R",
+    "terminal": "[terminal]", "P": "[terminal] P", "K": "[terminal] K",
+    "epsilon": "[terminal] epsilon", "epsilon_f": "[terminal] epsilon_f",
+    "level": "[terminal] epsilon", "level_f": "[terminal] epsilon_f",
+    "verify": "[terminal] verify",
+    "constraints": "[constraints]", **{k: f"[constraints] {k}" for k in CONSTRAINT_KEYS},
+    "x0": "[simulation] x0",
+    "model": "[plant] kind", "model.is_input_affine": "[plant] input_affine",
+    "model.linearization": "[plant] dynamics", "A, B": "[plant] A, B",
+    "constants": "[controller]", "ocp_options": "[controller]",
+    "lam": "[controller] lambda", "method": "[controller] set_method",
 }
+
+
+def scenario_key(parameter: str | None, controller_keys: Collection[str] = ()) -> str:
+    """The location in a scenario file of a library parameter (:data:`PARAMETER_LOCATIONS`).
+
+    Parameters
+    ----------
+    parameter : str or None
+        The key of an InputError raised by the library (None: the ``[controller]`` table as a
+        whole).  A key that is already a location (``"[plant] kind"``) is returned as it is.
+    controller_keys : collection of str
+        The ``[controller]`` keys of the strategy being built; they take precedence over the
+        table.
+
+    Returns
+    -------
+    str
+        ``"[section] key"`` or ``"[section]"``.
+    """
+    if parameter is None:
+        return "[controller]"
+    if parameter.startswith("["):
+        return parameter
+    head, dot, rest = parameter.partition(".")
+    if parameter in controller_keys or head in controller_keys:
+        return f"[controller] {parameter}"
+    if parameter in PARAMETER_LOCATIONS:
+        return PARAMETER_LOCATIONS[parameter]
+    where = PARAMETER_LOCATIONS.get(head, f"[controller] {head}")
+    if not dot:
+        return where
+    return f"{where} {rest}" if where.endswith("]") else f"{where}.{rest}"
+
+
+def _relocated(exc: InputError, key: str) -> InputError:
+    return InputError(exc.message, key=key, source=exc.source)
 
 
 @contextmanager
 def section(name: str) -> Iterator[None]:
-    """Prefix keys of the InputErrors raised inside with ``[name]``."""
+    """Prefix keys of the InputErrors raised inside with ``[name]`` (for code that validates
+    the keys of that section itself)."""
     try:
         yield
     except InputError as exc:
@@ -113,7 +166,18 @@ def section(name: str) -> Iterator[None]:
             key = f"[{name}]"
         elif not key.startswith("["):
             key = f"[{name}] {key}"
-        raise InputError(exc.message, key=key, source=exc.source) from None
+        raise _relocated(exc, key) from None
+
+
+@contextmanager
+def parameters(controller_keys: Collection[str] = ()) -> Iterator[None]:
+    """Locate the keys of the InputErrors raised inside, which name library parameters, in the
+    scenario file (:func:`scenario_key`): for building strategies, terminal ingredients and
+    lambda-contractive sets."""
+    try:
+        yield
+    except InputError as exc:
+        raise _relocated(exc, scenario_key(exc.key, controller_keys)) from None
 
 
 def _check_keys(table: Any, allowed: tuple[str, ...], where: str) -> dict[str, Any]:
@@ -214,20 +278,20 @@ def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | Nonli
     _check_keys(plant, PLANT_KEYS, "[plant]")
     names = {k: plant[k] for k in ("state_names", "input_names") if k in plant}
     if "model" in plant:
-        preset = choice(plant["model"], "model", tuple(PRESETS))
+        preset = choice(plant["model"], "model", tuple(BUILTIN_PLANTS))
         params = plant.get("parameters", {})
         if not isinstance(params, dict):
             raise InputError("expected a table of the model's parameters", key="parameters")
         params = {k: finite_number(v, f"parameters.{k}") for k, v in params.items()}
         try:
-            model = PRESETS[preset](**params)
+            model = BUILTIN_PLANTS[preset].build(**params)
         except TypeError as exc:
             raise InputError(f"{exc}", key="parameters") from None
         except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
             raise InputError(f"the model cannot be built from these parameters: {exc}",
                              key="parameters") from None
         kind = plant.get("kind")
-        expect = "nonlinear" if preset == "unicycle" else "linear"
+        expect = "linear" if model.is_linear else "nonlinear"
         if kind is not None and kind != expect:
             raise InputError(f"model {preset!r} is {expect}, but kind = {kind!r}", key="kind")
         return model
@@ -368,7 +432,7 @@ class BuildContext:
     def discrete_terminal(self, delta: float) -> TerminalIngredients:
         """Assumption 3.1 ingredients for the hold delta (Chapter 3 convention)."""
         t = self.terminal
-        with section("terminal"):
+        with parameters():
             if "epsilon_f" in t:
                 raise InputError("is not used by the Chapter 3 strategies", key="epsilon_f")
             if not isinstance(self.model, LinearModel):
@@ -397,7 +461,7 @@ class BuildContext:
             v = positive_scalar(t[key], key)
             return v * v if sq else v
 
-        with section("terminal"):
+        with parameters():
             if "verify" in t:
                 raise InputError("is defined for the Chapter 3 terminal check only",
                                  key="verify")
@@ -424,8 +488,29 @@ class BuildContext:
 # disturbance and channels
 
 
-def build_disturbance(table: dict[str, Any], n: int, strategy: Strategy) -> Disturbance | None:
-    """The ``[disturbance]`` table as a Disturbance (None when absent or kind = "none")."""
+def build_disturbance(table: dict[str, Any], model: LinearModel | NonlinearModel,
+                      terminal: TerminalIngredients | None,
+                      auto_bound: Callable[[str], float | None], owner: str
+                      ) -> Disturbance | None:
+    """The ``[disturbance]`` table as a Disturbance (None when absent or kind = "none").
+
+    Parameters
+    ----------
+    table : dict
+        The ``[disturbance]`` table.
+    model : LinearModel or NonlinearModel
+        The controller's model: its size, and its linearisation (A_f, B_f) for the default
+        worst-case direction of A_f + B_f K.
+    terminal : TerminalIngredients or None
+        The controller's terminal ingredients: P of ``norm = "P"`` and the gain K of the
+        default direction.
+    auto_bound : callable
+        ``auto_bound(norm)``: the bound of ``bound = "auto"`` (None when the strategy defines
+        none), :meth:`Strategy.disturbance_bound`.
+    owner : str
+        The strategy's name, for the message when it defines no bound.
+    """
+    n = model.n
     _check_keys(table, DISTURBANCE_KEYS, "[disturbance]")
     if not table:
         return None
@@ -437,18 +522,16 @@ def build_disturbance(table: dict[str, Any], n: int, strategy: Strategy) -> Dist
     if isinstance(raw_norm, int) and not isinstance(raw_norm, bool):
         raw_norm = str(raw_norm)            # norm = 2 means "2"
     norm = choice(raw_norm, "norm", ("2", "inf", "P"))
-    terminal = getattr(strategy, "terminal", None)
     P = terminal.P if (norm == "P" and terminal is not None) else None
     if "bound" not in table:
         raise InputError("is required (a number, or \"auto\")", key="bound")
     bound = table["bound"]
     if bound == "auto":
-        auto = getattr(strategy, "disturbance_bound", None)
-        if auto is None:
+        bound = auto_bound(norm)
+        if bound is None:
             raise InputError("\"auto\" is the largest bound the theory of Chapter 5 allows; "
-                             f"strategy {strategy.name!r} defines none, give a number",
+                             f"strategy {owner!r} defines none, give a number",
                              key="bound")
-        bound = auto(norm)
     bound = positive_scalar(bound, "bound", allow_zero=True)
     step = positive_scalar(table.get("step", 0.01), "step")
     if kind == "uniform":
@@ -459,11 +542,11 @@ def build_disturbance(table: dict[str, Any], n: int, strategy: Strategy) -> Dist
     if "direction" in table:
         direction = as_vector(table["direction"], "direction", n)
     else:
-        K = getattr(terminal, "K", None)
+        K = None if terminal is None else terminal.K
         if K is None:
             raise InputError(f"a {kind} disturbance needs a direction here (the default worst "
                              "case uses the local gain K)", key="direction")
-        Af, Bf = strategy.model.linearization()
+        Af, Bf = model.linearization()
         direction = worst_case_direction(Af + Bf @ K, norm, P)
     if kind == "constant":
         return ConstantDisturbance(n, bound, direction, norm, P=P)
@@ -560,10 +643,11 @@ class Scenario:
         except InitialInfeasible as exc:
             key, advice = strategy.infeasible_start_hint()
             raise InputError(f"the first decision is infeasible at x0 ({exc}); {advice}",
-                             key=key, source=self.source) from None
+                             key=scenario_key(key), source=self.source) from None
         except InitialDecisionFailed as exc:
             cause = exc.cause
             key, advice = strategy.infeasible_start_hint()
+            key = scenario_key(key)
             if "solver_options" in self.data.get("controller", {}):
                 advice += "; or check [controller] solver_options"
             raise InputError(f"the first decision failed at x0 ({type(cause).__name__}: "
@@ -758,7 +842,7 @@ def contractive_set_of(path: str | Path, lam: float | None = None, *,
         Hx, hx = constraints.state_polytope()
         if hx.size == 0:
             raise InputError("a compact state constraint set X is needed", key="[constraints] X")
-        with _numerics("[controller]"):
+        with parameters(), _numerics("[controller]"):
             A, B = zoh(model.A, model.B, opts["delta"])
             cs = lambda_contractive_set(A, B, Polytope(Hx, hx),
                                         Polytope(*constraints.input_polytope()), opts["lam"],
@@ -849,10 +933,11 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
                        controller=controller, terminal=terminal, disturbance=disturbance_table,
                        delay_bound=uplink.delay_max + downlink.delay_max, progress=progress,
                        x0=x0)
-    with section("controller"), _numerics("[controller]"):
+    with parameters(info.keys), _numerics("[controller]"):
         strategy = info.build(ctx)
     with section("disturbance"), _numerics("[disturbance]"):
-        disturbance = build_disturbance(disturbance_table, n, strategy)
+        disturbance = build_disturbance(disturbance_table, strategy.model, strategy.terminal,
+                                        strategy.disturbance_bound, strategy.name)
     return Scenario(name=name, source=source, model=model, strategy=strategy, x0=x0,
                     duration=duration, disturbance=disturbance, uplink=uplink,
                     downlink=downlink, timeout=timeout, convergence_radius=radius,

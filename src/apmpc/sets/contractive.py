@@ -161,7 +161,7 @@ def admissible_contractive_set(A: ArrayLike, B: ArrayLike, K: ArrayLike, X: Poly
     Acl = (A + np.asarray(B, float) @ K) / lam
     if np.max(np.abs(np.linalg.eigvals(Acl))) >= 1.0:
         raise InputError(f"(A + B K) / lambda is not Schur stable for lambda = {lam:g}; no "
-                         "finitely determined seed", key="[controller] lambda")
+                         "finitely determined seed", key="lam")
     Hc = np.vstack([X.H, U.H @ K])
     hc = np.concatenate([X.h, U.h])
     S = Polytope(Hc, hc).minimal()
@@ -175,7 +175,7 @@ def admissible_contractive_set(A: ArrayLike, B: ArrayLike, K: ArrayLike, X: Poly
             return S
         S = Polytope(np.vstack([S.H, new[grow]]), np.concatenate([S.h, hc[grow]])).minimal()
     raise InputError(f"the lambda-contractive admissible set is not determined within "
-                     f"{max_steps} steps", key="[controller] lambda")
+                     f"{max_steps} steps", key="lam")
 
 
 def _support(P: Polytope, a: np.ndarray) -> float:
@@ -253,17 +253,16 @@ def lambda_contractive_set(A: ArrayLike, B: ArrayLike, X: Polytope, U: Polytope,
     A = np.atleast_2d(np.asarray(A, float))
     B = np.atleast_2d(np.asarray(B, float))
     if not 0.0 <= lam <= 1.0:
-        raise InputError(f"lambda must lie in [0, 1], got {lam:g}", key="[controller] lambda")
+        raise InputError(f"lambda must lie in [0, 1], got {lam:g}", key="lam")
     for P, name in ((X, "X"), (U, "U")):
         if not P.is_bounded():
             raise InputError(f"{name} must be bounded (a compact polytope) for the "
-                             "lambda-contractive set", key=f"[constraints] {name}")
+                             "lambda-contractive set", key=name)
         if not P.contains_origin_in_interior():
-            raise InputError(f"{name} must contain the origin in its interior",
-                             key=f"[constraints] {name}")
+            raise InputError(f"{name} must contain the origin in its interior", key=name)
     if method not in ("outside-in", "inside-out"):
         raise InputError(f"expected 'outside-in' or 'inside-out', got {method!r}",
-                         key="[controller] set_method")
+                         key="method")
     key = _cache_key(A, B, X, U, lam, max_iterations, max_facets,
                      lambda_tol if method == "outside-in" else -1.0)
     if method == "inside-out":
@@ -300,8 +299,7 @@ def lambda_contractive_set(A: ArrayLike, B: ArrayLike, X: Polytope, U: Polytope,
         nxt = lifted.project(list(range(n)))
         if nxt.is_empty() or nxt.chebyshev()[1] <= 1e-9 * max(1.0, float(np.max(X.h))):
             raise InputError(f"the lambda-contractive set is empty (it has no interior) for "
-                             f"lambda = {lam:g}: iterate {j} of (3.31)",
-                             key="[controller] lambda")
+                             f"lambda = {lam:g}: iterate {j} of (3.31)", key="lam")
         nxt = nxt.minimal()
         if progress is not None:
             progress(j, nxt.n_facets)
@@ -326,7 +324,7 @@ def lambda_contractive_set(A: ArrayLike, B: ArrayLike, X: Polytope, U: Polytope,
     if not lam_bar < 1.0 and not (converged and lam_bar <= lam + 1e-7):
         raise InputError(f"no lambda-contractive set found for lambda = {lam:g}: after {j} "
                          f"iterations the set is only {lam_bar:.4g}-contractive (raise the "
-                         "iteration budget or lambda)", key="[controller] lambda")
+                         "iteration budget or lambda)", key="lam")
     out = ContractiveSet(omega, lam, lam_bar, delta, j, converged,
                          time.perf_counter() - t0, False)
     if cache:

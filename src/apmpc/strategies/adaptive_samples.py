@@ -151,37 +151,36 @@ class AdaptiveSamples(DualModeStrategy):
         super().__init__()
         if not model.is_input_affine:
             raise InputError("Algorithm 4.2 needs an input-affine plant x' = f(x) + g(x) u "
-                             "(4.1)", key="[plant] input_affine")
+                             "(4.1)", key="model.is_input_affine")
         self.model = model
-        self.Q = symmetric_psd(Q, "[cost] Q", model.n, definite=False)
-        self.R = symmetric_psd(R, "[cost] R", model.m, definite=True)
-        self.horizon = positive_scalar(horizon, "[controller] horizon")
-        self.delta = positive_scalar(delta, "[controller] delta")
+        self.Q = symmetric_psd(Q, "Q", model.n, definite=False)
+        self.R = symmetric_psd(R, "R", model.m, definite=True)
+        self.horizon = positive_scalar(horizon, "horizon")
+        self.delta = positive_scalar(delta, "delta")
         self.constraints = constraints = self.own_constraints(model, constraints)
         if constraints.du_max is None:
             raise InputError("Algorithm 4.2 needs the slope bound K_u of (4.7)",
-                             key="[constraints] du_max")
+                             key="constraints.du_max")
         self.K_u = constraints.du_max
         terminal = terminal.with_phi_f()
         self.terminal = terminal
         self.dual = DualMode(terminal, local_mode,
                              delta_l if delta_l is not None else self.delta, local_law)
-        self.N = positive_int(N, "[controller] N")
-        self.sigma = in_interval(sigma, "[controller] sigma", 0.0, 1.0, closed="()")
-        self.tau_d = positive_scalar(tau_d, "[controller] tau_d", allow_zero=True)
+        self.N = positive_int(N, "N")
+        self.sigma = in_interval(sigma, "sigma", 0.0, 1.0, closed="()")
+        self.tau_d = positive_scalar(tau_d, "tau_d", allow_zero=True)
         if self.tau_d >= self.horizon:
-            raise InputError("(4.35) needs tau_d < T_p", key="[controller] tau_d")
-        self.w_max = positive_scalar(w_max, "[controller] w_max", allow_zero=True)
+            raise InputError("(4.35) needs tau_d < T_p", key="tau_d")
+        self.w_max = positive_scalar(w_max, "w_max", allow_zero=True)
         self.adaptive_K_u = bool(adaptive_K_u)
-        self.grid = positive_scalar(grid, "[controller] grid")
+        self.grid = positive_scalar(grid, "grid")
         self.min_interval = (self.delta if min_interval is None else
-                             positive_scalar(min_interval, "[controller] min_interval",
-                                             allow_zero=True))
+                             positive_scalar(min_interval, "min_interval", allow_zero=True))
         if self.min_interval >= self.horizon - self.tau_d:
             raise InputError(f"expected a floor below T_p - tau_d = "
-                             f"{self.horizon - self.tau_d:g}", key="[controller] min_interval")
-        self.error_bound = choice(error_bound, "[controller] error_bound", tuple(ERROR_BOUNDS))
-        self.factor = SafetyFactor(positive_scalar(L_J_factor, "[controller] L_J_factor"))
+                             f"{self.horizon - self.tau_d:g}", key="min_interval")
+        self.error_bound = choice(error_bound, "error_bound", tuple(ERROR_BOUNDS))
+        self.factor = SafetyFactor(positive_scalar(L_J_factor, "L_J_factor"))
         self.lipschitz, self.L_J_method = self._check_constants(constants)
         self.base_interval = self.delta
         intervals = round(self.horizon / self.delta)
@@ -212,18 +211,18 @@ class AdaptiveSamples(DualModeStrategy):
         out: dict[str, float] = {}
         L_J = c.get("L_J", "local")
         L_J = "local" if L_J is None else L_J
-        method = (choice(L_J, "[controller] L_J", L_J_METHODS) if isinstance(L_J, str)
+        method = (choice(L_J, "constants.L_J", L_J_METHODS) if isinstance(L_J, str)
                   else "given")
         needed = ("L_phi", "L_G", "L_F", "L_Vf") if method == "sound" else ("L_phi", "L_G")
         for key in ("L_phi", "L_G", "L_F", "L_Vf"):
             if key not in c or c[key] is None:
                 if key in needed:
-                    raise InputError("is required (a sound bound, see apmpc.lipschitz)",
-                                     key=f"[controller] {key}")
+                    raise InputError("is required (a sound bound, see apmpc.numerics.lipschitz)",
+                                     key=f"constants.{key}")
                 continue
-            out[key] = positive_scalar(c[key], f"[controller] {key}", allow_zero=True)
+            out[key] = positive_scalar(c[key], f"constants.{key}", allow_zero=True)
         if method == "given":
-            out["L_J"] = positive_scalar(L_J, "[controller] L_J")
+            out["L_J"] = positive_scalar(L_J, "constants.L_J")
         elif method == "sound":
             out["L_J"] = lipschitz_value_function(out["L_F"], out["L_Vf"], out["L_phi"],
                                                   self.horizon)
@@ -262,11 +261,13 @@ class AdaptiveSamples(DualModeStrategy):
         that decision), for inspection and plots of the prediction."""
         return None if self._previous is None else self._previous[1]
 
-    def _predicted(self, x: Array) -> Array:
-        """x(t_k + tau_d) under the sample the plant keeps holding (Remark 4.4)."""
+    def _predicted(self, x: Array, held: Array | None = None) -> Array:
+        """x(t_k + tau_d) under the sample ``held`` (Remark 4.4); by default the last sample
+        sent, which the plant keeps holding (zero before the first decision)."""
         if self._predict is None:
             return x
-        held = self._last_u if self._last_u is not None else np.zeros(self.model.m)
+        if held is None:
+            held = self.last_input if self.last_input is not None else np.zeros(self.model.m)
         return np.asarray(self._predict(x0=x, p=held)["xf"], float).ravel()
 
     def _solve(self, x: Array, start: float) -> OCPSolution:
@@ -291,11 +292,14 @@ class AdaptiveSamples(DualModeStrategy):
                            "decrease_check")
         return rec
 
-    def _verify_in_phi(self, t: float, x: Array) -> dict[str, Any] | None:
+    def _verify_in_phi(self, t: float, x: Array, local: ControlPacket
+                       ) -> dict[str, Any] | None:
         """The check of the last MPC decision at the report that entered Phi: one more solve
-        of Problem 4.1 (its failure leaves the dual mode untouched and the check open)."""
+        of Problem 4.1 (its failure leaves the dual mode untouched and the check open), from
+        x(t_k + tau_d) predicted under the input of the dual-mode packet ``local`` when it
+        holds one (kappa(x(t_k)) over the network), else under the last sample sent."""
         try:
-            sol = self._solve(self._predicted(x), t + self.tau_d)
+            sol = self._solve(self._predicted(x, local.schedule.last_input()), t + self.tau_d)
         except (SolverFailure, InfeasibleProblem) as exc:
             self.check.reset()
             return {"holds": None, "reason": f"J* at the entry into Phi not available: {exc}"}
@@ -350,7 +354,7 @@ class AdaptiveSamples(DualModeStrategy):
         local = self.local_packet(t, x)
         if local is not None:
             if self.check.pending:        # close the check of the decision that led here
-                local.certificate["decrease_check"] = self._verify_in_phi(t, x)
+                local.certificate["decrease_check"] = self._verify_in_phi(t, x, local)
             return local
         start = t + self.tau_d
         x = self._predicted(x)
@@ -368,7 +372,6 @@ class AdaptiveSamples(DualModeStrategy):
         self.check.expect(t, sol.cost, integral, start + total)
         starts = np.concatenate([[0.0], np.cumsum(iv.deltas)[:-1]])
         samples = sol.input_at(starts)
-        self._last_u = samples[-1]
         cert: dict[str, Any] = {
             "cost": sol.cost, "intervals": iv.deltas, "error_bound": iv.error_bound,
             "rhs": iv.rhs, "taus": iv.taus, "K_u": K_u, "capped": iv.capped,

@@ -43,10 +43,10 @@ class DualMode:
                  local_law: Any = None):
         if terminal.K is None and local_law is None:
             raise InputError("the dual mode needs a local controller: a gain K or a local law",
-                             key="[terminal] K")
+                             key="terminal.K")
         self.terminal = terminal
-        self.local_mode = choice(local_mode, "[controller] local_mode", ("plant", "network"))
-        self.delta_l = positive_scalar(delta_l, "[controller] delta_l")
+        self.local_mode = choice(local_mode, "local_mode", ("plant", "network"))
+        self.delta_l = positive_scalar(delta_l, "delta_l")
         self.local_law = local_law
 
     def contains(self, x: Array) -> bool:
@@ -68,20 +68,19 @@ class DualMode:
             return LocalFeedback(None, period=self.delta_l, law=LAW_NAME)
         return LocalFeedback(self.terminal.K, period=self.delta_l)
 
-    def packet(self, t: float, x: Array) -> tuple[ControlPacket, Array | None]:
-        """The dual-mode packet at x(t_k) in Phi, and the input it holds (None for plant-side
-        feedback)."""
+    def packet(self, t: float, x: Array) -> ControlPacket:
+        """The dual-mode packet at x(t_k) in Phi."""
         cert = {"local": True, "V_f": float(self.terminal.value(x))}
         if self.local_mode == "plant":
             law = LAW_NAME if self.local_law is not None else None
             sched = LocalFeedback(self.terminal.K if law is None else None, None, math.inf,
                                   law=law)
             return ControlPacket(t=t, schedule=sched, next_report=NoReport(), fallback=sched,
-                                 mode="local", certificate=cert), None
+                                 mode="local", certificate=cert)
         u = self.kappa(x)
         return ControlPacket(t=t, schedule=SampleAndHold(u[None, :], [self.delta_l]),
                              next_report=ReportAt(t + self.delta_l), fallback=self.fallback(),
-                             mode="local", certificate=cert), u
+                             mode="local", certificate=cert)
 
     def settings(self) -> dict[str, Any]:
         return {"local_mode": self.local_mode, "delta_l": self.delta_l,
@@ -104,7 +103,4 @@ class DualModeStrategy(Strategy):
         """The dual mode's packet when x is in Phi (None outside)."""
         if not self.dual.contains(x):
             return None
-        packet, u = self.dual.packet(t, x)
-        if u is not None:
-            self._last_u = u
-        return packet
+        return self.dual.packet(t, x)

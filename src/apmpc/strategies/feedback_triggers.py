@@ -55,30 +55,30 @@ class _FeedbackTrigger(Strategy):
         super().__init__()
         if not isinstance(model, LinearModel):
             raise InputError(f"the {self.name} strategy is defined for a linear plant (2.1)",
-                             key="[plant] kind")
+                             key="model")
         self.model = model
-        self.Q = symmetric_psd(Q, "[cost] Q", model.n, definite=False)
-        self.R = symmetric_psd(R, "[cost] R", model.m, definite=True)
+        self.Q = symmetric_psd(Q, "Q", model.n, definite=False)
+        self.R = symmetric_psd(R, "R", model.m, definite=True)
         self.K = lqr(model.A, model.B, self.Q, self.R)[0] if K is None else np.atleast_2d(
             np.asarray(K, float))
         if self.K.shape != (model.m, model.n):
-            raise InputError(f"expected shape {model.m}x{model.n}", key="[controller] K")
-        self.Q_V = np.eye(model.n) if Q_V is None else symmetric_psd(Q_V, "[controller] Q_V",
-                                                                       model.n, definite=True)
+            raise InputError(f"expected shape {model.m}x{model.n}", key="K")
+        self.Q_V = np.eye(model.n) if Q_V is None else symmetric_psd(Q_V, "Q_V", model.n,
+                                                                       definite=True)
         self.P = lyap(model.A + model.B @ self.K, self.Q_V)
         self.sigma_max = sigma_bound(model.A, model.B, self.K, self.P, self.Q_V)
         if sigma is None:
             self.sigma = 0.9 * self.sigma_max
         else:
-            self.sigma = in_interval(sigma, "[controller] sigma", 0.0, 1.0, closed="()")
+            self.sigma = in_interval(sigma, "sigma", 0.0, 1.0, closed="()")
             if self.sigma >= self.sigma_max:
                 raise InputError(f"sigma = {self.sigma:g} does not guarantee that V decreases: "
                                  f"it must be below sigma_max = {self.sigma_max:.4g} for this "
-                                 "K and P", key="[controller] sigma")
-        self.check_period = positive_scalar(check_period, "[controller] check_period")
-        self.max_interval = positive_scalar(max_interval, "[controller] max_interval")
+                                 "K and P", key="sigma")
+        self.check_period = positive_scalar(check_period, "check_period")
+        self.max_interval = positive_scalar(max_interval, "max_interval")
         self.base_interval = self.check_period
-        self.constraints = None
+        self.constraints = self.own_constraints(model, None)     # none: (2.1) is unconstrained
 
     def lyapunov(self, x: ArrayLike) -> Array:
         """V(x) = x'Px for one state or many."""
@@ -118,7 +118,6 @@ class EventTriggeredFeedback(_FeedbackTrigger):
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
         u = self.K @ x
-        self._last_u = u
         rule = RelativeErrorRule(x, self.sigma, self.check_period, self.max_interval)
         return ControlPacket(t=t, schedule=SampleAndHold(u[None, :], [self.max_interval]),
                              next_report=rule, certificate={"V": float(self.lyapunov(x)),
@@ -135,8 +134,7 @@ class SelfTriggeredFeedback(_FeedbackTrigger):
     def __init__(self, *args: Any, min_interval: float | None = None, **kwargs: Any):
         super().__init__(*args, **kwargs)
         self.min_interval = (self.check_period if min_interval is None else
-                             positive_scalar(min_interval, "[controller] min_interval",
-                                             allow_zero=True))
+                             positive_scalar(min_interval, "min_interval", allow_zero=True))
         steps = math.ceil(self.max_interval / self.check_period)
         self._grid = np.minimum(np.arange(1, steps + 1) * self.check_period, self.max_interval)
         n = self.model.n
@@ -173,7 +171,6 @@ class SelfTriggeredFeedback(_FeedbackTrigger):
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
         u = self.K @ x
-        self._last_u = u
         gamma, floor = self.apply_floor(t, self.interval(x))
         cert: dict[str, Any] = {"V": float(self.lyapunov(x)), "interval": gamma}
         if floor is not None:

@@ -93,25 +93,23 @@ class MultipleDiscretizations(LinearMPCBase):
                  w_max: float = 0.0, L_v: float | None = None):
         super().__init__(model, Q, R, horizon=horizon, delta=delta, constraints=constraints,
                          terminal=terminal)
-        self.beta = positive_scalar(beta, "[controller] beta", allow_zero=True)
-        self.gamma = in_interval(gamma, "[controller] gamma", 0.0, 1.0, closed="(]")
-        self.selection = choice(selection, "[controller] selection", ("bisection", "scan"))
-        self.tau_d = positive_scalar(tau_d, "[controller] tau_d", allow_zero=True)
+        self.beta = positive_scalar(beta, "beta", allow_zero=True)
+        self.gamma = in_interval(gamma, "gamma", 0.0, 1.0, closed="(]")
+        self.selection = choice(selection, "selection", ("bisection", "scan"))
+        self.tau_d = positive_scalar(tau_d, "tau_d", allow_zero=True)
         self.d = math.ceil(self.tau_d / self.delta - 1e-9)
-        M = positive_int(M, "[controller] M")
+        M = positive_int(M, "M")
         largest = self.N_p - 1 - self.d
         if largest < 1:
             raise InputError(f"no pattern satisfies i < (T_p - tau_d)/delta = "
                              f"{(self.horizon - self.tau_d) / self.delta:g} (Remark 3.2); "
-                             "lengthen the horizon or shorten the delay bound",
-                             key="[controller] tau_d")
+                             "lengthen the horizon or shorten the delay bound", key="tau_d")
         if largest < M:
             raise InputError(f"M = {M} patterns do not fit the horizon: i + ceil(tau_d/delta) "
-                             f"< N_p = {self.N_p} allows M <= {largest}", key="[controller] M")
+                             f"< N_p = {self.N_p} allows M <= {largest}", key="M")
         self.M = M
-        self.w_max = positive_scalar(w_max, "[controller] w_max", allow_zero=True)
-        self.L_v = None if L_v is None else positive_scalar(L_v, "[controller] L_v",
-                                                            allow_zero=True)
+        self.w_max = positive_scalar(w_max, "w_max", allow_zero=True)
+        self.L_v = None if L_v is None else positive_scalar(L_v, "L_v", allow_zero=True)
         self._growth = {i: self._deviation_gain((i + self.d) * self.delta)
                         for i in range(1, M + 1)} if self.w_max > 0 else {}
         self._A_d, self._B_d = zoh(model.A, model.B, self.d * self.delta)
@@ -133,7 +131,7 @@ class MultipleDiscretizations(LinearMPCBase):
         return self.problem.qp(i + self.d)
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
-        u_held = self._last_u if self._last_u is not None else np.zeros(self.model.m)
+        u_held = self.last_input if self.last_input is not None else np.zeros(self.model.m)
         x_start = self._A_d @ x + self._B_d @ u_held if self.d else np.asarray(x, float)
         start = t + self.d * self.delta
         sols: dict[int, QPSolution | None] = {}
@@ -187,7 +185,6 @@ class MultipleDiscretizations(LinearMPCBase):
         sol = solve(i_k)
         assert sol is not None
         u = sol.u0
-        self._last_u = u
         F = self.problem.stage_cost(x_start, u, i_k + self.d)
         t_next = start + i_k * self.delta
         self._previous = (t_next, sol.cost, F, i_k)

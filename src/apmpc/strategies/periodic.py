@@ -25,7 +25,7 @@ from ..ocp import SampledDataProblem
 from ..ocp.nonlinear import ContinuousOCP, OCPSolution
 
 
-def horizon_steps(horizon: float, delta: float, key: str = "[controller] horizon") -> int:
+def horizon_steps(horizon: float, delta: float, key: str = "horizon") -> int:
     """N_p = T_p / delta, which must be a whole number."""
     ratio = horizon / delta
     N_p = round(ratio)
@@ -44,12 +44,12 @@ class LinearMPCBase(Strategy):
                  terminal: TerminalIngredients | None = None):
         super().__init__()
         if not isinstance(model, LinearModel):
-            raise InputError(f"the {self.name} strategy needs a linear plant", key="[plant] kind")
+            raise InputError(f"the {self.name} strategy needs a linear plant", key="model")
         self.model = model
-        self.Q = symmetric_psd(Q, "[cost] Q", model.n, definite=False)
-        self.R = symmetric_psd(R, "[cost] R", model.m, definite=True)
-        self.delta = positive_scalar(delta, "[controller] delta")
-        self.horizon = positive_scalar(horizon, "[controller] horizon")
+        self.Q = symmetric_psd(Q, "Q", model.n, definite=False)
+        self.R = symmetric_psd(R, "R", model.m, definite=True)
+        self.delta = positive_scalar(delta, "delta")
+        self.horizon = positive_scalar(horizon, "horizon")
         self.N_p = horizon_steps(self.horizon, self.delta)
         self.base_interval = self.delta
         self.constraints = self.own_constraints(model, constraints)
@@ -92,7 +92,6 @@ class PeriodicLinearMPC(LinearMPCBase):
         with self.solves.timed():
             sol = qp.solve(x)
         u0 = sol.u0
-        self._last_u = u0
         cert = {"pattern": 1, "cost": sol.cost, "stage_cost": self.problem.stage_cost(x, u0, 1),
                 "terminal_value": sol.terminal_value, "terminal_active": sol.terminal_active}
         return hold_packet(t, u0, self.delta, fallback=self.fallback(), certificate=cert)
@@ -137,23 +136,22 @@ class PeriodicNonlinearMPC(Strategy):
                  solver: str = "ipopt", solver_options: dict[str, Any] | None = None):
         super().__init__()
         self.model = model
-        self.Q = symmetric_psd(Q, "[cost] Q", model.n, definite=False)
-        self.R = symmetric_psd(R, "[cost] R", model.m, definite=True)
-        self.delta = positive_scalar(delta, "[controller] delta")
-        self.horizon = positive_scalar(horizon, "[controller] horizon")
+        self.Q = symmetric_psd(Q, "Q", model.n, definite=False)
+        self.R = symmetric_psd(R, "R", model.m, definite=True)
+        self.delta = positive_scalar(delta, "delta")
+        self.horizon = positive_scalar(horizon, "horizon")
         self.base_interval = self.delta
         self.constraints = self.own_constraints(model, constraints)
-        self.apply = choice(apply, "[controller] apply", ("hold", "trajectory"))
+        self.apply = choice(apply, "apply", ("hold", "trajectory"))
         if terminal is None:
             terminal = continuous_terminal(model, self.Q, self.R, self.constraints, decrease=1.0,
                                            convention="x'Px <= epsilon")
         self.terminal = terminal
         self.intervals = (horizon_steps(self.horizon, self.delta) if intervals is None
-                          else positive_int(intervals, "[controller] intervals"))
+                          else positive_int(intervals, "intervals"))
         if parametrization is None:
             parametrization = "linear" if self.constraints.du_max is not None else "hold"
-        self.parametrization = choice(parametrization, "[controller] parametrization",
-                                      ("hold", "linear"))
+        self.parametrization = choice(parametrization, "parametrization", ("hold", "linear"))
         level = terminal.level_f if terminal.level_f is not None else terminal.level
         self.ocp = ContinuousOCP(model, self.Q, self.R, terminal.P, horizon=self.horizon,
                                  intervals=self.intervals, constraints=self.constraints,
@@ -174,10 +172,9 @@ class PeriodicNonlinearMPC(Strategy):
         self._previous = (t, sol)
         cert = {"cost": sol.cost, "status": sol.status, "iterations": sol.iterations,
                 "terminal_value": float(self.terminal.value(sol.x[-1]))}
-        u0 = sol.input_at(0.0)
-        self._last_u = u0
         if self.apply == "hold":
-            return hold_packet(t, u0, self.delta, fallback=self.fallback(), certificate=cert)
+            return hold_packet(t, sol.input_at(0.0), self.delta, fallback=self.fallback(),
+                               certificate=cert)
         values = sol.u if sol.parametrization == "linear" else np.vstack([sol.u, sol.u[-1:]])
         schedule = GridTrajectory(sol.nodes, values, sol.parametrization)
         return ControlPacket(t=t, schedule=schedule, next_report=ReportAt(t + self.delta),

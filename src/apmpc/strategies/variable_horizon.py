@@ -31,6 +31,7 @@ time to reach Phi by T_0*/alpha for ||w||_{P_f} <= min(w^_max, w~_max).
 from __future__ import annotations
 
 import math
+from abc import abstractmethod
 from dataclasses import dataclass
 from typing import Any
 
@@ -61,9 +62,10 @@ class _Decision:
 
 
 class VariableHorizonMPC(DualModeStrategy):
-    """Problem 5.1 with Algorithm 5.1 (``trigger = "event"``) or 5.2 (``"self"``).
-
-    Use :class:`IntermittentEventMPC` or :class:`SelfTriggeredVariableHorizonMPC`.
+    """What Algorithms 5.1 and 5.2 share: Problem 5.1 with the shrinking horizon, T_k*,
+    Delta_k^min (5.22) and the constants of Theorem 5.2.  The algorithms differ only in the
+    rule for the next report (:meth:`_next_report`): use :class:`IntermittentEventMPC`
+    (Algorithm 5.1) or :class:`SelfTriggeredVariableHorizonMPC` (Algorithm 5.2).
 
     Parameters
     ----------
@@ -85,12 +87,6 @@ class VariableHorizonMPC(DualModeStrategy):
         Horizon shrinking factor, 0 < alpha < 1.
     L_phi : float
         Lipschitz constant of phi in the P_f-norm (5.8).
-    gamma : float
-        delta_k* = gamma Delta_k^min (Algorithm 5.1), 0 < gamma <= 1.
-    period : float, optional
-        Algorithm 5.2 only: a fixed interval in place of Delta_k^min in (5.27),
-        t_{k+1} = t_k + min(period, T_k*): Problem 5.1 solved periodically (the thesis's
-        periodic baselines of Chapter 5; feasibility is then not guaranteed by Theorem 5.1).
     lambda_min : float, optional
         lambda_min(Q^_P), computed from Q, R, K and P_f when not given.
     local_mode, delta_l, local_law
@@ -99,56 +95,39 @@ class VariableHorizonMPC(DualModeStrategy):
         The OCP's input between grid points; the plant applies exactly that trajectory.
     ocp_options : dict
         Passed to :class:`ContinuousOCP` (substeps, solver, solver_options).
-    min_interval : float, optional
-        Algorithm 5.2 only: the floor of t_{k+1} - t_k (default ``delta``; 0: none).
     provenance : dict, optional
         How the constants were obtained (L_phi given, or bounded over a region), recorded
         under ``constants()["how"]``.
     """
 
-    trigger = "self"
-
     def __init__(self, model: LinearModel | NonlinearModel, Q: ArrayLike, R: ArrayLike, *,
                  T0: float, delta: float, constraints: Constraints,
-                 terminal: TerminalIngredients, alpha: float, L_phi: float, gamma: float = 0.5,
-                 period: float | None = None, lambda_min: float | None = None,
-                 local_mode: str = "plant", delta_l: float | None = None, local_law: Any = None,
+                 terminal: TerminalIngredients, alpha: float, L_phi: float,
+                 lambda_min: float | None = None, local_mode: str = "plant",
+                 delta_l: float | None = None, local_law: Any = None,
                  parametrization: str = "linear", ocp_options: dict[str, Any] | None = None,
-                 min_interval: float | None = None, provenance: dict[str, Any] | None = None):
+                 provenance: dict[str, Any] | None = None):
         super().__init__()
         self.model = model
-        self.Q = symmetric_psd(Q, "[cost] Q", model.n, definite=True)
-        self.R = symmetric_psd(R, "[cost] R", model.m, definite=True)
-        self.T0 = positive_scalar(T0, "[controller] T0")
-        self.delta = positive_scalar(delta, "[controller] delta")
+        self.Q = symmetric_psd(Q, "Q", model.n, definite=True)
+        self.R = symmetric_psd(R, "R", model.m, definite=True)
+        self.T0 = positive_scalar(T0, "T0")
+        self.delta = positive_scalar(delta, "delta")
         if self.delta > self.T0:
-            raise InputError("must not exceed T0", key="[controller] delta")
+            raise InputError("must not exceed T0", key="delta")
         self.base_interval = self.delta
         self.provenance = dict(provenance or {"L_phi": "given"})
-        if min_interval is not None and self.trigger != "self":
-            raise InputError("is an option of Algorithm 5.2 (strategy = \"variable-horizon\")",
-                             key="[controller] min_interval")
-        if self.trigger == "self":
-            self.min_interval = (self.delta if min_interval is None else
-                                 positive_scalar(min_interval, "[controller] min_interval",
-                                                 allow_zero=True))
-        self.alpha = in_interval(alpha, "[controller] alpha", 0.0, 1.0, closed="()")
-        self.gamma = in_interval(gamma, "[controller] gamma", 0.0, 1.0, closed="(]")
-        self.L_phi = positive_scalar(L_phi, "[controller] L_phi", allow_zero=True)
-        if period is not None and self.trigger != "self":
-            raise InputError("is an option of Algorithm 5.2 (strategy = \"variable-horizon\")",
-                             key="[controller] period")
-        self.period = None if period is None else positive_scalar(period, "[controller] period")
+        self.alpha = in_interval(alpha, "alpha", 0.0, 1.0, closed="()")
+        self.L_phi = positive_scalar(L_phi, "L_phi", allow_zero=True)
         terminal = terminal.with_phi_f()
         self.terminal = terminal
         self.eps, self.eps_f = math.sqrt(terminal.level), math.sqrt(terminal.level_f)
         self.dual = DualMode(terminal, local_mode,
                              delta_l if delta_l is not None else self.delta, local_law)
         self.lambda_min = (self._lambda_min() if lambda_min is None else
-                           positive_scalar(lambda_min, "[controller] lambda_min"))
+                           positive_scalar(lambda_min, "lambda_min"))
         self.constraints = constraints = self.own_constraints(model, constraints)
-        self.parametrization = choice(parametrization, "[controller] parametrization",
-                                      ("linear", "hold"))
+        self.parametrization = choice(parametrization, "parametrization", ("linear", "hold"))
         self.intervals = max(1, round(self.T0 / self.delta))
         self.ocp = ContinuousOCP(model, self.Q, self.R, None, horizon=self.T0,
                                  intervals=self.intervals, constraints=constraints,
@@ -195,8 +174,8 @@ class VariableHorizonMPC(DualModeStrategy):
         """min(w^_max, w~_max) of Theorem 5.2, as a bound in ``norm`` ("P", "2" or "inf")
         that implies ||w||_{P_f} <= min(w^_max, w~_max)."""
         if self.T0_star is None:
-            raise InputError("needs T_0*: calibrate the strategy at x0 first",
-                             key="[disturbance] bound")
+            raise InputError("needs T_0*: calibrate the strategy at x0 first (calibrate(x0))",
+                             key="x0")
         b = min(self.w_hat_max, float(self.w_tilde_max))
         if norm == "P":
             return b
@@ -212,21 +191,6 @@ class VariableHorizonMPC(DualModeStrategy):
     def feasibility_threshold(self, T_star: float) -> float:
         """The right-hand side of (5.13), (epsilon - epsilon_f) e^{-L_phi T_k*}."""
         return (self.eps - self.eps_f) * math.exp(-self.L_phi * T_star)
-
-    def event_threshold(self, T_star: float, check: float) -> float:
-        """The right-hand side of (5.24) for T_k* and delta_k*.
-
-        (5.23) bounds the disturbance's contribution over one check by w~_max / L_phi
-        (e^{L_phi delta_k*} - 1); (5.24) as printed drops the 1 / L_phi, which is sound only
-        for L_phi >= 1.  The term used is w~_max max(1, 1/L_phi) (1 - e^{-L_phi delta_k*}):
-        the printed one for L_phi >= 1, the one (5.23) gives below (w~_max delta_k* as
-        L_phi -> 0).
-        """
-        L = self.L_phi
-        w_tilde = float(self.w_tilde_max)                # (5.16) with the run's T_0*
-        decay = -math.expm1(-L * check)                  # 1 - e^{-L delta}
-        w_term = w_tilde * (decay if L >= 1.0 else (decay / L if L > 0.0 else check))
-        return self.feasibility_threshold(T_star + check) - w_term
 
     # ---- the loop --------------------------------------------------------------------------
     def reset(self) -> None:
@@ -283,27 +247,20 @@ class VariableHorizonMPC(DualModeStrategy):
         self._prev = _Decision(t, T_star, pred, sol)
         cert |= {"horizon": T_k, "time_to_terminal": T_star, "delta_min": Dmin,
                  "cost": sol.cost, "status": sol.status, "iterations": sol.iterations}
-        rule: Any
-        if self.trigger == "self":
-            interval, floor = self.apply_floor(
-                t, min(Dmin if self.period is None else self.period, T_star))
-            if floor is not None:
-                cert["floor"] = floor
-            rule = ReportAt(t + interval)
-        elif T_star >= Dmin:                              # Algorithm 5.1 (ii)(a)
-            check = self.gamma * Dmin
-            M = max(1, math.floor(T_star / check + 1e-9))
-            threshold = self.event_threshold(T_star, check)
-            rule = PredictionErrorRule(check, pred.at(check * np.arange(1, M + 1)),
-                                       self.terminal.P, threshold)
-            cert |= {"case": "a", "check_period": check, "checks": M, "threshold": threshold}
-        else:                                             # Algorithm 5.1 (ii)(b)
-            rule = ReportAt(t + T_star)
-            cert["case"] = "b"
-        schedule = self._schedule(sol, T_star)
-        self._last_u = schedule.values[-1]
-        return ControlPacket(t=t, schedule=schedule, next_report=rule,
+        rule = self._next_report(t, T_star, Dmin, pred, cert)
+        return ControlPacket(t=t, schedule=self._schedule(sol, T_star), next_report=rule,
                              fallback=self.fallback(), certificate=cert)
+
+    @abstractmethod
+    def _next_report(self, t: float, T_star: float, Dmin: float, pred: DensePrediction,
+                     cert: dict[str, Any]) -> ReportAt | PredictionErrorRule:
+        """The rule for the next report after the decision at ``t`` with T_k* = ``T_star``,
+        Delta_k^min = ``Dmin`` and the optimal prediction ``pred`` (what it records goes into
+        the decision's certificate ``cert``)."""
+
+    @abstractmethod
+    def _rule_settings(self) -> dict[str, Any]:
+        """The parameters of the next-report rule, for :meth:`settings`."""
 
     def _schedule(self, sol: OCPSolution, T_star: float) -> GridTrajectory:
         """u*(.) on [0, T_k*] (the OCP's nodes up to T_k* and T_k* itself)."""
@@ -315,10 +272,7 @@ class VariableHorizonMPC(DualModeStrategy):
     # ---- reporting -------------------------------------------------------------------------
     def settings(self) -> dict[str, Any]:
         return {"name": self.name, "T0": self.T0, "delta": self.delta,
-                "intervals": self.intervals, "alpha": self.alpha,
-                **({"gamma": self.gamma} if self.trigger == "event" else {}),
-                **({"period": self.period} if self.period is not None else {}),
-                **({"min_interval": self.min_interval} if self.trigger == "self" else {}),
+                "intervals": self.intervals, "alpha": self.alpha, **self._rule_settings(),
                 "parametrization": self.parametrization, **self.dual.settings(),
                 "solver": self.ocp.solver_name, "constraints": self.constraints.as_dict()}
 
@@ -332,18 +286,95 @@ class VariableHorizonMPC(DualModeStrategy):
                 "how": self.provenance}
 
     def infeasible_start_hint(self) -> tuple[str, str]:
-        return "[controller] T0", "x0 must reach Phi_f within T0: try a longer T0"
+        return "T0", "x0 must reach Phi_f within T0: try a longer T0"
 
 
 class IntermittentEventMPC(VariableHorizonMPC):
-    """Algorithm 5.1 (event-triggered strategy via intermittent sampling)."""
+    """Algorithm 5.1 (event-triggered strategy via intermittent sampling).
+
+    Parameters
+    ----------
+    gamma : float
+        delta_k* = gamma Delta_k^min, 0 < gamma <= 1: the period of the plant's checks of
+        (5.24)-(5.25).
+    **shared
+        The parameters of :class:`VariableHorizonMPC`.
+    """
 
     name = "intermittent-event"
-    trigger = "event"
+
+    def __init__(self, *args: Any, gamma: float = 0.5, **shared: Any):
+        self.gamma = in_interval(gamma, "gamma", 0.0, 1.0, closed="(]")
+        super().__init__(*args, **shared)
+
+    def event_threshold(self, T_star: float, check: float) -> float:
+        """The right-hand side of (5.24) for T_k* and delta_k*.
+
+        (5.23) bounds the disturbance's contribution over one check by w~_max / L_phi
+        (e^{L_phi delta_k*} - 1); (5.24) as printed drops the 1 / L_phi, which is sound only
+        for L_phi >= 1.  The term used is w~_max max(1, 1/L_phi) (1 - e^{-L_phi delta_k*}):
+        the printed one for L_phi >= 1, the one (5.23) gives below (w~_max delta_k* as
+        L_phi -> 0).
+        """
+        L = self.L_phi
+        w_tilde = float(self.w_tilde_max)                # (5.16) with the run's T_0*
+        decay = -math.expm1(-L * check)                  # 1 - e^{-L delta}
+        w_term = w_tilde * (decay if L >= 1.0 else (decay / L if L > 0.0 else check))
+        return self.feasibility_threshold(T_star + check) - w_term
+
+    def _next_report(self, t: float, T_star: float, Dmin: float, pred: DensePrediction,
+                     cert: dict[str, Any]) -> ReportAt | PredictionErrorRule:
+        """Algorithm 5.1 (ii): (a) if T_k* >= Delta_k^min, check (5.24)-(5.25) at
+        t_k + m delta_k*, m = 1..M; (b) otherwise report at t_k + T_k*."""
+        if T_star >= Dmin:                                # Algorithm 5.1 (ii)(a)
+            check = self.gamma * Dmin
+            M = max(1, math.floor(T_star / check + 1e-9))
+            threshold = self.event_threshold(T_star, check)
+            cert |= {"case": "a", "check_period": check, "checks": M, "threshold": threshold}
+            return PredictionErrorRule(check, pred.at(check * np.arange(1, M + 1)),
+                                       self.terminal.P, threshold)
+        cert["case"] = "b"                                # Algorithm 5.1 (ii)(b)
+        return ReportAt(t + T_star)
+
+    def _rule_settings(self) -> dict[str, Any]:
+        return {"gamma": self.gamma}
 
 
 class SelfTriggeredVariableHorizonMPC(VariableHorizonMPC):
-    """Algorithm 5.2 (self-triggered strategy)."""
+    """Algorithm 5.2 (self-triggered strategy).
+
+    Parameters
+    ----------
+    period : float, optional
+        A fixed interval in place of Delta_k^min in (5.27), t_{k+1} = t_k + min(period, T_k*):
+        Problem 5.1 solved periodically (the thesis's periodic baselines of Chapter 5;
+        feasibility is then not guaranteed by Theorem 5.1).
+    min_interval : float, optional
+        The floor of t_{k+1} - t_k (default ``delta``; 0: none).
+    **shared
+        The parameters of :class:`VariableHorizonMPC`.
+    """
 
     name = "variable-horizon"
-    trigger = "self"
+
+    def __init__(self, *args: Any, period: float | None = None,
+                 min_interval: float | None = None, **shared: Any):
+        floor = (None if min_interval is None else
+                 positive_scalar(min_interval, "min_interval", allow_zero=True))
+        self.period = None if period is None else positive_scalar(period, "period")
+        super().__init__(*args, **shared)
+        self.min_interval = self.delta if floor is None else floor
+
+    def _next_report(self, t: float, T_star: float, Dmin: float, pred: DensePrediction,
+                     cert: dict[str, Any]) -> ReportAt | PredictionErrorRule:
+        """(5.27): t_{k+1} = t_k + min(Delta_k^min, T_k*) (Delta_k^min replaced by ``period``
+        when given), after the floor :attr:`min_interval`."""
+        interval, floor = self.apply_floor(
+            t, min(Dmin if self.period is None else self.period, T_star))
+        if floor is not None:
+            cert["floor"] = floor
+        return ReportAt(t + interval)
+
+    def _rule_settings(self) -> dict[str, Any]:
+        return {**({"period": self.period} if self.period is not None else {}),
+                "min_interval": self.min_interval}
