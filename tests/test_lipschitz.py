@@ -21,15 +21,14 @@ from scipy.linalg import sqrtm
 
 from apmpc import Constraints, InputAffineModel, NonlinearModel, cart_pendulum, unicycle
 from apmpc.errors import InputError
+from apmpc.numerics.feasibility_thresholds import delta_min, w_tilde_max
 from apmpc.numerics.lipschitz import (
     Bound,
     bound_input_gain,
     chapter4_constants,
-    delta_min,
     lipschitz_phi,
     lipschitz_quadratic,
     lipschitz_value_function,
-    w_tilde_max,
 )
 
 # P_f printed in (3.22) / (4.44) for the cart-pendulum

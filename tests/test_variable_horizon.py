@@ -48,7 +48,7 @@ from apmpc.loop.result import Result
 from apmpc.loop.simulation import simulate
 from apmpc.loop.wire import encode
 from apmpc.models import ConstantDisturbance, UniformDisturbance, worst_case_direction
-from apmpc.numerics.lipschitz import delta_min, w_tilde_max
+from apmpc.numerics.feasibility_thresholds import delta_min, w_tilde_max
 from apmpc.numerics.prediction import DensePrediction
 from apmpc.scenario.loading import Scenario, scenario_from_dict
 

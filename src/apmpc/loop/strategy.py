@@ -216,8 +216,9 @@ class Strategy(ABC):
         return {}
 
     def infeasible_start_hint(self) -> tuple[str, str]:
-        """(scenario key, advice) reported when the first decision is infeasible."""
-        return "[controller] horizon", "try a longer horizon or a smaller initial state"
+        """(parameter, advice) reported when the first decision is infeasible (the scenario
+        layer names the parameter's key in the file)."""
+        return "horizon", "try a longer horizon or a smaller initial state"
 
     def constants(self) -> dict[str, Any]:
         """Derived constants the strategy uses (Lipschitz constants, bounds...)."""

@@ -61,6 +61,7 @@ from .._json import json_default, sanitize
 from ..errors import InputError
 from ..loop.ledger import Ledger
 from ..loop.result import Result, build_result
+from ..numerics.terminal import TerminalIngredients
 
 
 class EventLog:
@@ -268,12 +269,9 @@ def _summarize(plant_log: str | os.PathLike[str],
     network["controller_restarts"] = restarts
     term = start.get("terminal")
     inside = None
-    if term is not None:
-        P, level = np.asarray(term["P"], float), float(term["level"])
-
-        def inside(X: np.ndarray) -> np.ndarray:
-            X = np.atleast_2d(X)
-            return np.einsum("ij,jk,ik->i", X, P, X) <= level * (1 + 1e-9)
+    if term is not None:                 # Phi as the plant's log states it
+        inside = TerminalIngredients(np.asarray(term["P"], float), None,
+                                     float(term["level"])).contains
 
     return build_result(
         scenario=start["scenario"], strategy=start["strategy"], t=t, x=x, u=u, cost=cost,

@@ -19,9 +19,8 @@ with the numbers (:func:`chapter4_constants`).
 ``R_x x U``, bounded by the interval branch and bound of
 :mod:`apmpc.numerics.branch_and_bound` (its docstring has the method and the floating-point
 margins); ``L_F`` and ``L_Vf`` (Lemma 4.1) are maxima over the vertices of ``R_x``, and ``L_J``
-is the closed form (4.17).  The closed-form thresholds of Chapter 5, :func:`w_tilde_max` (5.16)
-and :func:`delta_min` (5.22), live in :mod:`apmpc.numerics.feasibility_thresholds` and are
-re-exported here.
+is the closed form (4.17).  The closed-form thresholds of Chapter 5, w~_max (5.16) and
+Delta_k^min (5.22), are in :mod:`apmpc.numerics.feasibility_thresholds`.
 
 From the Jacobian bound to a Lipschitz constant (mean value theorem)
 -----------------------------------------------------------------------
@@ -48,17 +47,14 @@ from ..errors import InputError
 from ..models.constraints import Constraints
 from ..models.linear import LinearModel
 from .branch_and_bound import EPS, TINY, Bound, Weight, constant_bound, sup_bound
-from .feasibility_thresholds import delta_min, w_tilde_max
 
 __all__ = [
     "Bound",
     "bound_input_gain",
     "chapter4_constants",
-    "delta_min",
     "lipschitz_phi",
     "lipschitz_quadratic",
     "lipschitz_value_function",
-    "w_tilde_max",
 ]
 
 _MAX_VERTEX_DIM = 12

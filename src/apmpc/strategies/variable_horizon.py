@@ -44,7 +44,7 @@ from ..errors import InfeasibleProblem, InputError
 from ..loop.protocol import ControlPacket, GridTrajectory, PredictionErrorRule, ReportAt
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
-from ..numerics.lipschitz import delta_min, w_tilde_max
+from ..numerics.feasibility_thresholds import delta_min, w_tilde_max
 from ..numerics.prediction import DensePrediction
 from ..numerics.terminal import TerminalIngredients
 from ..ocp.nonlinear import ContinuousOCP, OCPSolution
