@@ -24,19 +24,30 @@ converges from 30.
 
 How it is measured
 ------------------
-Every candidate is set up ONCE (the set-up time is reported separately), solved WARMUP = 10
-times untimed on each sequence, and then, for each decision in order, updated parametrically
-and solved -- warm-started where the solver can be (DAQP keeps its working set, OSQP its
-iterates; PIQP and Clarabel are interior-point methods without warm start; HiGHS's QP solver
-does not hot-start; CVXPY re-uses its cached Clarabel solver through ``solver.update``).  The
-parametric data (F x0, lo - D x0, ... in each formulation) are computed before timing, so the
-timed region, ``time.perf_counter`` around the solver's update + solve calls, holds the solver
-only (for the condensed form that data costs ~2 us more per decision).  CVXPY is timed around
-``x0.value = ...; problem.solve(...)`` -- the whole call: parameter canonicalisation, the
-Clarabel update and solve, unpacking; Clarabel's own solve time inside it is a second row.
-Every solver gets the tolerance 1e-9 (OSQP eps_abs = eps_rel = 1e-9 with polishing, at most
-20000 iterations; PIQP eps_abs = eps_rel; Clarabel tol_gap_abs/rel, tol_feas; DAQP
-primal_tol; HiGHS primal/dual feasibility) and runs single-threaded.
+Every solver is driven through the library's own adapter (:mod:`apmpc.ocp.solvers`, the same
+code ``SampledDataQP(..., solver=...)`` runs): each formulation is written once as an
+``apmpc.ocp.solvers.QP`` (condensed: dense H and A_con, no bounds; sparse: sparse H, the
+equalities as rows with lo = hi, |u_j| <= 10 as bounds) and handed to ``make_solver``.  The
+adapter maps it onto the solver's own form: OSQP gets the bounds as identity rows, PIQP the
+equalities as A z = b and the bounds as x_l, x_u, Clarabel the equalities in the zero cone and
+the finite ends as nonnegative rows, HiGHS a free column as the column bound +-1e6 (its QP
+solver stops with "Solve error" on free columns; the adapter reports a solution on that bound
+as failed); OSQP repeats a failed warm-started solve once from scratch (inside the timed
+region, so a failed OSQP decision costs two solves).  Every candidate is set up ONCE (the
+set-up time is reported separately), solved WARMUP = 10 times untimed on each sequence, and
+then, for each decision in order, updated parametrically and solved -- warm-started where the
+solver can be (DAQP keeps its working set, OSQP its iterates; PIQP and Clarabel are
+interior-point methods without warm start; HiGHS's QP solver does not hot-start; CVXPY re-uses
+its cached Clarabel solver through ``solver.update``).  The parametric data (F x0, lo - D x0,
+... in each formulation) are computed before timing, so the timed region, ``time.perf_counter``
+around the adapter's ``update`` + ``solve``, holds the solver and the adapter's thin layer
+(bound bookkeeping and the result record, 1-2 us) only (for the condensed form that data costs
+~2 us more per decision).  CVXPY is timed around ``x0.value = ...; problem.solve(...)`` -- the
+whole call: parameter canonicalisation, the Clarabel update and solve, unpacking; Clarabel's
+own solve time inside it is a second row.  Every solver gets the tolerance 1e-9 (the adapters'
+defaults: OSQP eps_abs = eps_rel = 1e-9 with polishing, here at most 20000 iterations; PIQP
+eps_abs = eps_rel; Clarabel tol_gap_abs/rel, tol_feas; DAQP primal_tol; HiGHS primal/dual
+feasibility) and runs single-threaded.
 
 The timed sweeps run in rounds, each round sweeping every candidate through both sequences in
 turn, so drifts of the machine hit all candidates alike.  Round 0 fixes how many sweeps
@@ -77,21 +88,18 @@ import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, ClassVar
 
-import clarabel
 import cvxpy as cp
-import daqp
-import highspy
 import numpy as np
-import osqp
-import piqp
 import scipy.sparse as sp
 from _stats import machine
 
 from apmpc import Constraints, PeriodicLinearMPC, cart_pendulum, simulate
 from apmpc.numerics.discretization import SampledData
 from apmpc.numerics.terminal import discrete_terminal
-from apmpc.ocp import SampledDataQP
+from apmpc.ocp import QP, SampledDataQP, SolverResult, make_solver
+from apmpc.ocp.solvers import HiGHSSolver
 
 TOL = 1e-9                 # tolerance asked of every solver that has one
 # agreement with DAQP: "ok" within the first pair, "close" within the second, else DISAGREES
@@ -99,7 +107,6 @@ AGREE_OK = {"du": 1e-7, "dJ": 1e-9}
 AGREE_CLOSE = {"du": 1e-5, "dJ": 1e-6}     # 1e-6 of the input range |u| <= 10
 J_FLOOR = 1e-6             # denominator floor of the relative cost difference
 U_MAX = 10.0
-HIGHS_V_BOUND = 1e6        # column bounds HiGHS needs (see HiGHSCondensed)
 DELTA, N_P = 0.1, 100
 WARMUP = 10               # untimed solves per sequence before timing
 
@@ -139,9 +146,7 @@ class Problem:
             E[r:r + n, self.ix[j]] = -Ad
             E[r:r + n, self.iu[j]] = -Bd
         self.A_eq = E.tocsc()
-        # input bounds as rows (for the solvers without native bounds)
-        self.A_box = sp.csc_matrix((np.ones(N * m), (np.arange(N * m), self.iu.ravel())),
-                                   shape=(N * m, nz))
+        # |u_j| <= 10 as bounds (the adapters of the solvers without bounds make them rows)
         self.z_lo = np.full(nz, -np.inf)
         self.z_hi = np.full(nz, np.inf)
         self.z_lo[self.iu.ravel()] = -U_MAX
@@ -197,10 +202,10 @@ class Candidate:
     def setup(self) -> None:
         raise NotImplementedError
 
-    def load(self, x0: np.ndarray) -> tuple:
+    def load(self, x0: np.ndarray) -> Any:
         raise NotImplementedError
 
-    def step(self, data: tuple) -> None:
+    def step(self, data: Any) -> None:
         raise NotImplementedError
 
     def ok(self) -> bool:
@@ -213,327 +218,115 @@ class Candidate:
         raise NotImplementedError
 
 
-class CondensedMixin:
-    prob: Problem
+class Adapter(Candidate):
+    """One formulation solved by the library's adapter ``solver`` (apmpc.ocp.solvers)."""
 
-    def load(self, x0: np.ndarray) -> tuple:
-        return self.prob.condensed_data(x0)
+    solver = ""
+    options: ClassVar[dict] = {}
 
-    def _result_v(self, x0: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, float]:
-        v = np.asarray(v, float)
+    def problem(self) -> QP:
+        raise NotImplementedError
+
+    def setup(self) -> None:
+        self.adapter = make_solver(self.problem(), self.solver, self.options)
+
+    def step(self, data: dict) -> None:
+        self.adapter.update(**data)
+        self.out: SolverResult = self.adapter.solve()
+
+    def ok(self) -> bool:
+        return self.out.status == "optimal"
+
+    def status_text(self) -> str:
+        return f"{self.out.message} ({self.out.code})"
+
+
+class Condensed(Adapter):
+    """The condensed QP: dense H, A_con; the state enters f and the ends of the rows."""
+
+    formulation = "condensed"
+
+    def problem(self) -> QP:
+        qp = self.prob.qp
+        return QP(qp.H, np.zeros(qp.H.shape[0]), qp.A_con, qp.lo, qp.hi)
+
+    def load(self, x0: np.ndarray) -> dict:
+        f, lo, hi = self.prob.condensed_data(x0)
+        return {"f": f, "lo": lo, "hi": hi}
+
+    def result(self, x0):
+        v = np.asarray(self.out.x, float)
         return self.prob.u_of_v(x0, v), self.prob.cost_condensed(x0, v)
 
 
-class SparseMixin:
-    prob: Problem
+class Sparse(Adapter):
+    """States as variables: the dynamics and x_0 = x(t_k) as rows with lo = hi (only the x_0
+    ends depend on the state), |u_j| <= 10 as bounds."""
 
-    def _result_z(self, z: np.ndarray) -> tuple[np.ndarray, float]:
-        z = np.asarray(z, float)
+    formulation = "sparse"
+
+    def problem(self) -> QP:
+        p = self.prob
+        self.b0 = p.b_eq(np.zeros(p.n))
+        return QP(p.P_sparse, np.zeros(p.nz), p.A_eq, self.b0, self.b0, p.z_lo, p.z_hi)
+
+    def load(self, x0: np.ndarray) -> dict:
+        b = self.b0.copy()
+        b[:self.prob.n] = x0
+        return {"lo": b, "hi": b}
+
+    def result(self, x0):
+        z = np.asarray(self.out.x, float)
         return z[self.prob.iu.ravel()], self.prob.cost_sparse(z)
 
 
-class DAQP(CondensedMixin, Candidate):
-    name, formulation = "DAQP", "condensed"
+# OSQP: the adapter's defaults, with the iteration budget this benchmark has always used
+OSQP_OPTIONS = {"max_iter": 20_000}
+PIQP_OPTIONS = {"num_threads": 1}
+
+
+class DAQP(Condensed):
+    name, solver = "DAQP", "daqp"
     note = "daqp.Model: setup once, update(f, bupper, blower), solve (keeps its working set)"
 
-    def setup(self) -> None:
-        qp = self.prob.qp
-        self.model = daqp.Model()
-        flag, _ = self.model.setup(qp.H, np.zeros(qp.H.shape[0]), qp.A_con, qp.hi.copy(),
-                                   qp.lo.copy(), np.zeros(qp.hi.size, dtype=np.int32))
-        assert flag >= 0, flag
-        # the library's settings (apmpc.ocp.linear_qp._DAQP_SETTINGS)
-        self.model.settings = {"primal_tol": TOL, "iter_limit": 5000}
 
-    def step(self, data: tuple) -> None:
-        f, lo, hi = data
-        self.model.update(f=f, bupper=hi, blower=lo)
-        self.out = self.model.solve()
-
-    def ok(self) -> bool:
-        return self.out[2] > 0
-
-    def status_text(self) -> str:
-        return f"exitflag {self.out[2]}"
-
-    def result(self, x0):
-        return self._result_v(x0, self.out[0])
+class OSQPCondensed(Condensed):
+    name, solver, options = "OSQP", "osqp", OSQP_OPTIONS
+    note = "dense H (full upper triangle), A_con as CSC; update(q, l, u); warm_starting, polishing"
 
 
-class OSQPCondensed(CondensedMixin, Candidate):
-    name, formulation = "OSQP", "condensed"
-    note = "dense H, A_con passed as CSC; update(q, l, u); warm_starting, polishing on"
-
-    def setup(self) -> None:
-        qp = self.prob.qp
-        self.solver = osqp.OSQP()
-        self.solver.setup(sp.triu(sp.csc_matrix(qp.H), format="csc"), np.zeros(qp.H.shape[0]),
-                          sp.csc_matrix(qp.A_con), qp.lo.copy(), qp.hi.copy(),
-                          **osqp_settings())
-
-    def step(self, data: tuple) -> None:
-        f, lo, hi = data
-        self.solver.update(q=f, l=lo, u=hi)
-        self.out = self.solver.solve(raise_error=False)
-
-    def ok(self) -> bool:
-        return self.out.info.status_val == osqp.constant("OSQP_SOLVED")
-
-    def status_text(self) -> str:
-        return str(self.out.info.status)
-
-    def result(self, x0):
-        return self._result_v(x0, self.out.x)
+class OSQPSparse(Sparse):
+    name, solver, options = "OSQP", "osqp", OSQP_OPTIONS
+    note = "states as variables, |u| <= 10 as rows; update(l, u); warm_starting, polishing"
 
 
-class OSQPSparse(SparseMixin, Candidate):
-    name, formulation = "OSQP", "sparse"
-    note = "states as variables; update(l, u) of the x_0 rows; warm_starting, polishing on"
-
-    def setup(self) -> None:
-        p = self.prob
-        A = sp.vstack([p.A_eq, p.A_box], format="csc")
-        beq = p.b_eq(np.zeros(p.n))
-        self.l0 = np.concatenate([beq, np.full(p.N * p.m, -U_MAX)])
-        self.u0 = np.concatenate([beq, np.full(p.N * p.m, U_MAX)])
-        self.solver = osqp.OSQP()
-        self.solver.setup(sp.triu(p.P_sparse, format="csc"), np.zeros(p.nz), A, self.l0.copy(),
-                          self.u0.copy(), **osqp_settings())
-
-    def load(self, x0):
-        lo, hi = self.l0.copy(), self.u0.copy()
-        lo[:self.prob.n] = x0
-        hi[:self.prob.n] = x0
-        return lo, hi
-
-    def step(self, data: tuple) -> None:
-        lo, hi = data
-        self.solver.update(l=lo, u=hi)
-        self.out = self.solver.solve(raise_error=False)
-
-    def ok(self) -> bool:
-        return self.out.info.status_val == osqp.constant("OSQP_SOLVED")
-
-    def status_text(self) -> str:
-        return str(self.out.info.status)
-
-    def result(self, x0):
-        return self._result_z(self.out.x)
-
-
-def osqp_settings() -> dict:
-    return {"eps_abs": TOL, "eps_rel": TOL, "polishing": True, "warm_starting": True,
-            "max_iter": 20_000, "verbose": False}
-
-
-def piqp_settings(settings) -> None:
-    settings.eps_abs = TOL
-    settings.eps_rel = TOL
-    settings.verbose = False
-    settings.num_threads = 1
-
-
-class PIQPDense(CondensedMixin, Candidate):
-    name, formulation = "PIQP", "condensed"
+class PIQPDense(Condensed):
+    name, solver, options = "PIQP", "piqp", PIQP_OPTIONS
     note = "piqp.DenseSolver, G = A_con with h_l, h_u; update(c, h_l, h_u); IPM, no warm start"
 
-    def setup(self) -> None:
-        qp = self.prob.qp
-        self.solver = piqp.DenseSolver()
-        piqp_settings(self.solver.settings)
-        self.solver.setup(np.asfortranarray(qp.H), np.zeros(qp.H.shape[0]),
-                          G=np.asfortranarray(qp.A_con), h_l=qp.lo.copy(), h_u=qp.hi.copy())
 
-    def step(self, data: tuple) -> None:
-        f, lo, hi = data
-        self.solver.update(c=f, h_l=lo, h_u=hi)
-        self.status = self.solver.solve()
-
-    def ok(self) -> bool:
-        return self.status == piqp.PIQP_SOLVED
-
-    def status_text(self) -> str:
-        return str(self.status)
-
-    def result(self, x0):
-        return self._result_v(x0, self.solver.result.x)
-
-
-class PIQPSparse(SparseMixin, Candidate):
-    name, formulation = "PIQP", "sparse"
+class PIQPSparse(Sparse):
+    name, solver, options = "PIQP", "piqp", PIQP_OPTIONS
     note = "piqp.SparseSolver, A z = b (dynamics), |u| <= 10 as x_l, x_u; update(b); IPM"
 
-    def setup(self) -> None:
-        p = self.prob
-        self.solver = piqp.SparseSolver()
-        piqp_settings(self.solver.settings)
-        self.solver.setup(sp.triu(p.P_sparse, format="csc"), np.zeros(p.nz), A=p.A_eq,
-                          b=p.b_eq(np.zeros(p.n)), x_l=p.z_lo, x_u=p.z_hi)
 
-    def load(self, x0):
-        return (self.prob.b_eq(x0),)
-
-    def step(self, data: tuple) -> None:
-        self.solver.update(b=data[0])
-        self.status = self.solver.solve()
-
-    def ok(self) -> bool:
-        return self.status == piqp.PIQP_SOLVED
-
-    def status_text(self) -> str:
-        return str(self.status)
-
-    def result(self, x0):
-        return self._result_z(self.solver.result.x)
-
-
-def clarabel_settings() -> clarabel.DefaultSettings:
-    s = clarabel.DefaultSettings()
-    s.verbose = False
-    s.tol_gap_abs = s.tol_gap_rel = s.tol_feas = TOL
-    s.presolve_enable = False        # data updates are refused after presolve removed rows
-    s.direct_solve_method = "qdldl"  # "auto" picks faer, 30 % slower here
-    s.max_threads = 1
-    return s
-
-
-class ClarabelCondensed(CondensedMixin, Candidate):
-    name, formulation = "Clarabel", "condensed"
+class ClarabelCondensed(Condensed):
+    name, solver = "Clarabel", "clarabel"
     note = "[A_con; -A_con] v + s = [hi; -lo], s >= 0; solver.update(q, b); IPM, no warm start"
 
-    def setup(self) -> None:
-        qp = self.prob.qp
-        A = sp.csc_matrix(np.vstack([qp.A_con, -qp.A_con]))
-        b = np.concatenate([qp.hi, -qp.lo])
-        self.solver = clarabel.DefaultSolver(sp.triu(sp.csc_matrix(qp.H), format="csc"),
-                                             np.zeros(qp.H.shape[0]), A, b,
-                                             [clarabel.NonnegativeConeT(b.size)],
-                                             clarabel_settings())
-        assert self.solver.is_data_update_allowed()
 
-    def load(self, x0):
-        f, lo, hi = self.prob.condensed_data(x0)
-        return f, np.concatenate([hi, -lo])
-
-    def step(self, data: tuple) -> None:
-        f, b = data
-        self.solver.update(q=f, b=b)
-        self.out = self.solver.solve()
-
-    def ok(self) -> bool:
-        return self.out.status == clarabel.SolverStatus.Solved
-
-    def status_text(self) -> str:
-        return str(self.out.status)
-
-    def result(self, x0):
-        return self._result_v(x0, self.out.x)
-
-
-class ClarabelSparse(SparseMixin, Candidate):
-    name, formulation = "Clarabel", "sparse"
+class ClarabelSparse(Sparse):
+    name, solver = "Clarabel", "clarabel"
     note = "dynamics in the zero cone, |u| <= 10 as 200 nonnegative rows; solver.update(b); IPM"
 
-    def setup(self) -> None:
-        p = self.prob
-        A = sp.vstack([p.A_eq, p.A_box, -p.A_box], format="csc")
-        self.b0 = np.concatenate([p.b_eq(np.zeros(p.n)), np.full(2 * p.N * p.m, U_MAX)])
-        cones = [clarabel.ZeroConeT(p.A_eq.shape[0]), clarabel.NonnegativeConeT(2 * p.N * p.m)]
-        self.solver = clarabel.DefaultSolver(sp.triu(p.P_sparse, format="csc"), np.zeros(p.nz),
-                                             A, self.b0.copy(), cones, clarabel_settings())
-        assert self.solver.is_data_update_allowed()
 
-    def load(self, x0):
-        b = self.b0.copy()
-        b[:self.prob.n] = x0
-        return (b,)
-
-    def step(self, data: tuple) -> None:
-        self.solver.update(b=data[0])
-        self.out = self.solver.solve()
-
-    def ok(self) -> bool:
-        return self.out.status == clarabel.SolverStatus.Solved
-
-    def status_text(self) -> str:
-        return str(self.out.status)
-
-    def result(self, x0):
-        return self._result_z(self.out.x)
-
-
-def quiet(factory):
-    """Call ``factory()`` with the C-level stdout muted (HiGHS prints a banner)."""
-    fd = os.dup(1)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
-            return factory()
-    finally:
-        os.dup2(fd, 1)
-        os.close(fd)
-
-
-class HiGHSCondensed(CondensedMixin, Candidate):
-    name, formulation = "HiGHS", "condensed"
-    note = ("highspy QP (active set): changeColsCost + changeRowsBounds, run; needs the "
+class HiGHSCondensed(Condensed):
+    name, solver = "HiGHS", "highs"
+    note = ("highspy QP (active set): changeColsCost + changeRowsBounds, run; the adapter's "
             "inactive bounds |v| <= 1e6; no hot start (same iterations when re-solved)")
 
-    def setup(self) -> None:
-        qp = self.prob.qp
-        nv, nr = qp.H.shape[0], qp.A_con.shape[0]
-        h = quiet(highspy.Highs)
-        h.setOptionValue("output_flag", False)
-        h.setOptionValue("threads", 1)
-        for opt in ("primal_feasibility_tolerance", "dual_feasibility_tolerance"):
-            h.setOptionValue(opt, TOL)
-        lp = highspy.HighsLp()
-        lp.num_col_, lp.num_row_ = nv, nr
-        lp.col_cost_ = np.zeros(nv)
-        # with free columns HiGHS's QP solver stops with "Non-convex" / kSolveError on every
-        # decision; the (never active) bounds |v| <= 1e6 make it work
-        lp.col_lower_ = np.full(nv, -HIGHS_V_BOUND)
-        lp.col_upper_ = np.full(nv, HIGHS_V_BOUND)
-        lp.row_lower_, lp.row_upper_ = qp.lo.copy(), qp.hi.copy()
-        Acsc = sp.csc_matrix(qp.A_con)
-        lp.a_matrix_.format_ = highspy.MatrixFormat.kColwise
-        lp.a_matrix_.start_ = Acsc.indptr
-        lp.a_matrix_.index_ = Acsc.indices
-        lp.a_matrix_.value_ = Acsc.data
-        lp.a_matrix_.num_col_, lp.a_matrix_.num_row_ = nv, nr
-        model = highspy.HighsModel()
-        model.lp_ = lp
-        L = sp.tril(sp.csc_matrix(qp.H), format="csc")       # HiGHS: lower triangle, by column
-        model.hessian_.dim_ = nv
-        model.hessian_.format_ = highspy.HessianFormat.kTriangular
-        model.hessian_.start_ = L.indptr
-        model.hessian_.index_ = L.indices
-        model.hessian_.value_ = L.data
-        status = h.passModel(model)
-        # kWarning: HiGHS drops the ~1e-16 round-off off the diagonal of H (H is 0.035 I)
-        assert status in (highspy.HighsStatus.kOk, highspy.HighsStatus.kWarning), status
-        self.h = h
-        self.cols = np.arange(nv, dtype=np.int32)
-        self.rows = np.arange(nr, dtype=np.int32)
 
-    def step(self, data: tuple) -> None:
-        f, lo, hi = data
-        h = self.h
-        h.changeColsCost(self.cols.size, self.cols, f)
-        h.changeRowsBounds(self.rows.size, self.rows, lo, hi)
-        h.run()
-
-    def ok(self) -> bool:
-        return self.h.getModelStatus() == highspy.HighsModelStatus.kOptimal
-
-    def status_text(self) -> str:
-        return str(self.h.getModelStatus())
-
-    def result(self, x0):
-        return self._result_v(x0, np.array(self.h.getSolution().col_value))
-
-
-class CVXPYSparse(SparseMixin, Candidate):
+class CVXPYSparse(Candidate):
     name, formulation = "CVXPY+Clarabel", "sparse"
     note = ("cp.Parameter x0, per-stage quad_form costs, vectorised dynamics; "
             "problem.solve(solver=CLARABEL, warm_start=True); timed: the whole solve call")
@@ -579,7 +372,7 @@ class CVXPYSparse(SparseMixin, Candidate):
         z = np.zeros(self.prob.nz)
         z[self.prob.ix.ravel()] = self.x.value.ravel()
         z[self.prob.iu.ravel()] = self.u.value.ravel()
-        return self._result_z(z)
+        return z[self.prob.iu.ravel()], self.prob.cost_sparse(z)
 
     def inner_time(self) -> float:
         return float(self.problem.solver_stats.solve_time)
@@ -798,7 +591,7 @@ def main() -> None:
     print("set-up (once), ms: " + ", ".join(
         f"{c.name} {c.formulation} {1e3 * m['setup_s'][c]:.1f}" for c in cands))
     print(f"largest |v| of DAQP's solutions {v_max:.3g} (HiGHS column bounds "
-          f"{HIGHS_V_BOUND:g} inactive)")
+          f"{HiGHSSolver.FREE_BOUND:g} inactive)")
     total = time.perf_counter() - t_all
     print(f"timed sweeps {m['timed_s']:.1f} s, whole run {total:.1f} s")
     print("machine: python {python}, nproc {nproc}, {platform}".format(**facts))

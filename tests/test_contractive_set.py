@@ -14,10 +14,20 @@ import pytest
 from scipy.optimize import linprog
 from typer.testing import CliRunner
 
-from apmpc import cart_pendulum, load_scenario, scenario_from_dict, spring_mass_damper
+from apmpc import (
+    Constraints,
+    ContractiveSetMPC,
+    LinearModel,
+    cart_pendulum,
+    load_scenario,
+    scenario_from_dict,
+    spring_mass_damper,
+    unicycle,
+)
 from apmpc.cli import app
 from apmpc.errors import InputError
 from apmpc.numerics.discretization import zoh
+from apmpc.ocp.solvers import available_solvers
 from apmpc.scenario.thesis_examples import example
 from apmpc.sets import Polytope
 from apmpc.sets.contractive import lambda_contractive_set
@@ -233,3 +243,123 @@ def test_contractive_set_command_exports_the_set(tmp_path: Path) -> None:
     with pytest.raises(InputError):
         lambda_contractive_set(np.eye(2), np.ones((2, 1)), Polytope.from_bounds([-1, -1], [1, 1]),
                                Polytope.from_bounds([-1], [1]), 1.5)
+
+
+def _unstable_strategy(**kw):
+    """Algorithm 3.2 on the unstable two-state plant of the examples (fast to build)."""
+    model = LinearModel([[0.0, 1.0], [0.6, -0.3]], [[0.0], [1.0]])
+    cons = Constraints(2, 1, u_min=-1.5, u_max=1.5, x_min=[-3.0, -3.0], x_max=[3.0, 3.0])
+    args = {"delta": 0.1, "M": 10, "lam": 0.95, "constraints": cons}
+    args.update(kw)
+    return ContractiveSetMPC(model, np.eye(2), [[0.1]], **args)
+
+
+@pytest.mark.parametrize(("change", "key"), [
+    ({"lam": 1.5}, "lam"), ({"beta2": 0.5}, "beta2"), ({"gamma2": 1.0}, "gamma2"),
+    ({"M": 0}, "M"), ({"delta": -0.1}, "delta"), ({"solver": "no-such-solver"}, "solver"),
+])
+def test_error_keys_name_the_python_parameter(change, key) -> None:
+    """A bad argument of ContractiveSetMPC raises InputError whose key is the constructor's
+    parameter name (the scenario layer maps it to its "[section] key")."""
+    with pytest.raises(InputError) as err:
+        _unstable_strategy(**change)
+    assert err.value.key == key
+
+
+def test_error_keys_of_model_weights_and_constraints() -> None:
+    model = LinearModel([[0.0, 1.0], [0.6, -0.3]], [[0.0], [1.0]])
+    box = Constraints(2, 1, u_min=-1.5, u_max=1.5, x_min=[-3.0, -3.0], x_max=[3.0, 3.0])
+    cases = [((unicycle(), np.eye(3), np.eye(2)), {"constraints": Constraints(3, 2)}, "model"),
+             ((model, -np.eye(2), [[0.1]]), {"constraints": box}, "Q"),
+             ((model, np.eye(2), [[0.0]]), {"constraints": box}, "R"),
+             ((model, np.eye(2), [[0.1]]), {"constraints": Constraints(2, 1, u_min=-1,
+                                                                         u_max=1)},
+              "constraints")]
+    for args, kw, key in cases:
+        with pytest.raises(InputError) as err:
+            ContractiveSetMPC(*args, delta=0.1, M=5, lam=0.95, **kw)
+        assert err.value.key == key
+
+
+def test_last_input_is_the_transmitted_input() -> None:
+    """The base class keeps the last input from the packet's schedule: after every decision
+    it is the input the packet holds (u = 0 at the origin)."""
+    st = _unstable_strategy()
+    assert st.last_input is None
+    for x in ([1.0, -0.5], [0.2, 0.1], [0.0, 0.0]):
+        packet = st.decide(0.0, np.array(x))
+        assert np.array_equal(st.last_input, packet.schedule.last_input())
+    assert np.array_equal(st.last_input, np.zeros(1))
+
+
+def problem_3_2_by_linprog(st, x) -> dict[int, float]:
+    """{i: eps_i*} over the feasible i, from (3.35)-(3.38) written directly and solved by
+    scipy's HiGHS (independent of the library's LPs and adapters)."""
+    S, X, U = st.S, st.X, st.U
+    gx = float(S.gauge(x))
+    m = st.model.m
+    out = {}
+    for i in range(1, st.M + 1):
+        Ai, Bi = zoh(st.model.A, st.model.B, i * st.delta)
+        rows = [np.hstack([S.H @ Bi, -gx * S.h[:, None]])]
+        rhs = [-S.H @ Ai @ x]
+        for j in range(1, i + 1):
+            Aj, Bj = zoh(st.model.A, st.model.B, j * st.delta)
+            rows.append(np.hstack([X.H @ Bj, np.zeros((X.h.size, 1))]))
+            rhs.append(X.h - X.H @ Aj @ x)
+        rows.append(np.hstack([U.H, np.zeros((U.h.size, 1))]))
+        rhs.append(U.h)
+        res = linprog(np.r_[np.zeros(m), 1.0], A_ub=np.vstack(rows), b_ub=np.concatenate(rhs),
+                      bounds=[(None, None)] * m + [(0, st.lam_eff)], method="highs",
+                      options={"primal_feasibility_tolerance": 1e-10,
+                               "dual_feasibility_tolerance": 1e-10})
+        if res.status == 0:
+            out[i] = res.fun
+    return out
+
+
+@pytest.mark.parametrize("multi_input", [False, True])
+def test_problem_3_2_with_every_installed_lp_solver(multi_input) -> None:
+    """Problem 3.2 solved through every installed adapter (``solver=``): the optimal eps_i of an
+    independent LP, and, where the solver reports an optimum, an input that attains it and
+    respects U; in the single-input (bounds) and the multi-input (rows) form.
+
+    Two solvers may leave an interval out (no optimum reported), never report a wrong one:
+    DAQP (the default) stops with "cycling detected" on some degenerate LPs of the multi-input
+    form whose optimum is eps = 0, and OSQP's ADMM often reaches its iteration limit on these
+    LPs at its 1e-9 tolerance."""
+    if multi_input:
+        model = LinearModel([[0.0, 1.0], [0.6, -0.3]], [[0.0, 0.3], [1.0, 0.0]])
+        cons = Constraints(2, 2, u_min=[-1.5, -1.0], u_max=[1.5, 1.0], x_min=[-3.0, -3.0],
+                           x_max=[3.0, 3.0])
+        R = 0.1 * np.eye(2)
+    else:
+        model = LinearModel([[0.0, 1.0], [0.6, -0.3]], [[0.0], [1.0]])
+        cons = Constraints(2, 1, u_min=-1.5, u_max=1.5, x_min=[-3.0, -3.0], x_max=[3.0, 3.0])
+        R = [[0.1]]
+    kw = {"delta": 0.1, "M": 12, "lam": 0.95, "constraints": cons}
+    ref = ContractiveSetMPC(model, np.eye(2), R, **kw)
+    assert ref.settings()["solver"] == "DAQP (LP, proximal point)"
+    rng = np.random.default_rng(5)
+    V = ref.S.vertices
+    states = [(rng.dirichlet(np.ones(V.shape[0]) * 0.3) @ V) * rng.uniform(0.05, 1.0)
+              for _ in range(8)]
+    expected = [problem_3_2_by_linprog(ref, x) for x in states]
+    for name in available_solvers():
+        st = ContractiveSetMPC(model, np.eye(2), R, contractive=ref.cset, solver=name, **kw)
+        reported = 0
+        for x, eps_ref in zip(states, expected, strict=True):
+            inputs, eps = st.problem_3_2(x)
+            if name in ("daqp", "osqp"):
+                assert set(eps) <= set(eps_ref), name
+            else:
+                assert set(eps) == set(eps_ref), name
+            reported += len(eps)
+            for i, e in eps.items():
+                assert e == pytest.approx(eps_ref[i], abs=1e-6), (name, i)
+                # the input attains the contraction eps_i (3.36) and respects U (3.38)
+                Ai, Bi = zoh(model.A, model.B, i * 0.1)
+                assert ref.S.gauge(Ai @ x + Bi @ inputs[i]) <= \
+                    (e + 1e-6) * ref.S.gauge(x) + 1e-9, (name, i)
+                assert cons.input_violation(inputs[i]) <= 1e-7
+        assert reported > 0, name

@@ -12,10 +12,10 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from apmpc.errors import InfeasibleProblem
+from apmpc.errors import InfeasibleProblem, SolverFailure
 from apmpc.numerics.discretization import SampledData, zoh
 from apmpc.numerics.terminal import discrete_terminal
-from apmpc.ocp import SampledDataProblem, SampledDataQP
+from apmpc.ocp import SampledDataProblem, SampledDataQP, available_solvers
 
 Q4, R = np.eye(4), np.array([[0.1]])
 DELTA = 0.1
@@ -207,3 +207,30 @@ def test_pattern_outside_range_is_refused(setup):
         with pytest.raises(ValueError):
             SampledDataQP(setup["sd"], terminal.P, terminal.K, DELTA, 40, bad,
                           setup["constraints"], terminal.level)
+
+
+@pytest.mark.parametrize("solver", available_solvers())
+def test_every_solver_matches_the_sparse_formulation(setup, reference_sampled, solver):
+    """SampledDataQP(..., solver=name): Problem 3.1 with (3.9) active and |u| <= 10 active
+    agrees with the sparse QCQP solved by CLARABEL whatever the QP solver."""
+    terminal = setup["terminal"]["0.01"]
+    x0, N_p, pattern = X0_SATURATING, 40, 1
+    qp = SampledDataQP(setup["sd"], terminal.P, terminal.K, DELTA, N_p, pattern,
+                       setup["constraints"], terminal.level, solver=solver)
+    sol = qp.solve(x0)
+    status, cost, u, _, dual = _reference(setup, reference_sampled, terminal, x0, N_p, pattern)
+    assert status == "optimal"
+    assert sol.terminal_active and np.max(np.abs(u)) >= U_MAX * (1 - 1e-6)
+    assert sol.cost == pytest.approx(cost, rel=1e-6)
+    assert np.max(np.abs(sol.u - u)) <= 1e-4 * U_MAX
+    assert sol.multiplier == pytest.approx(dual, rel=1e-3)
+
+
+def test_solver_options_reach_the_solver(setup):
+    """solver_options are the solver's own settings: DAQP with an iteration limit of 1 cannot
+    solve a problem with active bounds (SolverFailure naming DAQP's exit code)."""
+    terminal = setup["terminal"]["largest"]
+    qp = SampledDataQP(setup["sd"], terminal.P, terminal.K, DELTA, 100, 1, setup["constraints"],
+                       terminal.level, solver_options={"iter_limit": 1})
+    with pytest.raises(SolverFailure, match="DAQP failed with exit code -4"):
+        qp.solve(X0_SATURATING)

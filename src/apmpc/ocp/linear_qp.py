@@ -1,6 +1,6 @@
 """Problem 3.1: the sampled-data OCP of an LTI plant under sampling pattern i, as a condensed,
-pre-stabilised QP solved by DAQP, with the terminal constraint x'P_f x <= epsilon handled
-exactly.
+pre-stabilised QP solved through :mod:`apmpc.ocp.solvers` (DAQP by default), with the terminal
+constraint x'P_f x <= epsilon handled exactly.
 
 Pattern i (eq. (3.3)) holds the first input for i*delta and every later one for delta:
 N_i = N_p - i + 1 inputs u_0..u_{N_i-1} on the steps tau_0 = i delta, tau_j = delta.  With
@@ -16,7 +16,8 @@ delta steps; the first hold of a pattern i > 1 keeps u_0 = v_0, since K is desig
 delta), so the condensed prediction x_j = Phi_j x_0 + S_j v is built with the stable closed
 loop A_delta + B_delta K instead of powers of A_delta (for Example 3.2, A_delta^100 has entries
 near 1e6).  The QP is parametric in x_0 only through its linear term and constraint bounds, so it is
-set up once per pattern and warm-started (DAQP keeps its working set between solves).
+set up once per pattern and warm-started where the solver can be (DAQP keeps its working set
+between solves).
 
 **Terminal constraint.**  The QP is first solved without (3.9).  If the optimum satisfies it,
 it is optimal for Problem 3.1.  Otherwise (3.9) is active at the optimum, with a multiplier
@@ -27,11 +28,11 @@ bracketing root search on the decreasing map mu -> x_N(mu)' P_f x_N(mu).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
-import daqp
 import numpy as np
 from numpy.typing import ArrayLike
 
@@ -39,8 +40,8 @@ from .._validation import Array
 from ..errors import InfeasibleProblem, SolverFailure
 from ..models.constraints import Constraints
 from ..numerics.discretization import SampledData
+from .solvers import DEFAULT_SOLVER, INFEASIBLE, OPTIMAL, QP, Solver, make_solver, solver_class
 
-_DAQP_SETTINGS = {"primal_tol": 1e-9, "iter_limit": 5000}
 _TERMINAL_RTOL = 1e-9
 
 
@@ -61,7 +62,7 @@ class QPSolution:
     multiplier : float
         The multiplier mu of (3.9) (0 when inactive).
     qp_solves : int
-        Number of DAQP solves used.
+        Number of QP solves used.
     x0, v : ndarray
         The initial state and the optimal decision vector (u_j = K x_j + v_j).
     exact : bool
@@ -128,11 +129,21 @@ class SampledDataQP:
         U and X.
     terminal_level : float or None
         epsilon of (3.9); None drops the terminal constraint.
+    solver : str, optional
+        The QP solver, a name of :data:`apmpc.ocp.solvers.SOLVERS` (default "daqp").
+    solver_options : mapping, optional
+        Its own settings (see :mod:`apmpc.ocp.solvers`).
+
+    Raises
+    ------
+    InputError
+        For an unknown or uninstalled solver (key ``solver``) or option.
     """
 
     def __init__(self, sampled: SampledData, P_f: ArrayLike, K: ArrayLike, delta: float,
                  N_p: int, pattern: int = 1, constraints: Constraints | None = None,
-                 terminal_level: float | None = None):
+                 terminal_level: float | None = None, solver: str = DEFAULT_SOLVER,
+                 solver_options: Mapping[str, Any] | None = None):
         if not 1 <= pattern <= N_p:
             raise ValueError(f"pattern must lie in 1..{N_p}, got {pattern}")
         self.pattern = pattern
@@ -145,11 +156,12 @@ class SampledDataQP:
         self.K = np.atleast_2d(np.asarray(K, float))
         self.terminal_level = None if terminal_level is None else float(terminal_level)
         self.taus = np.array([pattern * delta] + [delta] * (self.N - 1))
+        self.solver = solver
+        self.solver_options = dict(solver_options or {})
         self._build(sampled, constraints)
-        self._model = daqp.Model()
-        self._setup(self._model)
-        self._penalised: daqp.Model | None = None
-        self._reach: daqp.Model | None = None
+        self._model = self._new_solver(self._H_scaled)
+        self._penalised: Solver | None = None
+        self._reach: Solver | None = None
         self._mu_hint = 0.0
 
     # ---- construction ----------------------------------------------------------------------
@@ -237,14 +249,12 @@ class SampledDataQP:
         self._H_scaled = self.H * self._d[:, None] * self._d[None, :]
         self._Ht_scaled = self.H_terminal * self._d[:, None] * self._d[None, :]
 
-    def _setup(self, model: daqp.Model) -> None:
-        nv = self._H_scaled.shape[0]
-        flag, _ = model.setup(self._H_scaled, np.zeros(nv), self._A_scaled,
-                              self._r * self.hi, self._r * self.lo,
-                              np.zeros(self.hi.size, dtype=np.int32))
-        if flag < 0:
-            raise SolverFailure(f"DAQP setup failed (flag {flag}) for pattern {self.pattern}")
-        model.settings = dict(_DAQP_SETTINGS)
+    def _new_solver(self, H_scaled: Array) -> Solver:
+        """The (scaled) QP with Hessian ``H_scaled`` and the linear constraints, set up in the
+        chosen solver (the one place that builds a solver)."""
+        nv = H_scaled.shape[0]
+        return make_solver(QP(H_scaled, np.zeros(nv), self._A_scaled, self._r * self.lo,
+                              self._r * self.hi), self.solver, self.solver_options)
 
     @property
     def num_variables(self) -> int:
@@ -258,17 +268,19 @@ class SampledDataQP:
         return self.N * (self.n + self.m)
 
     # ---- solving ---------------------------------------------------------------------------
-    def _solve(self, model: daqp.Model, f: Array, lo: Array, hi: Array) -> tuple[Array, Array]:
-        """(v, lambda) of the (scaled) QP with linear term f and bounds lo <= A v <= hi."""
+    def _solve(self, solver: Solver, f: Array, lo: Array, hi: Array) -> tuple[Array, Array]:
+        """(v, lambda) of the (scaled) QP with linear term f and bounds lo <= A v <= hi (the
+        one place that calls a solver)."""
         r = self._r
-        model.update(f=self._d * f, bupper=r * hi, blower=r * lo)
-        w, _, flag, info = model.solve()
-        if flag == -1:
+        solver.update(f=self._d * f, lo=r * lo, hi=r * hi)
+        res = solver.solve()
+        if res.status == INFEASIBLE:
             raise InfeasibleProblem(f"Problem 3.1 (pattern {self.pattern}) has no solution at "
                                     "this state within the input and state constraints")
-        if flag < 0:
-            raise SolverFailure(f"DAQP failed with exit flag {flag} (pattern {self.pattern})")
-        return self._d * np.asarray(w, float), r * np.asarray(info["lam"], float)
+        if res.status != OPTIMAL:
+            raise SolverFailure(f"{res.solver} failed with exit code {res.code} "
+                                f"({res.message}; pattern {self.pattern})")
+        return self._d * res.x, r * res.duals
 
     def solve(self, x0: ArrayLike, cost_cap: float = np.inf) -> QPSolution:
         """Solve Problem 3.1 at x(t_k) = x0.
@@ -288,7 +300,7 @@ class SampledDataQP:
         InfeasibleProblem
             If the constraints, or the terminal constraint, cannot be met from x0.
         SolverFailure
-            If DAQP fails otherwise.
+            If the solver fails otherwise.
         """
         x0 = np.asarray(x0, float)
         f = self.F @ x0
@@ -321,8 +333,7 @@ class SampledDataQP:
         of the previous solve; reachability is decided first by the smallest x_N'P_f x_N the
         linear constraints allow (one QP)."""
         if self._penalised is None:
-            self._penalised = daqp.Model()
-            self._setup(self._penalised)
+            self._penalised = self._new_solver(self._H_scaled)
         model = self._penalised
         ft = self.F_terminal @ x0
         target = 1.0 / np.sqrt(level)
@@ -379,15 +390,10 @@ class SampledDataQP:
     def _min_terminal_value(self, x0: Array, lo: Array, hi: Array) -> float:
         """min x_N' P_f x_N over the linear constraints (reachability of the terminal set)."""
         if self._reach is None:
-            self._reach = daqp.Model()
             nv = self._Ht_scaled.shape[0]
-            Hr = self._Ht_scaled + 1e-10 * max(float(np.trace(self._Ht_scaled)), 1.0) \
-                / nv * np.eye(nv)
-            flag, _ = self._reach.setup(Hr, np.zeros(nv), self._A_scaled, self._r * self.hi,
-                                        self._r * self.lo, np.zeros(self.hi.size, np.int32))
-            if flag < 0:
-                raise SolverFailure(f"DAQP setup failed (flag {flag})")
-            self._reach.settings = dict(_DAQP_SETTINGS)
+            self._reach = self._new_solver(
+                self._Ht_scaled + 1e-10 * max(float(np.trace(self._Ht_scaled)), 1.0) / nv
+                * np.eye(nv))
         v, _ = self._solve(self._reach, self.F_terminal @ x0, lo, hi)
         xN = self.Phi_N @ x0 + self.S_N @ v
         return float(xN @ self.P @ xN)
@@ -435,15 +441,28 @@ class SampledDataProblem:
     N_p : int
         Horizon in base intervals (T_p = N_p delta).
     constraints : Constraints, optional
+    solver : str, optional
+        The QP solver of every pattern (default "daqp"; see :mod:`apmpc.ocp.solvers`).
+    solver_options : mapping, optional
+        Its own settings.
+
+    Raises
+    ------
+    InputError
+        For an unknown or uninstalled solver (key ``solver``).
     """
 
     def __init__(self, sampled: SampledData, terminal, delta: float, N_p: int,
-                 constraints: Constraints | None = None):
+                 constraints: Constraints | None = None, solver: str = DEFAULT_SOLVER,
+                 solver_options: Mapping[str, Any] | None = None):
         self.sampled = sampled
         self.terminal = terminal
         self.delta = delta
         self.N_p = N_p
         self.constraints = constraints
+        solver_class(solver)
+        self.solver = solver
+        self.solver_options = dict(solver_options or {})
         self._qps: dict[int, SampledDataQP] = {}
 
     def qp(self, pattern: int) -> SampledDataQP:
@@ -451,7 +470,8 @@ class SampledDataProblem:
         if pattern not in self._qps:
             self._qps[pattern] = SampledDataQP(self.sampled, self.terminal.P, self.terminal.K,
                                                self.delta, self.N_p, pattern, self.constraints,
-                                               self.terminal.level)
+                                               self.terminal.level, self.solver,
+                                               self.solver_options)
         return self._qps[pattern]
 
     def stage_cost(self, x: ArrayLike, u: ArrayLike, pattern: int) -> float:
