@@ -24,9 +24,9 @@ converges from 30.
 
 How it is measured
 ------------------
-Every solver is driven through the library's own adapter (:mod:`apmpc.ocp.solvers`, the same
+Every solver is driven through the library's own adapter (:mod:`apmpc.numerics.solvers`, the same
 code ``SampledDataQP(..., solver=...)`` runs): each formulation is written once as an
-``apmpc.ocp.solvers.QP`` (condensed: dense H and A_con, no bounds; sparse: sparse H, the
+``apmpc.numerics.solvers.QP`` (condensed: dense H and A_con, no bounds; sparse: sparse H, the
 equalities as rows with lo = hi, |u_j| <= 10 as bounds) and handed to ``make_solver``.  The
 adapter maps it onto the solver's own form: OSQP gets the bounds as identity rows, PIQP the
 equalities as A z = b and the bounds as x_l, x_u, Clarabel the equalities in the zero cone and
@@ -97,9 +97,9 @@ from _stats import machine
 
 from apmpc import Constraints, PeriodicLinearMPC, cart_pendulum, simulate
 from apmpc.numerics.discretization import SampledData
+from apmpc.numerics.solvers import QP, HiGHSSolver, SolverResult, make_solver
 from apmpc.numerics.terminal import discrete_terminal
-from apmpc.ocp import QP, SampledDataQP, SolverResult, make_solver
-from apmpc.ocp.solvers import HiGHSSolver
+from apmpc.ocp import SampledDataQP
 
 TOL = 1e-9                 # tolerance asked of every solver that has one
 # agreement with DAQP: "ok" within the first pair, "close" within the second, else DISAGREES
@@ -219,7 +219,7 @@ class Candidate:
 
 
 class Adapter(Candidate):
-    """One formulation solved by the library's adapter ``solver`` (apmpc.ocp.solvers)."""
+    """One formulation solved by the library's adapter ``solver`` (apmpc.numerics.solvers)."""
 
     solver = ""
     options: ClassVar[dict] = {}

@@ -27,7 +27,7 @@ from apmpc import (
 from apmpc.cli import app
 from apmpc.errors import InputError
 from apmpc.numerics.discretization import zoh
-from apmpc.ocp.solvers import available_solvers
+from apmpc.numerics.solvers import available_solvers
 from apmpc.scenario.thesis_examples import example
 from apmpc.sets import Polytope
 from apmpc.sets.contractive import lambda_contractive_set

@@ -14,8 +14,9 @@ import pytest
 
 from apmpc.errors import InfeasibleProblem, SolverFailure
 from apmpc.numerics.discretization import SampledData, zoh
+from apmpc.numerics.solvers import available_solvers
 from apmpc.numerics.terminal import discrete_terminal
-from apmpc.ocp import SampledDataProblem, SampledDataQP, available_solvers
+from apmpc.ocp import SampledDataProblem, SampledDataQP
 
 Q4, R = np.eye(4), np.array([[0.1]])
 DELTA = 0.1

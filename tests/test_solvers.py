@@ -1,4 +1,4 @@
-"""The solver interface (apmpc.ocp.solvers): every installed adapter against an independent
+"""The solver interface (apmpc.numerics.solvers): every installed adapter against an independent
 CVXPY formulation solved by CLARABEL, infeasibility, data updates, the registry's errors, and
 Problem 3.1 solved by another adapter than DAQP."""
 
@@ -11,9 +11,9 @@ import scipy.sparse as sp
 
 from apmpc.errors import InputError
 from apmpc.numerics.discretization import SampledData
+from apmpc.numerics.solvers import INF, LP, QP, SOLVERS, available_solvers, make_solver
 from apmpc.numerics.terminal import discrete_terminal
 from apmpc.ocp import SampledDataProblem
-from apmpc.ocp.solvers import INF, LP, QP, SOLVERS, available_solvers, make_solver
 
 INSTALLED = available_solvers()
 TIGHT = {"solver": "CLARABEL", "tol_gap_abs": 1e-11, "tol_gap_rel": 1e-11, "tol_feas": 1e-11}

@@ -1,10 +1,9 @@
-"""Optimal control problems: the sampled-data QP of Problem 3.1, the one-step LP of Problem 3.2,
-the continuous-time nonlinear OCP of Problem 4.1 (direct multiple shooting with CasADi), and the
-QP/LP solvers behind them (:mod:`apmpc.ocp.solvers`)."""
+"""Optimal control problems, described apart from their solvers: the sampled-data QP of
+Problem 3.1, the one-step LP of Problem 3.2, the continuous-time nonlinear OCP of Problems 4.1
+and 5.1 (direct multiple shooting with CasADi).  The QP/LP solvers behind them are the adapters
+of :mod:`apmpc.numerics.solvers`."""
 
 from .linear_qp import QPSolution, SampledDataProblem, SampledDataQP
 from .one_step_lp import OneStepLP
-from .solvers import LP, QP, SOLVERS, Solver, SolverResult, available_solvers, make_solver
 
-__all__ = ["LP", "QP", "SOLVERS", "OneStepLP", "QPSolution", "SampledDataProblem",
-           "SampledDataQP", "Solver", "SolverResult", "available_solvers", "make_solver"]
+__all__ = ["OneStepLP", "QPSolution", "SampledDataProblem", "SampledDataQP"]

@@ -1,5 +1,5 @@
 """Problem 3.1: the sampled-data OCP of an LTI plant under sampling pattern i, as a condensed,
-pre-stabilised QP solved through :mod:`apmpc.ocp.solvers` (DAQP by default), with the terminal
+pre-stabilised QP solved through :mod:`apmpc.numerics.solvers` (DAQP by default), with the terminal
 constraint x'P_f x <= epsilon handled exactly.
 
 Pattern i (eq. (3.3)) holds the first input for i*delta and every later one for delta:
@@ -40,7 +40,15 @@ from .._validation import Array
 from ..errors import InfeasibleProblem, SolverFailure
 from ..models.constraints import Constraints
 from ..numerics.discretization import SampledData
-from .solvers import DEFAULT_SOLVER, INFEASIBLE, OPTIMAL, QP, Solver, make_solver, solver_class
+from ..numerics.solvers import (
+    DEFAULT_SOLVER,
+    INFEASIBLE,
+    OPTIMAL,
+    QP,
+    Solver,
+    make_solver,
+    solver_class,
+)
 
 _TERMINAL_RTOL = 1e-9
 
@@ -130,9 +138,9 @@ class SampledDataQP:
     terminal_level : float or None
         epsilon of (3.9); None drops the terminal constraint.
     solver : str, optional
-        The QP solver, a name of :data:`apmpc.ocp.solvers.SOLVERS` (default "daqp").
+        The QP solver, a name of :data:`apmpc.numerics.solvers.SOLVERS` (default "daqp").
     solver_options : mapping, optional
-        Its own settings (see :mod:`apmpc.ocp.solvers`).
+        Its own settings (see :mod:`apmpc.numerics.solvers`).
 
     Raises
     ------
@@ -442,7 +450,7 @@ class SampledDataProblem:
         Horizon in base intervals (T_p = N_p delta).
     constraints : Constraints, optional
     solver : str, optional
-        The QP solver of every pattern (default "daqp"; see :mod:`apmpc.ocp.solvers`).
+        The QP solver of every pattern (default "daqp"; see :mod:`apmpc.numerics.solvers`).
     solver_options : mapping, optional
         Its own settings.
 

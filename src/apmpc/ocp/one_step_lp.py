@@ -10,7 +10,7 @@ It is homogeneous in (x, u) except for X and U, so it is solved in the normalise
 x~ = x / Psi_S(x) (on the boundary of S) and u~ = u / Psi_S(x):
 [H_S B_i, -h_S] (u~, eps) <= -H_S A_i x~, eps in [0, lambda], and X, U scaled by 1 / Psi_S(x).
 The matrix is constant and x enters only the bounds, so the LP is set up once (in the solver
-of :mod:`apmpc.ocp.solvers`; DAQP's proximal-point LP mode by default) and updated per
+of :mod:`apmpc.numerics.solvers`; DAQP's proximal-point LP mode by default) and updated per
 decision, and it stays well scaled however close x is to the origin; u = Psi_S(x) u~.
 
 For a single input, (3.37)-(3.38) are intervals of u~; :class:`InputIntervals` computes them
@@ -25,8 +25,8 @@ from typing import Any
 import numpy as np
 
 from .._validation import Array
+from ..numerics.solvers import DEFAULT_SOLVER, INF, LP, OPTIMAL, make_solver
 from ..sets import Polytope
-from .solvers import DEFAULT_SOLVER, INF, LP, OPTIMAL, make_solver
 
 
 class OneStepLP:
@@ -45,7 +45,7 @@ class OneStepLP:
         passes them as simple bounds on u~ given to :meth:`solve` (see
         :class:`InputIntervals`), so that the LP keeps only the rows of S.
     solver : str, optional
-        The LP solver (default "daqp"; see :mod:`apmpc.ocp.solvers`).
+        The LP solver (default "daqp"; see :mod:`apmpc.numerics.solvers`).
     solver_options : mapping, optional
         Its own settings.
 

@@ -42,12 +42,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import daqp
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.optimize import linprog
 
 from ..errors import InputError
+from ..numerics.solvers import INF, LP, OPTIMAL, Solver, make_solver
 from .polytope import Polytope
 
 CACHE_VERSION = "1"
@@ -126,26 +126,25 @@ def contraction_factors(S: Polytope, A: ArrayLike, B: ArrayLike, U: Polytope
     ubox = np.max(np.abs(U.vertices), axis=0) * 2.0 + 1.0
     gauge_free = np.max(S.gauge(V @ A.T))
     mu_cap = 2.0 * max(float(gauge_free), 1.0) + 1.0
-    lower = np.concatenate([-ubox, [0.0], np.full(rows.shape[0], -1e30)])
+    lb, ub = np.concatenate([-ubox, [0.0]]), np.concatenate([ubox, [mu_cap]])
+    lo = np.full(rows.shape[0], -INF)
     mu = np.full(V.shape[0], np.inf)
     us = np.zeros((V.shape[0], m))
-    lp = daqp.Model()
+    lp: Solver | None = None
     for k, v in enumerate(V):
-        upper = np.concatenate([ubox, [mu_cap], -(S.H @ (A @ v)), U.h])
-        if k == 0:
-            lp.setup(np.zeros((m + 1, m + 1)), c, rows, upper, lower,
-                     np.zeros(upper.size, dtype=np.int32))
-            lp.settings = {**lp.settings, "eta_prox": 1e-12, "primal_tol": 1e-10}
+        hi = np.concatenate([-(S.H @ (A @ v)), U.h])
+        if lp is None:
+            lp = make_solver(LP(c, rows, lo, hi, lb, ub), "daqp")
         else:
-            lp.update(bupper=upper, blower=lower, sense=np.zeros(upper.size, dtype=np.int32))
-        z, _, flag, _ = lp.solve()
-        if flag == 1:
-            mu[k], us[k] = max(float(z[-1]), 0.0), z[:m]
+            lp.update(hi=hi)
+        res = lp.solve()
+        if res.status == OPTIMAL:
+            mu[k], us[k] = max(float(res.x[-1]), 0.0), res.x[:m]
         else:                        # DAQP did not solve this one: HiGHS decides
-            res = linprog(c, A_ub=rows, b_ub=upper[m + 1:],
-                          bounds=[(-b, b) for b in ubox] + [(0.0, None)], method="highs")
-            if res.status == 0:
-                mu[k], us[k] = max(float(res.x[-1]), 0.0), res.x[:m]
+            alt = linprog(c, A_ub=rows, b_ub=hi, bounds=[(-b, b) for b in ubox] + [(0.0, None)],
+                          method="highs")
+            if alt.status == 0:
+                mu[k], us[k] = max(float(alt.x[-1]), 0.0), alt.x[:m]
     return mu, us
 
 

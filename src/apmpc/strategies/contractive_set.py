@@ -37,8 +37,8 @@ from ..loop.strategy import Strategy
 from ..models import LinearModel
 from ..models.constraints import Constraints
 from ..numerics.discretization import zoh
+from ..numerics.solvers import DEFAULT_SOLVER, solver_class
 from ..ocp.one_step_lp import InputIntervals, OneStepLP
-from ..ocp.solvers import DEFAULT_SOLVER, solver_class
 from ..sets import Polytope
 from ..sets.contractive import ContractiveSet, lambda_contractive_set
 
@@ -74,7 +74,7 @@ class ContractiveSetMPC(Strategy):
     progress : callable, optional
         Called as ``progress(iteration, facets)`` during the set iteration.
     solver : str
-        The LP solver of Problem 3.2 (default "daqp"; see :mod:`apmpc.ocp.solvers`).
+        The LP solver of Problem 3.2 (default "daqp"; see :mod:`apmpc.numerics.solvers`).
     solver_options : mapping, optional
         Its own settings.
 
