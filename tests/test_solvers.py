@@ -248,3 +248,33 @@ def test_sampled_data_problem_refuses_an_unknown_solver(example_3_2):
     with pytest.raises(InputError) as err:
         SampledDataProblem(sd, terminal, 0.1, 20, cons, solver="nope")
     assert err.value.key == "solver" and '"daqp"' in err.value.message
+
+
+def test_scenario_selects_the_qp_solver() -> None:
+    """``[controller] solver`` picks the QP solver of a linear scheme (Algorithm 3.1 here):
+    OSQP's closed loop equals DAQP's (the same transmissions, the cost to 1e-6), the choice is
+    recorded in the settings, and an unknown name is bad input naming the installed ones."""
+    from apmpc import scenario_from_dict
+    from apmpc.errors import InputError
+
+    def table(solver: str) -> dict:
+        return {"name": "smd", "plant": {"model": "spring-mass-damper"},
+                "cost": {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[0.1]]},
+                "constraints": {"u_min": -1.0, "u_max": 1.0},
+                "controller": {"strategy": "alg3.1", "horizon": 5.0, "delta": 0.1, "M": 10,
+                               "solver": solver},
+                "simulation": {"x0": [2.0, 0.0], "duration": 10.0}}
+
+    runs = {}
+    for name in ("daqp", "osqp"):
+        if name in available_solvers():
+            runs[name] = scenario_from_dict(table(name)).run()
+    assert runs["daqp"].settings["strategy"]["solver"].startswith("DAQP")
+    if "osqp" in runs:
+        assert runs["osqp"].settings["strategy"]["solver"].startswith("OSQP")
+        assert runs["osqp"].metrics["transmissions"] == runs["daqp"].metrics["transmissions"]
+        assert runs["osqp"].metrics["cost"] == pytest.approx(runs["daqp"].metrics["cost"],
+                                                             rel=1e-6)
+    with pytest.raises(InputError) as err:
+        scenario_from_dict(table("nosuch"))
+    assert err.value.key == "[controller] solver" and "daqp" in err.value.message

@@ -28,8 +28,9 @@ name       package   notes
                      has always used (QP: primal_tol 1e-9, iter_limit 5000; LP: the
                      proximal-point mode, eta_prox 1e-12, primal_tol 1e-10, from a cold
                      working set at every solve); keeps its working set between QP solves
-"osqp"     osqp      ADMM, sparse; eps_abs = eps_rel = 1e-9, polished, warm-started,
-                     at most 100000 iterations
+"osqp"     osqp      ADMM, sparse; eps_abs = eps_rel = 1e-9, warm-started, at most
+                     100000 iterations, not polished (OSQP 1.0 prints on stdout when it
+                     polishes: osqp/osqp#785)
 "piqp"     piqp      proximal interior point; DenseSolver for a dense H, SparseSolver for a
                      sparse one; eps_abs = eps_rel = 1e-9
 "highs"    highspy   HiGHS: dual simplex for LPs (hot-started), active set for QPs;
@@ -428,7 +429,10 @@ class OSQPSolver(Solver):
     name, package, label = "osqp", "osqp", "OSQP"
 
     def defaults(self) -> dict[str, Any]:
-        return {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": True, "warm_starting": True,
+        # no polishing by default: OSQP 1.0 prints "Polishing not needed ..." to stdout on
+        # every solve without an active set, whatever `verbose` says (osqp/osqp#785), which
+        # would corrupt `apmpc run --json -`; polishing = true in solver_options turns it on
+        return {"eps_abs": 1e-9, "eps_rel": 1e-9, "polishing": False, "warm_starting": True,
                 "max_iter": 100_000, "verbose": False}
 
     def _bounded(self) -> Array:

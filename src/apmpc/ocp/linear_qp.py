@@ -257,6 +257,11 @@ class SampledDataQP:
         self._H_scaled = self.H * self._d[:, None] * self._d[None, :]
         self._Ht_scaled = self.H_terminal * self._d[:, None] * self._d[None, :]
 
+    @property
+    def solver_description(self) -> str:
+        """The QP solver in use (for settings records)."""
+        return self._model.description
+
     def _new_solver(self, H_scaled: Array) -> Solver:
         """The (scaled) QP with Hessian ``H_scaled`` and the linear constraints, set up in the
         chosen solver (the one place that builds a solver)."""

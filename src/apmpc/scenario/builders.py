@@ -12,6 +12,7 @@ from ..errors import InputError
 from ..loop.strategy import Strategy
 from ..models import LinearModel
 from ..models.plants import builtin_local_laws
+from ..numerics.solvers import DEFAULT_SOLVER, solver_class
 from ..strategies.feedback_triggers import EventTriggeredFeedback, SelfTriggeredFeedback
 from ..strategies.multiple_discretizations import MultipleDiscretizations
 from ..strategies.periodic import PeriodicLinearMPC, PeriodicNonlinearMPC
@@ -29,6 +30,39 @@ _OCP_KEYS = {
     "horizon": "prediction horizon T_p",
     "delta": "sampling / update interval",
 }
+_QP_KEYS = {
+    "solver": "linear plants: the QP/LP solver, \"daqp\" (default), \"osqp\", \"piqp\", "
+              "\"highs\" or \"clarabel\" where installed",
+    "solver_options": "options table of that solver, by its own names",
+}
+
+
+def _solver_options(ctx: BuildContext) -> dict[str, Any]:
+    """``[controller] solver_options``: a table (default empty)."""
+    options = ctx.value("solver_options", default={})
+    if not isinstance(options, dict):
+        raise InputError("expected a table of solver options",
+                         key="[controller] solver_options")
+    return options
+
+
+def _qp_solver_name(value: object, key: str) -> str:
+    """The name of an installed QP/LP solver adapter (:mod:`apmpc.numerics.solvers`)."""
+    if not isinstance(value, str):
+        raise InputError(f"expected a solver name, got {value!r}", key=key)
+    try:
+        solver_class(value)
+    except InputError as exc:
+        raise InputError(exc.message, key=key) from None
+    return value
+
+
+def _qp_solver(ctx: BuildContext) -> dict[str, Any]:
+    """``solver`` and ``solver_options`` of a linear scheme's QP or LP."""
+    return {"solver": ctx.value("solver", _qp_solver_name, DEFAULT_SOLVER),
+            "solver_options": _solver_options(ctx)}
+
+
 _NONLINEAR_OCP_KEYS = {
     "intervals": "shooting intervals of the nonlinear OCP (default T_p / delta)",
     "parametrization": "input between OCP nodes: \"hold\" or \"linear\" (required by du_max)",
@@ -84,19 +118,17 @@ def _build_periodic(ctx: BuildContext) -> Strategy:
     delta = _discrete_delta(ctx) if sampled else \
         ctx.value("delta", positive_scalar, required=True)
     if sampled:
-        extra = set(ctx.controller) & (set(_NONLINEAR_OCP_KEYS) | {"apply"})
+        extra = set(ctx.controller) & ((set(_NONLINEAR_OCP_KEYS) - set(_QP_KEYS)) | {"apply"})
         if extra:
             raise InputError("is a key of the continuous-time OCP; set ocp = "
                              "\"continuous\" to use it on a linear plant",
                              key=f"[controller] {sorted(extra)[0]}")
         terminal = ctx.discrete_terminal(delta)
         return PeriodicLinearMPC(ctx.model, ctx.Q, ctx.R, horizon=horizon, delta=delta,
-                                 constraints=ctx.constraints, terminal=terminal)
+                                 constraints=ctx.constraints, terminal=terminal,
+                                 **_qp_solver(ctx))
     terminal = ctx.continuous_terminal(decrease=1.0, convention="x'Px <= epsilon")
-    options = ctx.value("solver_options", default={})
-    if not isinstance(options, dict):
-        raise InputError("expected a table of solver options",
-                         key="[controller] solver_options")
+    options = _solver_options(ctx)
     return PeriodicNonlinearMPC(
         ctx.model, ctx.Q, ctx.R, horizon=horizon, delta=delta, constraints=ctx.constraints,
         terminal=terminal, intervals=ctx.value("intervals", positive_int),
@@ -113,6 +145,10 @@ register(StrategyInfo(
             "Problem 4.1 (multiple shooting, IPOPT) for nonlinear ones",
     keys={**_OCP_KEYS, "ocp": "\"sampled-data\" (linear plants, default) or \"continuous\"",
           **_NONLINEAR_OCP_KEYS,
+          "solver": "the QP solver for a linear plant (\"daqp\" default, \"osqp\", \"piqp\", "
+                    "\"highs\", \"clarabel\" where installed), the CasADi nlpsol plugin for a "
+                    "nonlinear one (default \"ipopt\")",
+          "solver_options": "options table of that solver",
           "apply": "nonlinear OCP: \"hold\" u*(t_k) for delta, or send the \"trajectory\""},
     build=_build_periodic,
 ))
@@ -166,7 +202,7 @@ def _build_multiple_discretizations(ctx: BuildContext) -> Strategy:
         gamma=ctx.value("gamma", None, 0.5),
         selection=ctx.value("selection", None, "bisection"),
         constraints=ctx.constraints, terminal=ctx.discrete_terminal(delta), tau_d=tau_d,
-        w_max=0.0 if w_max is None else w_max, L_v=ctx.value("L_v"))
+        w_max=0.0 if w_max is None else w_max, L_v=ctx.value("L_v"), **_qp_solver(ctx))
 
 
 register(StrategyInfo(
@@ -179,7 +215,7 @@ register(StrategyInfo(
           "selection": "\"bisection\" (default) or \"scan\" over the patterns",
           "tau_d": "delay bound of Remark 3.2 (default: the channel's worst round trip)",
           "w_max": "disturbance bound of Remark 3.3 (default: [disturbance] bound)",
-          "L_v": "constant of Remark 3.3 (default: computed at every decision)"},
+          "L_v": "constant of Remark 3.3 (default: computed at every decision)", **_QP_KEYS},
     build=_build_multiple_discretizations,
 ))
 
@@ -195,7 +231,7 @@ def _build_contractive_set(ctx: BuildContext) -> Strategy:
         M=ctx.value("M", required=True), lam=opts["lam"],
         beta2=ctx.value("beta2", None, 1.0), gamma2=ctx.value("gamma2", None, 0.9),
         constraints=ctx.constraints, max_iterations=opts["max_iterations"],
-        max_facets=opts["max_facets"], set_method=opts["set_method"],
+        max_facets=opts["max_facets"], set_method=opts["set_method"], **_qp_solver(ctx),
         progress=None if ctx.progress is None else
         (lambda j, f: ctx.progress(f"lambda-contractive set: iteration {j}, {f} facets")))
 
@@ -211,7 +247,7 @@ register(StrategyInfo(
           "max_iterations": "budget of the iteration (3.31) (default 200)",
           "max_facets": "facet budget of the iteration (default 4000)",
           "set_method": "\"outside-in\" (the iteration (3.31) from X, default) or "
-                        "\"inside-out\" (from a lambda-contractive seed)"},
+                        "\"inside-out\" (from a lambda-contractive seed)", **_QP_KEYS},
     build=_build_contractive_set,
 ))
 

@@ -35,6 +35,7 @@ constant L_v.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -48,6 +49,7 @@ from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
 from ..models import LinearModel
 from ..models.constraints import Constraints
 from ..numerics.discretization import zoh
+from ..numerics.solvers import DEFAULT_SOLVER
 from ..numerics.terminal import TerminalIngredients
 from ..ocp.linear_qp import QPSolution
 from .periodic import LinearMPCBase
@@ -82,6 +84,11 @@ class MultipleDiscretizations(LinearMPCBase):
         Disturbance bound of Remark 3.3 (2-norm of w); 0 drops the term.
     L_v : float, optional
         A given constant of Remark 3.3 (default: computed at every decision).
+    solver : str
+        The QP solver of Problem 3.1 (default "daqp"; "osqp", "piqp", "highs", "clarabel"
+        where installed: :mod:`apmpc.numerics.solvers`).
+    solver_options : mapping, optional
+        The solver's own settings.
     """
 
     name = "multiple-discretizations"
@@ -90,9 +97,10 @@ class MultipleDiscretizations(LinearMPCBase):
                  delta: float, M: int, beta: float = 1.0, gamma: float = 0.5,
                  selection: str = "bisection", constraints: Constraints | None = None,
                  terminal: TerminalIngredients | None = None, tau_d: float = 0.0,
-                 w_max: float = 0.0, L_v: float | None = None):
+                 w_max: float = 0.0, L_v: float | None = None, solver: str = DEFAULT_SOLVER,
+                 solver_options: Mapping[str, Any] | None = None):
         super().__init__(model, Q, R, horizon=horizon, delta=delta, constraints=constraints,
-                         terminal=terminal)
+                         terminal=terminal, solver=solver, solver_options=solver_options)
         self.beta = positive_scalar(beta, "beta", allow_zero=True)
         self.gamma = in_interval(gamma, "gamma", 0.0, 1.0, closed="(]")
         self.selection = choice(selection, "selection", ("bisection", "scan"))

@@ -8,6 +8,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -20,6 +21,7 @@ from ..loop.strategy import Strategy
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
 from ..numerics.discretization import SampledData
+from ..numerics.solvers import DEFAULT_SOLVER
 from ..numerics.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
 from ..ocp import SampledDataProblem
 from ..ocp.nonlinear import ContinuousOCP, OCPSolution
@@ -41,7 +43,8 @@ class LinearMPCBase(Strategy):
 
     def __init__(self, model: LinearModel, Q: ArrayLike, R: ArrayLike, *, horizon: float,
                  delta: float, constraints: Constraints | None = None,
-                 terminal: TerminalIngredients | None = None):
+                 terminal: TerminalIngredients | None = None, solver: str = DEFAULT_SOLVER,
+                 solver_options: Mapping[str, Any] | None = None):
         super().__init__()
         if not isinstance(model, LinearModel):
             raise InputError(f"the {self.name} strategy needs a linear plant", key="model")
@@ -57,12 +60,15 @@ class LinearMPCBase(Strategy):
                                                       self.constraints)
         self.sampled = SampledData(model.A, model.B, self.Q, self.R)
         self.problem = SampledDataProblem(self.sampled, self.terminal, self.delta, self.N_p,
-                                          self.constraints)
+                                          self.constraints, solver=solver,
+                                          solver_options=solver_options)
         self.problem.qp(1)
 
     def settings(self) -> dict[str, Any]:
         return {"name": self.name, "horizon": self.horizon, "delta": self.delta,
-                "N_p": self.N_p, "solver": "DAQP (condensed, pre-stabilised with K)",
+                "N_p": self.N_p,
+                "solver": f"{self.problem.qp(1).solver_description} (condensed, pre-stabilised "
+                          "with K)",
                 "constraints": self.constraints.as_dict()}
 
 
@@ -82,7 +88,12 @@ class PeriodicLinearMPC(LinearMPCBase):
     constraints : Constraints, optional
         U and X.
     terminal : TerminalIngredients, optional
-        Default: :func:`apmpc.terminal.discrete_terminal` for delta.
+        Default: :func:`apmpc.numerics.terminal.discrete_terminal` for delta.
+    solver : str
+        The QP solver of Problem 3.1 (default "daqp"; "osqp", "piqp", "highs", "clarabel"
+        where installed: :mod:`apmpc.numerics.solvers`).
+    solver_options : mapping, optional
+        The solver's own settings.
     """
 
     name = "periodic"
