@@ -3,7 +3,7 @@
 * LTI plants are propagated **exactly**: on an interval where the input law and the disturbance
   are fixed, the plant and its input generator form an autonomous linear system z' = F z, so
   z(t) = e^{F t} z(0) and the running cost int x'Qx + u'Ru is z(0)' G z(0) with G from one Van
-  Loan exponential (:func:`apmpc.discretization.van_loan`).
+  Loan exponential (:func:`apmpc.numerics.discretization.van_loan`).
 * Nonlinear plants are integrated with CasADi's CVODES (BDF, variable step) at the tolerances in
   :data:`NONLINEAR_TOLERANCES` (or a relative tolerance ``reltol`` given per run, absolute
   tolerance ``reltol / 10``), with the running cost as a quadrature state.

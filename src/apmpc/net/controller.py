@@ -1,7 +1,7 @@
 """The controller process: the controller node of the loop behind an authenticated UDP socket.
 
 Every accepted report is answered, to the address it came from, by the scenario's strategy
-through the simulator's :class:`apmpc.controller_node.ControllerNode` (stale reports dropped,
+through the simulator's :class:`apmpc.loop.controller_node.ControllerNode` (stale reports dropped,
 solver failures answered with the strategy's failure packet).  A report from a new plant
 session (a restarted plant) restarts the node and the strategy from their initialisation.  A
 restarted controller has no memory: its strategy starts from its initialisation at the first

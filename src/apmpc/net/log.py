@@ -40,7 +40,7 @@ Controller events::
              ended_sessions[, stopped]               the signal that stopped it)
 
 :func:`summarize` turns the plant's log (and the controller's, when given) into the same
-:class:`apmpc.simulation.Result` as a simulated run.  Counts are taken from the events, not from
+:class:`apmpc.loop.result.Result` as a simulated run.  Counts are taken from the events, not from
 ``end``, so a log cut short by a crash still summarises: the result is then incomplete and
 its failures say where the log stops.
 """

@@ -4,7 +4,7 @@ time-window checks.
 Layout (little endian)::
 
     magic b"AN", version u8, flags u8 (0), session u64, seq u64, sent_at f64 (Unix time),
-    payload (the :mod:`apmpc.wire` bytes), tag (HMAC-SHA256 of everything before it, 32 bytes)
+    payload (the :mod:`apmpc.loop.wire` bytes), tag (HMAC-SHA256 of everything before it, 32 bytes)
 
 Every process draws a random 64-bit ``session`` when it starts and numbers its datagrams
 ``seq = 0, 1, ...``.  A receiver accepts a datagram only if, in this order:

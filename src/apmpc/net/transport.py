@@ -4,7 +4,7 @@ encoding of :class:`StateReport` and :class:`ControlPacket`.
 Whatever cannot be accepted -- oversized, malformed, unauthenticated, replayed, out of the time
 window (:mod:`apmpc.net.secure`), or authenticated but not a valid message ("undecodable"),
 not the kind this side expects or answering nothing it sent ("unexpected"), inconsistent with
-this side's plant ("invalid", :func:`apmpc.protocol.packet_problem`), from a peer session
+this side's plant ("invalid", :func:`apmpc.loop.protocol.packet_problem`), from a peer session
 that has been replaced ("stale-session"), from a peer session the controller ended after a
 failure of its strategy ("ended-session") -- is dropped, counted by reason and reported to
 ``on_drop``; it never reaches the loop.  An exception of the receiving side's handler is

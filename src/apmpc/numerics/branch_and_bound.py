@@ -8,9 +8,9 @@ the evidence for it.
 
 Method
 ------
-``M`` is enclosed on sub-boxes by the natural interval extension of :mod:`apmpc.intervals`.  On
-each box the enclosure is an interval matrix ``[M_lo, M_hi] = M_c +- M_r`` and its spectral norm
-is bounded by the smaller of
+``M`` is enclosed on sub-boxes by the natural interval extension of
+:mod:`apmpc.numerics.intervals`.  On each box the enclosure is an interval matrix
+``[M_lo, M_hi] = M_c +- M_r`` and its spectral norm is bounded by the smaller of
 
 - ``|| max(|M_lo|, |M_hi|) ||_2 = || |M_c| + M_r ||_2`` (for every ``A`` with
   ``|A| <= N`` elementwise, ``||A||_2 <= || |A| ||_2 <= ||N||_2``: the 2-norm of a nonnegative
@@ -30,8 +30,8 @@ still sound, only looser).
 
 Floating point
 --------------
-The interval enclosure is rigorous (:mod:`apmpc.intervals`).  The matrix products and singular
-values computed afterwards are rounded up by explicit margins: ``gamma = 4 (k + 1) eps`` of
+The interval enclosure is rigorous (:mod:`apmpc.numerics.intervals`).  The matrix products and
+singular values computed afterwards are rounded up by explicit margins: ``gamma = 4 (k + 1) eps`` of
 ``|S| |M_c| |S^{-1}|`` for the products (the standard forward error bound of a matrix product
 with inner dimension ``k``), a relative ``16 (rows + cols) eps`` for the computed largest
 singular value (backward stability of the SVD), and for the P-norm the residuals
@@ -390,8 +390,8 @@ def sup_bound(z: ca.SX, M: ca.SX, lo: Array, hi: Array, weight: Weight | None, *
     status = ("converged" if converged else
               "NOT converged (budget spent or nothing left to bisect; the bound is sound but "
               "loose)")
-    method = (f"{what}: natural interval enclosure (apmpc.intervals) on boxes, spectral norm of "
-              "the interval matrix bounded by min(|| |M_c| + M_r ||_2, ||M_c||_2 + "
+    method = (f"{what}: natural interval enclosure (apmpc.numerics.intervals) on boxes, spectral "
+              "norm of the interval matrix bounded by min(|| |M_c| + M_r ||_2, ||M_c||_2 + "
               f"||M_r||_2), branch and bound to rel_tol {rel_tol:g} of the best value attained "
               f"at a sample point; {boxes} boxes examined, {status}")
     return Bound(float(value), float(lower), int(boxes), method, bool(converged),

@@ -9,8 +9,8 @@ decreases along the closed loop ``x' = phi(x, K x)``:
 which is (2.11) (Assumption 2.2) and (4.9) (Assumption 4.2) with ``c = 1``, and (5.6)
 (Lemma 5.1) with ``c = 1/2``.  Lemma 5.1 proves such a level exists but gives no number;
 sampling points of ``Phi`` certifies nothing.  This module *proves* the inequality on a given
-level by branch and bound with interval arithmetic (:mod:`apmpc.intervals`), and searches for
-the largest level that it can prove.
+level by branch and bound with interval arithmetic (:mod:`apmpc.numerics.intervals`), and
+searches for the largest level that it can prove.
 
 The sufficient condition
 ------------------------

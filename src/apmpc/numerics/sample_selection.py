@@ -26,7 +26,7 @@ has the exact solution K_u L_G / L_phi^2 (e^{L_phi t} - 1) - K_u L_G / L_phi t: 
 
 **L_J that depends on the state.**  The right-hand side R is called as R(s, E) with E the
 left-hand side at s, so that a Lipschitz constant of J* taken locally around x*(t_k + s) and
-over the ball of radius E_x (:mod:`apmpc.value_bounds`) enters (4.26) exactly; a global
+over the ball of radius E_x (:mod:`apmpc.numerics.value_bounds`) enters (4.26) exactly; a global
 constant simply ignores E.
 """
 

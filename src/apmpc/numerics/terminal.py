@@ -142,7 +142,7 @@ def discrete_terminal(model: LinearModel, Q: ArrayLike, R: ArrayLike, delta: flo
     K and P default to the sampled-data LQR (the DARE of (A_delta, B_delta) with the blocks of
     Gamma(delta) as weights), for which (3.10) holds with equality on all of R^n.  A given P
     (and K, default the best gain for that P) is checked: (3.10) must hold on R^n, i.e. the
-    residual of :func:`apmpc.lqr.riccati_residual` must be negative semi-definite.
+    residual of :func:`apmpc.numerics.lqr.riccati_residual` must be negative semi-definite.
     epsilon defaults to the largest value with K x in U (and x in X) on
     Phi = {x'P x <= epsilon}, computed in closed form; a given epsilon may not exceed it.
 
@@ -207,7 +207,7 @@ def continuous_terminal(model: LinearModel | NonlinearModel, Q: ArrayLike, R: Ar
 
     * dV/dt = 2 x'P f(x, Kx) <= -decrease * x'(Q + K'RK)x  (decrease = 1/2: Lemma 5.1 (5.6);
       decrease = 1: Assumption 2.2 (2.11) / 4.2 (4.9)), certified for the nonlinear plant by
-      interval arithmetic over the region (:mod:`apmpc.certify`), and
+      interval arithmetic over the region (:mod:`apmpc.numerics.certify`), and
     * K x in U, x in X (closed form).
 
     For an LTI plant the first condition holds everywhere.  A given ``level`` is checked.

@@ -4,7 +4,7 @@ constraint x'P_f x <= epsilon handled exactly.
 
 Pattern i (eq. (3.3)) holds the first input for i*delta and every later one for delta:
 N_i = N_p - i + 1 inputs u_0..u_{N_i-1} on the steps tau_0 = i delta, tau_j = delta.  With
-(A_tau, B_tau, Gamma(tau)) of :mod:`apmpc.discretization` the cost of Section 3.1 is
+(A_tau, B_tau, Gamma(tau)) of :mod:`apmpc.numerics.discretization` the cost of Section 3.1 is
 
     J_i(x, u) = sum_j [x_j; u_j]' Gamma(tau_j) [x_j; u_j] + x_N' P_f x_N,
 

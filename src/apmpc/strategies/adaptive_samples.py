@@ -3,7 +3,7 @@
 
 At t_k, outside Phi = {x : V_f(x) <= epsilon}, the controller solves Problem 4.1 (the
 continuous-time OCP with the slope bound ||du/dt|| <= K_u and V_f(x(T_p)) <= epsilon_f), picks
-the hold intervals delta_1*, ..., delta_N* by Algorithm 4.1 (:mod:`apmpc.sample_selection`)
+the hold intervals delta_1*, ..., delta_N* by Algorithm 4.1 (:mod:`apmpc.numerics.sample_selection`)
 so that the self-triggered condition (4.26)
 
     E_x(delta_1, ..., delta_N) < sigma / L_J int_{t_k}^{t_k + Delta_N} F(x*, u*) ds
@@ -14,7 +14,7 @@ ways of Remark 4.1: ``local_mode = "network"`` sends kappa(x(t_k)) to be held fo
 asks for a report after delta_l; ``"plant"`` hands the loop to kappa running at the plant, with
 no further communication.
 
-**L_J** (:mod:`apmpc.value_bounds`).  ``"local"`` (the default): at every decision, the
+**L_J** (:mod:`apmpc.numerics.value_bounds`).  ``"local"`` (the default): at every decision, the
 Lipschitz constant of J* on the ball of radius E_x around the predicted x*(t_{k+1}), from the
 OCP's costates, times an adaptive safety factor gamma_k.  ``"estimate"``: one global estimate,
 the largest ||grad J*|| along the first prediction.  ``"sound"``: Lemma 4.2's bound (4.17),

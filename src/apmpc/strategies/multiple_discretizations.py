@@ -77,7 +77,8 @@ class MultipleDiscretizations(LinearMPCBase):
         How i_k is found (same result, see the module docstring).
     constraints : Constraints, optional
     terminal : TerminalIngredients, optional
-        Assumption 3.1's P_f, K, epsilon (default: :func:`apmpc.terminal.discrete_terminal`).
+        Assumption 3.1's P_f, K, epsilon (default:
+        :func:`apmpc.numerics.terminal.discrete_terminal`).
     tau_d : float
         Delay bound of Remark 3.2 (0: no compensation).
     w_max : float

@@ -126,7 +126,7 @@ class PeriodicNonlinearMPC(Strategy):
         Input bounds, state bounds, slope bound du_max (K_u of (4.7)).
     terminal : TerminalIngredients, optional
         V_f = x'Px and the terminal constraint V_f <= epsilon_f (Phi_f, (4.6)); default
-        :func:`apmpc.terminal.continuous_terminal` (Assumption 4.2).
+        :func:`apmpc.numerics.terminal.continuous_terminal` (Assumption 4.2).
     intervals : int, optional
         Shooting intervals (default T_p / delta).
     parametrization : {"hold", "linear"}, optional

@@ -8,7 +8,7 @@ At t_k, outside Phi = {x : x'P_f x <= epsilon^2}, the controller solves Problem 
 
 without terminal cost, with the terminal constraint x(t_k + T_k) in Phi_f = {x'P_f x <=
 epsilon_f^2} (5.11).  T_k* is the first time the optimal prediction reaches Phi_f (resolved on
-the dense output of the prediction, :class:`apmpc.prediction.DensePrediction`).  The packet
+the dense output of the prediction, :class:`apmpc.numerics.prediction.DensePrediction`).  The packet
 carries u*(.) on [t_k, t_k + T_k*] and the rule for the next report:
 
 * **Algorithm 5.2** (self-triggered): t_{k+1} = t_k + min(Delta_k^min, T_k*) (5.27), with
@@ -16,7 +16,7 @@ carries u*(.) on [t_k, t_k + T_k*] and the rule for the next report:
 * **Algorithm 5.1** (event-triggered with intermittent sampling): (a) if T_k* >= Delta_k^min,
   the plant measures x at t_k + m delta_k*, delta_k* = gamma Delta_k^min, and reports at the
   first check where (5.24) or (5.25) fails (the packet carries x*(t_k + m delta_k*) and the
-  threshold of (5.24), :class:`apmpc.protocol.PredictionErrorRule`); (b) otherwise t_{k+1} =
+  threshold of (5.24), :class:`apmpc.loop.protocol.PredictionErrorRule`); (b) otherwise t_{k+1} =
   t_k + T_k*.
 
 Inside Phi the local controller takes over (:class:`apmpc.strategies.dual_mode.DualMode`).

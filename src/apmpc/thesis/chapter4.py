@@ -5,9 +5,9 @@ Algorithm 4.2, the periodic baseline, and Algorithm 3.1 (Tables 4.1-4.3, Figs. 4
 e^{L_phi T_p} (1e20 for Example 4.1, 1e7 for Example 4.2), and the first interval of
 Algorithm 4.2 shrinks accordingly (reported as "[sound constants]": the intervals are then the
 floor, the OCP grid).  The closed loops run with the default ``L_J = "local"``
-(:mod:`apmpc.value_bounds`): at every decision the largest ||grad J*|| along the prediction up
-to t_{k+1} (from the OCP's multipliers) plus the ball of radius E_x, with Theorem 4.1's decrease
-checked at the next report.  The global estimate of the previous releases (one value along the
+(:mod:`apmpc.numerics.value_bounds`): at every decision the largest ||grad J*|| along the
+prediction up to t_{k+1} (from the OCP's multipliers) plus the ball of radius E_x, with
+Theorem 4.1's decrease checked at the next report.  The global estimate of the previous releases (one value along the
 first prediction, ``"estimate"``) is kept as a row, so that each choice's effect on the count is
 visible.
 """
