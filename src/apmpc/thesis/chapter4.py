@@ -8,8 +8,8 @@ floor, the OCP grid).  The closed loops run with the default ``L_J = "local"``
 (:mod:`apmpc.numerics.value_bounds`): at every decision the largest ||grad J*|| along the
 prediction up to t_{k+1} (from the OCP's multipliers) plus the ball of radius E_x, with
 Theorem 4.1's decrease checked at the next report.  The global estimate of the previous
-releases (one value along the first prediction, ``"estimate"``) is kept as a row, so that each choice's effect on the count is
-visible.
+releases (one value along the first prediction, ``"estimate"``) is kept as a row, so that
+each choice's effect on the count is visible.
 """
 
 from __future__ import annotations
