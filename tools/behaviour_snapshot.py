@@ -31,8 +31,13 @@ from pathlib import Path
 #: Keys whose values are wall-clock measurements: never compared.
 TIMING_KEYS = re.compile(
     r"(decision_time|solve_time|wall_time|wall_time_s|seconds|elapsed|"
-    r"mean_decision_time|decision_times|solve_times|timing|build_time|time_per_decision)"
+    r"mean_decision_time|decision_time_mean|decision_time_std|decision_times|solve_times|"
+    r"timing|build_time|"
+    r"time_per_decision)"
 )
+#: Files whose values at these paths are wall-clock measurements (Table 3.5 is a table of
+#: decision times).
+TIMING_PATHS = {"reproduce_table-3.5.json": re.compile(r"^\.results\.")}
 
 
 def _apmpc(*args: str) -> list[str]:
@@ -76,7 +81,10 @@ def record(out: Path, only: str | None) -> int:
     return 1 if failed else 0
 
 
-def _diff(a: object, b: object, path: str, rtol: float, out: list[str]) -> None:
+def _diff(a: object, b: object, path: str, rtol: float, out: list[str],
+          skip: re.Pattern[str] | None = None) -> None:
+    if skip is not None and skip.match(path):
+        return
     if isinstance(a, dict) and isinstance(b, dict):
         for key in sorted(set(a) | set(b)):
             if TIMING_KEYS.fullmatch(key):
@@ -84,13 +92,13 @@ def _diff(a: object, b: object, path: str, rtol: float, out: list[str]) -> None:
             if key not in a or key not in b:
                 out.append(f"{path}.{key}: only in {'after' if key in b else 'before'}")
                 continue
-            _diff(a[key], b[key], f"{path}.{key}", rtol, out)
+            _diff(a[key], b[key], f"{path}.{key}", rtol, out, skip)
     elif isinstance(a, list) and isinstance(b, list):
         if len(a) != len(b):
             out.append(f"{path}: length {len(a)} before, {len(b)} after")
             return
         for i, (x, y) in enumerate(zip(a, b, strict=True)):
-            _diff(x, y, f"{path}[{i}]", rtol, out)
+            _diff(x, y, f"{path}[{i}]", rtol, out, skip)
     elif (isinstance(a, (int, float)) and isinstance(b, (int, float))
           and not isinstance(a, bool) and not isinstance(b, bool)):
         if a == b:
@@ -119,7 +127,7 @@ def compare(before: Path, after: Path, rtol: float) -> int:
             continue
         diffs: list[str] = []
         _diff(json.loads((before / rel).read_text()), json.loads(other.read_text()),
-              "", rtol, diffs)
+              "", rtol, diffs, TIMING_PATHS.get(rel.name))
         if diffs:
             problems += 1
             print(f"{rel}: {len(diffs)} differences")
