@@ -1,8 +1,10 @@
 """State and input constraints x in X, u in U (eqs. (2.6), (3.25)-(3.26)) and the input-slope
-bound ||du/dt|| <= K_u of eq. (4.7)."""
+bound ||du/dt|| <= K_u of eq. (4.7); their shift to error coordinates about a steady state and
+the marking of state rows as soft."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -10,6 +12,9 @@ from numpy.typing import ArrayLike
 
 from .._validation import Array, as_bound_vector, as_matrix, as_vector, positive_scalar
 from ..errors import InputError
+
+#: The state constraints that may be soft (inputs are always hard).
+SOFT_ROW_NAMES = ("x_min", "x_max", "X")
 
 
 def _polytope(value: Any, dim: int, key: str) -> tuple[Array, Array] | None:
@@ -54,12 +59,20 @@ class Constraints:
         Slope bound of Problem 4.1 (4.7): one number K_u bounds the 2-norm, ||du/dt|| <= K_u;
         one number per input bounds each, |du_i/dt| <= K_i, and then K_u = ||(K_1..K_m)||_2
         bounds the 2-norm (attribute ``du_max``; the per-input bounds are ``du_bounds``).
+    soft : bool or sequence of str, optional
+        Which state constraints are soft, i.e. may be violated at a price: True for every
+        state constraint given, or a subset of ``"x_min"``, ``"x_max"``, ``"X"`` (each must be
+        given).  Input constraints are always hard.  Default False (all hard).  The names are
+        the attribute ``soft_rows``; the optimal control problems decide how they relax them.
+    soft_weight : float, optional
+        The penalty weight (> 0) on the violation of a soft row (default 1e4).
     """
 
     def __init__(self, n: int, m: int, *, u_min: ArrayLike | None = None,
                  u_max: ArrayLike | None = None, x_min: ArrayLike | None = None,
                  x_max: ArrayLike | None = None, X: Any = None, U: Any = None,
-                 du_max: float | ArrayLike | None = None):
+                 du_max: float | ArrayLike | None = None, soft: bool | Sequence[str] = False,
+                 soft_weight: float = 1e4):
         from .._validation import positive_int
         self.n = positive_int(n, "n")
         self.m = positive_int(m, "m")
@@ -86,6 +99,35 @@ class Constraints:
                 raise InputError(f"expected one positive finite number, or one per input, got "
                                  f"{self.du_bounds.tolist()}", key="du_max")
             self.du_max = float(np.linalg.norm(self.du_bounds))
+        self.soft_weight = positive_scalar(soft_weight, "soft_weight")
+        self.soft_rows = self._soft_rows(soft)
+
+    def _present(self) -> tuple[str, ...]:
+        """The state constraints given, among :data:`SOFT_ROW_NAMES`."""
+        given = {"x_min": bool(np.isfinite(self.x_min).any()),
+                 "x_max": bool(np.isfinite(self.x_max).any()), "X": self.X is not None}
+        return tuple(name for name in SOFT_ROW_NAMES if given[name])
+
+    def _soft_rows(self, soft: object) -> tuple[str, ...]:
+        valid = ", ".join(repr(v) for v in SOFT_ROW_NAMES)
+        if isinstance(soft, bool | np.bool_):
+            return self._present() if soft else ()
+        if isinstance(soft, str):
+            soft = [soft]
+        if not isinstance(soft, Sequence) or not all(isinstance(v, str) for v in soft):
+            raise InputError(f"expected true, false or a list of names among {valid}, got "
+                             f"{soft!r}", key="soft")
+        for name in soft:
+            if name in ("u_min", "u_max", "U"):
+                raise InputError(f"{name!r} is an input constraint, and input constraints are "
+                                 f"always hard; soft names state constraints among {valid}",
+                                 key="soft")
+            if name not in SOFT_ROW_NAMES:
+                raise InputError(f"unknown constraint {name!r}; soft names state constraints "
+                                 f"among {valid}", key="soft")
+            if name not in self._present():
+                raise InputError(f"names {name!r}, but no {name} is given", key="soft")
+        return tuple(name for name in SOFT_ROW_NAMES if name in soft)
 
     def check_dimensions(self, n: int, m: int, key: str = "constraints") -> None:
         """Raise InputError unless these constraints are for n states and m inputs."""
@@ -138,6 +180,51 @@ class Constraints:
         """(H, h) with X = {x : H x <= h}."""
         return self._one_sided(*self.state_rows())
 
+    def shifted(self, x_s: ArrayLike, u_s: ArrayLike) -> Constraints:
+        """The constraints in error coordinates e = x - x_s, v = u - u_s: X - x_s and U - u_s.
+
+        Box bounds become ``x_min - x_s``, ``x_max - x_s`` (and likewise for u); a polytopic
+        row H z <= h becomes H e <= h - H z_s.  ``du_max`` (a bound on du/dt = dv/dt), the soft
+        rows and ``soft_weight`` are kept.  So e is in the new X exactly when x_s + e is in X.
+        """
+        xs = as_vector(x_s, "x_s", self.n)
+        us = as_vector(u_s, "u_s", self.m)
+
+        def move(poly: tuple[Array, Array] | None, z: Array) -> tuple[Array, Array] | None:
+            return None if poly is None else (poly[0], poly[1] - poly[0] @ z)
+
+        return Constraints(self.n, self.m, u_min=self.u_min - us, u_max=self.u_max - us,
+                           x_min=self.x_min - xs, x_max=self.x_max - xs, X=move(self.X, xs),
+                           U=move(self.U, us),
+                           du_max=self.du_max if self.du_bounds is None else self.du_bounds,
+                           soft=self.soft_rows, soft_weight=self.soft_weight)
+
+    def violation(self, x: ArrayLike, u: ArrayLike | None = None) -> float:
+        """The largest amount by which states leave X (and inputs leave U, when ``u`` is
+        given); 0 inside.
+
+        ``x`` is one state (n entries) or a trajectory (one state per row), ``u`` likewise.
+        On box bounds this is the ``max_constraint_violation`` metric of a run,
+        max(x_min - x, x - x_max, u_min - u, u - u_max, 0) over every entry and sample; a
+        polytopic row H z <= h adds H z - h.  Soft and hard rows count alike.
+        """
+        worst = self._worst(x, self.state_polytope(), self.n, "x")
+        if u is not None:
+            worst = max(worst, self._worst(u, self.input_polytope(), self.m, "u"))
+        return worst
+
+    @staticmethod
+    def _worst(z: ArrayLike, poly: tuple[Array, Array], dim: int, key: str) -> float:
+        arr = np.asarray(z, float)
+        arr = arr.reshape(1, -1) if arr.ndim == 1 else arr
+        if arr.ndim != 2 or arr.shape[1] != dim:
+            raise InputError(f"expected {dim} entries, or rows of {dim} entries, got an array "
+                             f"of shape {arr.shape}", key=key)
+        H, h = poly
+        if h.size == 0 or arr.shape[0] == 0:
+            return 0.0
+        return float(max(0.0, np.max(arr @ H.T - h)))
+
     def state_violation(self, x: ArrayLike) -> float:
         """How far x lies outside X (0 inside)."""
         H, h = self.state_polytope()
@@ -166,4 +253,7 @@ class Constraints:
             out["X"] = {"H": self.X[0].tolist(), "h": self.X[1].tolist()}
         if self.U is not None:
             out["U"] = {"H": self.U[0].tolist(), "h": self.U[1].tolist()}
+        if self.soft_rows:
+            out["soft"] = list(self.soft_rows)
+            out["soft_weight"] = self.soft_weight
         return out

@@ -1,4 +1,5 @@
-"""Continuous-time linear time-invariant plants, x'(t) = A x(t) + B u(t) (+ w(t)), eq. (3.1)."""
+"""Continuous-time linear time-invariant plants, x'(t) = A x(t) + B u(t) (+ w(t)), eq. (3.1),
+with outputs y = C x."""
 
 from __future__ import annotations
 
@@ -8,8 +9,44 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, as_matrix, names
+from .._validation import Array, as_float_array, as_matrix, as_vector, names
 from ..errors import InputError
+
+#: Relative tolerance of an equilibrium: (x_s, u_s) is one when
+#: ||f(x_s, u_s)|| <= EQUILIBRIUM_TOL (1 + ||x_s||).
+EQUILIBRIUM_TOL = 1e-8
+
+
+def output_matrix(C: ArrayLike | None, n: int) -> Array:
+    """The output matrix of y = C x: shape (p, n), p >= 1 (default the identity, y = x).
+
+    A vector of n entries is one output row.  Raises InputError with key ``"C"``.
+    """
+    if C is None:
+        return np.eye(n)
+    arr = as_float_array(C, "C")
+    if arr.ndim == 1 and arr.size == n:
+        arr = arr.reshape(1, n)
+    if arr.ndim != 2 or arr.shape[1] != n or arr.shape[0] == 0:
+        got = "x".join(str(s) for s in arr.shape) if arr.ndim else "a scalar"
+        raise InputError(f"expected shape (p, n) = (p, {n}): one row per output and one "
+                         f"column per state, p >= 1; got {got}", key="C")
+    return arr
+
+
+def operating_point(x_s: ArrayLike, u_s: ArrayLike, n: int, m: int) -> tuple[Array, Array]:
+    """(x_s, u_s) checked as vectors of n and m entries (keys ``"x_s"``, ``"u_s"``)."""
+    return as_vector(x_s, "x_s", n), as_vector(u_s, "u_s", m)
+
+
+def check_equilibrium(residual: Array, x_s: Array, what: str) -> None:
+    """Raise InputError (key ``"x_s"``) unless ``||residual|| <= EQUILIBRIUM_TOL (1 + ||x_s||)``;
+    ``what`` names the residual, e.g. ``"A x_s + B u_s"``."""
+    size = float(np.linalg.norm(residual))
+    if not np.isfinite(size) or size > EQUILIBRIUM_TOL * (1.0 + float(np.linalg.norm(x_s))):
+        raise InputError(f"(x_s, u_s) is not an equilibrium: {what} = "
+                         f"{np.array2string(residual, precision=4)} (norm {size:.3g}, allowed "
+                         f"{EQUILIBRIUM_TOL:g} (1 + ||x_s||))", key="x_s")
 
 
 class LinearModel:
@@ -22,10 +59,20 @@ class LinearModel:
         and ``dt == 0``) may be passed instead, in which case ``B`` must be omitted.
     B : array_like, shape (n, m)
         Input matrix.
+    C : array_like, shape (p, n), optional
+        Output matrix of y = C x (default the identity: every state is measured and
+        referenced).  The ``C`` (and ``D``) of a ``StateSpace`` are not read: pass ``C``.
     name : str, optional
         A label used in results and plots.
     state_names, input_names : sequence of str, optional
         Labels of the states and inputs (default ``x1..xn``, ``u1..um``).
+
+    Attributes
+    ----------
+    A, B, C : ndarray
+        The matrices; ``n``, ``m``, ``p`` their sizes.
+    operating_point : (ndarray, ndarray) or None
+        ``(x_s, u_s)`` for a model in error coordinates made by :meth:`about`, else None.
 
     Notes
     -----
@@ -36,7 +83,8 @@ class LinearModel:
     is_linear = True
     is_input_affine = True
 
-    def __init__(self, A: ArrayLike | Any, B: ArrayLike | None = None, *, name: str = "linear",
+    def __init__(self, A: ArrayLike | Any, B: ArrayLike | None = None, *,
+                 C: ArrayLike | None = None, name: str = "linear",
                  state_names: list[str] | None = None, input_names: list[str] | None = None):
         if B is None:
             A, B = _from_state_space(A)
@@ -52,6 +100,8 @@ class LinearModel:
             raise InputError("expected at least one input (B has no columns)", key="B")
         if not np.any(self.B):
             raise InputError("is zero: the input does not act on the plant", key="B")
+        self.C: Array = output_matrix(C, n)
+        self.operating_point: tuple[Array, Array] | None = None
         self.name = name
         self.state_names = (names(state_names, "state_names", n) if state_names is not None
                             else [f"x{i + 1}" for i in range(n)])
@@ -73,6 +123,11 @@ class LinearModel:
         """Number of inputs."""
         return self.B.shape[1]
 
+    @property
+    def p(self) -> int:
+        """Number of outputs (rows of C)."""
+        return self.C.shape[0]
+
     def rhs(self, x: ArrayLike, u: ArrayLike) -> Array:
         """The vector field A x + B u."""
         return self.A @ np.asarray(x, float) + self.B @ np.asarray(u, float)
@@ -84,6 +139,34 @@ class LinearModel:
     def input_matrix(self, x: ArrayLike) -> Array:
         """g(x) of the input-affine form f(x) + g(x) u; here the constant B."""
         return self.B.copy()
+
+    def about(self, x_s: ArrayLike, u_s: ArrayLike) -> LinearModel:
+        """The plant in error coordinates e = x - x_s, v = u - u_s: e' = A e + B v.
+
+        The matrices A, B, C are unchanged; what changes is the meaning of the coordinates, in
+        which the origin is again an equilibrium (Assumption 2.1).  The outputs of the new
+        model are deviations C e = y - C x_s.
+
+        Parameters
+        ----------
+        x_s, u_s : array_like
+            A steady state, A x_s + B u_s = 0 (e.g. from
+            :func:`apmpc.numerics.targets.steady_state`).
+
+        Raises
+        ------
+        InputError
+            key ``"x_s"`` when ||A x_s + B u_s|| > 1e-8 (1 + ||x_s||); ``"x_s"`` / ``"u_s"``
+            for a wrong size.
+        """
+        xs, us = operating_point(x_s, u_s, self.n, self.m)
+        check_equilibrium(self.A @ xs + self.B @ us, xs, "A x_s + B u_s")
+        shifted = LinearModel(self.A, self.B, C=self.C, name=f"{self.name} about (x_s, u_s)",
+                              state_names=self.state_names, input_names=self.input_names)
+        if self.operating_point is not None:
+            xs, us = xs + self.operating_point[0], us + self.operating_point[1]
+        shifted.operating_point = (xs, us)
+        return shifted
 
     def __repr__(self) -> str:
         return f"LinearModel(name={self.name!r}, n={self.n}, m={self.m})"

@@ -13,6 +13,7 @@ from numpy.typing import ArrayLike
 
 from .._validation import Array, names, positive_int
 from ..errors import InputError
+from .linear import check_equilibrium, operating_point, output_matrix
 
 #: Spare entries of the symbols a failing function is traced again on, to tell a wrong
 #: ``state_dim`` or ``input_dim`` (it reads x[n] or u[m]) from other errors.
@@ -81,21 +82,29 @@ class NonlinearModel:
         A list of expressions is accepted as return value.
     n, m : int
         Numbers of states and inputs.
+    C : array_like, shape (p, n), optional
+        Output matrix of y = C x (default the identity); attributes ``C`` and ``p``.
     name, state_names, input_names : optional
         Labels.
 
+    Attributes
+    ----------
+    operating_point : (ndarray, ndarray) or None
+        ``(x_s, u_s)`` for a model in error coordinates made by :meth:`about`, else None.
+
     Notes
     -----
-    The origin must be an equilibrium, f(0, 0) = 0 (Assumption 2.1).  ``f`` is traced once into
-    a ``casadi.Function`` (``casadi_function``) that the optimisers and integrators share.
+    The origin must be an equilibrium, f(0, 0) = 0 (Assumption 2.1); to regulate to another
+    steady state, use :meth:`about`.  ``f`` is traced once into a ``casadi.Function``
+    (``casadi_function``) that the optimisers and integrators share.
     """
 
     is_linear = False
     is_input_affine = False
 
     def __init__(self, f: Callable[[ca.SX, ca.SX], object], n: int, m: int, *,
-                 name: str = "nonlinear", state_names: list[str] | None = None,
-                 input_names: list[str] | None = None):
+                 C: ArrayLike | None = None, name: str = "nonlinear",
+                 state_names: list[str] | None = None, input_names: list[str] | None = None):
         n = positive_int(n, "state_dim")
         m = positive_int(m, "input_dim")
         x = ca.SX.sym("x", n)
@@ -105,12 +114,16 @@ class NonlinearModel:
         except (Exception, SystemExit) as exc:  # the user's function could not be traced
             raise _size_error("f(x, u)", f, {"state_dim": n, "input_dim": m}, exc) from None
         xdot = _as_column(xdot, n, "f(x, u)")
-        self._init_common(x, u, xdot, name, state_names, input_names)
+        self._init_common(x, u, xdot, name, state_names, input_names, output_matrix(C, n))
+        self._check_origin()
 
     def _init_common(self, x: ca.SX, u: ca.SX, xdot: ca.SX, name: str,
-                     state_names: list[str] | None, input_names: list[str] | None) -> None:
+                     state_names: list[str] | None, input_names: list[str] | None,
+                     C: Array) -> None:
         self.n = x.numel()
         self.m = u.numel()
+        self.C: Array = C
+        self.operating_point: tuple[Array, Array] | None = None
         self.name = name
         self.state_names = (names(state_names, "state_names", self.n)
                             if state_names is not None
@@ -121,10 +134,17 @@ class NonlinearModel:
         self.casadi_function = ca.Function("f", [x, u], [xdot], ["x", "u"], ["xdot"])
         self._jac = ca.Function("jacobians", [x, u],
                                 [ca.jacobian(xdot, x), ca.jacobian(xdot, u)])
+
+    def _check_origin(self) -> None:
         f00 = np.asarray(self.casadi_function(np.zeros(self.n), np.zeros(self.m))).ravel()
         if not np.all(np.isfinite(f00)) or np.max(np.abs(f00)) > 1e-9:
             raise InputError(f"the origin must be an equilibrium (Assumption 2.1), but "
                              f"f(0, 0) = {np.array2string(f00, precision=4)}", key="dynamics")
+
+    @property
+    def p(self) -> int:
+        """Number of outputs (rows of C)."""
+        return self.C.shape[0]
 
     def rhs(self, x: ArrayLike, u: ArrayLike) -> Array:
         """The vector field at (x, u)."""
@@ -138,6 +158,49 @@ class NonlinearModel:
     def linearization(self) -> tuple[Array, Array]:
         """(A_f, B_f) = (df/dx, df/du) at the origin, eq. (5.3)."""
         return self.jacobians(np.zeros(self.n), np.zeros(self.m))
+
+    def about(self, x_s: ArrayLike, u_s: ArrayLike) -> NonlinearModel:
+        """The plant in error coordinates e = x - x_s, v = u - u_s: e' = f_e(e, v) with
+        f_e(e, v) = f(x_s + e, u_s + v).
+
+        The origin of the new model is an equilibrium, f_e(0, 0) = 0, which is what the
+        thesis's Assumption 2.1 asks of a plant; every scheme can then regulate it to the
+        origin, i.e. the original plant to (x_s, u_s).  State and input names, n, m and C are
+        kept (its outputs are deviations C e = y - C x_s); ``linearization()`` of the new model
+        is the Jacobian of f at (x_s, u_s).  An :class:`InputAffineModel` stays input-affine.
+
+        Parameters
+        ----------
+        x_s, u_s : array_like
+            A steady state, f(x_s, u_s) = 0 (e.g. from
+            :func:`apmpc.numerics.targets.steady_state`).
+
+        Raises
+        ------
+        InputError
+            key ``"x_s"`` when ||f(x_s, u_s)|| > 1e-8 (1 + ||x_s||); ``"x_s"`` / ``"u_s"`` for
+            a wrong size.
+        """
+        xs, us = operating_point(x_s, u_s, self.n, self.m)
+        check_equilibrium(self.rhs(xs, us), xs, "f(x_s, u_s)")
+        e = ca.SX.sym("x", self.n)
+        v = ca.SX.sym("u", self.m)
+        shifted = self._shifted(e, v, xs, us)
+        if self.operating_point is not None:
+            xs, us = xs + self.operating_point[0], us + self.operating_point[1]
+        shifted.operating_point = (xs, us)
+        return shifted
+
+    def _shifted(self, e: ca.SX, v: ca.SX, x_s: Array, u_s: Array) -> NonlinearModel:
+        """A NonlinearModel with f_e(e, v) = f(x_s + e, u_s + v) (see :meth:`about`)."""
+        out = NonlinearModel.__new__(NonlinearModel)
+        xdot = self.casadi_function(ca.DM(x_s) + e, ca.DM(u_s) + v)
+        out._init_common(e, v, xdot, *self._shifted_labels())
+        return out
+
+    def _shifted_labels(self) -> tuple[str, list[str], list[str], Array]:
+        return (f"{self.name} about (x_s, u_s)", list(self.state_names), list(self.input_names),
+                self.C.copy())
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(name={self.name!r}, n={self.n}, m={self.m})"
@@ -154,13 +217,17 @@ class InputAffineModel(NonlinearModel):
         Input matrix ``g(x)``, returning an n x m CasADi matrix (or nested lists).
     n, m : int
         Numbers of states and inputs.
+    C : array_like, shape (p, n), optional
+        Output matrix of y = C x (default the identity).
+    name, state_names, input_names : optional
+        Labels.
     """
 
     is_input_affine = True
 
     def __init__(self, f: Callable[[ca.SX], object], g: Callable[[ca.SX], object], n: int,
-                 m: int, *, name: str = "input-affine", state_names: list[str] | None = None,
-                 input_names: list[str] | None = None):
+                 m: int, *, C: ArrayLike | None = None, name: str = "input-affine",
+                 state_names: list[str] | None = None, input_names: list[str] | None = None):
         n = positive_int(n, "state_dim")
         m = positive_int(m, "input_dim")
         x = ca.SX.sym("x", n)
@@ -176,9 +243,23 @@ class InputAffineModel(NonlinearModel):
         if gx.shape != (n, m):
             raise InputError(f"g(x) must be {n}x{m}, got {gx.shape[0]}x{gx.shape[1]}",
                              key="dynamics")
+        self._init_affine(x, u, drift, gx, name, state_names, input_names, output_matrix(C, n))
+        self._check_origin()
+
+    def _init_affine(self, x: ca.SX, u: ca.SX, drift: ca.SX, gx: ca.SX, name: str,
+                     state_names: list[str] | None, input_names: list[str] | None,
+                     C: Array) -> None:
         self.drift_function = ca.Function("f0", [x], [drift])
         self.input_matrix_function = ca.Function("g", [x], [gx])
-        self._init_common(x, u, drift + ca.mtimes(gx, u), name, state_names, input_names)
+        self._init_common(x, u, drift + ca.mtimes(gx, u), name, state_names, input_names, C)
+
+    def _shifted(self, e: ca.SX, v: ca.SX, x_s: Array, u_s: Array) -> InputAffineModel:
+        """f_e(e) + g_e(e) v with f_e(e) = f(x_s + e) + g(x_s + e) u_s, g_e(e) = g(x_s + e)."""
+        g_e = self.input_matrix_function(ca.DM(x_s) + e)
+        drift = self.drift_function(ca.DM(x_s) + e) + ca.mtimes(g_e, ca.DM(u_s))
+        out = InputAffineModel.__new__(InputAffineModel)
+        out._init_affine(e, v, drift, g_e, *self._shifted_labels())
+        return out
 
     def input_matrix(self, x: ArrayLike) -> Array:
         """g(x)."""
