@@ -156,7 +156,8 @@ def closed_loops(sc: Any, seeds: range) -> tuple[list[Record], dict]:
         for seed in seeds:
             current_seed[0] = seed
             dist = build_disturbance({**example("example-5.2")["disturbance"], "seed": seed},
-                                     sc.model.n, strat)
+                                     strat.model, strat.terminal, strat.disturbance_bound,
+                                     strat.name)
             res = simulate(sc.model, strat, sc.x0, sc.duration, disturbance=dist)
             loops["failures"] += len(res.failures)
             loops["terminal_entry_time"].append(res.metrics["terminal_entry_time"])
