@@ -55,9 +55,12 @@ def test_thesis_plants() -> None:
 
 
 def test_nonlinear_model_checks() -> None:
-    """f(0, 0) must vanish (Assumption 2.1); wrong output sizes are refused."""
-    with pytest.raises(InputError, match="equilibrium"):
-        NonlinearModel(lambda x, u: ca.vertcat(x[1] + 1, u[0]), 2, 1)
+    """A plant whose origin is not an equilibrium is a model, but the schemes need f(0, 0) = 0
+    (Assumption 2.1): require_equilibrium refuses it; wrong output sizes are refused."""
+    offset = NonlinearModel(lambda x, u: ca.vertcat(x[1] + 1, u[0]), 2, 1)
+    with pytest.raises(InputError, match="equilibrium") as err:
+        offset.require_equilibrium()
+    assert err.value.key == "model" and "about" in err.value.message
     with pytest.raises(InputError, match="returned 1 value but state_dim = 2"):
         NonlinearModel(lambda x, u: x[0], 2, 1)
     m = InputAffineModel(lambda x: ca.vertcat(x[1], ca.sin(x[0])),

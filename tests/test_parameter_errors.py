@@ -169,9 +169,11 @@ def test_parameters_map_to_their_place_in_the_file(parameter: str | None, own: t
 
 
 def _strategy_classes() -> list[type]:
+    """The registered schemes (Tracking, the setpoint wrapper, is made by the scenario layer
+    from [reference], not named by [controller] strategy)."""
     return [obj for obj in vars(apmpc.strategies).values()
             if inspect.isclass(obj) and issubclass(obj, apmpc.Strategy)
-            and not inspect.isabstract(obj)]
+            and not inspect.isabstract(obj) and obj is not apmpc.Tracking]
 
 
 def _parameters(cls: type) -> list[str]:

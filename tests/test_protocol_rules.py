@@ -4,6 +4,7 @@ a new rule added as one class plus its registration."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 from collections.abc import Collection, Iterator
@@ -175,22 +176,30 @@ def _examples() -> Iterator[Schedule | Fallback | NextReport]:
 
 
 def test_the_registries_hold_the_tags_of_the_protocol() -> None:
-    """Tags as in the wire format: schedules 1-3, 5 (and 3, 4, 5 as fallback), rules 1-4; each
-    tag belongs to one class and every class lists its own tags."""
+    """Tags as in the wire format: schedules 1-3, 5 (and 3, 4, 5 as fallback), rules 1-4, and
+    the setpoint extensions (schedules 6, 7: local feedback with an offset; rules 5, 6: with an
+    origin or a deadline); each tag belongs to one class and every class lists its own tags."""
     assert {t: c.__name__ for t, c in SCHEDULES.classes().items()} == {
         1: "SampleAndHold", 2: "GridTrajectory", 3: "LocalFeedback", 4: "HoldLast",
-        5: "LocalFeedback"}
+        5: "LocalFeedback", 6: "LocalFeedback", 7: "LocalFeedback"}
     assert {t: c.__name__ for t, c in NEXT_REPORTS.classes().items()} == {
-        1: "ReportAt", 2: "NoReport", 3: "RelativeErrorRule", 4: "PredictionErrorRule"}
-    assert SCHEDULES.tags(Schedule) == {1, 2, 3, 5}
-    assert SCHEDULES.tags(Fallback) == {3, 4, 5}
-    assert NEXT_REPORTS.tags(NextReport) == {1, 2, 3, 4}
+        1: "ReportAt", 2: "NoReport", 3: "RelativeErrorRule", 4: "PredictionErrorRule",
+        5: "RelativeErrorRule", 6: "PredictionErrorRule"}
+    assert SCHEDULES.tags(Schedule) == {1, 2, 3, 5, 6, 7}
+    assert SCHEDULES.tags(Fallback) == {3, 4, 5, 6, 7}
+    assert NEXT_REPORTS.tags(NextReport) == {1, 2, 3, 4, 5, 6}
     for registry in (SCHEDULES, NEXT_REPORTS):
         classes = set(registry.classes().values())
         tags = [tag for cls in classes for tag in cls.wire_tags]
         assert len(tags) == len(set(tags))
         assert all(registry.classes()[tag] is cls for cls in classes for tag in cls.wire_tags)
     assert LocalFeedback(K).wire_tag == 3 and LocalFeedback(None, law="sat").wire_tag == 5
+    assert LocalFeedback(K, u_ref=[1.0]).wire_tag == 6
+    assert LocalFeedback(None, law="sat", x_ref=[0.0, 1.0, 2.0]).wire_tag == 7
+    assert RelativeErrorRule([1.0], 0.1, 0.1, origin=[0.5]).wire_tag == 5
+    assert RelativeErrorRule([1.0], 0.1, 0.1, deadline=2.0).wire_tag == 5
+    assert RelativeErrorRule([1.0], 0.1, 0.1).wire_tag == 3
+    assert PredictionErrorRule(0.1, [[1.0]], [[1.0]], 1.0, deadline=2.0).wire_tag == 6
 
 
 def test_every_registered_class_round_trips_through_the_wire() -> None:
@@ -265,6 +274,113 @@ def test_bytes_on_the_wire_are_those_of_the_former_encoder(name: str) -> None:
     data = wire.encode(msg, include_certificate=certificate)
     assert data.hex() == "".join(GOLDEN[name])
     assert wire.encode(wire.decode(data), include_certificate=certificate) == data
+
+
+# ---- (b') the setpoint extensions: new tags, old bytes kept ------------------------------------
+
+EXTENSION_EXAMPLES: dict[str, ControlPacket] = {
+    "schedule/LocalFeedback-K-offset": _packet(schedule=LocalFeedback(
+        K, 0.05, duration=2.5, x_ref=[1.0, 0.0, -1.0], u_ref=[0.5])),
+    "schedule/LocalFeedback-law-offset": _packet(schedule=LocalFeedback(
+        None, 0.1, duration=1.0, law="sat", u_ref=[0.25])),
+    "rule/RelativeErrorRule-origin": _packet(next_report=RelativeErrorRule(
+        [1.0, -0.5, 0.0], 0.3, 0.01, max_interval=10.0, origin=[0.5, 0.5, 0.5])),
+    "rule/RelativeErrorRule-deadline": _packet(next_report=RelativeErrorRule(
+        [0.5, 0.5], 0.1, 0.02, deadline=3.0)),
+    "rule/PredictionErrorRule-deadline": _packet(next_report=PredictionErrorRule(
+        0.25, [[1.0, 0.0, 0.1], [0.5, -0.2, 0.05]], np.diag([1.0, 2.0, 3.0]), 1.5e-3,
+        deadline=0.75)),
+}
+#: wire.encode of EXTENSION_EXAMPLES, recorded when the setpoint extensions were added: the
+#: body of the thesis's variant (the golden bytes above) followed by the new fields.
+EXTENSION_GOLDEN = {
+    "schedule/LocalFeedback-K-offset": (
+        "4150010204000000000000000000e03f03000000000000000000f87f000006010003000000000000"
+        "000040000000000000e0bf000000000000f43f9a9999999999a93f00000000000004400300000000"
+        "000000f03f0000000000000000000000000000f0bf0100000000000000e03f01000000000000e83f"
+        "04"
+    ),
+    "schedule/LocalFeedback-law-offset": (
+        "4150010204000000000000000000e03f03000000000000000000f87f00000703007361749a999999"
+        "9999b93f000000000000f03f00000100000000000000d03f01000000000000e83f04"
+    ),
+    "rule/RelativeErrorRule-origin": (
+        "4150010204000000000000000000e03f03000000000000000000f87f000001020001000000000000"
+        "00f83f00000000000000c0333333333333d33f9a9999999999b93f050300000000000000f03f0000"
+        "00000000e0bf0000000000000000333333333333d33f7b14ae47e17a843f00000000000024400300"
+        "000000000000e03f000000000000e03f000000000000e03f000000000000f07f04"
+    ),
+    "rule/RelativeErrorRule-deadline": (
+        "4150010204000000000000000000e03f03000000000000000000f87f000001020001000000000000"
+        "00f83f00000000000000c0333333333333d33f9a9999999999b93f050200000000000000e03f0000"
+        "00000000e03f9a9999999999b93f7b14ae47e17a943f000000000000f07f00000000000000000840"
+        "04"
+    ),
+    "rule/PredictionErrorRule-deadline": (
+        "4150010204000000000000000000e03f03000000000000000000f87f000001020001000000000000"
+        "00f83f00000000000000c0333333333333d33f9a9999999999b93f0602000300000000000000f03f"
+        "00000000000000009a9999999999b93f000000000000e03f9a9999999999c9bf9a9999999999a93f"
+        "000000000000f03f0000000000000000000000000000000000000000000000000000000000000040"
+        "0000000000000000000000000000000000000000000000000000000000000840000000000000d03f"
+        "fa7e6abc7493583f000000000000e83f04"
+    ),
+}
+
+
+@pytest.mark.parametrize("name", list(EXTENSION_GOLDEN))
+def test_the_extensions_have_their_own_tags_and_bytes(name: str) -> None:
+    """A shifted local feedback, a rule with an origin or a deadline: the recorded bytes, a
+    round trip, and the same object without the new fields encodes to the thesis's tag."""
+    packet = EXTENSION_EXAMPLES[name]
+    data = wire.encode(packet)
+    assert data.hex() == "".join(EXTENSION_GOLDEN[name])
+    back = wire.decode(data)
+    assert isinstance(back, ControlPacket) and wire.encode(back) == data
+    part = packet.schedule if name.startswith("schedule/") else packet.next_report
+    plain = dataclasses.replace(part, **{f: None for f in ("x_ref", "u_ref", "origin")
+                                         if hasattr(part, f)},
+                                **({"deadline": math.inf} if hasattr(part, "deadline") else {}))
+    assert plain.wire_tag in (3, 4, 5) and plain.wire_tag != part.wire_tag
+
+
+def test_the_golden_messages_keep_their_bytes_once_translated_at_the_origin() -> None:
+    """to_plant(0, 0) and capped(inf) give every golden message's parts back unchanged, so a
+    tracking wrapper around the origin sends the thesis's bytes."""
+    for name, (msg, certificate) in _golden_messages().items():
+        if not isinstance(msg, ControlPacket):
+            continue
+        moved = msg.to_plant(np.zeros(3), np.zeros(2))
+        assert moved is msg
+        capped = dataclasses.replace(msg, next_report=msg.next_report.capped(math.inf))
+        if not isinstance(msg.next_report, NoReport):
+            assert wire.encode(capped, include_certificate=certificate).hex() == \
+                "".join(GOLDEN[name])
+
+
+def test_malformed_extensions_are_refused() -> None:
+    """A tag 6/7 local feedback without an offset, a tag 5 rule with neither origin nor
+    deadline and a tag 6 rule with an infinite deadline are not messages of the protocol
+    (each built from a thesis message: its part's tag changed, the new fields appended)."""
+    schedule_at = 16 + 14                       # header, then reply_to, start, mode, flags
+    rule_at = schedule_at + 1 + 4 + 8 * 4       # after HOLD: tag, N and m, 2 values, 2 times
+    cases = [
+        (_packet(schedule=LocalFeedback(None, 0.1, duration=1.0, law="sat")), schedule_at, 7,
+         2 + 3 + 16, struct.pack("<HH", 0, 0), "without an offset"),
+        (_packet(next_report=RelativeErrorRule([0.5, 0.5], 0.1, 0.02)), rule_at, 5,
+         2 + 16 + 24, struct.pack("<Hd", 0, math.inf), "neither origin nor deadline"),
+        (_packet(next_report=RULE_EXAMPLES["PredictionErrorRule"]), rule_at, 6,
+         4 + 6 * 8 + 9 * 8 + 16, struct.pack("<d", math.inf), "bad deadline"),
+    ]
+    for packet, at, tag, body, extra, message in cases:
+        data = bytearray(wire.encode(packet))
+        end = at + 1 + body
+        data[at] = tag
+        data[end:end] = extra
+        with pytest.raises(wire.DecodeError, match=message):
+            wire.decode(bytes(data))
+        data[end:end + len(extra)] = b""        # the legacy body under the new tag: truncated
+        with pytest.raises(wire.DecodeError):
+            wire.decode(bytes(data))
 
 
 # ---- behaviour carried by the classes -------------------------------------------------------

@@ -48,9 +48,11 @@ from .strategies import (
     MultipleDiscretizations,
     PeriodicLinearMPC,
     PeriodicNonlinearMPC,
+    Segment,
     SelfTriggeredFeedback,
     SelfTriggeredVariableHorizonMPC,
     Strategy,
+    Tracking,
 )
 
 __all__ = [
@@ -71,12 +73,14 @@ __all__ = [
     "PeriodicLinearMPC",
     "PeriodicNonlinearMPC",
     "Result",
+    "Segment",
     "SelfTriggeredFeedback",
     "SelfTriggeredVariableHorizonMPC",
     "SinusoidDisturbance",
     "SolverFailure",
     "Strategy",
     "TerminalIngredients",
+    "Tracking",
     "UniformDisturbance",
     "__version__",
     "cart_pendulum",

@@ -38,6 +38,14 @@ def none_if_nan(v: float) -> float | None:
     return None if math.isnan(v) else v
 
 
+def pack_optional_floats(a: np.ndarray | None) -> bytes:
+    """An optional vector: its size u16 (0: None), then its values (:func:`pack_floats`); read
+    back by :meth:`Reader.optional_floats`."""
+    if a is None:
+        return struct.pack("<H", 0)
+    return struct.pack("<H", a.size) + pack_floats(a)
+
+
 class Reader:
     """Reads a message field by field from ``offset`` on; every read past the end raises
     :class:`DecodeError` ("message truncated")."""
@@ -61,6 +69,11 @@ class Reader:
         """``count`` little-endian doubles, as a new float array."""
         start = self._take(8 * count)
         return np.frombuffer(self.data, dtype="<f8", count=count, offset=start).astype(float)
+
+    def optional_floats(self) -> np.ndarray | None:
+        """An optional vector written by :func:`pack_optional_floats` (None for size 0)."""
+        (size,) = self.unpack("<H")
+        return self.floats(size) if size else None
 
     def raw(self, size: int) -> bytes:
         """The next ``size`` bytes."""

@@ -1,7 +1,19 @@
-"""Metrics of a closed-loop run, exactly as DESIGN.md defines them."""
+"""Metrics of a closed-loop run, exactly as DESIGN.md defines them.
+
+**Against a target.**  A run that tracks setpoints (a strategy whose
+:meth:`~apmpc.loop.strategy.Strategy.target_at` gives x_s(t)) is cut into *segments*: the
+maximal runs of consecutive samples with the same target.  Each segment has its convergence
+time (the first sampled time from which ||x - x_s|| <= radius holds until the segment's last
+sample) and its terminal entry time (the first sampled time in the segment at which x is in
+the terminal set Phi around x_s).  The run's ``convergence_time`` and ``terminal_entry_time``
+are those of the last segment (for a single target at the origin: exactly the regulation
+metrics), and ``segments`` lists every segment.  Without a target the metrics are those of the
+regulation problem and there is no ``segments`` entry.
+"""
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -68,25 +80,92 @@ def transmission_instants(report_times: Sequence[float], duration: float, t0: fl
     return out
 
 
+Target = Callable[[float], Array | None] | Array
+"""The target x_s over a run: a callable t -> x_s(t) (None: the origin) or an array of shape
+(N, n), one row per sample of the trajectory."""
+
+
+def target_grid(target: Target, t: Array, n: int) -> Array | None:
+    """The target on the sampled trajectory, shape (len(t), n); None when a callable target
+    gives None (the origin) at every sample."""
+    if not callable(target):
+        grid = np.asarray(target, float)
+        if grid.shape != (t.size, n):
+            raise ValueError(f"expected a target of shape ({t.size}, {n}), got {grid.shape}")
+        return grid
+    values = [target(float(tj)) for tj in t]
+    if all(v is None for v in values):
+        return None
+    return np.array([np.zeros(n) if v is None else np.asarray(v, float) for v in values])
+
+
+def segment_metrics(t: Array, x: Array, radius: float, target: Array,
+                    inside_at: Callable[[float, Array], bool | None] | None
+                    ) -> list[dict[str, Any]]:
+    """Per segment of constant target (see the module docstring): t_start and t_end (its first
+    and last sampled times), x_s, convergence_time and terminal_entry_time (None: not reached
+    within the segment, or no terminal set)."""
+    if t.size == 0:
+        return []
+    inside = np.array([inside_at is not None and bool(inside_at(float(tj), xj))
+                       for tj, xj in zip(t, x, strict=True)])
+    changes = np.nonzero(np.any(target[1:] != target[:-1], axis=1))[0] + 1
+    out = []
+    for a, b in itertools.pairwise([0, *changes.tolist(), t.size]):
+        entered = np.nonzero(inside[a:b])[0]
+        out.append({"t_start": float(t[a]), "t_end": float(t[b - 1]),
+                    "x_s": target[a].tolist(),
+                    "convergence_time": convergence_time(t[a:b], x[a:b] - target[a], radius),
+                    "terminal_entry_time": float(t[a + entered[0]]) if entered.size else None})
+    return out
+
+
 def compute_metrics(*, t: Array, x: Array, u: Array, cost: float, report_times: Sequence[float],
                     duration: float, radius: float, bounds: dict[str, Any],
                     decision_times: Sequence[float], solve_times: Sequence[float],
                     ledger: dict[str, int], inside_terminal: Callable[[Array], Array] | None,
-                    t0: float = 0.0) -> dict[str, Any]:
-    """All metrics of DESIGN.md's run result."""
+                    t0: float = 0.0, target: Target | None = None,
+                    inside_at: Callable[[float, Array], bool | None] | None = None
+                    ) -> dict[str, Any]:
+    """All metrics of DESIGN.md's run result.
+
+    Parameters
+    ----------
+    inside_terminal : callable, optional
+        x (N, n) -> flags: membership in Phi around the origin (without a target).
+    target : callable or ndarray, optional
+        The setpoint x_s over the run (:data:`Target`); None (or a callable that is None at
+        every sample): the origin, and the metrics of the regulation problem.
+    inside_at : callable, optional
+        (t, x) -> whether x is in the terminal set of the target active at t (None: no set);
+        used with a target instead of ``inside_terminal``.
+    """
     instants = transmission_instants(report_times, duration, t0)
     intervals = np.diff(instants)
-    return {
+    grid = None if target is None else target_grid(target, t, x.shape[1])
+    if grid is None:
+        convergence = convergence_time(t, x, radius)
+        entry = entry_time(t, x, inside_terminal) if inside_terminal else None
+        segments = None
+    else:
+        segments = segment_metrics(t, x, radius, grid, inside_at)
+        last = segments[-1] if segments else {"convergence_time": None,
+                                              "terminal_entry_time": None}
+        convergence, entry = last["convergence_time"], last["terminal_entry_time"]
+    metrics = {
         "transmissions": len(instants),
         "measurements": int(ledger["measurements"]),
         "ocp_solves": int(ledger["ocp_solves"]),
-        "convergence_time": convergence_time(t, x, radius),
-        "terminal_entry_time": entry_time(t, x, inside_terminal) if inside_terminal else None,
+        "convergence_time": convergence,
+        "terminal_entry_time": entry,
         "cost": float(cost),
         "max_constraint_violation": constraint_violation(x, u, bounds),
         "mean_interval": float(intervals.mean()) if intervals.size else None,
         "decision_time": timing_stats(decision_times),
         "solve_time": timing_stats(solve_times),
     }
+    if segments is not None:
+        metrics["segments"] = segments
+    return metrics
 
 

@@ -10,12 +10,13 @@ It knows the packets it received, its own measurements and nothing else.  Its ru
   ``rule.report_time``), or at the first of its own check times (``rule.first_check``, then
   every ``rule.check_period``) at which the event rule fires (``rule.violated``;
   event-triggered; the checks that do not fire count as plant-side measurements).  The node
-  knows the rules only through these methods of :class:`~apmpc.loop.protocol.NextReport`.
+  knows the rules only through these methods of :class:`~apmpc.loop.protocol.NextReport`
+  (an event rule's deadline, set by ``rule.capped``, is its ``report_time``).
 * When the schedule runs out before a newer packet arrives, the plant applies the packet's
-  fallback (local feedback ``u = K x``, sampled every ``period`` at the plant, or hold the last
-  input) and, unless it has already reported under this packet or the rule expects no report
-  (``rule.expects_report``, false for :class:`~apmpc.loop.protocol.NoReport`), reports
-  ("schedule-end").
+  fallback (local feedback ``u = K x``, or ``u_ref + K (x - x_ref)`` around a setpoint, sampled
+  every ``period`` at the plant, or hold the last input) and, unless it has already reported
+  under this packet or the rule expects no report (``rule.expects_report``, false for
+  :class:`~apmpc.loop.protocol.NoReport`), reports ("schedule-end").
 * When the fallback itself runs out and still no packet has arrived, it starts again (local
   feedback keeps running; "hold" keeps holding).
 * A report that gets no packet within ``timeout`` is repeated with a fresh measurement
@@ -50,6 +51,7 @@ from .protocol import (
     LocalFeedback,
     OpenLoopSchedule,
     StateReport,
+    feedback_value,
 )
 
 _EPS = TIME_TOLERANCE
@@ -67,7 +69,7 @@ class _Pieces:
 @dataclass
 class _Feedback:
     """u = K x (or a named plant-side kappa) at the plant, continuously (period None) or
-    sampled every period."""
+    sampled every period; with an offset u = u_ref + K (x - x_ref) (or kappa)."""
 
     K: Array | None
     period: float | None
@@ -76,9 +78,15 @@ class _Feedback:
     held: Array | None = None
     fn: Callable[[Array], Array] | None = None
     name: str | None = None
+    x_ref: Array | None = None
+    u_ref: Array | None = None
 
     def __call__(self, x: Array) -> Array:
-        return self.fn(x) if self.fn is not None else self.K @ x  # type: ignore[operator]
+        return feedback_value(self.K, self.fn, x, self.x_ref, self.u_ref)
+
+    def law(self) -> Feedback:
+        """The continuous law."""
+        return Feedback(self.K, self.fn, self.name, self.x_ref, self.u_ref)
 
 
 @dataclass
@@ -179,7 +187,8 @@ class PlantNode:
                 if plan.law not in self.local_laws:
                     raise ValueError(f"the plant has no local controller named {plan.law!r}")
                 fn = self.local_laws[plan.law]
-            return _Feedback(plan.K, plan.period, end, t, fn=fn, name=plan.law)
+            return _Feedback(plan.K, plan.period, end, t, fn=fn, name=plan.law,
+                             x_ref=plan.x_ref, u_ref=plan.u_ref)
         return _HoldSource(self.last_u, end)
 
     def _start_fallback(self, t: float, fallback: Fallback) -> None:
@@ -199,7 +208,7 @@ class PlantNode:
             return Hold(self.last_u), src.end
         if isinstance(src, _Feedback):
             if src.period is None:
-                return Feedback(src.K, src.fn, src.name), src.end
+                return src.law(), src.end
             return Hold(self.last_u if src.held is None else src.held), min(src.next_tick,
                                                                               src.end)
         return Hold(src.u), src.end

@@ -28,6 +28,14 @@ NONLINEAR_TOLERANCES = {"abstol": 1e-10, "reltol": 1e-9}
 _CACHE_LIMIT = 20000
 
 
+def _offset(law: Feedback) -> Array | None:
+    """c of a linear feedback with an offset, u = u_ref + K (x - x_ref) = K x + c; None
+    without one (u = K x)."""
+    if law.x_ref is None and law.u_ref is None:
+        return None
+    return law.value(0.0, np.zeros(law.K.shape[1]))   # u_ref - K x_ref
+
+
 class Recorder:
     """Growable buffers (capacity doubling) of the sampled trajectory t, x(t), u(t).
 
@@ -115,8 +123,8 @@ class LinearPropagator:
         elif law.name is not None:
             raise NotImplementedError(f"the exact LTI propagation has no nonlinear local "
                                       f"controller ({law.name!r}); use a linear gain K")
-        else:
-            key = ("fb", law.K.tobytes())
+        else:                         # an offset u = u_ref + K (x - x_ref) = K x + c
+            key = ("fb" if _offset(law) is None else "fb+c", law.K.tobytes())
         if key not in self._systems:
             A, B, Q, R = self.A, self.B, self.Q, self.R
             if key[0] == "hold":      # z = [x; u; w]
@@ -132,13 +140,21 @@ class LinearPropagator:
                 F[n:n + m, n + m:n + 2 * m] = np.eye(m)
                 W = np.zeros((p, p))
                 W[:n, :n], W[n:n + m, n:n + m] = Q, R
-            else:                     # z = [x; w], u = K x
+            elif key[0] == "fb":      # z = [x; w], u = K x
                 K = law.K
                 p = 2 * n
                 F = np.zeros((p, p))
                 F[:n, :n], F[:n, n:] = A + B @ K, np.eye(n)
                 W = np.zeros((p, p))
                 W[:n, :n] = Q + K.T @ R @ K
+            else:                     # z = [x; c; w], u = K x + c
+                K = law.K
+                p = n + m + n
+                F = np.zeros((p, p))
+                F[:n, :n], F[:n, n:n + m], F[:n, n + m:] = A + B @ K, B, np.eye(n)
+                W = np.zeros((p, p))
+                W[:n, :n], W[:n, n:n + m] = Q + K.T @ R @ K, K.T @ R
+                W[n:n + m, :n], W[n:n + m, n:n + m] = R @ K, R
             self._systems[key] = (F, W)
         F, W = self._systems[key]
         return key, F, W
@@ -167,7 +183,8 @@ class LinearPropagator:
             return np.concatenate([x0, law.u, w])
         if isinstance(law, Ramp):
             return np.concatenate([x0, law.value(t0, x0), law.slope, w])
-        return np.concatenate([x0, w])
+        c = _offset(law)
+        return np.concatenate([x0, w]) if c is None else np.concatenate([x0, c, w])
 
     def advance(self, t0: float, x0: Array, t1: float, law: InputLaw, w: Array,
                 recorder: Recorder) -> Array:
@@ -221,21 +238,47 @@ class NonlinearPropagator:
                   "ode": tau * (f(x, ufb) + w),
                   "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, ufb, ufb))}
         self._closed = ca.integrator("plant_feedback", "cvodes", dae_fb, 0.0, 1.0, opts)
+        # with an offset: u = K x + c (c = u_ref - K x_ref)
+        c = ca.SX.sym("c", m)
+        ufc = ca.mtimes(K, x) + c
+        dae_fc = {"x": x, "p": ca.vertcat(ca.vec(K), c, w, tau),
+                  "ode": tau * (f(x, ufc) + w),
+                  "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, ufc, ufc))}
+        self._closed_offset = ca.integrator("plant_feedback_offset", "cvodes", dae_fc, 0.0,
+                                            1.0, opts)
         self._laws: dict[str, ca.Function] = {}
+        self._laws_offset: dict[str, ca.Function] = {}
+        x_ref, u_ref = ca.SX.sym("x_ref", n), ca.SX.sym("u_ref", m)
         for name, kappa in (local_laws or {}).items():
             uk = kappa(x)
             dae_k = {"x": x, "p": ca.vertcat(w, tau), "ode": tau * (f(x, uk) + w),
                      "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, uk, uk))}
             self._laws[name] = ca.integrator(f"plant_{name}", "cvodes", dae_k, 0.0, 1.0, opts)
+            uo = u_ref + kappa(x - x_ref)          # u_ref + kappa(x - x_ref)
+            dae_o = {"x": x, "p": ca.vertcat(x_ref, u_ref, w, tau), "ode": tau * (f(x, uo) + w),
+                     "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, uo, uo))}
+            self._laws_offset[name] = ca.integrator(f"plant_{name}_offset", "cvodes", dae_o,
+                                                    0.0, 1.0, opts)
 
     def _step(self, law: InputLaw, ta: float, xa: Array, tb: float, w: Array
               ) -> tuple[Array, float]:
         tau = tb - ta
         if isinstance(law, Feedback) and law.name is not None:
-            out = self._laws[law.name](x0=xa, p=np.concatenate([w, [tau]]))
+            if law.x_ref is None and law.u_ref is None:
+                out = self._laws[law.name](x0=xa, p=np.concatenate([w, [tau]]))
+            else:
+                x_ref = np.zeros(self.n) if law.x_ref is None else law.x_ref
+                u_ref = np.zeros(self.m) if law.u_ref is None else law.u_ref
+                out = self._laws_offset[law.name](
+                    x0=xa, p=np.concatenate([x_ref, u_ref, w, [tau]]))
         elif isinstance(law, Feedback):
-            p = np.concatenate([law.K.ravel(order="F"), w, [tau]])
-            out = self._closed(x0=xa, p=p)
+            c = _offset(law)
+            if c is None:
+                p = np.concatenate([law.K.ravel(order="F"), w, [tau]])
+                out = self._closed(x0=xa, p=p)
+            else:
+                p = np.concatenate([law.K.ravel(order="F"), c, w, [tau]])
+                out = self._closed_offset(x0=xa, p=p)
         else:
             u0 = law.value(ta, xa)
             slope = law.slope if isinstance(law, Ramp) else np.zeros(self.m)

@@ -27,6 +27,16 @@ change.
 
 The plant side turns a schedule into *input laws* over time intervals: :class:`Hold` (constant),
 :class:`Ramp` (affine in time) and :class:`Feedback` (``u = K x`` continuously).
+
+**Setpoints.**  A strategy for the shifted problem (error coordinates e = x - x_s, v = u - u_s
+around a steady state (x_s, u_s)) decides on e and answers in error coordinates; every
+schedule, fallback and rule has ``to_plant(x_s, u_s)``, the same object in plant coordinates
+(the object itself when x_s = u_s = 0), and :meth:`ControlPacket.to_plant` translates a whole
+packet.  Every rule also has ``capped(t_end)``: the rule that makes the plant report no later
+than the absolute time t_end (how a setpoint change at t_end enters the loop).  An event rule is
+capped by its ``deadline`` field: the plant node knows it only as the rule's
+:meth:`NextReport.report_time`, so it reports ("scheduled") at the deadline unless the event
+fired first, with no change to the node.
 """
 
 from __future__ import annotations
@@ -35,14 +45,23 @@ import math
 import struct
 from abc import abstractmethod
 from collections.abc import Callable, Collection
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from typing import Any, ClassVar, Literal, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from .._validation import Array
-from .codec import DecodeError, Reader, Registry, Tagged, nan_if_none, none_if_nan, pack_floats
+from .codec import (
+    DecodeError,
+    Reader,
+    Registry,
+    Tagged,
+    nan_if_none,
+    none_if_nan,
+    pack_floats,
+    pack_optional_floats,
+)
 
 TIME_TOLERANCE = 1e-10
 """Times closer than this are the same instant (for the plant node and the rules' check
@@ -77,14 +96,29 @@ class Ramp:
 @dataclass(frozen=True, eq=False)
 class Feedback:
     """u(t) = K x(t), or u(t) = kappa(x(t)) for a plant-side controller ``name`` with the
-    numeric map ``fn``, evaluated continuously at the plant (Remark 4.1, second option)."""
+    numeric map ``fn``, evaluated continuously at the plant (Remark 4.1, second option).
+
+    With an offset (``x_ref``, ``u_ref``; None = 0) the law is u = u_ref + K (x - x_ref), or
+    u_ref + kappa(x - x_ref): a local controller of the shifted problem around a setpoint.
+    """
 
     K: Array | None
     fn: Callable[[Array], Array] | None = None
     name: str | None = None
+    x_ref: Array | None = None
+    u_ref: Array | None = None
 
     def value(self, t: float, x: Array) -> Array:
-        return self.fn(x) if self.fn is not None else self.K @ x  # type: ignore[operator]
+        return feedback_value(self.K, self.fn, x, self.x_ref, self.u_ref)
+
+
+def feedback_value(K: Array | None, fn: Callable[[Array], Array] | None, x: Array,
+                   x_ref: Array | None = None, u_ref: Array | None = None) -> Array:
+    """u = u_ref + K (x - x_ref), or u_ref + fn(x - x_ref) when ``fn`` is given (None offsets:
+    zero, and then exactly K x or fn(x))."""
+    e = x if x_ref is None else x - x_ref
+    u = fn(e) if fn is not None else K @ e  # type: ignore[operator]
+    return u if u_ref is None else u_ref + u
 
 
 InputLaw = Hold | Ramp | Feedback
@@ -92,6 +126,11 @@ InputLaw = Hold | Ramp | Feedback
 
 def _finite(*values: Any) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(v, float)))) for v in values)
+
+
+def _is_zero(*values: ArrayLike) -> bool:
+    """True when every entry of every value is zero (an offset that changes nothing)."""
+    return not any(np.any(np.asarray(v, float)) for v in values)
 
 
 # --------------------------------------------------------------------------------------------
@@ -111,6 +150,11 @@ class InputPlan(Tagged):
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         """Why a plant with n states, m inputs and the local controllers ``laws`` cannot apply
         this (None: it can)."""
+
+    @abstractmethod
+    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> Self:
+        """This plan, given in error coordinates e = x - x_s, v = u - u_s, in plant
+        coordinates (``self`` when x_s = u_s = 0)."""
 
 
 class Schedule(InputPlan):
@@ -140,7 +184,8 @@ class Fallback(InputPlan):
 
 SCHEDULES: Registry[InputPlan] = Registry("schedule", InputPlan)
 """The schedules and fallbacks by wire tag: 1 :class:`SampleAndHold`, 2 :class:`GridTrajectory`,
-3 and 5 :class:`LocalFeedback` (gain K, named law), 4 :class:`HoldLast`."""
+3 and 5 :class:`LocalFeedback` (gain K, named law), 6 and 7 the same with an offset,
+4 :class:`HoldLast`."""
 
 
 @SCHEDULES.register
@@ -182,6 +227,12 @@ class SampleAndHold(OpenLoopSchedule):
     def last_input(self) -> Array:
         """The input held at the end of the schedule."""
         return self.values[-1]
+
+    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> Self:
+        """The samples u_s + v_j, held as long."""
+        if _is_zero(u_s):
+            return self
+        return type(self)(self.values + np.asarray(u_s, float), self.durations)
 
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         k = self.durations.size
@@ -249,6 +300,12 @@ class GridTrajectory(OpenLoopSchedule):
         """The input held at the end of the schedule."""
         return self.values[-1]
 
+    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> Self:
+        """The grid values u_s + v_j on the same grid."""
+        if _is_zero(u_s):
+            return self
+        return type(self)(self.times, self.values + np.asarray(u_s, float), self.interpolation)
+
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         k = self.times.size
         if k < 2 or self.values.shape != (k, m) or not _finite(self.times, self.values) \
@@ -289,22 +346,41 @@ class LocalFeedback(Schedule, Fallback):
     law : str, optional
         Name of a nonlinear local controller kappa installed at the plant (the packet carries
         the name, the plant its implementation), used instead of K.
+    x_ref : array_like, shape (n,), optional
+        State offset (None: 0).
+    u_ref : array_like, shape (m,), optional
+        Input offset (None: 0).  With an offset the plant applies u = u_ref + K (x - x_ref),
+        or u_ref + kappa(x - x_ref): the local controller of the shifted problem around a
+        steady state (:meth:`to_plant`).
     """
 
     K: Array | None
     period: float | None = None
     duration: float = math.inf
     law: str | None = None
+    x_ref: Array | None = None
+    u_ref: Array | None = None
 
     _TAG_GAIN = 3
     _TAG_LAW = 5
-    wire_tags = (_TAG_GAIN, _TAG_LAW)
+    _TAG_GAIN_OFFSET = 6
+    _TAG_LAW_OFFSET = 7
+    wire_tags = (_TAG_GAIN, _TAG_LAW, _TAG_GAIN_OFFSET, _TAG_LAW_OFFSET)
 
     def __post_init__(self) -> None:
         if self.K is None and self.law is None:
             raise ValueError("a local feedback needs a gain K or a named law")
         if self.K is not None:
             object.__setattr__(self, "K", np.atleast_2d(np.asarray(self.K, float)))
+        for name in ("x_ref", "u_ref"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, np.atleast_1d(np.asarray(value, float)))
+
+    @property
+    def has_offset(self) -> bool:
+        """Whether the law is shifted (x_ref or u_ref given)."""
+        return self.x_ref is not None or self.u_ref is not None
 
     @property
     def length(self) -> float:
@@ -315,7 +391,18 @@ class LocalFeedback(Schedule, Fallback):
         return None
 
     def describe(self) -> str:
-        return f"local feedback u = K x for {self.duration:g} s, then report again"
+        law = "u = u_ref + K (x - x_ref)" if self.has_offset else "u = K x"
+        return f"local feedback {law} for {self.duration:g} s, then report again"
+
+    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> Self:
+        """u = u_s + v_ref + K (x - x_s - e_ref) (or kappa): the offsets moved by the steady
+        state."""
+        if _is_zero(x_s, u_s):
+            return self
+        x_s, u_s = np.asarray(x_s, float), np.asarray(u_s, float)
+        x_ref = x_s if self.x_ref is None else self.x_ref + x_s
+        u_ref = u_s if self.u_ref is None else self.u_ref + u_s
+        return replace(self, x_ref=x_ref, u_ref=u_ref)
 
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         if self.law is not None and self.law not in laws:
@@ -327,17 +414,25 @@ class LocalFeedback(Schedule, Fallback):
             return "bad local period"
         if not self.duration > 0:                       # inf allowed; NaN and <= 0 not
             return "bad local duration"
+        for ref, size in ((self.x_ref, n), (self.u_ref, m)):
+            if ref is not None and (ref.shape != (size,) or not _finite(ref)):
+                return "bad local offset"
         return None
 
     @property
     def wire_tag(self) -> int:
-        """3 for a gain K, 5 for a named law."""
+        """3 for a gain K, 5 for a named law; 6 and 7 for the same with an offset."""
+        if self.has_offset:
+            return self._TAG_GAIN_OFFSET if self.law is None else self._TAG_LAW_OFFSET
         return self._TAG_GAIN if self.law is None else self._TAG_LAW
 
     def encode(self) -> bytes:
-        """Tag 3: m u16, n u16, K f64[m n]; tag 5: name length u16, UTF-8 name; then period f64
-        (NaN: continuous), duration f64."""
+        """Tags 3 and 6: m u16, n u16, K f64[m n]; tags 5 and 7: name length u16, UTF-8 name;
+        then period f64 (NaN: continuous), duration f64; tags 6 and 7 then x_ref and u_ref,
+        each as size u16 (0: None) and f64[size]."""
         tail = struct.pack("<dd", nan_if_none(self.period), self.duration)
+        if self.has_offset:
+            tail += pack_optional_floats(self.x_ref) + pack_optional_floats(self.u_ref)
         if self.law is not None:
             name = self.law.encode()
             return struct.pack("<H", len(name)) + name + tail
@@ -348,7 +443,7 @@ class LocalFeedback(Schedule, Fallback):
     @classmethod
     def decode(cls, r: Reader, tag: int) -> Self:
         K, law = None, None
-        if tag == cls._TAG_LAW:
+        if tag in (cls._TAG_LAW, cls._TAG_LAW_OFFSET):
             (size,) = r.unpack("<H")
             try:
                 law = r.raw(size).decode()
@@ -358,7 +453,12 @@ class LocalFeedback(Schedule, Fallback):
             m, n = r.unpack("<HH")
             K = r.floats(m * n).reshape(m, n)
         period, duration = r.unpack("<dd")
-        return cls(K, none_if_nan(period), duration, law=law)
+        x_ref = u_ref = None
+        if tag in (cls._TAG_GAIN_OFFSET, cls._TAG_LAW_OFFSET):
+            x_ref, u_ref = r.optional_floats(), r.optional_floats()
+            if x_ref is None and u_ref is None:
+                raise DecodeError("a shifted local feedback without an offset")
+        return cls(K, none_if_nan(period), duration, law=law, x_ref=x_ref, u_ref=u_ref)
 
 
 @SCHEDULES.register
@@ -375,6 +475,10 @@ class HoldLast(Fallback):
 
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         return None
+
+    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> Self:
+        """Itself: the last input the plant applied is already in plant coordinates."""
+        return self
 
     def encode(self) -> bytes:
         """No body."""
@@ -420,6 +524,17 @@ class NextReport(Tagged):
         none)."""
         return None
 
+    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> NextReport:
+        """This rule, given in error coordinates e = x - x_s, in plant coordinates.  A rule
+        that does not read the state (:class:`ReportAt`, :class:`NoReport`) is itself; the
+        event rules override this."""
+        return self
+
+    @abstractmethod
+    def capped(self, t_end: float) -> NextReport:
+        """The rule that makes the plant report no later than the absolute time ``t_end``
+        (and as this rule before)."""
+
     @abstractmethod
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         """Why a plant with n states and m inputs cannot evaluate this rule (None: it can)."""
@@ -427,7 +542,8 @@ class NextReport(Tagged):
 
 NEXT_REPORTS: Registry[NextReport] = Registry("next-report rule", NextReport)
 """The next-report rules by wire tag: 1 :class:`ReportAt`, 2 :class:`NoReport`,
-3 :class:`RelativeErrorRule`, 4 :class:`PredictionErrorRule`."""
+3 and 5 :class:`RelativeErrorRule` (5: with an origin or a deadline), 4 and 6
+:class:`PredictionErrorRule` (6: with a deadline)."""
 
 
 class EventRule(NextReport):
@@ -439,9 +555,19 @@ class EventRule(NextReport):
     ----------
     check_period : float
         The time between two checks (> 0).
+    deadline : float
+        Absolute time at which the plant reports ("scheduled") if the rule has not fired
+        before (inf: none); the plant node sees it as :meth:`report_time`.  A rule supports
+        :meth:`capped` by declaring it as a dataclass field (the built-in rules do).
     """
 
     check_period: float
+    deadline: float = math.inf
+
+    def report_time(self, activated_at: float) -> float:
+        """The deadline, or the activation time of a packet that arrived after it (inf: no
+        deadline)."""
+        return max(self.deadline, activated_at) if math.isfinite(self.deadline) else math.inf
 
     def first_check(self, start: float, t: float) -> float:
         """The first check time ``start + j * check_period`` (j >= 1) not before ``t``."""
@@ -453,9 +579,25 @@ class EventRule(NextReport):
         """True if the plant must report at the check time ``t`` (schedule start ``start``,
         measured state ``x``)."""
 
+    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> NextReport:
+        """An event rule reads the state: it must say how it moves with x_s (the built-in
+        rules override this); itself when x_s = 0."""
+        if _is_zero(x_s):
+            return self
+        raise NotImplementedError(f"{type(self).__name__} has no translation to plant "
+                                  "coordinates")
+
+    def capped(self, t_end: float) -> NextReport:
+        """The same rule with the deadline min(deadline, t_end)."""
+        if "deadline" not in {f.name for f in fields(self)}:   # type: ignore[arg-type]
+            raise NotImplementedError(f"{type(self).__name__} has no deadline field")
+        return replace(self, deadline=min(self.deadline, t_end))  # type: ignore[type-var]
+
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         if not (math.isfinite(self.check_period) and self.check_period > 0):
             return "bad check period"
+        if not self.deadline > -math.inf:               # inf allowed; NaN and -inf not
+            return "bad deadline"
         return None
 
 
@@ -474,6 +616,10 @@ class ReportAt(NextReport):
 
     def interval(self, t: float) -> float:
         return self.t - t
+
+    def capped(self, t_end: float) -> ReportAt:
+        """Report at min(t, t_end)."""
+        return self if self.t <= t_end else ReportAt(t_end)
 
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         return None if _finite(self.t) else "non-finite report time"
@@ -495,6 +641,10 @@ class NoReport(NextReport):
     wire_tags = (2,)
     expects_report = False
 
+    def capped(self, t_end: float) -> ReportAt:
+        """Report at t_end."""
+        return ReportAt(t_end)
+
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         return None
 
@@ -510,10 +660,14 @@ class NoReport(NextReport):
 @NEXT_REPORTS.register
 @dataclass(frozen=True, eq=False)
 class RelativeErrorRule(EventRule):
-    """Event-triggered rule (2.3): report when ``||x(t) - x_ref|| > sigma ||x_ref||``.
+    """Event-triggered rule (2.3): report when ``||x(t) - x_ref|| > sigma ||x_ref - origin||``
+    (origin None: 0, the thesis's (2.3)).
 
     The plant measures x at ``start + j * check_period`` (j >= 1) and reports at the first check
-    that violates (2.3), or at ``start + max_interval``, whichever comes first.
+    that violates (2.3), or at ``start + max_interval``, whichever comes first; and at the
+    ``deadline`` (absolute time) if it comes before both.  Around a steady state x_s, (2.3) in
+    error coordinates, ||e(t) - e_k|| > sigma ||e_k||, is the rule with x_ref = x_k and
+    origin = x_s (:meth:`to_plant`).
     """
 
     x_ref: Array
@@ -521,35 +675,70 @@ class RelativeErrorRule(EventRule):
     check_period: float
     max_interval: float = math.inf
     kind: str = field(default="relative-error", init=False)
+    origin: Array | None = None
+    deadline: float = math.inf
 
-    wire_tags = (3,)
+    _TAG = 3
+    _TAG_EXTENDED = 5
+    wire_tags = (_TAG, _TAG_EXTENDED)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "x_ref", np.asarray(self.x_ref, float))
+        if self.origin is not None:
+            object.__setattr__(self, "origin", np.asarray(self.origin, float))
 
     def violated(self, t: float, start: float, x: Array) -> bool:
         """True if the plant must report at this check time."""
         if t - start >= self.max_interval - 1e-12:
             return True
-        return bool(np.linalg.norm(x - self.x_ref) > self.sigma * np.linalg.norm(self.x_ref))
+        radius = self.x_ref if self.origin is None else self.x_ref - self.origin
+        return bool(np.linalg.norm(x - self.x_ref) > self.sigma * np.linalg.norm(radius))
+
+    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> RelativeErrorRule:
+        """x_ref + x_s, with the origin moved to x_s: the rule fires on x exactly when this one
+        fires on x - x_s."""
+        if _is_zero(x_s):
+            return self
+        x_s = np.asarray(x_s, float)
+        origin = x_s if self.origin is None else self.origin + x_s
+        return replace(self, x_ref=self.x_ref + x_s, origin=origin)
 
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         period = super().problem(n, m, laws)
         if period is not None:
             return period
-        return "bad reference state" if np.shape(self.x_ref) != (n,) else None
+        if np.shape(self.x_ref) != (n,) or (self.origin is not None
+                                            and np.shape(self.origin) != (n,)):
+            return "bad reference state"
+        return None
+
+    @property
+    def wire_tag(self) -> int:
+        """3 as in the thesis; 5 with an origin or a deadline."""
+        extended = self.origin is not None or math.isfinite(self.deadline)
+        return self._TAG_EXTENDED if extended else self._TAG
 
     def encode(self) -> bytes:
-        """n u16, x_ref f64[n], sigma f64, check_period f64, max_interval f64."""
-        return (struct.pack("<H", self.x_ref.size) + pack_floats(self.x_ref)
+        """n u16, x_ref f64[n], sigma f64, check_period f64, max_interval f64; tag 5 then the
+        origin as size u16 (0: None) and f64[size], and the deadline f64."""
+        body = (struct.pack("<H", self.x_ref.size) + pack_floats(self.x_ref)
                 + struct.pack("<ddd", self.sigma, self.check_period, self.max_interval))
+        if self.wire_tag == self._TAG_EXTENDED:
+            body += pack_optional_floats(self.origin) + struct.pack("<d", self.deadline)
+        return body
 
     @classmethod
     def decode(cls, r: Reader, tag: int) -> Self:
         (n,) = r.unpack("<H")
         x_ref = r.floats(n)
         sigma, check, max_interval = r.unpack("<ddd")
-        return cls(x_ref, sigma, check, max_interval)
+        if tag == cls._TAG:
+            return cls(x_ref, sigma, check, max_interval)
+        origin = r.optional_floats()
+        (deadline,) = r.unpack("<d")
+        if origin is None and not math.isfinite(deadline):
+            raise DecodeError("an extended relative-error rule with neither origin nor deadline")
+        return cls(x_ref, sigma, check, max_interval, origin=origin, deadline=deadline)
 
 
 @NEXT_REPORTS.register
@@ -560,7 +749,8 @@ class PredictionErrorRule(EventRule):
     The plant measures x at ``start + m * check_period`` (delta_k*), m = 1, 2, ..., and reports
     at the first check where ``||x - predicted[m - 1]||_W >= threshold`` (5.24 violated; W =
     P_f), or at check ``len(predicted)`` = floor(T_k* / delta_k*), the last m with
-    m delta_k* <= T_k*, where (5.25), (m + 1) delta_k* <= T_k*, fails.
+    m delta_k* <= T_k*, where (5.25), (m + 1) delta_k* <= T_k*, fails; and at the
+    ``deadline`` (absolute time) if it comes first.
 
     Attributes
     ----------
@@ -572,6 +762,8 @@ class PredictionErrorRule(EventRule):
         The weight of the norm (P_f).
     threshold : float
         The right-hand side of (5.24).
+    deadline : float
+        See :class:`EventRule` (inf: none).
     """
 
     check_period: float
@@ -579,8 +771,11 @@ class PredictionErrorRule(EventRule):
     W: Array
     threshold: float
     kind: str = field(default="prediction-error", init=False)
+    deadline: float = math.inf
 
-    wire_tags = (4,)
+    _TAG = 4
+    _TAG_DEADLINE = 6
+    wire_tags = (_TAG, _TAG_DEADLINE)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "predicted", np.atleast_2d(np.asarray(self.predicted, float)))
@@ -598,6 +793,12 @@ class PredictionErrorRule(EventRule):
         e = np.asarray(x, float) - self.predicted[m - 1]
         return bool(math.sqrt(max(float(e @ self.W @ e), 0.0)) >= self.threshold)
 
+    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> PredictionErrorRule:
+        """The prediction x_s + e*(t_k + m delta_k*): (5.24) reads the same on x - x_s."""
+        if _is_zero(x_s):
+            return self
+        return replace(self, predicted=self.predicted + np.asarray(x_s, float))
+
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         period = super().problem(n, m, laws)
         if period is not None:
@@ -607,11 +808,20 @@ class PredictionErrorRule(EventRule):
             return "bad prediction"
         return None
 
+    @property
+    def wire_tag(self) -> int:
+        """4 as in the thesis; 6 with a deadline."""
+        return self._TAG_DEADLINE if math.isfinite(self.deadline) else self._TAG
+
     def encode(self) -> bytes:
-        """M u16, n u16, predicted f64[M n], W f64[n n], check_period f64, threshold f64."""
+        """M u16, n u16, predicted f64[M n], W f64[n n], check_period f64, threshold f64; tag 6
+        then the deadline f64."""
         M, n = self.predicted.shape
-        return (struct.pack("<HH", M, n) + pack_floats(self.predicted) + pack_floats(self.W)
+        body = (struct.pack("<HH", M, n) + pack_floats(self.predicted) + pack_floats(self.W)
                 + struct.pack("<dd", self.check_period, self.threshold))
+        if self.wire_tag == self._TAG_DEADLINE:
+            body += struct.pack("<d", self.deadline)
+        return body
 
     @classmethod
     def decode(cls, r: Reader, tag: int) -> Self:
@@ -619,7 +829,12 @@ class PredictionErrorRule(EventRule):
         predicted = r.floats(M * n).reshape(M, n)
         W = r.floats(n * n).reshape(n, n)
         check, threshold = r.unpack("<dd")
-        return cls(check, predicted, W, threshold)
+        deadline = math.inf
+        if tag == cls._TAG_DEADLINE:
+            (deadline,) = r.unpack("<d")
+            if not math.isfinite(deadline):
+                raise DecodeError("bad deadline")
+        return cls(check, predicted, W, threshold, deadline=deadline)
 
 
 # --------------------------------------------------------------------------------------------
@@ -692,6 +907,16 @@ class ControlPacket:
     def interval(self) -> float | None:
         """The self-triggered interval t_{k+1} - t_k, or None for an event rule."""
         return self.next_report.interval(self.t)
+
+    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> ControlPacket:
+        """This packet, decided in error coordinates e = x - x_s, v = u - u_s, in plant
+        coordinates: schedule, next-report rule and fallback translated (``self`` when
+        x_s = u_s = 0; times, mode and certificate unchanged)."""
+        if _is_zero(x_s, u_s):
+            return self
+        return replace(self, schedule=self.schedule.to_plant(x_s, u_s),
+                       next_report=self.next_report.to_plant(x_s, u_s),
+                       fallback=self.fallback.to_plant(x_s, u_s))
 
 
 def hold_packet(t: float, u: ArrayLike, interval: float, *, fallback: Fallback | None = None,

@@ -10,7 +10,7 @@ from typing import Any
 from .._json import dumps, sanitize, write_text_atomic
 from .._validation import Array
 from .ledger import Ledger
-from .metrics import compute_metrics
+from .metrics import Target, compute_metrics
 
 
 @dataclass
@@ -21,7 +21,8 @@ class Result:
     ----------
     metrics : dict
         transmissions, measurements, ocp_solves, convergence_time, terminal_entry_time, cost,
-        max_constraint_violation, mean_interval, decision_time, solve_time.
+        max_constraint_violation, mean_interval, decision_time, solve_time; and segments, for a
+        run that tracks setpoints (:func:`apmpc.loop.metrics.compute_metrics`).
     decisions : list of dict
         One per controller decision: t, x, interval, mode, certificate, ...
     t, x, u : ndarray
@@ -89,14 +90,20 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
                  terminal: dict[str, Any] | None, inside: Callable[[Array], Array] | None,
                  constants: dict[str, Any], settings: dict[str, Any],
                  completed: bool, warnings: list[str] | None = None,
-                 interrupted: bool = False) -> Result:
+                 interrupted: bool = False, target: Target | None = None,
+                 inside_at: Callable[[float, Array], bool | None] | None = None) -> Result:
     """A :class:`Result` with its metrics, from what a run recorded (the simulator's loop, or
-    the logs of a run over a real network, :func:`apmpc.net.log.summarize`)."""
+    the logs of a run over a real network, :func:`apmpc.net.log.summarize`).
+
+    ``target`` and ``inside_at`` (default None: the origin and ``inside``) measure the
+    convergence metrics against a setpoint x_s(t) and its terminal set
+    (:func:`apmpc.loop.metrics.compute_metrics`)."""
     decision_times = [d["decision_time"] for d in decisions if d.get("failure") is None]
     metrics = compute_metrics(t=t, x=x, u=u, cost=cost, report_times=report_times,
                               duration=duration, radius=radius, bounds=bounds,
                               decision_times=decision_times, solve_times=solve_times,
-                              ledger=ledger.as_dict(), inside_terminal=inside)
+                              ledger=ledger.as_dict(), inside_terminal=inside, target=target,
+                              inside_at=inside_at)
     return Result(
         scenario=scenario, strategy=strategy, metrics=sanitize(metrics),
         decisions=sanitize(decisions), t=t, x=x, u=u, report_times=list(report_times),

@@ -99,7 +99,8 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
     output_step : float
         Step of the recorded output grid (event times are recorded too).
     convergence_radius : float
-        ||x|| <= this counts as converged.
+        ||x|| <= this counts as converged (||x - x_s(t)|| for a strategy with a setpoint,
+        :meth:`~apmpc.loop.strategy.Strategy.target_at`).
     reltol : float, optional
         Relative tolerance of the nonlinear plant's integrator (CVODES; absolute tolerance
         reltol / 10; default 1e-9).  Tighten it when a scheme's thresholds are finer than
@@ -195,6 +196,7 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         terminal=terminal.as_dict() if terminal is not None else None,
         inside=terminal.contains if terminal is not None else None,
         constants=strategy.constants(), settings=run_settings, completed=completed,
-        warnings=strategy.warnings, interrupted=interrupted)
+        warnings=strategy.warnings, interrupted=interrupted, target=strategy.target_at,
+        inside_at=strategy.in_terminal)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from abc import ABC, abstractmethod
@@ -19,10 +20,18 @@ from .protocol import ControlPacket, Fallback, HoldLast, LocalFeedback, ReportAt
 
 
 class SolveLog:
-    """Wall times of the OCP solves made by a strategy since the last :meth:`drain`."""
+    """Wall times of the OCP solves made by a strategy since the last :meth:`drain`.
 
-    def __init__(self) -> None:
+    Parameters
+    ----------
+    *parts : SolveLog
+        Logs of other strategies this one delegates to (a wrapper's inner strategies):
+        :meth:`drain` drains them too, so the controller node counts their solves.
+    """
+
+    def __init__(self, *parts: SolveLog) -> None:
         self._times: list[float] = []
+        self._parts = parts
 
     def record(self, seconds: float) -> None:
         self._times.append(seconds)
@@ -32,7 +41,10 @@ class SolveLog:
         return _Timer(self)
 
     def drain(self) -> list[float]:
+        """The times recorded since the last drain (this log's, then its parts'), forgotten."""
         out, self._times = self._times, []
+        for part in self._parts:
+            out += part.drain()
         return out
 
 
@@ -56,7 +68,9 @@ class Strategy(ABC):
 
     A subclass sets the attributes below in its constructor and implements :meth:`_decide`
     (:meth:`decide` validates the report, calls it, and keeps the last input it scheduled).
-    A strategy never sees the plant's state except through :meth:`decide`.
+    A strategy never sees the plant's state except through :meth:`decide`.  A strategy that
+    steers to a setpoint rather than the origin says so by :meth:`target_at` and
+    :meth:`in_terminal` (the run's metrics are measured against them).
 
     Attributes
     ----------
@@ -188,12 +202,24 @@ class Strategy(ABC):
         fb = self.fallback()
         interval = self.base_interval
         if isinstance(fb, LocalFeedback):
-            schedule = LocalFeedback(fb.K, fb.period, duration=interval, law=fb.law)
+            schedule = dataclasses.replace(fb, duration=interval)
         else:
             u = self.last_input if self.last_input is not None else np.zeros(self.model.m)
             schedule = SampleAndHold(u[None, :], [interval])
         return ControlPacket(t=t, schedule=schedule, next_report=ReportAt(t + interval),
                              fallback=fb, mode="local", certificate={"failure": True})
+
+    def target_at(self, t: float) -> Array | None:
+        """The steady state x_s(t) the scheme steers the plant to at time ``t`` (None: the
+        origin, the regulation problem of the thesis).  The run's convergence metrics are
+        measured against it (:func:`apmpc.loop.metrics.compute_metrics`)."""
+        return None
+
+    def in_terminal(self, t: float, x: Array) -> bool | None:
+        """Whether the plant state ``x`` at time ``t`` is in the terminal set Phi of the
+        scheme's target (None: the scheme has no terminal set).  By default Phi of
+        :attr:`terminal`, around the origin."""
+        return None if self.terminal is None else bool(self.terminal.contains(x))
 
     def calibrate(self, x0: ArrayLike) -> float | None:
         """Fix the run-wide constants at the initial state before a run (Chapter 5's T_0*,

@@ -94,8 +94,9 @@ class NonlinearModel:
 
     Notes
     -----
-    The origin must be an equilibrium, f(0, 0) = 0 (Assumption 2.1); to regulate to another
-    steady state, use :meth:`about`.  ``f`` is traced once into a ``casadi.Function``
+    The schemes need the origin to be an equilibrium, f(0, 0) = 0 (Assumption 2.1;
+    :meth:`require_equilibrium`); a plant that runs about another steady state is controlled in
+    error coordinates, :meth:`about`.  ``f`` is traced once into a ``casadi.Function``
     (``casadi_function``) that the optimisers and integrators share.
     """
 
@@ -115,7 +116,6 @@ class NonlinearModel:
             raise _size_error("f(x, u)", f, {"state_dim": n, "input_dim": m}, exc) from None
         xdot = _as_column(xdot, n, "f(x, u)")
         self._init_common(x, u, xdot, name, state_names, input_names, output_matrix(C, n))
-        self._check_origin()
 
     def _init_common(self, x: ca.SX, u: ca.SX, xdot: ca.SX, name: str,
                      state_names: list[str] | None, input_names: list[str] | None,
@@ -135,11 +135,23 @@ class NonlinearModel:
         self._jac = ca.Function("jacobians", [x, u],
                                 [ca.jacobian(xdot, x), ca.jacobian(xdot, u)])
 
-    def _check_origin(self) -> None:
+    def require_equilibrium(self, key: str = "model") -> None:
+        """Check Assumption 2.1, f(0, 0) = 0, which every scheme of the thesis relies on.
+
+        A plant that runs about another steady state is accepted as a model; a strategy needs
+        it in error coordinates, :meth:`about` (with ``apmpc.numerics.targets.steady_state``
+        for the steady state of a reference).
+
+        Raises
+        ------
+        InputError
+            When ||f(0, 0)|| > 1e-9 or is not finite (key ``key``).
+        """
         f00 = np.asarray(self.casadi_function(np.zeros(self.n), np.zeros(self.m))).ravel()
         if not np.all(np.isfinite(f00)) or np.max(np.abs(f00)) > 1e-9:
             raise InputError(f"the origin must be an equilibrium (Assumption 2.1), but "
-                             f"f(0, 0) = {np.array2string(f00, precision=4)}", key="dynamics")
+                             f"f(0, 0) = {np.array2string(f00, precision=4)}: control it about a "
+                             "steady state, model.about(x_s, u_s)", key=key)
 
     @property
     def p(self) -> int:
@@ -244,7 +256,6 @@ class InputAffineModel(NonlinearModel):
             raise InputError(f"g(x) must be {n}x{m}, got {gx.shape[0]}x{gx.shape[1]}",
                              key="dynamics")
         self._init_affine(x, u, drift, gx, name, state_names, input_names, output_matrix(C, n))
-        self._check_origin()
 
     def _init_affine(self, x: ca.SX, u: ca.SX, drift: ca.SX, gx: ca.SX, name: str,
                      state_names: list[str] | None, input_names: list[str] | None,

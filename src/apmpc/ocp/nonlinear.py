@@ -249,6 +249,8 @@ class ContinuousOCP:
                  warm_start_duals: bool = True,
                  warm_start_options: dict[str, Any] | None = None):
         t_build = time.perf_counter()
+        if not model.is_linear:
+            model.require_equilibrium()
         self.model = model
         self.n, self.m = model.n, model.m
         self.Q = np.asarray(Q, float)

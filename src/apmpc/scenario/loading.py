@@ -59,16 +59,21 @@ from ..models import (
     worst_case_direction,
 )
 from ..models.constraints import Constraints
+from ..models.linear import output_matrix
 from ..models.plants import BUILTIN_PLANTS
+from ..numerics.targets import SteadyState, steady_state
 from ..numerics.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
 from ..strategies import Strategy
+from ..strategies.tracking import Segment, Tracking
 from . import registry
 
 SECTIONS = ("plant", "constraints", "cost", "terminal", "controller", "disturbance", "channel",
-            "simulation")
+            "simulation", "reference")
 TOP_LEVEL = ("name", "description", *SECTIONS)
 PLANT_KEYS = ("kind", "model", "parameters", "A", "B", "dynamics", "state_dim", "input_dim",
-              "input_affine", "state_names", "input_names")
+              "input_affine", "state_names", "input_names", "C", "x_op", "u_op")
+REFERENCE_KEYS = ("y", "x", "u", "steps")
+STEP_KEYS = ("t", "y", "x", "u")
 CONSTRAINT_KEYS = ("u_min", "u_max", "x_min", "x_max", "du_max", "X", "U")
 COST_KEYS = ("Q", "R")
 TERMINAL_KEYS = ("P", "K", "epsilon", "epsilon_f", "verify")
@@ -276,7 +281,7 @@ def _describe(exc: BaseException) -> str:
 def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | NonlinearModel:
     """The plant of a ``[plant]`` table."""
     _check_keys(plant, PLANT_KEYS, "[plant]")
-    names = {k: plant[k] for k in ("state_names", "input_names") if k in plant}
+    names = {k: plant[k] for k in ("state_names", "input_names", "C") if k in plant}
     if "model" in plant:
         preset = choice(plant["model"], "model", tuple(BUILTIN_PLANTS))
         params = plant.get("parameters", {})
@@ -294,6 +299,8 @@ def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | Nonli
         expect = "linear" if model.is_linear else "nonlinear"
         if kind is not None and kind != expect:
             raise InputError(f"model {preset!r} is {expect}, but kind = {kind!r}", key="kind")
+        if "C" in plant:
+            model.C = output_matrix(plant["C"], model.n)
         return model
     kind = choice(plant.get("kind"), "kind", ("linear", "nonlinear"))
     if kind == "linear":
@@ -887,6 +894,83 @@ def _first_line(exc: BaseException, limit: int = 200) -> str:
     return text if len(text) <= limit else text[:limit] + "..."
 
 
+def _target_spec(table: dict[str, Any], where: str, n: int, p: int, m: int
+                 ) -> dict[str, np.ndarray]:
+    """The ``y`` or ``x`` (exactly one) and optional ``u`` of a reference (table or step)."""
+    given = [k for k in ("y", "x") if k in table]
+    if len(given) != 1:
+        raise InputError("give exactly one of y (an output reference) or x (a state "
+                         "reference)", key=where)
+    size = {"y": p, "x": n}
+    spec = {k: as_vector(table[k], f"{where} {k}" if where.endswith("]") else f"{where}.{k}",
+                         size[k]) for k in given}
+    if "u" in table:
+        spec["u"] = as_vector(table["u"], f"{where} u" if where.endswith("]") else f"{where}.u",
+                              m)
+    return spec
+
+
+def _steady(model: LinearModel | NonlinearModel, constraints: Constraints,
+            spec: dict[str, np.ndarray], where: str) -> SteadyState:
+    """The admissible steady state of a reference; its errors located at ``where``."""
+    try:
+        return steady_state(model, constraints=constraints, **spec)
+    except InputError as exc:
+        key = exc.key or ""
+        label = f"{where} {key}" if where.endswith("]") else f"{where}.{key}"
+        raise InputError(exc.message, key=label) from None
+
+
+def _targets(data: dict[str, Any], model: LinearModel | NonlinearModel,
+             constraints: Constraints, duration: float
+             ) -> list[tuple[float, SteadyState]] | None:
+    """The setpoint segments [(t_start, (x_s, u_s))] of ``[reference]`` (with its ``steps``),
+    or of ``[plant] x_op, u_op``; None when the scenario regulates to the origin.
+
+    A nonlinear plant whose origin is not an equilibrium needs one of them (Assumption 2.1
+    holds in the error coordinates about the steady state)."""
+    plant = data["plant"]
+    ref = data.get("reference")
+    n, m, p = model.n, model.m, model.C.shape[0]
+    if ref is None and "x_op" not in plant and "u_op" not in plant:
+        if not model.is_linear:
+            residual = float(np.linalg.norm(model.rhs(np.zeros(n), np.zeros(m))))
+            if not np.isfinite(residual) or residual > 1e-9:
+                raise InputError(f"the origin must be an equilibrium (Assumption 2.1), but "
+                                 f"||f(0, 0)|| = {residual:.4g}: give the operating point "
+                                 "[plant] x_op (and u_op), or a [reference]",
+                                 key="[plant] dynamics")
+        return None
+    if ref is None:
+        if "x_op" not in plant:
+            raise InputError("u_op needs the operating state x_op", key="[plant] u_op")
+        spec = {"x": as_vector(plant["x_op"], "[plant] x_op", n)}
+        if "u_op" in plant:
+            spec["u"] = as_vector(plant["u_op"], "[plant] u_op", m)
+        target = _steady(model, constraints, spec, "[plant]")
+        return [(0.0, target)]
+    ref = _check_keys(ref, REFERENCE_KEYS, "[reference]")
+    segments = [(0.0, _steady(model, constraints, _target_spec(ref, "[reference]", n, p, m),
+                              "[reference]"))]
+    steps = ref.get("steps", [])
+    if not isinstance(steps, list):
+        raise InputError("expected a list of tables {t = ..., y = [...]}",
+                         key="[reference] steps")
+    for j, step in enumerate(steps):
+        where = f"[reference] steps[{j}]"
+        step = _check_keys(step, STEP_KEYS, where)
+        if "t" not in step:
+            raise InputError("is required", key=f"{where}.t")
+        t = finite_number(step["t"], f"{where}.t")
+        if not segments[-1][0] < t < duration:
+            raise InputError(f"a step at t = {t:g} lies outside the run after the previous "
+                             f"segment: expected {segments[-1][0]:g} < t < duration = "
+                             f"{duration:g}", key=f"{where}.t")
+        segments.append((t, _steady(model, constraints, _target_spec(step, where, n, p, m),
+                                    where)))
+    return segments
+
+
 def _build(data: dict[str, Any], source: str, base: Path | None,
            progress: Callable[[str], None] | None = None) -> Scenario:
     model, constraints = _plant_and_constraints(data, base, ("plant", "controller",
@@ -929,15 +1013,31 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
     _check_keys(controller, ("strategy", *info.keys), "[controller]")
     _check_terminal_shapes(terminal, n, m)
     check_budget(controller, sim, disturbance_table)
-    ctx = BuildContext(source=source, model=model, Q=Q, R=R, constraints=constraints,
-                       controller=controller, terminal=terminal, disturbance=disturbance_table,
-                       delay_bound=uplink.delay_max + downlink.delay_max, progress=progress,
-                       x0=x0)
-    with parameters(info.keys), _numerics("[controller]"):
-        strategy = info.build(ctx)
+    targets = _targets(data, model, constraints, duration)
+
+    def build(target: SteadyState | None, x_start: np.ndarray | None) -> Strategy:
+        """The strategy for one target, built on the problem in its error coordinates."""
+        shifted = (model, constraints) if target is None else (
+            model.about(target.x, target.u), constraints.shifted(target.x, target.u))
+        ctx = BuildContext(source=source, model=shifted[0], Q=Q, R=R, constraints=shifted[1],
+                           controller=controller, terminal=terminal,
+                           disturbance=disturbance_table,
+                           delay_bound=uplink.delay_max + downlink.delay_max,
+                           progress=progress, x0=x_start)
+        with parameters(info.keys), _numerics("[controller]"):
+            return info.build(ctx)
+
+    if targets is None:
+        strategy = inner = build(None, x0)
+    else:
+        segments = [Segment(t, target.x, target.u,
+                            build(target, x0 - target.x if j == 0 else None), target.y)
+                    for j, (t, target) in enumerate(targets)]
+        strategy = Tracking(model, segments, constraints=constraints)
+        inner = segments[0].strategy
     with section("disturbance"), _numerics("[disturbance]"):
-        disturbance = build_disturbance(disturbance_table, strategy.model, strategy.terminal,
-                                        strategy.disturbance_bound, strategy.name)
+        disturbance = build_disturbance(disturbance_table, inner.model, inner.terminal,
+                                        inner.disturbance_bound, inner.name)
     return Scenario(name=name, source=source, model=model, strategy=strategy, x0=x0,
                     duration=duration, disturbance=disturbance, uplink=uplink,
                     downlink=downlink, timeout=timeout, convergence_radius=radius,

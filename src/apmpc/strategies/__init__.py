@@ -12,6 +12,7 @@ from .dual_mode import DualModeStrategy
 from .feedback_triggers import EventTriggeredFeedback, SelfTriggeredFeedback
 from .multiple_discretizations import MultipleDiscretizations
 from .periodic import LinearMPCBase, PeriodicLinearMPC, PeriodicNonlinearMPC
+from .tracking import Segment, Tracking
 from .variable_horizon import (
     IntermittentEventMPC,
     SelfTriggeredVariableHorizonMPC,
@@ -28,9 +29,11 @@ __all__ = [
     "MultipleDiscretizations",
     "PeriodicLinearMPC",
     "PeriodicNonlinearMPC",
+    "Segment",
     "SelfTriggeredFeedback",
     "SelfTriggeredVariableHorizonMPC",
     "SolveLog",
     "Strategy",
+    "Tracking",
     "VariableHorizonMPC",
 ]

@@ -1,0 +1,285 @@
+"""Setpoint tracking: the thesis's schemes around a steady state, one per setpoint segment.
+
+Every scheme of the thesis regulates the plant to the origin.  Around an admissible steady state
+(x_s, u_s) -- f(x_s, u_s) = 0 (A x_s + B u_s = 0 for an LTI plant), x_s in X, u_s in U -- the
+error coordinates e = x - x_s, v = u - u_s obey a model of the same kind (for an LTI plant the
+same A, B), with the constraints X - x_s, U - u_s and the target e = 0: every scheme, its
+terminal ingredients and its guarantees apply to the shifted problem as they stand.  A strategy
+built for the shifted problem decides on e and answers in error coordinates;
+:meth:`~apmpc.loop.protocol.ControlPacket.to_plant` translates its packet to plant coordinates.
+
+:class:`Tracking` runs one such *inner* strategy per :class:`Segment` (t_i, x_s, u_s, inner):
+
+* at a report (t, x) it takes the segment active at t (the last with t_i <= t), decides
+  ``inner.decide(t, x - x_s)`` and translates the packet to plant coordinates;
+* when a later segment starts at t_{i+1}, the packet's next-report rule is
+  ``capped(t_{i+1})``: the plant reports at the change at the latest.  This is how a setpoint
+  change enters the networked loop -- the controller requests the report, and the ledger counts
+  the extra report and packet;
+* the first decision in a new segment resets its inner strategy (the shifted problem starts
+  afresh from the error at the change);
+* the certificate of every packet gains ``target = {"x_s", "u_s", "y"}``.
+
+The terminal sets move with the target, so the wrapper has no :attr:`terminal` of its own; the
+run's metrics use :meth:`target_at` and :meth:`in_terminal` (Phi of the active segment's inner
+strategy, around its x_s; :func:`apmpc.loop.metrics.compute_metrics`).
+
+**Name.**  :attr:`Tracking.name` is the inner strategies' name (``"periodic"``, ...), so a run
+reads as a run of the scheme it wraps; the setpoints are in :meth:`settings` (``segments``).
+Segments that use different schemes give their distinct names joined by ``"+"``.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from .._validation import Array, as_vector, symmetric_psd
+from ..errors import InputError
+from ..loop.protocol import TIME_TOLERANCE, ControlPacket, Fallback
+from ..loop.strategy import SolveLog, Strategy
+from ..models import LinearModel, NonlinearModel
+from ..models.constraints import Constraints
+
+__all__ = ["Segment", "Tracking"]
+
+
+@dataclass(frozen=True, eq=False)
+class Segment:
+    """One setpoint of a :class:`Tracking` run: from ``t`` on, steer to (x_s, u_s) with the
+    inner ``strategy`` of the shifted problem.
+
+    Parameters
+    ----------
+    t : float
+        When the segment starts (the first segment starts at 0).
+    x_s, u_s : array_like, shape (n,) and (m,)
+        The steady state and its input.
+    strategy : Strategy
+        The inner strategy, built for the error coordinates e = x - x_s, v = u - u_s.
+    y : array_like, optional
+        The output setpoint the steady state was computed for (recorded only).
+    """
+
+    t: float
+    x_s: Array
+    u_s: Array
+    strategy: Strategy
+    y: Array | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "x_s", np.asarray(self.x_s, float).ravel())
+        object.__setattr__(self, "u_s", np.asarray(self.u_s, float).ravel())
+        if self.y is not None:
+            object.__setattr__(self, "y", np.asarray(self.y, float).ravel())
+
+    def target(self) -> dict[str, Any]:
+        """x_s, u_s and y as lists (for certificates and settings)."""
+        return {"x_s": self.x_s.tolist(), "u_s": self.u_s.tolist(),
+                "y": None if self.y is None else self.y.tolist()}
+
+
+def _segment(item: Segment | Sequence[Any], index: int) -> Segment:
+    """A :class:`Segment`, or one from a triple (t, steady state, strategy) whose steady state
+    has the attributes x_s, u_s and optionally y."""
+    if isinstance(item, Segment):
+        return item
+    key = f"segments[{index}]"
+    try:
+        t, steady, strategy = item
+        t, x_s, u_s = float(t), steady.x_s, steady.u_s
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise InputError("expected a Segment or (t, steady state with x_s and u_s, strategy)",
+                         key=key) from exc
+    return Segment(t, as_vector(x_s, f"{key}.x_s"), as_vector(u_s, f"{key}.u_s"), strategy,
+                   getattr(steady, "y", None))
+
+
+class Tracking(Strategy):
+    """Setpoint tracking with one inner strategy per segment (see the module docstring).
+
+    Parameters
+    ----------
+    model : LinearModel or NonlinearModel
+        The plant, in plant coordinates (n states, m inputs).
+    segments : sequence of Segment or of (t, steady state, strategy)
+        The setpoints, by increasing start time t, the first at t = 0.  A steady state is any
+        object with ``x_s``, ``u_s`` (and optionally ``y``).  Inner strategies may be shared
+        between segments.
+    constraints : Constraints, optional
+        The constraints in plant coordinates (the constraint-violation metric; default none).
+        The inner strategies keep theirs, shifted: X - x_s and U - u_s.
+    Q, R : array_like, optional
+        The weights of the recorded cost (default: the first segment's).
+
+    Raises
+    ------
+    InputError
+        No segment; start times not increasing from 0; a steady state or an inner strategy of
+        the wrong size; two segments installing different local controllers under one name.
+    """
+
+    def __init__(self, model: LinearModel | NonlinearModel,
+                 segments: Sequence[Segment | Sequence[Any]], *,
+                 constraints: Constraints | None = None, Q: ArrayLike | None = None,
+                 R: ArrayLike | None = None):
+        super().__init__()
+        if not isinstance(model, LinearModel | NonlinearModel):
+            raise InputError(f"expected a LinearModel or NonlinearModel, got "
+                             f"{type(model).__name__}", key="model")
+        self.model = model
+        self.segments = [_segment(item, i) for i, item in enumerate(segments)]
+        if not self.segments:
+            raise InputError("expected at least one segment", key="segments")
+        self._check_segments()
+        self._starts = [seg.t for seg in self.segments]
+        self.inner = list({id(seg.strategy): seg.strategy for seg in self.segments}.values())
+        first = self.segments[0].strategy
+        self.Q = symmetric_psd(first.Q if Q is None else Q, "Q", model.n, definite=False)
+        self.R = symmetric_psd(first.R if R is None else R, "R", model.m, definite=False)
+        self.constraints = self.own_constraints(model, constraints)
+        self.base_interval = min(s.base_interval for s in self.inner)
+        self.tau_d = max(s.tau_d for s in self.inner)
+        self.min_interval = min(s.min_interval for s in self.inner)
+        self.name = "+".join(dict.fromkeys(s.name for s in self.inner))
+        self.solves = SolveLog(*(s.solves for s in self.inner))
+        self._laws = self._collect_laws()
+        self._active: int | None = None
+
+    def _check_segments(self) -> None:
+        n, m = self.model.n, self.model.m
+        for i, seg in enumerate(self.segments):
+            key = f"segments[{i}]"
+            if not math.isfinite(seg.t) or (i == 0 and seg.t != 0.0) \
+                    or (i > 0 and seg.t <= self.segments[i - 1].t):
+                raise InputError("the segments must start at t = 0 and at increasing finite "
+                                 f"times, got t = {seg.t!r}", key=f"{key}.t")
+            if seg.x_s.shape != (n,) or seg.u_s.shape != (m,) \
+                    or not np.all(np.isfinite(seg.x_s)) or not np.all(np.isfinite(seg.u_s)):
+                raise InputError(f"expected a finite steady state with {n} states and {m} "
+                                 "inputs", key=key)
+            if not isinstance(seg.strategy, Strategy):
+                raise InputError(f"expected an apmpc Strategy, got "
+                                 f"{type(seg.strategy).__name__}", key=f"{key}.strategy")
+            own = seg.strategy.model
+            if (own.n, own.m) != (n, m):
+                raise InputError(f"the inner strategy controls n = {own.n}, m = {own.m}; the "
+                                 f"plant has n = {n}, m = {m}", key=f"{key}.strategy")
+
+    def _collect_laws(self) -> dict[str, Any]:
+        laws: dict[str, Any] = {}
+        for inner in self.inner:
+            for name, law in inner.local_laws().items():
+                if laws.setdefault(name, law) is not law:
+                    raise InputError(f"two segments install different local controllers "
+                                     f"named {name!r} at the plant", key="segments")
+        return laws
+
+    # ---- segments ----------------------------------------------------------------------------
+    def segment_index(self, t: float) -> int:
+        """The index of the segment active at ``t`` (the last one started by t, to within
+        :data:`~apmpc.loop.protocol.TIME_TOLERANCE`)."""
+        return max(bisect.bisect_right(self._starts, t + TIME_TOLERANCE) - 1, 0)
+
+    def target_at(self, t: float) -> Array:
+        """x_s of the segment active at ``t``."""
+        return self.segments[self.segment_index(t)].x_s
+
+    def in_terminal(self, t: float, x: Array) -> bool | None:
+        """Whether x is in the active segment's terminal set around its x_s (x - x_s in the
+        inner strategy's Phi; None when it has none)."""
+        seg = self.segments[self.segment_index(t)]
+        return seg.strategy.in_terminal(t, np.asarray(x, float) - seg.x_s)
+
+    def _enter(self, i: int) -> Segment:
+        """Segment i, its inner strategy reset when the run has just moved into it."""
+        seg = self.segments[i]
+        if self._active is not None and i != self._active:
+            for message in seg.strategy.warnings:   # kept across the inner reset
+                self.warn_once(message, message)
+            seg.strategy.reset()
+        self._active = i
+        return seg
+
+    def _to_plant(self, i: int, packet: ControlPacket) -> ControlPacket:
+        """An inner packet of segment i in plant coordinates, reporting by the next segment's
+        start at the latest, its certificate with the target."""
+        seg = self.segments[i]
+        if i + 1 < len(self.segments):
+            packet = replace(packet, next_report=packet.next_report.capped(
+                self.segments[i + 1].t))
+        packet = packet.to_plant(seg.x_s, seg.u_s)
+        return replace(packet, certificate={**packet.certificate, "target": seg.target()})
+
+    def _decide(self, t: float, x: Array) -> ControlPacket:
+        i = self.segment_index(t)
+        seg = self._enter(i)
+        return self._to_plant(i, seg.strategy.decide(t, x - seg.x_s))
+
+    # ---- the Strategy contract ---------------------------------------------------------------
+    def _current(self) -> Segment:
+        return self.segments[self._active or 0]
+
+    def fallback(self) -> Fallback:
+        """The active segment's fallback, in plant coordinates."""
+        seg = self._current()
+        return seg.strategy.fallback().to_plant(seg.x_s, seg.u_s)
+
+    def failure_packet(self, t: float, x: Array) -> ControlPacket:
+        """The failure packet of the segment active at ``t``, in plant coordinates (and
+        reporting by the next segment's start)."""
+        i = self.segment_index(t)
+        seg = self.segments[i]
+        return self._to_plant(i, seg.strategy.failure_packet(t, np.asarray(x, float) - seg.x_s))
+
+    def reset(self) -> None:
+        super().reset()
+        for inner in self.inner:
+            inner.reset()
+        self._active = None
+
+    def restart(self) -> None:
+        """Every inner strategy restarts (the active one from the current error)."""
+        for inner in self.inner:
+            inner.restart()
+        self._active = None
+
+    @property
+    def warnings(self) -> list[str]:
+        """The wrapper's and every inner strategy's warnings, once each, in order."""
+        return list(dict.fromkeys([*super().warnings,
+                                   *(w for inner in self.inner for w in inner.warnings)]))
+
+    def local_laws(self) -> dict[str, Any]:
+        """The inner strategies' local controllers (one implementation per name)."""
+        return dict(self._laws)
+
+    def calibrate(self, x0: ArrayLike) -> float | None:
+        """The first segment's calibration at its error x0 - x_s."""
+        seg = self.segments[0]
+        return seg.strategy.calibrate(as_vector(x0, "x0", self.model.n) - seg.x_s)
+
+    def disturbance_bound(self, norm: str) -> float | None:
+        """The smallest of the segments' bounds (None when a segment states none)."""
+        bounds = [inner.disturbance_bound(norm) for inner in self.inner]
+        known = [b for b in bounds if b is not None]
+        return min(known) if len(known) == len(bounds) else None
+
+    def infeasible_start_hint(self) -> tuple[str, str]:
+        return self.segments[0].strategy.infeasible_start_hint()
+
+    def settings(self) -> dict[str, Any]:
+        """The name and, per segment, its start, target and inner settings."""
+        return {"name": self.name,
+                "segments": [{"t": seg.t, **seg.target(), "strategy": seg.strategy.settings()}
+                             for seg in self.segments]}
+
+    def constants(self) -> dict[str, Any]:
+        """The inner strategies' constants, per segment."""
+        return {"segments": [seg.strategy.constants() for seg in self.segments]}

@@ -1,0 +1,163 @@
+"""Setpoints and operating points from scenario files (issue 13): every scheme runs in the error
+coordinates about the admissible steady state of its segment's reference."""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+
+import numpy as np
+import pytest
+
+from apmpc import scenario_from_dict
+from apmpc.errors import InputError
+from apmpc.scenario.loading import EXAMPLES_DIR
+
+TWO_ZONE = tomllib.loads((EXAMPLES_DIR / "two-zone-setpoints.toml").read_text())
+STEP = 40.0
+TARGETS = [(np.array([4.0, 2.0]), 2.0), (np.array([6.0, 3.0]), 3.0)]   # (x_s, u_s) by hand
+SCHEMES = {
+    "periodic": {"strategy": "periodic", "horizon": 20.0, "delta": 0.5},
+    "alg3.1": {"strategy": "multiple-discretizations", "horizon": 20.0, "delta": 0.5, "M": 8},
+    "alg3.2": {"strategy": "contractive-set", "delta": 0.5, "M": 8, "lambda": 0.95},
+    "event-triggered-feedback": {"strategy": "event-triggered-feedback",
+                                 "check_period": 0.05},
+}
+
+
+def two_zone(controller: dict | None = None, **sections: dict) -> dict:
+    data = copy.deepcopy(TWO_ZONE)
+    if controller is not None:
+        data["controller"] = controller
+    for name, table in sections.items():
+        data[name] = table
+    return data
+
+
+@pytest.fixture(scope="module")
+def runs() -> dict:
+    out = {}
+    for name, ctl in SCHEMES.items():
+        sc = scenario_from_dict(two_zone(ctl))
+        out[name] = (sc.run(), sc.strategy)
+    return out
+
+
+@pytest.mark.parametrize("name", list(SCHEMES))
+def test_each_segment_converges_to_its_steady_state(runs, name: str) -> None:
+    """The steady states are those of the target equations (A x_s + B u_s = 0, C x_s = y);
+    each segment ends within the convergence radius of its own x_s; the controller asked for a
+    report at the step; the applied input ends at u_s."""
+    res, strategy = runs[name]
+    for seg, (x_s, u_s) in zip(strategy.segments, TARGETS, strict=True):
+        assert np.allclose(seg.x_s, x_s, atol=1e-9) and np.allclose(seg.u_s, u_s, atol=1e-9)
+    before = np.searchsorted(res.t, STEP - 1e-9) - 1
+    assert np.linalg.norm(res.x[before] - TARGETS[0][0]) <= 0.01
+    assert np.linalg.norm(res.x[-1] - TARGETS[1][0]) <= 0.01
+    assert abs(res.u[-1][0] - TARGETS[1][1]) <= 0.05
+    assert any(abs(t - STEP) <= 1e-9 for t in res.report_times)
+    assert res.metrics["convergence_time"] is not None and res.metrics["convergence_time"] > STEP
+    assert [s["x_s"] for s in res.metrics["segments"]] == [list(x) for x, _ in TARGETS] or \
+        np.allclose([s["x_s"] for s in res.metrics["segments"]], [x for x, _ in TARGETS])
+
+
+@pytest.mark.parametrize("name", ["periodic", "alg3.1", "alg3.2"])
+def test_mpc_keeps_the_constraints_about_the_target(runs, name: str) -> None:
+    """The MPC schemes keep 0 <= u <= 5 and the state box in plant coordinates (the shifted
+    problem has X - x_s and U - u_s).  (Chapter 2's feedback u = u_s + K e has no constraint
+    handling: its first input after the step may leave U.)"""
+    res, _ = runs[name]
+    assert res.metrics["max_constraint_violation"] <= 1e-9
+    assert np.all(res.u >= -1e-9) and np.all(res.u <= 5 + 1e-9)
+
+
+def test_theorem_3_1_holds_in_error_coordinates(runs) -> None:
+    """Algorithm 3.1 on the shifted problem: at every decision of a segment the chosen cost of
+    the error decreases, J*_{i_k}(e_k) <= J*_{i_{k-1}}(e_{k-1}) - gamma F (Theorem 3.1), and
+    pattern 1's cost bounds it, (3.17); a new segment starts the chain again."""
+    res, strategy = runs["alg3.1"]
+    inner = [s.strategy for s in strategy.segments]
+    prev, segment = None, 0
+    for d in res.decisions:
+        c = d["certificate"]
+        k = 0 if d["t"] < STEP - 1e-9 else 1
+        if k != segment:
+            prev, segment = None, k
+        assert "theorem_3_1_violation" not in c
+        assert c["cost"] <= c["costs"]["1"] + inner[k].beta + 1e-9 * max(1, c["costs"]["1"])
+        if prev is not None:
+            assert c["cost"] <= prev["cost"] - inner[k].gamma * prev["stage_cost"] \
+                + 1e-9 * max(1.0, prev["cost"])
+        prev = c
+        assert c["target"]["x_s"] == pytest.approx(list(TARGETS[k][0]))
+
+
+def test_aperiodic_schemes_need_fewer_transmissions(runs) -> None:
+    periodic = runs["periodic"][0].metrics["transmissions"]
+    for name in ("alg3.1", "alg3.2", "event-triggered-feedback"):
+        assert runs[name][0].metrics["transmissions"] < periodic, name
+
+
+def test_operating_point_of_a_plant_with_gravity(tmp_path) -> None:
+    """A mass lifted against gravity, h'' = u - 9.81: its origin is not an equilibrium
+    (f(0, 0) = [0, -9.81]).  Without an operating point it is refused with a message naming
+    [plant] x_op and [reference]; with x_op = [1, 0] the target calculator finds u_s = 9.81
+    and periodic MPC holds the mass at h = 1."""
+    (tmp_path / "lift.py").write_text(
+        "import casadi as ca\n\n\ndef lift(x, u):\n    return ca.vertcat(x[1], u[0] - 9.81)\n")
+    data = {"name": "lift", "plant": {"kind": "nonlinear", "dynamics": "lift.py:lift",
+                                      "state_dim": 2, "input_dim": 1},
+            "constraints": {"u_min": [0.0], "u_max": [20.0]},
+            "cost": {"Q": [[1, 0], [0, 0.1]], "R": [[0.1]]},
+            "controller": {"strategy": "periodic", "horizon": 3.0, "delta": 0.1},
+            "simulation": {"x0": [0.0, 0.0], "duration": 8.0}}
+    from apmpc.scenario.loading import scenario_from_dict as build
+    with pytest.raises(InputError) as err:
+        build(copy.deepcopy(data), base=tmp_path)
+    assert err.value.key == "[plant] dynamics"
+    assert "x_op" in err.value.message and "[reference]" in err.value.message
+    data["plant"]["x_op"] = [1.0, 0.0]
+    sc = build(data, base=tmp_path)
+    assert sc.strategy.segments[0].u_s[0] == pytest.approx(9.81, rel=1e-9)
+    res = sc.run()
+    assert np.linalg.norm(res.x[-1] - [1.0, 0.0]) <= 1e-2
+    assert np.all(res.u >= -1e-9) and np.all(res.u <= 20 + 1e-9)
+
+
+def test_pendulum_held_at_30_degrees_under_algorithm_4_2() -> None:
+    """The shipped example: Algorithm 4.2 holds the pendulum at 30 degrees from upright with
+    u_s = -m g l sin(30 deg), entering Phi about the target, with far fewer transmissions than
+    periodic sampling at delta."""
+    from apmpc import load_scenario
+    sc = load_scenario(EXAMPLES_DIR / "pendulum-30deg.toml")
+    assert sc.strategy.segments[0].u_s[0] == pytest.approx(-9.81 * math.sin(math.pi / 6),
+                                                           rel=1e-8)
+    res = sc.run()
+    assert res.metrics["terminal_entry_time"] is not None
+    assert np.linalg.norm(res.x[-1] - [math.pi / 6, 0.0]) <= 0.05
+    assert res.metrics["transmissions"] < res.settings["duration"] / 0.05 / 4
+
+
+@pytest.mark.parametrize(("sections", "key"), [
+    ({"reference": {"y": [1.0, 2.0]}}, "[reference] y"),
+    ({"reference": {"y": [20.0]}}, "[reference] y"),
+    ({"reference": {"y": [2.0], "steps": [{"t": 90.0, "y": [3.0]}]}}, "[reference] steps[0].t"),
+    ({"reference": {"y": [2.0], "steps": [{"t": 0.0, "y": [3.0]}]}}, "[reference] steps[0].t"),
+    ({"reference": {"y": [2.0], "x": [4.0, 2.0]}}, "[reference]"),
+    ({"reference": {"z": [2.0]}}, "[reference] z"),
+])
+def test_bad_references(sections: dict, key: str) -> None:
+    """A reference of the wrong length, an unreachable one (u_s = 20 > u_max), a step outside
+    the run, both y and x, an unknown key: bad input naming the key."""
+    with pytest.raises(InputError) as err:
+        scenario_from_dict(two_zone(**sections))
+    assert err.value.key == key, err.value.one_line()
+
+
+def test_output_matrix_of_the_wrong_shape() -> None:
+    data = two_zone()
+    data["plant"]["C"] = [[0.0, 1.0, 0.0]]
+    with pytest.raises(InputError) as err:
+        scenario_from_dict(data)
+    assert err.value.key == "[plant] C"
