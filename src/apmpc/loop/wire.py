@@ -11,9 +11,11 @@ Layout (little endian)::
 A tagged part is encoded by its own class (``encode``/``decode`` of the classes in
 :mod:`apmpc.loop.protocol`), found by tag in :data:`~apmpc.loop.protocol.SCHEDULES` (schedule and
 fallback: 1 SampleAndHold, 2 GridTrajectory, 3 LocalFeedback with K, 5 LocalFeedback with a named
-law -- as schedule; 3, 4 HoldLast, 5 -- as fallback) and
-:data:`~apmpc.loop.protocol.NEXT_REPORTS` (1 ReportAt, 2 NoReport, 3 RelativeErrorRule,
-4 PredictionErrorRule).
+law, 6 and 7 the same with a setpoint offset (x_ref, u_ref) -- as schedule; 3, 4 HoldLast, 5, 6, 7
+-- as fallback) and :data:`~apmpc.loop.protocol.NEXT_REPORTS` (1 ReportAt, 2 NoReport,
+3 RelativeErrorRule, 4 PredictionErrorRule, 5 RelativeErrorRule with an origin or a deadline,
+6 PredictionErrorRule with a deadline).  A message without setpoint offsets or deadlines uses
+only the tags of version 1's first release, byte for byte.
 
 Floats are IEEE doubles.  The ledger counts ``len(encode(msg))`` bytes per message, so byte
 counts are those of a real datagram (without transport headers or authentication tags).
