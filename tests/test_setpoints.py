@@ -161,3 +161,18 @@ def test_output_matrix_of_the_wrong_shape() -> None:
     with pytest.raises(InputError) as err:
         scenario_from_dict(data)
     assert err.value.key == "[plant] C"
+
+
+def test_pendulum_held_at_30_degrees_under_algorithm_5_1() -> None:
+    """Algorithm 5.1 on the same shifted problem (T0 = 3, gamma = 0.5): it enters Phi_f about
+    the target and holds theta = 30 degrees with a handful of transmissions, no failure."""
+    data = tomllib.loads((EXAMPLES_DIR / "pendulum-30deg.toml").read_text())
+    data["controller"] = {"strategy": "intermittent-event", "T0": 3.0, "delta": 0.05,
+                          "gamma": 0.5, "region": {"x_min": [-1.0, -4.0], "x_max": [1.0, 4.0]}}
+    del data["constraints"]["du_max"]
+    from apmpc.scenario.loading import scenario_from_dict as build
+    res = build(data, base=EXAMPLES_DIR).run()
+    assert not res.failures
+    assert res.metrics["terminal_entry_time"] is not None
+    assert np.linalg.norm(res.x[-1] - [math.pi / 6, 0.0]) <= 1e-3
+    assert res.metrics["transmissions"] <= 10
