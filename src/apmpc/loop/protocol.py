@@ -171,11 +171,18 @@ class Schedule(InputPlan):
 
 class OpenLoopSchedule(Schedule):
     """A schedule that fixes the input as a function of time alone, known in advance: the plant
-    applies its :meth:`pieces`."""
+    applies its :meth:`pieces`.  Its input values are ``values``, one row per sample or grid
+    point."""
+
+    values: Array
 
     @abstractmethod
     def pieces(self, start: float) -> list[tuple[float, float, InputLaw]]:
         """[(t_a, t_b, law)] covering [start, start + length]."""
+
+    def last_input(self) -> Array:
+        """The input held at the end of the schedule."""
+        return self.values[-1]
 
 
 class Fallback(InputPlan):
@@ -223,10 +230,6 @@ class SampleAndHold(OpenLoopSchedule):
             out.append((t, t + float(d), Hold(u)))
             t += float(d)
         return out
-
-    def last_input(self) -> Array:
-        """The input held at the end of the schedule."""
-        return self.values[-1]
 
     def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> Self:
         """The samples u_s + v_j, held as long."""
@@ -295,10 +298,6 @@ class GridTrajectory(OpenLoopSchedule):
                 slope = (self.values[j + 1] - self.values[j]) / (tb - ta)
                 out.append((ta, tb, Ramp(ta, self.values[j], slope)))
         return out
-
-    def last_input(self) -> Array:
-        """The input held at the end of the schedule."""
-        return self.values[-1]
 
     def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> Self:
         """The grid values u_s + v_j on the same grid."""
