@@ -696,28 +696,34 @@ class _StatusLine:
             sys.stderr.flush()
 
 
-_SIGNAL_EXIT = {"SIGTERM": 143}
+_SIGNAL_EXIT = {"SIGTERM": 143, "SIGINT": 130}
+_SIGNAL_TEXT = {"SIGTERM": "terminated (SIGTERM)", "SIGINT": "interrupted (SIGINT)"}
 
 
-def _on_sigterm(stop: Any, seen: list[str]) -> None:
-    """Handle SIGTERM like SIGINT in the running event loop: ``stop("terminated (SIGTERM)")``
-    ends the run with its log's end event; ``seen`` records it for the exit status."""
+def _on_sigterm(stop: Any, seen: list[str], *, sigint: bool = False) -> None:
+    """Handle SIGTERM (and, with ``sigint``, SIGINT) in the running event loop:
+    ``stop("terminated (SIGTERM)")`` ends the run with its log's end event; ``seen`` records it
+    for the exit status.  Taking SIGINT here too does not depend on asyncio's own Ctrl-C
+    handling, which a process started with SIGINT ignored (a child of a shell or test runner
+    that ignores it) never gets."""
     import asyncio
     import contextlib
     import signal
 
-    def handler() -> None:
-        seen.append("SIGTERM")
-        stop("terminated (SIGTERM)")
+    def handler(name: str) -> None:
+        seen.append(name)
+        stop(_SIGNAL_TEXT[name])
 
-    # (no signal handlers on Windows or outside the main thread: SIGTERM keeps its default)
+    names = ("SIGTERM", "SIGINT") if sigint else ("SIGTERM",)
+    # (no signal handlers on Windows or outside the main thread: the defaults stay)
     with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
-        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, handler)
+        for name in names:
+            asyncio.get_running_loop().add_signal_handler(getattr(signal, name), handler, name)
 
 
 def _exit_on_signal(seen: list[str]) -> None:
     if seen:
-        err.print(f"terminated ({seen[0]})", markup=False)
+        err.print(_SIGNAL_TEXT[seen[0]], markup=False)
         raise typer.Exit(_SIGNAL_EXIT[seen[0]])
 
 
@@ -799,7 +805,7 @@ def controller(
                   markup=False, soft_wrap=True)
         if log is not None:
             err.print(f"log: {log}", markup=False, soft_wrap=True)
-        _on_sigterm(lambda reason: proc.stop(reason), seen)
+        _on_sigterm(lambda reason: proc.stop(reason), seen, sigint=True)
         await proc.serve()
 
     try:
