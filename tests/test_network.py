@@ -67,7 +67,7 @@ from apmpc.net import (
     summarize,
 )
 from apmpc.net.secure import HEADER, KEY_ENV, MAX_DATAGRAM, REPLAY_BITS, TAG_SIZE
-from apmpc.scenario.loading import load_scenario
+from apmpc.scenario.loading import EXAMPLES_DIR, load_scenario
 
 # The thesis's examples of src/apmpc/examples/ (written out here, so that the exact comparisons do
 # not move with edits of the example files)
@@ -586,6 +586,38 @@ def test_algorithm_3_1_over_loopback_equals_simulation(tmp_path, key) -> None:
     assert summary["metrics"]["transmissions"] == 7
     assert summary["metrics"]["cost"] == pytest.approx(res.metrics["cost"])
     assert png.stat().st_size > 10_000
+
+
+def test_setpoints_and_soft_rows_over_loopback_are_measured_as_in_simulation(tmp_path,
+                                                                            key) -> None:
+    """The plant's log states the setpoint schedule and the soft rows, so the summary of a
+    networked run measures what the simulator does: per-segment convergence against each x_s,
+    and the violation of the soft rows over time.  Only properties that survive late packets
+    on a loaded machine are asserted (the segments and their targets, convergence within each,
+    the violation's shape)."""
+    setpoints = EXAMPLES_DIR / "two-zone-setpoints.toml"
+    sim = load_scenario(setpoints).run()
+    plog, clog = run_loop(tmp_path, "setpoints", setpoints, key, 20.0)
+    res = check_books(plog, clog)
+    segs, ref = res.metrics["segments"], sim.metrics["segments"]
+    np.testing.assert_allclose([s["x_s"] for s in segs], [s["x_s"] for s in ref], atol=1e-12)
+    assert all(s["convergence_time"] is not None for s in segs)
+    assert np.linalg.norm(res.x[-1] - np.array(segs[-1]["x_s"])) <= 0.01
+    assert res.metrics["convergence_time"] == segs[-1]["convergence_time"]
+
+    soft = EXAMPLES_DIR / "cart-wall-soft.toml"
+    sim = load_scenario(soft).run()
+    plog, clog = run_loop(tmp_path, "soft", soft, key, 10.0)
+    res = check_books(plog, clog)
+    m, ref = res.metrics["soft_constraints"], sim.metrics["soft_constraints"]
+    assert m["rows"] == ref["rows"] == ["x_max"]
+    # the violation is that of the logged trajectory (position <= 1, velocity <= 3): how
+    # large it is depends on how late the packets were (a late first packet holds u = 0)
+    expected = np.maximum(0.0, np.max(res.x - np.array([1.0, 3.0]), axis=1))
+    assert res.violation is not None and res.violation.shape == res.t.shape
+    np.testing.assert_allclose(res.violation, expected, atol=1e-12)
+    assert m["max_violation"] == pytest.approx(float(expected.max()), abs=1e-12)
+    assert m["final_violation"] == 0.0 and m["satisfied_from"] is not None
 
 
 # ---- 2. bad traffic ---------------------------------------------------------------------------

@@ -8,6 +8,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 import pytest
+from _derivatives import assert_structured_equals_ad
 
 from apmpc import Constraints, NonlinearModel, cart_pendulum, simulate, unicycle
 from apmpc.numerics.discretization import SampledData
@@ -130,21 +131,12 @@ def test_structured_derivatives_are_casadis_ad(parametrization: str) -> None:
                         terminal_weight=np.eye(3), parametrization=parametrization,
                         substeps=3, jit=False)
     fns = ocp._functions(ca.SX)
-    w, p, f, g = fns["_sx"]
+    w = fns["_sx"][0]
     rng = np.random.default_rng(3)
     for _ in range(3):
         wv = rng.normal(size=w.numel())
         pv = np.r_[rng.normal(size=3), 3.0]
-        sigma, lam = 0.7, rng.normal(size=g.numel())
-        grad = ca.Function("g", [w, p], [ca.gradient(f, w)])(wv, pv)
-        jac = ca.Function("j", [w, p], [ca.jacobian(g, w)])(wv, pv)
-        hess = ca.Function("h", [w, p], [ca.triu(ca.hessian(sigma * f + ca.dot(ca.DM(lam), g),
-                                                             w)[0])])(wv, pv)
-        assert np.allclose(fns["grad_f"](wv, pv)[1].full(), grad.full(), rtol=1e-12,
-                           atol=1e-12)
-        assert np.allclose(fns["jac_g"](wv, pv)[1].full(), jac.full(), rtol=1e-12, atol=1e-12)
-        assert np.allclose(fns["hess_lag"](wv, pv, sigma, lam).full(), hess.full(),
-                           rtol=1e-11, atol=1e-11)
+        assert_structured_equals_ad(fns, wv, pv, rng)
 
 
 def test_jit_vm_and_ad_give_the_same_optimum() -> None:

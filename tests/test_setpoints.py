@@ -99,6 +99,51 @@ def test_aperiodic_schemes_need_fewer_transmissions(runs) -> None:
         assert runs[name][0].metrics["transmissions"] < periodic, name
 
 
+def _cost_about(res, targets: list[tuple[float, np.ndarray, np.ndarray]], Q, R) -> float:
+    """int (x - x_s)'Q(x - x_s) + (u - u_s)'R(u - u_s) by the trapezoidal rule on the
+    recorded samples, the input held between them (exact for held inputs)."""
+    starts = [t for t, _, _ in targets]
+    idx = np.searchsorted(starts, res.t + 1e-9, side="right") - 1
+    xs = np.array([targets[i][1] for i in idx])
+    us = np.array([targets[i][2] for i in idx])
+    ex, eu = res.x - xs, res.u - us
+    fx = np.einsum("ij,jk,ik->i", ex, Q, ex)
+    fu = np.einsum("ij,jk,ik->i", eu, R, eu)
+    dt = np.diff(res.t)
+    return float(np.sum(0.5 * (fx[1:] + fx[:-1]) * dt) + np.sum(fu[:-1] * dt))
+
+
+@pytest.mark.parametrize("name", ["periodic", "alg3.1"])
+def test_recorded_cost_is_about_the_target(runs, name: str) -> None:
+    """The run's cost integrates the stage cost of the error, (x - x_s)'Q(x - x_s) +
+    (u - u_s)'R(u - u_s), about the segment's steady state (exactly, by the lifted propagation):
+    it agrees with a quadrature of the recorded trajectory, and it is small, not the cost of
+    holding the plant away from the origin (which grows with the run's length)."""
+    res, _ = runs[name]
+    Q, R = np.array(TWO_ZONE["cost"]["Q"]), np.array(TWO_ZONE["cost"]["R"])
+    targets = [(0.0, *TARGETS[0][:1], np.array([TARGETS[0][1]])),
+               (STEP, *TARGETS[1][:1], np.array([TARGETS[1][1]]))]
+    about = _cost_about(res, targets, Q, R)
+    assert res.metrics["cost"] == pytest.approx(about, rel=2e-3)
+    origin = _cost_about(res, [(0.0, np.zeros(2), np.zeros(1))], Q, R)
+    assert res.metrics["cost"] < origin / 5
+
+
+def test_a_target_at_the_origin_records_the_regulation_cost() -> None:
+    """A reference whose steady state is the origin gives the regulation run's cost and
+    trajectory (the lift with a constant changes nothing)."""
+    ctl = SCHEMES["alg3.1"]
+    plain = two_zone(ctl, simulation={"x0": [1.0, 0.5], "duration": 20.0},
+                     constraints={"u_min": [-5.0], "u_max": [5.0], "x_min": [-1.0, -1.0],
+                                  "x_max": [10.0, 10.0]})
+    plain.pop("reference")
+    tracked = copy.deepcopy(plain)
+    tracked["reference"] = {"y": [0.0]}
+    a, b = scenario_from_dict(plain).run(), scenario_from_dict(tracked).run()
+    np.testing.assert_allclose(b.x, a.x, rtol=0, atol=1e-10)
+    assert b.metrics["cost"] == pytest.approx(a.metrics["cost"], rel=1e-9)
+
+
 def test_operating_point_of_a_plant_with_gravity(tmp_path) -> None:
     """A mass lifted against gravity, h'' = u - 9.81: its origin is not an equilibrium
     (f(0, 0) = [0, -9.81]).  Without an operating point it is refused with a message naming
@@ -137,6 +182,12 @@ def test_pendulum_held_at_30_degrees_under_algorithm_4_2() -> None:
     assert res.metrics["terminal_entry_time"] is not None
     assert np.linalg.norm(res.x[-1] - [math.pi / 6, 0.0]) <= 0.05
     assert res.metrics["transmissions"] < res.settings["duration"] / 0.05 / 4
+    # the recorded cost (CVODES quadrature) is about (x_s, u_s)
+    seg = sc.strategy.segments[0]
+    Q, R = sc.strategy.Q, sc.strategy.R
+    about = _cost_about(res, [(0.0, seg.x_s, seg.u_s)], Q, R)
+    assert res.metrics["cost"] == pytest.approx(about, rel=2e-3)
+    assert res.metrics["cost"] < _cost_about(res, [(0.0, np.zeros(2), np.zeros(1))], Q, R) / 5
 
 
 @pytest.mark.parametrize(("sections", "key"), [
@@ -176,3 +227,23 @@ def test_pendulum_held_at_30_degrees_under_algorithm_5_1() -> None:
     assert res.metrics["terminal_entry_time"] is not None
     assert np.linalg.norm(res.x[-1] - [math.pi / 6, 0.0]) <= 1e-3
     assert res.metrics["transmissions"] <= 10
+
+
+def test_vehicle_hovers_at_its_operating_point() -> None:
+    """examples/hover-operating-point.toml: a plant whose origin is no equilibrium, run about
+    [plant] x_op = (2, 0); the target calculator finds the hover thrust u_op = m g, and
+    Algorithm 4.2 lifts the vehicle from the ground into Phi about x_op and to within the
+    convergence radius, within the thrust bounds, with a small fraction of the transmissions
+    of sampling at delta."""
+    from apmpc import load_scenario
+    sc = load_scenario(EXAMPLES_DIR / "hover-operating-point.toml")
+    seg = sc.strategy.segments[0]
+    assert seg.u_s[0] == pytest.approx(1.5 * 9.81, rel=1e-8)
+    np.testing.assert_allclose(seg.x_s, [2.0, 0.0])
+    res = sc.run()
+    assert res.completed and not res.failures
+    assert res.metrics["terminal_entry_time"] is not None
+    assert res.metrics["convergence_time"] is not None
+    assert np.linalg.norm(res.x[-1] - [2.0, 0.0]) <= 0.01
+    assert res.u.min() >= -1e-9 and res.u.max() <= 30.0 + 1e-9
+    assert res.metrics["transmissions"] < res.settings["duration"] / 0.05 / 10

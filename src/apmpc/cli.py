@@ -283,7 +283,13 @@ def _metrics_table(metrics: dict[str, Any], title: str) -> Table:
     table.add_column("metric")
     table.add_column("value", justify="right")
     for key, val in metrics.items():
-        if isinstance(val, dict):          # wall times: in ms, "none" when nothing was timed
+        if key == "soft_constraints":
+            since = val["satisfied_from"]
+            text = (f"{', '.join(val['rows'])} (weight {_fmt(val['weight'])}): largest "
+                    f"violation {_fmt(val['max_violation'])}, final "
+                    f"{_fmt(val['final_violation'])}, satisfied from "
+                    f"{NOT_REACHED if since is None else _fmt(since)}")
+        elif isinstance(val, dict):        # wall times: in ms, "none" when nothing was timed
             text = "none" if all(v is None for v in val.values()) else ", ".join(
                 f"{k} {'-' if v is None else f'{1e3 * v:.3g} ms'}" for k, v in val.items())
         else:

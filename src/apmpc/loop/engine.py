@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -38,8 +38,9 @@ from ..models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
 from .channel import Channel, default_timeout
 from .controller_node import ControllerNode
 from .ledger import Ledger
+from .metrics import active_index
 from .plant_node import PlantNode
-from .propagation import Recorder, make_propagator
+from .propagation import CostTarget, Recorder, make_propagator
 from .protocol import ControlPacket, InputLaw, StateReport
 from .strategy import Strategy
 from .wire import encode
@@ -96,19 +97,31 @@ class Drive(Protocol):
 class ModelDrive:
     """The scenario's model, propagated exactly from event to event under the applied law
     (:mod:`apmpc.loop.propagation`), with the additive disturbance fixed between the
-    breakpoints of its grid."""
+    breakpoints of its grid.
+
+    ``targets`` is the setpoint schedule of a tracking run
+    (:meth:`apmpc.loop.strategy.Strategy.target_schedule`: ``t``, ``x_s``, ``u_s`` per
+    segment); the recorded running cost is then measured about the active (x_s, u_s), and the
+    propagation is split at every segment start."""
 
     exact_cost = True
 
     def __init__(self, model: LinearModel | NonlinearModel, x0: Array, Q: Array, R: Array,
                  output_step: float, disturbance: Disturbance | None,
-                 local_laws: dict[str, Any], reltol: float | None = None):
+                 local_laws: dict[str, Any], reltol: float | None = None,
+                 targets: Sequence[dict[str, Any]] | None = None):
         self.x = np.array(x0, float)
         self.t = 0.0
         self.disturbance = disturbance or NoDisturbance(model.n)
         self.recorder = Recorder(model.n, model.m)
         self._prop = make_propagator(model, Q, R, output_step, local_laws, reltol)
         self.law: InputLaw | None = None
+        self._starts = [float(seg["t"]) for seg in targets or ()]
+        self._targets = [CostTarget(np.asarray(seg["x_s"], float), np.asarray(seg["u_s"], float))
+                         for seg in targets or ()]
+
+    def _target(self, t: float) -> CostTarget | None:
+        return self._targets[active_index(self._starts, t)] if self._targets else None
 
     def next_wake(self, t: float) -> float:
         return math.inf
@@ -120,9 +133,10 @@ class ModelDrive:
         """x(t), under the law set last, from the previous call's time."""
         if t > self.t + _EPS and self.law is not None:
             a = self.t
-            for b in [*self.disturbance.breakpoints(a, t), t]:
-                self.x = self._prop.advance(a, self.x, b, self.law,
-                                            self.disturbance.value(a), self.recorder)
+            changes = [s for s in self._starts if a + _EPS < s < t - _EPS]
+            for b in [*sorted({*self.disturbance.breakpoints(a, t), *changes}), t]:
+                self.x = self._prop.advance(a, self.x, b, self.law, self.disturbance.value(a),
+                                            self.recorder, self._target(a))
                 a = b
             if not np.all(np.isfinite(self.x)):
                 raise FloatingPointError(f"the plant's state became non-finite at t = {t:g}")

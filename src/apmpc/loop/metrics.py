@@ -9,17 +9,83 @@ the terminal set Phi around x_s).  The run's ``convergence_time`` and ``terminal
 are those of the last segment (for a single target at the origin: exactly the regulation
 metrics), and ``segments`` lists every segment.  Without a target the metrics are those of the
 regulation problem and there is no ``segments`` entry.
+
+**Soft state constraints.**  When state rows are soft (:class:`SoftRows`), the run records
+their violation at every sample, max(0, max_r (H_s x - h_s)_r) (the result's
+``trajectory.violation``), and the metric ``soft_constraints``: the rows, the weight, the
+largest and the final violation, and ``satisfied_from``, the first sampled time from which the
+soft rows hold until the end of the run (None: violated at the last sample).
 """
 
 from __future__ import annotations
 
+import bisect
 import itertools
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from .._validation import Array
+from ..models.constraints import Constraints
+from .protocol import TIME_TOLERANCE
+
+#: A sample satisfies the soft rows when its violation is at most this (state units).
+SOFT_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class SoftRows:
+    """The soft state rows H_s x <= h_s of a run, in plant coordinates
+    (:meth:`~apmpc.models.constraints.Constraints.soft_state_polytope`), their names and the
+    penalty weight."""
+
+    names: tuple[str, ...]
+    weight: float
+    H: Array
+    h: Array
+
+    @classmethod
+    def of(cls, constraints: Constraints) -> SoftRows | None:
+        """The soft rows of ``constraints`` (None when every row is hard)."""
+        if not constraints.soft_rows:
+            return None
+        return cls(constraints.soft_rows, constraints.soft_weight,
+                   *constraints.soft_state_polytope())
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None) -> SoftRows | None:
+        """The inverse of :meth:`as_dict` (None stays None)."""
+        if data is None:
+            return None
+        return cls(tuple(data["names"]), float(data["weight"]), np.asarray(data["H"], float),
+                   np.asarray(data["h"], float))
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"names": list(self.names), "weight": self.weight, "H": self.H.tolist(),
+                "h": self.h.tolist()}
+
+    def violation(self, x: Array) -> Array:
+        """max(0, max_r (H_s x_j - h_s)_r) for every sample x_j (rows of ``x``)."""
+        x = np.asarray(x, float).reshape(-1, self.H.shape[1])
+        if x.shape[0] == 0:
+            return np.zeros(0)
+        return np.maximum(0.0, np.max(x @ self.H.T - self.h, axis=1))
+
+    def metrics(self, t: Array, violation: Array) -> dict[str, Any]:
+        """The ``soft_constraints`` metric of a run (module docstring)."""
+        above = np.nonzero(violation > SOFT_TOLERANCE)[0]
+        if violation.size == 0:
+            satisfied = None
+        elif above.size == 0:
+            satisfied = float(t[0])
+        else:
+            satisfied = None if above[-1] == t.size - 1 else float(t[above[-1] + 1])
+        return {"rows": list(self.names), "weight": self.weight,
+                "max_violation": float(violation.max()) if violation.size else 0.0,
+                "final_violation": float(violation[-1]) if violation.size else 0.0,
+                "satisfied_from": satisfied}
 
 
 def timing_stats(samples: Sequence[float]) -> dict[str, float | None]:
@@ -80,6 +146,38 @@ def transmission_instants(report_times: Sequence[float], duration: float, t0: fl
     return out
 
 
+def active_index(starts: Sequence[float], t: float) -> int:
+    """The index of the segment active at ``t`` among segments starting at ``starts``
+    (increasing): the last one started by t, to within
+    :data:`~apmpc.loop.protocol.TIME_TOLERANCE`."""
+    return max(bisect.bisect_right(starts, t + TIME_TOLERANCE) - 1, 0)
+
+
+def scheduled_target(schedule: Sequence[dict[str, Any]]
+                     ) -> tuple[Callable[[float], Array], Callable[[float, Array], bool | None]]:
+    """(target, inside_at) for :func:`compute_metrics` from a target schedule as
+    :meth:`apmpc.loop.strategy.Strategy.target_schedule` states it: one entry per segment with
+    ``t``, ``x_s`` and ``terminal`` ({P, level}: Phi = {(x - x_s)' P (x - x_s) <= level}, or
+    None)."""
+    starts = [float(seg["t"]) for seg in schedule]
+    xs = [np.asarray(seg["x_s"], float) for seg in schedule]
+    sets = [None if seg.get("terminal") is None else
+            (np.asarray(seg["terminal"]["P"], float), float(seg["terminal"]["level"]))
+            for seg in schedule]
+
+    def target(t: float) -> Array:
+        return xs[active_index(starts, t)]
+
+    def inside_at(t: float, x: Array) -> bool | None:
+        i = active_index(starts, t)
+        if sets[i] is None:
+            return None
+        e = np.asarray(x, float) - xs[i]
+        return bool(e @ sets[i][0] @ e <= sets[i][1])
+
+    return target, inside_at
+
+
 Target = Callable[[float], Array | None] | Array
 """The target x_s over a run: a callable t -> x_s(t) (None: the origin) or an array of shape
 (N, n), one row per sample of the trajectory."""
@@ -125,8 +223,8 @@ def compute_metrics(*, t: Array, x: Array, u: Array, cost: float, report_times: 
                     decision_times: Sequence[float], solve_times: Sequence[float],
                     ledger: dict[str, int], inside_terminal: Callable[[Array], Array] | None,
                     t0: float = 0.0, target: Target | None = None,
-                    inside_at: Callable[[float, Array], bool | None] | None = None
-                    ) -> dict[str, Any]:
+                    inside_at: Callable[[float, Array], bool | None] | None = None,
+                    soft: SoftRows | None = None) -> dict[str, Any]:
     """All metrics of DESIGN.md's run result.
 
     Parameters
@@ -139,6 +237,8 @@ def compute_metrics(*, t: Array, x: Array, u: Array, cost: float, report_times: 
     inside_at : callable, optional
         (t, x) -> whether x is in the terminal set of the target active at t (None: no set);
         used with a target instead of ``inside_terminal``.
+    soft : SoftRows, optional
+        The soft state rows: adds the ``soft_constraints`` metric.
     """
     instants = transmission_instants(report_times, duration, t0)
     intervals = np.diff(instants)
@@ -166,6 +266,8 @@ def compute_metrics(*, t: Array, x: Array, u: Array, cost: float, report_times: 
     }
     if segments is not None:
         metrics["segments"] = segments
+    if soft is not None:
+        metrics["soft_constraints"] = soft.metrics(t, soft.violation(x))
     return metrics
 
 

@@ -3,7 +3,9 @@
 * LTI plants are propagated **exactly**: on an interval where the input law and the disturbance
   are fixed, the plant and its input generator form an autonomous linear system z' = F z, so
   z(t) = e^{F t} z(0) and the running cost int x'Qx + u'Ru is z(0)' G z(0) with G from one Van
-  Loan exponential (:func:`apmpc.numerics.discretization.van_loan`).
+  Loan exponential (:func:`apmpc.numerics.discretization.van_loan`).  About a setpoint
+  (:class:`CostTarget`) z gains a constant 1 and the cost is int (x - x_s)'Q(x - x_s) +
+  (u - u_s)'R(u - u_s).
 * Nonlinear plants are integrated with CasADi's CVODES (BDF, variable step) at the tolerances in
   :data:`NONLINEAR_TOLERANCES` (or a relative tolerance ``reltol`` given per run, absolute
   tolerance ``reltol / 10``), with the running cost as a quadrature state.
@@ -15,6 +17,7 @@ a global output grid ``j * output_step`` inside it.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -34,6 +37,19 @@ def _offset(law: Feedback) -> Array | None:
     if law.x_ref is None and law.u_ref is None:
         return None
     return law.value(0.0, np.zeros(law.K.shape[1]))   # u_ref - K x_ref
+
+
+@dataclass(frozen=True, eq=False)
+class CostTarget:
+    """The steady state (x_s, u_s) the recorded running cost is measured about:
+    (x - x_s)'Q(x - x_s) + (u - u_s)'R(u - u_s) (a run that tracks setpoints)."""
+
+    x_s: Array
+    u_s: Array
+
+    def cost_constant(self, Q: Array, R: Array) -> float:
+        """x_s'Q x_s + u_s'R u_s."""
+        return float(self.x_s @ Q @ self.x_s + self.u_s @ R @ self.u_s)
 
 
 class Recorder:
@@ -114,7 +130,13 @@ class LinearPropagator:
         self._expm: dict[tuple, Array] = {}
         self._gram: dict[tuple, tuple[Array, Array]] = {}
 
-    def _system(self, law: InputLaw) -> tuple[tuple, Array, Array]:
+    def _system(self, law: InputLaw, target: CostTarget | None
+                ) -> tuple[tuple, Array, Array]:
+        """(key, F, W) of the lifted system z' = F z under ``law`` and its running cost z'Wz.
+
+        x = E_x z and u = E_u z, so W = E_x'Q E_x + E_u'R E_u; about a target (x_s, u_s) the
+        lift gains a constant 1 and W the affine terms of (x - x_s)'Q(x - x_s) +
+        (u - u_s)'R(u - u_s)."""
         n, m = self.n, self.m
         if isinstance(law, Hold):
             key: tuple = ("hold",)
@@ -125,36 +147,41 @@ class LinearPropagator:
                                       f"controller ({law.name!r}); use a linear gain K")
         else:                         # an offset u = u_ref + K (x - x_ref) = K x + c
             key = ("fb" if _offset(law) is None else "fb+c", law.K.tobytes())
+        if target is not None:
+            key = (*key, target.x_s.tobytes(), target.u_s.tobytes())
         if key not in self._systems:
-            A, B, Q, R = self.A, self.B, self.Q, self.R
+            A, B = self.A, self.B
             if key[0] == "hold":      # z = [x; u; w]
                 p = n + m + n
                 F = np.zeros((p, p))
                 F[:n, :n], F[:n, n:n + m], F[:n, n + m:] = A, B, np.eye(n)
-                W = np.zeros((p, p))
-                W[:n, :n], W[n:n + m, n:n + m] = Q, R
+                Eu = np.eye(p)[n:n + m]
             elif key[0] == "ramp":    # z = [x; u; du/dt; w]
                 p = n + 2 * m + n
                 F = np.zeros((p, p))
                 F[:n, :n], F[:n, n:n + m], F[:n, n + 2 * m:] = A, B, np.eye(n)
                 F[n:n + m, n + m:n + 2 * m] = np.eye(m)
-                W = np.zeros((p, p))
-                W[:n, :n], W[n:n + m, n:n + m] = Q, R
+                Eu = np.eye(p)[n:n + m]
             elif key[0] == "fb":      # z = [x; w], u = K x
                 K = law.K
                 p = 2 * n
                 F = np.zeros((p, p))
                 F[:n, :n], F[:n, n:] = A + B @ K, np.eye(n)
-                W = np.zeros((p, p))
-                W[:n, :n] = Q + K.T @ R @ K
+                Eu = np.hstack([K, np.zeros((m, n))])
             else:                     # z = [x; c; w], u = K x + c
                 K = law.K
                 p = n + m + n
                 F = np.zeros((p, p))
                 F[:n, :n], F[:n, n:n + m], F[:n, n + m:] = A + B @ K, B, np.eye(n)
-                W = np.zeros((p, p))
-                W[:n, :n], W[:n, n:n + m] = Q + K.T @ R @ K, K.T @ R
-                W[n:n + m, :n], W[n:n + m, n:n + m] = R @ K, R
+                Eu = np.hstack([K, np.eye(m), np.zeros((m, n))])
+            Ex = np.eye(p)[:n]
+            W = Ex.T @ self.Q @ Ex + Eu.T @ self.R @ Eu
+            if target is not None:    # z = [z; 1]
+                lin = Ex.T @ self.Q @ target.x_s + Eu.T @ self.R @ target.u_s
+                F = np.pad(F, ((0, 1), (0, 1)))
+                W = np.block([[W, -lin[:, None]],
+                              [-lin[None, :], np.array([[target.cost_constant(self.Q,
+                                                                              self.R)]])]])
             self._systems[key] = (F, W)
         F, W = self._systems[key]
         return key, F, W
@@ -178,19 +205,23 @@ class LinearPropagator:
         return out[1]
 
     @staticmethod
-    def _lift(law: InputLaw, t0: float, x0: Array, w: Array) -> Array:
+    def _lift(law: InputLaw, t0: float, x0: Array, w: Array, target: CostTarget | None
+              ) -> Array:
+        one = () if target is None else ([1.0],)
         if isinstance(law, Hold):
-            return np.concatenate([x0, law.u, w])
+            return np.concatenate([x0, law.u, w, *one])
         if isinstance(law, Ramp):
-            return np.concatenate([x0, law.value(t0, x0), law.slope, w])
+            return np.concatenate([x0, law.value(t0, x0), law.slope, w, *one])
         c = _offset(law)
-        return np.concatenate([x0, w]) if c is None else np.concatenate([x0, c, w])
+        return (np.concatenate([x0, w, *one]) if c is None
+                else np.concatenate([x0, c, w, *one]))
 
     def advance(self, t0: float, x0: Array, t1: float, law: InputLaw, w: Array,
-                recorder: Recorder) -> Array:
-        """x(t1) from x(t0) = x0; records the samples in [t0, t1) and adds the cost."""
-        key, F, W = self._system(law)
-        z0 = self._lift(law, t0, x0, w)
+                recorder: Recorder, target: CostTarget | None = None) -> Array:
+        """x(t1) from x(t0) = x0; records the samples in [t0, t1) and adds the cost (about
+        ``target`` when given)."""
+        key, F, W = self._system(law, target)
+        z0 = self._lift(law, t0, x0, w, target)
         n = self.n
         recorder.append(t0, x0, law.value(t0, x0))
         z, t = z0, t0
@@ -223,27 +254,30 @@ class NonlinearPropagator:
         f = model.casadi_function
         opts = (dict(NONLINEAR_TOLERANCES) if reltol is None
                 else {"abstol": reltol / 10.0, "reltol": reltol})
+        # the running cost about the target (x_s, u_s) (0, 0 without one)
+        xs, us = ca.SX.sym("x_s", n), ca.SX.sym("u_s", m)
+
+        def quad(u_expr: ca.SX) -> ca.SX:
+            return tau * (ca.bilin(Q, x - xs, x - xs) + ca.bilin(R, u_expr - us, u_expr - us))
+
         # open-loop law: u = u0 + slope * (tau * s)
         u0 = ca.SX.sym("u0", m)
         slope = ca.SX.sym("slope", m)
         u = u0 + slope * tau * s
-        dae = {"x": x, "t": s, "p": ca.vertcat(u0, slope, w, tau),
-               "ode": tau * (f(x, u) + w),
-               "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, u, u))}
+        dae = {"x": x, "t": s, "p": ca.vertcat(u0, slope, w, tau, xs, us),
+               "ode": tau * (f(x, u) + w), "quad": quad(u)}
         self._open = ca.integrator("plant_open", "cvodes", dae, 0.0, 1.0, opts)
         # closed-loop law: u = K x
         K = ca.SX.sym("K", m, n)
         ufb = ca.mtimes(K, x)
-        dae_fb = {"x": x, "p": ca.vertcat(ca.vec(K), w, tau),
-                  "ode": tau * (f(x, ufb) + w),
-                  "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, ufb, ufb))}
+        dae_fb = {"x": x, "p": ca.vertcat(ca.vec(K), w, tau, xs, us),
+                  "ode": tau * (f(x, ufb) + w), "quad": quad(ufb)}
         self._closed = ca.integrator("plant_feedback", "cvodes", dae_fb, 0.0, 1.0, opts)
         # with an offset: u = K x + c (c = u_ref - K x_ref)
         c = ca.SX.sym("c", m)
         ufc = ca.mtimes(K, x) + c
-        dae_fc = {"x": x, "p": ca.vertcat(ca.vec(K), c, w, tau),
-                  "ode": tau * (f(x, ufc) + w),
-                  "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, ufc, ufc))}
+        dae_fc = {"x": x, "p": ca.vertcat(ca.vec(K), c, w, tau, xs, us),
+                  "ode": tau * (f(x, ufc) + w), "quad": quad(ufc)}
         self._closed_offset = ca.integrator("plant_feedback_offset", "cvodes", dae_fc, 0.0,
                                             1.0, opts)
         self._laws: dict[str, ca.Function] = {}
@@ -251,46 +285,50 @@ class NonlinearPropagator:
         x_ref, u_ref = ca.SX.sym("x_ref", n), ca.SX.sym("u_ref", m)
         for name, kappa in (local_laws or {}).items():
             uk = kappa(x)
-            dae_k = {"x": x, "p": ca.vertcat(w, tau), "ode": tau * (f(x, uk) + w),
-                     "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, uk, uk))}
+            dae_k = {"x": x, "p": ca.vertcat(w, tau, xs, us), "ode": tau * (f(x, uk) + w),
+                     "quad": quad(uk)}
             self._laws[name] = ca.integrator(f"plant_{name}", "cvodes", dae_k, 0.0, 1.0, opts)
             uo = u_ref + kappa(x - x_ref)          # u_ref + kappa(x - x_ref)
-            dae_o = {"x": x, "p": ca.vertcat(x_ref, u_ref, w, tau), "ode": tau * (f(x, uo) + w),
-                     "quad": tau * (ca.bilin(Q, x, x) + ca.bilin(R, uo, uo))}
+            dae_o = {"x": x, "p": ca.vertcat(x_ref, u_ref, w, tau, xs, us),
+                     "ode": tau * (f(x, uo) + w), "quad": quad(uo)}
             self._laws_offset[name] = ca.integrator(f"plant_{name}_offset", "cvodes", dae_o,
                                                     0.0, 1.0, opts)
 
-    def _step(self, law: InputLaw, ta: float, xa: Array, tb: float, w: Array
-              ) -> tuple[Array, float]:
+    def _step(self, law: InputLaw, ta: float, xa: Array, tb: float, w: Array,
+              target: CostTarget | None) -> tuple[Array, float]:
         tau = tb - ta
+        about = (np.zeros(self.n + self.m) if target is None
+                 else np.concatenate([target.x_s, target.u_s]))
         if isinstance(law, Feedback) and law.name is not None:
             if law.x_ref is None and law.u_ref is None:
-                out = self._laws[law.name](x0=xa, p=np.concatenate([w, [tau]]))
+                out = self._laws[law.name](x0=xa, p=np.concatenate([w, [tau], about]))
             else:
                 x_ref = np.zeros(self.n) if law.x_ref is None else law.x_ref
                 u_ref = np.zeros(self.m) if law.u_ref is None else law.u_ref
                 out = self._laws_offset[law.name](
-                    x0=xa, p=np.concatenate([x_ref, u_ref, w, [tau]]))
+                    x0=xa, p=np.concatenate([x_ref, u_ref, w, [tau], about]))
         elif isinstance(law, Feedback):
             c = _offset(law)
             if c is None:
-                p = np.concatenate([law.K.ravel(order="F"), w, [tau]])
+                p = np.concatenate([law.K.ravel(order="F"), w, [tau], about])
                 out = self._closed(x0=xa, p=p)
             else:
-                p = np.concatenate([law.K.ravel(order="F"), c, w, [tau]])
+                p = np.concatenate([law.K.ravel(order="F"), c, w, [tau], about])
                 out = self._closed_offset(x0=xa, p=p)
         else:
             u0 = law.value(ta, xa)
             slope = law.slope if isinstance(law, Ramp) else np.zeros(self.m)
-            out = self._open(x0=xa, p=np.concatenate([u0, slope, w, [tau]]))
+            out = self._open(x0=xa, p=np.concatenate([u0, slope, w, [tau], about]))
         return np.asarray(out["xf"]).ravel(), float(out["qf"])
 
     def advance(self, t0: float, x0: Array, t1: float, law: InputLaw, w: Array,
-                recorder: Recorder) -> Array:
+                recorder: Recorder, target: CostTarget | None = None) -> Array:
+        """x(t1) from x(t0) = x0; records the samples in [t0, t1) and adds the cost (about
+        ``target`` when given)."""
         recorder.append(t0, x0, law.value(t0, x0))
         x, t = x0, t0
         for tg in [*_grid_points(t0, t1, self.output_step), t1]:
-            x, c = self._step(law, t, x, tg, w)
+            x, c = self._step(law, t, x, tg, w, target)
             recorder.cost += c
             t = tg
             if tg < t1:

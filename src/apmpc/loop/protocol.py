@@ -128,9 +128,21 @@ def _finite(*values: Any) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(v, float)))) for v in values)
 
 
+def evolve(obj: Any, **changes: Any) -> Any:
+    """A copy of the frozen dataclass ``obj`` with ``changes``, without running its constructor
+    again: the values must already be in the form ``__post_init__`` gives them (float arrays of
+    the right dimension).  ``dataclasses.replace`` re-validates every field, which costs more
+    than the translation of a packet itself (:meth:`ControlPacket.to_plant`, once per decision
+    of a tracking run)."""
+    new = object.__new__(type(obj))
+    new.__dict__.update(obj.__dict__)
+    new.__dict__.update(changes)
+    return new
+
+
 def _is_zero(*values: ArrayLike) -> bool:
     """True when every entry of every value is zero (an offset that changes nothing)."""
-    return not any(np.any(np.asarray(v, float)) for v in values)
+    return not any(np.count_nonzero(v) for v in values)
 
 
 # --------------------------------------------------------------------------------------------
@@ -235,7 +247,7 @@ class SampleAndHold(OpenLoopSchedule):
         """The samples u_s + v_j, held as long."""
         if _is_zero(u_s):
             return self
-        return type(self)(self.values + np.asarray(u_s, float), self.durations)
+        return evolve(self, values=self.values + np.asarray(u_s, float))
 
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         k = self.durations.size
@@ -401,7 +413,7 @@ class LocalFeedback(Schedule, Fallback):
         x_s, u_s = np.asarray(x_s, float), np.asarray(u_s, float)
         x_ref = x_s if self.x_ref is None else self.x_ref + x_s
         u_ref = u_s if self.u_ref is None else self.u_ref + u_s
-        return replace(self, x_ref=x_ref, u_ref=u_ref)
+        return evolve(self, x_ref=np.atleast_1d(x_ref), u_ref=np.atleast_1d(u_ref))
 
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         if self.law is not None and self.law not in laws:
@@ -913,9 +925,9 @@ class ControlPacket:
         x_s = u_s = 0; times, mode and certificate unchanged)."""
         if _is_zero(x_s, u_s):
             return self
-        return replace(self, schedule=self.schedule.to_plant(x_s, u_s),
-                       next_report=self.next_report.to_plant(x_s, u_s),
-                       fallback=self.fallback.to_plant(x_s, u_s))
+        return evolve(self, schedule=self.schedule.to_plant(x_s, u_s),
+                      next_report=self.next_report.to_plant(x_s, u_s),
+                      fallback=self.fallback.to_plant(x_s, u_s))
 
 
 def hold_packet(t: float, u: ArrayLike, interval: float, *, fallback: Fallback | None = None,

@@ -10,7 +10,7 @@ from typing import Any
 from .._json import dumps, sanitize, write_text_atomic
 from .._validation import Array
 from .ledger import Ledger
-from .metrics import Target, compute_metrics
+from .metrics import SoftRows, Target, compute_metrics
 
 
 @dataclass
@@ -37,6 +37,9 @@ class Result:
         What the strategy reported once per run (a floor applied to its intervals, ...).
     interrupted : bool
         The run was stopped by Ctrl-C or SIGTERM (KeyboardInterrupt); ``completed`` is False.
+    violation : ndarray, optional
+        With soft state rows: their violation at every sample of the trajectory
+        (:class:`apmpc.loop.metrics.SoftRows`; ``trajectory.violation`` in the JSON).
     """
 
     scenario: str
@@ -55,6 +58,7 @@ class Result:
     completed: bool = True
     warnings: list[str] = field(default_factory=list)
     interrupted: bool = False
+    violation: Array | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -62,7 +66,9 @@ class Result:
             "strategy": self.strategy,
             "metrics": self.metrics,
             "decisions": self.decisions,
-            "trajectory": {"t": self.t.tolist(), "x": self.x.tolist(), "u": self.u.tolist()},
+            "trajectory": {"t": self.t.tolist(), "x": self.x.tolist(), "u": self.u.tolist(),
+                           **({} if self.violation is None
+                              else {"violation": self.violation.tolist()})},
             "report_times": self.report_times,
             "ledger": self.ledger.as_dict(),
             "terminal": self.terminal,
@@ -91,22 +97,25 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
                  constants: dict[str, Any], settings: dict[str, Any],
                  completed: bool, warnings: list[str] | None = None,
                  interrupted: bool = False, target: Target | None = None,
-                 inside_at: Callable[[float, Array], bool | None] | None = None) -> Result:
+                 inside_at: Callable[[float, Array], bool | None] | None = None,
+                 soft: SoftRows | None = None) -> Result:
     """A :class:`Result` with its metrics, from what a run recorded (the simulator's loop, or
     the logs of a run over a real network, :func:`apmpc.net.log.summarize`).
 
     ``target`` and ``inside_at`` (default None: the origin and ``inside``) measure the
     convergence metrics against a setpoint x_s(t) and its terminal set
-    (:func:`apmpc.loop.metrics.compute_metrics`)."""
+    (:func:`apmpc.loop.metrics.compute_metrics`); ``soft`` records the violation of soft
+    state rows."""
     decision_times = [d["decision_time"] for d in decisions if d.get("failure") is None]
     metrics = compute_metrics(t=t, x=x, u=u, cost=cost, report_times=report_times,
                               duration=duration, radius=radius, bounds=bounds,
                               decision_times=decision_times, solve_times=solve_times,
                               ledger=ledger.as_dict(), inside_terminal=inside, target=target,
-                              inside_at=inside_at)
+                              inside_at=inside_at, soft=soft)
     return Result(
         scenario=scenario, strategy=strategy, metrics=sanitize(metrics),
         decisions=sanitize(decisions), t=t, x=x, u=u, report_times=list(report_times),
         ledger=ledger, failures=sanitize(failures), terminal=sanitize(terminal),
         constants=sanitize(constants), settings=sanitize(settings), completed=completed,
-        warnings=list(warnings or []), interrupted=interrupted)
+        warnings=list(warnings or []), interrupted=interrupted,
+        violation=None if soft is None else soft.violation(x))

@@ -21,6 +21,7 @@ from .channel import Channel
 from .controller_node import ControllerNode, InitialDecisionFailed
 from .engine import ModelDrive, PlantLoop, VirtualNetwork, numeric_law, retry_timeout
 from .ledger import Ledger
+from .metrics import SoftRows
 from .plant_node import PlantNode
 from .propagation import NONLINEAR_TOLERANCES
 from .result import Result, build_result
@@ -147,7 +148,8 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
                       local_laws={k: numeric_law(f) for k, f in laws.items()})
     controller = ControllerNode(strategy, ledger, strict_start=strict_start)
     network = VirtualNetwork(controller, uplink, downlink, ledger)
-    drive = ModelDrive(model, x, Qw, Rw, output_step, disturbance, laws, reltol)
+    drive = ModelDrive(model, x, Qw, Rw, output_step, disturbance, laws, reltol,
+                       targets=strategy.target_schedule())
     engine = PlantLoop(plant, drive, network, duration)
 
     failures: list[dict[str, Any]] = []
@@ -197,6 +199,6 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         inside=terminal.contains if terminal is not None else None,
         constants=strategy.constants(), settings=run_settings, completed=completed,
         warnings=strategy.warnings, interrupted=interrupted, target=strategy.target_at,
-        inside_at=strategy.in_terminal)
+        inside_at=strategy.in_terminal, soft=SoftRows.of(strategy.constraints))
 
 

@@ -215,6 +215,14 @@ class Strategy(ABC):
         measured against it (:func:`apmpc.loop.metrics.compute_metrics`)."""
         return None
 
+    def target_schedule(self) -> list[dict[str, Any]] | None:
+        """The setpoints of a run as data, for a record that outlives the strategy (the plant's
+        log over a real network): one entry per segment with ``t`` (its start), ``x_s``,
+        ``u_s`` and ``terminal`` ({P, level} of Phi around x_s, or None), consistent with
+        :meth:`target_at` and :meth:`in_terminal`.  None (the default): the origin and
+        :attr:`terminal`, the regulation problem."""
+        return None
+
     def in_terminal(self, t: float, x: Array) -> bool | None:
         """Whether the plant state ``x`` at time ``t`` is in the terminal set Phi of the
         scheme's target (None: the scheme has no terminal set).  By default Phi of
@@ -244,7 +252,10 @@ class Strategy(ABC):
     def infeasible_start_hint(self) -> tuple[str, str]:
         """(parameter, advice) reported when the first decision is infeasible (the scenario
         layer names the parameter's key in the file)."""
-        return "horizon", "try a longer horizon or a smaller initial state"
+        advice = "try a longer horizon or a smaller initial state"
+        if self.constraints.has_state_constraints and not self.constraints.soft_rows:
+            advice += ", or make the state constraints soft"
+        return "horizon", advice
 
     def constants(self) -> dict[str, Any]:
         """Derived constants the strategy uses (Lipschitz constants, bounds...)."""

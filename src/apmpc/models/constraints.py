@@ -172,6 +172,60 @@ class Constraints:
         h = np.concatenate([hi[np.isfinite(hi)], -lo[np.isfinite(lo)]])
         return H, h
 
+    def hard_state_rows(self) -> tuple[Array, Array, Array]:
+        """(C, lo, hi) of the state rows that stay hard: :meth:`state_rows` without the sides
+        named in ``soft_rows`` (a component whose only soft side is x_min keeps its x_max)."""
+        soft = self.soft_rows
+        lo = np.full(self.n, -np.inf) if "x_min" in soft else self.x_min
+        hi = np.full(self.n, np.inf) if "x_max" in soft else self.x_max
+        return self._rows(lo, hi, None if "X" in soft else self.X, self.n)
+
+    def hard_state_box(self) -> tuple[Array, Array]:
+        """(x_min, x_max) of the hard state bounds (soft sides are -inf, +inf)."""
+        soft = self.soft_rows
+        return (np.full(self.n, -np.inf) if "x_min" in soft else self.x_min,
+                np.full(self.n, np.inf) if "x_max" in soft else self.x_max)
+
+    def soft_state_polytope(self) -> tuple[Array, Array]:
+        """(H_s, h_s): the soft state rows as one-sided rows H_s x <= h_s (x_max's finite
+        entries, then x_min's as -x <= -x_min, then X's rows; none when nothing is soft).
+
+        An optimal control problem relaxes each to H_s x_j <= h_s + s_j with a slack s_j >= 0
+        at every predicted state x_j (j >= 1) and adds :meth:`soft_penalty` of the slacks."""
+        rows, rhs = [np.zeros((0, self.n))], [np.zeros(0)]
+        eye = np.eye(self.n)
+        if "x_max" in self.soft_rows:
+            keep = np.isfinite(self.x_max)
+            rows.append(eye[keep])
+            rhs.append(self.x_max[keep])
+        if "x_min" in self.soft_rows:
+            keep = np.isfinite(self.x_min)
+            rows.append(-eye[keep])
+            rhs.append(-self.x_min[keep])
+        if "X" in self.soft_rows:
+            rows.append(self.X[0])
+            rhs.append(self.X[1])
+        return np.vstack(rows), np.concatenate(rhs)
+
+    @property
+    def soft_penalty_coefficients(self) -> tuple[float, float]:
+        """(c1, c2) of the penalty on the slacks s >= 0 of the soft rows,
+
+            ell(s) = sum_r  c1 s_r + (c2 / 2) s_r^2,   c1 = c2 = soft_weight.
+
+        The linear term makes the penalty exact: when the hard problem is feasible and
+        soft_weight exceeds the largest multiplier of a soft row in it, the relaxed problem's
+        optimum has s = 0 and equals the hard one (the quadratic term has zero slope at
+        s = 0, so it does not change that).  The quadratic term keeps the QP's Hessian
+        positive definite and scales a violation that cannot be avoided."""
+        return self.soft_weight, self.soft_weight
+
+    def soft_penalty(self, s: ArrayLike) -> float:
+        """ell(s) of :attr:`soft_penalty_coefficients` for slacks ``s`` (any shape)."""
+        c1, c2 = self.soft_penalty_coefficients
+        arr = np.asarray(s, float)
+        return float(c1 * arr.sum() + 0.5 * c2 * (arr * arr).sum())
+
     def input_polytope(self) -> tuple[Array, Array]:
         """(H, h) with U = {u : H u <= h}."""
         return self._one_sided(*self.input_rows())
@@ -228,6 +282,11 @@ class Constraints:
     def state_violation(self, x: ArrayLike) -> float:
         """How far x lies outside X (0 inside)."""
         H, h = self.state_polytope()
+        return float(max(0.0, np.max(H @ np.asarray(x, float) - h))) if h.size else 0.0
+
+    def hard_state_violation(self, x: ArrayLike) -> float:
+        """How far x lies outside the hard state rows (0 inside; soft rows are ignored)."""
+        H, h = self._one_sided(*self.hard_state_rows())
         return float(max(0.0, np.max(H @ np.asarray(x, float) - h))) if h.size else 0.0
 
     def input_violation(self, u: ArrayLike) -> float:

@@ -5,7 +5,9 @@ nothing written before it.  Every line has ``event``, ``wall`` (Unix time) and, 
 applies, ``t`` (the plant's scenario time).  Plant events::
 
     start    scenario, strategy, n, m, x0, duration, time_scale, output_step,
-             convergence_radius, Q, R, bounds, terminal {P, level}, local, controller, session
+             convergence_radius, Q, R, bounds, targets (the setpoint schedule, or null),
+             soft (the soft state rows, or null), terminal {P, level}, local, controller,
+             session
     report   seq, reason, x, bytes                  (every report sent, retries included)
     packet   seq, reply_to, start, end, bytes,      (every authenticated packet received;
              applied, arrived, controller_session    applied = false: dropped as stale;
@@ -60,6 +62,7 @@ import numpy as np
 from .._json import json_default, sanitize
 from ..errors import InputError
 from ..loop.ledger import Ledger
+from ..loop.metrics import SoftRows, scheduled_target
 from ..loop.result import Result, build_result
 from ..numerics.terminal import TerminalIngredients
 
@@ -273,6 +276,9 @@ def _summarize(plant_log: str | os.PathLike[str],
         inside = TerminalIngredients(np.asarray(term["P"], float), None,
                                      float(term["level"])).contains
 
+    target = inside_at = None
+    if start.get("targets"):             # the setpoints as the plant's log states them
+        target, inside_at = scheduled_target(start["targets"])
     return build_result(
         scenario=start["scenario"], strategy=start["strategy"], t=t, x=x, u=u, cost=cost,
         report_times=[r["t"] for r in reports], duration=float(start["duration"]),
@@ -285,7 +291,8 @@ def _summarize(plant_log: str | os.PathLike[str],
                   "output_step": start["output_step"], "network": network,
                   "plant_log": str(plant_log),
                   "controller_log": [str(p) for p in logs] or None},
-        completed=bool(end["completed"]) if end else False)
+        completed=bool(end["completed"]) if end else False, target=target,
+        inside_at=inside_at, soft=SoftRows.from_dict(start.get("soft")))
 
 
 def _address(addr: Any) -> str:

@@ -29,6 +29,7 @@ import numpy as np
 from .._validation import Array
 from ..loop.engine import ModelDrive, PlantLoop, numeric_law, retry_timeout
 from ..loop.ledger import Ledger
+from ..loop.metrics import SoftRows
 from ..loop.plant_node import PlantNode
 from ..loop.propagation import Recorder
 from ..loop.protocol import ControlPacket, InputLaw, StateReport, packet_problem
@@ -218,7 +219,8 @@ class PlantProcess:
         if adapter is None:
             self.drive: ModelDrive | AdapterDrive = ModelDrive(
                 model, scenario.x0, self.Q, self.R, scenario.output_step,
-                scenario.disturbance, laws, scenario.reltol)
+                scenario.disturbance, laws, scenario.reltol,
+                targets=strategy.target_schedule())
         else:
             self.drive = AdapterDrive(adapter, model.n, model.m,
                                       actuation_step or scenario.output_step)
@@ -352,7 +354,8 @@ class PlantProcess:
             n=sc.model.n, m=sc.model.m, x0=sc.x0, duration=sc.duration,
             time_scale=self.time_scale, output_step=sc.output_step,
             convergence_radius=sc.convergence_radius, Q=self.Q, R=self.R,
-            bounds=cons.bounds(),
+            bounds=cons.bounds(), targets=strategy.target_schedule(),
+            soft=None if (soft := SoftRows.of(cons)) is None else soft.as_dict(),
             terminal=({"P": terminal.P, "level": terminal.level}
                       if terminal is not None else None),
             local=list(self.endpoint.address), controller=list(self.controller),

@@ -19,6 +19,14 @@ near 1e6).  The QP is parametric in x_0 only through its linear term and constra
 set up once per pattern and warm-started where the solver can be (DAQP keeps its working set
 between solves).
 
+**Soft state rows.**  The state constraints named in ``Constraints.soft_rows`` are relaxed
+to H_s x_j <= h_s + s_j with slacks s_j >= 0 (j = 1..N), which follow the inputs in the
+decision vector, and J_i gains the exact penalty sum c1 s + (c2 / 2) s^2
+(:attr:`~apmpc.models.constraints.Constraints.soft_penalty_coefficients`).  The problem is then
+feasible from any x_0 for which the input constraints and (3.9) can be met, and equals the hard
+one wherever that is feasible and soft_weight exceeds the soft rows' multipliers.  Input
+constraints and (3.9) stay hard: the terminal set lies in X, so the penalty vanishes there.
+
 **Terminal constraint.**  The QP is first solved without (3.9).  If the optimum satisfies it,
 it is optimal for Problem 3.1.  Otherwise (3.9) is active at the optimum, with a multiplier
 mu > 0 for which v*(mu) = argmin J + mu (x_N'P_f x_N - epsilon) over the linear constraints
@@ -60,7 +68,7 @@ class QPSolution:
     Attributes
     ----------
     cost : float
-        J_i*(x_0).
+        J_i*(x_0) (with soft state rows: of the relaxed problem, penalty included).
     u0 : ndarray, shape (m,)
         The first input u_i*(t_k) (the one that is transmitted).
     terminal_value : float
@@ -72,7 +80,8 @@ class QPSolution:
     qp_solves : int
         Number of QP solves used.
     x0, v : ndarray
-        The initial state and the optimal decision vector (u_j = K x_j + v_j).
+        The initial state and the optimal decision vector (u_j = K x_j + v_j; then the
+        slacks of the soft rows, :attr:`slacks`).
     exact : bool
         False when ``cost`` is only the lower bound of ``cost_cap`` (see
         :meth:`SampledDataQP.solve`); u, x then belong to the relaxed problem.
@@ -106,6 +115,13 @@ class QPSolution:
         return g
 
     @cached_property
+    def slacks(self) -> Array:
+        """The slacks s_j of the soft state rows at x_1..x_N, shape (N_i, k) (k = 0 when no
+        row is soft): s_j = max(0, H_s x_j - h_s) at the optimum."""
+        qp = self._qp
+        return self.v[qp.N * qp.m:].reshape(qp.N, -1)
+
+    @cached_property
     def u(self) -> Array:
         qp = self._qp
         return (qp.Phi_u_flat @ self.x0 + qp.S_u_flat @ self.v).reshape(qp.N, qp.m)
@@ -134,7 +150,7 @@ class SampledDataQP:
     pattern : int
         i in {1, ..., N_p}: the first input is held for i * delta.
     constraints : Constraints, optional
-        U and X.
+        U and X (soft state rows are relaxed with slacks, see the module docstring).
     terminal_level : float or None
         epsilon of (3.9); None drops the terminal constraint.
     solver : str, optional
@@ -205,13 +221,31 @@ class SampledDataQP:
         H += S.T @ self.P @ S
         F += S.T @ self.P @ Phi
         C += Phi.T @ self.P @ Phi
-        self.H = 2.0 * 0.5 * (H + H.T)         # J = 1/2 v'Hv + x0'F'v... with H, F doubled
-        self.F = 2.0 * F
+        # soft state rows H_s x_j <= h_s + s_j (j = 1..N): the slacks s follow the inputs in
+        # the decision vector, with the penalty c1 s + (c2 / 2) s^2 of each slack
+        Hs, hs = (constraints.soft_state_polytope() if constraints is not None
+                  else (np.zeros((0, n)), np.zeros(0)))
+        k = hs.size
+        ns = N * k
+        self.num_slacks = ns
+        c1, c2 = constraints.soft_penalty_coefficients if ns else (0.0, 0.0)
+        pad = np.zeros((nv + ns, nv + ns))
+        pad[:nv, :nv] = H + H.T                 # J = 1/2 v'Hv + x0'F'v... with H, F doubled
+        pad[nv:, nv:] = c2 * np.eye(ns)
+        self.H = pad
+        self.F = np.vstack([2.0 * F, np.zeros((ns, n))])
+        self.f0 = np.concatenate([np.zeros(nv), np.full(ns, c1)])
         self.C = 0.5 * (C + C.T)
+
+        def with_slacks(blocks: list[Array]) -> Array:
+            return np.concatenate([np.array(blocks),
+                                   np.zeros((len(blocks), blocks[0].shape[0], ns))], axis=2)
+
         self.Phi_x = np.array(Phi_x)            # (N+1, n, n)
-        self.S_x = np.array(S_x)                # (N+1, n, nv)
+        self.S_x = with_slacks(S_x)             # (N+1, n, nv + ns)
         self.Phi_u = np.array(Phi_u)            # (N, m, n)
-        self.S_u = np.array(S_u)                # (N, m, nv)
+        self.S_u = with_slacks(S_u)             # (N, m, nv + ns)
+        nv += ns
         self.Phi_x_flat = self.Phi_x.reshape(-1, n)
         self.S_x_flat = self.S_x.reshape(-1, nv)
         self.Phi_u_flat = self.Phi_u.reshape(-1, n)
@@ -226,13 +260,25 @@ class SampledDataQP:
                     rows_D.append(Cu @ self.Phi_u[j])
                     lo.append(ulo)
                     hi.append(uhi)
-            Cx, xlo, xhi = constraints.state_rows()
+            Cx, xlo, xhi = constraints.hard_state_rows()
             if Cx.size:
                 for j in range(1, N + 1):
                     rows_A.append(Cx @ self.S_x[j])
                     rows_D.append(Cx @ self.Phi_x[j])
                     lo.append(xlo)
                     hi.append(xhi)
+            if ns:
+                for j in range(1, N + 1):
+                    E = np.zeros((k, nv))
+                    E[:, nv - ns + (j - 1) * k:nv - ns + j * k] = -np.eye(k)
+                    rows_A.append(Hs @ self.S_x[j] + E)
+                    rows_D.append(Hs @ self.Phi_x[j])
+                    lo.append(np.full(k, -np.inf))
+                    hi.append(hs)
+                rows_A.append(np.hstack([np.zeros((ns, nv - ns)), np.eye(ns)]))   # s >= 0
+                rows_D.append(np.zeros((ns, n)))
+                lo.append(np.zeros(ns))
+                hi.append(np.full(ns, np.inf))
         if rows_A:
             self.A_con = np.vstack(rows_A)
             self.D_con = np.vstack(rows_D)
@@ -271,8 +317,8 @@ class SampledDataQP:
 
     @property
     def num_variables(self) -> int:
-        """Decision variables of the condensed QP (inputs only)."""
-        return self.N * self.m
+        """Decision variables of the condensed QP (the inputs, and the slacks of soft rows)."""
+        return self.N * self.m + self.num_slacks
 
     @property
     def num_sparse_variables(self) -> int:
@@ -316,7 +362,7 @@ class SampledDataQP:
             If the solver fails otherwise.
         """
         x0 = np.asarray(x0, float)
-        f = self.F @ x0
+        f = self.F @ x0 + self.f0
         shift = self.D_con @ x0
         lo, hi = self.lo - shift, self.hi - shift
         v, lam = self._solve(self._model, f, lo, hi)

@@ -11,9 +11,14 @@ The horizon [0, T] is cut into N shooting intervals of length h = T / N.  The in
 On each interval the state and the running cost int F(x, u) (F of (4.3)) are integrated by
 ``substeps`` steps of the classical Runge-Kutta method; the states at the nodes are decision
 variables tied by continuity constraints.  The input bounds hold at the nodes and therefore on
-the whole (piecewise linear) input; state bounds are imposed at the nodes.  The terminal
-constraint is V_f(x_N) = x_N' P x_N <= level_f ((4.6), (5.11)).  Where each variable and
-constraint row sits in the NLP: :mod:`apmpc.ocp.layout`.
+the whole (piecewise linear) input; state bounds are imposed at the nodes 1..N (x_0 = x(t_k) is
+given, never constrained).  State rows marked soft (``Constraints.soft_rows``) are relaxed to
+H_s x_j <= h_s + s_j with slacks s_j >= 0 whose exact penalty sum c1 s + (c2 / 2) s^2
+(``Constraints.soft_penalty_coefficients``) is added to the cost: with a large enough weight
+the relaxed problem has the hard one's optimum whenever that is feasible, and it stays feasible
+from a state outside the soft rows.  Input constraints, the slope bound (4.7) and the terminal
+constraint V_f(x_N) = x_N' P x_N <= level_f ((4.6), (5.11)) are always hard.  Where each
+variable and constraint row sits in the NLP: :mod:`apmpc.ocp.layout`.
 
 How it is solved fast (``benchmarks/ocp_unicycle.py`` has the measurements):
 
@@ -83,6 +88,10 @@ _IPOPT_NO_REEVAL: dict[str, Any] = {
 # half the iterations of the monotone default from a poor guess (the first solve of a closed
 # loop); a failure is repeated with IPOPT's defaults.
 _IPOPT_COLD: dict[str, Any] = {"ipopt.mu_strategy": "adaptive"}
+# With soft state rows: IPOPT relaxes every bound by bound_relax_factor (1e-8) before it
+# starts, so the slacks would end at s = -1e-8 instead of 0, and the linear term c1 s of the
+# exact penalty would pay c1 1e-8 (1e-4 with the default weight) per slack for that.
+_IPOPT_SOFT: dict[str, Any] = {"ipopt.bound_relax_factor": 0.0}
 _SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
 _INFEASIBLE = {"Infeasible_Problem_Detected", "Restoration_Failed"}
 
@@ -94,7 +103,10 @@ class OCPSolution:
     Attributes
     ----------
     cost : float
-        J* = int_0^T F(x*, u*) + V_f(x*(T)).
+        J* = int_0^T F(x*, u*) + V_f(x*(T)) + ell(s*): the optimum of the relaxed problem,
+        with the exact penalty ell(s) = sum c1 s + (c2 / 2) s^2 of the soft state rows'
+        slacks (``Constraints.soft_penalty``; 0 when nothing is soft, or when no soft row is
+        violated).
     horizon : float
         T.
     nodes : ndarray, shape (N + 1,)
@@ -120,6 +132,10 @@ class OCPSolution:
         lambda_j = dJ/dx_j, the sensitivity of the optimal cost-to-go to the state at node j:
         minus the multipliers of x_0 = x(t_k) (node 0, :attr:`value_gradient`) and of the
         shooting constraints x_{j+1} = phi_h(x_j, u_j) (nodes 1..N).
+    slacks : ndarray, shape (N, k)
+        s*_j at the nodes j = 1..N (row j - 1): by how much x*_j violates each of the k soft
+        state rows H_s x <= h_s (``Constraints.soft_state_polytope``), so that
+        s*_j = max(0, H_s x*_j - h_s) at the optimum; shape (N, 0) when nothing is soft.
     """
 
     cost: float
@@ -136,6 +152,7 @@ class OCPSolution:
     solve_time: float
     raw: dict[str, Any] = field(default_factory=dict, repr=False)
     costates: Array | None = field(default=None, repr=False)
+    slacks: Array = field(default_factory=lambda: np.zeros((0, 0)), repr=False)
 
     def input_at(self, t: float | ArrayLike) -> Array:
         """u*(t) (t relative to the start of the horizon)."""
@@ -181,7 +198,14 @@ class ContinuousOCP:
     intervals : int
         Number N of shooting intervals.
     constraints : Constraints, optional
-        Input bounds, state bounds (at the nodes) and the slope bound du_max (K_u).
+        Input bounds, state bounds (at the nodes 1..N) and the slope bound du_max (K_u) of
+        (4.7).  The state rows named in ``constraints.soft_rows`` are soft: they are relaxed
+        with one slack s_j >= 0 per row and node j = 1..N, H_s x_j <= h_s + s_j, and the exact
+        penalty sum c1 s + (c2 / 2) s^2 of the slacks (``soft_penalty_coefficients``, weight
+        ``soft_weight``) is added to the cost.  With a weight above the multipliers of those
+        rows the optimum is the hard problem's when that is feasible; from a state outside
+        them the relaxed problem stays feasible.  Input rows, the slope bound and the terminal
+        constraint ((4.6), (5.11)) are always hard.
     terminal_weight, terminal_level : array_like, float, optional
         Terminal constraint x_N' W x_N <= level (W defaults to P).
     parametrization : {"hold", "linear"}
@@ -195,6 +219,8 @@ class ContinuousOCP:
     solver_options : dict, optional
         Options passed to ``casadi.nlpsol`` (merged with quiet IPOPT defaults); they apply to
         every attempt (an ``ipopt.mu_strategy`` given here replaces the adaptive first attempt).
+        With soft state rows the defaults include ``ipopt.bound_relax_factor = 0``: IPOPT's
+        relaxation of the bounds would let the slacks end at -1e-8, below their bound 0.
     derivatives : {"structured", "ad"}
         "structured" (default): the interval-wise exact derivatives of
         :mod:`apmpc.ocp.structured`; "ad": CasADi's AD of the whole inlined NLP (the original
@@ -272,7 +298,9 @@ class ContinuousOCP:
         self.solver_name = solver
         self.derivatives = derivatives if solver == "ipopt" else "ad"
         self._user_options = dict(solver_options or {})
-        opts = dict(_IPOPT_DEFAULTS) if solver == "ipopt" else {}
+        self._ipopt_defaults = ({**_IPOPT_DEFAULTS, **_IPOPT_SOFT} if self.constraints.soft_rows
+                                else _IPOPT_DEFAULTS)
+        opts = dict(self._ipopt_defaults) if solver == "ipopt" else {}
         opts.update(self._user_options)
         self.solver_options = opts
         self.codegen = CodegenOptions(enabled=bool(jit), flags=tuple(jit_flags), cache=jit_cache)
@@ -366,7 +394,7 @@ class ContinuousOCP:
             derivs = {"grad_f": fns["grad_f"], "jac_g": fns["jac_g"],
                       "hess_lag": fns["hess_lag"], **_IPOPT_NO_REEVAL}
             self._solver = ca.nlpsol("ocp", "ipopt", oracle, {**self.solver_options, **derivs})
-        first = {**_IPOPT_DEFAULTS, **_IPOPT_COLD, **user}
+        first = {**self._ipopt_defaults, **_IPOPT_COLD, **user}
         self._solver_first = (ca.nlpsol("ocp_first", "ipopt", oracle, {**first, **derivs})
                               if first != self.solver_options else None)
         policy = self.warm_start_policy
@@ -379,24 +407,33 @@ class ContinuousOCP:
         return self._layout.num_variables
 
     # ---- solving ---------------------------------------------------------------------------
-    def _unpack(self, w: Array) -> tuple[Array, Array]:
-        nx = self._layout.nx
+    def _unpack(self, w: Array) -> tuple[Array, Array, Array]:
+        """The node states (N + 1, n), input node values (nu_nodes, m) and slacks (N, k) of
+        w = [vec(X); vec(U); vec(S)]."""
+        lay = self._layout
+        nx, nu = lay.nx, lay.nu
         X = w[:nx].reshape(self.N + 1, self.n)
-        U = w[nx:].reshape(self._layout.nu_nodes, self.m)
-        return X, U
+        U = w[nx:nx + nu].reshape(lay.nu_nodes, self.m)
+        S = w[nx + nu:].reshape(self.N, lay.soft_h.size)
+        return X, U, S
 
-    def _initial_guess(self, x0: Array) -> tuple[Array, Array]:
+    def _initial_guess(self, x0: Array) -> tuple[Array, Array, Array]:
+        """x0 at every node, u = 0 clipped to the input bounds, and the slacks that make x0
+        satisfy the relaxed soft rows, max(0, H_s x0 - h_s), at every node."""
+        lay = self._layout
         X = np.tile(x0, (self.N + 1, 1))
-        U = np.zeros((self._layout.nu_nodes, self.m))
+        U = np.zeros((lay.nu_nodes, self.m))
         U = np.clip(U, self.constraints.u_min, self.constraints.u_max)
-        return X, U
+        S = np.tile(np.maximum(0.0, lay.soft_H @ x0 - lay.soft_h), (self.N, 1))
+        return X, U, S
 
     def warm_start(self, solution: OCPSolution, elapsed: float,
                    horizon: float | None = None) -> None:
         """Use ``solution`` shifted by ``elapsed`` as the next initial guess (the tail is held
         at its last value); with ``warm_start_duals`` its multipliers are shifted too.  With a
         ``horizon`` different from the solution's (the shrinking horizon of Chapter 5) the
-        guess is resampled onto the new grid (:meth:`apmpc.ocp.warm_start.WarmStart.guess`)."""
+        guess is resampled onto the new grid (:meth:`apmpc.ocp.warm_start.WarmStart.guess`).
+        The slacks of soft state rows are guessed from the shifted states."""
         self._warm = self.warm_start_policy.guess(solution, elapsed, horizon)
 
     def reset(self) -> None:
@@ -417,6 +454,10 @@ class ContinuousOCP:
     def solve(self, x0: ArrayLike, horizon: float | None = None) -> OCPSolution:
         """Solve from x(t_k) = x0 over the horizon T (default the constructor's).
 
+        x0 itself is never constrained, and soft state rows are relaxed by their slacks, so an
+        x0 outside a soft row is feasible (the slacks of the first nodes take up what cannot be
+        avoided, at the price of their penalty in ``cost``; see ``OCPSolution.slacks``).
+
         Raises
         ------
         InfeasibleProblem
@@ -429,11 +470,11 @@ class ContinuousOCP:
         T = self.horizon if horizon is None else float(horizon)
         warm = self._warm
         if warm is not None:
-            X, U = warm["X"].copy(), warm["U"].copy()
+            X, U, S = warm["X"].copy(), warm["U"].copy(), warm["S"]
             X[0] = x0
         else:
-            X, U = self._initial_guess(x0)
-        w0 = np.concatenate([X.ravel(), U.ravel()])
+            X, U, S = self._initial_guess(x0)
+        w0 = np.concatenate([X.ravel(), U.ravel(), S.ravel()])
         lay = self._layout
         ubg = lay.ubg
         if "slope" in lay.rows:
@@ -470,7 +511,7 @@ class ContinuousOCP:
         if not stats.get("success", False) and status not in _SUCCESS:
             raise SolverFailure(f"{self.solver_name} returned '{status}'")
         w = np.asarray(out["x"], float).ravel()
-        X, U = self._unpack(w)
+        X, U, S = self._unpack(w)
         t_fine, x_fine, c_fine = self._fine(w, x0, T)
         lam_g = np.asarray(out["lam_g"], float).ravel()
         costates = -np.concatenate([lam_g[lay.rows["x0"]],
@@ -483,7 +524,7 @@ class ContinuousOCP:
                            raw={"w": w, "lam_g": lam_g,
                                 "lam_x": np.asarray(out["lam_x"], float).ravel(),
                                 "attempts": attempts, "warm_duals": attempts[0] == "warm"},
-                           costates=costates)
+                           costates=costates, slacks=S)
 
     def _fine(self, w: Array, x0: Array, T: float) -> tuple[Array, Array, Array]:
         fast = self._fast_calls.get(self._fine_fn)

@@ -4,9 +4,10 @@ The NLP is separable by interval, so its derivatives are assembled from those of
 shooting interval: the Jacobian of the RK4 map Phi(x_j, u_j[, u_{j+1}]) (and of its running
 cost q_j) and the upper triangle of the Hessian of sigma q_j - lambda_j' Phi_j, both small exact
 SX expressions, are evaluated on all N intervals and scattered (:class:`Scatter`) into the
-sparse gradient, constraint Jacobian and Lagrangian Hessian of the NLP; the slope, polytope and
-terminal constraints add their closed-form blocks.  IPOPT gets these as its ``grad_f``,
-``jac_g`` and ``hess_lag``; no AD of the full NLP graph is needed.
+sparse gradient, constraint Jacobian and Lagrangian Hessian of the NLP; the slope, polytope,
+soft-row and terminal constraints and the exact penalty on the soft rows' slacks add their
+closed-form blocks.  IPOPT gets these as its ``grad_f``, ``jac_g`` and ``hess_lag``; no AD of
+the full NLP graph is needed.
 
 With ``ca.MX`` the intervals are a loop (``Function.map``, "serial"), which is what
 :mod:`apmpc.ocp.codegen` compiles; with ``ca.SX`` everything is inlined for CasADi's virtual
@@ -108,7 +109,9 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
     layout : ShootingLayout
         The variables and constraint rows.
     constraints : Constraints
-        The per-input slope bounds and polytopes the constraint rows stand for.
+        The per-input slope bounds and polytopes the constraint rows stand for, and the
+        coefficients (c1, c2) of the exact penalty sum c1 s + (c2 / 2) s^2 on the slacks of
+        the soft state rows (``Constraints.soft_penalty_coefficients``).
     P, W : ndarray or None
         The terminal cost x_N' P x_N and the terminal constraint's weight (symmetrised here).
     substeps : int
@@ -155,10 +158,14 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
     h = T / N
     Z = ca.reshape(w[layout.zidx.ravel().tolist()], nz, N)
     Xm = ca.reshape(w[:layout.nx], n, N + 1)
-    Um = ca.reshape(w[layout.nx:], m, layout.nu_nodes)
+    Um = ca.reshape(w[layout.nx:layout.nx + layout.nu], m, layout.nu_nodes)
     XN = Xm[:, N]
     c = constraints
     rows = layout.rows
+    # the slacks s_1..s_N of the k soft state rows (column j - 1 is s_j) and their penalty
+    ks, ns = layout.soft_h.size, layout.ns
+    Sm = ca.reshape(w[layout.nx + layout.nu:], ks, N) if ns else None
+    c1, c2 = c.soft_penalty_coefficients
     Ps = None if P is None else 0.5 * (P + P.T)
     Ws = None if W is None else 0.5 * (W + W.T)
     D = Um[:, 1:] - Um[:, :-1] if "slope" in rows else None
@@ -167,6 +174,8 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
         f = ca.sum2(QE)
         if Ps is not None:
             f += ca.bilin(ca.DM(Ps), XN, XN)
+        if Sm is not None:                       # sum c1 s + (c2 / 2) s^2
+            f += c1 * ca.sum1(ca.vec(Sm)) + 0.5 * c2 * ca.sumsqr(Sm)
         g = [Xm[:, 0] - x0, ca.vec(Xm[:, 1:] - XE)]
         if D is not None:
             g.append(ca.sum1(D * D).T if c.du_bounds is None else ca.vec(D * D))
@@ -174,6 +183,8 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
             g.append(ca.vec(ca.mtimes(ca.DM(c.U[0]), Um)))
         if "X" in rows:
             g.append(ca.vec(ca.mtimes(ca.DM(c.X[0]), Xm[:, 1:])))
+        if Sm is not None:                       # H_s x_j - s_j <= h_s
+            g.append(ca.vec(ca.mtimes(ca.DM(layout.soft_H), Xm[:, 1:]) - Sm))
         if "terminal" in rows:
             g.append(ca.bilin(ca.DM(Ws), XN, XN))
         return f, ca.vertcat(*g)
@@ -183,7 +194,7 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
     XE, QE, JXv, JQv = over_intervals(dphi, Z, h)
     f_d, g_d = cost_and_constraints(XE, QE)
     nw, ng = layout.num_variables, layout.ng
-    zidx, ix, iu = layout.zidx, layout.ix, layout.iu
+    zidx, ix, iu, isl = layout.zidx, layout.ix, layout.iu, layout.isl
 
     def local(sp: ca.Sparsity) -> tuple[Array, Array]:
         r, cc = sp.get_triplet()
@@ -195,6 +206,8 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
     sc.add(np.zeros(N * jq_c.size), zidx[:, jq_c].ravel(), ca.vec(JQv))
     if Ps is not None:
         sc.add(np.zeros(n), ix[N], 2 * ca.mtimes(ca.DM(Ps), XN))
+    if Sm is not None:
+        sc.add(np.zeros(ns), isl.ravel(), c1 + c2 * ca.vec(Sm))
     M, sp = sc.matrix((1, nw))
     grad = (ca.densify(ca.sparsity_cast(ca.mtimes(M, ca.vertcat(*sc.values)), sp).T)
             if M is not None else sym(nw, 1))
@@ -211,7 +224,8 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
                                     else np.arange(m * N))
         sc.add(rs, iu[1:].ravel(), ca.vec(2 * D))
         sc.add(rs, iu[:-1].ravel(), ca.vec(-2 * D))
-    for name, poly, idx in (("U", c.U, iu), ("X", c.X, ix[1:])):
+    for name, poly, idx in (("U", c.U, iu), ("X", c.X, ix[1:]),
+                            ("soft", (layout.soft_H, layout.soft_h), ix[1:])):
         if name in rows:
             H = np.asarray(poly[0], float)
             hr, hc = np.nonzero(H)
@@ -219,6 +233,8 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
             blocks = np.arange(idx.shape[0])
             sc.add((rows[name].start + k * blocks[:, None] + hr).ravel(),
                    idx[:, hc].ravel(), ca.DM(np.tile(H[hr, hc], idx.shape[0])))
+    if Sm is not None:
+        sc.add(rows["soft"].start + np.arange(ns), isl.ravel(), -ca.DM.ones(ns))
     if "terminal" in rows:
         sc.add(np.full(n, rows["terminal"].start), ix[N],
                2 * ca.mtimes(ca.DM(Ws), XN))
@@ -249,6 +265,8 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
         if "terminal" in rows:
             term = term + 2 * lam_g[rows["terminal"].start] * ca.DM(Ws[tr, tc])
         sc.add(ix[N][tr], ix[N][tc], term)
+    if Sm is not None:                           # sigma c2 on each slack's diagonal
+        sc.add(isl.ravel(), isl.ravel(), ca.repmat(c2 * lam_f, ns, 1))
     M, sp = sc.matrix((nw, nw), triu=True)
     hess = (ca.sparsity_cast(ca.mtimes(M, ca.vertcat(*sc.values)), sp) if M is not None
             else sym(sp))

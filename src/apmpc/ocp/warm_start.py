@@ -1,8 +1,9 @@
 """The primal-dual warm start of the next solve from the previous solution.
 
 :class:`WarmStart` shifts the previous solution's states, inputs *and* multipliers (continuity
-constraints, bounds, slope, polytope and terminal constraints) by the elapsed time, and on a
-different horizon (the shrinking horizon of Problem 5.1) resamples them onto the new grid.  The
+constraints, bounds, slope, polytope, soft-row and terminal constraints) by the elapsed time,
+and on a different horizon (the shrinking horizon of Problem 5.1) resamples them onto the new
+grid; the slacks of the soft state rows are guessed from the shifted states.  The
 solve that starts from that primal-dual point uses IPOPT's warm-start initialisation
 (:data:`IPOPT_WARM`: ``warm_start_init_point``, mu_init = 1e-6 with the adaptive barrier update,
 bound pushes 1e-9) and typically needs 2-5 iterations instead of 14.
@@ -93,8 +94,11 @@ class WarmStart:
         Returns
         -------
         dict
-            ``X`` and ``U`` (the node states and inputs), and with :attr:`duals` ``lam_g`` and
-            ``lam_x`` (when the solution carries multipliers of this NLP).
+            ``X`` and ``U`` (the node states and inputs), ``S`` (the slacks of the soft state
+            rows at the nodes 1..N, max(0, H_s x_j - h_s) of the shifted states x_j: the least
+            that makes them satisfy the relaxed rows; shape (N, 0) when nothing is soft), and
+            with :attr:`duals` ``lam_g`` and ``lam_x`` (when the solution carries multipliers
+            of this NLP).
         """
         N = self.layout.N
         T = solution.horizon
@@ -106,7 +110,9 @@ class WarmStart:
             U = solution.input_at(tn)
         else:
             U = solution.input_at(np.minimum(np.arange(N) * h_new + elapsed, T))
-        guess = {"X": X, "U": U}
+        lay = self.layout
+        S = np.maximum(0.0, X[1:] @ lay.soft_H.T - lay.soft_h)
+        guess = {"X": X, "U": U, "S": S}
         if self.duals:
             duals = self._shift_duals(solution, elapsed / h, scale=h_new / h)
             if duals is not None:
@@ -134,10 +140,15 @@ class WarmStart:
         if "U" in rows:
             blk = lg[rows["U"]].reshape(lay.nu_nodes, -1)
             lg[rows["U"]] = _shift(blk, shift, scale=scale).ravel()
-        if "X" in rows:
-            blk = lg[rows["X"]].reshape(N, -1)
-            lg[rows["X"]] = _shift(blk, shift, scale=scale).ravel()
-        lx[:lay.nx] = _shift(lx[:lay.nx].reshape(N + 1, n), shift, scale=scale).ravel()
+        for name in ("X", "soft"):                 # rows at the nodes 1..N
+            if name in rows:
+                blk = lg[rows[name]].reshape(N, -1)
+                lg[rows[name]] = _shift(blk, shift, scale=scale).ravel()
+        nx, nu = lay.nx, lay.nu
+        lx[:nx] = _shift(lx[:nx].reshape(N + 1, n), shift, scale=scale).ravel()
         lx[:n] = 0.0
-        lx[lay.nx:] = _shift(lx[lay.nx:].reshape(lay.nu_nodes, m), shift, scale=scale).ravel()
+        lx[nx:nx + nu] = _shift(lx[nx:nx + nu].reshape(lay.nu_nodes, m), shift,
+                                scale=scale).ravel()
+        if lay.ns:                                 # the slacks' bounds s_j >= 0, j = 1..N
+            lx[lay.isl] = _shift(lx[lay.isl], shift, scale=scale)
         return {"lam_g": lg, "lam_x": lx}

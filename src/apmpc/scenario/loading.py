@@ -74,7 +74,8 @@ PLANT_KEYS = ("kind", "model", "parameters", "A", "B", "dynamics", "state_dim", 
               "input_affine", "state_names", "input_names", "C", "x_op", "u_op")
 REFERENCE_KEYS = ("y", "x", "u", "steps")
 STEP_KEYS = ("t", "y", "x", "u")
-CONSTRAINT_KEYS = ("u_min", "u_max", "x_min", "x_max", "du_max", "X", "U")
+CONSTRAINT_KEYS = ("u_min", "u_max", "x_min", "x_max", "du_max", "X", "U", "soft",
+                   "soft_weight")
 COST_KEYS = ("Q", "R")
 TERMINAL_KEYS = ("P", "K", "epsilon", "epsilon_f", "verify")
 DISTURBANCE_KEYS = ("kind", "bound", "norm", "seed", "step", "direction", "frequency", "phase")
@@ -996,10 +997,12 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
         output_step = positive_scalar(sim.get("output_step", 0.01), "output_step")
         reltol = (None if "reltol" not in sim else
                   in_interval(sim["reltol"], "reltol", 1e-15, 1e-3, closed="[]"))
-        viol = constraints.state_violation(x0)
+        viol = constraints.hard_state_violation(x0)
         if viol > 0:
-            raise InputError(f"x0 = {x0.tolist()} violates the state constraints (by "
-                             f"{viol:.3g})", key="x0")
+            hint = ("" if constraints.soft_rows else "; [constraints] soft makes state rows "
+                    "soft, and then an x0 outside them is allowed")
+            raise InputError(f"x0 = {x0.tolist()} violates the hard state constraints (by "
+                             f"{viol:.3g}){hint}", key="x0")
     with section("channel"):
         uplink, downlink, timeout = build_channels(data.get("channel", {}))
     terminal = _check_keys(data.get("terminal"), TERMINAL_KEYS, "[terminal]")

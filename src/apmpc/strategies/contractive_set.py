@@ -112,6 +112,11 @@ class ContractiveSetMPC(Strategy):
         if hx.size == 0:
             raise InputError("the contractive-set strategy needs a compact state constraint "
                              "set X (bounds or an H-polytope)", key="constraints")
+        if constraints.soft_rows:
+            raise InputError(f"names {list(constraints.soft_rows)}, but Algorithm 3.2 keeps "
+                             "the state in its lambda-contractive set S, a subset of X, so its "
+                             "state constraints stay hard (soft rows need the optimal control "
+                             "problem of periodic MPC or Algorithm 3.1)", key="soft")
         self.X = Polytope(Hx, hx)
         self.U = Polytope(Hu, hu)
         A, B = zoh(model.A, model.B, self.delta)

@@ -31,10 +31,10 @@ Segments that use different schemes give their distinct names joined by ``"+"``.
 
 from __future__ import annotations
 
-import bisect
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -42,7 +42,8 @@ from numpy.typing import ArrayLike
 
 from .._validation import Array, as_vector, symmetric_psd
 from ..errors import InputError
-from ..loop.protocol import TIME_TOLERANCE, ControlPacket, Fallback
+from ..loop.metrics import active_index
+from ..loop.protocol import ControlPacket, Fallback, evolve
 from ..loop.strategy import SolveLog, Strategy
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
@@ -83,6 +84,12 @@ class Segment:
         """x_s, u_s and y as lists (for certificates and settings)."""
         return {"x_s": self.x_s.tolist(), "u_s": self.u_s.tolist(),
                 "y": None if self.y is None else self.y.tolist()}
+
+    @cached_property
+    def record(self) -> dict[str, Any]:
+        """:meth:`target`, built once (every packet's certificate shares it; not to be
+        mutated)."""
+        return self.target()
 
 
 def _segment(item: Segment | Sequence[Any], index: int) -> Segment:
@@ -185,11 +192,22 @@ class Tracking(Strategy):
     def segment_index(self, t: float) -> int:
         """The index of the segment active at ``t`` (the last one started by t, to within
         :data:`~apmpc.loop.protocol.TIME_TOLERANCE`)."""
-        return max(bisect.bisect_right(self._starts, t + TIME_TOLERANCE) - 1, 0)
+        return active_index(self._starts, t)
 
     def target_at(self, t: float) -> Array:
         """x_s of the segment active at ``t``."""
         return self.segments[self.segment_index(t)].x_s
+
+    def target_schedule(self) -> list[dict[str, Any]]:
+        """Every segment's start, x_s, u_s and terminal set around x_s (the inner strategy's
+        Phi)."""
+        out = []
+        for seg in self.segments:
+            term = seg.strategy.terminal
+            out.append({"t": seg.t, "x_s": seg.x_s.tolist(), "u_s": seg.u_s.tolist(),
+                        "terminal": None if term is None else {"P": term.P.tolist(),
+                                                               "level": term.level}})
+        return out
 
     def in_terminal(self, t: float, x: Array) -> bool | None:
         """Whether x is in the active segment's terminal set around its x_s (x - x_s in the
@@ -211,11 +229,12 @@ class Tracking(Strategy):
         """An inner packet of segment i in plant coordinates, reporting by the next segment's
         start at the latest, its certificate with the target."""
         seg = self.segments[i]
-        if i + 1 < len(self.segments):
-            packet = replace(packet, next_report=packet.next_report.capped(
-                self.segments[i + 1].t))
         packet = packet.to_plant(seg.x_s, seg.u_s)
-        return replace(packet, certificate={**packet.certificate, "target": seg.target()})
+        rule = packet.next_report
+        if i + 1 < len(self.segments):
+            rule = rule.capped(self.segments[i + 1].t)
+        return evolve(packet, next_report=rule,
+                      certificate={**packet.certificate, "target": seg.record})
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
         i = self.segment_index(t)
