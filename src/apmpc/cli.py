@@ -402,8 +402,10 @@ def _print_result(result: Any, title: str, quiet: bool, console: Console) -> Non
     if not quiet:
         console.print(_metrics_table(result.metrics, title))
         if result.constants:
-            console.print("constants: " + _fmt({k: v for k, v in result.constants.items()
-                                                if not isinstance(v, dict)}), markup=False)
+            flat = {k: v for k, v in result.constants.items()
+                    if not isinstance(v, dict | list)}   # nested ones: see --json
+            if flat:
+                console.print("constants: " + _fmt(flat), markup=False)
         dist = result.settings.get("disturbance") or {}
         if dist.get("bound") and dist.get("kind") != "none":
             given = (result.settings.get("scenario") or {}).get("disturbance", {}).get("bound")
@@ -425,6 +427,160 @@ def _print_result(result: Any, title: str, quiet: bool, console: Console) -> Non
     output_failed = bool(_OUTPUT_FAILED)
     _OUTPUT_FAILED.clear()
     if result.failures or not result.completed or output_failed:
+        raise typer.Exit(1)
+
+
+def _loops_arg(text: str) -> tuple[int, int]:
+    """``--loops LO:HI`` (or one number N for 1:N)."""
+    try:
+        lo, _, hi = text.partition(":")
+        a, b = (1, int(lo)) if not hi else (int(lo), int(hi))
+    except ValueError:
+        raise InputError(f"expected LO:HI (two whole numbers), got {text!r}",
+                         key="--loops") from None
+    if not 1 <= a <= b:
+        raise InputError(f"expected 1 <= LO <= HI, got {text!r}", key="--loops")
+    return a, b
+
+
+@app.command()
+def network(file: Annotated[Path, typer.Argument(help="Network file (TOML), or example:NAME.")],
+            json_out: Annotated[Path | None, typer.Option(
+                "--json", help="Write every loop's result and the channel's statistics as "
+                "JSON (- for stdout).")] = None,
+            plot: Annotated[Path | None, typer.Option(
+                "--plot", help="Write a PNG of every loop's ||x - x_s|| with its "
+                "transmissions, and the channel's utilisation.")] = None,
+            quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
+            ) -> None:
+    """Run several loops on one shared channel (a network file) and print each loop's metrics
+    and the channel's statistics."""
+    from .scenario.network_file import load_network
+    with _Interrupts():
+        try:
+            _check_writable(json_out, "--json")
+            _check_writable(plot, "--plot")
+            net = load_network(str(file))
+            run = net.run()
+        except InputError as exc:
+            _fail_input(exc)
+            return
+    doc = {"name": net.name, "network": net.source, **run.to_dict()}
+    if json_out is not None:
+        try:
+            _dump_json(json_out, doc)
+        except (OSError, TypeError, ValueError) as exc:
+            _output_failed("--json", f"cannot write {str(json_out)!r}: "
+                           f"{getattr(exc, 'strerror', None) or exc}")
+    if plot is not None:
+        from .plotting import plot_network
+        try:
+            plot_network(run, str(plot), title=f"{net.name}: {len(run.results)} loops, "
+                         f"{net.mac}, {net.capacity:g} B/s")
+        except Exception as exc:
+            _output_failed("--plot", f"cannot write the figure {str(plot)!r}: "
+                           f"{type(exc).__name__}: {exc}")
+    console = _tables(json_out)
+    ch = run.channel
+    if not quiet:
+        table = Table(title=f"{net.name}: {len(run.results)} loops on one channel "
+                      f"({net.mac}, {net.capacity:g} B/s)", header_style="bold")
+        for col in ("loop", "strategy", "transmissions", "convergence_time",
+                    "max_constraint_violation", "late", "deadline misses", "fallbacks"):
+            table.add_column(col, justify="left" if col in ("loop", "strategy") else "right")
+        for res, row in zip(run.results, ch["per_loop"], strict=True):
+            m = res.metrics
+            table.add_row(escape(res.scenario), escape(res.strategy),
+                          str(m["transmissions"]), _fmt(m["convergence_time"], NOT_REACHED),
+                          _fmt(m["max_constraint_violation"]), str(row["late"]),
+                          str(row["deadline_misses"]), str(row["fallbacks"]))
+        console.print(table)
+        delay = ch["queueing_delay"] or {}
+        console.print(
+            f"channel: {ch['messages']} messages, {ch['bytes']} bytes; delivered "
+            f"{ch['delivered']}, lost {ch['lost']}, collisions {ch['collisions']}, dropped "
+            f"{ch['dropped']}; late {ch['late']}, deadline misses {ch['deadline_misses']}; "
+            f"utilisation mean {ch['utilisation']['mean']:.3g}, max "
+            f"{ch['utilisation']['max']:.3g}; queueing delay median "
+            f"{_fmt(delay.get('median'))} s, max {_fmt(delay.get('max'))} s", markup=False)
+    failed = [r.scenario for r in run.results if not r.completed]
+    for res in run.results:
+        for f in res.failures:
+            err.print(f"failure: {res.scenario} at t = {f['t']:.4g}: {f['reason']}",
+                      markup=False, highlight=False, soft_wrap=True)
+    if failed or _OUTPUT_FAILED:
+        raise typer.Exit(1)
+
+
+@app.command("capacity")
+def capacity_command(
+        file: Annotated[Path, typer.Argument(help="Network file (TOML), or example:NAME.")],
+        strategies: Annotated[str, typer.Option(
+            "--strategies", help="Comma-separated strategies (their [controller] keys from "
+            "the network file's [strategies] table).")] =
+        "periodic,event-triggered-feedback,multiple-discretizations,contractive-set",
+        loops: Annotated[str, typer.Option("--loops", help="LO:HI, the counts searched.")] =
+        "1:50",
+        json_out: Annotated[Path | None, typer.Option(
+            "--json", help="Write the answer and every run tried as JSON (- for stdout).")] =
+        None,
+        plot: Annotated[Path | None, typer.Option(
+            "--plot", help="Write a PNG: loops that fit, one bar per strategy.")] = None,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
+        ) -> None:
+    """Find, for each strategy, the largest number of loops that fit on the channel: every loop
+    converges, keeps its constraints and misses no deadline (bisection over the count)."""
+    from .scenario.network_file import capacity, load_network
+    names = [s.strip() for s in strategies.split(",") if s.strip()]
+    with _Interrupts():
+        try:
+            _check_writable(json_out, "--json")
+            _check_writable(plot, "--plot")
+            if not names:
+                raise InputError("expected at least one strategy", key="--strategies")
+            lo, hi = _loops_arg(loops)
+            net = load_network(str(file))
+
+            def say(msg: str) -> None:
+                if not quiet:
+                    err.print(f"  {msg}", markup=False, highlight=False)
+
+            answer = capacity(net, names, lo, hi, progress=say)
+        except InputError as exc:
+            _fail_input(exc)
+            return
+    doc = {"name": net.name, "network": net.source, "loops": [lo, hi],
+           "channel": {"capacity": net.capacity, "mac": net.mac, "slot": net.slot},
+           "strategies": answer}
+    if json_out is not None:
+        try:
+            _dump_json(json_out, doc)
+        except (OSError, TypeError, ValueError) as exc:
+            _output_failed("--json", f"cannot write {str(json_out)!r}: "
+                           f"{getattr(exc, 'strerror', None) or exc}")
+    if plot is not None:
+        from .plotting import plot_capacity
+        try:
+            plot_capacity({k: v["fits"] for k, v in answer.items()}, str(plot),
+                          title=f"{net.name}: loops that fit ({net.mac}, "
+                          f"{net.capacity:g} B/s)")
+        except Exception as exc:
+            _output_failed("--plot", f"cannot write the figure {str(plot)!r}: "
+                           f"{type(exc).__name__}: {exc}")
+    if not quiet:
+        table = Table(title=f"{net.name}: loops that fit ({net.mac}, {net.capacity:g} B/s, "
+                      f"searched {lo}:{hi})", header_style="bold")
+        for col in ("strategy", "loops that fit", "what broke first (one more loop)"):
+            table.add_column(col, justify="right" if col == "loops that fit" else "left")
+        for name, res in answer.items():
+            first = res["first_failure"]
+            broke = ("-" if first is None else f"{first['count']} loops: "
+                     + "; ".join(first["broke"][:3])
+                     + (f"; ... ({len(first['broke'])} loops)" if len(first["broke"]) > 3
+                        else ""))
+            table.add_row(escape(name), str(res["fits"]), escape(broke))
+        _tables(json_out).print(table)
+    if _OUTPUT_FAILED:
         raise typer.Exit(1)
 
 
@@ -459,6 +615,14 @@ def list_cmd() -> None:
                   escape(EXAMPLES[name.split(":", 1)[1]]["description"]))
     for name, path in example_scenarios().items():
         t.add_row(f"apmpc run {name}", escape(_first_comment(path)))
+    out.print(t)
+    from .scenario.network_file import example_networks
+    t = Table(title="example networks (several loops on one channel)", header_style="bold")
+    t.add_column("command")
+    t.add_column("description")
+    for name, path in example_networks().items():
+        t.add_row(f"apmpc network {name}", escape(_first_comment(path)))
+        t.add_row(f"apmpc capacity {name}", "loops that fit, per strategy")
     out.print(t)
 
 
@@ -743,6 +907,11 @@ def _one_blas_thread() -> None:
 
 _KEY_FILE = typer.Option("--key-file", help="File holding the shared key (default: the "
                          "file named by $APMPC_KEY_FILE).")
+_KEY_DIR = typer.Option("--key-dir", help="Directory of per-plant keys, one file PLANT_ID.key "
+                        "(mode 0600) per plant: their datagrams carry the plant id and are "
+                        "sealed with that plant's key.  With it, --key-file (optional; "
+                        "$APMPC_KEY_FILE is not read) is the shared key of plants without "
+                        "an id.")
 _LOG = typer.Option("--log", help="The JSON-lines event log (default: apmpc-ROLE-SCENARIO-"
                     "TIME.jsonl in the current directory).")
 _NO_LOG = typer.Option("--no-log", help="Write no event log.")
@@ -771,24 +940,44 @@ def controller(
         listen: Annotated[str, typer.Option("--listen", help="HOST:PORT to bind (port 0: any "
                                             "free port, printed).")] = "127.0.0.1:47800",
         key_file: Annotated[Path | None, _KEY_FILE] = None,
+        key_dir: Annotated[Path | None, _KEY_DIR] = None,
         log: Annotated[Path | None, _LOG] = None,
         no_log: Annotated[bool, _NO_LOG] = False,
         idle_timeout: Annotated[float | None, typer.Option(
-            "--idle-timeout", help="Stop after this many seconds without a report.")] = None,
+            "--idle-timeout", help="Stop the process after this many seconds without any "
+                                   "report (plant sessions expire by --session-timeout).")
+        ] = None,
+        session_timeout: Annotated[float, typer.Option(
+            "--session-timeout", help="A plant session that sends nothing for this many "
+                                      "seconds expires.")] = 60.0,
+        max_sessions: Annotated[int, typer.Option(
+            "--max-sessions", help="Plant sessions served at once (reports of further new "
+                                   "sessions are dropped).")] = 100,
         quiet: Annotated[bool, _QUIET] = False) -> None:
-    """Serve the scenario's controller over authenticated UDP (see also apmpc plant)."""
+    """Serve the scenario's controller over authenticated UDP, to many plants at once (see
+    also apmpc plant)."""
     import asyncio
 
-    from .net import ControllerProcess, EventLog, load_key, parse_address
+    from .net import ControllerProcess, EventLog, KeyRing, load_key, load_key_dir, parse_address
     from .scenario.loading import load_scenario
     _one_blas_thread()
     try:
-        key = load_key(key_file)
+        keys: bytes | KeyRing
+        if key_dir is not None:
+            keys = KeyRing(shared=None if key_file is None else load_key(key_file),
+                           plants=load_key_dir(key_dir))
+        else:
+            keys = load_key(key_file)
         address = parse_address(listen, "--listen")
         _check_writable(log, "--log")
         if idle_timeout is not None and not idle_timeout > 0:
             raise InputError(f"expected a positive number of seconds, got {idle_timeout}",
                              key="--idle-timeout")
+        if not (math.isfinite(session_timeout) and session_timeout > 0):
+            raise InputError(f"expected a positive number of seconds, got {session_timeout}",
+                             key="--session-timeout")
+        if max_sessions < 1:
+            raise InputError(f"expected at least 1, got {max_sessions}", key="--max-sessions")
         sc = load_scenario(scenario)
         log = _log_path(log, no_log, "controller", sc)
     except InputError as exc:
@@ -796,7 +985,8 @@ def controller(
         return
     status = _StatusLine(enabled=not quiet)
     events = EventLog(log)
-    proc = ControllerProcess(sc, address, key, log=events, idle_timeout=idle_timeout,
+    proc = ControllerProcess(sc, address, keys, log=events, idle_timeout=idle_timeout,
+                             session_timeout=session_timeout, max_sessions=max_sessions,
                              status=status, notice=status.notice)
     seen: list[str] = []
 
@@ -809,6 +999,10 @@ def controller(
                              f"{exc.strerror or exc}") from None
         err.print(f"controller of {sc.name} ({sc.strategy.name}) listening on {host}:{port}",
                   markup=False, soft_wrap=True)
+        if isinstance(keys, KeyRing):
+            err.print(f"keys of {len(keys.plants)} plants from {key_dir}"
+                      + (", and the shared key" if keys.shared is not None else ""),
+                      markup=False, soft_wrap=True)
         if log is not None:
             err.print(f"log: {log}", markup=False, soft_wrap=True)
         _on_sigterm(lambda reason: proc.stop(reason), seen, sigint=True)
@@ -836,6 +1030,10 @@ def plant(
         time_scale: Annotated[float, typer.Option(
             "--time-scale", help="Scenario seconds per wall-clock second.")] = 1.0,
         key_file: Annotated[Path | None, _KEY_FILE] = None,
+        plant_id: Annotated[str | None, typer.Option(
+            "--plant-id", help="This plant's id (a decimal integer): its datagrams carry it "
+                               "and --key-file is this plant's own key (PLANT_ID.key of the "
+                               "controller's --key-dir).")] = None,
         log: Annotated[Path | None, _LOG] = None,
         no_log: Annotated[bool, typer.Option("--no-log", help="Keep no event log (a temporary "
                                              "one gives the summary).")] = False,
@@ -849,10 +1047,11 @@ def plant(
     """Run the scenario's plant in real time against a controller process over UDP."""
     import asyncio
 
-    from .net import EventLog, PlantProcess, load_key, parse_address, summarize
+    from .net import EventLog, PlantProcess, load_key, parse_address, parse_plant_id, summarize
     from .scenario.loading import load_callable, load_scenario
     _one_blas_thread()
     try:
+        pid = None if plant_id is None else parse_plant_id(plant_id, "--plant-id")
         key = load_key(key_file)
         address = parse_address(controller_addr, "--controller")
         if not (math.isfinite(time_scale) and time_scale > 0):
@@ -877,8 +1076,8 @@ def plant(
     seen: list[str] = []
     try:
         try:
-            proc = PlantProcess(sc, address, key, time_scale=time_scale, log=events,
-                                adapter=hw, status=status, notice=status.notice)
+            proc = PlantProcess(sc, address, key, plant_id=pid, time_scale=time_scale,
+                                log=events, adapter=hw, status=status, notice=status.notice)
         except ValueError as exc:       # e.g. an adapter whose read_state() has a wrong shape
             _fail_input(InputError(str(exc), key="--adapter" if adapter else None))
             return
@@ -908,24 +1107,49 @@ def plant(
 
 @app.command()
 def summarize(
-        log: Annotated[Path, typer.Argument(help="The plant's log (apmpc plant --log).")],
+        log: Annotated[Path | None, typer.Argument(
+            help="The plant's log (apmpc plant --log); not with --sessions.")] = None,
         controller_log: Annotated[list[Path] | None, typer.Option(
             "--controller-log", help="The controller's log: adds decisions, solves and "
-                                     "losses (repeat it for a restarted controller).")] = None,
+                                     "losses of this plant's session (repeat it for a "
+                                     "restarted controller).")] = None,
+        sessions: Annotated[bool, typer.Option(
+            "--sessions", help="List every plant session of the --controller-log(s) with its "
+                               "counts, instead of one plant's run.")] = False,
         json_out: Annotated[Path | None, typer.Option("--json", help="Write the result as "
                                                       "JSON (- for stdout).")] = None,
         plot: Annotated[Path | None, typer.Option("--plot", help="Write a PNG of states, "
                                                   "inputs and transmissions.")] = None,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
 ) -> None:
-    """Turn the logs of a run over the network into the metrics and plots of a simulated run."""
+    """Turn the logs of a run over the network into the metrics and plots of a simulated run,
+    or list the plant sessions a controller served (--sessions)."""
+    from .net import session_table
     from .net import summarize as summarize_logs
     try:
+        if sessions:
+            if log is not None:
+                raise InputError("give either a plant's log or --sessions (which lists the "
+                                 "sessions of the --controller-log)", key="--sessions")
+            if not controller_log:
+                raise InputError("expected --controller-log CLOG: the sessions of which "
+                                 "controller log?", key="--sessions")
+            if plot is not None:
+                raise InputError("a session list has no plot", key="--plot")
+        elif log is None:
+            raise InputError("expected the plant's log (apmpc plant --log), or --sessions "
+                             "with --controller-log")
         _check_writable(json_out, "--json")
         _check_writable(plot, "--plot")
-        result = summarize_logs(log, controller_log or None)
+        if sessions:
+            table = session_table(controller_log or [])
+        else:
+            result = summarize_logs(log, controller_log or None)  # type: ignore[arg-type]
     except InputError as exc:
         _fail_input(exc)
+        return
+    if sessions:
+        _print_sessions(table, json_out, quiet)
         return
     net = result.settings["network"]
     for note in net.get("notes") or []:   # no packet received, no end event: said first
@@ -938,6 +1162,130 @@ def summarize(
                          if "controller_dropped" in net else "")
                       + f", controller restarts {net['controller_restarts']}", markup=False)
     _print_result(result, f"{result.scenario}: {result.strategy} (from {log})", quiet, console)
+
+
+def _print_sessions(table: dict[str, Any], json_out: Path | None, quiet: bool) -> None:
+    """``apmpc summarize --sessions``: the table of plant sessions (and --json)."""
+    if json_out is not None:
+        try:
+            _dump_json(json_out, table)
+        except (OSError, TypeError, ValueError) as exc:
+            _output_failed("--json", f"cannot write {str(json_out)!r}: "
+                           f"{getattr(exc, 'strerror', None) or exc}")
+            raise typer.Exit(1) from None
+    if quiet:
+        return
+    console = _tables(json_out)
+    rows = table["sessions"]
+    view = Table(title=f"{len(rows)} plant sessions", show_header=True, header_style="bold")
+    for name in ("plant", "session", "peer", "reports (stale)", "decisions (failures)",
+                 "packets", "OCP solves", "dropped", "first", "last", "closed"):
+        view.add_column(name, justify="left" if name in ("peer", "dropped", "closed")
+                        else "right")
+    for r in rows:
+        peer = r["peer"]
+        where = "-" if not peer else (f"[{peer[0]}]:{peer[1]}" if ":" in str(peer[0])
+                                      else f"{peer[0]}:{peer[1]}")
+        closed = r["closed"] or "open at the log's end"
+        if r["restarted"] and closed != "replaced":
+            closed += " (replaced)"
+        view.add_row(
+            "-" if r["plant"] is None else str(r["plant"]), f"{r['session']:016x}", where,
+            f"{r['reports']} ({r['stale']})", f"{r['decisions']} ({r['failures']})",
+            str(r["packets"]), str(r["ocp_solves"]), escape(_fmt(r["dropped"])),
+            time.strftime("%H:%M:%S", time.localtime(r["first_wall"])),
+            time.strftime("%H:%M:%S", time.localtime(r["last_wall"])), escape(closed))
+    console.print(view)
+    console.print(f"drops not attributable to a session: {_fmt(table['dropped'])}",
+                  markup=False)
+
+
+@app.command()
+def loadgen(
+        scenario: Annotated[Path, typer.Argument(help="The controller's scenario file (TOML).")],
+        controller_addr: Annotated[str, typer.Option("--controller", help="HOST:PORT of the "
+                                                     "controller process.")],
+        plants: Annotated[int, typer.Option("--plants", help="Emulated plants.")] = 10,
+        key_dir: Annotated[Path | None, typer.Option(
+            "--key-dir", help="The plants' keys (PLANT_ID.key): plant i uses the i-th plant "
+                              "id of the directory.")] = None,
+        key_file: Annotated[Path | None, _KEY_FILE] = None,
+        duration: Annotated[float, typer.Option(
+            "--duration", help="Wall seconds measured, after every plant had its first "
+                               "answer.")] = 10.0,
+        interval: Annotated[float | None, typer.Option(
+            "--interval", help="Wall seconds between two reports of a plant (default the "
+                               "strategy's base interval).")] = None,
+        json_out: Annotated[Path | None, typer.Option("--json", help="Write the measurement "
+                                                      "as JSON (- for stdout).")] = None,
+        quiet: Annotated[bool, _QUIET] = False) -> None:
+    """Emulate many plants against a controller process and time its answers (a capacity
+    test: every plant reports every base interval, replaying the scenario's simulated run)."""
+    import asyncio
+
+    from .net import load_key, load_key_dir, parse_address
+    from .net.loadgen import LoadGenerator
+    from .scenario.loading import load_scenario
+    _one_blas_thread()
+    try:
+        address = parse_address(controller_addr, "--controller")
+        if plants < 1:
+            raise InputError(f"expected at least 1, got {plants}", key="--plants")
+        if not (math.isfinite(duration) and duration > 0):
+            raise InputError(f"expected a positive number of seconds, got {duration}",
+                             key="--duration")
+        if interval is not None and not (math.isfinite(interval) and interval > 0):
+            raise InputError(f"expected a positive number of seconds, got {interval}",
+                             key="--interval")
+        keys: list[tuple[int | None, bytes]]
+        if key_dir is not None:
+            ring = load_key_dir(key_dir)
+            if len(ring) < plants:
+                raise InputError(f"holds {len(ring)} key files; --plants {plants} needs as "
+                                 "many", key="--key-dir", source=str(key_dir))
+            keys = [(pid, ring[pid]) for pid in sorted(ring)[:plants]]
+        else:
+            shared = load_key(key_file)
+            keys = [(None, shared)] * plants
+        _check_writable(json_out, "--json")
+        sc = load_scenario(scenario)
+    except InputError as exc:
+        _fail_input(exc)
+        return
+
+    async def main() -> dict[str, Any]:
+        gen = LoadGenerator(sc, address, keys, interval=interval)
+        try:
+            new = await gen.add(plants)
+            t0 = time.monotonic()
+            missing = await gen.warm_up(new, max(60.0, 5.0 * plants))
+            warm = time.monotonic() - t0
+            window = (await gen.measure(duration))[0]
+        finally:
+            gen.close()
+        return {"plants": plants, "interval": gen.interval, "warm_up_s": warm,
+                "never_answered": missing, **window.as_dict()}
+
+    try:
+        res = asyncio.run(main())
+    except OSError as exc:
+        _fail_input(InputError(f"cannot reach {controller_addr}: {exc}", key="--controller"))
+        return
+    if json_out is not None:
+        _dump_json(json_out, res)
+    if not quiet:
+        def ms_(v: Any) -> str:
+            return "-" if v is None else f"{1e3 * v:.3g} ms"
+
+        _tables(json_out).print(
+            f"{plants} plants, a report every {res['interval']:g} s each: answered "
+            f"{res['answered']}, unanswered {res['unanswered']}; latency median "
+            f"{ms_(res['median'])}, p99 {ms_(res['p99'])}, max {ms_(res['max'])} (half the "
+            f"interval: {ms_(res['interval'] / 2)}); warm-up {res['warm_up_s']:.3g} s"
+            + (f", {missing} plants never answered" if (missing := res["never_answered"])
+               else ""), markup=False, soft_wrap=True)
+    if res["never_answered"] or not res["answered"]:
+        raise typer.Exit(1)
 
 
 @app.command()

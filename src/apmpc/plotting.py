@@ -1,4 +1,5 @@
-"""matplotlib figures of runs: states, inputs, and a mark at every transmission."""
+"""matplotlib figures of runs: states, inputs, and a mark at every transmission; many loops on
+one medium; the loops that fit on a channel."""
 
 from __future__ import annotations
 
@@ -11,6 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from .errors import InputError
+from .loop.many_loops import NetworkRun
 from .loop.result import Result
 
 _COLORS = ("tab:blue", "tab:red", "tab:green", "tab:orange", "tab:purple", "tab:brown")
@@ -27,14 +30,28 @@ def plot_run(result: Result, path: str, *, state_names: Sequence[str] | None = N
                     f"{result.strategy}")
 
 
-def plot_comparison(results: Mapping[str, Result], path: str, *,
+def plot_comparison(results: Mapping[str, Result | Mapping[str, Any]], path: str, *,
                     state_names: Sequence[str] | None = None,
                     input_names: Sequence[str] | None = None, title: str | None = None,
                     states: Sequence[int] | None = None) -> None:
     """Several runs overlaid (the thesis's blue solid / red dotted figures); axes labelled as
-    :func:`plot_run`'s, by default with the first run's model's names."""
+    :func:`plot_run`'s, by default with the first run's model's names.
+
+    ``results`` maps a label to a :class:`Result` (e.g. one loaded with
+    :meth:`Result.from_json`) or to a run result's dict (``to_dict()``, or its JSON parsed),
+    which is read with :meth:`Result.from_dict`.  The runs must have the same numbers of
+    states and inputs (InputError otherwise)."""
+    results = {label: res if isinstance(res, Result) else Result.from_dict(res, source=label)
+               for label, res in results.items()}
+    if not results:
+        raise InputError("expected at least one run to plot", key="results")
     first = next(iter(results.values()))
     n, m = first.x.shape[1], first.u.shape[1]
+    for label, res in results.items():
+        if res.x.shape[1] != n or res.u.shape[1] != m:
+            raise InputError(f"cannot overlay runs of different dimensions: {label!r} has "
+                             f"{res.x.shape[1]} states and {res.u.shape[1]} inputs, "
+                             f"{next(iter(results))!r} has {n} and {m}", key="results")
     idx = list(range(n)) if states is None else list(states)
     snames = list(state_names or first.settings.get("state_names")
                   or [f"x{i + 1}" for i in range(n)])
@@ -146,6 +163,73 @@ def plot_vehicle_path(results: Mapping[str, Result], path: str, *, title: str | 
     ax.legend(fontsize=8)
     if title:
         ax.set_title(title)
+    _save(fig, path)
+
+
+def plot_network(run: NetworkRun, path: str, *, title: str | None = None) -> None:
+    """Several loops on one shared medium: every loop's distance to its target
+    ||x - x_s|| with a tick at each of its transmissions (a row of ticks per loop, below the
+    axes), and the medium's utilisation per second (1 = the capacity)."""
+    results = run.results
+    fig, (ax, ax_u) = plt.subplots(2, 1, figsize=(8, 6.4), sharex=True,
+                                   gridspec_kw={"height_ratios": [3, 1]})
+    rows = len(results)
+    for k, res in enumerate(results):
+        color = _COLORS[k % len(_COLORS)]
+        target = np.array([res_target if (res_target := _target_at(res, t)) is not None
+                           else np.zeros(res.x.shape[1]) for t in res.t]) if res.t.size else \
+            np.zeros((0, res.x.shape[1]))
+        ax.semilogy(res.t, np.maximum(np.linalg.norm(res.x - target, axis=1), 1e-12),
+                    color=color, lw=0.9, alpha=0.8)
+        tk = np.asarray(res.report_times)
+        ax.plot(tk, np.full_like(tk, -0.04 - 0.5 * k / max(rows, 1)), "|", color=color, ms=3,
+                mew=0.8, transform=ax.get_xaxis_transform(), clip_on=False)
+    ax.set_ylabel("||x - x_s||")
+    ax.grid(True, alpha=0.3, which="both")
+    ax.set_title(title or f"{rows} loops on one channel ({run.channel.get('mac', '')}, "
+                 f"{run.channel['capacity']:g} B/s)", fontsize=10)
+    util = run.channel["utilisation"]
+    ax_u.step(np.r_[util["t"], util["t"][-1] + util["bin"]], np.r_[util["busy"],
+                                                                    util["busy"][-1]],
+              where="post", color="black", lw=1.0)
+    ax_u.axhline(1.0, color="tab:red", ls=":", lw=1.0)
+    ax_u.set_ylim(0, 1.1)
+    ax_u.set_ylabel("utilisation")
+    ax_u.set_xlabel("time t (ticks under the upper axes: each loop's transmissions, a row "
+                    "per loop)")
+    ax_u.grid(True, alpha=0.3)
+    _save(fig, path)
+
+
+def _target_at(res: Result, t: float) -> Any:
+    """x_s at t of a run that tracked setpoints (``metrics.segments``), else None."""
+    for seg in reversed(res.metrics.get("segments") or []):
+        if t >= seg["t_start"] - 1e-9:
+            return np.asarray(seg["x_s"], float)
+    return None
+
+
+def plot_capacity(fits: Mapping[str, int], path: str, *, title: str | None = None,
+                  reference: str | None = "periodic") -> None:
+    """Loops that fit on one channel, one bar per strategy, each labelled with its count and
+    its ratio to ``reference`` (when that strategy is among them and fits at least one)."""
+    names = list(fits)
+    fig, ax = plt.subplots(figsize=(max(4.5, 1.5 * len(names) + 1.5), 3.8))
+    bars = ax.bar(range(len(names)), [fits[n] for n in names],
+                  color=[_COLORS[k % len(_COLORS)] for k in range(len(names))])
+    base = fits.get(reference) if reference is not None else None
+    for bar, name in zip(bars, names, strict=True):
+        label = f"{fits[name]}"
+        if base and name != reference:
+            label += f"\n({fits[name] / base:.1f}x)"
+        ax.annotate(label, (bar.get_x() + bar.get_width() / 2, bar.get_height()),
+                    ha="center", va="bottom", fontsize=9)
+    ax.set_xticks(range(len(names)), names, rotation=15, ha="right", fontsize=9)
+    ax.set_ylabel("loops that fit")
+    ax.set_ylim(0, max(fits.values(), default=1) * 1.25 + 1)
+    ax.grid(True, axis="y", alpha=0.3)
+    if title:
+        ax.set_title(title, fontsize=10)
     _save(fig, path)
 
 

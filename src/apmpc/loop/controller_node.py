@@ -14,6 +14,7 @@ from ..errors import InfeasibleProblem, SolverFailure
 from .ledger import Ledger
 from .protocol import ControlPacket, StateReport
 from .strategy import Strategy
+from .wire import encode
 
 
 class InitialDecisionFailed(Exception):
@@ -109,6 +110,19 @@ class ControllerNode:
         """Keep only the latest decision (a long-running controller that logs them)."""
         del self.decisions[:-1]
         del self.failures[:]
+
+    def answer(self, report: StateReport, t: float) -> tuple[ControlPacket, int] | None:
+        """:meth:`receive` with a simulated network's books: the report counted as received,
+        the packet as sent, with the bytes of its datagram; (packet, bytes), or None for a
+        stale report."""
+        self.ledger.reports_received += 1
+        packet = self.receive(report, t)
+        if packet is None:
+            return None
+        size = len(encode(packet))
+        self.ledger.packets_sent += 1
+        self.ledger.bytes_down += size
+        return packet, size
 
     def receive(self, report: StateReport, t: float) -> ControlPacket | None:
         """Answer a report that arrived at ``t``; None if it is stale."""

@@ -252,8 +252,9 @@ class VirtualNetwork:
     """The simulator's network: two seeded channels and an in-process controller node.
 
     Messages are events in one time-ordered queue; a report that reaches the controller is
-    answered at once (the decision takes no scenario time) and the packet goes out on the
-    downlink.  Every message's bytes are those of its datagram (:func:`apmpc.loop.wire.encode`).
+    answered at once, and the packet goes out on the downlink after the downlink's computation
+    delay (none by default: the decision takes no scenario time).  Every message's bytes are
+    those of its datagram (:func:`apmpc.loop.wire.encode`).
     """
 
     def __init__(self, controller: ControllerNode, uplink: Channel, downlink: Channel,
@@ -279,16 +280,16 @@ class VirtualNetwork:
             self._push(ta, report)
 
     def _answer(self, report: StateReport, t: float) -> None:
-        self.ledger.reports_received += 1
-        packet = self.controller.receive(report, t)
-        if packet is None:
+        answer = self.controller.answer(report, t)
+        if answer is None:
             return
-        led = self.ledger
-        led.packets_sent += 1
-        led.bytes_down += len(encode(packet))
-        ta = self.downlink.transmit(t)
+        packet, _ = answer
+        # the downlink's computation delay: the packet leaves after the decision (a fixed time,
+        # or the measured wall time of the decision scaled); its stamped start is the strategy's
+        wall = self.controller.last_decision.decision_time
+        ta = self.downlink.transmit(self.downlink.departure(t, wall))
         if ta is None:
-            led.packets_lost += 1
+            self.ledger.packets_lost += 1
         else:
             self._push(ta, packet)
 

@@ -27,7 +27,7 @@ from .propagation import NONLINEAR_TOLERANCES
 from .result import Result, build_result
 from .strategy import Strategy
 
-__all__ = ["simulate"]
+__all__ = ["ClosedLoop", "simulate"]
 
 
 def _check_arguments(model: Any, strategy: Any, disturbance: Any, uplink: Any, downlink: Any,
@@ -127,78 +127,139 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
     """
     _check_arguments(model, strategy, disturbance, uplink, downlink, timeout, convergence_radius,
                      reltol, progress)
-    x = as_vector(x0, "x0", model.n).copy()
-    duration = positive_scalar(duration, "duration")
-    output_step = positive_scalar(output_step, "output_step")
-    disturbance = disturbance or NoDisturbance(model.n)
     uplink = uplink or Channel()
     downlink = downlink or Channel()
     if timeout is None:
         timeout = retry_timeout(uplink, downlink, strategy,
                                 reliable=uplink.is_ideal and downlink.is_ideal)
-    Qw = symmetric_psd(strategy.Q if Q is None else Q, "Q", model.n, definite=False)
-    Rw = symmetric_psd(strategy.R if R is None else R, "R", model.m, definite=False)
-    if bounds is None:
-        bounds = strategy.constraints.bounds()
-
-    strategy.reset()
-    ledger = Ledger()
-    laws = strategy.local_laws()
-    plant = PlantNode(model.n, model.m, ledger, timeout=timeout,
-                      local_laws={k: numeric_law(f) for k, f in laws.items()})
-    controller = ControllerNode(strategy, ledger, strict_start=strict_start)
-    network = VirtualNetwork(controller, uplink, downlink, ledger)
-    drive = ModelDrive(model, x, Qw, Rw, output_step, disturbance, laws, reltol,
-                       targets=strategy.target_schedule())
-    engine = PlantLoop(plant, drive, network, duration)
-
-    failures: list[dict[str, Any]] = []
-    completed, interrupted = True, False
+    loop = ClosedLoop(
+        model, strategy, x0, duration,
+        link=lambda controller, ledger: VirtualNetwork(controller, uplink, downlink, ledger),
+        timeout=timeout, disturbance=disturbance, output_step=output_step,
+        convergence_radius=convergence_radius, reltol=reltol, Q=Q, R=R, bounds=bounds,
+        scenario=scenario, strict_start=strict_start,
+        settings={"uplink": uplink.describe(), "downlink": downlink.describe(),
+                  **(settings or {})})
     try:
-        engine.run(progress)
+        loop.engine.run(progress)
     except KeyboardInterrupt as exc:
+        loop.interrupted_by(exc)
+    except Exception as exc:
+        loop.failed(exc)
+    return loop.result()
+
+
+class ClosedLoop:
+    """One networked loop assembled for a run: the plant node, the controller node with the
+    strategy, the drive (the model propagated exactly) and the event engine, with a link
+    between plant and controller; and, at the end, its :class:`~apmpc.loop.result.Result`.
+
+    :func:`simulate` runs one on a :class:`~apmpc.loop.engine.VirtualNetwork`;
+    :mod:`apmpc.loop.many_loops` runs several on one shared medium.
+
+    Parameters
+    ----------
+    link : callable
+        ``link(controller_node, ledger)`` -> the :class:`~apmpc.loop.engine.PlantLink` (it
+        must also have ``drain()``, which closes the books after the run and returns the
+        failures of late decisions).
+    settings : dict, optional
+        Entries added to the result's settings (the channels' descriptions).
+
+    The other parameters are :func:`simulate`'s (``timeout`` resolved by the caller).
+    """
+
+    def __init__(self, model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayLike,
+                 duration: float, *, link: Callable[[ControllerNode, Ledger], Any],
+                 timeout: float, disturbance: Disturbance | None = None,
+                 output_step: float = 0.01, convergence_radius: float = 1e-3,
+                 reltol: float | None = None, Q: ArrayLike | None = None,
+                 R: ArrayLike | None = None, bounds: dict[str, Any] | None = None,
+                 scenario: str = "", settings: dict[str, Any] | None = None,
+                 strict_start: bool = False):
+        self.model, self.strategy = model, strategy
+        self.x0 = as_vector(x0, "x0", model.n).copy()
+        self.duration = positive_scalar(duration, "duration")
+        self.output_step = positive_scalar(output_step, "output_step")
+        self.disturbance = disturbance or NoDisturbance(model.n)
+        self.timeout = timeout
+        self.convergence_radius = convergence_radius
+        self.reltol = reltol
+        self.bounds = strategy.constraints.bounds() if bounds is None else bounds
+        self.scenario = scenario
+        self.extra_settings = dict(settings or {})
+        Qw = symmetric_psd(strategy.Q if Q is None else Q, "Q", model.n, definite=False)
+        Rw = symmetric_psd(strategy.R if R is None else R, "R", model.m, definite=False)
+        strategy.reset()
+        self.ledger = Ledger()
+        laws = strategy.local_laws()
+        self.plant = PlantNode(model.n, model.m, self.ledger, timeout=timeout,
+                               local_laws={k: numeric_law(f) for k, f in laws.items()})
+        self.controller = ControllerNode(strategy, self.ledger, strict_start=strict_start)
+        self.link = link(self.controller, self.ledger)
+        self.drive = ModelDrive(model, self.x0.copy(), Qw, Rw, self.output_step,
+                                self.disturbance, laws, reltol,
+                                targets=strategy.target_schedule())
+        self.fallbacks: list[float] = []
+        """When the plant's schedule ran out before a newer packet came (a missed deadline)."""
+        self.engine = PlantLoop(self.plant, self.drive, self.link, self.duration,
+                                on_fallback=self.fallbacks.append)
+        self.failures: list[dict[str, Any]] = []
+        self.completed, self.interrupted = True, False
+
+    def interrupted_by(self, exc: KeyboardInterrupt) -> None:
+        """Ctrl-C or SIGTERM during the run: recorded, the trajectory so far kept (a stop of the
+        whole job, :class:`apmpc.errors.StopRequested`, is raised on)."""
         from ..errors import StopRequested, stop_requested
         if isinstance(exc, StopRequested) or stop_requested():  # stop the whole job
-            raise
-        completed, interrupted = False, True
-        failures.append({"t": engine.t,
-                         "reason": "interrupted (Ctrl-C or SIGTERM: KeyboardInterrupt)",
-                         "fallback": "run stopped; the trajectory up to t is kept"})
-    except Exception as exc:
-        if isinstance(exc, InitialDecisionFailed) or not controller.decisions:
-            raise
-        completed = False
-        failures.append({"t": engine.t, "reason": f"{type(exc).__name__}: {exc}",
-                         "fallback": "run stopped; the trajectory up to t is kept"})
-    drive.close(plant.last_u)
-    failures += network.drain()
-    rec = drive.recorder
+            raise exc
+        self.completed, self.interrupted = False, True
+        self.failures.append({"t": self.engine.t,
+                              "reason": "interrupted (Ctrl-C or SIGTERM: KeyboardInterrupt)",
+                              "fallback": "run stopped; the trajectory up to t is kept"})
 
-    terminal = strategy.terminal
-    run_settings = {
-        "x0": as_vector(x0, "x0", model.n).tolist(), "duration": duration,
-        "output_step": output_step, "convergence_radius": convergence_radius,
-        "timeout": timeout, "uplink": uplink.describe(), "downlink": downlink.describe(),
-        "disturbance": disturbance.describe(),
-        "integrator": ("exact (matrix exponential)" if isinstance(model, LinearModel)
-                       else {"method": "CVODES (casadi)", **(
-                           NONLINEAR_TOLERANCES if reltol is None
-                           else {"abstol": reltol / 10.0, "reltol": reltol})}),
-        "strategy": strategy.settings(),
-        "state_names": list(model.state_names), "input_names": list(model.input_names),
-        **(settings or {}),
-    }
-    return build_result(
-        scenario=scenario or model.name, strategy=strategy.name, t=rec.t, x=rec.x, u=rec.u,
-        cost=rec.cost, report_times=[r.t for r in plant.reports], duration=duration,
-        radius=convergence_radius, bounds=bounds,
-        decisions=[d.as_dict() for d in controller.decisions],
-        solve_times=[s for d in controller.decisions for s in d.solve_times], ledger=ledger,
-        failures=controller.failures + failures,
-        terminal=terminal.as_dict() if terminal is not None else None,
-        inside=terminal.contains if terminal is not None else None,
-        constants=strategy.constants(), settings=run_settings, completed=completed,
-        warnings=strategy.warnings, interrupted=interrupted, target=strategy.target_at,
-        inside_at=strategy.in_terminal, soft=SoftRows.of(strategy.constraints))
+    def failed(self, exc: Exception) -> None:
+        """An exception inside the loop: recorded, the trajectory so far kept.  A failed first
+        decision is raised on (it is bad input: the run never started)."""
+        if isinstance(exc, InitialDecisionFailed) or not self.controller.decisions:
+            raise exc
+        self.completed = False
+        self.failures.append({"t": self.engine.t, "reason": f"{type(exc).__name__}: {exc}",
+                              "fallback": "run stopped; the trajectory up to t is kept"})
+
+    def result(self) -> Result:
+        """Close the books and build the run's result."""
+        model, strategy, plant, controller = self.model, self.strategy, self.plant, \
+            self.controller
+        self.drive.close(plant.last_u)
+        failures = self.failures + self.link.drain()
+        rec = self.drive.recorder
+        terminal = strategy.terminal
+        reltol = self.reltol
+        run_settings = {
+            "x0": self.x0.tolist(), "duration": self.duration,
+            "output_step": self.output_step, "convergence_radius": self.convergence_radius,
+            "timeout": self.timeout, "disturbance": self.disturbance.describe(),
+            "integrator": ("exact (matrix exponential)" if isinstance(model, LinearModel)
+                           else {"method": "CVODES (casadi)", **(
+                               NONLINEAR_TOLERANCES if reltol is None
+                               else {"abstol": reltol / 10.0, "reltol": reltol})}),
+            "strategy": strategy.settings(),
+            "state_names": list(model.state_names), "input_names": list(model.input_names),
+            **self.extra_settings,
+        }
+        return build_result(
+            scenario=self.scenario or model.name, strategy=strategy.name, t=rec.t, x=rec.x,
+            u=rec.u, cost=rec.cost, report_times=[r.t for r in plant.reports],
+            duration=self.duration, radius=self.convergence_radius, bounds=self.bounds,
+            decisions=[d.as_dict() for d in controller.decisions],
+            solve_times=[s for d in controller.decisions for s in d.solve_times],
+            ledger=self.ledger, failures=controller.failures + failures,
+            terminal=terminal.as_dict() if terminal is not None else None,
+            inside=terminal.contains if terminal is not None else None,
+            constants=strategy.constants(), settings=run_settings, completed=self.completed,
+            warnings=strategy.warnings, interrupted=self.interrupted,
+            target=strategy.target_at, inside_at=strategy.in_terminal,
+            soft=SoftRows.of(strategy.constraints))
 
 

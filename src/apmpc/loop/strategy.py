@@ -175,7 +175,13 @@ class Strategy(ABC):
         state = as_vector(x, "x", self.model.n)
         if not np.all(np.isfinite(state)):
             raise InputError(f"expected a finite state, got {state.tolist()}", key="x")
-        packet = self._decide(float(t), state)
+        return self.decide_checked(float(t), state)
+
+    def decide_checked(self, t: float, x: Array) -> ControlPacket:
+        """:meth:`decide` for a (t, x) already checked: a finite float time and a finite float
+        state of the model's size (a wrapper strategy passing on what its own :meth:`decide`
+        checked, :class:`apmpc.strategies.tracking.Tracking`)."""
+        packet = self._decide(t, x)
         self._remember(packet)
         return packet
 

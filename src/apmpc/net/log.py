@@ -7,7 +7,7 @@ applies, ``t`` (the plant's scenario time).  Plant events::
     start    scenario, strategy, n, m, x0, duration, time_scale, output_step,
              convergence_radius, Q, R, bounds, targets (the setpoint schedule, or null),
              soft (the soft state rows, or null), terminal {P, level}, local, controller,
-             session
+             session, plant_id (null: no plant id, the shared key)
     report   seq, reason, x, bytes                  (every report sent, retries included)
     packet   seq, reply_to, start, end, bytes,      (every authenticated packet received;
              applied, arrived, controller_session    applied = false: dropped as stale;
@@ -24,27 +24,52 @@ applies, ``t`` (the plant's scenario time).  Plant events::
     end      ledger, dropped, completed, max_lag, failures, no_packet, cost (exact, model
              plants); written on SIGINT and SIGTERM too (failures: how the run stopped)
 
-Controller events::
+Controller events (``plant``: the plant id of the session, null for a version-1 session under
+the shared key; a plant session is the pair plant, session)::
 
-    start    scenario, strategy, listen, session
-    report   seq, t, session, stale[, error]        (every valid report received; error:
-                                                     the strategy raised, nothing was sent)
-    session-end seq, t, session, peer, error        (the strategy raised what the node does
-                                                     not handle: the session is ended)
+    start    scenario, strategy, listen, session, shared_key, plants (the number of plant
+             keys), session_timeout, max_sessions
+    session-start session, plant, peer, strategy    (a new plant session; strategy "ready":
+                                                     answered at once, "building": its
+                                                     strategy is built first)
+    session-ready session, plant, build_seconds,    (its strategy is built: the held report
+             waited                                  is answered now)
+    report   seq, t, session, plant, reason, stale, (every valid report received; waiting:
+             bytes[, waiting][, error]               superseded while the strategy was built;
+                                                     error: the strategy raised, nothing
+                                                     was sent)
+    decision the decision record of the simulator's result, solve_times, session, plant
+    packet   seq, reply_to, bytes, session, plant   (every packet sent)
+    send-error seq, session, plant, error           (a packet too large to send)
+    session-end seq, t, session, plant, peer, error (the strategy raised what the node does
+                                                     not handle, or could not be built: the
+                                                     session is ended)
+    restart  session, plant, replaced, peer         (a new session of a plant id replaces its
+                                                     session ``replaced``)
+    session-close session, plant, reason, peer,     (a session is forgotten; reason "idle":
+             ledger, decisions, failures, seconds,   it expired, "replaced", "ended", or
+             idle                                    "stopped": the process ends; ledger: its
+                                                     books)
     key-mismatch peer, count                        (a burst of unauthenticated datagrams from
                                                      one address, once per address)
-    decision the decision record of the simulator's result, solve_times, session
-    packet   seq, reply_to, bytes, session          (every packet sent)
-    send-error seq, session, error                  (a packet too large to send)
-    restart  session                                (a new plant session: the node restarts)
-    drop     reason, peer, bytes, count
+    unknown-plant peer, count, plant                (a burst of datagrams naming a plant id
+                                                     without a key, once per address)
+    session-limit peer, max_sessions                (the first new session refused)
+    spare-ready build_seconds, spares               (a strategy built ahead for the next
+                                                     new session)
+    build-error error                               (building a spare failed: no more spares)
+    drop     reason, peer, bytes, count[, session,  (session, plant: a refused message of that
+             plant]                                  session; without: not attributable)
     end      ledger, dropped, decisions, failures,  (also on SIGINT and SIGTERM; stopped:
-             ended_sessions[, stopped]               the signal that stopped it)
+             ended_sessions, sessions[, stopped]     the signal that stopped it; ledger and
+                                                     sessions: all sessions together)
 
 :func:`summarize` turns the plant's log (and the controller's, when given) into the same
-:class:`apmpc.loop.result.Result` as a simulated run.  Counts are taken from the events, not from
-``end``, so a log cut short by a crash still summarises: the result is then incomplete and
-its failures say where the log stops.
+:class:`apmpc.loop.result.Result` as a simulated run, counting only that plant session's
+events of the controller's log; :func:`session_table` lists every plant session of
+controller logs with its counts.  Counts are taken from the events, not from ``end`` or
+``session-close``, so a log cut short by a crash still summarises: the result is then
+incomplete and its failures say where the log stops.
 """
 
 from __future__ import annotations
@@ -100,22 +125,40 @@ class EventLog:
 class DropLog:
     """Drop events, at most one line per reason and ``interval`` seconds: a line stands for
     ``count`` drops (itself and those suppressed since the previous line of its reason), so
-    that a flood of bad datagrams cannot turn into a flood of log lines."""
+    that a flood of bad datagrams cannot turn into a flood of log lines.
 
-    def __init__(self, log: EventLog, interval: float = 1.0):
-        self.log, self.interval = log, interval
-        self._last: dict[str, float] = {}
-        self._pending: dict[str, tuple[int, dict[str, Any]]] = {}
+    A drop attributed to a peer session (``session`` and ``plant`` given: an authenticated
+    message of that session the receiver refused) is counted per reason and session, as long
+    as at most ``max_keys`` of them are tracked at once; beyond that it is counted as
+    unattributed (the lines stay bounded)."""
 
-    def drop(self, reason: str, peer: tuple[str, int], size: int, **fields: Any) -> None:
+    def __init__(self, log: EventLog, interval: float = 1.0, max_keys: int = 1024):
+        self.log, self.interval, self.max_keys = log, interval, max_keys
+        self._last: dict[tuple[str, Any, Any], float] = {}
+        self._pending: dict[tuple[str, Any, Any], tuple[int, dict[str, Any]]] = {}
+
+    def drop(self, reason: str, peer: tuple[str, int], size: int, *,
+             session: int | None = None, plant: int | None = None, **fields: Any) -> None:
         now = time.monotonic()
-        count = self._pending.pop(reason, (0, {}))[0] + 1
-        line = {**fields, "reason": reason, "peer": list(peer), "bytes": size}
-        if now - self._last.get(reason, -math.inf) >= self.interval:
-            self._last[reason] = now
+        key: tuple[str, Any, Any] = (reason, plant, session)
+        if session is not None and key not in self._last and len(self._last) >= self.max_keys:
+            self._purge(now)
+            if len(self._last) >= self.max_keys:
+                key, session = (reason, None, None), None
+        count = self._pending.pop(key, (0, {}))[0] + 1
+        line = {**fields, "reason": reason, "peer": list(peer), "bytes": size,
+                **({"session": session, "plant": plant} if session is not None else {})}
+        if now - self._last.get(key, -math.inf) >= self.interval:
+            self._last[key] = now
             self.log.write("drop", **line, count=count)
         else:
-            self._pending[reason] = (count, line)
+            self._pending[key] = (count, line)
+
+    def _purge(self, now: float) -> None:
+        """Forget the keys whose last line is older than the interval and nothing pending."""
+        for k in [k for k, t in self._last.items()
+                  if now - t >= self.interval and k not in self._pending]:
+            del self._last[k]
 
     def flush(self) -> None:
         """Write the suppressed drops (before the end event)."""
@@ -165,8 +208,10 @@ def summarize(plant_log: str | os.PathLike[str],
         The log(s) of ``apmpc controller --log`` (several when the controller was restarted
         during the run): adds the decisions, the OCP solves and the counts the plant cannot
         know (reports received, packets sent; lost = sent - received in each direction).
-        Only the events of this plant's session count: one controller log may serve several
-        plant runs.
+        Only the events of this plant session count (its session and plant id): one
+        controller log may serve many plants at once and several plant runs; its drops that
+        cannot be attributed to a session (refused before the envelope is authenticated)
+        count for every session.
 
     Returns
     -------
@@ -240,9 +285,8 @@ def _summarize(plant_log: str | os.PathLike[str],
     logs = ([] if controller_log is None else [controller_log]
             if isinstance(controller_log, str | os.PathLike) else list(controller_log))
     if logs:
-        per_log = [[e for e in read_log(path)
-                    if e["event"] == "drop" or e.get("session") == start["session"]]
-                   for path in logs]
+        mine = (start["session"], start.get("plant_id"))
+        per_log = [[e for e in read_log(path) if _of_session(e, *mine)] for path in logs]
         restarts = max(restarts, sum(1 for evs in per_log
                                      if any(e["event"] == "report" for e in evs)) - 1)
         ctrl = [e for evs in per_log for e in evs]
@@ -293,6 +337,106 @@ def _summarize(plant_log: str | os.PathLike[str],
                   "controller_log": [str(p) for p in logs] or None},
         completed=bool(end["completed"]) if end else False, target=target,
         inside_at=inside_at, soft=SoftRows.from_dict(start.get("soft")))
+
+
+def _of_session(e: dict[str, Any], session: int, plant: int | None) -> bool:
+    """A controller event of the plant session (session, plant), or a drop of the controller
+    that names no session."""
+    if e["event"] == "drop" and "session" not in e:
+        return True
+    return e.get("session") == session and e.get("plant") == plant and e["event"] != "start"
+
+
+def session_table(controller_log: str | os.PathLike[str]
+                  | Sequence[str | os.PathLike[str]]) -> dict[str, Any]:
+    """Every plant session of the controller log(s) with its counts, taken from the events
+    (a log cut short by a crash is counted up to where it stops).
+
+    Parameters
+    ----------
+    controller_log : path or sequence of paths
+        The log(s) of ``apmpc controller --log`` (several: one process after another, or
+        several processes).
+
+    Returns
+    -------
+    dict
+        ``sessions``: one dict per plant session, in the order they first appear, with
+        ``plant`` (the plant id, None for the shared key), ``session``, ``peer`` (the last
+        address), ``first_wall`` and ``last_wall`` (Unix time of its first and last event),
+        ``reports``, ``stale``, ``decisions``, ``failures`` (failed decisions and session
+        ends), ``packets``, ``ocp_solves``, ``bytes_up``, ``bytes_down``, ``dropped`` (its
+        refused messages by reason), ``restarted`` (it was replaced by a new session of its
+        plant id), ``closed`` (the reason of its last ``session-close``, or None: still
+        served when the log ends) and ``controllers`` (the logs it appears in);
+        ``dropped``: the drops that name no session, by reason; ``logs``: the paths.
+
+    Raises
+    ------
+    InputError
+        A log cannot be read, or is a plant's log.
+    """
+    logs = ([controller_log] if isinstance(controller_log, str | os.PathLike)
+            else list(controller_log))
+    rows: dict[tuple[Any, int], dict[str, Any]] = {}
+    unattributed: dict[str, int] = {}
+    for path in logs:
+        events = read_log(path)
+        if "n" in events[0]:
+            raise InputError("this is a plant log; --sessions lists the plant sessions of "
+                             "controller logs (apmpc controller --log)", source=str(path))
+        seen: set[tuple[Any, int]] = set()
+        try:
+            for e in events:
+                kind = e["event"]
+                if kind == "drop" and "session" not in e:
+                    unattributed[e["reason"]] = (unattributed.get(e["reason"], 0)
+                                                 + int(e.get("count", 1)))
+                    continue
+                if kind in ("start", "end") or "session" not in e:
+                    continue
+                key = (e.get("plant"), int(e["session"]))
+                row = rows.get(key)
+                if row is None:
+                    row = rows[key] = {
+                        "plant": key[0], "session": key[1], "peer": None,
+                        "first_wall": e["wall"], "last_wall": e["wall"], "reports": 0,
+                        "stale": 0, "decisions": 0, "failures": 0, "packets": 0,
+                        "ocp_solves": 0, "bytes_up": 0, "bytes_down": 0, "dropped": {},
+                        "restarted": False, "closed": None, "controllers": 0}
+                if key not in seen:
+                    seen.add(key)
+                    row["controllers"] += 1
+                row["last_wall"] = max(row["last_wall"], e["wall"])
+                if kind == "restart":            # names the new session; it replaced one
+                    old = rows.get((key[0], int(e["replaced"])))
+                    if old is not None:
+                        old["restarted"] = True
+                if isinstance(e.get("peer"), list):
+                    row["peer"] = e["peer"]
+                if kind == "report":
+                    row["reports"] += 1
+                    row["stale"] += bool(e["stale"])
+                    row["bytes_up"] += int(e.get("bytes", 0))
+                elif kind == "decision":
+                    row["decisions"] += 1
+                    row["failures"] += bool(e.get("failure"))
+                    row["ocp_solves"] += int(e.get("ocp_solves", len(e.get("solve_times", []))))
+                elif kind == "packet":
+                    row["packets"] += 1
+                    row["bytes_down"] += int(e["bytes"])
+                elif kind == "session-end":
+                    row["failures"] += 1
+                elif kind == "session-close":
+                    row["closed"] = e["reason"]
+                elif kind == "drop":
+                    row["dropped"][e["reason"]] = (row["dropped"].get(e["reason"], 0)
+                                                   + int(e.get("count", 1)))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"not a complete apmpc controller log ({type(exc).__name__}: "
+                             f"{exc})", source=str(path)) from None
+    return {"sessions": list(rows.values()), "dropped": unattributed,
+            "logs": [str(p) for p in logs]}
 
 
 def _address(addr: Any) -> str:

@@ -158,7 +158,11 @@ class PlantProcess:
     controller : (host, port)
         Where the controller process listens.
     key : bytes
-        The shared key.
+        The shared key, or with ``plant_id`` this plant's own key.
+    plant_id : int, optional
+        This plant's id: its datagrams carry it (envelope version 2, sealed with ``key``) and
+        it accepts only answers sealed for it with ``key`` (a controller with ``--key-dir``
+        holding ``PLANT_ID.key``).  Default: version 1 under the shared key.
     time_scale : float
         Scenario seconds per wall-clock second (> 1 runs faster than real time).
     log : EventLog, optional
@@ -184,7 +188,8 @@ class PlantProcess:
     """
 
     def __init__(self, scenario: Scenario, controller: tuple[str, int], key: bytes, *,
-                 time_scale: float = 1.0, log: EventLog | None = None,
+                 plant_id: int | None = None, time_scale: float = 1.0,
+                 log: EventLog | None = None,
                  adapter: PlantAdapter | None = None, actuation_step: float | None = None,
                  timeout: float | None = None, backoff: float = 2.0, max_backoff: float = 8.0,
                  max_size: int = MAX_DATAGRAM, local: tuple[str, int] | None = None,
@@ -194,6 +199,7 @@ class PlantProcess:
         self.n, self.m = scenario.model.n, scenario.model.m
         self.controller = controller
         self.key = key
+        self.plant_id = plant_id
         self.time_scale = float(time_scale)
         self.log = log or EventLog(None)
         self._drops = DropLog(self.log)
@@ -273,11 +279,16 @@ class PlantProcess:
             return
         self.no_answer_noticed = True
         text = (f"no answer from {self._peer()} after {self.ledger.reports_sent} reports: is "
-                "the controller running, and does it use the same key?")
+                f"the controller running, and does it {self._key_question()}?")
         self.log.write("no-answer", t=self.now(), reports=self.ledger.reports_sent,
                        wall_seconds=now - self._first_report_wall)
         if self.notice_cb is not None:
             self.notice_cb(text)
+
+    def _key_question(self) -> str:
+        if self.plant_id is None:
+            return "use the same key"
+        return f"have this plant's key ({self.plant_id}.key in its --key-dir)"
 
     def stop(self, reason: str = "interrupted") -> None:
         """End the run now (a signal): the log is closed with its ``end`` event, the run's
@@ -346,7 +357,8 @@ class PlantProcess:
         self.controller = (str(addr[0]), int(addr[1]))
         local = self.local or (("::", 0) if family == socket.AF_INET6 else ("0.0.0.0", 0))
         self.endpoint = await open_endpoint(self.key, local, on_message=self._on_packet,
-                                            on_drop=self._on_drop, max_size=self.max_size)
+                                            on_drop=self._on_drop, max_size=self.max_size,
+                                            plant_id=self.plant_id)
         sc, strategy = self.scenario, self.scenario.strategy
         terminal, cons = strategy.terminal, strategy.constraints
         self.log.write(
@@ -359,7 +371,8 @@ class PlantProcess:
             terminal=({"P": terminal.P, "level": terminal.level}
                       if terminal is not None else None),
             local=list(self.endpoint.address), controller=list(self.controller),
-            session=self.endpoint.sealer.session, timeout=self.node.timeout,
+            session=self.endpoint.sealer.session, plant_id=self.plant_id,
+            timeout=self.node.timeout,
             drive="model" if isinstance(self.drive, ModelDrive) else "adapter")
         completed = True
         engine = PlantLoop(self.node, self.drive, self, sc.duration,
@@ -397,7 +410,7 @@ class PlantProcess:
                 self.failures.append({
                     "t": engine.t, "reason": f"no packet received from {self._peer()} "
                     f"({self.ledger.reports_sent} reports sent, none answered): is the "
-                    "controller running, and does it use the same key?",
+                    f"controller running, and does it {self._key_question()}?",
                     "fallback": "the initial input was applied throughout"})
             self.log.write("end", t=engine.t, ledger=self.ledger.as_dict(),
                            dropped=self.endpoint.dropped, completed=completed,

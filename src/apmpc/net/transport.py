@@ -1,13 +1,15 @@
 """UDP endpoints with asyncio: authenticated, size-limited datagrams carrying the wire
 encoding of :class:`StateReport` and :class:`ControlPacket`.
 
-Whatever cannot be accepted -- oversized, malformed, unauthenticated, replayed, out of the time
-window (:mod:`apmpc.net.secure`), or authenticated but not a valid message ("undecodable"),
-not the kind this side expects or answering nothing it sent ("unexpected"), inconsistent with
-this side's plant ("invalid", :func:`apmpc.loop.protocol.packet_problem`), from a peer session
-that has been replaced ("stale-session"), from a peer session the controller ended after a
-failure of its strategy ("ended-session") -- is dropped, counted by reason and reported to
-``on_drop``; it never reaches the loop.  An exception of the receiving side's handler is
+Whatever cannot be accepted -- oversized, malformed, of a plant id without a key here
+("unknown-plant"), unauthenticated, replayed, out of the time window (:mod:`apmpc.net.secure`),
+or authenticated but not a valid message ("undecodable"), not the kind this side expects or
+answering nothing it sent ("unexpected"), inconsistent with this side's plant ("invalid",
+:func:`apmpc.loop.protocol.packet_problem`), from a peer session that has been replaced
+("stale-session"), from a peer session the controller ended after a failure of its strategy
+("ended-session"), from a new plant session when the controller serves as many as it may
+("session-limit") -- is dropped, counted by reason and reported to ``on_drop``; it never
+reaches the loop.  An exception of the receiving side's handler is
 counted as "handler-error" and never escapes into the event loop.  The UDP source address is
 not authenticated: answers go to the address an authenticated report came from.
 """
@@ -20,12 +22,21 @@ from typing import Any
 
 from ..loop.protocol import ControlPacket, StateReport
 from ..loop.wire import DecodeError, decode, encode
-from .secure import MAX_DATAGRAM, REASONS, Envelope, Opener, Rejected, Sealer
+from .secure import (
+    MAX_DATAGRAM,
+    REASONS,
+    UNKNOWN_PLANT,
+    Envelope,
+    KeyRing,
+    Opener,
+    Rejected,
+    Sealer,
+)
 
 Message = StateReport | ControlPacket
 Address = tuple[str, int]
-DROP_REASONS = (*REASONS, "undecodable", "unexpected", "invalid", "stale-session",
-                "ended-session", "handler-error")
+DROP_REASONS = (*REASONS, UNKNOWN_PLANT, "undecodable", "unexpected", "invalid",
+                "stale-session", "ended-session", "session-limit", "handler-error")
 
 
 class Endpoint(asyncio.DatagramProtocol):
@@ -33,26 +44,42 @@ class Endpoint(asyncio.DatagramProtocol):
 
     Parameters
     ----------
-    key : bytes
-        The shared key.
+    key : bytes or KeyRing
+        The shared key; with ``plant_id``, the plant's own key; or the keys of a controller
+        that serves plants with their own keys (:class:`apmpc.net.secure.KeyRing`).
     on_message : callable
         ``on_message(msg, peer, size, envelope)`` for every accepted message (``size``: its
         wire bytes, without the envelope; ``envelope``: its authenticated session, seq and
         send time).
     on_drop : callable, optional
-        ``on_drop(reason, peer, size)`` for every dropped datagram.
+        ``on_drop(reason, peer, size)`` for every dropped datagram (and ``envelope`` as a
+        fourth argument for a message dropped by :meth:`count_drop` with its envelope).
     max_size : int
         Size limit of a datagram, both ways.
     window : float
         Accepted clock difference of a datagram's send time, seconds.
+    plant_id : int, optional
+        This side is the plant with this id: it seals as that plant (envelope version 2) and
+        accepts only datagrams sealed for that plant under ``key``.
+    replay_sessions : int
+        Peer sessions whose replay state is remembered.
     """
 
-    def __init__(self, key: bytes,
+    def __init__(self, key: bytes | KeyRing,
                  on_message: Callable[[Message, Address, int, Envelope], None], *,
-                 on_drop: Callable[[str, Address, int], None] | None = None,
-                 max_size: int = MAX_DATAGRAM, window: float = 30.0):
-        self.sealer = Sealer(key)
-        self.opener = Opener(key, window=window, max_size=max_size)
+                 on_drop: Callable[..., None] | None = None,
+                 max_size: int = MAX_DATAGRAM, window: float = 30.0,
+                 plant_id: int | None = None, replay_sessions: int = 64):
+        if isinstance(key, KeyRing):
+            ring = key
+        else:
+            ring = KeyRing(shared=key) if plant_id is None else KeyRing(plants={plant_id: key})
+        self.keys = ring
+        self.plant_id = plant_id
+        self.sealer = Sealer(ring.key_of(plant_id), plant_id=plant_id)
+        self.opener = Opener(ring, window=window, max_size=max_size,
+                             max_sessions=replay_sessions)
+        self.last_rejected: Rejected | None = None
         self.max_size = max_size
         self.on_message = on_message
         self.on_drop = on_drop
@@ -69,6 +96,7 @@ class Endpoint(asyncio.DatagramProtocol):
         try:
             payload, env = self.opener.open(data)
         except Rejected as exc:
+            self.last_rejected = exc          # (the plant id it claims, for a notice)
             self._dropped(exc.reason, peer, len(data))
             return
         try:
@@ -85,24 +113,41 @@ class Endpoint(asyncio.DatagramProtocol):
         self.send_errors += 1
 
     # ---- use -------------------------------------------------------------------------------
-    def count_drop(self, reason: str, peer: Address, size: int) -> None:
-        """Drop an accepted message the receiver does not want (``"unexpected"``)."""
-        self._dropped(reason, peer, size)
+    def count_drop(self, reason: str, peer: Address, size: int,
+                   envelope: Envelope | None = None) -> None:
+        """Drop an accepted message the receiver does not want (``"unexpected"``); with its
+        ``envelope``, ``on_drop`` receives it too (``on_drop(reason, peer, size, envelope)``:
+        the drop is attributed to that peer session)."""
+        self._dropped(reason, peer, size, envelope)
 
-    def _dropped(self, reason: str, peer: Address, size: int) -> None:
-        self.dropped[reason] += 1
+    def _dropped(self, reason: str, peer: Address, size: int,
+                 envelope: Envelope | None = None) -> None:
+        self.dropped[reason] = self.dropped.get(reason, 0) + 1
         if self.on_drop is not None:
-            self.on_drop(reason, peer, size)
+            if envelope is None:
+                self.on_drop(reason, peer, size)
+            else:
+                self.on_drop(reason, peer, size, envelope)  # type: ignore[call-arg]
 
-    def seal(self, msg: Message) -> tuple[bytes, int]:
+    def seal(self, msg: Message, *, to: Envelope | None = None) -> tuple[bytes, int]:
         """The authenticated datagram of a message and its wire size (what the ledger counts,
         without the envelope).  A message too large for ``max_size`` raises ValueError.
+
+        ``to``: the envelope of the datagram being answered -- sealed for its plant id under
+        that plant's key (version 1 under the shared key when it has none); default this
+        side's own identity.
 
         Sealing first lets a process log a message before it leaves (write-ahead): a process
         killed in between then shows a message sent and lost, never one received that its
         sender's log does not know."""
         payload = encode(msg)
-        datagram = self.sealer.seal(payload)
+        if to is None:
+            datagram = self.sealer.seal(payload)
+        else:
+            key = self.keys.key_of(to.plant_id)
+            if key is None:
+                raise ValueError(f"no key to answer plant id {to.plant_id}")
+            datagram = self.sealer.seal_with(key, to.plant_id, payload)
         if len(datagram) > self.max_size:
             raise ValueError(f"a {type(msg).__name__} of {len(datagram)} bytes exceeds the "
                              f"datagram limit of {self.max_size} bytes")
@@ -130,14 +175,17 @@ class Endpoint(asyncio.DatagramProtocol):
             self.transport.close()
 
 
-async def open_endpoint(key: bytes, local: Address, *,
+async def open_endpoint(key: bytes | KeyRing, local: Address, *,
                         on_message: Callable[[Message, Address, int, Envelope], None],
-                        on_drop: Callable[[str, Address, int], None] | None = None,
-                        max_size: int = MAX_DATAGRAM) -> Endpoint:
-    """Bind a UDP socket at ``local`` and return its :class:`Endpoint`."""
+                        on_drop: Callable[..., None] | None = None,
+                        max_size: int = MAX_DATAGRAM, plant_id: int | None = None,
+                        replay_sessions: int = 64) -> Endpoint:
+    """Bind a UDP socket at ``local`` and return its :class:`Endpoint` (the parameters are
+    :class:`Endpoint`'s)."""
     loop = asyncio.get_running_loop()
     _, proto = await loop.create_datagram_endpoint(
-        lambda: Endpoint(key, on_message, on_drop=on_drop, max_size=max_size),
+        lambda: Endpoint(key, on_message, on_drop=on_drop, max_size=max_size,
+                         plant_id=plant_id, replay_sessions=replay_sessions),
         local_addr=local)
     return proto
 

@@ -46,6 +46,7 @@ from ..errors import (
     stop_requested,
 )
 from ..loop.channel import Channel
+from ..loop.controller_node import InitialDecisionFailed, InitialInfeasible
 from ..loop.result import Result
 from ..loop.simulation import simulate
 from ..models import (
@@ -79,8 +80,9 @@ CONSTRAINT_KEYS = ("u_min", "u_max", "x_min", "x_max", "du_max", "X", "U", "soft
 COST_KEYS = ("Q", "R")
 TERMINAL_KEYS = ("P", "K", "epsilon", "epsilon_f", "verify")
 DISTURBANCE_KEYS = ("kind", "bound", "norm", "seed", "step", "direction", "frequency", "phase")
-CHANNEL_KEYS = ("delay", "loss", "seed", "timeout", "uplink", "downlink")
-LINK_KEYS = ("delay", "loss", "seed")
+LINK_KEYS = ("delay", "loss", "seed", "loss_model", "p_gb", "p_bg", "loss_good", "loss_bad",
+             "trace", "reorder", "compute_delay", "compute_scale")
+CHANNEL_KEYS = (*LINK_KEYS, "timeout", "uplink", "downlink")
 SIMULATION_KEYS = ("x0", "duration", "convergence_radius", "output_step", "reltol",
                    "allow_large")
 #: Size budget of a scenario (docs/design.md, "Scenario validation"): runs predicted to need
@@ -564,19 +566,69 @@ def build_disturbance(table: dict[str, Any], model: LinearModel | NonlinearModel
                                phase=finite_number(table.get("phase", 0.0), "phase"), step=step)
 
 
-def build_channels(table: dict[str, Any]) -> tuple[Channel, Channel, float | None]:
-    """(uplink, downlink, timeout) of a ``[channel]`` table."""
+def build_channels(table: dict[str, Any], base: Path | None = None
+                   ) -> tuple[Channel, Channel, float | None]:
+    """(uplink, downlink, timeout) of a ``[channel]`` table.
+
+    The keys of ``[channel]`` set both directions, except ``compute_delay`` and
+    ``compute_scale``, which set the downlink only; ``[channel.uplink]`` and
+    ``[channel.downlink]`` override them key by key (``compute_delay`` and ``compute_scale`` in
+    ``[channel.uplink]`` are bad input).  Without a ``seed`` of its own, the uplink's stream is
+    ``[channel] seed`` and the downlink's ``seed + 1``.
+
+    Parameters
+    ----------
+    table : dict
+        The ``[channel]`` table (with its ``uplink`` and ``downlink`` sub-tables).
+    base : Path, optional
+        The directory a relative ``trace`` path starts from (the scenario file's; None: the
+        current directory).
+    """
     _check_keys(table, CHANNEL_KEYS, "[channel]")
+    downlink_only = ("compute_delay", "compute_scale")     # the controller's computation
     base_seed = seed(table.get("seed", 0), "seed")
-    common = {k: table[k] for k in ("delay", "loss") if k in table}
     links = []
     for i, direction in enumerate(("uplink", "downlink")):
-        sub = _check_keys(table.get(direction), LINK_KEYS, f"[channel.{direction}]")
-        spec = {**common, **{k: sub[k] for k in ("delay", "loss") if k in sub}}
-        with section(f"channel.{direction}" if sub else "channel"):
+        where = f"[channel.{direction}]"
+        sub = _check_keys(table.get(direction), LINK_KEYS, where)
+        common = {k: table[k] for k in LINK_KEYS
+                  if k in table and k != "seed"
+                  and (direction == "downlink" or k not in downlink_only)}
+        if direction == "uplink":
+            for key in downlink_only:
+                if key in sub:
+                    raise InputError("belongs to the downlink (the time between a report's "
+                                     "arrival at the controller and its packet's departure); "
+                                     "give it in [channel] or [channel.downlink]",
+                                     key=f"{where} {key}")
+        spec = {**common, **{k: v for k, v in sub.items() if k != "seed"}}
+
+        def origin(key: str | None, sub: dict[str, Any] = sub, where: str = where) -> str:
+            """Where the key at fault was given; a missing one (a required parameter of the
+            loss model) belongs with loss_model."""
+            if key is None:
+                return where if sub else "[channel]"
+            for given in (key, "loss_model"):
+                if given in sub:
+                    return f"{where} {key}"
+                if given in table:
+                    return f"[channel] {key}"
+            return f"{where} {key}" if sub else f"[channel] {key}"
+
+        try:
             link_seed = (seed(sub["seed"], "seed") if "seed" in sub
                          else (base_seed + i) % 2**63)
-            links.append(Channel(spec.get("delay", 0.0), spec.get("loss", 0.0), link_seed))
+            if "trace" in spec:                 # a file name, relative to the scenario's
+                name = spec["trace"]
+                if not isinstance(name, str) or not name:
+                    raise InputError(f"expected the name of a CSV file, got {name!r}",
+                                     key="trace")
+                path = Path(name)
+                spec["trace"] = path if path.is_absolute() or base is None else base / path
+            links.append(Channel(spec.pop("delay", None), spec.pop("loss", None), link_seed,
+                                 **spec))
+        except InputError as exc:
+            raise _relocated(exc, origin(exc.key)) from None
     timeout = None
     if "timeout" in table:
         timeout = positive_scalar(table["timeout"], "timeout")
@@ -628,7 +680,6 @@ class Scenario:
     def run(self, progress: Callable[[float, float], None] | None = None) -> Result:
         """Simulate the closed loop.  A first decision that fails (infeasible, or a solver
         failure such as DAQP's or IPOPT's at x0) is bad input: InputError before the run."""
-        from ..loop.controller_node import InitialDecisionFailed, InitialInfeasible
         strategy = self.strategy
 
         def checked_progress(t: float, total: float) -> None:
@@ -648,19 +699,22 @@ class Scenario:
                             scenario=self.name,
                             settings={"scenario_file": self.source, "scenario": self.data},
                             progress=checked_progress, strict_start=True)
-        except InitialInfeasible as exc:
-            key, advice = strategy.infeasible_start_hint()
-            raise InputError(f"the first decision is infeasible at x0 ({exc}); {advice}",
-                             key=scenario_key(key), source=self.source) from None
         except InitialDecisionFailed as exc:
-            cause = exc.cause
-            key, advice = strategy.infeasible_start_hint()
-            key = scenario_key(key)
-            if "solver_options" in self.data.get("controller", {}):
-                advice += "; or check [controller] solver_options"
-            raise InputError(f"the first decision failed at x0 ({type(cause).__name__}: "
-                             f"{_first_line(cause)}); {advice}", key=key,
-                             source=self.source) from None
+            raise self.initial_failure(exc) from None
+
+    def initial_failure(self, exc: InitialDecisionFailed) -> InputError:
+        """The bad-input error of a first decision that failed (``exc``: the loop's
+        :class:`~apmpc.loop.controller_node.InitialDecisionFailed`), naming the key to change."""
+        key, advice = self.strategy.infeasible_start_hint()
+        if isinstance(exc, InitialInfeasible):
+            return InputError(f"the first decision is infeasible at x0 ({exc}); {advice}",
+                              key=scenario_key(key), source=self.source)
+        cause = exc.cause
+        if "solver_options" in self.data.get("controller", {}):
+            advice += "; or check [controller] solver_options"
+        return InputError(f"the first decision failed at x0 ({type(cause).__name__}: "
+                          f"{_first_line(cause)}); {advice}", key=scenario_key(key),
+                          source=self.source)
 
 
 def example_scenarios() -> dict[str, Path]:
@@ -1004,7 +1058,7 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
             raise InputError(f"x0 = {x0.tolist()} violates the hard state constraints (by "
                              f"{viol:.3g}){hint}", key="x0")
     with section("channel"):
-        uplink, downlink, timeout = build_channels(data.get("channel", {}))
+        uplink, downlink, timeout = build_channels(data.get("channel", {}), base)
     terminal = _check_keys(data.get("terminal"), TERMINAL_KEYS, "[terminal]")
     disturbance_table = _check_keys(data.get("disturbance"), DISTURBANCE_KEYS, "[disturbance]")
     controller = data["controller"]

@@ -239,7 +239,7 @@ class Tracking(Strategy):
     def _decide(self, t: float, x: Array) -> ControlPacket:
         i = self.segment_index(t)
         seg = self._enter(i)
-        return self._to_plant(i, seg.strategy.decide(t, x - seg.x_s))
+        return self._to_plant(i, seg.strategy.decide_checked(t, x - seg.x_s))
 
     # ---- the Strategy contract ---------------------------------------------------------------
     def _current(self) -> Segment:
