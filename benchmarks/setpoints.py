@@ -5,8 +5,10 @@
    problem to the origin from the same error x0 - x_s, in the same process and alternating
    run by run.  Both solve the same QPs at the same error states (the decisions are paired and
    checked to be the same); the difference is what tracking adds per decision: the segment
-   lookup, e = x - x_s, and the packet's translation to plant coordinates.  Target: the median
-   with a setpoint is no slower than without (ratio <= 1, within the spread of the run).
+   lookup, e = x - x_s, and the packet's translation to plant coordinates.  Then the same
+   decisions paired: the two strategies answer each recorded state alternately.  Target: the
+   paired median with a setpoint is no slower than without (ratio <= 1); also reported:
+   whether the ratio lies within the spread (p90 / median), and the median overhead.
 2. **Soft rows.**  The cart of ``examples/cart-wall-soft.toml`` from a state where the hard
    problem is feasible, with the position limit hard and soft: the soft QP has N_i slacks more
    per pattern.  No target: the ratio is reported.
@@ -78,6 +80,43 @@ def compare(name: str, a: dict, b: dict, repeats: int, labels: tuple[str, str]) 
     return row
 
 
+def paired(repeats: int) -> dict:
+    """The setpoint case decision by decision: the tracked strategy and the regulating one
+    answer the same recorded states alternately (``decide(t, x)`` against ``decide(t, x -
+    x_s)``), so both see the same machine load; the ratio of medians and the median of the
+    per-decision ratios."""
+    import time
+    tracked_data, regulated_data = setpoint_cases()
+    a, b = scenario_from_dict(tracked_data), scenario_from_dict(regulated_data)
+    run = a.run()
+    x_s = a.strategy.segments[0].x_s
+    states = [(d["t"], np.array(d["x"])) for d in run.decisions]
+    ta, tb = [], []
+    for _ in range(repeats):
+        a.strategy.reset()
+        b.strategy.reset()
+        for t, x in states:
+            t0 = time.perf_counter()
+            a.strategy.decide(t, x)
+            t1 = time.perf_counter()
+            b.strategy.decide(t, x - x_s)
+            t2 = time.perf_counter()
+            ta.append(t1 - t0)
+            tb.append(t2 - t1)
+    sa, sb = summary(ta), summary(tb)
+    ratios = np.array(ta) / np.array(tb)
+    row = {"case": "setpoint, paired decisions (Algorithm 3.1, two-zone)", "with_setpoint": sa,
+           "without": sb, "ratio_median": sa["median"] / sb["median"],
+           "median_of_paired_ratios": float(np.median(ratios)),
+           "overhead_median_s": float(np.median(np.array(ta) - np.array(tb)))}
+    print(f"paired: with setpoint {ms(sa)}")
+    print(f"        without      {ms(sb)}")
+    print(f"        ratio of medians {row['ratio_median']:.3f}, median paired ratio "
+          f"{row['median_of_paired_ratios']:.3f}, overhead "
+          f"{1e6 * row['overhead_median_s']:.1f} us per decision")
+    return row
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="3 repeats instead of 15")
@@ -89,9 +128,13 @@ def main() -> None:
                     ("with_setpoint", "without")),
             compare("soft rows (Algorithm 3.1, cart-wall)", *soft_cases(), repeats,
                     ("soft", "hard"))]
-    spread = rows[0]["without"]["p90"] / rows[0]["without"]["median"]
+    pair = paired(2 * repeats)
+    rows.append(pair)
+    spread = pair["without"]["p90"] / pair["without"]["median"]
     out = {"machine": machine(), "repeats": repeats, "rows": rows,
-           "targets": {"setpoint_no_slower": rows[0]["ratio_median"] <= max(1.0, spread)}}
+           "targets": {"setpoint_no_slower": pair["ratio_median"] <= 1.0,
+                       "setpoint_within_the_spread": pair["ratio_median"] <= spread,
+                       "overhead_per_decision_s": pair["overhead_median_s"]}}
     print("targets:", out["targets"])
     write_results("setpoints", out)
 

@@ -54,6 +54,7 @@ from .strategies import (
     Strategy,
     Tracking,
 )
+from .study.store import load_sweep
 
 __all__ = [
     "AdaptiveSamples",
@@ -87,6 +88,7 @@ __all__ = [
     "continuous_terminal",
     "discrete_terminal",
     "load_scenario",
+    "load_sweep",
     "scenario_from_dict",
     "simulate",
     "spring_mass_damper",

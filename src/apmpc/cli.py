@@ -13,6 +13,7 @@ import numbers
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -320,7 +321,11 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
         plot: Annotated[Path | None, typer.Option("--plot", help="Write a PNG of states, "
                                                   "inputs and transmissions.")] = None,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table, no progress "
-                                            "bar.")] = False) -> None:
+                                            "bar.")] = False,
+        overrides: Annotated[list[str] | None, typer.Option(
+            "--set", help="KEY=VALUE: set a dotted scenario key before validation (repeat "
+            "it), e.g. --set controller.M=8 --set 'simulation.x0=[1,0]'; VALUE is a TOML "
+            "value, else a string.")] = None) -> None:
     """Run one closed-loop simulation and print its metrics."""
     from .scenario.loading import load_scenario
     with _Interrupts() as signals:
@@ -338,7 +343,7 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
                     if not quiet and err.is_terminal and time.perf_counter() - t_load > 1.0:
                         err.print(f"  {msg}", markup=False)
 
-                sc = load_scenario(scenario, progress=offline)
+                sc = load_scenario(scenario, progress=offline, overrides=overrides or None)
                 progress = _LazyProgress(f"{sc.name} ({sc.strategy.name})", enabled=not quiet)
                 try:
                     result = sc.run(progress=progress)
@@ -371,19 +376,25 @@ _OUTPUT_FAILED: list[str] = []
 
 
 def _write_result(result: Any, json_out: Path | None, plot: Path | None) -> None:
-    """--json and --plot of a run result.  The JSON is written first and a failing figure
-    does not lose it; a failing output is reported in one line and makes the command exit 1
-    (in :func:`_print_result`)."""
+    """--json and --plot of a run result (:func:`_write_outputs`)."""
+    from .plotting import plot_run
+    _write_outputs(json_out, lambda: result.to_dict(), plot, lambda path: plot_run(result, path))
+
+
+def _write_outputs(json_out: Path | None, doc: Callable[[], Any], plot: Path | None,
+                   draw: Callable[[str], None]) -> None:
+    """--json (the document ``doc()``) and --plot (``draw(path)``) of a command.  The JSON is
+    written first and a failing figure does not lose it; a failing output is reported in one
+    line and makes the command exit 1 (in :func:`_print_result`, or by the command)."""
     if json_out is not None:
         try:
-            _dump_json(json_out, result.to_dict())
+            _dump_json(json_out, doc())
         except (OSError, TypeError, ValueError) as exc:
             _output_failed("--json", f"cannot write {str(json_out)!r}: "
                            f"{getattr(exc, 'strerror', None) or exc}")
     if plot is not None:
-        from .plotting import plot_run
         try:
-            plot_run(result, str(plot))
+            draw(str(plot))
         except Exception as exc:       # matplotlib: unwritable path, an unplottable run, ...
             _output_failed("--plot", f"cannot write the figure {str(plot)!r}: "
                            f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
@@ -465,21 +476,12 @@ def network(file: Annotated[Path, typer.Argument(help="Network file (TOML), or e
         except InputError as exc:
             _fail_input(exc)
             return
-    doc = {"name": net.name, "network": net.source, **run.to_dict()}
-    if json_out is not None:
-        try:
-            _dump_json(json_out, doc)
-        except (OSError, TypeError, ValueError) as exc:
-            _output_failed("--json", f"cannot write {str(json_out)!r}: "
-                           f"{getattr(exc, 'strerror', None) or exc}")
-    if plot is not None:
-        from .plotting import plot_network
-        try:
-            plot_network(run, str(plot), title=f"{net.name}: {len(run.results)} loops, "
-                         f"{net.mac}, {net.capacity:g} B/s")
-        except Exception as exc:
-            _output_failed("--plot", f"cannot write the figure {str(plot)!r}: "
-                           f"{type(exc).__name__}: {exc}")
+    from .plotting import plot_network
+    _write_outputs(json_out, lambda: {"name": net.name, "network": net.source,
+                                      **run.to_dict()},
+                   plot, lambda path: plot_network(run, path, title=(
+                       f"{net.name}: {len(run.results)} loops, {net.mac}, "
+                       f"{net.capacity:g} B/s")))
     console = _tables(json_out)
     ch = run.channel
     if not quiet:
@@ -552,21 +554,10 @@ def capacity_command(
     doc = {"name": net.name, "network": net.source, "loops": [lo, hi],
            "channel": {"capacity": net.capacity, "mac": net.mac, "slot": net.slot},
            "strategies": answer}
-    if json_out is not None:
-        try:
-            _dump_json(json_out, doc)
-        except (OSError, TypeError, ValueError) as exc:
-            _output_failed("--json", f"cannot write {str(json_out)!r}: "
-                           f"{getattr(exc, 'strerror', None) or exc}")
-    if plot is not None:
-        from .plotting import plot_capacity
-        try:
-            plot_capacity({k: v["fits"] for k, v in answer.items()}, str(plot),
-                          title=f"{net.name}: loops that fit ({net.mac}, "
-                          f"{net.capacity:g} B/s)")
-        except Exception as exc:
-            _output_failed("--plot", f"cannot write the figure {str(plot)!r}: "
-                           f"{type(exc).__name__}: {exc}")
+    from .plotting import plot_capacity
+    _write_outputs(json_out, lambda: doc, plot, lambda path: plot_capacity(
+        {k: v["fits"] for k, v in answer.items()}, path,
+        title=f"{net.name}: loops that fit ({net.mac}, {net.capacity:g} B/s)"))
     if not quiet:
         table = Table(title=f"{net.name}: loops that fit ({net.mac}, {net.capacity:g} B/s, "
                       f"searched {lo}:{hi})", header_style="bold")
@@ -582,6 +573,126 @@ def capacity_command(
         _tables(json_out).print(table)
     if _OUTPUT_FAILED:
         raise typer.Exit(1)
+
+
+#: The rows of `apmpc compare`: (row label, metric; "a.b" for an entry of a table metric).
+COMPARE_ROWS = (("transmissions", "transmissions"), ("cost", "cost"),
+                ("convergence time", "convergence_time"),
+                ("terminal entry time", "terminal_entry_time"),
+                ("max constraint violation", "max_constraint_violation"),
+                ("mean interval", "mean_interval"),
+                ("decision time median", "decision_time.median"),
+                ("ocp solves", "ocp_solves"))
+
+
+def _metric_entry(metrics: dict[str, Any], key: str) -> tuple[Any, bool]:
+    """The metric ``key`` ("a.b": entry b of table a) and whether the run has it."""
+    val: Any = metrics
+    for part in key.split("."):
+        if not isinstance(val, dict) or part not in val:
+            return None, False
+        val = val[part]
+    return val, True
+
+
+def _run_labels(paths: list[Path], results: list[Any]) -> list[str]:
+    """"STEM (strategy)" of every run; the path instead of the stem where stems repeat, and
+    a number where a file is given twice."""
+    stems = [p.stem for p in paths]
+    names = [p.stem if stems.count(p.stem) == 1 else str(p) for p in paths]
+    labels: list[str] = []
+    for name, res in zip(names, results, strict=True):
+        label = f"{name} ({res.strategy})"
+        labels.append(label if label not in labels else f"{label} #{len(labels) + 1}")
+    return labels
+
+
+@app.command()
+def compare(runs: Annotated[list[Path], typer.Argument(
+                help="Run results (JSON files written by apmpc run --json).")],
+            plot: Annotated[Path | None, typer.Option(
+                "--plot", help="Write a PNG of the runs overlaid: states, inputs and each "
+                "run's transmissions.")] = None,
+            json_out: Annotated[Path | None, typer.Option(
+                "--json", help="Write the compared metrics as JSON (- for stdout).")] = None,
+            quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
+            ) -> None:
+    """Compare saved runs: their metrics side by side, one column per run (labelled by file
+    name and strategy); --plot overlays their trajectories and transmissions."""
+    from .loop.result import Result
+    try:
+        _check_writable(json_out, "--json")
+        _check_writable(plot, "--plot")
+        if json_out is not None and plot is not None and json_out.resolve() == plot.resolve():
+            raise InputError("--json and --plot name the same file", key="--plot")
+        results = [Result.from_json(p) for p in runs]
+        labels = _run_labels(runs, results)
+        if plot is not None:
+            n, m = results[0].x.shape[1], results[0].u.shape[1]
+            for p, res in zip(runs, results, strict=True):
+                if (res.x.shape[1], res.u.shape[1]) != (n, m):
+                    raise InputError(f"cannot overlay runs of different dimensions: {str(p)!r} "
+                                     f"has {res.x.shape[1]} states and {res.u.shape[1]} inputs, "
+                                     f"{str(runs[0])!r} has {n} and {m}", key="--plot")
+    except InputError as exc:
+        _fail_input(exc)
+        return
+    doc = {"runs": [{"file": str(p), "label": label, "scenario": res.scenario,
+                     "strategy": res.strategy, "completed": res.completed,
+                     "metrics": {key: _metric_entry(res.metrics, key)[0]
+                                 for _, key in COMPARE_ROWS}}
+                    for p, label, res in zip(runs, labels, results, strict=True)]}
+    from .plotting import plot_comparison
+    _write_outputs(json_out, lambda: doc, plot, lambda path: plot_comparison(
+        dict(zip(labels, results, strict=True)), path,
+        title=f"{len(results)} runs compared (the legend names them)"))
+    if not quiet:
+        table = Table(title=f"{len(results)} runs compared", header_style="bold")
+        table.add_column("metric")
+        for label, res in zip(labels, results, strict=True):
+            table.add_column(escape(label.replace(f" ({res.strategy})", "\n" + res.strategy, 1)
+                                    + ("" if res.completed else "\n(not completed)")),
+                             justify="right")
+        for name, key in COMPARE_ROWS:
+            cells = []
+            for res in results:
+                val, present = _metric_entry(res.metrics, key)
+                if not present:
+                    cells.append("-")
+                elif key == "decision_time.median":
+                    cells.append("none" if val is None else f"{1e3 * val:.3g} ms")
+                else:
+                    cells.append(_fmt(val, NOT_REACHED if key.endswith("_time") else "none"))
+            table.add_row(name, *map(escape, cells))
+        _tables(json_out).print(table)
+    if _OUTPUT_FAILED:
+        raise typer.Exit(1)
+
+
+@app.command("report")
+def report_command(
+        directory: Annotated[Path, typer.Argument(help="A sweep's directory (with its "
+                                                  "results.parquet).")],
+        html: Annotated[Path | None, typer.Option(
+            "--html", help="The HTML file to write (default DIR/report.html).")] = None
+        ) -> None:
+    """Write an HTML report of a sweep: one self-contained file (viewable offline) with
+    transmissions against cost and each strategy's Pareto front, the metrics against every
+    swept key, the intervals, the constraint violations and the failed cells."""
+    from .study.report import write_report
+    try:
+        _check_writable(html, "--html")
+        try:
+            written = write_report(directory, html or directory / "report.html")
+        except OSError as exc:
+            _output_failed("--html", f"cannot write {str(html or directory / 'report.html')!r}"
+                           f": {exc.strerror or exc}")
+            _OUTPUT_FAILED.clear()
+            raise typer.Exit(1) from None
+    except InputError as exc:
+        _fail_input(exc)
+        return
+    out.print(f"wrote {written}", markup=False, highlight=False, soft_wrap=True)
 
 
 @app.command("list")
@@ -1285,6 +1396,121 @@ def loadgen(
             + (f", {missing} plants never answered" if (missing := res["never_answered"])
                else ""), markup=False, soft_wrap=True)
     if res["never_answered"] or not res["answered"]:
+        raise typer.Exit(1)
+
+
+class _SweepStop(_Interrupts):
+    """SIGINT / SIGTERM during a sweep: the first asks it to stop (nothing more is submitted,
+    the running cells are cancelled, the finished ones are kept); a second stops at once."""
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        from .errors import request_stop
+        if self.signum is not None:
+            raise KeyboardInterrupt()
+        self.signum = signum
+        request_stop()
+
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+
+class _SweepProgress:
+    """Cells done / failed / remaining on stderr: a bar on a terminal, else a line at every
+    tenth of the sweep."""
+
+    def __init__(self, label: str, enabled: bool = True):
+        self.label, self.enabled = label, enabled
+        self.progress: Progress | None = None
+        self.task: Any = None
+        self.step = -1
+
+    def __call__(self, ok: int, failed: int, total: int) -> None:
+        if not self.enabled:
+            return
+        fields = {"ok": ok, "failed": failed, "remaining": total - ok - failed}
+        if err.is_terminal:
+            if self.progress is None:
+                from rich.progress import TimeRemainingColumn
+                self.progress = Progress(
+                    TextColumn("{task.description}"), BarColumn(),
+                    TextColumn("{task.fields[ok]} done, {task.fields[failed]} failed, "
+                               "{task.fields[remaining]} remaining"),
+                    TimeElapsedColumn(), TimeRemainingColumn(), console=err, transient=True)
+                self.progress.start()
+                self.task = self.progress.add_task(escape(self.label), total=total, **fields)
+            self.progress.update(self.task, completed=ok + failed, **fields)
+        elif (step := 10 * (ok + failed) // max(total, 1)) != self.step:
+            self.step = step
+            err.print(f"  {self.label}: {ok} done, {failed} failed, {fields['remaining']} "
+                      "remaining", markup=False, highlight=False, soft_wrap=True)
+
+    def close(self) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+            self.progress = None
+
+
+@app.command("sweep")
+def sweep_command(
+        file: Annotated[Path, typer.Argument(help="Sweep file (TOML).")],
+        out_dir: Annotated[Path, typer.Option(
+            "--out", help="Results directory: results.parquet (one row per cell), parts/, "
+            "sweep.toml, cells.json, and runs/ with --keep-runs.")],
+        workers: Annotated[int | None, typer.Option(
+            "--workers", help="Processes of the local Dask cluster (default: the number of "
+            "cores).")] = None,
+        scheduler: Annotated[str | None, typer.Option(
+            "--scheduler", help="tcp://HOST:PORT of an existing Dask cluster (used as it "
+            "is).")] = None,
+        resume: Annotated[bool, typer.Option(
+            "--resume", help="Complete the sweep in --out: run only its cells without a "
+            "row.")] = False,
+        keep_runs: Annotated[bool, typer.Option(
+            "--keep-runs", help="Also write each cell's run result to --out/runs/CELL.json.")]
+        = False,
+        serial: Annotated[bool, typer.Option(
+            "--serial", help="Run the cells one after the other in this process, without "
+            "Dask.")] = False,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress, no "
+                                            "summary.")] = False) -> None:
+    """Run a parameter sweep (a grid and random samples of dotted scenario keys), one run per
+    cell on Dask, into --out/results.parquet (read it with apmpc.load_sweep).  Exit 1 when a
+    cell failed (its reason is in the table)."""
+    from .study import read_sweep, run_sweep
+    bar = _SweepProgress(str(file), enabled=not quiet)
+    with _SweepStop() as signals:
+        try:
+            try:
+                sweep = read_sweep(file)
+                bar.label = sweep.name
+                outcome = run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler,
+                                    serial=serial, resume=resume, keep_runs=keep_runs,
+                                    progress=bar, stop=signals)
+            finally:
+                bar.close()
+        except InputError as exc:
+            _fail_input(exc)
+            return
+        except KeyboardInterrupt:
+            _exit_interrupted(f"the sweep stopped at once; the finished cells are kept in "
+                              f"{out_dir}", signals)
+            return
+    if outcome.interrupted:
+        _exit_interrupted(f"{outcome.ok + outcome.failed} of {outcome.total} cells finished, "
+                          f"kept in {out_dir}; 'apmpc sweep {file} --out {out_dir} --resume' "
+                          "runs the rest", signals)
+    if not quiet:
+        out.print(f"{sweep.name}: {outcome.total} cells, {outcome.ok} ok, {outcome.failed} "
+                  f"failed ({outcome.ran} run now, {outcome.elapsed_s:.1f} s); "
+                  f"{out_dir / 'results.parquet'}", markup=False, highlight=False,
+                  soft_wrap=True)
+    for cell, reason in outcome.failures[:5]:
+        err.print(f"failed: cell {cell}: {reason}", markup=False, highlight=False,
+                  soft_wrap=True)
+    if len(outcome.failures) > 5:
+        err.print(f"failed: ... {len(outcome.failures) - 5} more cells (the error column)",
+                  markup=False, highlight=False)
+    if outcome.failed:
         raise typer.Exit(1)
 
 

@@ -919,15 +919,18 @@ class ControlPacket:
         """The self-triggered interval t_{k+1} - t_k, or None for an event rule."""
         return self.next_report.interval(self.t)
 
-    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> ControlPacket:
+    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike, *,
+                 fallback: Fallback | None = None) -> ControlPacket:
         """This packet, decided in error coordinates e = x - x_s, v = u - u_s, in plant
         coordinates: schedule, next-report rule and fallback translated (``self`` when
-        x_s = u_s = 0; times, mode and certificate unchanged)."""
+        x_s = u_s = 0; times, mode and certificate unchanged).  ``fallback``: the fallback
+        already translated, when the caller keeps it (it is the same for many packets)."""
         if _is_zero(x_s, u_s):
             return self
         return evolve(self, schedule=self.schedule.to_plant(x_s, u_s),
                       next_report=self.next_report.to_plant(x_s, u_s),
-                      fallback=self.fallback.to_plant(x_s, u_s))
+                      fallback=(self.fallback.to_plant(x_s, u_s) if fallback is None
+                                else fallback))
 
 
 def hold_packet(t: float, u: ArrayLike, interval: float, *, fallback: Fallback | None = None,

@@ -3,12 +3,20 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from dataclasses import dataclass, field
+import copy
+import json
+import math
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from .._json import dumps, sanitize, write_text_atomic
 from .._validation import Array
+from ..errors import InputError
 from .ledger import Ledger
 from .metrics import SoftRows, Target, compute_metrics
 
@@ -88,6 +96,77 @@ class Result:
             write_text_atomic(path, text)
         return text
 
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], *, source: str | None = None) -> Result:
+        """The run result that :meth:`to_dict` gave ``data`` (or its JSON, parsed): the inverse
+        of :meth:`to_dict`.
+
+        The trajectory (``t``, ``x``, ``u`` and, with soft rows, ``violation``) becomes numpy
+        float arrays: ``x`` of shape (samples, n) and ``u`` of shape (samples, m), also with 0
+        samples (n and m are then taken from ``settings.state_names`` / ``input_names``, else
+        ``settings.x0``, the decisions' ``x`` and ``terminal.K``).  The ``ledger`` becomes a
+        :class:`~apmpc.loop.ledger.Ledger`.  Everything else is kept as it is: a ``null``
+        (None) metric stays None ("not reached / not finite", as :meth:`to_json` wrote it);
+        ``null`` in the trajectory reads as NaN (JSON has no inf or NaN: which non-finite
+        value it was is not recorded), and is written as ``null`` again.  So
+        ``Result.from_dict(json.loads(r.to_json())).to_json() == r.to_json()``, and
+        ``.to_dict() == r.to_dict()`` for every run whose trajectory is finite.  The result
+        shares no list or table with ``data`` (it is copied).
+
+        ``terminal``, ``constants``, ``settings``, ``failures``, ``warnings``, ``completed``
+        and ``interrupted`` may be absent (files of older versions): they take their default
+        values, as do ledger counts.  Other top-level keys are ignored.
+
+        Raises
+        ------
+        InputError
+            ``data`` is not a run result: the message names ``source`` (a file name) and the
+            missing or malformed key (e.g. ``trajectory.x``).
+        """
+        if not isinstance(data, Mapping):
+            return _result_from_dict(data, "<run result>" if source is None else source)
+        # a copy: the tables of a to_dict() are those of the result it came from
+        return _result_from_dict(copy.deepcopy(dict(data)),
+                                 "<run result>" if source is None else source)
+
+    @classmethod
+    def from_json(cls, path_or_text: str | os.PathLike[str]) -> Result:
+        """A run result saved by :meth:`to_json` (or ``apmpc run --json``): from a file, or
+        from JSON text (a ``str`` that starts with ``{`` or ``[``; a path otherwise).  See
+        :meth:`from_dict` for what comes back and how non-finite numbers (written as ``null``)
+        read.
+
+        Raises
+        ------
+        InputError
+            The file cannot be read, is not JSON, or is not a run result (one line naming the
+            file and the key at fault).
+        """
+        if isinstance(path_or_text, str) and path_or_text.lstrip().startswith(("{", "[")):
+            source, text = "<json text>", path_or_text
+        else:
+            source = os.fspath(path_or_text)
+            try:
+                text = Path(source).read_text(encoding="utf-8")
+            except FileNotFoundError:
+                raise InputError("no such file", source=source) from None
+            except IsADirectoryError:
+                raise InputError("is a directory; expected a run result (JSON file)",
+                                 source=source) from None
+            except UnicodeDecodeError as exc:
+                raise InputError(f"not JSON: not UTF-8 text (byte {exc.start})",
+                                 source=source) from None
+            except OSError as exc:
+                raise InputError(f"cannot read: {exc.strerror or exc}", source=source) from None
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise InputError(f"not JSON: {exc.msg} (line {exc.lineno}, column {exc.colno})",
+                             source=source) from None
+        except RecursionError:
+            raise InputError("not JSON: nested too deeply", source=source) from None
+        return _result_from_dict(data, source)
+
 
 def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, cost: float,
                  report_times: list[float], duration: float, radius: float,
@@ -119,3 +198,159 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
         constants=sanitize(constants), settings=sanitize(settings), completed=completed,
         warnings=list(warnings or []), interrupted=interrupted,
         violation=None if soft is None else soft.violation(x))
+
+
+#: The keys of a run result that :meth:`Result.from_dict` requires; the others default.
+_REQUIRED = ("scenario", "strategy", "metrics", "decisions", "trajectory", "report_times",
+             "ledger")
+_NOT_A_RESULT = "(not a run result: apmpc run --json writes one)"
+
+
+def _result_from_dict(data: Any, source: str) -> Result:
+    def bad(key: str | None, message: str) -> InputError:
+        return InputError(message, key=key, source=source)
+
+    if not isinstance(data, Mapping):
+        raise bad(None, f"expected a JSON object (a run result), got {_kind(data)}")
+    for key in _REQUIRED:
+        if key not in data:
+            raise bad(key, f"missing {_NOT_A_RESULT}")
+
+    def typed(key: str, kinds: type | tuple[type, ...], what: str, default: Any = None,
+              required: bool = False) -> Any:
+        if key not in data and not required:
+            return default
+        value = data[key]
+        if not isinstance(value, kinds):
+            raise bad(key, f"expected {what}, got {_kind(value)}")
+        return value
+
+    scenario = typed("scenario", str, "a string", required=True)
+    strategy = typed("strategy", str, "a string", required=True)
+    metrics = typed("metrics", dict, "a table of metrics", required=True)
+    decisions = typed("decisions", list, "a list of decisions", required=True)
+    if not all(isinstance(d, dict) for d in decisions):
+        raise bad("decisions", "expected a list of tables (one per decision)")
+    report_times = _floats(typed("report_times", list, "a list of times", required=True),
+                           "report_times", bad)
+    terminal = typed("terminal", (dict, type(None)), "a table or null")
+    constants = typed("constants", dict, "a table", {})
+    settings = typed("settings", dict, "a table", {})
+    failures = typed("failures", list, "a list of failures", [])
+    if not all(isinstance(f, dict) for f in failures):
+        raise bad("failures", "expected a list of tables (t, reason, fallback)")
+    warnings = typed("warnings", list, "a list of strings", [])
+    if not all(isinstance(w, str) for w in warnings):
+        raise bad("warnings", "expected a list of strings")
+    completed = typed("completed", bool, "true or false", True)
+    interrupted = typed("interrupted", bool, "true or false", False)
+    ledger = _ledger(typed("ledger", dict, "a table of counts", required=True), bad)
+
+    traj = typed("trajectory", dict, "a table with t, x and u", required=True)
+    for key in ("t", "x", "u"):
+        if key not in traj:
+            raise bad(f"trajectory.{key}", f"missing {_NOT_A_RESULT}")
+    t = np.asarray(_floats(traj["t"], "trajectory.t", bad, none=math.nan), float)
+    n, m = _dimensions(settings, decisions, terminal)
+    x = _rows(traj["x"], "trajectory.x", n, bad)
+    u = _rows(traj["u"], "trajectory.u", m, bad)
+    violation = None
+    if traj.get("violation") is not None:
+        violation = np.asarray(_floats(traj["violation"], "trajectory.violation", bad,
+                                       none=math.nan), float)
+    for key, arr in (("x", x), ("u", u), ("violation", violation)):
+        if arr is not None and arr.shape[0] != t.size:
+            raise bad(f"trajectory.{key}", f"has {arr.shape[0]} samples but trajectory.t has "
+                      f"{t.size}")
+    return Result(scenario=scenario, strategy=strategy, metrics=metrics, decisions=decisions,
+                  t=t, x=x, u=u, report_times=report_times, ledger=ledger, failures=failures,
+                  terminal=terminal, constants=constants, settings=settings,
+                  completed=completed, warnings=warnings, interrupted=interrupted,
+                  violation=violation)
+
+
+def _kind(value: Any) -> str:
+    """What a JSON value is, in words (for messages)."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return f"{str(value).lower()}"
+    if isinstance(value, int | float):
+        return f"the number {value!r}"
+    if isinstance(value, str):
+        return f"the string {value[:40]!r}"
+    if isinstance(value, list):
+        return f"a list of {len(value)}"
+    if isinstance(value, dict):
+        return "a table"
+    return type(value).__name__
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _floats(value: Any, key: str, bad: Callable[[str, str], InputError],
+            none: float | None = None) -> list[Any]:
+    """A list of numbers (JSON ``null``: ``none``; kept as None when ``none`` is None)."""
+    if not isinstance(value, list):
+        raise bad(key, f"expected a list of numbers, got {_kind(value)}")
+    out: list[Any] = []
+    for j, v in enumerate(value):
+        if v is None:
+            out.append(none)
+        elif _is_number(v):
+            out.append(v)
+        else:
+            raise bad(key, f"entry {j}: expected a number, got {_kind(v)}")
+    return out
+
+
+def _rows(value: Any, key: str, width: int | None, bad: Callable[[str, str], InputError]
+          ) -> Array:
+    """A list of rows of numbers as a (rows, width) float array (``null``: NaN)."""
+    if not isinstance(value, list):
+        raise bad(key, f"expected a list of rows of numbers, got {_kind(value)}")
+    rows = []
+    for j, row in enumerate(value):
+        if not isinstance(row, list):
+            raise bad(key, f"row {j}: expected a list of numbers, got {_kind(row)}")
+        rows.append(_floats(row, f"{key}[{j}]", bad, none=math.nan))
+    if not rows:
+        return np.zeros((0, width or 0))
+    lengths = {len(r) for r in rows}
+    if len(lengths) > 1:
+        raise bad(key, f"rows of different lengths ({', '.join(map(str, sorted(lengths)))})")
+    return np.array(rows, float).reshape(len(rows), lengths.pop())
+
+
+def _dimensions(settings: dict[str, Any], decisions: list[dict[str, Any]],
+                terminal: dict[str, Any] | None) -> tuple[int | None, int | None]:
+    """n and m of a run as its result records them elsewhere than in the trajectory (for a
+    trajectory of 0 samples)."""
+    n = m = None
+    if isinstance(settings.get("state_names"), list):
+        n = len(settings["state_names"])
+    elif isinstance(settings.get("x0"), list):
+        n = len(settings["x0"])
+    elif decisions and isinstance(decisions[0].get("x"), list):
+        n = len(decisions[0]["x"])
+    if isinstance(settings.get("input_names"), list):
+        m = len(settings["input_names"])
+    elif terminal is not None and isinstance(terminal.get("K"), list):
+        m = len(terminal["K"])
+    return n, m
+
+
+def _ledger(value: dict[str, Any], bad: Callable[[str, str], InputError]) -> Ledger:
+    """The ledger's counts (a count that is absent is 0: files of older versions; a count
+    :class:`Ledger` does not know is refused)."""
+    known = [f.name for f in fields(Ledger)]
+    counts = {}
+    for key, v in value.items():
+        if key not in known:
+            raise bad(f"ledger.{key}", f"unknown count; expected some of {', '.join(known)}")
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise bad(f"ledger.{key}", f"expected a whole number, got {_kind(v)}")
+        counts[key] = v
+    return Ledger(**counts)

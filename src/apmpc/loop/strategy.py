@@ -110,6 +110,8 @@ class Strategy(ABC):
         self.solves = SolveLog()
         self._last_u: Array | None = None
         self._warnings: dict[str, str] = {}
+        # the default fallback, built once per (terminal, base_interval)
+        self._fallback: tuple[TerminalIngredients | None, float, Fallback] | None = None
 
     @property
     def last_input(self) -> Array | None:
@@ -197,10 +199,14 @@ class Strategy(ABC):
     def fallback(self) -> Fallback:
         """What the plant applies when a schedule runs out: the local controller of the terminal
         ingredients, sampled every ``base_interval``, when there is one; else hold the input."""
-        K = self.terminal.K if self.terminal is not None else None
-        if K is not None:
-            return LocalFeedback(K, period=self.base_interval)
-        return HoldLast()
+        cached = self._fallback
+        if cached is None or cached[0] is not self.terminal \
+                or cached[1] != self.base_interval:       # one (immutable) object while they hold
+            K = self.terminal.K if self.terminal is not None else None
+            fallback = (LocalFeedback(K, period=self.base_interval) if K is not None
+                        else HoldLast())
+            cached = self._fallback = (self.terminal, self.base_interval, fallback)
+        return cached[2]
 
     def failure_packet(self, t: float, x: Array) -> ControlPacket:
         """The packet sent when :meth:`decide` failed: the fallback for one base interval, then

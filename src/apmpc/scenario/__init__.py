@@ -16,12 +16,14 @@ from .loading import (
     scenario_from_dict,
     thesis_scenarios,
 )
+from .overrides import apply_overrides
 from .registry import StrategyInfo, available, lookup, register
 
 __all__ = [
     "BuildContext",
     "Scenario",
     "StrategyInfo",
+    "apply_overrides",
     "available",
     "contractive_set_of",
     "example_scenarios",

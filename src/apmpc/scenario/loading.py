@@ -728,15 +728,25 @@ def thesis_scenarios() -> list[str]:
     return [f"{THESIS_PREFIX}{name}" for name in EXAMPLES]
 
 
-def load_scenario(path: str | Path, *, progress: Callable[[str], None] | None = None
+def load_scenario(path: str | Path, *, progress: Callable[[str], None] | None = None,
+                  overrides: dict[str, Any] | list[str] | tuple[str, ...] | None = None
                   ) -> Scenario:
     """Read and validate a scenario file (``progress`` receives one-line reports of long
     off-line computations, such as the iterations of a contractive set).
 
     ``path`` is a TOML file, ``example:NAME`` (a scenario shipped with the package, see
     :func:`example_scenarios`) or ``thesis:NAME`` (a thesis example, see
-    :func:`thesis_scenarios`)."""
+    :func:`thesis_scenarios`).  ``overrides`` sets dotted keys of the file's table before it
+    is validated: ``{"controller.strategy": "periodic", "simulation.x0": [1, 0]}`` or
+    ``["controller.M=8"]`` (:func:`apmpc.scenario.overrides.apply_overrides`, as ``apmpc run
+    --set``)."""
     data, source, base = _read(path)
+    if overrides:
+        from .overrides import apply_overrides
+        try:
+            data = apply_overrides(data, overrides)
+        except InputError as exc:
+            raise exc.located(source=source) from None
     return scenario_from_dict(data, source=source, base=base, progress=progress)
 
 

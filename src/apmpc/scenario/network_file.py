@@ -65,6 +65,7 @@ from .loading import (
     scenario_from_dict,
     section,
 )
+from .overrides import controller_for
 
 NETWORK_KEYS = ("name", "description", "duration", "channel", "loop", "strategies")
 MEDIUM_KEYS = ("capacity", "mac", "slot", "window", "tau_d")
@@ -121,16 +122,8 @@ class Network:
     def _copy_data(self, entry: LoopEntry, strategy: str | None, tau_d: float) -> dict[str, Any]:
         data = copy.deepcopy(entry.data)
         data.pop("channel", None)              # the shared medium replaces the loop's channel
-        ctl = dict(data.get("controller") or {})
-        name = strategy or entry.strategy
-        if name is not None and name != ctl.get("strategy"):
-            info = registry.lookup(name)
-            ctl = {k: v for k, v in ctl.items() if k in info.keys}
-            ctl["strategy"] = name
-        chosen = registry.lookup(ctl["strategy"]).name
-        for key, table in self.strategy_keys.items():
-            if registry.lookup(key).name == chosen:
-                ctl.update(table)
+        ctl = controller_for(data.get("controller"), strategy or entry.strategy,
+                             self.strategy_keys)
         ctl.update(entry.controller)
         if tau_d > 0 and "tau_d" in registry.lookup(ctl["strategy"]).keys:
             ctl.setdefault("tau_d", tau_d)

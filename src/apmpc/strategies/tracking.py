@@ -158,6 +158,8 @@ class Tracking(Strategy):
         self.solves = SolveLog(*(s.solves for s in self.inner))
         self._laws = self._collect_laws()
         self._active: int | None = None
+        # per segment: the inner fallback last sent and its translation
+        self._fallbacks: dict[int, tuple[Fallback, Fallback]] = {}
 
     def _check_segments(self) -> None:
         n, m = self.model.n, self.model.m
@@ -229,7 +231,11 @@ class Tracking(Strategy):
         """An inner packet of segment i in plant coordinates, reporting by the next segment's
         start at the latest, its certificate with the target."""
         seg = self.segments[i]
-        packet = packet.to_plant(seg.x_s, seg.u_s)
+        fallback, translated = self._fallbacks.get(i, (None, None))
+        if fallback is not packet.fallback:        # strategies mostly send one fallback object
+            fallback, translated = packet.fallback, packet.fallback.to_plant(seg.x_s, seg.u_s)
+            self._fallbacks[i] = (fallback, translated)
+        packet = packet.to_plant(seg.x_s, seg.u_s, fallback=translated)
         rule = packet.next_report
         if i + 1 < len(self.segments):
             rule = rule.capped(self.segments[i + 1].t)

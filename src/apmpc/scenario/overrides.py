@@ -1,0 +1,181 @@
+"""Dotted overrides of a scenario table (``apmpc run --set``, ``load_scenario(overrides=)``,
+the cells of a sweep) and the switch of a scenario's strategy (network files, sweeps).
+
+A dotted key names an entry of the parsed scenario table: ``controller.strategy``,
+``channel.loss``, ``simulation.x0``, ``channel.uplink.delay`` (missing tables on the way are
+created).  Its first part must be a section of a scenario file (``plant``, ``controller``,
+... :data:`~apmpc.scenario.loading.SECTIONS`) or a top-level key (``name``,
+``description``); everything else is validated when the scenario is built, with the usual
+one-line messages naming ``[section] key``.
+
+Setting ``controller.strategy`` to another strategy keeps only the scenario's
+``[controller]`` keys that the new strategy takes (:func:`controller_for`); keys given as
+overrides are kept whatever the strategy (a key it does not take is then bad input).
+"""
+
+from __future__ import annotations
+
+import copy
+import tomllib
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from ..errors import InputError
+from . import registry
+from .loading import TOP_LEVEL
+
+#: The option the string form ``KEY=VALUE`` comes from (the key of its InputErrors).
+SET_OPTION = "--set"
+
+
+def parse_value(text: str) -> Any:
+    """The value of ``KEY=VALUE``: a TOML value (``8``, ``0.1``, ``true``, ``[1, 0]``,
+    ``"periodic"``, ``{x_min = [-1]}``), or else the text itself as a string
+    (``periodic``)."""
+    try:
+        parsed = tomllib.loads(f"v = {text}")
+    except (tomllib.TOMLDecodeError, RecursionError):
+        return text
+    return parsed["v"] if set(parsed) == {"v"} else text
+
+
+def parse_override(item: str, key: str = SET_OPTION) -> tuple[str, Any]:
+    """``"controller.M=8"`` -> ``("controller.M", 8)`` (:func:`parse_value`); a malformed item
+    (no ``=``, an empty key or value) is an InputError with ``key``."""
+    if not isinstance(item, str) or "=" not in item:
+        raise InputError(f"expected KEY=VALUE (e.g. controller.M=8), got {item!r}", key=key)
+    name, _, text = item.partition("=")
+    name = name.strip()
+    if not name:
+        raise InputError(f"expected KEY=VALUE with a dotted scenario key before '=', got "
+                         f"{item!r}", key=key)
+    if not text.strip():
+        raise InputError(f"expected a value after '=' in {item!r} (a TOML value, e.g. 0.1, "
+                         "[1, 0], \"text\")", key=key)
+    return name, parse_value(text.strip())
+
+
+def check_key(path: str, key: str = SET_OPTION) -> list[str]:
+    """The parts of a dotted scenario key; InputError (with ``key``) unless its first part is
+    a scenario section or a top-level key and no part is empty."""
+    if not isinstance(path, str):
+        raise InputError(f"expected a dotted scenario key (section.key), got {path!r}", key=key)
+    parts = path.split(".")
+    if any(not p.strip() for p in parts):
+        raise InputError(f"{path!r} is not a dotted scenario key (section.key): a part is "
+                         "empty", key=key)
+    parts = [p.strip() for p in parts]
+    if parts[0] not in TOP_LEVEL:
+        raise InputError(f"{path!r}: a scenario has no section {parts[0]!r}; expected one of "
+                         f"{', '.join(TOP_LEVEL)}", key=key)
+    return parts
+
+
+def controller_for(controller: Mapping[str, Any] | None, strategy: str | None = None,
+                   strategy_keys: Mapping[str, Mapping[str, Any]] | None = None
+                   ) -> dict[str, Any]:
+    """A ``[controller]`` table for ``strategy`` (None: the table's own).
+
+    Switching to another strategy keeps only the keys the new strategy takes (its
+    :attr:`~apmpc.scenario.registry.StrategyInfo.keys`); then the keys of the entry of
+    ``strategy_keys`` (strategy name or alias -> ``[controller]`` keys: the ``[strategies]``
+    table of a network or sweep file) that names the chosen strategy go over them.
+
+    Raises
+    ------
+    InputError
+        An unknown strategy (key ``[controller] strategy``).
+    """
+    ctl = dict(controller or {})
+    if strategy is not None and strategy != ctl.get("strategy"):
+        info = registry.lookup(strategy)
+        ctl = {k: v for k, v in ctl.items() if k in info.keys}
+        ctl["strategy"] = strategy
+    if strategy_keys and "strategy" in ctl:
+        chosen = registry.lookup(ctl["strategy"]).name
+        for name, table in strategy_keys.items():
+            if registry.lookup(name).name == chosen:
+                ctl.update(copy.deepcopy(dict(table)))
+    return ctl
+
+
+def _plain(value: Any) -> Any:
+    """numpy values as Python values (a scenario table holds TOML values)."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _items(overrides: Mapping[str, Any] | Sequence[str], key: str) -> list[tuple[str, Any]]:
+    if isinstance(overrides, Mapping):
+        return [(k, v) for k, v in overrides.items()]
+    if isinstance(overrides, str):
+        return [parse_override(overrides, key)]
+    return [parse_override(item, key) for item in overrides]
+
+
+def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any] | Sequence[str], *,
+                    strategy_keys: Mapping[str, Mapping[str, Any]] | None = None,
+                    key: str = SET_OPTION) -> dict[str, Any]:
+    """A deep copy of a parsed scenario table with dotted keys set.
+
+    Parameters
+    ----------
+    data : dict
+        The parsed scenario table (not changed).
+    overrides : mapping or sequence of str
+        ``{"controller.strategy": "periodic", "channel.loss": 0.1, "simulation.x0": [1, 0]}``,
+        or strings ``"KEY=VALUE"`` whose value is read as a TOML value, falling back to the
+        bare string (:func:`parse_override`).  In a mapping, a value of None removes the key.
+        Set in order, except ``controller.strategy``, which is switched first
+        (:func:`controller_for`), so that keys given with it are never dropped.
+    strategy_keys : mapping, optional
+        ``[controller]`` keys per strategy (a ``[strategies]`` table): those of the chosen
+        strategy go over the scenario's before the other overrides are set.
+    key : str
+        The key of the InputErrors about the overrides themselves (default ``--set``).
+
+    Raises
+    ------
+    InputError
+        A malformed item, a first part that is not a scenario section or top-level key, a
+        path through a value that is not a table, an unknown strategy.
+    """
+    items = [(check_key(path, key), _plain(value)) for path, value in _items(overrides, key)]
+    out = copy.deepcopy(dict(data))
+    strategy = None
+    for parts, value in items:
+        if parts == ["controller", "strategy"] and value is not None:
+            strategy = value
+    if strategy is not None or strategy_keys:
+        table = out.get("controller")
+        if table is None or isinstance(table, dict):
+            out["controller"] = controller_for(table, strategy, strategy_keys)
+    for parts, value in items:
+        target: Any = out
+        for i, part in enumerate(parts[:-1]):
+            nxt = target.get(part)
+            if nxt is None:
+                if value is None:
+                    break
+                nxt = target[part] = {}
+            elif not isinstance(nxt, dict):
+                where, text = ".".join(parts[:i + 1]), repr(nxt)
+                text = text if len(text) <= 60 else text[:57] + "..."
+                raise InputError(f"cannot set {'.'.join(parts)!r}: {where!r} is "
+                                 f"{type(nxt).__name__} {text}, not a table", key=key)
+            target = nxt
+        else:
+            if value is None:
+                target.pop(parts[-1], None)
+            else:
+                target[parts[-1]] = copy.deepcopy(value)
+    return out

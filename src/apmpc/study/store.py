@@ -1,0 +1,278 @@
+"""The results store of a sweep: one directory.
+
+::
+
+    DIR/sweep.toml        the sweep as resolved (loadable as a sweep file)
+    DIR/cells.json        the expanded cells: {"keys", "total", "fingerprint", "cells": [...]}
+    DIR/parts/CELL.json   one finished cell's row, written atomically as the cell finishes
+    DIR/runs/CELL.json    with --keep-runs: the cell's full run result (Result.to_json)
+    DIR/results.parquet   every finished cell, one row each, consolidated from the parts
+
+A part is written whole or not at all (a temporary file, flushed to disk, renamed), so a sweep
+that is interrupted or crashes loses no finished cell; ``results.parquet`` is rebuilt from the
+parts at the end of every sweep (also an interrupted one), and :func:`load_sweep` reads the
+parts when it is missing or stale.
+
+**Columns** of ``results.parquet`` (:data:`FIRST`, the swept keys, :data:`MIDDLE`, the
+metrics, :data:`LAST`): ``cell`` (int, the cell's position in the expansion), ``status``
+("ok" | "failed"), ``error`` (the one-line reason of a failed cell, else null),
+``wall_time_s`` (building and running the cell), one column per swept key named by its dotted
+key (lists of numbers as list<double>, lists of strings as list<string>, scalars as their type,
+tables and nested lists as JSON text; a key whose values mix types as text), ``scenario`` (the
+scenario's name), ``strategy`` (the result's strategy; of a failed cell, the strategy it
+asked for), every metric of the run result flattened with dots (``transmissions``,
+``measurements``, ``ocp_solves``, ``convergence_time``, ``terminal_entry_time``, ``cost``,
+``max_constraint_violation``, ``mean_interval``, ``decision_time.mean``,
+``decision_time.median``, ``decision_time.max``, ``solve_time.*``, ``soft_constraints.*``
+with soft rows; ``segments`` with a reference, as JSON text; null for a failed cell),
+``intervals`` (list<double>: the times between consecutive transmission instants; null for a
+failed cell), ``completed`` (the run finished; false for a failed cell) and ``failures`` (the
+number of decisions at which the strategy failed and the loop fell back; null for a failed
+cell).  The parquet schema's metadata ``apmpc.swept`` lists the swept keys and ``apmpc.total``
+the number of cells of the sweep.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from ..errors import InputError
+
+if TYPE_CHECKING:
+    import pandas as pd
+    import pyarrow as pa
+
+RESULTS = "results.parquet"
+PARTS = "parts"
+RUNS = "runs"
+SWEEP_FILE = "sweep.toml"
+CELLS_FILE = "cells.json"
+
+FIRST = ("cell", "status", "error", "wall_time_s")
+MIDDLE = ("scenario", "strategy")
+LAST = ("intervals", "completed", "failures")
+#: The types of the columns every store has, and of the run's metrics that are not floats.
+_TYPES = {"cell": "int64", "status": "string", "error": "string", "wall_time_s": "float64",
+          "scenario": "string", "strategy": "string", "intervals": "list<double>",
+          "completed": "bool", "failures": "int64", "transmissions": "int64",
+          "measurements": "int64", "ocp_solves": "int64", "segments": "string"}
+
+
+def _arrow_type(name: str) -> pa.DataType:
+    import pyarrow as pa
+    return {"int64": pa.int64(), "string": pa.string(), "float64": pa.float64(),
+            "bool": pa.bool_(), "list<double>": pa.list_(pa.float64())}[name]
+
+
+# ---------------------------------------------------------------------------------------------
+# atomic files
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` whole or not at all: a temporary file next to it (named
+    ``.NAME.*.tmp``), flushed to disk, renamed over it."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def part_path(directory: str | os.PathLike[str], cell: int) -> Path:
+    return Path(directory) / PARTS / f"{int(cell)}.json"
+
+
+def write_part(directory: str | os.PathLike[str], row: dict[str, Any]) -> Path:
+    """Store a finished cell's row (durably: it survives a crash of the sweep)."""
+    from .._json import dumps
+    path = part_path(directory, row["cell"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, dumps(row, indent=None).encode("utf-8"))
+    return path
+
+
+def write_run(directory: str | os.PathLike[str], cell: int, text: str) -> Path:
+    """``DIR/runs/CELL.json``: a cell's full run result (JSON text)."""
+    path = Path(directory) / RUNS / f"{int(cell)}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, text.encode("utf-8"))
+    return path
+
+
+def finished_cells(directory: str | os.PathLike[str]) -> set[int]:
+    """The cells that have a part."""
+    parts = Path(directory) / PARTS
+    if not parts.is_dir():
+        return set()
+    out = set()
+    for p in parts.glob("*.json"):
+        if p.stem.isdigit():
+            out.add(int(p.stem))
+    return out
+
+
+def read_parts(directory: str | os.PathLike[str]) -> list[dict[str, Any]]:
+    """Every stored row, by cell."""
+    rows = []
+    for cell in sorted(finished_cells(directory)):
+        rows.append(json.loads(part_path(directory, cell).read_text(encoding="utf-8")))
+    return rows
+
+
+def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any] | None:
+    """``DIR/cells.json`` (None when absent)."""
+    path = Path(directory) / CELLS_FILE
+    if not path.is_file():
+        return None
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+# ---------------------------------------------------------------------------------------------
+# the table
+
+
+def _column_order(rows: Sequence[dict[str, Any]], keys: Sequence[str]) -> list[str]:
+    fixed = {*FIRST, *keys, *MIDDLE, *LAST}
+    metrics: dict[str, None] = {}
+    for row in rows:
+        for name in row:
+            if name not in fixed and not name.startswith("_"):
+                metrics.setdefault(name, None)
+    return [*FIRST, *keys, *MIDDLE, *metrics, *LAST]
+
+
+def _as_text(values: list[Any]) -> list[str | None]:
+    return [None if v is None else v if isinstance(v, str) else json.dumps(v)
+            for v in values]
+
+
+def _column(name: str, values: list[Any], swept: bool) -> pa.Array:
+    import pyarrow as pa
+    if name in _TYPES and not swept:
+        return pa.array(values, type=_arrow_type(_TYPES[name]))
+    try:
+        arr = pa.array(values)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, OverflowError):
+        return pa.array(_as_text(values), type=pa.string())
+    if pa.types.is_null(arr.type):          # every value null: a metric never reached
+        return pa.array(values, type=pa.string() if swept else pa.float64())
+    if pa.types.is_list(arr.type) and pa.types.is_integer(arr.type.value_type):
+        return pa.array(values, type=pa.list_(pa.float64()))
+    return arr
+
+
+def rows_table(rows: Sequence[dict[str, Any]], keys: Sequence[str] = (),
+               total: int | None = None) -> pa.Table:
+    """The results table of ``rows`` (the parts), ordered by cell (module docstring)."""
+    import pyarrow as pa
+    rows = sorted(rows, key=lambda r: r["cell"])
+    names = _column_order(rows, keys)
+    swept = set(keys)
+    columns = [_column(n, [r.get(n) for r in rows], n in swept) for n in names]
+    meta = {"apmpc.swept": json.dumps(list(keys)),
+            "apmpc.total": json.dumps(total if total is not None else len(rows))}
+    return pa.Table.from_arrays(columns, names=names).replace_schema_metadata(meta)
+
+
+def _keys_and_total(directory: Path) -> tuple[list[str], int | None]:
+    manifest = read_manifest(directory)
+    if manifest is None:
+        return [], None
+    return list(manifest.get("keys", [])), manifest.get("total")
+
+
+def consolidate(directory: str | os.PathLike[str]) -> Path:
+    """Rebuild ``DIR/results.parquet`` from the parts (atomically)."""
+    import pyarrow.parquet as pq
+    directory = Path(directory)
+    keys, total = _keys_and_total(directory)
+    table = rows_table(read_parts(directory), keys, total)
+    path = directory / RESULTS
+    fd, tmp = tempfile.mkstemp(prefix=f".{RESULTS}.", suffix=".tmp", dir=directory)
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _to_pandas(table: pa.Table) -> pd.DataFrame:
+    import pandas as pd
+    import pyarrow as pa
+    frame = table.to_pandas(types_mapper={pa.int64(): pd.Int64Dtype()}.get)
+    meta = table.schema.metadata or {}
+    frame.attrs["swept"] = json.loads(meta.get(b"apmpc.swept", b"[]"))
+    total = meta.get(b"apmpc.total")
+    frame.attrs["total"] = json.loads(total) if total is not None else len(frame)
+    return frame
+
+
+def load_sweep(directory: str | os.PathLike[str]) -> pd.DataFrame:
+    """The results of a sweep as a pandas DataFrame, one row per finished cell (the columns
+    of the module docstring; integer columns are pandas' nullable ``Int64``, lists are arrays).
+
+    ``directory`` is the sweep's ``--out`` directory (or its ``results.parquet``).  When the
+    consolidated table is missing or older than the parts (a sweep still running, or killed),
+    the rows are read from the parts.  ``frame.attrs["swept"]`` lists the swept keys and
+    ``frame.attrs["total"]`` the number of cells of the sweep (more than ``len(frame)`` while
+    cells are missing).
+    """
+    import pyarrow.parquet as pq
+    path = Path(directory)
+    if path.is_file() and path.suffix == ".parquet":
+        return _to_pandas(pq.read_table(path))
+    results = path / RESULTS
+    done = finished_cells(path)
+    if results.is_file():
+        meta = pq.read_metadata(results)
+        if not done or meta.num_rows == len(done):
+            return _to_pandas(pq.read_table(results))
+    if not done:
+        if not path.is_dir():
+            raise InputError("no such directory; expected the --out directory of a sweep",
+                             source=str(path))
+        raise InputError("holds no sweep results (results.parquet or parts/)",
+                         source=str(path))
+    keys, total = _keys_and_total(path)
+    return _to_pandas(rows_table(read_parts(path), keys, total))
+
+
+def flatten(value: Any, prefix: str = "") -> Iterable[tuple[str, Any]]:
+    """(dotted name, store value) of a metric: tables flatten with dots, lists of numbers
+    become lists of floats, lists of strings stay, anything else nested becomes JSON text."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            yield from flatten(v, f"{prefix}.{k}" if prefix else str(k))
+        return
+    yield prefix, store_value(value)
+
+
+def store_value(value: Any) -> Any:
+    """A value as the store holds it (:func:`flatten`; a table as JSON text)."""
+    if isinstance(value, list | tuple):
+        if all(isinstance(v, int | float) and not isinstance(v, bool) for v in value):
+            return [float(v) for v in value]
+        if all(isinstance(v, str) for v in value):
+            return list(value)
+        return json.dumps(value)
+    if isinstance(value, dict):
+        return json.dumps(value)
+    return value
