@@ -479,8 +479,6 @@ def test_report_of_a_real_four_cell_sweep(tmp_path: Path) -> None:
     """A real sweep (`apmpc sweep --serial`: 2 strategies x 2 losses of a 2 s run) read from
     its directory by `apmpc report`: the swept keys as the store records them, every section,
     no failed cell; and, with Chromium, every figure rendered without a console error."""
-    if "sweep" not in {c.name for c in app.registered_commands}:
-        pytest.skip("there is no apmpc sweep command")
     file = tmp_path / "four.toml"
     file.write_text('name = "four"\nscenario = "example:spring-mass-damper-periodic"\n'
                     '[set]\n"simulation.duration" = 2.0\n[grid]\n'

@@ -38,7 +38,7 @@ import contextlib
 import json
 import os
 import tempfile
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -74,20 +74,28 @@ def _arrow_type(name: str) -> pa.DataType:
 # atomic files
 
 
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` whole or not at all: a temporary file next to it (named
-    ``.NAME.*.tmp``), flushed to disk, renamed over it."""
+@contextlib.contextmanager
+def _replacing(path: Path) -> Iterator[str]:
+    """A temporary file next to ``path`` (``.NAME.*.tmp``) for the caller to write; once the
+    block ends it is flushed to disk and renamed over ``path`` (removed on an error), so that
+    ``path`` is whole or not there at all."""
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
+        yield tmp
+        with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
         raise
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` whole or not at all (:func:`_replacing`)."""
+    with _replacing(path) as tmp, open(tmp, "wb") as fh:
+        fh.write(data)
 
 
 def part_path(directory: str | os.PathLike[str], cell: int) -> Path:
@@ -200,17 +208,8 @@ def consolidate(directory: str | os.PathLike[str]) -> Path:
     keys, total = _keys_and_total(directory)
     table = rows_table(read_parts(directory), keys, total)
     path = directory / RESULTS
-    fd, tmp = tempfile.mkstemp(prefix=f".{RESULTS}.", suffix=".tmp", dir=directory)
-    os.close(fd)
-    try:
+    with _replacing(path) as tmp:
         pq.write_table(table, tmp)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
     return path
 
 
