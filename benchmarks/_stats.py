@@ -6,6 +6,8 @@ import contextlib
 import json
 import os
 import platform
+import signal
+import subprocess
 import sys
 from collections.abc import Sequence
 from importlib import metadata
@@ -45,3 +47,31 @@ def write_results(name: str, out: dict[str, object]) -> Path:
     path.write_text(json.dumps(out, indent=1, default=float))
     print(f"written {path}")
     return path
+
+
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process ``pid`` so far (/proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def process_rss_kib(pid: int) -> int:
+    """Resident memory of process ``pid`` in KiB (-1 when /proc does not say)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1])
+    return -1
+
+
+def stop_process(proc: subprocess.Popen, grace: float) -> None:
+    """SIGINT (apmpc's processes then write their 'end' event), then kill after ``grace`` s."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)

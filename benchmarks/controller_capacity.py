@@ -50,7 +50,6 @@ import json
 import math
 import os
 import re
-import signal
 import subprocess
 import sys
 import tempfile
@@ -59,7 +58,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from _stats import machine, summary, write_results
+from _stats import (
+    machine,
+    process_cpu_s,
+    process_rss_kib,
+    stop_process,
+    summary,
+    write_results,
+)
 
 from apmpc.net import load_key, new_key_file
 from apmpc.net.loadgen import LoadGenerator, replay_of
@@ -69,7 +75,6 @@ SCENARIOS = {"periodic": "example:cart-pendulum-periodic",
              "alg31": "example:cart-pendulum-self-triggered"}
 LABELS = {"periodic": "periodic MPC, Example 3.2 (N_p = 100)",
           "alg31": "Algorithm 3.1, Example 3.2 (M = 30, bisection)"}
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 def stats(samples: list[float]) -> dict[str, float] | None:
@@ -113,23 +118,15 @@ class Controller:
             time.sleep(0.05)
 
     def cpu_s(self) -> float:
-        fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / CLK_TCK
+        """User + system CPU seconds of the process so far."""
+        return process_cpu_s(self.proc.pid)
 
     def rss_kib(self) -> int:
-        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-        return -1
+        return process_rss_kib(self.proc.pid)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
+        """SIGINT (the controller writes its 'end' event), then kill after 30 s."""
+        stop_process(self.proc, 30)
 
 
 class LogTail:

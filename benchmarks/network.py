@@ -66,7 +66,6 @@ import json
 import os
 import queue
 import re
-import signal
 import subprocess
 import sys
 import tempfile
@@ -76,7 +75,15 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
-from _stats import machine, summary, write_results
+from _stats import (
+    CLK_TCK,
+    machine,
+    process_cpu_s,
+    process_rss_kib,
+    stop_process,
+    summary,
+    write_results,
+)
 
 from apmpc._json import json_default, sanitize
 from apmpc.loop.controller_node import ControllerNode
@@ -96,7 +103,6 @@ HOST = "127.0.0.1"
 RATES = (100.0, 1000.0, 3000.0, None)          # offered reports per second; None: flood
 FLOOD_MAX = 200_000
 TIMEOUT = 2.0                                   # a round trip longer than this counts as lost
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 ECHO = r"""
 import asyncio, dataclasses, sys, time
@@ -226,24 +232,14 @@ class Server:
 
     def cpu_s(self) -> float:
         """User + system CPU seconds of the process so far."""
-        fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / CLK_TCK
+        return process_cpu_s(self.proc.pid)
 
     def rss_kib(self) -> int:
-        for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-        return -1
+        return process_rss_kib(self.proc.pid)
 
     def stop(self) -> None:
         """SIGINT (the controller writes its 'end' event), then kill after 10 s."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(10)
+        stop_process(self.proc, 10)
 
 
 @contextlib.contextmanager

@@ -317,13 +317,18 @@ class ControllerThread:
     the loopback runs need no process start-up (seconds of wall time each on a loaded
     machine); the commands themselves are run as processes by the other tests."""
 
-    def __init__(self, scenario: Path, key: Path, log: Path):
+    def __init__(self, scenario: Path, key: Path | Any, log: Path, **options: Any):
+        """``key``: a key file, or the key itself (bytes or a ``KeyRing``); ``options``: the
+        process's session options (``session_timeout``, ``max_sessions``, ...).  The
+        process's notices are kept in ``notices``."""
         import asyncio
 
         from apmpc.net import ControllerProcess, EventLog
         self.log = EventLog(log)
+        self.notices: list[str] = []
         self.proc = ControllerProcess(load_scenario(scenario), ("127.0.0.1", 0),
-                                      load_key(key), log=self.log)
+                                      load_key(key) if isinstance(key, Path) else key,
+                                      log=self.log, notice=self.notices.append, **options)
         self.error: BaseException | None = None
         self.loop: asyncio.AbstractEventLoop | None = None
         self._bound = threading.Event()

@@ -26,7 +26,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +33,16 @@ from typing import Any
 
 import numpy as np
 import pytest
-from test_network import MARK, STARTUP, events, of, runner, scenario_file, wait_for
+from test_network import (
+    MARK,
+    STARTUP,
+    ControllerThread,
+    events,
+    of,
+    runner,
+    scenario_file,
+    wait_for,
+)
 
 from apmpc.cli import app
 from apmpc.errors import InputError
@@ -43,7 +51,6 @@ from apmpc.loop.ledger import Ledger
 from apmpc.loop.protocol import ControlPacket, StateReport
 from apmpc.loop.wire import decode, encode
 from apmpc.net import (
-    ControllerProcess,
     EventLog,
     KeyRing,
     Opener,
@@ -326,51 +333,6 @@ def test_summarize_splits_a_multi_session_controller_log(two_plants: TwoPlants) 
 
 
 # ---- a controller in a thread of this process ----------------------------------------------
-class ServerThread:
-    """:class:`apmpc.net.ControllerProcess` on 127.0.0.1 in a thread with its own event loop
-    (as ``ControllerThread`` of tests/test_network.py, with the session options)."""
-
-    def __init__(self, scenario: Path, keys: bytes | KeyRing, log: Path, **options: Any):
-        self.log = EventLog(log)
-        self.notices: list[str] = []
-        self.proc = ControllerProcess(load_scenario(scenario), ("127.0.0.1", 0), keys,
-                                      log=self.log, notice=self.notices.append, **options)
-        self.error: BaseException | None = None
-        self.loop: asyncio.AbstractEventLoop | None = None
-        self._bound = threading.Event()
-        self.thread = threading.Thread(target=self._run, daemon=True)
-        self.thread.start()
-        if not self._bound.wait(STARTUP) or self.error is not None:
-            pytest.fail(f"the controller thread did not bind: {self.error}")
-        self.port = self.proc.address[1]
-
-    def _run(self) -> None:
-        async def main() -> None:
-            self.loop = asyncio.get_running_loop()
-            try:
-                await self.proc.bind()
-            finally:
-                self._bound.set()
-            await self.proc.serve()
-
-        try:
-            asyncio.run(main())
-        except asyncio.CancelledError:
-            pass
-        except BaseException as exc:
-            self.error = exc
-            self._bound.set()
-
-    def stop(self) -> None:
-        if self.loop is not None and self.thread.is_alive():
-            self.loop.call_soon_threadsafe(self.proc.stop)
-        self.thread.join(timeout=30)
-        assert not self.thread.is_alive(), "the controller thread did not stop"
-        self.log.close()
-        if self.error is not None:
-            raise self.error
-
-
 class Client:
     """A plant session by hand: reports sealed on a socket of its own, answers opened."""
 
@@ -422,7 +384,7 @@ def test_idle_sessions_expire_and_a_restarted_plant_replaces_its_session(tmp_pat
     shared, k7 = load_key(new_key_file(tmp_path / "k")), load_key(new_key_file(tmp_path / "7"))
     x0 = [2.5, 2.0]
     log = tmp_path / "expiry.jsonl"
-    ctrl = ServerThread(scenario, shared, log, session_timeout=0.3)
+    ctrl = ControllerThread(scenario, shared, log, session_timeout=0.3)
     c = Client(shared)
     try:
         c.report(ctrl.port, x0)
@@ -442,7 +404,7 @@ def test_idle_sessions_expire_and_a_restarted_plant_replaces_its_session(tmp_pat
     assert closes[0]["idle"] >= 0.3 and closes[0]["decisions"] == 1
 
     log = tmp_path / "restart.jsonl"
-    ctrl = ServerThread(scenario, KeyRing(plants={7: k7}), log, session_timeout=None)
+    ctrl = ControllerThread(scenario, KeyRing(plants={7: k7}), log, session_timeout=None)
     old, new = Client(k7, plant_id=7), Client(k7, plant_id=7)
     try:
         old.report(ctrl.port, x0)
@@ -474,7 +436,7 @@ def test_the_session_limit_drops_new_sessions_and_counts_them(tmp_path) -> None:
     scenario = scenario_file(tmp_path, "smd", duration=5.0)
     shared = load_key(new_key_file(tmp_path / "k"))
     log = tmp_path / "limit.jsonl"
-    ctrl = ServerThread(scenario, shared, log, max_sessions=2, session_timeout=None)
+    ctrl = ControllerThread(scenario, shared, log, max_sessions=2, session_timeout=None)
     clients = [Client(shared) for _ in range(3)]
     try:
         for c in clients[:2]:
@@ -507,7 +469,7 @@ def test_plant_command_with_its_plant_id(tmp_path) -> None:
     scenario = scenario_file(tmp_path, "smd", duration=4.0)
     keys = key_dir(tmp_path / "keys", (5,))
     log, plog = tmp_path / "controller.jsonl", tmp_path / "plant.jsonl"
-    ctrl = ServerThread(scenario, KeyRing(plants=load_key_dir(keys)), log)
+    ctrl = ControllerThread(scenario, KeyRing(plants=load_key_dir(keys)), log)
     try:
         res = runner.invoke(app, ["plant", str(scenario), "--controller",
                                   f"127.0.0.1:{ctrl.port}", "--key-file", str(keys / "5.key"),
