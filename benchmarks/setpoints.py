@@ -92,17 +92,22 @@ def paired(repeats: int) -> dict:
     x_s = a.strategy.segments[0].x_s
     states = [(d["t"], np.array(d["x"])) for d in run.decisions]
     ta, tb = [], []
-    for _ in range(repeats):
+
+    def timed(strategy: object, t: float, x: np.ndarray) -> float:
+        t0 = time.perf_counter()
+        strategy.decide(t, x)
+        return time.perf_counter() - t0
+
+    for r in range(repeats):
         a.strategy.reset()
         b.strategy.reset()
         for t, x in states:
-            t0 = time.perf_counter()
-            a.strategy.decide(t, x)
-            t1 = time.perf_counter()
-            b.strategy.decide(t, x - x_s)
-            t2 = time.perf_counter()
-            ta.append(t1 - t0)
-            tb.append(t2 - t1)
+            if r % 2:                                  # either goes first, half the time
+                tb.append(timed(b.strategy, t, x - x_s))
+                ta.append(timed(a.strategy, t, x))
+            else:
+                ta.append(timed(a.strategy, t, x))
+                tb.append(timed(b.strategy, t, x - x_s))
     sa, sb = summary(ta), summary(tb)
     ratios = np.array(ta) / np.array(tb)
     row = {"case": "setpoint, paired decisions (Algorithm 3.1, two-zone)", "with_setpoint": sa,

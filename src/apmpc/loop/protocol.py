@@ -32,9 +32,9 @@ The plant side turns a schedule into *input laws* over time intervals: :class:`H
 around a steady state (x_s, u_s)) decides on e and answers in error coordinates; every
 schedule, fallback and rule has ``to_plant(x_s, u_s)``, the same object in plant coordinates
 (the object itself when x_s = u_s = 0), and :meth:`ControlPacket.to_plant` translates a whole
-packet.  Every rule also has ``capped(t_end)``: the rule that makes the plant report no later
-than the absolute time t_end (how a setpoint change at t_end enters the loop).  An event rule is
-capped by its ``deadline`` field: the plant node knows it only as the rule's
+packet in one copy.  Every rule also has ``capped(t_end)``: the rule that makes the plant report
+no later than the absolute time t_end (how a setpoint change at t_end enters the loop).  An event
+rule is capped by its ``deadline`` field: the plant node knows it only as the rule's
 :meth:`NextReport.report_time`, so it reports ("scheduled") at the deadline unless the event
 fired first, with no change to the node.
 """
@@ -919,18 +919,36 @@ class ControlPacket:
         """The self-triggered interval t_{k+1} - t_k, or None for an event rule."""
         return self.next_report.interval(self.t)
 
-    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike, *,
-                 fallback: Fallback | None = None) -> ControlPacket:
+    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike, *, fallback: Fallback | None = None,
+                 report_by: float | None = None,
+                 certificate: dict[str, Any] | None = None) -> ControlPacket:
         """This packet, decided in error coordinates e = x - x_s, v = u - u_s, in plant
-        coordinates: schedule, next-report rule and fallback translated (``self`` when
-        x_s = u_s = 0; times, mode and certificate unchanged).  ``fallback``: the fallback
-        already translated, when the caller keeps it (it is the same for many packets)."""
-        if _is_zero(x_s, u_s):
-            return self
-        return evolve(self, schedule=self.schedule.to_plant(x_s, u_s),
-                      next_report=self.next_report.to_plant(x_s, u_s),
-                      fallback=(self.fallback.to_plant(x_s, u_s) if fallback is None
-                                else fallback))
+        coordinates: schedule, next-report rule and fallback translated (times and mode
+        unchanged), in one copy.
+
+        Parameters
+        ----------
+        x_s, u_s : array_like
+            The steady state the packet was decided about.
+        fallback : Fallback, optional
+            The fallback already translated, when the caller keeps it (it is the same for many
+            packets).
+        report_by : float, optional
+            The translated rule capped at this time (:meth:`NextReport.capped`).
+        certificate : dict, optional
+            The certificate of the copy (default: this packet's).
+        """
+        rule = self.next_report.to_plant(x_s, u_s)
+        if report_by is not None:
+            rule = rule.capped(report_by)
+        schedule = self.schedule.to_plant(x_s, u_s)
+        if fallback is None:
+            fallback = self.fallback.to_plant(x_s, u_s)
+        if schedule is self.schedule and rule is self.next_report \
+                and fallback is self.fallback and certificate is None:
+            return self                                 # nothing moved (x_s = u_s = 0)
+        return evolve(self, schedule=schedule, next_report=rule, fallback=fallback,
+                      certificate=self.certificate if certificate is None else certificate)
 
 
 def hold_packet(t: float, u: ArrayLike, interval: float, *, fallback: Fallback | None = None,

@@ -43,7 +43,7 @@ from numpy.typing import ArrayLike
 from .._validation import Array, as_vector, symmetric_psd
 from ..errors import InputError
 from ..loop.metrics import active_index
-from ..loop.protocol import ControlPacket, Fallback, evolve
+from ..loop.protocol import ControlPacket, Fallback
 from ..loop.strategy import SolveLog, Strategy
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
@@ -146,6 +146,7 @@ class Tracking(Strategy):
             raise InputError("expected at least one segment", key="segments")
         self._check_segments()
         self._starts = [seg.t for seg in self.segments]
+        self._ends: list[float | None] = [*self._starts[1:], None]   # report by the next start
         self.inner = list({id(seg.strategy): seg.strategy for seg in self.segments}.values())
         first = self.segments[0].strategy
         self.Q = symmetric_psd(first.Q if Q is None else Q, "Q", model.n, definite=False)
@@ -235,12 +236,9 @@ class Tracking(Strategy):
         if fallback is not packet.fallback:        # strategies mostly send one fallback object
             fallback, translated = packet.fallback, packet.fallback.to_plant(seg.x_s, seg.u_s)
             self._fallbacks[i] = (fallback, translated)
-        packet = packet.to_plant(seg.x_s, seg.u_s, fallback=translated)
-        rule = packet.next_report
-        if i + 1 < len(self.segments):
-            rule = rule.capped(self.segments[i + 1].t)
-        return evolve(packet, next_report=rule,
-                      certificate={**packet.certificate, "target": seg.record})
+        return packet.to_plant(seg.x_s, seg.u_s, fallback=translated,
+                               report_by=self._ends[i],
+                               certificate={**packet.certificate, "target": seg.record})
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
         i = self.segment_index(t)
