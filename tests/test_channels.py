@@ -436,3 +436,23 @@ def test_the_python_constructor_checks_its_arguments(tmp_path: Path) -> None:
         with pytest.raises(InputError) as info:
             Channel(**kwargs)
         assert info.value.key == key, kwargs
+
+
+def test_a_channel_reused_for_several_runs_gives_each_the_same_losses() -> None:
+    """simulate() resets its channels to their seeds: the second run on a channel does not
+    depend on how many messages the first one sent."""
+    from apmpc.models import cart_pendulum
+    plant = cart_pendulum(m=1.0, M=5.0, l=2.0)
+    limits = apmpc.Constraints(plant.n, plant.m, u_min=-10, u_max=10)
+
+    def mpc() -> apmpc.PeriodicLinearMPC:
+        return apmpc.PeriodicLinearMPC(plant, Q=np.eye(4), R=[[0.1]], horizon=5.0, delta=0.1,
+                                       constraints=limits)
+
+    lossy = Channel(loss=0.3, delay=(0.0, 0.02), seed=5)
+    first = apmpc.simulate(plant, mpc(), [0.5, 0, 0, 0], 3.0, uplink=lossy)
+    apmpc.simulate(plant, mpc(), [0.5, 0, 0, 0], 7.0, uplink=lossy)     # draws more
+    again = apmpc.simulate(plant, mpc(), [0.5, 0, 0, 0], 3.0, uplink=lossy)
+    assert first.ledger.reports_lost > 0
+    assert again.ledger.as_dict() == first.ledger.as_dict()
+    assert again.report_times == first.report_times

@@ -140,6 +140,7 @@ def test_contractive_set_help_cache_progress_and_names(tmp_path: Path,
     first = runner.invoke(app, ["contractive-set", str(path), "--json", "-"])
     assert first.exit_code == 0, first.output
     assert "iteration 1 of (3.31)" in first.stderr and " s] " in first.stderr
+    assert "at most 200" in first.stderr and "ETA at most " in first.stderr
     computed = json.loads(first.stdout)
     assert computed["from_cache"] is False
     figures: list[Any] = []
@@ -223,7 +224,7 @@ def test_plot_run_uses_the_model_names(tmp_path: Path, monkeypatch: pytest.Monke
     monkeypatch.setattr(plotting, "_save", lambda fig, path: figures.append(fig))
     result = load_scenario(write(tmp_path, NAMED_SCENARIO)).run()
     plotting.plot_run(result, str(tmp_path / "run.png"))
-    labels = [ax.get_ylabel() for ax in figures[0].axes]
+    labels = [ax.get_ylabel() for ax in figures[0].axes if ax.get_gid() == "data"]
     assert labels == ["position", "speed", "force"]
 
 
@@ -279,3 +280,199 @@ def test_simulate_is_the_function_and_simulation_the_module() -> None:
     assert apmpc.simulate is simulation.simulate and callable(apmpc.simulate)
     assert apmpc.Result is simulation.Result
     assert importlib.util.find_spec("apmpc.simulate") is None
+
+
+# ---------------------------------------------------------------- issue 17, the rest
+
+
+def _fake_runs(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two targets of two runs each that report their simulated time, like the real ones."""
+    import time as _time
+
+    def make(name: str) -> Any:
+        def run(opts: thesis.TargetOptions) -> thesis.TargetResult:
+            for label in ("first run", "second run"):
+                assert opts.progress is not None and opts.run_progress is not None
+                opts.progress(label)
+                for k in range(1, 6):
+                    _time.sleep(0.06)
+                    opts.run_progress(2.0 * k, 10.0)
+            return thesis.TargetResult(name, "", "table", {"row": {"x": 1}}, {})
+        return run
+
+    thesis.targets()
+    for name in ("fake-run-a", "fake-run-b"):
+        monkeypatch.setitem(thesis._TARGETS, name, thesis.Target(name, f"{name}", make(name)))
+
+
+def test_reproduce_progress_bar_has_elapsed_time_and_eta(monkeypatch: pytest.MonkeyPatch
+                                                         ) -> None:
+    """On a terminal, `reproduce` draws a bar for the running simulation (its simulated time
+    against its duration) with the elapsed time and an ETA; for several targets, the count
+    and an ETA of the whole reproduction.  Piped, the lines say the time left."""
+    import io
+
+    from apmpc import cli
+    _fake_runs(monkeypatch)
+    screen = io.StringIO()
+    monkeypatch.setattr(cli, "err", Console(file=screen, force_terminal=True, width=160,
+                                            color_system=None))
+    res = runner.invoke(app, ["reproduce", "fake-run-a"])
+    assert res.exit_code == 0, res.output
+    drawn = screen.getvalue()
+    assert "━" in drawn                                  # a bar
+    assert "t = 10.0 / 10 s" in drawn or "t = 8.0 / 10 s" in drawn
+    assert "elapsed 0:00:0" in drawn and "ETA 0:00:0" in drawn
+    monkeypatch.setattr(cli, "err", Console(file=io.StringIO(), force_terminal=True,
+                                            width=160, color_system=None))
+    screen = cli.err.file
+    monkeypatch.setattr(thesis, "targets", lambda: [thesis._TARGETS["fake-run-a"],
+                                                    thesis._TARGETS["fake-run-b"]])
+    res = runner.invoke(app, ["reproduce", "all"])
+    assert res.exit_code == 0, res.output
+    assert "target 2 of 2" in screen.getvalue()
+    # piped: plain lines, "done in" with the time left after the first of two targets
+    monkeypatch.setattr(cli, "err", cli._console(stderr=True))
+    res = runner.invoke(app, ["reproduce", "all"])
+    assert res.exit_code == 0, res.output
+    assert "fake-run-a: done in" in res.stderr and "(1 of 2 targets; ETA 0:00:0" in res.stderr
+    assert "fake-run-b: running second run" in res.stderr
+
+
+_SECTIONS = {"plant", "constraints", "cost", "terminal", "controller", "simulation",
+             "channel", "disturbance"}
+
+
+def _row_tags_in_notes(res: thesis.TargetResult) -> set[str]:
+    """The "[tag]" names of rows the notes speak of (not intervals like [0, 30], nor a
+    scenario's [section] keys)."""
+    import re
+    tags = set()
+    for note in res.notes:
+        for tag in re.findall(r"\[([^\]]+)\]", note):
+            if not tag[0].isdigit() and tag not in _SECTIONS:
+                tags.add(tag)
+    return tags
+
+
+def _reproduce_json(name: str, tmp_path: Path) -> dict[str, Any]:
+    """`apmpc reproduce NAME --json --runs`, its settings checked complete: more than the
+    wall time, and the scenario of every run it wrote with --runs (each one a scenario table
+    that rebuilds its run)."""
+    from apmpc.scenario.loading import scenario_from_dict
+    runs = tmp_path / "runs"
+    res = runner.invoke(app, ["reproduce", name, "--json", str(tmp_path / "t.json"),
+                              "--runs", str(runs)])
+    assert res.exit_code == 0, res.output
+    data = json.loads((tmp_path / "t.json").read_text())
+    assert set(data["settings"]) - {"wall_time_s"}, data["settings"]
+    scenarios = data["settings"].get("scenarios", {})
+    for path in sorted(runs.glob("*.json")) if runs.exists() else []:
+        scenario = json.loads(path.read_text())["settings"]["scenario"]
+        assert scenario in scenarios.values(), f"{path.name}: its scenario is not in settings"
+    for table in scenarios.values():
+        assert {"plant", "controller"} <= set(table)
+    if scenarios:
+        scenario_from_dict(next(iter(scenarios.values())), source="<settings>")
+    return data
+
+
+def test_table_4_3_notes_name_its_rows_and_settings_are_complete(tmp_path: Path) -> None:
+    """table-4.3's notes spoke of [global estimate], [printed (4.24)] and [sound constants]
+    rows, which only Tables 4.1 and 4.2 have; its JSON settings held only wall_time_s (and
+    not the settings of its [printed constants] runs)."""
+    data = _reproduce_json("table-4.3", tmp_path)
+    rows = " ".join(data["results"])
+    target = thesis.TargetResult(**{k: data[k] for k in ("target", "title", "kind",
+                                                         "results", "thesis", "notes")})
+    for tag in _row_tags_in_notes(target):
+        assert f"[{tag}" in rows, f"note names row [{tag}], not in {list(data['results'])}"
+    assert "global estimate" not in " ".join(data["notes"])
+    labels = " | ".join(data["settings"]["scenarios"])
+    assert "N = 1" in labels and "N = 5" in labels and "printed L_phi" in labels
+    assert len(data["settings"]["scenarios"]) >= len(data["results"])
+    printed = [t for k, t in data["settings"]["scenarios"].items() if "printed L_phi" in k]
+    assert printed[0]["controller"]["L_phi"] == pytest.approx(2.0 * np.sqrt(2.0))
+
+
+@pytest.mark.parametrize("name", ["table-3.2", "fig-3.4", "fig-3.11"])
+def test_every_reproduce_json_has_complete_settings(name: str, tmp_path: Path) -> None:
+    """Figures and tables alike: the settings behind the numbers (fig-3.4's and fig-3.11's
+    JSON had only wall_time_s), every run's scenario among them; the notes name existing
+    rows and no longer explain a '-' the tables do not print ('not reached', 'n/a')."""
+    data = _reproduce_json(name, tmp_path)
+    assert not any("'-'" in note for note in data["notes"])
+    if data["kind"] == "table":
+        rows = " ".join(data["results"])
+        target = thesis.TargetResult(**{k: data[k] for k in ("target", "title", "kind",
+                                                             "results", "thesis", "notes")})
+        for tag in _row_tags_in_notes(target):
+            assert f"[{tag}" in rows, (name, tag)
+
+
+def test_plant_table_and_summarize_in_plain_words(tmp_path: Path) -> None:
+    """A loopback run: `apmpc plant`'s table printed "mean None, median None, max None" for
+    the wall times the plant's log does not have, and `apmpc summarize` "dropped datagrams:
+    plant {}" when nothing was dropped."""
+    from test_network import ControllerThread, scenario_file
+
+    from apmpc.net import new_key_file
+    key = new_key_file(tmp_path / "key")
+    scenario = scenario_file(tmp_path, "smd", duration=3.0)
+    plog, clog = tmp_path / "plant.jsonl", tmp_path / "controller.jsonl"
+    ctrl = ControllerThread(scenario, key, clog)
+    try:
+        res = runner.invoke(app, ["plant", str(scenario), "--controller",
+                                  f"127.0.0.1:{ctrl.port}", "--key-file", str(key),
+                                  "--time-scale", "6", "--log", str(plog)])
+    finally:
+        ctrl.stop()
+    assert res.exit_code == 0, (res.output, res.exception)
+    assert "None" not in res.stdout and "decision_time" in res.stdout
+    # the controller's counts are not in the plant's log: said so, not "0 packets sent"
+    # next to the packets received, nor 0 OCP solves
+    assert "0 packets sent" not in res.stdout and "ocp_solves" in res.stdout
+    assert res.stdout.count("in the controller's log") >= 4
+    assert "ledger (the plant's side): " in res.stdout
+    for args in ([str(plog)], [str(plog), "--controller-log", str(clog)]):
+        res = runner.invoke(app, ["summarize", *args])
+        assert res.exit_code == 0, res.output
+        assert "{}" not in res.stdout and "None" not in res.stdout
+        assert "dropped datagrams: plant none" in res.stdout
+        # the title on one line, not wrapped to the two columns' width
+        assert f"smd: periodic (from {plog})" in res.stdout.splitlines()[1]
+
+
+def test_readme_activates_before_a_bare_apmpc() -> None:
+    """The README wrote `.venv/bin/apmpc` in its set-up and a bare `apmpc` after it, with no
+    activation step in between."""
+    import re
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    blocks = re.findall(r"```bash\n(.*?)```", text, flags=re.S)
+    bare = [i for i, b in enumerate(blocks)
+            if re.search(r"^(apmpc|python) ", b, flags=re.M)]
+    activation = [i for i, b in enumerate(blocks) if "source .venv/bin/activate" in b]
+    assert bare and activation and activation[0] < bare[0]
+
+
+def test_piped_wide_tables_are_not_wrapped(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A table wider than the pipe's 200 columns (table-4.1 has 14) wrapped its headers and
+    row names into several lines ("Algorithm\\n4.2 [printed\\nepsilon =\\n0.43, ..."): piped,
+    each header and row name stays on one line."""
+    columns = [f"a long column name {k}" for k in range(10)]
+    row = "Algorithm 4.2 [previous default, printed epsilon]"
+
+    def wide(opts: thesis.TargetOptions) -> thesis.TargetResult:
+        results = {row: dict.fromkeys(columns, 14.25), "Periodic (0.1)": {columns[0]: 1}}
+        return thesis.TargetResult("fake-wide", "", "table", results,
+                                   {"Periodic (0.1)": {columns[0]: 2}})
+
+    thesis.targets()
+    monkeypatch.setitem(thesis._TARGETS, "fake-wide", thesis.Target("fake-wide", "Wide", wide))
+    res = runner.invoke(app, ["reproduce", "fake-wide"])
+    assert res.exit_code == 0, res.output
+    lines = res.stdout.splitlines()
+    assert max(len(line) for line in lines) > 200
+    assert any(row in line and "14.25" in line for line in lines)
+    for name in columns:
+        assert any(name in line for line in lines), name

@@ -285,7 +285,7 @@ FUZZED = ["spring-mass-damper-periodic.toml", "unstable-contractive-set.toml",
           "vanderpol-variable-horizon.toml"]
 BOOLEAN_KEYS = {"verify", "input_affine", "allow_large", "adaptive_K_u"}
 FREE_TEXT_KEYS = {"name", "description"}
-NAME_KEYS = {"state_names", "input_names"}
+NAME_KEYS = {"state_names", "input_names", "state_units", "input_units"}
 
 
 def _toml_value(v: Any) -> str:

@@ -149,8 +149,8 @@ def assert_in_schema(location: str, controller_keys: tuple[str, ...]) -> None:
 @pytest.mark.parametrize(("parameter", "own", "location"), [
     ("Q", (), "[cost] Q"), ("R", (), "[cost] R"),
     ("P", (), "[terminal] P"), ("K", (), "[terminal] K"), ("terminal.K", (), "[terminal] K"),
-    ("epsilon", (), "[terminal] epsilon"), ("level", (), "[terminal] epsilon"),
-    ("epsilon_f", (), "[terminal] epsilon_f"), ("level_f", (), "[terminal] epsilon_f"),
+    ("epsilon", (), "[terminal] epsilon"), ("level", (), "[terminal] level"),
+    ("epsilon_f", (), "[terminal] epsilon_f"), ("level_f", (), "[terminal] level_f"),
     ("constraints", (), "[constraints]"), ("constraints.du_max", (), "[constraints] du_max"),
     ("u_max", (), "[constraints] u_max"), ("X", (), "[constraints] X"),
     ("X.H", (), "[constraints] X.H"),
@@ -287,7 +287,7 @@ def _exit_2(tmp_path: Path, text: str) -> str:
      'strategy = "event-triggered-feedback"\nK = [[0.0, 0.0]]', ["[controller] K", "Hurwitz"]),
     (VARIABLE_HORIZON, "[controller]", "[terminal]\nK = [[0.0, 0.0]]\n\n[controller]",
      ["[terminal] K", "Hurwitz"]),
-    # the location of a parameter named differently in Python: level is [terminal] epsilon
+    # the library's level is the key the file wrote: [terminal] epsilon here
     (VARIABLE_HORIZON, "[controller]", "[terminal]\nepsilon = 100.0\n\n[controller]",
      ["[terminal] epsilon", "too large"]),
     (BASE, "delta = 0.2", 'delta = 0.2\n\n[disturbance]\nbound = "auto"',

@@ -178,16 +178,17 @@ def _examples() -> Iterator[Schedule | Fallback | NextReport]:
 def test_the_registries_hold_the_tags_of_the_protocol() -> None:
     """Tags as in the wire format: schedules 1-3, 5 (and 3, 4, 5 as fallback), rules 1-4, and
     the setpoint extensions (schedules 6, 7: local feedback with an offset; rules 5, 6: with an
-    origin or a deadline); each tag belongs to one class and every class lists its own tags."""
+    origin or a deadline) and the output-feedback one (rule 7: an absolute term); each tag
+    belongs to one class and every class lists its own tags."""
     assert {t: c.__name__ for t, c in SCHEDULES.classes().items()} == {
         1: "SampleAndHold", 2: "GridTrajectory", 3: "LocalFeedback", 4: "HoldLast",
         5: "LocalFeedback", 6: "LocalFeedback", 7: "LocalFeedback"}
     assert {t: c.__name__ for t, c in NEXT_REPORTS.classes().items()} == {
         1: "ReportAt", 2: "NoReport", 3: "RelativeErrorRule", 4: "PredictionErrorRule",
-        5: "RelativeErrorRule", 6: "PredictionErrorRule"}
+        5: "RelativeErrorRule", 6: "PredictionErrorRule", 7: "RelativeErrorRule"}
     assert SCHEDULES.tags(Schedule) == {1, 2, 3, 5, 6, 7}
     assert SCHEDULES.tags(Fallback) == {3, 4, 5, 6, 7}
-    assert NEXT_REPORTS.tags(NextReport) == {1, 2, 3, 4, 5, 6}
+    assert NEXT_REPORTS.tags(NextReport) == {1, 2, 3, 4, 5, 6, 7}
     for registry in (SCHEDULES, NEXT_REPORTS):
         classes = set(registry.classes().values())
         tags = [tag for cls in classes for tag in cls.wire_tags]
@@ -473,6 +474,7 @@ def test_a_failing_decision_logs_the_schedule_description() -> None:
 
     class Failing:
         base_interval = 0.5
+        estimate = None
         solves = type("Solves", (), {"drain": staticmethod(lambda: [])})()
 
         def decide(self, t: float, x: np.ndarray) -> ControlPacket:

@@ -229,6 +229,17 @@ def names(value: object, key: str, size: int) -> list[str]:
     return list(value)
 
 
+def units(value: object, key: str, size: int) -> list[str]:
+    """A list of ``size`` units of measurement (strings, "" for none), e.g. ``["m", "m/s"]``."""
+    if not isinstance(value, list | tuple) or not all(isinstance(v, str) for v in value):
+        raise InputError(f"expected a list of {size} strings (units such as \"m\" or "
+                         f"\"rad/s\"), got {_short(value)}", key=key)
+    if len(value) != size:
+        raise InputError(f"expected {size} units, one per {'state' if 'state' in key else 'input'}"
+                         f", got {len(value)}", key=key)
+    return list(value)
+
+
 def finite_number(value: object, key: str) -> float:
     """A finite real number (not a boolean, not text)."""
     if isinstance(value, bool) or not isinstance(value, int | float | np.floating | np.integer):

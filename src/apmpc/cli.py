@@ -20,8 +20,16 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import BarColumn, Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
+from rich.progress import (
+    BarColumn,
+    Progress,
+    SpinnerColumn,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 from rich.table import Table
+from rich.text import Text
 
 from .errors import InputError
 
@@ -41,6 +49,22 @@ def _console(stderr: bool = False) -> Console:
 
 out = _console()
 err = _console(stderr=True)
+
+
+def _print_table(console: Console, table: Table) -> None:
+    """A table, on a pipe or in a file as wide as its cells need (no header or row name
+    wrapped to fit :data:`PIPE_WIDTH`); on a terminal, the terminal's width."""
+    if console.is_terminal:
+        console.print(table)
+        return
+    from rich.measure import Measurement
+    need = Measurement.get(console, console.options.update_width(100_000), table).maximum
+    width = console.width                 # print(width=) is capped at the console's width
+    console.width = max(width, need)
+    try:
+        console.print(table)
+    finally:
+        console.width = width
 STDOUT = "-"
 """The ``--json`` value that means standard output (the tables then go to stderr)."""
 
@@ -81,7 +105,7 @@ class _LazyProgress:
                 return
             self.progress = Progress(TextColumn("{task.description}"), BarColumn(),
                                      TextColumn("t = {task.completed:.2f} / {task.total:g}"),
-                                     TimeElapsedColumn(), console=err, transient=True)
+                                     _ElapsedColumn(), _EtaColumn(), console=err, transient=True)
             self.progress.start()
             self.task = self.progress.add_task(self.label, total=total)
         self.progress.update(self.task, completed=t)
@@ -115,6 +139,10 @@ class _Activity:
         err.print(f"  [{time.perf_counter() - self.t0:7.1f} s] {self.label}: {text}",
                   markup=False, highlight=False, soft_wrap=True)
 
+    def elapsed(self) -> float:
+        """Seconds since the activity started."""
+        return time.perf_counter() - self.t0
+
     def close(self, summary: str | None = None) -> None:
         """Remove the live line; ``summary`` is printed as a last plain line."""
         if self.progress is not None:
@@ -122,6 +150,101 @@ class _Activity:
             self.progress = None
         if summary is not None:
             self._line(summary)
+
+
+class _EtaColumn(TimeRemainingColumn):
+    """"ETA h:mm:ss": the task's own estimate (field ``eta``, seconds) or rich's from its
+    speed; nothing for a task without a total."""
+
+    def render(self, task: Any) -> Text:
+        eta = task.fields.get("eta")
+        if eta is not None:
+            return Text(f"ETA {_clock(eta)}", style="progress.remaining")
+        if task.total is None:
+            return Text("")
+        return Text("ETA ", style="progress.remaining") + super().render(task)
+
+
+class _ElapsedColumn(TimeElapsedColumn):
+    """"elapsed h:mm:ss"."""
+
+    def render(self, task: Any) -> Text:
+        return Text("elapsed ", style="progress.elapsed") + super().render(task)
+
+
+def _clock(seconds: float) -> str:
+    s = max(0, round(seconds))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+class _Reproduction:
+    """``apmpc reproduce``'s progress on stderr.  On a terminal, two live bars: the target
+    (for several targets the count done and the whole reproduction's ETA, from the mean time
+    per target so far) with its elapsed time, and the current run (simulated time against
+    its duration) with its elapsed time and ETA.  Otherwise plain lines "  [  12.3 s] target:
+    running label", and "done in" each target (with the time left for several)."""
+
+    def __init__(self, names: list[str]):
+        self.names = names
+        self.t0 = time.perf_counter()
+        self.t_target = self.t0
+        self.done = 0
+        self.name = ""
+        self.progress: Progress | None = None
+
+    def _eta(self) -> float | None:
+        if self.done == 0 or len(self.names) < 2:
+            return None
+        return (time.perf_counter() - self.t0) / self.done * (len(self.names) - self.done)
+
+    def start(self, name: str) -> None:
+        """A target starts."""
+        self.name, self.t_target = name, time.perf_counter()
+        if not err.is_terminal:
+            return
+        self.progress = Progress(SpinnerColumn(), TextColumn("{task.description}"),
+                                 BarColumn(), TextColumn("{task.fields[count]}"),
+                                 _ElapsedColumn(), _EtaColumn(), console=err, transient=True)
+        n = len(self.names)
+        count = f"target {self.done + 1} of {n}" if n > 1 else ""
+        self.head = self.progress.add_task(escape(name), total=n if n > 1 else None,
+                                           completed=self.done, count=count, eta=self._eta())
+        self.run = self.progress.add_task("", total=None, count="", visible=False)
+        self.progress.start()
+
+    def running(self, label: str) -> None:
+        """A run of the target starts."""
+        if self.progress is None:
+            self._line(f"running {label}")
+            return
+        self.progress.reset(self.run, total=None, description=escape(f"  {label}"), count="",
+                            visible=True)
+
+    def simulated(self, t: float, total: float) -> None:
+        """The current run reached simulated time ``t`` of ``total``."""
+        if self.progress is not None:
+            self.progress.update(self.run, total=total, completed=t,
+                                 count=f"t = {t:.1f} / {total:g} s")
+
+    def stop(self) -> None:
+        if self.progress is not None:
+            self.progress.stop()
+            self.progress = None
+
+    def finish(self) -> float:
+        """The target ended: its wall time (printed with the time left)."""
+        self.stop()
+        wall = time.perf_counter() - self.t_target
+        self.done += 1
+        eta = self._eta()
+        self._line(f"done in {wall:.1f} s" + (
+            f" ({self.done} of {len(self.names)} targets; ETA {_clock(eta)})"
+            if eta is not None and self.done < len(self.names) else ""))
+        return wall
+
+    def _line(self, text: str) -> None:
+        err.print(f"  [{time.perf_counter() - self.t_target:7.1f} s] {self.name}: {text}",
+                  markup=False, highlight=False, soft_wrap=True)
 
 
 def _fail_input(exc: InputError) -> None:
@@ -133,6 +256,16 @@ def _figure_formats() -> dict[str, str]:
     """The file formats matplotlib can write here (extension -> description)."""
     from matplotlib.backend_bases import FigureCanvasBase
     return dict(FigureCanvasBase.get_supported_filetypes())
+
+
+def _figure_format_option(value: str) -> str:
+    """``--format``: a figure format matplotlib writes here (png, pdf, svg, ...)."""
+    formats = _figure_formats()
+    fmt = value.lower().lstrip(".")
+    if fmt not in formats:
+        raise InputError(f"unknown figure format {value!r}: expected one of "
+                         f"{', '.join(sorted(formats))}", key="--format")
+    return fmt
 
 
 def _check_writable(path: Path | None, option: str, directory: bool = False,
@@ -244,6 +377,9 @@ def _exit_interrupted(what: str, signals: _Interrupts) -> None:
 #: How a table prints a value that is missing: a time never reached (None), an entry the
 #: thesis does not print.
 NOT_REACHED, NOT_IN_THESIS = "not reached", "n/a"
+#: What the plant's own summary says of the controller's counts, which only its log has.
+_WITH_CONTROLLER_LOG = "apmpc summarize PLANT_LOG --controller-log CLOG"
+_CONTROLLER_SIDE = "in the controller's log"
 
 
 def _fmt(v: Any, none: str = "none") -> str:
@@ -280,7 +416,8 @@ def _brief(v: Any, limit: int = 12) -> str:
 
 
 def _metrics_table(metrics: dict[str, Any], title: str) -> Table:
-    table = Table(title=title, show_header=True, header_style="bold")
+    # as wide as its title, which would otherwise wrap to the two columns' width
+    table = Table(title=title, show_header=True, header_style="bold", min_width=len(title))
     table.add_column("metric")
     table.add_column("value", justify="right")
     for key, val in metrics.items():
@@ -290,6 +427,15 @@ def _metrics_table(metrics: dict[str, Any], title: str) -> Table:
                     f"violation {_fmt(val['max_violation'])}, final "
                     f"{_fmt(val['final_violation'])}, satisfied from "
                     f"{NOT_REACHED if since is None else _fmt(since)}")
+        elif key == "estimation":
+            bound = val["error_bound"]
+            text = (f"{val['kind']}: error rms {_fmt(val['rms_error'])}, largest "
+                    f"{_fmt(val['max_error'])}, final {_fmt(val['final_error'])} over "
+                    f"{val['samples']} samples" + ("" if bound is None else (
+                        f"; bound {_fmt(bound['value'])} ({bound['kind']}"
+                        + ("" if bound['confidence'] is None
+                           else f" {_fmt(bound['confidence'])}")
+                        + f"), held at {_fmt(100 * val['within_bound'])} % of the samples")))
         elif isinstance(val, dict):        # wall times: in ms, "none" when nothing was timed
             text = "none" if all(v is None for v in val.values()) else ", ".join(
                 f"{k} {'-' if v is None else f'{1e3 * v:.3g} ms'}" for k, v in val.items())
@@ -318,8 +464,9 @@ def _dump_json(path: Path, obj: Any, *, lenient: bool = False) -> None:
 def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
         json_out: Annotated[Path | None, typer.Option("--json", help="Write the result as "
                                                       "JSON (- for stdout).")] = None,
-        plot: Annotated[Path | None, typer.Option("--plot", help="Write a PNG of states, "
-                                                  "inputs and transmissions.")] = None,
+        plot: Annotated[Path | None, typer.Option("--plot", help="Write a figure of "
+                                                  "states, inputs and transmissions (.png, "
+                                                  ".pdf or .svg: the suffix decides).")] = None,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table, no progress "
                                             "bar.")] = False,
         overrides: Annotated[list[str] | None, typer.Option(
@@ -410,8 +557,14 @@ def _output_failed(option: str, message: str) -> None:
 def _print_result(result: Any, title: str, quiet: bool, console: Console) -> None:
     """The metrics table and the ledger of a run on ``console``, the warnings and failures on
     stderr; exit 1 if it failed."""
+    # a run over the network summarised from the plant's log alone: the controller's side
+    # (its solves and wall times, the packets it sent) is in the controller's log
+    plant_only = "network" in result.settings and not result.settings.get("controller_log")
     if not quiet:
-        console.print(_metrics_table(result.metrics, title))
+        metrics = result.metrics if not plant_only else {
+            k: _CONTROLLER_SIDE if k in ("ocp_solves", "decision_time", "solve_time") else v
+            for k, v in result.metrics.items()}
+        _print_table(console, _metrics_table(metrics, title))
         if result.constants:
             flat = {k: v for k, v in result.constants.items()
                     if not isinstance(v, dict | list)}   # nested ones: see --json
@@ -425,11 +578,20 @@ def _print_result(result: Any, title: str, quiet: bool, console: Console) -> Non
                           + (" (bound = \"auto\": min(w^_max, w~_max))" if given == "auto"
                              else ""), markup=False)
         led = result.ledger
-        console.print(f"ledger: {led.reports_sent} reports ({led.reports_lost} lost, "
-                      f"{led.report_retries} retries), {led.packets_sent} packets sent, "
-                      f"{led.packets_received} received ({led.packets_lost} lost, "
-                      f"{led.packets_stale} stale), {led.bytes_up + led.bytes_down} bytes",
-                      markup=False)
+        if plant_only:
+            console.print(f"ledger (the plant's side): {led.reports_sent} reports "
+                          f"({led.report_retries} retries), {led.packets_received} packets "
+                          f"received ({led.packets_stale} stale), "
+                          f"{led.bytes_up + led.bytes_down} bytes; losses and solves: "
+                          f"{_CONTROLLER_SIDE} ({_WITH_CONTROLLER_LOG})", markup=False,
+                          soft_wrap=True)
+        else:
+            console.print(f"ledger: {led.reports_sent} reports ({led.reports_lost} lost, "
+                          f"{led.report_retries} retries), {led.packets_sent} packets sent, "
+                          f"{led.packets_received} received ({led.packets_lost} lost, "
+                          f"{led.packets_stale} stale), {led.bytes_up + led.bytes_down} bytes"
+                          + (f"; {led.sensor_samples} sensor samples (not transmitted)"
+                             if led.sensor_samples else ""), markup=False)
     for w in result.warnings:
         err.print(f"warning: {w}", markup=False, highlight=False, soft_wrap=True)
     for f in result.failures:
@@ -460,8 +622,8 @@ def network(file: Annotated[Path, typer.Argument(help="Network file (TOML), or e
                 "--json", help="Write every loop's result and the channel's statistics as "
                 "JSON (- for stdout).")] = None,
             plot: Annotated[Path | None, typer.Option(
-                "--plot", help="Write a PNG of every loop's ||x - x_s|| with its "
-                "transmissions, and the channel's utilisation.")] = None,
+                "--plot", help="Write a figure (.png, .pdf, .svg) of every loop's ||x - x_s|| "
+                "with its transmissions, and the channel's utilisation.")] = None,
             quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
             ) -> None:
     """Run several loops on one shared channel (a network file) and print each loop's metrics
@@ -496,7 +658,7 @@ def network(file: Annotated[Path, typer.Argument(help="Network file (TOML), or e
                           str(m["transmissions"]), _fmt(m["convergence_time"], NOT_REACHED),
                           _fmt(m["max_constraint_violation"]), str(row["late"]),
                           str(row["deadline_misses"]), str(row["fallbacks"]))
-        console.print(table)
+        _print_table(console, table)
         delay = ch["queueing_delay"] or {}
         console.print(
             f"channel: {ch['messages']} messages, {ch['bytes']} bytes; delivered "
@@ -527,7 +689,8 @@ def capacity_command(
             "--json", help="Write the answer and every run tried as JSON (- for stdout).")] =
         None,
         plot: Annotated[Path | None, typer.Option(
-            "--plot", help="Write a PNG: loops that fit, one bar per strategy.")] = None,
+            "--plot", help="Write a figure (.png, .pdf, .svg): loops that fit, one bar "
+            "per strategy.")] = None,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
         ) -> None:
     """Find, for each strategy, the largest number of loops that fit on the channel: every loop
@@ -570,7 +733,7 @@ def capacity_command(
                      + (f"; ... ({len(first['broke'])} loops)" if len(first["broke"]) > 3
                         else ""))
             table.add_row(escape(name), str(res["fits"]), escape(broke))
-        _tables(json_out).print(table)
+        _print_table(_tables(json_out), table)
     if _OUTPUT_FAILED:
         raise typer.Exit(1)
 
@@ -611,8 +774,8 @@ def _run_labels(paths: list[Path], results: list[Any]) -> list[str]:
 def compare(runs: Annotated[list[Path], typer.Argument(
                 help="Run results (JSON files written by apmpc run --json).")],
             plot: Annotated[Path | None, typer.Option(
-                "--plot", help="Write a PNG of the runs overlaid: states, inputs and each "
-                "run's transmissions.")] = None,
+                "--plot", help="Write a figure (.png, .pdf, .svg) of the runs overlaid: "
+                "states, inputs and each run's transmissions.")] = None,
             json_out: Annotated[Path | None, typer.Option(
                 "--json", help="Write the compared metrics as JSON (- for stdout).")] = None,
             quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
@@ -664,7 +827,7 @@ def compare(runs: Annotated[list[Path], typer.Argument(
                 else:
                     cells.append(_fmt(val, NOT_REACHED if key.endswith("_time") else "none"))
             table.add_row(name, *map(escape, cells))
-        _tables(json_out).print(table)
+        _print_table(_tables(json_out), table)
     if _OUTPUT_FAILED:
         raise typer.Exit(1)
 
@@ -776,7 +939,7 @@ def _print_target(res: Any, console: Console) -> None:
                     cells.append(_fmt(theirs[c], NOT_REACHED) if c in theirs
                                  else NOT_IN_THESIS)
             table.add_row(escape(row), *(escape(c) for c in cells))
-        console.print(table)
+        _print_table(console, table)
     else:
         console.print(f"[bold]{escape(res.title)}[/bold]")
         for key, vals in res.results.items():
@@ -796,9 +959,12 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
                                                             "reproduced values as JSON (- for "
                                                             "stdout).")] = None,
               plots: Annotated[Path | None, typer.Option("--plots", help="Directory for "
-                                                         "the PNG figures.")] = None,
+                                                         "the figures.")] = None,
               runs: Annotated[Path | None, typer.Option("--runs", help="Directory for every "
-                                                        "underlying run result.")] = None) -> None:
+                                                        "underlying run result.")] = None,
+              fig_format: Annotated[str, typer.Option(
+                  "--format", help="Format of the --plots figures: png, pdf or svg (or another "
+                  "that matplotlib writes).")] = "png") -> None:
     """Reproduce a table or figure of the thesis and print it next to the thesis's values."""
     from . import thesis
     from ._json import write_json
@@ -808,11 +974,12 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
         _check_writable(json_out, "--json")
         _check_writable(plots, "--plots", directory=True)
         _check_writable(runs, "--runs", directory=True)
+        fig_format = _figure_format_option(fig_format)
     except InputError as exc:
         _fail_input(exc)
         return
     console = _tables(json_out)
-    opts = thesis.TargetOptions(plots=plots)
+    opts = thesis.TargetOptions(plots=plots, format=fig_format)
     collected = []
     failed = False
     current = ""
@@ -820,21 +987,19 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
     # as one run's failure): exit 130 and no --json of an unfinished reproduction
     with _Interrupts(StopRequested) as signals:
         try:
+            bars = _Reproduction([tg.name for tg in chosen])
+            opts.progress, opts.run_progress = bars.running, bars.simulated
             for tg in chosen:
                 current = tg.name
-                t0 = time.perf_counter()
-                activity = _Activity(tg.name)
-                opts.progress = lambda label, activity=activity: activity(f"running {label}")
+                bars.start(tg.name)
                 try:
-                    res = tg.run(opts)
+                    res = thesis.run_target(tg, opts)
                 except InputError as exc:
                     _fail_input(exc)
                     return
                 finally:
-                    activity.close()
-                wall = time.perf_counter() - t0
-                activity.close(f"done in {wall:.1f} s")
-                res.title = res.title or tg.title
+                    bars.stop()
+                wall = bars.finish()
                 res.settings["wall_time_s"] = round(wall, 3)
                 if plots is not None and not res.figures:
                     err.print(f"{tg.name}: no figure for this target", markup=False,
@@ -874,8 +1039,9 @@ def contractive_set(
         json_out: Annotated[Path | None, typer.Option("--json", help="Export H, h, vertices, "
                                                       "lambda, lambda_bar, delta (- for "
                                                       "stdout).")] = None,
-        plot: Annotated[Path | None, typer.Option("--plot", help="PNG of the set (2-D "
-                                                  "projections for n > 2).")] = None) -> None:
+        plot: Annotated[Path | None, typer.Option("--plot", help="Figure of the set "
+                                                  "(.png, .pdf or .svg; 2-D projections for "
+                                                  "n > 2).")] = None) -> None:
     """Compute (or load from the cache) the lambda-contractive set of a scenario and export it."""
     from .errors import StopRequested
     from .scenario.loading import contractive_set_of
@@ -885,9 +1051,15 @@ def contractive_set(
                 _check_writable(json_out, "--json")
                 _check_writable(plot, "--plot")
                 activity = _Activity("lambda-contractive set")
+
+                def iteration(j: int, facets: int, budget: int) -> None:
+                    # the iteration stops at the budget at the latest: an upper bound of the
+                    # time left, from the mean time per iteration so far
+                    eta = activity.elapsed() / j * (budget - j)
+                    activity(f"iteration {j} of (3.31), at most {budget}: {facets} facets; "
+                             f"ETA at most {_clock(eta)}")
                 try:
-                    cs = contractive_set_of(scenario, lam, progress=lambda j, facets: activity(
-                        f"iteration {j} of (3.31): {facets} facets"))
+                    cs = contractive_set_of(scenario, lam, progress=iteration)
                 finally:
                     activity.close()
             except InputError as exc:
@@ -908,9 +1080,11 @@ def contractive_set(
     for key, val in (("lambda", cs.lam), ("lambda_bar (verified at the vertices)", cs.lam_bar),
                      ("delta", cs.delta), ("facets", cs.S.n_facets),
                      ("vertices", len(cs.S.vertices)), ("iterations of (3.31)", cs.iterations),
-                     ("converged", cs.converged), ("seconds", seconds)):
+                     ("converged (a fixed point of (3.31))", "yes" if cs.converged else
+                      "no: stopped early, S is lambda_bar-contractive (verified)"),
+                     ("seconds", seconds)):
         table.add_row(escape(key), escape(_fmt(val)))
-    _tables(json_out).print(table)
+    _print_table(_tables(json_out), table)
     failed = False
     if json_out is not None:
         try:
@@ -921,7 +1095,8 @@ def contractive_set(
     if plot is not None:
         from .plotting import plot_sets
         try:
-            plot_sets({f"S (lambda = {cs.lam:g})": cs.S}, str(plot), state_names=cs.state_names)
+            plot_sets({f"S (lambda = {cs.lam:g})": cs.S}, str(plot), state_names=cs.state_names,
+                      state_units=cs.state_units)
         except Exception as exc:
             _output_failed("--plot", f"cannot write the figure {str(plot)!r}: "
                            f"{type(exc).__name__}: {' '.join(str(exc).split())[:200]}")
@@ -1229,8 +1404,9 @@ def summarize(
                                "counts, instead of one plant's run.")] = False,
         json_out: Annotated[Path | None, typer.Option("--json", help="Write the result as "
                                                       "JSON (- for stdout).")] = None,
-        plot: Annotated[Path | None, typer.Option("--plot", help="Write a PNG of states, "
-                                                  "inputs and transmissions.")] = None,
+        plot: Annotated[Path | None, typer.Option("--plot", help="Write a figure of "
+                                                  "states, inputs and transmissions (.png, "
+                                                  ".pdf or .svg: the suffix decides).")] = None,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
 ) -> None:
     """Turn the logs of a run over the network into the metrics and plots of a simulated run,
@@ -1306,7 +1482,7 @@ def _print_sessions(table: dict[str, Any], json_out: Path | None, quiet: bool) -
             str(r["packets"]), str(r["ocp_solves"]), escape(_fmt(r["dropped"])),
             time.strftime("%H:%M:%S", time.localtime(r["first_wall"])),
             time.strftime("%H:%M:%S", time.localtime(r["last_wall"])), escape(closed))
-    console.print(view)
+    _print_table(console, view)
     console.print(f"drops not attributable to a session: {_fmt(table['dropped'])}",
                   markup=False)
 

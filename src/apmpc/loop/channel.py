@@ -314,6 +314,12 @@ class Channel:
             loss_model, "loss_model", LOSS_MODELS)
         self._ge_parameters(loss, p_gb, p_bg, loss_good, loss_bad)
         self.compute_delay, self.compute_scale = _compute(compute_delay, compute_scale)
+        self.reset()
+
+    def reset(self) -> None:
+        """Start the channel's random stream again from its seed (the Gilbert-Elliott chain in
+        G, no message in flight): every run on the channel draws the same losses and delays,
+        whatever ran on it before.  :func:`apmpc.simulate` resets the channels it is given."""
         self._rng = np.random.default_rng(self.seed)
         self._bad = False                     # the Gilbert-Elliott chain starts in G
         self._last_arrival = -math.inf

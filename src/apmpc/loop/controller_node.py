@@ -52,11 +52,18 @@ class Decision:
     decision_time: float
     solve_times: list[float] = field(default_factory=list)
     failure: str | None = None
+    estimate: dict[str, Any] | None = None
+    """With output feedback: the reported state was estimated (the estimator and its error
+    bound, :attr:`apmpc.loop.strategy.Strategy.estimate`), recorded in the certificate as
+    ``estimate``."""
 
     def as_dict(self) -> dict[str, Any]:
+        certificate = self.packet.certificate
+        if self.estimate is not None:
+            certificate = {**certificate, "estimate": self.estimate}
         return {"t": self.t, "x": self.x.tolist(), "received_at": self.received_at,
                 "interval": self.packet.interval(), "mode": self.packet.mode,
-                "certificate": self.packet.certificate, "decision_time": self.decision_time,
+                "certificate": certificate, "decision_time": self.decision_time,
                 "ocp_solves": len(self.solve_times), "solve_time": float(sum(self.solve_times)),
                 "failure": self.failure}
 
@@ -152,5 +159,6 @@ class ControllerNode:
         if failure is not None:
             self.failures.append({"t": report.t, "reason": failure,
                                   "fallback": packet.schedule.describe()})
-        self.decisions.append(Decision(report.t, report.x, t, packet, elapsed, solves, failure))
+        self.decisions.append(Decision(report.t, report.x, t, packet, elapsed, solves, failure,
+                                       self.strategy.estimate))
         return packet

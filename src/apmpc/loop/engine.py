@@ -76,6 +76,9 @@ class Drive(Protocol):
 
     x: Array
     recorder: Recorder
+    exact_cost: bool
+    """Whether ``recorder.cost`` is the run's exact running cost (the model's drive: yes;
+    hardware: no)."""
 
     def next_wake(self, t: float) -> float:
         """The next instant the drive itself must be visited (a sampling instant; inf)."""

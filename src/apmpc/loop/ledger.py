@@ -12,7 +12,10 @@ class Ledger:
     ``*_sent = *_received + *_lost`` holds for both directions once a run has finished: the
     simulator delivers the messages still in flight at the end before it closes the ledger.
     ``*_stale`` counts received messages that were dropped because a newer one had already
-    arrived (reordering by a random delay).
+    arrived (reordering by a random delay).  ``measurements`` counts the plant node's state
+    samples that were not reported (event checks, local-controller samples);
+    ``sensor_samples`` the output samples of an estimating plant node (output feedback,
+    :mod:`apmpc.loop.sensing`), neither of them a transmission.
     """
 
     reports_sent: int = 0
@@ -25,6 +28,7 @@ class Ledger:
     packets_lost: int = 0
     packets_stale: int = 0
     measurements: int = 0
+    sensor_samples: int = 0
     ocp_solves: int = 0
     bytes_up: int = 0
     bytes_down: int = 0

@@ -196,6 +196,8 @@ class Medium(ABC):
         Loss model and propagation delay applied to every transmission that ends (default
         ideal).
 
+    Notes
+    -----
     The runner calls :meth:`submit` when a node sends, :meth:`next_event` for the next time the
     MAC must act, and :meth:`advance` to let it act up to a time; :meth:`advance` returns the
     messages that finished (delivered with their arrival time, or lost).

@@ -1,4 +1,4 @@
-"""Metrics of a closed-loop run, exactly as DESIGN.md defines them.
+"""Metrics of a closed-loop run, exactly as docs/design.md defines them.
 
 **Against a target.**  A run that tracks setpoints (a strategy whose
 :meth:`~apmpc.loop.strategy.Strategy.target_at` gives x_s(t)) is cut into *segments*: the
@@ -225,7 +225,7 @@ def compute_metrics(*, t: Array, x: Array, u: Array, cost: float, report_times: 
                     t0: float = 0.0, target: Target | None = None,
                     inside_at: Callable[[float, Array], bool | None] | None = None,
                     soft: SoftRows | None = None) -> dict[str, Any]:
-    """All metrics of DESIGN.md's run result.
+    """All metrics of the run result of docs/design.md.
 
     Parameters
     ----------

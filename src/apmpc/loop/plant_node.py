@@ -14,7 +14,8 @@ It knows the packets it received, its own measurements and nothing else.  Its ru
   (an event rule's deadline, set by ``rule.capped``, is its ``report_time``).
 * When the schedule runs out before a newer packet arrives, the plant applies the packet's
   fallback (local feedback ``u = K x``, or ``u_ref + K (x - x_ref)`` around a setpoint, sampled
-  every ``period`` at the plant, or hold the last input) and, unless it has already reported
+  every ``period`` at the plant and clipped to the actuator's limits ``input_box``, or hold the
+  last input) and, unless it has already reported
   under this packet or the rule expects no report (``rule.expects_report``, false for
   :class:`~apmpc.loop.protocol.NoReport`), reports ("schedule-end").
 * When the fallback itself runs out and still no packet has arrived, it starts again (local
@@ -117,14 +118,26 @@ class PlantNode:
         The wait never exceeds ``max_backoff * timeout``.
     local_laws : dict, optional
         The nonlinear local controllers installed at the plant, by name (x -> u).
+    input_box : tuple of arrays, optional
+        (u_min, u_max): the actuator's limits.  A sampled plant-side feedback's input is
+        clipped to them: the schemes keep every input they optimise inside U, but a local law
+        K x run as a fallback (after a lost or late packet, outside Phi) may leave it.
+    sample_period : float, optional
+        Output feedback: the sensor's period.  The node knows only its estimate, so a local
+        feedback meant to run continuously (u = K x) is applied sampled every
+        ``sample_period`` on the estimate.
     """
 
     def __init__(self, n: int, m: int, ledger: Ledger, *, u_initial: Array | None = None,
                  timeout: float = math.inf, backoff: float = 1.0, max_backoff: float = 8.0,
-                 local_laws: dict[str, Callable[[Array], Array]] | None = None):
+                 local_laws: dict[str, Callable[[Array], Array]] | None = None,
+                 input_box: tuple[Array, Array] | None = None,
+                 sample_period: float | None = None):
         if not (backoff >= 1.0 and max_backoff >= 1.0):
             raise ValueError("backoff and max_backoff must be at least 1")
         self.local_laws = dict(local_laws or {})
+        self.sample_period = sample_period
+        self.input_box = input_box
         self.backoff, self.max_backoff = float(backoff), float(max_backoff)
         self._retry_wait = timeout
         self.n, self.m = n, m
@@ -187,7 +200,8 @@ class PlantNode:
                 if plan.law not in self.local_laws:
                     raise ValueError(f"the plant has no local controller named {plan.law!r}")
                 fn = self.local_laws[plan.law]
-            return _Feedback(plan.K, plan.period, end, t, fn=fn, name=plan.law,
+            period = plan.period if plan.period is not None else self.sample_period
+            return _Feedback(plan.K, period, end, t, fn=fn, name=plan.law,
                              x_ref=plan.x_ref, u_ref=plan.u_ref)
         return _HoldSource(self.last_u, end)
 
@@ -246,7 +260,8 @@ class PlantNode:
         src = self._source
         if isinstance(src, _Feedback) and src.period is not None \
                 and t >= src.next_tick - _EPS:
-            src.held = src(x)
+            u = src(x)
+            src.held = u if self.input_box is None else np.clip(u, *self.input_box)
             src.next_tick = t + src.period
             if not measured:
                 self.ledger.measurements += 1

@@ -1,7 +1,7 @@
 """What crosses the network: StateReport (plant -> controller) and ControlPacket
 (controller -> plant), with the schedules and next-report rules a packet can carry.
 
-A packet carries only what a real packet could carry (DESIGN.md):
+A packet carries only what a real packet could carry (docs/design.md):
 
 * a **schedule** -- :class:`SampleAndHold` values with their hold times (Algorithms 3.x, 4.2), a
   :class:`GridTrajectory` of the input on a grid (Algorithms 5.x), or :class:`LocalFeedback`
@@ -553,8 +553,8 @@ class NextReport(Tagged):
 
 NEXT_REPORTS: Registry[NextReport] = Registry("next-report rule", NextReport)
 """The next-report rules by wire tag: 1 :class:`ReportAt`, 2 :class:`NoReport`,
-3 and 5 :class:`RelativeErrorRule` (5: with an origin or a deadline), 4 and 6
-:class:`PredictionErrorRule` (6: with a deadline)."""
+3, 5 and 7 :class:`RelativeErrorRule` (5: with an origin or a deadline; 7: with an absolute
+term), 4 and 6 :class:`PredictionErrorRule` (6: with a deadline)."""
 
 
 class EventRule(NextReport):
@@ -671,8 +671,13 @@ class NoReport(NextReport):
 @NEXT_REPORTS.register
 @dataclass(frozen=True, eq=False)
 class RelativeErrorRule(EventRule):
-    """Event-triggered rule (2.3): report when ``||x(t) - x_ref|| > sigma ||x_ref - origin||``
-    (origin None: 0, the thesis's (2.3)).
+    """Event-triggered rule (2.3): report when ``||x(t) - x_ref|| > sigma ||x_ref - origin||
+    + epsilon`` (origin None: 0, epsilon 0: the thesis's (2.3)).
+
+    ``epsilon`` > 0 is the absolute term of a mixed rule (Donkers and Heemels, 2012; Borgers and
+    Heemels, 2014): with measurement noise or an estimated state, (2.3) alone fires on the
+    noise near the origin at every check; with the absolute term the loop is practically stable
+    (it converges to a neighbourhood that grows with epsilon) and the events stay apart.
 
     The plant measures x at ``start + j * check_period`` (j >= 1) and reports at the first check
     that violates (2.3), or at ``start + max_interval``, whichever comes first; and at the
@@ -688,10 +693,12 @@ class RelativeErrorRule(EventRule):
     kind: str = field(default="relative-error", init=False)
     origin: Array | None = None
     deadline: float = math.inf
+    epsilon: float = 0.0
 
     _TAG = 3
     _TAG_EXTENDED = 5
-    wire_tags = (_TAG, _TAG_EXTENDED)
+    _TAG_ABSOLUTE = 7
+    wire_tags = (_TAG, _TAG_EXTENDED, _TAG_ABSOLUTE)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "x_ref", np.asarray(self.x_ref, float))
@@ -703,7 +710,8 @@ class RelativeErrorRule(EventRule):
         if t - start >= self.max_interval - 1e-12:
             return True
         radius = self.x_ref if self.origin is None else self.x_ref - self.origin
-        return bool(np.linalg.norm(x - self.x_ref) > self.sigma * np.linalg.norm(radius))
+        return bool(np.linalg.norm(x - self.x_ref)
+                    > self.sigma * np.linalg.norm(radius) + self.epsilon)
 
     def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> RelativeErrorRule:
         """x_ref + x_s, with the origin moved to x_s: the rule fires on x exactly when this one
@@ -721,21 +729,28 @@ class RelativeErrorRule(EventRule):
         if np.shape(self.x_ref) != (n,) or (self.origin is not None
                                             and np.shape(self.origin) != (n,)):
             return "bad reference state"
+        if not (math.isfinite(self.epsilon) and self.epsilon >= 0):
+            return "bad absolute threshold"
         return None
 
     @property
     def wire_tag(self) -> int:
-        """3 as in the thesis; 5 with an origin or a deadline."""
+        """3 as in the thesis; 5 with an origin or a deadline; 7 with an absolute term."""
+        if self.epsilon != 0:
+            return self._TAG_ABSOLUTE
         extended = self.origin is not None or math.isfinite(self.deadline)
         return self._TAG_EXTENDED if extended else self._TAG
 
     def encode(self) -> bytes:
-        """n u16, x_ref f64[n], sigma f64, check_period f64, max_interval f64; tag 5 then the
-        origin as size u16 (0: None) and f64[size], and the deadline f64."""
+        """n u16, x_ref f64[n], sigma f64, check_period f64, max_interval f64; tags 5 and 7
+        then the origin as size u16 (0: None) and f64[size], and the deadline f64; tag 7 then
+        epsilon f64."""
         body = (struct.pack("<H", self.x_ref.size) + pack_floats(self.x_ref)
                 + struct.pack("<ddd", self.sigma, self.check_period, self.max_interval))
-        if self.wire_tag == self._TAG_EXTENDED:
+        if self.wire_tag != self._TAG:
             body += pack_optional_floats(self.origin) + struct.pack("<d", self.deadline)
+        if self.wire_tag == self._TAG_ABSOLUTE:
+            body += struct.pack("<d", self.epsilon)
         return body
 
     @classmethod
@@ -747,6 +762,12 @@ class RelativeErrorRule(EventRule):
             return cls(x_ref, sigma, check, max_interval)
         origin = r.optional_floats()
         (deadline,) = r.unpack("<d")
+        if tag == cls._TAG_ABSOLUTE:
+            (epsilon,) = r.unpack("<d")
+            if epsilon == 0:
+                raise DecodeError("a relative-error rule with a zero absolute term under tag 7")
+            return cls(x_ref, sigma, check, max_interval, origin=origin, deadline=deadline,
+                       epsilon=epsilon)
         if origin is None and not math.isfinite(deadline):
             raise DecodeError("an extended relative-error rule with neither origin nor deadline")
         return cls(x_ref, sigma, check, max_interval, origin=origin, deadline=deadline)
@@ -890,7 +911,7 @@ class ControlPacket:
     mode : {"mpc", "local"}
         Whether the packet comes from the OCP or from the local controller (dual mode).
     certificate : dict
-        The numbers that justify the decision, by strategy (DESIGN.md).
+        The numbers that justify the decision, by strategy (docs/design.md, "Certificates").
     reply_to : int
         Sequence number of the report this packet answers.
     seq : int

@@ -23,7 +23,7 @@ from .metrics import SoftRows, Target, compute_metrics
 
 @dataclass
 class Result:
-    """Everything a run produced (DESIGN.md, "Run result").
+    """Everything a run produced (docs/design.md, "Run result").
 
     Attributes
     ----------
@@ -48,6 +48,9 @@ class Result:
     violation : ndarray, optional
         With soft state rows: their violation at every sample of the trajectory
         (:class:`apmpc.loop.metrics.SoftRows`; ``trajectory.violation`` in the JSON).
+    estimates : dict, optional
+        With output feedback: ``t`` (the sensor samples) and ``x_hat`` (the plant node's
+        estimate there, after its correction); ``estimation`` in the JSON.
     """
 
     scenario: str
@@ -67,6 +70,7 @@ class Result:
     warnings: list[str] = field(default_factory=list)
     interrupted: bool = False
     violation: Array | None = None
+    estimates: dict[str, Array] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -86,6 +90,9 @@ class Result:
             "completed": self.completed,
             "interrupted": self.interrupted,
             "warnings": self.warnings,
+            **({} if self.estimates is None else {"estimation": {
+                "t": self.estimates["t"].tolist(),
+                "x_hat": self.estimates["x_hat"].tolist()}}),
         }
 
     def to_json(self, path: str | None = None, *, indent: int | None = 1) -> str:
@@ -177,27 +184,31 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
                  completed: bool, warnings: list[str] | None = None,
                  interrupted: bool = False, target: Target | None = None,
                  inside_at: Callable[[float, Array], bool | None] | None = None,
-                 soft: SoftRows | None = None) -> Result:
+                 soft: SoftRows | None = None, estimation: dict[str, Any] | None = None,
+                 estimates: dict[str, Array] | None = None) -> Result:
     """A :class:`Result` with its metrics, from what a run recorded (the simulator's loop, or
     the logs of a run over a real network, :func:`apmpc.net.log.summarize`).
 
     ``target`` and ``inside_at`` (default None: the origin and ``inside``) measure the
     convergence metrics against a setpoint x_s(t) and its terminal set
     (:func:`apmpc.loop.metrics.compute_metrics`); ``soft`` records the violation of soft
-    state rows."""
+    state rows; ``estimation`` (output feedback) becomes ``metrics.estimation`` and
+    ``estimates`` the estimate at the sensor samples."""
     decision_times = [d["decision_time"] for d in decisions if d.get("failure") is None]
     metrics = compute_metrics(t=t, x=x, u=u, cost=cost, report_times=report_times,
                               duration=duration, radius=radius, bounds=bounds,
                               decision_times=decision_times, solve_times=solve_times,
                               ledger=ledger.as_dict(), inside_terminal=inside, target=target,
                               inside_at=inside_at, soft=soft)
+    if estimation is not None:
+        metrics["estimation"] = estimation
     return Result(
         scenario=scenario, strategy=strategy, metrics=sanitize(metrics),
         decisions=sanitize(decisions), t=t, x=x, u=u, report_times=list(report_times),
         ledger=ledger, failures=sanitize(failures), terminal=sanitize(terminal),
         constants=sanitize(constants), settings=sanitize(settings), completed=completed,
         warnings=list(warnings or []), interrupted=interrupted,
-        violation=None if soft is None else soft.violation(x))
+        violation=None if soft is None else soft.violation(x), estimates=estimates)
 
 
 #: The keys of a run result that :meth:`Result.from_dict` requires; the others default.
@@ -262,11 +273,23 @@ def _result_from_dict(data: Any, source: str) -> Result:
         if arr is not None and arr.shape[0] != t.size:
             raise bad(f"trajectory.{key}", f"has {arr.shape[0]} samples but trajectory.t has "
                       f"{t.size}")
+    estimates = None
+    est = typed("estimation", (dict, type(None)), "a table with t and x_hat")
+    if est is not None:
+        for key in ("t", "x_hat"):
+            if key not in est:
+                raise bad(f"estimation.{key}", f"missing {_NOT_A_RESULT}")
+        te = np.asarray(_floats(est["t"], "estimation.t", bad, none=math.nan), float)
+        xe = _rows(est["x_hat"], "estimation.x_hat", n, bad)
+        if xe.shape[0] != te.size:
+            raise bad("estimation.x_hat", f"has {xe.shape[0]} samples but estimation.t has "
+                      f"{te.size}")
+        estimates = {"t": te, "x_hat": xe}
     return Result(scenario=scenario, strategy=strategy, metrics=metrics, decisions=decisions,
                   t=t, x=x, u=u, report_times=report_times, ledger=ledger, failures=failures,
                   terminal=terminal, constants=constants, settings=settings,
                   completed=completed, warnings=warnings, interrupted=interrupted,
-                  violation=violation)
+                  violation=violation, estimates=estimates)
 
 
 def _kind(value: Any) -> str:

@@ -13,10 +13,13 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import as_vector, positive_scalar, symmetric_psd
+from .._validation import Array, as_vector, positive_scalar, symmetric_psd
 from ..models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
+from ..models.measurement import Sensor
+from ..numerics.estimation import ErrorBound, Estimator
 from .channel import Channel
 from .controller_node import ControllerNode, InitialDecisionFailed
 from .engine import ModelDrive, PlantLoop, VirtualNetwork, numeric_law, retry_timeout
@@ -25,13 +28,15 @@ from .metrics import SoftRows
 from .plant_node import PlantNode
 from .propagation import NONLINEAR_TOLERANCES
 from .result import Result, build_result
+from .sensing import ObservedDrive, inform
 from .strategy import Strategy
 
 __all__ = ["ClosedLoop", "simulate"]
 
 
 def _check_arguments(model: Any, strategy: Any, disturbance: Any, uplink: Any, downlink: Any,
-                     timeout: Any, convergence_radius: Any, reltol: Any, progress: Any) -> None:
+                     timeout: Any, convergence_radius: Any, reltol: Any, progress: Any,
+                     sensor: Any = None, estimator: Any = None) -> None:
     """simulate()'s arguments, checked before anything runs (InputError, key = the argument)."""
     from .._validation import in_interval
     from ..errors import InputError
@@ -65,6 +70,53 @@ def _check_arguments(model: Any, strategy: Any, disturbance: Any, uplink: Any, d
     if progress is not None and not callable(progress):
         raise InputError("expected a callable progress(t, duration)", key="progress",
                          source="argument")
+    check_sensing(model, sensor, estimator)
+
+
+def check_sensing(model: LinearModel | NonlinearModel, sensor: Sensor | None,
+                  estimator: Estimator | None) -> None:
+    """The sensor and the estimator of an output-feedback run against the plant (InputError,
+    key ``sensor`` or ``estimator``)."""
+    from ..errors import InputError
+    if sensor is not None and not isinstance(sensor, Sensor):
+        raise InputError(f"expected an apmpc Sensor, got {type(sensor).__name__}", key="sensor",
+                         source="argument")
+    if estimator is not None and not isinstance(estimator, Estimator):
+        raise InputError(f"expected an apmpc Estimator, got {type(estimator).__name__}",
+                         key="estimator", source="argument")
+    if estimator is not None and sensor is not None and estimator.sensor is not sensor:
+        raise InputError("the estimator was built for another sensor", key="estimator",
+                         source="argument")
+    sensor = sensor if estimator is None else estimator.sensor
+    if sensor is None:
+        return
+    sensor.check(model.n, model.m)
+    if estimator is None and (sensor.C.shape != (model.n, model.n)
+                              or not np.array_equal(sensor.C, np.eye(model.n))
+                              or sensor.D is not None):
+        raise InputError("without an estimator the plant reports its measurement as the "
+                         "state: C must be the identity (give an estimator)", key="estimator",
+                         source="argument")
+    if estimator is not None and (estimator.model.n, estimator.model.m) != (model.n, model.m):
+        raise InputError(f"the estimator's model has n = {estimator.model.n}, m = "
+                         f"{estimator.model.m}; the plant n = {model.n}, m = {model.m}",
+                         key="estimator", source="argument")
+
+
+def estimation_metrics(drive: ObservedDrive, bound: ErrorBound | None) -> dict[str, Any]:
+    """The estimation error at the sensor samples: RMS, largest, final; the error bound and
+    the fraction of samples inside it."""
+    errors = drive.log.errors()
+    est = drive.estimator
+    out: dict[str, Any] = {
+        "kind": "none" if est is None else est.kind, "samples": int(errors.size),
+        "rms_error": float(np.sqrt(np.mean(errors ** 2))) if errors.size else None,
+        "max_error": float(np.max(errors)) if errors.size else None,
+        "final_error": float(errors[-1]) if errors.size else None,
+        "error_bound": None if bound is None else bound.as_dict()}
+    if bound is not None and errors.size:
+        out["within_bound"] = float(np.mean(errors <= bound.at_samples * (1 + 1e-9) + 1e-12))
+    return out
 
 
 def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayLike,
@@ -76,7 +128,8 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
              R: ArrayLike | None = None, bounds: dict[str, Any] | None = None,
              scenario: str = "", settings: dict[str, Any] | None = None,
              progress: Callable[[float, float], None] | None = None,
-             strict_start: bool = False) -> Result:
+             strict_start: bool = False, sensor: Sensor | None = None,
+             estimator: Estimator | None = None, x_hat0: ArrayLike | None = None) -> Result:
     """Run the networked closed loop from ``x0`` over ``[0, duration]``.
 
     Parameters
@@ -92,7 +145,9 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
     disturbance : Disturbance, optional
         Additive w(t) acting on the true plant (default none).
     uplink, downlink : Channel, optional
-        Plant -> controller and controller -> plant channels (default ideal).
+        Plant -> controller and controller -> plant channels (default ideal).  Each is reset
+        to its seed first (:meth:`~apmpc.loop.channel.Channel.reset`): a channel used for
+        several runs gives each the same losses and delays.
     timeout : float, optional
         Retransmission timeout of an unanswered report (default: the strategy's base interval,
         and at least twice the worst round trip, when a channel can lose or delay; never
@@ -117,6 +172,16 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         Raise :class:`apmpc.controller_node.InitialDecisionFailed` when the first decision
         fails for any reason (default: only when it is infeasible; other failures are
         recorded and the fallback applies, as at any later decision).
+    sensor : Sensor, optional
+        Output feedback: what the plant node measures (y = C x + D u + v every
+        ``sensor.period``).  Without an estimator C must be the identity: the node reports the
+        noisy state.  Default: the node measures the state exactly, whenever it needs it.
+    estimator : Estimator, optional
+        The plant node's estimator (:mod:`apmpc.numerics.estimation`; its sensor is the run's):
+        the node evaluates its rules on, and reports, the estimate x^ (:mod:`apmpc.loop.
+        sensing`).  The result's ``metrics.estimation`` and ``estimation`` hold the error.
+    x_hat0 : array_like, optional
+        The estimator's prior at t_0 (default zero).
 
     Returns
     -------
@@ -126,9 +191,11 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         the exception is listed in ``failures``).
     """
     _check_arguments(model, strategy, disturbance, uplink, downlink, timeout, convergence_radius,
-                     reltol, progress)
+                     reltol, progress, sensor, estimator)
     uplink = uplink or Channel()
     downlink = downlink or Channel()
+    for channel in {id(uplink): uplink, id(downlink): downlink}.values():
+        channel.reset()                   # the same seed gives the same run, every time
     if timeout is None:
         timeout = retry_timeout(uplink, downlink, strategy,
                                 reliable=uplink.is_ideal and downlink.is_ideal)
@@ -139,7 +206,7 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         convergence_radius=convergence_radius, reltol=reltol, Q=Q, R=R, bounds=bounds,
         scenario=scenario, strict_start=strict_start,
         settings={"uplink": uplink.describe(), "downlink": downlink.describe(),
-                  **(settings or {})})
+                  **(settings or {})}, sensor=sensor, estimator=estimator, x_hat0=x_hat0)
     try:
         loop.engine.run(progress)
     except KeyboardInterrupt as exc:
@@ -166,6 +233,8 @@ class ClosedLoop:
     settings : dict, optional
         Entries added to the result's settings (the channels' descriptions).
 
+    Notes
+    -----
     The other parameters are :func:`simulate`'s (``timeout`` resolved by the caller).
     """
 
@@ -176,7 +245,9 @@ class ClosedLoop:
                  reltol: float | None = None, Q: ArrayLike | None = None,
                  R: ArrayLike | None = None, bounds: dict[str, Any] | None = None,
                  scenario: str = "", settings: dict[str, Any] | None = None,
-                 strict_start: bool = False):
+                 strict_start: bool = False, sensor: Sensor | None = None,
+                 estimator: Estimator | None = None, x_hat0: ArrayLike | None = None):
+        check_sensing(model, sensor, estimator)
         self.model, self.strategy = model, strategy
         self.x0 = as_vector(x0, "x0", model.n).copy()
         self.duration = positive_scalar(duration, "duration")
@@ -193,13 +264,21 @@ class ClosedLoop:
         strategy.reset()
         self.ledger = Ledger()
         laws = strategy.local_laws()
+        sensor = sensor if estimator is None else estimator.sensor
         self.plant = PlantNode(model.n, model.m, self.ledger, timeout=timeout,
-                               local_laws={k: numeric_law(f) for k, f in laws.items()})
+                               local_laws={k: numeric_law(f) for k, f in laws.items()},
+                               input_box=strategy.constraints.input_box(),
+                               sample_period=None if sensor is None else sensor.period)
+        self.error_bound = inform(strategy, sensor, estimator, self.disturbance)
         self.controller = ControllerNode(strategy, self.ledger, strict_start=strict_start)
         self.link = link(self.controller, self.ledger)
-        self.drive = ModelDrive(model, self.x0.copy(), Qw, Rw, self.output_step,
-                                self.disturbance, laws, reltol,
-                                targets=strategy.target_schedule())
+        truth = ModelDrive(model, self.x0.copy(), Qw, Rw, self.output_step, self.disturbance,
+                           laws, reltol, targets=strategy.target_schedule())
+        self.drive: ModelDrive | ObservedDrive = truth
+        if sensor is not None:
+            prior = None if x_hat0 is None else as_vector(x_hat0, "x_hat0", model.n)
+            self.drive = ObservedDrive(truth, sensor, estimator, self.ledger, m=model.m,
+                                       x_hat0=prior)
         self.fallbacks: list[float] = []
         """When the plant's schedule ran out before a newer packet came (a missed deadline)."""
         self.engine = PlantLoop(self.plant, self.drive, self.link, self.duration,
@@ -246,8 +325,13 @@ class ClosedLoop:
                                else {"abstol": reltol / 10.0, "reltol": reltol})}),
             "strategy": strategy.settings(),
             "state_names": list(model.state_names), "input_names": list(model.input_names),
+            "state_units": model.state_units, "input_units": model.input_units,
             **self.extra_settings,
         }
+        estimation = None
+        if isinstance(self.drive, ObservedDrive):
+            run_settings.update(self.drive.settings())
+            estimation = estimation_metrics(self.drive, self.error_bound)
         return build_result(
             scenario=self.scenario or model.name, strategy=strategy.name, t=rec.t, x=rec.x,
             u=rec.u, cost=rec.cost, report_times=[r.t for r in plant.reports],
@@ -260,6 +344,15 @@ class ClosedLoop:
             constants=strategy.constants(), settings=run_settings, completed=self.completed,
             warnings=strategy.warnings, interrupted=self.interrupted,
             target=strategy.target_at, inside_at=strategy.in_terminal,
-            soft=SoftRows.of(strategy.constraints))
+            soft=SoftRows.of(strategy.constraints), estimation=estimation,
+            estimates=None if estimation is None else self._estimates())
+
+    def _estimates(self) -> dict[str, Array]:
+        """The estimate at every sensor sample (the result's ``estimation`` entry)."""
+        assert isinstance(self.drive, ObservedDrive)
+        log = self.drive.log
+        n = self.model.n
+        return {"t": np.asarray(log.t, float),
+                "x_hat": np.asarray(log.x_hat, float).reshape(-1, n)}
 
 

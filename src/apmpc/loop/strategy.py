@@ -94,6 +94,12 @@ class Strategy(ABC):
         the plant waits at least 2 tau_d before repeating a report.
     min_interval : float
         Floor of a self-triggered interval t_{k+1} - t_k (see :meth:`apply_floor`).
+    state_error : float
+        Output feedback: how far (2-norm) a reported state may lie from the true one
+        (:meth:`set_state_error`; 0 when the plant measures its state).
+    estimate : dict or None
+        Output feedback: what the strategy was told about the reported states (the estimator's
+        kind and error bound; None: measured), recorded in every decision's certificate.
     """
 
     name: str = "strategy"
@@ -105,6 +111,8 @@ class Strategy(ABC):
     terminal: TerminalIngredients | None = None
     tau_d: float = 0.0
     min_interval: float = 0.0
+    state_error: float = 0.0
+    estimate: dict[str, Any] | None = None
 
     def __init__(self) -> None:
         self.solves = SolveLog()
@@ -125,6 +133,18 @@ class Strategy(ABC):
         self.solves.drain()
         self._last_u = None
         self._warnings = {}
+
+    def set_state_error(self, bound: float, estimate: dict[str, Any] | None = None) -> None:
+        """Output feedback: the reported states are estimates within ``bound`` (2-norm) of the
+        true ones (:meth:`apmpc.numerics.estimation.Estimator.error_bound`; 0 and None: the
+        plant measures its state).  A scheme whose theory has a term for a measurement error
+        takes it into its conditions (Algorithm 3.1: Remark 3.3's term; the Chapter 2 event
+        rule: an absolute term); the others keep it as :attr:`state_error` only (their
+        guarantees are then stated for the estimated state).  ``estimate`` describes the
+        estimator (:attr:`estimate`)."""
+        from .._validation import positive_scalar
+        self.state_error = positive_scalar(bound, "state_error", allow_zero=True)
+        self.estimate = None if estimate is None else dict(estimate)
 
     def warn_once(self, key: str, message: str) -> None:
         """Record a warning for the run result, once per ``key`` and run (for example: a floor

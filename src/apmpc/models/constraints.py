@@ -294,6 +294,13 @@ class Constraints:
         H, h = self.input_polytope()
         return float(max(0.0, np.max(H @ np.asarray(u, float) - h))) if h.size else 0.0
 
+    def input_box(self) -> tuple[Array, Array] | None:
+        """(u_min, u_max) when some input bound is finite (the actuator's limits at the plant
+        node; None: no input bound)."""
+        if not (np.isfinite(self.u_min).any() or np.isfinite(self.u_max).any()):
+            return None
+        return self.u_min, self.u_max
+
     def bounds(self) -> dict[str, Array | None]:
         """Finite box bounds for the violation metric (None where absent)."""
         def fin(v: Array) -> Array | None:

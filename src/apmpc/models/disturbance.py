@@ -79,6 +79,17 @@ class Disturbance(ABC):
     def is_zero(self) -> bool:
         return False
 
+    def two_norm_bound(self) -> float:
+        """A bound on ||w(t)||_2 from this disturbance's bound in its own norm."""
+        if self.is_zero:
+            return 0.0
+        if self.norm == "2":
+            return float(self.bound)
+        if self.norm == "inf":
+            return float(self.bound) * math.sqrt(self.n)
+        assert self.P is not None                   # ||w||_2 <= ||w||_P / sqrt(lambda_min(P))
+        return float(self.bound) / math.sqrt(float(np.linalg.eigvalsh(self.P)[0]))
+
     def describe(self) -> dict:
         """The settings that define w(t), for results."""
         return {"kind": self.kind, "bound": self.bound, "norm": self.norm, "step": self.step}

@@ -9,7 +9,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, as_float_array, as_matrix, as_vector, names
+from .._validation import Array, as_float_array, as_matrix, as_vector, names, units
 from ..errors import InputError
 
 #: Relative tolerance of an equilibrium: (x_s, u_s) is one when
@@ -66,6 +66,9 @@ class LinearModel:
         A label used in results and plots.
     state_names, input_names : sequence of str, optional
         Labels of the states and inputs (default ``x1..xn``, ``u1..um``).
+    state_units, input_units : sequence of str, optional
+        Their units (e.g. ``["m", "m/s"]``, ``["N"]``; attributes default None), used in the
+        axis labels of figures ("position [m]").
 
     Attributes
     ----------
@@ -85,7 +88,8 @@ class LinearModel:
 
     def __init__(self, A: ArrayLike | Any, B: ArrayLike | None = None, *,
                  C: ArrayLike | None = None, name: str = "linear",
-                 state_names: list[str] | None = None, input_names: list[str] | None = None):
+                 state_names: list[str] | None = None, input_names: list[str] | None = None,
+                 state_units: list[str] | None = None, input_units: list[str] | None = None):
         if B is None:
             A, B = _from_state_space(A)
         self.A: Array = as_matrix(A, "A")
@@ -108,6 +112,10 @@ class LinearModel:
         self.input_names = (names(input_names, "input_names", self.m)
                             if input_names is not None
                             else [f"u{j + 1}" for j in range(self.m)])
+        self.state_units: list[str] | None = (units(state_units, "state_units", n)
+                                              if state_units is not None else None)
+        self.input_units: list[str] | None = (units(input_units, "input_units", self.m)
+                                              if input_units is not None else None)
         x = ca.SX.sym("x", n)
         u = ca.SX.sym("u", self.m)
         xdot = ca.mtimes(self.A, x) + ca.mtimes(self.B, u)
@@ -162,7 +170,8 @@ class LinearModel:
         xs, us = operating_point(x_s, u_s, self.n, self.m)
         check_equilibrium(self.A @ xs + self.B @ us, xs, "A x_s + B u_s")
         shifted = LinearModel(self.A, self.B, C=self.C, name=f"{self.name} about (x_s, u_s)",
-                              state_names=self.state_names, input_names=self.input_names)
+                              state_names=self.state_names, input_names=self.input_names,
+                              state_units=self.state_units, input_units=self.input_units)
         if self.operating_point is not None:
             xs, us = xs + self.operating_point[0], us + self.operating_point[1]
         shifted.operating_point = (xs, us)

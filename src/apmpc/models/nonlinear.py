@@ -11,7 +11,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, names, positive_int
+from .._validation import Array, names, positive_int, units
 from ..errors import InputError
 from .linear import check_equilibrium, operating_point, output_matrix
 
@@ -86,6 +86,8 @@ class NonlinearModel:
         Output matrix of y = C x (default the identity); attributes ``C`` and ``p``.
     name, state_names, input_names : optional
         Labels.
+    state_units, input_units : list of str, optional
+        Units of the states and inputs (attributes default None), for figures' axis labels.
 
     Attributes
     ----------
@@ -102,10 +104,13 @@ class NonlinearModel:
 
     is_linear = False
     is_input_affine = False
+    state_units: list[str] | None = None
+    input_units: list[str] | None = None
 
     def __init__(self, f: Callable[[ca.SX, ca.SX], object], n: int, m: int, *,
                  C: ArrayLike | None = None, name: str = "nonlinear",
-                 state_names: list[str] | None = None, input_names: list[str] | None = None):
+                 state_names: list[str] | None = None, input_names: list[str] | None = None,
+                 state_units: list[str] | None = None, input_units: list[str] | None = None):
         n = positive_int(n, "state_dim")
         m = positive_int(m, "input_dim")
         x = ca.SX.sym("x", n)
@@ -116,6 +121,13 @@ class NonlinearModel:
             raise _size_error("f(x, u)", f, {"state_dim": n, "input_dim": m}, exc) from None
         xdot = _as_column(xdot, n, "f(x, u)")
         self._init_common(x, u, xdot, name, state_names, input_names, output_matrix(C, n))
+        self._set_units(state_units, input_units)
+
+    def _set_units(self, state_units: list[str] | None, input_units: list[str] | None) -> None:
+        self.state_units = (units(state_units, "state_units", self.n)
+                            if state_units is not None else None)
+        self.input_units = (units(input_units, "input_units", self.m)
+                            if input_units is not None else None)
 
     def _init_common(self, x: ca.SX, u: ca.SX, xdot: ca.SX, name: str,
                      state_names: list[str] | None, input_names: list[str] | None,
@@ -208,6 +220,7 @@ class NonlinearModel:
         out = NonlinearModel.__new__(NonlinearModel)
         xdot = self.casadi_function(ca.DM(x_s) + e, ca.DM(u_s) + v)
         out._init_common(e, v, xdot, *self._shifted_labels())
+        out._set_units(self.state_units, self.input_units)
         return out
 
     def _shifted_labels(self) -> tuple[str, list[str], list[str], Array]:
@@ -233,13 +246,16 @@ class InputAffineModel(NonlinearModel):
         Output matrix of y = C x (default the identity).
     name, state_names, input_names : optional
         Labels.
+    state_units, input_units : list of str, optional
+        Units of the states and inputs (attributes default None), for figures' axis labels.
     """
 
     is_input_affine = True
 
     def __init__(self, f: Callable[[ca.SX], object], g: Callable[[ca.SX], object], n: int,
                  m: int, *, C: ArrayLike | None = None, name: str = "input-affine",
-                 state_names: list[str] | None = None, input_names: list[str] | None = None):
+                 state_names: list[str] | None = None, input_names: list[str] | None = None,
+                 state_units: list[str] | None = None, input_units: list[str] | None = None):
         n = positive_int(n, "state_dim")
         m = positive_int(m, "input_dim")
         x = ca.SX.sym("x", n)
@@ -256,6 +272,7 @@ class InputAffineModel(NonlinearModel):
             raise InputError(f"g(x) must be {n}x{m}, got {gx.shape[0]}x{gx.shape[1]}",
                              key="dynamics")
         self._init_affine(x, u, drift, gx, name, state_names, input_names, output_matrix(C, n))
+        self._set_units(state_units, input_units)
 
     def _init_affine(self, x: ca.SX, u: ca.SX, drift: ca.SX, gx: ca.SX, name: str,
                      state_names: list[str] | None, input_names: list[str] | None,
@@ -270,6 +287,7 @@ class InputAffineModel(NonlinearModel):
         drift = self.drift_function(ca.DM(x_s) + e) + ca.mtimes(g_e, ca.DM(u_s))
         out = InputAffineModel.__new__(InputAffineModel)
         out._init_affine(e, v, drift, g_e, *self._shifted_labels())
+        out._set_units(self.state_units, self.input_units)
         return out
 
     def input_matrix(self, x: ArrayLike) -> Array:

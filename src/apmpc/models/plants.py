@@ -26,7 +26,7 @@ def spring_mass_damper(m: float = 1.0, k: float = 1.0, c: float = 0.2) -> Linear
     A = np.array([[0.0, 1.0], [-k / m, -c / m]])
     B = np.array([[0.0], [1.0 / m]])
     return LinearModel(A, B, name="spring-mass-damper", state_names=["position", "velocity"],
-                       input_names=["force"])
+                       input_names=["force"], state_units=["m", "m/s"], input_units=["N"])
 
 
 def cart_pendulum(m: float = 1.0, M: float = 5.0, l: float = 2.0, g: float = 9.8) -> LinearModel:
@@ -47,7 +47,8 @@ def cart_pendulum(m: float = 1.0, M: float = 5.0, l: float = 2.0, g: float = 9.8
     B = np.array([[0.0], [1.0 / M], [0.0], [-1.0 / (M * l)]])
     return LinearModel(A, B, name="cart-pendulum",
                        state_names=["cart position", "cart velocity", "angle", "angular velocity"],
-                       input_names=["force"])
+                       input_names=["force"], state_units=["m", "m/s", "rad", "rad/s"],
+                       input_units=["N"])
 
 
 def unicycle_drift(x: ca.SX) -> ca.SX:
@@ -72,7 +73,8 @@ def unicycle() -> InputAffineModel:
     to first order), so the local controller of Examples 4.2 / 5.2 is not a linear LQR.
     """
     return InputAffineModel(unicycle_drift, unicycle_input_matrix, 3, 2, name="unicycle",
-                            state_names=["x", "y", "theta"], input_names=["v", "omega"])
+                            state_names=["x", "y", "theta"], input_names=["v", "omega"],
+                            state_units=["m", "m", "rad"], input_units=["m/s", "rad/s"])
 
 
 def unicycle_local_controller(k1: float = 2.0, k2: float = 1.1) -> ca.Function:

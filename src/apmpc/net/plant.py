@@ -27,12 +27,14 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from .._validation import Array
+from ..errors import InputError
 from ..loop.engine import ModelDrive, PlantLoop, numeric_law, retry_timeout
 from ..loop.ledger import Ledger
 from ..loop.metrics import SoftRows
 from ..loop.plant_node import PlantNode
 from ..loop.propagation import Recorder
 from ..loop.protocol import ControlPacket, InputLaw, StateReport, packet_problem
+from ..loop.sensing import ObservedDrive
 from ..scenario.loading import Scenario
 from .log import DropLog, EventLog
 from .secure import MAX_DATAGRAM, Envelope
@@ -219,14 +221,24 @@ class PlantProcess:
         if timeout is None:
             timeout = (scenario.timeout if scenario.timeout is not None else
                        retry_timeout(scenario.uplink, scenario.downlink, strategy))
+        sensor = (scenario.sensor if scenario.estimator is None
+                  else scenario.estimator.sensor)
         self.node = PlantNode(model.n, model.m, self.ledger, timeout=timeout, backoff=backoff,
                               max_backoff=max_backoff,
-                              local_laws={k: numeric_law(f) for k, f in laws.items()})
+                              local_laws={k: numeric_law(f) for k, f in laws.items()},
+                              input_box=strategy.constraints.input_box(),
+                              sample_period=None if sensor is None else sensor.period)
+        if sensor is not None and adapter is not None:
+            raise InputError("output feedback ([measurement], [estimator]) runs on the model: "
+                             "an adapter reads the full state", key="--adapter")
         if adapter is None:
-            self.drive: ModelDrive | AdapterDrive = ModelDrive(
+            self.drive: ModelDrive | AdapterDrive | ObservedDrive = ModelDrive(
                 model, scenario.x0, self.Q, self.R, scenario.output_step,
                 scenario.disturbance, laws, scenario.reltol,
                 targets=strategy.target_schedule())
+            if sensor is not None:          # the node sees the estimate (loop.sensing)
+                self.drive = ObservedDrive(self.drive, sensor, scenario.estimator,
+                                           self.ledger, m=model.m, x_hat0=scenario.x_hat0)
         else:
             self.drive = AdapterDrive(adapter, model.n, model.m,
                                       actuation_step or scenario.output_step)
@@ -364,6 +376,8 @@ class PlantProcess:
         self.log.write(
             "start", scenario=sc.name, source=sc.source, strategy=strategy.name,
             n=sc.model.n, m=sc.model.m, x0=sc.x0, duration=sc.duration,
+            state_names=list(sc.model.state_names), input_names=list(sc.model.input_names),
+            state_units=sc.model.state_units, input_units=sc.model.input_units,
             time_scale=self.time_scale, output_step=sc.output_step,
             convergence_radius=sc.convergence_radius, Q=self.Q, R=self.R,
             bounds=cons.bounds(), targets=strategy.target_schedule(),
@@ -373,7 +387,8 @@ class PlantProcess:
             local=list(self.endpoint.address), controller=list(self.controller),
             session=self.endpoint.sealer.session, plant_id=self.plant_id,
             timeout=self.node.timeout,
-            drive="model" if isinstance(self.drive, ModelDrive) else "adapter")
+            drive="adapter" if isinstance(self.drive, AdapterDrive) else "model",
+            **(self.drive.settings() if isinstance(self.drive, ObservedDrive) else {}))
         completed = True
         engine = PlantLoop(self.node, self.drive, self, sc.duration,
                            on_fallback=lambda t: self.log.write("fallback", t=t))

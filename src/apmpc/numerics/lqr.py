@@ -95,8 +95,8 @@ def dlqr(A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike, N: ArrayLike | 
 
 def optimal_gain(P: ArrayLike, A: ArrayLike, B: ArrayLike, R: ArrayLike,
                  N: ArrayLike | None = None) -> Array:
-    """The gain minimising x'(A+BK)'P(A+BK)x + [x; Kx]' [[.., N], [N', R]] [x; Kx]:
-    K = -(R + B'PB)^{-1} (B'PA + N')."""
+    """The gain minimising ``x'(A+BK)'P(A+BK)x + [x; Kx]' [[.., N], [N', R]] [x; Kx]``:
+    ``K = -(R + B'PB)^{-1} (B'PA + N')``."""
     P, A, B, R = _arr(P), _arr(A), _arr(B), _arr(R)
     rhs = B.T @ P @ A + (0 if N is None else _arr(N).T)
     return -np.linalg.solve(R + B.T @ P @ B, rhs)
@@ -104,7 +104,7 @@ def optimal_gain(P: ArrayLike, A: ArrayLike, B: ArrayLike, R: ArrayLike,
 
 def riccati_residual(P: ArrayLike, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike,
                      N: ArrayLike | None = None, K: ArrayLike | None = None) -> Array:
-    """(A+BK)' P (A+BK) - P + [I; K]' [[Q, N], [N', R]] [I; K] for the given (or optimal) K.
+    """``(A+BK)' P (A+BK) - P + [I; K]' [[Q, N], [N', R]] [I; K]`` for the given (or optimal) K.
 
     Assumption 3.1 holds with this K on all of R^n iff the residual is negative semi-definite.
     """

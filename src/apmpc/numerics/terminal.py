@@ -2,13 +2,16 @@
 of the terminal region Phi, for the discrete setting of Chapter 3 and the continuous settings of
 Chapters 2, 4 and 5.
 
-Conventions (each chapter keeps its own, see thesis-notes):
+One convention for the size of Phi: its **level**, Phi = {x : x' P x <= level}, for every
+strategy (``[terminal] level`` and ``level_f`` in a scenario).  The thesis's chapters write it
+two ways (docs/thesis-notes.md), and ``epsilon`` keeps each chapter's form:
 
-* Chapters 3 and 4 write Phi = {x : x' P x <= epsilon} ("x'Px <= epsilon");
-* Chapters 2 and 5 write Phi = {x : x' P x <= epsilon^2} ("x'Px <= epsilon^2").
+* Chapters 3 and 4 write Phi = {x : x' P x <= epsilon} ("x'Px <= epsilon": level = epsilon);
+* Chapters 2 and 5 write Phi = {x : x' P x <= epsilon^2} ("x'Px <= epsilon^2": level =
+  epsilon^2).
 
-:class:`TerminalIngredients` stores the level set value ``level`` (Phi = {x'Px <= level}) and
-reports ``epsilon`` in the convention it was built for.
+:class:`TerminalIngredients` stores ``level`` and reports ``epsilon`` in the convention it was
+built for.
 """
 
 from __future__ import annotations
@@ -91,7 +94,7 @@ class TerminalIngredients:
         InputError
             When a given epsilon_f is not below epsilon (the message gives epsilon, which may
             have been computed)."""
-        how = "given" if self.certificate.get("kind") == "given" else "as built"
+        how = "given" if self.certificate.get("kind") == "given" else "computed"
         if self.level_f is None:
             eps_f = 0.5 * self.epsilon
             level_f = eps_f if self.convention == "x'Px <= epsilon" else eps_f * eps_f
@@ -104,7 +107,11 @@ class TerminalIngredients:
         return self
 
     def as_dict(self) -> dict[str, Any]:
+        """The ingredients as the run result records them: ``level`` and ``level_f`` (Phi =
+        {x'Px <= level} for every strategy) next to the chapter's ``epsilon``, ``epsilon_f``
+        and its ``convention``."""
         return {"P": self.P.tolist(), "K": None if self.K is None else self.K.tolist(),
+                "level": self.level, "level_f": self.level_f,
                 "epsilon": self.epsilon, "epsilon_f": self.epsilon_f,
                 "convention": self.convention, "certificate": self.certificate}
 
@@ -284,8 +291,8 @@ def continuous_terminal(model: LinearModel | NonlinearModel, Q: ArrayLike, R: Ar
 def w_hat_max(terminal: TerminalIngredients, Q: ArrayLike, R: ArrayLike) -> float:
     """The disturbance bound (5.7) under which Phi is positively invariant with kappa:
     ||w||_P <= epsilon lambda_min(Qhat_P) / 4, Qhat_P = P^{-1/2}(Q + K'RK)P^{-1/2}, with the
-    proof's lambda_min (thesis-notes; (5.7) prints lambda_max) and epsilon the P-norm radius of
-    Phi (Phi = {x'Px <= epsilon^2})."""
+    proof's lambda_min (docs/thesis-notes.md; (5.7) prints lambda_max) and epsilon the P-norm
+    radius of Phi (Phi = {x'Px <= epsilon^2})."""
     if terminal.K is None:
         raise InputError("w_hat_max needs a linear local gain K", key="terminal.K")
     Qs = np.asarray(Q, float) + terminal.K.T @ np.asarray(R, float) @ terminal.K

@@ -6,7 +6,7 @@ The horizon [0, T] is cut into N shooting intervals of length h = T / N.  The in
 * ``"hold"`` -- constant on each interval (u_0..u_{N-1}), or
 * ``"linear"`` -- linear between the node values u_0..u_N (first-order hold), so that its slope
   exists and the bound ||du/dt|| <= K_u of (4.7) is the constraint
-  ||u_{j+1} - u_j|| <= K_u h on every interval (thesis-notes, Chapter 4).
+  ||u_{j+1} - u_j|| <= K_u h on every interval (docs/thesis-notes.md, Chapter 4).
 
 On each interval the state and the running cost int F(x, u) (F of (4.3)) are integrated by
 ``substeps`` steps of the classical Runge-Kutta method; the states at the nodes are decision

@@ -166,7 +166,7 @@ _TRIGGER_KEYS = {
 def _trigger_builder(cls: type) -> object:
     def build(ctx: BuildContext) -> Strategy:
         floor = ({"min_interval": ctx.value("min_interval")}
-                 if cls is SelfTriggeredFeedback else {})
+                 if cls is SelfTriggeredFeedback else {"epsilon": ctx.value("epsilon")})
         return cls(ctx.model, ctx.Q, ctx.R, K=ctx.value("K"), Q_V=ctx.value("Q_V"),
                    sigma=ctx.value("sigma"), check_period=ctx.value("check_period", None, 0.01),
                    max_interval=ctx.value("max_interval", None, 10.0), **floor)
@@ -176,7 +176,9 @@ def _trigger_builder(cls: type) -> object:
 register(StrategyInfo(
     name="event-triggered-feedback", aliases=(),
     summary="Chapter 2: u = K x(t_k), the plant reports when (2.3) fails at its check times",
-    keys=_TRIGGER_KEYS, build=_trigger_builder(EventTriggeredFeedback),  # type: ignore[arg-type]
+    keys={**_TRIGGER_KEYS, "epsilon": "absolute term of the mixed rule (default 0; with an "
+                                      "estimator twice its error bound)"},
+    build=_trigger_builder(EventTriggeredFeedback),  # type: ignore[arg-type]
 ))
 register(StrategyInfo(
     name="self-triggered-feedback", aliases=(),

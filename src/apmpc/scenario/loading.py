@@ -2,7 +2,7 @@
 
 A scenario names the plant, its constraints and cost, the terminal ingredients (optional), the
 controller strategy with its keys, an optional disturbance and channel, and the simulation
-(DESIGN.md, "Scenario file").  Every problem is reported as an :class:`InputError` naming the
+(docs/design.md, "Scenario file").  Every problem is reported as an :class:`InputError` naming the
 file, the ``[section] key`` and what was expected, e.g.::
 
     cart.toml: [cost] R: must be positive definite, but its smallest eigenvalue is -0.1
@@ -38,6 +38,8 @@ from .._validation import (
     seed,
     symmetric_psd,
 )
+from .._validation import names as _names
+from .._validation import units as _units
 from ..errors import (
     InfeasibleProblem,
     InputError,
@@ -48,6 +50,7 @@ from ..errors import (
 from ..loop.channel import Channel
 from ..loop.controller_node import InitialDecisionFailed, InitialInfeasible
 from ..loop.result import Result
+from ..loop.sensing import inform
 from ..loop.simulation import simulate
 from ..models import (
     ConstantDisturbance,
@@ -61,24 +64,28 @@ from ..models import (
 )
 from ..models.constraints import Constraints
 from ..models.linear import output_matrix
+from ..models.measurement import Sensor
 from ..models.plants import BUILTIN_PLANTS
+from ..numerics.estimation import Estimator
 from ..numerics.targets import SteadyState, steady_state
 from ..numerics.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
 from ..strategies import Strategy
 from ..strategies.tracking import Segment, Tracking
 from . import registry
+from .output_feedback import build_sensing
 
 SECTIONS = ("plant", "constraints", "cost", "terminal", "controller", "disturbance", "channel",
-            "simulation", "reference")
+            "simulation", "reference", "measurement", "estimator")
 TOP_LEVEL = ("name", "description", *SECTIONS)
 PLANT_KEYS = ("kind", "model", "parameters", "A", "B", "dynamics", "state_dim", "input_dim",
-              "input_affine", "state_names", "input_names", "C", "x_op", "u_op")
+              "input_affine", "state_names", "input_names", "state_units", "input_units", "C",
+              "D", "process_noise", "x_op", "u_op")
 REFERENCE_KEYS = ("y", "x", "u", "steps")
 STEP_KEYS = ("t", "y", "x", "u")
 CONSTRAINT_KEYS = ("u_min", "u_max", "x_min", "x_max", "du_max", "X", "U", "soft",
                    "soft_weight")
 COST_KEYS = ("Q", "R")
-TERMINAL_KEYS = ("P", "K", "epsilon", "epsilon_f", "verify")
+TERMINAL_KEYS = ("P", "K", "level", "level_f", "epsilon", "epsilon_f", "verify")
 DISTURBANCE_KEYS = ("kind", "bound", "norm", "seed", "step", "direction", "frequency", "phase")
 LINK_KEYS = ("delay", "loss", "seed", "loss_model", "p_gb", "p_bg", "loss_good", "loss_bad",
              "trace", "reorder", "compute_delay", "compute_scale")
@@ -115,7 +122,7 @@ PARAMETER_LOCATIONS: dict[str, str] = {
     "Q": "[cost] Q", "R": "[cost] R",
     "terminal": "[terminal]", "P": "[terminal] P", "K": "[terminal] K",
     "epsilon": "[terminal] epsilon", "epsilon_f": "[terminal] epsilon_f",
-    "level": "[terminal] epsilon", "level_f": "[terminal] epsilon_f",
+    "level": "[terminal] level", "level_f": "[terminal] level_f",
     "verify": "[terminal] verify",
     "constraints": "[constraints]", **{k: f"[constraints] {k}" for k in CONSTRAINT_KEYS},
     "x0": "[simulation] x0",
@@ -284,7 +291,8 @@ def _describe(exc: BaseException) -> str:
 def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | NonlinearModel:
     """The plant of a ``[plant]`` table."""
     _check_keys(plant, PLANT_KEYS, "[plant]")
-    names = {k: plant[k] for k in ("state_names", "input_names", "C") if k in plant}
+    names = {k: plant[k] for k in ("state_names", "input_names", "state_units", "input_units",
+                                   "C") if k in plant}
     if "model" in plant:
         preset = choice(plant["model"], "model", tuple(BUILTIN_PLANTS))
         params = plant.get("parameters", {})
@@ -304,6 +312,12 @@ def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | Nonli
             raise InputError(f"model {preset!r} is {expect}, but kind = {kind!r}", key="kind")
         if "C" in plant:
             model.C = output_matrix(plant["C"], model.n)
+        for key, check, size in (("state_names", _names, model.n),
+                                 ("input_names", _names, model.m),
+                                 ("state_units", _units, model.n),
+                                 ("input_units", _units, model.m)):
+            if key in plant:          # the preset's labels, replaced by the scenario's
+                setattr(model, key, check(plant[key], key, size))
         return model
     kind = choice(plant.get("kind"), "kind", ("linear", "nonlinear"))
     if kind == "linear":
@@ -439,12 +453,39 @@ class BuildContext:
             validator = COMMON_KEYS.get(key)
         return validator(raw, label) if validator is not None else raw
 
+    def terminal_level(self, key: str, squared: bool) -> float | None:
+        """The level of Phi (``key = "level"``) or Phi_f (``"level_f"``) given in [terminal]:
+        ``level`` as written (Phi = {x'Px <= level}), or the chapter's ``epsilon`` converted
+        (epsilon^2 where the chapter writes x'Px <= epsilon^2, else epsilon); None if neither."""
+        t, eps_key = self.terminal, key.replace("level", "epsilon")
+        if key in t:
+            return positive_scalar(t[key], key)
+        if eps_key in t:
+            v = positive_scalar(t[eps_key], eps_key)
+            return v * v if squared else v
+        return None
+
+    @contextmanager
+    def _level_keys(self) -> Iterator[None]:
+        """Name the key the scenario wrote (``level`` or ``epsilon``) in the InputErrors about
+        the size of Phi or Phi_f, which the library raises as either."""
+        try:
+            yield
+        except InputError as exc:
+            if exc.key in ("level", "epsilon", "level_f", "epsilon_f"):
+                suffix = "_f" if exc.key.endswith("_f") else ""
+                key = f"epsilon{suffix}" if f"epsilon{suffix}" in self.terminal \
+                    else f"level{suffix}"
+                raise _relocated(exc, key) from None
+            raise
+
     def discrete_terminal(self, delta: float) -> TerminalIngredients:
-        """Assumption 3.1 ingredients for the hold delta (Chapter 3 convention)."""
+        """Assumption 3.1 ingredients for the hold delta (Chapter 3: the level is epsilon)."""
         t = self.terminal
-        with parameters():
-            if "epsilon_f" in t:
-                raise InputError("is not used by the Chapter 3 strategies", key="epsilon_f")
+        with parameters(), self._level_keys():
+            for key in ("epsilon_f", "level_f"):
+                if key in t:
+                    raise InputError("is not used by the Chapter 3 strategies", key=key)
             if not isinstance(self.model, LinearModel):
                 raise InputError("the Chapter 3 strategies need a linear plant",
                                  key="[plant] kind")
@@ -452,37 +493,33 @@ class BuildContext:
             if not isinstance(verify, bool):
                 raise InputError("expected true or false", key="verify")
             return discrete_terminal(self.model, self.Q, self.R, delta, self.constraints,
-                                     P=t.get("P"), K=t.get("K"), epsilon=t.get("epsilon"),
+                                     P=t.get("P"), K=t.get("K"),
+                                     epsilon=self.terminal_level("level", False),
                                      verify=verify)
 
     def continuous_terminal(self, *, decrease: float, convention: str) -> TerminalIngredients:
         """Assumption 2.2 / 4.2 (decrease = 1) or Lemma 5.1 (decrease = 1/2) ingredients.
 
-        With ``epsilon`` given in the scenario's convention, the level is epsilon (or
-        epsilon^2).  When P is given without K the region is taken as given (a non-linear
-        local controller, e.g. the unicycle's, is not checked here).
+        ``level`` is Phi's level as written; ``epsilon`` follows the scenario's chapter
+        (``convention``): the level is epsilon, or epsilon^2.  When P is given without K the
+        region is taken as given (a non-linear local controller, e.g. the unicycle's, is not
+        checked here).
         """
         t = self.terminal
         sq = convention == "x'Px <= epsilon^2"
-
-        def level(key: str) -> float | None:
-            if key not in t:
-                return None
-            v = positive_scalar(t[key], key)
-            return v * v if sq else v
-
-        with parameters():
+        with parameters(), self._level_keys():
             if "verify" in t:
                 raise InputError("is defined for the Chapter 3 terminal check only",
                                  key="verify")
-            eps, eps_f = level("epsilon"), level("epsilon_f")
+            eps, eps_f = self.terminal_level("level", sq), self.terminal_level("level_f", sq)
             if "P" in t and "K" not in t:
                 P = symmetric_psd(t["P"], "P", self.model.n, definite=True)
                 if eps is None:
-                    raise InputError("is required when P is given without K", key="epsilon")
+                    raise InputError("is required when P is given without K (or epsilon, "
+                                     "in the chapter's form)", key="level")
                 if eps_f is not None and not eps_f < eps:
-                    raise InputError("must be smaller than epsilon (Phi_f inside Phi)",
-                                     key="epsilon_f")
+                    raise InputError("must be smaller than epsilon (level_f < level: Phi_f "
+                                     "inside Phi)", key="level_f")
                 return TerminalIngredients(P=P, K=None, level=eps, level_f=eps_f,
                                            convention=convention,  # type: ignore[arg-type]
                                            certificate={"kind": "given", "verified": False})
@@ -660,6 +697,9 @@ class Scenario:
         Relative tolerance of the nonlinear plant's integrator (None: the default).
     data : dict
         The parsed table as given.
+    sensor, estimator, x_hat0 : optional
+        Output feedback (``[measurement]``, ``[estimator]``; :mod:`apmpc.scenario.
+        output_feedback`): None when the plant measures its state.
     """
 
     name: str
@@ -676,6 +716,9 @@ class Scenario:
     output_step: float
     data: dict[str, Any]
     reltol: float | None = None
+    sensor: Sensor | None = None
+    estimator: Estimator | None = None
+    x_hat0: np.ndarray | None = None
 
     def run(self, progress: Callable[[float, float], None] | None = None) -> Result:
         """Simulate the closed loop.  A first decision that fails (infeasible, or a solver
@@ -698,7 +741,8 @@ class Scenario:
                             convergence_radius=self.convergence_radius, reltol=self.reltol,
                             scenario=self.name,
                             settings={"scenario_file": self.source, "scenario": self.data},
-                            progress=checked_progress, strict_start=True)
+                            progress=checked_progress, strict_start=True,
+                            sensor=self.sensor, estimator=self.estimator, x_hat0=self.x_hat0)
         except InitialDecisionFailed as exc:
             raise self.initial_failure(exc) from None
 
@@ -874,21 +918,31 @@ def check_budget(controller: dict[str, Any], simulation: dict[str, Any],
 
 
 def _check_terminal_shapes(terminal: dict[str, Any], n: int, m: int) -> None:
-    """[terminal] P and K have the plant's sizes (checked before any computation uses them)."""
+    """[terminal] P and K have the plant's sizes, the levels and epsilons are positive, and a
+    level is not given twice (``level`` and ``epsilon``); checked before any computation."""
     with section("terminal"):
         if "P" in terminal:
             symmetric_psd(terminal["P"], "P", n, definite=True)
         if "K" in terminal:
             as_matrix(terminal["K"], "K", (m, n))
-        for key in ("epsilon", "epsilon_f"):
+        for key in ("level", "level_f", "epsilon", "epsilon_f"):
             if key in terminal:
                 positive_scalar(terminal[key], key)
+        for key in ("level", "level_f"):
+            eps_key = key.replace("level", "epsilon")
+            if key in terminal and eps_key in terminal:
+                phi = "Phi_f" if key.endswith("_f") else "Phi"
+                raise InputError(f"is given together with {eps_key}; both set the size of "
+                                 f"{phi}: give one ({key}: {phi} = {{x'Px <= {key}}} for every "
+                                 f"strategy; {eps_key}: the strategy's chapter's form)", key=key)
 
 
 def contractive_set_of(path: str | Path, lam: float | None = None, *,
-                       progress: Callable[[int, int], None] | None = None) -> Any:
+                       progress: Callable[[int, int, int], None] | None = None) -> Any:
     """The lambda-contractive set of a linear scenario's X and U for its [controller] delta
-    (``lam`` overrides [controller] lambda); computed, or loaded from the cache."""
+    (``lam`` overrides [controller] lambda); computed, or loaded from the cache.
+    ``progress(j, facets, budget)`` follows the iteration (3.31): iterate j, its facets, and
+    the iteration budget (``max_iterations``: the iteration stops by then at the latest)."""
     from ..numerics.discretization import zoh
     from ..sets import Polytope
     from ..sets.contractive import lambda_contractive_set
@@ -916,13 +970,17 @@ def contractive_set_of(path: str | Path, lam: float | None = None, *,
             raise InputError("a compact state constraint set X is needed", key="[constraints] X")
         with parameters(), _numerics("[controller]"):
             A, B = zoh(model.A, model.B, opts["delta"])
+            budget = int(opts["max_iterations"])
             cs = lambda_contractive_set(A, B, Polytope(Hx, hx),
                                         Polytope(*constraints.input_polytope()), opts["lam"],
-                                        delta=opts["delta"], progress=progress,
+                                        delta=opts["delta"],
+                                        progress=None if progress is None else (
+                                            lambda j, facets: progress(j, facets, budget)),
                                         max_iterations=opts["max_iterations"],
                                         max_facets=opts["max_facets"],
                                         method=opts["set_method"])
         cs.state_names = list(model.state_names)
+        cs.state_units = model.state_units
         return cs
     except InputError as exc:
         raise exc.located(source=source) from None
@@ -1105,8 +1163,11 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
     with section("disturbance"), _numerics("[disturbance]"):
         disturbance = build_disturbance(disturbance_table, inner.model, inner.terminal,
                                         inner.disturbance_bound, inner.name)
+    sensor, estimator, x_hat0 = build_sensing(data, model, strategy.base_interval)
+    inform(strategy, sensor, estimator, disturbance)
     return Scenario(name=name, source=source, model=model, strategy=strategy, x0=x0,
                     duration=duration, disturbance=disturbance, uplink=uplink,
                     downlink=downlink, timeout=timeout, convergence_radius=radius,
-                    output_step=output_step, data=data, reltol=reltol)
+                    output_step=output_step, data=data, reltol=reltol, sensor=sensor,
+                    estimator=estimator, x_hat0=x_hat0)
 

@@ -205,7 +205,7 @@ class Network:
                                                                 compute),
                 timeout=timeout, disturbance=sc.disturbance, output_step=sc.output_step,
                 convergence_radius=sc.convergence_radius, reltol=sc.reltol, scenario=sc.name,
-                strict_start=True,
+                strict_start=True, sensor=sc.sensor, estimator=sc.estimator, x_hat0=sc.x_hat0,
                 settings={"scenario_file": sc.source, "network": self.source,
                           "medium": medium.describe()}))
         try:

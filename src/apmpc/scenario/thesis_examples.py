@@ -18,7 +18,7 @@ EXAMPLE_3_1: dict[str, Any] = {
     "description": "Spring-mass-damper (3.19), m = 1, k = 1, c = 0.2; Q = I2, R = 0.1, T_p = 10; "
                    "P_f (3.20) and epsilon = 1 as printed (they satisfy Assumption 3.1); no "
                    "input constraint is stated. delta is 0.2 as printed, 0.1 in the second "
-                   "reading (thesis-notes).",
+                   "reading (docs/thesis-notes.md).",
     "plant": {"model": "spring-mass-damper", "parameters": {"m": 1.0, "k": 1.0, "c": 0.2}},
     "cost": {"Q": [[1.0, 0.0], [0.0, 1.0]], "R": [[0.1]]},
     "terminal": {"P": [[6.82, 1.23], [1.23, 2.43]], "epsilon": 1.0},

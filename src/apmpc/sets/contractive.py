@@ -79,6 +79,8 @@ class ContractiveSet:
         The computation time the cache recorded (None: not recorded, or not from the cache).
     state_names : list of str or None
         The names of the state coordinates (the scenario's ``state_names``), for figures.
+    state_units : list of str or None
+        Their units (the scenario's ``state_units``), for figures.
     """
 
     S: Polytope
@@ -91,9 +93,11 @@ class ContractiveSet:
     from_cache: bool = False
     computed_seconds: float | None = None
     state_names: list[str] | None = None
+    state_units: list[str] | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        """DESIGN.md's export: S = {x : H x <= h}, its vertices, lambda, lambda_bar, delta."""
+        """The export of docs/design.md: S = {x : H x <= h}, its vertices, lambda, lambda_bar,
+        delta."""
         return {"H": self.S.H.tolist(), "h": self.S.h.tolist(),
                 "vertices": self.S.vertices.tolist(), "lambda": self.lam,
                 "lambda_bar": self.lam_bar, "delta": self.delta, "iterations": self.iterations,

@@ -112,16 +112,42 @@ class EventTriggeredFeedback(_FeedbackTrigger):
         How often the plant measures and checks (2.3).
     max_interval : float
         Longest time between two reports.
+    epsilon : float, optional
+        The absolute term of the mixed rule ||x(t) - x(t_k)|| > sigma ||x(t_k)|| + epsilon
+        (:class:`~apmpc.loop.protocol.RelativeErrorRule`).  Default: 0 (the thesis's (2.3))
+        when the plant measures its state; twice the estimation error bound
+        (:attr:`state_error`) when it reports estimates -- the most two estimates within the
+        bound of the same state can differ, so that noise alone cannot fire the rule.
     """
 
     name = "event-triggered-feedback"
 
+    def __init__(self, model: LinearModel, Q: ArrayLike, R: ArrayLike, *,
+                 K: ArrayLike | None = None, Q_V: ArrayLike | None = None,
+                 sigma: float | None = None, check_period: float = 0.01,
+                 max_interval: float = 10.0, epsilon: float | None = None):
+        super().__init__(model, Q, R, K=K, Q_V=Q_V, sigma=sigma, check_period=check_period,
+                         max_interval=max_interval)
+        self.epsilon = None if epsilon is None else positive_scalar(epsilon, "epsilon",
+                                                                    allow_zero=True)
+
+    @property
+    def absolute_term(self) -> float:
+        """The epsilon of the rule: given, or 2 :attr:`state_error`."""
+        return 2.0 * self.state_error if self.epsilon is None else self.epsilon
+
     def _decide(self, t: float, x: Array) -> ControlPacket:
         u = self.K @ x
-        rule = RelativeErrorRule(x, self.sigma, self.check_period, self.max_interval)
+        rule = RelativeErrorRule(x, self.sigma, self.check_period, self.max_interval,
+                                 epsilon=self.absolute_term)
         return ControlPacket(t=t, schedule=SampleAndHold(u[None, :], [self.max_interval]),
                              next_report=rule, certificate={"V": float(self.lyapunov(x)),
-                                                            "sigma": self.sigma})
+                                                            "sigma": self.sigma,
+                                                            "epsilon": self.absolute_term})
+
+    def settings(self) -> dict[str, Any]:
+        return {**super().settings(), "epsilon": self.epsilon if self.epsilon is not None
+                else "2 state_error"}
 
 
 class SelfTriggeredFeedback(_FeedbackTrigger):

@@ -9,7 +9,7 @@ sends only u*_{i_k}(t_k), to be held for i_k delta, with
                                            - gamma F(x_{k-1}, u*_{i_{k-1}}(t_{k-1}), i_{k-1} delta)
                                            + L_v w_max                                 (3.18)
 
-(the stage cost in (3.18) is taken at t_{k-1}, see thesis-notes; L_v w_max is Remark 3.3's
+(the stage cost in (3.18) is taken at t_{k-1}, see docs/thesis-notes.md; L_v w_max is Remark 3.3's
 term, zero without a disturbance bound).  At t_0 only pattern 1 is solved (i_0 = 1).
 
 **Selection.**  By Lemma 3.1, J_1* <= J_2* <= ... and a feasible pattern makes every smaller
@@ -30,6 +30,12 @@ from its nominal prediction by at most w_max int_0^{(i+d) delta} ||e^{As}|| ds; 
 x_nominal||.  The controller computes L_v = ||grad J_1*(x_k)|| int ||e^{As}|| ds at each
 decision from the QP's multipliers (a sound bound for the measured state), or uses a given
 constant L_v.
+
+**Estimated states (output feedback, Remark 3.3's "noise").**  When the reports are estimates
+within e_max of the true states (:meth:`~apmpc.loop.strategy.Strategy.set_state_error`), a
+report may also lie e_max (1 + max_{s <= tau} ||e^{As}||) from the nominal prediction made from
+the previous report, and that distance enters the same term through ||grad J_1*||: (3.18)
+then holds along the reported (estimated) states.
 """
 
 from __future__ import annotations
@@ -131,6 +137,34 @@ class MultipleDiscretizations(LinearMPCBase):
         A = self.model.A
         return float(quad(lambda s: np.linalg.norm(expm(A * s), 2), 0.0, tau, limit=200)[0])
 
+    def _state_growth(self, tau: float) -> float:
+        """A bound of max_{s <= tau} ||e^{A s}||_2: e^{max(mu(A), 0) tau} (mu: the logarithmic
+        2-norm)."""
+        A = self.model.A
+        mu = float(np.linalg.eigvalsh((A + A.T) / 2.0)[-1])
+        return math.exp(max(mu, 0.0) * tau)
+
+    def _disturbance_term(self, sol: QPSolution, i_prev: int) -> float:
+        """Remark 3.3's term L_v w_max, with an estimation error: J_1* is convex, so
+        J_1*(x^_k) - J_1*(x_nominal) <= ||grad J_1*(x^_k)|| ||x^_k - x_nominal||, and the
+        reported x^_k lies within w_max int_0^tau ||e^{As}|| ds + e_max (1 + max_{s <= tau}
+        ||e^{As}||) of the nominal prediction from x^_{k-1}, tau = (i_{k-1} + d) delta
+        (e_max: :attr:`state_error`, the estimation error at both reports)."""
+        tau = (i_prev + self.d) * self.delta
+        gradient = None
+        term = 0.0
+        if self.w_max > 0:
+            if self.L_v is not None:
+                term = self.L_v * self.w_max
+            else:
+                gradient = float(np.linalg.norm(sol.value_gradient()))
+                term = gradient * self._growth[i_prev] * self.w_max
+        if self.state_error > 0:
+            if gradient is None:
+                gradient = float(np.linalg.norm(sol.value_gradient()))
+            term += gradient * self.state_error * (1.0 + self._state_growth(tau))
+        return term
+
     def reset(self) -> None:
         super().reset()
         self._previous = None
@@ -176,11 +210,8 @@ class MultipleDiscretizations(LinearMPCBase):
             i_k = 1
         else:
             _, J_prev, F_prev, i_prev = prev  # type: ignore[misc]
-            if self.w_max > 0:
-                L_v = (self.L_v if self.L_v is not None else
-                       float(np.linalg.norm(sols[1].value_gradient()))  # type: ignore[union-attr]
-                       * self._growth[i_prev])
-                disturbance_term = L_v * self.w_max
+            if self.w_max > 0 or self.state_error > 0:
+                disturbance_term = self._disturbance_term(sols[1], i_prev)  # type: ignore[arg-type]
             bound = J_prev - self.gamma * F_prev + disturbance_term
             tol = _TOL * max(1.0, abs(J1))
             cap[0] = min(J1 + self.beta, bound) + tol
@@ -241,5 +272,6 @@ class MultipleDiscretizations(LinearMPCBase):
     def settings(self) -> dict[str, Any]:
         return {**super().settings(), "M": self.M, "beta": self.beta, "gamma": self.gamma,
                 "selection": self.selection, "tau_d": self.tau_d, "delay_steps": self.d,
-                "w_max": self.w_max, "L_v": self.L_v if self.L_v is not None else
+                "w_max": self.w_max, "state_error": self.state_error,
+                "L_v": self.L_v if self.L_v is not None else
                 "computed per decision: ||grad J_1*(x_k)|| int_0^{(i+d) delta} ||e^{As}|| ds"}

@@ -294,6 +294,12 @@ class Tracking(Strategy):
         known = [b for b in bounds if b is not None]
         return min(known) if len(known) == len(bounds) else None
 
+    def set_state_error(self, bound: float, estimate: dict[str, Any] | None = None) -> None:
+        """Every inner strategy takes the estimation error bound."""
+        super().set_state_error(bound, estimate)
+        for inner in self.inner:
+            inner.set_state_error(bound, estimate)
+
     def infeasible_start_hint(self) -> tuple[str, str]:
         return self.segments[0].strategy.infeasible_start_hint()
 

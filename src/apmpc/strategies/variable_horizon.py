@@ -22,7 +22,7 @@ carries u*(.) on [t_k, t_k + T_k*] and the rule for the next report:
 Inside Phi the local controller takes over (:class:`apmpc.strategies.dual_mode.DualMode`).
 
 Constants: L_phi in the P_f-norm (5.8); lambda_min(Q^_P), Q^_P = P_f^{-1/2} (Q + K'RK)
-P_f^{-1/2} (the proof's lambda_min, see thesis-notes; with a nonlinear local law, Q alone,
+P_f^{-1/2} (the proof's lambda_min, see docs/thesis-notes.md; with a nonlinear local law, Q alone,
 which only lowers it); w^_max = epsilon lambda_min / 4 (Lemma 5.1); w~_max of (5.16) with T_0*,
 the T* of the first decision (:meth:`VariableHorizonMPC.calibrate`).  Theorem 5.2 bounds the
 time to reach Phi by T_0*/alpha for ||w||_{P_f} <= min(w^_max, w~_max).
@@ -314,13 +314,26 @@ class IntermittentEventMPC(VariableHorizonMPC):
         (e^{L_phi delta_k*} - 1); (5.24) as printed drops the 1 / L_phi, which is sound only
         for L_phi >= 1.  The term used is w~_max max(1, 1/L_phi) (1 - e^{-L_phi delta_k*}):
         the printed one for L_phi >= 1, the one (5.23) gives below (w~_max delta_k* as
-        L_phi -> 0).
+        L_phi -> 0).  With estimated reports (:attr:`state_error` e_max > 0) the threshold is
+        lowered by sqrt(lambda_max(P_f)) e_max, so that a check that passes on the estimate also
+        passes on the true state.
         """
         L = self.L_phi
         w_tilde = float(self.w_tilde_max)                # (5.16) with the run's T_0*
         decay = -math.expm1(-L * check)                  # 1 - e^{-L delta}
         w_term = w_tilde * (decay if L >= 1.0 else (decay / L if L > 0.0 else check))
-        return self.feasibility_threshold(T_star + check) - w_term
+        threshold = self.feasibility_threshold(T_star + check) - w_term
+        if self.state_error > 0:
+            # the plant checks its estimate: the true deviation may exceed the checked one by
+            # the estimation error in the P_f-norm, ||e||_P <= sqrt(lambda_max(P_f)) ||e||_2
+            e_P = math.sqrt(float(np.linalg.eigvalsh(self.terminal.P)[-1])) * self.state_error
+            threshold -= e_P
+            if threshold <= 0:
+                self.warn_once("estimation", f"the estimation error bound ({e_P:.3g} in the "
+                               "P_f-norm) exceeds the threshold of (5.24): the plant reports at "
+                               "every check, and Theorem 5.2 does not cover the true state")
+                threshold = 0.0
+        return threshold
 
     def _next_report(self, t: float, T_star: float, Dmin: float, pred: DensePrediction,
                      cert: dict[str, Any]) -> ReportAt | PredictionErrorRule:

@@ -18,10 +18,25 @@ from ..loop.result import Result
 
 @dataclass
 class TargetOptions:
-    """Where a target may write (``plots``: PNG directory, None: no figures)."""
+    """Where a target may write (``plots``: the figures' directory, None: no figures; their
+    format ``format``, "png", "pdf" or "svg").
+
+    ``progress(label)`` is called as each run starts, ``run_progress(t, duration)`` during
+    it (the simulated time); ``scenarios`` collects the scenario table of every run of the
+    target, by its label (:func:`run_target` puts them in the result's ``settings``)."""
 
     plots: Path | None = None
     progress: Callable[[str], None] | None = None
+    run_progress: Callable[[float, float], None] | None = None
+    scenarios: dict[str, Any] = field(default_factory=dict)
+    #: the figures' format: a suffix matplotlib writes ("png", "pdf", "svg")
+    format: str = "png"
+
+    def figure_path(self, name: str) -> str:
+        """The file of figure ``name`` (e.g. "fig-3.11") in ``plots``, in ``format``."""
+        if self.plots is None:
+            raise ValueError("no plot directory")
+        return str(self.plots / f"{name}.{self.format.lstrip('.')}")
 
 
 @dataclass
@@ -75,6 +90,18 @@ def targets() -> list[Target]:
     """Every registered target, in thesis order."""
     _load()
     return sorted(_TARGETS.values(), key=lambda t: _order(t.name))
+
+
+def run_target(target: Target, opts: TargetOptions) -> TargetResult:
+    """Run one target: its result with the title and, in ``settings["scenarios"]``, the
+    scenario table of every run behind it (label: table; each rebuilds its run with
+    :func:`apmpc.scenario.loading.scenario_from_dict`), next to the target's own settings."""
+    opts.scenarios = {}
+    res = target.run(opts)
+    res.title = res.title or target.title
+    if opts.scenarios:
+        res.settings.setdefault("scenarios", dict(opts.scenarios))
+    return res
 
 
 def lookup_target(name: str) -> Target:

@@ -11,11 +11,11 @@ import numpy as np
 from ..plotting import plot_series
 from ..scenario.thesis_examples import P_F_PRINTED, example
 from . import TargetOptions, TargetResult, register_target
-from .common import comparison_figure, round_or_none, run_table, trajectory_target
+from .common import round_or_none, run_table, table_figures, trajectory_target
 
 ALG31 = {"controller.strategy": "multiple-discretizations", "controller.M": 30,
          "controller.beta": 1.0, "controller.gamma": 0.5}
-DELTA_NOTE = ("thesis-notes: Example 3.1 gives delta = 0.2 but a transmission interval of "
+DELTA_NOTE = ("docs/thesis-notes.md: Example 3.1 gives delta = 0.2 but a transmission interval of "
               "3.0 = M delta (delta = 0.1), and its periodic column 'with 0.1' has 251 "
               "instants in [0, 50], which is sampling every 0.2.  Both readings are run.")
 PF_NOTE = ("The printed P_f (3.22) violates Assumption 3.1 for this plant (the best local gain "
@@ -66,7 +66,8 @@ def table_3_1(opts: TargetOptions) -> TargetResult:
              "(they satisfy Assumption 3.1 for both deltas).  M = 30, beta = 1, gamma = 0.5.",
              "See docs/reproduction.md for the differences (the thesis's convergence times are "
              "not reproduced)."]
-    figures = comparison_figure(opts, "table-3.1.png", runs, title="Example 3.1")
+    figures = table_figures(opts, "table-3.1", results, thesis, runs,
+                            "Table 3.1: Example 3.1")
     return TargetResult("table-3.1", "", "table", results, thesis,
                         settings={"algorithm_3_1": _ex31(0.2, True),
                                   "periodic": _ex31(0.1, False)},
@@ -126,10 +127,10 @@ def fig_3_6(opts: TargetOptions) -> TargetResult:
     data = _sweep("example-3.1", SWEEP_MS, opts)
     figures = []
     if opts.plots is not None:
-        path = str(opts.plots / "fig-3.6a.png")
+        path = opts.figure_path("fig-3.6a")
         plot_series(data["M"], {"Example 3.1": data["transmissions"]}, path, xlabel="M",
                     ylabel="transmission instants in [0, 300]", bars=True)
-        path2 = str(opts.plots / "fig-3.6b.png")
+        path2 = opts.figure_path("fig-3.6b")
         plot_series(data["M"], {"Example 3.1": [1e3 * v for v in data["decision_time_mean"]]},
                     path2, xlabel="M", ylabel="mean decision time [ms]")
         figures = [path, path2]
@@ -159,11 +160,10 @@ def table_3_2(opts: TargetOptions) -> TargetResult:
     results = {k: _row(v) for k, v in runs.items()}
     notes = ["Q = I4 (the thesis prints I2 for a four-state plant).  M = 30, beta = 1, "
              "gamma = 0.5, epsilon = 0.01.", PF_NOTE,
-             "A convergence time of '-' means ||x|| <= 1e-3 is not reached within [0, 30]."]
-    figures = comparison_figure(opts, "table-3.2.png",
-                                {k: runs[k] for k in ("Algorithm 3.1 [printed P_f]",
-                                                      "Periodic (0.1)")},
-                                title="Example 3.2")
+             "A convergence time 'not reached' means ||x|| <= 1e-3 is not reached within "
+             "[0, 30]; 'n/a' marks a value the thesis does not print."]
+    figures = table_figures(opts, "table-3.2", results, thesis, runs,
+                            "Table 3.2: Example 3.2")
     return TargetResult("table-3.2", "", "table", results, thesis,
                         settings={"algorithm_3_1": _ex32(True), "periodic": _ex32(False),
                                   "printed_P_f": P_F_PRINTED},
@@ -201,10 +201,10 @@ def fig_3_10(opts: TargetOptions) -> TargetResult:
             "Example 3.2": _sweep("example-3.2", SWEEP_MS, opts)}
     figures = []
     if opts.plots is not None:
-        path = str(opts.plots / "fig-3.10a.png")
+        path = opts.figure_path("fig-3.10a")
         plot_series(SWEEP_MS, {k: v["transmissions"] for k, v in data.items()}, path,
                     xlabel="M", ylabel="transmission instants in [0, 300]", bars=True)
-        path2 = str(opts.plots / "fig-3.10b.png")
+        path2 = opts.figure_path("fig-3.10b")
         plot_series(SWEEP_MS, {k: [1e3 * t for t in v["decision_time_mean"]]
                                for k, v in data.items()}, path2, xlabel="M",
                     ylabel="mean decision time [ms]")

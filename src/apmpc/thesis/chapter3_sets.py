@@ -20,7 +20,7 @@ from ..scenario.thesis_examples import example
 from ..sets import Polytope
 from ..sets.contractive import lambda_contractive_set
 from . import TargetOptions, TargetResult, register_target
-from .common import comparison_figure, round_or_none, run_table, trajectory_target
+from .common import round_or_none, run_table, table_figures, trajectory_target
 
 X_NOTE = ("Example 3.4 states no state constraint set X; the box |x1| <= 2, |x2| <= 2, "
           "|x3| <= 0.5, |x4| <= 2 is chosen (compact, contains x0 = (1, 0, 0, 0) in S).")
@@ -51,17 +51,24 @@ def fig_3_11(opts: TargetOptions) -> TargetResult:
     results["nested as lambda decreases"] = nested
     figures = []
     if opts.plots is not None:
-        path = str(opts.plots / "fig-3.11.png")
-        plot_sets({f"S (lambda = {lam:g})": cs.S for lam, cs in sets.items()}, path,
+        path = opts.figure_path("fig-3.11")
+        plant = spring_mass_damper()
+        plot_sets({rf"$S$ ($\lambda$ = {lam:g})": cs.S for lam, cs in sets.items()}, path,
                   outer=Polytope.from_bounds([-4.0, -4.0], [4.0, 4.0]),
+                  outer_label="$X$", state_names=plant.state_names,
+                  state_units=plant.state_units,
                   title="Fig. 3.11: lambda-contractive sets of Example 3.3")
         figures.append(path)
     notes = ["For lambda < 1 the iteration (3.31) converges only asymptotically; it stops at "
              "the first Omega_j whose contraction factor, verified by one LP per vertex, is "
              "within 2e-3 of lambda (the footnote of Section 3.2); lambda_bar is reported."]
+    ex = example("example-3.3")
+    settings = {"plant": ex["plant"], "constraints": ex["constraints"], "delta": 0.2,
+                "lambdas": sorted(sets, reverse=True), "method": "outside-in",
+                "max_iterations": 200, "max_facets": 4000, "lambda_tol": 2e-3}
     return TargetResult("fig-3.11", "", "figure", results,
                         {"sets": "S shrinks as lambda decreases (figure only)"}, notes=notes,
-                        figures=figures)
+                        figures=figures, settings=settings)
 
 
 @register_target("table-3.3", "Table 3.3 / Fig. 3.12: decision variables of Problem 3.1 "
@@ -87,12 +94,10 @@ def table_3_3(opts: TargetOptions) -> TargetResult:
                "Algorithm 3.2 [built: u and eps per LP]": lp}
     figures = []
     if opts.plots is not None:
-        path = str(opts.plots / "fig-3.12.png")
-        plot_series(Ms, {"Alg. 3.1 (thesis count)": list(thesis["Algorithm 3.1"].values()),
-                         "Alg. 3.1 condensed (built)": list(condensed.values()),
-                         "Alg. 3.1 sparse (built)": list(sparse.values()),
-                         "Alg. 3.2 (built)": list(lp.values())}, path, xlabel="M",
-                    ylabel="decision variables", log=True)
+        path = opts.figure_path("fig-3.12")
+        plot_series(Ms, {row: list(vals.values()) for row, vals in results.items()}, path,
+                    xlabel="M", ylabel="decision variables", log=True,
+                    thesis={row: list(vals.values()) for row, vals in thesis.items()})
         figures.append(path)
     notes = ["The thesis counts one state and one input per step, 2 (N_p - i + 1) per pattern, "
              "so 2 M N_p - M^2 in all (Table 3.3); for the four-state plant the sparse form has "
@@ -102,7 +107,10 @@ def table_3_3(opts: TargetOptions) -> TargetResult:
     return TargetResult("table-3.3", "", "table", {**results},
                         {"Algorithm 3.1": thesis["Algorithm 3.1"],
                          "Algorithm 3.2": thesis["Algorithm 3.2"]}, notes=notes,
-                        figures=figures, settings={"N_p": N_p, "n": n, "m": m})
+                        figures=figures, settings={
+                            "plant": {"model": "cart-pendulum", "parameters": {"l": 3.0}},
+                            "N_p": N_p, "n": n, "m": m, "delta": delta, "M": Ms,
+                            "Q": Q.tolist(), "R": R.tolist(), "terminal": {"epsilon": 0.01}})
 
 
 def _alg31_for_3_4(M: int = 30, selection: str = "bisection") -> dict[str, Any]:
@@ -135,7 +143,8 @@ def table_3_4(opts: TargetOptions) -> TargetResult:
              "M = 30 for both (the thesis does not say which M Table 3.4 uses).  Algorithm 3.1 "
              "with Q = I4, R = 1, T_p = 10 as printed, beta = 1, gamma = 0.5, epsilon = 0.01 "
              "and the sampled-data LQR P_f."]
-    figures = comparison_figure(opts, "table-3.4.png", runs, title="Example 3.4")
+    figures = table_figures(opts, "table-3.4", results, thesis, runs,
+                            "Table 3.4: Example 3.4")
     return TargetResult("table-3.4", "", "table", results, thesis, notes=notes,
                         figures=figures, runs=runs,
                         settings={"algorithm_3_2": example("example-3.4"),
@@ -177,18 +186,20 @@ def table_3_5(opts: TargetOptions) -> TargetResult:
                              ("Algorithm 3.2", example("example-3.4", {"controller.M": M}))):
             if opts.progress:
                 opts.progress(f"Example 3.4, {label}, M = {M}")
+            opts.scenarios[f"Example 3.4, {label}, M = {M}"] = table
             sc = scenario_from_dict(table, source="<example-3.4>")
             t0 = time.perf_counter()
-            res = sc.run()
+            res = sc.run(progress=opts.run_progress)
             times = [d["decision_time"] for d in res.decisions]
             out[label][str(M)] = float(np.mean(times))
             out[label][f"{M} (wall of the run, s)"] = round(time.perf_counter() - t0, 3)
     results = {k: {m_: v for m_, v in d.items() if "wall" not in m_} for k, d in out.items()}
     figures = []
     if opts.plots is not None:
-        path = str(opts.plots / "fig-3.16.png")
+        path = opts.figure_path("fig-3.16")
         plot_series(Ms, {k: [1e3 * v for v in d.values()] for k, d in results.items()}, path,
-                    xlabel="M", ylabel="mean decision time [ms]", log=True)
+                    xlabel="M", ylabel="mean decision time [ms]", log=True,
+                    thesis={k: [1e3 * v for v in d.values()] for k, d in thesis.items()})
         figures.append(path)
     notes = ["Mean decision time in seconds over the decisions of a 30 s run; Algorithm 3.1 "
              "with selection = 'scan' (all M patterns, as in the thesis).  The thesis's "

@@ -31,6 +31,7 @@ from .common import (
     comparison_figure,
     round_or_none,
     run_table,
+    table_figures,
     trajectory_target,
     transmissions_until,
 )
@@ -39,9 +40,11 @@ LOCAL_NOTE = ("Algorithm 4.2 runs with its defaults: L_J local per decision (the
               "||grad J*|| along the prediction to t_k+1 from the OCP's multipliers, plus the "
               "ball of radius E_x), Theorem 4.1's decrease checked at every report, Remark "
               "4.3's K_u*(t_k), the sharp error bound (half of (4.24) as printed), and the "
-              "floor min_interval = delta.  [global estimate] is the previous default (one "
-              "L_J, the largest ||grad J*|| along the first prediction); [printed (4.24)] uses "
-              "the printed factor 2; [sound constants] uses (4.17).")
+              "floor min_interval = delta.")
+#: The rows of Tables 4.1 and 4.2 that vary those defaults (only the targets with the rows).
+VARIANTS_NOTE = ("[global estimate of L_J] is the previous default (one L_J, the largest "
+                 "||grad J*|| along the first prediction); [printed (4.24)] uses the printed "
+                 "factor 2; [sound constants] uses (4.17).")
 
 
 # the settings of Algorithm 4.2 before the local L_J: one global estimate of L_J, (4.24) as
@@ -58,8 +61,7 @@ def _sound(table: dict[str, Any], opts: TargetOptions, label: str
            ) -> tuple[dict[str, Any], str]:
     """Algorithm 4.2 with the sound constants of (4.17): the first interval (4.26) admits at
     x0, the transmissions of the closed loop (at the floor), and a note with the constants."""
-    sound = {**table, "controller": {**table["controller"], "L_J": "sound"}}
-    res = run_table(sound, opts, label + " [sound constants]")
+    res = _sound_run(table, opts, label)
     first = res.decisions[0]["certificate"]
     c = res.constants
     note = ("Sound constants over the region " + str(table["controller"]["region"]) + ": "
@@ -68,6 +70,12 @@ def _sound(table: dict[str, Any], opts: TargetOptions, label: str
               "is the floor.")
     return {"first interval (4.26)": float(first["floor"]["requested"]),
             **_row_until(res)}, note
+
+
+def _sound_run(table: dict[str, Any], opts: TargetOptions, label: str) -> Result:
+    """The run of ``table`` with the sound constants of (4.17) (computed once)."""
+    sound = {**table, "controller": {**table["controller"], "L_J": "sound"}}
+    return run_table(sound, opts, label + " [sound constants]")
 
 
 def decrease_summary(res: Result) -> dict[str, Any]:
@@ -128,8 +136,8 @@ def table_4_1(opts: TargetOptions) -> TargetResult:
             results[row] |= decrease_summary(res)
     results["Algorithm 4.2 [sound constants]"], sound = _sound(
         _alg42("example-4.1", ALG_4_2_EX_4_1), opts, "Example 4.1, Algorithm 4.2")
-    notes = [LOCAL_NOTE, sound,
-             "thesis-notes: 201 instants 'during [0, 30]' does not fit sampling every 0.1 "
+    notes = [LOCAL_NOTE, VARIANTS_NOTE, sound,
+             "docs/thesis-notes.md: 201 instants 'during [0, 30]' does not fit sampling every 0.1 "
              "(301 in [0, 30]); the count until convergence is given too.",
              "The dual mode runs K x at the plant once x is in Phi (Remark 4.1, second option): "
              "no transmissions follow.",
@@ -139,9 +147,10 @@ def table_4_1(opts: TargetOptions) -> TargetResult:
              "and epsilon_f = 0.2: Phi is entered later, so more transmissions precede it.",
              "Algorithm 3.1 runs on the same plant (l = 3; the thesis's column repeats Table "
              "3.2, l = 2)."]
-    figures = comparison_figure(opts, "table-4.1.png", {"Algorithm 4.2": r["alg42"],
-                                                        "Periodic (0.1)": r["periodic"]},
-                                title="Example 4.1")
+    figures = table_figures(opts, "table-4.1", results, thesis, {
+        **runs, "Algorithm 4.2 [sound constants]": _sound_run(
+            _alg42("example-4.1", ALG_4_2_EX_4_1), opts, "Example 4.1, Algorithm 4.2")},
+        "Table 4.1: Example 4.1")
     return TargetResult("table-4.1", "", "table", results, thesis, notes=notes,
                         figures=figures, runs=runs,
                         settings={"algorithm_4_2": _alg42("example-4.1", ALG_4_2_EX_4_1),
@@ -298,9 +307,9 @@ def table_4_2(opts: TargetOptions) -> TargetResult:
     results["Algorithm 4.2 [printed constants]"] = {
         **_row_until(printed), "first interval": float(
             printed.decisions[0]["certificate"]["intervals"][0])}
-    notes = [LOCAL_NOTE, sound, _printed_note(LJ),
-             "Counts until the convergence time, as the thesis counts them; '-' where "
-             "||chi|| <= 1e-3 is not reached.  The unicycle's local controller "
+    notes = [LOCAL_NOTE, VARIANTS_NOTE, sound, _printed_note(LJ),
+             "Counts until the convergence time, as the thesis counts them; 'not reached' "
+             "where ||chi|| <= 1e-3 is not reached.  The unicycle's local controller "
              "(apmpc.models.plants.unicycle_local_controller) keeps Phi invariant but cannot "
              "remove a lateral offset (no smooth controller can satisfy Assumption 4.2 with "
              "V_f = chi'chi), so the entry into Phi and the transmissions until then are given.",
@@ -310,12 +319,19 @@ def table_4_2(opts: TargetOptions) -> TargetResult:
         for name, runs in (("fig-4.9", {"Algorithm 4.2": r["alg42"]}),
                            ("fig-4.11", {"Periodic (0.88)": p088}),
                            ("fig-4.12", {"Periodic (0.1)": r["periodic"]})):
-            path = str(opts.plots / f"{name}.png")
+            path = opts.figure_path(name)
             plot_vehicle_path(runs, path, title=f"{name}: Example 4.2")
             figures.append(path)
         figures += comparison_figure(opts, "fig-4.10.png", {"Algorithm 4.2": r["alg42"]},
-                                     title="Fig. 4.10: Example 4.2, inputs", states=[],
-                                     input_names=["v", "omega"])
+                                     title="Fig. 4.10: Example 4.2, inputs", states=[])
+        figures += table_figures(opts, "table-4.2", results, thesis, {
+            "Algorithm 4.2": r["alg42"], "Periodic (0.1)": r["periodic"],
+            "Periodic (0.88)": p088, "Algorithm 4.2 [global estimate of L_J]": estimate,
+            "Algorithm 4.2 [printed (4.24)]": printed_bound,
+            "Algorithm 4.2 [sound constants]": _sound_run(
+                _alg42("example-4.2", ALG_4_2_EX_4_2), opts, "Example 4.2, Algorithm 4.2"),
+            "Algorithm 4.2 [printed constants]": printed}, "Table 4.2: Example 4.2",
+            paths=True)
     return TargetResult("table-4.2", "", "table", results, thesis, notes=notes,
                         figures=figures, runs={"Algorithm 4.2": r["alg42"],
                                                "Periodic (0.1)": r["periodic"],
@@ -345,7 +361,9 @@ def table_4_3(opts: TargetOptions) -> TargetResult:
                 "Transmission instants": sum(1 for t in set(res.report_times)
                                              if t <= 10.0 + 1e-9),
                 "entry into Phi": round_or_none(res.metrics["terminal_entry_time"])}
-    return TargetResult("table-4.3", "", "table", results, thesis,
+    figures = table_figures(opts, "table-4.3", results, thesis, runs,
+                            "Table 4.3: Example 4.2", paths=True)
+    return TargetResult("table-4.3", "", "table", results, thesis, figures=figures,
                         notes=[LOCAL_NOTE, _printed_note(LJ)], runs=runs,
                         settings={"algorithm_4_2": _alg42("example-4.2", ALG_4_2_EX_4_2),
                                   "N": [1, 5]})
@@ -361,7 +379,7 @@ def fig_4_13(opts: TargetOptions) -> TargetResult:
         counts.append(sum(1 for t in set(res.report_times) if t <= 100.0 + 1e-9))
     figures = []
     if opts.plots is not None:
-        path = str(opts.plots / "fig-4.13.png")
+        path = opts.figure_path("fig-4.13")
         plot_series(Ns, {"Example 4.2": counts}, path, xlabel="N",
                     ylabel="transmission instants in [0, 100]", bars=True)
         figures.append(path)

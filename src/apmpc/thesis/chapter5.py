@@ -29,6 +29,7 @@ from .common import (
     comparison_figure,
     round_or_none,
     run_table,
+    table_figures,
     trajectory_target,
     transmissions_until,
 )
@@ -118,9 +119,11 @@ def table_5_1(opts: TargetOptions) -> TargetResult:
              "still reach Phi before T_0*/alpha.",
              "Q = I4, R = 0.1 (not printed for this example; as in Examples 3.2 and 4.1); the "
              "terminal ingredients are computed (Lemma 5.1) and epsilon = 0.08 certified.",
-             "thesis-notes: the table gives 5 transmissions for Algorithm 5.1, the text 9.",
+             "docs/thesis-notes.md: the table gives 5 transmissions for Algorithm 5.1, the text 9.",
              PERIODIC_NOTE]
-    return TargetResult("table-5.1", "", "table", results, thesis, notes=notes, runs=runs)
+    figures = table_figures(opts, "table-5.1", results, thesis, runs, "Table 5.1: Example 5.1")
+    return TargetResult("table-5.1", "", "table", results, thesis, notes=notes, runs=runs,
+                        figures=figures)
 
 
 def _traj51(name: str, states: list[int] | None, opts: TargetOptions, title: str
@@ -157,7 +160,7 @@ def _paths(opts: TargetOptions, figures: dict[str, dict[str, Result]]) -> list[s
     out = []
     if opts.plots is not None:
         for name, runs in figures.items():
-            path = str(opts.plots / f"{name}.png")
+            path = opts.figure_path(name)
             plot_vehicle_path(runs, path, title=f"{name}: Example 5.2")
             out.append(path)
     return out
@@ -182,8 +185,10 @@ def table_5_2(opts: TargetOptions) -> TargetResult:
     if opts.plots is not None:
         figures += comparison_figure(opts, "fig-5.8.png",
                                      {"Algorithm 5.1": alg, "Periodic (0.1), w = 0": calm},
-                                     title="Fig. 5.8: Example 5.2, inputs", states=[],
-                                     input_names=["v", "omega"])
+                                     title="Fig. 5.8: Example 5.2, inputs", states=[])
+        figures += table_figures(opts, "table-5.2", results, thesis, {
+            "Algorithm 5.1": alg, "Periodic (0.1)": p01, "Periodic (1.0)": p10},
+            "Table 5.2: Example 5.2", paths=True)
     notes = [_constants_note(alg, PRINTED_5_2),
              "Convergence time = entry into Phi = {chi'chi <= 0.64}, as the thesis counts it "
              "for this table; transmissions until then.",
@@ -192,7 +197,8 @@ def table_5_2(opts: TargetOptions) -> TargetResult:
              "(5.6) is not certified for it, and lambda_min(Q^_P) is taken from Q alone.",
              "Fig. 5.9: the thesis's periodic 1.0 run does not converge; here Problem 5.1 "
              "solved every 1.0 still reaches Phi (its horizon keeps shrinking).",
-             "thesis-notes: the text gives 9 transmissions for Algorithm 5.1, the table 11.",
+             "docs/thesis-notes.md: the text gives 9 transmissions for Algorithm 5.1, the "
+             "table 11.",
              PERIODIC_NOTE]
     return TargetResult("table-5.2", "", "table", results, thesis, notes=notes,
                         figures=figures, runs={"Algorithm 5.1": alg, "Periodic (0.1)": p01,
@@ -249,5 +255,8 @@ def table_5_3(opts: TargetOptions) -> TargetResult:
              "Phi = {chi'chi <= 0.8}) with w_max = 1.5e-3 in E_x-hat (Remark 4.5) and the same "
              "disturbance; its L_J is local, per decision (see Table 4.1).",
              _constants_note(a51, PRINTED_5_2)]
+    runs = {"Algorithm 5.1": a51, "Algorithm 5.2": a52, "Algorithm 4.2": a42}
+    figures = table_figures(opts, "table-5.3", results, thesis, runs, "Table 5.3: Example 5.2",
+                            paths=True)
     return TargetResult("table-5.3", "", "table", results, thesis, notes=notes,
-                        runs={"Algorithm 5.1": a51, "Algorithm 5.2": a52, "Algorithm 4.2": a42})
+                        runs=runs, figures=figures)

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 
 from ..loop.result import Result
-from ..plotting import plot_comparison
+from ..plotting import plot_comparison, plot_table, plot_vehicle_path
 from ..scenario.loading import scenario_from_dict
 from . import TargetOptions, TargetResult
 
@@ -19,10 +19,16 @@ def run_table(table: dict[str, Any], opts: TargetOptions, label: str) -> Result:
     """Build and run a scenario table, reporting progress.  Runs are remembered for the life
     of the process, so targets that share a run (a table and its figures) compute it once."""
     key = json.dumps(table, sort_keys=True)
+    name, k = label, 1
+    while name in opts.scenarios and opts.scenarios[name] != table:
+        k += 1
+        name = f"{label} ({k})"
+    opts.scenarios[name] = table
     if key not in _RUNS:
         if opts.progress is not None:
             opts.progress(label)
-        _RUNS[key] = scenario_from_dict(table, source=f"<{table['name']}>").run()
+        _RUNS[key] = scenario_from_dict(table, source=f"<{table['name']}>").run(
+            progress=opts.run_progress)
     return _RUNS[key]
 
 
@@ -52,12 +58,36 @@ def round_or_none(v: float | None, digits: int = 2) -> float | None:
 
 def comparison_figure(opts: TargetOptions, filename: str, runs: dict[str, Result], title: str,
                       **kwargs: Any) -> list[str]:
-    """Overlay the runs in ``plots/filename`` (nothing when no plot directory was given)."""
+    """Overlay the runs in ``plots/filename`` (its stem, in ``opts.format``; nothing when no
+    plot directory was given)."""
     if opts.plots is None:
         return []
-    path = str(opts.plots / filename)
+    path = opts.figure_path(filename.removesuffix(".png"))
     plot_comparison(runs, path, title=title, **kwargs)
     return [path]
+
+
+def table_figures(opts: TargetOptions, name: str, results: dict[str, Any],
+                  thesis: dict[str, Any], runs: dict[str, Result], title: str, *,
+                  paths: bool = False) -> list[str]:
+    """The figures of a table target, each with every row of the table: ``name`` overlays
+    the rows' runs (states, inputs and transmissions; a unicycle's paths when ``paths``), and
+    ``name-rows`` draws each row's convergence time and transmission instants next to the
+    thesis's.  Nothing when no plot directory was given."""
+    if opts.plots is None:
+        return []
+    out = []
+    if runs:
+        path = opts.figure_path(name)
+        if paths:
+            plot_vehicle_path(runs, path, title=title)
+        else:
+            plot_comparison(runs, path, title=title)
+        out.append(path)
+    path = opts.figure_path(f"{name}-rows")
+    plot_table(results, path, thesis=thesis, title=title)
+    out.append(path)
+    return out
 
 
 def trajectory_target(name: str, runs: dict[str, Any], states: list[int] | None,
@@ -71,6 +101,6 @@ def trajectory_target(name: str, runs: dict[str, Any], states: list[int] | None,
     results = {label: {k: v for k, v in s.items() if k in keep or k in ("t", "t_k")}
                for label, s in results.items()}
     figures = comparison_figure(opts, f"{name}.png", runs, title=title,
-                                states=states if states is not None else [])
+                                states=states if states is not None else [], inputs=inputs)
     return TargetResult(name, "", "figure", results, thesis, notes=notes, figures=figures,
                         runs=runs)

@@ -1,0 +1,219 @@
+"""Output feedback at the plant node: the sensor samples y, an estimator keeps x^, and the node
+sees x^ only.
+
+:class:`ObservedDrive` wraps the drive of the true plant (:class:`apmpc.loop.engine.
+ModelDrive`) and is what the event engine propagates.  Its state :attr:`ObservedDrive.x` --
+the state the plant node measures, evaluates its event rules on and reports -- is the estimate:
+
+* at every sensor instant t_j = j h it samples y_j = C x(t_j) + D u(t_j) + v_j from the true
+  plant (counted in ``ledger.sensor_samples``) and corrects the estimate
+  (:meth:`apmpc.numerics.estimation.Estimator.correct`);
+* between samples the estimate follows the estimator's model under the input the node applies,
+  exactly as the plant itself is propagated (:mod:`apmpc.loop.propagation`, without
+  disturbance).
+
+Without an estimator (``[estimator] kind = "none"``, C = I) the node reads the noisy
+measurement y = x + v itself, fresh at every instant it acts.
+
+The true state is recorded as before (the run's trajectory); the estimate at every sensor
+sample is kept in :attr:`ObservedDrive.log` for the estimation-error metrics.
+
+A continuous plant-side feedback u = K x needs the state at every instant, which the node does
+not have: the node applies it sampled at the sensor period, on the estimate
+(:class:`~apmpc.loop.plant_node.PlantNode`'s ``sample_period``), and this drive refuses a
+continuous law.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .._validation import Array
+from ..models import Disturbance
+from ..models.measurement import Sensor
+from ..numerics.estimation import ErrorBound, Estimator
+from .engine import Drive
+from .ledger import Ledger
+from .propagation import Recorder, make_propagator
+from .protocol import Feedback, InputLaw
+from .strategy import Strategy
+
+__all__ = ["EstimateLog", "ObservedDrive", "inform"]
+
+
+def inform(strategy: Strategy, sensor: Sensor | None, estimator: Estimator | None,
+           disturbance: Disturbance | None) -> ErrorBound | None:
+    """Tell ``strategy`` what the plant node's reports are: measured states (no sensor), noisy
+    measurements (a sensor, no estimator) or estimates, with the estimator's error bound for
+    the plant's disturbance (:meth:`~apmpc.loop.strategy.Strategy.set_state_error`).  Returns
+    the bound (None without one).  The simulator and the scenario (so also the network's
+    controller process) call it."""
+    if sensor is None and estimator is None:
+        strategy.set_state_error(0.0, None)
+        return None
+    w_max = 0.0 if disturbance is None else disturbance.two_norm_bound()
+    bound = None if estimator is None else estimator.error_bound(w_max)
+    strategy.set_state_error(0.0 if bound is None else bound.value, {
+        "kind": "none" if estimator is None else estimator.kind,
+        "error_bound": None if bound is None else bound.value,
+        "bound_kind": None if bound is None else bound.kind})
+    return bound
+
+_EPS = 1e-10
+
+
+class _Discard(Recorder):
+    """A recorder that keeps nothing (the estimate's propagation records no trajectory)."""
+
+    def __init__(self, n: int, m: int):
+        super().__init__(n, m, capacity=1)
+
+    def append(self, t: float, x: Array, u: Array) -> None:
+        return None
+
+
+@dataclass
+class EstimateLog:
+    """The estimate at every sensor sample (after its correction) and the true state there."""
+
+    t: list[float] = field(default_factory=list)
+    x: list[Array] = field(default_factory=list)
+    x_hat: list[Array] = field(default_factory=list)
+
+    def append(self, t: float, x: Array, x_hat: Array) -> None:
+        self.t.append(t)
+        self.x.append(np.array(x, float))
+        self.x_hat.append(np.array(x_hat, float))
+
+    def errors(self) -> Array:
+        """||x(t_j) - x^_j||_2 at every sample."""
+        if not self.t:
+            return np.zeros(0)
+        return np.linalg.norm(np.array(self.x) - np.array(self.x_hat), axis=1)
+
+
+class ObservedDrive:
+    """The plant as the plant node sees it through its sensor (see the module docstring).
+
+    Parameters
+    ----------
+    drive : Drive
+        The true plant.
+    sensor : Sensor
+        What is measured, every ``sensor.period``.
+    estimator : Estimator or None
+        The estimator (None: report the measurement itself; C must be the identity).
+    ledger : Ledger
+        Where the sensor samples are counted.
+    m : int
+        Number of inputs.
+    x_hat0 : array_like, optional
+        The prior estimate x^-_0 at t_0 (default zero).
+    u0 : array_like, optional
+        The input at t_0 (for D u; default zero).
+    """
+
+    def __init__(self, drive: Drive, sensor: Sensor, estimator: Estimator | None,
+                 ledger: Ledger, *, m: int, x_hat0: Array | None = None,
+                 u0: Array | None = None):
+        n = drive.x.size
+        self._drive = drive
+        self.sensor, self.estimator, self.ledger = sensor, estimator, ledger
+        self.recorder = drive.recorder
+        self.exact_cost = drive.exact_cost          # the true plant's cost is recorded
+        self.log = EstimateLog()
+        self.t = 0.0
+        self._j = 0
+        self._m = m
+        self._law: InputLaw | None = None
+        self._read: tuple[float, Array] | None = None
+        if estimator is None:
+            self._x = self._measure_state(0.0)
+        else:
+            estimator.reset()
+            self._prop = make_propagator(estimator.model, np.zeros((n, n)), np.zeros((m, m)),
+                                         math.inf)
+            self._discard = _Discard(n, m)
+            prior = np.zeros(n) if x_hat0 is None else np.asarray(x_hat0, float)
+            self._x = self._correct(prior, np.zeros(m) if u0 is None else np.asarray(u0, float))
+
+    # ---- the node's state -------------------------------------------------------------------
+    @property
+    def x(self) -> Array:
+        """The state the plant node sees: the estimate (or the noisy measurement)."""
+        return self._x
+
+    def _correct(self, prior: Array, u: Array) -> Array:
+        """Sample j: measure y_j from the true plant and correct the prior."""
+        assert self.estimator is not None
+        y = self.sensor.measure(self._j, self._drive.x, u)
+        self.ledger.sensor_samples += 1
+        x_hat = self.estimator.correct(self._j, prior, u, y)
+        self.log.append(self.t, self._drive.x, x_hat)
+        return x_hat
+
+    def _measure_state(self, t: float) -> Array:
+        """y = x + v read at ``t`` (once per instant), without an estimator."""
+        if self._read is None or abs(self._read[0] - t) > _EPS:
+            x = self._drive.x
+            y = self.sensor.measure(self._j, x, np.zeros(self._m))
+            self._j += 1
+            self.ledger.sensor_samples += 1
+            self.log.append(t, x, y)
+            self._read = (t, y)
+        return self._read[1]
+
+    # ---- the Drive contract -----------------------------------------------------------------
+    def next_wake(self, t: float) -> float:
+        """The next sensor sample (with an estimator); the drive's own wake otherwise."""
+        own = self._drive.next_wake(t)
+        if self.estimator is None:
+            return own
+        return min(own, (self._j + 1) * self.sensor.period)
+
+    def set_law(self, t: float, law: InputLaw) -> None:
+        if isinstance(law, Feedback):
+            raise RuntimeError("a continuous plant-side feedback u = K x needs the full state; "
+                               "with output feedback give the local controller a sample "
+                               "period (it then uses the estimate)")
+        self._law = law
+        self._drive.set_law(t, law)
+
+    def advance(self, t: float) -> Array:
+        """The true plant to ``t``; the estimate predicted to ``t`` and, at a sensor instant,
+        corrected."""
+        self._drive.advance(t)
+        if t <= self.t + _EPS:
+            if self.estimator is None:
+                self._x = self._measure_state(self.t)
+            return self._x
+        if self.estimator is None:
+            self.t = t
+            self._x = self._measure_state(t)
+            return self._x
+        law = self._law
+        x_hat = self._x
+        if law is not None:
+            x_hat = self._prop.advance(self.t, x_hat, t, law, np.zeros(x_hat.size),
+                                       self._discard)
+        self.t = t
+        if abs(t - (self._j + 1) * self.sensor.period) <= _EPS * max(1.0, t):
+            self._j += 1
+            u = law.value(t, x_hat) if law is not None else np.zeros(self._m)
+            x_hat = self._correct(x_hat, u)
+        self._x = x_hat
+        return x_hat
+
+    def close(self, u_last: Array) -> None:
+        self._drive.close(u_last)
+
+    # ---- what the run reports ---------------------------------------------------------------
+    def settings(self) -> dict[str, Any]:
+        """The sensor and the estimator, as the run's settings record them."""
+        return {"measurement": self.sensor.describe(),
+                "estimator": ({"kind": "none"} if self.estimator is None
+                              else self.estimator.describe())}
