@@ -8,6 +8,7 @@ from __future__ import annotations
 import importlib.metadata
 import importlib.util
 import json
+import re
 import textwrap
 import warnings
 from pathlib import Path
@@ -322,7 +323,9 @@ def test_reproduce_progress_bar_has_elapsed_time_and_eta(monkeypatch: pytest.Mon
     drawn = screen.getvalue()
     assert "━" in drawn                                  # a bar
     assert "t = 10.0 / 10 s" in drawn or "t = 8.0 / 10 s" in drawn
-    assert "elapsed 0:00:0" in drawn and "ETA 0:00:0" in drawn
+    # the columns are there, whatever the machine's speed (h:mm:ss)
+    assert re.search(r"elapsed \d+:\d\d:\d\d", drawn) and re.search(r"ETA \d+:\d\d:\d\d",
+                                                                          drawn)
     monkeypatch.setattr(cli, "err", Console(file=io.StringIO(), force_terminal=True,
                                             width=160, color_system=None))
     screen = cli.err.file

@@ -340,26 +340,10 @@ def test_bad_units_exit_2_with_one_line(tmp_path: Path, old: str, new: str,
 
 
 def test_preset_plants_take_the_scenarios_names_and_units(tmp_path: Path) -> None:
-    text = """
-    name = "preset"
-    [plant]
-    model = "spring-mass-damper"
-    state_names = ["p", "v"]
-    state_units = ["cm", "cm/s"]
-    [constraints]
-    u_min = [-5.0]
-    u_max = [5.0]
-    [cost]
-    Q = [[1, 0], [0, 1]]
-    R = [[0.1]]
-    [controller]
-    strategy = "periodic"
-    horizon = 2.0
-    delta = 0.2
-    [simulation]
-    x0 = [1.0, 0.0]
-    duration = 1.0
-    """
+    plant = UNITS_SCENARIO[UNITS_SCENARIO.index("[plant]"):UNITS_SCENARIO.index("[constraints]")]
+    text = UNITS_SCENARIO.replace(plant, '[plant]\nmodel = "spring-mass-damper"\n'
+                                         'state_names = ["p", "v"]\n'
+                                         'state_units = ["cm", "cm/s"]\n\n')
     model = load_scenario(write(tmp_path, text)).model
     assert model.state_names == ["p", "v"] and model.state_units == ["cm", "cm/s"]
     assert model.input_units == ["N"]             # the preset's own

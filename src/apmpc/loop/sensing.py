@@ -33,7 +33,8 @@ from typing import Any
 import numpy as np
 
 from .._validation import Array
-from ..models import Disturbance
+from ..errors import InputError
+from ..models import Disturbance, LinearModel, NonlinearModel
 from ..models.measurement import Sensor
 from ..numerics.estimation import ErrorBound, Estimator
 from .engine import Drive
@@ -42,7 +43,36 @@ from .propagation import Recorder, make_propagator
 from .protocol import Feedback, InputLaw
 from .strategy import Strategy
 
-__all__ = ["EstimateLog", "ObservedDrive", "inform"]
+__all__ = ["EstimateLog", "ObservedDrive", "check_sensing", "inform"]
+
+
+def check_sensing(model: LinearModel | NonlinearModel, sensor: Sensor | None,
+                  estimator: Estimator | None) -> None:
+    """The sensor and the estimator of an output-feedback run against the plant (InputError,
+    key ``sensor`` or ``estimator``)."""
+    if sensor is not None and not isinstance(sensor, Sensor):
+        raise InputError(f"expected an apmpc Sensor, got {type(sensor).__name__}", key="sensor",
+                         source="argument")
+    if estimator is not None and not isinstance(estimator, Estimator):
+        raise InputError(f"expected an apmpc Estimator, got {type(estimator).__name__}",
+                         key="estimator", source="argument")
+    if estimator is not None and sensor is not None and estimator.sensor is not sensor:
+        raise InputError("the estimator was built for another sensor", key="estimator",
+                         source="argument")
+    sensor = sensor if estimator is None else estimator.sensor
+    if sensor is None:
+        return
+    sensor.check(model.n, model.m)
+    if estimator is None and (sensor.C.shape != (model.n, model.n)
+                              or not np.array_equal(sensor.C, np.eye(model.n))
+                              or sensor.D is not None):
+        raise InputError("without an estimator the plant reports its measurement as the "
+                         "state: C must be the identity (give an estimator)", key="estimator",
+                         source="argument")
+    if estimator is not None and (estimator.model.n, estimator.model.m) != (model.n, model.m):
+        raise InputError(f"the estimator's model has n = {estimator.model.n}, m = "
+                         f"{estimator.model.m}; the plant n = {model.n}, m = {model.m}",
+                         key="estimator", source="argument")
 
 
 def inform(strategy: Strategy, sensor: Sensor | None, estimator: Estimator | None,
@@ -212,6 +242,22 @@ class ObservedDrive:
         self._drive.close(u_last)
 
     # ---- what the run reports ---------------------------------------------------------------
+    def metrics(self, bound: ErrorBound | None) -> dict[str, Any]:
+        """The estimation error at the sensor samples: RMS, largest, final; the error bound and
+        the fraction of samples inside it (``metrics.estimation`` of the run)."""
+        errors = self.log.errors()
+        est = self.estimator
+        out: dict[str, Any] = {
+            "kind": "none" if est is None else est.kind, "samples": int(errors.size),
+            "rms_error": float(np.sqrt(np.mean(errors ** 2))) if errors.size else None,
+            "max_error": float(np.max(errors)) if errors.size else None,
+            "final_error": float(errors[-1]) if errors.size else None,
+            "error_bound": None if bound is None else bound.as_dict()}
+        if bound is not None and errors.size:
+            out["within_bound"] = float(np.mean(errors <= bound.at_samples * (1 + 1e-9)
+                                                + 1e-12))
+        return out
+
     def settings(self) -> dict[str, Any]:
         """The sensor and the estimator, as the run's settings record them."""
         return {"measurement": self.sensor.describe(),

@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike
 from .._validation import Array, as_vector, positive_scalar, symmetric_psd
 from ..models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
 from ..models.measurement import Sensor
-from ..numerics.estimation import ErrorBound, Estimator
+from ..numerics.estimation import Estimator
 from .channel import Channel
 from .controller_node import ControllerNode, InitialDecisionFailed
 from .engine import ModelDrive, PlantLoop, VirtualNetwork, numeric_law, retry_timeout
@@ -28,15 +28,14 @@ from .metrics import SoftRows
 from .plant_node import PlantNode
 from .propagation import NONLINEAR_TOLERANCES
 from .result import Result, build_result
-from .sensing import ObservedDrive, inform
+from .sensing import ObservedDrive, check_sensing, inform
 from .strategy import Strategy
 
 __all__ = ["ClosedLoop", "simulate"]
 
 
 def _check_arguments(model: Any, strategy: Any, disturbance: Any, uplink: Any, downlink: Any,
-                     timeout: Any, convergence_radius: Any, reltol: Any, progress: Any,
-                     sensor: Any = None, estimator: Any = None) -> None:
+                     timeout: Any, convergence_radius: Any, reltol: Any, progress: Any) -> None:
     """simulate()'s arguments, checked before anything runs (InputError, key = the argument)."""
     from .._validation import in_interval
     from ..errors import InputError
@@ -70,53 +69,6 @@ def _check_arguments(model: Any, strategy: Any, disturbance: Any, uplink: Any, d
     if progress is not None and not callable(progress):
         raise InputError("expected a callable progress(t, duration)", key="progress",
                          source="argument")
-    check_sensing(model, sensor, estimator)
-
-
-def check_sensing(model: LinearModel | NonlinearModel, sensor: Sensor | None,
-                  estimator: Estimator | None) -> None:
-    """The sensor and the estimator of an output-feedback run against the plant (InputError,
-    key ``sensor`` or ``estimator``)."""
-    from ..errors import InputError
-    if sensor is not None and not isinstance(sensor, Sensor):
-        raise InputError(f"expected an apmpc Sensor, got {type(sensor).__name__}", key="sensor",
-                         source="argument")
-    if estimator is not None and not isinstance(estimator, Estimator):
-        raise InputError(f"expected an apmpc Estimator, got {type(estimator).__name__}",
-                         key="estimator", source="argument")
-    if estimator is not None and sensor is not None and estimator.sensor is not sensor:
-        raise InputError("the estimator was built for another sensor", key="estimator",
-                         source="argument")
-    sensor = sensor if estimator is None else estimator.sensor
-    if sensor is None:
-        return
-    sensor.check(model.n, model.m)
-    if estimator is None and (sensor.C.shape != (model.n, model.n)
-                              or not np.array_equal(sensor.C, np.eye(model.n))
-                              or sensor.D is not None):
-        raise InputError("without an estimator the plant reports its measurement as the "
-                         "state: C must be the identity (give an estimator)", key="estimator",
-                         source="argument")
-    if estimator is not None and (estimator.model.n, estimator.model.m) != (model.n, model.m):
-        raise InputError(f"the estimator's model has n = {estimator.model.n}, m = "
-                         f"{estimator.model.m}; the plant n = {model.n}, m = {model.m}",
-                         key="estimator", source="argument")
-
-
-def estimation_metrics(drive: ObservedDrive, bound: ErrorBound | None) -> dict[str, Any]:
-    """The estimation error at the sensor samples: RMS, largest, final; the error bound and
-    the fraction of samples inside it."""
-    errors = drive.log.errors()
-    est = drive.estimator
-    out: dict[str, Any] = {
-        "kind": "none" if est is None else est.kind, "samples": int(errors.size),
-        "rms_error": float(np.sqrt(np.mean(errors ** 2))) if errors.size else None,
-        "max_error": float(np.max(errors)) if errors.size else None,
-        "final_error": float(errors[-1]) if errors.size else None,
-        "error_bound": None if bound is None else bound.as_dict()}
-    if bound is not None and errors.size:
-        out["within_bound"] = float(np.mean(errors <= bound.at_samples * (1 + 1e-9) + 1e-12))
-    return out
 
 
 def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayLike,
@@ -191,7 +143,7 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         the exception is listed in ``failures``).
     """
     _check_arguments(model, strategy, disturbance, uplink, downlink, timeout, convergence_radius,
-                     reltol, progress, sensor, estimator)
+                     reltol, progress)
     uplink = uplink or Channel()
     downlink = downlink or Channel()
     for channel in {id(uplink): uplink, id(downlink): downlink}.values():
@@ -331,7 +283,7 @@ class ClosedLoop:
         estimation = None
         if isinstance(self.drive, ObservedDrive):
             run_settings.update(self.drive.settings())
-            estimation = estimation_metrics(self.drive, self.error_bound)
+            estimation = self.drive.metrics(self.error_bound)
         return build_result(
             scenario=self.scenario or model.name, strategy=strategy.name, t=rec.t, x=rec.x,
             u=rec.u, cost=rec.cost, report_times=[r.t for r in plant.reports],

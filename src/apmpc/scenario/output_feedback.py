@@ -32,6 +32,7 @@ import numpy as np
 
 from .._validation import Array, as_vector, boolean, choice, positive_scalar
 from ..errors import InputError
+from ..loop.sensing import check_sensing
 from ..models import LinearModel, NonlinearModel
 from ..models.measurement import NOISE_KINDS, MeasurementNoise, Sensor
 from ..numerics.estimation import ESTIMATORS, Estimator
@@ -125,11 +126,11 @@ def build_sensing(data: dict[str, Any], model: LinearModel | NonlinearModel,
         if "x0" in est:
             raise InputError("is the estimator's prior; kind = \"none\" has no estimator",
                              key="[estimator] x0")
-        if not (C.shape == (model.n, model.n) and np.array_equal(C, np.eye(model.n))) \
-                or D is not None:
-            raise InputError("without an estimator the plant reports its measurement as the "
-                             "state: C must be the identity; choose kind = \"kalman\", "
-                             "\"luenberger\" or \"ekf\"", key="[estimator] kind")
+        try:
+            check_sensing(model, sensor, None)
+        except InputError as exc:
+            raise InputError(f"{exc.message}; choose kind = \"kalman\", \"luenberger\" or "
+                             "\"ekf\"", key="[estimator] kind") from None
         return sensor, None, None
     options: dict[str, Any] = {}
     if kind in ("kalman", "ekf"):

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -139,10 +140,14 @@ class MultipleDiscretizations(LinearMPCBase):
 
     def _state_growth(self, tau: float) -> float:
         """A bound of max_{s <= tau} ||e^{A s}||_2: e^{max(mu(A), 0) tau} (mu: the logarithmic
-        2-norm)."""
+        2-norm, :attr:`_log_norm`)."""
+        return math.exp(max(self._log_norm, 0.0) * tau)
+
+    @cached_property
+    def _log_norm(self) -> float:
+        """mu_2(A) = lambda_max((A + A') / 2)."""
         A = self.model.A
-        mu = float(np.linalg.eigvalsh((A + A.T) / 2.0)[-1])
-        return math.exp(max(mu, 0.0) * tau)
+        return float(np.linalg.eigvalsh((A + A.T) / 2.0)[-1])
 
     def _disturbance_term(self, sol: QPSolution, i_prev: int) -> float:
         """Remark 3.3's term L_v w_max, with an estimation error: J_1* is convex, so
