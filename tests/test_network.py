@@ -1695,11 +1695,13 @@ def test_another_key_is_reported_by_both_sides(tmp_path: Path, key: Path) -> Non
         res = runner.invoke(app, ["plant", str(scenario), "--controller",
                                   f"127.0.0.1:{ctrl.port}", "--key-file", str(other),
                                   "--time-scale", "3", "--log", str(plog), "-q"])
+        sent = len(of(events(plog), "report"))        # every one taken in before the stop
+        wait_for("the unauthenticated drops", lambda: ctrl.proc.endpoint is not None
+                 and ctrl.proc.endpoint.dropped["unauthenticated"] >= sent, 60.0)
     finally:
         ctrl.stop()
     assert res.exit_code == 1 and "no answer from" in res.output, res.output
     plant_port = int(of(events(plog), "start")[0]["local"][1])
-    sent = len(of(events(plog), "report"))
     assert notices == [f"3 unauthenticated datagrams from 127.0.0.1:{plant_port}: likely a "
                        "key mismatch (does the plant there use the same key file?)"]
     C = events(clog)

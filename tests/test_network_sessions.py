@@ -444,8 +444,10 @@ def test_the_session_limit_drops_new_sessions_and_counts_them(tmp_path) -> None:
             assert c.answer().reply_to == 0
         for _ in range(3):
             clients[2].report(ctrl.port, [2.5, 2.0])
-        wait_for("the session-limit drop", lambda: [
-            d for d in of(events(log), "drop") if d["reason"] == "session-limit"], 60.0)
+        # all three datagrams taken in (the controller's live counter) before it is stopped:
+        # on a loaded machine the first drop's log line can come before the other two arrive
+        wait_for("the three session-limit drops", lambda: ctrl.proc.endpoint is not None
+                 and ctrl.proc.endpoint.dropped["session-limit"] >= 3, 60.0)
     finally:
         ctrl.stop()
     E = events(log)
@@ -483,6 +485,9 @@ def test_plant_command_with_its_plant_id(tmp_path) -> None:
                                   "-q"])
         assert res.exit_code == 1, res.output
         assert "6.key in its --key-dir" in " ".join(res.output.split()), res.output
+        sent = len(of(events(wrong), "report"))       # every one taken in before the stop
+        wait_for("the unknown-plant drops", lambda: ctrl.proc.endpoint is not None
+                 and ctrl.proc.endpoint.dropped["unknown-plant"] >= sent, 60.0)
     finally:
         ctrl.stop()
     P, C = events(plog), events(log)
@@ -492,7 +497,6 @@ def test_plant_command_with_its_plant_id(tmp_path) -> None:
     led = res.ledger
     assert res.completed and led.reports_lost == 0 and led.packets_lost == 0
     assert led.reports_received == len(session_of(C, 5, session, "report")) > 0
-    sent = len(of(events(wrong), "report"))
     assert of(C, "end")[-1]["dropped"]["unknown-plant"] == sent
     assert [e["plant"] for e in of(C, "unknown-plant")] == [6]
     assert any("name plant id 6, which has no key here" in n for n in ctrl.notices)
