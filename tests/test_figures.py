@@ -5,13 +5,13 @@ PDF and SVG output chosen by the file's suffix, every row of a table in its figu
 
 from __future__ import annotations
 
-import textwrap
 import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+from test_cli_newcomer import NAMED_SCENARIO, write
 from typer.testing import CliRunner
 
 import apmpc
@@ -24,41 +24,10 @@ from apmpc.scenario.loading import load_scenario
 
 runner = CliRunner()
 
-UNITS_SCENARIO = """
-name = "units"
-
-[plant]
-kind = "linear"
-A = [[0, 1], [-1, -0.2]]
-B = [[0], [1]]
-state_names = ["position", "speed"]
-input_names = ["force"]
-state_units = ["m", "m/s"]
-input_units = ["N"]
-
-[constraints]
-u_min = [-5.0]
-u_max = [5.0]
-
-[cost]
-Q = [[1, 0], [0, 1]]
-R = [[0.1]]
-
-[controller]
-strategy = "periodic"
-horizon = 2.0
-delta = 0.2
-
-[simulation]
-x0 = [1.0, 0.0]
-duration = 2.0
-"""
-
-
-def write(tmp_path: Path, text: str, name: str = "scenario.toml") -> Path:
-    path = tmp_path / name
-    path.write_text(textwrap.dedent(text), encoding="utf-8")
-    return path
+#: the named scenario of the newcomer's tests, with units
+UNITS_SCENARIO = NAMED_SCENARIO.replace('name = "named"', 'name = "units"').replace(
+    'input_names = ["force"]\n',
+    'input_names = ["force"]\nstate_units = ["m", "m/s"]\ninput_units = ["N"]\n')
 
 
 @pytest.fixture

@@ -370,6 +370,21 @@ class ControllerThread:
             raise self.error
 
 
+def assert_cli_exit_2(tmp_path: Path, key: Path, args: list[str], fragments: list[str],
+                      what: str) -> None:
+    """The command ``args`` ({scenario}, {tmp}, {key} filled in) exits 2 with one line that
+    contains every fragment, and no traceback."""
+    fill = {"scenario": str(scenario_file(tmp_path, "smd")), "tmp": str(tmp_path),
+            "key": str(key)}
+    res = runner.invoke(app, [a.format(**fill) for a in args])
+    assert res.exit_code == 2, (what, res.output, res.exception)
+    message = res.output.strip()
+    assert "\n" not in message, message
+    assert message.startswith("error: ") and "Traceback" not in message
+    for frag in fragments:
+        assert frag in message, (frag, message)
+
+
 def run_plant(scenario: Path, key: Path, log: Path, port: int, *, time_scale: float,
               extra: tuple[str, ...] = ()) -> None:
     """``apmpc plant`` in the test process (its command line, its exit status), to the end of
@@ -1446,15 +1461,7 @@ def test_cli_bad_input_exit_2(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, w
     (tmp_path / "open").write_text("0123456789abcdef0123456789abcdef\n")
     (tmp_path / "open").chmod(0o644)
     (tmp_path / "clog.jsonl").write_text('{"event": "start", "wall": 0, "listen": []}\n')
-    fill = {"scenario": str(scenario_file(tmp_path, "smd")), "tmp": str(tmp_path),
-            "key": str(key)}
-    res = runner.invoke(app, [a.format(**fill) for a in args])
-    assert res.exit_code == 2, (what, res.output, res.exception)
-    message = res.output.strip()
-    assert "\n" not in message, message
-    assert message.startswith("error: ") and "Traceback" not in message
-    for frag in fragments:
-        assert frag in message, (frag, message)
+    assert_cli_exit_2(tmp_path, key, args, fragments, what)
 
 
 def test_key_from_the_environment(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -37,6 +37,7 @@ from test_network import (
     MARK,
     STARTUP,
     ControllerThread,
+    assert_cli_exit_2,
     events,
     of,
     runner,
@@ -685,12 +686,4 @@ def test_cli_bad_input_exit_2(tmp_path: Path, monkeypatch: pytest.MonkeyPatch, w
     elif setup == "short":
         (keys / "4.key").write_text("tooshort\n")
         (keys / "4.key").chmod(0o600)
-    fill = {"scenario": str(scenario_file(tmp_path, "smd")), "tmp": str(tmp_path),
-            "key": str(key)}
-    res = runner.invoke(app, [a.format(**fill) for a in args])
-    assert res.exit_code == 2, (what, res.output, res.exception)
-    message = res.output.strip()
-    assert "\n" not in message, message
-    assert message.startswith("error: ") and "Traceback" not in message
-    for frag in fragments:
-        assert frag in message, (frag, message)
+    assert_cli_exit_2(tmp_path, key, args, fragments, what)
