@@ -4,12 +4,18 @@
    (x_s = (4, 2), u_s = 2) under Algorithm 3.1, against the same scheme regulating the shifted
    problem to the origin from the same error x0 - x_s, in the same process and alternating
    run by run.  Both solve the same QPs at the same error states (the decisions are paired and
-   checked to be the same); the difference is what tracking adds per decision: the segment
-   lookup, e = x - x_s, and the packet's translation to plant coordinates.  Then the same
-   decisions paired: the two strategies answer each recorded state alternately.  Target: the
-   paired median with a setpoint is no slower than without (ratio <= 1); also reported:
-   whether the ratio lies within the spread (p90 / median), and the median overhead.
-2. **Soft rows.**  The cart of ``examples/cart-wall-soft.toml`` from a state where the hard
+   checked to be the same).  A strategy steered to (x_s, u_s) does the work of one regulating
+   to the origin (e = x - x_s, u = u_s + v at the packet's construction, both with x_s = u_s =
+   0 about the origin); the certificate's target is the one addition.  Then the same decisions
+   paired: the steered strategy, the regulating one and a second regulating one (an A/A
+   comparison: the resolution of the measurement) answer each recorded state in turn, the
+   order rotating.  Target: the paired median with a setpoint is no slower than without:
+   ratio <= 1 to within the resolution |A/A ratio - 1| of the same measurement (two equal
+   costs give a ratio on either side of 1); also reported: whether ratio <= 1 itself, and the
+   median overhead per decision.
+2. **Setpoint steps.**  :class:`apmpc.Tracking` with a step, against the steered scheme, on
+   the decisions before the step (what the wrapper adds; reported, no target).
+3. **Soft rows.**  The cart of ``examples/cart-wall-soft.toml`` from a state where the hard
    problem is feasible, with the position limit hard and soft: the soft QP has N_i slacks more
    per pattern.  No target: the ratio is reported.
 
@@ -42,7 +48,8 @@ def setpoint_cases() -> tuple[dict, dict]:
     tracked = copy.deepcopy(data)
     regulated = copy.deepcopy(data)
     regulated.pop("reference")
-    x_s, u_s = np.array([4.0, 2.0]), np.array([2.0])
+    target = scenario_from_dict(tracked).strategy.target   # (4, 2), 2 to within rounding:
+    x_s, u_s = target.x, target.u                           # the very same shifted problem
     c = regulated["constraints"]
     regulated["constraints"] = {"u_min": (np.array(c["u_min"]) - u_s).tolist(),
                                 "u_max": (np.array(c["u_max"]) - u_s).tolist(),
@@ -81,43 +88,77 @@ def compare(name: str, a: dict, b: dict, repeats: int, labels: tuple[str, str]) 
 
 
 def paired(repeats: int) -> dict:
-    """The setpoint case decision by decision: the tracked strategy and the regulating one
-    answer the same recorded states alternately (``decide(t, x)`` against ``decide(t, x -
-    x_s)``), so both see the same machine load; the ratio of medians and the median of the
-    per-decision ratios."""
+    """The setpoint case decision by decision: the steered strategy and two regulating ones
+    answer the same recorded states in turn (``decide(t, x)`` against ``decide(t, x - x_s)``),
+    the order rotating, so all see the same machine load; the ratio of medians, the median of
+    the per-decision ratios, and the same for the two regulating ones (A/A)."""
     import time
     tracked_data, regulated_data = setpoint_cases()
-    a, b = scenario_from_dict(tracked_data), scenario_from_dict(regulated_data)
+    a = scenario_from_dict(tracked_data)
+    b, c = scenario_from_dict(regulated_data), scenario_from_dict(regulated_data)
     run = a.run()
-    x_s = a.strategy.segments[0].x_s
+    x_s = a.strategy.target.x
     states = [(d["t"], np.array(d["x"])) for d in run.decisions]
-    ta, tb = [], []
-
-    def timed(strategy: object, t: float, x: np.ndarray) -> float:
-        t0 = time.perf_counter()
-        strategy.decide(t, x)
-        return time.perf_counter() - t0
-
+    times: dict[str, list[float]] = {"a": [], "b": [], "c": []}
+    answer = {"a": (a.strategy, 0.0), "b": (b.strategy, x_s), "c": (c.strategy, x_s)}
     for r in range(repeats):
-        a.strategy.reset()
-        b.strategy.reset()
+        for strategy, _ in answer.values():
+            strategy.reset()
+        order = ("a", "b", "c")[r % 3:] + ("a", "b", "c")[:r % 3]
         for t, x in states:
-            if r % 2:                                  # either goes first, half the time
-                tb.append(timed(b.strategy, t, x - x_s))
-                ta.append(timed(a.strategy, t, x))
-            else:
-                ta.append(timed(a.strategy, t, x))
-                tb.append(timed(b.strategy, t, x - x_s))
-    sa, sb = summary(ta), summary(tb)
-    ratios = np.array(ta) / np.array(tb)
+            for name in order:
+                strategy, shift = answer[name]
+                t0 = time.perf_counter()
+                strategy.decide(t, x - shift)
+                times[name].append(time.perf_counter() - t0)
+    ta, tb, tc = (np.array(times[k]) for k in "abc")
+    sa, sb, sc = summary(ta), summary(tb), summary(tc)
     row = {"case": "setpoint, paired decisions (Algorithm 3.1, two-zone)", "with_setpoint": sa,
-           "without": sb, "ratio_median": sa["median"] / sb["median"],
-           "median_of_paired_ratios": float(np.median(ratios)),
-           "overhead_median_s": float(np.median(np.array(ta) - np.array(tb)))}
-    print(f"paired: with setpoint {ms(sa)}")
-    print(f"        without      {ms(sb)}")
-    print(f"        ratio of medians {row['ratio_median']:.3f}, median paired ratio "
-          f"{row['median_of_paired_ratios']:.3f}, overhead "
+           "without": sb, "without_again": sc, "ratio_median": sa["median"] / sb["median"],
+           "median_of_paired_ratios": float(np.median(ta / tb)),
+           "aa_ratio_median": sc["median"] / sb["median"],
+           "aa_median_of_paired_ratios": float(np.median(tc / tb)),
+           "overhead_median_s": float(np.median(ta - tb))}
+    print(f"paired: with setpoint  {ms(sa)}")
+    print(f"        without        {ms(sb)}")
+    print(f"        without (A/A)  {ms(sc)}")
+    print(f"        ratio of medians {row['ratio_median']:.3f} (A/A "
+          f"{row['aa_ratio_median']:.3f}), median paired ratio "
+          f"{row['median_of_paired_ratios']:.3f} (A/A {row['aa_median_of_paired_ratios']:.3f}),"
+          f" overhead {1e6 * row['overhead_median_s']:.1f} us per decision")
+    return row
+
+
+def steps(repeats: int) -> dict:
+    """Setpoint steps: the same decisions before the first step (y = 2 up to t = 39) answered
+    by :class:`apmpc.Tracking` (a step to y = 3 at t = 39) and by the steered scheme alone,
+    alternately; what the wrapper adds (the segment lookup, the cap of the next report at the
+    step).  No target: the ratio is reported."""
+    import time
+    tracked_data, _ = setpoint_cases()
+    stepped = copy.deepcopy(tracked_data)
+    stepped["reference"]["steps"] = [{"t": 39.0, "y": [3.0]}]
+    a, w = scenario_from_dict(tracked_data), scenario_from_dict(stepped)
+    states = [(d["t"], np.array(d["x"])) for d in a.run().decisions if d["t"] < 39.0]
+    times: dict[str, list[float]] = {"steered": [], "tracking": []}
+    answer = {"steered": a.strategy, "tracking": w.strategy}
+    for r in range(repeats):
+        for strategy in answer.values():
+            strategy.reset()
+        order = ("steered", "tracking") if r % 2 else ("tracking", "steered")
+        for t, x in states:
+            for name in order:
+                t0 = time.perf_counter()
+                answer[name].decide(t, x)
+                times[name].append(time.perf_counter() - t0)
+    ts, tw = np.array(times["steered"]), np.array(times["tracking"])
+    sw, ss = summary(tw), summary(ts)
+    row = {"case": "setpoint steps (Tracking) against the steered scheme", "tracking": sw,
+           "steered": ss, "ratio_median": sw["median"] / ss["median"],
+           "overhead_median_s": float(np.median(tw - ts))}
+    print(f"steps:  Tracking       {ms(sw)}")
+    print(f"        steered scheme {ms(ss)}")
+    print(f"        ratio of medians {row['ratio_median']:.3f}, overhead "
           f"{1e6 * row['overhead_median_s']:.1f} us per decision")
     return row
 
@@ -134,11 +175,14 @@ def main() -> None:
             compare("soft rows (Algorithm 3.1, cart-wall)", *soft_cases(), repeats,
                     ("soft", "hard"))]
     pair = paired(2 * repeats)
-    rows.append(pair)
-    spread = pair["without"]["p90"] / pair["without"]["median"]
+    rows += [pair, steps(2 * repeats)]
+    # two strategies doing the same work differ by the A/A ratio's distance from 1: a ratio
+    # within it is no slower to what the measurement resolves
+    resolution = abs(pair["aa_ratio_median"] - 1.0)
     out = {"machine": machine(), "repeats": repeats, "rows": rows,
-           "targets": {"setpoint_no_slower": pair["ratio_median"] <= 1.0,
-                       "setpoint_within_the_spread": pair["ratio_median"] <= spread,
+           "targets": {"setpoint_no_slower": pair["ratio_median"] <= 1.0 + resolution,
+                       "ratio_at_most_1": pair["ratio_median"] <= 1.0,
+                       "a_a_resolution": resolution,
                        "overhead_per_decision_s": pair["overhead_median_s"]}}
     print("targets:", out["targets"])
     write_results("setpoints", out)

@@ -344,14 +344,12 @@ def test_the_extensions_have_their_own_tags_and_bytes(name: str) -> None:
     assert plain.wire_tag in (3, 4, 5) and plain.wire_tag != part.wire_tag
 
 
-def test_the_golden_messages_keep_their_bytes_once_translated_at_the_origin() -> None:
-    """to_plant(0, 0) and capped(inf) give every golden message's parts back unchanged, so a
-    tracking wrapper around the origin sends the thesis's bytes."""
+def test_the_golden_messages_keep_their_bytes_once_capped_at_infinity() -> None:
+    """capped(inf) gives every golden message's rule back unchanged in bytes (a report
+    deadline that never comes is no deadline)."""
     for name, (msg, certificate) in _golden_messages().items():
         if not isinstance(msg, ControlPacket):
             continue
-        moved = msg.to_plant(np.zeros(3), np.zeros(2))
-        assert moved is msg
         capped = dataclasses.replace(msg, next_report=msg.next_report.capped(math.inf))
         if not isinstance(msg.next_report, NoReport):
             assert wire.encode(capped, include_certificate=certificate).hex() == \

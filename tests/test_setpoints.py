@@ -164,7 +164,7 @@ def test_operating_point_of_a_plant_with_gravity(tmp_path) -> None:
     assert "x_op" in err.value.message and "[reference]" in err.value.message
     data["plant"]["x_op"] = [1.0, 0.0]
     sc = build(data, base=tmp_path)
-    assert sc.strategy.segments[0].u_s[0] == pytest.approx(9.81, rel=1e-9)
+    assert sc.strategy.target.u[0] == pytest.approx(9.81, rel=1e-9)
     res = sc.run()
     assert np.linalg.norm(res.x[-1] - [1.0, 0.0]) <= 1e-2
     assert np.all(res.u >= -1e-9) and np.all(res.u <= 20 + 1e-9)
@@ -176,16 +176,15 @@ def test_pendulum_held_at_30_degrees_under_algorithm_4_2() -> None:
     periodic sampling at delta."""
     from apmpc import load_scenario
     sc = load_scenario(EXAMPLES_DIR / "pendulum-30deg.toml")
-    assert sc.strategy.segments[0].u_s[0] == pytest.approx(-9.81 * math.sin(math.pi / 6),
-                                                           rel=1e-8)
+    assert sc.strategy.target.u[0] == pytest.approx(-9.81 * math.sin(math.pi / 6), rel=1e-8)
     res = sc.run()
     assert res.metrics["terminal_entry_time"] is not None
     assert np.linalg.norm(res.x[-1] - [math.pi / 6, 0.0]) <= 0.05
     assert res.metrics["transmissions"] < res.settings["duration"] / 0.05 / 4
     # the recorded cost (CVODES quadrature) is about (x_s, u_s)
-    seg = sc.strategy.segments[0]
+    target = sc.strategy.target
     Q, R = sc.strategy.Q, sc.strategy.R
-    about = _cost_about(res, [(0.0, seg.x_s, seg.u_s)], Q, R)
+    about = _cost_about(res, [(0.0, target.x, target.u)], Q, R)
     assert res.metrics["cost"] == pytest.approx(about, rel=2e-3)
     assert res.metrics["cost"] < _cost_about(res, [(0.0, np.zeros(2), np.zeros(1))], Q, R) / 5
 
@@ -237,9 +236,9 @@ def test_vehicle_hovers_at_its_operating_point() -> None:
     of sampling at delta."""
     from apmpc import load_scenario
     sc = load_scenario(EXAMPLES_DIR / "hover-operating-point.toml")
-    seg = sc.strategy.segments[0]
-    assert seg.u_s[0] == pytest.approx(1.5 * 9.81, rel=1e-8)
-    np.testing.assert_allclose(seg.x_s, [2.0, 0.0])
+    target = sc.strategy.target
+    assert target.u[0] == pytest.approx(1.5 * 9.81, rel=1e-8)
+    np.testing.assert_allclose(target.x, [2.0, 0.0])
     res = sc.run()
     assert res.completed and not res.failures
     assert res.metrics["terminal_entry_time"] is not None
@@ -247,3 +246,29 @@ def test_vehicle_hovers_at_its_operating_point() -> None:
     assert np.linalg.norm(res.x[-1] - [2.0, 0.0]) <= 0.01
     assert res.u.min() >= -1e-9 and res.u.max() <= 30.0 + 1e-9
     assert res.metrics["transmissions"] < res.settings["duration"] / 0.05 / 10
+
+
+def test_a_constant_setpoint_from_python_is_the_scenario_run() -> None:
+    """The guide's snippet: ``apmpc.steady_state``, Algorithm 3.1 built on the shifted plant and
+    constraints and steered to the target, ``simulate``: the reports, trajectory and metrics of
+    the scenario with ``[reference] y = [2]``, whose strategy is the scheme itself, steered."""
+    import apmpc
+    sc = scenario_from_dict(two_zone(reference={"y": [2.0]}))
+    res = sc.run()
+    assert isinstance(sc.strategy, apmpc.MultipleDiscretizations)
+    np.testing.assert_allclose(sc.strategy.target.x, TARGETS[0][0], atol=1e-9)
+    plant = sc.model
+    box = apmpc.Constraints(2, 1, u_min=[0.0], u_max=[5.0], x_min=[-1.0, -1.0],
+                            x_max=[10.0, 10.0])
+    target = apmpc.steady_state(plant, y=[2.0], constraints=box)
+    strategy = apmpc.MultipleDiscretizations(
+        plant.about(target.x, target.u), TWO_ZONE["cost"]["Q"], TWO_ZONE["cost"]["R"],
+        horizon=20.0, delta=0.5, M=8, constraints=box.shifted(target.x, target.u))
+    strategy.steer_to(target)
+    py = apmpc.simulate(plant, strategy, [0.0, 0.0], 80.0, convergence_radius=0.01)
+    assert py.report_times == res.report_times and len(res.report_times) < 80.0 / 0.5 / 4
+    np.testing.assert_allclose(py.x, res.x, rtol=0, atol=1e-9)
+    for key in ("transmissions", "convergence_time", "terminal_entry_time", "cost"):
+        assert py.metrics[key] == pytest.approx(res.metrics[key], rel=1e-9), key
+    assert py.settings["targets"][0]["x_s"] == target.x.tolist()
+    assert all(d["certificate"]["target"]["u_s"] == pytest.approx([2.0]) for d in py.decisions)

@@ -1,5 +1,6 @@
-"""Setpoints: packets translated from error to plant coordinates (ControlPacket.to_plant), rules
-capped at a setpoint change, and the Tracking wrapper with one inner strategy per segment."""
+"""Setpoints: strategies steered to a steady state answer in plant coordinates (against twins
+regulating the shifted problem), rules capped at a setpoint change, and the Tracking wrapper with
+one strategy per segment."""
 
 from __future__ import annotations
 
@@ -96,107 +97,129 @@ def _drive(packet: ControlPacket, offset: np.ndarray, states: np.ndarray, durati
     return inputs, reports
 
 
-@pytest.mark.parametrize("fallback", list(FALLBACKS))
-@pytest.mark.parametrize("rule", list(RULES))
-@pytest.mark.parametrize("schedule", list(SCHEDULES))
-def test_the_plant_applies_u_s_plus_the_error_input(schedule: str, rule: str,
-                                                    fallback: str) -> None:
-    """A packet translated to plant coordinates makes the plant apply exactly u_s + (what the
-    error-coordinate packet gives at x - x_s), and report at the same instants for the same
-    reasons, at random states along a run (schedule, fallback and rule exercised)."""
-    packet = ControlPacket(t=0.0, schedule=SCHEDULES[schedule], next_report=RULES[rule],
-                           fallback=FALLBACKS[fallback])
-    plant = packet.to_plant(X_S, U_S)
-    assert packet_problem(plant, N, M, ("sat",)) is None
-    states = RNG.normal(size=(400, N)) * 0.3
-    err_inputs, err_reports = _drive(packet, np.zeros(N), states, 1.2)
-    plant_inputs, plant_reports = _drive(plant, X_S, states, 1.2)
-    assert plant_reports == err_reports
-    assert [t for t, _ in plant_inputs] == [t for t, _ in err_inputs]
-    for (_, u), (_, v) in zip(plant_inputs, err_inputs, strict=True):
-        np.testing.assert_allclose(u, U_S + v, rtol=0, atol=1e-12)
-    if schedule == "sample-and-hold" and fallback == "hold":
-        assert all(np.array_equal(u, U_S + v)          # bit for bit: u_s + v
-                   for (_, u), (_, v) in zip(plant_inputs, err_inputs, strict=True))
+# ---- a strategy steered to (x_s, u_s) against its twin regulating the shifted problem -----
+
+PA = np.array([[0.1, 1.0, 0.0], [-0.5, -0.4, 0.3], [0.0, 0.2, -0.6]])
+PB = np.array([[0.0, 0.0], [1.0, 0.0], [0.2, 1.0]])
+P3 = apmpc.LinearModel(PA, PB, name="three-state")
+TARGET = apmpc.SteadyState(X_S, U_S)   # any (x_s, u_s): the twins need no A x_s + B u_s = 0
+BOX = apmpc.Constraints(N, M, u_min=[-3.0, -3.0], u_max=[3.0, 3.0], x_min=[-4.0] * N,
+                        x_max=[4.0] * N)
+SHIFTED = BOX.shifted(X_S, U_S)
+Q3, R3 = np.eye(N), 0.1 * np.eye(M)
 
 
-@pytest.mark.parametrize("rule", [k for k in RULES if k not in ("report-at", "no-report")])
-def test_an_event_rule_fires_on_x_when_it_fires_on_x_minus_x_s(rule: str) -> None:
-    """violated(t, start, x) of the translated rule is violated(t, start, x - x_s) of the
-    error rule, at random states spread across the threshold and at every check."""
-    err = RULES[rule]
-    plant = err.to_plant(X_S, U_S)
-    fired = 0
-    for j in range(1, 12):
-        t = 0.1 + j * err.check_period
-        center = (err.x_ref if isinstance(err, RelativeErrorRule)
-                  else err.predicted[min(j, len(err.predicted)) - 1])
-        for scale in (0.01, 0.1, 0.3, 1.0, 3.0):
-            e = center + RNG.normal(size=N) * scale
-            expected = err.violated(t, 0.1, e)
-            assert plant.violated(t, 0.1, e + X_S) == expected
-            fired += expected
-    assert 0 < fired < 11 * 5
+def _twin(kind: str) -> Strategy:
+    """One strategy of the shifted problem (error coordinates about TARGET)."""
+    if kind == "event-triggered-feedback":
+        return apmpc.EventTriggeredFeedback(P3, Q3, R3, check_period=0.02, max_interval=1.0)
+    if kind == "self-triggered-feedback":
+        return apmpc.SelfTriggeredFeedback(P3, Q3, R3, check_period=0.02, max_interval=1.0)
+    terminal = apmpc.discrete_terminal(P3, Q3, R3, 0.1, SHIFTED)
+    if kind == "periodic":
+        return apmpc.PeriodicLinearMPC(P3, Q3, R3, horizon=1.0, delta=0.1, constraints=SHIFTED,
+                                       terminal=terminal)
+    if kind == "multiple-discretizations":
+        return apmpc.MultipleDiscretizations(P3, Q3, R3, horizon=1.0, delta=0.1, M=4,
+                                             constraints=SHIFTED, terminal=terminal)
+    return apmpc.PeriodicNonlinearMPC(P3, Q3, R3, horizon=1.0, delta=0.1, constraints=SHIFTED,
+                                      terminal=terminal, apply="trajectory")
 
 
-def test_translation_at_the_origin_is_the_object_itself() -> None:
-    """to_plant(0, 0) returns every schedule, fallback, rule and packet unchanged (the same
-    object); a rule ignores u_s."""
-    zeros = (np.zeros(N), np.zeros(M))
-    for part in [*SCHEDULES.values(), *FALLBACKS.values(), *RULES.values()]:
-        assert part.to_plant(*zeros) is part
-    for part in RULES.values():
-        assert part.to_plant(np.zeros(N), U_S) is part
-    packet = ControlPacket(t=0.0, schedule=SCHEDULES["grid-linear"], next_report=ReportAt(1.0))
-    assert packet.to_plant(*zeros) is packet
-    assert HoldLast().to_plant(X_S, U_S) == HoldLast()
-    assert ReportAt(2.0).to_plant(X_S, U_S) == ReportAt(2.0)
+@pytest.mark.parametrize("kind", ["periodic", "multiple-discretizations",
+                                  "event-triggered-feedback", "self-triggered-feedback",
+                                  "nonlinear-trajectory"])
+def test_a_steered_strategy_makes_the_plant_apply_u_s_plus_the_error_input(kind: str) -> None:
+    """At plant states x the steered strategy's packets make the plant apply exactly u_s + (what
+    its twin's packets give at e = x - x_s) and report at the same instants for the same
+    reasons (schedule, fallback and next-report rule exercised); its certificates carry the
+    target."""
+    steered, regulating = _twin(kind).steer_to(TARGET), _twin(kind)
+    assert steered.target is TARGET and regulating.target is None
+    for e0 in RNG.normal(size=(3, N)) * 0.5:
+        for t in (0.0, 0.1):
+            plant = steered.decide(t, X_S + e0)
+            err = regulating.decide(t, e0)
+            assert plant.certificate.pop("target") == {"x_s": X_S.tolist(),
+                                                       "u_s": U_S.tolist(), "y": None}
+            assert "target" not in err.certificate
+            assert packet_problem(plant, N, M) is None
+            states = e0 + RNG.normal(size=(300, N)) * 0.3
+            err_inputs, err_reports = _drive(dataclasses.replace(err, t=0.0), np.zeros(N),
+                                             states, 1.2)
+            plant_inputs, plant_reports = _drive(dataclasses.replace(plant, t=0.0), X_S,
+                                                 states, 1.2)
+            assert plant_reports == err_reports
+            assert [t for t, _ in plant_inputs] == [t for t, _ in err_inputs]
+            for (_, u), (_, v) in zip(plant_inputs, err_inputs, strict=True):
+                np.testing.assert_allclose(u, U_S + v, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(steered.last_input, U_S + regulating.last_input, atol=1e-9)
+    np.testing.assert_allclose(steered.held_error_input(), regulating.held_error_input(),
+                               atol=1e-9)
 
 
-def test_what_the_translation_gives() -> None:
-    """The translated objects field by field: values + u_s, offsets moved by (x_s, u_s), the
-    reference and origin of (2.3) and the prediction of (5.24) moved by x_s."""
-    sah = SCHEDULES["sample-and-hold"].to_plant(X_S, U_S)
-    assert np.array_equal(sah.values, SCHEDULES["sample-and-hold"].values + U_S)
-    assert np.array_equal(sah.durations, SCHEDULES["sample-and-hold"].durations)
-    lf = SCHEDULES["feedback-sampled"].to_plant(X_S, U_S)
+def test_the_parts_a_steered_strategy_builds() -> None:
+    """plant_input, plant_state, error_input and local_feedback: u_s + v, x_s + e, u - u_s and
+    the offsets (x_ref, u_ref) = (x_s, u_s) (none about the origin); the fallback, failure
+    packet, terminal test and constraints of a steered strategy are about the target."""
+    steered, regulating = _twin("periodic").steer_to(TARGET), _twin("periodic")
+    v, e = RNG.normal(size=(4, M)), RNG.normal(size=N)
+    assert np.array_equal(steered.plant_input(v), v + U_S)
+    assert np.array_equal(steered.plant_state(e), e + X_S)
+    assert np.array_equal(steered.error_input(v + U_S), v + U_S - U_S)
+    assert np.array_equal(regulating.plant_input(v), v)
+    lf, plain = steered.local_feedback(K, 0.07), regulating.local_feedback(K, 0.07)
     assert np.array_equal(lf.x_ref, X_S) and np.array_equal(lf.u_ref, U_S)
-    assert lf.period == 0.07 and lf.duration == 0.6 and np.array_equal(lf.K, K)
-    shifted = SCHEDULES["feedback-offset"].to_plant(X_S, U_S)
-    assert np.allclose(shifted.x_ref, [1.6, -0.55, 1.7]) and np.allclose(shifted.u_ref,
-                                                                          [0.9, -1.25])
-    rel = RULES["relative-error"].to_plant(X_S, U_S)
-    assert np.allclose(rel.x_ref, RULES["relative-error"].x_ref + X_S)
-    assert np.array_equal(rel.origin, X_S) and rel.sigma == 0.3 and rel.max_interval == 2.0
-    pred = RULES["prediction-error"].to_plant(X_S, U_S)
-    assert np.allclose(pred.predicted, RULES["prediction-error"].predicted + X_S)
-    assert pred.threshold == 0.4 and pred.check_period == 0.05
-    packet = ControlPacket(t=1.0, schedule=SCHEDULES["grid-hold"], next_report=RULES["no-report"],
-                           fallback=FALLBACKS["feedback"], start=1.5, mode="local",
-                           certificate={"a": 1}, reply_to=4, seq=5)
-    moved = packet.to_plant(X_S, U_S)
-    assert (moved.t, moved.start, moved.mode, moved.certificate, moved.reply_to, moved.seq) \
-        == (1.0, 1.5, "local", {"a": 1}, 4, 5)
-    assert np.array_equal(moved.fallback.u_ref, U_S)
-    assert np.array_equal(moved.schedule.values, SCHEDULES["grid-hold"].values + U_S)
-    assert "u_ref + K (x - x_ref)" in moved.fallback.describe()
+    assert plain.x_ref is None and plain.u_ref is None and plain.wire_tag == 3
+    assert "u_ref + K (x - x_ref)" in lf.describe()
+    fb = steered.fallback()
+    assert np.array_equal(fb.x_ref, X_S) and np.array_equal(fb.K, regulating.fallback().K)
+    failure = steered.failure_packet(0.0, X_S)
+    assert failure.mode == "local" and np.array_equal(failure.schedule.u_ref, U_S)
+    assert steered.in_terminal(0.0, X_S) and not regulating.in_terminal(0.0, X_S)
+    assert steered.target_at(3.0) is TARGET.x and regulating.target_at(3.0) is None
+    np.testing.assert_allclose(steered.plant_constraints.x_max, BOX.x_max)
+    np.testing.assert_allclose(steered.plant_constraints.u_min, BOX.u_min)
+    assert regulating.plant_constraints is regulating.constraints
+    assert steered.target_schedule()[0]["x_s"] == X_S.tolist() \
+        and regulating.target_schedule() is None
+
+
+def test_a_strategy_steers_to_one_steady_state() -> None:
+    """steer_to the same steady state again is allowed; to another one, or a steady state of
+    the wrong size, is refused (build one strategy per target)."""
+    strategy = _twin("event-triggered-feedback").steer_to(TARGET)
+    strategy.steer_to(apmpc.SteadyState(X_S.copy(), U_S.copy()))
+    with pytest.raises(InputError, match="one strategy per steady state") as info:
+        strategy.steer_to(apmpc.SteadyState(X_S + 1.0, U_S))
+    assert info.value.key == "target"
+    with pytest.raises(InputError, match="3 states and 2 inputs"):
+        _twin("event-triggered-feedback").steer_to(apmpc.SteadyState(np.zeros(2), U_S))
+    with pytest.raises(InputError, match="one strategy per steady state") as info:
+        apmpc.Tracking(P3, [apmpc.Segment(0.0, X_S, U_S, strategy),
+                            apmpc.Segment(1.0, X_S + 1.0, U_S, strategy)])
+    assert info.value.key == "segments[1].strategy"
+    tracking = apmpc.Tracking(P3, [apmpc.Segment(0.0, X_S, U_S, _twin("periodic"))])
+    with pytest.raises(InputError, match="give the setpoints as segments"):
+        tracking.steer_to(TARGET)
 
 
 def _parts() -> list[Any]:
     parts: list[Any] = []
-    for part in [*SCHEDULES.values(), *FALLBACKS.values(), *RULES.values()]:
-        parts.append(part.to_plant(X_S, U_S))
-    for rule in RULES.values():
-        parts.append(rule.capped(0.3))
-        parts.append(rule.to_plant(X_S, U_S).capped(0.3))
+    steered = _twin("event-triggered-feedback").steer_to(TARGET)
+    parts.extend([*SCHEDULES.values(), *FALLBACKS.values(), *RULES.values()])
+    parts.extend(rule.capped(0.3) for rule in RULES.values())
+    parts.append(steered.decide(0.0, X_S + 0.1).next_report)          # (2.3) about x_s
+    parts.append(steered.decide(0.0, X_S + 0.1).next_report.capped(0.3))
+    parts.append(steered.local_feedback(None, 0.1, law="sat"))
     parts.append(LocalFeedback(None, 0.1, law="sat", u_ref=U_S))      # one offset only
     parts.append(LocalFeedback(K, None, x_ref=X_S))
     return parts
 
 
-def test_every_translated_or_capped_part_round_trips_through_the_wire() -> None:
-    """wire.decode(wire.encode(.)) of a packet carrying each translated or capped part gives
-    the same class, the same fields and the same bytes."""
+def test_every_steered_or_capped_part_round_trips_through_the_wire() -> None:
+    """wire.decode(wire.encode(.)) of a packet carrying each part a steered strategy sends,
+    or a capped one, gives the same class, the same fields and the same bytes."""
     for part in _parts():
         slot = ("next_report" if isinstance(part, ReportAt | NoReport | RelativeErrorRule
                                             | PredictionErrorRule)
@@ -446,6 +469,7 @@ def test_the_wrapper_keeps_the_strategy_contract() -> None:
     assert isinstance(fb, LocalFeedback) and np.array_equal(fb.u_ref, u2)
     failure = strategy.failure_packet(STEP + 1.0, x2)
     assert failure.certificate["failure"] and failure.mode == "local"
+    assert failure.certificate["target"]["u_s"] == u2.tolist()
     assert np.array_equal(failure.schedule.x_ref, x2)
     early = strategy.failure_packet(STEP - 0.05, x2)               # capped at the change
     assert early.next_report == ReportAt(STEP)
@@ -476,16 +500,19 @@ class _Recording(Strategy):
         self.base_interval = 0.5
         self.resets = 0
         self.seen: list[tuple[float, list[float]]] = []
+        self.held: list[list[float]] = []
 
     def reset(self) -> None:
         super().reset()
         self.resets += 1
         self.seen = []
+        self.held = []
 
     def _decide(self, t: float, x: np.ndarray) -> ControlPacket:
         self.seen.append((t, x.tolist()))
+        self.held.append(self.held_error_input().tolist())
         self.warn_once("w", f"warned at {t:g}")
-        return hold_packet(t, [-x[0]], 0.5)
+        return hold_packet(t, self.plant_input([-x[0]]), 0.5)
 
 
 def test_a_new_segment_resets_its_inner_strategy_and_sees_the_error() -> None:
@@ -508,6 +535,7 @@ def test_a_new_segment_resets_its_inner_strategy_and_sees_the_error() -> None:
     assert a.resets == 1
     p2 = tracking.decide(0.8, [0.0, 0.0])
     assert b.resets == 2 and b.seen == [(0.8, [1.0, -0.5])]
+    assert b.held == [[-0.25]]           # the plant still holds a's u = -0.5: v = -0.5 + 0.25
     np.testing.assert_array_equal(p2.schedule.values, [[-1.25]])    # u_s + (-e_1)
     tracking.decide(1.3, [0.0, 0.0])
     assert b.resets == 2

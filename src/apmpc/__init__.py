@@ -33,6 +33,7 @@ from .models import (
     unicycle,
 )
 from .models.constraints import Constraints
+from .numerics.targets import SteadyState, steady_state
 from .numerics.terminal import (
     TerminalIngredients,
     continuous_terminal,
@@ -79,6 +80,7 @@ __all__ = [
     "SelfTriggeredVariableHorizonMPC",
     "SinusoidDisturbance",
     "SolverFailure",
+    "SteadyState",
     "Strategy",
     "TerminalIngredients",
     "Tracking",
@@ -92,6 +94,7 @@ __all__ = [
     "scenario_from_dict",
     "simulate",
     "spring_mass_damper",
+    "steady_state",
     "unicycle",
     "w_hat_max",
 ]

@@ -28,12 +28,11 @@ change.
 The plant side turns a schedule into *input laws* over time intervals: :class:`Hold` (constant),
 :class:`Ramp` (affine in time) and :class:`Feedback` (``u = K x`` continuously).
 
-**Setpoints.**  A strategy for the shifted problem (error coordinates e = x - x_s, v = u - u_s
-around a steady state (x_s, u_s)) decides on e and answers in error coordinates; every
-schedule, fallback and rule has ``to_plant(x_s, u_s)``, the same object in plant coordinates
-(the object itself when x_s = u_s = 0), and :meth:`ControlPacket.to_plant` translates a whole
-packet in one copy.  Every rule also has ``capped(t_end)``: the rule that makes the plant report
-no later than the absolute time t_end (how a setpoint change at t_end enters the loop).  An event
+**Setpoints.**  Every message is in plant coordinates: a strategy steering to a steady state
+(x_s, u_s) builds its schedules with inputs u_s + v, its local feedback with the offsets x_ref =
+x_s, u_ref = u_s, its event rules about x_s (:meth:`apmpc.loop.strategy.Strategy.steer_to`).
+Every rule has ``capped(t_end)``: the rule that makes the plant report no later than the
+absolute time t_end (how a setpoint change at t_end enters the loop).  An event
 rule is capped by its ``deadline`` field: the plant node knows it only as the rule's
 :meth:`NextReport.report_time`, so it reports ("scheduled") at the deadline unless the event
 fired first, with no change to the node.
@@ -128,23 +127,6 @@ def _finite(*values: Any) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(v, float)))) for v in values)
 
 
-def evolve(obj: Any, **changes: Any) -> Any:
-    """A copy of the frozen dataclass ``obj`` with ``changes``, without running its constructor
-    again: the values must already be in the form ``__post_init__`` gives them (float arrays of
-    the right dimension).  ``dataclasses.replace`` re-validates every field, which costs more
-    than the translation of a packet itself (:meth:`ControlPacket.to_plant`, once per decision
-    of a tracking run)."""
-    new = object.__new__(type(obj))
-    new.__dict__.update(obj.__dict__)
-    new.__dict__.update(changes)
-    return new
-
-
-def _is_zero(*values: ArrayLike) -> bool:
-    """True when every entry of every value is zero (an offset that changes nothing)."""
-    return not any(np.count_nonzero(v) for v in values)
-
-
 # --------------------------------------------------------------------------------------------
 # Schedules and fallbacks
 
@@ -162,12 +144,6 @@ class InputPlan(Tagged):
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         """Why a plant with n states, m inputs and the local controllers ``laws`` cannot apply
         this (None: it can)."""
-
-    @abstractmethod
-    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> Self:
-        """This plan, given in error coordinates e = x - x_s, v = u - u_s, in plant
-        coordinates (``self`` when x_s = u_s = 0)."""
-
 
 class Schedule(InputPlan):
     """What a packet tells the plant to apply from the packet's start on."""
@@ -243,12 +219,6 @@ class SampleAndHold(OpenLoopSchedule):
             t += float(d)
         return out
 
-    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> Self:
-        """The samples u_s + v_j, held as long."""
-        if _is_zero(u_s):
-            return self
-        return evolve(self, values=self.values + np.asarray(u_s, float))
-
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         k = self.durations.size
         if k == 0 or self.values.shape != (k, m) or not _finite(self.values, self.durations) \
@@ -311,12 +281,6 @@ class GridTrajectory(OpenLoopSchedule):
                 out.append((ta, tb, Ramp(ta, self.values[j], slope)))
         return out
 
-    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> Self:
-        """The grid values u_s + v_j on the same grid."""
-        if _is_zero(u_s):
-            return self
-        return type(self)(self.times, self.values + np.asarray(u_s, float), self.interpolation)
-
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         k = self.times.size
         if k < 2 or self.values.shape != (k, m) or not _finite(self.times, self.values) \
@@ -362,7 +326,7 @@ class LocalFeedback(Schedule, Fallback):
     u_ref : array_like, shape (m,), optional
         Input offset (None: 0).  With an offset the plant applies u = u_ref + K (x - x_ref),
         or u_ref + kappa(x - x_ref): the local controller of the shifted problem around a
-        steady state (:meth:`to_plant`).
+        steady state (x_ref = x_s, u_ref = u_s).
     """
 
     K: Array | None
@@ -404,16 +368,6 @@ class LocalFeedback(Schedule, Fallback):
     def describe(self) -> str:
         law = "u = u_ref + K (x - x_ref)" if self.has_offset else "u = K x"
         return f"local feedback {law} for {self.duration:g} s, then report again"
-
-    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> Self:
-        """u = u_s + v_ref + K (x - x_s - e_ref) (or kappa): the offsets moved by the steady
-        state."""
-        if _is_zero(x_s, u_s):
-            return self
-        x_s, u_s = np.asarray(x_s, float), np.asarray(u_s, float)
-        x_ref = x_s if self.x_ref is None else self.x_ref + x_s
-        u_ref = u_s if self.u_ref is None else self.u_ref + u_s
-        return evolve(self, x_ref=np.atleast_1d(x_ref), u_ref=np.atleast_1d(u_ref))
 
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         if self.law is not None and self.law not in laws:
@@ -487,10 +441,6 @@ class HoldLast(Fallback):
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         return None
 
-    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> Self:
-        """Itself: the last input the plant applied is already in plant coordinates."""
-        return self
-
     def encode(self) -> bytes:
         """No body."""
         return b""
@@ -534,12 +484,6 @@ class NextReport(Tagged):
         """The self-triggered interval from the measurement time ``t`` (None: the rule sets
         none)."""
         return None
-
-    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> NextReport:
-        """This rule, given in error coordinates e = x - x_s, in plant coordinates.  A rule
-        that does not read the state (:class:`ReportAt`, :class:`NoReport`) is itself; the
-        event rules override this."""
-        return self
 
     @abstractmethod
     def capped(self, t_end: float) -> NextReport:
@@ -589,14 +533,6 @@ class EventRule(NextReport):
     def violated(self, t: float, start: float, x: Array) -> bool:
         """True if the plant must report at the check time ``t`` (schedule start ``start``,
         measured state ``x``)."""
-
-    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> NextReport:
-        """An event rule reads the state: it must say how it moves with x_s (the built-in
-        rules override this); itself when x_s = 0."""
-        if _is_zero(x_s):
-            return self
-        raise NotImplementedError(f"{type(self).__name__} has no translation to plant "
-                                  "coordinates")
 
     def capped(self, t_end: float) -> NextReport:
         """The same rule with the deadline min(deadline, t_end)."""
@@ -683,7 +619,7 @@ class RelativeErrorRule(EventRule):
     that violates (2.3), or at ``start + max_interval``, whichever comes first; and at the
     ``deadline`` (absolute time) if it comes before both.  Around a steady state x_s, (2.3) in
     error coordinates, ||e(t) - e_k|| > sigma ||e_k||, is the rule with x_ref = x_k and
-    origin = x_s (:meth:`to_plant`).
+    origin = x_s.
     """
 
     x_ref: Array
@@ -712,15 +648,6 @@ class RelativeErrorRule(EventRule):
         radius = self.x_ref if self.origin is None else self.x_ref - self.origin
         return bool(np.linalg.norm(x - self.x_ref)
                     > self.sigma * np.linalg.norm(radius) + self.epsilon)
-
-    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> RelativeErrorRule:
-        """x_ref + x_s, with the origin moved to x_s: the rule fires on x exactly when this one
-        fires on x - x_s."""
-        if _is_zero(x_s):
-            return self
-        x_s = np.asarray(x_s, float)
-        origin = x_s if self.origin is None else self.origin + x_s
-        return replace(self, x_ref=self.x_ref + x_s, origin=origin)
 
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         period = super().problem(n, m, laws)
@@ -824,12 +751,6 @@ class PredictionErrorRule(EventRule):
             return True
         e = np.asarray(x, float) - self.predicted[m - 1]
         return bool(math.sqrt(max(float(e @ self.W @ e), 0.0)) >= self.threshold)
-
-    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike) -> PredictionErrorRule:
-        """The prediction x_s + e*(t_k + m delta_k*): (5.24) reads the same on x - x_s."""
-        if _is_zero(x_s):
-            return self
-        return replace(self, predicted=self.predicted + np.asarray(x_s, float))
 
     def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
         period = super().problem(n, m, laws)
@@ -939,38 +860,6 @@ class ControlPacket:
     def interval(self) -> float | None:
         """The self-triggered interval t_{k+1} - t_k, or None for an event rule."""
         return self.next_report.interval(self.t)
-
-    def to_plant(self, x_s: ArrayLike, u_s: ArrayLike, *, fallback: Fallback | None = None,
-                 report_by: float | None = None,
-                 certificate: dict[str, Any] | None = None) -> ControlPacket:
-        """This packet, decided in error coordinates e = x - x_s, v = u - u_s, in plant
-        coordinates: schedule, next-report rule and fallback translated (times and mode
-        unchanged), in one copy.
-
-        Parameters
-        ----------
-        x_s, u_s : array_like
-            The steady state the packet was decided about.
-        fallback : Fallback, optional
-            The fallback already translated, when the caller keeps it (it is the same for many
-            packets).
-        report_by : float, optional
-            The translated rule capped at this time (:meth:`NextReport.capped`).
-        certificate : dict, optional
-            The certificate of the copy (default: this packet's).
-        """
-        rule = self.next_report.to_plant(x_s, u_s)
-        if report_by is not None:
-            rule = rule.capped(report_by)
-        schedule = self.schedule.to_plant(x_s, u_s)
-        if fallback is None:
-            fallback = self.fallback.to_plant(x_s, u_s)
-        if schedule is self.schedule and rule is self.next_report \
-                and fallback is self.fallback and certificate is None:
-            return self                                 # nothing moved (x_s = u_s = 0)
-        return evolve(self, schedule=schedule, next_report=rule, fallback=fallback,
-                      certificate=self.certificate if certificate is None else certificate)
-
 
 def hold_packet(t: float, u: ArrayLike, interval: float, *, fallback: Fallback | None = None,
                 certificate: dict[str, Any] | None = None, mode: Literal["mpc", "local"] = "mpc"

@@ -50,7 +50,7 @@ def _check_arguments(model: Any, strategy: Any, disturbance: Any, uplink: Any, d
         raise InputError(f"the strategy controls a plant with n = {own.n}, m = {own.m}, but "
                          f"the model has n = {model.n}, m = {model.m}", key="strategy",
                          source="argument")
-    strategy.constraints.check_dimensions(model.n, model.m, key="strategy.constraints")
+    strategy.plant_constraints.check_dimensions(model.n, model.m, key="strategy.constraints")
     if disturbance is not None and not isinstance(disturbance, Disturbance):
         raise InputError(f"expected an apmpc Disturbance, got {type(disturbance).__name__}",
                          key="disturbance", source="argument")
@@ -208,7 +208,7 @@ class ClosedLoop:
         self.timeout = timeout
         self.convergence_radius = convergence_radius
         self.reltol = reltol
-        self.bounds = strategy.constraints.bounds() if bounds is None else bounds
+        self.bounds = strategy.plant_constraints.bounds() if bounds is None else bounds
         self.scenario = scenario
         self.extra_settings = dict(settings or {})
         Qw = symmetric_psd(strategy.Q if Q is None else Q, "Q", model.n, definite=False)
@@ -219,7 +219,7 @@ class ClosedLoop:
         sensor = sensor if estimator is None else estimator.sensor
         self.plant = PlantNode(model.n, model.m, self.ledger, timeout=timeout,
                                local_laws={k: numeric_law(f) for k, f in laws.items()},
-                               input_box=strategy.constraints.input_box(),
+                               input_box=strategy.plant_constraints.input_box(),
                                sample_period=None if sensor is None else sensor.period)
         self.error_bound = inform(strategy, sensor, estimator, self.disturbance)
         self.controller = ControllerNode(strategy, self.ledger, strict_start=strict_start)
@@ -265,7 +265,8 @@ class ClosedLoop:
         self.drive.close(plant.last_u)
         failures = self.failures + self.link.drain()
         rec = self.drive.recorder
-        terminal = strategy.terminal
+        targets = strategy.target_schedule()
+        terminal = strategy.terminal if targets is None else None   # about the origin only
         reltol = self.reltol
         run_settings = {
             "x0": self.x0.tolist(), "duration": self.duration,
@@ -276,6 +277,7 @@ class ClosedLoop:
                                NONLINEAR_TOLERANCES if reltol is None
                                else {"abstol": reltol / 10.0, "reltol": reltol})}),
             "strategy": strategy.settings(),
+            **({} if targets is None else {"targets": targets}),
             "state_names": list(model.state_names), "input_names": list(model.input_names),
             "state_units": model.state_units, "input_units": model.input_units,
             **self.extra_settings,
@@ -296,7 +298,7 @@ class ClosedLoop:
             constants=strategy.constants(), settings=run_settings, completed=self.completed,
             warnings=strategy.warnings, interrupted=self.interrupted,
             target=strategy.target_at, inside_at=strategy.in_terminal,
-            soft=SoftRows.of(strategy.constraints), estimation=estimation,
+            soft=SoftRows.of(strategy.plant_constraints), estimation=estimation,
             estimates=None if estimation is None else self._estimates())
 
     def _estimates(self) -> dict[str, Array]:

@@ -6,7 +6,7 @@ import dataclasses
 import math
 import time
 from abc import ABC, abstractmethod
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -15,6 +15,7 @@ from .._validation import Array, as_vector
 from ..errors import InputError
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
+from ..numerics.targets import SteadyState
 from ..numerics.terminal import TerminalIngredients
 from .protocol import ControlPacket, Fallback, HoldLast, LocalFeedback, ReportAt, SampleAndHold
 
@@ -68,9 +69,17 @@ class Strategy(ABC):
 
     A subclass sets the attributes below in its constructor and implements :meth:`_decide`
     (:meth:`decide` validates the report, calls it, and keeps the last input it scheduled).
-    A strategy never sees the plant's state except through :meth:`decide`.  A strategy that
-    steers to a setpoint rather than the origin says so by :meth:`target_at` and
-    :meth:`in_terminal` (the run's metrics are measured against them).
+    A strategy never sees the plant's state except through :meth:`decide`.
+
+    **Target.**  Every scheme of the thesis regulates to the origin of its model.  A strategy
+    built for the problem in the error coordinates e = x - x_s, v = u - u_s of a steady state
+    (x_s, u_s) (``model.about(x_s, u_s)``, ``constraints.shifted(x_s, u_s)``) steers the plant
+    to it after :meth:`steer_to`: :meth:`decide` then takes plant states and answers in plant
+    coordinates, and :meth:`target_at`, :meth:`in_terminal` and :attr:`plant_constraints` state
+    the target (the run's metrics are measured against them).  Regulation is the same code with
+    x_s = 0, u_s = 0: ``_decide`` receives e = x - x_s and builds its packet with
+    :meth:`plant_input`, :meth:`plant_state` and :meth:`local_feedback`, so a decision with a
+    setpoint does exactly the work of one without.
 
     Attributes
     ----------
@@ -81,7 +90,8 @@ class Strategy(ABC):
     Q, R : ndarray
         The stage cost x'Qx + u'Ru of the scheme (also the recorded cost of a run).
     constraints : Constraints
-        The state and input constraints the scheme keeps (also the constraint-violation
+        The state and input constraints the scheme keeps, in its own (error) coordinates
+        (:attr:`plant_constraints`: the same in plant coordinates, the constraint-violation
         metric of a run).
     base_interval : float
         The shortest interval the scheme uses, delta (the fallback's period, the retry
@@ -100,6 +110,9 @@ class Strategy(ABC):
     estimate : dict or None
         Output feedback: what the strategy was told about the reported states (the estimator's
         kind and error bound; None: measured), recorded in every decision's certificate.
+    target : SteadyState or None
+        The steady state (x_s, u_s) the strategy steers the plant to (:meth:`steer_to`; None:
+        the origin).
     """
 
     name: str = "strategy"
@@ -113,6 +126,10 @@ class Strategy(ABC):
     min_interval: float = 0.0
     state_error: float = 0.0
     estimate: dict[str, Any] | None = None
+    target: SteadyState | None = None
+    # x_s and u_s as the decisions use them: 0.0 (the origin) until steer_to
+    _x_s: Array | float = 0.0
+    _u_s: Array | float = 0.0
 
     def __init__(self) -> None:
         self.solves = SolveLog()
@@ -120,13 +137,103 @@ class Strategy(ABC):
         self._warnings: dict[str, str] = {}
         # the default fallback, built once per (terminal, base_interval)
         self._fallback: tuple[TerminalIngredients | None, float, Fallback] | None = None
+        self._plant_constraints: Constraints | None = None
+        self._target_record: dict[str, Any] | None = None
 
     @property
     def last_input(self) -> Array | None:
-        """The input the plant holds at the end of the last schedule this strategy sent (the
-        last sample of a sample-and-hold or grid schedule; unchanged by a local-feedback
-        schedule; None before the first decision)."""
+        """The input the plant holds at the end of the last schedule this strategy sent, in
+        plant coordinates (the last sample of a sample-and-hold or grid schedule; unchanged by
+        a local-feedback schedule; None before the first decision)."""
         return self._last_u
+
+    def held_error_input(self) -> Array:
+        """v = u - u_s of :attr:`last_input`, what the plant holds in error coordinates (zero
+        before the first decision: the plant rests at u_s)."""
+        if self._last_u is None:
+            return np.zeros(self.model.m)
+        return self.error_input(self._last_u)
+
+    # ---- the target (x_s, u_s) ---------------------------------------------------------------
+    def steer_to(self, target: SteadyState, *, constraints: Constraints | None = None) -> Self:
+        """Steer the plant to the steady state ``target`` = (x_s, u_s): this strategy must have
+        been built for the problem in its error coordinates e = x - x_s, v = u - u_s (its
+        :attr:`model`, :attr:`constraints` and terminal ingredients those of the shifted
+        problem).  From now on :meth:`decide` takes plant states and answers in plant
+        coordinates, and every certificate carries ``target = {x_s, u_s, y}``.
+
+        Parameters
+        ----------
+        target : SteadyState
+            (x_s, u_s) and the output y it was computed for.
+        constraints : Constraints, optional
+            The plant's own constraints, X and U (:attr:`plant_constraints`; default
+            :attr:`constraints` moved back by the target, to within rounding).
+
+        Raises
+        ------
+        InputError
+            ``target`` is not a SteadyState of the strategy's sizes, or the strategy already
+            steers to another steady state.
+        """
+        n, m = self.model.n, self.model.m
+        if not isinstance(target, SteadyState) or target.x.shape != (n,) \
+                or target.u.shape != (m,) or not np.all(np.isfinite(target.x)) \
+                or not np.all(np.isfinite(target.u)):
+            raise InputError(f"expected a finite SteadyState with {n} states and {m} inputs",
+                             key="target")
+        if self.target is not None and not (np.array_equal(self.target.x, target.x)
+                                            and np.array_equal(self.target.u, target.u)):
+            raise InputError(f"this strategy already steers to x_s = {self.target.x.tolist()}, "
+                             f"u_s = {self.target.u.tolist()}: build one strategy per steady "
+                             "state", key="target")
+        if constraints is not None:
+            constraints = self.own_constraints(self.model, constraints)
+        self.target, self._x_s, self._u_s = target, target.x, target.u
+        self._target_record = {"x_s": target.x.tolist(), "u_s": target.u.tolist(),
+                               "y": None if target.y is None else target.y.tolist()}
+        self._fallback, self._plant_constraints = None, constraints
+        return self
+
+    def take_over(self, held: Array | None) -> None:
+        """Take over a plant that holds the input ``held`` (plant coordinates; None: unknown)
+        from another strategy: what :meth:`held_error_input` predicts with at the first
+        decision (a setpoint step, :class:`apmpc.strategies.tracking.Tracking`)."""
+        self._last_u = None if held is None else np.asarray(held, float)
+
+    def plant_input(self, v: ArrayLike) -> Array:
+        """u = u_s + v: an input (or rows of inputs) of the shifted problem in plant
+        coordinates."""
+        return np.asarray(v, float) + self._u_s
+
+    def error_input(self, u: ArrayLike) -> Array:
+        """v = u - u_s: a plant input in the error coordinates of the shifted problem."""
+        return np.asarray(u, float) - self._u_s
+
+    def plant_state(self, e: ArrayLike) -> Array:
+        """x = x_s + e: a state (or rows of states) of the shifted problem in plant
+        coordinates."""
+        return np.asarray(e, float) + self._x_s
+
+    def local_feedback(self, K: ArrayLike | None, period: float | None = None,
+                       duration: float = math.inf, law: str | None = None) -> LocalFeedback:
+        """The local controller v = K e (or kappa(e)) at the plant, in plant coordinates:
+        u = u_s + K (x - x_s) (:class:`~apmpc.loop.protocol.LocalFeedback` with the offsets
+        x_ref = x_s, u_ref = u_s; none about the origin)."""
+        if self.target is None:
+            return LocalFeedback(K, period, duration, law=law)
+        return LocalFeedback(K, period, duration, law=law, x_ref=self.target.x,
+                             u_ref=self.target.u)
+
+    @property
+    def plant_constraints(self) -> Constraints:
+        """:attr:`constraints` in plant coordinates: X and U themselves (X - x_s and U - u_s
+        moved back by the target)."""
+        if self.target is None:
+            return self.constraints
+        if self._plant_constraints is None:
+            self._plant_constraints = self.constraints.shifted(-self.target.x, -self.target.u)
+        return self._plant_constraints
 
     def reset(self) -> None:
         """Forget everything learnt in a previous run."""
@@ -201,10 +308,17 @@ class Strategy(ABC):
 
     def decide_checked(self, t: float, x: Array) -> ControlPacket:
         """:meth:`decide` for a (t, x) already checked: a finite float time and a finite float
-        state of the model's size (a wrapper strategy passing on what its own :meth:`decide`
-        checked, :class:`apmpc.strategies.tracking.Tracking`)."""
-        packet = self._decide(t, x)
+        plant state of the model's size (a wrapper strategy passing on what its own
+        :meth:`decide` checked, :class:`apmpc.strategies.tracking.Tracking`).  ``_decide``
+        sees the error e = x - x_s."""
+        packet = self._decide(t, x - self._x_s)
         self._remember(packet)
+        return self._with_target(packet)
+
+    def _with_target(self, packet: ControlPacket) -> ControlPacket:
+        """The packet, its certificate stating the target when there is one."""
+        if self._target_record is not None:
+            packet.certificate["target"] = self._target_record
         return packet
 
     def _remember(self, packet: ControlPacket) -> None:
@@ -214,7 +328,10 @@ class Strategy(ABC):
 
     @abstractmethod
     def _decide(self, t: float, x: Array) -> ControlPacket:
-        """The strategy's decision at a validated (t, x): what :meth:`decide` returns."""
+        """The strategy's decision at a validated time t and error state x = x(t) - x_s (the
+        plant state itself about the origin): what :meth:`decide` returns, in plant
+        coordinates (built with :meth:`plant_input`, :meth:`plant_state`,
+        :meth:`local_feedback`)."""
 
     def fallback(self) -> Fallback:
         """What the plant applies when a schedule runs out: the local controller of the terminal
@@ -223,48 +340,62 @@ class Strategy(ABC):
         if cached is None or cached[0] is not self.terminal \
                 or cached[1] != self.base_interval:       # one (immutable) object while they hold
             K = self.terminal.K if self.terminal is not None else None
-            fallback = (LocalFeedback(K, period=self.base_interval) if K is not None
+            fallback = (self.local_feedback(K, period=self.base_interval) if K is not None
                         else HoldLast())
             cached = self._fallback = (self.terminal, self.base_interval, fallback)
         return cached[2]
 
     def failure_packet(self, t: float, x: Array) -> ControlPacket:
-        """The packet sent when :meth:`decide` failed: the fallback for one base interval, then
-        report again.  The strategy restarts from its initialisation at the next decision."""
+        """The packet sent when :meth:`decide` failed at the plant state ``x``: the fallback
+        for one base interval, then report again.  The strategy restarts from its
+        initialisation at the next decision."""
         fb = self.fallback()
         interval = self.base_interval
         if isinstance(fb, LocalFeedback):
             schedule = dataclasses.replace(fb, duration=interval)
         else:
-            u = self.last_input if self.last_input is not None else np.zeros(self.model.m)
+            u = self.plant_input(self.held_error_input())
             schedule = SampleAndHold(u[None, :], [interval])
-        return ControlPacket(t=t, schedule=schedule, next_report=ReportAt(t + interval),
-                             fallback=fb, mode="local", certificate={"failure": True})
+        return self._with_target(ControlPacket(
+            t=t, schedule=schedule, next_report=ReportAt(t + interval), fallback=fb,
+            mode="local", certificate={"failure": True}))
 
     def target_at(self, t: float) -> Array | None:
         """The steady state x_s(t) the scheme steers the plant to at time ``t`` (None: the
         origin, the regulation problem of the thesis).  The run's convergence metrics are
         measured against it (:func:`apmpc.loop.metrics.compute_metrics`)."""
-        return None
+        return None if self.target is None else self.target.x
+
+    def target_entry(self, t: float) -> dict[str, Any]:
+        """The record of :meth:`target_schedule` for a segment that starts at ``t`` with this
+        strategy: ``t``, ``x_s``, ``u_s``, ``y`` and ``terminal`` ({P, level} of Phi around
+        x_s, or None)."""
+        target = self.target if self.target is not None else SteadyState(
+            np.zeros(self.model.n), np.zeros(self.model.m))
+        term = self.terminal
+        return {"t": float(t), "x_s": target.x.tolist(), "u_s": target.u.tolist(),
+                "y": None if target.y is None else target.y.tolist(),
+                "terminal": None if term is None else {"P": term.P.tolist(),
+                                                       "level": term.level}}
 
     def target_schedule(self) -> list[dict[str, Any]] | None:
         """The setpoints of a run as data, for a record that outlives the strategy (the plant's
-        log over a real network): one entry per segment with ``t`` (its start), ``x_s``,
-        ``u_s`` and ``terminal`` ({P, level} of Phi around x_s, or None), consistent with
-        :meth:`target_at` and :meth:`in_terminal`.  None (the default): the origin and
+        log over a real network, the run's settings): one :meth:`target_entry` per segment,
+        consistent with :meth:`target_at` and :meth:`in_terminal`.  None: the origin and
         :attr:`terminal`, the regulation problem."""
-        return None
+        return None if self.target is None else [self.target_entry(0.0)]
 
     def in_terminal(self, t: float, x: Array) -> bool | None:
         """Whether the plant state ``x`` at time ``t`` is in the terminal set Phi of the
-        scheme's target (None: the scheme has no terminal set).  By default Phi of
-        :attr:`terminal`, around the origin."""
-        return None if self.terminal is None else bool(self.terminal.contains(x))
+        scheme's target, x - x_s in Phi of :attr:`terminal` (None: the scheme has no terminal
+        set)."""
+        return None if self.terminal is None else bool(self.terminal.contains(x - self._x_s))
 
     def calibrate(self, x0: ArrayLike) -> float | None:
-        """Fix the run-wide constants at the initial state before a run (Chapter 5's T_0*,
-        which it returns); by default there are none (None).  The scenario layer calls it with
-        the scenario's x0."""
+        """Fix the run-wide constants at the initial plant state ``x0`` (its error x0 - x_s
+        once steered) before a run (Chapter 5's T_0*, which it returns); by default there are
+        none (None).  The scenario layer calls it while building, before :meth:`steer_to`,
+        with the error x0 - x_s of the scenario's x0."""
         return None
 
     def disturbance_bound(self, norm: str) -> float | None:

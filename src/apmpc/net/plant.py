@@ -226,7 +226,7 @@ class PlantProcess:
         self.node = PlantNode(model.n, model.m, self.ledger, timeout=timeout, backoff=backoff,
                               max_backoff=max_backoff,
                               local_laws={k: numeric_law(f) for k, f in laws.items()},
-                              input_box=strategy.constraints.input_box(),
+                              input_box=strategy.plant_constraints.input_box(),
                               sample_period=None if sensor is None else sensor.period)
         if sensor is not None and adapter is not None:
             raise InputError("output feedback ([measurement], [estimator]) runs on the model: "
@@ -372,7 +372,8 @@ class PlantProcess:
                                             on_drop=self._on_drop, max_size=self.max_size,
                                             plant_id=self.plant_id)
         sc, strategy = self.scenario, self.scenario.strategy
-        terminal, cons = strategy.terminal, strategy.constraints
+        targets, cons = strategy.target_schedule(), strategy.plant_constraints
+        terminal = strategy.terminal if targets is None else None   # about the origin only
         self.log.write(
             "start", scenario=sc.name, source=sc.source, strategy=strategy.name,
             n=sc.model.n, m=sc.model.m, x0=sc.x0, duration=sc.duration,
@@ -380,7 +381,7 @@ class PlantProcess:
             state_units=sc.model.state_units, input_units=sc.model.input_units,
             time_scale=self.time_scale, output_step=sc.output_step,
             convergence_radius=sc.convergence_radius, Q=self.Q, R=self.R,
-            bounds=cons.bounds(), targets=strategy.target_schedule(),
+            bounds=cons.bounds(), targets=targets,
             soft=None if (soft := SoftRows.of(cons)) is None else soft.as_dict(),
             terminal=({"P": terminal.P, "level": terminal.level}
                       if terminal is not None else None),

@@ -41,23 +41,29 @@ class SteadyState:
 
     Attributes
     ----------
-    x, u, y : ndarray
-        State, input and output at rest (read-only copies).
+    x, u : ndarray
+        State and input at rest (read-only copies).
+    y : ndarray or None
+        The output at rest (None: not stated, for a steady state given by x and u alone).
     """
 
     x: Array
     u: Array
-    y: Array
+    y: Array | None = None
 
     def __post_init__(self) -> None:
         for name in ("x", "u", "y"):
-            value = np.array(getattr(self, name), float)
+            if getattr(self, name) is None:
+                continue
+            value = np.array(getattr(self, name), float).ravel()
             value.setflags(write=False)
             object.__setattr__(self, name, value)
 
-    def as_dict(self) -> dict[str, list[float]]:
-        """``{"x": [...], "u": [...], "y": [...]}`` (plain lists, for JSON)."""
-        return {"x": self.x.tolist(), "u": self.u.tolist(), "y": self.y.tolist()}
+    def as_dict(self) -> dict[str, list[float] | None]:
+        """``{"x": [...], "u": [...], "y": [...]}`` (plain lists, for JSON; y None when not
+        stated)."""
+        return {"x": self.x.tolist(), "u": self.u.tolist(),
+                "y": None if self.y is None else self.y.tolist()}
 
 
 @dataclass(frozen=True)

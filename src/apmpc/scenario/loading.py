@@ -1154,6 +1154,10 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
 
     if targets is None:
         strategy = inner = build(None, x0)
+    elif len(targets) == 1:                      # a constant setpoint: the scheme steered to it
+        target = targets[0][1]
+        strategy = inner = build(target, x0 - target.x).steer_to(target,
+                                                                  constraints=constraints)
     else:
         segments = [Segment(t, target.x, target.u,
                             build(target, x0 - target.x if j == 0 else None), target.y)

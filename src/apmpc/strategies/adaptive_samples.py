@@ -262,12 +262,13 @@ class AdaptiveSamples(DualModeStrategy):
         return None if self._previous is None else self._previous[1]
 
     def _predicted(self, x: Array, held: Array | None = None) -> Array:
-        """x(t_k + tau_d) under the sample ``held`` (Remark 4.4); by default the last sample
-        sent, which the plant keeps holding (zero before the first decision)."""
+        """x(t_k + tau_d) under the sample ``held`` (Remark 4.4, in error coordinates); by
+        default the last sample sent, which the plant keeps holding (zero before the first
+        decision)."""
         if self._predict is None:
             return x
         if held is None:
-            held = self.last_input if self.last_input is not None else np.zeros(self.model.m)
+            held = self.held_error_input()
         return np.asarray(self._predict(x0=x, p=held)["xf"], float).ravel()
 
     def _solve(self, x: Array, start: float) -> OCPSolution:
@@ -298,8 +299,10 @@ class AdaptiveSamples(DualModeStrategy):
         of Problem 4.1 (its failure leaves the dual mode untouched and the check open), from
         x(t_k + tau_d) predicted under the input of the dual-mode packet ``local`` when it
         holds one (kappa(x(t_k)) over the network), else under the last sample sent."""
+        held = local.schedule.last_input()
         try:
-            sol = self._solve(self._predicted(x, local.schedule.last_input()), t + self.tau_d)
+            sol = self._solve(self._predicted(x, None if held is None
+                                              else self.error_input(held)), t + self.tau_d)
         except (SolverFailure, InfeasibleProblem) as exc:
             self.check.reset()
             return {"holds": None, "reason": f"J* at the entry into Phi not available: {exc}"}
@@ -382,10 +385,10 @@ class AdaptiveSamples(DualModeStrategy):
             cert["floor"] = {"requested": iv.requested, "applied": total}   # apply_floor's
         durations = list(iv.deltas)
         if self.tau_d > 0:
-            cert["predicted_state"] = x
+            cert["predicted_state"] = self.plant_state(x)
             durations[-1] += self.tau_d       # held until the next packet starts
         return ControlPacket(t=t, start=start if self.tau_d > 0 else None,
-                             schedule=SampleAndHold(samples, durations),
+                             schedule=SampleAndHold(self.plant_input(samples), durations),
                              next_report=ReportAt(start + total), fallback=self.fallback(),
                              certificate=cert)
 

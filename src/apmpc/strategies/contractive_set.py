@@ -163,8 +163,7 @@ class ContractiveSetMPC(Strategy):
             raise InfeasibleProblem(f"{what}: Psi_S(x) = {gx:.4g} > 1")
         self._decided = True
         if gx <= 1e-300:
-            u = np.zeros(self.model.m)
-            return hold_packet(t, u, self.M * self.delta,
+            return hold_packet(t, self.plant_input(np.zeros(self.model.m)), self.M * self.delta,
                                certificate={"pattern": self.M, "gauge": gx, "epsilons": {}})
         inputs, eps = self.problem_3_2(x, gx)
         if 1 not in eps:
@@ -179,7 +178,7 @@ class ContractiveSetMPC(Strategy):
                 "infeasible": [lp.i for lp in self.lps if lp.i not in eps]}
         if not admissible:
             cert["no_admissible_interval"] = True
-        return hold_packet(t, u, i_k * self.delta, certificate=cert)
+        return hold_packet(t, self.plant_input(u), i_k * self.delta, certificate=cert)
 
     def problem_3_2(self, x: Array, gx: float | None = None
                     ) -> tuple[dict[int, Array], dict[int, float]]:

@@ -6,7 +6,10 @@ over, in one of the two ways of Remark 4.1.
   next report after delta_l (sample-and-hold over the network).
 
 kappa is the gain K of the terminal ingredients (u = K x) or a nonlinear law (a casadi Function
-x -> u, installed at the plant under the name ``"kappa"``).
+x -> u, installed at the plant under the name ``"kappa"``).  Both act on the error e = x - x_s
+of the strategy's target: the packets are built in plant coordinates by the strategy that owns
+the dual mode (:meth:`~apmpc.loop.strategy.Strategy.local_feedback`,
+:meth:`~apmpc.loop.strategy.Strategy.plant_input`).
 """
 
 from __future__ import annotations
@@ -62,25 +65,31 @@ class DualMode:
             return np.asarray(self.local_law(x), float).ravel()
         return self.terminal.K @ np.asarray(x, float)
 
-    def fallback(self) -> LocalFeedback:
-        """kappa sampled every delta_l at the plant (for schedules that run out)."""
+    def _law(self) -> tuple[Array | None, str | None]:
+        """(K, law name) of kappa for a :class:`LocalFeedback`."""
         if self.local_law is not None:
-            return LocalFeedback(None, period=self.delta_l, law=LAW_NAME)
-        return LocalFeedback(self.terminal.K, period=self.delta_l)
+            return None, LAW_NAME
+        return self.terminal.K, None
 
-    def packet(self, t: float, x: Array) -> ControlPacket:
-        """The dual-mode packet at x(t_k) in Phi."""
+    def fallback(self, owner: Strategy) -> LocalFeedback:
+        """kappa sampled every delta_l at the plant (for schedules that run out), in the plant
+        coordinates of ``owner``'s target."""
+        K, law = self._law()
+        return owner.local_feedback(K, period=self.delta_l, law=law)
+
+    def packet(self, t: float, x: Array, owner: Strategy) -> ControlPacket:
+        """The dual-mode packet at the error x(t_k) - x_s in Phi, in the plant coordinates of
+        ``owner``'s target."""
         cert = {"local": True, "V_f": float(self.terminal.value(x))}
         if self.local_mode == "plant":
-            law = LAW_NAME if self.local_law is not None else None
-            sched = LocalFeedback(self.terminal.K if law is None else None, None, math.inf,
-                                  law=law)
+            K, law = self._law()
+            sched = owner.local_feedback(K, None, math.inf, law=law)
             return ControlPacket(t=t, schedule=sched, next_report=NoReport(), fallback=sched,
                                  mode="local", certificate=cert)
-        u = self.kappa(x)
+        u = owner.plant_input(self.kappa(x))
         return ControlPacket(t=t, schedule=SampleAndHold(u[None, :], [self.delta_l]),
-                             next_report=ReportAt(t + self.delta_l), fallback=self.fallback(),
-                             mode="local", certificate=cert)
+                             next_report=ReportAt(t + self.delta_l),
+                             fallback=self.fallback(owner), mode="local", certificate=cert)
 
     def settings(self) -> dict[str, Any]:
         return {"local_mode": self.local_mode, "delta_l": self.delta_l,
@@ -96,11 +105,11 @@ class DualModeStrategy(Strategy):
     def local_laws(self) -> dict[str, Any]:
         return self.dual.laws()
 
-    def fallback(self) -> Any:
-        return self.dual.fallback()
+    def fallback(self) -> LocalFeedback:
+        return self.dual.fallback(self)
 
     def local_packet(self, t: float, x: Array) -> ControlPacket | None:
-        """The dual mode's packet when x is in Phi (None outside)."""
+        """The dual mode's packet when the error x is in Phi (None outside)."""
         if not self.dual.contains(x):
             return None
-        return self.dual.packet(t, x)
+        return self.dual.packet(t, x, self)

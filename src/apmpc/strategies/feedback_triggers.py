@@ -137,9 +137,11 @@ class EventTriggeredFeedback(_FeedbackTrigger):
         return 2.0 * self.state_error if self.epsilon is None else self.epsilon
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
-        u = self.K @ x
-        rule = RelativeErrorRule(x, self.sigma, self.check_period, self.max_interval,
-                                 epsilon=self.absolute_term)
+        u = self.plant_input(self.K @ x)
+        # (2.3) on e = x - x_s: ||x(t) - x(t_k)|| > sigma ||x(t_k) - x_s|| + epsilon
+        rule = RelativeErrorRule(self.plant_state(x), self.sigma, self.check_period,
+                                 self.max_interval, epsilon=self.absolute_term,
+                                 origin=None if self.target is None else self.target.x)
         return ControlPacket(t=t, schedule=SampleAndHold(u[None, :], [self.max_interval]),
                              next_report=rule, certificate={"V": float(self.lyapunov(x)),
                                                             "sigma": self.sigma,
@@ -196,7 +198,7 @@ class SelfTriggeredFeedback(_FeedbackTrigger):
         return lo
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
-        u = self.K @ x
+        u = self.plant_input(self.K @ x)
         gamma, floor = self.apply_floor(t, self.interval(x))
         cert: dict[str, Any] = {"V": float(self.lyapunov(x)), "interval": gamma}
         if floor is not None:

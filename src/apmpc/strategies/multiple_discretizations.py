@@ -179,8 +179,7 @@ class MultipleDiscretizations(LinearMPCBase):
         return self.problem.qp(i + self.d)
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
-        u_held = self.last_input if self.last_input is not None else np.zeros(self.model.m)
-        x_start = self._A_d @ x + self._B_d @ u_held if self.d else np.asarray(x, float)
+        x_start = self._A_d @ x + self._B_d @ self.held_error_input() if self.d else x
         start = t + self.d * self.delta
         sols: dict[int, QPSolution | None] = {}
         unsolved: dict[str, str] = {}
@@ -251,7 +250,7 @@ class MultipleDiscretizations(LinearMPCBase):
             cert["theorem_3_1_violation"] = sols[1].cost - bound
         hold = (i_k + self.d) * self.delta
         return ControlPacket(t=t, start=start if self.d else None,
-                             schedule=SampleAndHold(u[None, :], [hold]),
+                             schedule=SampleAndHold(self.plant_input(u)[None, :], [hold]),
                              next_report=ReportAt(t_next), fallback=self.fallback(),
                              certificate=cert)
 

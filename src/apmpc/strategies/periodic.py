@@ -105,7 +105,8 @@ class PeriodicLinearMPC(LinearMPCBase):
         u0 = sol.u0
         cert = {"pattern": 1, "cost": sol.cost, "stage_cost": self.problem.stage_cost(x, u0, 1),
                 "terminal_value": sol.terminal_value, "terminal_active": sol.terminal_active}
-        return hold_packet(t, u0, self.delta, fallback=self.fallback(), certificate=cert)
+        return hold_packet(t, self.plant_input(u0), self.delta, fallback=self.fallback(),
+                           certificate=cert)
 
 
 
@@ -184,10 +185,11 @@ class PeriodicNonlinearMPC(Strategy):
         cert = {"cost": sol.cost, "status": sol.status, "iterations": sol.iterations,
                 "terminal_value": float(self.terminal.value(sol.x[-1]))}
         if self.apply == "hold":
-            return hold_packet(t, sol.input_at(0.0), self.delta, fallback=self.fallback(),
+            return hold_packet(t, self.plant_input(sol.input_at(0.0)), self.delta,
+                               fallback=self.fallback(),
                                certificate=cert)
         values = sol.u if sol.parametrization == "linear" else np.vstack([sol.u, sol.u[-1:]])
-        schedule = GridTrajectory(sol.nodes, values, sol.parametrization)
+        schedule = GridTrajectory(sol.nodes, self.plant_input(values), sol.parametrization)
         return ControlPacket(t=t, schedule=schedule, next_report=ReportAt(t + self.delta),
                              fallback=self.fallback(), certificate=cert)
 

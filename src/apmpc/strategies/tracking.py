@@ -1,27 +1,30 @@
-"""Setpoint tracking: the thesis's schemes around a steady state, one per setpoint segment.
+"""Setpoint changes: the thesis's schemes around a steady state, one per setpoint segment.
 
 Every scheme of the thesis regulates the plant to the origin.  Around an admissible steady state
 (x_s, u_s) -- f(x_s, u_s) = 0 (A x_s + B u_s = 0 for an LTI plant), x_s in X, u_s in U -- the
 error coordinates e = x - x_s, v = u - u_s obey a model of the same kind (for an LTI plant the
 same A, B), with the constraints X - x_s, U - u_s and the target e = 0: every scheme, its
 terminal ingredients and its guarantees apply to the shifted problem as they stand.  A strategy
-built for the shifted problem decides on e and answers in error coordinates;
-:meth:`~apmpc.loop.protocol.ControlPacket.to_plant` translates its packet to plant coordinates.
+built for the shifted problem and steered to (x_s, u_s)
+(:meth:`~apmpc.loop.strategy.Strategy.steer_to`) decides on e and answers in plant coordinates;
+a constant setpoint needs nothing more.
 
-:class:`Tracking` runs one such *inner* strategy per :class:`Segment` (t_i, x_s, u_s, inner):
+:class:`Tracking` runs one such strategy per :class:`Segment` (t_i, x_s, u_s, strategy), for a
+setpoint that changes during the run:
 
-* at a report (t, x) it takes the segment active at t (the last with t_i <= t), decides
-  ``inner.decide(t, x - x_s)`` and translates the packet to plant coordinates;
+* at a report (t, x) it takes the segment active at t (the last with t_i <= t) and passes the
+  report to its strategy, steered to the segment's steady state;
 * when a later segment starts at t_{i+1}, the packet's next-report rule is
   ``capped(t_{i+1})``: the plant reports at the change at the latest.  This is how a setpoint
   change enters the networked loop -- the controller requests the report, and the ledger counts
   the extra report and packet;
-* the first decision in a new segment resets its inner strategy (the shifted problem starts
-  afresh from the error at the change);
-* the certificate of every packet gains ``target = {"x_s", "u_s", "y"}``.
+* the first decision in a new segment resets its strategy (the shifted problem starts afresh
+  from the error at the change);
+* the certificate of every packet carries ``target = {"x_s", "u_s", "y"}`` (the segment's
+  strategy adds it).
 
 The terminal sets move with the target, so the wrapper has no :attr:`terminal` of its own; the
-run's metrics use :meth:`target_at` and :meth:`in_terminal` (Phi of the active segment's inner
+run's metrics use :meth:`target_at` and :meth:`in_terminal` (Phi of the active segment's
 strategy, around its x_s; :func:`apmpc.loop.metrics.compute_metrics`).
 
 **Name.**  :attr:`Tracking.name` is the inner strategies' name (``"periodic"``, ...), so a run
@@ -33,9 +36,9 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -47,6 +50,7 @@ from ..loop.protocol import ControlPacket, Fallback
 from ..loop.strategy import SolveLog, Strategy
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
+from ..numerics.targets import SteadyState
 
 __all__ = ["Segment", "Tracking"]
 
@@ -81,15 +85,14 @@ class Segment:
             object.__setattr__(self, "y", np.asarray(self.y, float).ravel())
 
     def target(self) -> dict[str, Any]:
-        """x_s, u_s and y as lists (for certificates and settings)."""
+        """x_s, u_s and y as lists (for the settings)."""
         return {"x_s": self.x_s.tolist(), "u_s": self.u_s.tolist(),
                 "y": None if self.y is None else self.y.tolist()}
 
     @cached_property
-    def record(self) -> dict[str, Any]:
-        """:meth:`target`, built once (every packet's certificate shares it; not to be
-        mutated)."""
-        return self.target()
+    def steady_state(self) -> SteadyState:
+        """(x_s, u_s, y) as the steady state its strategy is steered to."""
+        return SteadyState(self.x_s, self.u_s, self.y)
 
 
 def _segment(item: Segment | Sequence[Any], index: int) -> Segment:
@@ -117,8 +120,10 @@ class Tracking(Strategy):
         The plant, in plant coordinates (n states, m inputs).
     segments : sequence of Segment or of (t, steady state, strategy)
         The setpoints, by increasing start time t, the first at t = 0.  A steady state is any
-        object with ``x_s``, ``u_s`` (and optionally ``y``).  Inner strategies may be shared
-        between segments.
+        object with ``x_s``, ``u_s`` (and optionally ``y``).  Each segment's strategy, built
+        for the shifted problem, is steered to its steady state
+        (:meth:`~apmpc.loop.strategy.Strategy.steer_to`); segments of the same steady state may
+        share one.
     constraints : Constraints, optional
         The constraints in plant coordinates (the constraint-violation metric; default none).
         The inner strategies keep theirs, shifted: X - x_s and U - u_s.
@@ -129,7 +134,8 @@ class Tracking(Strategy):
     ------
     InputError
         No segment; start times not increasing from 0; a steady state or an inner strategy of
-        the wrong size; two segments installing different local controllers under one name.
+        the wrong size; one strategy shared by segments of different steady states; two
+        segments installing different local controllers under one name.
     """
 
     def __init__(self, model: LinearModel | NonlinearModel,
@@ -159,8 +165,12 @@ class Tracking(Strategy):
         self.solves = SolveLog(*(s.solves for s in self.inner))
         self._laws = self._collect_laws()
         self._active: int | None = None
-        # per segment: the inner fallback last sent and its translation
-        self._fallbacks: dict[int, tuple[Fallback, Fallback]] = {}
+        plant = None if constraints is None else self.constraints
+        for i, seg in enumerate(self.segments):
+            try:
+                seg.strategy.steer_to(seg.steady_state, constraints=plant)
+            except InputError as exc:            # shared with a segment of another target
+                raise InputError(exc.message, key=f"segments[{i}].strategy") from None
 
     def _check_segments(self) -> None:
         n, m = self.model.n, self.model.m
@@ -202,64 +212,68 @@ class Tracking(Strategy):
         return self.segments[self.segment_index(t)].x_s
 
     def target_schedule(self) -> list[dict[str, Any]]:
-        """Every segment's start, x_s, u_s and terminal set around x_s (the inner strategy's
-        Phi)."""
-        out = []
-        for seg in self.segments:
-            term = seg.strategy.terminal
-            out.append({"t": seg.t, "x_s": seg.x_s.tolist(), "u_s": seg.u_s.tolist(),
-                        "terminal": None if term is None else {"P": term.P.tolist(),
-                                                               "level": term.level}})
-        return out
+        """Every segment's :meth:`~apmpc.loop.strategy.Strategy.target_entry`: its start,
+        x_s, u_s, y and terminal set around x_s (its strategy's Phi)."""
+        return [seg.strategy.target_entry(seg.t) for seg in self.segments]
 
     def in_terminal(self, t: float, x: Array) -> bool | None:
-        """Whether x is in the active segment's terminal set around its x_s (x - x_s in the
-        inner strategy's Phi; None when it has none)."""
-        seg = self.segments[self.segment_index(t)]
-        return seg.strategy.in_terminal(t, np.asarray(x, float) - seg.x_s)
+        """Whether x is in the active segment's terminal set around its x_s (x - x_s in its
+        strategy's Phi; None when it has none)."""
+        return self.segments[self.segment_index(t)].strategy.in_terminal(t, x)
 
     def _enter(self, i: int) -> Segment:
-        """Segment i, its inner strategy reset when the run has just moved into it."""
+        """Segment i, its strategy reset when the run has just moved into it."""
         seg = self.segments[i]
         if self._active is not None and i != self._active:
-            for message in seg.strategy.warnings:   # kept across the inner reset
+            for message in seg.strategy.warnings:   # kept across the reset
                 self.warn_once(message, message)
+            held = self.segments[self._active].strategy.last_input
             seg.strategy.reset()
+            seg.strategy.take_over(held)            # the plant still holds the last input
         self._active = i
         return seg
 
-    def _to_plant(self, i: int, packet: ControlPacket) -> ControlPacket:
-        """An inner packet of segment i in plant coordinates, reporting by the next segment's
-        start at the latest, its certificate with the target."""
-        seg = self.segments[i]
-        fallback, translated = self._fallbacks.get(i, (None, None))
-        if fallback is not packet.fallback:        # strategies mostly send one fallback object
-            fallback, translated = packet.fallback, packet.fallback.to_plant(seg.x_s, seg.u_s)
-            self._fallbacks[i] = (fallback, translated)
-        return packet.to_plant(seg.x_s, seg.u_s, fallback=translated,
-                               report_by=self._ends[i],
-                               certificate={**packet.certificate, "target": seg.record})
+    def _capped(self, i: int, packet: ControlPacket) -> ControlPacket:
+        """A packet of segment i reporting by the next segment's start at the latest."""
+        end = self._ends[i]
+        if end is None:
+            return packet
+        rule = packet.next_report.capped(end)
+        return packet if rule is packet.next_report else replace(packet, next_report=rule)
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
         i = self.segment_index(t)
-        seg = self._enter(i)
-        return self._to_plant(i, seg.strategy.decide_checked(t, x - seg.x_s))
+        return self._capped(i, self._enter(i).strategy.decide_checked(t, x))
+
+    def decide_checked(self, t: float, x: Array) -> ControlPacket:
+        """The checked report passed on to the active segment's strategy, which subtracts its
+        x_s, remembers its input and adds its target to the certificate (the wrapper has no
+        target and remembers nothing of its own: :attr:`last_input` is the segment's)."""
+        return self._decide(t, x)
+
+    def steer_to(self, target: SteadyState, *, constraints: Constraints | None = None) -> Self:
+        """Refused: the segments' strategies are steered to their own steady states."""
+        raise InputError("a Tracking run steers each segment's strategy to its steady state: "
+                         "give the setpoints as segments", key="target")
+
+    @property
+    def last_input(self) -> Array | None:
+        """The last input of the active segment's strategy (plant coordinates)."""
+        return self._current().strategy.last_input
 
     # ---- the Strategy contract ---------------------------------------------------------------
     def _current(self) -> Segment:
         return self.segments[self._active or 0]
 
     def fallback(self) -> Fallback:
-        """The active segment's fallback, in plant coordinates."""
-        seg = self._current()
-        return seg.strategy.fallback().to_plant(seg.x_s, seg.u_s)
+        """The active segment's fallback (in plant coordinates)."""
+        return self._current().strategy.fallback()
 
     def failure_packet(self, t: float, x: Array) -> ControlPacket:
-        """The failure packet of the segment active at ``t``, in plant coordinates (and
-        reporting by the next segment's start)."""
+        """The failure packet of the segment active at ``t`` (reporting by the next segment's
+        start)."""
         i = self.segment_index(t)
-        seg = self.segments[i]
-        return self._to_plant(i, seg.strategy.failure_packet(t, np.asarray(x, float) - seg.x_s))
+        return self._capped(i, self.segments[i].strategy.failure_packet(t, x))
 
     def reset(self) -> None:
         super().reset()
@@ -284,9 +298,8 @@ class Tracking(Strategy):
         return dict(self._laws)
 
     def calibrate(self, x0: ArrayLike) -> float | None:
-        """The first segment's calibration at its error x0 - x_s."""
-        seg = self.segments[0]
-        return seg.strategy.calibrate(as_vector(x0, "x0", self.model.n) - seg.x_s)
+        """The first segment's calibration at x0 (its error x0 - x_s)."""
+        return self.segments[0].strategy.calibrate(as_vector(x0, "x0", self.model.n))
 
     def disturbance_bound(self, norm: str) -> float | None:
         """The smallest of the segments' bounds (None when a segment states none)."""

@@ -159,9 +159,10 @@ class VariableHorizonMPC(DualModeStrategy):
         return w_tilde_max(self.lambda_min, self.L_phi, self.T0_star, self.alpha, self.eps_f)
 
     def calibrate(self, x0: ArrayLike) -> float:
-        """Solve Problem 5.1 at t_0 from x0 and return T_0* (which fixes w~_max (5.16) and the
-        convergence-time bound T_0*/alpha of Theorem 5.2)."""
-        x0 = np.asarray(x0, float)
+        """Solve Problem 5.1 at t_0 from the plant state x0 (its error x0 - x_s about a target)
+        and return T_0* (which fixes w~_max (5.16) and the convergence-time bound T_0*/alpha of
+        Theorem 5.2)."""
+        x0 = np.asarray(x0, float) - self._x_s
         self.ocp.reset()
         sol = self.ocp.solve(x0, horizon=self.T0)
         self.ocp.reset()
@@ -266,7 +267,7 @@ class VariableHorizonMPC(DualModeStrategy):
         """u*(.) on [0, T_k*] (the OCP's nodes up to T_k* and T_k* itself)."""
         nodes = sol.nodes[sol.nodes < T_star - 1e-12]
         times = np.append(nodes, T_star)
-        return GridTrajectory(times, np.atleast_2d(sol.input_at(times)),
+        return GridTrajectory(times, self.plant_input(np.atleast_2d(sol.input_at(times))),
                               "linear" if self.parametrization == "linear" else "hold")
 
     # ---- reporting -------------------------------------------------------------------------
@@ -344,7 +345,8 @@ class IntermittentEventMPC(VariableHorizonMPC):
             M = max(1, math.floor(T_star / check + 1e-9))
             threshold = self.event_threshold(T_star, check)
             cert |= {"case": "a", "check_period": check, "checks": M, "threshold": threshold}
-            return PredictionErrorRule(check, pred.at(check * np.arange(1, M + 1)),
+            return PredictionErrorRule(check,
+                                       self.plant_state(pred.at(check * np.arange(1, M + 1))),
                                        self.terminal.P, threshold)
         cert["case"] = "b"                                # Algorithm 5.1 (ii)(b)
         return ReportAt(t + T_star)
