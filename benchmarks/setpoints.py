@@ -87,31 +87,43 @@ def compare(name: str, a: dict, b: dict, repeats: int, labels: tuple[str, str]) 
     return row
 
 
-def paired(repeats: int) -> dict:
-    """The setpoint case decision by decision: the steered strategy and two regulating ones
-    answer the same recorded states in turn (``decide(t, x)`` against ``decide(t, x - x_s)``),
-    the order rotating, so all see the same machine load; the ratio of medians, the median of
-    the per-decision ratios, and the same for the two regulating ones (A/A)."""
+def answered_in_turn(answer: dict[str, tuple[object, object]],
+                     states: list[tuple[float, np.ndarray]], repeats: int
+                     ) -> dict[str, np.ndarray]:
+    """Wall times of ``strategy.decide(t, x - shift)`` for every (name: (strategy, shift)) of
+    ``answer`` at every recorded (t, x), each state answered by all in turn, the order rotating
+    from repeat to repeat (so that all see the same machine load); every strategy reset at
+    the start of a repeat."""
     import time
-    tracked_data, regulated_data = setpoint_cases()
-    a = scenario_from_dict(tracked_data)
-    b, c = scenario_from_dict(regulated_data), scenario_from_dict(regulated_data)
-    run = a.run()
-    x_s = a.strategy.target.x
-    states = [(d["t"], np.array(d["x"])) for d in run.decisions]
-    times: dict[str, list[float]] = {"a": [], "b": [], "c": []}
-    answer = {"a": (a.strategy, 0.0), "b": (b.strategy, x_s), "c": (c.strategy, x_s)}
+    names = list(answer)
+    times: dict[str, list[float]] = {name: [] for name in names}
     for r in range(repeats):
         for strategy, _ in answer.values():
             strategy.reset()
-        order = ("a", "b", "c")[r % 3:] + ("a", "b", "c")[:r % 3]
+        order = names[r % len(names):] + names[:r % len(names)]
         for t, x in states:
             for name in order:
                 strategy, shift = answer[name]
                 t0 = time.perf_counter()
                 strategy.decide(t, x - shift)
                 times[name].append(time.perf_counter() - t0)
-    ta, tb, tc = (np.array(times[k]) for k in "abc")
+    return {name: np.array(v) for name, v in times.items()}
+
+
+def paired(repeats: int) -> dict:
+    """The setpoint case decision by decision: the steered strategy and two regulating ones
+    answer the same recorded states in turn (``decide(t, x)`` against ``decide(t, x - x_s)``),
+    the order rotating, so all see the same machine load; the ratio of medians, the median of
+    the per-decision ratios, and the same for the two regulating ones (A/A)."""
+    tracked_data, regulated_data = setpoint_cases()
+    a = scenario_from_dict(tracked_data)
+    b, c = scenario_from_dict(regulated_data), scenario_from_dict(regulated_data)
+    run = a.run()
+    x_s = a.strategy.target.x
+    states = [(d["t"], np.array(d["x"])) for d in run.decisions]
+    times = answered_in_turn({"a": (a.strategy, 0.0), "b": (b.strategy, x_s),
+                              "c": (c.strategy, x_s)}, states, repeats)
+    ta, tb, tc = times["a"], times["b"], times["c"]
     sa, sb, sc = summary(ta), summary(tb), summary(tc)
     row = {"case": "setpoint, paired decisions (Algorithm 3.1, two-zone)", "with_setpoint": sa,
            "without": sb, "without_again": sc, "ratio_median": sa["median"] / sb["median"],
@@ -134,24 +146,14 @@ def steps(repeats: int) -> dict:
     by :class:`apmpc.Tracking` (a step to y = 3 at t = 39) and by the steered scheme alone,
     alternately; what the wrapper adds (the segment lookup, the cap of the next report at the
     step).  No target: the ratio is reported."""
-    import time
     tracked_data, _ = setpoint_cases()
     stepped = copy.deepcopy(tracked_data)
     stepped["reference"]["steps"] = [{"t": 39.0, "y": [3.0]}]
     a, w = scenario_from_dict(tracked_data), scenario_from_dict(stepped)
     states = [(d["t"], np.array(d["x"])) for d in a.run().decisions if d["t"] < 39.0]
-    times: dict[str, list[float]] = {"steered": [], "tracking": []}
-    answer = {"steered": a.strategy, "tracking": w.strategy}
-    for r in range(repeats):
-        for strategy in answer.values():
-            strategy.reset()
-        order = ("steered", "tracking") if r % 2 else ("tracking", "steered")
-        for t, x in states:
-            for name in order:
-                t0 = time.perf_counter()
-                answer[name].decide(t, x)
-                times[name].append(time.perf_counter() - t0)
-    ts, tw = np.array(times["steered"]), np.array(times["tracking"])
+    times = answered_in_turn({"steered": (a.strategy, 0.0), "tracking": (w.strategy, 0.0)},
+                             states, repeats)
+    ts, tw = times["steered"], times["tracking"]
     sw, ss = summary(tw), summary(ts)
     row = {"case": "setpoint steps (Tracking) against the steered scheme", "tracking": sw,
            "steered": ss, "ratio_median": sw["median"] / ss["median"],
