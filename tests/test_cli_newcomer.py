@@ -479,3 +479,21 @@ def test_piped_wide_tables_are_not_wrapped(monkeypatch: pytest.MonkeyPatch) -> N
     assert any(row in line and "14.25" in line for line in lines)
     for name in columns:
         assert any(name in line for line in lines), name
+
+
+def test_setpoint_segments_read_one_line_each() -> None:
+    """The segments metric of a setpoint run is one short line per segment, numbers to 4
+    digits (not the raw list of dicts with 4.0000000000000036 that made the table 300 columns
+    wide)."""
+    segments = [{"t_start": 0.0, "t_end": 39.99, "x_s": [4.0000000000000036, 2.0],
+                 "convergence_time": 18.88, "terminal_entry_time": 4.73},
+                {"t_start": 40.0, "t_end": 80.0, "x_s": [6.000000000000006, 3.0],
+                 "convergence_time": None, "terminal_entry_time": 42.47}]
+    console = Console(record=True, width=200)
+    console.print(_metrics_table({"transmissions": 22, "segments": segments}, "m"))
+    lines = console.export_text().splitlines()
+    assert any("t 0 to 39.99: x_s [4, 2], converged 18.88, in Phi 4.73" in line
+               for line in lines)
+    assert any("t 40 to 80: x_s [6, 3], converged not reached, in Phi 42.47" in line
+               for line in lines)
+    assert max(len(line) for line in lines) < 100 and "0000000" not in "".join(lines)

@@ -436,6 +436,11 @@ def _metrics_table(metrics: dict[str, Any], title: str) -> Table:
                         + ("" if bound['confidence'] is None
                            else f" {_fmt(bound['confidence'])}")
                         + f"), held at {_fmt(100 * val['within_bound'])} % of the samples")))
+        elif key == "segments":            # one line per setpoint segment
+            text = "\n".join(
+                f"t {_fmt(seg['t_start'])} to {_fmt(seg['t_end'])}: x_s {_brief(seg['x_s'])}, "
+                f"converged {_fmt(seg['convergence_time'], NOT_REACHED)}, in Phi "
+                f"{_fmt(seg['terminal_entry_time'], NOT_REACHED)}" for seg in val)
         elif isinstance(val, dict):        # wall times: in ms, "none" when nothing was timed
             text = "none" if all(v is None for v in val.values()) else ", ".join(
                 f"{k} {'-' if v is None else f'{1e3 * v:.3g} ms'}" for k, v in val.items())
