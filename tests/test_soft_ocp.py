@@ -21,13 +21,11 @@ from apmpc.ocp.nonlinear import ContinuousOCP
 N, T, SUBSTEPS = 20, 2.0, 4
 Q, R = np.eye(2), np.array([[0.1]])
 P = np.array([[20.0, 5.0], [5.0, 3.0]])
-# The relaxed optimum equals the hard one only up to the solver's accuracy, and the soft
-# problem is solved ~100 times less accurately at a given ipopt.tol: the penalty's gradient
-# c1 = 1e4 makes IPOPT scale the objective by 1e-2, and the multipliers of the slacks' bounds
-# (~c1) relax its scaled dual tolerance (at the default 1e-8 the inputs are good to ~1e-5).
-# These tests compare optima to 1e-6, so they solve to 1e-13, and without IPOPT's bound
+# The relaxed optimum equals the hard one only up to the solver's accuracy.  These tests
+# compare optima to 1e-6 also where state rows are active (where the default ipopt.tol gives
+# the inputs to ~1e-5, hard or soft), so they solve to 1e-13, and without IPOPT's bound
 # relaxation in the hard problem too (the soft problem disables it) so that both solve the
-# stated NLPs.
+# stated NLPs; test_soft_equals_hard_at_the_default_options checks the defaults.
 TIGHT = {"ipopt.tol": 1e-13, "ipopt.bound_relax_factor": 0.0}
 OUTSIDE = np.array([0.2, 2.5])      # the angular velocity is above its bound 0.8
 FAR = np.array([0.2, 3.5])          # ... so far that it stays above for two intervals
@@ -146,6 +144,20 @@ def test_large_weight_gives_the_hard_optimum(parametrization: str, derivatives: 
         assert np.max(np.abs(b.x - a.x)) < 1e-6
         assert b.cost == pytest.approx(a.cost, rel=1e-6)
     assert 0.05 < bounds < 1e4 and 0.05 < polytope < 1e4    # active, and below the weight
+
+
+@pytest.mark.parametrize("parametrization", ["hold", "linear"])
+def test_soft_equals_hard_at_the_default_options(parametrization: str) -> None:
+    """At the OCP's default IPOPT options (ipopt.tol 1e-8), from states where the hard problem
+    is feasible, the soft problem's optimum is the hard one: inputs to 2e-6 (1e-9 at most of
+    these states), costs to 1e-8.  The penalty's slopes (c1 = 1e4) no longer loosen the solve:
+    with IPOPT's own scaling defaults the inputs differed by 2e-7 to 8e-4 and the costs by
+    1e-7."""
+    hard, soft = pendulum_ocp(False, parametrization), pendulum_ocp(True, parametrization)
+    for x0 in ([0.05, 0.02], [-0.6, 0.2], [0.008, 0.075]):
+        a, b = hard.solve(np.array(x0)), soft.solve(np.array(x0))
+        assert np.max(np.abs(b.u - a.u)) < 2e-6, x0
+        assert np.all(b.slacks <= 1e-9) and abs(b.cost - a.cost) < 1e-8, x0
 
 
 def test_small_weight_trades_violation_for_cost() -> None:

@@ -88,10 +88,27 @@ _IPOPT_NO_REEVAL: dict[str, Any] = {
 # half the iterations of the monotone default from a poor guess (the first solve of a closed
 # loop); a failure is repeated with IPOPT's defaults.
 _IPOPT_COLD: dict[str, Any] = {"ipopt.mu_strategy": "adaptive"}
-# With soft state rows: IPOPT relaxes every bound by bound_relax_factor (1e-8) before it
-# starts, so the slacks would end at s = -1e-8 instead of 0, and the linear term c1 s of the
-# exact penalty would pay c1 1e-8 (1e-4 with the default weight) per slack for that.
-_IPOPT_SOFT: dict[str, Any] = {"ipopt.bound_relax_factor": 0.0}
+
+
+def _ipopt_soft(constraints: Constraints) -> dict[str, Any]:
+    """IPOPT's defaults with soft state rows, whose penalty c1 s + (c2 / 2) s^2 has slopes and
+    slack multipliers of the order of c1 (``soft_weight``, 1e4 by default).
+
+    * ``bound_relax_factor = 0``: IPOPT relaxes every bound by 1e-8 before it starts, so the
+      slacks would end at s = -1e-8 instead of 0, and the linear term would pay c1 1e-8 per
+      slack for that.
+    * ``nlp_scaling_max_gradient = s_max = 100 max(1, c1)``: by default IPOPT scales an
+      objective whose gradient exceeds 100 down (by about 100 / c1), and relaxes its stopping
+      test when the average multiplier exceeds s_max = 100; both loosened the solve of a soft
+      problem by about c1 / 100 (its inputs up to 9e-5 from the hard optimum with no soft row
+      active, on the pendulum of tests/test_soft_ocp.py).  With them the soft optimum
+      equals the hard one to the hard solve's own accuracy, at about 10 % more iterations on
+      cold solves and up to 70 % on warm-started ones (which had stopped early)."""
+    c1, _ = constraints.soft_penalty_coefficients
+    scale = 100.0 * max(1.0, c1)
+    return {"ipopt.bound_relax_factor": 0.0, "ipopt.nlp_scaling_max_gradient": scale,
+            "ipopt.s_max": scale}
+
 _SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
 _INFEASIBLE = {"Infeasible_Problem_Detected", "Restoration_Failed"}
 
@@ -219,8 +236,10 @@ class ContinuousOCP:
     solver_options : dict, optional
         Options passed to ``casadi.nlpsol`` (merged with quiet IPOPT defaults); they apply to
         every attempt (an ``ipopt.mu_strategy`` given here replaces the adaptive first attempt).
-        With soft state rows the defaults include ``ipopt.bound_relax_factor = 0``: IPOPT's
-        relaxation of the bounds would let the slacks end at -1e-8, below their bound 0.
+        With soft state rows the defaults include ``ipopt.bound_relax_factor = 0`` (IPOPT's
+        relaxation of the bounds would let the slacks end at -1e-8, below their bound 0) and
+        ``nlp_scaling_max_gradient = s_max = 100 max(1, soft_weight)`` (without them the
+        penalty's slopes loosen IPOPT's stopping test by about soft_weight / 100).
     derivatives : {"structured", "ad"}
         "structured" (default): the interval-wise exact derivatives of
         :mod:`apmpc.ocp.structured`; "ad": CasADi's AD of the whole inlined NLP (the original
@@ -298,8 +317,8 @@ class ContinuousOCP:
         self.solver_name = solver
         self.derivatives = derivatives if solver == "ipopt" else "ad"
         self._user_options = dict(solver_options or {})
-        self._ipopt_defaults = ({**_IPOPT_DEFAULTS, **_IPOPT_SOFT} if self.constraints.soft_rows
-                                else _IPOPT_DEFAULTS)
+        self._ipopt_defaults = ({**_IPOPT_DEFAULTS, **_ipopt_soft(self.constraints)}
+                                if self.constraints.soft_rows else _IPOPT_DEFAULTS)
         opts = dict(self._ipopt_defaults) if solver == "ipopt" else {}
         opts.update(self._user_options)
         self.solver_options = opts
