@@ -56,11 +56,14 @@ class Decision:
     """With output feedback: the reported state was estimated (the estimator and its error
     bound, :attr:`apmpc.loop.strategy.Strategy.estimate`), recorded in the certificate as
     ``estimate``."""
+    faults: tuple[str, ...] = ()
+    """The faults that touched this decision (:mod:`apmpc.loop.faults`), recorded in the
+    certificate as ``faults``."""
 
     def as_dict(self) -> dict[str, Any]:
-        certificate = self.packet.certificate
+        certificate = {**self.packet.certificate, "faults": list(self.faults)}
         if self.estimate is not None:
-            certificate = {**certificate, "estimate": self.estimate}
+            certificate["estimate"] = self.estimate
         return {"t": self.t, "x": self.x.tolist(), "received_at": self.received_at,
                 "interval": self.packet.interval(), "mode": self.packet.mode,
                 "certificate": certificate, "decision_time": self.decision_time,
@@ -78,6 +81,11 @@ class ControllerNode:
     infeasible problem at the very first decision raises :class:`InitialInfeasible`; with
     ``strict_start`` any failure of the first decision raises :class:`InitialDecisionFailed`
     (a scenario whose first decision fails is bad input).
+
+    Every decision records the faults that touched it (:mod:`apmpc.loop.faults`): those the
+    plant reported with the state, "report_lost" when reports before this one never arrived
+    (a gap in the sequence numbers), and "outside_region" when the strategy's certificate says
+    the state lies outside the region of its local law.
 
     The guard against collapsing intervals: more than ``max_decisions`` decisions on reports
     whose times lie within one ``strategy.base_interval`` of each other raise
@@ -136,6 +144,9 @@ class ControllerNode:
         if report.seq <= self._last_seq:
             self.ledger.reports_stale += 1
             return None
+        faults = set(report.faults)
+        if report.seq > self._last_seq + 1:
+            faults.add("report_lost")
         self._last_seq = report.seq
         self._guard(report.t)
         failure = None
@@ -159,6 +170,8 @@ class ControllerNode:
         if failure is not None:
             self.failures.append({"t": report.t, "reason": failure,
                                   "fallback": packet.schedule.describe()})
+        if packet.certificate.get("outside_region"):
+            faults.add("outside_region")
         self.decisions.append(Decision(report.t, report.x, t, packet, elapsed, solves, failure,
-                                       self.strategy.estimate))
+                                       self.strategy.estimate, tuple(sorted(faults))))
         return packet

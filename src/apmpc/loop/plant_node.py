@@ -23,6 +23,12 @@ It knows the packets it received, its own measurements and nothing else.  Its ru
 * A report that gets no packet within ``timeout`` is repeated with a fresh measurement
   ("retry"); each further retry waits ``backoff`` times longer, up to ``max_backoff`` times
   ``timeout``, until a packet arrives.
+* Every report carries the faults the node saw since its previous report
+  (:mod:`apmpc.loop.faults`): a packet applied after its start ("late_packet"), the fallback
+  applied for a while ("fallback"; not the instant between a schedule's end and the packet
+  that arrives then), a repeated report ("retry"), a packet dropped as stale
+  ("stale_packet").  The controller's certificate of the decision that answers the report
+  lists them: the theorem checked there was outside its assumptions.
 
 A state sample taken for a report is also used by a sampled local controller due at the same
 instant; every other sample (event checks, local-controller samples) is counted in
@@ -154,6 +160,8 @@ class PlantNode:
         self._seq = 0
         self._awaiting_seq: int | None = None
         self._last_report_t = -math.inf
+        self._faults: set[str] = set()          # seen since the last report
+        self._fallback_since: float | None = None   # a fallback started by a schedule's end
         self.reports: list[StateReport] = []
 
     @property
@@ -168,6 +176,7 @@ class PlantNode:
                      default=-1)
         if packet.reply_to <= newest:
             self.ledger.packets_stale += 1
+            self._faults.add("stale_packet")
             return False
         if self._awaiting_seq is not None and packet.reply_to >= self._awaiting_seq:
             self._awaiting_seq = None
@@ -178,6 +187,10 @@ class PlantNode:
         return True
 
     def _activate(self, packet: ControlPacket, t: float) -> None:
+        if t > packet.schedule_start + _EPS:
+            self._faults.add("late_packet")
+        self._note_fallback(t)
+        self._fallback_since = None
         self._pending = None
         self.packet = packet
         self._activated_at = t
@@ -205,7 +218,14 @@ class PlantNode:
                              x_ref=plan.x_ref, u_ref=plan.u_ref)
         return _HoldSource(self.last_u, end)
 
+    def _note_fallback(self, t: float) -> None:
+        """Record the fault "fallback" when a fallback has been applied for a while by ``t``."""
+        if self._fallback_since is not None and t > self._fallback_since + _EPS:
+            self._faults.add("fallback")
+
     def _start_fallback(self, t: float, fallback: Fallback) -> None:
+        if self._fallback_since is None:
+            self._fallback_since = t
         self._in_fallback = True
         self._source = self._source_of(fallback, t, t + fallback.length, t)
 
@@ -292,7 +312,14 @@ class PlantNode:
         return self._report(t, x, "initial")
 
     def _report(self, t: float, x: Array, reason: str) -> StateReport:
-        report = StateReport(self._seq, t, np.array(x, float), reason)
+        self._note_fallback(t)
+        if reason == "retry":
+            self._faults.add("retry")
+        faults = frozenset(self._faults)
+        self._faults = set()
+        if self._fallback_since is not None:
+            self._fallback_since = t       # a fallback still in force counts again from here
+        report = StateReport(self._seq, t, np.array(x, float), reason, faults)
         self._retry_wait = (min(self._retry_wait * self.backoff, self.max_backoff * self.timeout)
                             if reason == "retry" else self.timeout)
         self._seq += 1

@@ -800,16 +800,19 @@ class StateReport:
 
     ``reason`` says why the plant reported: "initial", "scheduled" (a ReportAt time), "event"
     (an event rule fired), "schedule-end" (the schedule ran out) or "retry" (no answer within
-    the timeout).
+    the timeout).  ``faults`` are the faults the plant saw since its previous report
+    (:data:`apmpc.loop.faults.PLANT_FAULTS`).
     """
 
     seq: int
     t: float
     x: Array
     reason: str = "scheduled"
+    faults: frozenset[str] = frozenset()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "x", np.asarray(self.x, float))
+        object.__setattr__(self, "faults", frozenset(self.faults))
 
 
 @dataclass(frozen=True, eq=False)

@@ -17,6 +17,7 @@ import numpy as np
 from .._json import dumps, sanitize, write_text_atomic
 from .._validation import Array
 from ..errors import InputError
+from .faults import theorem_counts
 from .ledger import Ledger
 from .metrics import SoftRows, Target, compute_metrics
 
@@ -200,6 +201,9 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
                               decision_times=decision_times, solve_times=solve_times,
                               ledger=ledger.as_dict(), inside_terminal=inside, target=target,
                               inside_at=inside_at, soft=soft)
+    checks = theorem_counts(d.get("certificate", {}) for d in decisions)
+    if checks is not None:
+        metrics["theorem_checks"] = checks
     if estimation is not None:
         metrics["estimation"] = estimation
     return Result(

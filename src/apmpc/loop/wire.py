@@ -3,7 +3,7 @@
 Layout (little endian)::
 
     header   : magic b"AP", version u8, type u8 (1 report, 2 packet), seq u32, t f64
-    report   : reason u8, n u16, x f64[n]
+    report   : reason u8 (bits 0-2: the reason, bits 3-6: the plant's faults), n u16, x f64[n]
     packet   : reply_to i32, start f64 (NaN: = t), mode u8, flags u8,
                schedule (tag u8 + body), next_report (tag u8 + body), fallback (tag u8 + body),
                [certificate: u32 length + UTF-8 JSON, when flags & 1]
@@ -30,6 +30,7 @@ from typing import Any
 
 from .._json import json_default
 from .codec import DecodeError, Reader, nan_if_none, none_if_nan, pack_floats
+from .faults import fault_bits, faults_of_bits
 from .protocol import (
     NEXT_REPORTS,
     SCHEDULES,
@@ -46,6 +47,7 @@ MAGIC = b"AP"
 VERSION = 1
 _HEADER = struct.Struct("<2sBBId")
 _REASONS = ("initial", "scheduled", "event", "schedule-end", "retry")
+_REASON_BITS = 3
 
 
 def encode(msg: StateReport | ControlPacket, *, include_certificate: bool = False) -> bytes:
@@ -53,6 +55,7 @@ def encode(msg: StateReport | ControlPacket, *, include_certificate: bool = Fals
     if isinstance(msg, StateReport):
         head = _HEADER.pack(MAGIC, VERSION, 1, msg.seq & 0xFFFFFFFF, msg.t)
         reason = _REASONS.index(msg.reason) if msg.reason in _REASONS else 1
+        reason |= fault_bits(msg.faults) << _REASON_BITS
         return head + struct.pack("<BH", reason, msg.x.size) + pack_floats(msg.x)
     if isinstance(msg, ControlPacket):
         head = _HEADER.pack(MAGIC, VERSION, 2, max(msg.seq, 0) & 0xFFFFFFFF, msg.t)
@@ -79,10 +82,16 @@ def decode(data: bytes) -> StateReport | ControlPacket:
         raise DecodeError(f"unsupported protocol version {version}")
     r = Reader(data, _HEADER.size)
     if kind == 1:
-        reason, n = r.unpack("<BH")
+        byte, n = r.unpack("<BH")
+        reason = byte & ((1 << _REASON_BITS) - 1)
         if reason >= len(_REASONS):
             raise DecodeError("bad report reason")
-        msg: StateReport | ControlPacket = StateReport(seq, t, r.floats(n), _REASONS[reason])
+        try:
+            faults = faults_of_bits(byte >> _REASON_BITS)
+        except ValueError as exc:
+            raise DecodeError(str(exc)) from None
+        msg: StateReport | ControlPacket = StateReport(seq, t, r.floats(n), _REASONS[reason],
+                                                       faults)
     elif kind == 2:
         reply_to, start, mode, flags = r.unpack("<idBB")
         if mode > 1 or flags > 1:

@@ -59,6 +59,7 @@ from .._validation import (
     symmetric_psd,
 )
 from ..errors import InfeasibleProblem, InputError, SolverFailure
+from ..loop.faults import TheoremCheck
 from ..loop.propagation import NONLINEAR_TOLERANCES
 from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
 from ..models import LinearModel, NonlinearModel
@@ -80,6 +81,17 @@ L_J_LABELS = {
     "sound": "sound: Lemma 4.2's bound (4.17) from L_F, L_Vf, L_phi",
     "given": "given as a number",
 }
+
+
+def _theorem_4_1(check: dict[str, Any] | None) -> dict[str, Any]:
+    """The certificate's ``theorem`` record of a decrease check (None: nothing was pending)."""
+    if check is None or check.get("holds") is None:
+        return TheoremCheck(THEOREM_4_1, None).as_dict()
+    return TheoremCheck(THEOREM_4_1, check["holds"], check["cost"],
+                        check["cost_k"] - check["required_decrease"]).as_dict()
+
+
+THEOREM_4_1 = "Theorem 4.1: J*(x(t_{k+1})) <= J*(x(t_k)) - (1 - sigma) int F"
 
 
 class AdaptiveSamples(DualModeStrategy):
@@ -357,7 +369,9 @@ class AdaptiveSamples(DualModeStrategy):
         local = self.local_packet(t, x)
         if local is not None:
             if self.check.pending:        # close the check of the decision that led here
-                local.certificate["decrease_check"] = self._verify_in_phi(t, x, local)
+                check = self._verify_in_phi(t, x, local)
+                local.certificate["decrease_check"] = check
+                local.certificate["theorem"] = _theorem_4_1(check)
             return local
         start = t + self.tau_d
         x = self._predicted(x)
@@ -380,6 +394,7 @@ class AdaptiveSamples(DualModeStrategy):
             "rhs": iv.rhs, "taus": iv.taus, "K_u": K_u, "capped": iv.capped,
             "L_J": float(np.ravel(L_J_at(np.array(total), np.array(iv.error_bound)))[0]),
             **info, "stage_integral": integral, "decrease_check": check,
+            "theorem": _theorem_4_1(check),
             "status": sol.status, "iterations": sol.iterations}
         if iv.floored:
             cert["floor"] = {"requested": iv.requested, "applied": total}   # apply_floor's

@@ -36,6 +36,13 @@ within e_max of the true states (:meth:`~apmpc.loop.strategy.Strategy.set_state_
 report may also lie e_max (1 + max_{s <= tau} ||e^{As}||) from the nominal prediction made from
 the previous report, and that distance enters the same term through ||grad J_1*||: (3.18)
 then holds along the reported (estimated) states.
+
+**The check of every decision.**  Each certificate carries ``theorem``
+(:class:`~apmpc.loop.faults.TheoremCheck`): pattern 1's J_1*(x_k) against the bound of
+(3.18), which Theorem 3.1 (i) says it never exceeds when the previous packet was applied as
+planned (on time, nothing lost) and the disturbance and estimation error stay within their
+bounds.  A decision whose report names a fault (:mod:`apmpc.loop.faults`) is outside those
+assumptions, and a violation there is counted apart from one with no fault.
 """
 
 from __future__ import annotations
@@ -52,6 +59,7 @@ from scipy.linalg import expm
 
 from .._validation import Array, choice, in_interval, positive_int, positive_scalar
 from ..errors import InfeasibleProblem, InputError, SolverFailure
+from ..loop.faults import TheoremCheck
 from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
 from ..models import LinearModel
 from ..models.constraints import Constraints
@@ -246,8 +254,11 @@ class MultipleDiscretizations(LinearMPCBase):
             cert["solver_failures"] = unsolved
         if gaps:
             cert["non_prefix_admissible"] = gaps
-        if not initial and sols[1] is not None and sols[1].cost > bound + _TOL * max(1.0, J1):
-            cert["theorem_3_1_violation"] = sols[1].cost - bound
+        holds = None if initial else bool(bound - J1 >= -_TOL * max(1.0, abs(J1)))
+        cert["theorem"] = TheoremCheck("Theorem 3.1 (3.18)", holds, J1,
+                                       None if initial else bound).as_dict()
+        if holds is False:
+            cert["theorem_3_1_violation"] = J1 - bound
         hold = (i_k + self.d) * self.delta
         return ControlPacket(t=t, start=start if self.d else None,
                              schedule=SampleAndHold(self.plant_input(u)[None, :], [hold]),
