@@ -20,13 +20,18 @@ EXAMPLES = sorted(DIR.glob("*.toml"))
 
 @pytest.mark.parametrize("path", EXAMPLES, ids=[p.stem for p in EXAMPLES])
 def test_example_scenario_runs(path: Path) -> None:
-    """Every scenario in src/apmpc/examples/ loads and runs (shortened to 4 s) without failures."""
+    """Every scenario in src/apmpc/examples/ loads and runs (shortened to 4 s) without failures,
+    and no decision violates its scheme's theorem unless a fault put it outside the theorem's
+    assumptions (metrics.theorem_checks, apmpc.loop.faults)."""
     sc = load_scenario(path)
     sc.duration = min(sc.duration, 4.0)
     res = sc.run()
     assert res.completed and not res.failures
     assert res.metrics["transmissions"] >= 1
     assert res.ledger.balanced()
+    checks = res.metrics.get("theorem_checks")
+    if checks is not None:
+        assert checks["violated_no_fault"] == 0, checks
 
 
 @pytest.mark.parametrize(("file", "name"), [

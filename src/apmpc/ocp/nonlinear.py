@@ -531,6 +531,9 @@ class ContinuousOCP:
             raise SolverFailure(f"{self.solver_name} returned '{status}'")
         w = np.asarray(out["x"], float).ravel()
         X, U, S = self._unpack(w)
+        # IPOPT relaxes every bound by bound_relax_factor (1e-8 relative) before it starts:
+        # the inputs it returns may lie that far outside U, which the plant must never get
+        U = np.clip(U, self.constraints.u_min, self.constraints.u_max)
         t_fine, x_fine, c_fine = self._fine(w, x0, T)
         lam_g = np.asarray(out["lam_g"], float).ravel()
         costates = -np.concatenate([lam_g[lay.rows["x0"]],
