@@ -748,7 +748,7 @@ def test_controller_killed_plant_falls_back_and_loop_resumes(procs, tmp_path, ke
     ctrl1, port = start_controller(procs, "controller-1", scenario, key, clog1,
                                    proc=warm["controller-1"])
     plant = start_plant(procs, "plant", scenario, key, plog, port, time_scale=5.0,
-                        proc=warm["plant"])
+                        proc=warm["plant"], extra=("--on-fault", "continue"))
 
     def reached(t: float):
         return lambda: [r for r in of(events(plog), "report") if r["t"] >= t]
@@ -1779,7 +1779,8 @@ def test_sigterm_closes_the_logs_and_summarize_explains_a_killed_run(
     clog, plog = tmp_path / "controller.jsonl", tmp_path / "plant.jsonl"
     warm = procs.warm("plant")
     ctrl, port = start_controller(procs, "controller", scenario, key, clog, quiet=False)
-    plant = start_plant(procs, "plant", scenario, key, plog, port, time_scale=2.0, proc=warm)
+    plant = start_plant(procs, "plant", scenario, key, plog, port, time_scale=2.0, proc=warm,
+                        extra=("--on-fault", "continue"))    # silent controller: go on
     start = wait_for("the plant's packets", lambda: len(of(events(plog), "packet")) >= 3
                      and of(events(plog), "start")[0], STARTUP, (plant, ctrl))
     plant_port = int(start["local"][1])

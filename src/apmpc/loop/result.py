@@ -186,7 +186,8 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
                  interrupted: bool = False, target: Target | None = None,
                  inside_at: Callable[[float, Array], bool | None] | None = None,
                  soft: SoftRows | None = None, estimation: dict[str, Any] | None = None,
-                 estimates: dict[str, Array] | None = None) -> Result:
+                 estimates: dict[str, Array] | None = None,
+                 assumptions: dict[str, Any] | None = None) -> Result:
     """A :class:`Result` with its metrics, from what a run recorded (the simulator's loop, or
     the logs of a run over a real network, :func:`apmpc.net.log.summarize`).
 
@@ -194,7 +195,9 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
     convergence metrics against a setpoint x_s(t) and its terminal set
     (:func:`apmpc.loop.metrics.compute_metrics`); ``soft`` records the violation of soft
     state rows; ``estimation`` (output feedback) becomes ``metrics.estimation`` and
-    ``estimates`` the estimate at the sensor samples."""
+    ``estimates`` the estimate at the sensor samples; ``assumptions`` (a run over a real
+    network: the plant's :class:`~apmpc.loop.watch.AssumptionWatch` summary) becomes
+    ``metrics.assumptions``."""
     decision_times = [d["decision_time"] for d in decisions if d.get("failure") is None]
     metrics = compute_metrics(t=t, x=x, u=u, cost=cost, report_times=report_times,
                               duration=duration, radius=radius, bounds=bounds,
@@ -206,6 +209,8 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
         metrics["theorem_checks"] = checks
     if estimation is not None:
         metrics["estimation"] = estimation
+    if assumptions is not None:
+        metrics["assumptions"] = assumptions
     return Result(
         scenario=scenario, strategy=strategy, metrics=sanitize(metrics),
         decisions=sanitize(decisions), t=t, x=x, u=u, report_times=list(report_times),

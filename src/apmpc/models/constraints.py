@@ -234,6 +234,10 @@ class Constraints:
         """(H, h) with X = {x : H x <= h}."""
         return self._one_sided(*self.state_rows())
 
+    def hard_state_polytope(self) -> tuple[Array, Array]:
+        """(H, h) of the hard state rows alone (:meth:`hard_state_rows`), one-sided."""
+        return self._one_sided(*self.hard_state_rows())
+
     def shifted(self, x_s: ArrayLike, u_s: ArrayLike) -> Constraints:
         """The constraints in error coordinates e = x - x_s, v = u - u_s: X - x_s and U - u_s.
 
@@ -250,6 +254,42 @@ class Constraints:
         return Constraints(self.n, self.m, u_min=self.u_min - us, u_max=self.u_max - us,
                            x_min=self.x_min - xs, x_max=self.x_max - xs, X=move(self.X, xs),
                            U=move(self.U, us),
+                           du_max=self.du_max if self.du_bounds is None else self.du_bounds,
+                           soft=self.soft_rows, soft_weight=self.soft_weight)
+
+    def tightened(self, radius: float) -> Constraints:
+        """X shrunk by the 2-norm ball E of ``radius`` (the Pontryagin difference X - E): a
+        state x with x + e in X for every ||e||_2 <= radius.  A box bound moves inwards by
+        ``radius``, a row H_r x <= h_r by ``radius`` ||H_r||_2; U, ``du_max``, the soft rows and
+        ``soft_weight`` are kept.
+
+        Raises
+        ------
+        InputError
+            When X - E is empty (key ``x_min``, or ``X`` for a polytope), naming the radius.
+        """
+        r = positive_scalar(radius, "radius", allow_zero=True)
+        x_min, x_max = self.x_min + r, self.x_max - r
+        empty = np.nonzero(x_min >= x_max)[0]
+        if empty.size:
+            j = int(empty[0])
+            raise InputError(f"x_min[{j + 1}] = {self.x_min[j]:g} and x_max[{j + 1}] = "
+                             f"{self.x_max[j]:g} leave nothing once each moves inwards by the "
+                             f"error bound {r:.4g}", key="x_min")
+        X = None
+        if self.X is not None:
+            H, h = self.X
+            X = (H, h - r * np.linalg.norm(H, axis=1))
+            from scipy.optimize import linprog
+            box = [(None if not np.isfinite(a) else a, None if not np.isfinite(b) else b)
+                   for a, b in zip(x_min, x_max, strict=True)]
+            lp = linprog(np.zeros(self.n), A_ub=X[0], b_ub=X[1], bounds=box, method="highs")
+            if lp.status == 2:
+                raise InputError(f"H x <= h within the state bounds is empty once every row "
+                                 f"moves inwards by the error bound {r:.4g} times its norm",
+                                 key="X")
+        return Constraints(self.n, self.m, u_min=self.u_min, u_max=self.u_max, x_min=x_min,
+                           x_max=x_max, X=X, U=self.U,
                            du_max=self.du_max if self.du_bounds is None else self.du_bounds,
                            soft=self.soft_rows, soft_weight=self.soft_weight)
 

@@ -339,7 +339,9 @@ def _summarize(plant_log: str | os.PathLike[str],
                   "plant_log": str(plant_log),
                   "controller_log": [str(p) for p in logs] or None},
         completed=bool(end["completed"]) if end else False, target=target,
-        inside_at=inside_at, soft=SoftRows.from_dict(start.get("soft")))
+        inside_at=inside_at, soft=SoftRows.from_dict(start.get("soft")),
+        assumptions=end.get("assumptions") if end else None,
+        warnings=[w["text"] for w in _of(plant, "warning")])
 
 
 def _of_session(e: dict[str, Any], session: int, plant: int | None) -> bool:

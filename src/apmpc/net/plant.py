@@ -35,6 +35,7 @@ from ..loop.plant_node import PlantNode
 from ..loop.propagation import Recorder
 from ..loop.protocol import ControlPacket, InputLaw, StateReport, packet_problem
 from ..loop.sensing import ObservedDrive
+from ..loop.watch import AssumptionWatch, OnFault, WatchSettings
 from ..scenario.loading import Scenario
 from .log import DropLog, EventLog
 from .secure import MAX_DATAGRAM, Envelope
@@ -45,6 +46,12 @@ NO_ANSWER_REPORTS = 3
 """Reports without any packet back after which the plant says that nobody answers ..."""
 NO_ANSWER_WALL = 1.0
 """... once at least this many wall-clock seconds have passed since its first report."""
+SILENCE_TIMEOUTS = 10.0
+"""Default of the controller-silence fault: this many retry timeouts without a packet while
+a report is unanswered (:mod:`apmpc.loop.watch`) ..."""
+SILENCE_WALL = 5.0
+"""... and at least this many wall-clock seconds (a loaded machine may stall a controller
+for a moment without it being gone)."""
 
 
 @runtime_checkable
@@ -185,8 +192,21 @@ class PlantProcess:
     notice : callable, optional
         Receives a one-line message once when no packet has come back from the controller
         after :data:`NO_ANSWER_REPORTS` reports and :data:`NO_ANSWER_WALL` seconds of wall
-        time (is the controller running, does it use the same key?).  A run that ends without
-        any packet received records that as a failure.
+        time (is the controller running, does it use the same key?), and every warning of the
+        assumption watch.  A run that ends without any packet received records that as a
+        failure.
+    on_fault : {"stop", "continue"}, optional
+        What a fault of the assumption watch (:mod:`apmpc.loop.watch`: the state leaves the
+        region the guarantee covers, or the controller falls silent) does: "stop" ends the
+        run, recorded as a failure (the adapter's ``close()`` then sets its safe input);
+        "continue" records it and runs on, the plant on its saturated fallback.  Default:
+        "stop" for the simulated plant, "continue" with an adapter.
+    silence : float, optional
+        Scenario seconds without a packet, while a report is unanswered, that make the
+        controller-silence fault (default :data:`SILENCE_TIMEOUTS` retry timeouts, and at
+        least :data:`SILENCE_WALL` seconds of wall time).
+    divergence : float
+        The factor of the divergence fault (:class:`~apmpc.loop.watch.WatchSettings`).
     """
 
     def __init__(self, scenario: Scenario, controller: tuple[str, int], key: bytes, *,
@@ -196,7 +216,9 @@ class PlantProcess:
                  timeout: float | None = None, backoff: float = 2.0, max_backoff: float = 8.0,
                  max_size: int = MAX_DATAGRAM, local: tuple[str, int] | None = None,
                  status: Callable[[PlantStatus], None] | None = None,
-                 notice: Callable[[str], None] | None = None):
+                 notice: Callable[[str], None] | None = None,
+                 on_fault: OnFault | None = None, silence: float | None = None,
+                 divergence: float = 10.0):
         self.scenario = scenario
         self.n, self.m = scenario.model.n, scenario.model.m
         self.controller = controller
@@ -243,6 +265,20 @@ class PlantProcess:
             self.drive = AdapterDrive(adapter, model.n, model.m,
                                       actuation_step or scenario.output_step)
         self.status = PlantStatus(duration=scenario.duration, ledger=self.ledger)
+        cons = strategy.plant_constraints
+        self.watch = AssumptionWatch(
+            WatchSettings(tau_d=strategy.tau_d,
+                          loss_up=scenario.uplink.stationary_loss or 0.0,
+                          loss_down=scenario.downlink.stationary_loss or 0.0,
+                          timeout=timeout,
+                          silence=(max(SILENCE_TIMEOUTS * timeout,
+                                       SILENCE_WALL * self.time_scale)
+                                   if silence is None else silence),
+                          divergence=divergence,
+                          on_fault=on_fault or ("continue" if adapter is not None else "stop")),
+            scenario.x0, targets=strategy.target_schedule(),
+            radius=scenario.convergence_radius, state_rows=cons.hard_state_polytope(),
+            warn=self._warn)
         self.failures: list[dict[str, Any]] = []
         self.max_lag = 0.0
         self._inbox: list[tuple[float, ControlPacket, int, int]] = []
@@ -297,6 +333,12 @@ class PlantProcess:
         if self.notice_cb is not None:
             self.notice_cb(text)
 
+    def _warn(self, text: str) -> None:
+        """A warning of the assumption watch: logged, and told through ``notice``."""
+        self.log.write("warning", t=self.now(), text=text)
+        if self.notice_cb is not None:
+            self.notice_cb(text)
+
     def _key_question(self) -> str:
         if self.plant_id is None:
             return "use the same key"
@@ -315,6 +357,7 @@ class PlantProcess:
         self.ledger.reports_sent += 1
         self.ledger.bytes_up += size
         self._last_report = report.seq
+        self.watch.report_sent(report.t, report.seq, report.reason)
         self.log.write("report", t=report.t, seq=report.seq, reason=report.reason,
                        x=report.x, bytes=size)      # logged before it leaves (Endpoint.seal)
         self.endpoint.send_sealed(datagram, self.controller)     # type: ignore[union-attr]
@@ -338,6 +381,7 @@ class PlantProcess:
         due = [item for item in self._inbox if item[0] <= t + _EPS]
         self._inbox = [item for item in self._inbox if item[0] > t + _EPS]
         for ta, packet, size, session in due:
+            self.watch.packet_arrived(ta, packet)
             self._count_packet(t, packet, size, session, applied=receive(packet), arrived=ta)
         return bool(due)
 
@@ -399,6 +443,17 @@ class PlantProcess:
             while True:
                 engine.settle()
                 self._update_status(engine.t, engine.x)
+                fault = self.watch.check(engine.t, engine.x,
+                                         self.node.in_fallback and self.node.packet is not None)
+                if fault is not None:
+                    self.log.write("fault", t=engine.t, reason=fault,
+                                   action=self.watch.settings.on_fault)
+                    if self.watch.settings.on_fault == "stop":
+                        completed = False
+                        self.failures.append({"t": engine.t, "reason": f"stopped: {fault}",
+                                              "fallback": self._stop_action()})
+                        break
+                    self._warn(f"fault (going on, --on-fault continue): {fault}")
                 if engine.done:
                     break
                 engine.advance(await self._sleep_until(engine.plan()))
@@ -429,12 +484,25 @@ class PlantProcess:
                     f"controller running, and does it {self._key_question()}?",
                     "fallback": "the initial input was applied throughout"})
             self.log.write("end", t=engine.t, ledger=self.ledger.as_dict(),
+                           assumptions=self.watch.summary(engine.t),
                            dropped=self.endpoint.dropped, completed=completed,
                            max_lag=self.max_lag, failures=self.failures,
                            no_packet=not self.ledger.packets_received,
                            cost=self.drive.recorder.cost if self.drive.exact_cost else None)
             self.endpoint.close()
         return self.ledger
+
+    def _stop_action(self) -> str:
+        """What the actuator is left with when a fault stops the run."""
+        if isinstance(self.drive, AdapterDrive):
+            return ("run stopped; the adapter's close() sets its safe input"
+                    if callable(getattr(self.drive.adapter, "close", None)) else
+                    "run stopped; the adapter has no close(): the last input stays")
+        return "run stopped; the log up to t is kept"
+
+    def closing_line(self) -> str:
+        """Whether the run kept its assumptions (:meth:`AssumptionWatch.closing_line`)."""
+        return self.watch.closing_line(max(self.drive.t, 1e-300))
 
     def _count_packet(self, t: float, packet: ControlPacket, size: int, session: int, *,
                       applied: bool, arrived: float | None = None, late: bool = False) -> None:
