@@ -135,8 +135,8 @@ class Strategy(ABC):
         self.solves = SolveLog()
         self._last_u: Array | None = None
         self._warnings: dict[str, str] = {}
-        # the default fallback, built once per (terminal, base_interval)
-        self._fallback: tuple[TerminalIngredients | None, float, Fallback] | None = None
+        # the default fallback, built once per (fallback gain, base_interval)
+        self._fallback: tuple[Array | None, float, Fallback] | None = None
         self._plant_constraints: Constraints | None = None
         self._target_record: dict[str, Any] | None = None
 
@@ -333,16 +333,24 @@ class Strategy(ABC):
         coordinates (built with :meth:`plant_input`, :meth:`plant_state`,
         :meth:`local_feedback`)."""
 
+    @property
+    def fallback_gain(self) -> Array | None:
+        """The gain K of the plant's fallback u = u_s + K (x - x_s) (:meth:`fallback`): the
+        local controller of the terminal ingredients by default; None: the scheme has none."""
+        return None if self.terminal is None else self.terminal.K
+
     def fallback(self) -> Fallback:
-        """What the plant applies when a schedule runs out: the local controller of the terminal
-        ingredients, sampled every ``base_interval``, when there is one; else hold the input."""
+        """What the plant applies when a schedule runs out (a packet lost or late): the local
+        law u = u_s + K (x - x_s) of :attr:`fallback_gain`, sampled every ``base_interval``
+        and clipped by the plant to U (its ``input_box``), when there is one; else hold the
+        input."""
+        K = self.fallback_gain
         cached = self._fallback
-        if cached is None or cached[0] is not self.terminal \
+        if cached is None or cached[0] is not K \
                 or cached[1] != self.base_interval:       # one (immutable) object while they hold
-            K = self.terminal.K if self.terminal is not None else None
             fallback = (self.local_feedback(K, period=self.base_interval) if K is not None
                         else HoldLast())
-            cached = self._fallback = (self.terminal, self.base_interval, fallback)
+            cached = self._fallback = (K, self.base_interval, fallback)
         return cached[2]
 
     def failure_packet(self, t: float, x: Array) -> ControlPacket:
