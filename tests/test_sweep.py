@@ -161,6 +161,29 @@ def test_run_set_option(tmp_path: Path) -> None:
         assert fragment in lines[0]
 
 
+def test_run_unset_option_removes_keys_and_sections(tmp_path: Path) -> None:
+    """--unset removes a key or a whole section before validation: the encoder example runs
+    on the measured state once [measurement] and [estimator] are gone (and its plant's
+    process_noise, which only an estimator uses); a key both set and removed is refused."""
+    out = tmp_path / "r.json"
+    res = runner.invoke(app, ["run", "example:dc-motor-encoder", "--unset", "estimator",
+                              "--unset", "measurement", "--unset", "plant.process_noise",
+                              "--set", "simulation.duration=1.0", "-q", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    given = json.loads(out.read_text())["settings"]["scenario"]
+    assert "estimator" not in given and "measurement" not in given
+    assert "process_noise" not in given["plant"]
+    for args, fragment in (
+            (["--unset", "controller.M", "--set", "controller.M=3"],
+             "--unset: 'controller.M' is both set (--set) and removed (--unset)"),
+            (["--unset", "contoller.M"], "--unset: 'contoller.M': a scenario has no section"),
+            (["--unset", "controller.M"], "[controller] M: is required")):
+        res = runner.invoke(app, ["run", "example:dc-motor", *args, "-q"])
+        assert res.exit_code == 2, res.output
+        lines = res.output.strip().splitlines()
+        assert len(lines) == 1 and fragment in lines[0], lines
+
+
 # --- the sweep file -----------------------------------------------------------------------------
 
 def test_cells_are_the_grid_times_the_samples(tmp_path: Path) -> None:

@@ -73,6 +73,36 @@ def check_key(path: str, key: str = SET_OPTION) -> list[str]:
     return parts
 
 
+#: The option that removes a key (:func:`command_line_overrides`).
+UNSET_OPTION = "--unset"
+
+
+def command_line_overrides(sets: Sequence[str] | None, unsets: Sequence[str] | None
+                           ) -> dict[str, Any] | None:
+    """The overrides of ``--set KEY=VALUE`` and ``--unset KEY`` as one mapping for
+    :func:`apply_overrides`, in the order given (sets first): an unset key maps to None, which
+    removes it (a whole section when KEY is one, e.g. ``--unset estimator``).  None when there
+    are none.
+
+    Raises
+    ------
+    InputError
+        A malformed item (key ``--set`` or ``--unset``), or a key both set and unset.
+    """
+    out: dict[str, Any] = {}
+    for item in sets or ():
+        name, value = parse_override(item, SET_OPTION)
+        out[name] = value
+    for name in unsets or ():
+        parts = check_key(name, UNSET_OPTION)
+        path = ".".join(parts)
+        if path in out:
+            raise InputError(f"{path!r} is both set (--set) and removed (--unset)",
+                             key=UNSET_OPTION)
+        out[path] = None
+    return out or None
+
+
 def controller_for(controller: Mapping[str, Any] | None, strategy: str | None = None,
                    strategy_keys: Mapping[str, Mapping[str, Any]] | None = None
                    ) -> dict[str, Any]:
