@@ -53,13 +53,19 @@ def test_report_faults_survive_the_wire_in_the_reason_byte(faults):
     assert (data[16] & 7) == plain[16] and (data[16] >> 3) == fault_bits(faults)
 
 
-def test_unknown_fault_bits_are_a_decode_error():
-    data = bytearray(wire.encode(StateReport(1, 0.0, X0)))
-    data[16] |= 1 << 7                      # beyond the four plant faults
-    with pytest.raises(wire.DecodeError):
-        wire.decode(bytes(data))
+def test_the_reason_byte_holds_five_faults_and_an_unknown_reason_is_a_decode_error():
+    """Bits 0-2 the reason (five values), bits 3-7 the five plant faults: every fault bit is
+    meaningful, and a reason value 5, 6 or 7 is refused whatever the faults."""
+    assert len(PLANT_FAULTS) == 5
     assert faults_of_bits(fault_bits(PLANT_FAULTS)) == frozenset(PLANT_FAULTS)
+    with pytest.raises(ValueError):
+        faults_of_bits(1 << 5)
     assert set(PLANT_FAULTS) < set(FAULTS)
+    for reason in (5, 6, 7):
+        data = bytearray(wire.encode(StateReport(1, 0.0, X0, "retry", frozenset(PLANT_FAULTS))))
+        data[16] = (data[16] & ~7) | reason
+        with pytest.raises(wire.DecodeError):
+            wire.decode(bytes(data))
 
 
 # ---- the plant node ---------------------------------------------------------------------------
@@ -190,3 +196,22 @@ def test_every_violation_of_theorem_3_1_under_loss_names_a_fault():
     assert checks["violated_no_fault"] == 0
     assert sum(checks[k] for k in ("held", "violated_under_fault", "violated_no_fault",
                                    "not_checked")) == len(res.decisions)
+
+
+def test_a_disturbance_the_scheme_does_not_model_is_named_at_every_decision():
+    """Periodic MPC's decrease is nominal: under a disturbance every decision names the fault
+    "disturbance", so no violation can be counted as one with no fault.  Algorithm 3.1 with
+    Remark 3.3's w_max covering the disturbance names none."""
+    plant, strategy = _alg31()
+    w = apmpc.UniformDisturbance(2, bound=0.05, seed=1, step=0.1)
+    periodic = apmpc.PeriodicLinearMPC(plant, np.eye(2), [[0.1]], horizon=2.0, delta=0.05,
+                                       constraints=strategy.constraints)
+    res = apmpc.simulate(plant, periodic, [1.0, 0.0], 2.0, disturbance=w)
+    assert all("disturbance" in d["certificate"]["faults"] for d in res.decisions)
+    assert res.metrics["theorem_checks"]["violated_no_fault"] == 0
+    covered = apmpc.MultipleDiscretizations(plant, np.eye(2), [[0.1]], horizon=2.0,
+                                            delta=0.05, M=8, constraints=strategy.constraints,
+                                            w_max=0.05)
+    res = apmpc.simulate(plant, covered, [1.0, 0.0], 2.0, disturbance=w)
+    assert not any(d["certificate"]["faults"] for d in res.decisions)
+    assert res.metrics["theorem_checks"]["violated_no_fault"] == 0

@@ -55,8 +55,10 @@ def strategies(plant: apmpc.LinearModel) -> dict[str, apmpc.Strategy]:
 
 def run(strategy: apmpc.Strategy, plant: apmpc.LinearModel, std: float, *,
         duration: float = 8.0, seed: int = 4) -> apmpc.Result:
+    """A Gaussian-noise run from the true state (initial_error 0), the chance bound opted in
+    to (the strategies use it as e_max)."""
     sensor = Sensor(plant.C, 0.01, MeasurementNoise("gaussian", 1, std, seed=seed))
-    kf = KalmanFilter(plant, sensor)
+    kf = KalmanFilter(plant, sensor, initial_error=0.0, use_chance_bound=True)
     return apmpc.simulate(plant, strategy, X0, duration, estimator=kf, x_hat0=X0,
                           convergence_radius=0.05)
 
@@ -101,8 +103,8 @@ def test_constraints_hold_and_the_sensor_is_counted_apart(noisy_runs) -> None:
 
 
 def test_theorem_3_1_decrease_holds_on_the_estimates(noisy_runs) -> None:
-    """Algorithm 3.1 with the filter's error bound in Remark 3.3's term: (3.18) holds at every
-    decision, along the reported estimates."""
+    """Algorithm 3.1 with the filter's (opted-in chance) error bound in Remark 3.3's term:
+    (3.18) holds at every decision, along the reported estimates."""
     for std in (0.001, 0.01, 0.04):
         r = noisy_runs[("alg3.1", std)]
         later = [d["certificate"] for d in r.decisions if not d["certificate"]["initial"]]
@@ -121,7 +123,7 @@ def test_zero_noise_full_state_equals_todays_run() -> None:
         assert plain.report_times == today.report_times, name
         assert np.array_equal(plain.x, today.x) and np.array_equal(plain.u, today.u), name
         assert plain.metrics["transmissions"] == today.metrics["transmissions"]
-        kf = KalmanFilter(plant, Sensor(np.eye(2), 0.01))
+        kf = KalmanFilter(plant, Sensor(np.eye(2), 0.01), initial_error=0.0)
         filtered = apmpc.simulate(plant, strategies(plant)[name], X0, 6.0, estimator=kf,
                                   x_hat0=X0)
         assert filtered.metrics["transmissions"] == today.metrics["transmissions"], name
@@ -231,30 +233,40 @@ def test_ekf_on_a_linear_plant_equals_the_kalman_filter() -> None:
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_luenberger_error_bound_holds_along_long_noisy_runs(seed: int) -> None:
-    """Bounded (uniform) noise and a bounded disturbance: the invariant bound holds at every
-    sensor sample of a 40 s run (the estimate starts at the true state), for three seeds."""
+    """Bounded (uniform) noise and a bounded disturbance: the deterministic bound holds at every
+    sensor sample of a 40 s run (the estimate starts at the true state: initial_error 0), for
+    three seeds."""
     plant = motor([[1.0, 0.0]])
     sensor = Sensor(plant.C, 0.02, MeasurementNoise("uniform", 1, 0.01, seed=seed))
-    obs = Luenberger(plant, sensor, poles=[0.6, 0.7])
+    obs = Luenberger(plant, sensor, poles=[0.6, 0.7], initial_error=0.0)
     w = apmpc.UniformDisturbance(2, 0.05, step=0.05, seed=10 + seed)
     s = strategies(plant)["periodic"]
     r = apmpc.simulate(plant, s, X0, 40.0, estimator=obs, x_hat0=X0, disturbance=w)
     est = r.metrics["estimation"]
     bound = est["error_bound"]
-    assert bound["kind"] == "invariant"
+    assert bound["kind"] == "deterministic" and bound["initial_error"] == 0.0
     assert est["within_bound"] == 1.0
+    assert len(bound["per_sample"]) == est["samples"] == len(r.estimates["t"])
     assert est["max_error"] <= bound["at_samples"]
     # the bound is not vacuous: the error reaches a fair part of it
     assert est["max_error"] > 0.05 * bound["at_samples"]
 
 
-def test_kalman_confidence_bound_holds_at_the_stated_rate() -> None:
+def test_kalman_chance_bound_is_labelled_with_its_run_probability() -> None:
+    """Gaussian noise: the bound is a chance bound over the run's 3001 samples (a union bound,
+    failing with probability at most 0.01 over the run), labelled so in every certificate; on
+    this run it holds at every sample."""
     plant = motor([[1.0, 0.0]])
     r = run(strategies(plant)["periodic"], plant, 0.02, duration=30.0)
     est = r.metrics["estimation"]
-    assert est["error_bound"]["kind"] == "confidence"
-    assert est["error_bound"]["confidence"] == 0.99
-    assert est["within_bound"] >= 0.98
+    bound = est["error_bound"]
+    assert bound["kind"] == "chance" and bound["probability"] == 0.01
+    assert bound["samples"] == est["samples"] == 3001
+    assert est["within_bound"] == 1.0
+    for d in r.decisions:
+        cert = d["certificate"]["estimate"]
+        assert cert["bound_kind"] == "chance" and cert["probability"] == 0.01
+        assert cert["samples"] == 3001 and cert["state_error"] == bound["value"]
 
 
 def test_event_rules_see_the_estimate_never_the_true_state(monkeypatch) -> None:
@@ -330,7 +342,8 @@ def test_the_example_runs_from_the_command_line(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     r = apmpc.Result.from_json(out)
     assert r.metrics["estimation"]["kind"] == "kalman"
-    assert r.settings["measurement"]["noise"]["kind"] == "gaussian"
+    assert r.settings["measurement"]["noise"]["kind"] == "uniform"
+    assert r.metrics["estimation"]["error_bound"]["kind"] == "deterministic"
     assert r.estimates is not None and r.estimates["x_hat"].shape[1] == 2
     assert "sensor samples" in res.output
     again = apmpc.Result.from_json(out)
@@ -362,7 +375,7 @@ def test_bad_input_unobservable_pair_names_the_mode(tmp_path: Path) -> None:
 
 
 def test_bad_input_negative_noise(tmp_path: Path) -> None:
-    _bad(tmp_path, BASE.replace("std = 0.005", "std = -0.005"), "[measurement] noise.std",
+    _bad(tmp_path, BASE.replace("bound = 0.01", "bound = -0.01"), "[measurement] noise.bound",
          "non-negative")
 
 
@@ -372,7 +385,7 @@ def test_bad_input_estimator_without_c(tmp_path: Path) -> None:
 
 def test_bad_input_no_estimator_with_partial_outputs(tmp_path: Path) -> None:
     text = BASE.replace('kind = "kalman"', 'kind = "none"').replace(
-        "x0 = [1.0, 0.0]\n\n[constraints]", "\n[constraints]")
+        "x0 = [1.0, 0.0]\ninitial_error = 0.02\n\n[constraints]", "\n[constraints]")
     _bad(tmp_path, text, "[plant] process_noise", "used only with")
     _bad(tmp_path, text.replace("process_noise = 1e-2\n", ""), "[estimator] kind",
          "C must be the identity")
@@ -406,7 +419,7 @@ def test_the_plant_process_estimates_too(tmp_path: Path) -> None:
         ctrl.stop()
     start = of(events(plog), "start")[0]
     assert start["estimator"]["kind"] == "kalman"
-    assert start["measurement"]["noise"]["std"] == [0.005]
+    assert start["measurement"]["noise"]["bound"] == [0.01]
     res = summarize(plog, clog)
     assert res.completed and res.decisions
     assert all(d["certificate"]["estimate"]["kind"] == "kalman" for d in res.decisions)
@@ -430,3 +443,16 @@ def test_algorithm_5_1_lowers_its_event_threshold_by_the_error_bound() -> None:
     s.set_state_error(10 * e, {"kind": "kalman"})
     assert s.event_threshold(T, check) == 0.0
     assert any("Theorem 5.2 does not cover" in w for w in s.warnings)
+
+
+def test_bad_input_the_error_bound_keys(tmp_path: Path) -> None:
+    _bad(tmp_path, BASE.replace("initial_error = 0.02", "initial_error = -0.02"),
+         "[estimator] initial_error")
+    _bad(tmp_path, BASE.replace("initial_error = 0.02", "use_chance_bound = 1"),
+         "[estimator] use_chance_bound")
+    _bad(tmp_path, BASE.replace('kind = "kalman"', 'kind = "ekf"').replace(
+        "initial_error = 0.02", "use_chance_bound = true"), "[estimator] use_chance_bound",
+         "kalman and luenberger")
+    # a bound that leaves nothing of the state constraints once they are tightened by it
+    _bad(tmp_path, BASE.replace("initial_error = 0.02", "initial_error = 3.0"),
+         "[constraints]", "[estimator]", "empty")

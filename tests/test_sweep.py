@@ -62,7 +62,10 @@ COLUMNS = ["cell", "status", "error", "wall_time_s", "controller.strategy", "cha
            "measurements", "ocp_solves", "convergence_time", "terminal_entry_time", "cost",
            "max_constraint_violation", "mean_interval", "decision_time.mean",
            "decision_time.median", "decision_time.max", "solve_time.mean",
-           "solve_time.median", "solve_time.max", "intervals", "completed", "failures"]
+           "solve_time.median", "solve_time.max", "theorem_checks.name", "theorem_checks.held",
+           "theorem_checks.violated_under_fault", "theorem_checks.violated_no_fault",
+           "theorem_checks.not_checked", "fallback_time", "intervals", "completed",
+           "failures"]
 #: Columns that hold wall-clock times (they differ between two runs of the same cell).
 WALL = ("wall_time_s", "decision_time.", "solve_time.")
 

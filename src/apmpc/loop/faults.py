@@ -17,6 +17,10 @@ what it sees; the decision that answers the report lists them in its certificate
     this report repeats an unanswered one (a report or its packet was lost or late);
 ``stale_packet``
     a packet was dropped as older than the one being applied;
+``disturbance``
+    a disturbance acts on the plant beyond what the scheme's theorem accounts for
+    (:meth:`~apmpc.loop.strategy.Strategy.covers_disturbance`; named at every decision of
+    such a run: the nominal theorems assume none);
 ``report_lost``
     the controller never received a report sent before this one (a gap in the sequence);
 ``outside_region``
@@ -37,7 +41,7 @@ from dataclasses import dataclass
 from typing import Any
 
 #: The fault names the plant node sets, in the order of their bits on the wire.
-PLANT_FAULTS = ("late_packet", "fallback", "retry", "stale_packet")
+PLANT_FAULTS = ("late_packet", "fallback", "retry", "stale_packet", "disturbance")
 #: Every fault name a certificate may list.
 FAULTS = (*PLANT_FAULTS, "report_lost", "outside_region")
 
@@ -72,16 +76,22 @@ class TheoremCheck:
     value, bound : float or None
         The checked quantity and its bound (for a decrease: the new value and the old one
         less the required decrease).
+    reason : str or None
+        Why nothing was checked (``holds`` None), where the strategy says.
     """
 
     name: str
     holds: bool | None
     value: float | None = None
     bound: float | None = None
+    reason: str | None = None
 
     def as_dict(self) -> dict[str, Any]:
-        return {"name": self.name, "holds": self.holds, "value": self.value,
-                "bound": self.bound}
+        out = {"name": self.name, "holds": self.holds, "value": self.value,
+               "bound": self.bound}
+        if self.reason is not None:
+            out["reason"] = self.reason
+        return out
 
 
 def theorem_counts(certificates: Iterable[Mapping[str, Any]]) -> dict[str, Any] | None:

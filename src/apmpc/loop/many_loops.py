@@ -118,7 +118,8 @@ class NetworkRun:
     channel : dict
         :meth:`apmpc.loop.medium.MediumStats.summary`, with the medium's description, and
         per loop ``fallbacks``: how often its plant's schedule ran out before a newer packet
-        arrived, so that it fell back.
+        arrived, so that it fell back, and ``fallback_time``: how long it ran on its fallback
+        law in all (seconds; the loop's ``metrics["fallback_time"]``).
     """
 
     results: list[Result]
@@ -213,6 +214,7 @@ def run_loops(loops: Sequence[ClosedLoop], medium: Medium, duration: float,
         links[msg.loop].ledger.reports_received += 1
     results = [loop.result() for loop in loops]
     channel = {**medium.describe(), **medium.stats.summary(duration)}
-    for row, loop in zip(channel["per_loop"], loops, strict=True):
+    for row, loop, res in zip(channel["per_loop"], loops, results, strict=True):
         row["fallbacks"] = len(loop.fallbacks)
+        row["fallback_time"] = res.metrics["fallback_time"]
     return NetworkRun(results, channel)

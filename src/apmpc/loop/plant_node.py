@@ -38,7 +38,7 @@ instant; every other sample (event checks, local-controller samples) is counted 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from typing import cast
 
@@ -132,13 +132,17 @@ class PlantNode:
         Output feedback: the sensor's period.  The node knows only its estimate, so a local
         feedback meant to run continuously (u = K x) is applied sampled every
         ``sample_period`` on the estimate.
+    standing_faults : collection of str, optional
+        Faults that hold throughout the run, named in every report (``"disturbance"``: the
+        plant is disturbed beyond what the strategy's theorem accounts for).
     """
 
     def __init__(self, n: int, m: int, ledger: Ledger, *, u_initial: Array | None = None,
                  timeout: float = math.inf, backoff: float = 1.0, max_backoff: float = 8.0,
                  local_laws: dict[str, Callable[[Array], Array]] | None = None,
                  input_box: tuple[Array, Array] | None = None,
-                 sample_period: float | None = None):
+                 sample_period: float | None = None,
+                 standing_faults: Collection[str] = ()):
         if not (backoff >= 1.0 and max_backoff >= 1.0):
             raise ValueError("backoff and max_backoff must be at least 1")
         self.local_laws = dict(local_laws or {})
@@ -160,7 +164,8 @@ class PlantNode:
         self._seq = 0
         self._awaiting_seq: int | None = None
         self._last_report_t = -math.inf
-        self._faults: set[str] = set()          # seen since the last report
+        self._standing = frozenset(standing_faults)
+        self._faults: set[str] = set(self._standing)    # seen since the last report
         self._fallback_since: float | None = None   # a fallback started by a schedule's end
         self.reports: list[StateReport] = []
 
@@ -316,7 +321,7 @@ class PlantNode:
         if reason == "retry":
             self._faults.add("retry")
         faults = frozenset(self._faults)
-        self._faults = set()
+        self._faults = set(self._standing)
         if self._fallback_since is not None:
             self._fallback_since = t       # a fallback still in force counts again from here
         report = StateReport(self._seq, t, np.array(x, float), reason, faults)

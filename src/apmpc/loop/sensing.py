@@ -31,12 +31,13 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from .._validation import Array
 from ..errors import InputError
 from ..models import Disturbance, LinearModel, NonlinearModel
 from ..models.measurement import Sensor
-from ..numerics.estimation import ErrorBound, Estimator
+from ..numerics.estimation import ErrorBound, Estimator, run_samples
 from .engine import Drive
 from .ledger import Ledger
 from .propagation import Recorder, make_propagator
@@ -75,23 +76,77 @@ def check_sensing(model: LinearModel | NonlinearModel, sensor: Sensor | None,
                          key="estimator", source="argument")
 
 
+NO_GUARANTEE = ("no deterministic guarantee covers the estimation error: the {what}, so the "
+                "strategy was told state_error = 0 and its guarantees hold for the estimated "
+                "state only{hint}")
+"""The warning of a run whose estimation error has no bound the strategy may use."""
+
+
 def inform(strategy: Strategy, sensor: Sensor | None, estimator: Estimator | None,
-           disturbance: Disturbance | None) -> ErrorBound | None:
+           disturbance: Disturbance | None, *, x_hat0: ArrayLike | None = None,
+           duration: float | None = None) -> ErrorBound | None:
     """Tell ``strategy`` what the plant node's reports are: measured states (no sensor), noisy
     measurements (a sensor, no estimator) or estimates, with the estimator's error bound for
-    the plant's disturbance (:meth:`~apmpc.loop.strategy.Strategy.set_state_error`).  Returns
-    the bound (None without one).  The simulator and the scenario (so also the network's
-    controller process) call it."""
+    the plant's disturbance, from the prior ``x_hat0`` (default zero), over a run of
+    ``duration`` (:meth:`~apmpc.loop.strategy.Strategy.set_state_error`).  Returns the bound
+    (None without one).  The simulator and the scenario (so also the network's controller
+    process) call it.
+
+    The strategy's e_max is the bound's :attr:`~apmpc.numerics.estimation.ErrorBound.value`
+    when it is deterministic (bounded noise), or a chance bound (Gaussian noise) the estimator
+    opted in to (``use_chance_bound``; it then needs ``duration``: the union bound is over the
+    run's samples).  Otherwise e_max is 0 and the strategy warns that no deterministic
+    guarantee covers the estimation error.  A strategy that keeps its estimate in a tightened
+    state set (``tightened_constraints``, in its own coordinates: Algorithm 3.1) is refused a
+    prior outside it (InputError, key ``x_hat0``).
+    """
     if sensor is None and estimator is None:
         strategy.set_state_error(0.0, None)
         return None
     w_max = 0.0 if disturbance is None else disturbance.two_norm_bound()
-    bound = None if estimator is None else estimator.error_bound(w_max)
-    strategy.set_state_error(0.0 if bound is None else bound.value, {
+    prior = None if x_hat0 is None else np.asarray(x_hat0, float)
+    bound = None
+    if estimator is not None:
+        samples = None if duration is None else run_samples(duration, estimator.sensor.period)
+        bound = estimator.error_bound(w_max, x_hat0=prior,
+                                      state_box=strategy.plant_constraints.hard_state_box(),
+                                      samples=samples)
+    opted = estimator is not None and estimator.use_chance_bound
+    if bound is not None and bound.kind == "chance" and opted and bound.samples is None:
+        raise InputError("use_chance_bound needs the run's duration (the chance bound is a "
+                         "union over its samples)", key="duration")
+    usable = bound is not None and (bound.kind == "deterministic" or opted)
+    e_max = bound.value if usable else 0.0              # type: ignore[union-attr]
+    strategy.set_state_error(e_max, {
         "kind": "none" if estimator is None else estimator.kind,
         "error_bound": None if bound is None else bound.value,
-        "bound_kind": None if bound is None else bound.kind})
+        "bound_kind": None if bound is None else bound.kind,
+        "probability": None if bound is None else bound.probability,
+        "samples": None if bound is None else bound.samples,
+        "initial_error": None if bound is None else bound.initial_error,
+        "state_error": e_max})
+    noisy = sensor is not None and sensor.noise is not None and not sensor.noise.is_zero
+    if not usable and (estimator is not None or noisy):
+        what, hint = (
+            ("plant reports its noisy measurement (no estimator)", "") if estimator is None
+            else (f"{estimator.kind} estimator states no error bound", "") if bound is None
+            else (f"noise is Gaussian and the chance bound {bound.value:.4g} (failing with "
+                  f"probability <= {bound.probability:g} "
+                  f"{'per sample' if bound.samples is None else 'over the run'}) was not "
+                  "opted in to",
+                  " (opt in: [estimator] use_chance_bound = true, or use_chance_bound=True)"))
+        strategy.warn_once("estimation_error", NO_GUARANTEE.format(what=what, hint=hint))
+    tightened = getattr(strategy, "tightened_constraints", None)
+    if e_max > 0 and tightened is not None:
+        n = strategy.model.n
+        start = np.zeros(n) if prior is None else prior
+        gap = tightened.state_violation(start - strategy.plant_state(np.zeros(n)))
+        if gap > 0:
+            raise InputError(f"the prior {start.tolist()} ([estimator] x0) lies {gap:.4g} "
+                             "outside [constraints]' state set tightened by the estimation "
+                             f"error bound e_max = {e_max:.4g}", key="x_hat0")
     return bound
+
 
 _EPS = 1e-10
 
@@ -243,8 +298,9 @@ class ObservedDrive:
 
     # ---- what the run reports ---------------------------------------------------------------
     def metrics(self, bound: ErrorBound | None) -> dict[str, Any]:
-        """The estimation error at the sensor samples: RMS, largest, final; the error bound and
-        the fraction of samples inside it (``metrics.estimation`` of the run)."""
+        """The estimation error at the sensor samples: RMS, largest, final; the error bound
+        (its ``per_sample`` values b_j aligned with the run's ``estimation.t``) and the fraction
+        of samples inside it (``metrics.estimation`` of the run)."""
         errors = self.log.errors()
         est = self.estimator
         out: dict[str, Any] = {
@@ -254,8 +310,9 @@ class ObservedDrive:
             "final_error": float(errors[-1]) if errors.size else None,
             "error_bound": None if bound is None else bound.as_dict()}
         if bound is not None and errors.size:
-            out["within_bound"] = float(np.mean(errors <= bound.at_samples * (1 + 1e-9)
-                                                + 1e-12))
+            per_sample = bound.per_sample(errors.size)
+            out["error_bound"]["per_sample"] = per_sample.tolist()
+            out["within_bound"] = float(np.mean(errors <= per_sample * (1 + 1e-9) + 1e-12))
         return out
 
     def settings(self) -> dict[str, Any]:

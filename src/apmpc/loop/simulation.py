@@ -168,6 +168,47 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
     return loop.result()
 
 
+class FallbackClock:
+    """The time the plant spends on its fallback law: from the engine's ``on_fallback``
+    (:class:`~apmpc.loop.engine.PlantLoop`: the schedule ran out before a newer packet) to the
+    first settled instant at which the plant node applies a packet again (the time before the
+    first packet, under the initial input, is not counted)."""
+
+    def __init__(self) -> None:
+        self.starts: list[float] = []
+        self.total = 0.0
+        self._since: float | None = None
+
+    def start(self, t: float) -> None:
+        """The plant switched to its fallback at ``t``."""
+        self.starts.append(t)
+        if self._since is None:
+            self._since = t
+
+    def settled(self, t: float, in_fallback: bool) -> None:
+        """The plant has settled at ``t``, in its fallback or not."""
+        if self._since is not None and not in_fallback:
+            self.total += t - self._since
+            self._since = None
+
+    def time(self, t_end: float) -> float:
+        """The fallback time up to ``t_end`` (the run's end), in seconds."""
+        return self.total + (0.0 if self._since is None else max(0.0, t_end - self._since))
+
+
+class _TimedPlantLoop(PlantLoop):
+    """The event engine, telling its :class:`FallbackClock` after every settled instant."""
+
+    def __init__(self, node: PlantNode, drive: ModelDrive | ObservedDrive, link: Any,
+                 duration: float, clock: FallbackClock):
+        super().__init__(node, drive, link, duration, on_fallback=clock.start)
+        self.clock = clock
+
+    def settle(self) -> None:
+        super().settle()
+        self.clock.settled(self.t, self.node.in_fallback)
+
+
 class ClosedLoop:
     """One networked loop assembled for a run: the plant node, the controller node with the
     strategy, the drive (the model propagated exactly) and the event engine, with a link
@@ -220,8 +261,11 @@ class ClosedLoop:
         self.plant = PlantNode(model.n, model.m, self.ledger, timeout=timeout,
                                local_laws={k: numeric_law(f) for k, f in laws.items()},
                                input_box=strategy.plant_constraints.input_box(),
-                               sample_period=None if sensor is None else sensor.period)
-        self.error_bound = inform(strategy, sensor, estimator, self.disturbance)
+                               sample_period=None if sensor is None else sensor.period,
+                               standing_faults=() if strategy.covers_disturbance(
+                                   self.disturbance) else ("disturbance",))
+        self.error_bound = inform(strategy, sensor, estimator, self.disturbance,
+                                  x_hat0=x_hat0, duration=self.duration)
         self.controller = ControllerNode(strategy, self.ledger, strict_start=strict_start)
         self.link = link(self.controller, self.ledger)
         truth = ModelDrive(model, self.x0.copy(), Qw, Rw, self.output_step, self.disturbance,
@@ -231,10 +275,11 @@ class ClosedLoop:
             prior = None if x_hat0 is None else as_vector(x_hat0, "x_hat0", model.n)
             self.drive = ObservedDrive(truth, sensor, estimator, self.ledger, m=model.m,
                                        x_hat0=prior)
-        self.fallbacks: list[float] = []
+        self.fallback_clock = FallbackClock()
+        self.fallbacks = self.fallback_clock.starts
         """When the plant's schedule ran out before a newer packet came (a missed deadline)."""
-        self.engine = PlantLoop(self.plant, self.drive, self.link, self.duration,
-                                on_fallback=self.fallbacks.append)
+        self.engine = _TimedPlantLoop(self.plant, self.drive, self.link, self.duration,
+                                      self.fallback_clock)
         self.failures: list[dict[str, Any]] = []
         self.completed, self.interrupted = True, False
 
@@ -286,7 +331,7 @@ class ClosedLoop:
         if isinstance(self.drive, ObservedDrive):
             run_settings.update(self.drive.settings())
             estimation = self.drive.metrics(self.error_bound)
-        return build_result(
+        result = build_result(
             scenario=self.scenario or model.name, strategy=strategy.name, t=rec.t, x=rec.x,
             u=rec.u, cost=rec.cost, report_times=[r.t for r in plant.reports],
             duration=self.duration, radius=self.convergence_radius, bounds=self.bounds,
@@ -300,6 +345,8 @@ class ClosedLoop:
             target=strategy.target_at, inside_at=strategy.in_terminal,
             soft=SoftRows.of(strategy.plant_constraints), estimation=estimation,
             estimates=None if estimation is None else self._estimates())
+        result.metrics["fallback_time"] = self.fallback_clock.time(self.engine.t)
+        return result
 
     def _estimates(self) -> dict[str, Array]:
         """The estimate at every sensor sample (the result's ``estimation`` entry)."""

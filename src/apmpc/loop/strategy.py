@@ -13,7 +13,7 @@ from numpy.typing import ArrayLike
 
 from .._validation import Array, as_vector
 from ..errors import InputError
-from ..models import LinearModel, NonlinearModel
+from ..models import Disturbance, LinearModel, NonlinearModel
 from ..models.constraints import Constraints
 from ..numerics.targets import SteadyState
 from ..numerics.terminal import TerminalIngredients
@@ -410,6 +410,19 @@ class Strategy(ABC):
         """The largest disturbance bound ||w|| (in ``norm``: "2", "inf" or "P") for which the
         scheme's theory holds, or None when it states none (``[disturbance] bound = "auto"``)."""
         return None
+
+    def covers_disturbance(self, disturbance: Disturbance) -> bool:
+        """Whether the scheme's theorem accounts for ``disturbance`` acting on the plant: by
+        default only no disturbance, or one within :meth:`disturbance_bound` in its own norm
+        (a run with another one names the fault "disturbance" at every decision,
+        :mod:`apmpc.loop.faults`)."""
+        if disturbance.is_zero or disturbance.bound == 0:
+            return True
+        try:
+            bound = self.disturbance_bound(disturbance.norm)
+        except InputError:              # not known yet (Chapter 5's before T_0*): not covered
+            return False
+        return bound is not None and disturbance.bound <= bound * (1.0 + 1e-9)
 
     def settings(self) -> dict[str, Any]:
         """Every parameter of the strategy as resolved (for results)."""

@@ -249,7 +249,10 @@ class PlantProcess:
                               max_backoff=max_backoff,
                               local_laws={k: numeric_law(f) for k, f in laws.items()},
                               input_box=strategy.plant_constraints.input_box(),
-                              sample_period=None if sensor is None else sensor.period)
+                              sample_period=None if sensor is None else sensor.period,
+                              standing_faults=() if scenario.disturbance is None
+                              or strategy.covers_disturbance(scenario.disturbance)
+                              else ("disturbance",))
         if sensor is not None and adapter is not None:
             raise InputError("output feedback ([measurement], [estimator]) runs on the model: "
                              "an adapter reads the full state", key="--adapter")

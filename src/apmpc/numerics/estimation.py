@@ -21,26 +21,49 @@ and differs only in the gain L_j:
 A_h = e^{A h}; W_h = int_0^h e^{A s} W e^{A' s} ds is the process noise of one period for the
 design intensity W ([plant] process_noise); V the covariance of v_j.
 
-**Error bounds.**  With a constant gain the error at the samples, e_j = x(t_j) - x^_j, obeys
-e_j = M e_{j-1} + (I - L C) d_j - L v_j, M = (I - L C) A_h, where d_j is the effect of the
-plant's disturbance over one period (||d_j|| <= w_max int_0^h ||e^{A s}|| ds).  With M
-stable, :meth:`ConstantGain.error_bound` gives
+**Error bounds** (:meth:`Estimator.error_bound`).  The error at the samples, e_j = x(t_j) - x^_j,
+obeys, with G_j = I - L_j C and M_j = G_j A_h,
 
-* bounded noise (||v_j||_2 <= v_max): the invariant bound
-  ||e_j|| <= sum_k ||M^k L|| v_max + sum_k ||M^k (I - L C)|| d_max, which holds at every sample
-  once it holds at one (and from the start when the initial error is inside it);
-* Gaussian noise: the confidence bound sqrt(lambda_max(Sigma) chi2_n(p)) with Sigma the
-  stationary error covariance (Sigma = M Sigma M' + L V L'), which holds at each sample with
-  probability p (plus the deterministic part of the disturbance);
+    e_0 = G_0 e^-_0 - L_0 v_0,     e_j = M_j e_{j-1} + G_j d_j - L_j v_j   (j >= 1),
 
-and between samples ||e(t)|| <= e^{mu(A) h} ||e_j|| + d_max (mu: the logarithmic 2-norm).
+e^-_0 = x(t_0) - x^-_0 the error of the prior and d_j the effect of the plant's disturbance over
+one period (||d_j|| <= d_max = w_max int_0^h e^{mu s} ds, mu the logarithmic 2-norm of A).  So
+with Phi(j, i) = M_j ... M_{i+1} (Phi(j, j) = I)
+
+    e_j = Phi(j, 0) G_0 e^-_0 + sum_{i=1}^{j} Phi(j, i) G_i d_i - sum_{i=0}^{j} Phi(j, i) L_i v_i.
+
+A constant gain (Luenberger, the steady-state Kalman filter) has L_j = L, Phi(j, i) = M^{j-i};
+the time-varying Kalman filter has the gains L_j of its Riccati recursion from P0, constant
+once the recursion has reached its fixed point (to rounding; the bound uses the gains the filter
+computes).  With ||e^-_0||_2 <= e0_max (``initial_error``, or by default the largest
+||x - x^-_0||_2 over the state constraints' box), every sample j of the run has
+
+* bounded noise (||v_j||_2 <= v_max), the **deterministic** bound
+  b_j = ||Phi(j,0) G_0|| e0_max + d_max sum_{i=1}^{j} ||Phi(j,i) G_i||
+        + v_max sum_{i=0}^{j} ||Phi(j,i) L_i||;
+* Gaussian noise v_j ~ N(0, V), the **chance** bound
+  b_j = ||Phi(j,0) G_0|| e0_max + d_max sum_{i=1}^{j} ||Phi(j,i) G_i|| + sqrt(lambda_max(S_j) c),
+  S_j = M_j S_{j-1} M_j' + L_j V L_j' (S_0 = L_0 V L_0') the covariance of the noise's part of
+  e_j and c the chi-square quantile chi2_n(1 - p/N): the noise part leaves the ball at sample j
+  with probability at most p/N, so (a union bound) the bound fails at some of the run's N
+  samples with probability at most p (``probability``, default 0.01).  Without N it is a
+  per-sample statement (probability p at each sample).
+
+The norms are the 2-norms of the matrix products themselves (computed, not over-bounded); the
+sums of norms are the triangle inequality.  b_j changes with j (it starts at about e0_max and
+settles at the series of the old steady bound); its largest value over the run, or over all j
+(the products decay: once the terms that M keeps multiplying are below 1e-6 of the bound, the
+rest is bounded by sup_m ||M^m|| times them plus :func:`series_norm`), is
+:attr:`ErrorBound.at_samples`.  Between samples ||e(t)|| <= max(1, e^{mu h}) b_j + d_max
+(:attr:`ErrorBound.value`).  No set is claimed invariant: the bound is per sample.
 """
 
 from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from typing import Any
 
 import casadi as ca
@@ -50,19 +73,19 @@ from numpy.typing import ArrayLike
 from scipy.signal import place_poles
 from scipy.stats import chi2
 
-from .._validation import Array, as_matrix, symmetric_psd
+from .._validation import Array, as_matrix, in_interval, positive_scalar, symmetric_psd
 from ..errors import InputError
 from ..models import LinearModel, NonlinearModel
 from ..models.measurement import Sensor
 from .discretization import van_loan
 
 __all__ = ["ErrorBound", "Estimator", "ExtendedKalmanFilter", "KalmanFilter", "Luenberger",
-           "check_observable", "series_norm"]
+           "check_observable", "run_samples", "series_norm"]
 
 DEFAULT_PROCESS_NOISE = 1e-2
 """The design intensity W = 1e-2 I when [plant] process_noise is not given."""
-DEFAULT_CONFIDENCE = 0.99
-"""The probability of the confidence bound under Gaussian noise."""
+DEFAULT_PROBABILITY = 0.01
+"""The chance bound's probability of failing at some sample of the run (Gaussian noise)."""
 
 
 def check_observable(A: ArrayLike, C: ArrayLike, *, key: str = "C") -> None:
@@ -84,16 +107,16 @@ def check_observable(A: ArrayLike, C: ArrayLike, *, key: str = "C") -> None:
                              key=key)
 
 
-def series_norm(M: Array, X: Array, *, limit: int = 10000) -> float:
+def series_norm(M: Array, X: Array, *, limit: int = 100000) -> float:
     """A sound upper bound of sum_{k >= 0} ||M^k X||_2 for a Schur-stable M: the partial sum
-    up to the first K with q = ||M^K||_2 <= 1/2, divided by 1 - q (every later block of K terms
-    is at most q times the one before)."""
+    up to the first K with q = ||M^K||_2 <= 0.01, divided by 1 - q (every later block of K
+    terms is at most q times the one before; so within 1 % of the sum)."""
     partial, P = 0.0, np.eye(M.shape[0])
     for _k in range(limit):
-        partial += float(np.linalg.norm(P @ X, 2))
+        partial += _norm(P @ X)
         P = M @ P
-        q = float(np.linalg.norm(P, 2))
-        if q <= 0.5:
+        q = _norm(P)
+        if q <= 0.01:
             return partial / (1.0 - q)
     raise InputError("the estimator's error dynamics do not contract within "
                      f"{limit} samples", key="estimator")
@@ -111,28 +134,148 @@ def _growth_integral(mu: float, h: float) -> float:
 
 @dataclass(frozen=True)
 class ErrorBound:
-    """A bound on the estimation error ||x(t) - x^(t)||_2 at any time.
+    """A bound on the estimation error ||x(t) - x^(t)||_2 over a run (see the module docstring).
 
     Attributes
     ----------
     value : float
-        The bound at any time (between samples too).
+        The largest bound at any time (between samples too): the e_max a strategy may use.
     at_samples : float
-        The bound right after a correction.
-    kind : {"invariant", "confidence"}
-        Deterministic (bounded noise) or holding with probability ``confidence`` at each
-        sample (Gaussian noise).
-    confidence : float or None
+        The largest b_j, right after a correction.
+    steady : float
+        The bound once the initial error has decayed (the limit of b_j).
+    kind : {"deterministic", "chance"}
+        Bounded noise (holds at every sample, surely) or Gaussian noise (holds at every sample
+        of the run with probability at least 1 - ``probability`` when ``samples`` is given; at
+        each sample with that probability otherwise).
+    initial_error : float
+        e0_max, the bound on ||x(t_0) - x^-_0||_2 it starts from.
+    initial_error_source : str
+        Where e0_max comes from (given, or the default from the state constraints).
+    probability : float or None
+        Chance bound: the probability that it fails.
+    samples : int or None
+        Chance bound: N, the run's samples the union bound is over (None: per sample).
     """
 
     value: float
     at_samples: float
+    steady: float
     kind: str
-    confidence: float | None = None
+    initial_error: float
+    initial_error_source: str
+    probability: float | None = None
+    samples: int | None = None
+    sequence: Callable[[int], Array] | None = field(default=None, repr=False, compare=False)
+
+    def per_sample(self, count: int) -> Array:
+        """b_j for the samples j = 0 .. count - 1 (right after each correction)."""
+        assert self.sequence is not None
+        return self.sequence(count)
 
     def as_dict(self) -> dict[str, Any]:
-        return {"value": self.value, "at_samples": self.at_samples, "kind": self.kind,
-                "confidence": self.confidence}
+        return {"value": self.value, "at_samples": self.at_samples, "steady": self.steady,
+                "kind": self.kind, "initial_error": self.initial_error,
+                "initial_error_source": self.initial_error_source,
+                "probability": self.probability, "samples": self.samples,
+                "confidence": None if self.probability is None else 1.0 - self.probability}
+
+
+def run_samples(duration: float, period: float) -> int:
+    """The sensor samples of a run of ``duration``: t_j = j h for j h <= duration."""
+    return math.floor(duration / period + 1e-9) + 1
+
+
+def _norms(S: Array) -> Array:
+    """The 2-norm of every matrix of a stack (k, n, q)."""
+    if S.shape[0] == 0:
+        return np.zeros(0)
+    if S.shape[2] == 1:
+        return np.sqrt(np.einsum("kij,kij->k", S, S))
+    return np.linalg.svd(S, compute_uv=False)[:, 0]
+
+
+def _norm(X: Array) -> float:
+    """||X||_2 of one matrix."""
+    return float(_norms(X[None, :, :])[0])
+
+
+def _lambda_max(S: Array) -> float:
+    return max(float(np.linalg.eigvalsh((S + S.T) / 2.0)[-1]), 0.0)
+
+
+class _ErrorRecursion:
+    """The error recursion of the module docstring for the gains L_0 .. L_J (L_j = L_J for
+    j >= J): :meth:`walk` yields, sample after sample, the deterministic part of b_j, the
+    noise covariance S_j, and what the constant M = (I - L_J C) A_h keeps multiplying (for the
+    bound over all later samples)."""
+
+    def __init__(self, A_h: Array, C: Array, gains: list[Array]):
+        self.A_h, self.C, self.gains = A_h, C, gains
+        n = A_h.shape[0]
+        L = gains[-1]
+        self.L, self.G = L, np.eye(n) - L @ C
+        self.M = self.G @ A_h
+        # sup_m ||M^m|| <= max_{i < K} ||M^i|| with ||M^K|| <= 1/2
+        P, peak = np.eye(n), 1.0
+        for _k in range(10000):
+            P = self.M @ P
+            q = float(np.linalg.norm(P, 2))
+            if q <= 0.5:
+                break
+            peak = max(peak, q)
+        else:
+            raise InputError("the estimator's error dynamics do not contract within 10000 "
+                             "samples", key="estimator")
+        self.peak = peak
+
+    def walk(self, e0: float, v_max: float | None, d_max: float, V: Array | None
+             ) -> Iterator[tuple[float, Array | None, float, Array | None]]:
+        """(det_j, S_j, rest_j, S_rest_j) for j = 0, 1, ...: det_j the bound without the
+        Gaussian part (e0, d and, for bounded noise, v), S_j the noise covariance (None for
+        bounded noise); rest_j, S_rest_j the parts of det_j, S_j that only the constant M
+        propagates from j on (the initial error and the terms of the gains before L_J)."""
+        A_h, C, gains, J = self.A_h, self.C, self.gains, len(self.gains) - 1
+        n = A_h.shape[0]
+        M, L, G = self.M, self.L, self.G
+        v = 0.0 if v_max is None else v_max
+        T = np.eye(n) - gains[0] @ C                       # Phi(j, 0) G_0
+        SL = gains[0][None, :, :]                          # Phi(j, i) L_i, i <= min(j, J)
+        SG = np.zeros((0, n, n))                           # Phi(j, i) G_i, 1 <= i <= min(j, J)
+        tail_L = tail_G = 0.0                              # the terms of i > J: powers of M
+        P = np.eye(n)                                      # M^{j - J - 1}
+        S_old = None if V is None else gains[0] @ V @ gains[0].T
+        S_new = None if V is None else np.zeros((n, n))
+        j = 0
+        while True:
+            own = _norm(T) * e0 + (d_max * float(np.sum(_norms(SG))) if d_max else 0.0) \
+                + (v * float(np.sum(_norms(SL))) if v else 0.0)
+            det = own + d_max * tail_G + v * tail_L
+            S = None if V is None else S_old + S_new
+            yield det, S, own, S_old
+            j += 1
+            Lj = gains[min(j, J)]
+            Gj = np.eye(n) - Lj @ C
+            Mj = Gj @ A_h
+            T, SL, SG = Mj @ T, Mj @ SL, Mj @ SG
+            if V is not None:
+                S_old = Mj @ S_old @ Mj.T
+            if j <= J:
+                SL = np.concatenate([SL, Lj[None, :, :]])
+                SG = np.concatenate([SG, Gj[None, :, :]])
+                if V is not None:
+                    S_old = S_old + Lj @ V @ Lj.T
+            else:
+                tail_L += _norm(P @ L) if v else 0.0
+                tail_G += _norm(P @ G) if d_max else 0.0
+                P = M @ P
+                if V is not None:
+                    S_new = M @ S_new @ M.T + L @ V @ L.T
+
+
+def _chi2_level(probability: float, samples: int | None, n: int) -> float:
+    """c with P(chi2_n > c) = p / N (p per sample without N)."""
+    return float(chi2.ppf(1.0 - probability / (1 if samples is None else samples), n))
 
 
 def _process_noise(W: ArrayLike | None, n: int) -> Array:
@@ -185,9 +328,17 @@ class Estimator(ABC):
         """y_j - C x^-_j - D u_j."""
         return y - self.sensor.output(x_prior, u)
 
-    def error_bound(self, w_max: float = 0.0) -> ErrorBound | None:
-        """A bound on ||x - x^||_2 for a plant disturbance ||w||_2 <= ``w_max`` (None when the
-        estimator has none: the EKF)."""
+    use_chance_bound: bool = False
+    """Whether a chance bound (Gaussian noise) may be used as e_max (:func:`apmpc.loop.sensing.
+    inform`)."""
+
+    def error_bound(self, w_max: float = 0.0, *, x_hat0: Array | None = None,
+                    state_box: tuple[Array, Array] | None = None,
+                    samples: int | None = None) -> ErrorBound | None:
+        """A bound on ||x - x^||_2 for a plant disturbance ||w||_2 <= ``w_max``, from the prior
+        ``x_hat0`` (default zero; the initial error's default uses it with ``state_box``, the
+        hard state bounds (x_min, x_max)), over a run of ``samples`` sensor samples (None: all
+        j); None when the estimator has none (the EKF)."""
         return None
 
     def describe(self) -> dict[str, Any]:
@@ -195,15 +346,38 @@ class Estimator(ABC):
 
 
 class ConstantGain(Estimator):
-    """An LTI estimator with a constant gain L: the update and the error bounds."""
+    """An LTI estimator (a constant gain L, or the gains of the Kalman recursion): the update
+    and the error bounds.
 
-    def __init__(self, model: LinearModel, sensor: Sensor):
+    Parameters
+    ----------
+    model : LinearModel
+    sensor : Sensor
+    initial_error : float, optional
+        e0_max >= ||x(t_0) - x^-_0||_2, the bound on the prior's error (default: the largest
+        ||x - x^-_0||_2 over the state constraints' box; required when the state is not
+        bounded).
+    use_chance_bound : bool
+        Under Gaussian noise, let the strategies use the chance bound as e_max (default False:
+        they are told 0, and the run warns that no deterministic guarantee covers the error).
+    probability : float
+        The chance bound's probability of failing over the run (default 0.01).
+    """
+
+    def __init__(self, model: LinearModel, sensor: Sensor, *,
+                 initial_error: float | None = None, use_chance_bound: bool = False,
+                 probability: float = DEFAULT_PROBABILITY):
         if not isinstance(model, LinearModel):
             raise InputError(f"the {self.kind} estimator needs a linear plant; use kind = "
                              "\"ekf\" for a nonlinear one", key="kind")
         super().__init__(model, sensor)
         self.A_h = sla.expm(model.A * sensor.period)
         check_observable(model.A, sensor.C)
+        self.initial_error = (None if initial_error is None
+                              else positive_scalar(initial_error, "initial_error",
+                                                   allow_zero=True))
+        self.use_chance_bound = bool(use_chance_bound)
+        self.probability = in_interval(probability, "probability", 0.0, 1.0, closed="()")
 
     def _set_gain(self, L: Array) -> None:
         self.gain = L
@@ -216,28 +390,80 @@ class ConstantGain(Estimator):
     def correct(self, j: int, x_prior: Array, u: Array, y: Array) -> Array:
         return x_prior + self.gain @ self.innovation(x_prior, u, y)
 
-    def error_bound(self, w_max: float = 0.0) -> ErrorBound:
-        """The invariant (bounded noise) or confidence (Gaussian noise) bound of the module
-        docstring, between samples included."""
-        A, h, L, C = self.model.A, self.sensor.period, self.gain, self.sensor.C
-        G = np.eye(self.model.n) - L @ C
+    def bound_gains(self, samples: int | None = None) -> list[Array]:
+        """The gains L_0 .. L_J the error bound follows (L_j = L_J for j >= J): the constant
+        gain."""
+        return [self.gain]
+
+    def prior_error(self, x_hat0: Array | None, state_box: tuple[Array, Array] | None
+                    ) -> tuple[float, str]:
+        """(e0_max, where it comes from): ``initial_error``, or the largest ||x - x^-_0||_2
+        over the box x_min <= x <= x_max."""
+        if self.initial_error is not None:
+            return self.initial_error, "given (initial_error)"
+        n = self.model.n
+        lo, hi = state_box if state_box is not None else (np.full(n, -np.inf),
+                                                          np.full(n, np.inf))
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise InputError("the error bound starts from a bound on ||x(t_0) - x^-_0||_2 and "
+                             "the state constraints do not bound every state: give "
+                             "initial_error", key="initial_error")
+        prior = np.zeros(n) if x_hat0 is None else np.asarray(x_hat0, float)
+        far = np.maximum(np.abs(hi - prior), np.abs(prior - lo))
+        return float(np.linalg.norm(far)), "largest ||x - x_hat0|| over the state box"
+
+    def error_bound(self, w_max: float = 0.0, *, x_hat0: Array | None = None,
+                    state_box: tuple[Array, Array] | None = None,
+                    samples: int | None = None) -> ErrorBound:
+        """The deterministic (bounded noise) or chance (Gaussian noise) bound of the module
+        docstring, from the prior's error bound, between samples included."""
+        A, h, C, n = self.model.A, self.sensor.period, self.sensor.C, self.model.n
+        e0, source = self.prior_error(x_hat0, state_box)
         mu = _log_norm(A)
         d_max = w_max * _growth_integral(mu, h)
-        deterministic = series_norm(self.M, G) * d_max if d_max > 0 else 0.0
         noise = self.sensor.noise
         assert noise is not None
         v_max = noise.bound_2()
-        if v_max is not None:
-            at = series_norm(self.M, L) * v_max + deterministic
-            kind, p = "invariant", None
-        else:
-            V = noise.covariance()
-            Sigma = sla.solve_discrete_lyapunov(self.M, L @ V @ L.T)
-            p = DEFAULT_CONFIDENCE
-            at = math.sqrt(max(float(np.linalg.eigvalsh(Sigma)[-1]), 0.0)
-                           * float(chi2.ppf(p, self.model.n))) + deterministic
-            kind = "confidence"
-        return ErrorBound(max(1.0, math.exp(mu * h)) * at + d_max, at, kind, p)
+        V = None if v_max is not None else noise.covariance()
+        p = None if V is None else self.probability
+        c = 0.0 if p is None else _chi2_level(p, samples, n)
+        rec = _ErrorRecursion(self.A_h, C, self.bound_gains(samples))
+        det_steady = series_norm(rec.M, rec.G) * d_max if d_max > 0 else 0.0
+        lam_inf = 0.0
+        if V is not None:
+            lam_inf = _lambda_max(sla.solve_discrete_lyapunov(rec.M, rec.L @ V @ rec.L.T))
+        elif v_max > 0:
+            det_steady += series_norm(rec.M, rec.L) * v_max
+        steady = det_steady + math.sqrt(lam_inf * c)
+
+        def radius(det: float, S: Array | None) -> float:
+            return det if S is None else det + math.sqrt(_lambda_max(S) * c)
+
+        def sequence(count: int) -> Array:
+            walk = rec.walk(e0, v_max, d_max, V)
+            return np.array([radius(*next(walk)[:2]) for _ in range(count)])
+
+        best, tail = 0.0, math.inf
+        J = len(rec.gains) - 1
+        for j, (det, S, own, S_own) in enumerate(rec.walk(e0, v_max, d_max, V)):
+            best = max(best, radius(det, S))
+            if samples is not None and j + 1 >= samples:
+                tail = best
+                break
+            if j >= J:
+                # every later sample: M^m (what M propagates from j) plus the series
+                tail = rec.peak * own + det_steady + (0.0 if S_own is None else math.sqrt(
+                    (rec.peak ** 2 * _lambda_max(S_own) + lam_inf) * c))
+                if (tail <= best if samples is not None
+                        else tail - steady <= 1e-6 * max(best, steady, 1e-300)):
+                    break
+            if j > 10 ** 6:
+                raise InputError("the estimation error bound does not settle within 10^6 "
+                                 "samples", key="estimator")
+        at = max(best, tail)
+        return ErrorBound(max(1.0, math.exp(mu * h)) * at + d_max, at, steady,
+                          "deterministic" if V is None else "chance", e0, source, p,
+                          None if V is None else samples, sequence)
 
 
 class KalmanFilter(ConstantGain):
@@ -252,17 +478,23 @@ class KalmanFilter(ConstantGain):
     V : array_like, optional
         The design covariance of v_j (default: the sensor noise's, at least 1e-12 I).
     time_varying : bool
-        Run the covariance recursion from ``P0`` instead of the steady-state gain.
+        Run the covariance recursion from ``P0`` instead of the steady-state gain (the error
+        bound then follows the recursion's gains).
     P0 : array_like, optional
         The prior covariance at t_0 (default: the steady-state P^-).
+    initial_error, use_chance_bound, probability : optional
+        The error bound's prior and its use (:class:`ConstantGain`).
     """
 
     kind = "kalman"
 
     def __init__(self, model: LinearModel, sensor: Sensor, *,
                  process_noise: ArrayLike | None = None, V: ArrayLike | None = None,
-                 time_varying: bool = False, P0: ArrayLike | None = None):
-        super().__init__(model, sensor)
+                 time_varying: bool = False, P0: ArrayLike | None = None,
+                 initial_error: float | None = None, use_chance_bound: bool = False,
+                 probability: float = DEFAULT_PROBABILITY):
+        super().__init__(model, sensor, initial_error=initial_error,
+                         use_chance_bound=use_chance_bound, probability=probability)
         n, p = model.n, sensor.p
         self.W = _process_noise(process_noise, n)
         self.W_h = _discrete_noise(model.A, self.W, sensor.period)
@@ -271,7 +503,8 @@ class KalmanFilter(ConstantGain):
         self.V = V + 1e-12 * np.eye(p) * max(1.0, float(np.trace(V)))
         C = sensor.C
         self.P_steady = sla.solve_discrete_are(self.A_h.T, C.T, self.W_h, self.V)
-        self._set_gain(self._gain_for(self.P_steady))
+        self.steady_gain = self._gain_for(self.P_steady)
+        self._set_gain(self.steady_gain)
         self.time_varying = bool(time_varying)
         self.P0 = self.P_steady if P0 is None else symmetric_psd(P0, "P0", n, definite=False)
         self.reset()
@@ -291,6 +524,26 @@ class KalmanFilter(ConstantGain):
             self._first = False
             return self.P.copy()
         return F @ self.P @ F.T + W_h
+
+    def bound_gains(self, samples: int | None = None) -> list[Array]:
+        """The steady-state gain; with ``time_varying`` the gains L_0, L_1, ... of the
+        covariance recursion from P0 (the filter's own arithmetic), up to its fixed point (to
+        1e-13 relative) or the run's ``samples``."""
+        if not self.time_varying:
+            return [self.steady_gain]
+        limit = 10 ** 5 if samples is None else samples
+        P_prior = self.P0.copy()
+        gains: list[Array] = []
+        for _j in range(limit):
+            L = self._gain_for(P_prior)
+            if gains and np.allclose(L, gains[-1], rtol=1e-13, atol=0.0):
+                return gains
+            gains.append(L)
+            P_prior = self.A_h @ self.joseph(P_prior, L) @ self.A_h.T + self.W_h
+        if samples is None:
+            raise InputError(f"the covariance recursion from P0 does not settle within {limit} "
+                             "samples", key="P0")
+        return gains
 
     def joseph(self, P_prior: Array, L: Array) -> Array:
         """(I - L C) P^- (I - L C)' + L V L'."""
@@ -323,13 +576,17 @@ class Luenberger(ConstantGain):
     poles : array_like, shape (n,), optional
         Eigenvalues of the sampled error dynamics, inside the unit disc (default: n distinct
         real poles from 0.3 to 0.4).
+    initial_error, use_chance_bound, probability : optional
+        The error bound's prior and its use (:class:`ConstantGain`).
     """
 
     kind = "luenberger"
 
     def __init__(self, model: LinearModel, sensor: Sensor, *, L: ArrayLike | None = None,
-                 poles: ArrayLike | None = None):
-        super().__init__(model, sensor)
+                 poles: ArrayLike | None = None, initial_error: float | None = None,
+                 use_chance_bound: bool = False, probability: float = DEFAULT_PROBABILITY):
+        super().__init__(model, sensor, initial_error=initial_error,
+                         use_chance_bound=use_chance_bound, probability=probability)
         n, p = model.n, sensor.p
         if L is not None and poles is not None:
             raise InputError("give the gain L or the poles, not both", key="poles")

@@ -126,6 +126,7 @@ def _build_periodic(ctx: BuildContext) -> Strategy:
         terminal = ctx.discrete_terminal(delta)
         return PeriodicLinearMPC(ctx.model, ctx.Q, ctx.R, horizon=horizon, delta=delta,
                                  constraints=ctx.constraints, terminal=terminal,
+                                 tau_d=ctx.value("tau_d", None, ctx.delay_bound),
                                  **_qp_solver(ctx))
     terminal = ctx.continuous_terminal(decrease=1.0, convention="x'Px <= epsilon")
     options = _solver_options(ctx)
@@ -134,6 +135,7 @@ def _build_periodic(ctx: BuildContext) -> Strategy:
         terminal=terminal, intervals=ctx.value("intervals", positive_int),
         parametrization=ctx.value("parametrization"),
         apply=ctx.value("apply", lambda v, k: choice(v, k, ("hold", "trajectory")), "hold"),
+        tau_d=ctx.value("tau_d", None, ctx.delay_bound),
         substeps=ctx.value("substeps", positive_int, 4),
         solver=ctx.value("solver", default="ipopt"), solver_options=options)
 
@@ -149,7 +151,9 @@ register(StrategyInfo(
                     "\"highs\", \"clarabel\" where installed), the CasADi nlpsol plugin for a "
                     "nonlinear one (default \"ipopt\")",
           "solver_options": "options table of that solver",
-          "apply": "nonlinear OCP: \"hold\" u*(t_k) for delta, or send the \"trajectory\""},
+          "apply": "nonlinear OCP: \"hold\" u*(t_k) for delta, or send the \"trajectory\"",
+          "tau_d": "delay bound of Remarks 3.2 / 4.4: packets start ceil(tau_d / delta) "
+                   "periods after their report (default: the channel's worst round trip)"},
     build=_build_periodic,
 ))
 
@@ -160,6 +164,8 @@ _TRIGGER_KEYS = {
     "sigma": "threshold of (2.3), below sigma_max (default 0.9 sigma_max)",
     "check_period": "plant-side check period / resolution of Gamma(x) (default 0.01)",
     "max_interval": "longest interval between transmissions (default 10)",
+    "tau_d": "delay bound compensated by prediction, below tau_min (default: the channel's "
+             "worst round trip)",
 }
 
 
@@ -169,7 +175,9 @@ def _trigger_builder(cls: type) -> object:
                  if cls is SelfTriggeredFeedback else {"epsilon": ctx.value("epsilon")})
         return cls(ctx.model, ctx.Q, ctx.R, K=ctx.value("K"), Q_V=ctx.value("Q_V"),
                    sigma=ctx.value("sigma"), check_period=ctx.value("check_period", None, 0.01),
-                   max_interval=ctx.value("max_interval", None, 10.0), **floor)
+                   max_interval=ctx.value("max_interval", None, 10.0),
+                   constraints=ctx.constraints,
+                   tau_d=ctx.value("tau_d", None, ctx.delay_bound), **floor)
     return build
 
 
@@ -234,6 +242,7 @@ def _build_contractive_set(ctx: BuildContext) -> Strategy:
         beta2=ctx.value("beta2", None, 1.0), gamma2=ctx.value("gamma2", None, 0.9),
         constraints=ctx.constraints, max_iterations=opts["max_iterations"],
         max_facets=opts["max_facets"], set_method=opts["set_method"], **_qp_solver(ctx),
+        tau_d=ctx.value("tau_d", None, ctx.delay_bound),
         progress=None if ctx.progress is None else
         (lambda j, f: ctx.progress(f"lambda-contractive set: iteration {j}, {f} facets")))
 
@@ -246,6 +255,7 @@ register(StrategyInfo(
           "lambda": "contraction factor of S, 0 <= lambda < 1",
           "beta2": "weight of (3.43), >= 1 (default 1)",
           "gamma2": "decrease factor of (3.44), lambda <= gamma2 < 1 (default 0.9)",
+          "tau_d": "delay bound of Remark 3.2 (default: the channel's worst round trip)",
           "max_iterations": "budget of the iteration (3.31) (default 200)",
           "max_facets": "facet budget of the iteration (default 4000)",
           "set_method": "\"outside-in\" (the iteration (3.31) from X, default) or "
@@ -310,7 +320,8 @@ def _build_adaptive_samples(ctx: BuildContext) -> Strategy:
                         if str(ctx.disturbance.get("norm", "2")) == "2"
                         and ctx.disturbance.get("bound") != "auto" else 0.0),
         adaptive_K_u=ctx.value("adaptive_K_u", None, True), local_law=local_law,
-        grid=ctx.value("grid", None, 1e-3), min_interval=ctx.value("min_interval"),
+        grid=ctx.value("grid", None, 1e-3), min_interval=ctx.value("min_interval", None, 0.0),
+        bisections=ctx.value("bisections", None, 2), stretch=ctx.value("stretch", None, 2.0),
         L_J_factor=ctx.value("L_J_factor", None, 1.0),
         error_bound=ctx.value("error_bound", None, "sharp"),
         ocp_options={"substeps": ctx.value("substeps", positive_int, 4),
@@ -336,7 +347,11 @@ register(StrategyInfo(
           "L_J": "\"local\" (default, per decision, checked), \"estimate\", \"sound\" "
                  "(4.17) or a number",
           "L_J_factor": "initial safety factor of an estimated L_J (default 1)",
-          "min_interval": "floor of the interval (default delta; 0: none)",
+          "min_interval": "floor of the interval (default 0: none; a floored interval is "
+                          "not verified before sending)",
+          "bisections": "bisection steps of the check before sending (default 2)",
+          "stretch": "longest candidate of the check before sending, times the interval of "
+                     "(4.26) (default 2; at most T_p - tau_d)",
           "error_bound": "h_x of (4.24): \"sharp\" (default) or \"printed\" (twice as large)",
           "local_law": _LOCAL_LAW_HELP,
           "grid": "resolution of Algorithm 4.1's search (default 1e-3)",
@@ -401,6 +416,7 @@ def _build_variable_horizon(cls: type[VariableHorizonMPC],
             local_mode=ctx.value("local_mode", None, "plant"), delta_l=ctx.value("delta_l"),
             local_law=_local_law(ctx),
             parametrization=ctx.value("parametrization", None, "linear"),
+            tau_d=ctx.value("tau_d", None, ctx.delay_bound),
             ocp_options={"substeps": ctx.value("substeps", positive_int, 4),
                          "solver": ctx.value("solver", default="ipopt"),
                          "solver_options": ctx.value("solver_options", default={})},
@@ -425,6 +441,8 @@ _VARIABLE_HORIZON_KEYS = {
     "delta_l": "period of kappa over the network",
     "local_law": _LOCAL_LAW_HELP,
     "parametrization": "u* between OCP nodes: \"linear\" (default) or \"hold\"",
+    "tau_d": "delay bound compensated by prediction, 2 tau_d <= Delta^min(T_0*) (default: the "
+             "channel's worst round trip)",
     **{k: v for k, v in _NONLINEAR_OCP_KEYS.items() if k in ("substeps", "solver",
                                                             "solver_options")},
 }

@@ -1168,7 +1168,7 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
         disturbance = build_disturbance(disturbance_table, inner.model, inner.terminal,
                                         inner.disturbance_bound, inner.name)
     sensor, estimator, x_hat0 = build_sensing(data, model, strategy.base_interval)
-    inform(strategy, sensor, estimator, disturbance)
+    inform(strategy, sensor, estimator, disturbance, x_hat0=x_hat0, duration=duration)
     return Scenario(name=name, source=source, model=model, strategy=strategy, x0=x0,
                     duration=duration, disturbance=disturbance, uplink=uplink,
                     downlink=downlink, timeout=timeout, convergence_radius=radius,

@@ -17,6 +17,10 @@ kind = "kalman"               # "kalman" | "luenberger" | "ekf" | "none" (defaul
 # time_varying = true         # kalman: the covariance recursion instead of the steady gain
 # L = [[..], [..]] or poles = [0.3, 0.4]   # luenberger
 # P0 = [[..]]                 # kalman (time-varying) and ekf: the prior covariance
+# initial_error = 0.05        # kalman, luenberger: a bound on ||x(t_0) - x0||_2 (default: the
+                              # largest over the [constraints] state box; required without one)
+# use_chance_bound = true     # kalman, luenberger, Gaussian noise: the strategies may use the
+                              # chance bound as e_max (default false: they are told 0)
 ```
 
 Without either section the plant node measures its state exactly (today's loop).  An
@@ -39,9 +43,11 @@ from ..numerics.estimation import ESTIMATORS, Estimator
 
 MEASUREMENT_KEYS = ("period", "noise")
 NOISE_KEYS = ("kind", "std", "bound", "seed")
-ESTIMATOR_KEYS = ("kind", "x0", "time_varying", "L", "poles", "P0")
+ESTIMATOR_KEYS = ("kind", "x0", "time_varying", "L", "poles", "P0", "initial_error",
+                  "use_chance_bound")
 _ONLY = {"time_varying": ("kalman",), "L": ("luenberger",), "poles": ("luenberger",),
-         "P0": ("kalman", "ekf")}
+         "P0": ("kalman", "ekf"), "initial_error": ("kalman", "luenberger"),
+         "use_chance_bound": ("kalman", "luenberger")}
 
 
 def _table(data: dict[str, Any], name: str, allowed: tuple[str, ...]) -> dict[str, Any]:
@@ -142,6 +148,13 @@ def build_sensing(data: dict[str, Any], model: LinearModel | NonlinearModel,
                                           "[estimator] time_varying")
     if kind == "luenberger":
         options.update(L=est.get("L"), poles=est.get("poles"))
+    if kind in ("kalman", "luenberger"):
+        if "initial_error" in est:
+            options["initial_error"] = positive_scalar(est["initial_error"],
+                                                       "[estimator] initial_error",
+                                                       allow_zero=True)
+        options["use_chance_bound"] = boolean(est.get("use_chance_bound", False),
+                                              "[estimator] use_chance_bound")
     try:
         estimator = ESTIMATORS[kind](model, sensor, **options)
     except InputError as exc:

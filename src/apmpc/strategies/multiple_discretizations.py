@@ -35,7 +35,15 @@ constant L_v.
 within e_max of the true states (:meth:`~apmpc.loop.strategy.Strategy.set_state_error`), a
 report may also lie e_max (1 + max_{s <= tau} ||e^{As}||) from the nominal prediction made from
 the previous report, and that distance enters the same term through ||grad J_1*||: (3.18)
-then holds along the reported (estimated) states.
+then holds along the reported (estimated) states.  The true state keeps X: the QPs constrain
+the predicted states to X shrunk by the ball of radius r = e_max max_{s <= (M + d) delta}
+||e^{As}|| (:meth:`~apmpc.models.constraints.Constraints.tightened`, box rows inwards by r,
+a row H_r x <= h_r by r ||H_r||; :attr:`tightened_constraints`), and the true state at the next
+report is the predicted one plus e^{A tau} (x(t_k) - x^_k), ||.|| <= r; so with x(t_0) in X
+every report's true state is in X (at the samples of the bound's kind: surely for a
+deterministic bound, with its probability for an opted-in chance bound; a disturbance adds
+w_max int_0^tau ||e^{As}|| ds to that distance, which the tightening does not cover).  The
+default terminal set is recomputed inside the tightened set.
 
 **The check of every decision.**  Each certificate carries ``theorem``
 (:class:`~apmpc.loop.faults.TheoremCheck`): pattern 1's J_1*(x_k) against the bound of
@@ -61,12 +69,12 @@ from .._validation import Array, choice, in_interval, positive_int, positive_sca
 from ..errors import InfeasibleProblem, InputError, SolverFailure
 from ..loop.faults import TheoremCheck
 from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
-from ..models import LinearModel
+from ..models import Disturbance, LinearModel
 from ..models.constraints import Constraints
 from ..numerics.discretization import zoh
 from ..numerics.solvers import DEFAULT_SOLVER
-from ..numerics.terminal import TerminalIngredients
-from ..ocp.linear_qp import QPSolution
+from ..numerics.terminal import TerminalIngredients, discrete_terminal
+from ..ocp.linear_qp import QPSolution, SampledDataProblem
 from .periodic import LinearMPCBase
 
 _TOL = 1e-9
@@ -138,7 +146,45 @@ class MultipleDiscretizations(LinearMPCBase):
                         for i in range(1, M + 1)} if self.w_max > 0 else {}
         self._A_d, self._B_d = zoh(model.A, model.B, self.d * self.delta)
         self._previous: tuple[float, float, float, int] | None = None   # t_next, J, F, i
+        self._terminal_given = terminal is not None
+        self.tightened_constraints: Constraints | None = None
+        self.tightening = 0.0
         for i in range(1, M + 1):   # every pattern's QP is set up once, here
+            self._qp(i)
+
+    def set_state_error(self, bound: float, estimate: dict[str, Any] | None = None) -> None:
+        """Remark 3.3's term takes e_max (the module docstring), and the QPs keep the
+        predicted states in X shrunk by r = e_max max_{s <= (M + d) delta} ||e^{As}||
+        (:attr:`tightened_constraints`; rebuilt when r changes).
+
+        Raises
+        ------
+        InputError
+            When the tightened state set is empty (key ``constraints``)."""
+        super().set_state_error(bound, estimate)
+        has_x = self.constraints.has_state_constraints
+        radius = self.state_error * self._state_growth((self.M + self.d) * self.delta) \
+            if has_x else 0.0
+        if radius == self.tightening:
+            return
+        constraints = self.constraints
+        if radius > 0:
+            try:
+                constraints = self.constraints.tightened(radius)
+            except InputError as exc:
+                raise InputError(f"[constraints]' state set shrunk by the estimation error "
+                                 f"bound of [estimator] is empty: {exc.message}",
+                                 key="constraints") from None
+        self.tightened_constraints = constraints if radius > 0 else None
+        self.tightening = radius
+        if not self._terminal_given:
+            self.terminal = discrete_terminal(self.model, self.Q, self.R, self.delta,
+                                              constraints)
+        old = self.problem
+        self.problem = SampledDataProblem(old.sampled, self.terminal, self.delta, self.N_p,
+                                          constraints, solver=old.solver,
+                                          solver_options=old.solver_options)
+        for i in range(1, self.M + 1):
             self._qp(i)
 
     def _deviation_gain(self, tau: float) -> float:
@@ -250,6 +296,8 @@ class MultipleDiscretizations(LinearMPCBase):
                 "initial": initial, "selection": self.selection,
                 "disturbance_term": disturbance_term,
                 "terminal_active": sol.terminal_active}
+        if self.tightening > 0:
+            cert["state_tightening"] = self.tightening
         if unsolved:
             cert["solver_failures"] = unsolved
         if gaps:
@@ -284,9 +332,14 @@ class MultipleDiscretizations(LinearMPCBase):
                 hi = mid - 1
         return lo, []
 
+    def covers_disturbance(self, disturbance: Disturbance) -> bool:
+        """Remark 3.3's term covers ||w||_2 <= w_max."""
+        return disturbance.is_zero or disturbance.two_norm_bound() <= self.w_max * (1 + 1e-9)
+
     def settings(self) -> dict[str, Any]:
         return {**super().settings(), "M": self.M, "beta": self.beta, "gamma": self.gamma,
                 "selection": self.selection, "tau_d": self.tau_d, "delay_steps": self.d,
                 "w_max": self.w_max, "state_error": self.state_error,
+                "state_tightening": self.tightening,
                 "L_v": self.L_v if self.L_v is not None else
                 "computed per decision: ||grad J_1*(x_k)|| int_0^{(i+d) delta} ||e^{As}|| ds"}

@@ -26,10 +26,72 @@ P_f^{-1/2} (the proof's lambda_min, see docs/thesis-notes.md; with a nonlinear l
 which only lowers it); w^_max = epsilon lambda_min / 4 (Lemma 5.1); w~_max of (5.16) with T_0*,
 the T* of the first decision (:meth:`VariableHorizonMPC.calibrate`).  Theorem 5.2 bounds the
 time to reach Phi by T_0*/alpha for ||w||_{P_f} <= min(w^_max, w~_max).
+
+**Delay (tau_d; Remarks 3.2 and 4.4 carried to Chapter 5).**  With a delay bound tau_d the
+packet answering the report of t_k starts at s_k = t_k + tau_d, when it has surely arrived.
+The controller predicts x^_k = x(s_k) from x(t_k) with the nominal model under what the plant
+applies meanwhile -- the rest of the previous packet's u* (:class:`~apmpc.strategies.delay.
+SentInputs`; before the first packet, the input the plant holds) -- solves Problem 5.1 from
+x^_k and sends u* on [s_k, s_k + T_k*].  The OCPs start s_k - s_{k-1} = t_k - t_{k-1} apart,
+so T_k = T*_{k-1} - alpha Delta_{k-1} keeps its form.  The argument, in the chapter's bounds:
+
+1. The true state leaves the nominal prediction from the report on, not from s_k: by the
+   Gronwall bound (5.21), ||x(s_k) - x^_k||_{P_f} <= (w / L_phi)(e^{L_phi tau_d} - 1), and so
+   ||x(s_k + theta) - x*_k(s_k + theta)||_{P_f} <= (w / L_phi)(e^{L_phi (theta + tau_d)} - 1).
+2. A report at s_k + theta starts Problem 5.1 at s_{k+1} = s_k + theta + tau_d from x^_{k+1},
+   the nominal prediction from x(s_k + theta) under the same u* as x*_k, so ||x^_{k+1} -
+   x*_k(s_{k+1})|| <= e^{L_phi tau_d} ||x(s_k + theta) - x*_k(s_k + theta)||.  Theorem 5.1's
+   (5.13)-(5.14) at s_{k+1} (what :class:`~apmpc.loop.faults.TheoremCheck` checks, at x^_{k+1})
+   hold if the plant's error at its report obeys (5.19) with T_k* + tau_d,
+   ||x - x*_k||_{P_f} <= (eps - eps_f) e^{-L_phi (T_k* + tau_d)}, and (5.20) with
+   theta + tau_d <= T_k*.
+3. Claim (iii) of Theorem 5.1's proof carries that deviation to s_k + T_k*: its bound gains
+   the same factor e^{L_phi tau_d}, so (5.15) needs ||w||_{P_f} <= w~_max(tau_d), (5.16) with
+   T_0* + tau_d: w~_max(tau_d) = w~_max e^{-L_phi tau_d}.
+
+So the delayed scheme is the thesis's with the plant's error thresholds read at T_k* + tau_d
+and T_0* read as T_0* + tau_d:
+
+* (5.16): :attr:`~VariableHorizonMPC.w_tilde_max` is w~_max(tau_d) (and with it Theorem 5.2's
+  bound min(w^_max, w~_max(tau_d)), :meth:`~VariableHorizonMPC.disturbance_bound`).
+* (5.22) with T_0* + tau_d and T_k* + tau_d is (5.22) itself (only T_0* - T_k* enters, and
+  w~_max(tau_d) e^{L_phi tau_d} = w~_max); Delta_k^min now bounds the interval between OCP
+  starts, theta + tau_d.
+* Algorithm 5.1: delta_k* = gamma (Delta_k^min - tau_d), so that the first check plus tau_d
+  stays within Delta_k^min; (5.24) with T_k* + tau_d and w~_max(tau_d), i.e. e^{-L_phi tau_d}
+  times the threshold without delay; (5.25) (m + 1) delta_k* + tau_d <= T_k*, M =
+  floor((T_k* - tau_d) / delta_k*) checks (none: a report at s_k + T_k* - tau_d, whose OCP
+  interval T_k* <= Delta_k^min is feasible).  The plant checks x(s_k + m delta_k*) against the
+  packet's x*_k(s_k + m delta_k*), from the packet's start.
+* Case (b) of Algorithm 5.1 becomes T_k* + tau_d < Delta_k^min; it and (5.27) keep their
+  report at t_k + T_k* = s_k + T_k* - tau_d, so that the next packet starts when u* ends.
+  There x*_k(s_k + T_k*) is on the boundary of Phi_f, and by 1. and 2. ||x^_{k+1} -
+  x*_k(s_k + T_k*)|| + (w / L_phi)(e^{L_phi tau_d} - 1) <= (w / L_phi)(e^{L_phi (T_k* +
+  tau_d)} - 1) <= (eps - eps_f) / 2 ((5.22) with T_k* + tau_d < Delta_k^min and w <=
+  w~_max(tau_d)): the dual mode's test below passes and kappa takes over in Phi.  Only when
+  T_k* < tau_d (no report can leave tau_d of u*; then T_k* + tau_d < 2 tau_d <= Delta_k^min)
+  the report comes at the end of u*, s_k + T_k*, where the true state is in Phi by the same
+  bound; the plant applies its fallback kappa until the local packet starts tau_d later, and
+  Lemma 5.1 keeps x in Phi.
+* The dual mode: kappa takes over at s_k, so the controller switches when x(s_k) is surely in
+  Phi: the plant already runs kappa (its last schedule has ended) and x(t_k) is in Phi, or
+  ||x^_k||_{P_f} <= max(eps_f, eps - (w / L_phi)(e^{L_phi tau_d} - 1)) with w Theorem 5.2's
+  bound (w^_max alone before T_0* is known).  Problem 5.1 is then never posed inside Phi_f,
+  and T_k* > 0 (Remark 5.2).  Over the network (``local_mode = "network"``) kappa(x^_k) is
+  held from s_k until the next packet starts, delta_l + tau_d.
+* Theorem 5.2: T_k* <= T_0* - alpha (t_k - t_0) as before, so the last MPC decision comes
+  before t_0 + T_0*/alpha and x is in Phi by T_0*/alpha + tau_d (``convergence_bound``).
+
+The constructor refuses (``InputError``, key ``tau_d``) tau_d >= T_0 and 2 tau_d >
+Delta^min at T_k* = T_0*, (1 / L_phi) ln(1 + 2 L_phi (eps - eps_f) / (lambda_min (1 - alpha)
+eps_f)), the smallest Delta_k^min of a run: in case (a) T_k* >= Delta_k^min - tau_d must leave
+tau_d of u* after the last report, T_k* >= tau_d.  With tau_d = 0 every decision is the
+thesis's, unchanged.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from abc import abstractmethod
 from dataclasses import dataclass
@@ -41,14 +103,30 @@ from numpy.typing import ArrayLike
 
 from .._validation import Array, choice, in_interval, positive_scalar, symmetric_psd
 from ..errors import InfeasibleProblem, InputError
-from ..loop.protocol import ControlPacket, GridTrajectory, PredictionErrorRule, ReportAt
+from ..loop.faults import TheoremCheck
+from ..loop.protocol import (
+    ControlPacket,
+    GridTrajectory,
+    PredictionErrorRule,
+    ReportAt,
+    SampleAndHold,
+)
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
 from ..numerics.feasibility_thresholds import delta_min, w_tilde_max
 from ..numerics.prediction import DensePrediction
 from ..numerics.terminal import TerminalIngredients
 from ..ocp.nonlinear import ContinuousOCP, OCPSolution
+from .delay import Prediction, SentInputs
 from .dual_mode import DualMode, DualModeStrategy
+
+THEOREM_5_1 = ("Theorem 5.1 (5.13)-(5.14): ||x_k - x*_(k-1)(t_k)||_(P_f) <= (eps - eps_f) "
+               "e^(-L_phi T*_(k-1)), Delta_(k-1) <= T*_(k-1)")
+"""The name of every MPC decision's theorem check."""
+
+# the tolerance of the check (5.13): the OCP's prediction and the NLP's solution are accurate to
+# a tolerance (those of :class:`apmpc.numerics.value_bounds.DecreaseCheck`)
+_RTOL, _ATOL = 1e-6, 1e-9
 
 
 @dataclass
@@ -93,6 +171,9 @@ class VariableHorizonMPC(DualModeStrategy):
         The dual mode (Remark 4.1's two options; see :class:`DualMode`).
     parametrization : {"linear", "hold"}
         The OCP's input between grid points; the plant applies exactly that trajectory.
+    tau_d : float
+        Delay bound compensated by prediction (0: none; see the module docstring), with
+        tau_d < T_0 and 2 tau_d <= Delta^min at T_k* = T_0*.
     ocp_options : dict
         Passed to :class:`ContinuousOCP` (substeps, solver, solver_options).
     provenance : dict, optional
@@ -105,7 +186,8 @@ class VariableHorizonMPC(DualModeStrategy):
                  terminal: TerminalIngredients, alpha: float, L_phi: float,
                  lambda_min: float | None = None, local_mode: str = "plant",
                  delta_l: float | None = None, local_law: Any = None,
-                 parametrization: str = "linear", ocp_options: dict[str, Any] | None = None,
+                 parametrization: str = "linear", tau_d: float = 0.0,
+                 ocp_options: dict[str, Any] | None = None,
                  provenance: dict[str, Any] | None = None):
         super().__init__()
         self.model = model
@@ -126,6 +208,7 @@ class VariableHorizonMPC(DualModeStrategy):
                              delta_l if delta_l is not None else self.delta, local_law)
         self.lambda_min = (self._lambda_min() if lambda_min is None else
                            positive_scalar(lambda_min, "lambda_min"))
+        self.tau_d = self._check_delay(positive_scalar(tau_d, "tau_d", allow_zero=True))
         self.constraints = constraints = self.own_constraints(model, constraints)
         self.parametrization = choice(parametrization, "parametrization", ("linear", "hold"))
         self.intervals = max(1, round(self.T0 / self.delta))
@@ -138,6 +221,9 @@ class VariableHorizonMPC(DualModeStrategy):
         self._calibration: tuple[Array, OCPSolution] | None = None
         self.T0_star: float | None = None
         self._restarting = False
+        self._sent = SentInputs()
+        self._predict = Prediction(model)
+        self._kappa = False                # the last packet handed the plant to kappa
 
     # ---- constants -------------------------------------------------------------------------
     def _lambda_min(self) -> float:
@@ -153,16 +239,43 @@ class VariableHorizonMPC(DualModeStrategy):
 
     @property
     def w_tilde_max(self) -> float | None:
-        """(5.16), known once T_0* is (after :meth:`calibrate` or the first decision)."""
+        """(5.16) with T_0* + tau_d (w~_max(tau_d), see the module docstring), known once T_0*
+        is (after :meth:`calibrate` or the first decision)."""
         if self.T0_star is None:
             return None
-        return w_tilde_max(self.lambda_min, self.L_phi, self.T0_star, self.alpha, self.eps_f)
+        return w_tilde_max(self.lambda_min, self.L_phi, self.T0_star + self.tau_d, self.alpha,
+                           self.eps_f)
+
+    def _check_delay(self, tau_d: float) -> float:
+        """tau_d if the scheme keeps its guarantee under it (the module docstring's refusal)."""
+        if tau_d == 0:
+            return tau_d
+        # (5.22) at T_k* = T_0*, the smallest Delta_k^min of a run (independent of T_0*)
+        smallest = delta_min(self.L_phi, self.eps, self.eps_f, self.lambda_min, self.alpha,
+                             0.0, 0.0)
+        largest = min(smallest / 2.0, self.T0)
+        if tau_d >= self.T0 or 2.0 * tau_d > smallest:
+            why = (f"needs tau_d < T0 = {self.T0:g}" if tau_d >= self.T0 else
+                   f"needs 2 tau_d <= Delta^min(T_0*) = {smallest:.4g} of (5.22) (the last "
+                   "report must leave tau_d of u* for the next packet)")
+            raise InputError(f"tau_d = {tau_d:g} {why}; the largest tau_d it takes is "
+                             f"{largest:.4g}" + (" (exclusive)" if largest == self.T0 else ""),
+                             key="tau_d")
+        return tau_d
+
+    def _growth(self, tau: float) -> float:
+        """(5.21) over tau from a known state, (w / L_phi)(e^{L_phi tau} - 1), with w Theorem
+        5.2's disturbance bound min(w^_max, w~_max(tau_d)) (w^_max before T_0* is known)."""
+        w = self.w_hat_max if self.T0_star is None else min(self.w_hat_max,
+                                                             float(self.w_tilde_max))
+        L = self.L_phi
+        return w * math.expm1(L * tau) / L if L > 0 else w * tau
 
     def calibrate(self, x0: ArrayLike) -> float:
-        """Solve Problem 5.1 at t_0 from the plant state x0 (its error x0 - x_s about a target)
-        and return T_0* (which fixes w~_max (5.16) and the convergence-time bound T_0*/alpha of
-        Theorem 5.2)."""
-        x0 = np.asarray(x0, float) - self._x_s
+        """Solve Problem 5.1 at t_0 from the plant state x0 (its error x0 - x_s about a target;
+        with a delay bound, from its prediction x(t_0 + tau_d)) and return T_0* (which fixes
+        w~_max (5.16) and the convergence-time bound T_0*/alpha of Theorem 5.2)."""
+        x0 = self._predicted(0.0, np.asarray(x0, float) - self._x_s)
         self.ocp.reset()
         sol = self.ocp.solve(x0, horizon=self.T0)
         self.ocp.reset()
@@ -193,12 +306,22 @@ class VariableHorizonMPC(DualModeStrategy):
         """The right-hand side of (5.13), (epsilon - epsilon_f) e^{-L_phi T_k*}."""
         return (self.eps - self.eps_f) * math.exp(-self.L_phi * T_star)
 
+    def _predicted(self, t: float, x: Array) -> Array:
+        """x^ = x(t + tau_d) from the error x = x(t) under the inputs the plant applies
+        meanwhile (the module docstring); x itself without a delay bound."""
+        if not self.tau_d:
+            return x
+        held = self.held_error_input()
+        return self._predict(x, self._sent.pieces(t, t + self.tau_d, held))
+
     # ---- the loop --------------------------------------------------------------------------
     def reset(self) -> None:
         super().reset()
         self.ocp.reset()
         self._prev = None
         self._restarting = False
+        self._sent.reset()
+        self._kappa = False
 
     def restart(self) -> None:
         """After a failure: Problem 5.1 again with T_0 from the current state; the run's T_0*
@@ -208,49 +331,91 @@ class VariableHorizonMPC(DualModeStrategy):
         self._restarting = True
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
-        local = self.local_packet(t, x)
+        x_hat = self._predicted(t, x)
+        local = self._local(t, x, x_hat)
         if local is not None:
+            self._kappa = True
             return local
         cert: dict[str, Any] = {}
         prev = self._prev
         if prev is None:
             T_k = self.T0
             cert["initial"] = True
+            cert["theorem"] = TheoremCheck(THEOREM_5_1, None).as_dict()
             cal = self._calibration
-            if cal is not None and np.array_equal(cal[0], x):   # solved there by calibrate
+            if cal is not None and np.array_equal(cal[0], x_hat):   # solved there by calibrate
                 self.ocp.warm_start(cal[1], 0.0, horizon=T_k)
         else:
-            Delta = t - prev.t
+            Delta = t - prev.t                    # = s_k - s_(k-1), the OCPs' starts
             T_k = prev.T_star - self.alpha * Delta
-            e = x - prev.prediction.at(Delta)
+            e = x_hat - prev.prediction.at(Delta)
             error = math.sqrt(max(float(e @ self.terminal.P @ e), 0.0))
             bound = self.feasibility_threshold(prev.T_star)
+            holds = bool(error <= bound * (1 + _RTOL) + _ATOL
+                         and Delta <= prev.T_star * (1 + 1e-12))
             cert["theorem_5_1"] = {"error": error, "bound": bound, "interval": Delta,
-                                   "previous_T_star": prev.T_star,
-                                   "holds": bool(error <= bound
-                                                 and Delta <= prev.T_star * (1 + 1e-12))}
+                                   "previous_T_star": prev.T_star, "holds": holds}
+            cert["theorem"] = TheoremCheck(THEOREM_5_1, holds, error, bound).as_dict()
             if T_k <= 0:
                 raise InfeasibleProblem(f"the horizon T_k = {T_k:.4g} is not positive "
                                         "(Delta_(k-1) > T*_(k-1) / alpha)")
             self.ocp.warm_start(prev.solution, Delta, horizon=T_k)
         with self.solves.timed():
-            sol = self.ocp.solve(x, horizon=T_k)
+            sol = self.ocp.solve(x_hat, horizon=T_k)
         pred = DensePrediction(sol, self._f)
         T_star = pred.first_entry(self.terminal.P, self.terminal.level_f)
         if prev is None and self._restarting and self.T0_star is not None:
-            cert |= {"restart": True, "restart_bound": t + T_star / self.alpha}
+            cert |= {"restart": True,
+                     "restart_bound": t + self.tau_d + T_star / self.alpha}
             self._restarting = False
         elif prev is None and (self._calibration is None
-                               or not np.array_equal(self._calibration[0], x)):
+                               or not np.array_equal(self._calibration[0], x_hat)):
             self.T0_star = T_star
-            self._calibration = (np.asarray(x, float).copy(), sol)
+            self._calibration = (np.asarray(x_hat, float).copy(), sol)
         Dmin = self.Delta_min(T_star)
         self._prev = _Decision(t, T_star, pred, sol)
         cert |= {"horizon": T_k, "time_to_terminal": T_star, "delta_min": Dmin,
                  "cost": sol.cost, "status": sol.status, "iterations": sol.iterations}
         rule = self._next_report(t, T_star, Dmin, pred, cert)
-        return ControlPacket(t=t, schedule=self._schedule(sol, T_star), next_report=rule,
+        schedule = self._schedule(sol, T_star)
+        start = None
+        if self.tau_d:
+            start = t + self.tau_d
+            cert |= {"start": start, "predicted_state": self.plant_state(x_hat).tolist()}
+            self._sent.sent(start, self._error_schedule(schedule), self.held_error_input())
+        self._kappa = False
+        return ControlPacket(t=t, start=start, schedule=schedule, next_report=rule,
                              fallback=self.fallback(), certificate=cert)
+
+    def _local(self, t: float, x: Array, x_hat: Array) -> ControlPacket | None:
+        """The dual mode's packet when kappa may take over at t_k + tau_d (the module
+        docstring; without a delay bound, when x(t_k) is in Phi), else None."""
+        if not self.tau_d:
+            return self.local_packet(t, x)
+        prev = self._prev
+        under_kappa = self._kappa or (prev is not None
+                                      and t >= prev.t + self.tau_d + prev.T_star - 1e-9)
+        if under_kappa and self.dual.contains(x):
+            state = x                            # Lemma 5.1: kappa keeps x in Phi
+        else:
+            radius = max(self.eps_f, self.eps - self._growth(self.tau_d))
+            if float(x_hat @ self.terminal.P @ x_hat) > radius * radius:
+                return None
+            state = x_hat
+        local = self.dual.packet(t, state, self)
+        local.certificate["start"] = t + self.tau_d
+        sched, rule = local.schedule, local.next_report
+        if isinstance(sched, SampleAndHold):     # kappa over the network: report delta_l after
+            # the start, hold until the next packet starts tau_d later
+            sched = SampleAndHold(sched.values, [self.dual.delta_l + self.tau_d])
+            rule = ReportAt(t + self.tau_d + self.dual.delta_l)
+        return dataclasses.replace(local, start=t + self.tau_d, schedule=sched,
+                                   next_report=rule)
+
+    def _error_schedule(self, schedule: GridTrajectory) -> GridTrajectory:
+        """A packet's schedule in the error coordinates of the prediction."""
+        return GridTrajectory(schedule.times, self.error_input(schedule.values),
+                              schedule.interpolation)
 
     @abstractmethod
     def _next_report(self, t: float, T_star: float, Dmin: float, pred: DensePrediction,
@@ -273,17 +438,19 @@ class VariableHorizonMPC(DualModeStrategy):
     # ---- reporting -------------------------------------------------------------------------
     def settings(self) -> dict[str, Any]:
         return {"name": self.name, "T0": self.T0, "delta": self.delta,
-                "intervals": self.intervals, "alpha": self.alpha, **self._rule_settings(),
+                "intervals": self.intervals, "alpha": self.alpha, "tau_d": self.tau_d,
+                **self._rule_settings(),
                 "parametrization": self.parametrization, **self.dual.settings(),
                 "solver": self.ocp.solver_name, "constraints": self.constraints.as_dict()}
 
     def constants(self) -> dict[str, Any]:
-        """L_phi, lambda_min, w^_max, w~_max, T_0* and the bound T_0*/alpha of Theorem 5.2."""
+        """L_phi, lambda_min, w^_max, w~_max (with tau_d), T_0* and the bound T_0*/alpha
+        (+ tau_d) of Theorem 5.2."""
         return {"L_phi": self.L_phi, "lambda_min": self.lambda_min, "epsilon": self.eps,
                 "epsilon_f": self.eps_f, "w_hat_max": self.w_hat_max,
-                "w_tilde_max": self.w_tilde_max, "T0_star": self.T0_star,
+                "w_tilde_max": self.w_tilde_max, "T0_star": self.T0_star, "tau_d": self.tau_d,
                 "convergence_bound": (None if self.T0_star is None
-                                      else self.T0_star / self.alpha),
+                                      else self.T0_star / self.alpha + self.tau_d),
                 "how": self.provenance}
 
     def infeasible_start_hint(self) -> tuple[str, str]:
@@ -315,15 +482,17 @@ class IntermittentEventMPC(VariableHorizonMPC):
         (e^{L_phi delta_k*} - 1); (5.24) as printed drops the 1 / L_phi, which is sound only
         for L_phi >= 1.  The term used is w~_max max(1, 1/L_phi) (1 - e^{-L_phi delta_k*}):
         the printed one for L_phi >= 1, the one (5.23) gives below (w~_max delta_k* as
-        L_phi -> 0).  With estimated reports (:attr:`state_error` e_max > 0) the threshold is
+        L_phi -> 0).  With a delay bound both terms are read at T_k* + tau_d and T_0* + tau_d
+        (the module docstring): the threshold is e^{-L_phi tau_d} times the one without
+        delay.  With estimated reports (:attr:`state_error` e_max > 0) the threshold is
         lowered by sqrt(lambda_max(P_f)) e_max, so that a check that passes on the estimate also
         passes on the true state.
         """
         L = self.L_phi
-        w_tilde = float(self.w_tilde_max)                # (5.16) with the run's T_0*
+        w_tilde = float(self.w_tilde_max)                # (5.16) with the run's T_0* + tau_d
         decay = -math.expm1(-L * check)                  # 1 - e^{-L delta}
         w_term = w_tilde * (decay if L >= 1.0 else (decay / L if L > 0.0 else check))
-        threshold = self.feasibility_threshold(T_star + check) - w_term
+        threshold = self.feasibility_threshold(T_star + self.tau_d + check) - w_term
         if self.state_error > 0:
             # the plant checks its estimate: the true deviation may exceed the checked one by
             # the estimation error in the P_f-norm, ||e||_P <= sqrt(lambda_max(P_f)) ||e||_2
@@ -339,17 +508,25 @@ class IntermittentEventMPC(VariableHorizonMPC):
     def _next_report(self, t: float, T_star: float, Dmin: float, pred: DensePrediction,
                      cert: dict[str, Any]) -> ReportAt | PredictionErrorRule:
         """Algorithm 5.1 (ii): (a) if T_k* >= Delta_k^min, check (5.24)-(5.25) at
-        t_k + m delta_k*, m = 1..M; (b) otherwise report at t_k + T_k*."""
-        if T_star >= Dmin:                                # Algorithm 5.1 (ii)(a)
-            check = self.gamma * Dmin
-            M = max(1, math.floor(T_star / check + 1e-9))
+        t_k + m delta_k*, m = 1..M; (b) otherwise report at t_k + T_k*.  With a delay bound
+        (the module docstring): (a) if T_k* + tau_d >= Delta_k^min, delta_k* = gamma
+        (Delta_k^min - tau_d) and the checks at s_k + m delta_k*, m <= (T_k* - tau_d) /
+        delta_k* (none: report at t_k + T_k*); (b) report at t_k + T_k*, or at the end of u*,
+        t_k + tau_d + T_k*, if T_k* < tau_d."""
+        tau = self.tau_d
+        if T_star + tau >= Dmin:                          # Algorithm 5.1 (ii)(a)
+            check = self.gamma * (Dmin - tau)
+            M = math.floor((T_star - tau) / check + 1e-9) if check > 0 else 0
+            if M < 1:                                     # no check fits before s_k + T* - tau
+                cert |= {"case": "a", "checks": 0}
+                return ReportAt(t + T_star)
             threshold = self.event_threshold(T_star, check)
             cert |= {"case": "a", "check_period": check, "checks": M, "threshold": threshold}
             return PredictionErrorRule(check,
                                        self.plant_state(pred.at(check * np.arange(1, M + 1))),
                                        self.terminal.P, threshold)
         cert["case"] = "b"                                # Algorithm 5.1 (ii)(b)
-        return ReportAt(t + T_star)
+        return ReportAt(t + T_star if T_star >= tau else t + tau + T_star)
 
     def _rule_settings(self) -> dict[str, Any]:
         return {"gamma": self.gamma}
@@ -378,14 +555,20 @@ class SelfTriggeredVariableHorizonMPC(VariableHorizonMPC):
                  positive_scalar(min_interval, "min_interval", allow_zero=True))
         self.period = None if period is None else positive_scalar(period, "period")
         super().__init__(*args, **shared)
+        if self.period is not None and self.period <= self.tau_d:
+            raise InputError(f"tau_d = {self.tau_d:g} needs tau_d < period = {self.period:g} "
+                             "(a report before its packet starts); the largest tau_d it takes "
+                             f"is {self.period:g} (exclusive)", key="tau_d")
         self.min_interval = self.delta if floor is None else floor
 
     def _next_report(self, t: float, T_star: float, Dmin: float, pred: DensePrediction,
                      cert: dict[str, Any]) -> ReportAt | PredictionErrorRule:
         """(5.27): t_{k+1} = t_k + min(Delta_k^min, T_k*) (Delta_k^min replaced by ``period``
-        when given), after the floor :attr:`min_interval`."""
+        when given), after the floor :attr:`min_interval`.  With a delay bound (the module
+        docstring), t_k + tau_d + T_k* (the end of u*) if T_k* < tau_d."""
+        limit = Dmin if self.period is None else self.period
         interval, floor = self.apply_floor(
-            t, min(Dmin if self.period is None else self.period, T_star))
+            t, min(limit, T_star) if T_star >= self.tau_d else self.tau_d + T_star)
         if floor is not None:
             cert["floor"] = floor
         return ReportAt(t + interval)
