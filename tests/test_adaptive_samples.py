@@ -4,7 +4,8 @@ error, Theorem 4.1's decrease of J*, constraints, the dual mode, and N on Exampl
 The closed loops use the default local L_J (per decision, from the OCP's costates, apmpc.
 value_bounds): with the sound constant of (4.17) the intervals are about 1e-20 s (see
 docs/reproduction.md).  Theorem 4.1's decrease is then a property to be checked, not one that
-is guaranteed: the strategy checks it after the fact, and these tests check it independently.
+is guaranteed: the strategy verifies it before sending (tests/test_adaptive_samples_a_priori.py)
+and again after the fact, and these tests check it independently.
 """
 
 from __future__ import annotations
@@ -475,50 +476,57 @@ def test_theorem_4_1_decrease_check_holds_with_the_default_L_J(case: str, x0s: l
         assert res.metrics["terminal_entry_time"] is not None
 
 
-def test_adaptation_reacts_when_the_factor_is_forced_too_small() -> None:
-    """With gamma_0 = 0.001 the intervals outgrow what the decrease allows: a check fails, is
-    recorded, the run warns, and the decision that found it already uses twice the factor."""
+def test_a_factor_forced_too_small_is_caught_before_sending() -> None:
+    """With gamma_0 = 0.001 the intervals of (4.26) outgrow what the decrease allows: the check
+    before sending rejects them and sends shorter ones (before it, the check at the next report
+    failed here), so the after-the-fact monitor holds at every report."""
     table = example("example-4.1", {**ALG_4_2_EX_4_1, "controller.L_J_factor": 0.001})
     res = scenario_from_dict(table, source="<ex-4.1 small factor>").run()
-    mpc = [d for d in res.decisions if d["mode"] == "mpc"]
-    failed = [k for k, d in enumerate(mpc) if (d["certificate"]["decrease_check"] or {})
-              .get("holds") is False]
-    assert failed, [d["certificate"]["decrease_check"] for d in mpc]
-    k = failed[0]
-    check = mpc[k]["certificate"]["decrease_check"]
-    assert check["factor_next"] == pytest.approx(2 * mpc[k - 1]["certificate"]["L_J_factor"])
-    assert mpc[k]["certificate"]["L_J_factor"] == pytest.approx(check["factor_next"])
-    assert any("decrease did not hold" in w for w in res.warnings)
+    mpc = [d["certificate"] for d in res.decisions if d["mode"] == "mpc"]
+    rejected = [c for c in mpc if c["a_priori"]["tried"][0][1] is False]
+    assert rejected, [c["a_priori"] for c in mpc]
+    for c in rejected:
+        assert c["a_priori"]["interval_bound"] == "bisection: shorter"
+        assert sum(c["intervals"]) < c["a_priori"]["condition_interval"]
+    assert all(c["a_priori"]["verified_before_sending"] for c in mpc)
+    assert all(c["holds"] for c in _checks(res))
+    assert res.metrics["theorem_checks"]["violated_no_fault"] == 0
 
 
-def test_sound_L_J_ends_quickly_with_the_floor_recorded() -> None:
-    """L_J = "sound" (4.17): (4.26) admits intervals of microseconds; the floor (the OCP grid)
-    is applied at every decision, recorded, warned about once, and the run is bounded by
-    duration / floor decisions."""
+def test_sound_L_J_is_lengthened_by_the_check_before_sending() -> None:
+    """L_J = "sound" (4.17): (4.26) admits intervals of microseconds; the check before sending
+    verifies longer ones (at least the OCP grid) at every decision, with no floor and no
+    warning, and the run is bounded by duration / delta decisions."""
     table = example("example-4.2", {**ALG_4_2_EX_4_2, "controller.L_J": "sound",
                                      "simulation.duration": 3.0})
     res = scenario_from_dict(table, source="<ex-4.2 sound>").run()
     assert res.completed and not res.failures
     mpc = [d["certificate"] for d in res.decisions if d["mode"] == "mpc"]
     assert len(mpc) <= 3.0 / 0.1 + 2
-    assert all(c["floor"]["requested"] < 1e-3 and c["floor"]["applied"] == pytest.approx(0.1)
-               for c in mpc)
+    for c in mpc:
+        ap = c["a_priori"]
+        assert ap["condition_interval"] < 1e-3 and ap["verified_before_sending"]
+        assert sum(c["intervals"]) >= 0.1 - 1e-12 and "floor" not in c
     assert all(c["L_J_method"] == "sound" for c in mpc)
-    assert [w for w in res.warnings if "floor" in w] and len(res.warnings) == 1
+    assert not res.warnings
 
 
 def test_decision_rate_guard_stops_collapsing_intervals() -> None:
-    """Without a floor (min_interval = 0) and with the sound L_J, Algorithm 4.2 asks for
-    intervals of 1e-6 s: the loop stops after a bounded number of decisions, records why, and
-    keeps the trajectory."""
+    """With the sound L_J and a disturbance bound (w_max = 1e-6), the margin (4.17) puts on the
+    check before sending soon leaves only the interval of (4.26) with the sound L_J,
+    microseconds; without a floor (the default) the loop stops after a bounded number of
+    decisions, records why, and keeps the trajectory."""
     table = example("example-4.2", {**ALG_4_2_EX_4_2, "controller.L_J": "sound",
-                                     "controller.min_interval": 0.0})
+                                     "disturbance.bound": 1e-6, "disturbance.norm": "2",
+                                     "disturbance.seed": 1})
     res = scenario_from_dict(table, source="<ex-4.2 no floor>").run()
     assert not res.completed
     assert "DecisionRateExceeded" in res.failures[-1]["reason"]
     assert "min_interval" in res.failures[-1]["reason"]
-    assert len(res.decisions) <= 101
-    assert len(res.t) >= 1 and res.t[-1] < 0.1
+    last = res.decisions[-1]["certificate"]
+    assert last["a_priori"]["interval_bound"] in ("(4.26) sound L_J", "sound L_J (4.17)")
+    assert sum(last["intervals"]) < 1e-3 and last["a_priori"]["margin"] > 0
+    assert len(res.t) >= 1
 
 
 def test_epsilon_f_defaults_to_half_epsilon() -> None:

@@ -152,6 +152,7 @@ class Intervals:
     def floored(self) -> bool:
         """Whether a floor lengthened the intervals beyond what (4.26) admits."""
         return self.total > self.requested
+
     @property
     def total(self) -> float:
         return float(np.sum(self.deltas))
@@ -266,3 +267,94 @@ def choose_intervals(N: int, R: RHS, K_u: float, L_G: float, L_phi: float, t_max
     total = float(np.sum(deltas))
     E = E_prev + disturbance_term(total, w_max, L_phi)
     return Intervals(deltas, taus, E, float(R(np.array(total), np.array(E))), capped)
+
+
+def scaled_intervals(iv: Intervals, total: float, R: RHS, K_u: float, L_G: float, L_phi: float,
+                     t_max: float, *, w_max: float = 0.0, factor: float = 2.0) -> Intervals:
+    """The intervals of ``iv`` scaled proportionally to the sum ``total`` (a candidate of
+    Algorithm 4.2's check before sending, :func:`longest_verified`), with E_x (4.23) and
+    R(total, E_x) recomputed for them (for a longer candidate E_x >= R: (4.26) no longer holds,
+    the direct check covers it).  Empty intervals become one of length ``total``.  ``taus``
+    stay those of Algorithm 4.1."""
+    shape = iv.deltas if iv.deltas and iv.total > 0.0 else [1.0]
+    deltas = [float(d) * total / float(np.sum(shape)) for d in shape]
+    E = error_bound(deltas, K_u, L_G, L_phi, w_max, factor)
+    return Intervals(deltas, list(iv.taus), E, float(R(np.array(total), np.array(E))),
+                     total >= t_max * (1.0 - 1e-12))
+
+
+@dataclass
+class Verified:
+    """The result of :func:`longest_verified`.
+
+    Attributes
+    ----------
+    total : float or None
+        The longest candidate t_{k+1} - t_k that passed (None: none did).
+    found_by : {"condition", "longer", "shorter"} or None
+        The first candidate itself, the bisection towards longer intervals, or towards shorter
+        ones (down to the lower end).
+    tried : list of (float, bool)
+        Every candidate checked, in order, and whether it passed.
+    """
+
+    total: float | None
+    found_by: str | None
+    tried: list[tuple[float, bool]]
+
+
+def longest_verified(first: float, lower: float, upper: float, passes: Callable[[float], bool],
+                     steps: int = 4) -> Verified:
+    """The interval search of Algorithm 4.2's check before sending.
+
+    ``first`` (the interval of (4.26)) is checked first.  If it passes, ``upper`` is checked,
+    and when that fails ``steps`` bisections between the two look for the longest one that
+    passes (``lower`` is tried last when they leave the result below it).  If ``first`` fails,
+    ``steps`` bisections between ``lower`` (the OCP grid delta) and ``first`` look for a
+    shorter one, and ``lower`` itself is tried when none of them passed.  Every returned
+    interval has passed ``passes``, whether or not passing is monotone in the interval.
+
+    Parameters
+    ----------
+    first, lower, upper : float
+        The interval of (4.26), the shortest and the longest candidate (0 < lower <= upper).
+    passes : callable
+        total -> whether the candidate with that sum passes the direct check.
+    steps : int
+        Bisection steps in either direction.
+    """
+    tried: list[tuple[float, bool]] = []
+
+    def check(total: float) -> bool:
+        ok = bool(passes(total))
+        tried.append((total, ok))
+        return ok
+
+    if first > 0.0 and check(first):
+        if upper <= first:
+            return Verified(first, "condition", tried)
+        if check(upper):
+            return Verified(upper, "longer", tried)
+        lo, hi, found = first, upper, "condition"
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            if check(mid):
+                lo, found = mid, "longer"
+            else:
+                hi = mid
+        if lo < lower < hi and check(lower):
+            lo, found = lower, "longer"
+        return Verified(lo, found, tried)
+    if first > lower:
+        lo, hi, best = lower, first, None
+        for _ in range(steps):
+            mid = 0.5 * (lo + hi)
+            if check(mid):
+                lo = best = mid
+            else:
+                hi = mid
+        if best is None and lower > 0.0 and check(lower):
+            best = lower
+        if best is not None:
+            return Verified(best, "shorter", tried)
+    return Verified(None, None, tried)

@@ -30,10 +30,13 @@ estimates, not bounds: the decrease they are meant to give is checked after the 
 
     J*(x(t_{k+1})) <= J*(x(t_k)) - (1 - sigma) int_{t_k}^{t_{k+1}} F(x*, u*) ds,
 
-which is checked exactly at the next report, with the realised state and the new optimum.  A
-violation doubles gamma for the next decisions (:class:`SafetyFactor`); gamma returns towards
-its initial value only while the checks keep a margin.  The guarantee is therefore verified at
-every decision rather than assumed.
+which Algorithm 4.2 evaluates before sending, at the state predicted under the samples it is
+about to send (:meth:`DecreaseCheck.holds`; the interval of (4.26) is only its first
+candidate), and checks again at the next report, with the realised state and the new optimum
+(:meth:`DecreaseCheck.verify`), an independent monitor.  A violation at the report doubles
+gamma for the next decisions (:class:`SafetyFactor`); gamma returns towards its initial value
+only while the checks keep a margin.  The decrease is therefore verified at every decision
+before its input is applied, rather than assumed.
 """
 
 from __future__ import annotations
@@ -149,6 +152,17 @@ class DecreaseCheck:
     def reset(self) -> None:
         self._pending = None
 
+    def required(self, cost_k: float, stage_integral: float) -> float:
+        """J*(x(t_k)) - (1 - sigma) int F: the bound J*(x(t_{k+1})) must not exceed."""
+        return cost_k - (1.0 - self.sigma) * stage_integral
+
+    def holds(self, cost_k: float, cost: float, stage_integral: float) -> bool:
+        """Theorem 4.1's decrease from J*(x(t_k)) = ``cost_k`` to ``cost`` over a decision whose
+        int F is ``stage_integral``, to the tolerance rtol |J*(x(t_k))| + atol (the comparison
+        of :meth:`verify`, and of Algorithm 4.2's check before sending)."""
+        slack = self.rtol * abs(cost_k) + self.atol
+        return bool(cost <= self.required(cost_k, stage_integral) + slack)
+
     @property
     def pending(self) -> bool:
         return self._pending is not None
@@ -175,5 +189,5 @@ class DecreaseCheck:
         decrease = p["cost"] - cost
         rec["decrease"] = decrease
         rec["ratio"] = decrease / required if required > 0 else math.inf
-        rec["holds"] = bool(decrease >= required - (self.rtol * abs(p["cost"]) + self.atol))
+        rec["holds"] = self.holds(p["cost"], cost, p["integral"])
         return rec

@@ -21,15 +21,46 @@ the largest ||grad J*|| along the first prediction.  ``"sound"``: Lemma 4.2's bo
 which grows like e^{L_phi T_p}.  A number is used as given.  Every decision records the L_J it
 used and how it was obtained.
 
-**The decrease check.**  At each report after an MPC decision, Theorem 4.1's decrease
-J*(x(t_{k+1})) <= J*(x(t_k)) - (1 - sigma) int F(x*, u*) is checked with the realised state and
-recorded in the certificate (``decrease_check``).  With an estimated L_J a violation doubles
-gamma for the next decisions; gamma relaxes towards its initial value only while the checks
-keep a margin.
+**Verified before sending.**  L_J enters only through Theorem 4.1's decrease
 
-**Floor.**  An interval that (4.26) makes shorter than ``min_interval`` (default the OCP grid
-delta) is lengthened to it; the certificate records both (``floor``), the run warns once, and
-the decrease check covers the lengthened interval.
+    J*(x(t_{k+1})) <= J*(x(t_k)) - (1 - sigma) int_0^Delta F(x*, u*) ds,
+
+and that inequality is evaluated directly before a packet is sent, as Algorithm 3.1 evaluates
+its patterns: the controller predicts x(t_{k+1}) under the samples it is about to send, held as
+the plant will hold them (the model integrated by CVODES at the plant's tolerances
+:data:`~apmpc.loop.propagation.NONLINEAR_TOLERANCES`, from the packet's start), solves Problem
+4.1 there (warm-started from the current optimum shifted) and accepts the interval only if the
+decrease holds (to the tolerance of :class:`~apmpc.numerics.value_bounds.DecreaseCheck`).  The
+candidates (:func:`~apmpc.numerics.sample_selection.longest_verified`): the interval of (4.26)
+first; if it passes, longer ones by ``bisections`` bisection steps up to ``stretch`` times it
+(default 2, at least delta, at most T_p - tau_d; the N intervals scaled proportionally and
+sampled afresh from u*); if it fails, shorter ones down to delta.  The solves of the check
+have an iteration budget (:data:`CHECK_ITERATIONS`): a candidate whose solve does not converge
+within it is rejected.  If none passes, the decision falls back to what the proof of Theorem
+4.1 covers: the interval of (4.26) with the sound L_J of (4.17) when L_F and L_Vf are known
+(itself checked directly), else delta.  With
+a disturbance bound w_max the prediction is nominal and the check adds the margin
+L_J^(4.17) (w_max / L_phi)(e^{L_phi (Delta + tau_d)} - 1) e^{L_phi tau_d}, a sound bound of the
+change of J* over the states the disturbance can reach (Gronwall; the last factor covers the
+next decision's own forward prediction).  Every decision's certificate carries the record
+``a_priori``: ``verified_before_sending``, ``interval_bound`` (which bound gave the interval:
+"(4.26) local L_J" (or the estimate, sound, given L_J), "bisection: longer", "bisection:
+shorter", "sound L_J (4.17)", "delta", "floor"), ``predicted_cost`` (J* at the predicted
+state, None when not evaluated), ``required`` (J*(x(t_k)) - (1 - sigma) int F), ``margin``,
+``candidates`` (how many were checked), ``tried`` ([interval, passed] in order),
+``condition_interval`` (the interval of (4.26)) and ``verified_interval`` (the longest that
+passed, None if none).  Decisions at unplanned reports (a retry) are verified like every
+other.
+
+**The decrease check after the fact.**  At each report after an MPC decision the same decrease
+is checked again with the realised state and recorded (``decrease_check`` and ``theorem``), an
+independent monitor of the model, the network and the disturbance.  With an estimated L_J a
+violation doubles gamma for the next decisions; gamma relaxes towards its initial value only
+while the checks keep a margin.
+
+**Floor.**  ``min_interval`` (default 0: none) is a floor of t_{k+1} - t_k.  When it exceeds the
+longest verified interval it is applied all the same, the certificate records ``floor`` and
+``verified_before_sending = false`` with ``interval_bound = "floor"``, and the run warns once.
 
 Options: Remark 4.3's K_u*(t_k) = max ||du*/dt|| over the horizon in place of K_u
 (``adaptive_K_u``, default True: the bound (4.22) holds with the slope of the u* actually
@@ -44,6 +75,7 @@ tau_d longer), solves Problem 4.1 from the prediction, and caps Delta_N < T_p - 
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import casadi as ca
@@ -65,13 +97,24 @@ from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
 from ..numerics.lipschitz import lipschitz_value_function
-from ..numerics.sample_selection import ERROR_BOUNDS, RHS, Intervals, choose_intervals
+from ..numerics.sample_selection import (
+    ERROR_BOUNDS,
+    RHS,
+    Intervals,
+    choose_intervals,
+    disturbance_term,
+    longest_verified,
+    scaled_intervals,
+)
 from ..numerics.terminal import TerminalIngredients
 from ..numerics.value_bounds import L_J_METHODS, DecreaseCheck, LocalValueLipschitz, SafetyFactor
 from ..ocp.nonlinear import ContinuousOCP, OCPSolution
 from .dual_mode import DualMode, DualModeStrategy
 
 CONSTANT_NAMES = ("L_phi", "L_G", "L_F", "L_Vf", "L_J")
+#: IPOPT's iteration budget for a solve of the check before sending (warm-started solves that
+#: converge need 2-30; an infeasible candidate would otherwise cost hundreds).
+CHECK_ITERATIONS = 40
 
 L_J_LABELS = {
     "local": "local: gamma_k (max ||grad J*|| along the prediction to t_k+1, from the OCP's "
@@ -84,14 +127,22 @@ L_J_LABELS = {
 
 
 def _theorem_4_1(check: dict[str, Any] | None) -> dict[str, Any]:
-    """The certificate's ``theorem`` record of a decrease check (None: nothing was pending)."""
+    """The certificate's ``theorem`` record of a decrease check (None: nothing was pending);
+    an unchecked one carries the check's reason (a report at an unplanned time)."""
     if check is None or check.get("holds") is None:
-        return TheoremCheck(THEOREM_4_1, None).as_dict()
+        return TheoremCheck(THEOREM_4_1, None,
+                            reason=None if check is None else check.get("reason")).as_dict()
     return TheoremCheck(THEOREM_4_1, check["holds"], check["cost"],
                         check["cost_k"] - check["required_decrease"]).as_dict()
 
 
 THEOREM_4_1 = "Theorem 4.1: J*(x(t_{k+1})) <= J*(x(t_k)) - (1 - sigma) int F"
+
+
+def _sample_times(deltas: list[float]) -> Array:
+    """The instants, relative to the packet's start, at which its samples of u* are taken
+    (4.34): 0, delta_1, delta_1 + delta_2, ..."""
+    return np.concatenate([[0.0], np.cumsum(deltas)[:-1]])
 
 
 class AdaptiveSamples(DualModeStrategy):
@@ -135,8 +186,16 @@ class AdaptiveSamples(DualModeStrategy):
         A nonlinear local controller kappa (installed at the plant as ``"kappa"``).
     grid : float
         Resolution of the search for each tau_n (refined by bisection).
-    min_interval : float, optional
-        Floor of t_{k+1} - t_k (default ``delta``; 0 disables the floor).
+    min_interval : float
+        Floor of t_{k+1} - t_k (default 0: none); a floored interval is not verified before
+        sending (see the module docstring).
+    bisections : int
+        Bisection steps of the check before sending, towards longer or shorter intervals
+        (default 2).
+    stretch : float
+        The longest candidate of the check before sending, as a multiple of the interval of
+        (4.26) (default 2; at least delta, at most T_p - tau_d: a large value searches up to
+        T_p - tau_d).
     L_J_factor : float
         gamma_0, the initial and smallest safety factor of an estimated L_J (default 1).
     error_bound : {"sharp", "printed"}
@@ -156,8 +215,9 @@ class AdaptiveSamples(DualModeStrategy):
                  terminal: TerminalIngredients, constants: dict[str, Any], N: int = 1,
                  sigma: float = 0.9, local_mode: str = "plant", delta_l: float | None = None,
                  tau_d: float = 0.0, w_max: float = 0.0, adaptive_K_u: bool = True,
-                 local_law: Any = None, grid: float = 1e-3, min_interval: float | None = None,
-                 L_J_factor: float = 1.0, error_bound: str = "sharp",
+                 local_law: Any = None, grid: float = 1e-3, min_interval: float = 0.0,
+                 bisections: int = 2, stretch: float = 2.0, L_J_factor: float = 1.0,
+                 error_bound: str = "sharp",
                  ocp_options: dict[str, Any] | None = None,
                  provenance: dict[str, Any] | None = None):
         super().__init__()
@@ -186,14 +246,22 @@ class AdaptiveSamples(DualModeStrategy):
         self.w_max = positive_scalar(w_max, "w_max", allow_zero=True)
         self.adaptive_K_u = bool(adaptive_K_u)
         self.grid = positive_scalar(grid, "grid")
-        self.min_interval = (self.delta if min_interval is None else
-                             positive_scalar(min_interval, "min_interval", allow_zero=True))
+        self.min_interval = positive_scalar(min_interval, "min_interval", allow_zero=True)
+        self.bisections = positive_int(bisections, "bisections", minimum=0)
+        self.stretch = in_interval(stretch, "stretch", 1.0, 1e12)
         if self.min_interval >= self.horizon - self.tau_d:
             raise InputError(f"expected a floor below T_p - tau_d = "
                              f"{self.horizon - self.tau_d:g}", key="min_interval")
         self.error_bound = choice(error_bound, "error_bound", tuple(ERROR_BOUNDS))
         self.factor = SafetyFactor(positive_scalar(L_J_factor, "L_J_factor"))
         self.lipschitz, self.L_J_method = self._check_constants(constants)
+        c = self.lipschitz
+        self.sound_L_J = (lipschitz_value_function(c["L_F"], c["L_Vf"], c["L_phi"], self.horizon)
+                          if "L_F" in c and "L_Vf" in c else None)
+        if self.w_max > 0 and self.sound_L_J is None:
+            raise InputError("with w_max > 0 the check before sending bounds the change of J* "
+                             "with the sound L_J of (4.17): give L_F and L_Vf as well",
+                             key="constants.L_F")
         self.base_interval = self.delta
         intervals = round(self.horizon / self.delta)
         opts = dict(ocp_options or {})
@@ -201,21 +269,40 @@ class AdaptiveSamples(DualModeStrategy):
                                  intervals=intervals, constraints=constraints,
                                  terminal_level=terminal.level_f, parametrization="linear",
                                  **opts)
+        # the same problem for the check before sending, with an iteration budget: a candidate
+        # whose solve does not converge within it is rejected, as an infeasible one is
+        check_opts = dict(opts)
+        if check_opts.get("solver", "ipopt") == "ipopt":
+            check_opts["solver_options"] = {**dict(check_opts.get("solver_options") or {}),
+                                            "ipopt.max_iter": CHECK_ITERATIONS}
+        self.check_ocp = ContinuousOCP(model, self.Q, self.R, terminal.P, horizon=self.horizon,
+                                       intervals=intervals, constraints=constraints,
+                                       terminal_level=terminal.level_f,
+                                       parametrization="linear", **check_opts)
         self.local_L_J = LocalValueLipschitz(terminal.P)
         self.check = DecreaseCheck(self.sigma)
         self._previous: tuple[float, OCPSolution] | None = None
+        # the warm start of the next solve: the optimum at the state predicted for it
+        self._guess: tuple[float, OCPSolution] | None = None
         self._global_L_J: float | None = None
-        self._predict = self._hold_integrator() if self.tau_d > 0 else None
+        self._hold = self._hold_integrator()
         self.constants_record: dict[str, Any] = dict(provenance or
                                                      {"given": sorted(constants)})
 
     def _hold_integrator(self) -> Any:
-        """x(tau_d) from x(0) under a held input u (the forward prediction of Remark 4.4)."""
+        """x(h) from x(0) under an input u held for h, p = (u, h) (time scaled to [0, 1]): the
+        forward prediction of Remark 4.4 and the samples of a packet as the plant holds them."""
         n, m = self.model.n, self.model.m
-        x, u = ca.SX.sym("x", n), ca.SX.sym("u", m)
-        dae = {"x": x, "p": u, "ode": self.model.casadi_function(x, u)}
-        return ca.integrator("delay_prediction", "cvodes", dae, 0.0, self.tau_d,
-                             NONLINEAR_TOLERANCES)
+        x, u, h = ca.SX.sym("x", n), ca.SX.sym("u", m), ca.SX.sym("h")
+        dae = {"x": x, "p": ca.vertcat(u, h), "ode": h * self.model.casadi_function(x, u)}
+        return ca.integrator("hold_prediction", "cvodes", dae, 0.0, 1.0, NONLINEAR_TOLERANCES)
+
+    def _held(self, x: Array, inputs: Array, durations: list[float]) -> Array:
+        """The state after holding each input (error coordinates) for its duration in turn."""
+        for u, d in zip(np.atleast_2d(inputs), durations, strict=True):
+            if d > 0.0:
+                x = np.asarray(self._hold(x0=x, p=np.append(u, d))["xf"], float).ravel()
+        return x
 
     def _check_constants(self, c: dict[str, Any]) -> tuple[dict[str, float], str]:
         """The constants as numbers, and how L_J is obtained ("local", "estimate", "sound",
@@ -262,9 +349,11 @@ class AdaptiveSamples(DualModeStrategy):
     def reset(self) -> None:
         super().reset()
         self.ocp.reset()
+        self.check_ocp.reset()
         self.check.reset()
         self.factor.reset()
         self._previous = None
+        self._guess = None
         self._global_L_J = None
 
     @property
@@ -277,18 +366,22 @@ class AdaptiveSamples(DualModeStrategy):
         """x(t_k + tau_d) under the sample ``held`` (Remark 4.4, in error coordinates); by
         default the last sample sent, which the plant keeps holding (zero before the first
         decision)."""
-        if self._predict is None:
+        if self.tau_d <= 0.0:
             return x
         if held is None:
             held = self.held_error_input()
-        return np.asarray(self._predict(x0=x, p=held)["xf"], float).ravel()
+        return self._held(x, held, [self.tau_d])
 
     def _solve(self, x: Array, start: float) -> OCPSolution:
-        if self._previous is not None:
-            self.ocp.warm_start(self._previous[1], start - self._previous[0])
+        """Problem 4.1 at the decision whose packet starts at ``start``, warm-started from the
+        optimum the check before sending found for this state (or the previous one shifted)."""
+        guess = self._guess if self._guess is not None and start >= self._guess[0] - 1e-12 \
+            else self._previous
+        if guess is not None:
+            self.ocp.warm_start(guess[1], max(start - guess[0], 0.0))
         with self.solves.timed():
             sol = self.ocp.solve(x)
-        self._previous = (start, sol)
+        self._previous, self._guess = (start, sol), None
         return sol
 
     def _verify(self, t: float, cost: float) -> dict[str, Any] | None:
@@ -351,19 +444,109 @@ class AdaptiveSamples(DualModeStrategy):
         info["L_J_at"] = L_J
         return rhs, info
 
+    def _margin(self, total: float) -> float:
+        """The disturbance margin of the check before sending: L_J of (4.17) times the bound
+        (w_max / L_phi)(e^{L_phi (Delta + tau_d)} - 1) e^{L_phi tau_d} on the distance between
+        the state the next decision solves from and its nominal prediction (0 without w_max)."""
+        if self.w_max <= 0.0 or self.sound_L_J is None:
+            return 0.0
+        L_phi = self.lipschitz["L_phi"]
+        return (self.sound_L_J * disturbance_term(total + self.tau_d, self.w_max, L_phi)
+                * math.exp(L_phi * self.tau_d))
+
+    def _candidate(self, x: Array, sol: OCPSolution, iv: Intervals) -> dict[str, Any]:
+        """Theorem 4.1's decrease, before sending, for the samples of ``iv`` sent from the
+        packet's start state x: x(t_{k+1} + tau_d) predicted under them as the plant holds them
+        (the last one tau_d longer), Problem 4.1 solved there, the decrease compared with the
+        margin of :meth:`_margin`."""
+        total = iv.total
+        durations = list(iv.deltas)
+        durations[-1] += self.tau_d
+        x_next = self._held(x, sol.input_at(_sample_times(iv.deltas)), durations)
+        integral = float(sol.running_cost(total))
+        rec: dict[str, Any] = {"interval": total, "integral": integral,
+                               "required": self.check.required(sol.cost, integral),
+                               "margin": self._margin(total), "predicted_cost": None,
+                               "holds": False, "solution": None}
+        self.check_ocp.warm_start(sol, total + self.tau_d)
+        try:
+            with self.solves.timed():
+                pred = self.check_ocp.solve(x_next)
+        except (SolverFailure, InfeasibleProblem) as exc:
+            rec["reason"] = f"Problem 4.1 at the predicted state: {exc}"
+            return rec
+        rec |= {"predicted_cost": pred.cost, "solution": pred,
+                "holds": self.check.holds(sol.cost, pred.cost + rec["margin"], integral)}
+        return rec
+
     def _intervals(self, t: float, x: Array, sol: OCPSolution, K_u: float, rhs: RHS
-                   ) -> Intervals:
+                   ) -> tuple[Intervals, dict[str, Any], OCPSolution | None]:
+        """The intervals to send, verified before sending (module docstring): the intervals,
+        the certificate's ``a_priori`` record, and the optimum at the state predicted for the
+        next decision (None when not computed)."""
         c = self.lipschitz
-        iv = choose_intervals(self.N, rhs, K_u, c["L_G"], c["L_phi"], self.horizon - self.tau_d,
-                              w_max=self.w_max, grid=self.grid,
-                              factor=ERROR_BOUNDS[self.error_bound])
-        applied, floor = self.apply_floor(t, iv.total)
+        t_max = self.horizon - self.tau_d
+        kw = {"w_max": self.w_max, "factor": ERROR_BOUNDS[self.error_bound]}
+
+        def by_rhs(R: RHS) -> Intervals:
+            return choose_intervals(self.N, R, K_u, c["L_G"], c["L_phi"], t_max, grid=self.grid,
+                                    **kw)
+
+        iv = by_rhs(rhs)
+        first = iv.total if iv.deltas else 0.0
+        checked: dict[float, dict[str, Any]] = {}
+
+        def variant(total: float) -> Intervals:
+            return iv if total == first else scaled_intervals(iv, total, rhs, K_u, c["L_G"],
+                                                              c["L_phi"], t_max, **kw)
+
+        def passes(total: float, ivs: Intervals | None = None) -> bool:
+            if total not in checked:
+                checked[total] = self._candidate(x, sol, ivs or variant(total))
+            return bool(checked[total]["holds"])
+
+        lower = min(self.delta, t_max)
+        upper = min(t_max, max(self.stretch * first, lower))
+        found = longest_verified(first, lower, upper, passes, self.bisections)
+        tried = list(found.tried)
+        key = found.total
+        if key is not None:
+            sent, bound = variant(key), {
+                "condition": f"(4.26) {self.L_J_method} L_J", "longer": "bisection: longer",
+                "shorter": "bisection: shorter"}[str(found.found_by)]
+        else:                 # what Theorem 4.1's proof covers, checked directly as well
+            sound = None
+            if self.sound_L_J is not None:
+                sound = iv if self.L_J_method == "sound" else by_rhs(
+                    lambda s, E: self.sigma * sol.running_cost(s) / self.sound_L_J)
+            if sound is not None and sound.deltas and sound.total > 0.0:
+                sent, bound, key = sound, "sound L_J (4.17)", sound.total
+            else:
+                sent, bound, key = variant(lower), "delta", lower
+            if key not in checked:
+                tried.append((key, passes(key, sent)))
+        rec = checked[key]
+        verified = bool(rec["holds"])
+        longest = key if verified else None
+        applied, floor = self.apply_floor(t, sent.total)
         if floor is not None:
-            iv = iv.with_floor(applied)
-        if not iv.deltas or iv.total <= 0.0:
-            raise SolverFailure(f"(4.26) admits no positive interval at t = {t:g}: the optimal "
-                                f"stage cost vanishes at x = {np.array2string(x, precision=4)}")
-        return iv
+            sent = sent.with_floor(applied)
+            integral = float(sol.running_cost(applied))
+            rec = {"required": self.check.required(sol.cost, integral),
+                   "margin": self._margin(applied), "predicted_cost": None, "solution": None}
+            verified, bound = False, "floor"
+        if not verified:
+            self.warn_once("a_priori", f"Theorem 4.1's decrease could not be verified before "
+                           f"sending at t = {t:g} (interval {sent.total:.3g} s: {bound}); see "
+                           "the certificates' a_priori")
+        record = {"verified_before_sending": verified, "interval_bound": bound,
+                  "predicted_cost": rec["predicted_cost"], "required": rec["required"],
+                  "margin": rec["margin"], "candidates": len(tried),
+                  "tried": [[v, ok] for v, ok in tried], "condition_interval": first,
+                  "verified_interval": longest}
+        if floor is not None:
+            record["floor"] = floor
+        return sent, record, rec["solution"]
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
         local = self.local_packet(t, x)
@@ -382,22 +565,23 @@ class AdaptiveSamples(DualModeStrategy):
             slopes = np.linalg.norm(np.diff(sol.u, axis=0), axis=1) / np.diff(sol.nodes)
             K_u = float(min(self.K_u, max(float(np.max(slopes, initial=0.0)), 1e-12)))
         rhs, info = self._rhs(t, sol)
-        iv = self._intervals(t, x, sol, K_u, rhs)
+        iv, a_priori, predicted = self._intervals(t, x, sol, K_u, rhs)
         L_J_at = info.pop("L_J_at")
         total = iv.total
         integral = float(sol.running_cost(total))
         self.check.expect(t, sol.cost, integral, start + total)
-        starts = np.concatenate([[0.0], np.cumsum(iv.deltas)[:-1]])
-        samples = sol.input_at(starts)
+        if predicted is not None:
+            self._guess = (start + total + self.tau_d, predicted)
+        samples = sol.input_at(_sample_times(iv.deltas))
         cert: dict[str, Any] = {
             "cost": sol.cost, "intervals": iv.deltas, "error_bound": iv.error_bound,
             "rhs": iv.rhs, "taus": iv.taus, "K_u": K_u, "capped": iv.capped,
             "L_J": float(np.ravel(L_J_at(np.array(total), np.array(iv.error_bound)))[0]),
-            **info, "stage_integral": integral, "decrease_check": check,
-            "theorem": _theorem_4_1(check),
+            **info, "stage_integral": integral, "a_priori": a_priori,
+            "decrease_check": check, "theorem": _theorem_4_1(check),
             "status": sol.status, "iterations": sol.iterations}
-        if iv.floored:
-            cert["floor"] = {"requested": iv.requested, "applied": total}   # apply_floor's
+        if "floor" in a_priori:
+            cert["floor"] = a_priori.pop("floor")     # apply_floor's {requested, applied}
         durations = list(iv.deltas)
         if self.tau_d > 0:
             cert["predicted_state"] = self.plant_state(x)
@@ -407,12 +591,21 @@ class AdaptiveSamples(DualModeStrategy):
                              next_report=ReportAt(start + total), fallback=self.fallback(),
                              certificate=cert)
 
+    def disturbance_bound(self, norm: str) -> float | None:
+        """w_max of Remark 4.5 and of the margin of the check before sending, a 2-norm bound
+        (as an inf-norm bound: w_max / sqrt(n), since ||w||_2 <= sqrt(n) ||w||_inf)."""
+        if norm == "2":
+            return self.w_max
+        return self.w_max / math.sqrt(self.model.n) if norm == "inf" else None
+
     def settings(self) -> dict[str, Any]:
         return {"name": self.name, "horizon": self.horizon, "delta": self.delta, "N": self.N,
                 "sigma": self.sigma, "K_u": self.K_u, **self.dual.settings(),
                 "tau_d": self.tau_d, "w_max": self.w_max,
                 "adaptive_K_u": self.adaptive_K_u, "grid": self.grid,
-                "min_interval": self.min_interval, "L_J": self.L_J_method,
+                "min_interval": self.min_interval, "bisections": self.bisections,
+                "stretch": self.stretch,
+                "L_J": self.L_J_method,
                 "L_J_factor": self.factor.initial, "error_bound": self.error_bound,
                 "solver": self.ocp.solver_name, "constraints": self.constraints.as_dict()}
 

@@ -3,11 +3,12 @@ Algorithm 4.2, the periodic baseline, and Algorithm 3.1 (Tables 4.1-4.3, Figs. 4
 
 **L_J.**  Sound constants make (4.26) extremely conservative here: L_J of (4.17) grows like
 e^{L_phi T_p} (1e20 for Example 4.1, 1e7 for Example 4.2), and the first interval of
-Algorithm 4.2 shrinks accordingly (reported as "[sound constants]": the intervals are then the
-floor, the OCP grid).  The closed loops run with the default ``L_J = "local"``
-(:mod:`apmpc.numerics.value_bounds`): at every decision the largest ||grad J*|| along the
-prediction up to t_{k+1} (from the OCP's multipliers) plus the ball of radius E_x, with
-Theorem 4.1's decrease checked at the next report.  The global estimate of the previous
+Algorithm 4.2 shrinks accordingly (reported as "[sound constants]": the check before sending
+then lengthens the intervals to the ones it verifies, at least the OCP grid).  The closed loops
+run with the default ``L_J = "local"`` (:mod:`apmpc.numerics.value_bounds`): at every decision
+the largest ||grad J*|| along the prediction up to t_{k+1} (from the OCP's multipliers) plus
+the ball of radius E_x, with Theorem 4.1's decrease verified before sending and checked again
+at the next report.  The global estimate of the previous
 releases (one value along the first prediction, ``"estimate"``) is kept as a row, so that
 each choice's effect on the count is visible.
 """
@@ -39,8 +40,11 @@ from .common import (
 LOCAL_NOTE = ("Algorithm 4.2 runs with its defaults: L_J local per decision (the largest "
               "||grad J*|| along the prediction to t_k+1 from the OCP's multipliers, plus the "
               "ball of radius E_x), Theorem 4.1's decrease checked at every report, Remark "
-              "4.3's K_u*(t_k), the sharp error bound (half of (4.24) as printed), and the "
-              "floor min_interval = delta.")
+              "4.3's K_u*(t_k), the sharp error bound (half of (4.24) as printed), no floor, "
+              "and every interval verified before sending: Theorem 4.1's decrease evaluated "
+              "at the state predicted under the samples sent (the interval of (4.26) first, "
+              "then up to twice it (at least delta), or shorter ones down to delta, by "
+              "bisection).")
 #: The rows of Tables 4.1 and 4.2 that vary those defaults (only the targets with the rows).
 VARIANTS_NOTE = ("[global estimate of L_J] is the previous default (one L_J, the largest "
                  "||grad J*|| along the first prediction); [printed (4.24)] uses the printed "
@@ -60,15 +64,18 @@ def _alg42(name: str, over: dict[str, Any], **extra: Any) -> dict[str, Any]:
 def _sound(table: dict[str, Any], opts: TargetOptions, label: str
            ) -> tuple[dict[str, Any], str]:
     """Algorithm 4.2 with the sound constants of (4.17): the first interval (4.26) admits at
-    x0, the transmissions of the closed loop (at the floor), and a note with the constants."""
+    x0, the one the check before sending verified there, the transmissions of the closed loop,
+    and a note with the constants."""
     res = _sound_run(table, opts, label)
     first = res.decisions[0]["certificate"]
     c = res.constants
+    condition = float(first["a_priori"]["condition_interval"])
+    sent = float(np.sum(first["intervals"]))
     note = ("Sound constants over the region " + str(table["controller"]["region"]) + ": "
             + ", ".join(f"{k} = {c[k]:.4g}" for k in ("L_phi", "L_G", "L_F", "L_Vf", "L_J"))
-            + f"; (4.26) admits {first['floor']['requested']:.3g} s at x0, and every interval "
-              "is the floor.")
-    return {"first interval (4.26)": float(first["floor"]["requested"]),
+            + f"; (4.26) admits {condition:.3g} s at x0, and the check before sending "
+              f"verified {sent:.3g} s ({first['a_priori']['interval_bound']}).")
+    return {"first interval (4.26)": condition, "first interval sent": sent,
             **_row_until(res)}, note
 
 
@@ -79,13 +86,16 @@ def _sound_run(table: dict[str, Any], opts: TargetOptions, label: str) -> Result
 
 
 def decrease_summary(res: Result) -> dict[str, Any]:
-    """The decrease checks of a run of Algorithm 4.2: how many, how many held, the range of
-    the L_J used, and the decisions at the floor."""
+    """The decrease checks of a run of Algorithm 4.2: how many decisions were verified before
+    sending, how many after-the-fact checks there were and how many held, the range of the L_J
+    used, and the decisions at the floor."""
     mpc = [d["certificate"] for d in res.decisions if d["mode"] == "mpc"]
     checks = [d["certificate"]["decrease_check"] for d in res.decisions
               if d["certificate"].get("decrease_check") is not None]
     L_J = [c["L_J"] for c in mpc]
-    return {"decrease checks": len(checks),
+    return {"verified before sending": sum(
+                1 for c in mpc if c.get("a_priori", {}).get("verified_before_sending")),
+            "decrease checks": len(checks),
             "checks held": sum(1 for c in checks if c["holds"]),
             "L_J range": [round(min(L_J), 4), round(max(L_J), 4)] if L_J else None,
             "floored decisions": sum(1 for c in mpc if "floor" in c)}
