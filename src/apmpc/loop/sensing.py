@@ -136,7 +136,8 @@ def inform(strategy: Strategy, sensor: Sensor | None, estimator: Estimator | Non
                   "opted in to",
                   " (opt in: [estimator] use_chance_bound = true, or use_chance_bound=True)"))
         strategy.warn_once("estimation_error", NO_GUARANTEE.format(what=what, hint=hint))
-    tightened = getattr(strategy, "tightened_constraints", None)
+    _warn_if_wider_than_X(strategy, e_max)
+    tightened = strategy.tightened_constraints
     if e_max > 0 and tightened is not None:
         n = strategy.model.n
         start = np.zeros(n) if prior is None else prior
@@ -146,6 +147,24 @@ def inform(strategy: Strategy, sensor: Sensor | None, estimator: Estimator | Non
                              "outside [constraints]' state set tightened by the estimation "
                              f"error bound e_max = {e_max:.4g}", key="x_hat0")
     return bound
+
+
+def _warn_if_wider_than_X(strategy: Strategy, e_max: float) -> None:
+    """Warn when the estimation error bound is as wide as the state constraints: no estimate
+    can then keep the true state in X (the constraints' guarantee is lost)."""
+    lo, hi = strategy.plant_constraints.hard_state_box()
+    half = (hi - lo) / 2.0
+    finite = np.isfinite(half)
+    if e_max <= 0 or not finite.any():
+        return
+    j = int(np.argmin(np.where(finite, half, np.inf)))
+    if e_max >= half[j]:
+        name = strategy.model.state_names[j]
+        strategy.warn_once("estimation_wider_than_X", (
+            f"the estimation error bound e_max = {e_max:.4g} is at least the half-width "
+            f"{half[j]:.4g} of the state constraints on {name}: no estimate keeps the true "
+            "state in X, so the state constraints are not guaranteed (a smaller "
+            "[estimator] initial_error, less noise or a faster sensor narrow the bound)"))
 
 
 _EPS = 1e-10

@@ -113,6 +113,10 @@ class Strategy(ABC):
     target : SteadyState or None
         The steady state (x_s, u_s) the strategy steers the plant to (:meth:`steer_to`; None:
         the origin).
+    tightened_constraints : Constraints or None
+        Output feedback: the state set, shrunk by the estimation error bound, in which the
+        scheme keeps its estimate so that the true state keeps X (in its own coordinates;
+        None: the scheme does not tighten, Algorithm 3.1 does).
     """
 
     name: str = "strategy"
@@ -127,6 +131,7 @@ class Strategy(ABC):
     state_error: float = 0.0
     estimate: dict[str, Any] | None = None
     target: SteadyState | None = None
+    tightened_constraints: Constraints | None = None
     # x_s and u_s as the decisions use them: 0.0 (the origin) until steer_to
     _x_s: Array | float = 0.0
     _u_s: Array | float = 0.0

@@ -99,7 +99,8 @@ BUDGET = {
     "patterns": 1000,           # M
     "search_points": 10**7,     # horizon / grid (Algorithm 4.1's search)
     "recorded_points": 2 * 10**6,  # duration / output_step
-    "events": 10**6,            # duration / (delta, check_period, delta_l, disturbance step)
+    "events": 10**6,            # duration / (delta, check_period, delta_l, disturbance step,
+                                #             sensor period)
 }
 #: Largest magnitude of a number in a scenario file (larger ones overflow products).
 MAX_MAGNITUDE = 1e100
@@ -874,10 +875,11 @@ def _positive_number(table: dict[str, Any], key: str) -> float | None:
 
 
 def check_budget(controller: dict[str, Any], simulation: dict[str, Any],
-                 disturbance: dict[str, Any]) -> None:
+                 disturbance: dict[str, Any], measurement: Any = None) -> None:
     """Refuse scenarios predicted to exhaust memory or time (:data:`BUDGET`), unless
     ``[simulation] allow_large = true``.  Values that are not positive numbers are left to
-    the validation of their own key."""
+    the validation of their own key (``measurement``: the ``[measurement]`` table, whose
+    ``period`` makes one sensor sample each)."""
     if boolean(simulation.get("allow_large", False), "[simulation] allow_large"):
         return
     ctl, sim = controller, simulation
@@ -904,6 +906,11 @@ def check_budget(controller: dict[str, Any], simulation: dict[str, Any],
             if v is not None:
                 checks.append((duration / v, "events", "[simulation] duration",
                                f"duration / [controller] {key}"))
+        if isinstance(measurement, dict):
+            v = _positive_number(measurement, "period")
+            if v is not None:
+                checks.append((duration / v, "events", "[measurement] period",
+                               "duration / [measurement] period"))
         if disturbance and disturbance.get("kind", "uniform") != "none":
             v = _positive_number(disturbance, "step") or 0.01
             checks.append((duration / v, "events", "[simulation] duration",
@@ -1137,7 +1144,7 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
     info = registry.lookup(controller["strategy"])
     _check_keys(controller, ("strategy", *info.keys), "[controller]")
     _check_terminal_shapes(terminal, n, m)
-    check_budget(controller, sim, disturbance_table)
+    check_budget(controller, sim, disturbance_table, data.get("measurement"))
     targets = _targets(data, model, constraints, duration)
 
     def build(target: SteadyState | None, x_start: np.ndarray | None) -> Strategy:
@@ -1168,6 +1175,10 @@ def _build(data: dict[str, Any], source: str, base: Path | None,
         disturbance = build_disturbance(disturbance_table, inner.model, inner.terminal,
                                         inner.disturbance_bound, inner.name)
     sensor, estimator, x_hat0 = build_sensing(data, model, strategy.base_interval)
+    if sensor is not None and sensor.period > duration:
+        raise InputError(f"the sensor's period {sensor.period:g} s is longer than the run "
+                         f"({duration:g} s): the estimator would get at most one sample",
+                         key="[measurement] period", source=source)
     inform(strategy, sensor, estimator, disturbance, x_hat0=x_hat0, duration=duration)
     return Scenario(name=name, source=source, model=model, strategy=strategy, x0=x0,
                     duration=duration, disturbance=disturbance, uplink=uplink,
