@@ -9,6 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 import apmpc
+import apmpc.loop.channel
 from apmpc.cli import app
 from apmpc.errors import InputError
 
@@ -53,3 +54,10 @@ def test_an_error_bound_wider_than_the_state_constraints_is_warned() -> None:
     narrow = apmpc.load_scenario("example:dc-motor-encoder",
                                  overrides={"simulation.duration": 0.5})
     assert not any("keeps the true state" in w for w in narrow.run().warnings)
+
+
+def test_a_trace_row_at_a_negative_time_is_refused_naming_its_row() -> None:
+    with pytest.raises(InputError) as err:
+        apmpc.loop.channel.Trace.from_rows([(-0.5, 0.01, 0), (0.0, 0.02, 0)])
+    assert "row 1, column 'time': expected a time >= 0" in str(err.value)
+    assert len(apmpc.loop.channel.Trace.from_rows([(0.0, 0.01, 0), (1.0, 0.02, 1)])) == 2

@@ -191,6 +191,9 @@ def _parse(cells: list[tuple[int | None, list[str]]], where: str, path: str | No
                              f"{row[col['lost']]!r}", key="trace")
         lost[i] = flag in _TRUE
         t = _number(row[col["time"]], f"{at}, column 'time'")
+        if t < 0:
+            raise InputError(f"{at}, column 'time': expected a time >= 0 (a run starts at "
+                             f"t = 0), got {t:g}", key="trace")
         if i > 0 and not t > time[i - 1]:
             raise InputError(f"{at}, column 'time': times must increase strictly, but {t:g} "
                              f"follows {time[i - 1]:g}", key="trace")
