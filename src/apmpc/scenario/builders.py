@@ -322,6 +322,7 @@ def _build_adaptive_samples(ctx: BuildContext) -> Strategy:
         adaptive_K_u=ctx.value("adaptive_K_u", None, True), local_law=local_law,
         grid=ctx.value("grid", None, 1e-3), min_interval=ctx.value("min_interval", None, 0.0),
         bisections=ctx.value("bisections", None, 2), stretch=ctx.value("stretch", None, 2.0),
+        margin=ctx.value("margin", None, "local"),
         L_J_factor=ctx.value("L_J_factor", None, 1.0),
         error_bound=ctx.value("error_bound", None, "sharp"),
         ocp_options={"substeps": ctx.value("substeps", positive_int, 4),
@@ -350,6 +351,8 @@ register(StrategyInfo(
           "min_interval": "floor of the interval (default 0: none; a floored interval is "
                           "not verified before sending)",
           "bisections": "bisection steps of the check before sending (default 2)",
+          "margin": "L_J of the check's disturbance margin: \"local\" (default, the "
+                    "decision's estimate) or \"sound\" ((4.17))",
           "stretch": "longest candidate of the check before sending, times the interval of "
                      "(4.26) (default 2; at most T_p - tau_d)",
           "error_bound": "h_x of (4.24): \"sharp\" (default) or \"printed\" (twice as large)",

@@ -40,9 +40,14 @@ within it is rejected.  If none passes, the decision falls back to what the proo
 4.1 covers: the interval of (4.26) with the sound L_J of (4.17) when L_F and L_Vf are known
 (itself checked directly), else delta.  With
 a disturbance bound w_max the prediction is nominal and the check adds the margin
-L_J^(4.17) (w_max / L_phi)(e^{L_phi (Delta + tau_d)} - 1) e^{L_phi tau_d}, a sound bound of the
-change of J* over the states the disturbance can reach (Gronwall; the last factor covers the
-next decision's own forward prediction).  Every decision's certificate carries the record
+L_J (w_max / L_phi)(e^{L_phi (Delta + tau_d)} - 1) e^{L_phi tau_d}, the change of J* over the
+states the disturbance can reach (Gronwall; the last factor covers the next decision's own
+forward prediction): with ``margin = "sound"`` L_J is (4.17) and the margin a bound -- so
+large in practice (1e7 to 1e20 on the thesis's examples) that nothing verifies and every
+interval is the proof's fallback (Table 5.3's Algorithm 4.2 then transmits as often as
+periodic MPC); by default (``margin = "local"``) L_J is the decision's own estimate, the one
+(4.26) uses, and the margin is as good as that estimate, which the check after the fact
+monitors (``a_priori.margin_kind`` says which).  Every decision's certificate carries the record
 ``a_priori``: ``verified_before_sending``, ``interval_bound`` (which bound gave the interval:
 "(4.26) local L_J" (or the estimate, sound, given L_J), "bisection: longer", "bisection:
 shorter", "sound L_J (4.17)", "delta", "floor"), ``predicted_cost`` (J* at the predicted
@@ -196,6 +201,11 @@ class AdaptiveSamples(DualModeStrategy):
         The longest candidate of the check before sending, as a multiple of the interval of
         (4.26) (default 2; at least delta, at most T_p - tau_d: a large value searches up to
         T_p - tau_d).
+    margin : {"local", "sound"}
+        With w_max > 0, the L_J of the check's disturbance margin: "local" (default) the
+        decision's own L_J, the one (4.26) uses (an estimate, checked after the fact like
+        (4.26)); "sound" the L_J of (4.17) (a bound, so large in practice that nothing
+        verifies and every interval falls back to what Theorem 4.1's proof covers).
     L_J_factor : float
         gamma_0, the initial and smallest safety factor of an estimated L_J (default 1).
     error_bound : {"sharp", "printed"}
@@ -216,7 +226,8 @@ class AdaptiveSamples(DualModeStrategy):
                  sigma: float = 0.9, local_mode: str = "plant", delta_l: float | None = None,
                  tau_d: float = 0.0, w_max: float = 0.0, adaptive_K_u: bool = True,
                  local_law: Any = None, grid: float = 1e-3, min_interval: float = 0.0,
-                 bisections: int = 2, stretch: float = 2.0, L_J_factor: float = 1.0,
+                 bisections: int = 2, stretch: float = 2.0, margin: str = "local",
+                 L_J_factor: float = 1.0,
                  error_bound: str = "sharp",
                  ocp_options: dict[str, Any] | None = None,
                  provenance: dict[str, Any] | None = None):
@@ -249,6 +260,7 @@ class AdaptiveSamples(DualModeStrategy):
         self.min_interval = positive_scalar(min_interval, "min_interval", allow_zero=True)
         self.bisections = positive_int(bisections, "bisections", minimum=0)
         self.stretch = in_interval(stretch, "stretch", 1.0, 1e12)
+        self.margin = choice(margin, "margin", ("local", "sound"))
         if self.min_interval >= self.horizon - self.tau_d:
             raise InputError(f"expected a floor below T_p - tau_d = "
                              f"{self.horizon - self.tau_d:g}", key="min_interval")
@@ -258,10 +270,10 @@ class AdaptiveSamples(DualModeStrategy):
         c = self.lipschitz
         self.sound_L_J = (lipschitz_value_function(c["L_F"], c["L_Vf"], c["L_phi"], self.horizon)
                           if "L_F" in c and "L_Vf" in c else None)
-        if self.w_max > 0 and self.sound_L_J is None:
-            raise InputError("with w_max > 0 the check before sending bounds the change of J* "
-                             "with the sound L_J of (4.17): give L_F and L_Vf as well",
-                             key="constants.L_F")
+        if self.w_max > 0 and self.margin == "sound" and self.sound_L_J is None:
+            raise InputError("with w_max > 0 and margin = \"sound\" the check before sending "
+                             "bounds the change of J* with the sound L_J of (4.17): give L_F "
+                             "and L_Vf as well", key="constants.L_F")
         self.base_interval = self.delta
         intervals = round(self.horizon / self.delta)
         opts = dict(ocp_options or {})
@@ -444,17 +456,23 @@ class AdaptiveSamples(DualModeStrategy):
         info["L_J_at"] = L_J
         return rhs, info
 
-    def _margin(self, total: float) -> float:
-        """The disturbance margin of the check before sending: L_J of (4.17) times the bound
-        (w_max / L_phi)(e^{L_phi (Delta + tau_d)} - 1) e^{L_phi tau_d} on the distance between
-        the state the next decision solves from and its nominal prediction (0 without w_max)."""
-        if self.w_max <= 0.0 or self.sound_L_J is None:
+    def _margin(self, total: float, L_J_at: Any) -> float:
+        """The disturbance margin of the check before sending: L_J times the bound
+        D = (w_max / L_phi)(e^{L_phi (Delta + tau_d)} - 1) e^{L_phi tau_d} on the distance
+        between the state the next decision solves from and its nominal prediction (0 without
+        w_max); L_J of (4.17) with ``margin = "sound"``, else the decision's own L_J(Delta, D)
+        (``L_J_at``, the one (4.26) uses)."""
+        if self.w_max <= 0.0:
             return 0.0
         L_phi = self.lipschitz["L_phi"]
-        return (self.sound_L_J * disturbance_term(total + self.tau_d, self.w_max, L_phi)
-                * math.exp(L_phi * self.tau_d))
+        D = (disturbance_term(total + self.tau_d, self.w_max, L_phi)
+             * math.exp(L_phi * self.tau_d))
+        if self.margin == "sound":
+            return self.sound_L_J * D             # type: ignore[operator]
+        return float(np.ravel(L_J_at(np.array(total), np.array(D)))[0]) * D
 
-    def _candidate(self, x: Array, sol: OCPSolution, iv: Intervals) -> dict[str, Any]:
+    def _candidate(self, x: Array, sol: OCPSolution, iv: Intervals, L_J_at: Any
+                   ) -> dict[str, Any]:
         """Theorem 4.1's decrease, before sending, for the samples of ``iv`` sent from the
         packet's start state x: x(t_{k+1} + tau_d) predicted under them as the plant holds them
         (the last one tau_d longer), Problem 4.1 solved there, the decrease compared with the
@@ -466,7 +484,7 @@ class AdaptiveSamples(DualModeStrategy):
         integral = float(sol.running_cost(total))
         rec: dict[str, Any] = {"interval": total, "integral": integral,
                                "required": self.check.required(sol.cost, integral),
-                               "margin": self._margin(total), "predicted_cost": None,
+                               "margin": self._margin(total, L_J_at), "predicted_cost": None,
                                "holds": False, "solution": None}
         self.check_ocp.warm_start(sol, total + self.tau_d)
         try:
@@ -479,8 +497,8 @@ class AdaptiveSamples(DualModeStrategy):
                 "holds": self.check.holds(sol.cost, pred.cost + rec["margin"], integral)}
         return rec
 
-    def _intervals(self, t: float, x: Array, sol: OCPSolution, K_u: float, rhs: RHS
-                   ) -> tuple[Intervals, dict[str, Any], OCPSolution | None]:
+    def _intervals(self, t: float, x: Array, sol: OCPSolution, K_u: float, rhs: RHS,
+                   L_J_at: Any) -> tuple[Intervals, dict[str, Any], OCPSolution | None]:
         """The intervals to send, verified before sending (module docstring): the intervals,
         the certificate's ``a_priori`` record, and the optimum at the state predicted for the
         next decision (None when not computed)."""
@@ -502,7 +520,7 @@ class AdaptiveSamples(DualModeStrategy):
 
         def passes(total: float, ivs: Intervals | None = None) -> bool:
             if total not in checked:
-                checked[total] = self._candidate(x, sol, ivs or variant(total))
+                checked[total] = self._candidate(x, sol, ivs or variant(total), L_J_at)
             return bool(checked[total]["holds"])
 
         lower = min(self.delta, t_max)
@@ -533,7 +551,8 @@ class AdaptiveSamples(DualModeStrategy):
             sent = sent.with_floor(applied)
             integral = float(sol.running_cost(applied))
             rec = {"required": self.check.required(sol.cost, integral),
-                   "margin": self._margin(applied), "predicted_cost": None, "solution": None}
+                   "margin": self._margin(applied, L_J_at), "predicted_cost": None,
+                   "solution": None}
             verified, bound = False, "floor"
         if not verified:
             self.warn_once("a_priori", f"Theorem 4.1's decrease could not be verified before "
@@ -541,7 +560,11 @@ class AdaptiveSamples(DualModeStrategy):
                            "the certificates' a_priori")
         record = {"verified_before_sending": verified, "interval_bound": bound,
                   "predicted_cost": rec["predicted_cost"], "required": rec["required"],
-                  "margin": rec["margin"], "candidates": len(tried),
+                  "margin": rec["margin"],
+                  "margin_kind": (None if self.w_max <= 0.0 else "sound L_J (4.17)"
+                                  if self.margin == "sound" else
+                                  f"{self.L_J_method} L_J (an estimate, checked after the fact)"),
+                  "candidates": len(tried),
                   "tried": [[v, ok] for v, ok in tried], "condition_interval": first,
                   "verified_interval": longest}
         if floor is not None:
@@ -565,8 +588,8 @@ class AdaptiveSamples(DualModeStrategy):
             slopes = np.linalg.norm(np.diff(sol.u, axis=0), axis=1) / np.diff(sol.nodes)
             K_u = float(min(self.K_u, max(float(np.max(slopes, initial=0.0)), 1e-12)))
         rhs, info = self._rhs(t, sol)
-        iv, a_priori, predicted = self._intervals(t, x, sol, K_u, rhs)
         L_J_at = info.pop("L_J_at")
+        iv, a_priori, predicted = self._intervals(t, x, sol, K_u, rhs, L_J_at)
         total = iv.total
         integral = float(sol.running_cost(total))
         self.check.expect(t, sol.cost, integral, start + total)
@@ -604,7 +627,7 @@ class AdaptiveSamples(DualModeStrategy):
                 "tau_d": self.tau_d, "w_max": self.w_max,
                 "adaptive_K_u": self.adaptive_K_u, "grid": self.grid,
                 "min_interval": self.min_interval, "bisections": self.bisections,
-                "stretch": self.stretch,
+                "stretch": self.stretch, "margin": self.margin,
                 "L_J": self.L_J_method,
                 "L_J_factor": self.factor.initial, "error_bound": self.error_bound,
                 "solver": self.ocp.solver_name, "constraints": self.constraints.as_dict()}
