@@ -11,7 +11,7 @@ import pytest
 
 from apmpc.errors import InputError
 from apmpc.loop.medium import CSMA, TDMA, PriorityMAC
-from apmpc.scenario.loading import EXAMPLES_DIR, load_scenario
+from apmpc.scenario.loading import EXAMPLES_DIR, load_scenario, scenario_from_dict
 from apmpc.scenario.network_file import _network, capacity, load_network, loops_fit
 
 NETWORK = EXAMPLES_DIR / "networks" / "ten-motors.toml"
@@ -166,25 +166,68 @@ def test_one_loop_on_an_ample_medium_is_the_simulated_loop() -> None:
     assert res.metrics["cost"] == pytest.approx(sim.metrics["cost"], rel=1e-9)
 
 
-def test_capacity_finds_the_largest_count_that_fits() -> None:
-    """The bisection's answer fits and the next count does not (both runs recorded), and
-    Algorithm 3.1 fits more loops than periodic MPC on the same channel."""
+def test_capacity_finds_the_largest_count_that_fits_on_every_seed() -> None:
+    """The search's answer fits on both seeds and the next count does not, on at least one;
+    at a count that fits every loop of every seed meets the criterion (completed, violation
+    <= 1e-6, no deadline miss, at most 10 % on the fallback, converged within 2x its own
+    single-loop time on an ideal channel), and no theorem check is violated with no fault."""
     net = load_network(NETWORK)
-    net.capacity, net.slot, net.duration = 8000.0, 0.02, 4.0
-    out = capacity(net, ["periodic", "multiple-discretizations"], 1, 12)
-    for res in out.values():
-        runs = {r["count"]: r["fits"] for r in res["runs"]}
-        best = res["fits"]
-        if best:
-            assert runs[best]
-        if best < 12:
-            assert not runs[best + 1] and res["first_failure"]["count"] == best + 1
-    assert out["multiple-discretizations"]["fits"] >= 2 * max(out["periodic"]["fits"], 1)
+    net.capacity, net.slot, net.duration = 8000.0, 0.04, 4.0
+    out = capacity(net, ["multiple-discretizations"], 2, 5, seeds=2)["multiple-discretizations"]
+    runs = {r["count"]: r for r in out["runs"]}
+    best = out["fits"]
+    assert {2, 4} <= set(runs) and len(runs) == 3               # doubling, then bisection
+    assert 2 <= best < 5 and runs[best]["fits"] and out["first_failure"]["count"] == best + 1
+    assert not all(c["fits"] for c in runs[best + 1]["cells"])
+    for r in out["runs"]:
+        assert [c["seed"] for c in r["cells"]] == [0, 1]
+        assert r["fits"] == all(c["fits"] for c in r["cells"])
+        for cell in r["cells"]:
+            for row in cell["loops"] if r["fits"] else ():
+                assert row["completed"] and row["max_constraint_violation"] <= 1e-6
+                assert row["deadline_misses"] == 0 and row["fallback_share"] <= 0.1
+                assert row["convergence_time"] <= 2 * row["reference_convergence_time"]
+    assert out["theorem_checks"]["held"] > 0 and out["theorem_checks"]["violated_no_fault"] == 0
+    first, second = (c["loops"] for c in runs[best]["cells"])
+    assert [r["reference_convergence_time"] for r in first] \
+        != [r["reference_convergence_time"] for r in second]    # the seeds jitter x0 apart
+
+
+def test_a_run_seed_draws_the_losses_and_the_jitter_afresh() -> None:
+    """Seed 0 is the file as it is; another seed gives other initial states and other losses,
+    the same every time it is run."""
+    net = load_network(NETWORK)
+    net.duration, net.channel_table["loss"] = 1.0, 0.3
+    plain = net.run(count=2)
+    zero, one, again = (net.run(count=2, seed=k) for k in (0, 1, 1))
+    x0 = [[r.settings["x0"] for r in run.results] for run in (plain, zero, one, again)]
+    assert x0[0] == x0[1] and x0[2] == x0[3] and x0[1][1:] != x0[2][1:]
+    assert x0[1][0] == x0[2][0]                           # the first copy is not jittered
+    lost = [[row["lost"] for row in run.channel["per_loop"]] for run in (zero, one, again)]
+    assert lost[1] == lost[2] and lost[0] != lost[1]
+
+
+def test_fallback_time_is_the_time_from_a_schedules_end_to_the_next_packet() -> None:
+    """Algorithm 3.1 with tau_d = 0 on a channel of 10 ms each way: every packet but the first
+    arrives 20 ms after the end of the schedule before it, so the plant is on its fallback
+    law 20 ms per decision (the initial input before the first packet is not the fallback)."""
+    data = _data_of(EXAMPLES_DIR / "dc-motor.toml")
+    data["channel"], data["controller"]["tau_d"] = {"delay": 0.01}, 0.0
+    res = scenario_from_dict(data, base=EXAMPLES_DIR).run()
+    times = [d["t"] for d in res.decisions]
+    assert len(times) > 5
+    assert res.metrics["fallback_time"] == pytest.approx(
+        sum(min(0.02, res.settings["duration"] - t) for t in times[1:]), abs=1e-9)
+    assert load_scenario(EXAMPLES_DIR / "dc-motor.toml").run().metrics["fallback_time"] == 0.0
+
+
+def _data_of(path) -> dict:
+    import tomllib
+    return tomllib.loads(path.read_text())
 
 
 def _data() -> dict:
-    import tomllib
-    return tomllib.loads(NETWORK.read_text())
+    return _data_of(NETWORK)
 
 
 @pytest.mark.parametrize(("edit", "key"), [
@@ -244,13 +287,19 @@ def test_cli_network_and_capacity(tmp_path) -> None:
                    .replace("duration = 6.0", "duration = 3.0"))
     cap, bars = tmp_path / "c.json", tmp_path / "c.png"
     res = runner.invoke(app, ["capacity", str(net), "--strategies", "periodic",
-                              "--loops", "1:3", "--json", str(cap), "--plot", str(bars)])
+                              "--loops", "1:1", "--seeds", "2", "--workers", "2", "--json",
+                              str(cap), "--plot", str(bars)])
     assert res.exit_code == 0, res.output
-    answer = json.loads(cap.read_text())["strategies"]["periodic"]
-    assert 0 <= answer["fits"] <= 3 and answer["runs"]
+    assert "theorem checks over every run tried" in res.output
+    answer = json.loads(cap.read_text())["strategies"]["periodic"]   # ran on Dask
+    assert 0 <= answer["fits"] <= 1 and answer["runs"]
+    for run in answer["runs"]:
+        assert [c["seed"] for c in run["cells"]] == [0, 1]
+        assert {"convergence_ratio", "cost_ratio", "fallback_share", "theorem_checks"} <= set(run)
     assert bars.stat().st_size > 5_000
     for args, key in ((["capacity", str(net), "--loops", "5:2"], "--loops"),
                       (["capacity", str(net), "--strategies", "magic"], "--strategies"),
+                      (["capacity", str(net), "--seeds", "0"], "--seeds"),
                       (["network", str(tmp_path / "none.toml")], "no such file")):
         res = runner.invoke(app, args)
         assert res.exit_code == 2, res.output

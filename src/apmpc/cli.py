@@ -436,6 +436,19 @@ def _metrics_table(metrics: dict[str, Any], title: str) -> Table:
                         + ("" if bound['confidence'] is None
                            else f" {_fmt(bound['confidence'])}")
                         + f"), held at {_fmt(100 * val['within_bound'])} % of the samples")))
+        elif key == "assumptions":          # a run over the network: the plant's watch
+            rt = val["round_trip"]
+            text = ("kept" if val["kept"] else "broken") + (
+                f": round trip median {_fmt(rt['median'])} s, max {_fmt(rt['max'])} s "
+                f"(tau_d {_fmt(val['tau_d'])} s)" if rt["max"] is not None else "") + (
+                f", {val['late_packets']} late packets, {val['retries']} retries of "
+                f"{val['reports']} reports, {_fmt(val['fallback_time'])} s on the fallback")
+            if val["fault"] is not None:
+                text += f"; fault at t = {_fmt(val['fault']['t'])}: {val['fault']['reason']}"
+        elif key == "theorem_checks":
+            text = (f"{val['name']}: {val['held']} held, {val['violated_under_fault']} "
+                    f"violated under a fault, {val['violated_no_fault']} with no fault, "
+                    f"{val['not_checked']} not checked")
         elif key == "segments":            # one line per setpoint segment
             text = "\n".join(
                 f"t {_fmt(seg['t_start'])} to {_fmt(seg['t_end'])}: x_s {_brief(seg['x_s'])}, "
@@ -477,9 +490,14 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
         overrides: Annotated[list[str] | None, typer.Option(
             "--set", help="KEY=VALUE: set a dotted scenario key before validation (repeat "
             "it), e.g. --set controller.M=8 --set 'simulation.x0=[1,0]'; VALUE is a TOML "
-            "value, else a string.")] = None) -> None:
+            "value, else a string.")] = None,
+        unsets: Annotated[list[str] | None, typer.Option(
+            "--unset", help="KEY: remove a dotted scenario key, or a whole section, before "
+            "validation (repeat it), e.g. --unset estimator --unset measurement.")] = None
+        ) -> None:
     """Run one closed-loop simulation and print its metrics."""
     from .scenario.loading import load_scenario
+    from .scenario.overrides import command_line_overrides
     with _Interrupts() as signals:
         try:
             try:
@@ -495,7 +513,11 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
                     if not quiet and err.is_terminal and time.perf_counter() - t_load > 1.0:
                         err.print(f"  {msg}", markup=False)
 
-                sc = load_scenario(scenario, progress=offline, overrides=overrides or None)
+                try:
+                    given = command_line_overrides(overrides, unsets)
+                except InputError as exc:      # named after the file, as load_scenario does
+                    raise exc.located(source=str(scenario)) from None
+                sc = load_scenario(scenario, progress=offline, overrides=given)
                 progress = _LazyProgress(f"{sc.name} ({sc.strategy.name})", enabled=not quiet)
                 try:
                     result = sc.run(progress=progress)
@@ -559,9 +581,11 @@ def _output_failed(option: str, message: str) -> None:
     err.print(f"error: {option}: {message}", markup=False, highlight=False, soft_wrap=True)
 
 
-def _print_result(result: Any, title: str, quiet: bool, console: Console) -> None:
-    """The metrics table and the ledger of a run on ``console``, the warnings and failures on
-    stderr; exit 1 if it failed."""
+def _print_result(result: Any, title: str, quiet: bool, console: Console,
+                  closing: str | None = None) -> None:
+    """The metrics table and the ledger of a run on ``console``, the warnings, failures and
+    the ``closing`` line (the plant's verdict on its assumptions) on stderr; exit 1 if it
+    failed."""
     # a run over the network summarised from the plant's log alone: the controller's side
     # (its solves and wall times, the packets it sent) is in the controller's log
     plant_only = "network" in result.settings and not result.settings.get("controller_log")
@@ -602,6 +626,8 @@ def _print_result(result: Any, title: str, quiet: bool, console: Console) -> Non
     for f in result.failures:
         err.print(f"failure at t = {f['t']:.4g}: {f['reason']} -> {f['fallback']}",
                   markup=False)
+    if closing is not None:
+        err.print(closing, markup=False, highlight=False, soft_wrap=True)
     output_failed = bool(_OUTPUT_FAILED)
     _OUTPUT_FAILED.clear()
     if result.failures or not result.completed or output_failed:
@@ -690,24 +716,53 @@ def capacity_command(
         "periodic,event-triggered-feedback,multiple-discretizations,contractive-set",
         loops: Annotated[str, typer.Option("--loops", help="LO:HI, the counts searched.")] =
         "1:50",
+        seeds: Annotated[int, typer.Option(
+            "--seeds", help="Seeds per count: a count fits when it fits on every one (the "
+            "channel's losses and backoffs and the loops' jitter of x0 drawn afresh).")] = 3,
+        workers: Annotated[int | None, typer.Option(
+            "--workers", help="Processes of the local Dask cluster (default: the number of "
+            "cores; 1: every run in this process).")] = None,
+        scheduler: Annotated[str | None, typer.Option(
+            "--scheduler", help="tcp://HOST:PORT of an existing Dask cluster (used as it "
+            "is).")] = None,
         json_out: Annotated[Path | None, typer.Option(
-            "--json", help="Write the answer and every run tried as JSON (- for stdout).")] =
-        None,
+            "--json", help="Write the answer and every run tried (every seed, every loop) as "
+            "JSON (- for stdout).")] = None,
         plot: Annotated[Path | None, typer.Option(
             "--plot", help="Write a figure (.png, .pdf, .svg): loops that fit, one bar "
             "per strategy.")] = None,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
         ) -> None:
-    """Find, for each strategy, the largest number of loops that fit on the channel: every loop
-    converges, keeps its constraints and misses no deadline (bisection over the count)."""
-    from .scenario.network_file import capacity, load_network
+    """Find, for each strategy, the largest number of loops that fit on the channel on every
+    seed: every loop completes, keeps its constraints, misses no deadline, runs on its fallback
+    law at most 10 % of the time and converges within 2x its own convergence time alone on an
+    ideal channel (doubling, then bisection over the count; the runs of a step on Dask)."""
+    from .scenario import network_file
+    from .scenario.network_file import capacity, capacity_cell, load_network
     names = [s.strip() for s in strategies.split(",") if s.strip()]
+    started: list[tuple[Any, Any]] = []           # (client, cluster), once the first is opened
+
+    def run_cells(specs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        if scheduler is None and (workers == 1 or len(specs) == 1):
+            return [capacity_cell(spec) for spec in specs]
+        if not started:
+            from .study.sweep import open_cluster
+            started.append(open_cluster(workers, scheduler))
+        client = started[0][0]
+        return client.gather(client.map(capacity_cell, specs, pure=False, retries=1))
+
     with _Interrupts():
         try:
             _check_writable(json_out, "--json")
             _check_writable(plot, "--plot")
             if not names:
                 raise InputError("expected at least one strategy", key="--strategies")
+            if workers is not None and scheduler is not None:
+                raise InputError("give either --workers (a local cluster) or --scheduler (an "
+                                 "existing one), not both", key="--scheduler")
+            if workers is not None and workers < 1:
+                raise InputError(f"expected a positive number of processes, got {workers}",
+                                 key="--workers")
             lo, hi = _loops_arg(loops)
             net = load_network(str(file))
 
@@ -715,30 +770,63 @@ def capacity_command(
                 if not quiet:
                     err.print(f"  {msg}", markup=False, highlight=False)
 
-            answer = capacity(net, names, lo, hi, progress=say)
+            answer = capacity(net, names, lo, hi, seeds=seeds, progress=say,
+                              run_cells=run_cells)
         except InputError as exc:
             _fail_input(exc)
             return
-    doc = {"name": net.name, "network": net.source, "loops": [lo, hi],
+        finally:
+            for client, cluster in started:
+                client.close()
+                if cluster is not None:
+                    cluster.close()
+    doc = {"name": net.name, "network": net.source, "loops": [lo, hi], "seeds": seeds,
            "channel": {"capacity": net.capacity, "mac": net.mac, "slot": net.slot},
+           "criterion": {"violation": network_file.VIOLATION_TOL,
+                         "fallback_share": network_file.FALLBACK_SHARE,
+                         "slowdown": network_file.SLOWDOWN},
            "strategies": answer}
+    title = f"{net.name}: loops that fit ({net.mac}, {net.capacity:g} B/s, {seeds} seeds)"
     from .plotting import plot_capacity
     _write_outputs(json_out, lambda: doc, plot, lambda path: plot_capacity(
-        {k: v["fits"] for k, v in answer.items()}, path,
-        title=f"{net.name}: loops that fit ({net.mac}, {net.capacity:g} B/s)"))
+        {k: v["fits"] for k, v in answer.items()}, path, title=title))
     if not quiet:
-        table = Table(title=f"{net.name}: loops that fit ({net.mac}, {net.capacity:g} B/s, "
-                      f"searched {lo}:{hi})", header_style="bold")
-        for col in ("strategy", "loops that fit", "what broke first (one more loop)"):
-            table.add_column(col, justify="right" if col == "loops that fit" else "left")
+        table = Table(title=f"{title}, searched {lo}:{hi}", header_style="bold",
+                      caption="at the count that fits: the worst loop over every seed; the "
+                      "theorem checks summed over loops and seeds")
+        for col in ("strategy", "fits", "convergence / alone", "cost / alone", "on fallback",
+                    "checks held, violated (fault, no fault)",
+                    "what broke first (one more loop)"):
+            table.add_column(col, justify="left" if col.startswith(("strategy", "what"))
+                             else "right")
         for name, res in answer.items():
-            first = res["first_failure"]
-            broke = ("-" if first is None else f"{first['count']} loops: "
+            first, fit = res["first_failure"], res["at_fit"] or {}
+            broke = ("-" if first is None else f"{first['count']} loop"
+                     f"{'s' if first['count'] > 1 else ''}: "
                      + "; ".join(first["broke"][:3])
-                     + (f"; ... ({len(first['broke'])} loops)" if len(first["broke"]) > 3
+                     + (f"; ... ({len(first['broke'])} in all)" if len(first["broke"]) > 3
                         else ""))
-            table.add_row(escape(name), str(res["fits"]), escape(broke))
-        _print_table(_tables(json_out), table)
+            checks = fit.get("theorem_checks")
+            share = fit.get("fallback_share")
+            table.add_row(escape(name), str(res["fits"]),
+                          _fmt(fit.get("convergence_ratio"), "-"),
+                          _fmt(fit.get("cost_ratio"), "-"),
+                          "-" if share is None else f"{100 * share:.1f} %",
+                          "-" if checks is None else (f"{checks['held']}, "
+                                                      f"{checks['violated_under_fault']}, "
+                                                      f"{checks['violated_no_fault']}"),
+                          escape(broke))
+        console = _tables(json_out)
+        _print_table(console, table)
+        for name, res in answer.items():
+            checks = res["theorem_checks"]
+            if checks is not None:
+                console.print(f"{name}: theorem checks over every run tried: held "
+                              f"{checks['held']}, violated under a fault "
+                              f"{checks['violated_under_fault']}, violated with no fault "
+                              f"{checks['violated_no_fault']}, not checked "
+                              f"{checks['not_checked']}", markup=False, highlight=False,
+                              soft_wrap=True)
     if _OUTPUT_FAILED:
         raise typer.Exit(1)
 
@@ -1334,8 +1422,21 @@ def plant(
         json_out: Annotated[Path | None, typer.Option("--json", help="Write the result (from "
                                                       "the plant's side) as JSON (- for "
                                                       "stdout).")] = None,
+        on_fault: Annotated[str | None, typer.Option(
+            "--on-fault", help="stop | continue: what a fault does (the state leaves the "
+                               "region the guarantee covers, or the controller falls silent); "
+                               "default stop for the simulated plant, continue with "
+                               "--adapter.")] = None,
+        silence: Annotated[float | None, typer.Option(
+            "--silence", help="Scenario seconds without an answer that make the "
+                              "controller-silence fault (default 10 retry timeouts, at least "
+                              "5 s of wall time).")] = None,
         quiet: Annotated[bool, _QUIET] = False) -> None:
-    """Run the scenario's plant in real time against a controller process over UDP."""
+    """Run the scenario's plant in real time against a controller process over UDP.
+
+    The plant watches the loop's assumptions (round trip against tau_d, late packets, retries,
+    time on the fallback, divergence, the controller's silence), warns when one breaks, and
+    ends with one line saying whether the run kept them."""
     import asyncio
 
     from .net import EventLog, PlantProcess, load_key, parse_address, parse_plant_id, summarize
@@ -1348,6 +1449,11 @@ def plant(
         if not (math.isfinite(time_scale) and time_scale > 0):
             raise InputError(f"expected a positive number, got {time_scale}",
                              key="--time-scale")
+        if on_fault is not None and on_fault not in ("stop", "continue"):
+            raise InputError(f"expected stop or continue, got {on_fault!r}", key="--on-fault")
+        if silence is not None and not (math.isfinite(silence) and silence > 0):
+            raise InputError(f"expected a positive number of seconds, got {silence}",
+                             key="--silence")
         _check_writable(log, "--log")
         _check_writable(json_out, "--json")
         sc = load_scenario(scenario)
@@ -1365,10 +1471,17 @@ def plant(
         log_path = Path(tempfile.mkstemp(prefix="apmpc-plant-", suffix=".jsonl")[1])
     events = EventLog(log_path)
     seen: list[str] = []
+    told: list[str] = []
+
+    def notice(text: str) -> None:
+        told.append(text)
+        status.notice(text)
+
     try:
         try:
             proc = PlantProcess(sc, address, key, plant_id=pid, time_scale=time_scale,
-                                log=events, adapter=hw, status=status, notice=status.notice)
+                                log=events, adapter=hw, status=status, notice=notice,
+                                on_fault=on_fault, silence=silence)  # type: ignore[arg-type]
         except ValueError as exc:       # e.g. an adapter whose read_state() has a wrong shape
             _fail_input(InputError(str(exc), key="--adapter" if adapter else None))
             return
@@ -1392,8 +1505,12 @@ def plant(
             log_path.unlink(missing_ok=True)
     _exit_on_signal(seen)
     _write_result(result, json_out, None)
+    result.warnings = [w for w in result.warnings if w not in told]    # shown as they came
+    closing = proc.closing_line()
+    if result.metrics["convergence_time"] is None and result.completed:
+        closing += "; the state did not converge within the run"
     _print_result(result, f"{sc.name}: {result.strategy} over the network", quiet,
-                  _tables(json_out))
+                  _tables(json_out), closing=closing)
 
 
 @app.command()

@@ -29,13 +29,19 @@ Each copy is the loop's scenario built on its own
 replaced by the shared medium
 (:mod:`apmpc.loop.medium`).  With ``tau_d = "mac"`` every strategy that compensates a delay
 (Remarks 3.2 and 4.4: the ``tau_d`` key of Algorithms 3.1 and 4.2) gets the TDMA round-trip
-bound 2 (F + s) unless its own ``tau_d`` is given.  :func:`capacity` finds, per strategy, the
-largest number of copies that fits.
+bound 2 (F + s) unless its own ``tau_d`` is given.
+
+:func:`capacity` finds, per strategy, the largest number of copies that fits on every one of
+several seeds (:meth:`Network.run`: each seed draws the losses, the backoffs and the jitter of
+x0 afresh): every loop completes, keeps its constraints, misses no deadline, runs on its
+fallback law at most 10 % of the time and converges within twice the time it takes alone on
+an ideal channel (:func:`loops_fit`, :meth:`Network.references`).
 """
 
 from __future__ import annotations
 
 import copy
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -67,9 +73,20 @@ from .loading import (
 )
 from .overrides import controller_for
 
+#: The single-loop references of :meth:`Network.references`, by scenario table.
+_REFERENCES: dict[str, dict[str, Any]] = {}
+
 NETWORK_KEYS = ("name", "description", "duration", "channel", "loop", "strategies")
 MEDIUM_KEYS = ("capacity", "mac", "slot", "window", "tau_d")
 LOOP_KEYS = ("scenario", "count", "strategy", "controller", "x0", "jitter", "seed")
+
+
+def run_seed(seed: int, run: int) -> int:
+    """The seed of a random stream in the run seeded ``run`` (:meth:`Network.run`): ``seed``
+    itself in run 0, else one drawn from ``numpy.random.SeedSequence([seed, run])``."""
+    if run == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, run]).generate_state(1, np.uint64)[0] >> 1)
 
 
 @dataclass
@@ -109,13 +126,21 @@ class Network:
     entries: list[LoopEntry]
     base: Path | None = None
     strategy_keys: dict[str, dict[str, Any]] = field(default_factory=dict)
+    duration_given: bool = False
+    """The file gives ``duration`` (else it is the first loop's scenario's, and
+    :func:`capacity` lengthens it to 3 times the loops' single-loop convergence time)."""
 
-    def medium(self, loops: int) -> tuple[Medium, Channel]:
+    def medium(self, loops: int, seed: int = 0) -> tuple[Medium, Channel]:
         """The shared medium for ``loops`` loops (its losses and propagation delay those of
         the ``[channel]`` keys' uplink), and the channel whose ``compute_delay`` delays every
-        packet's submission (the downlink's)."""
+        packet's submission (the downlink's); ``seed``: the run's seed (:meth:`run`)."""
+        table = copy.deepcopy(self.channel_table)
+        if seed:
+            for sub in (table, table.get("uplink"), table.get("downlink")):
+                if isinstance(sub, dict) and (sub is table or "seed" in sub):
+                    sub["seed"] = run_seed(sub.get("seed", 0), seed)
         with section("channel"):
-            link, down, _ = build_channels(self.channel_table, self.base)
+            link, down, _ = build_channels(table, self.base)
             return make_medium(self.mac, capacity=self.capacity, loops=loops, slot=self.slot,
                                window=self.window, seed=link.seed, channel=link), down
 
@@ -130,14 +155,15 @@ class Network:
         data["controller"] = ctl
         return data
 
-    def _x0s(self, entry: LoopEntry, count: int, x0: Sequence[float]) -> list[np.ndarray]:
+    def _x0s(self, entry: LoopEntry, count: int, x0: Sequence[float],
+             seed: int = 0) -> list[np.ndarray]:
         base = np.asarray(x0, float)
         if entry.x0 is not None:
             if count > entry.x0.shape[0]:
                 raise InputError(f"gives {entry.x0.shape[0]} initial states for {count} copies",
                                  key=f"{entry.where} x0", source=self.source)
             return [entry.x0[j] for j in range(count)]
-        rng = np.random.default_rng(entry.seed)
+        rng = np.random.default_rng(run_seed(entry.seed, seed))
         out = [base.copy()]
         for _ in range(count - 1):
             out.append(base * (1.0 + entry.jitter * rng.uniform(-1.0, 1.0, base.size)))
@@ -161,46 +187,108 @@ class Network:
         return max(retry_timeout(medium.channel, medium.channel, scenario.strategy),
                    2.0 * self.round_trip_bound(loops), 2.0 * exchange)
 
+    def _copies(self, entry: LoopEntry, count: int, data: dict[str, Any], seed: int,
+                progress: Callable[[str], None] | None = None) -> list[Scenario]:
+        """The scenarios of ``count`` copies of ``entry`` built from ``data``, each with its
+        initial state (:meth:`_x0s`)."""
+        first = scenario_from_dict(data, source=entry.source, base=entry.base,
+                                   progress=progress)
+        out = []
+        for j, x0 in enumerate(self._x0s(entry, count, first.x0, seed)):
+            if j == 0 and np.array_equal(x0, first.x0):
+                out.append(first)
+                continue
+            copy_data = copy.deepcopy(data)
+            copy_data.setdefault("simulation", {})["x0"] = x0.tolist()
+            out.append(scenario_from_dict(copy_data, source=entry.source, base=entry.base))
+        return out
+
     def build(self, count: int | None = None, strategy: str | None = None,
-              progress: Callable[[str], None] | None = None
+              progress: Callable[[str], None] | None = None, seed: int = 0
               ) -> tuple[list[Scenario], Medium, Channel]:
         """The scenarios of every copy and the medium of one run (``count``: copies of every
-        ``[[loop]]`` instead of its own count; ``strategy``: every copy's strategy)."""
+        ``[[loop]]`` instead of its own count; ``strategy``: every copy's strategy; ``seed``:
+        the run's seed, :meth:`run`)."""
         counts = [count or e.count for e in self.entries]
         total = sum(counts)
         tau_d = self.round_trip_bound(total)
         scenarios: list[Scenario] = []
         for entry, n in zip(self.entries, counts, strict=True):
-            data = self._copy_data(entry, strategy, tau_d)
-            first = scenario_from_dict(data, source=entry.source, base=entry.base,
-                                       progress=progress)
-            for j, x0 in enumerate(self._x0s(entry, n, first.x0)):
-                if j == 0:
-                    sc = first
-                else:
-                    copy_data = copy.deepcopy(data)
-                    copy_data["simulation"]["x0"] = x0.tolist()
-                    sc = scenario_from_dict(copy_data, source=entry.source, base=entry.base)
+            for sc in self._copies(entry, n, self._copy_data(entry, strategy, tau_d), seed,
+                                   progress):
                 sc.name = f"{sc.name}#{len(scenarios) + 1}"
                 scenarios.append(sc)
-        return scenarios, *self.medium(total)
+        return scenarios, *self.medium(total, seed)
+
+    def references(self, count: int | None = None, strategy: str | None = None,
+                   seed: int = 0) -> list[dict[str, Any]]:
+        """Each copy of the run :meth:`build` makes, alone on an ideal channel: its scenario
+        with the copy's initial state, no ``[channel]`` and no ``tau_d`` from the medium,
+        simulated over its scenario's duration, doubled up to three times until it converges.
+        One dict per copy: ``convergence_time`` (None: not even in 8 durations), ``cost``,
+        ``duration``.  Each distinct loop is simulated once per process (cached by its
+        scenario table)."""
+        out = []
+        for entry in self.entries:
+            data = self._copy_data(entry, strategy, 0.0)
+            first = scenario_from_dict(data, source=entry.source, base=entry.base)
+            for x0 in self._x0s(entry, count or entry.count, first.x0, seed):
+                copy_data = copy.deepcopy(data)
+                copy_data.setdefault("simulation", {})["x0"] = x0.tolist()
+                key = json.dumps({"source": entry.source, "data": copy_data}, sort_keys=True,
+                                 default=str)
+                if key not in _REFERENCES:
+                    sc = scenario_from_dict(copy_data, source=entry.source, base=entry.base)
+                    res = sc.run()
+                    for _ in range(3):
+                        if res.metrics["convergence_time"] is not None:
+                            break
+                        sc.duration *= 2.0
+                        res = sc.run()
+                    _REFERENCES[key] = {"convergence_time": res.metrics["convergence_time"],
+                                        "cost": res.metrics["cost"], "duration": sc.duration}
+                out.append(dict(_REFERENCES[key]))
+        return out
+
+    def run_duration(self, references: Sequence[dict[str, Any]]) -> float:
+        """The duration of a capacity run: the file's ``duration`` when it gives one, else
+        the longer of the first loop's scenario's and 3 times the slowest single-loop
+        convergence time of ``references`` (:meth:`references`)."""
+        if self.duration_given:
+            return self.duration
+        times = [r["convergence_time"] for r in references if r["convergence_time"]]
+        return max([self.duration, *(3.0 * t for t in times)])
 
     def run(self, count: int | None = None, strategy: str | None = None,
-            progress: Callable[[float, float], None] | None = None) -> NetworkRun:
+            progress: Callable[[float, float], None] | None = None, seed: int = 0,
+            duration: float | None = None) -> NetworkRun:
         """Build and run every loop on the shared medium (:func:`apmpc.loop.many_loops.run_loops`).
+
+        Parameters
+        ----------
+        count, strategy : optional
+            As :meth:`build`.
+        seed : int
+            The run's seed: 0 runs the file as it is; another seed draws every random
+            stream of the run afresh (:func:`run_seed`): the losses of ``[channel]`` (its
+            ``seed``, and those of ``[channel.uplink]`` / ``[channel.downlink]``), CSMA's
+            backoffs and every ``[[loop]]``'s jitter of x0.
+        duration : float, optional
+            Instead of the file's.
 
         Raises
         ------
         InputError
             Bad input, or a loop whose first decision fails (naming its scenario's key).
         """
-        scenarios, medium, compute = self.build(count, strategy)
+        scenarios, medium, compute = self.build(count, strategy, seed=seed)
+        duration = self.duration if duration is None else duration
         loops = []
         for i, sc in enumerate(scenarios):
             timeout = sc.timeout if sc.timeout is not None else self.timeout(sc, medium,
                                                                               len(scenarios))
             loops.append(ClosedLoop(
-                sc.model, sc.strategy, sc.x0, self.duration,
+                sc.model, sc.strategy, sc.x0, duration,
                 link=lambda controller, ledger, i=i: SharedLink(i, medium, controller, ledger,
                                                                 compute),
                 timeout=timeout, disturbance=sc.disturbance, output_step=sc.output_step,
@@ -210,7 +298,7 @@ class Network:
                           "medium": medium.describe()}))
         try:
             with section("channel"):           # a datagram longer than the TDMA slot
-                return run_loops(loops, medium, self.duration, progress)
+                return run_loops(loops, medium, duration, progress)
         except InitialDecisionFailed as exc:
             failed = next(sc for sc, loop in zip(scenarios, loops, strict=True)
                           if not loop.completed or not loop.controller.decisions)
@@ -288,7 +376,7 @@ def _network(data: dict[str, Any], source: str, base: Path | None) -> Network:
                                      "duration"))
     return Network(name=name, source=source, duration=duration, mac=mac, capacity=capacity,
                    slot=slot, window=window, tau_d=tau_d, channel_table=rest, entries=entries,
-                   base=base, strategy_keys=strategy_keys)
+                   base=base, strategy_keys=strategy_keys, duration_given="duration" in data)
 
 
 def _entry(i: int, item: Any, base: Path | None) -> LoopEntry:
@@ -317,73 +405,244 @@ def _entry(i: int, item: Any, base: Path | None) -> LoopEntry:
                      seed=seed_value(item.get("seed", i), "seed"))
 
 
-def loops_fit(run: NetworkRun, violation_tol: float = 1e-6) -> tuple[bool, list[str]]:
-    """Whether every loop of ``run`` converged, kept its constraints and met its deadlines; and
-    what broke, loop by loop, when not."""
+#: The criterion of :func:`loops_fit`: the largest constraint violation, the largest share of
+#: the run on the fallback law, the largest convergence time relative to the loop's own on an
+#: ideal channel.
+VIOLATION_TOL, FALLBACK_SHARE, SLOWDOWN = 1e-6, 0.1, 2.0
+
+
+def _ratio(value: float | None, reference: float | None) -> float | None:
+    return None if value is None or not reference else value / reference
+
+
+def loop_rows(run: NetworkRun, references: Sequence[dict[str, Any]] | None = None
+              ) -> list[dict[str, Any]]:
+    """One row per loop of ``run``: what :func:`loops_fit` judges and :func:`capacity`
+    reports (its single-loop reference from ``references``, :meth:`Network.references`)."""
+    rows = []
+    for i, (res, ch) in enumerate(zip(run.results, run.channel["per_loop"], strict=True)):
+        m = res.metrics
+        ref = references[i] if references is not None else {}
+        rows.append({
+            "loop": res.scenario, "completed": res.completed,
+            "failure": res.failures[0]["reason"] if res.failures else None,
+            "convergence_time": m["convergence_time"],
+            "reference_convergence_time": ref.get("convergence_time"),
+            "convergence_ratio": _ratio(m["convergence_time"], ref.get("convergence_time")),
+            "cost": m["cost"], "reference_cost": ref.get("cost"),
+            "cost_ratio": _ratio(m["cost"], ref.get("cost")),
+            "max_constraint_violation": m["max_constraint_violation"],
+            "deadline_misses": ch["deadline_misses"], "late": ch["late"], "lost": ch["lost"],
+            "fallbacks": ch["fallbacks"], "fallback_time": m["fallback_time"],
+            "fallback_share": m["fallback_time"] / res.settings["duration"],
+            "transmissions": m["transmissions"],
+            "theorem_checks": m.get("theorem_checks")})
+    return rows
+
+
+def loops_fit(run: NetworkRun, references: Sequence[dict[str, Any]] | None = None
+              ) -> tuple[bool, list[str]]:
+    """Whether every loop of ``run`` fits, and what broke, loop by loop, when not.
+
+    A loop fits when it completes, keeps its constraints (``max_constraint_violation`` <=
+    :data:`VIOLATION_TOL`), misses no deadline, runs on its fallback law at most
+    :data:`FALLBACK_SHARE` of the run (``metrics["fallback_time"]``), and converges: within
+    :data:`SLOWDOWN` times its single-loop convergence time on an ideal channel when
+    ``references`` (:meth:`Network.references`) are given, else within the run.
+    """
     broke = []
-    per_loop = run.channel["per_loop"]
-    for i, res in enumerate(run.results):
+    for row in loop_rows(run, references):
         why = []
-        if not res.completed:
-            why.append("failed: " + "; ".join(f["reason"] for f in res.failures[:1]))
-        if res.metrics["convergence_time"] is None:
+        if not row["completed"]:
+            why.append(f"failed: {row['failure']}")
+        ref = row["reference_convergence_time"]
+        if row["convergence_time"] is None:
             why.append("did not converge")
-        if res.metrics["max_constraint_violation"] > violation_tol:
-            why.append(f"constraint violation {res.metrics['max_constraint_violation']:.3g}")
-        if per_loop[i]["deadline_misses"]:
-            why.append(f"{per_loop[i]['deadline_misses']} deadline misses")
+        elif references is not None and ref is None:
+            why.append("its single-loop reference does not converge")
+        elif ref is not None and row["convergence_time"] > SLOWDOWN * ref + 1e-9:
+            why.append(f"converged at {row['convergence_time']:.3g} s, "
+                       f"{row['convergence_ratio']:.3g}x its single-loop {ref:.3g} s")
+        if row["max_constraint_violation"] > VIOLATION_TOL:
+            why.append(f"constraint violation {row['max_constraint_violation']:.3g}")
+        if row["deadline_misses"]:
+            why.append(f"{row['deadline_misses']} deadline misses")
+        if row["fallback_share"] > FALLBACK_SHARE:
+            why.append(f"on the fallback {100 * row['fallback_share']:.0f} % of the time")
         if why:
-            broke.append(f"{res.scenario}: {', '.join(why)}")
+            broke.append(f"{row['loop']}: {', '.join(why)}")
     return not broke, broke
 
 
-def capacity(network: Network, strategies: Sequence[str], lo: int, hi: int,
-             progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """For every strategy, the largest number of copies of every ``[[loop]]`` in [lo, hi] for
-    which every loop fits (:func:`loops_fit`), by bisection (the property is taken to be
-    monotone in the count), and what broke first at the smallest count that does not fit.
+def capacity_cell(spec: dict[str, Any]) -> dict[str, Any]:
+    """One cell of :func:`capacity`: ``spec["count"]`` copies of every loop under
+    ``spec["strategy"]``, run seeded ``spec["seed"]`` (:meth:`Network.run`) for
+    :meth:`Network.run_duration`, judged against the single-loop references
+    (:func:`loops_fit`).  Plain data (a Dask task's result).  Bad input at this count (a
+    scheme that refuses the medium's tau_d, a datagram longer than the TDMA slot) or an
+    exception outside the loops is a count that does not fit, with its one-line reason."""
+    network: Network = spec["network"]
+    name, count, seed = spec["strategy"], spec["count"], spec["seed"]
+    cell: dict[str, Any] = {"strategy": name, "count": count, "seed": seed}
+    try:
+        refs = network.references(count, name, seed)
+        cell["duration"] = network.run_duration(refs)
+        run = network.run(count=count, strategy=name, seed=seed, duration=cell["duration"])
+    except InputError as exc:
+        where = InputError(exc.message, key=exc.key,
+                           source=Path(exc.source).name if exc.source else None)
+        return {**cell, "fits": False, "broke": [f"refused: {where.one_line()}"], "loops": [],
+                "channel": None}
+    except Exception as exc:
+        return {**cell, "fits": False, "broke": [f"failed: {type(exc).__name__}: {exc}"],
+                "loops": [], "channel": None}
+    ok, broke = loops_fit(run, refs)
+    ch = run.channel
+    return {**cell, "fits": ok, "broke": broke, "loops": loop_rows(run, refs),
+            "channel": {"utilisation": ch["utilisation"]["mean"],
+                        "deadline_misses": ch["deadline_misses"], "late": ch["late"],
+                        "lost": ch["lost"],
+                        "queueing_delay_max": (ch["queueing_delay"] or {}).get("max")}}
+
+
+def theorem_totals(rows: Sequence[dict[str, Any] | None]) -> dict[str, int] | None:
+    """The ``theorem_checks`` metrics of loops summed (None when no loop carries one)."""
+    keys = ("held", "violated_under_fault", "violated_no_fault", "not_checked")
+    checks = [r for r in rows if r]
+    if not checks:
+        return None
+    return {k: sum(int(c.get(k, 0)) for c in checks) for k in keys}
+
+
+def _worst(rows: Sequence[dict[str, Any]], key: str) -> float | None:
+    values = [r[key] for r in rows if r[key] is not None]
+    return max(values) if values else None
+
+
+def _count_summary(count: int, cells: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """A count over its seeds: the worst loop's ratios and fallback share, the theorem
+    counts summed over loops and seeds, and every seed's cell."""
+    rows = [r for c in cells for r in c["loops"]]
+    channels = [c["channel"] for c in cells if c["channel"] is not None]
+    return {
+        "count": count, "fits": all(c["fits"] for c in cells), "seeds": len(cells),
+        "duration": max((c.get("duration", 0.0) for c in cells), default=None),
+        "convergence_ratio": _worst(rows, "convergence_ratio"),
+        "not_converged": sum(r["convergence_time"] is None for r in rows),
+        "cost_ratio": _worst(rows, "cost_ratio"),
+        "fallback_share": _worst(rows, "fallback_share"),
+        "fallback_time": _worst(rows, "fallback_time"),
+        "theorem_checks": theorem_totals([r["theorem_checks"] for r in rows]),
+        "transmissions": (sum(r["transmissions"] for r in rows) / len(cells)) if rows else None,
+        "utilisation": (sum(c["utilisation"] for c in channels) / len(channels)
+                        if channels else None),
+        "deadline_misses": sum(c["deadline_misses"] for c in channels),
+        "late": sum(c["late"] for c in channels),
+        "broke": _by_seeds(cells), "cells": list(cells)}
+
+
+def _by_seeds(cells: Sequence[dict[str, Any]]) -> list[str]:
+    """What broke in the cells of a count, each reason once with the seeds it broke on."""
+    seeds: dict[str, list[int]] = {}
+    for c in cells:
+        for b in c["broke"]:
+            seeds.setdefault(b, []).append(c["seed"])
+    return [f"seed{'s' if len(k) > 1 else ''} {', '.join(map(str, k))}: {b}"
+            for b, k in seeds.items()]
+
+
+class _Search:
+    """The search of one strategy's largest fitting count in [lo, hi]: doubling from lo until
+    a count does not fit (or hi fits), then bisection between the largest count that fits and
+    the smallest that does not (the property is taken to be monotone in the count)."""
+
+    def __init__(self, lo: int, hi: int):
+        self.lo, self.hi = lo, hi
+        self.fit: int | None = None           # the largest count known to fit
+        self.unfit: int | None = None         # the smallest count known not to fit
+
+    def next(self) -> int | None:
+        """The next count to run (None: the search is over)."""
+        if self.fit is None:
+            return None if self.unfit is not None else self.lo
+        if self.unfit is None:
+            return None if self.fit == self.hi else min(self.hi, 2 * self.fit)
+        return None if self.unfit - self.fit <= 1 else (self.fit + self.unfit) // 2
+
+    def record(self, count: int, fits: bool) -> None:
+        if fits:
+            self.fit = count if self.fit is None else max(self.fit, count)
+        else:
+            self.unfit = count if self.unfit is None else min(self.unfit, count)
+
+    @property
+    def best(self) -> int:
+        return self.fit or 0
+
+
+def capacity(network: Network, strategies: Sequence[str], lo: int, hi: int, *,
+             seeds: int = 3, progress: Callable[[str], None] | None = None,
+             run_cells: Callable[[list[dict[str, Any]]], list[dict[str, Any]]] | None = None
+             ) -> dict[str, Any]:
+    """For every strategy, the largest number of copies of every ``[[loop]]`` in [lo, hi] that
+    fits on every one of ``seeds`` seeds (:func:`loops_fit` against each copy's single-loop
+    reference, :meth:`Network.references`), and what broke first at the smallest count that
+    does not fit.
+
+    The search (:class:`_Search`) goes step by step, all strategies together: at each step
+    every strategy still searching gives its next count, and every (strategy, count, seed)
+    cell of the step (:func:`capacity_cell`) is handed to ``run_cells`` at once -- the cells
+    are independent, and ``run_cells`` may run them in parallel (the CLI: on Dask); default:
+    one after the other, in this process.
 
     Returns
     -------
     dict
-        ``{strategy: {"fits": N (0: not even lo), "first_failure": {"count", "broke"} or None,
-        "runs": [{"count", "fits", "transmissions", "utilisation"}]}}``.
+        ``{strategy: {"fits": N (0: not even lo), "at_fit": the summary of N or None,
+        "first_failure": {"count", "broke"} or None, "theorem_checks": summed over every run
+        tried, "runs": [summary per count tried]}}``; a count's summary has ``count``,
+        ``fits``, ``seeds``, ``duration``, the worst loop's ``convergence_ratio``,
+        ``cost_ratio``, ``fallback_share`` and ``fallback_time``, ``not_converged``,
+        ``theorem_checks`` (held, violated_under_fault, violated_no_fault, not_checked;
+        summed over loops and seeds), ``transmissions`` (per seed), ``utilisation``,
+        ``deadline_misses``, ``late``, ``broke`` and the seeds' ``cells`` (every loop's row,
+        :func:`loop_rows`).
     """
     if not 1 <= lo <= hi:
         raise InputError(f"expected 1 <= lo <= hi, got {lo}:{hi}", key="--loops")
-    out: dict[str, Any] = {}
+    seeds = positive_int(seeds, "--seeds")
     for name in strategies:
         registry.lookup(name, key="--strategies")
-        runs: dict[int, tuple[bool, list[str], NetworkRun]] = {}
-
-        def fits(n: int, name: str = name, runs: dict = runs) -> bool:
-            if n not in runs:
-                run = network.run(count=n, strategy=name)
-                ok, broke = loops_fit(run)
-                runs[n] = (ok, broke, run)
-                if progress is not None:
-                    progress(f"{name}: {n} loops {'fit' if ok else 'do not fit'}")
-            return runs[n][0]
-
-        if not fits(lo):
-            best = 0
-        elif fits(hi):
-            best = hi
-        else:
-            a, b = lo, hi                      # fits(a), not fits(b)
-            while b - a > 1:
-                mid = (a + b) // 2
-                a, b = (mid, b) if fits(mid) else (a, mid)
-            best = a
-        failing = [n for n, (ok, _, _) in sorted(runs.items()) if not ok]
+    run_cells = run_cells or (lambda specs: [capacity_cell(spec) for spec in specs])
+    searches = {name: _Search(lo, hi) for name in strategies}
+    runs: dict[str, dict[int, dict[str, Any]]] = {name: {} for name in strategies}
+    while True:
+        step = [(name, n) for name, search in searches.items()
+                if (n := search.next()) is not None]
+        if not step:
+            break
+        cells = run_cells([{"network": network, "strategy": name, "count": n, "seed": k}
+                           for name, n in step for k in range(seeds)])
+        for name, n in step:
+            summary = _count_summary(n, [c for c in cells
+                                         if c["strategy"] == name and c["count"] == n])
+            runs[name][n] = summary
+            searches[name].record(n, summary["fits"])
+            if progress is not None:
+                verdict = ("fits" if n == 1 else "fit") if summary["fits"] else \
+                    ("does not fit" if n == 1 else "do not fit")
+                progress(f"{name}: {n} loop{'s' if n > 1 else ''} {verdict} ({seeds} seeds)")
+    out: dict[str, Any] = {}
+    for name in strategies:
+        tried = runs[name]
+        best = searches[name].best
+        failing = [n for n in sorted(tried) if not tried[n]["fits"]]
         out[name] = {
             "fits": best,
-            "first_failure": ({"count": failing[0], "broke": runs[failing[0]][1]}
+            "at_fit": {k: v for k, v in tried[best].items() if k != "cells"} if best else None,
+            "first_failure": ({"count": failing[0], "broke": tried[failing[0]]["broke"]}
                               if failing else None),
-            "runs": [{"count": n, "fits": ok,
-                      "transmissions": sum(r.metrics["transmissions"] for r in run.results),
-                      "utilisation": run.channel["utilisation"]["mean"],
-                      "deadline_misses": run.channel["deadline_misses"]}
-                     for n, (ok, _, run) in sorted(runs.items())],
-        }
+            "theorem_checks": theorem_totals([r["theorem_checks"] for s in tried.values()
+                                              for c in s["cells"] for r in c["loops"]]),
+            "runs": [tried[n] for n in sorted(tried)]}
     return out

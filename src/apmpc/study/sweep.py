@@ -664,7 +664,7 @@ def _run_serial(specs: list[dict[str, Any]], record: Callable[[dict[str, Any]], 
     return False
 
 
-def _open(workers: int | None, scheduler: str | None) -> tuple[Any, Any]:
+def open_cluster(workers: int | None, scheduler: str | None) -> tuple[Any, Any]:
     """(client, cluster we started or None)."""
     from distributed import Client, LocalCluster
     if scheduler is not None:
@@ -708,7 +708,7 @@ def _run_dask(specs: list[dict[str, Any]], record: Callable[[dict[str, Any]], No
     if stop():
         return True
     t0 = time.perf_counter()
-    client, cluster = _open(workers, scheduler)
+    client, cluster = open_cluster(workers, scheduler)
     outcome.startup_s = time.perf_counter() - t0
     token = uuid.uuid4().hex[:8]
     pending = deque(specs)
