@@ -503,7 +503,7 @@ def plot_capacity(fits: Mapping[str, int], path: str, *, title: str | None = Non
         base = fits.get(reference) if reference is not None else None
         for bar, name in zip(bars, names, strict=True):
             text = f"{fits[name]}"
-            if base and name != reference:
+            if base and name != reference and fits[name] > 0:
                 text += f"\n({fits[name] / base:.1f}x)"
             ax.annotate(text, (bar.get_x() + bar.get_width() / 2, bar.get_height()),
                         ha="center", va="bottom", fontsize=7)
