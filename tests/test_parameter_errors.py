@@ -228,7 +228,7 @@ LIBRARY = {
     "strategies/adaptive_samples.py": ("adaptive-samples",),
     "strategies/variable_horizon.py": ("intermittent-event", "variable-horizon"),
     "strategies/dual_mode.py": ("adaptive-samples", "intermittent-event", "variable-horizon"),
-    "numerics/terminal.py": (),
+    "numerics/terminal.py": ("periodic",),       # discrete_terminal's delta: [controller]'s
     "numerics/lqr.py": (),
     "sets/contractive.py": (),
 }

@@ -7,7 +7,9 @@ scenario loading adds the file and the TOML section.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -238,6 +240,24 @@ def units(value: object, key: str, size: int) -> list[str]:
         raise InputError(f"expected {size} units, one per {'state' if 'state' in key else 'input'}"
                          f", got {len(value)}", key=key)
     return list(value)
+
+
+def instance(value: object, key: str, kinds: type | tuple[type, ...], what: str) -> Any:
+    """``value`` when it is one of ``kinds`` (``what`` names them, e.g. "a LinearModel or
+    NonlinearModel"); only Python hands over objects, so the source is ``"argument"``."""
+    if not isinstance(value, kinds):
+        raise InputError(f"expected {what}, got {type(value).__name__}", key=key,
+                         source="argument")
+    return value
+
+
+def file_path(value: object, key: str) -> str:
+    """A file or directory name given from Python: a ``str`` or an ``os.PathLike``."""
+    name = os.fspath(value) if isinstance(value, os.PathLike) else value
+    if not isinstance(name, str):
+        raise InputError(f"expected a path (str or os.PathLike), got {type(value).__name__}",
+                         key=key, source="argument")
+    return name
 
 
 def finite_number(value: object, key: str) -> float:

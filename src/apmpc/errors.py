@@ -25,7 +25,7 @@ class InputError(ApmpcError, ValueError):
     Parameters
     ----------
     message : str
-        What was expected and what was found.
+        What was expected and what was found (any other object is shown as ``str()`` does).
     key : str, optional
         The entry at fault.  The library names its Python parameter, e.g. ``"Q"``,
         ``"delta"`` or ``"constants.L_phi"``; the scenario layer replaces it by the entry's
@@ -35,7 +35,7 @@ class InputError(ApmpcError, ValueError):
     """
 
     def __init__(self, message: str, *, key: str | None = None, source: str | None = None):
-        self.message = message
+        self.message = str(message)
         self.key = key
         self.source = source
         super().__init__(self.one_line())

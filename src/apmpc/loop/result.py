@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from .._json import dumps, sanitize, write_text_atomic
-from .._validation import Array
+from .._validation import Array, file_path
 from ..errors import InputError
 from .faults import theorem_counts
 from .ledger import Ledger
@@ -150,10 +150,13 @@ class Result:
             The file cannot be read, is not JSON, or is not a run result (one line naming the
             file and the key at fault).
         """
+        if isinstance(path_or_text, Mapping):
+            raise InputError("expected a file or JSON text, got a dict (a parsed result is read "
+                             "by Result.from_dict)", key="path_or_text", source="argument")
         if isinstance(path_or_text, str) and path_or_text.lstrip().startswith(("{", "[")):
             source, text = "<json text>", path_or_text
         else:
-            source = os.fspath(path_or_text)
+            source = file_path(path_or_text, "path_or_text")
             try:
                 text = Path(source).read_text(encoding="utf-8")
             except FileNotFoundError:

@@ -18,7 +18,15 @@ from abc import ABC, abstractmethod
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, as_vector, choice, positive_scalar
+from .._validation import (
+    Array,
+    as_matrix,
+    as_vector,
+    choice,
+    finite_number,
+    positive_int,
+    positive_scalar,
+)
 from .._validation import seed as seed_value
 from ..errors import InputError
 
@@ -125,7 +133,7 @@ def _check_norm(n: int, norm: str, P: ArrayLike | None) -> Array | None:
     if P is None:
         raise InputError('norm = "P" needs a weight matrix (the terminal P_f by default)',
                          key="norm")
-    P = np.asarray(P, float)
+    P = as_matrix(P, "P")
     if P.shape != (n, n) or np.linalg.eigvalsh(0.5 * (P + P.T))[0] <= 0:
         raise InputError(f"the P-norm weight must be a positive definite {n}x{n} matrix",
                          key="P")
@@ -155,7 +163,7 @@ class UniformDisturbance(Disturbance):
 
     def __init__(self, n: int, bound: float, norm: str = "2", *, P: ArrayLike | None = None,
                  seed: int = 0, step: float = 0.01):
-        self.n = n
+        self.n = n = positive_int(n, "n")
         self.bound = positive_scalar(bound, "bound", allow_zero=True)
         self.norm = norm
         self.P = _check_norm(n, norm, P)
@@ -204,7 +212,7 @@ class ConstantDisturbance(Disturbance):
 
     def __init__(self, n: int, bound: float, direction: ArrayLike, norm: str = "2", *,
                  P: ArrayLike | None = None):
-        self.n = n
+        self.n = n = positive_int(n, "n")
         self.bound = positive_scalar(bound, "bound", allow_zero=True)
         self.norm = norm
         self.P = _check_norm(n, norm, P)
@@ -226,13 +234,13 @@ class SinusoidDisturbance(Disturbance):
     def __init__(self, n: int, bound: float, direction: ArrayLike, norm: str = "2", *,
                  P: ArrayLike | None = None, frequency: float = 0.5, phase: float = 0.0,
                  step: float = 0.01):
-        self.n = n
+        self.n = n = positive_int(n, "n")
         self.bound = positive_scalar(bound, "bound", allow_zero=True)
         self.norm = norm
         self.P = _check_norm(n, norm, P)
         self.direction = _unit(direction, n, norm, self.P)
         self.frequency = positive_scalar(frequency, "frequency")
-        self.phase = float(phase)
+        self.phase = finite_number(phase, "phase")
         self.step = positive_scalar(step, "step")
 
     def cell(self, j: int) -> Array:

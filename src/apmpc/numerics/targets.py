@@ -19,7 +19,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, as_vector
+from .._validation import Array, as_float_array, as_vector
 from ..errors import InputError
 from ..models.constraints import Constraints
 from ..models.linear import EQUILIBRIUM_TOL, LinearModel
@@ -55,7 +55,7 @@ class SteadyState:
         for name in ("x", "u", "y"):
             if getattr(self, name) is None:
                 continue
-            value = np.array(getattr(self, name), float).ravel()
+            value = as_float_array(getattr(self, name), name).ravel()
             value.setflags(write=False)
             object.__setattr__(self, name, value)
 

@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import eigh
 
-from .._validation import Array, positive_scalar, symmetric_psd
+from .._validation import Array, instance, positive_scalar, symmetric_psd
 from ..errors import InputError
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
@@ -157,7 +157,11 @@ def discrete_terminal(model: LinearModel, Q: ArrayLike, R: ArrayLike, delta: flo
     violation is recorded in the certificate (``assumption_3_1`` False), and Theorem 3.1's
     guarantees then do not hold.
     """
+    instance(model, "model", LinearModel, "a LinearModel")
     n = model.n
+    Q = symmetric_psd(Q, "Q", n, definite=False)
+    R = symmetric_psd(R, "R", model.m, definite=True)
+    delta = positive_scalar(delta, "delta")
     require_stabilizable(model.A, model.B)
     sd = SampledData(model.A, model.B, Q, R)
     Ad, Bd, G = sd(delta)
@@ -219,6 +223,7 @@ def continuous_terminal(model: LinearModel | NonlinearModel, Q: ArrayLike, R: Ar
 
     For an LTI plant the first condition holds everywhere.  A given ``level`` is checked.
     """
+    instance(model, "model", LinearModel | NonlinearModel, "a LinearModel or NonlinearModel")
     n = model.n
     Qm = symmetric_psd(Q, "Q", n, definite=False)
     Rm = symmetric_psd(R, "R", model.m, definite=True)
@@ -293,9 +298,12 @@ def w_hat_max(terminal: TerminalIngredients, Q: ArrayLike, R: ArrayLike) -> floa
     ||w||_P <= epsilon lambda_min(Qhat_P) / 4, Qhat_P = P^{-1/2}(Q + K'RK)P^{-1/2}, with the
     proof's lambda_min (docs/thesis-notes.md; (5.7) prints lambda_max) and epsilon the P-norm
     radius of Phi (Phi = {x'Px <= epsilon^2})."""
+    instance(terminal, "terminal", TerminalIngredients, "apmpc.TerminalIngredients")
     if terminal.K is None:
         raise InputError("w_hat_max needs a linear local gain K", key="terminal.K")
-    Qs = np.asarray(Q, float) + terminal.K.T @ np.asarray(R, float) @ terminal.K
+    m, n = terminal.K.shape
+    Qs = (symmetric_psd(Q, "Q", n, definite=False)
+          + terminal.K.T @ symmetric_psd(R, "R", m, definite=True) @ terminal.K)
     lam, V = np.linalg.eigh(terminal.P)
     Pmh = (V / np.sqrt(lam)) @ V.T
     lam_min = float(np.linalg.eigvalsh(Pmh @ Qs @ Pmh)[0])

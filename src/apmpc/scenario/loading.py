@@ -31,8 +31,10 @@ from .._validation import (
     as_vector,
     boolean,
     choice,
+    file_path,
     finite_number,
     in_interval,
+    instance,
     positive_int,
     positive_scalar,
     seed,
@@ -785,7 +787,7 @@ def load_scenario(path: str | Path, *, progress: Callable[[str], None] | None = 
     is validated: ``{"controller.strategy": "periodic", "simulation.x0": [1, 0]}`` or
     ``["controller.M=8"]`` (:func:`apmpc.scenario.overrides.apply_overrides`, as ``apmpc run
     --set``)."""
-    data, source, base = _read(path)
+    data, source, base = _read(file_path(path, "path"))
     if overrides:
         from .overrides import apply_overrides
         try:
@@ -799,6 +801,7 @@ def scenario_from_dict(data: dict[str, Any], *, source: str = "<scenario>",
                        base: Path | None = None,
                        progress: Callable[[str], None] | None = None) -> Scenario:
     """Validate a parsed scenario table and build the model, strategy and run settings."""
+    instance(data, "data", dict, "a scenario table (dict of sections)")
     try:
         return _build(data, source, base, progress)
     except InputError as exc:

@@ -91,6 +91,7 @@ from .._validation import (
     Array,
     choice,
     in_interval,
+    instance,
     positive_int,
     positive_scalar,
     symmetric_psd,
@@ -232,6 +233,7 @@ class AdaptiveSamples(DualModeStrategy):
                  ocp_options: dict[str, Any] | None = None,
                  provenance: dict[str, Any] | None = None):
         super().__init__()
+        instance(model, "model", LinearModel | NonlinearModel, "a LinearModel or NonlinearModel")
         if not model.is_input_affine:
             raise InputError("Algorithm 4.2 needs an input-affine plant x' = f(x) + g(x) u "
                              "(4.1)", key="model.is_input_affine")
@@ -245,7 +247,8 @@ class AdaptiveSamples(DualModeStrategy):
             raise InputError("Algorithm 4.2 needs the slope bound K_u of (4.7)",
                              key="constraints.du_max")
         self.K_u = constraints.du_max
-        terminal = terminal.with_phi_f()
+        terminal = instance(terminal, "terminal", TerminalIngredients,
+                            "apmpc.TerminalIngredients").with_phi_f()
         self.terminal = terminal
         self.dual = DualMode(terminal, local_mode,
                              delta_l if delta_l is not None else self.delta, local_law)
@@ -319,6 +322,7 @@ class AdaptiveSamples(DualModeStrategy):
     def _check_constants(self, c: dict[str, Any]) -> tuple[dict[str, float], str]:
         """The constants as numbers, and how L_J is obtained ("local", "estimate", "sound",
         "given")."""
+        instance(c, "constants", dict, "a dict of constants (L_phi, L_G, ...)")
         out: dict[str, float] = {}
         L_J = c.get("L_J", "local")
         L_J = "local" if L_J is None else L_J

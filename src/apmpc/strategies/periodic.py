@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, choice, positive_int, positive_scalar, symmetric_psd
+from .._validation import Array, choice, instance, positive_int, positive_scalar, symmetric_psd
 from ..errors import InputError
 from ..loop.faults import TheoremCheck
 from ..loop.protocol import (
@@ -319,6 +319,7 @@ class PeriodicNonlinearMPC(Strategy):
                  substeps: int = 4, solver: str = "ipopt",
                  solver_options: dict[str, Any] | None = None):
         super().__init__()
+        instance(model, "model", LinearModel | NonlinearModel, "a LinearModel or NonlinearModel")
         self.model = model
         self.Q = symmetric_psd(Q, "Q", model.n, definite=False)
         self.R = symmetric_psd(R, "R", model.m, definite=True)

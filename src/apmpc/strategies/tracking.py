@@ -34,7 +34,6 @@ Segments that use different schemes give their distinct names joined by ``"+"``.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property
@@ -43,7 +42,7 @@ from typing import Any, Self
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, as_vector, symmetric_psd
+from .._validation import Array, as_float_array, as_vector, finite_number, instance, symmetric_psd
 from ..errors import InputError
 from ..loop.metrics import active_index
 from ..loop.protocol import ControlPacket, Fallback
@@ -79,10 +78,10 @@ class Segment:
     y: Array | None = None
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "x_s", np.asarray(self.x_s, float).ravel())
-        object.__setattr__(self, "u_s", np.asarray(self.u_s, float).ravel())
-        if self.y is not None:
-            object.__setattr__(self, "y", np.asarray(self.y, float).ravel())
+        object.__setattr__(self, "t", finite_number(self.t, "t"))
+        for name in ("x_s", "u_s", "y"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, as_float_array(getattr(self, name), name).ravel())
 
     def target(self) -> dict[str, Any]:
         """x_s, u_s and y as lists (for the settings)."""
@@ -103,12 +102,12 @@ def _segment(item: Segment | Sequence[Any], index: int) -> Segment:
     key = f"segments[{index}]"
     try:
         t, steady, strategy = item
-        t, x_s, u_s = float(t), steady.x_s, steady.u_s
+        x_s, u_s = steady.x_s, steady.u_s
     except (TypeError, ValueError, AttributeError) as exc:
         raise InputError("expected a Segment or (t, steady state with x_s and u_s, strategy)",
                          key=key) from exc
-    return Segment(t, as_vector(x_s, f"{key}.x_s"), as_vector(u_s, f"{key}.u_s"), strategy,
-                   getattr(steady, "y", None))
+    return Segment(finite_number(t, f"{key}.t"), as_vector(x_s, f"{key}.x_s"),
+                   as_vector(u_s, f"{key}.u_s"), strategy, getattr(steady, "y", None))
 
 
 class Tracking(Strategy):
@@ -143,10 +142,10 @@ class Tracking(Strategy):
                  constraints: Constraints | None = None, Q: ArrayLike | None = None,
                  R: ArrayLike | None = None):
         super().__init__()
-        if not isinstance(model, LinearModel | NonlinearModel):
-            raise InputError(f"expected a LinearModel or NonlinearModel, got "
-                             f"{type(model).__name__}", key="model")
+        instance(model, "model", LinearModel | NonlinearModel, "a LinearModel or NonlinearModel")
         self.model = model
+        instance(segments, "segments", list | tuple,
+                 "a list of Segments or of (t, steady state, strategy)")
         self.segments = [_segment(item, i) for i, item in enumerate(segments)]
         if not self.segments:
             raise InputError("expected at least one segment", key="segments")
@@ -176,8 +175,7 @@ class Tracking(Strategy):
         n, m = self.model.n, self.model.m
         for i, seg in enumerate(self.segments):
             key = f"segments[{i}]"
-            if not math.isfinite(seg.t) or (i == 0 and seg.t != 0.0) \
-                    or (i > 0 and seg.t <= self.segments[i - 1].t):
+            if (i == 0 and seg.t != 0.0) or (i > 0 and seg.t <= self.segments[i - 1].t):
                 raise InputError("the segments must start at t = 0 and at increasing finite "
                                  f"times, got t = {seg.t!r}", key=f"{key}.t")
             if seg.x_s.shape != (n,) or seg.u_s.shape != (m,) \

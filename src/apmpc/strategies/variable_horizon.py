@@ -101,7 +101,7 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike
 
-from .._validation import Array, choice, in_interval, positive_scalar, symmetric_psd
+from .._validation import Array, choice, in_interval, instance, positive_scalar, symmetric_psd
 from ..errors import InfeasibleProblem, InputError
 from ..loop.faults import TheoremCheck
 from ..loop.protocol import (
@@ -190,6 +190,7 @@ class VariableHorizonMPC(DualModeStrategy):
                  ocp_options: dict[str, Any] | None = None,
                  provenance: dict[str, Any] | None = None):
         super().__init__()
+        instance(model, "model", LinearModel | NonlinearModel, "a LinearModel or NonlinearModel")
         self.model = model
         self.Q = symmetric_psd(Q, "Q", model.n, definite=True)
         self.R = symmetric_psd(R, "R", model.m, definite=True)
@@ -201,7 +202,8 @@ class VariableHorizonMPC(DualModeStrategy):
         self.provenance = dict(provenance or {"L_phi": "given"})
         self.alpha = in_interval(alpha, "alpha", 0.0, 1.0, closed="()")
         self.L_phi = positive_scalar(L_phi, "L_phi", allow_zero=True)
-        terminal = terminal.with_phi_f()
+        terminal = instance(terminal, "terminal", TerminalIngredients,
+                            "apmpc.TerminalIngredients").with_phi_f()
         self.terminal = terminal
         self.eps, self.eps_f = math.sqrt(terminal.level), math.sqrt(terminal.level_f)
         self.dual = DualMode(terminal, local_mode,

@@ -42,6 +42,7 @@ from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from .._validation import file_path
 from ..errors import InputError
 
 if TYPE_CHECKING:
@@ -235,7 +236,7 @@ def load_sweep(directory: str | os.PathLike[str]) -> pd.DataFrame:
     cells are missing).
     """
     import pyarrow.parquet as pq
-    path = Path(directory)
+    path = Path(file_path(directory, "directory"))
     if path.is_file() and path.suffix == ".parquet":
         return _to_pandas(pq.read_table(path))
     results = path / RESULTS
