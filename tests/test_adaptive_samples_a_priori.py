@@ -185,12 +185,13 @@ def test_a_floor_above_the_verified_interval_is_applied_but_not_called_verified(
 
 
 def test_the_disturbance_margin_is_the_sound_L_J_times_the_gronwall_bound() -> None:
-    """With w_max = 0.002 on Example 4.1 the margin is L_J of (4.17) times
+    """With w_max = 0.002 on Example 4.1 and margin = "sound" the margin is L_J of (4.17) times
     (w_max / L_phi)(e^{L_phi Delta} - 1); with L_J ~ 1e20 no interval can be verified, and each
-    decision says so and names its fallback."""
-    table = example("example-4.1", {**ALG_4_2_EX_4_1, "disturbance.bound": 0.002,
-                                     "disturbance.norm": "2", "disturbance.seed": 3,
-                                     "simulation.duration": 1.0})
+    decision says so and names its fallback.  By default (margin = "local") the margin takes
+    the decision's own L_J instead, is far smaller, and says it is an estimate."""
+    disturbed = {**ALG_4_2_EX_4_1, "disturbance.bound": 0.002, "disturbance.norm": "2",
+                 "disturbance.seed": 3, "simulation.duration": 1.0}
+    table = example("example-4.1", {**disturbed, "controller.margin": "sound"})
     sc = scenario_from_dict(table, source="<ex-4.1 disturbed>")
     s = sc.strategy
     packet = s.decide(0.0, np.asarray(sc.x0, float))
@@ -198,10 +199,15 @@ def test_the_disturbance_margin_is_the_sound_L_J_times_the_gronwall_bound() -> N
     total = sum(packet.certificate["intervals"])
     L_phi = s.lipschitz["L_phi"]
     assert ap["margin"] == pytest.approx(s.sound_L_J * 0.002 / L_phi * math.expm1(L_phi * total))
+    assert ap["margin_kind"] == "sound L_J (4.17)"
     assert not ap["verified_before_sending"]
     assert ap["interval_bound"] in ("sound L_J (4.17)", "delta")
     assert ap["verified_interval"] is None and ap["candidates"] >= 2
     assert s.disturbance_bound("2") == pytest.approx(0.002)     # the disturbance is covered
+    local = scenario_from_dict(example("example-4.1", disturbed), source="<ex-4.1 disturbed>")
+    ap_local = local.strategy.decide(0.0, np.asarray(local.x0, float)).certificate["a_priori"]
+    assert "estimate" in ap_local["margin_kind"]
+    assert 0.0 < ap_local["margin"] < 1e-6 * ap["margin"]
 
 
 def test_decisions_after_a_retry_are_verified_before_sending() -> None:
