@@ -162,7 +162,9 @@ def test_wrong_typed_arguments_raise_input_error(name: str, data: st.DataObject)
 
 
 @pytest.mark.parametrize("name", sorted(NOT_YET))
-@pytest.mark.xfail(strict=True, reason="raw errors still escape this module (not fixed here)")
+@pytest.mark.xfail(strict=True, reason="this entry point of apmpc.net, apmpc.study or "
+                   "apmpc.scenario does not check its argument types yet (issue 27, item 6, "
+                   "still open: a raw TypeError or AttributeError escapes)")
 @settings(max_examples=25, deadline=None, derandomize=True, phases=NO_SHRINK,
           suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
@@ -206,7 +208,8 @@ DEEP_NOT_YET: set[tuple[str, str]] = set()
 
 
 def _one_wrong(name: str, parameter: str) -> Any:
-    marks = ([pytest.mark.xfail(strict=True, reason="not checked yet")]
+    marks = ([pytest.mark.xfail(strict=True, reason="this argument is not type-checked yet "
+                                "(issue 27, item 6, still open)")]
              if (name, parameter) in DEEP_NOT_YET else [])
     return pytest.param(name, parameter, id=f"{name}-{parameter}", marks=marks)
 
