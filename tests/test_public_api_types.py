@@ -39,9 +39,9 @@ MODULES = (apmpc, apmpc.net, apmpc.study, apmpc.scenario)
 RECORDS = {"Result", "ControllerStatus", "PlantStatus", "Envelope", "Cell", "Sweep",
            "SweepOutcome", "BuildContext", "Scenario", "StrategyInfo"}
 
-# Callables of modules this change does not own (apmpc.net, apmpc.study.sweep,
-# apmpc.scenario.overrides / registry / contractive_set_of): still raw errors, recorded as
-# strict xfails so that the fix there turns them into failures to un-mark.
+# Callables whose argument checks are still to come (apmpc.net, apmpc.study.sweep,
+# apmpc.scenario.overrides / registry / contractive_set_of): raw errors still escape, recorded
+# as strict xfails so that the fix there turns them into failures to un-mark.
 NOT_YET = {
     "apmpc.net.AdapterDrive", "apmpc.net.ControllerProcess", "apmpc.net.EventLog",
     "apmpc.net.ModelDrive", "apmpc.net.PlantProcess", "apmpc.net.fresh_strategy",
