@@ -399,7 +399,7 @@ def test_a_cell_that_always_kills_its_worker_is_a_failed_row(tmp_path: Path) -> 
         "plant.state_dim" = 2
         "plant.input_dim" = 1
         [grid]
-        "plant.kind" = ["linear", "nonlinear", "linear"]
+        "plant.kind" = ["linear", "nonlinear"]
         """))
     # the scheduler gives up after one death, and a worker holds one task at a time (so that
     # no other cell shares the killer's fate)
@@ -408,9 +408,9 @@ def test_a_cell_that_always_kills_its_worker_is_a_failed_row(tmp_path: Path) -> 
             LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
                          dashboard_address=None, silence_logs=logging.CRITICAL) as cluster:
         outcome = run_sweep(sweep, tmp_path / "out", scheduler=cluster.scheduler_address)
-    assert (outcome.ok, outcome.failed, outcome.missing) == (2, 1, 0), outcome.failures
+    assert (outcome.ok, outcome.failed, outcome.missing) == (1, 1, 0), outcome.failures
     df = load_sweep(tmp_path / "out")
-    assert df.status.tolist() == ["ok", "failed", "ok"]
+    assert df.status.tolist() == ["ok", "failed"]
     assert df.error.iloc[1].startswith("KilledWorker: ")
 
 

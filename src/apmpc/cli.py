@@ -295,6 +295,9 @@ def _check_writable(path: Path | None, option: str, directory: bool = False,
         raise InputError(f"{text!r} is a directory; expected a file name", key=option)
     parent = path.parent
     if not parent.is_dir():
+        blocking = next((p for p in (parent, *parent.parents) if p.exists()), None)
+        if blocking is not None and not blocking.is_dir():
+            raise InputError(f"{str(blocking)!r} is a file, not a directory", key=option)
         raise InputError(f"directory {str(parent)!r} does not exist", key=option)
     existed = path.exists()
     try:
@@ -665,7 +668,22 @@ def network(file: Annotated[Path, typer.Argument(help="Network file (TOML), or e
             _check_writable(json_out, "--json")
             _check_writable(plot, "--plot")
             net = load_network(str(file))
-            run = net.run()
+            # on a terminal: the loops being built, then the run's progress bar
+            activity = _Activity(f"{net.name}: building the loops") \
+                if not quiet and err.is_terminal else None
+            bar = _LazyProgress(net.name, enabled=not quiet)
+
+            def running(t: float, total: float) -> None:
+                if activity is not None:
+                    activity.close()
+                bar(t, total)
+
+            try:
+                run = net.run(progress=running, building=activity)
+            finally:
+                if activity is not None:
+                    activity.close()
+                bar.close()
         except InputError as exc:
             _fail_input(exc)
             return
@@ -731,6 +749,9 @@ def capacity_command(
         plot: Annotated[Path | None, typer.Option(
             "--plot", help="Write a figure (.png, .pdf, .svg): loops that fit, one bar "
             "per strategy.")] = None,
+        allow_large: Annotated[bool, typer.Option(
+            "--allow-large", help="Search beyond the size budget (HI copies of every "
+            "[[loop]] at most 1000 loops in all).")] = False,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
         ) -> None:
     """Find, for each strategy, the largest number of loops that fit on the channel on every
@@ -741,15 +762,33 @@ def capacity_command(
     from .scenario.network_file import capacity, capacity_cell, load_network
     names = [s.strip() for s in strategies.split(",") if s.strip()]
     started: list[tuple[Any, Any]] = []           # (client, cluster), once the first is opened
+    activity = _Activity("capacity") if not quiet and err.is_terminal else None
 
     def run_cells(specs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+        counts = sorted({(s["strategy"], s["count"]) for s in specs})
+        step = ", ".join(f"{name} {n} loop{'s' if n > 1 else ''}" for name, n in counts)
+
+        def done(k: int) -> None:               # on a terminal: the step's runs done so far
+            if activity is not None:
+                activity(f"{step}: {k} of {len(specs)} runs done")
+
+        done(0)
         if scheduler is None and (workers == 1 or len(specs) == 1):
-            return [capacity_cell(spec) for spec in specs]
+            cells = []
+            for spec in specs:
+                cells.append(capacity_cell(spec))
+                done(len(cells))
+            return cells
         if not started:
             from .study.sweep import open_cluster
             started.append(open_cluster(workers, scheduler))
         client = started[0][0]
-        return client.gather(client.map(capacity_cell, specs, pure=False, retries=1))
+        futures = client.map(capacity_cell, specs, pure=False, retries=1)
+        if activity is not None:
+            from distributed import as_completed
+            for k, _ in enumerate(as_completed(futures, loop=client.loop), 1):
+                done(k)
+        return client.gather(futures)
 
     with _Interrupts():
         try:
@@ -771,11 +810,13 @@ def capacity_command(
                     err.print(f"  {msg}", markup=False, highlight=False)
 
             answer = capacity(net, names, lo, hi, seeds=seeds, progress=say,
-                              run_cells=run_cells)
+                              run_cells=run_cells, allow_large=allow_large)
         except InputError as exc:
             _fail_input(exc)
             return
         finally:
+            if activity is not None:
+                activity.close()
             for client, cluster in started:
                 client.close()
                 if cluster is not None:
@@ -1751,7 +1792,7 @@ class _SweepProgress:
 @app.command("sweep")
 def sweep_command(
         file: Annotated[Path, typer.Argument(help="Sweep file (TOML).")],
-        out_dir: Annotated[Path, typer.Option(
+        out_dir: Annotated[str, typer.Option(
             "--out", help="Results directory: results.parquet (one row per cell), parts/, "
             "sweep.toml, cells.json, and runs/ with --keep-runs.")],
         workers: Annotated[int | None, typer.Option(
@@ -1773,9 +1814,15 @@ def sweep_command(
                                             "summary.")] = False) -> None:
     """Run a parameter sweep (a grid and random samples of dotted scenario keys), one run per
     cell on Dask, into --out/results.parquet (read it with apmpc.load_sweep).  Exit 1 when a
-    cell failed (its reason is in the table)."""
+    cell failed (its reason is in the table), or when a file of --out could not be written
+    (the finished cells are kept)."""
     from .study import read_sweep, run_sweep
+    from .study.store import StoreError
     bar = _SweepProgress(str(file), enabled=not quiet)
+
+    def notice(line: str) -> None:
+        err.print(f"warning: {line}", markup=False, highlight=False, soft_wrap=True)
+
     with _SweepStop() as signals:
         try:
             try:
@@ -1783,12 +1830,17 @@ def sweep_command(
                 bar.label = sweep.name
                 outcome = run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler,
                                     serial=serial, resume=resume, keep_runs=keep_runs,
-                                    progress=bar, stop=signals)
+                                    progress=bar, stop=signals, notice=notice)
             finally:
                 bar.close()
         except InputError as exc:
             _fail_input(exc)
             return
+        except StoreError as exc:
+            err.print(f"error: {exc}; the sweep stopped, its finished cells are kept in "
+                      f"{out_dir} ('apmpc sweep {file} --out {out_dir} --resume' runs the "
+                      "rest)", markup=False, highlight=False, soft_wrap=True)
+            raise typer.Exit(1) from None
         except KeyboardInterrupt:
             _exit_interrupted(f"the sweep stopped at once; the finished cells are kept in "
                               f"{out_dir}", signals)
@@ -1800,7 +1852,7 @@ def sweep_command(
     if not quiet:
         out.print(f"{sweep.name}: {outcome.total} cells, {outcome.ok} ok, {outcome.failed} "
                   f"failed ({outcome.ran} run now, {outcome.elapsed_s:.1f} s); "
-                  f"{out_dir / 'results.parquet'}", markup=False, highlight=False,
+                  f"{outcome.out / 'results.parquet'}", markup=False, highlight=False,
                   soft_wrap=True)
     for cell, reason in outcome.failures[:5]:
         err.print(f"failed: cell {cell}: {reason}", markup=False, highlight=False,

@@ -61,7 +61,7 @@ from ..scenario.loading import (
     scenario_from_dict,
 )
 from .log import DropLog, EventLog
-from .secure import MAX_DATAGRAM, UNKNOWN_PLANT, Envelope, KeyRing
+from .secure import MAX_DATAGRAM, UNKNOWN_PLANT, Envelope, KeyRing, likely_key_mismatch
 from .transport import Address, Endpoint, open_endpoint
 
 SESSION_TIMEOUT = 60.0
@@ -526,8 +526,10 @@ class ControllerProcess:
         else:
             self._drops.drop(reason, peer, size, session=envelope.session,
                              plant=envelope.plant_id)
-        if reason in self._bursts:
-            self._count_burst(reason, peer)
+        rejected = self.endpoint.last_rejected if self.endpoint is not None else None
+        if reason in self._bursts and (reason != "unauthenticated" or likely_key_mismatch(
+                rejected, peer, {k: s.peer for k, s in self._sessions.items()})):
+            self._count_burst(reason, peer)       # (a garbled datagram is no key mismatch)
         self._update()
 
     def _count_burst(self, reason: str, peer: Address) -> None:

@@ -22,7 +22,11 @@ Every process draws a random 64-bit ``session`` when it starts and numbers its d
 2. it has a known version, a header and a tag, and no flag set in version 2 ("malformed");
 3. a key exists for it: the plant id's key for version 2, the shared key for version 1
    ("unknown-plant");
-4. its tag verifies under that key ("unauthenticated"; compared in constant time);
+4. its tag verifies under that key ("unauthenticated"; compared in constant time).  Only
+   such a datagram may be taken for a key mismatch, and not when it names a session
+   authenticated from the address it comes from: that is one of the peer's own datagrams
+   damaged in transit (a flipped bit, a cut tag), not one sealed under another key
+   (:func:`likely_key_mismatch`);
 5. its ``sent_at`` lies within ``window`` seconds of the receiver's clock, and is not older
    than the receiver itself (less ``max_skew``) ("out-of-window": from the future, too old to
    be checked against the replay state, or sent to a predecessor of a restarted receiver);
@@ -229,13 +233,27 @@ class KeyRing:
 
 class Rejected(Exception):
     """A datagram that must be dropped; ``reason`` is one of :data:`REASONS` or
-    ``"unknown-plant"``; ``plant_id`` is the plant id the datagram claims (version 2, not
-    authenticated when the reason is "unknown-plant" or "unauthenticated")."""
+    ``"unknown-plant"``; ``plant_id`` and ``session`` are the plant id and session the
+    datagram claims (version 2 for the plant id; not authenticated when the reason is
+    "unknown-plant" or "unauthenticated"; None before the header is read)."""
 
-    def __init__(self, reason: str, detail: str = "", plant_id: int | None = None):
+    def __init__(self, reason: str, detail: str = "", plant_id: int | None = None,
+                 session: int | None = None):
         super().__init__(f"{reason}: {detail}" if detail else reason)
         self.reason = reason
         self.plant_id = plant_id
+        self.session = session
+
+
+def likely_key_mismatch(rejected: Rejected | None, peer: object,
+                        peers: Mapping[tuple[int | None, int], object]) -> bool:
+    """Whether a rejected datagram from ``peer`` may count towards "likely a key mismatch"
+    (module docstring, check 4): its tag failed ("unauthenticated"; a malformed datagram --
+    bad magic, version or length -- never does), and it is not garbled: the session it names
+    was not authenticated from ``peer`` (``peers``: the address of every session authenticated
+    here, by (plant id, session))."""
+    return rejected is not None and rejected.reason == "unauthenticated" and \
+        peers.get((rejected.plant_id, rejected.session)) != peer
 
 
 @dataclass(frozen=True)
@@ -393,7 +411,7 @@ class Opener:
                            plant_id)
         body, tag = data[:-TAG_SIZE], data[-TAG_SIZE:]
         if not hmac.compare_digest(tag, _tag(key, body)):
-            raise Rejected("unauthenticated", "the tag does not verify", plant_id)
+            raise Rejected("unauthenticated", "the tag does not verify", plant_id, session)
         if not abs(self._clock() - sent_at) <= self.window:      # also refuses NaN
             raise Rejected("out-of-window", f"sent_at {sent_at:.3f} is more than "
                                             f"{self.window:g} s from this clock", plant_id)

@@ -4,6 +4,8 @@ A network file names the medium and the loops on it::
 
     name = "ten-motors"
     duration = 10.0                 # optional: default the first loop's scenario duration
+    allow_large = false             # optional: run more loops than the size budget
+                                    # (MAX_LOOPS, the [[loop]] counts summed)
     [channel]                       # the shared medium
     capacity = 20000                # bytes per second of scenario time
     mac = "tdma"                    # "tdma" | "priority" | "csma"
@@ -23,6 +25,15 @@ A network file names the medium and the loops on it::
     x0 = [[1, 0], [0.5, 0]]         # optional: one initial state per copy
     jitter = 0.1                    # else: x0 * (1 + jitter u), u uniform in [-1, 1]^n, seeded
     seed = 0
+
+Validated like a scenario file: every key is checked, a key given twice in two spellings
+(the quoted ``"uplink.loss"`` and the dotted ``uplink.loss`` or a sub-table; ``[[loop]]
+strategy`` and its ``controller.strategy``; two names of one strategy in ``[strategies]``) is
+an error, a ``[[loop]] scenario`` that is a network file is refused, and every message names
+the network file and, for a loop, its ``[[loop]] N`` (and the scenario file and key when the
+loop's scenario refuses).  The size budget, like the scenario's (``[simulation] allow_large``),
+is at most :data:`MAX_LOOPS` loops in all (and at most that many at ``apmpc capacity``'s
+largest count) unless ``allow_large = true`` (``--allow-large``).
 
 Each copy is the loop's scenario built on its own
 (:func:`~apmpc.scenario.loading.scenario_from_dict` with the overrides), its ``[channel]``
@@ -49,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from .._validation import as_matrix, in_interval, positive_int, positive_scalar
+from .._validation import as_matrix, boolean, in_interval, positive_int, positive_scalar
 from .._validation import seed as seed_value
 from ..errors import InputError
 from ..loop.channel import Channel
@@ -62,6 +73,7 @@ from ..loop.simulation import ClosedLoop
 from ..loop.wire import encode
 from . import registry
 from .loading import (
+    CHANNEL_KEYS,
     EXAMPLE_PREFIX,
     EXAMPLES_DIR,
     Scenario,
@@ -76,9 +88,14 @@ from .overrides import controller_for
 #: The single-loop references of :meth:`Network.references`, by scenario table.
 _REFERENCES: dict[str, dict[str, Any]] = {}
 
-NETWORK_KEYS = ("name", "description", "duration", "channel", "loop", "strategies")
+NETWORK_KEYS = ("name", "description", "duration", "allow_large", "channel", "loop",
+                "strategies")
 MEDIUM_KEYS = ("capacity", "mac", "slot", "window", "tau_d")
 LOOP_KEYS = ("scenario", "count", "strategy", "controller", "x0", "jitter", "seed")
+#: Size budget of a network: loops in all (the ``[[loop]]`` counts summed; at ``apmpc
+#: capacity``, its largest count times the ``[[loop]]`` entries), as the scenario's
+#: :data:`~apmpc.scenario.loading.BUDGET`: more are refused unless ``allow_large = true``.
+MAX_LOOPS = 1000
 
 
 def run_seed(seed: int, run: int) -> int:
@@ -98,6 +115,8 @@ class LoopEntry:
     source: str
     base: Path | None
     count: int
+    ref: str = ""
+    """The ``scenario`` key as the network file writes it (for messages)."""
     strategy: str | None = None
     controller: dict[str, Any] = field(default_factory=dict)
     x0: np.ndarray | None = None
@@ -107,6 +126,24 @@ class LoopEntry:
     @property
     def where(self) -> str:
         return f"[[loop]] {self.index + 1}"
+
+    def located(self, exc: InputError, medium: tuple[str, str] | None = None) -> InputError:
+        """An error of this loop's scenario located in the network file: the key
+        ``[[loop]] N (SCENARIO) KEY`` (``[[loop]] N controller.K`` or ``[[loop]] N x0`` for
+        a key this entry gives), or, when ``medium`` = (key, what) is given and the scenario
+        refuses the tau_d the medium gave it, that ``[channel]`` key."""
+        key = exc.key or ""
+        if medium is not None and key == "[controller] tau_d":
+            return InputError(f"{medium[1]}, which {self.where} ({self.ref}) refuses: "
+                              f"{exc.message}", key=medium[0])
+        head = key.removeprefix("[controller] ").partition(".")[0]
+        if key.startswith("[controller] ") and head in self.controller:
+            return InputError(exc.message, key=f"{self.where} controller.{key[13:]}")
+        if key == "[simulation] x0" and self.x0 is not None:
+            return InputError(exc.message, key=f"{self.where} x0")
+        if key.startswith(self.where):
+            return InputError(exc.message, key=key)
+        return InputError(exc.message, key=f"{self.where} ({self.ref}) {key}".rstrip())
 
 
 @dataclass
@@ -129,6 +166,11 @@ class Network:
     duration_given: bool = False
     """The file gives ``duration`` (else it is the first loop's scenario's, and
     :func:`capacity` lengthens it to 3 times the loops' single-loop convergence time)."""
+    allow_large: bool = False
+    """More than :data:`MAX_LOOPS` loops may run (the file's ``allow_large``)."""
+    report_timeout: float | None = None
+    """``[channel] timeout``: every loop's report retransmission timeout (None:
+    :meth:`timeout`)."""
 
     def medium(self, loops: int, seed: int = 0) -> tuple[Medium, Channel]:
         """The shared medium for ``loops`` loops (its losses and propagation delay those of
@@ -144,16 +186,32 @@ class Network:
             return make_medium(self.mac, capacity=self.capacity, loops=loops, slot=self.slot,
                                window=self.window, seed=link.seed, channel=link), down
 
-    def _copy_data(self, entry: LoopEntry, strategy: str | None, tau_d: float) -> dict[str, Any]:
+    def _copy_data(self, entry: LoopEntry, strategy: str | None, tau_d: float
+                   ) -> tuple[dict[str, Any], bool]:
+        """A copy's scenario table, and whether its ``tau_d`` is the medium's."""
         data = copy.deepcopy(entry.data)
         data.pop("channel", None)              # the shared medium replaces the loop's channel
-        ctl = controller_for(data.get("controller"), strategy or entry.strategy,
-                             self.strategy_keys)
-        ctl.update(entry.controller)
-        if tau_d > 0 and "tau_d" in registry.lookup(ctl["strategy"]).keys:
-            ctl.setdefault("tau_d", tau_d)
+        with section("controller"):
+            ctl = controller_for(data.get("controller"), strategy or entry.strategy,
+                                 self.strategy_keys)
+            ctl.update(entry.controller)
+            if "strategy" not in ctl:
+                raise InputError("is required", key="strategy")
+            medium = tau_d > 0 and "tau_d" not in ctl and \
+                "tau_d" in registry.lookup(ctl["strategy"], key="strategy").keys
+        if medium:
+            ctl["tau_d"] = tau_d
         data["controller"] = ctl
-        return data
+        return data, medium
+
+    def _medium_tau_d(self, loops: int, tau_d: float) -> tuple[str, str]:
+        """The ``[channel]`` key that gave the strategies ``tau_d``, and what it is."""
+        if self.tau_d == "mac":
+            return ("[channel] slot",
+                    f"expected a shorter slot: the TDMA round trip it gives the strategies "
+                    f"(tau_d = \"mac\"), tau_d = 2 (F + s) = 2 ({loops} + 1) x {self.slot:g} s "
+                    f"= {tau_d:.4g} s")
+        return ("[channel] tau_d", f"expected a smaller delay bound: tau_d = {tau_d:g} s")
 
     def _x0s(self, entry: LoopEntry, count: int, x0: Sequence[float],
              seed: int = 0) -> list[np.ndarray]:
@@ -188,19 +246,23 @@ class Network:
                    2.0 * self.round_trip_bound(loops), 2.0 * exchange)
 
     def _copies(self, entry: LoopEntry, count: int, data: dict[str, Any], seed: int,
-                progress: Callable[[str], None] | None = None) -> list[Scenario]:
+                progress: Callable[[str], None] | None = None,
+                done: tuple[int, int] = (0, 0)) -> list[Scenario]:
         """The scenarios of ``count`` copies of ``entry`` built from ``data``, each with its
-        initial state (:meth:`_x0s`)."""
+        initial state (:meth:`_x0s`); ``progress`` hears "built k of N loops" after each
+        (``done``: the loops built before these, and N)."""
         first = scenario_from_dict(data, source=entry.source, base=entry.base,
                                    progress=progress)
         out = []
         for j, x0 in enumerate(self._x0s(entry, count, first.x0, seed)):
             if j == 0 and np.array_equal(x0, first.x0):
                 out.append(first)
-                continue
-            copy_data = copy.deepcopy(data)
-            copy_data.setdefault("simulation", {})["x0"] = x0.tolist()
-            out.append(scenario_from_dict(copy_data, source=entry.source, base=entry.base))
+            else:
+                copy_data = copy.deepcopy(data)
+                copy_data.setdefault("simulation", {})["x0"] = x0.tolist()
+                out.append(scenario_from_dict(copy_data, source=entry.source, base=entry.base))
+            if progress is not None:
+                progress(f"built {done[0] + len(out)} of {done[1]} loops")
         return out
 
     def build(self, count: int | None = None, strategy: str | None = None,
@@ -208,17 +270,27 @@ class Network:
               ) -> tuple[list[Scenario], Medium, Channel]:
         """The scenarios of every copy and the medium of one run (``count``: copies of every
         ``[[loop]]`` instead of its own count; ``strategy``: every copy's strategy; ``seed``:
-        the run's seed, :meth:`run`)."""
+        the run's seed, :meth:`run`; ``progress``: one-line reports of the building, "built
+        k of N loops").  Errors name the network file and the ``[[loop]] N``."""
         counts = [count or e.count for e in self.entries]
         total = sum(counts)
-        tau_d = self.round_trip_bound(total)
-        scenarios: list[Scenario] = []
-        for entry, n in zip(self.entries, counts, strict=True):
-            for sc in self._copies(entry, n, self._copy_data(entry, strategy, tau_d), seed,
-                                   progress):
-                sc.name = f"{sc.name}#{len(scenarios) + 1}"
-                scenarios.append(sc)
-        return scenarios, *self.medium(total, seed)
+        try:
+            tau_d = self.round_trip_bound(total)
+            scenarios: list[Scenario] = []
+            for entry, n in zip(self.entries, counts, strict=True):
+                try:
+                    data, medium = self._copy_data(entry, strategy, tau_d)
+                    copies = self._copies(entry, n, data, seed, progress,
+                                          (len(scenarios), total))
+                except InputError as exc:
+                    raise entry.located(exc, self._medium_tau_d(total, tau_d) if medium
+                                        else None) from None
+                for sc in copies:
+                    sc.name = f"{sc.name}#{len(scenarios) + 1}"
+                    scenarios.append(sc)
+            return scenarios, *self.medium(total, seed)
+        except InputError as exc:
+            raise exc.located(source=self.source) from None
 
     def references(self, count: int | None = None, strategy: str | None = None,
                    seed: int = 0) -> list[dict[str, Any]]:
@@ -230,8 +302,11 @@ class Network:
         scenario table)."""
         out = []
         for entry in self.entries:
-            data = self._copy_data(entry, strategy, 0.0)
-            first = scenario_from_dict(data, source=entry.source, base=entry.base)
+            try:
+                data = self._copy_data(entry, strategy, 0.0)[0]
+                first = scenario_from_dict(data, source=entry.source, base=entry.base)
+            except InputError as exc:
+                raise entry.located(exc).located(source=self.source) from None
             for x0 in self._x0s(entry, count or entry.count, first.x0, seed):
                 copy_data = copy.deepcopy(data)
                 copy_data.setdefault("simulation", {})["x0"] = x0.tolist()
@@ -261,7 +336,8 @@ class Network:
 
     def run(self, count: int | None = None, strategy: str | None = None,
             progress: Callable[[float, float], None] | None = None, seed: int = 0,
-            duration: float | None = None) -> NetworkRun:
+            duration: float | None = None, building: Callable[[str], None] | None = None
+            ) -> NetworkRun:
         """Build and run every loop on the shared medium (:func:`apmpc.loop.many_loops.run_loops`).
 
         Parameters
@@ -275,18 +351,24 @@ class Network:
             backoffs and every ``[[loop]]``'s jitter of x0.
         duration : float, optional
             Instead of the file's.
+        progress : callable, optional
+            ``progress(t, duration)`` during the run (:func:`~apmpc.loop.many_loops.run_loops`).
+        building : callable, optional
+            One-line reports while the loops are built (:meth:`build`).
 
         Raises
         ------
         InputError
-            Bad input, or a loop whose first decision fails (naming its scenario's key).
+            Bad input, or a loop whose first decision fails (naming the network file, the
+            ``[[loop]] N`` and its scenario's key).
         """
-        scenarios, medium, compute = self.build(count, strategy, seed=seed)
+        scenarios, medium, compute = self.build(count, strategy, building, seed=seed)
+        owners = [e for e in self.entries for _ in range(count or e.count)]
         duration = self.duration if duration is None else duration
         loops = []
         for i, sc in enumerate(scenarios):
-            timeout = sc.timeout if sc.timeout is not None else self.timeout(sc, medium,
-                                                                              len(scenarios))
+            timeout = self.report_timeout if self.report_timeout is not None else \
+                self.timeout(sc, medium, len(scenarios))
             loops.append(ClosedLoop(
                 sc.model, sc.strategy, sc.x0, duration,
                 link=lambda controller, ledger, i=i: SharedLink(i, medium, controller, ledger,
@@ -299,10 +381,13 @@ class Network:
         try:
             with section("channel"):           # a datagram longer than the TDMA slot
                 return run_loops(loops, medium, duration, progress)
+        except InputError as exc:
+            raise exc.located(source=self.source) from None
         except InitialDecisionFailed as exc:
-            failed = next(sc for sc, loop in zip(scenarios, loops, strict=True)
-                          if not loop.completed or not loop.controller.decisions)
-            raise failed.initial_failure(exc) from None
+            i = next(i for i, loop in enumerate(loops)
+                     if not loop.completed or not loop.controller.decisions)
+            raise owners[i].located(scenarios[i].initial_failure(exc)).located(
+                source=self.source) from None
 
 
 #: Where the shipped network files are (``example:NAME`` names NAME.toml there).
@@ -330,14 +415,43 @@ def load_network(path: str | Path) -> Network:
         raise exc.located(source=source) from None
 
 
+def _given_twice(table: dict[str, Any], prefix: str = "") -> None:
+    """Refuse a quoted dotted key (``"uplink.loss"``) whose dotted spelling (``uplink.loss``,
+    or ``loss`` of the sub-table ``[...uplink]``) is given too: TOML keeps both, and one would
+    silently win (the rule of :func:`~apmpc.scenario.loading.solver_options`, "given twice").
+    ``prefix``: where ``table`` is ("", "[channel] ", "[[loop]] 1 controller.")."""
+    for key, value in table.items():
+        if "." in key:
+            node: Any = table
+            for part in key.split("."):
+                node = node.get(part, _MISSING) if isinstance(node, dict) else _MISSING
+            if node is not _MISSING:
+                raise InputError(f"is given twice (as the quoted name {key!r} and as the "
+                                 f"dotted key or sub-table {key}); give it once",
+                                 key=f"{prefix}{key}")
+        if isinstance(value, dict):
+            _given_twice(value, f"{prefix}{key}." if prefix else f"[{key}] ")
+        elif isinstance(value, list):
+            for j, item in enumerate(value):
+                if isinstance(item, dict):
+                    _given_twice(item, f"{prefix}{key}[{j}]." if prefix
+                                 else f"[[{key}]] {j + 1} ")
+
+
+_MISSING = object()
+
+
 def _network(data: dict[str, Any], source: str, base: Path | None) -> Network:
+    _given_twice(data)
     _check_keys(data, NETWORK_KEYS, "(top level)")
     name = data.get("name", Path(source).stem)
     if not isinstance(name, str):
         raise InputError("expected a string", key="name")
+    allow_large = boolean(data.get("allow_large", False), "allow_large")
     table = data.get("channel")
     if not isinstance(table, dict):
         raise InputError("the shared medium is required: capacity, mac, ...", key="[channel]")
+    _check_keys(table, (*MEDIUM_KEYS, *CHANNEL_KEYS), "[channel]")
     medium_keys = {k: table[k] for k in MEDIUM_KEYS if k in table}
     rest = {k: v for k, v in table.items() if k not in MEDIUM_KEYS}
     with section("channel"):
@@ -359,27 +473,43 @@ def _network(data: dict[str, Any], source: str, base: Path | None) -> Network:
                              key="tau_d")
         if tau_d != "mac":
             tau_d = positive_scalar(tau_d, "tau_d", allow_zero=True)
-        build_channels(rest, base)             # validated once, here
+        timeout = build_channels(rest, base)[2]        # validated once, here
     loops = data.get("loop")
     if not isinstance(loops, list) or not loops:
         raise InputError("at least one [[loop]] with a scenario is required", key="[[loop]]")
-    entries = [_entry(i, item, base) for i, item in enumerate(loops)]
+    total = 0
+    for i, item in enumerate(loops):           # the budget before any scenario is read
+        count = item.get("count", 1) if isinstance(item, dict) else 1
+        total += positive_int(count, f"[[loop]] {i + 1} count")
+        if total > MAX_LOOPS and not allow_large:
+            raise InputError(f"makes {total} loops in all, over the size budget (loops <= "
+                             f"{MAX_LOOPS}), which keeps a run within memory and time; set "
+                             "allow_large = true (top level) to run it anyway",
+                             key=f"[[loop]] {i + 1} count")
+    entries = [_entry(i, item, base, source) for i, item in enumerate(loops)]
     strategy_keys = data.get("strategies", {})
     if not isinstance(strategy_keys, dict) or not all(isinstance(v, dict)
                                                       for v in strategy_keys.values()):
         raise InputError("expected a table of strategy names, each with a table of "
                          "[controller] keys", key="[strategies]")
+    named: dict[str, str] = {}
     for key in strategy_keys:
-        registry.lookup(key, key=f"[strategies] {key}")
+        info = registry.lookup(key, key=f"[strategies] {key}")
+        if info.name in named:
+            raise InputError(f"is given twice (as {named[info.name]!r} and as {key!r}, two "
+                             f"names of the strategy {info.name!r}); give it once",
+                             key=f"[strategies] {key}")
+        named[info.name] = key
     duration = (positive_scalar(data["duration"], "duration") if "duration" in data
                 else positive_scalar(entries[0].data.get("simulation", {}).get("duration"),
                                      "duration"))
     return Network(name=name, source=source, duration=duration, mac=mac, capacity=capacity,
                    slot=slot, window=window, tau_d=tau_d, channel_table=rest, entries=entries,
-                   base=base, strategy_keys=strategy_keys, duration_given="duration" in data)
+                   base=base, strategy_keys=strategy_keys, duration_given="duration" in data,
+                   allow_large=allow_large, report_timeout=timeout)
 
 
-def _entry(i: int, item: Any, base: Path | None) -> LoopEntry:
+def _entry(i: int, item: Any, base: Path | None, network: str) -> LoopEntry:
     where = f"[[loop]] {i + 1}"
     item = _check_keys(item, LOOP_KEYS, where)
     if "scenario" not in item or not isinstance(item["scenario"], str):
@@ -388,21 +518,34 @@ def _entry(i: int, item: Any, base: Path | None) -> LoopEntry:
     ref = item["scenario"]
     path: str | Path = ref if ref.startswith(("example:", "thesis:")) or base is None \
         else base / ref
-    data, source, scenario_base = _read(path)
-    count = positive_int(item.get("count", 1), "count") if "count" in item else 1
+    try:
+        data, source, scenario_base = _read(path)
+    except InputError as exc:
+        raise InputError(f"{ref}: {exc.message}", key=f"{where} scenario") from None
+    if "loop" in data:
+        itself = Path(path).resolve() == Path(network).resolve() \
+            if isinstance(path, Path) else False
+        raise InputError(f"{ref} is a network file, not a scenario"
+                         + (" (this network file itself)" if itself else "")
+                         + "; expected a scenario file or example:NAME", key=f"{where} scenario")
+    count = positive_int(item.get("count", 1), f"{where} count")
     strategy = item.get("strategy")
     if strategy is not None:
         registry.lookup(strategy, key=f"{where} strategy")
     controller = item.get("controller", {})
     if not isinstance(controller, dict):
         raise InputError("expected a table of [controller] keys", key=f"{where} controller")
+    if strategy is not None and "strategy" in controller:
+        raise InputError(f"is given twice (as strategy = {strategy!r} and as controller."
+                         f"strategy = {controller['strategy']!r}); give it once",
+                         key=f"{where} strategy")
     x0 = None
     if "x0" in item:
         x0 = as_matrix(item["x0"], f"{where} x0")
-    jitter = in_interval(item.get("jitter", 0.1), "jitter", 0.0, 1.0, closed="[]")
+    jitter = in_interval(item.get("jitter", 0.1), f"{where} jitter", 0.0, 1.0, closed="[]")
     return LoopEntry(index=i, data=data, source=source, base=scenario_base, count=count,
-                     strategy=strategy, controller=controller, x0=x0, jitter=jitter,
-                     seed=seed_value(item.get("seed", i), "seed"))
+                     ref=ref, strategy=strategy, controller=controller, x0=x0, jitter=jitter,
+                     seed=seed_value(item.get("seed", i), f"{where} seed"))
 
 
 #: The criterion of :func:`loops_fit`: the largest constraint violation, the largest share of
@@ -582,8 +725,8 @@ class _Search:
 
 def capacity(network: Network, strategies: Sequence[str], lo: int, hi: int, *,
              seeds: int = 3, progress: Callable[[str], None] | None = None,
-             run_cells: Callable[[list[dict[str, Any]]], list[dict[str, Any]]] | None = None
-             ) -> dict[str, Any]:
+             run_cells: Callable[[list[dict[str, Any]]], list[dict[str, Any]]] | None = None,
+             allow_large: bool = False) -> dict[str, Any]:
     """For every strategy, the largest number of copies of every ``[[loop]]`` in [lo, hi] that
     fits on every one of ``seeds`` seeds (:func:`loops_fit` against each copy's single-loop
     reference, :meth:`Network.references`), and what broke first at the smallest count that
@@ -594,6 +737,9 @@ def capacity(network: Network, strategies: Sequence[str], lo: int, hi: int, *,
     cell of the step (:func:`capacity_cell`) is handed to ``run_cells`` at once -- the cells
     are independent, and ``run_cells`` may run them in parallel (the CLI: on Dask); default:
     one after the other, in this process.
+
+    ``hi`` copies of every ``[[loop]]`` are at most :data:`MAX_LOOPS` loops unless
+    ``allow_large`` (``--allow-large``) or the network file's ``allow_large``.
 
     Returns
     -------
@@ -608,8 +754,17 @@ def capacity(network: Network, strategies: Sequence[str], lo: int, hi: int, *,
         ``deadline_misses``, ``late``, ``broke`` and the seeds' ``cells`` (every loop's row,
         :func:`loop_rows`).
     """
-    if not 1 <= lo <= hi:
+    lo, hi = positive_int(lo, "--loops"), positive_int(hi, "--loops")
+    if not lo <= hi:
         raise InputError(f"expected 1 <= lo <= hi, got {lo}:{hi}", key="--loops")
+    loops = hi * len(network.entries)
+    if loops > MAX_LOOPS and not (allow_large or network.allow_large):
+        per = f" (HI x {len(network.entries)} [[loop]] entries)" if len(network.entries) > 1 \
+            else ""
+        raise InputError(f"HI = {hi} makes {loops} loops{per}, over the size budget (loops <= "
+                         f"{MAX_LOOPS}), which keeps a run within memory and time; pass "
+                         "--allow-large (allow_large = True) to run it anyway", key="--loops",
+                         source=network.source)
     seeds = positive_int(seeds, "--seeds")
     for name in strategies:
         registry.lookup(name, key="--strategies")

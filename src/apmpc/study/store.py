@@ -13,6 +13,14 @@ that is interrupted or crashes loses no finished cell; ``results.parquet`` is re
 parts at the end of every sweep (also an interrupted one), and :func:`load_sweep` reads the
 parts when it is missing or stale.
 
+**Failures.**  A write that fails (a full disk, a directory made read-only) raises
+:class:`StoreError` naming the file and the OS error; the parts already written stay.  A part
+is named after its cell; a file in ``parts/`` that is not ``CELL.json``, a part for a cell
+outside the sweep, or a part holding another cell's row (a copy: two parts for one cell) is an
+InputError naming the files, for :func:`load_sweep` and a resumed sweep alike.  A part that
+cannot be read (truncated, not JSON) is an InputError naming it, except to a resumed sweep,
+which runs its cell again (:func:`read_parts` with ``unreadable``).
+
 **Columns** of ``results.parquet`` (:data:`FIRST`, the swept keys, :data:`MIDDLE`, the
 metrics, :data:`LAST`): ``cell`` (int, the cell's position in the expansion), ``status``
 ("ok" | "failed"), ``error`` (the one-line reason of a failed cell, else null),
@@ -43,7 +51,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .._validation import file_path
-from ..errors import InputError
+from ..errors import ApmpcError, InputError
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -75,22 +83,42 @@ def _arrow_type(name: str) -> pa.DataType:
 # atomic files
 
 
+class StoreError(ApmpcError):
+    """A file of the store could not be written (``path``; ``error``: the OS error).  The
+    command line prints it in one line and exits 1; the finished cells' parts stay."""
+
+    def __init__(self, path: str | os.PathLike[str], error: OSError):
+        self.path, self.error = Path(path), error
+        reason = error.strerror or " ".join(str(error).split())[:200] or type(error).__name__
+        super().__init__(f"cannot write {str(path)!r}: {reason}")
+
+
+@contextlib.contextmanager
+def _writing(path: Path) -> Iterator[None]:
+    """An OSError of the block as a :class:`StoreError` naming ``path``."""
+    try:
+        yield
+    except OSError as exc:
+        raise StoreError(path, exc) from None
+
+
 @contextlib.contextmanager
 def _replacing(path: Path) -> Iterator[str]:
     """A temporary file next to ``path`` (``.NAME.*.tmp``) for the caller to write; once the
     block ends it is flushed to disk and renamed over ``path`` (removed on an error), so that
-    ``path`` is whole or not there at all."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        yield tmp
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-        raise
+    ``path`` is whole or not there at all.  An OSError is a :class:`StoreError`."""
+    with _writing(path):
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            yield tmp
+            with open(tmp, "rb") as fh:
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+            raise
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -107,7 +135,8 @@ def write_part(directory: str | os.PathLike[str], row: dict[str, Any]) -> Path:
     """Store a finished cell's row (durably: it survives a crash of the sweep)."""
     from .._json import dumps
     path = part_path(directory, row["cell"])
-    path.parent.mkdir(parents=True, exist_ok=True)
+    with _writing(path.parent):
+        path.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(path, dumps(row, indent=None).encode("utf-8"))
     return path
 
@@ -115,37 +144,123 @@ def write_part(directory: str | os.PathLike[str], row: dict[str, Any]) -> Path:
 def write_run(directory: str | os.PathLike[str], cell: int, text: str) -> Path:
     """``DIR/runs/CELL.json``: a cell's full run result (JSON text)."""
     path = Path(directory) / RUNS / f"{int(cell)}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
+    with _writing(path.parent):
+        path.parent.mkdir(parents=True, exist_ok=True)
     write_atomic(path, text.encode("utf-8"))
     return path
 
 
-def finished_cells(directory: str | os.PathLike[str]) -> set[int]:
-    """The cells that have a part."""
+def remove_part(path: Path) -> None:
+    """Remove a part (one that cannot be read, whose cell runs again)."""
+    with _writing(path):
+        path.unlink(missing_ok=True)
+
+
+def part_files(directory: str | os.PathLike[str], total: int | None = None) -> dict[int, Path]:
+    """The part of each finished cell, by cell (hidden files, such as a write's temporary
+    file, are not parts).
+
+    Raises
+    ------
+    InputError
+        A ``.json`` file of ``parts/`` not named ``CELL.json``, or (``total`` given) a part
+        for a cell outside the sweep's ``total`` cells; the message names the file.
+    """
     parts = Path(directory) / PARTS
     if not parts.is_dir():
-        return set()
-    out = set()
-    for p in parts.glob("*.json"):
-        if p.stem.isdigit():
-            out.add(int(p.stem))
+        return {}
+    out = {}
+    for p in sorted(parts.glob("*.json")):
+        if p.name.startswith("."):
+            continue
+        if not p.stem.isdigit() or str(int(p.stem)) != p.stem:
+            raise InputError("is not a part of the sweep: parts are named CELL.json (CELL = 0, "
+                             "1, ...); remove it or move it out of parts/", source=str(p))
+        cell = int(p.stem)
+        if total is not None and cell >= total:
+            raise InputError(f"is a stray part: cell {cell} is outside the sweep's {total} "
+                             f"cells (0 to {total - 1}); remove it", source=str(p))
+        out[cell] = p
     return out
 
 
-def read_parts(directory: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    """Every stored row, by cell."""
+def finished_cells(directory: str | os.PathLike[str]) -> set[int]:
+    """The cells that have a part (:func:`part_files`)."""
+    return set(part_files(directory))
+
+
+def _read_part(path: Path) -> tuple[dict[str, Any] | None, str]:
+    """(the row of a part, "") or (None, why it cannot be read)."""
+    try:
+        row = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        return None, f"cannot read the file: {exc.strerror or exc}"
+    except ValueError as exc:               # JSONDecodeError, UnicodeDecodeError
+        return None, f"{type(exc).__name__}: {' '.join(str(exc).split())[:120]}"
+    cell = row.get("cell") if isinstance(row, dict) else None
+    if (not isinstance(cell, int) or isinstance(cell, bool)
+            or row.get("status") not in ("ok", "failed")):
+        return None, "not a sweep row (no integer 'cell' and 'status' ok or failed)"
+    return row, ""
+
+
+def read_parts(directory: str | os.PathLike[str], *, total: int | None = None,
+               unreadable: list[tuple[Path, str]] | None = None) -> list[dict[str, Any]]:
+    """Every stored row, by cell (the parts of :func:`part_files`).
+
+    Parameters
+    ----------
+    total : int, optional
+        The sweep's number of cells: a part for a cell outside it is refused.
+    unreadable : list, optional
+        Collects (path, reason) of the parts that cannot be read (truncated, not JSON, not a
+        row), which are then left out; without it, such a part is an InputError.
+
+    Raises
+    ------
+    InputError
+        Naming the file: not a part's name, a stray part, a part holding another cell's row
+        (two parts for one cell), an unreadable part (without ``unreadable``).
+    """
+    files = part_files(directory, total)
     rows = []
-    for cell in sorted(finished_cells(directory)):
-        rows.append(json.loads(part_path(directory, cell).read_text(encoding="utf-8")))
+    for cell, path in files.items():
+        row, reason = _read_part(path)
+        if row is None:
+            if unreadable is None:
+                raise InputError(f"cannot read this part ({reason}); 'apmpc sweep ... "
+                                 "--resume' runs its cell again", source=str(path))
+            unreadable.append((path, reason))
+            continue
+        if row["cell"] != cell:
+            other = files.get(row["cell"])
+            raise InputError(f"holds the row of cell {row['cell']}"
+                             + (f", as {str(other)!r} does: two parts for one cell; remove "
+                                "the copy" if other is not None else
+                                f", not of cell {cell} (a part is named after its cell); "
+                                "remove it"), source=str(path))
+        rows.append(row)
     return rows
 
 
 def read_manifest(directory: str | os.PathLike[str]) -> dict[str, Any] | None:
-    """``DIR/cells.json`` (None when absent)."""
+    """``DIR/cells.json`` (None when absent); one that cannot be read is an InputError naming
+    it."""
     path = Path(directory) / CELLS_FILE
     if not path.is_file():
         return None
-    return json.loads(path.read_text(encoding="utf-8"))
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise InputError(f"cannot read the file: {exc.strerror or exc}",
+                         source=str(path)) from None
+    except ValueError as exc:
+        raise InputError(f"cannot read the sweep's cells ({type(exc).__name__}: "
+                         f"{' '.join(str(exc).split())[:120]})", source=str(path)) from None
+    if not isinstance(manifest, dict):
+        raise InputError("is not a sweep's cells.json (expected a JSON object)",
+                         source=str(path))
+    return manifest
 
 
 # ---------------------------------------------------------------------------------------------
@@ -199,7 +314,8 @@ def _keys_and_total(directory: Path) -> tuple[list[str], int | None]:
     manifest = read_manifest(directory)
     if manifest is None:
         return [], None
-    return list(manifest.get("keys", [])), manifest.get("total")
+    total = manifest.get("total")
+    return list(manifest.get("keys", [])), total if isinstance(total, int) else None
 
 
 def consolidate(directory: str | os.PathLike[str]) -> Path:
@@ -207,7 +323,7 @@ def consolidate(directory: str | os.PathLike[str]) -> Path:
     import pyarrow.parquet as pq
     directory = Path(directory)
     keys, total = _keys_and_total(directory)
-    table = rows_table(read_parts(directory), keys, total)
+    table = rows_table(read_parts(directory, total=total), keys, total)
     path = directory / RESULTS
     with _replacing(path) as tmp:
         pq.write_table(table, tmp)
@@ -225,34 +341,51 @@ def _to_pandas(table: pa.Table) -> pd.DataFrame:
     return frame
 
 
+def _parquet(path: Path, read: Any) -> Any:
+    """``read(path)`` (pyarrow); a file it cannot read is an InputError naming it."""
+    try:
+        return read(path)
+    except Exception as exc:        # OSError, ArrowInvalid: not parquet, truncated
+        raise InputError(f"cannot read the sweep's table ({type(exc).__name__}: "
+                         f"{' '.join(str(exc).split())[:160]})", source=str(path)) from None
+
+
 def load_sweep(directory: str | os.PathLike[str]) -> pd.DataFrame:
     """The results of a sweep as a pandas DataFrame, one row per finished cell (the columns
     of the module docstring; integer columns are pandas' nullable ``Int64``, lists are arrays).
 
     ``directory`` is the sweep's ``--out`` directory (or its ``results.parquet``).  When the
-    consolidated table is missing or older than the parts (a sweep still running, or killed),
-    the rows are read from the parts.  ``frame.attrs["swept"]`` lists the swept keys and
-    ``frame.attrs["total"]`` the number of cells of the sweep (more than ``len(frame)`` while
-    cells are missing).
+    consolidated table is missing or stale (another number of rows than of parts, or older
+    than a part: a sweep still running, or killed), the rows are read from the parts.
+    ``frame.attrs["swept"]`` lists the swept keys and ``frame.attrs["total"]`` the number of
+    cells of the sweep (more than ``len(frame)`` while cells are missing).
+
+    Raises
+    ------
+    InputError
+        Naming the file: no sweep there, a table or ``cells.json`` that cannot be read, a part
+        that cannot be read, a stray part or two parts for one cell (:func:`read_parts`).
     """
     import pyarrow.parquet as pq
     path = Path(file_path(directory, "directory"))
     if path.is_file() and path.suffix == ".parquet":
-        return _to_pandas(pq.read_table(path))
+        return _to_pandas(_parquet(path, pq.read_table))
     results = path / RESULTS
-    done = finished_cells(path)
+    keys, total = _keys_and_total(path)
+    done = part_files(path, total)
     if results.is_file():
-        meta = pq.read_metadata(results)
-        if not done or meta.num_rows == len(done):
-            return _to_pandas(pq.read_table(results))
+        meta = _parquet(results, pq.read_metadata)
+        written = results.stat().st_mtime_ns
+        if not done or (meta.num_rows == len(done)
+                        and all(p.stat().st_mtime_ns <= written for p in done.values())):
+            return _to_pandas(_parquet(results, pq.read_table))
     if not done:
         if not path.is_dir():
             raise InputError("no such directory; expected the --out directory of a sweep",
                              source=str(path))
         raise InputError("holds no sweep results (results.parquet or parts/)",
                          source=str(path))
-    keys, total = _keys_and_total(path)
-    return _to_pandas(rows_table(read_parts(path), keys, total))
+    return _to_pandas(rows_table(read_parts(path, total=total), keys, total))
 
 
 def flatten(value: Any, prefix: str = "") -> Iterable[tuple[str, Any]]:

@@ -26,7 +26,12 @@ each sample in turn, each ``[random]`` key in the file's order; ``box`` draws on
 number per ``[lo, hi]`` pair (a list, e.g. an initial state), ``uniform`` one number,
 ``choice`` one of the values.  Keys may be quoted dotted keys (``"channel.loss"``) or TOML's
 dotted keys and sub-tables (``channel.loss = [...]``, ``[grid.channel]``); in ``[set]`` a
-sub-table sets its entries one by one.
+sub-table sets its entries one by one.  A key given twice (quoted and dotted), or inside
+another given key (``channel`` and ``channel.loss``; but a swept key may sit inside a
+``[set]`` table), is an error naming both; so is a file with nothing to sweep (no ``[grid]``
+list and no ``[random]`` key) or an empty ``[grid]``.  A value repeated in a ``[grid]`` list
+is warned about (:attr:`Sweep.warnings`) and runs once.  A sweep expands to at most
+:data:`MAX_CELLS` cells unless the file sets ``allow_large = true`` at its top level.
 
 **A cell's scenario** is the scenario's table with, in order: ``[set]``; the switch to the
 cell's ``controller.strategy`` if it sweeps one (the scenario's ``[controller]`` keys that the
@@ -62,6 +67,7 @@ only the cells without a row.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import itertools
 import json
@@ -79,7 +85,7 @@ from typing import Any
 
 import numpy as np
 
-from .._validation import positive_int
+from .._validation import boolean, positive_int
 from .._validation import seed as seed_value
 from ..errors import InputError
 from ..scenario import registry
@@ -93,10 +99,12 @@ from ..scenario.loading import (
 from ..scenario.overrides import apply_overrides, check_key
 from . import store
 
-SWEEP_KEYS = ("name", "description", "scenario", "set", "grid", "random", "strategies")
+SWEEP_KEYS = ("name", "description", "scenario", "set", "grid", "random", "strategies",
+              "allow_large")
 DISTRIBUTIONS = ("box", "uniform", "choice")
-#: The largest number of cells a sweep may expand to.
-MAX_CELLS = 10**6
+#: The size budget of a sweep: the largest number of cells it may expand to, unless the file
+#: sets ``allow_large = true`` (as ``[simulation] allow_large`` lifts a scenario's budget).
+MAX_CELLS = 10**5
 #: The environment of the workers of the LocalCluster: one BLAS thread each (the matrices are
 #: small, and idle BLAS threads spin whole cores).
 BLAS_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
@@ -132,6 +140,9 @@ class Sweep:
     seed: int = 0
     strategies: dict[str, dict[str, Any]] = field(default_factory=dict)
     description: str | None = None
+    allow_large: bool = False
+    #: One line per doubtful entry of the file (a grid value given twice, run once).
+    warnings: list[str] = field(default_factory=list)
     _cells: list[Cell] | None = field(default=None, repr=False)
 
     @property
@@ -180,6 +191,8 @@ class Sweep:
         if self.description is not None:
             lines.append(f"description = {_toml(self.description)}")
         lines.append(f"scenario = {_toml(self.scenario)}")
+        if self.allow_large:
+            lines.append("allow_large = true")
         for title, table in (("set", self.fixed), ("grid", self.grid)):
             if table:
                 lines += ["", f"[{title}]", *(f"{_toml_key(k)} = {_toml(v)}"
@@ -245,18 +258,67 @@ def sweep_from_dict(data: dict[str, Any], *, source: str = "<sweep>",
         raise exc.located(source=source) from None
 
 
-def _flat(table: dict[str, Any], leaf: Callable[[Any], bool], prefix: str = ""
-          ) -> Iterator[tuple[str, Any]]:
-    """(dotted key, value) of a table whose sub-tables nest dotted keys (a value for which
-    ``leaf`` holds ends a key)."""
+def _flat(table: dict[str, Any], leaf: Callable[[Any], bool], prefix: tuple[str, ...] = ()
+          ) -> Iterator[tuple[tuple[str, ...], Any]]:
+    """(the parts of a key as the file spells it, value) of a table whose sub-tables nest
+    dotted keys (a value for which ``leaf`` holds ends a key)."""
     for k, v in table.items():
-        name = f"{prefix}.{k}" if prefix else str(k)
+        parts = (*prefix, str(k))
         if isinstance(v, dict) and not leaf(v):
             if not v:
-                raise InputError("is an empty table; expected a value", key=name)
-            yield from _flat(v, leaf, name)
+                raise InputError("is an empty table; expected a value", key=".".join(parts))
+            yield from _flat(v, leaf, parts)
         else:
-            yield name, v
+            yield parts, v
+
+
+def _spelling(parts: tuple[str, ...], section: str) -> str:
+    """How the file spelled a key: ``"a.b"`` (quoted), or ``a.b`` (dotted, or ``[S.a] b``)."""
+    dotted = ".".join(_toml_key(p) for p in parts)
+    if len(parts) == 1:
+        return dotted
+    inner = ".".join(_toml_key(p) for p in parts[:-1])
+    return f"{dotted} (or {_toml_key(parts[-1])} in [{section}.{inner}])"
+
+
+def _entries(data: dict[str, Any], section: str, leaf: Callable[[Any], bool]
+             ) -> dict[str, Any]:
+    """The entries of ``[section]`` by dotted scenario key (checked); a key the file gives
+    twice, quoted (``"controller.M"``) and dotted (``controller.M``, ``[grid.controller]``),
+    is an error naming both spellings."""
+    out: dict[str, Any] = {}
+    spelled: dict[str, str] = {}
+    try:
+        flat = list(_flat(_table(data, section), leaf))
+    except InputError as exc:
+        raise InputError(exc.message, key=f"[{section}] {exc.key}") from None
+    for parts, value in flat:
+        where = f"[{section}] {'.'.join(parts)}"
+        name = ".".join(check_key(".".join(parts), where))
+        if name in out:
+            raise InputError(f"is given twice: as {spelled[name]} and as "
+                             f"{_spelling(parts, section)}; give it once",
+                             key=f"[{section}] {name}")
+        out[name], spelled[name] = value, _spelling(parts, section)
+    return out
+
+
+def _unique(values: list[Any], where: str, source: str, warnings: list[str]) -> list[Any]:
+    """A grid list without its repeated values (each would run the same cells again), and a
+    warning naming each value given more than once."""
+    seen: dict[str, int] = {}
+    out = []
+    for v in values:
+        text = json.dumps(v, sort_keys=True, default=str)
+        if text not in seen:
+            out.append(v)
+        seen[text] = seen.get(text, 0) + 1
+    for text, count in seen.items():
+        if count > 1:
+            shown = text if len(text) <= 60 else text[:57] + "..."
+            warnings.append(f"{source}: {where}: the value {shown} is given {count} times; "
+                            "its cells run once")
+    return out
 
 
 def _table(data: dict[str, Any], name: str) -> dict[str, Any]:
@@ -264,14 +326,6 @@ def _table(data: dict[str, Any], name: str) -> dict[str, Any]:
     if not isinstance(table, dict):
         raise InputError(f"expected a table, got {type(table).__name__}", key=f"[{name}]")
     return table
-
-
-def _located(where: str, fn: Callable[[], Any]) -> Any:
-    try:
-        return fn()
-    except InputError as exc:
-        key = exc.key or ""
-        raise InputError(exc.message, key=f"{where} {key}".strip()) from None
 
 
 def _sweep(data: dict[str, Any], source: str, base: Path | None) -> Sweep:
@@ -296,38 +350,39 @@ def _sweep(data: dict[str, Any], source: str, base: Path | None) -> Sweep:
     except InputError as exc:
         raise InputError(exc.one_line(), key="scenario") from None
 
-    fixed = {}
-    for key, value in _flat(_table(data, "set"), lambda v: False, "") if "set" in data else ():
-        check_key(key, f"[set] {key}")
-        fixed[key] = value
+    fixed = _entries(data, "set", lambda v: False)
+    warnings: list[str] = []
     grid: dict[str, list[Any]] = {}
-    for key, values in _located("[grid]", lambda: list(_flat(_table(data, "grid"),
-                                                             lambda v: False))):
+    if "grid" in data and not _table(data, "grid"):
+        raise InputError("is an empty table; give the dotted keys to sweep, each with a list "
+                         "of values, or leave [grid] out", key="[grid]")
+    for key, values in _entries(data, "grid", lambda v: False).items():
         where = f"[grid] {key}"
-        check_key(key, where)
         if not isinstance(values, list):
             raise InputError(f"expected a list of values, got {_short(values)}", key=where)
         if not values:
             raise InputError("is an empty list; expected the values to sweep", key=where)
-        grid[key] = values
+        grid[key] = _unique(values, where, source, warnings)
     random_table = dict(_table(data, "random"))
     samples, seed = 0, 0
     random: dict[str, dict[str, Any]] = {}
-    if random_table:
+    if "random" in data:
         n = random_table.pop("n", None)
         seed = seed_value(random_table.pop("seed", 0), "[random] seed")
-        for key, spec in _located("[random]", lambda: list(_flat(
-                random_table, lambda v: any(k in DISTRIBUTIONS for k in v)
-                or not all(isinstance(x, dict) for x in v.values())))):
-            where = f"[random] {key}"
-            check_key(key, where)
-            random[key] = _distribution(spec, where)
+        for key, spec in _entries({"random": random_table}, "random", lambda v: any(
+                k in DISTRIBUTIONS for k in v)
+                or not all(isinstance(x, dict) for x in v.values())).items():
+            random[key] = _distribution(spec, f"[random] {key}")
         if not random:
             raise InputError("gives no key to sample (e.g. \"simulation.x0\" = {box = "
                              "[[-1, 1], [-1, 1]]})", key="[random]")
         if n is None:
             raise InputError("is required: the number of samples", key="[random] n")
         samples = positive_int(n, "[random] n")
+    if not grid and not random:
+        raise InputError("nothing to sweep: the file has no [grid] lists and no [random] "
+                         "keys; give [grid] \"section.key\" = [values, ...] or [random] "
+                         "samples", key="[grid]")
     for key in random:
         if key in grid:
             raise InputError("is also in [grid]; a key is either swept on the grid or "
@@ -336,18 +391,46 @@ def _sweep(data: dict[str, Any], source: str, base: Path | None) -> Sweep:
         if key in grid or key in random:
             raise InputError(f"is also in [{'grid' if key in grid else 'random'}]; [set] "
                              "gives the keys that are not swept", key=f"[set] {key}")
+    _check_nesting(fixed, grid, random)
     strategies = _table(data, "strategies")
+    named: dict[str, str] = {}
     for key, table in strategies.items():
-        registry.lookup(key, key=f"[strategies] {key}")
+        info = registry.lookup(key, key=f"[strategies] {key}")
         if not isinstance(table, dict):
             raise InputError("expected a table of [controller] keys", key=f"[strategies] {key}")
+        if info.name in named:
+            raise InputError(f"names the strategy {info.name!r}, as [strategies] "
+                             f"{named[info.name]} does; give its keys once",
+                             key=f"[strategies] {key}")
+        named[info.name] = key
+    allow_large = boolean(data.get("allow_large", False), "allow_large")
     sweep = Sweep(name=name, source=source, scenario=resolved, scenario_data=scenario_data,
                   scenario_base=scenario_base, fixed=fixed, grid=grid, random=random,
-                  samples=samples, seed=seed, strategies=strategies, description=description)
-    if len(sweep) > MAX_CELLS:
-        raise InputError(f"the sweep expands to {len(sweep)} cells; at most {MAX_CELLS} "
-                         "(split it into several sweeps)", key="[grid]")
+                  samples=samples, seed=seed, strategies=strategies, description=description,
+                  allow_large=allow_large, warnings=warnings)
+    if len(sweep) > MAX_CELLS and not allow_large:
+        points = math.prod(len(v) for v in grid.values())
+        shape = " x ".join([f"{points} grid points"] * bool(grid)
+                           + [f"{samples} samples"] * bool(samples))
+        raise InputError(f"the sweep expands to {len(sweep):.3g} cells ({shape}), over the "
+                         f"size budget (cells <= "
+                         f"{MAX_CELLS:g}), which keeps a sweep's store and run time bounded; "
+                         "split it, or set allow_large = true at the top of the sweep file "
+                         "to run it anyway", key="[grid]" if points > 1 else "[random] n")
     return sweep
+
+
+def _check_nesting(fixed: dict[str, Any], grid: dict[str, Any], random: dict[str, Any]
+                   ) -> None:
+    """No key inside another one, except a swept key inside a ``[set]`` table (the cell's
+    value goes over the table): one of the two would silently replace the other."""
+    where = {**{k: f"[set] {k}" for k in fixed}, **{k: f"[grid] {k}" for k in grid},
+             **{k: f"[random] {k}" for k in random}}
+    for outer in where:
+        for inner in where:
+            if inner.startswith(outer + ".") and not (outer in fixed and inner not in fixed):
+                raise InputError(f"is inside {where[outer]}, which sets it too; give each key "
+                                 "once", key=where[inner])
 
 
 def _short(value: Any, limit: int = 60) -> str:
@@ -515,6 +598,11 @@ class SweepOutcome:
         ``stop()`` ended the sweep early (``total - ok - failed`` cells have no row).
     elapsed_s, startup_s : float
         Wall time of the call, and of starting (or connecting to) the cluster.
+    failures : list of (int, str)
+        The failed cells and their reasons.
+    warnings : list of str
+        One line each: the sweep file's (:attr:`Sweep.warnings`), and the unreadable parts a
+        resumed sweep removed to run their cells again.
     """
 
     out: Path
@@ -526,6 +614,7 @@ class SweepOutcome:
     elapsed_s: float = 0.0
     startup_s: float = 0.0
     failures: list[tuple[int, str]] = field(default_factory=list)
+    warnings: list[str] = field(default_factory=list)
 
     @property
     def missing(self) -> int:
@@ -533,20 +622,23 @@ class SweepOutcome:
         return self.total - self.ok - self.failed
 
 
-def _prepare(sweep: Sweep, out: Path, resume: bool) -> tuple[list[Cell], SweepOutcome]:
-    """Check and set up the store's directory; the cells still to run."""
-    if str(out) == "":
-        raise InputError("expected a directory, got an empty path", key="--out")
-    if out.exists() and not out.is_dir():
-        raise InputError(f"{str(out)!r} exists and is not a directory", key="--out")
+def _prepare(sweep: Sweep, out: Path, resume: bool, outcome: SweepOutcome,
+             notice: Callable[[str], None]) -> list[Cell]:
+    """Check and set up the store's directory; the cells still to run.  With ``resume``, a
+    part that cannot be read is removed and its cell runs again (``notice`` says so)."""
+    blocking = next((p for p in (out, *out.parents) if p.exists()), None)
+    if blocking is not None and not blocking.is_dir():
+        raise InputError(f"{str(blocking)!r} is a file, not a directory" if blocking != out
+                         else f"{str(out)!r} exists and is not a directory", key="--out")
     try:
         out.mkdir(parents=True, exist_ok=True)
         (out / store.PARTS).mkdir(exist_ok=True)
         store.write_atomic(out / ".write-test", b"")
         (out / ".write-test").unlink()
-    except OSError as exc:
-        raise InputError(f"cannot write into directory {str(out)!r}: {exc.strerror or exc}",
-                         key="--out") from None
+    except (OSError, store.StoreError) as exc:
+        error = exc.error if isinstance(exc, store.StoreError) else exc
+        raise InputError(f"cannot write into directory {str(out)!r}: "
+                         f"{error.strerror or error}", key="--out") from None
     manifest = sweep.manifest()
     old = store.read_manifest(out)
     done = store.finished_cells(out)
@@ -557,12 +649,17 @@ def _prepare(sweep: Sweep, out: Path, resume: bool) -> tuple[list[Cell], SweepOu
         raise InputError(f"{str(out)!r} holds another sweep ({old.get('sweep')}, "
                          f"{old.get('total')} cells): its scenario, [set], [strategies] or "
                          "cells differ from this one's; give another --out", key="--resume")
+    unreadable: list[tuple[Path, str]] = []
+    rows = store.read_parts(out, total=outcome.total, unreadable=unreadable)
     store.write_atomic(out / store.SWEEP_FILE, sweep.to_toml().encode("utf-8"))
     store.write_atomic(out / store.CELLS_FILE, json.dumps(manifest, indent=1).encode("utf-8"))
-    outcome = SweepOutcome(out=out, total=len(manifest["cells"]))
-    for row in store.read_parts(out):
+    for path, reason in unreadable:
+        store.remove_part(path)
+        notice(f"{path}: cannot read this part ({reason}); removed, its cell runs again")
+    for row in rows:
         _count(outcome, row)
-    return [c for c in sweep.cells() if c.index not in done], outcome
+    finished = {row["cell"] for row in rows}
+    return [c for c in sweep.cells() if c.index not in finished]
 
 
 def _count(outcome: SweepOutcome, row: dict[str, Any]) -> None:
@@ -577,7 +674,8 @@ def run_sweep(sweep: Sweep | str | os.PathLike[str], out: str | os.PathLike[str]
               workers: int | None = None, scheduler: str | None = None, serial: bool = False,
               resume: bool = False, keep_runs: bool = False,
               progress: Callable[[int, int, int], None] | None = None,
-              stop: Callable[[], bool] | None = None) -> SweepOutcome:
+              stop: Callable[[], bool] | None = None,
+              notice: Callable[[str], None] | None = None) -> SweepOutcome:
     """Run a sweep into the store ``out`` (module docstring; :mod:`apmpc.study.store`).
 
     Parameters
@@ -600,12 +698,18 @@ def run_sweep(sweep: Sweep | str | os.PathLike[str], out: str | os.PathLike[str]
         ``progress(ok, failed, total)``, at the start and whenever a cell finishes.
     stop : callable, optional
         Polled while the sweep runs: True ends it early, keeping the finished cells.
+    notice : callable, optional
+        ``notice(line)`` for each warning as it arises (they are also in
+        :attr:`SweepOutcome.warnings`).
 
     Raises
     ------
     InputError
-        Conflicting options, an ``out`` that is a file or holds another sweep, an unreachable
-        scheduler.
+        Conflicting options, an empty ``out``, one that is a file or holds another sweep (or
+        stray parts, :func:`apmpc.study.store.read_parts`), an unreachable scheduler.
+    apmpc.study.store.StoreError
+        A file of the store could not be written (a full disk, ...): the sweep stops, and
+        every cell finished until then keeps its part (``resume`` runs the rest).
     """
     t_start = time.perf_counter()
     if not isinstance(sweep, Sweep):
@@ -622,8 +726,20 @@ def run_sweep(sweep: Sweep | str | os.PathLike[str], out: str | os.PathLike[str]
                                   or not re.fullmatch(r"[a-z]+://\S+", scheduler)):
         raise InputError(f"expected the address of a Dask scheduler, tcp://HOST:PORT, got "
                          f"{scheduler!r}", key="--scheduler")
+    if not os.fspath(out).strip():
+        raise InputError("expected a directory, got an empty path (the current directory is "
+                         "written as '.')", key="--out")
     out = Path(out)
-    pending, outcome = _prepare(sweep, out, resume)
+    outcome = SweepOutcome(out=out, total=len(sweep))
+
+    def warn(line: str) -> None:
+        outcome.warnings.append(line)
+        if notice is not None:
+            notice(line)
+
+    for line in sweep.warnings:
+        warn(line)
+    pending = _prepare(sweep, out, resume, outcome, warn)
     stop = stop or (lambda: False)
     base = sweep.base_data() if pending else {}
     specs = [cell_spec(sweep, c, keep_run=keep_runs, base_data=base) for c in pending]
@@ -645,9 +761,12 @@ def run_sweep(sweep: Sweep | str | os.PathLike[str], out: str | os.PathLike[str]
             outcome.interrupted = _run_serial(specs, record, stop)
         elif specs:
             outcome.interrupted = _run_dask(specs, record, stop, workers, scheduler, outcome)
-    finally:
-        store.consolidate(out)
-        outcome.elapsed_s = time.perf_counter() - t_start
+    except BaseException:
+        with contextlib.suppress(store.StoreError):     # the first failure is the one told
+            store.consolidate(out)
+        raise
+    store.consolidate(out)
+    outcome.elapsed_s = time.perf_counter() - t_start
     return outcome
 
 
@@ -772,12 +891,11 @@ def _run_dask(specs: list[dict[str, Any]], record: Callable[[dict[str, Any]], No
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        try:
+        with contextlib.suppress(Exception, KeyboardInterrupt):    # a store not writable
             for fut in [f for f in running if f.status == "finished"]:
                 collect(fut)                       # finished while we stopped: kept
+        with contextlib.suppress(Exception, KeyboardInterrupt):
             client.cancel(list(running), force=True)
-        except (Exception, KeyboardInterrupt):
-            pass
         try:
             client.close()
             if cluster is not None:
