@@ -6,8 +6,8 @@ the command line (``apmpc sweep``).  Dask, pyarrow and pandas are imported when 
 or its results are read, not with the package.
 """
 
-from .store import load_sweep
+from .store import StoreError, load_sweep
 from .sweep import Cell, Sweep, SweepOutcome, read_sweep, run_cell, run_sweep, sweep_from_dict
 
-__all__ = ["Cell", "Sweep", "SweepOutcome", "load_sweep", "read_sweep", "run_cell",
-           "run_sweep", "sweep_from_dict"]
+__all__ = ["Cell", "StoreError", "Sweep", "SweepOutcome", "load_sweep", "read_sweep",
+           "run_cell", "run_sweep", "sweep_from_dict"]
