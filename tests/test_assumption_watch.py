@@ -134,10 +134,11 @@ def key(tmp_path: Path) -> Path:
 @pytest.mark.slow
 def test_a_controller_killed_mid_run_stops_the_plant_with_one_line_and_exit_1(
         tmp_path: Path, key: Path) -> None:
-    """The controller stops answering at t ~ 3 and never comes back: after --silence the
-    plant stops (exit 1), its failure and closing line say the controller is silent, and the
-    log's end event records the fault."""
-    scenario = scenario_file(tmp_path, "smd", duration=40.0)
+    """The controller stops answering at t ~ 3 and never comes back: after --silence (10 s of
+    scenario time, 2.5 s of wall time at scale 4: a margin against a stalled machine, which
+    must not fake the fault before the kill) the plant stops (exit 1), its failure and
+    closing line say the controller is silent, and the log's end event records the fault."""
+    scenario = scenario_file(tmp_path, "smd", duration=60.0)
     clog, plog = tmp_path / "controller.jsonl", tmp_path / "plant.jsonl"
     ctrl = ControllerThread(scenario, key, clog)
     result: dict = {}
@@ -145,7 +146,7 @@ def test_a_controller_killed_mid_run_stops_the_plant_with_one_line_and_exit_1(
     def plant() -> None:
         result["res"] = runner.invoke(app, [
             "plant", str(scenario), "--controller", f"127.0.0.1:{ctrl.port}", "--key-file",
-            str(key), "--time-scale", "4", "--log", str(plog), "--silence", "3", "-q"])
+            str(key), "--time-scale", "4", "--log", str(plog), "--silence", "10", "-q"])
 
     import threading
     thread = threading.Thread(target=plant)
@@ -164,7 +165,7 @@ def test_a_controller_killed_mid_run_stops_the_plant_with_one_line_and_exit_1(
     assert len(closing) == 1 and closing[0].startswith("assumptions broken: fault at t =")
     end = of(events(plog), "end")[-1]
     assert not end["completed"] and "has not answered" in end["assumptions"]["fault"]["reason"]
-    assert end["t"] < 40.0
+    assert end["t"] < 60.0
     summary = summarize(plog)
     assert summary.metrics["assumptions"]["kept"] is False
 
