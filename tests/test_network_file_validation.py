@@ -21,6 +21,7 @@ from apmpc.loop.protocol import StateReport
 from apmpc.loop.wire import encode
 from apmpc.net import ControllerProcess, EventLog
 from apmpc.net.transport import open_endpoint
+from apmpc.scenario import network_file
 from apmpc.scenario.loading import CHANNEL_KEYS, EXAMPLES_DIR, load_scenario
 from apmpc.scenario.network_file import MAX_LOOPS, MEDIUM_KEYS, capacity, load_network
 
@@ -97,12 +98,17 @@ def test_a_key_given_twice_in_two_spellings_is_refused_naming_both(
 
 
 # ---- the size budget -------------------------------------------------------------------------
-def test_loops_beyond_the_budget_are_refused_unless_allow_large(tmp_path: Path) -> None:
+def test_loops_beyond_the_budget_are_refused_unless_allow_large(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     big = network(tmp_path, loop="count = 1000000")
-    t0 = time.perf_counter()
+
+    def never(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a loop was built before the budget refused the file")
+
+    monkeypatch.setattr(network_file, "scenario_from_dict", never)   # refused before building
     refused(big, "[[loop]] 1 count", "1000000 loops in all", f"loops <= {MAX_LOOPS}",
             "allow_large = true")
-    assert time.perf_counter() - t0 < 30.0           # refused before anything is built
+    monkeypatch.undo()
     two = network(tmp_path, loop=f'count = 600\n[[loop]]\nscenario = "{MOTOR}"\ncount = 600',
                   name="two.toml")
     refused(two, "[[loop]] 2 count", "1200 loops in all")
