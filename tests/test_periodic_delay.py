@@ -202,3 +202,18 @@ def test_the_tdma_round_trip_reaches_periodic_mpc():
         assert channel["late"] == 0 and _late(res) == 0
         assert res.metrics["theorem_checks"]["violated_no_fault"] == 0
         assert res.metrics["theorem_checks"]["held"] > 0
+
+
+def test_the_prediction_keeps_a_bounded_cache_of_hold_matrices() -> None:
+    """Odd hold lengths (after retries) do not grow the prediction's cache without bound, and
+    a length that left the cache is recomputed to the same matrices."""
+    from apmpc.loop.protocol import Hold
+    from apmpc.strategies.delay import HOLD_CACHE, Prediction
+    model = apmpc.LinearModel([[0.0, 1.0], [2.0, -1.0]], [[0.0], [1.0]])
+    pred = Prediction(model)
+    x, hold = np.array([1.0, 0.0]), Hold(np.array([0.5]))
+    first = pred(x, [(0.0, 0.0137, hold)])
+    for j in range(3 * HOLD_CACHE):
+        pred(x, [(0.0, 0.001 * (j + 1) + 1e-5, hold)])
+    assert len(pred._holds) <= HOLD_CACHE
+    np.testing.assert_array_equal(pred(x, [(0.0, 0.0137, hold)]), first)

@@ -103,6 +103,11 @@ def _clip(pieces: Pieces, lo: float, hi: float) -> Pieces:
     return out
 
 
+#: Hold lengths whose zero-order-hold matrices a :class:`Prediction` keeps: the whole periods
+#: recur; the odd lengths after a retry would otherwise grow the cache for the whole run.
+HOLD_CACHE = 64
+
+
 class Prediction:
     """x(t_b) from x(t_a) under input pieces, with the strategy's model."""
 
@@ -138,6 +143,8 @@ class Prediction:
         if not np.any(slope):
             key = round(h, 12)
             if key not in self._holds:
+                if len(self._holds) >= HOLD_CACHE:          # the oldest length goes
+                    del self._holds[next(iter(self._holds))]
                 self._holds[key] = zoh(A, B, h)
             A_h, B_h = self._holds[key]
             return A_h @ x + B_h @ u0
