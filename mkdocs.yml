@@ -1,8 +1,8 @@
 # The documentation site: `.venv/bin/pip install -e ".[docs]" && .venv/bin/mkdocs serve`.
 # Built with `mkdocs build --strict` by tests/test_docs_site.py (a broken link, nav entry or
-# docstring cross-reference fails the test run).  The tutorial notebooks are rendered without
-# being executed (tests/test_notebooks.py executes them); set APMPC_DOCS_EXECUTE=true to build a
-# site that shows their outputs.
+# docstring cross-reference fails the test run).  The tutorial notebooks are executed before they
+# are rendered (tools/mkdocs_notebooks.py: nbclient, a time limit per cell), so their pages show
+# their outputs; APMPC_DOCS_EXECUTE=false renders them as committed, for a quick serve.
 site_name: apmpc
 site_description: Aperiodic (event- and self-triggered) model predictive control for networked control systems
 docs_dir: docs
@@ -64,13 +64,16 @@ markdown_extensions:
   - pymdownx.arithmatex:
       generic: true
 
+hooks:
+  - tools/mkdocs_notebooks.py
+
 plugins:
   - search
   - autorefs:
       resolve_closest: true
   - mkdocs-jupyter:
       include: ["tutorials/*.ipynb"]
-      execute: !ENV [APMPC_DOCS_EXECUTE, false]
+      execute: false     # tools/mkdocs_notebooks.py has executed them
       allow_errors: false
       include_source: true
       ignore_h1_titles: false

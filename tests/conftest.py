@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.integrate import quad_vec
@@ -53,3 +58,25 @@ def cart():
 def cart_constraints():
     """|u| <= 10 of Example 3.2."""
     return Constraints(4, 1, u_min=-10.0, u_max=10.0)
+
+
+@pytest.fixture(scope="session")
+def docs_build(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """The site built from mkdocs.yml with ``mkdocs build --strict`` into a temporary directory,
+    and the directory of the tutorial notebooks its hook executed (tools/mkdocs_notebooks.py):
+    built once per session, for tests/test_docs_site.py and tests/test_notebooks.py."""
+    root = Path(__file__).resolve().parents[1]
+    mkdocs = Path(sys.executable).with_name("mkdocs")
+    assert mkdocs.exists(), (f"no {mkdocs}: the docs tools are part of the test extra, "
+                             "pip install -e '.[test]'")
+    out = tmp_path_factory.mktemp("site")
+    executed = tmp_path_factory.mktemp("executed-notebooks")
+    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1", "APMPC_DOCS_EXECUTE": "true",
+           "APMPC_DOCS_EXECUTED": str(executed), "APMPC_DOCS_CELL_TIMEOUT": "300"}
+    proc = subprocess.run([str(mkdocs), "build", "--strict", "-f", str(root / "mkdocs.yml"),
+                           "-d", str(out)], cwd=root, env=env, capture_output=True, text=True,
+                          timeout=1200, check=False)
+    problems = [line for line in proc.stderr.splitlines() if "WARNING" in line or "ERROR" in line]
+    assert proc.returncode == 0, "mkdocs build --strict failed:\n" + "\n".join(
+        problems or proc.stderr.splitlines()[-30:])
+    return out, executed

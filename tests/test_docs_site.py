@@ -1,11 +1,12 @@
 """The documentation site (mkdocs.yml) builds with ``mkdocs build --strict``: a broken link, a
 nav entry without its page, a docstring that griffe cannot parse or a Markdown cross-reference
 to nothing fails the run.  The API reference holds the docs of the key objects, and the
-tutorial notebooks are rendered (executed separately, by tests/test_notebooks.py)."""
+tutorial notebooks are rendered with the outputs of their execution during the build
+(tools/mkdocs_notebooks.py; tests/test_notebooks.py checks what those outputs say)."""
 
 from __future__ import annotations
 
-import os
+import html
 import re
 import subprocess
 import sys
@@ -17,20 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
-def site(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The site built from the repository's mkdocs.yml into a temporary directory."""
-    mkdocs = Path(sys.executable).with_name("mkdocs")
-    assert mkdocs.exists(), (f"no {mkdocs}: the docs tools are part of the test extra, "
-                             "pip install -e '.[test]'")
-    out = tmp_path_factory.mktemp("site")
-    env = {**os.environ, "NO_MKDOCS_2_WARNING": "1", "APMPC_DOCS_EXECUTE": "false"}
-    proc = subprocess.run([str(mkdocs), "build", "--strict", "-f", str(ROOT / "mkdocs.yml"),
-                           "-d", str(out)], cwd=ROOT, env=env, capture_output=True, text=True,
-                          timeout=600, check=False)
-    problems = [line for line in proc.stderr.splitlines() if "WARNING" in line or "ERROR" in line]
-    assert proc.returncode == 0, "mkdocs build --strict failed:\n" + "\n".join(
-        problems or proc.stderr.splitlines()[-30:])
-    return out
+def site(docs_build: tuple[Path, Path]) -> Path:
+    """The site built from the repository's mkdocs.yml (tests/conftest.py ``docs_build``)."""
+    return docs_build[0]
 
 
 def _page(site: Path, name: str) -> str:
@@ -80,6 +70,18 @@ def test_api_reference_documents_the_key_objects(site: Path) -> None:
             assert f'id="{ident}"' in html, (page, ident)
 
 
+def test_api_signatures_are_formatted(site: Path) -> None:
+    """The API signatures are formatted (mkdocstrings-python calls ruff, part of the docs and
+    test extras): ``simulate``'s parameters stand one per line, each with its annotation."""
+    top = _page(site, "api/apmpc")
+    start = top.index('id="apmpc.simulate"')
+    block = top[start:top.index("</code></pre>", start)]
+    signature = html.unescape(re.sub(r"<[^>]+>", "", block[block.index("doc-signature"):]))
+    lines = [line.strip() for line in signature.splitlines()]
+    assert "model: LinearModel | NonlinearModel," in lines
+    assert "duration: float," in lines and ") -> Result" in lines
+
+
 def test_docstring_roles_become_links(site: Path) -> None:
     """tools/griffe_sphinx_roles.py turns the docstrings' Sphinx roles into cross-references:
     no raw ``:func:`` is left, and ClosedLoop's :func:`simulate` links to the function."""
@@ -91,12 +93,19 @@ def test_docstring_roles_become_links(site: Path) -> None:
                      r'\.simulate"', closed[:20000])
 
 
-def test_tutorials_are_rendered(site: Path) -> None:
-    """Both notebooks are pages of the site, with their code."""
-    linear = _page(site, "tutorials/own-linear-plant")
-    assert "MultipleDiscretizations" in linear and "LinearModel" in linear
-    nonlinear = _page(site, "tutorials/nonlinear-lossy-network")
-    assert "IntermittentEventMPC" in nonlinear and "Channel" in nonlinear
+def test_tutorials_are_rendered_with_their_outputs(site: Path) -> None:
+    """Both notebooks are pages of the site, with their code and the outputs of their run: the
+    figure each one draws (an embedded PNG) and the JSON line each one ends with."""
+    pages = {"tutorials/own-linear-plant": ("MultipleDiscretizations", "LinearModel",
+                                            '"multiple-discretizations"'),
+             "tutorials/nonlinear-lossy-network": ("IntermittentEventMPC", "Channel",
+                                                   '"intermittent-event / lossy"')}
+    for name, words in pages.items():
+        html = _page(site, name)
+        text = re.sub(r"<[^>]+>", "", html).replace("&quot;", '"')
+        for word in words:
+            assert word in text, (name, word)
+        assert "data:image/png;base64," in html, name
 
 
 def test_home_page_example_prints_what_the_page_says() -> None:

@@ -1,42 +1,36 @@
-"""The tutorial notebooks in docs/tutorials/ run from top to bottom on this interpreter (nbclient,
-an ipykernel spec in a temporary directory that points at ``sys.executable``), and their last
-cell says what the tutorial claims: the aperiodic scheme transmits less than periodic MPC."""
+"""The tutorial notebooks in docs/tutorials/ run from top to bottom on this interpreter, and
+their last cell says what the tutorial claims: the aperiodic scheme transmits less than periodic
+MPC.  They run once, when the site is built (tests/conftest.py ``docs_build``, whose hook
+tools/mkdocs_notebooks.py executes them with nbclient in a kernel of ``sys.executable``, a time
+limit per cell); these tests read the executed copies that the site shows."""
 
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 nbformat = pytest.importorskip("nbformat", reason="the test extra installs nbformat")
-nbclient = pytest.importorskip("nbclient", reason="the test extra installs nbclient")
-
-from jupyter_client.kernelspec import KernelSpecManager  # noqa: E402
-from jupyter_client.manager import KernelManager  # noqa: E402
 
 TUTORIALS = Path(__file__).resolve().parents[1] / "docs" / "tutorials"
 
 
-def execute(name: str, tmp_path: Path) -> Any:
-    """Run ``docs/tutorials/NAME.ipynb`` in a kernel of this interpreter, in ``tmp_path``; the
-    executed notebook."""
-    spec = tmp_path / "kernels" / "apmpc-test"
-    spec.mkdir(parents=True)
-    (spec / "kernel.json").write_text(json.dumps({
-        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
-        "display_name": "apmpc test kernel", "language": "python"}))
-    km = KernelManager(kernel_name="apmpc-test",
-                       kernel_spec_manager=KernelSpecManager(kernel_dirs=[str(spec.parent)]))
+@pytest.fixture(scope="module")
+def executed(docs_build: tuple[Path, Path]) -> Path:
+    return docs_build[1]
+
+
+def execute(name: str, executed: Path) -> Any:
+    """The executed copy of ``docs/tutorials/NAME.ipynb`` from the site's build; the committed
+    notebook itself holds no outputs."""
     nb = nbformat.read(TUTORIALS / f"{name}.ipynb", as_version=4)
     assert all(not c.get("outputs") for c in nb.cells if c.cell_type == "code"), \
         "the committed notebook holds outputs; clear them"
-    client = nbclient.NotebookClient(nb, km=km, timeout=300,
-                                     resources={"metadata": {"path": str(tmp_path)}})
-    client.execute()
-    return nb
+    copies = sorted(executed.glob(f"*/tutorials/{name}.ipynb"))
+    assert len(copies) == 1, f"the site build executed {len(copies)} copies of {name}"
+    return nbformat.read(copies[0], as_version=4)
 
 
 def last_json(nb: Any) -> dict[str, Any]:
@@ -51,10 +45,10 @@ def figures(nb: Any) -> int:
                for o in c.outputs)
 
 
-def test_own_linear_plant(tmp_path: Path) -> None:
+def test_own_linear_plant(executed: Path) -> None:
     """Periodic MPC against Algorithm 3.1 on a new LTI plant: both settle; Algorithm 3.1 needs
     under a fifth of the transmissions at a cost within 10 % of periodic MPC's."""
-    nb = execute("own-linear-plant", tmp_path)
+    nb = execute("own-linear-plant", executed)
     out = last_json(nb)
     periodic, alg31 = out["periodic"], out["multiple-discretizations"]
     assert periodic["convergence_time"] is not None and alg31["convergence_time"] is not None
@@ -63,11 +57,11 @@ def test_own_linear_plant(tmp_path: Path) -> None:
     assert figures(nb) == 1
 
 
-def test_nonlinear_plant_over_a_lossy_network(tmp_path: Path) -> None:
+def test_nonlinear_plant_over_a_lossy_network(executed: Path) -> None:
     """Periodic nonlinear MPC against Algorithm 5.1 on Van der Pol, ideal and 30 % loss each way:
     messages are lost only on the lossy network, every run enters Phi_f, and Algorithm 5.1
     sends fewer reports than periodic MPC on both networks."""
-    nb = execute("nonlinear-lossy-network", tmp_path)
+    nb = execute("nonlinear-lossy-network", executed)
     out = last_json(nb)
     assert set(out) == {f"{s} / {n}" for s in ("periodic", "intermittent-event")
                         for n in ("ideal", "lossy")}
