@@ -116,12 +116,14 @@ nav:
       - Setpoints and soft constraints: guide/setpoints-and-soft-constraints.md
       - Output feedback: guide/output-feedback.md
       - Figures for a paper: guide/figures.md
+      - The plant node on a microcontroller: guide/microcontroller.md
       - Glossary: guide/glossary.md
       - Notes on the thesis: thesis-notes.md
   - Tutorials:
       - Your own linear plant: tutorials/own-linear-plant.ipynb
       - A nonlinear plant over a lossy network: tutorials/nonlinear-lossy-network.ipynb
   - Reference:
+      - Scenario file: reference/scenario.md
       - Design and contracts: design.md
       - Reproduction of the thesis: reproduction.md
       - API reference:

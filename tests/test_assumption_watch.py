@@ -29,6 +29,7 @@ from apmpc.cli import app
 from apmpc.loop.protocol import ControlPacket, ReportAt, SampleAndHold
 from apmpc.loop.watch import AssumptionWatch, WatchSettings
 from apmpc.net import new_key_file, summarize
+from apmpc.scenario.loading import load_scenario
 
 
 def _settings(**kw):
@@ -113,6 +114,75 @@ def test_divergence_constraints_and_silence_are_faults():
     reason = silent.check(2.6, np.array([0.5, 0.0]), True)
     assert reason is not None and "has not answered for 2.1 s" in reason
     assert silent.fallback_time == pytest.approx(0.2)
+
+
+def test_a_compute_time_over_its_share_of_tau_d_is_warned_and_keeps_the_assumptions():
+    """The controller answers 0.06 s after each report left (its envelope's send time on the
+    plant's clock), over the 50 % of tau_d = 0.1 s its compute may take, while the round trip
+    (0.08 s) stays within tau_d: one line the first time and whenever the count doubles
+    (1, 2, 4, 8 of 10), naming the figures and --time-scale; the guarantee's assumption (the
+    round trip) holds, so the run keeps its assumptions and the closing line says the
+    margin was eaten."""
+    watch, said = _watch()
+    for k in range(10):
+        t = 0.5 * k
+        watch.report_sent(t, k, "scheduled", left=t + 0.01)
+        watch.packet_arrived(t + 0.08, _packet(k, t, start=t + 0.1), answered=t + 0.07)
+    assert len(said) == 4, said
+    assert said[0] == ("the controller answered 0.06 s (scenario time) after the report left, "
+                       "60 % of tau_d = 0.1 s, more than the 50 % its compute time may take "
+                       "(1 of 1 exchanges): lower --time-scale, or give the controller a "
+                       "faster machine")
+    assert "(8 of 8 exchanges)" in said[3]
+    summary = watch.summary(5.0)
+    assert watch.kept and summary["kept"]
+    assert summary["compute"]["median"] == pytest.approx(0.06)
+    assert summary["compute"]["source"] == "plant" and summary["compute_share"] == 0.5
+    assert summary["compute"]["over_share"] == 10
+    line = watch.closing_line(5.0)
+    assert line.startswith("assumptions kept: 10 exchanges")
+    assert "the controller's answer up to 0.06 s > 50 % of tau_d = 0.1 s" in line
+
+
+def test_a_compute_time_within_its_share_or_without_a_delay_bound_is_not_warned():
+    """0.03 s of the controller within 50 % of tau_d = 0.1 s; and with tau_d = 0 there is no
+    share to compare with (a late packet says it instead): measured, not warned."""
+    for tau_d, answer in ((0.1, 0.03), (0.0, 0.3)):
+        watch, said = _watch(tau_d=tau_d)
+        for k in range(4):
+            t = float(k)
+            watch.report_sent(t, k, "scheduled")
+            watch.packet_arrived(t + answer + 0.01, _packet(k, t, start=t + 0.5),
+                                 answered=t + answer)
+        assert said == [], said
+        assert watch.summary(4.0)["compute"]["max"] == pytest.approx(answer)
+
+
+def test_an_answer_sent_outside_its_exchange_by_the_clocks_gives_no_compute_time():
+    """Hosts whose clocks disagree: an answer 'sent' before its report left, or after it
+    arrived, is no measure of the controller (counted, not used, not warned)."""
+    watch, said = _watch()
+    watch.report_sent(0.0, 0, "initial")
+    watch.packet_arrived(0.05, _packet(0, 0.0, start=0.1), answered=-0.5)
+    watch.report_sent(1.0, 1, "scheduled")
+    watch.packet_arrived(1.05, _packet(1, 1.0, start=1.1), answered=1.5)
+    summary = watch.summary(2.0)
+    assert said == [] and summary["compute_unmeasured"] == 2
+    assert summary["compute"]["median"] is None and summary["exchanges"] == 2
+
+
+def test_the_plant_steps_are_measured_against_the_same_share():
+    """The plant's own step (its wall time times the time scale, given here): 5 slow steps of
+    0.2 s among 105 counted over the 50 % of tau_d = 0.1 s, the median and the largest
+    reported; not warned (the plant's delays are inside the round trip it measures)."""
+    watch, said = _watch()
+    for _ in range(100):
+        watch.plant_step(0.001)
+    for _ in range(5):
+        watch.plant_step(0.2)
+    step = watch.summary(1.0)["plant_step"]
+    assert step["over_share"] == 5 and said == [] and watch.kept
+    assert step["median"] == pytest.approx(0.001) and step["max"] == pytest.approx(0.2)
 
 
 def test_the_scale_of_a_setpoint_run_is_the_largest_step():
@@ -220,3 +290,46 @@ def test_on_a_starved_machine_the_plant_converges_or_says_what_broke(
     # and the summary says so with the figures
     assert watch["tau_d"] == 0.0 and watch["late_packets"] >= 1
     assert watch["round_trip"]["max"] > 0 and watch["fallback_time"] >= 0
+
+
+@pytest.mark.slow
+def test_a_controller_slow_against_the_time_scale_is_named_with_its_compute_time(
+        tmp_path: Path, key: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Example 3.1 under periodic MPC compensating tau_d = 0.2, its controller made slow: every
+    decision sleeps 50 ms of wall time, 0.25 s of scenario time at --time-scale 5, over the
+    50 % of tau_d its compute may take.  The plant says so in one line naming the figures and
+    --time-scale (rate-limited: the first time and whenever the count doubles), and
+    `apmpc summarize` reports the compute time next to the round trip -- from the
+    controller's log (its decision times times the time scale) and as the plant measured it
+    (the answer's departure less the report's).  Only lower bounds are asserted: a loaded
+    machine makes the controller slower still, never faster."""
+    scenario = scenario_file(tmp_path, "smd", duration=20.0, extra="tau_d = 0.2\n")
+    strategy = type(load_scenario(scenario).strategy)
+    decide = strategy.decide
+
+    def slow(self, t, x):
+        time.sleep(0.05)
+        return decide(self, t, x)
+
+    monkeypatch.setattr(strategy, "decide", slow)
+    clog, plog = tmp_path / "controller.jsonl", tmp_path / "plant.jsonl"
+    ctrl = ControllerThread(scenario, key, clog)
+    try:
+        runner.invoke(app, ["plant", str(scenario), "--controller", f"127.0.0.1:{ctrl.port}",
+                            "--key-file", str(key), "--time-scale", "5", "--log", str(plog),
+                            "-q", "--on-fault", "continue"])
+    finally:
+        ctrl.stop()
+    summary = summarize(plog, clog)
+    watch = summary.metrics["assumptions"]
+    assert watch["exchanges"] >= 1, watch
+    said = [w["text"] for w in of(events(plog), "warning")
+            if w["text"].startswith("the controller answered")]
+    assert 1 <= len(said) <= 2 + np.log2(watch["exchanges"]), said
+    assert "of tau_d = 0.2 s, more than the 50 % its compute time may take" in said[0]
+    assert "lower --time-scale" in said[0]
+    assert watch["compute"]["source"] == "controller log"
+    assert watch["compute"]["median"] >= 0.25 and watch["compute"]["p99"] >= 0.25
+    assert watch["compute_at_plant"]["max"] >= 0.25       # the same clock: the sleep's share
+    assert watch["round_trip"]["max"] >= 0.25 and watch["tau_d"] == 0.2
+    assert watch["plant_step"]["median"] is not None

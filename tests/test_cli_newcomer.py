@@ -459,9 +459,10 @@ def test_readme_activates_before_a_bare_apmpc() -> None:
 
 
 def test_piped_wide_tables_are_not_wrapped(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A table wider than the pipe's 200 columns (table-4.1 has 14) wrapped its headers and
+    """A table wider than a pipe's 120 columns (table-4.1 has 14) wrapped its headers and
     row names into several lines ("Algorithm\\n4.2 [printed\\nepsilon =\\n0.43, ..."): piped,
-    each header and row name stays on one line."""
+    it is split into blocks of columns, each at most 120 wide, and each header and row name
+    stays on one line."""
     columns = [f"a long column name {k}" for k in range(10)]
     row = "Algorithm 4.2 [previous default, printed epsilon]"
 
@@ -475,7 +476,7 @@ def test_piped_wide_tables_are_not_wrapped(monkeypatch: pytest.MonkeyPatch) -> N
     res = runner.invoke(app, ["reproduce", "fake-wide"])
     assert res.exit_code == 0, res.output
     lines = res.stdout.splitlines()
-    assert max(len(line) for line in lines) > 200
+    assert max(len(line) for line in lines) <= 120
     assert any(row in line and "14.25" in line for line in lines)
     for name in columns:
         assert any(name in line for line in lines), name

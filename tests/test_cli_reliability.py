@@ -247,6 +247,52 @@ def test_a_failing_plot_does_not_lose_the_json(good: Path, tmp_path: Path,
     assert json.loads(out.read_text(encoding="utf-8"))["completed"] is True
 
 
+BELOW_A_FILE = [
+    ("plots is a file", ["reproduce", "fake", "--plots", "{afile}"]),
+    ("plots", ["reproduce", "fake", "--plots", "{afile}/figures"]),
+    ("runs", ["reproduce", "fake", "--runs", "{afile}/a/b"]),
+    ("reproduce json", ["reproduce", "fake", "--json", "{afile}/r.json"]),
+    ("run json", ["run", "{good}", "--json", "{afile}/r.json"]),
+    ("run plot", ["run", "{good}", "--plot", "{afile}/r.png"]),
+    ("contractive-set json", ["contractive-set", "{good}", "--json", "{afile}/S.json"]),
+    ("controller key-file", ["controller", "{good}", "--key-file", "{afile}/key"]),
+    ("controller key-dir", ["controller", "{good}", "--key-dir", "{afile}/keys"]),
+    ("controller log", ["controller", "{good}", "--key-file", "{key}", "--log",
+                        "{afile}/c.jsonl"]),
+    ("plant key-file", ["plant", "{good}", "--controller", "127.0.0.1:9", "--key-file",
+                        "{afile}/key"]),
+    ("plant log", ["plant", "{good}", "--controller", "127.0.0.1:9", "--key-file", "{key}",
+                   "--log", "{afile}/p.jsonl"]),
+    ("loadgen key-dir", ["loadgen", "{good}", "--controller", "127.0.0.1:9", "--key-dir",
+                         "{afile}/keys"]),
+    ("loadgen key-file", ["loadgen", "{good}", "--controller", "127.0.0.1:9", "--key-file",
+                          "{afile}/key"]),
+    ("controller-log", ["summarize", "--sessions", "--controller-log", "{afile}/c.jsonl"]),
+]
+
+
+@pytest.mark.parametrize("args", [b[1] for b in BELOW_A_FILE], ids=[b[0] for b in BELOW_A_FILE])
+def test_a_path_option_below_a_file_names_the_option_and_the_file(
+        good: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, no_computation: None,
+        args: list[str]) -> None:
+    """`--plots afile` and `--runs afile/x` used to say "Not a directory" (or show a
+    traceback): every path option, to write or to read, whose path is below a file (or, for a
+    directory, is one) is one line naming the option and the file, exit 2, before anything
+    runs."""
+    from apmpc.net import new_key_file
+    afile = tmp_path / "afile"
+    afile.write_text("x", encoding="utf-8")
+    key = new_key_file(tmp_path / "key")
+    calls: list[str] = []
+    monkeypatch.setattr(thesis, "lookup_target", lambda name: _fake_target(calls))
+    args = [a.format(afile=afile, good=good, key=key) for a in args]
+    option = next(a for a in args if a.startswith("--") and "afile" in args[args.index(a) + 1])
+    line = one_error_line(runner.invoke(app, args))
+    assert line == f"error: {option}: {str(afile)!r} is a file, not a directory", line
+    assert calls == [] and sorted(p.name for p in tmp_path.iterdir()) == [
+        "afile", "good.toml", "key"]
+
+
 # --- JSON encoding of non-finite numbers ---------------------------------------------------------
 
 def test_non_finite_numbers_are_written_as_null() -> None:

@@ -235,3 +235,37 @@ def test_solver_options_reach_the_solver(setup):
                        terminal.level, solver_options={"iter_limit": 1})
     with pytest.raises(SolverFailure, match="DAQP failed with exit code -4"):
         qp.solve(X0_SATURATING)
+
+
+@pytest.mark.parametrize("x0", [X0, np.array([0.2, -0.1, 0.05, 0.02])])
+@pytest.mark.parametrize("pattern", [1, 15, 29])
+def test_cost_is_the_sampled_data_cost_of_its_own_prediction(setup, x0, pattern):
+    """J_i*(x0) (Section 3.1) equals sum_j [x_j; u_j]' Gamma(tau_j) [x_j; u_j] + x_N'P_f x_N
+    along the QP's own predicted states and inputs, to 1e-9 relative, for long first holds
+    too: there the condensed constant x0'C x0 is up to 1e5 times J_i*, so the objective is
+    evaluated from the solution, not taken from the solver (DAQP's is 2e-8 off for pattern 29
+    at the second state)."""
+    terminal = setup["terminal"]["0.01"]
+    qp = SampledDataQP(setup["sd"], terminal.P, terminal.K, DELTA, 100, pattern,
+                       setup["constraints"], terminal.level)
+    sol = qp.solve(x0)
+    stages = sum(setup["sd"].stage_cost(sol.x[j], sol.u[j], tau)
+                 for j, tau in enumerate(qp.taus))
+    assert sol.cost == pytest.approx(stages + sol.x[-1] @ terminal.P @ sol.x[-1], rel=1e-9)
+    assert sol.terminal_value == pytest.approx(sol.x[-1] @ terminal.P @ sol.x[-1], rel=1e-12)
+    assert np.array_equal(sol.u0, sol.u[0])
+
+
+def test_a_solve_keeps_no_reference_to_the_buffers(setup):
+    """The QP forms its per-solve data in buffers of its own; a solution stays what it was
+    when the QP is solved again at another state."""
+    terminal = setup["terminal"]["0.01"]
+    qp = SampledDataQP(setup["sd"], terminal.P, terminal.K, DELTA, 100, 3,
+                       setup["constraints"], terminal.level)
+    first = qp.solve(X0)
+    u0, v, cost = first.u0.copy(), first.v.copy(), first.cost
+    qp.solve(X0_SATURATING)
+    again = qp.solve(X0)
+    assert np.array_equal(first.u0, u0) and np.array_equal(first.v, v) and first.cost == cost
+    assert again.cost == pytest.approx(cost, rel=1e-12)
+    assert np.max(np.abs(again.u0 - u0)) <= 1e-12 * max(1.0, np.max(np.abs(u0)))

@@ -1,9 +1,9 @@
 """Network files validated like scenario files (issue 27): a ``[[loop]]`` naming a network file,
 a key given twice in two spellings, the size budget of loops (``allow_large``), progress while
-many loops are built, and messages that name the file, the ``[[loop]] N`` and the key; and a
-garbled datagram that is not taken for a key mismatch.  Every bad file is one line and exit 2
-from ``apmpc network`` and ``apmpc capacity``, and an InputError from
-:func:`apmpc.scenario.network_file.load_network`."""
+many loops are built, and messages that name the file, the ``[[loop]] N`` and the key; a
+garbled datagram that is not taken for a key mismatch; and a ``[[loop]]``'s ``unset`` list
+(item 5).  Every bad file is one line and exit 2 from ``apmpc network`` and ``apmpc
+capacity``, and an InputError from :func:`apmpc.scenario.network_file.load_network`."""
 
 from __future__ import annotations
 
@@ -248,3 +248,49 @@ def test_only_datagrams_under_another_key_are_taken_for_a_key_mismatch(tmp_path:
     assert len(notices) == 1, notices
     assert f"127.0.0.1:{other_at[1]}: likely a key mismatch" in notices[0]
     assert str(plant_at[1]) not in " ".join(notices)
+
+
+# ---- a [[loop]]'s unset: keys of its scenario removed (item 5) --------------------------------
+def test_a_loops_unset_removes_its_scenarios_keys(tmp_path: Path) -> None:
+    """The encoder example as a loop on the measured state: its [estimator], [measurement]
+    and process noise removed, before the loop's own keys go over the scenario (``unset =
+    ["controller"]`` with a ``controller`` table replaces the scenario's); another loop of the
+    same scenario keeps them."""
+    path = tmp_path / "net.toml"
+    path.write_text('duration = 0.3\n[channel]\ncapacity = 20000\nmac = "priority"\n'
+                    '[[loop]]\nscenario = "example:dc-motor-encoder"\n'
+                    'unset = ["estimator", "measurement", "plant.process_noise", "controller"]\n'
+                    'strategy = "periodic"\ncontroller = {horizon = 1.0, delta = 0.05}\n'
+                    '[[loop]]\nscenario = "example:dc-motor-encoder"\n')
+    net = load_network(path)
+    removed, kept = (entry.data for entry in net.entries)
+    assert not {"estimator", "measurement"} & set(removed) and "controller" not in removed
+    assert "process_noise" not in removed["plant"]
+    assert {"estimator", "measurement"} <= set(kept) and kept["controller"]["M"] == 10
+    scenarios = net.build()[0]
+    assert scenarios[0].estimator is None and scenarios[1].estimator is not None
+    assert scenarios[0].data["controller"] == {"strategy": "periodic", "horizon": 1.0,
+                                               "delta": 0.05}
+    res = runner.invoke(app, ["network", str(path), "-q"])
+    assert res.exit_code == 0, res.output
+
+
+@pytest.mark.parametrize(("loop", "words"), [
+    ('unset = ["estimatr"]', "'estimatr': a scenario has no section 'estimatr'; expected one of"),
+    ('unset = "estimator"', "expected a list of dotted scenario keys to remove"),
+    ('unset = ["channel", "channel"]', "'channel' is given twice"),
+    ('strategy = "periodic"\nunset = ["controller.strategy"]',
+     "'controller.strategy' is both set ([[loop]] 1 strategy) and removed ([[loop]] 1 unset)"),
+    ('controller = {M = 8}\nunset = ["controller.M"]',
+     "'controller.M' is both set ([[loop]] 1 controller) and removed ([[loop]] 1 unset)"),
+    ('x0 = [[1, 0]]\nunset = ["simulation.x0"]',
+     "'simulation.x0' is both set ([[loop]] 1 x0) and removed ([[loop]] 1 unset)"),
+    ('unset = ["controller.strategy.x"]',
+     "cannot remove 'controller.strategy.x': 'controller.strategy' is str"),
+], ids=["unknown section", "not a list", "given twice", "strategy", "controller", "x0",
+        "through a value"])
+def test_bad_unset_keys_of_a_loop_are_refused_naming_the_loop(
+        tmp_path: Path, loop: str, words: str) -> None:
+    """Like --unset of apmpc run: one line naming the network file, the [[loop]] N and what
+    was expected."""
+    refused(network(tmp_path, loop=loop), "[[loop]] 1 unset", words)

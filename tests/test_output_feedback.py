@@ -438,8 +438,11 @@ def test_algorithm_5_1_lowers_its_event_threshold_by_the_error_bound() -> None:
     T, check = 2.0, 0.05
     base = s.event_threshold(T, check)
     e = 0.25 * base / np.sqrt(np.linalg.eigvalsh(s.terminal.P)[-1])
+    ocp = s.ocp
     s.set_state_error(e, {"kind": "kalman"})
     assert s.event_threshold(T, check) == pytest.approx(0.75 * base)
+    # no state constraints: nothing to tighten, Problem 5.1 and Phi are the same
+    assert s.tightening == 0.0 and s.tightened_constraints is None and s.ocp is ocp
     s.set_state_error(10 * e, {"kind": "kalman"})
     assert s.event_threshold(T, check) == 0.0
     assert any("Theorem 5.2 does not cover" in w for w in s.warnings)
@@ -456,3 +459,71 @@ def test_bad_input_the_error_bound_keys(tmp_path: Path) -> None:
     # a bound that leaves nothing of the state constraints once they are tightened by it
     _bad(tmp_path, BASE.replace("initial_error = 0.02", "initial_error = 3.0"),
          "[constraints]", "[estimator]", "empty")
+
+
+# ---- Algorithm 5.1 keeps its predictions in X tightened by the estimation error -------------
+def encoder_under_algorithm_5_1(seed: int, x_hat0: list[float] | None = None,
+                                **estimator: float) -> dict:
+    """example:dc-motor-encoder under Algorithm 5.1 with its speed bound active (|speed| <= 1.2:
+    Problem 5.1's optimal prediction rides it), 1.5 s (Phi is entered at about 0.73 s)."""
+    d = tomllib.loads(BASE)
+    d["constraints"]["x_min"], d["constraints"]["x_max"] = [-2.0, -1.2], [2.0, 1.2]
+    d["controller"] = {"strategy": "intermittent-event", "T0": 2.0, "delta": 0.05,
+                       "alpha": 0.5, "gamma": 0.5}
+    d["measurement"]["noise"]["seed"] = seed
+    d["simulation"]["duration"] = 1.5
+    if x_hat0 is not None:
+        d["estimator"]["x0"] = x_hat0
+    d["estimator"].update(estimator)
+    return d
+
+
+def test_algorithm_5_1_keeps_the_true_state_in_x_with_the_tightened_constraints(
+        monkeypatch) -> None:
+    """Problem 5.1's state rows are X shrunk by r = e_max g(T_0 + tau_d) (for this LTI plant
+    g = e^{max(mu_2(A), 0) tau}, below (5.8)'s sqrt(cond P_f) e^{L_phi tau}); Phi shrinks until
+    it lies inside them and T_0* is recomputed there; the true state stays in X at every
+    recorded instant of two runs (one from a prior 0.02 off, on the prior ball), which leave X
+    without the tightening."""
+    runs = [(1, None), (4, [0.986, 0.014])]
+    for seed, prior in runs:
+        sc = apmpc.scenario_from_dict(encoder_under_algorithm_5_1(seed, prior),
+                                      base=EXAMPLES_DIR)
+        s = sc.strategy
+        mu = float(np.linalg.eigvalsh((A + A.T) / 2.0)[-1])
+        assert s.tightening == pytest.approx(s.state_error * math.exp(mu * (s.T0 + s.tau_d)))
+        P = s.terminal.P
+        lam = np.linalg.eigvalsh(P)
+        assert s.tightening < s.state_error * math.sqrt(lam[-1] / lam[0]) * math.exp(
+            s.L_phi * s.T0)
+        # the OCP's rows are the tightened ones; X itself stays the plant's
+        assert s.ocp.constraints is s.tightened_constraints
+        assert s.ocp.constraints.x_max[1] == pytest.approx(1.2 - s.tightening)
+        assert s.constraints.x_max[1] == 1.2
+        # Phi (it touched |speed| <= 1.2) now lies inside the tightened set, Phi_f with it
+        reach = s.eps * math.sqrt(np.linalg.inv(P)[1, 1])
+        assert reach == pytest.approx(1.2 - s.tightening)
+        assert s.ocp.terminal_level == s.terminal.level_f
+        assert s.eps_f / s.eps == pytest.approx(0.5)
+        assert s.T0_star == pytest.approx(s.calibrate(sc.x0))
+        r = sc.run()
+        assert r.completed and not r.failures
+        assert r.metrics["max_constraint_violation"] == 0.0, seed
+        assert r.metrics["estimation"]["within_bound"] == 1.0
+        mpc = [d["certificate"] for d in r.decisions if "time_to_terminal" in d["certificate"]]
+        assert mpc and all(c["state_tightening"] == s.tightening for c in mpc)
+        assert r.settings["strategy"]["state_tightening"] == s.tightening
+    monkeypatch.setattr(apmpc.Constraints, "tightened", lambda self, radius: self)
+    worst = 0.0
+    for seed, prior in runs:
+        r = apmpc.scenario_from_dict(encoder_under_algorithm_5_1(seed, prior),
+                                     base=EXAMPLES_DIR).run()
+        worst = max(worst, r.metrics["max_constraint_violation"])
+    assert worst > 0.0
+
+
+def test_algorithm_5_1_refuses_a_tightening_that_empties_x() -> None:
+    d = encoder_under_algorithm_5_1(1, initial_error=1.5)          # |speed| <= 1.2 shrinks away
+    with pytest.raises(apmpc.InputError, match=r"\[constraints\].*\[estimator\].*empty") as exc:
+        apmpc.scenario_from_dict(d, base=EXAMPLES_DIR)
+    assert exc.value.key == "constraints"

@@ -92,7 +92,7 @@ def test_a_bad_delta_from_python_names_the_parameter(build: Any, delta: Any) -> 
                                    constraints=apmpc.Constraints(2, 1, u_min=-5, u_max=5),
                                    terminal=_terminal(), constants={}), "constraints.du_max"),
     (lambda: apmpc.AdaptiveSamples(_plant(), np.eye(2), [[0.1]], horizon=2.0, terminal=_terminal(),
-                                   constants={"L_G": 1.0}, **_common(delta=0.1)),
+                                   constants={"L_phi": -1.0}, **_common(delta=0.1)),
      "constants.L_phi"),
     (lambda: apmpc.IntermittentEventMPC(_plant(), np.eye(2), [[0.1]], T0=3.0, delta=0.1,
                                         terminal=_terminal(), alpha=0.5, L_phi=1.0, gamma=0.0,

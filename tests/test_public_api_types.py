@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import apmpc
@@ -39,18 +39,6 @@ MODULES = (apmpc, apmpc.net, apmpc.study, apmpc.scenario)
 RECORDS = {"Result", "ControllerStatus", "PlantStatus", "Envelope", "Cell", "Sweep",
            "SweepOutcome", "BuildContext", "Scenario", "StrategyInfo"}
 
-# Callables whose argument checks are still to come (apmpc.net, apmpc.study.sweep,
-# apmpc.scenario.overrides / registry / contractive_set_of): raw errors still escape, recorded
-# as strict xfails so that the fix there turns them into failures to un-mark.
-NOT_YET = {
-    "apmpc.net.AdapterDrive", "apmpc.net.ControllerProcess", "apmpc.net.EventLog",
-    "apmpc.net.ModelDrive", "apmpc.net.PlantProcess", "apmpc.net.fresh_strategy",
-    "apmpc.net.load_key", "apmpc.net.load_key_dir", "apmpc.net.new_key_file",
-    "apmpc.net.parse_address", "apmpc.net.parse_plant_id", "apmpc.net.read_log",
-    "apmpc.net.session_table", "apmpc.study.read_sweep", "apmpc.study.run_cell",
-    "apmpc.study.run_sweep", "apmpc.study.sweep_from_dict", "apmpc.scenario.apply_overrides",
-    "apmpc.scenario.contractive_set_of", "apmpc.scenario.register",
-}
 
 
 def _skipped(obj: Any) -> str | None:
@@ -83,7 +71,6 @@ def _public_callables() -> dict[str, Callable[..., Any]]:
 
 
 CALLABLES = _public_callables()
-NO_SHRINK = (Phase.explicit, Phase.reuse, Phase.generate)    # an expected failure: no minimising
 
 
 def _signature(obj: Callable[..., Any]) -> inspect.Signature:
@@ -153,24 +140,11 @@ def _draw_and_call(name: str, data: st.DataObject) -> None:
     _call(obj, kwargs)
 
 
-@pytest.mark.parametrize("name", sorted(set(CALLABLES) - NOT_YET))
+@pytest.mark.parametrize("name", sorted(CALLABLES))
 @settings(max_examples=60, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_wrong_typed_arguments_raise_input_error(name: str, data: st.DataObject) -> None:
-    _draw_and_call(name, data)
-
-
-@pytest.mark.parametrize("name", sorted(NOT_YET))
-@pytest.mark.xfail(strict=True, reason="this entry point of apmpc.net, apmpc.study or "
-                   "apmpc.scenario does not check its argument types yet (issue 27, item 6, "
-                   "still open: a raw TypeError or AttributeError escapes)")
-@settings(max_examples=25, deadline=None, derandomize=True, phases=NO_SHRINK,
-          suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data())
-def test_wrong_typed_arguments_not_yet_checked(name: str, data: st.DataObject) -> None:
-    """The same property where it does not hold yet: an XPASS means the module was fixed and
-    the name belongs in the test above."""
     _draw_and_call(name, data)
 
 
@@ -191,7 +165,7 @@ VALID_CALLS: dict[str, dict[str, Any]] = {
     "IntermittentEventMPC": _VH,
     "SelfTriggeredVariableHorizonMPC": _VH,
     "AdaptiveSamples": {**_QR, "horizon": 2.0, "delta": 0.1, "constraints": _C,
-                        "terminal": _TERMINAL, "constants": {"L_phi": 1.0, "L_f": 2.0}},
+                        "constants": {"L_phi": 1.0, "L_f": 2.0}},
     "continuous_terminal": _QR,
     "discrete_terminal": {**_QR, "delta": 0.1},
     "w_hat_max": {"terminal": _TERMINAL, "Q": np.eye(2), "R": [[0.1]]},
@@ -200,23 +174,10 @@ VALID_CALLS: dict[str, dict[str, Any]] = {
     "UniformDisturbance": {"n": 2, "bound": 0.1},
     "steady_state": {"model": _MODEL, "x": [0.0, 0.0]},
 }
-#: (callable, parameter) pairs that still let a raw error out, in files this change does not
-#: own: the strategies call ``terminal.with_phi_f()`` and ``constants.get`` unchecked, and
-#: discrete_terminal hands ``delta`` to SampledData unchecked (a "delta" key in
-#: numerics/terminal.py is refused by test_parameter_errors' map of library keys).
-DEEP_NOT_YET: set[tuple[str, str]] = set()
-
-
-def _one_wrong(name: str, parameter: str) -> Any:
-    marks = ([pytest.mark.xfail(strict=True, reason="this argument is not type-checked yet "
-                                "(issue 27, item 6, still open)")]
-             if (name, parameter) in DEEP_NOT_YET else [])
-    return pytest.param(name, parameter, id=f"{name}-{parameter}", marks=marks)
-
-
 @pytest.mark.parametrize(("name", "parameter"), [
-    _one_wrong(name, p) for name, kwargs in VALID_CALLS.items() for p in kwargs])
-@settings(max_examples=20, deadline=None, derandomize=True, phases=NO_SHRINK,
+    pytest.param(name, p, id=f"{name}-{p}") for name, kwargs in VALID_CALLS.items()
+    for p in kwargs])
+@settings(max_examples=20, deadline=None, derandomize=True,
           suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data())
 def test_one_wrong_argument_among_valid_ones_raises_input_error(

@@ -278,3 +278,39 @@ def test_scenario_selects_the_qp_solver() -> None:
     with pytest.raises(InputError) as err:
         scenario_from_dict(table("nosuch"))
     assert err.value.key == "[controller] solver" and "daqp" in err.value.message
+
+
+@pytest.mark.parametrize("name", INSTALLED)
+def test_resolve_is_update_then_solve(name):
+    """``resolve`` (the per-solve path of Problem 3.1: DAQP's update and solve called
+    directly) gives what ``update`` then ``solve`` gives on a twin set up alike, for new f and
+    ends, and with a new H, solve after solve."""
+    H, f, A, lo, hi, _, _ = random_qp(11)
+    n = f.size                      # a box as rows too (HiGHS needs no artificial bound then)
+    A, lo, hi = np.vstack([A, np.eye(n)]), np.r_[lo, -np.ones(n)], np.r_[hi, np.ones(n)]
+    fast, twin = (make_solver(QP(H, f, A, lo, hi), name) for _ in range(2))
+    rng = np.random.default_rng(12)
+    for k in range(4):
+        shift = 0.2 * rng.normal(size=lo.size)
+        f_k, lo_k, hi_k = f + rng.normal(size=f.size), lo - shift, hi - shift
+        H_k = H + k * np.eye(f.size) if k >= 2 else None
+        got = fast.resolve(f_k, lo_k, hi_k, H_k)
+        twin.update(H=H_k, f=f_k, lo=lo_k, hi=hi_k)
+        want = twin.solve()
+        assert got.status == want.status == "optimal"
+        assert np.max(np.abs(got.x - want.x)) <= 1e-8 * max(1.0, np.max(np.abs(want.x)))
+        assert np.max(np.abs(got.duals - want.duals)) <= \
+            1e-7 * max(1.0, np.max(np.abs(want.duals)))
+        assert got.objective == pytest.approx(want.objective, rel=1e-8, abs=1e-10)
+        assert got.bound_duals is None
+
+
+def test_resolve_reports_infeasible_rows():
+    """DAQP's direct path still says "infeasible" for rows that cannot all hold."""
+    A = np.array([[1.0, 0.0], [1.0, 0.0]])
+    qp = make_solver(QP(np.eye(2), np.zeros(2), A, np.array([-1.0, -1.0]),
+                        np.array([1.0, 1.0])), "daqp")
+    assert qp.resolve(np.zeros(2), np.array([-1.0, 2.0]), np.array([1.0, 3.0])).status == \
+        "infeasible"
+    assert qp.resolve(np.ones(2), np.array([-1.0, -1.0]), np.array([1.0, 1.0])).status == \
+        "optimal"

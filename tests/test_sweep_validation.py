@@ -2,7 +2,9 @@
 line (issue 27, items 2-4): a key given twice in two spellings, nothing to sweep, repeated grid
 values, the cells-per-sweep budget, an empty or blocked --out, a store that cannot be written
 (a full disk: the finished cells are kept, exit 1), an unreadable part on --resume (run
-again, and said so), and stray or duplicated parts (refused, naming the files).
+again, and said so), and stray or duplicated parts (refused, naming the files); the
+``unset`` list of a sweep file and ``apmpc sweep --unset`` (item 5), and wrong-typed
+arguments of the Python API (item 6).
 
 The runs are dc-motor cells of 0.5 s in this process (--serial).  Tests run as root, who
 writes into read-only directories: a full disk is simulated by making the writer raise
@@ -11,6 +13,7 @@ writes into read-only directories: a full disk is simulated by making the writer
 from __future__ import annotations
 
 import errno
+import json
 import os
 import shutil
 import textwrap
@@ -22,7 +25,7 @@ from typer.testing import CliRunner
 
 from apmpc.cli import app
 from apmpc.errors import InputError
-from apmpc.study import load_sweep, read_sweep, run_sweep
+from apmpc.study import load_sweep, read_sweep, run_cell, run_sweep, sweep_from_dict
 from apmpc.study.store import StoreError, finished_cells
 
 runner = CliRunner()
@@ -349,3 +352,160 @@ def test_stray_and_duplicated_parts_are_refused_naming_the_files(
                  ["sweep", str(sweep), "--out", str(out), "--serial", "--resume"]):
         line = one_line(runner.invoke(app, args), 2)
         assert line == f"error: {message}", (args, line)
+
+
+# --- unset: removing the scenario's keys in every cell (item 5) -------------------------------
+
+ENCODER = """
+scenario = "example:dc-motor-encoder"
+{unset}
+[set]
+"simulation.duration" = 0.3
+[grid]
+"channel.seed" = [1]
+"""
+ON_THE_STATE = 'unset = ["estimator", "measurement", "plant.process_noise"]'
+
+
+def _cell_scenario(out: Path) -> dict:
+    """The scenario table the sweep's only cell ran (its --keep-runs result)."""
+    return json.loads((out / "runs" / "0.json").read_text())["settings"]["scenario"]
+
+
+def test_unset_removes_the_scenarios_keys_in_every_cell(tmp_path: Path) -> None:
+    """The encoder example runs on the measured state once [measurement], [estimator] and the
+    process noise only an estimator uses are removed; the resolved sweep.toml keeps the list,
+    and a store of the sweep without it is another sweep (--resume refuses it)."""
+    path = write(tmp_path / "s.toml", ENCODER.format(unset=ON_THE_STATE))
+    sweep = read_sweep(path)
+    assert sweep.unset == ["estimator", "measurement", "plant.process_noise"]
+    res = runner.invoke(app, ["sweep", str(path), "--out", str(tmp_path / "out"), "--serial",
+                              "--keep-runs", "-q"])
+    assert res.exit_code == 0, res.output
+    given = _cell_scenario(tmp_path / "out")
+    assert "estimator" not in given and "measurement" not in given
+    assert "process_noise" not in given["plant"]
+    assert read_sweep(tmp_path / "out" / "sweep.toml").unset == sweep.unset
+    bare = write(tmp_path / "bare.toml", ENCODER.format(unset=""))
+    line = one_line(runner.invoke(app, ["sweep", str(bare), "--out", str(tmp_path / "out"),
+                                        "--serial", "--resume"]), 2)
+    assert "holds another sweep" in line and "unset" in line, line
+
+
+def test_the_unset_option_removes_keys_as_the_files_list_does(tmp_path: Path) -> None:
+    """`apmpc sweep --unset KEY` adds to the file's list (a key in both counts once), and a
+    --resume needs the same keys again."""
+    path = write(tmp_path / "s.toml", ENCODER.format(unset='unset = ["estimator"]'))
+    out = tmp_path / "out"
+    args = ["sweep", str(path), "--out", str(out), "--serial", "--keep-runs", "-q",
+            "--unset", "estimator", "--unset", "plant.process_noise", "--unset", "measurement"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert read_sweep(out / "sweep.toml").unset == ["estimator", "plant.process_noise",
+                                                    "measurement"]
+    assert "measurement" not in _cell_scenario(out)
+    assert runner.invoke(app, [*args, "--resume"]).exit_code == 0
+    line = one_line(runner.invoke(app, [*args[:-2], "--resume"]), 2)
+    assert line.startswith(f"error: --resume: {str(out)!r} holds another sweep"), line
+
+
+def test_a_removed_section_is_replaced_by_the_keys_set_over_it(tmp_path: Path) -> None:
+    """Removal comes before any value is set (apmpc run as apmpc sweep): `--unset estimator
+    --set estimator.kind=ekf` switches the encoder example's Kalman filter to an EKF, whose
+    [estimator] refuses the filter's initial_error that a bare --set would keep."""
+    out = tmp_path / "r.json"
+    switch = ["run", "example:dc-motor-encoder", "--set", "estimator.kind=ekf",
+              "--set", "simulation.duration=0.3", "-q", "--json", str(out)]
+    line = one_line(runner.invoke(app, switch), 2)
+    assert "[estimator] initial_error" in line, line
+    res = runner.invoke(app, [*switch, "--unset", "estimator"])
+    assert res.exit_code == 0, res.output
+    assert json.loads(out.read_text())["settings"]["scenario"]["estimator"] == {"kind": "ekf"}
+    path = write(tmp_path / "s.toml", ENCODER.format(unset='unset = ["estimator"]')
+                 + '"estimator.kind" = ["ekf"]\n')
+    res = runner.invoke(app, ["sweep", str(path), "--out", str(tmp_path / "out"), "--serial",
+                              "--keep-runs", "-q"])
+    assert res.exit_code == 0, res.output
+    assert _cell_scenario(tmp_path / "out")["estimator"] == {"kind": "ekf"}
+
+
+UNSET_REFUSED = [
+    # (what, the file's unset line, extra [set] lines, --unset options, key, words)
+    ("unknown section", 'unset = ["estimatr"]', "", [], "unset",
+     "'estimatr': a scenario has no section 'estimatr'; expected one of"),
+    ("not a list", 'unset = "estimator"', "", [], "unset",
+     "expected a list of dotted scenario keys to remove"),
+    ("given twice", 'unset = ["estimator", " estimator"]', "", [], "unset",
+     "'estimator' is given twice"),
+    ("inside another", 'unset = ["estimator", "estimator.kind"]', "", [], "unset",
+     "'estimator.kind' lies inside 'estimator', which is removed too"),
+    ("also set", 'unset = ["simulation.duration"]', "", [], "unset",
+     "'simulation.duration' is both set ([set]) and removed (unset)"),
+    ("also swept", 'unset = ["channel.seed"]', "", [], "unset",
+     "'channel.seed' is both set ([grid]) and removed (unset)"),
+    ("inside a set key", 'unset = ["controller.M.x"]', '"controller.M" = 3', [], "unset",
+     "'controller.M.x' is removed (unset) inside 'controller.M', which [set] sets whole"),
+    ("through a value", 'unset = ["controller.strategy.x"]', "", [], "unset",
+     "cannot remove 'controller.strategy.x': 'controller.strategy' is str"),
+    ("option: unknown section", "", "", ["--unset", "nope.x"], "--unset",
+     "'nope.x': a scenario has no section 'nope'"),
+    ("option: also swept", "", "", ["--unset", "channel.seed"], "--unset",
+     "'channel.seed' is both set ([grid]) and removed (--unset)"),
+]
+
+
+@pytest.mark.parametrize("unset,extra,options,key,words", [u[1:] for u in UNSET_REFUSED],
+                         ids=[u[0] for u in UNSET_REFUSED])
+def test_bad_unset_keys_are_refused_naming_the_file_and_the_key(
+        tmp_path: Path, unset: str, extra: str, options: list[str], key: str,
+        words: str) -> None:
+    """Like --unset of apmpc run: one line naming the sweep file, the key and what was
+    expected, exit 2, before any cell runs."""
+    text = ENCODER.format(unset=unset).replace("[set]\n", f"[set]\n{extra}\n")
+    path = write(tmp_path / "s.toml", text)
+    with pytest.raises(InputError) as err:
+        read_sweep(path, unset=options[1::2])
+    assert (err.value.source, err.value.key) == (str(path), key), err.value
+    assert words in err.value.message, err.value
+    line = one_line(runner.invoke(app, ["sweep", str(path), "--out", str(tmp_path / "out"),
+                                        "--serial", *options]), 2)
+    assert line.startswith(f"error: {path}: {key}: ") and words in line, line
+    assert not (tmp_path / "out").exists()
+
+
+# --- the Python API: wrong types are InputErrors (item 6) -------------------------------------
+
+WRONG_TYPES = [
+    ("read_sweep", lambda: read_sweep(None), "path"),
+    ("sweep_from_dict", lambda: sweep_from_dict(["scenario"]), "data"),
+    ("sweep_from_dict source", lambda: sweep_from_dict({}, source=3), "source"),
+    ("sweep_from_dict base", lambda: sweep_from_dict({}, base=3.0), "base"),
+    ("run_sweep sweep", lambda: run_sweep(None, "out"), "sweep"),
+    ("run_sweep out", lambda: run_sweep("s.toml", None), "--out"),
+    ("run_sweep serial", lambda: run_sweep("s.toml", "out", serial="yes"), "serial"),
+    ("run_sweep progress", lambda: run_sweep("s.toml", "out", progress=3), "progress"),
+    ("run_cell spec", lambda: run_cell(None), "spec"),
+    ("run_cell entry", lambda: run_cell({"cell": 0}), "spec['values']"),
+    ("run_cell cell", lambda: run_cell({"cell": "0"}), "spec['cell']"),
+]
+
+
+@pytest.mark.parametrize("call,key", [w[1:] for w in WRONG_TYPES], ids=[w[0] for w in WRONG_TYPES])
+def test_wrong_types_from_python_are_input_errors_naming_the_parameter(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, call: Callable[[], object],
+        key: str) -> None:
+    """No raw TypeError, KeyError or AttributeError: an InputError whose key is the
+    parameter, and nothing written."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(InputError) as err:
+        call()
+    assert err.value.key == key, err.value
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_file_given_as_the_store_is_named_as_a_file(tmp_path: Path) -> None:
+    """`apmpc report afile` used to say that there is no such directory."""
+    afile = write(tmp_path / "afile", "x")
+    line = one_line(runner.invoke(app, ["report", str(afile)]), 2)
+    assert line == (f"error: {afile}: is a file; expected the --out directory of a sweep (or "
+                    "its results.parquet)")

@@ -578,7 +578,8 @@ BAD = [
      ["[controller] period", "unknown key"]),
     ("variable-horizon", "T0 = 3.0", "T0 = 0.5", ["[controller] T0", "infeasible", "T0"]),
     ("variable-horizon", "delta = 0.1", "delta = 4.0", ["[controller] delta", "T0"]),
-    ("intermittent-event", "region = ", "# region = ", ["[controller] region", "L_phi"]),
+    ("intermittent-event", "region = ", "region = {x_min = [-1.0, -1.7], x_max = [1.0, 1.7]} #",
+     ["[controller] region", "x0 = [1.5, 0.0] lies outside the region"]),
     ("variable-horizon", 'bound = "auto"', 'bound = "largest"', ["[disturbance] bound"]),
 ]
 
@@ -660,7 +661,9 @@ def test_constants_say_how_L_phi_was_obtained(strategy: str) -> None:
     result's constants (``how``), and a given L_phi is recorded as given."""
     s = scenario_from_dict(vdp_table(strategy), source="<vdp>").strategy
     how = s.constants()["how"]
-    assert "region" in how and how["L_phi_lower"] <= s.L_phi
-    assert isinstance(how["L_phi"], str) and how["L_phi"] != "given"
+    computed = how["computed"]
+    assert how["given"] == [] and how["region"] == "given"
+    assert computed["L_phi"] == s.L_phi and computed["L_phi_lower"] <= s.L_phi
+    assert computed["region"]["x_min"] == [-1.7, -1.7] and "P-norm" in computed["method"]
     given = scenario_from_dict(vdp_table(strategy, L_phi=2.5), source="<vdp>").strategy
-    assert given.constants()["how"] == {"L_phi": "given"} and given.L_phi == 2.5
+    assert given.constants()["how"] == {"given": ["L_phi"]} and given.L_phi == 2.5

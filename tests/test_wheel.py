@@ -58,14 +58,17 @@ def site(wheel: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_the_wheel_ships_the_examples(wheel: Path) -> None:
-    """Every example scenario, dynamics module and network file of the source tree (and
-    py.typed) is in the wheel."""
+    """Every example scenario, dynamics module, network and study file of the source tree, the
+    C plant node's sources (and py.typed) are in the wheel."""
     names = set(zipfile.ZipFile(wheel).namelist())
     shipped = [p.relative_to(EXAMPLES.parent.parent).as_posix()
-               for pattern in ("*.toml", "*.py", "networks/*.toml")
+               for pattern in ("*.toml", "*.py", "networks/*.toml", "studies/*.toml")
                for p in EXAMPLES.glob(pattern)]
     assert len([s for s in shipped if s.endswith(".py")]) >= 3
     assert "apmpc/examples/networks/ten-motors.toml" in shipped
+    # the C plant node's sources, which apmpc codegen-node copies (src/apmpc/nodegen/c/)
+    shipped += [p.relative_to(EXAMPLES.parent.parent).as_posix()
+                for p in (EXAMPLES.parent / "nodegen" / "c").iterdir() if p.is_file()]
     missing = sorted(set(shipped) - names)
     assert not missing, f"not in the wheel: {missing}"
     assert "apmpc/py.typed" in names

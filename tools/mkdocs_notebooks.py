@@ -7,9 +7,9 @@ site shows what this installation of apmpc computes), in a temporary working dir
 time limit per cell (``APMPC_DOCS_CELL_TIMEOUT``, default 300 s).  A cell that raises or runs out
 of time fails the build.  The executed copy goes to ``APMPC_DOCS_EXECUTED`` (default
 ``.cache/apmpc-notebooks``), under a folder named after a hash of the notebook and of apmpc's
-sources, so that a rebuild with nothing changed reuses it; the page is rendered from that copy by mkdocs-jupyter
-(which itself executes nothing).  ``APMPC_DOCS_EXECUTE=false`` renders the notebooks as committed,
-without outputs, for a quick ``mkdocs serve``.
+sources, so that a rebuild with nothing changed reuses it; the page is rendered from that copy by
+mkdocs-jupyter (which itself executes nothing).  ``APMPC_DOCS_EXECUTE=false`` renders the
+notebooks as committed, without outputs, for a quick ``mkdocs serve``.
 
 The committed notebooks hold no outputs (tests/test_notebooks.py checks it); the tests read the
 executed copies of the site's own build, so the notebooks run once per test session.

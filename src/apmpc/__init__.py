@@ -29,6 +29,7 @@ from .models import (
     SinusoidDisturbance,
     UniformDisturbance,
     cart_pendulum,
+    from_control,
     spring_mass_damper,
     unicycle,
 )
@@ -89,6 +90,7 @@ __all__ = [
     "cart_pendulum",
     "continuous_terminal",
     "discrete_terminal",
+    "from_control",
     "load_scenario",
     "load_sweep",
     "scenario_from_dict",

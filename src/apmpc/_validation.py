@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -258,6 +259,20 @@ def file_path(value: object, key: str) -> str:
         raise InputError(f"expected a path (str or os.PathLike), got {type(value).__name__}",
                          key=key, source="argument")
     return name
+
+
+def not_below_a_file(path: os.PathLike[str] | None, key: str, *, directory: bool = False
+                     ) -> None:
+    """Refuse a path below an existing file (``afile/x.json``), or, for a ``directory``
+    path, one that is a file: one line naming the key and the file ("--plots: 'afile' is a
+    file, not a directory") instead of the OS's "Not a directory"."""
+    if path is None:
+        return
+    p = Path(path)
+    candidates = [p, *p.parents] if directory else list(p.parents)
+    blocking = next((c for c in candidates if c.exists()), None)
+    if blocking is not None and not blocking.is_dir():
+        raise InputError(f"{str(blocking)!r} is a file, not a directory", key=key)
 
 
 def finite_number(value: object, key: str) -> float:

@@ -31,14 +31,15 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
+from ._validation import not_below_a_file
 from .errors import InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
                   help="Aperiodic (event- and self-triggered) MPC for networked control "
                        "systems.")
-#: The width of tables written to a pipe or a file (rich's default there is 80 columns,
-#: which cuts the headers of the thesis tables to "Convergen...").
-PIPE_WIDTH = 200
+#: The width of the output written to a pipe or a file: tables are plain text of at most this
+#: many columns (:func:`apmpc.study.tables.plain`), other lines wrap at it.
+PIPE_WIDTH = 120
 
 
 def _console(stderr: bool = False) -> Console:
@@ -51,20 +52,43 @@ out = _console()
 err = _console(stderr=True)
 
 
-def _print_table(console: Console, table: Table) -> None:
-    """A table, on a pipe or in a file as wide as its cells need (no header or row name
-    wrapped to fit :data:`PIPE_WIDTH`); on a terminal, the terminal's width."""
-    if console.is_terminal:
-        console.print(table)
-        return
-    from rich.measure import Measurement
-    need = Measurement.get(console, console.options.update_width(100_000), table).maximum
-    width = console.width                 # print(width=) is capped at the console's width
-    console.width = max(width, need)
-    try:
-        console.print(table)
-    finally:
-        console.width = width
+def _print_table(console: Console, table: Any, fmt: str = "table") -> None:
+    """A table (a rich Table, or a :class:`~apmpc.study.tables.TextTable` with the reasons
+    of its cells) in ``fmt``: "table" is rich's on a terminal and plain text of the console's
+    width (:data:`PIPE_WIDTH`) on a pipe or in a file; "markdown" a Markdown table.  The
+    reasons follow the table, each with its cell's marker."""
+    from .study import tables
+    text = table if isinstance(table, tables.TextTable) else tables.from_rich(table)
+    if fmt == "markdown":
+        _write(console, tables.markdown(text) + "\n")
+    elif console.is_terminal:
+        console.print(tables.to_rich(text))
+        for note in text.marked()[1]:
+            console.print(note, markup=False, highlight=False)
+    else:
+        _write(console, tables.plain(text, console.width))
+
+
+def _write(console: Console, text: str) -> None:
+    """Text as it is (no markup, no wrapping) on the console's stream."""
+    console.file.write(text + "\n")
+    console.file.flush()
+
+
+def _format_option(value: str, option: str = "--format") -> str:
+    """``--format`` of the tables: table, csv, json or markdown."""
+    from .study.tables import FORMATS
+    if value not in FORMATS:
+        raise InputError(f"expected one of {', '.join(FORMATS)}, got {value!r}", key=option)
+    return value
+
+
+def _print_records(console: Console, fmt: str, records: list[dict[str, Any]],
+                   document: Any) -> None:
+    """``--format csv`` (the records, one line each) or ``json`` (the document)."""
+    from ._json import dumps
+    from .study.tables import csv_text
+    _write(console, csv_text(records) if fmt == "csv" else dumps(document, lenient=True))
 STDOUT = "-"
 """The ``--json`` value that means standard output (the tables then go to stderr)."""
 
@@ -179,27 +203,50 @@ def _clock(seconds: float) -> str:
 
 class _Reproduction:
     """``apmpc reproduce``'s progress on stderr.  On a terminal, two live bars: the target
-    (for several targets the count done and the whole reproduction's ETA, from the mean time
-    per target so far) with its elapsed time, and the current run (simulated time against
-    its duration) with its elapsed time and ETA.  Otherwise plain lines "  [  12.3 s] target:
-    running label", and "done in" each target (with the time left for several)."""
+    (for several targets the count done and the whole reproduction's ETA) with its elapsed
+    time, and the current run (simulated time against its duration) with its elapsed time
+    and ETA.  Otherwise plain lines "  [  12.3 s] target: running label", and "done in" each
+    target (with the time left for several).
 
-    def __init__(self, names: list[str]):
-        self.names = names
+    The ETA is the targets' own estimates (:attr:`apmpc.thesis.Target.seconds`, measured on
+    the reference machine) of what is left, scaled by how fast this machine has been so far
+    against them (the time taken over the estimates of the targets done)."""
+
+    def __init__(self, targets: list[Any]):
+        self.names = [tg.name for tg in targets]
+        known = [tg.seconds for tg in targets if tg.seconds is not None]
+        fill = sum(known) / len(known) if known else 1.0
+        self.estimates = [tg.seconds if tg.seconds is not None else fill for tg in targets]
         self.t0 = time.perf_counter()
         self.t_target = self.t0
         self.done = 0
+        self.taken = 0.0                   # wall time of the targets done
+        self.current = False               # a target is running
         self.name = ""
         self.progress: Progress | None = None
 
+    def estimate(self) -> float:
+        """The whole reproduction's estimate on the reference machine, seconds."""
+        return sum(self.estimates)
+
     def _eta(self) -> float | None:
-        if self.done == 0 or len(self.names) < 2:
+        if len(self.names) < 2:
             return None
-        return (time.perf_counter() - self.t0) / self.done * (len(self.names) - self.done)
+        spent = sum(self.estimates[:self.done])
+        speed = self.taken / spent if spent > 1.0 else 1.0
+        left = sum(self.estimates[self.done + self.current:]) * speed
+        if self.current:                   # what the current target has left
+            left += max(0.0, self.estimates[self.done] * speed
+                        - (time.perf_counter() - self.t_target))
+        return left
 
     def start(self, name: str) -> None:
         """A target starts."""
-        self.name, self.t_target = name, time.perf_counter()
+        self.name, self.t_target, self.current = name, time.perf_counter(), True
+        if self.done == 0 and len(self.names) > 1:
+            from .thesis import ESTIMATES_MEASURED_ON
+            self._line(f"{len(self.names)} targets, estimated {_clock(self.estimate())} on "
+                       f"{ESTIMATES_MEASURED_ON}; the ETA follows this machine's pace")
         if not err.is_terminal:
             return
         self.progress = Progress(SpinnerColumn(), TextColumn("{task.description}"),
@@ -217,12 +264,14 @@ class _Reproduction:
         if self.progress is None:
             self._line(f"running {label}")
             return
+        self.progress.update(self.head, eta=self._eta())
         self.progress.reset(self.run, total=None, description=escape(f"  {label}"), count="",
                             visible=True)
 
     def simulated(self, t: float, total: float) -> None:
         """The current run reached simulated time ``t`` of ``total``."""
         if self.progress is not None:
+            self.progress.update(self.head, eta=self._eta())
             self.progress.update(self.run, total=total, completed=t,
                                  count=f"t = {t:.1f} / {total:g} s")
 
@@ -236,11 +285,16 @@ class _Reproduction:
         self.stop()
         wall = time.perf_counter() - self.t_target
         self.done += 1
+        self.taken += wall
+        self.current = False
         eta = self._eta()
         self._line(f"done in {wall:.1f} s" + (
             f" ({self.done} of {len(self.names)} targets; ETA {_clock(eta)})"
             if eta is not None and self.done < len(self.names) else ""))
         return wall
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
 
     def _line(self, text: str) -> None:
         err.print(f"  [{time.perf_counter() - self.t_target:7.1f} s] {self.name}: {text}",
@@ -295,9 +349,7 @@ def _check_writable(path: Path | None, option: str, directory: bool = False,
         raise InputError(f"{text!r} is a directory; expected a file name", key=option)
     parent = path.parent
     if not parent.is_dir():
-        blocking = next((p for p in (parent, *parent.parents) if p.exists()), None)
-        if blocking is not None and not blocking.is_dir():
-            raise InputError(f"{str(blocking)!r} is a file, not a directory", key=option)
+        not_below_a_file(path, option)
         raise InputError(f"directory {str(parent)!r} does not exist", key=option)
     existed = path.exists()
     try:
@@ -317,8 +369,7 @@ def _check_writable(path: Path | None, option: str, directory: bool = False,
 
 def _check_directory(path: Path, option: str) -> None:
     import tempfile
-    if path.exists() and not path.is_dir():
-        raise InputError(f"{str(path)!r} exists and is not a directory", key=option)
+    not_below_a_file(path, option, directory=True)
     try:
         path.mkdir(parents=True, exist_ok=True)
         with tempfile.TemporaryFile(dir=path):
@@ -446,6 +497,10 @@ def _metrics_table(metrics: dict[str, Any], title: str) -> Table:
                 f"(tau_d {_fmt(val['tau_d'])} s)" if rt["max"] is not None else "") + (
                 f", {val['late_packets']} late packets, {val['retries']} retries of "
                 f"{val['reports']} reports, {_fmt(val['fallback_time'])} s on the fallback")
+            cp = val.get("compute") or {}
+            if cp.get("max") is not None:
+                text += (f"; compute median {_fmt(cp['median'])} s, p99 {_fmt(cp['p99'])} s, "
+                         f"max {_fmt(cp['max'])} s ({cp['source']})")
             if val["fault"] is not None:
                 text += f"; fault at t = {_fmt(val['fault']['t'])}: {val['fault']['reason']}"
         elif key == "theorem_checks":
@@ -496,7 +551,12 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
             "value, else a string.")] = None,
         unsets: Annotated[list[str] | None, typer.Option(
             "--unset", help="KEY: remove a dotted scenario key, or a whole section, before "
-            "validation (repeat it), e.g. --unset estimator --unset measurement.")] = None
+            "any --set and validation (repeat it), e.g. --unset estimator --unset "
+            "measurement; --unset estimator --set estimator.kind=ekf replaces the "
+            "section.")] = None,
+        fmt: Annotated[str, typer.Option(
+            "--format", help="The metrics as a table (plain text when not a terminal), csv "
+            "(metric,value lines), json or markdown.")] = "table"
         ) -> None:
     """Run one closed-loop simulation and print its metrics."""
     from .scenario.loading import load_scenario
@@ -504,6 +564,7 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
     with _Interrupts() as signals:
         try:
             try:
+                fmt = _format_option(fmt)
                 _check_writable(json_out, "--json")
                 _check_writable(plot, "--plot")
                 if json_out is not None and plot is not None and \
@@ -546,7 +607,7 @@ def run(scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
         except KeyboardInterrupt:      # a second signal while writing: files are whole or absent
             _OUTPUT_FAILED.clear()
             _exit_interrupted("while writing the results", signals)
-    _print_result(result, f"{sc.name}: {result.strategy}", quiet, _tables(json_out))
+    _print_result(result, f"{sc.name}: {result.strategy}", quiet, _tables(json_out), fmt=fmt)
 
 
 _OUTPUT_FAILED: list[str] = []
@@ -585,18 +646,24 @@ def _output_failed(option: str, message: str) -> None:
 
 
 def _print_result(result: Any, title: str, quiet: bool, console: Console,
-                  closing: str | None = None) -> None:
-    """The metrics table and the ledger of a run on ``console``, the warnings, failures and
-    the ``closing`` line (the plant's verdict on its assumptions) on stderr; exit 1 if it
+                  closing: str | None = None, fmt: str = "table") -> None:
+    """The metrics table and the ledger of a run on ``console`` (``fmt`` csv or json: the
+    metrics alone, as metric,value lines or a JSON table), the warnings, failures and the
+    ``closing`` line (the plant's verdict on its assumptions) on stderr; exit 1 if it
     failed."""
     # a run over the network summarised from the plant's log alone: the controller's side
     # (its solves and wall times, the packets it sent) is in the controller's log
     plant_only = "network" in result.settings and not result.settings.get("controller_log")
-    if not quiet:
+    if not quiet and fmt in ("csv", "json"):
+        from .study.tables import flatten
+        _print_records(console, fmt, [{"metric": k, "value": v}
+                                      for k, v in flatten(result.metrics).items()],
+                       result.metrics)
+    elif not quiet:
         metrics = result.metrics if not plant_only else {
             k: _CONTROLLER_SIDE if k in ("ocp_solves", "decision_time", "solve_time") else v
             for k, v in result.metrics.items()}
-        _print_table(console, _metrics_table(metrics, title))
+        _print_table(console, _metrics_table(metrics, title), fmt)
         if result.constants:
             flat = {k: v for k, v in result.constants.items()
                     if not isinstance(v, dict | list)}   # nested ones: see --json
@@ -892,18 +959,6 @@ def _metric_entry(metrics: dict[str, Any], key: str) -> tuple[Any, bool]:
     return val, True
 
 
-def _run_labels(paths: list[Path], results: list[Any]) -> list[str]:
-    """"STEM (strategy)" of every run; the path instead of the stem where stems repeat, and
-    a number where a file is given twice."""
-    stems = [p.stem for p in paths]
-    names = [p.stem if stems.count(p.stem) == 1 else str(p) for p in paths]
-    labels: list[str] = []
-    for name, res in zip(names, results, strict=True):
-        label = f"{name} ({res.strategy})"
-        labels.append(label if label not in labels else f"{label} #{len(labels) + 1}")
-    return labels
-
-
 @app.command()
 def compare(runs: Annotated[list[Path], typer.Argument(
                 help="Run results (JSON files written by apmpc run --json).")],
@@ -912,18 +967,22 @@ def compare(runs: Annotated[list[Path], typer.Argument(
                 "states, inputs and each run's transmissions.")] = None,
             json_out: Annotated[Path | None, typer.Option(
                 "--json", help="Write the compared metrics as JSON (- for stdout).")] = None,
-            quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False
+            quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No table.")] = False,
+            fmt: Annotated[str, typer.Option(
+                "--format", help="The table (plain text when not a terminal), csv (one line "
+                "per run), json or markdown.")] = "table"
             ) -> None:
     """Compare saved runs: their metrics side by side, one column per run (labelled by file
     name and strategy); --plot overlays their trajectories and transmissions."""
-    from .loop.result import Result
+    from .plotting import label_runs
     try:
+        fmt = _format_option(fmt)
         _check_writable(json_out, "--json")
         _check_writable(plot, "--plot")
         if json_out is not None and plot is not None and json_out.resolve() == plot.resolve():
             raise InputError("--json and --plot name the same file", key="--plot")
-        results = [Result.from_json(p) for p in runs]
-        labels = _run_labels(runs, results)
+        labelled = label_runs(runs)
+        labels, results = list(labelled), list(labelled.values())
         if plot is not None:
             n, m = results[0].x.shape[1], results[0].u.shape[1]
             for p, res in zip(runs, results, strict=True):
@@ -941,9 +1000,12 @@ def compare(runs: Annotated[list[Path], typer.Argument(
                     for p, label, res in zip(runs, labels, results, strict=True)]}
     from .plotting import plot_comparison
     _write_outputs(json_out, lambda: doc, plot, lambda path: plot_comparison(
-        dict(zip(labels, results, strict=True)), path,
-        title=f"{len(results)} runs compared (the legend names them)"))
-    if not quiet:
+        labelled, path, title=f"{len(results)} runs compared (the legend names them)"))
+    if not quiet and fmt in ("csv", "json"):
+        _print_records(_tables(json_out), fmt, [
+            {"file": r["file"], "label": r["label"], "strategy": r["strategy"],
+             "completed": r["completed"], **r["metrics"]} for r in doc["runs"]], doc)
+    elif not quiet:
         table = Table(title=f"{len(results)} runs compared", header_style="bold")
         table.add_column("metric")
         for label, res in zip(labels, results, strict=True):
@@ -961,7 +1023,7 @@ def compare(runs: Annotated[list[Path], typer.Argument(
                 else:
                     cells.append(_fmt(val, NOT_REACHED if key.endswith("_time") else "none"))
             table.add_row(name, *map(escape, cells))
-        _print_table(_tables(json_out), table)
+        _print_table(_tables(json_out), table, fmt)
     if _OUTPUT_FAILED:
         raise typer.Exit(1)
 
@@ -994,8 +1056,8 @@ def report_command(
 
 @app.command("list")
 def list_cmd() -> None:
-    """List the strategies, the thesis targets and the example scenarios (each target and
-    scenario with the command that runs it, from any directory)."""
+    """List the strategies, the thesis targets, the example scenarios, networks and studies
+    (each with the command that runs it, from any directory)."""
     from . import thesis
     from .scenario import registry
     from .scenario.loading import example_scenarios, thesis_scenarios
@@ -1032,6 +1094,14 @@ def list_cmd() -> None:
         t.add_row(f"apmpc network {name}", escape(_first_comment(path)))
         t.add_row(f"apmpc capacity {name}", "loops that fit, per strategy")
     out.print(t)
+    from .study.sweep import example_studies
+    t = Table(title="example studies (parameter sweeps; apmpc report DIR writes their report)",
+              header_style="bold")
+    t.add_column("command", no_wrap=True)
+    t.add_column("description")
+    for name, path in example_studies().items():
+        t.add_row(f"apmpc sweep {name} --out results/{path.stem}", escape(_first_comment(path)))
+    out.print(t)
 
 
 def _first_comment(path: Path) -> str:
@@ -1041,49 +1111,90 @@ def _first_comment(path: Path) -> str:
     return ""
 
 
-def _print_target(res: Any, console: Console) -> None:
+def _target_table(res: Any) -> Any:
     """A reproduced table next to the thesis's values (a computed value of None is a time
-    never reached, a value the thesis does not print is "n/a"), or a figure's series."""
-    if res.kind == "table":
-        table = Table(title=escape(res.title), header_style="bold")
-        table.add_column("")
-        cols: list[str] = []
-        for row in list(res.thesis.values()) + list(res.results.values()):
-            for c in row:
-                if c not in cols:
-                    cols.append(c)
-        printed = {c for row in res.thesis.values() for c in row}
+    never reached, a value the thesis does not print is "n/a"), each computed cell with its
+    footnote (:attr:`apmpc.thesis.TargetResult.footnotes`)."""
+    from .study.tables import TextTable
+    cols: list[str] = []
+    for row in list(res.thesis.values()) + list(res.results.values()):
+        for c in row:
+            if c not in cols:
+                cols.append(c)
+    printed = {c for row in res.thesis.values() for c in row}
+    headers = [""]
+    for c in cols:
+        headers.append(f"{c}\n(computed)")
+        if c in printed:
+            headers.append(f"{c}\n(thesis)")
+    rows = list(res.results)
+    rows += [r for r in res.thesis if r not in {q.split(" [")[0] for q in rows}]
+    table = TextTable(res.title, headers, [])
+    shown: set[str] = set()
+    for row in rows:
+        ours = res.results.get(row, {})
+        # the thesis's values go next to the first computed row of that name
+        name = row.split(" [")[0]
+        theirs = res.thesis.get(name, {}) if name not in shown else {}
+        shown.add(name)
+        cells = [row]
         for c in cols:
-            table.add_column(f"{c}\n(computed)", justify="right")
+            if c in res.footnotes.get(row, {}):
+                table.notes[(len(table.rows), len(cells))] = res.footnotes[row][c]
+            cells.append(_fmt(ours[c], NOT_REACHED) if c in ours else NOT_IN_THESIS)
             if c in printed:
-                table.add_column(f"{c}\n(thesis)", justify="right")
-        rows = list(res.results)
-        rows += [r for r in res.thesis if r not in {q.split(" [")[0] for q in rows}]
-        shown: set[str] = set()
-        for row in rows:
-            ours = res.results.get(row, {})
-            # the thesis's values go next to the first computed row of that name
+                cells.append(_fmt(theirs[c], NOT_REACHED) if c in theirs else NOT_IN_THESIS)
+        table.rows.append(cells)
+    return table
+
+
+def _target_records(res: Any) -> list[dict[str, Any]]:
+    """``reproduce --table-format csv|json``: one record per computed value (a table's cell,
+    a figure's scalar; a series is summarised), with the printed value and the footnote."""
+    out = []
+    if res.kind == "table":
+        for row, cols in res.results.items():
             name = row.split(" [")[0]
-            theirs = res.thesis.get(name, {}) if name not in shown else {}
-            shown.add(name)
-            cells = []
-            for c in cols:
-                cells.append(_fmt(ours[c], NOT_REACHED) if c in ours else NOT_IN_THESIS)
-                if c in printed:
-                    cells.append(_fmt(theirs[c], NOT_REACHED) if c in theirs
-                                 else NOT_IN_THESIS)
-            table.add_row(escape(row), *(escape(c) for c in cells))
-        _print_table(console, table)
+            for col, v in cols.items():
+                out.append({"target": res.target, "row": row, "column": col, "computed": v,
+                            "thesis": res.thesis.get(name, {}).get(col),
+                            "footnote": res.footnotes.get(row, {}).get(col)})
     else:
-        console.print(f"[bold]{escape(res.title)}[/bold]")
+        for key, v in res.results.items():
+            printed = res.thesis.get(key)
+            out.append({"target": res.target, "row": key, "column": None,
+                        "computed": v if not isinstance(v, list | dict) else _brief(v),
+                        "thesis": printed if not isinstance(printed, list | dict)
+                        else _brief(printed), "footnote": None})
+    return out
+
+
+def _print_target(res: Any, console: Console, fmt: str = "table") -> None:
+    """A reproduced table (:func:`_target_table`), or a figure's series, with the notes and
+    the figures written, in ``fmt`` (table or markdown)."""
+    import textwrap
+
+    from .thesis import describe
+    width = console.width
+
+    def say(text: str) -> None:
+        _write(console, textwrap.fill(text, width, initial_indent="  ",
+                                      subsequent_indent="    ", break_on_hyphens=False))
+
+    if res.kind == "table":
+        _print_table(console, _target_table(res), fmt)
+    else:
+        _write(console, res.title if fmt != "markdown" else f"**{res.title}**\n")
         for key, vals in res.results.items():
-            console.print(f"  computed {key}: {_brief(vals)}", markup=False)
+            say(f"computed {key}: {_brief(vals)}")
         for key, vals in res.thesis.items():
-            console.print(f"  thesis   {key}: {_brief(vals)}", markup=False)
+            say(f"thesis   {key}: {_brief(vals)}")
     for note in res.notes:
-        console.print(f"  note: {note}", markup=False)
+        say(f"note: {note}")
     for fig in res.figures:
-        console.print(f"  figure: {fig}", markup=False)
+        say(f"figure: {fig}")
+    say(f"verdict: {describe(res.verdict)}")
+    _write(console, "")
 
 
 @app.command()
@@ -1098,13 +1209,20 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
                                                         "underlying run result.")] = None,
               fig_format: Annotated[str, typer.Option(
                   "--format", help="Format of the --plots figures: png, pdf or svg (or another "
-                  "that matplotlib writes).")] = "png") -> None:
-    """Reproduce a table or figure of the thesis and print it next to the thesis's values."""
+                  "that matplotlib writes).")] = "png",
+              table_format: Annotated[str, typer.Option(
+                  "--table-format", help="The tables as tables (plain text when not a "
+                  "terminal), markdown, csv or json (one record per computed value; the "
+                  "closing verdict then goes to stderr).")] = "table") -> None:
+    """Reproduce a table or figure of the thesis and print it next to the thesis's values;
+    end with the verdict: the targets that match the thesis, those that differ (why, in one
+    line each), where the outputs are and the time taken."""
     from . import thesis
     from ._json import write_json
     from .errors import StopRequested
     try:
         chosen = thesis.targets() if target == "all" else [thesis.lookup_target(target)]
+        table_format = _format_option(table_format, "--table-format")
         _check_writable(json_out, "--json")
         _check_writable(plots, "--plots", directory=True)
         _check_writable(runs, "--runs", directory=True)
@@ -1121,7 +1239,7 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
     # as one run's failure): exit 130 and no --json of an unfinished reproduction
     with _Interrupts(StopRequested) as signals:
         try:
-            bars = _Reproduction([tg.name for tg in chosen])
+            bars = _Reproduction(chosen)
             opts.progress, opts.run_progress = bars.running, bars.simulated
             for tg in chosen:
                 current = tg.name
@@ -1138,7 +1256,8 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
                 if plots is not None and not res.figures:
                     err.print(f"{tg.name}: no figure for this target", markup=False,
                               highlight=False)
-                _print_target(res, console)
+                if table_format in ("table", "markdown"):
+                    _print_target(res, console, table_format)
                 collected.append(res)
                 if runs is not None:
                     for label, r in res.runs.items():
@@ -1150,6 +1269,11 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
                 payload: Any = collected[0].to_dict() if len(collected) == 1 else \
                     {"targets": [r.to_dict() for r in collected]}
                 _dump_json(json_out, payload, lenient=True)
+            if table_format in ("csv", "json"):
+                records = [rec for r in collected for rec in _target_records(r)]
+                _print_records(console, table_format, records, records)
+            _print_verdict(collected, bars, json_out, plots, runs,
+                           err if table_format in ("csv", "json") else console)
         except KeyboardInterrupt:
             done = ", ".join(r.target for r in collected) or "none"
             _exit_interrupted(f"reproduction stopped during {current or 'start-up'} "
@@ -1163,6 +1287,30 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
             raise typer.Exit(1) from None
     if failed:
         raise typer.Exit(1)
+
+
+def _print_verdict(collected: list[Any], bars: _Reproduction, json_out: Path | None,
+                   plots: Path | None, runs: Path | None, console: Console) -> None:
+    """The closing summary of ``apmpc reproduce`` (:func:`apmpc.thesis.summary`), each line
+    wrapped to the console's width."""
+    import textwrap
+
+    from . import thesis
+    figures = sum(len(r.figures) for r in collected)
+    written = [f"values: {'stdout' if str(json_out) == STDOUT else json_out}"
+               if json_out is not None else None,
+               f"figures: {figures} in {plots}" if plots is not None else None,
+               f"run results: {sum(len(r.runs) for r in collected)} in {runs}"
+               if runs is not None else None]
+    outputs = [w for w in written if w is not None] or [
+        "outputs: none written (--json FILE, --plots DIR and --runs DIR write them)"]
+    took = _clock(bars.elapsed()) + (f" (estimated {_clock(bars.estimate())})"
+                                     if len(collected) > 1 else "")
+    lines = thesis.summary(collected, took=took, outputs=outputs)
+    for line in lines:
+        indent = " " * (len(line) - len(line.lstrip()) + 4)
+        _write(console, textwrap.fill(line, console.width, subsequent_indent=indent,
+                                      break_on_hyphens=False))
 
 
 @app.command("contractive-set")
@@ -1382,6 +1530,8 @@ def controller(
     from .scenario.loading import load_scenario
     _one_blas_thread()
     try:
+        not_below_a_file(key_file, "--key-file")
+        not_below_a_file(key_dir, "--key-dir")
         keys: bytes | KeyRing
         if key_dir is not None:
             keys = KeyRing(shared=None if key_file is None else load_key(key_file),
@@ -1485,6 +1635,7 @@ def plant(
     _one_blas_thread()
     try:
         pid = None if plant_id is None else parse_plant_id(plant_id, "--plant-id")
+        not_below_a_file(key_file, "--key-file")
         key = load_key(key_file)
         address = parse_address(controller_addr, "--controller")
         if not (math.isfinite(time_scale) and time_scale > 0):
@@ -1591,6 +1742,8 @@ def summarize(
                              "with --controller-log")
         _check_writable(json_out, "--json")
         _check_writable(plot, "--plot")
+        for clog in controller_log or []:
+            not_below_a_file(clog, "--controller-log")
         if sessions:
             table = session_table(controller_log or [])
         else:
@@ -1687,6 +1840,8 @@ def loadgen(
         if interval is not None and not (math.isfinite(interval) and interval > 0):
             raise InputError(f"expected a positive number of seconds, got {interval}",
                              key="--interval")
+        not_below_a_file(key_file, "--key-file")
+        not_below_a_file(key_dir, "--key-dir")
         keys: list[tuple[int | None, bytes]]
         if key_dir is not None:
             ring = load_key_dir(key_dir)
@@ -1791,7 +1946,8 @@ class _SweepProgress:
 
 @app.command("sweep")
 def sweep_command(
-        file: Annotated[Path, typer.Argument(help="Sweep file (TOML).")],
+        file: Annotated[Path, typer.Argument(help="Sweep file (TOML), or example:NAME "
+                                                  "(apmpc list).")],
         out_dir: Annotated[str, typer.Option(
             "--out", help="Results directory: results.parquet (one row per cell), parts/, "
             "sweep.toml, cells.json, and runs/ with --keep-runs.")],
@@ -1810,6 +1966,10 @@ def sweep_command(
         serial: Annotated[bool, typer.Option(
             "--serial", help="Run the cells one after the other in this process, without "
             "Dask.")] = False,
+        unsets: Annotated[list[str] | None, typer.Option(
+            "--unset", help="KEY: remove a dotted scenario key, or a whole section, in every "
+            "cell (repeat it), as the sweep file's unset list does; e.g. --unset "
+            "estimator.")] = None,
         quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress, no "
                                             "summary.")] = False) -> None:
     """Run a parameter sweep (a grid and random samples of dotted scenario keys), one run per
@@ -1826,7 +1986,7 @@ def sweep_command(
     with _SweepStop() as signals:
         try:
             try:
-                sweep = read_sweep(file)
+                sweep = read_sweep(file, unset=unsets or ())
                 bar.label = sweep.name
                 outcome = run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler,
                                     serial=serial, resume=resume, keep_runs=keep_runs,
@@ -1862,6 +2022,34 @@ def sweep_command(
                   markup=False, highlight=False)
     if outcome.failed:
         raise typer.Exit(1)
+
+
+@app.command("codegen-node")
+def codegen_node(
+        scenario: Annotated[Path, typer.Argument(help="Scenario file (TOML).")],
+        out_dir: Annotated[Path, typer.Option("--out", help="Directory of the C sources "
+                                              "(created; its files are overwritten).")],
+        max_payload: Annotated[int | None, typer.Option(
+            "--max-payload", help="Bytes of the largest packet the node holds (default: 4 "
+            "times the first packet, at least 1024).")] = None,
+        quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No summary.")] = False
+        ) -> None:
+    """Write the plant node of the scenario's strategy as portable C99 (docs/guide/
+    microcontroller.md): the core apmpc_node.c (no heap, no OS calls), its generated
+    apmpc_config.h, SHA-256/HMAC, the CasADi-generated model, and node_posix.c with a Makefile
+    (make -C DIR builds DIR/apmpc-node, the C twin of apmpc plant)."""
+    from .nodegen import generate_node
+    from .scenario.loading import load_scenario
+    try:
+        _check_directory(out_dir, "--out")
+        spec = generate_node(load_scenario(scenario), out_dir, max_payload=max_payload)
+    except InputError as exc:
+        _fail_input(exc)
+    if not quiet:
+        out.print(f"plant node of {scenario} in {out_dir}: n = {spec.n}, m = {spec.m}, plans "
+                  f"{', '.join(spec.plans)}; rules {', '.join(spec.rules)}; packets up to "
+                  f"{spec.max_payload} bytes (make -C {out_dir})", markup=False,
+                  highlight=False, soft_wrap=True)
 
 
 @app.command()

@@ -33,7 +33,15 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .._validation import Array
+from .._validation import (
+    Array,
+    as_vector,
+    finite_number,
+    instance,
+    positive_scalar,
+    symmetric_psd,
+)
+from ..errors import InputError
 from ..models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
 from .channel import Channel, default_timeout
 from .controller_node import ControllerNode
@@ -113,15 +121,34 @@ class ModelDrive:
                  output_step: float, disturbance: Disturbance | None,
                  local_laws: dict[str, Any], reltol: float | None = None,
                  targets: Sequence[dict[str, Any]] | None = None):
-        self.x = np.array(x0, float)
+        instance(model, "model", LinearModel | NonlinearModel, "a LinearModel or NonlinearModel")
+        self.x = as_vector(x0, "x0", model.n).copy()
+        Q, R = (symmetric_psd(Q, "Q", model.n, definite=False),
+                symmetric_psd(R, "R", model.m, definite=False))
+        output_step = positive_scalar(output_step, "output_step")
+        if disturbance is not None:
+            instance(disturbance, "disturbance", Disturbance, "a Disturbance or None")
+        instance(local_laws, "local_laws", dict, "a dict of the strategy's local laws")
+        if reltol is not None:
+            positive_scalar(reltol, "reltol")
+        if targets is not None:
+            instance(targets, "targets", list | tuple,
+                     "a setpoint schedule (a list of dicts with t, x_s and u_s)")
         self.t = 0.0
         self.disturbance = disturbance or NoDisturbance(model.n)
         self.recorder = Recorder(model.n, model.m)
         self._prop = make_propagator(model, Q, R, output_step, local_laws, reltol)
         self.law: InputLaw | None = None
-        self._starts = [float(seg["t"]) for seg in targets or ()]
-        self._targets = [CostTarget(np.asarray(seg["x_s"], float), np.asarray(seg["u_s"], float))
-                         for seg in targets or ()]
+        self._starts: list[float] = []
+        self._targets: list[CostTarget] = []
+        for i, seg in enumerate(targets or ()):
+            instance(seg, f"targets[{i}]", dict, "a dict with t, x_s and u_s")
+            missing = [k for k in ("t", "x_s", "u_s") if k not in seg]
+            if missing:
+                raise InputError(f"has no {', '.join(missing)}", key=f"targets[{i}]")
+            self._starts.append(finite_number(seg["t"], f"targets[{i}].t"))
+            self._targets.append(CostTarget(as_vector(seg["x_s"], f"targets[{i}].x_s", model.n),
+                                            as_vector(seg["u_s"], f"targets[{i}].u_s", model.m)))
 
     def _target(self, t: float) -> CostTarget | None:
         return self._targets[active_index(self._starts, t)] if self._targets else None

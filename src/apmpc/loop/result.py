@@ -7,7 +7,7 @@ import copy
 import json
 import math
 import os
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -22,9 +22,13 @@ from .ledger import Ledger
 from .metrics import SoftRows, Target, compute_metrics
 
 
-@dataclass
+@dataclass(repr=False)
 class Result:
     """Everything a run produced (docs/design.md, "Run result").
+
+    ``repr(result)`` gives the headline metrics; :meth:`to_pandas` and
+    :meth:`decisions_frame` the trajectory and the decisions as pandas frames, and
+    :meth:`plot` a figure.
 
     Attributes
     ----------
@@ -72,6 +76,141 @@ class Result:
     interrupted: bool = False
     violation: Array | None = None
     estimates: dict[str, Array] | None = None
+
+    def __repr__(self) -> str:
+        m = self.metrics
+        parts = [f"scenario={self.scenario!r}", f"strategy={self.strategy!r}",
+                 f"transmissions={m.get('transmissions')}",
+                 "convergence_time=" + ("not reached" if m.get("convergence_time") is None
+                                        else f"{m['convergence_time']:.4g}"),
+                 "cost=" + ("none" if m.get("cost") is None else f"{m['cost']:.4g}")]
+        checks = m.get("theorem_checks")
+        if checks:
+            parts.append(f"{checks['name']}: {checks['held']} held, "
+                         f"{checks['violated_no_fault'] + checks['violated_under_fault']} "
+                         f"violated, {checks['not_checked']} not checked")
+        if self.failures:
+            parts.append(f"failures={len(self.failures)}")
+        if not self.completed:
+            parts.append("interrupted" if self.interrupted else "not completed")
+        return f"Result({', '.join(parts)})"
+
+    def names(self) -> tuple[list[str], list[str]]:
+        """The names of the states and of the inputs, as the frames' columns: the model's
+        (``settings.state_names``, ``input_names``) where they are given, distinct and none
+        is taken by another column; else x1, x2, ..., u1, u2, ... (the thesis's indices)."""
+        n, m = self.x.shape[1], self.u.shape[1]
+        states = _names(self.settings.get("state_names"), n, "x", _FIXED)
+        return states, _names(self.settings.get("input_names"), m, "u", {*_FIXED, *states})
+
+    def to_pandas(self) -> Any:
+        """The trajectory as a tidy pandas DataFrame, one row per sample.
+
+        Columns: ``t``; one per state and one per input (:meth:`names`; ``u[j]`` is applied
+        from ``t[j]`` on); ``transmission`` (True at the samples where the plant reported,
+        t_k in ``report_times``); ``mode`` (the mode of the last decision at or before t:
+        "mpc", "local", ...; None before the first); and ``violation`` with soft state rows.
+        ``frame.attrs`` holds ``scenario``, ``strategy``, ``states``, ``inputs`` and the units
+        (``state_units``, ``input_units``) where the model gives them.
+
+        The round trip: the frame is a function of the JSON result, ``Result.from_json(
+        r.to_json()).to_pandas()`` equals ``r.to_pandas()`` (values, column types and
+        ``attrs``) for every run whose trajectory is finite (a non-finite sample is written as
+        null and reads back as NaN); and the frame's columns are the trajectory itself:
+        ``frame[states].to_numpy()`` is ``r.x``, ``frame[inputs]`` ``r.u`` and ``frame.t``
+        ``r.t``, exactly, so nothing of the trajectory is lost in the frame.  The decisions
+        are in :meth:`decisions_frame`; the estimates of output feedback, on their own time
+        grid, stay in ``estimates``.
+        """
+        import pandas as pd
+        states, inputs = self.names()
+        data: dict[str, Any] = {"t": self.t}
+        data |= {name: self.x[:, i] for i, name in enumerate(states)}
+        data |= {name: self.u[:, j] for j, name in enumerate(inputs)}
+        data["transmission"] = self.transmission_samples()
+        data["mode"] = pd.Series(_modes_at(self.t, self.decisions), dtype=object)
+        if self.violation is not None:
+            data["violation"] = self.violation
+        frame = pd.DataFrame(data)
+        frame.attrs = {"scenario": self.scenario, "strategy": self.strategy,
+                       "states": states, "inputs": inputs,
+                       **{k: list(self.settings[k]) for k in ("state_units", "input_units")
+                          if isinstance(self.settings.get(k), list)}}
+        return frame
+
+    def decisions_frame(self) -> Any:
+        """The decisions as a pandas DataFrame, one row per decision.
+
+        Columns: every scalar of the decision (``t``, ``received_at``, ``interval``,
+        ``mode``, ``decision_time``, ``ocp_solves``, ``solve_time``, ...; ``failure`` is the
+        failure's reason, None when it succeeded); the state the decision used, one column per
+        state (:meth:`names`); and every scalar of its certificate under its dotted path,
+        ``certificate.V``, ``certificate.theorem.holds``, ``certificate.a_priori
+        .condition_interval`` (a value a decision does not carry is NaN / None).  Lists in a
+        certificate (predicted states, sample times, ...) are left out: they are in
+        ``decisions``.  Like :meth:`to_pandas`, the frame is the same after
+        ``Result.from_json(r.to_json())``.
+        """
+        import pandas as pd
+        states, _ = self.names()
+        rows = []
+        for d in self.decisions:
+            row: dict[str, Any] = {k: v for k, v in d.items()
+                                   if k not in ("x", "certificate", "failure")
+                                   and _is_scalar(v)}
+            failure = d.get("failure")
+            row["failure"] = failure.get("reason") if isinstance(failure, dict) else failure
+            x = d.get("x")
+            if isinstance(x, list) and len(x) == len(states):
+                row |= dict(zip(states, x, strict=True))
+            row |= {f"certificate.{k}": v
+                    for k, v in _flat_scalars(d.get("certificate") or {}).items()}
+            rows.append(row)
+        frame = pd.DataFrame(rows)
+        frame.attrs = {"scenario": self.scenario, "strategy": self.strategy, "states": states}
+        return frame
+
+    def transmission_samples(self) -> Array:
+        """A flag per sample of the trajectory: the plant reported at t[j] (a t_k of
+        ``report_times`` within 1e-9 of it)."""
+        tk = np.unique(np.asarray(self.report_times, float))
+        if not tk.size:
+            return np.zeros(self.t.size, bool)
+        j = np.searchsorted(tk, self.t)
+        above, below = tk[np.minimum(j, tk.size - 1)], tk[np.maximum(j - 1, 0)]
+        return np.minimum(np.abs(above - self.t), np.abs(below - self.t)) <= 1e-9
+
+    def certificate_values(self, key: str = "auto") -> tuple[str, Array, Array] | None:
+        """The certificate's value at every decision, for a figure: ``(key, t, values)``
+        with NaN where a decision does not carry it.  ``key`` "auto" takes the first of
+        ``V`` (the Lyapunov function of Chapter 2's triggers), ``gauge`` (Psi_S of
+        Algorithm 3.2) and ``cost`` (the optimal cost J*) that some decision carries; None
+        when no decision carries it."""
+        certs = [d.get("certificate") or {} for d in self.decisions]
+        keys = _CERTIFICATE_VALUES if key == "auto" else (key,)
+        for k in keys:
+            if any(_is_number(c.get(k)) for c in certs):
+                t = np.array([float(d["t"]) for d in self.decisions])
+                v = np.array([float(c[k]) if _is_number(c.get(k)) else np.nan for c in certs])
+                return k, t, v
+        return None
+
+    def plot(self, path: str | os.PathLike[str] | None = None, *,
+             states: Sequence[int] | None = None, inputs: bool = True,
+             certificate: str | None = "auto", title: str | None = None) -> Any:
+        """A figure of the run: its states, its inputs, the certificate's value at every
+        decision (``certificate``: a key of the certificates, "auto" for the first of V,
+        gauge and cost, None for no panel) and the transmission instants in a strip under
+        them (:func:`apmpc.plotting.plot_comparison`).
+
+        Returns the matplotlib Figure; with ``path``, written there too (the suffix gives
+        the format).  matplotlib is loaded on the first call.
+        """
+        # the one import upwards, at call time, declared in pyproject.toml's layers contract
+        # (ignore_imports): the figure belongs to the plotting layer, the method to the result
+        from ..plotting import plot_run
+        return plot_run(self, path, states=states, inputs=inputs, certificate=certificate,
+                        title=title)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -178,6 +317,29 @@ class Result:
             raise InputError("not JSON: nested too deeply", source=source) from None
         return _result_from_dict(data, source)
 
+    def to_control_timeresponse(self) -> Any:
+        """The trajectory as a python-control ``TimeResponseData`` (what its simulations
+        return): ``time`` t, ``states`` x, ``outputs`` x (the run records the state: y = x),
+        ``inputs`` u (u[j] is applied from t[j] on), labelled with the run's state and input
+        names (:meth:`names`: a ``control.StateSpace``'s labels when the plant came from one)
+        and named after the scenario.  python-control is imported here only.
+
+        Raises
+        ------
+        InputError
+            When python-control is not installed.
+        """
+        try:
+            import control
+        except ImportError:
+            raise InputError("Result.to_control_timeresponse needs python-control "
+                             "(pip install control)", key="control") from None
+        states, inputs = self.names()
+        return control.TimeResponseData(
+            self.t, self.x.T, states=self.x.T, inputs=self.u.T, output_labels=states,
+            state_labels=states, input_labels=inputs, sysname=self.scenario,
+            title=f"{self.strategy}: {self.scenario}")
+
 
 def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, cost: float,
                  report_times: list[float], duration: float, radius: float,
@@ -221,6 +383,44 @@ def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, 
         constants=sanitize(constants), settings=sanitize(settings), completed=completed,
         warnings=list(warnings or []), interrupted=interrupted,
         violation=None if soft is None else soft.violation(x), estimates=estimates)
+
+
+#: The frames' columns that a state or input name may not take (:meth:`Result.names`).
+_FIXED = frozenset({"t", "transmission", "mode", "violation"})
+#: The certificate values :meth:`Result.certificate_values` looks for, in this order.
+_CERTIFICATE_VALUES = ("V", "gauge", "cost")
+
+
+def _names(given: Any, count: int, letter: str, taken: set[str] | frozenset[str]
+           ) -> list[str]:
+    if (isinstance(given, list) and len(given) == count
+            and all(isinstance(g, str) and g for g in given)
+            and len(set(given)) == count and not set(given) & taken):
+        return list(given)
+    return [f"{letter}{i + 1}" for i in range(count)]
+
+
+def _is_scalar(v: Any) -> bool:
+    return v is None or isinstance(v, str | bool | int | float)
+
+
+def _flat_scalars(table: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """The scalar leaves of a nested table under dotted keys (lists left out)."""
+    out: dict[str, Any] = {}
+    for k, v in table.items():
+        if isinstance(v, Mapping):
+            out |= _flat_scalars(v, f"{prefix}{k}.")
+        elif _is_scalar(v):
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def _modes_at(t: Array, decisions: Sequence[Mapping[str, Any]]) -> list[Any]:
+    """The mode of the last decision at or before every t (None before the first)."""
+    times = np.array([float(d["t"]) for d in decisions])
+    modes = [d.get("mode") for d in decisions]
+    k = np.searchsorted(times, t + 1e-9, side="right") - 1
+    return [modes[j] if j >= 0 else None for j in k]
 
 
 #: The keys of a run result that :meth:`Result.from_dict` requires; the others default.

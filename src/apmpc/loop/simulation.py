@@ -18,6 +18,7 @@ from numpy.typing import ArrayLike
 
 from .._validation import Array, as_vector, positive_scalar, symmetric_psd
 from ..models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
+from ..models.interop import as_model
 from ..models.measurement import Sensor
 from ..numerics.estimation import Estimator
 from .channel import Channel
@@ -142,6 +143,7 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         inside the loop still returns everything computed so far (``completed`` is False and
         the exception is listed in ``failures``).
     """
+    model = as_model(model, who="simulate")
     _check_arguments(model, strategy, disturbance, uplink, downlink, timeout, convergence_radius,
                      reltol, progress)
     uplink = uplink or Channel()

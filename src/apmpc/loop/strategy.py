@@ -306,7 +306,11 @@ class Strategy(ABC):
         """
         if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
             raise InputError(f"expected a finite time, got {t!r}", key="t")
-        state = as_vector(x, "x", self.model.n)
+        n = self.model.n
+        if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (n,) \
+                and math.isfinite(x @ x):      # finite entries (x'x is NaN or inf otherwise)
+            return self.decide_checked(float(t), x.copy())
+        state = as_vector(x, "x", n)
         if not np.all(np.isfinite(state)):
             raise InputError(f"expected a finite state, got {state.tolist()}", key="x")
         return self.decide_checked(float(t), state)

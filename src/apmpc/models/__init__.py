@@ -10,6 +10,7 @@ from .disturbance import (
     weighted_norm,
     worst_case_direction,
 )
+from .interop import as_model, from_control
 from .linear import LinearModel
 from .nonlinear import InputAffineModel, NonlinearModel
 from .plants import cart_pendulum, spring_mass_damper, unicycle
@@ -26,7 +27,9 @@ __all__ = [
     "NonlinearModel",
     "SinusoidDisturbance",
     "UniformDisturbance",
+    "as_model",
     "cart_pendulum",
+    "from_control",
     "spring_mass_damper",
     "unicycle",
     "weighted_norm",

@@ -3,6 +3,7 @@ with outputs y = C x."""
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 import casadi as ca
@@ -56,16 +57,18 @@ class LinearModel:
     ----------
     A : array_like, shape (n, n), or a python-control ``StateSpace``
         State matrix.  A continuous-time ``control.StateSpace`` (or any object with ``A``, ``B``
-        and ``dt == 0``) may be passed instead, in which case ``B`` must be omitted.
+        and ``dt == 0``) may be passed instead, in which case ``B`` must be omitted: its ``C``
+        (when its ``D`` is zero), its name and its ``state_labels``, ``input_labels`` and
+        ``output_labels`` are kept unless given here (:func:`apmpc.from_control`).
     B : array_like, shape (n, m)
         Input matrix.
     C : array_like, shape (p, n), optional
         Output matrix of y = C x (default the identity: every state is measured and
-        referenced).  The ``C`` (and ``D``) of a ``StateSpace`` are not read: pass ``C``.
+        referenced; for a ``StateSpace``, its ``C``).
     name : str, optional
-        A label used in results and plots.
-    state_names, input_names : sequence of str, optional
-        Labels of the states and inputs (default ``x1..xn``, ``u1..um``).
+        A label used in results and plots (default "linear", or the ``StateSpace``'s name).
+    state_names, input_names, output_names : sequence of str, optional
+        Labels of the states, inputs and outputs (default ``x1..xn``, ``u1..um``, ``y1..yp``).
     state_units, input_units : sequence of str, optional
         Their units (e.g. ``["m", "m/s"]``, ``["N"]``; attributes default None), used in the
         axis labels of figures ("position [m]").
@@ -80,18 +83,25 @@ class LinearModel:
     Notes
     -----
     python-control is never imported by apmpc: a ``StateSpace`` is recognised by its attributes,
-    so apmpc does not depend on that package.
+    so apmpc does not depend on that package.  apmpc's outputs are y = C x: a ``StateSpace``
+    with a direct feedthrough ``D != 0`` needs ``C`` given here.
     """
 
     is_linear = True
     is_input_affine = True
 
     def __init__(self, A: ArrayLike | Any, B: ArrayLike | None = None, *,
-                 C: ArrayLike | None = None, name: str = "linear",
+                 C: ArrayLike | None = None, name: str | None = None,
                  state_names: list[str] | None = None, input_names: list[str] | None = None,
-                 state_units: list[str] | None = None, input_units: list[str] | None = None):
+                 state_units: list[str] | None = None, input_units: list[str] | None = None,
+                 output_names: list[str] | None = None):
         if B is None:
-            A, B = _from_state_space(A)
+            sys = state_space_parts(A, outputs=C is None)
+            A, B, C = sys["A"], sys["B"], sys.get("C", C)
+            name = sys["name"] if name is None else name
+            state_names = sys["state_names"] if state_names is None else state_names
+            input_names = sys["input_names"] if input_names is None else input_names
+            output_names = sys.get("output_names") if output_names is None else output_names
         self.A: Array = as_matrix(A, "A")
         n = self.A.shape[0]
         if self.A.shape[1] != n:
@@ -106,7 +116,9 @@ class LinearModel:
             raise InputError("is zero: the input does not act on the plant", key="B")
         self.C: Array = output_matrix(C, n)
         self.operating_point: tuple[Array, Array] | None = None
-        self.name = name
+        self.name = "linear" if name is None else name
+        self._output_names = (None if output_names is None
+                              else names(output_names, "output_names", self.C.shape[0]))
         self.state_names = (names(state_names, "state_names", n) if state_names is not None
                             else [f"x{i + 1}" for i in range(n)])
         self.input_names = (names(input_names, "input_names", self.m)
@@ -135,6 +147,14 @@ class LinearModel:
     def p(self) -> int:
         """Number of outputs (rows of C)."""
         return self.C.shape[0]
+
+    @property
+    def output_names(self) -> list[str]:
+        """Labels of the outputs y = C x: those given (a ``StateSpace``'s ``output_labels``)
+        while C keeps their number of rows, else ``y1..yp``."""
+        given = self._output_names
+        return (list(given) if given is not None and len(given) == self.p
+                else [f"y{i + 1}" for i in range(self.p)])
 
     def rhs(self, x: ArrayLike, u: ArrayLike) -> Array:
         """The vector field A x + B u."""
@@ -171,7 +191,8 @@ class LinearModel:
         check_equilibrium(self.A @ xs + self.B @ us, xs, "A x_s + B u_s")
         shifted = LinearModel(self.A, self.B, C=self.C, name=f"{self.name} about (x_s, u_s)",
                               state_names=self.state_names, input_names=self.input_names,
-                              state_units=self.state_units, input_units=self.input_units)
+                              state_units=self.state_units, input_units=self.input_units,
+                              output_names=self.output_names)
         if self.operating_point is not None:
             xs, us = xs + self.operating_point[0], us + self.operating_point[1]
         shifted.operating_point = (xs, us)
@@ -181,11 +202,48 @@ class LinearModel:
         return f"LinearModel(name={self.name!r}, n={self.n}, m={self.m})"
 
 
-def _from_state_space(sys: Any) -> tuple[ArrayLike, ArrayLike]:
+#: The names python-control gives a system it was not told the name of ("sys[3]").
+_GENERATED_NAME = re.compile(r"sys\[\d+\]")
+
+
+def state_space_parts(sys: Any, *, outputs: bool = True, who: str = "apmpc",
+                      key: str = "A") -> dict[str, Any]:
+    """What a continuous-time python-control ``StateSpace`` (any object with ``A``, ``B`` and
+    ``dt``) gives a :class:`LinearModel`: ``A``, ``B``, ``name`` (None when python-control
+    generated it), ``state_names`` and ``input_names`` (its ``state_labels`` and
+    ``input_labels``, None when absent) and, with ``outputs``, ``C`` and ``output_names``.
+
+    Raises
+    ------
+    InputError
+        (key ``key``) for an object without A and B or a discrete-time system (``who`` names
+        what needs the continuous one); key ``"D"`` for a direct feedthrough D != 0 when the
+        outputs are read (apmpc's outputs are y = C x).
+    """
     if not (hasattr(sys, "A") and hasattr(sys, "B")):
         raise InputError("give A and B, or a continuous-time StateSpace object", key="B")
     dt = getattr(sys, "dt", 0)
     if dt not in (0, None) and dt is not False:
-        raise InputError(f"the StateSpace is discrete-time (dt = {dt}); apmpc models continuous "
-                         "plants and discretises them itself", key="A")
-    return np.asarray(sys.A, float), np.asarray(sys.B, float)
+        raise InputError(f"the StateSpace is discrete-time (dt = {dt}); {who} needs the "
+                         "continuous-time plant and discretises it itself: pass the system "
+                         "before sampling it", key=key)
+
+    def labels(attr: str) -> list[str] | None:
+        value = getattr(sys, attr, None)
+        return None if value is None else [str(v) for v in value]
+
+    name = getattr(sys, "name", None)
+    parts: dict[str, Any] = {
+        "A": np.asarray(sys.A, float), "B": np.asarray(sys.B, float),
+        "name": name if isinstance(name, str) and name and not _GENERATED_NAME.fullmatch(name)
+        else None,
+        "state_names": labels("state_labels"), "input_names": labels("input_labels")}
+    C = getattr(sys, "C", None)
+    if outputs and C is not None and np.size(C):
+        D = getattr(sys, "D", None)
+        if D is not None and np.any(np.asarray(D, float)):
+            raise InputError("the StateSpace has a direct feedthrough D != 0, but apmpc's "
+                             "outputs are y = C x: pass C (e.g. C=sys.C to drop D)", key="D")
+        parts["C"] = np.asarray(C, float)
+        parts["output_names"] = labels("output_labels")
+    return parts

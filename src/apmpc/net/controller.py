@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .._validation import instance, positive_int, positive_scalar
 from ..loop.controller_node import ControllerNode
 from ..loop.ledger import Ledger
 from ..loop.protocol import ControlPacket, StateReport, report_problem
@@ -61,8 +62,15 @@ from ..scenario.loading import (
     scenario_from_dict,
 )
 from .log import DropLog, EventLog
-from .secure import MAX_DATAGRAM, UNKNOWN_PLANT, Envelope, KeyRing, likely_key_mismatch
-from .transport import Address, Endpoint, open_endpoint
+from .secure import (
+    MAX_DATAGRAM,
+    UNKNOWN_PLANT,
+    Envelope,
+    KeyRing,
+    key_bytes,
+    likely_key_mismatch,
+)
+from .transport import Address, Endpoint, address, callback, open_endpoint
 
 SESSION_TIMEOUT = 60.0
 """Default wall-clock seconds without a report after which a plant session expires."""
@@ -116,9 +124,11 @@ def fresh_strategy(scenario: Scenario) -> Strategy:
     Raises
     ------
     InputError
-        As loading the scenario would (for example a dynamics file that is gone).
+        ``scenario`` is not a Scenario, or as loading the scenario would (for example a
+        dynamics file that is gone).
     """
-    source = scenario.source
+    source = instance(scenario, "scenario", Scenario,
+                      "a Scenario (apmpc.scenario.load_scenario)").source
     base: Path | None
     if source.startswith(THESIS_PREFIX):
         base = None
@@ -186,6 +196,11 @@ class ControllerProcess:
     spares : int, optional
         Fresh strategies kept built ahead for new sessions (the scenario's own counts as the
         first; 0: build when a session needs one).
+
+    Raises
+    ------
+    InputError
+        An argument of the wrong type or out of its range (one line naming it).
     """
 
     def __init__(self, scenario: Scenario, listen: Address, key: bytes | KeyRing, *,
@@ -195,26 +210,29 @@ class ControllerProcess:
                  status: Callable[[ControllerStatus], None] | None = None,
                  notice: Callable[[str], None] | None = None,
                  build: Callable[[], Strategy] | None = None, spares: int = 1):
-        if max_sessions < 1:
-            raise ValueError(f"max_sessions must be at least 1, got {max_sessions}")
-        self.scenario = scenario
-        self.listen = listen
-        self.key = key
-        self.keys = key if isinstance(key, KeyRing) else KeyRing(shared=key)
-        self.log = log or EventLog(None)
-        self.idle_timeout = idle_timeout
-        self.session_timeout = session_timeout
-        self.max_sessions = int(max_sessions)
-        self.max_size = max_size
-        self.status_cb = status
+        self.scenario = instance(scenario, "scenario", Scenario,
+                                 "a Scenario (apmpc.scenario.load_scenario)")
+        self.listen = address(listen, "listen")
+        self.key = key if isinstance(key, KeyRing) else key_bytes(key, "key")
+        self.keys = key if isinstance(key, KeyRing) else KeyRing(shared=self.key)
+        self.log = EventLog(None) if log is None else instance(log, "log", EventLog,
+                                                               "an EventLog")
+        self.idle_timeout = (None if idle_timeout is None
+                             else positive_scalar(idle_timeout, "idle_timeout"))
+        self.session_timeout = (None if session_timeout is None
+                                else positive_scalar(session_timeout, "session_timeout"))
+        self.max_sessions = positive_int(max_sessions, "max_sessions")
+        self.max_size = positive_int(max_size, "max_size")
+        self.status_cb = callback(status, "status")
         self.status = ControllerStatus()
         self.ledger = self.status.ledger
-        self.notice_cb = notice
-        self._build = build or (lambda: fresh_strategy(scenario))
+        self.notice_cb = callback(notice, "notice")
+        build = callback(build, "build")
+        self._build = build if build is not None else (lambda: fresh_strategy(scenario))
         self._sessions: OrderedDict[SessionKey, _Session] = OrderedDict()   # by activity
         self._by_plant: dict[int, SessionKey] = {}
         self._waiting: OrderedDict[SessionKey, None] = OrderedDict()
-        self.spares = max(0, int(spares))
+        self.spares = positive_int(spares, "spares", minimum=0)
         self._spare: list[Strategy] = [scenario.strategy]    # fresh: never used
         self._builds = 0                                      # in the worker thread
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None

@@ -10,19 +10,26 @@ applies, ``t`` (the plant's scenario time).  Plant events::
              session, plant_id (null: no plant id, the shared key)
     report   seq, reason, x, bytes                  (every report sent, retries included)
     packet   seq, reply_to, start, end, bytes,      (every authenticated packet received;
-             applied, arrived, controller_session    applied = false: dropped as stale;
-             late = true: arrived after the end, counted and not applied; arrived: the
-             scenario time of the clock when it came in, t: when the loop took it, so
-             t > start is a packet applied after its start; start, end: its schedule's
-             span; controller_session: the sending controller process's session)
+             applied, arrived, answered,             applied = false: dropped as stale;
+             controller_session                      late = true: arrived after the end,
+             counted and not applied; arrived: the scenario time of the clock when it came in,
+             t: when the loop took it, so t > start is a packet applied after its start;
+             answered: when the controller sent it, its envelope's send time on the same
+             clock; start, end: its schedule's span; controller_session: the sending
+             controller process's session)
     fallback                                        (the schedule ran out: fallback started)
     no-answer reports, wall_seconds                 (no packet yet: said once on stderr)
+    warning  text                                   (a warning of the assumption watch,
+                                                     apmpc.loop.watch: also on stderr)
+    fault    reason, action                         (the watch's fault: "stop" or "continue")
     sample   t, x, u                                (the output grid and every event time)
     drop     reason, peer, bytes, count             (datagrams refused, see apmpc.net.secure;
                                                      at most a line per reason and second,
                                                      standing for ``count`` drops)
     end      ledger, dropped, completed, max_lag, failures, no_packet, cost (exact, model
-             plants); written on SIGINT and SIGTERM too (failures: how the run stopped)
+             plants), assumptions (the watch's record: round trip, compute time and plant
+             step against tau_d, late packets, retries, fallback time, warnings, fault);
+             written on SIGINT and SIGTERM too (failures: how the run stopped)
 
 Controller events (``plant``: the plant id of the session, null for a version-1 session under
 the shared key; a plant session is the pair plant, session)::
@@ -38,7 +45,9 @@ the shared key; a plant session is the pair plant, session)::
              bytes[, waiting][, error]               superseded while the strategy was built;
                                                      error: the strategy raised, nothing
                                                      was sent)
-    decision the decision record of the simulator's result, solve_times, session, plant
+    decision the decision record of the simulator's result (decision_time: the wall
+             seconds of the strategy's decision, its compute time), solve_times, session,
+             plant
     packet   seq, reply_to, bytes, session, plant   (every packet sent)
     send-error seq, session, plant, error           (a packet too large to send)
     session-end seq, t, session, plant, peer, error (the strategy raised what the node does
@@ -85,10 +94,12 @@ from typing import IO, Any
 import numpy as np
 
 from .._json import json_default, sanitize
+from .._validation import file_path
 from ..errors import InputError
 from ..loop.ledger import Ledger
 from ..loop.metrics import SoftRows, scheduled_target
 from ..loop.result import Result, build_result
+from ..loop.watch import spread
 from ..numerics.terminal import TerminalIngredients
 
 
@@ -96,7 +107,7 @@ class EventLog:
     """A JSON-lines file, one flushed line per event (``path=None``: events are dropped)."""
 
     def __init__(self, path: str | os.PathLike[str] | None):
-        self.path = None if path is None else Path(path)
+        self.path = None if path is None else Path(file_path(path, "path"))
         self._fh: IO[str] | None = None
         self._closed = False
 
@@ -168,12 +179,21 @@ class DropLog:
 
 
 def read_log(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
-    """The events of a log; a last line cut short by a crash is ignored."""
-    p = Path(path)
+    """The events of a log; a last line cut short by a crash is ignored.
+
+    Raises
+    ------
+    InputError
+        ``path`` is not a path, the file cannot be read or is not a log of apmpc's.
+    """
+    p = Path(file_path(path, "path"))
     try:
         lines = p.read_text(encoding="utf-8").splitlines()
     except OSError as exc:
         raise InputError(f"cannot read the log: {exc.strerror}", source=str(p)) from None
+    except UnicodeDecodeError:
+        raise InputError("is not a text file (UTF-8); expected a JSON-lines log",
+                         source=str(p)) from None
     events = []
     for i, line in enumerate(lines):
         try:
@@ -189,6 +209,16 @@ def read_log(path: str | os.PathLike[str]) -> list[dict[str, Any]]:
         raise InputError("expected a log that begins with a 'start' event (the file "
                          "`apmpc plant --log` writes)", source=str(p))
     return events
+
+
+def _paths(value: object, key: str) -> list[str]:
+    """One path or a sequence of paths, as a list."""
+    if isinstance(value, str | os.PathLike):
+        return [file_path(value, key)]
+    if not isinstance(value, list | tuple):
+        raise InputError(f"expected a path or a list of paths, got {type(value).__name__}",
+                         key=key, source="argument")
+    return [file_path(v, f"{key}[{i}]") for i, v in enumerate(value)]
 
 
 def _of(events: list[dict[str, Any]], kind: str) -> list[dict[str, Any]]:
@@ -216,13 +246,18 @@ def summarize(plant_log: str | os.PathLike[str],
     Returns
     -------
     Result
-        As :func:`apmpc.simulate`, with ``settings["network"]`` holding the drop counts of
+        As :func:`apmpc.simulate`, with ``metrics["assumptions"]`` the plant's watch
+        (:mod:`apmpc.loop.watch`; its ``compute``, with a controller log, the decision times
+        of this plant session in scenario time -- decision_time times the plant's time
+        scale, ``source`` "controller log" -- and ``compute_at_plant`` the plant's own
+        measure), ``settings["network"]`` holding the drop counts of
         both sides, the plant's largest lag behind its clock, ``controller_restarts`` (the
         controller processes that answered this plant, less one), ``no_packet`` (the plant
         received nothing) and ``notes`` (what the command prints first: no packet received,
         the log ends without an end event).  A log without an end event gives an incomplete
         result whose failures say where the log stops.
     """
+    file_path(plant_log, "plant_log")
     try:
         return _summarize(plant_log, controller_log)
     except InputError:
@@ -282,8 +317,7 @@ def _summarize(plant_log: str | os.PathLike[str],
     # controller processes that answered (a restarted controller has a new session)
     answered_by = {p["controller_session"] for p in packets if "controller_session" in p}
     restarts = max(len(answered_by) - 1, 0)
-    logs = ([] if controller_log is None else [controller_log]
-            if isinstance(controller_log, str | os.PathLike) else list(controller_log))
+    logs = [] if controller_log is None else _paths(controller_log, "controller_log")
     if logs:
         mine = (start["session"], start.get("plant_id"))
         per_log = [[e for e in read_log(path) if _of_session(e, *mine)] for path in logs]
@@ -320,6 +354,12 @@ def _summarize(plant_log: str | os.PathLike[str],
         inside = TerminalIngredients(np.asarray(term["P"], float), None,
                                      float(term["level"])).contains
 
+    assumptions = end.get("assumptions") if end else None
+    if assumptions is not None and logs:   # the decision times themselves, in scenario time
+        assumptions = {**assumptions, "compute_at_plant": assumptions.get("compute"),
+                       "compute": {**spread([float(d["decision_time"]) * start["time_scale"]
+                                             for d in decisions]),
+                                   "source": "controller log"}}
     target = inside_at = None
     if start.get("targets"):             # the setpoints as the plant's log states them
         target, inside_at = scheduled_target(start["targets"])
@@ -340,7 +380,7 @@ def _summarize(plant_log: str | os.PathLike[str],
                   "controller_log": [str(p) for p in logs] or None},
         completed=bool(end["completed"]) if end else False, target=target,
         inside_at=inside_at, soft=SoftRows.from_dict(start.get("soft")),
-        assumptions=end.get("assumptions") if end else None,
+        assumptions=assumptions,
         warnings=[w["text"] for w in _of(plant, "warning")])
 
 
@@ -381,8 +421,7 @@ def session_table(controller_log: str | os.PathLike[str]
     InputError
         A log cannot be read, or is a plant's log.
     """
-    logs = ([controller_log] if isinstance(controller_log, str | os.PathLike)
-            else list(controller_log))
+    logs = _paths(controller_log, "controller_log")
     rows: dict[tuple[Any, int], dict[str, Any]] = {}
     unattributed: dict[str, int] = {}
     for path in logs:

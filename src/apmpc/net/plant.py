@@ -26,7 +26,15 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from .._validation import Array
+from .._validation import (
+    Array,
+    as_vector,
+    choice,
+    in_interval,
+    instance,
+    positive_int,
+    positive_scalar,
+)
 from ..errors import InputError
 from ..loop.engine import ModelDrive, PlantLoop, numeric_law, retry_timeout
 from ..loop.ledger import Ledger
@@ -35,11 +43,11 @@ from ..loop.plant_node import PlantNode
 from ..loop.propagation import Recorder
 from ..loop.protocol import ControlPacket, InputLaw, StateReport, packet_problem
 from ..loop.sensing import ObservedDrive
-from ..loop.watch import AssumptionWatch, OnFault, WatchSettings
+from ..loop.watch import COMPUTE_SHARE, AssumptionWatch, OnFault, WatchSettings
 from ..scenario.loading import Scenario
 from .log import DropLog, EventLog
-from .secure import MAX_DATAGRAM, Envelope
-from .transport import Endpoint, open_endpoint
+from .secure import MAX_DATAGRAM, Envelope, key_bytes, plant_id_number
+from .transport import Endpoint, address, callback, open_endpoint
 
 _EPS = 1e-10
 NO_ANSWER_REPORTS = 3
@@ -89,9 +97,11 @@ class AdapterDrive:
     """A :class:`PlantAdapter`, sampled and actuated every ``step`` of scenario time."""
 
     def __init__(self, adapter: PlantAdapter, n: int, m: int, step: float):
-        self.adapter = adapter
-        self.n, self.m = n, m
-        self.step = step
+        self.adapter = instance(adapter, "adapter", PlantAdapter,
+                                "a PlantAdapter (an object with read_state() and "
+                                "write_input(u))")
+        self.n, self.m = positive_int(n, "n"), positive_int(m, "m")
+        self.step = positive_scalar(step, "step")
         self.t = 0.0
         self.recorder = Recorder(n, m)
         self.law: InputLaw | None = None
@@ -100,10 +110,11 @@ class AdapterDrive:
         self.exact_cost = False
 
     def _read(self) -> Array:
-        x = np.asarray(self.adapter.read_state(), float).ravel()
-        if x.shape != (self.n,) or not np.all(np.isfinite(x)):
-            raise ValueError(f"the adapter's read_state() returned {x!r}; expected {self.n} "
-                             "finite numbers")
+        key = "the adapter's read_state()"     # (a scalar is a state of one entry only)
+        x = as_vector(self.adapter.read_state(), key, 1 if self.n == 1 else None)
+        if x.size != self.n:
+            raise InputError(f"returned {x.size} numbers; expected the state's {self.n}",
+                             key=key)
         return x
 
     def next_wake(self, t: float) -> float:
@@ -206,7 +217,17 @@ class PlantProcess:
         controller-silence fault (default :data:`SILENCE_TIMEOUTS` retry timeouts, and at
         least :data:`SILENCE_WALL` seconds of wall time).
     divergence : float
-        The factor of the divergence fault (:class:`~apmpc.loop.watch.WatchSettings`).
+        The factor of the divergence fault (:class:`~apmpc.loop.watch.WatchSettings`), > 1.
+    compute_share : float
+        The share of tau_d, in (0, 1], that the controller's compute time (its answer's
+        departure less the report's, in scenario time) may take before the assumption watch
+        warns; the plant's own steps over it are counted (default
+        :data:`~apmpc.loop.watch.COMPUTE_SHARE`).
+
+    Raises
+    ------
+    InputError
+        An argument of the wrong type or out of its range (one line naming it).
     """
 
     def __init__(self, scenario: Scenario, controller: tuple[str, int], key: bytes, *,
@@ -218,19 +239,33 @@ class PlantProcess:
                  status: Callable[[PlantStatus], None] | None = None,
                  notice: Callable[[str], None] | None = None,
                  on_fault: OnFault | None = None, silence: float | None = None,
-                 divergence: float = 10.0):
-        self.scenario = scenario
+                 divergence: float = 10.0, compute_share: float = COMPUTE_SHARE):
+        self.scenario = instance(scenario, "scenario", Scenario,
+                                 "a Scenario (apmpc.scenario.load_scenario)")
         self.n, self.m = scenario.model.n, scenario.model.m
-        self.controller = controller
-        self.key = key
-        self.plant_id = plant_id
-        self.time_scale = float(time_scale)
-        self.log = log or EventLog(None)
+        self.controller = address(controller, "controller")
+        self.key = key_bytes(key, "key")
+        self.plant_id = None if plant_id is None else plant_id_number(plant_id, "plant_id")
+        self.time_scale = positive_scalar(time_scale, "time_scale")
+        self.log = EventLog(None) if log is None else instance(log, "log", EventLog,
+                                                               "an EventLog")
         self._drops = DropLog(self.log)
-        self.max_size = max_size
-        self.local = local
-        self.status_cb = status
-        self.notice_cb = notice
+        self.max_size = positive_int(max_size, "max_size")
+        self.local = None if local is None else address(local, "local")
+        self.status_cb = callback(status, "status")
+        self.notice_cb = callback(notice, "notice")
+        if actuation_step is not None:
+            positive_scalar(actuation_step, "actuation_step")
+        if timeout is not None:
+            positive_scalar(timeout, "timeout")
+        backoff = in_interval(backoff, "backoff", 1.0, math.inf, closed="[)")
+        max_backoff = in_interval(max_backoff, "max_backoff", 1.0, math.inf, closed="[)")
+        if on_fault is not None:
+            choice(on_fault, "on_fault", ("stop", "continue"))
+        if silence is not None:
+            positive_scalar(silence, "silence")
+        divergence = in_interval(divergence, "divergence", 1.0, math.inf, closed="()")
+        compute_share = in_interval(compute_share, "compute_share", 0.0, 1.0, closed="(]")
         self.no_answer_noticed = False
         self._first_report_wall: float | None = None
         self._task: asyncio.Task[Any] | None = None
@@ -277,14 +312,15 @@ class PlantProcess:
                           silence=(max(SILENCE_TIMEOUTS * timeout,
                                        SILENCE_WALL * self.time_scale)
                                    if silence is None else silence),
-                          divergence=divergence,
+                          divergence=divergence, compute_share=compute_share,
                           on_fault=on_fault or ("continue" if adapter is not None else "stop")),
             scenario.x0, targets=strategy.target_schedule(),
             radius=scenario.convergence_radius, state_rows=cons.hard_state_polytope(),
             warn=self._warn)
         self.failures: list[dict[str, Any]] = []
         self.max_lag = 0.0
-        self._inbox: list[tuple[float, ControlPacket, int, int]] = []
+        # (arrival, packet, bytes, controller session, its send time), scenario time
+        self._inbox: list[tuple[float, ControlPacket, int, int, float]] = []
         self._wake = asyncio.Event()
         self._logged = 0
         self._t0 = 0.0
@@ -308,7 +344,10 @@ class PlantProcess:
         if packet_problem(msg, self.n, self.m, self.node.local_laws) is not None:
             ep.count_drop("invalid", peer, size)
             return
-        self._inbox.append((self.now(), msg, size, envelope.session))
+        now = self.now()
+        # when the controller sent it, on this clock: its authenticated send time (Unix)
+        answered = now - self.time_scale * (time.time() - envelope.sent_at)
+        self._inbox.append((now, msg, size, envelope.session, answered))
         self._wake.set()
 
     def _on_drop(self, reason: str, peer: tuple[str, int], size: int) -> None:
@@ -360,7 +399,7 @@ class PlantProcess:
         self.ledger.reports_sent += 1
         self.ledger.bytes_up += size
         self._last_report = report.seq
-        self.watch.report_sent(report.t, report.seq, report.reason)
+        self.watch.report_sent(report.t, report.seq, report.reason, left=self.now())
         self.log.write("report", t=report.t, seq=report.seq, reason=report.reason,
                        x=report.x, bytes=size)      # logged before it leaves (Endpoint.seal)
         self.endpoint.send_sealed(datagram, self.controller)     # type: ignore[union-attr]
@@ -383,9 +422,10 @@ class PlantProcess:
     def deliver(self, t: float, receive: Callable[[ControlPacket], bool]) -> bool:
         due = [item for item in self._inbox if item[0] <= t + _EPS]
         self._inbox = [item for item in self._inbox if item[0] > t + _EPS]
-        for ta, packet, size, session in due:
-            self.watch.packet_arrived(ta, packet)
-            self._count_packet(t, packet, size, session, applied=receive(packet), arrived=ta)
+        for ta, packet, size, session, answered in due:
+            self.watch.packet_arrived(ta, packet, answered=answered)
+            self._count_packet(t, packet, size, session, applied=receive(packet), arrived=ta,
+                               answered=answered)
         return bool(due)
 
     def next_arrival(self) -> float:
@@ -443,6 +483,7 @@ class PlantProcess:
         self._t0 = time.monotonic()
         try:
             engine.start()
+            step = time.perf_counter()        # the plant's own step: a pass of this loop
             while True:
                 engine.settle()
                 self._update_status(engine.t, engine.x)
@@ -459,7 +500,11 @@ class PlantProcess:
                     self._warn(f"fault (going on, --on-fault continue): {fault}")
                 if engine.done:
                     break
-                engine.advance(await self._sleep_until(engine.plan()))
+                t_next = engine.plan()
+                self.watch.plant_step(self.time_scale * (time.perf_counter() - step))
+                reached = await self._sleep_until(t_next)
+                step = time.perf_counter()
+                engine.advance(reached)
                 self._log_samples()
             await self._drain(engine.t)
         except (asyncio.CancelledError, KeyboardInterrupt):
@@ -508,16 +553,18 @@ class PlantProcess:
         return self.watch.closing_line(max(self.drive.t, 1e-300))
 
     def _count_packet(self, t: float, packet: ControlPacket, size: int, session: int, *,
-                      applied: bool, arrived: float | None = None, late: bool = False) -> None:
+                      applied: bool, arrived: float, answered: float,
+                      late: bool = False) -> None:
         """A received packet in the ledger and the log (``late``: after the end, not
-        applied; ``arrived``: the scenario time of the wall clock when it came in)."""
+        applied; ``arrived``: the scenario time of the wall clock when it came in;
+        ``answered``: when the controller sent it, on the same clock)."""
         self.ledger.packets_received += 1
         self.ledger.bytes_down += size
         self._answered = max(self._answered, packet.reply_to)
         self.log.write("packet", t=t, seq=packet.seq, reply_to=packet.reply_to,
                        start=packet.schedule_start, end=packet.schedule_end, bytes=size,
-                       applied=applied,
-                       arrived=t if arrived is None else arrived, controller_session=session,
+                       applied=applied, arrived=arrived, answered=answered,
+                       controller_session=session,
                        **({"late": True} if late else {}))
 
     async def _drain(self, t: float) -> None:
@@ -529,9 +576,9 @@ class PlantProcess:
         wait = min(max(self.node.timeout / self.time_scale, 1.0), 2.0)
         deadline = time.monotonic() + wait
         while True:
-            for ta, packet, size, session in self._inbox:
+            for ta, packet, size, session, answered in self._inbox:
                 self._count_packet(t, packet, size, session, applied=False, arrived=ta,
-                                   late=True)
+                                   answered=answered, late=True)
             self._inbox = []
             left = deadline - time.monotonic()
             if self._answered >= self._last_report or left <= 0:

@@ -59,6 +59,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .._validation import file_path, instance, positive_int
 from ..errors import InputError
 
 MAGIC = b"AN"
@@ -80,6 +81,32 @@ REASONS = ("oversized", "malformed", "unauthenticated", "out-of-window", "replay
 or when the opener holds plant keys)."""
 UNKNOWN_PLANT = "unknown-plant"
 _PLANT_ID = re.compile(r"0|[1-9][0-9]{0,19}")
+KEY_MIN, KEY_MAX = 16, 4096
+"""The bytes a key holds: at least, at most."""
+
+
+def key_bytes(value: object, key: str) -> bytes:
+    """A key given from Python: bytes, :data:`KEY_MIN` to :data:`KEY_MAX` of them (what
+    :func:`load_key` returns)."""
+    k: bytes = instance(value, key, bytes,
+                        "the key as bytes (apmpc.net.load_key reads a key file)")
+    if not KEY_MIN <= len(k) <= KEY_MAX:
+        raise InputError(f"the key has {len(k)} bytes; expected {KEY_MIN} to {KEY_MAX}",
+                         key=key, source="argument")
+    return k
+
+
+def plant_id_number(value: object, key: str) -> int:
+    """A plant id given from Python: an integer 0 ... 2**64 - 1."""
+    pid = positive_int(value, key, minimum=0)
+    if pid > PLANT_ID_MAX:
+        raise InputError(f"expected a plant id from 0 to {PLANT_ID_MAX}, got {pid}", key=key)
+    return pid
+
+
+def _option(value: object) -> str:
+    """The ``key`` argument of the functions below: the option their errors name."""
+    return instance(value, "key", str, "the name of the option that errors name (a str)")
 
 
 def _read_key(p: Path, key_name: str) -> bytes:
@@ -99,12 +126,12 @@ def _read_key(p: Path, key_name: str) -> bytes:
     except OSError as exc:
         raise InputError(f"cannot read the key file: {exc.strerror}", key=key_name,
                          source=str(p)) from None
-    if len(key) > 4096:
-        raise InputError("the key file holds more than 4096 bytes; expected a key",
+    if len(key) > KEY_MAX:
+        raise InputError(f"the key file holds more than {KEY_MAX} bytes; expected a key",
                          key=key_name, source=str(p))
-    if len(key) < 16:
-        raise InputError(f"the key has {len(key)} bytes; expected at least 16", key=key_name,
-                         source=str(p))
+    if len(key) < KEY_MIN:
+        raise InputError(f"the key has {len(key)} bytes; expected at least {KEY_MIN}",
+                         key=key_name, source=str(p))
     return key
 
 
@@ -125,6 +152,8 @@ def load_key(path: str | os.PathLike[str] | None = None) -> bytes:
     if path is None:
         path = os.environ.get(KEY_ENV)
         key_name = KEY_ENV
+    else:
+        path = file_path(path, "path")
     if not path:
         raise InputError(f"no key: give --key-file PATH or set {KEY_ENV} to a file holding "
                          "the shared key", key="--key-file")
@@ -140,6 +169,10 @@ def parse_plant_id(text: str, key: str = "--plant-id") -> int:
     InputError
         Anything else.
     """
+    key = _option(key)
+    if not isinstance(text, str):
+        raise InputError(f"expected a plant id as text (a str), got {type(text).__name__}",
+                         key=key, source="argument")
     if not _PLANT_ID.fullmatch(text) or int(text) > PLANT_ID_MAX:
         raise InputError(f"expected a plant id, a decimal integer from 0 to {PLANT_ID_MAX} "
                          f"without leading zeros, got {text!r}", key=key)
@@ -161,7 +194,8 @@ def load_key_dir(path: str | os.PathLike[str], key: str = "--key-dir") -> dict[i
         a ``.key`` file's name is not a plant id (see :func:`parse_plant_id`), or the file is
         refused by :func:`load_key`'s rules; two plants share a key.
     """
-    d = Path(path)
+    key = _option(key)
+    d = Path(file_path(path, "path"))
     try:
         st = d.stat()
     except OSError as exc:
@@ -202,12 +236,21 @@ def load_key_dir(path: str | os.PathLike[str], key: str = "--key-dir") -> dict[i
 
 
 def new_key_file(path: str | os.PathLike[str]) -> Path:
-    """Write a fresh random key (64 hex characters) to ``path``, readable by the owner only."""
-    p = Path(path)
-    fd = os.open(p, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
-    os.fchmod(fd, 0o600)                         # also when the file existed
-    with os.fdopen(fd, "w") as fh:
-        fh.write(secrets.token_hex(32) + "\n")
+    """Write a fresh random key (64 hex characters) to ``path``, readable by the owner only.
+
+    Raises
+    ------
+    InputError
+        ``path`` is not a path, or the file cannot be written (the OS error is named).
+    """
+    p = Path(file_path(path, "path"))
+    try:
+        with os.fdopen(os.open(p, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600), "w") as fh:
+            os.fchmod(fh.fileno(), 0o600)        # also when the file existed
+            fh.write(secrets.token_hex(32) + "\n")
+    except OSError as exc:
+        raise InputError(f"cannot write the key file: {exc.strerror}", key="path",
+                         source=str(p)) from None
     return p
 
 

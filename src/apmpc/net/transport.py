@@ -17,9 +17,12 @@ not authenticated: answers go to the address an authenticated report came from.
 from __future__ import annotations
 
 import asyncio
+import re
 from collections.abc import Callable
 from typing import Any
 
+from .._validation import instance, positive_int
+from ..errors import InputError
 from ..loop.protocol import ControlPacket, StateReport
 from ..loop.wire import DecodeError, decode, encode
 from .secure import (
@@ -191,10 +194,33 @@ async def open_endpoint(key: bytes | KeyRing, local: Address, *,
 
 
 def parse_address(text: str, key: str) -> Address:
-    """``HOST:PORT`` (IPv4 or a name; ``[v6]:PORT`` for IPv6)."""
-    from ..errors import InputError
+    """``HOST:PORT`` (IPv4 or a name; ``[v6]:PORT`` for IPv6); errors name ``key`` (the
+    option the text came from)."""
+    instance(key, "key", str, "the name of the option that errors name (a str)")
+    if not isinstance(text, str):
+        raise InputError(f"expected HOST:PORT as text (a str), got {type(text).__name__}",
+                         key=key, source="argument")
     host, sep, port = text.rpartition(":")
     host = host.strip("[]")
-    if not sep or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-        raise InputError(f"expected HOST:PORT, got {text!r}", key=key)
+    if not sep or not host or not re.fullmatch(r"[0-9]{1,5}", port) or int(port) > 65535:
+        raise InputError(f"expected HOST:PORT, got {text!r:.60}", key=key)
     return host, int(port)
+
+
+def address(value: object, key: str) -> Address:
+    """A (host, port) pair given from Python: a non-empty host name or address (str) and a
+    port 0 ... 65535 (0: any free port, where one is bound)."""
+    if not (isinstance(value, tuple | list) and len(value) == 2 and isinstance(value[0], str)
+            and value[0]):
+        raise InputError(f"expected (host, port), e.g. (\"127.0.0.1\", 9000), got "
+                         f"{value!r:.60}", key=key, source="argument")
+    port = positive_int(value[1], f"{key}[1]", minimum=0)
+    if port > 65535:
+        raise InputError(f"expected a port from 0 to 65535, got {port}", key=f"{key}[1]",
+                         source="argument")
+    return value[0], port
+
+
+def callback(value: object, key: str) -> Callable[..., Any] | None:
+    """None or a callable given from Python (a process's ``status``, ``notice``, ...)."""
+    return None if value is None else instance(value, key, Callable, "a callable or None")

@@ -50,11 +50,13 @@ from typing import Any
 import casadi as ca
 import numpy as np
 from scipy.linalg import solve_triangular
-from scipy.optimize import minimize
 
 from .._validation import Array
 from ..errors import InputError
+from ._lazy import lazy
 from .intervals import interval_eval
+
+minimize = lazy("scipy.optimize", "minimize")
 
 __all__ = ["EPS", "TINY", "Bound", "Weight", "constant_bound", "sup_bound"]
 

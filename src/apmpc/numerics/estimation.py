@@ -70,8 +70,6 @@ import casadi as ca
 import numpy as np
 import scipy.linalg as sla
 from numpy.typing import ArrayLike
-from scipy.signal import place_poles
-from scipy.stats import chi2
 
 from .._validation import Array, as_matrix, in_interval, positive_scalar, symmetric_psd
 from ..errors import InputError
@@ -275,6 +273,7 @@ class _ErrorRecursion:
 
 def _chi2_level(probability: float, samples: int | None, n: int) -> float:
     """c with P(chi2_n > c) = p / N (p per sample without N)."""
+    from scipy.stats import chi2  # here: scipy.stats takes ~0.5 s to import
     return float(chi2.ppf(1.0 - probability / (1 if samples is None else samples), n))
 
 
@@ -598,6 +597,7 @@ class Luenberger(ConstantGain):
             if chosen.size != n or np.any(np.abs(chosen) >= 1.0):
                 raise InputError(f"expected {n} poles inside the unit disc", key="poles")
             CA = sensor.C @ self.A_h
+            from scipy.signal import place_poles  # here: scipy.signal takes ~1 s to import
             try:
                 placed = place_poles(self.A_h.T, CA.T, chosen)
             except ValueError as exc:

@@ -36,28 +36,44 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, as_matrix, finite_box, positive_scalar, square_matrix
+from .._validation import (
+    Array,
+    as_matrix,
+    as_vector,
+    finite_box,
+    positive_scalar,
+    square_matrix,
+)
 from ..errors import InputError
 from ..models.constraints import Constraints
 from ..models.linear import LinearModel
 from .branch_and_bound import EPS, TINY, Bound, Weight, constant_bound, sup_bound
 
+if TYPE_CHECKING:
+    from .terminal import TerminalIngredients
+
 __all__ = [
     "Bound",
     "bound_input_gain",
     "chapter4_constants",
+    "chapter5_lipschitz",
+    "constants_region",
     "lipschitz_phi",
     "lipschitz_quadratic",
     "lipschitz_value_function",
+    "outside_region",
 ]
 
 _MAX_VERTEX_DIM = 12
+#: The default region's margin: its half-width is this many times ||x0 - x_s||_inf
+#: (:func:`constants_region`).
+REGION_MARGIN = 2.0
 
 
 # --- input checks -----------------------------------------------------------------------------
@@ -471,3 +487,145 @@ def chapter4_constants(model: Any, Q: ArrayLike, P: ArrayLike, constraints_or_bo
                    "L_J": {"value": float(L_J), "method": "(4.17) from the bounds above, "
                            "rounded up by 16 ulps (L_J is increasing in L_F, L_Vf, L_phi)"}},
     }
+
+
+# --- the region R_x of Chapters 4 and 5 --------------------------------------------------------
+
+def constants_region(constraints: Constraints, terminal: TerminalIngredients, *,
+                     region: Any = None, x0: ArrayLike | None = None) -> dict[str, Any] | None:
+    """The state box R_x over which the Lipschitz constants of Chapters 4 and 5 are bounded
+    (they hold for trajectories that stay in it), in the error coordinates of the target.
+
+    ``region`` as given (x0, when known, must lie in it); else the state bounds x_min, x_max,
+    and on every state without finite bounds a box around x0 and the target (the origin):
+    centred on the target, of half-width the larger of ``REGION_MARGIN`` ||x0||_inf (x0 with
+    a margin) and the half-width sqrt(level (P^-1)_ii) of Phi's bounding box (the terminal
+    region, where the dual mode takes over).
+
+    Parameters
+    ----------
+    constraints : Constraints
+        The state bounds.
+    terminal : TerminalIngredients
+        P and the level of Phi.
+    region : dict or (x_min, x_max), optional
+        ``{"x_min": [...], "x_max": [...]}`` or a pair.
+    x0 : array_like, optional
+        The initial state (error coordinates).
+
+    Returns
+    -------
+    dict or None
+        ``{"x_min", "x_max", "source"}`` (lists; ``source`` says where the box came from:
+        "given", "the state bounds" or the box around x0), or None when a state has no finite
+        bound and x0 is not known.
+
+    Raises
+    ------
+    InputError
+        (key ``region``) for a malformed region, x_min >= x_max or x0 outside it.
+    """
+    n = constraints.n
+    start = None if x0 is None else as_vector(x0, "x0", n)
+    if region is not None:
+        if isinstance(region, dict):
+            if set(region) != {"x_min", "x_max"}:
+                raise InputError("expected {x_min: [...], x_max: [...]}", key="region")
+            pair = region["x_min"], region["x_max"]
+        elif isinstance(region, list | tuple) and len(region) == 2:
+            pair = region[0], region[1]
+        else:
+            raise InputError("expected {x_min: [...], x_max: [...]} or (x_min, x_max)",
+                             key="region")
+        lo, hi = as_vector(pair[0], "region.x_min", n), as_vector(pair[1], "region.x_max", n)
+        if not np.all(lo < hi):
+            raise InputError("expected x_min < x_max componentwise", key="region")
+        if start is not None and not np.all((lo <= start) & (start <= hi)):
+            raise InputError(f"x0 = {start.tolist()} lies outside the region: the constants "
+                             "would not hold along the run", key="region")
+        return {"x_min": lo.tolist(), "x_max": hi.tolist(), "source": "given"}
+    lo, hi = constraints.x_min.astype(float), constraints.x_max.astype(float)
+    open_ = ~(np.isfinite(lo) & np.isfinite(hi))
+    if not open_.any():
+        return {"x_min": lo.tolist(), "x_max": hi.tolist(), "source": "the state bounds"}
+    if start is None:
+        return None
+    half = np.maximum(REGION_MARGIN * float(np.max(np.abs(start))),
+                      np.sqrt(terminal.level * np.diag(np.linalg.inv(terminal.P))))
+    lo, hi = np.where(open_, -half, lo), np.where(open_, half, hi)
+    which = ("every state" if open_.all() else "the states " + ", ".join(
+        str(i + 1) for i in np.flatnonzero(open_)) + " (the state bounds elsewhere)")
+    return {"x_min": lo.tolist(), "x_max": hi.tolist(),
+            "source": f"a box around x0 = {start.tolist()} and the target on {which}: "
+                      f"centred on the target, half-width max({REGION_MARGIN:g} ||x0 - x_s||_inf, "
+                      "Phi's bounding box); the constants hold while the state stays in it"}
+
+
+def outside_region(region: dict[str, Any] | None, x: ArrayLike) -> bool:
+    """Whether the state ``x`` lies outside the box ``region`` ({"x_min", "x_max"}, from
+    :func:`constants_region`; None: no box, the constants hold everywhere)."""
+    if region is None:
+        return False
+    lo, hi = np.asarray(region["x_min"]), np.asarray(region["x_max"])
+    return not bool(np.all((lo <= x) & (x <= hi)))
+
+
+# --- the constant of Chapter 5 ------------------------------------------------------------------
+
+def chapter5_lipschitz(model: Any, P: ArrayLike, constraints: Constraints,
+                       region: dict[str, Any] | None = None, *, rel_tol: float = 0.05,
+                       max_boxes: int = 200_000) -> dict[str, Any]:
+    """L_phi of (5.8), the Lipschitz constant of phi in the P_f-norm, bounded soundly: for an
+    LTI plant ||A||_{P_f} (closed form, on all of R^n), for a nonlinear one the supremum of
+    ||d phi/dx||_{P_f} over R_x x U (:func:`lipschitz_phi`, ``norm="P"``).  Algorithms 5.1
+    and 5.2 call it for an L_phi not given, from Python and from a scenario file alike.
+
+    Parameters
+    ----------
+    model : LinearModel or NonlinearModel
+        The plant phi(x, u) (5.1).
+    P : array_like, shape (n, n)
+        P_f, the weight of the norm.
+    constraints : Constraints
+        The input box U (an unbounded input is accepted where the Jacobian does not depend
+        on u).
+    region : dict, optional
+        The state box R_x ({"x_min", "x_max"}, e.g. from :func:`constants_region`); required
+        for a nonlinear plant, not used for an LTI one.
+    rel_tol, max_boxes
+        Passed to the branch and bound.
+
+    Returns
+    -------
+    dict
+        ``{"L_phi": float, "L_phi_lower": float, "method": str, "region": {"x_min", "x_max",
+        "u_min", "u_max"} or None}`` (JSON-ready; ``region`` None for an LTI plant, whose
+        bound holds everywhere).
+
+    Raises
+    ------
+    InputError
+        (key ``region``) for a nonlinear plant without a region, or when L_phi could not be
+        bounded over it.
+    """
+    n, m = int(model.n), int(model.m)
+    if isinstance(model, LinearModel):
+        bound = constant_bound(model.A, _weight_for("P", P, n), "L_phi = ||A||_P (LTI plant, "
+                               "on all of R^n)", _norm_text("P"))
+        box = None
+    else:
+        if region is None:
+            raise InputError("L_phi of (5.8) is bounded over a state box R_x: give region = "
+                             "{x_min, x_max} (or L_phi)", key="region")
+        xl, xh = _box(region["x_min"], region["x_max"], n, "x")
+        ul, uh = _finite_or_none(constraints.u_min, constraints.u_max, m)
+        bound = lipschitz_phi(model, xl, xh, ul, uh, norm="P", P=P, rel_tol=rel_tol,
+                              max_boxes=max_boxes)
+        if not math.isfinite(bound.value):
+            raise InputError(f"L_phi could not be bounded over the region ({bound.method})",
+                             key="region")
+        box = {"x_min": xl.tolist(), "x_max": xh.tolist(),
+               "u_min": None if ul is None else ul.tolist(),
+               "u_max": None if uh is None else uh.tolist()}
+    return {"L_phi": bound.value, "L_phi_lower": bound.lower, "method": bound.method,
+            "region": box}

@@ -16,9 +16,11 @@ from typing import Any
 import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import brentq
 
 from .._validation import Array
+from ._lazy import lazy
+
+brentq = lazy("scipy.optimize", "brentq")
 
 
 class DensePrediction:

@@ -38,7 +38,10 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import brentq
+
+from ._lazy import lazy
+
+brentq = lazy("scipy.optimize", "brentq")
 
 ERROR_BOUNDS = {"printed": 2.0, "sharp": 1.0}
 """The coefficient of h_x (4.24) by name: as printed, or the sharp solution of (4.21)."""

@@ -168,6 +168,9 @@ class Solver(ABC):
     package: ClassVar[str]
     #: Display name.
     label: ClassVar[str]
+    #: Whether a result's x and duals satisfy H x + f + A'y + y_b = 0 to round-off (an
+    #: active-set solver's do; an iterative solver's only to its tolerance).
+    stationary: ClassVar[bool] = False
 
     def __init__(self, problem: QP | LP, options: Mapping[str, Any] | None = None):
         self.is_lp = isinstance(problem, LP)
@@ -256,6 +259,15 @@ class Solver(ABC):
         if changed:
             self._apply(changed)
 
+    def resolve(self, f: Array, lo: Array, hi: Array, H: Array | None = None) -> SolverResult:
+        """:meth:`update` of f, lo, hi (and H when given), then :meth:`solve`: the per-solve
+        path of a parametric problem, checked once when it was set up.  The caller passes
+        float arrays of the set-up sizes whose ends do not cross where they did not at set-up
+        (ends moved by one common shift, as Problem 3.1's are); an adapter may then hand
+        them to its solver without copying or checking them (DAQP does)."""
+        self.update(H=H, f=f, lo=lo, hi=hi)
+        return self.solve()
+
     @property
     def description(self) -> str:
         """The solver and its mode, for settings records."""
@@ -343,6 +355,7 @@ class DAQPSolver(Solver):
     takes them and may answer "optimal")."""
 
     name, package, label = "daqp", "daqp", "DAQP"
+    stationary = True             # x is computed from the multipliers of its working set
     _CROSSED = "a lower end lies above its upper end"
 
     def defaults(self) -> dict[str, Any]:
@@ -403,6 +416,24 @@ class DAQPSolver(Solver):
             self._fresh = True
         if kw:
             self._model.update(**kw)
+
+    def resolve(self, f: Array, lo: Array, hi: Array, H: Array | None = None) -> SolverResult:
+        """A QP without bounds goes straight to DAQP's ``Model.update`` and ``Model.solve``:
+        the arrays are DAQP's (kept, not copied), nothing is checked per solve."""
+        model = self._model
+        if model is None or self.is_lp or self.has_bounds:
+            return super().resolve(f, lo, hi, H)
+        self.f, self.lo, self.hi = f, lo, hi
+        self._bu, self._bl = hi, lo
+        if H is None:
+            model.update(f=f, bupper=hi, blower=lo)
+        else:
+            self.H = H
+            model.update(H=H, f=f, bupper=hi, blower=lo)
+        x, fval, flag, info = model.solve()
+        return SolverResult(x, fval, OPTIMAL if flag > 0 else INFEASIBLE if flag == -1 else FAILED,
+                            flag, _DAQP_FLAGS.get(flag, "unknown exit flag"), self.label,
+                            info["lam"], None)
 
     def solve(self) -> SolverResult:
         if self._model is None:

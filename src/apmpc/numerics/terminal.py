@@ -29,6 +29,7 @@ from .._validation import Array, instance, positive_scalar, symmetric_psd
 from ..errors import InputError
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
+from ..models.interop import as_model
 from .discretization import SampledData
 from .lqr import dlqr, lqr, lyap, optimal_gain, require_stabilizable, riccati_residual
 
@@ -157,7 +158,10 @@ def discrete_terminal(model: LinearModel, Q: ArrayLike, R: ArrayLike, delta: flo
     violation is recorded in the certificate (``assumption_3_1`` False), and Theorem 3.1's
     guarantees then do not hold.
     """
-    instance(model, "model", LinearModel, "a LinearModel")
+    model = as_model(model, who="discrete_terminal")
+    if not isinstance(model, LinearModel):
+        raise InputError("the discrete terminal ingredients of Chapter 3 need a linear plant",
+                         key="model")
     n = model.n
     Q = symmetric_psd(Q, "Q", n, definite=False)
     R = symmetric_psd(R, "R", model.m, definite=True)
@@ -222,8 +226,14 @@ def continuous_terminal(model: LinearModel | NonlinearModel, Q: ArrayLike, R: Ar
     * K x in U, x in X (closed form).
 
     For an LTI plant the first condition holds everywhere.  A given ``level`` is checked.
+
+    The defaults (decrease 1/2, ``convention`` "x'Px <= epsilon^2") are Lemma 5.1's, for
+    Algorithms 5.1 and 5.2.  Algorithm 4.2 and periodic nonlinear MPC need Assumption 4.2's,
+    ``decrease=1.0, convention="x'Px <= epsilon"``, which they build themselves when given no
+    terminal ingredients.  ``model`` may be a continuous-time python-control ``StateSpace``
+    (:func:`apmpc.from_control`).
     """
-    instance(model, "model", LinearModel | NonlinearModel, "a LinearModel or NonlinearModel")
+    model = as_model(model, who="continuous_terminal")
     n = model.n
     Qm = symmetric_psd(Q, "Q", n, definite=False)
     Rm = symmetric_psd(R, "R", model.m, definite=True)

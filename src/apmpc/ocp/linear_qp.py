@@ -17,7 +17,11 @@ delta), so the condensed prediction x_j = Phi_j x_0 + S_j v is built with the st
 loop A_delta + B_delta K instead of powers of A_delta (for Example 3.2, A_delta^100 has entries
 near 1e6).  The QP is parametric in x_0 only through its linear term and constraint bounds, so it is
 set up once per pattern and warm-started where the solver can be (DAQP keeps its working set
-between solves).
+between solves).  Everything is checked and formed when the QP is built: per solve, x_0
+enters through one product into buffers (the scaled linear term, both ends of the rows,
+Phi_N x_0), which go straight to the solver's update and solve
+(:meth:`~apmpc.numerics.solvers.Solver.resolve`), and J_i* is evaluated from the solution
+and its multipliers.
 
 **Soft state rows.**  The state constraints named in ``Constraints.soft_rows`` are relaxed
 to H_s x_j <= h_s + s_j with slacks s_j >= 0 (j = 1..N), which follow the inputs in the
@@ -54,6 +58,7 @@ from ..numerics.solvers import (
     OPTIMAL,
     QP,
     Solver,
+    SolverResult,
     make_solver,
     solver_class,
 )
@@ -69,8 +74,6 @@ class QPSolution:
     ----------
     cost : float
         J_i*(x_0) (with soft state rows: of the relaxed problem, penalty included).
-    u0 : ndarray, shape (m,)
-        The first input u_i*(t_k) (the one that is transmitted).
     terminal_value : float
         x_N' P_f x_N.
     terminal_active : bool
@@ -79,29 +82,48 @@ class QPSolution:
         The multiplier mu of (3.9) (0 when inactive).
     qp_solves : int
         Number of QP solves used.
-    x0, v : ndarray
-        The initial state and the optimal decision vector (u_j = K x_j + v_j; then the
-        slacks of the soft rows, :attr:`slacks`).
+    x0 : ndarray
+        The initial state.
+    w : ndarray
+        The solver's solution of the scaled QP (:attr:`v` = d w: the optimal decision vector,
+        u_j = K x_j + v_j, then the slacks of the soft rows, :attr:`slacks`).
+    duals : ndarray
+        The solver's multipliers of the scaled rows (:attr:`lam`: those of the rows
+        lo - D x0 <= A v <= hi - D x0).
     exact : bool
         False when ``cost`` is only the lower bound of ``cost_cap`` (see
         :meth:`SampledDataQP.solve`); u, x then belong to the relaxed problem.
 
-    The whole predicted sequences are computed on first access: ``u`` (shape (N_i, m):
+    The first input ``u0`` (shape (m,): u_i*(t_k), the one that is transmitted) is computed
+    when asked for, the whole predicted sequences on first access: ``u`` (shape (N_i, m):
     u_i*(t_k), u_i*(t_k + i delta), ...) and ``x`` (shape (N_i + 1, n): x_i*(t_k),
     x_i*(t_k + i delta), ..., x_i*(t_k + N_p delta)).
     """
 
     cost: float
-    u0: Array
     terminal_value: float
     terminal_active: bool
     multiplier: float
     qp_solves: int
     x0: Array
-    v: Array
-    lam: Array
+    w: Array
+    duals: Array
     _qp: SampledDataQP
     exact: bool = True
+
+    @property
+    def v(self) -> Array:
+        return self._qp._d * self.w
+
+    @property
+    def u0(self) -> Array:
+        qp = self._qp
+        return qp._Phi_u0 @ self.x0 + qp._S_u0 @ self.v
+
+    @cached_property
+    def lam(self) -> Array:
+        """The multipliers lambda of the rows lo - D x0 <= A v <= hi - D x0."""
+        return self._qp._r * self.duals
 
     def value_gradient(self) -> Array:
         """grad J_i*(x_0): F'v + 2 C x_0 + D'lambda (+ mu grad of x_N'P_f x_N when (3.9) is
@@ -249,6 +271,7 @@ class SampledDataQP:
         self.Phi_x_flat = self.Phi_x.reshape(-1, n)
         self.S_x_flat = self.S_x.reshape(-1, nv)
         self.Phi_u_flat = self.Phi_u.reshape(-1, n)
+        self._Phi_u0, self._S_u0 = self.Phi_u[0], self.S_u[0]
         self.S_u_flat = self.S_u.reshape(-1, nv)
         # linear constraints  lo - D x0 <= A v <= hi - D x0
         rows_A, rows_D, lo, hi = [], [], [], []
@@ -302,6 +325,22 @@ class SampledDataQP:
         self._A_scaled = As * self._r[:, None]
         self._H_scaled = self.H * self._d[:, None] * self._d[None, :]
         self._Ht_scaled = self.H_terminal * self._d[:, None] * self._d[None, :]
+        self._Ft_scaled = self.F_terminal * self._d[:, None]
+        self._H_half = 0.5 * self._H_scaled
+        self._lo_scaled, self._hi_scaled = self._r * self.lo, self._r * self.hi
+        # what a solve computes from x0, as one product y = G x0 (formed once, into a buffer
+        # with fixed views): the scaled linear term d F x0, the shifts -r D x0 of both ends
+        # and Phi_N x0
+        rows = self.lo.size
+        D_scaled = self.D_con * self._r[:, None]
+        self._G = np.vstack([self.F * self._d[:, None], -D_scaled, -D_scaled, self.Phi_N])
+        self._S_N_scaled = self.S_N * self._d[None, :]      # x_N = this w + Phi_N x0
+        self._ends0 = np.concatenate([self._lo_scaled, self._hi_scaled])
+        self._f0_scaled = self._d * self.f0
+        y, ends = np.empty(self._G.shape[0]), np.empty(2 * rows)
+        self._y, self._ends = y, ends
+        self._views = (y[:nv], y[nv:nv + 2 * rows], ends[:rows], ends[rows:],
+                       y[nv + 2 * rows:])
 
     @property
     def solver_description(self) -> str:
@@ -312,8 +351,8 @@ class SampledDataQP:
         """The (scaled) QP with Hessian ``H_scaled`` and the linear constraints, set up in the
         chosen solver (the one place that builds a solver)."""
         nv = H_scaled.shape[0]
-        return make_solver(QP(H_scaled, np.zeros(nv), self._A_scaled, self._r * self.lo,
-                              self._r * self.hi), self.solver, self.solver_options)
+        return make_solver(QP(H_scaled, np.zeros(nv), self._A_scaled, self._lo_scaled,
+                              self._hi_scaled), self.solver, self.solver_options)
 
     @property
     def num_variables(self) -> int:
@@ -327,19 +366,44 @@ class SampledDataQP:
         return self.N * (self.n + self.m)
 
     # ---- solving ---------------------------------------------------------------------------
-    def _solve(self, solver: Solver, f: Array, lo: Array, hi: Array) -> tuple[Array, Array]:
-        """(v, lambda) of the (scaled) QP with linear term f and bounds lo <= A v <= hi (the
-        one place that calls a solver)."""
-        r = self._r
-        solver.update(f=self._d * f, lo=r * lo, hi=r * hi)
-        res = solver.solve()
+    def _scaled_data(self, x0: Array) -> tuple[Array, Array, Array]:
+        """(f, lo, hi) of the scaled QP at x0, in this QP's buffers: d (F x0 + f0),
+        r (lo - D x0) and r (hi - D x0); also fills Phi_N x0."""
+        f, shifts, lo, hi = self._views[:4]
+        np.matmul(self._G, x0, out=self._y)
+        if self.num_slacks:
+            f += self._f0_scaled
+        np.add(self._ends0, shifts, out=self._ends)
+        return f, lo, hi
+
+    def _objective(self, w: Array, f: Array, lam: Array | None = None) -> float:
+        """1/2 v'Hv + f'v = w'(1/2 H_s w + f_s) in the scaled variables (J_i without its
+        constant x0'C x0).  With the multipliers ``lam`` of a stationary solver's solution of
+        the QP with Hessian H_s, H_s w = -f_s - A_s'lam gives it as 1/2 (f_s'w - lam'A_s w)
+        over the active rows, without reading H_s (the largest array of a pattern, so the
+        costliest in a decision over M of them).  It is evaluated here in either case: a
+        solver's own objective can be far less accurate (DAQP's, from its factorisation, is
+        2e-8 off relative for Example 3.2 at i = 29, where J_i is 1e-5 of x0'C x0 and the
+        two nearly cancel)."""
+        if lam is None:
+            return float(w @ (self._H_half @ w + f))
+        active = np.flatnonzero(lam)
+        rows = float(lam[active] @ (self._A_scaled[active] @ w)) if active.size else 0.0
+        return 0.5 * (float(f @ w) - rows)
+
+    def _solve(self, solver: Solver, f: Array, lo: Array, hi: Array,
+               H: Array | None = None) -> SolverResult:
+        """The scaled QP with linear term f, ends lo <= A w <= hi and, when given, Hessian H
+        (v = d w; the one place that calls a solver): the solver's result when optimal.  The
+        ends only move by D x0, so they never cross (checked by the solver at set-up)."""
+        res = solver.resolve(f, lo, hi, H)
         if res.status == INFEASIBLE:
             raise InfeasibleProblem(f"Problem 3.1 (pattern {self.pattern}) has no solution at "
                                     "this state within the input and state constraints")
         if res.status != OPTIMAL:
             raise SolverFailure(f"{res.solver} failed with exit code {res.code} "
                                 f"({res.message}; pattern {self.pattern})")
-        return self._d * res.x, r * res.duals
+        return res
 
     def solve(self, x0: ArrayLike, cost_cap: float = np.inf) -> QPSolution:
         """Solve Problem 3.1 at x(t_k) = x0.
@@ -362,30 +426,32 @@ class SampledDataQP:
             If the solver fails otherwise.
         """
         x0 = np.asarray(x0, float)
-        f = self.F @ x0 + self.f0
-        shift = self.D_con @ x0
-        lo, hi = self.lo - shift, self.hi - shift
-        v, lam = self._solve(self._model, f, lo, hi)
+        f, lo, hi = self._scaled_data(x0)
+        res = self._solve(self._model, f, lo, hi)
+        w, lam = res.x, res.duals
         solves, mu = 1, 0.0
         level = self.terminal_level
-        xN = self.Phi_N @ x0 + self.S_N @ v
+        xN = self._views[4] + self._S_N_scaled @ w
         q = float(xN @ self.P @ xN)
         active = bool(level is not None and q > level * (1 + _TERMINAL_RTOL))
         exact = True
-        if active and float(0.5 * v @ self.H @ v + f @ v + x0 @ self.C @ x0) > cost_cap:
-            exact, active = False, True
+        constant = float(x0 @ self.C @ x0)
+        cost = self._objective(w, f, lam if self._model.stationary else None) + constant
+        if active and cost > cost_cap:
+            exact = False
         elif active:
-            v, lam, mu, solves_mu = self._terminal_active(x0, f, lo, hi, level, q, v, lam)
+            w, lam, mu, solves_mu = self._terminal_active(x0, f, lo, hi, level, q, w, lam)
             solves += solves_mu
-            xN = self.Phi_N @ x0 + self.S_N @ v
+            xN = self.Phi_N @ x0 + self.S_N @ (self._d * w)
             q = float(xN @ self.P @ xN)
-        cost = float(0.5 * v @ self.H @ v + f @ v + x0 @ self.C @ x0)
-        u0 = self.Phi_u[0] @ x0 + self.S_u[0] @ v
-        return QPSolution(cost, u0, q, active, float(mu), solves, x0, v, lam, self, exact)
+            cost = self._objective(w, f) + constant
+        return QPSolution(cost, q, active, float(mu), solves, x0, w, lam, self, exact)
 
     def _terminal_active(self, x0: Array, f: Array, lo: Array, hi: Array, level: float,
-                         q0: float, v0: Array, lam0: Array) -> tuple[Array, Array, float, int]:
-        """Find mu > 0 with x_N(mu)' P_f x_N(mu) = level (see the module docstring).
+                         q0: float, w0: Array, lam0: Array) -> tuple[Array, Array, float, int]:
+        """Find mu > 0 with x_N(mu)' P_f x_N(mu) = level (see the module docstring); f, lo,
+        hi are the scaled data of :meth:`_scaled_data`, w0 and lam0 the scaled solution and
+        duals of the first solve; returns those at mu, mu and the solves.
 
         The root is searched on psi(mu) = 1/sqrt(q(mu)) - 1/sqrt(level), which is increasing
         and nearly linear in mu (as in trust-region subproblems), starting from the multiplier
@@ -394,10 +460,10 @@ class SampledDataQP:
         if self._penalised is None:
             self._penalised = self._new_solver(self._H_scaled)
         model = self._penalised
-        ft = self.F_terminal @ x0
+        ft = self._Ft_scaled @ x0
         target = 1.0 / np.sqrt(level)
         memo: dict[float, tuple[float, Array, Array]] = {0.0: (1.0 / np.sqrt(q0) - target,
-                                                               v0, lam0)}
+                                                               w0, lam0)}
         unreachable = InfeasibleProblem(
             f"the terminal set x'P_f x <= {level:g} cannot be reached within the horizon "
             f"T_p = {self.N_p * self.delta:g} from this state (pattern {self.pattern}); a "
@@ -407,20 +473,20 @@ class SampledDataQP:
         def psi(mu: float) -> float:
             nonlocal solves
             if mu not in memo:
-                model.update(H=self._H_scaled + mu * self._Ht_scaled)
                 try:
-                    v, lam = self._solve(model, f + mu * ft, lo, hi)
+                    res = self._solve(model, f + mu * ft, lo, hi,
+                                      self._H_scaled + mu * self._Ht_scaled)
                 except (InfeasibleProblem, SolverFailure):
                     raise unreachable from None
                 solves += 1
-                xN = self.Phi_N @ x0 + self.S_N @ v
+                xN = self.Phi_N @ x0 + self.S_N @ (self._d * res.x)
                 memo[mu] = (1.0 / np.sqrt(max(float(xN @ self.P @ xN), 1e-300)) - target,
-                            v, lam)
+                            res.x, res.duals)
             return memo[mu][0]
 
         scale = float(np.trace(self.H)) / max(float(np.trace(self.H_terminal)), 1e-300)
         mu = self._mu_hint if self._mu_hint > 0 else scale
-        if self._min_terminal_value(x0, lo, hi) > level * (1 + 1e-9):
+        if self._min_terminal_value(x0, ft, lo, hi) > level * (1 + 1e-9):
             raise unreachable
         solves = 1
         if psi(mu) < 0:                      # below the root: the multiplier must grow
@@ -438,22 +504,23 @@ class SampledDataQP:
             if psi(mu_lo) >= 0:
                 mu_lo = 0.0
         mu = _illinois(psi, mu_lo, mu_hi, tol=_TERMINAL_RTOL * 0.5 * target)
-        _, v, lam = memo[mu]
+        _, w, lam = memo[mu]
         # brentq stops within its tolerance of the root: accept only a (numerically) feasible end
-        xN = self.Phi_N @ x0 + self.S_N @ v
+        xN = self.Phi_N @ x0 + self.S_N @ (self._d * w)
         if float(xN @ self.P @ xN) > level * (1 + 1e-7):
             raise SolverFailure("the terminal multiplier search did not converge")
         self._mu_hint = mu
-        return v, lam, mu, solves
+        return w, lam, mu, solves
 
-    def _min_terminal_value(self, x0: Array, lo: Array, hi: Array) -> float:
-        """min x_N' P_f x_N over the linear constraints (reachability of the terminal set)."""
+    def _min_terminal_value(self, x0: Array, ft: Array, lo: Array, hi: Array) -> float:
+        """min x_N' P_f x_N over the linear constraints (reachability of the terminal set);
+        ft = d F_terminal x0 and the ends are scaled."""
         if self._reach is None:
             nv = self._Ht_scaled.shape[0]
             self._reach = self._new_solver(
                 self._Ht_scaled + 1e-10 * max(float(np.trace(self._Ht_scaled)), 1.0) / nv
                 * np.eye(nv))
-        v, _ = self._solve(self._reach, self.F_terminal @ x0, lo, hi)
+        v = self._d * self._solve(self._reach, ft, lo, hi).x
         xN = self.Phi_N @ x0 + self.S_N @ v
         return float(xN @ self.P @ xN)
 

@@ -10,8 +10,10 @@ the format of the file's suffix (``.png``, ``.pdf``, ``.svg``).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -35,39 +37,81 @@ from .style import (
     transmission_strip,
 )
 
-__all__ = ["plot_capacity", "plot_comparison", "plot_network", "plot_run", "plot_series",
-           "plot_sets", "plot_table", "plot_vehicle_path", "style"]
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+__all__ = ["label_runs", "plot_capacity", "plot_comparison", "plot_network", "plot_run",
+           "plot_series", "plot_sets", "plot_table", "plot_vehicle_path", "style"]
 
 #: Height of one state or input panel, inches.
 PANEL_HEIGHT = 0.95
 
 
-def plot_run(result: Result, path: str, *, state_names: Sequence[str] | None = None,
+def plot_run(result: Result, path: str | os.PathLike[str] | None = None, *,
+             state_names: Sequence[str] | None = None,
              input_names: Sequence[str] | None = None,
              state_units: Sequence[str] | None = None,
-             input_units: Sequence[str] | None = None, title: str | None = None) -> None:
-    """States and inputs of one run, and its transmission instants t_k in a strip under them.
+             input_units: Sequence[str] | None = None, title: str | None = None,
+             states: Sequence[int] | None = None, inputs: bool = True,
+             certificate: str | None = None) -> Figure:
+    """States and inputs of one run, and its transmission instants t_k in a strip under them
+    (:meth:`Result.plot <apmpc.loop.result.Result.plot>` draws it with the certificate).
 
     Parameters
     ----------
     result : Result
         The run.
-    path : str
-        The file; its suffix gives the format (``.png``, ``.pdf``, ``.svg``).
+    path : str, optional
+        The file; its suffix gives the format (``.png``, ``.pdf``, ``.svg``).  None: the
+        figure is only returned.
     state_names, input_names, state_units, input_units : sequence of str, optional
         Axis labels ("position [m]"); by default the model's, as recorded in
         ``result.settings``.
     title : str, optional
         Default "scenario: strategy".
+    states, inputs, certificate
+        As :func:`plot_comparison`'s.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
     """
-    plot_comparison({result.strategy: result}, path, state_names=state_names,
-                    input_names=input_names, state_units=state_units, input_units=input_units,
-                    title=title or f"{result.scenario}: {result.strategy}")
+    return plot_comparison({result.strategy: result}, path, state_names=state_names,
+                           input_names=input_names, state_units=state_units,
+                           input_units=input_units,
+                           title=title or f"{result.scenario}: {result.strategy}",
+                           states=states, inputs=inputs, certificate=certificate)
 
 
-def _as_results(results: Mapping[str, Result | Mapping[str, Any]]) -> dict[str, Result]:
-    out = {label: res if isinstance(res, Result) else Result.from_dict(res, source=label)
-           for label, res in results.items()}
+def label_runs(runs: Mapping[str, Result | Mapping[str, Any]]
+               | Sequence[Result | Mapping[str, Any] | str | os.PathLike[str]]
+               ) -> dict[str, Result]:
+    """Runs by label: a mapping as it is (a run result's dict read with
+    :meth:`Result.from_dict`); a sequence of results labelled by strategy ("scenario:
+    strategy" where strategies repeat), of files (JSON run results, read with
+    :meth:`Result.from_json`; one file alone too) labelled "STEM (strategy)" (the path where
+    stems repeat), and " #k" after a label that is still repeated."""
+    if isinstance(runs, str | os.PathLike):       # one file
+        runs = [runs]
+    if isinstance(runs, Mapping):
+        out = {label: res if isinstance(res, Result) else Result.from_dict(res, source=label)
+               for label, res in runs.items()}
+    else:
+        items = list(runs)
+        files = [Path(r) if isinstance(r, str | os.PathLike) else None for r in items]
+        results = [Result.from_json(f) if f is not None else r if isinstance(r, Result)
+                   else Result.from_dict(r, source=f"results[{k}]")
+                   for k, (r, f) in enumerate(zip(items, files, strict=True))]
+        stems = [f.stem for f in files if f is not None]
+        strategies = [r.strategy for r, f in zip(results, files, strict=True) if f is None]
+        out = {}
+        for res, f in zip(results, files, strict=True):
+            if f is not None:
+                label = f"{f.stem if stems.count(f.stem) == 1 else f} ({res.strategy})"
+            else:
+                label = res.strategy if strategies.count(res.strategy) == 1 else \
+                    f"{res.scenario}: {res.strategy}"
+            out[label if label not in out else f"{label} #{len(out) + 1}"] = res
     if not out:
         raise InputError("expected at least one run to plot", key="results")
     return out
@@ -93,26 +137,49 @@ def run_labels(res: Result, state_names: Sequence[str] | None = None,
                    m, "u"))
 
 
-def plot_comparison(results: Mapping[str, Result | Mapping[str, Any]], path: str, *,
+#: The axis label of a certificate value (:meth:`Result.certificate_values`).
+CERTIFICATE_LABELS = {"V": r"$V(x(t_k))$", "gauge": r"$\Psi_S(x(t_k))$",
+                      "cost": r"$J^*(x(t_k))$"}
+
+
+def _certificates(results: Mapping[str, Result], key: str | None
+                  ) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
+    """Every run's certificate values (label -> key, t, values); none for ``key`` None, or
+    "auto" when no run's certificates carry V, gauge or cost."""
+    if key is None:
+        return {}
+    out = {label: vals for label, res in results.items()
+           if (vals := res.certificate_values(key)) is not None}
+    if not out and key != "auto":
+        raise InputError(f"no decision's certificate carries {key!r} (e.g. V, gauge, cost, "
+                         "or \"auto\")", key="certificate")
+    return out
+
+
+def plot_comparison(results: Mapping[str, Result | Mapping[str, Any]]
+                    | Sequence[Result | Mapping[str, Any] | str | os.PathLike[str]],
+                    path: str | os.PathLike[str] | None = None, *,
                     state_names: Sequence[str] | None = None,
                     input_names: Sequence[str] | None = None,
                     state_units: Sequence[str] | None = None,
                     input_units: Sequence[str] | None = None, title: str | None = None,
                     states: Sequence[int] | None = None, inputs: bool = True,
-                    width: float = TWO_COLUMN, panel_height: float = PANEL_HEIGHT) -> None:
+                    certificate: str | None = None,
+                    width: float = TWO_COLUMN, panel_height: float = PANEL_HEIGHT) -> Figure:
     """Several runs overlaid (the thesis's solid / dotted figures): a panel per state and per
-    input, and under them a strip with each run's transmission instants (a row per run, its
-    count at the right).  One colour per strategy, line styles for its variants; the legend
-    is above the panels.
+    input, optionally one of the certificates' values, and under them a strip with each run's
+    transmission instants (a row per run, its count at the right).  One colour per strategy,
+    line styles for its variants; the legend is above the panels.
 
     Parameters
     ----------
-    results : mapping of str to Result or dict
+    results : mapping of str to Result or dict, or sequence of Result, dict or path
         Label -> a :class:`Result` (e.g. from :meth:`Result.from_json`) or a run result's dict
-        (``to_dict()``), read with :meth:`Result.from_dict`.  The runs must have the same
-        numbers of states and inputs (InputError otherwise).
-    path : str
-        The file; its suffix gives the format.
+        (``to_dict()``); or a list of results or of JSON files, labelled by
+        :func:`label_runs`.  The runs must have the same numbers of states and inputs
+        (InputError otherwise).
+    path : str, optional
+        The file; its suffix gives the format.  None: the figure is only returned.
     state_names, input_names, state_units, input_units : sequence of str, optional
         As :func:`plot_run`'s, by default the first run's model's.
     title : str, optional
@@ -121,12 +188,21 @@ def plot_comparison(results: Mapping[str, Result | Mapping[str, Any]], path: str
         The states to draw (default all; ``[]``: none).
     inputs : bool
         Draw the inputs (default True).
+    certificate : str, optional
+        A panel of the certificate's value at every decision of each run
+        (:meth:`Result.certificate_values`): a certificate key, or "auto" for the first of V
+        (Chapter 2's triggers), gauge (Psi_S, Algorithm 3.2) and cost (J*) that the runs
+        carry (no panel if none does).  Default None: no panel.
     width : float
         Figure width in inches (default two columns, :data:`style.TWO_COLUMN`).
     panel_height : float
         Height of each state or input panel in inches.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
     """
-    results = _as_results(results)
+    results = label_runs(results)
     first = next(iter(results.values()))
     n, m = first.x.shape[1], first.u.shape[1]
     for label, res in results.items():
@@ -137,7 +213,8 @@ def plot_comparison(results: Mapping[str, Result | Mapping[str, Any]], path: str
     idx = list(range(n)) if states is None else list(states)
     slabels, ulabels = run_labels(first, state_names, input_names, state_units, input_units)
     inputs_idx = list(range(m)) if inputs else []
-    panels = len(idx) + len(inputs_idx)
+    certs = _certificates(results, certificate)
+    panels = len(idx) + len(inputs_idx) + bool(certs)
     looks = series_styles(list(results))
     with paper_style():
         ratios = [panel_height] * panels + [strip_inches(len(results))]
@@ -158,10 +235,24 @@ def plot_comparison(results: Mapping[str, Result | Mapping[str, Any]], path: str
                                                   color=color, linestyle=ls, zorder=z)
                 if not idx and b == 0:
                     handles.append(line)
+            if label in certs:
+                _, tc, vc = certs[label]
+                (line,) = data[-1].plot(tc, vc, color=color, linestyle=ls, marker=".",
+                                        markersize=3.0, zorder=z)
+                if not idx and not inputs_idx:
+                    handles.append(line)
         for a, i in enumerate(idx):
             data[a].set_ylabel(slabels[i])
         for b, j in enumerate(inputs_idx):
             data[len(idx) + b].set_ylabel(ulabels[j])
+        if certs:
+            keys = {key for key, _, _ in certs.values()}
+            key = keys.pop() if len(keys) == 1 else "certificate"
+            data[-1].set_ylabel(CERTIFICATE_LABELS.get(key, key))
+            values = np.concatenate([v for _, _, v in certs.values()])
+            values = values[np.isfinite(values)]
+            if values.size and np.all(values > 0):
+                data[-1].set_yscale("log")
         for ax in data:
             ax.set_gid("data")
         fig.align_ylabels(data)
@@ -173,7 +264,9 @@ def plot_comparison(results: Mapping[str, Result | Mapping[str, Any]], path: str
         figure_legend(fig, handles, list(results))
         if title:
             fig.suptitle(title)
-        _save(fig, path)
+        if path is not None:
+            _save(fig, path)
+    return fig
 
 
 def plot_series(x: Sequence[float], series: Mapping[str, Sequence[float]], path: str, *,
@@ -404,7 +497,7 @@ def plot_vehicle_path(results: Mapping[str, Result], path: str, *, title: str | 
     width : float
         Figure width in inches (default two columns).
     """
-    results = _as_results(results)
+    results = label_runs(results)
     first = next(iter(results.values()))
     n = first.x.shape[1]
     slabels, _ = run_labels(first, state_names, None, state_units, None)

@@ -170,14 +170,14 @@ _TRIGGER_KEYS = {
 
 
 def _trigger_builder(cls: type) -> object:
+    """The builder of a Chapter 2 scheme: the keys given, the constructor's defaults for the
+    others (tau_d: the channel's worst round trip)."""
     def build(ctx: BuildContext) -> Strategy:
-        floor = ({"min_interval": ctx.value("min_interval")}
-                 if cls is SelfTriggeredFeedback else {"epsilon": ctx.value("epsilon")})
-        return cls(ctx.model, ctx.Q, ctx.R, K=ctx.value("K"), Q_V=ctx.value("Q_V"),
-                   sigma=ctx.value("sigma"), check_period=ctx.value("check_period", None, 0.01),
-                   max_interval=ctx.value("max_interval", None, 10.0),
-                   constraints=ctx.constraints,
-                   tau_d=ctx.value("tau_d", None, ctx.delay_bound), **floor)
+        own = ("K", "Q_V", "sigma", "check_period", "max_interval",
+               "min_interval" if cls is SelfTriggeredFeedback else "epsilon")
+        return cls(ctx.model, ctx.Q, ctx.R, constraints=ctx.constraints,
+                   tau_d=ctx.value("tau_d", None, ctx.delay_bound),
+                   **{k: ctx.value(k) for k in own if k in ctx.controller})
     return build
 
 
@@ -285,50 +285,27 @@ _LOCAL_LAW_HELP = ", ".join(f"\"{name}\": the {name}'s local controller"
 
 
 def _build_adaptive_samples(ctx: BuildContext) -> Strategy:
-    from ..numerics.lipschitz import chapter4_constants
+    """Algorithm 4.2 with the Python defaults (:class:`AdaptiveSamples`) for the keys not
+    given: the constants bounded over ``region`` or its default, fixed at the scenario's x0."""
     from ..strategies.adaptive_samples import CONSTANT_NAMES, AdaptiveSamples
-    horizon = ctx.value("horizon", positive_scalar, required=True)
-    terminal = ctx.continuous_terminal(decrease=1.0, convention="x'Px <= epsilon")
-    given = {k: ctx.controller[k] for k in CONSTANT_NAMES if k in ctx.controller}
-    constants: dict = dict(given)
-    record: dict = {"given": sorted(given)}
-    if not all(k in given for k in ("L_phi", "L_G", "L_F", "L_Vf")):
-        region = ctx.value("region")
-        if region is None and not np.all(np.isfinite(ctx.constraints.x_min)
-                                         & np.isfinite(ctx.constraints.x_max)):
-            raise InputError("the Lipschitz constants L_phi and L_G of (4.24) are bounded over "
-                             "a state box: give region = {x_min = [...], x_max = [...]}, "
-                             "finite state bounds [constraints] x_min and x_max (the default "
-                             "region), or the constants L_phi, L_G, L_F, L_Vf",
-                             key="[controller] region")
-        if ctx.progress is not None:
-            ctx.progress("bounding L_phi and L_G over the region (interval branch and bound)")
-        computed = chapter4_constants(ctx.model, ctx.Q, terminal.P, ctx.constraints, horizon,
-                                      region)
-        record["computed"] = computed
-        for k in ("L_phi", "L_G", "L_F", "L_Vf"):
-            constants.setdefault(k, computed[k])
-    local_law = _local_law(ctx)
-    options = ctx.value("solver_options", default={})
+    own = ("N", "sigma", "local_mode", "delta_l", "adaptive_K_u", "grid", "min_interval",
+           "bisections", "stretch", "margin", "L_J_factor", "error_bound")
     strategy = AdaptiveSamples(
-        ctx.model, ctx.Q, ctx.R, horizon=horizon,
+        ctx.model, ctx.Q, ctx.R, horizon=ctx.value("horizon", positive_scalar, required=True),
         delta=ctx.value("delta", positive_scalar, required=True), constraints=ctx.constraints,
-        terminal=terminal, constants=constants, N=ctx.value("N", None, 1),
-        sigma=ctx.value("sigma", None, 0.9), local_mode=ctx.value("local_mode", None, "plant"),
-        delta_l=ctx.value("delta_l"), tau_d=ctx.value("tau_d", None, ctx.delay_bound),
+        terminal=ctx.continuous_terminal(decrease=1.0, convention="x'Px <= epsilon"),
+        constants={k: ctx.controller[k] for k in CONSTANT_NAMES if k in ctx.controller},
+        region=ctx.value("region"), tau_d=ctx.value("tau_d", None, ctx.delay_bound),
         w_max=ctx.value("w_max", None, ctx.disturbance.get("bound", 0.0)
                         if str(ctx.disturbance.get("norm", "2")) == "2"
                         and ctx.disturbance.get("bound") != "auto" else 0.0),
-        adaptive_K_u=ctx.value("adaptive_K_u", None, True), local_law=local_law,
-        grid=ctx.value("grid", None, 1e-3), min_interval=ctx.value("min_interval", None, 0.0),
-        bisections=ctx.value("bisections", None, 2), stretch=ctx.value("stretch", None, 2.0),
-        margin=ctx.value("margin", None, "local"),
-        L_J_factor=ctx.value("L_J_factor", None, 1.0),
-        error_bound=ctx.value("error_bound", None, "sharp"),
+        local_law=_local_law(ctx),
         ocp_options={"substeps": ctx.value("substeps", positive_int, 4),
                      "solver": ctx.value("solver", default="ipopt"),
-                     "solver_options": options},
-        provenance=record)
+                     "solver_options": ctx.value("solver_options", default={})},
+        progress=ctx.progress, **{k: ctx.value(k) for k in own if k in ctx.controller})
+    if ctx.x0 is not None:
+        strategy.calibrate(ctx.x0)
     return strategy
 
 
@@ -342,7 +319,8 @@ register(StrategyInfo(
           "delta_l": "period of kappa over the network", "tau_d": "delay bound of Remark 4.4",
           "w_max": "disturbance bound of Remark 4.5",
           "adaptive_K_u": "use Remark 4.3's K_u*(t_k) (default true)",
-          "region": "state box of the constants (default the state bounds)",
+          "region": "state box of the constants (default the state bounds, else a box around "
+                    "x0 and the target)",
           "L_phi": "Lipschitz constant of phi (4.2)", "L_G": "bound on ||g(x)||",
           "L_F": "Lipschitz constant of F", "L_Vf": "Lipschitz constant of V_f",
           "L_J": "\"local\" (default, per decision, checked), \"estimate\", \"sound\" "
@@ -364,57 +342,21 @@ register(StrategyInfo(
 ))
 
 
-def _state_box(ctx: BuildContext) -> tuple[np.ndarray, np.ndarray]:
-    """``region = {x_min, x_max}`` (or the state bounds): the box of the sound constants."""
-    from .._validation import as_vector
-    region = ctx.value("region")
-    if region is None:
-        lo, hi = ctx.constraints.x_min, ctx.constraints.x_max
-        if not np.all(np.isfinite(lo) & np.isfinite(hi)):
-            raise InputError("the Lipschitz constant of (5.8) is bounded over a state box: "
-                             "give region = {x_min = [...], x_max = [...]} (or L_phi)",
-                             key="[controller] region")
-        return lo, hi
-    if not isinstance(region, dict) or set(region) != {"x_min", "x_max"}:
-        raise InputError("expected a table {x_min = [...], x_max = [...]}",
-                         key="[controller] region")
-    lo = as_vector(region["x_min"], "[controller] region.x_min", ctx.model.n)
-    hi = as_vector(region["x_max"], "[controller] region.x_max", ctx.model.n)
-    if not np.all(lo < hi):
-        raise InputError("expected x_min < x_max componentwise", key="[controller] region")
-    if ctx.x0 is not None and not np.all((lo <= ctx.x0) & (ctx.x0 <= hi)):
-        raise InputError(f"x0 = {ctx.x0.tolist()} lies outside the region: L_phi would not "
-                         "bound phi along the run", key="[controller] region")
-    return lo, hi
-
-
 def _build_variable_horizon(cls: type[VariableHorizonMPC],
                             rule: Callable[[BuildContext], dict[str, Any]]
                             ) -> Callable[[BuildContext], Strategy]:
-    """The builder of Algorithm 5.1 or 5.2 (``cls``); ``rule`` reads the keys of its next-report
-    rule."""
+    """The builder of Algorithm 5.1 or 5.2 (``cls``) with the Python defaults
+    (:class:`VariableHorizonMPC`) for the keys not given: alpha, and L_phi bounded over
+    ``region`` or its default, fixed at the scenario's x0; ``rule`` reads the keys of its
+    next-report rule."""
     def build(ctx: BuildContext) -> Strategy:
         from ..errors import InfeasibleProblem
-        from ..numerics.lipschitz import lipschitz_phi
-        terminal = ctx.continuous_terminal(decrease=0.5, convention="x'Px <= epsilon^2")
-        L_phi = ctx.value("L_phi")
-        record: dict = {"L_phi": "given"} if L_phi is not None else {}
-        if L_phi is None:
-            # an LTI plant has the global constant ||A||_P; a nonlinear one needs the region
-            lo, hi = ((-np.ones(ctx.model.n), np.ones(ctx.model.n))
-                      if isinstance(ctx.model, LinearModel) and ctx.value("region") is None
-                      else _state_box(ctx))
-            c = ctx.constraints
-            bound = lipschitz_phi(ctx.model, lo, hi, c.u_min, c.u_max, norm="P", P=terminal.P)
-            L_phi = bound.value
-            record = {"L_phi": bound.method, "L_phi_lower": bound.lower}
-            if not isinstance(ctx.model, LinearModel):
-                record["region"] = {"x_min": lo.tolist(), "x_max": hi.tolist()}
         strategy = cls(
             ctx.model, ctx.Q, ctx.R, T0=ctx.value("T0", positive_scalar, required=True),
             delta=ctx.value("delta", positive_scalar, required=True),
-            constraints=ctx.constraints, terminal=terminal,
-            alpha=ctx.value("alpha", None, 0.8), L_phi=L_phi, **rule(ctx),
+            constraints=ctx.constraints,
+            terminal=ctx.continuous_terminal(decrease=0.5, convention="x'Px <= epsilon^2"),
+            L_phi=ctx.value("L_phi"), region=ctx.value("region"), **rule(ctx),
             lambda_min=ctx.value("lambda_min"),
             local_mode=ctx.value("local_mode", None, "plant"), delta_l=ctx.value("delta_l"),
             local_law=_local_law(ctx),
@@ -423,7 +365,8 @@ def _build_variable_horizon(cls: type[VariableHorizonMPC],
             ocp_options={"substeps": ctx.value("substeps", positive_int, 4),
                          "solver": ctx.value("solver", default="ipopt"),
                          "solver_options": ctx.value("solver_options", default={})},
-            provenance=record)
+            progress=ctx.progress,
+            **({"alpha": ctx.value("alpha")} if "alpha" in ctx.controller else {}))
         if ctx.x0 is not None:
             try:
                 strategy.calibrate(ctx.x0)
@@ -437,8 +380,10 @@ def _build_variable_horizon(cls: type[VariableHorizonMPC],
 _VARIABLE_HORIZON_KEYS = {
     "T0": "initial prediction horizon T_0", "delta": "OCP grid at t_0 (N = T_0 / delta)",
     "alpha": "horizon shrinking factor, 0 < alpha < 1 (default 0.8)",
-    "L_phi": "Lipschitz constant of phi in the P_f-norm (5.8)",
-    "region": "state box over which L_phi is bounded when not given",
+    "L_phi": "Lipschitz constant of phi in the P_f-norm (5.8) (default: ||A||_P_f for an LTI "
+             "plant, else bounded soundly over region)",
+    "region": "state box of L_phi (default the state bounds, else a box around x0 and the "
+              "target)",
     "lambda_min": "lambda_min(Q^_P) of Lemma 5.1 (default computed)",
     "local_mode": "dual mode: \"plant\" (default) or \"network\"",
     "delta_l": "period of kappa over the network",

@@ -73,27 +73,24 @@ from ..numerics.targets import SteadyState, steady_state
 from ..numerics.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
 from ..strategies import Strategy
 from ..strategies.tracking import Segment, Tracking
-from . import registry
+from . import registry, schema
 from .output_feedback import build_sensing
 
 SECTIONS = ("plant", "constraints", "cost", "terminal", "controller", "disturbance", "channel",
             "simulation", "reference", "measurement", "estimator")
 TOP_LEVEL = ("name", "description", *SECTIONS)
-PLANT_KEYS = ("kind", "model", "parameters", "A", "B", "dynamics", "state_dim", "input_dim",
-              "input_affine", "state_names", "input_names", "state_units", "input_units", "C",
-              "D", "process_noise", "x_op", "u_op")
-REFERENCE_KEYS = ("y", "x", "u", "steps")
-STEP_KEYS = ("t", "y", "x", "u")
-CONSTRAINT_KEYS = ("u_min", "u_max", "x_min", "x_max", "du_max", "X", "U", "soft",
-                   "soft_weight")
-COST_KEYS = ("Q", "R")
-TERMINAL_KEYS = ("P", "K", "level", "level_f", "epsilon", "epsilon_f", "verify")
-DISTURBANCE_KEYS = ("kind", "bound", "norm", "seed", "step", "direction", "frequency", "phase")
-LINK_KEYS = ("delay", "loss", "seed", "loss_model", "p_gb", "p_bg", "loss_good", "loss_bad",
-             "trace", "reorder", "compute_delay", "compute_scale")
-CHANNEL_KEYS = (*LINK_KEYS, "timeout", "uplink", "downlink")
-SIMULATION_KEYS = ("x0", "duration", "convergence_radius", "output_step", "reltol",
-                   "allow_large")
+# The keys each section accepts: the one table of apmpc.scenario.schema (which the scenario
+# reference, docs/reference/scenario.md, is generated from).
+PLANT_KEYS = schema.keys("plant")
+REFERENCE_KEYS = schema.keys("reference")
+STEP_KEYS = schema.keys("reference.steps")
+CONSTRAINT_KEYS = schema.keys("constraints")
+COST_KEYS = schema.keys("cost")
+TERMINAL_KEYS = schema.keys("terminal")
+DISTURBANCE_KEYS = schema.keys("disturbance")
+LINK_KEYS = schema.keys("channel.uplink")
+CHANNEL_KEYS = schema.keys("channel")
+SIMULATION_KEYS = schema.keys("simulation")
 #: Size budget of a scenario (docs/design.md, "Scenario validation"): runs predicted to need
 #: more are refused as bad input unless ``[simulation] allow_large = true``.
 BUDGET = {
@@ -291,6 +288,27 @@ def _describe(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
+def plant_kind(plant: dict[str, Any]) -> tuple[Any, str]:
+    """The kind of a ``[plant]`` table and where it comes from: ``kind`` as given, else
+    inferred ("linear" from ``A`` and ``B``, "nonlinear" from ``dynamics``; a ``model`` preset
+    is the preset's).  The kind is not validated here; a table that gives neither is an
+    InputError naming the keys."""
+    if "kind" in plant:
+        return plant["kind"], "[plant] kind"
+    linear, nonlinear = [k for k in ("A", "B") if k in plant], "dynamics" in plant
+    if "model" in plant:
+        return None, "[plant] model"
+    if linear and nonlinear:
+        raise InputError(f"is required when both {' and '.join(linear)} and dynamics are "
+                         "given: \"linear\" or \"nonlinear\"", key="kind")
+    if linear:
+        return "linear", "[plant] A and B"
+    if nonlinear:
+        return "nonlinear", "[plant] dynamics"
+    raise InputError("cannot be inferred: give A and B (a linear plant), dynamics, state_dim "
+                     "and input_dim (a nonlinear one), or model = a thesis plant", key="kind")
+
+
 def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | NonlinearModel:
     """The plant of a ``[plant]`` table."""
     _check_keys(plant, PLANT_KEYS, "[plant]")
@@ -322,7 +340,7 @@ def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | Nonli
             if key in plant:          # the preset's labels, replaced by the scenario's
                 setattr(model, key, check(plant[key], key, size))
         return model
-    kind = choice(plant.get("kind"), "kind", ("linear", "nonlinear"))
+    kind = choice(plant_kind(plant)[0], "kind", ("linear", "nonlinear"))
     if kind == "linear":
         for key in ("A", "B"):
             if key not in plant:
@@ -723,6 +741,12 @@ class Scenario:
     estimator: Estimator | None = None
     x_hat0: np.ndarray | None = None
 
+    def plant_kind(self) -> dict[str, str]:
+        """The plant's kind and where it comes from (a result's ``settings.plant_kind``):
+        ``{"kind": "linear", "from": "[plant] A and B"}`` when the file leaves it out."""
+        kind = "linear" if isinstance(self.model, LinearModel) else "nonlinear"
+        return {"kind": kind, "from": plant_kind(self.data.get("plant", {}))[1]}
+
     def run(self, progress: Callable[[float, float], None] | None = None) -> Result:
         """Simulate the closed loop.  A first decision that fails (infeasible, or a solver
         failure such as DAQP's or IPOPT's at x0) is bad input: InputError before the run."""
@@ -743,7 +767,8 @@ class Scenario:
                             output_step=self.output_step,
                             convergence_radius=self.convergence_radius, reltol=self.reltol,
                             scenario=self.name,
-                            settings={"scenario_file": self.source, "scenario": self.data},
+                            settings={"scenario_file": self.source, "scenario": self.data,
+                                      "plant_kind": self.plant_kind()},
                             progress=checked_progress, strict_start=True,
                             sensor=self.sensor, estimator=self.estimator, x_hat0=self.x_hat0)
         except InitialDecisionFailed as exc:
@@ -957,7 +982,7 @@ def contractive_set_of(path: str | Path, lam: float | None = None, *,
     from ..sets import Polytope
     from ..sets.contractive import lambda_contractive_set
     from .builders import contractive_set_options
-    data, source, base = _read(path)
+    data, source, base = _read(file_path(path, "path"))
     try:
         model, constraints = _plant_and_constraints(data, base, ("plant", "controller"))
         if not isinstance(model, LinearModel):

@@ -22,6 +22,7 @@ A network file names the medium and the loops on it::
     count = 10                      # copies (default 1)
     strategy = "multiple-discretizations"   # optional: another strategy for these copies
     controller = {M = 8}            # optional: [controller] keys over the scenario's
+    unset = ["estimator"]           # optional: dotted keys (or sections) of the scenario removed
     x0 = [[1, 0], [0.5, 0]]         # optional: one initial state per copy
     jitter = 0.1                    # else: x0 * (1 + jitter u), u uniform in [-1, 1]^n, seeded
     seed = 0
@@ -31,9 +32,14 @@ Validated like a scenario file: every key is checked, a key given twice in two s
 strategy`` and its ``controller.strategy``; two names of one strategy in ``[strategies]``) is
 an error, a ``[[loop]] scenario`` that is a network file is refused, and every message names
 the network file and, for a loop, its ``[[loop]] N`` (and the scenario file and key when the
-loop's scenario refuses).  The size budget, like the scenario's (``[simulation] allow_large``),
-is at most :data:`MAX_LOOPS` loops in all (and at most that many at ``apmpc capacity``'s
-largest count) unless ``allow_large = true`` (``--allow-large``).
+loop's scenario refuses).  A loop's ``unset`` keys are removed from its scenario before its
+``strategy``, ``controller`` and ``x0`` go over it
+(:func:`~apmpc.scenario.overrides.unset_keys`: a removed key that the loop also gives, or one
+inside a key it gives, is an error; ``unset = ["controller"]`` with ``controller = {...}``
+replaces the scenario's ``[controller]`` table).  The size budget, like the scenario's
+(``[simulation] allow_large``), is at most :data:`MAX_LOOPS` loops in all (and at most that
+many at ``apmpc capacity``'s largest count) unless ``allow_large = true``
+(``--allow-large``).
 
 Each copy is the loop's scenario built on its own
 (:func:`~apmpc.scenario.loading.scenario_from_dict` with the overrides), its ``[channel]``
@@ -83,7 +89,7 @@ from .loading import (
     scenario_from_dict,
     section,
 )
-from .overrides import controller_for
+from .overrides import apply_overrides, controller_for, unset_keys
 
 #: The single-loop references of :meth:`Network.references`, by scenario table.
 _REFERENCES: dict[str, dict[str, Any]] = {}
@@ -91,7 +97,7 @@ _REFERENCES: dict[str, dict[str, Any]] = {}
 NETWORK_KEYS = ("name", "description", "duration", "allow_large", "channel", "loop",
                 "strategies")
 MEDIUM_KEYS = ("capacity", "mac", "slot", "window", "tau_d")
-LOOP_KEYS = ("scenario", "count", "strategy", "controller", "x0", "jitter", "seed")
+LOOP_KEYS = ("scenario", "count", "strategy", "controller", "x0", "jitter", "seed", "unset")
 #: Size budget of a network: loops in all (the ``[[loop]]`` counts summed; at ``apmpc
 #: capacity``, its largest count times the ``[[loop]]`` entries), as the scenario's
 #: :data:`~apmpc.scenario.loading.BUDGET`: more are refused unless ``allow_large = true``.
@@ -542,6 +548,12 @@ def _entry(i: int, item: Any, base: Path | None, network: str) -> LoopEntry:
     x0 = None
     if "x0" in item:
         x0 = as_matrix(item["x0"], f"{where} x0")
+    given = {**{f"controller.{k}": f"{where} controller" for k in controller},
+             **({"controller.strategy": f"{where} strategy"} if strategy is not None else {}),
+             **({"simulation.x0": f"{where} x0"} if x0 is not None else {})}
+    removed = unset_keys(item.get("unset", []), f"{where} unset", given)
+    if removed:
+        data = apply_overrides(data, dict.fromkeys(removed), key=f"{where} unset")
     jitter = in_interval(item.get("jitter", 0.1), f"{where} jitter", 0.0, 1.0, closed="[]")
     return LoopEntry(index=i, data=data, source=source, base=scenario_base, count=count,
                      ref=ref, strategy=strategy, controller=controller, x0=x0, jitter=jitter,

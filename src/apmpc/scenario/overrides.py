@@ -11,6 +11,11 @@ one-line messages naming ``[section] key``.
 Setting ``controller.strategy`` to another strategy keeps only the scenario's
 ``[controller]`` keys that the new strategy takes (:func:`controller_for`); keys given as
 overrides are kept whatever the strategy (a key it does not take is then bad input).
+
+Removing a key (``apmpc run --unset``, ``apmpc sweep --unset``, the ``unset`` list of a sweep
+file and of a network file's ``[[loop]]``: :func:`unset_keys`) happens before any value is
+set, so that a section can be replaced whole (``--unset estimator --set estimator.kind=ekf``:
+the Kalman filter's own keys go with it).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from .._validation import instance
 from ..errors import InputError
 from . import registry
 from .loading import TOP_LEVEL
@@ -77,29 +83,69 @@ def check_key(path: str, key: str = SET_OPTION) -> list[str]:
 UNSET_OPTION = "--unset"
 
 
-def command_line_overrides(sets: Sequence[str] | None, unsets: Sequence[str] | None
-                           ) -> dict[str, Any] | None:
-    """The overrides of ``--set KEY=VALUE`` and ``--unset KEY`` as one mapping for
-    :func:`apply_overrides`, in the order given (sets first): an unset key maps to None, which
-    removes it (a whole section when KEY is one, e.g. ``--unset estimator``).  None when there
-    are none.
+def unset_keys(keys: object, key: str = UNSET_OPTION,
+               given: Mapping[str, str] | None = None) -> list[str]:
+    """The dotted scenario keys of a list of keys to remove (``--unset``, the ``unset`` list
+    of a sweep file or of a network file's ``[[loop]]``), each checked by :func:`check_key`.
+
+    A removal is applied to the scenario's table before any value is set (so ``--unset
+    estimator --set estimator.kind=ekf`` replaces the whole ``[estimator]`` table):
+    ``given`` maps the dotted keys that are set to where they come from (``"--set"``,
+    ``"[grid]"``, ``"[[loop]] 2 controller"``), and a removed key that is also set, or lies
+    inside a set key (``controller.M`` under a set ``controller``), is refused: the value
+    would go over it.
 
     Raises
     ------
     InputError
-        A malformed item (key ``--set`` or ``--unset``), or a key both set and unset.
+        With ``key``: not a list of strings, a key that :func:`check_key` refuses, a key
+        given twice (in any spelling) or inside another removed one, a removed key also set.
     """
-    out: dict[str, Any] = {}
+    if isinstance(keys, str) or not isinstance(keys, list | tuple):
+        text = repr(keys)
+        raise InputError(f"expected a list of dotted scenario keys to remove (e.g. "
+                         f"[\"estimator\", \"plant.process_noise\"]), got "
+                         f"{text if len(text) <= 60 else text[:57] + '...'}", key=key)
+    out: list[str] = []
+    for name in keys:
+        path = ".".join(check_key(name, key))
+        for other in out:
+            if path == other:
+                raise InputError(f"{path!r} is given twice; give it once", key=key)
+            if path.startswith(other + ".") or other.startswith(path + "."):
+                inner, outer = (path, other) if len(path) > len(other) else (other, path)
+                raise InputError(f"{inner!r} lies inside {outer!r}, which is removed too; "
+                                 "give one of them", key=key)
+        for set_key, where in (given or {}).items():
+            if path == set_key:
+                raise InputError(f"{path!r} is both set ({where}) and removed ({key})",
+                                 key=key)
+            if path.startswith(set_key + "."):
+                raise InputError(f"{path!r} is removed ({key}) inside {set_key!r}, which "
+                                 f"{where} sets whole; give one of them", key=key)
+        out.append(path)
+    return out
+
+
+def command_line_overrides(sets: Sequence[str] | None, unsets: Sequence[str] | None
+                           ) -> dict[str, Any] | None:
+    """The overrides of ``--set KEY=VALUE`` and ``--unset KEY`` as one mapping for
+    :func:`apply_overrides`: the removed keys first (:func:`unset_keys`; mapped to None, which
+    removes a key, or a whole section when KEY is one, e.g. ``--unset estimator``), then the
+    set ones in the order given.  None when there are none.
+
+    Raises
+    ------
+    InputError
+        A malformed item (key ``--set`` or ``--unset``), or a key both set and removed.
+    """
+    sets_given: dict[str, Any] = {}
     for item in sets or ():
         name, value = parse_override(item, SET_OPTION)
-        out[name] = value
-    for name in unsets or ():
-        parts = check_key(name, UNSET_OPTION)
-        path = ".".join(parts)
-        if path in out:
-            raise InputError(f"{path!r} is both set (--set) and removed (--unset)",
-                             key=UNSET_OPTION)
-        out[path] = None
+        sets_given[".".join(check_key(name, SET_OPTION))] = value
+    removed = unset_keys(list(unsets or ()), UNSET_OPTION,
+                         given=dict.fromkeys(sets_given, SET_OPTION))
+    out = {**dict.fromkeys(removed), **sets_given}
     return out or None
 
 
@@ -179,6 +225,15 @@ def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any] | Sequ
         A malformed item, a first part that is not a scenario section or top-level key, a
         path through a value that is not a table, an unknown strategy.
     """
+    instance(data, "data", Mapping, "a scenario table (dict of sections)")
+    instance(overrides, "overrides", (Mapping, list, tuple, str), "a mapping of dotted keys to "
+             "values, or a list of KEY=VALUE strings")
+    if strategy_keys is not None:
+        instance(strategy_keys, "strategy_keys", Mapping, "a mapping of strategy names to "
+                 "[controller] tables")
+        for name, table in strategy_keys.items():
+            instance(table, f"strategy_keys[{name!r}]", Mapping, "a table of [controller] keys")
+    instance(key, "key", str, "a string (the key of the messages about the overrides)")
     items = [(check_key(path, key), _plain(value)) for path, value in _items(overrides, key)]
     out = copy.deepcopy(dict(data))
     strategy = None
@@ -200,7 +255,8 @@ def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any] | Sequ
             elif not isinstance(nxt, dict):
                 where, text = ".".join(parts[:i + 1]), repr(nxt)
                 text = text if len(text) <= 60 else text[:57] + "..."
-                raise InputError(f"cannot set {'.'.join(parts)!r}: {where!r} is "
+                raise InputError(f"cannot {'remove' if value is None else 'set'} "
+                                 f"{'.'.join(parts)!r}: {where!r} is "
                                  f"{type(nxt).__name__} {text}, not a table", key=key)
             target = nxt
         else:

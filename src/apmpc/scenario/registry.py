@@ -11,6 +11,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from .._validation import instance
 from ..errors import InputError
 from ..loop.strategy import Strategy
 
@@ -47,7 +48,27 @@ _REGISTRY: dict[str, StrategyInfo] = {}
 
 
 def register(info: StrategyInfo) -> StrategyInfo:
-    """Add a strategy to the registry."""
+    """Add a strategy to the registry (one registered under the same name is replaced).
+
+    Raises
+    ------
+    InputError
+        ``info`` is not a StrategyInfo, or one of its fields has the wrong type.
+    """
+    instance(info, "info", StrategyInfo, "a StrategyInfo")
+    for name, kinds, what in (("name", str, "a string"), ("aliases", tuple, "a tuple of strings"),
+                              ("summary", str, "a string"),
+                              ("keys", dict, "a dict of [controller] keys to their meanings"),
+                              ("build", Callable, "a function build(context) -> Strategy")):
+        instance(getattr(info, name), f"info.{name}", kinds, what)
+    names = (info.name, *info.aliases)
+    if not all(isinstance(n, str) and n.strip() for n in names):
+        raise InputError(f"expected a name and aliases that are non-empty strings, got "
+                         f"{names!r}", key="info.aliases" if info.name.strip() else "info.name",
+                         source="argument")
+    if not all(isinstance(k, str) for k in info.keys):
+        raise InputError(f"expected [controller] key names (strings), got {list(info.keys)!r}",
+                         key="info.keys", source="argument")
     _REGISTRY[info.name] = info
     return info
 

@@ -44,11 +44,13 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import linprog
 
 from ..errors import InputError
+from ..numerics._lazy import lazy
 from ..numerics.solvers import INF, LP, OPTIMAL, Solver, make_solver
 from .polytope import Polytope
+
+linprog = lazy("scipy.optimize", "linprog")
 
 CACHE_VERSION = "1"
 

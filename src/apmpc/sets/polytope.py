@@ -42,12 +42,22 @@ from typing import Any, NamedTuple
 import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import null_space
-from scipy.optimize import linprog
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import ConvexHull, HalfspaceIntersection, QhullError, cKDTree
 
+from ..numerics._lazy import lazy
 from .projection import fourier_motzkin
+
+linprog = lazy("scipy.optimize", "linprog")
+ConvexHull = lazy("scipy.spatial", "ConvexHull")
+HalfspaceIntersection = lazy("scipy.spatial", "HalfspaceIntersection")
+_kd_tree = lazy("scipy.spatial", "cKDTree")
+
+
+def _qhull_error() -> type[Exception]:
+    """scipy.spatial.QhullError (for an except clause: scipy.spatial is imported lazily)."""
+    from scipy.spatial import QhullError
+    return QhullError
 
 __all__ = [
     "DUPLICATE_DECIMALS",
@@ -155,7 +165,7 @@ def _unique_points(V: np.ndarray, tol: float) -> np.ndarray:
     N = V.shape[0]
     if N <= 1:
         return V
-    pairs = cKDTree(V).query_pairs(tol, output_type="ndarray")
+    pairs = _kd_tree(V).query_pairs(tol, output_type="ndarray")
     if pairs.size == 0:
         return V
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(N, N))
@@ -381,7 +391,7 @@ def _minimal_qhull(Hn: np.ndarray, hn: np.ndarray, c: np.ndarray
         return everything, None
     try:
         h2 = _hsi(Hn[F2], hn[F2], c)
-    except (_Unbounded, QhullError):
+    except (_Unbounded, _qhull_error()):
         return everything, None
     V2, dual2 = h2.V, h2.rows
     vtol = VERIFY_TOL * max(scale, float(np.abs(V2).max()))
@@ -440,7 +450,7 @@ def _irredundant(Hn: np.ndarray, hn: np.ndarray, method: str,
             if method == "qhull":
                 raise ValueError("minimal(method='qhull') needs a bounded polytope") from None
             V = None
-        except QhullError as err:
+        except _qhull_error() as err:
             if method == "qhull":
                 raise ValueError(f"qhull failed: {err}") from None
             V = None
@@ -786,14 +796,14 @@ class Polytope:
                              f"{r:.3g}); vertices need a strictly interior point")
         try:
             V = _hsi(Hn, hn, c).V
-        except QhullError as err:
+        except _qhull_error() as err:
             if not self.is_bounded():
                 raise ValueError("the polytope is unbounded: no V-representation") from None
             # Near-degenerate redundant rows are the usual cause: retry on the LP-minimal rows.
             keep = _minimal_lp(Hn, hn, c, r)
             try:
                 V = _hsi(Hn[keep], hn[keep], c).V
-            except QhullError:
+            except _qhull_error():
                 raise ValueError(f"vertex enumeration failed in qhull: {err}") from None
         if np.abs(V - c).max() > 1e10 * max(1.0, r) and not self.is_bounded():
             raise ValueError("the polytope is unbounded: no V-representation")

@@ -72,6 +72,17 @@ Options: Remark 4.3's K_u*(t_k) = max ||du*/dt|| over the horizon in place of K_
 computed); the sharp error bound (half of (4.24), ``error_bound = "sharp"``, default) or the
 printed one (``"printed"``); Remark 4.5's disturbance bound w_max (E_x becomes E_x-hat).
 
+**Defaults, from Python as from a scenario file.**  Without ``terminal`` the ingredients are
+Assumption 4.2's, certified (decrease 1, Phi = {x'Px <= epsilon}); the constants L_phi, L_G,
+L_F, L_Vf not given are bounded soundly (:func:`~apmpc.numerics.lipschitz.chapter4_constants`)
+over the region R_x: ``region`` as given, else the state bounds, and on states without finite
+bounds a box around x0 and the target (:func:`~apmpc.numerics.lipschitz.constants_region`),
+fixed by :meth:`calibrate` (the scenario layer calls it with the scenario's x0) or else at the
+first decision from its state.  ``constants()["how"]`` records what was given, what was
+computed over which box, and where the box came from; a decision whose state lies outside the
+box is marked ``outside_constants_region`` (and the run warns once), since the constants hold
+only inside.
+
 **Delay (Remark 4.4).**  With a delay bound tau_d the packet answering the report of t_k starts
 at t_k + tau_d: the controller predicts x(t_k + tau_d) with the model (CVODES) under the last
 sample, which the plant keeps holding meanwhile (the last sample of every packet is held
@@ -81,6 +92,7 @@ tau_d longer), solves Problem 4.1 from the prediction, and caps Delta_N < T_p - 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import casadi as ca
@@ -89,6 +101,7 @@ from numpy.typing import ArrayLike
 
 from .._validation import (
     Array,
+    as_vector,
     choice,
     in_interval,
     instance,
@@ -102,7 +115,13 @@ from ..loop.propagation import NONLINEAR_TOLERANCES
 from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
-from ..numerics.lipschitz import lipschitz_value_function
+from ..models.interop import as_model
+from ..numerics.lipschitz import (
+    chapter4_constants,
+    constants_region,
+    lipschitz_value_function,
+    outside_region,
+)
 from ..numerics.sample_selection import (
     ERROR_BOUNDS,
     RHS,
@@ -112,12 +131,14 @@ from ..numerics.sample_selection import (
     longest_verified,
     scaled_intervals,
 )
-from ..numerics.terminal import TerminalIngredients
+from ..numerics.terminal import TerminalIngredients, continuous_terminal
 from ..numerics.value_bounds import L_J_METHODS, DecreaseCheck, LocalValueLipschitz, SafetyFactor
 from ..ocp.nonlinear import ContinuousOCP, OCPSolution
 from .dual_mode import DualMode, DualModeStrategy
 
 CONSTANT_NAMES = ("L_phi", "L_G", "L_F", "L_Vf", "L_J")
+#: The constants bounded over the region R_x when not given (:func:`chapter4_constants`).
+BOUNDED = ("L_phi", "L_G", "L_F", "L_Vf")
 #: IPOPT's iteration budget for a solve of the check before sending (warm-started solves that
 #: converge need 2-30; an infeasible candidate would otherwise cost hundreds).
 CHECK_ITERATIONS = 40
@@ -156,8 +177,10 @@ class AdaptiveSamples(DualModeStrategy):
 
     Parameters
     ----------
-    model : LinearModel or NonlinearModel
-        An input-affine plant (4.1).
+    model : LinearModel, InputAffineModel or control.StateSpace
+        An input-affine plant (4.1): a :class:`~apmpc.models.InputAffineModel` (a
+        :class:`~apmpc.models.NonlinearModel` f(x, u) is refused), a linear one, or a
+        continuous-time python-control ``StateSpace`` (:func:`apmpc.from_control`).
     Q, R : array_like
         Stage cost F = x'Qx + u'Ru (4.3).
     horizon : float
@@ -166,14 +189,26 @@ class AdaptiveSamples(DualModeStrategy):
         Grid of the OCP's shooting intervals (the input is linear between grid points).
     constraints : Constraints
         Input bounds and the slope bound du_max = K_u of (4.7).
-    terminal : TerminalIngredients
+    terminal : TerminalIngredients, optional
         V_f = x'Px, Phi = {V_f <= level} (epsilon) and Phi_f = {V_f <= level_f} (epsilon_f,
         default epsilon / 2), and the local controller: the gain K, or ``local_law`` (a
-        casadi Function x -> u).
-    constants : dict
-        L_phi and L_G of Assumption 4.1 (required), L_F and L_Vf of Lemma 4.1 (required for
-        ``L_J = "sound"``), and ``L_J``: ``"local"`` (default), ``"estimate"``, ``"sound"``
-        or a positive number (see the module docstring).
+        casadi Function x -> u).  Default: Assumption 4.2's, certified
+        (:func:`~apmpc.numerics.terminal.continuous_terminal` with decrease 1 and Chapter 4's
+        Phi = {x'Px <= epsilon}); ingredients certified for less decrease (Lemma 5.1's 1/2)
+        are refused.
+    constants : dict, optional
+        L_phi and L_G of Assumption 4.1, L_F and L_Vf of Lemma 4.1, and ``L_J``:
+        ``"local"`` (default), ``"estimate"``, ``"sound"`` or a positive number (see the
+        module docstring).  Those of L_phi, L_G, L_F, L_Vf not given are bounded soundly over
+        ``region`` (:func:`~apmpc.numerics.lipschitz.chapter4_constants`), as a scenario file
+        does.
+    region : dict or (x_min, x_max), optional
+        The state box R_x of the bounded constants (error coordinates).  Default
+        (:func:`~apmpc.numerics.lipschitz.constants_region`): the state bounds, and on states
+        without finite bounds a box around x0 and the target, fixed by :meth:`calibrate` or
+        else at the first decision from its state.  ``constants()["how"]`` states the box and
+        where it came from; a decision whose state lies outside it is marked
+        ``outside_constants_region``.
     N : int
         Number of samples per packet.
     sigma : float
@@ -214,16 +249,24 @@ class AdaptiveSamples(DualModeStrategy):
     ocp_options : dict
         Passed to :class:`apmpc.ocp.nonlinear.ContinuousOCP` (substeps, solver,
         solver_options).
-    provenance : dict, optional
-        How the constants were obtained (given, or bounded over a region), recorded under
-        ``constants()["how"]`` (default: the names given).
+    progress : callable, optional
+        ``progress(message)`` before the constants are bounded (interval branch and bound).
+
+    Raises
+    ------
+    InputError
+        Key ``model.is_input_affine`` for a plant that is not input-affine (naming
+        :class:`~apmpc.models.InputAffineModel`), ``model`` for a discrete-time
+        ``StateSpace``, ``terminal`` for ingredients certified for less than Assumption 4.2's
+        decrease, ``region`` for a region that is malformed or does not hold x0.
     """
 
     name = "adaptive-samples"
 
-    def __init__(self, model: LinearModel | NonlinearModel, Q: ArrayLike, R: ArrayLike, *,
-                 horizon: float, delta: float, constraints: Constraints,
-                 terminal: TerminalIngredients, constants: dict[str, Any], N: int = 1,
+    def __init__(self, model: LinearModel | NonlinearModel | Any, Q: ArrayLike, R: ArrayLike,
+                 *, horizon: float, delta: float, constraints: Constraints,
+                 terminal: TerminalIngredients | None = None,
+                 constants: dict[str, Any] | None = None, region: Any = None, N: int = 1,
                  sigma: float = 0.9, local_mode: str = "plant", delta_l: float | None = None,
                  tau_d: float = 0.0, w_max: float = 0.0, adaptive_K_u: bool = True,
                  local_law: Any = None, grid: float = 1e-3, min_interval: float = 0.0,
@@ -231,12 +274,14 @@ class AdaptiveSamples(DualModeStrategy):
                  L_J_factor: float = 1.0,
                  error_bound: str = "sharp",
                  ocp_options: dict[str, Any] | None = None,
-                 provenance: dict[str, Any] | None = None):
+                 progress: Callable[[str], None] | None = None):
         super().__init__()
-        instance(model, "model", LinearModel | NonlinearModel, "a LinearModel or NonlinearModel")
+        model = as_model(model, who="Algorithm 4.2")
         if not model.is_input_affine:
             raise InputError("Algorithm 4.2 needs an input-affine plant x' = f(x) + g(x) u "
-                             "(4.1)", key="model.is_input_affine")
+                             "(4.1): give it as apmpc.InputAffineModel(f, g, n, m) (a "
+                             "NonlinearModel f(x, u) is not known to be affine in u)",
+                             key="model.is_input_affine")
         self.model = model
         self.Q = symmetric_psd(Q, "Q", model.n, definite=False)
         self.R = symmetric_psd(R, "R", model.m, definite=True)
@@ -247,8 +292,18 @@ class AdaptiveSamples(DualModeStrategy):
             raise InputError("Algorithm 4.2 needs the slope bound K_u of (4.7)",
                              key="constraints.du_max")
         self.K_u = constraints.du_max
+        if terminal is None:
+            terminal = continuous_terminal(model, self.Q, self.R, constraints, decrease=1.0,
+                                           convention="x'Px <= epsilon")
         terminal = instance(terminal, "terminal", TerminalIngredients,
                             "apmpc.TerminalIngredients").with_phi_f()
+        decrease = terminal.certificate.get("decrease")
+        if decrease is not None and decrease < 1.0:
+            raise InputError(f"these terminal ingredients were certified for the decrease "
+                             f"dV_f/dt <= -{decrease:g} F (Lemma 5.1), Assumption 4.2 (4.9) "
+                             "needs dV_f/dt <= -F: build them with continuous_terminal(..., "
+                             "decrease=1.0, convention=\"x'Px <= epsilon\"), or leave "
+                             "terminal out", key="terminal")
         self.terminal = terminal
         self.dual = DualMode(terminal, local_mode,
                              delta_l if delta_l is not None else self.delta, local_law)
@@ -269,14 +324,22 @@ class AdaptiveSamples(DualModeStrategy):
                              f"{self.horizon - self.tau_d:g}", key="min_interval")
         self.error_bound = choice(error_bound, "error_bound", tuple(ERROR_BOUNDS))
         self.factor = SafetyFactor(positive_scalar(L_J_factor, "L_J_factor"))
-        self.lipschitz, self.L_J_method = self._check_constants(constants)
-        c = self.lipschitz
-        self.sound_L_J = (lipschitz_value_function(c["L_F"], c["L_Vf"], c["L_phi"], self.horizon)
-                          if "L_F" in c and "L_Vf" in c else None)
-        if self.w_max > 0 and self.margin == "sound" and self.sound_L_J is None:
-            raise InputError("with w_max > 0 and margin = \"sound\" the check before sending "
-                             "bounds the change of J* with the sound L_J of (4.17): give L_F "
-                             "and L_Vf as well", key="constants.L_F")
+        constants = {} if constants is None else instance(
+            constants, "constants", dict, "a dict of constants (L_phi, L_G, ...)")
+        self._given, self.L_J_method = self._check_constants(constants)
+        self.constants_record: dict[str, Any] = {
+            "given": sorted(k for k in CONSTANT_NAMES if constants.get(k) is not None)}
+        self.progress = progress
+        self.region_given = region
+        self.region: dict[str, Any] | None = None
+        self.lipschitz: dict[str, float] = {}
+        self.sound_L_J: float | None = None
+        if all(k in self._given for k in BOUNDED):
+            self._settle(dict(self._given))
+        else:
+            box = constants_region(constraints, terminal, region=region)
+            if box is not None:
+                self._bound(box)
         self.base_interval = self.delta
         intervals = round(self.horizon / self.delta)
         opts = dict(ocp_options or {})
@@ -301,8 +364,6 @@ class AdaptiveSamples(DualModeStrategy):
         self._guess: tuple[float, OCPSolution] | None = None
         self._global_L_J: float | None = None
         self._hold = self._hold_integrator()
-        self.constants_record: dict[str, Any] = dict(provenance or
-                                                     {"given": sorted(constants)})
 
     def _hold_integrator(self) -> Any:
         """x(h) from x(0) under an input u held for h, p = (u, h) (time scaled to [0, 1]): the
@@ -320,28 +381,80 @@ class AdaptiveSamples(DualModeStrategy):
         return x
 
     def _check_constants(self, c: dict[str, Any]) -> tuple[dict[str, float], str]:
-        """The constants as numbers, and how L_J is obtained ("local", "estimate", "sound",
-        "given")."""
-        instance(c, "constants", dict, "a dict of constants (L_phi, L_G, ...)")
+        """The constants given, as numbers (a given L_J under ``"L_J"``), and how L_J is
+        obtained ("local", "estimate", "sound", "given")."""
         out: dict[str, float] = {}
         L_J = c.get("L_J", "local")
         L_J = "local" if L_J is None else L_J
         method = (choice(L_J, "constants.L_J", L_J_METHODS) if isinstance(L_J, str)
                   else "given")
-        needed = ("L_phi", "L_G", "L_F", "L_Vf") if method == "sound" else ("L_phi", "L_G")
-        for key in ("L_phi", "L_G", "L_F", "L_Vf"):
-            if key not in c or c[key] is None:
-                if key in needed:
-                    raise InputError("is required (a sound bound, see apmpc.numerics.lipschitz)",
-                                     key=f"constants.{key}")
-                continue
-            out[key] = positive_scalar(c[key], f"constants.{key}", allow_zero=True)
+        for key in BOUNDED:
+            if c.get(key) is not None:
+                out[key] = positive_scalar(c[key], f"constants.{key}", allow_zero=True)
         if method == "given":
             out["L_J"] = positive_scalar(L_J, "constants.L_J")
-        elif method == "sound":
-            out["L_J"] = lipschitz_value_function(out["L_F"], out["L_Vf"], out["L_phi"],
-                                                  self.horizon)
         return out, method
+
+    def _bound(self, box: dict[str, Any]) -> None:
+        """Bound the constants not given over the state box R_x (``box``, from
+        :func:`~apmpc.numerics.lipschitz.constants_region`) and settle them."""
+        if self.progress is not None:
+            self.progress("bounding L_phi and L_G over the region (interval branch and bound)")
+        computed = chapter4_constants(self.model, self.Q, self.terminal.P, self.constraints,
+                                      self.horizon, (box["x_min"], box["x_max"]))
+        self.region = box
+        self.constants_record |= {"computed": computed, "region": box["source"]}
+        self._settle({**{k: computed[k] for k in BOUNDED}, **self._given})
+
+    def _settle(self, values: dict[str, float]) -> None:
+        """The constants (4.26), the check and the fallback use: L_phi, L_G, L_F, L_Vf, the
+        sound L_J of (4.17), and L_J itself when given or sound."""
+        self.sound_L_J = lipschitz_value_function(values["L_F"], values["L_Vf"],
+                                                  values["L_phi"], self.horizon)
+        if self.L_J_method == "sound":
+            values["L_J"] = self.sound_L_J
+        self.lipschitz = values
+
+    @property
+    def pending(self) -> bool:
+        """The constants wait for the initial state: a box around it is their region
+        (:meth:`calibrate`)."""
+        return not self.lipschitz
+
+    def calibrate(self, x0: ArrayLike) -> None:
+        """Fix the region of the constants not given at the initial plant state ``x0`` (its
+        error x0 - x_s once steered) and bound them there, when neither ``region`` nor finite
+        state bounds give it (:func:`~apmpc.numerics.lipschitz.constants_region`: a box around
+        x0 and the target); a given region is checked to hold x0.  Without this call the
+        first decision does it from its own state.  The scenario layer calls it while
+        building.
+
+        Raises
+        ------
+        InputError
+            (key ``region``) when a given region does not hold x0, or the constants cannot
+            be bounded over the region."""
+        e = as_vector(x0, "x0", self.model.n) - self._x_s
+        if self.pending:
+            self._bound_around(e)
+        elif self.region_given is not None:
+            constants_region(self.constraints, self.terminal, region=self.region_given, x0=e)
+
+    def _bound_around(self, e: Array) -> None:
+        """Bound the pending constants over the box around the error state e and the target."""
+        box = constants_region(self.constraints, self.terminal, x0=e)
+        assert box is not None           # with x0 known there is always a box
+        self._bound(box)
+
+    def _outside(self, t: float, x: Array) -> bool:
+        """Whether the error state x lies outside the region of the bounded constants (warned
+        about once per run)."""
+        if not outside_region(self.region, x):
+            return False
+        self.warn_once("region", f"the state left the region of the constants at t = {t:g}: "
+                       "L_phi, L_G, L_F and L_Vf are bounded only inside it (constants() "
+                       "\"how\"; the decisions are marked outside_constants_region)")
+        return True
 
     def estimate_L_J(self, sol: OCPSolution, points: int = 21) -> float:
         """An *estimate* of L_J (not a bound): the largest ||grad J*(x)|| over ``points``
@@ -537,11 +650,10 @@ class AdaptiveSamples(DualModeStrategy):
                 "condition": f"(4.26) {self.L_J_method} L_J", "longer": "bisection: longer",
                 "shorter": "bisection: shorter"}[str(found.found_by)]
         else:                 # what Theorem 4.1's proof covers, checked directly as well
-            sound = None
-            if self.sound_L_J is not None:
-                sound = iv if self.L_J_method == "sound" else by_rhs(
-                    lambda s, E: self.sigma * sol.running_cost(s) / self.sound_L_J)
-            if sound is not None and sound.deltas and sound.total > 0.0:
+            sound_L_J = self.sound_L_J
+            sound = iv if self.L_J_method == "sound" else by_rhs(
+                lambda s, E: self.sigma * sol.running_cost(s) / sound_L_J)
+            if sound.deltas and sound.total > 0.0:
                 sent, bound, key = sound, "sound L_J (4.17)", sound.total
             else:
                 sent, bound, key = variant(lower), "delta", lower
@@ -576,6 +688,8 @@ class AdaptiveSamples(DualModeStrategy):
         return sent, record, rec["solution"]
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
+        if self.pending:
+            self._bound_around(x)
         local = self.local_packet(t, x)
         if local is not None:
             if self.check.pending:        # close the check of the decision that led here
@@ -607,6 +721,8 @@ class AdaptiveSamples(DualModeStrategy):
             **info, "stage_integral": integral, "a_priori": a_priori,
             "decrease_check": check, "theorem": _theorem_4_1(check),
             "status": sol.status, "iterations": sol.iterations}
+        if self._outside(t, x):
+            cert["outside_constants_region"] = True
         if "floor" in a_priori:
             cert["floor"] = a_priori.pop("floor")     # apply_floor's {requested, applied}
         durations = list(iv.deltas)

@@ -88,6 +88,7 @@ from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
 from ..loop.strategy import Strategy
 from ..models import LinearModel
 from ..models.constraints import Constraints
+from ..models.interop import as_model
 from ..numerics.discretization import zoh
 from ..numerics.lqr import lqr
 from ..numerics.solvers import DEFAULT_SOLVER, solver_class
@@ -157,6 +158,7 @@ class ContractiveSetMPC(Strategy):
                  solver: str = DEFAULT_SOLVER, solver_options: Mapping[str, Any] | None = None,
                  tau_d: float = 0.0):
         super().__init__()
+        model = as_model(model, who="the contractive-set strategy")
         if not isinstance(model, LinearModel):
             raise InputError("the contractive-set strategy needs a linear plant", key="model")
         self.model = model

@@ -85,7 +85,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.optimize import brentq
 
 from .._validation import Array, in_interval, positive_scalar, symmetric_psd
 from ..errors import InputError
@@ -94,8 +93,12 @@ from ..loop.protocol import ControlPacket, RelativeErrorRule, ReportAt, SampleAn
 from ..loop.strategy import Strategy
 from ..models import LinearModel
 from ..models.constraints import Constraints
+from ..models.interop import as_model
+from ..numerics._lazy import lazy
 from ..numerics.discretization import zoh
 from ..numerics.lqr import lqr, lyap
+
+brentq = lazy("scipy.optimize", "brentq")
 
 #: The name of every decision's theorem check.
 THEOREM = "Chapter 2: V decreases (2.3)"
@@ -157,12 +160,13 @@ class _FeedbackTrigger(Strategy):
     """Shared set-up: K (LQR by default), P from the Lyapunov equation, sigma checked, the
     region Omega_c, the delay compensation and the theorem check."""
 
-    def __init__(self, model: LinearModel, Q: ArrayLike, R: ArrayLike, *,
+    def __init__(self, model: LinearModel | Any, Q: ArrayLike, R: ArrayLike, *,
                  K: ArrayLike | None = None, Q_V: ArrayLike | None = None,
                  sigma: float | None = None, check_period: float = 0.01,
                  max_interval: float = 10.0, constraints: Constraints | None = None,
                  tau_d: float = 0.0):
         super().__init__()
+        model = as_model(model, who=f"the {self.name} strategy")
         if not isinstance(model, LinearModel):
             raise InputError(f"the {self.name} strategy is defined for a linear plant (2.1)",
                              key="model")
@@ -324,7 +328,9 @@ class EventTriggeredFeedback(_FeedbackTrigger):
 
     Parameters
     ----------
-    model : LinearModel
+    model : LinearModel or control.StateSpace
+        The plant (2.1) (a continuous-time python-control ``StateSpace`` is converted by
+        :func:`apmpc.from_control`, names kept).
     Q, R : array_like
         LQR weights for the default K (and the recorded cost).
     K : array_like, optional
@@ -363,7 +369,7 @@ class EventTriggeredFeedback(_FeedbackTrigger):
 
     name = "event-triggered-feedback"
 
-    def __init__(self, model: LinearModel, Q: ArrayLike, R: ArrayLike, *,
+    def __init__(self, model: LinearModel | Any, Q: ArrayLike, R: ArrayLike, *,
                  K: ArrayLike | None = None, Q_V: ArrayLike | None = None,
                  sigma: float | None = None, check_period: float = 0.01,
                  max_interval: float = 10.0, epsilon: float | None = None,

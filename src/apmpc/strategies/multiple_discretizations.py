@@ -58,11 +58,11 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from functools import cached_property
+from time import perf_counter
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-from scipy.integrate import quad
 from scipy.linalg import expm
 
 from .._validation import Array, choice, in_interval, positive_int, positive_scalar
@@ -71,11 +71,14 @@ from ..loop.faults import TheoremCheck
 from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
 from ..models import Disturbance, LinearModel
 from ..models.constraints import Constraints
+from ..numerics._lazy import lazy
 from ..numerics.discretization import zoh
 from ..numerics.solvers import DEFAULT_SOLVER
 from ..numerics.terminal import TerminalIngredients, discrete_terminal
 from ..ocp.linear_qp import QPSolution, SampledDataProblem
 from .periodic import LinearMPCBase
+
+quad = lazy("scipy.integrate", "quad")
 
 _TOL = 1e-9
 
@@ -149,8 +152,7 @@ class MultipleDiscretizations(LinearMPCBase):
         self._terminal_given = terminal is not None
         self.tightened_constraints: Constraints | None = None
         self.tightening = 0.0
-        for i in range(1, M + 1):   # every pattern's QP is set up once, here
-            self._qp(i)
+        self._set_up_patterns()
 
     def set_state_error(self, bound: float, estimate: dict[str, Any] | None = None) -> None:
         """Remark 3.3's term takes e_max (the module docstring), and the QPs keep the
@@ -184,8 +186,7 @@ class MultipleDiscretizations(LinearMPCBase):
         self.problem = SampledDataProblem(old.sampled, self.terminal, self.delta, self.N_p,
                                           constraints, solver=old.solver,
                                           solver_options=old.solver_options)
-        for i in range(1, self.M + 1):
-            self._qp(i)
+        self._set_up_patterns()
 
     def _deviation_gain(self, tau: float) -> float:
         """int_0^tau ||e^{A s}||_2 ds: ||x(tau) - x_nominal(tau)|| <= this * w_max."""
@@ -232,13 +233,17 @@ class MultipleDiscretizations(LinearMPCBase):
     def _qp(self, i: int) -> Any:
         return self.problem.qp(i + self.d)
 
+    def _set_up_patterns(self) -> None:
+        """Set every pattern's QP up once (index i: pattern i), for the decisions."""
+        self._patterns = [None] + [self._qp(i) for i in range(1, self.M + 1)]
+
     def _decide(self, t: float, x: Array) -> ControlPacket:
         x_start = self._A_d @ x + self._B_d @ self.held_error_input() if self.d else x
         start = t + self.d * self.delta
         sols: dict[int, QPSolution | None] = {}
         unsolved: dict[str, str] = {}
-
-        cap = [np.inf]
+        patterns, record = self._patterns, self.solves.record
+        cap = math.inf
 
         def solve(i: int) -> QPSolution | None:
             """Pattern i's optimum; None when it is infeasible (or, for i > 1, when the solver
@@ -246,17 +251,22 @@ class MultipleDiscretizations(LinearMPCBase):
             cost cap (the tighter of the bounds (3.17)-(3.18)) the exact optimum with an active
             terminal constraint is computed only if its lower bound does not already exceed
             the cap."""
-            if i not in sols:
-                try:
-                    with self.solves.timed():
-                        sols[i] = self._qp(i).solve(x_start, cost_cap=cap[0])
-                except (InfeasibleProblem, SolverFailure) as exc:
-                    if i == 1:
-                        raise
-                    sols[i] = None
-                    if isinstance(exc, SolverFailure):
-                        unsolved[str(i)] = str(exc)
-            return sols[i]
+            if i in sols:
+                return sols[i]
+            t0 = perf_counter()
+            try:
+                sol = patterns[i].solve(x_start, cost_cap=cap)
+            except (InfeasibleProblem, SolverFailure) as exc:
+                record(perf_counter() - t0)
+                if i == 1:
+                    raise
+                sol = None
+                if isinstance(exc, SolverFailure):
+                    unsolved[str(i)] = str(exc)
+            else:
+                record(perf_counter() - t0)
+            sols[i] = sol
+            return sol
 
         J1 = solve(1).cost  # type: ignore[union-attr]
         prev = self._previous
@@ -272,7 +282,7 @@ class MultipleDiscretizations(LinearMPCBase):
                 disturbance_term = self._disturbance_term(sols[1], i_prev)  # type: ignore[arg-type]
             bound = J_prev - self.gamma * F_prev + disturbance_term
             tol = _TOL * max(1.0, abs(J1))
-            cap[0] = min(J1 + self.beta, bound) + tol
+            cap = min(J1 + self.beta, bound) + tol
 
             def admissible(i: int) -> bool:
                 sol = solve(i)
@@ -286,13 +296,18 @@ class MultipleDiscretizations(LinearMPCBase):
         F = self.problem.stage_cost(x_start, u, i_k + self.d)
         t_next = start + i_k * self.delta
         self._previous = (t_next, sol.cost, F, i_k)
-        cert = {"pattern": i_k,
-                "costs": {str(i): s.cost for i, s in sorted(sols.items())
-                          if s is not None and s.exact},
-                "cost_lower_bounds": {str(i): s.cost for i, s in sorted(sols.items())
-                                      if s is not None and not s.exact},
-                "infeasible": [i for i, s in sorted(sols.items()) if s is None],
-                "cost": sol.cost, "stage_cost": F, "bound": None if initial else bound,
+        costs: dict[str, float] = {}
+        lower: dict[str, float] = {}
+        infeasible: list[int] = []
+        for i in sorted(sols):
+            s = sols[i]
+            if s is None:
+                infeasible.append(i)
+            else:
+                (costs if s.exact else lower)[str(i)] = s.cost
+        cert = {"pattern": i_k, "costs": costs, "cost_lower_bounds": lower,
+                "infeasible": infeasible, "cost": sol.cost, "stage_cost": F,
+                "bound": None if initial else bound,
                 "initial": initial, "selection": self.selection,
                 "disturbance_term": disturbance_term,
                 "terminal_active": sol.terminal_active}

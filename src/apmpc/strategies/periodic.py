@@ -51,7 +51,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, choice, instance, positive_int, positive_scalar, symmetric_psd
+from .._validation import Array, choice, positive_int, positive_scalar, symmetric_psd
 from ..errors import InputError
 from ..loop.faults import TheoremCheck
 from ..loop.protocol import (
@@ -64,6 +64,7 @@ from ..loop.protocol import (
 from ..loop.strategy import Strategy
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
+from ..models.interop import as_model
 from ..numerics.discretization import SampledData
 from ..numerics.solvers import DEFAULT_SOLVER
 from ..numerics.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
@@ -181,6 +182,7 @@ class LinearMPCBase(Strategy):
                  terminal: TerminalIngredients | None = None, solver: str = DEFAULT_SOLVER,
                  solver_options: Mapping[str, Any] | None = None):
         super().__init__()
+        model = as_model(model, who=f"the {self.name} strategy")
         if not isinstance(model, LinearModel):
             raise InputError(f"the {self.name} strategy needs a linear plant", key="model")
         self.model = model
@@ -319,7 +321,7 @@ class PeriodicNonlinearMPC(Strategy):
                  substeps: int = 4, solver: str = "ipopt",
                  solver_options: dict[str, Any] | None = None):
         super().__init__()
-        instance(model, "model", LinearModel | NonlinearModel, "a LinearModel or NonlinearModel")
+        model = as_model(model, who="periodic MPC")
         self.model = model
         self.Q = symmetric_psd(Q, "Q", model.n, definite=False)
         self.R = symmetric_psd(R, "R", model.m, definite=True)

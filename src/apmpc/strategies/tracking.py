@@ -49,6 +49,7 @@ from ..loop.protocol import ControlPacket, Fallback
 from ..loop.strategy import SolveLog, Strategy
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
+from ..models.interop import as_model
 from ..numerics.targets import SteadyState
 
 __all__ = ["Segment", "Tracking"]
@@ -142,7 +143,7 @@ class Tracking(Strategy):
                  constraints: Constraints | None = None, Q: ArrayLike | None = None,
                  R: ArrayLike | None = None):
         super().__init__()
-        instance(model, "model", LinearModel | NonlinearModel, "a LinearModel or NonlinearModel")
+        model = as_model(model, who="Tracking")
         self.model = model
         instance(segments, "segments", list | tuple,
                  "a list of Segments or of (t, steady state, strategy)")

@@ -27,6 +27,19 @@ which only lowers it); w^_max = epsilon lambda_min / 4 (Lemma 5.1); w~_max of (5
 the T* of the first decision (:meth:`VariableHorizonMPC.calibrate`).  Theorem 5.2 bounds the
 time to reach Phi by T_0*/alpha for ||w||_{P_f} <= min(w^_max, w~_max).
 
+**Defaults, from Python as from a scenario file.**  Without ``terminal`` the ingredients are
+Lemma 5.1's, certified (decrease 1/2, Phi = {x'Px <= epsilon^2}); alpha defaults to 0.8; an
+L_phi not given is bounded soundly (:func:`~apmpc.numerics.lipschitz.chapter5_lipschitz`):
+||A||_{P_f} for an LTI plant (on all of R^n, no region), else over the region R_x x U,
+``region`` as given, else the state bounds, and on states without finite bounds a box around
+x0 and the target (:func:`~apmpc.numerics.lipschitz.constants_region`), fixed by
+:meth:`~VariableHorizonMPC.calibrate` (the scenario layer calls it with the scenario's x0) or
+else at the first decision from its state.  Until then L_phi is pending, and so are what needs
+it: the delay check below and the state tightening of an estimation error bound.
+``constants()["how"]`` records whether L_phi was given, the computed bound with its box, and
+where the box came from; a decision whose state lies outside the box is marked
+``outside_constants_region`` (and the run warns once), since (5.8) holds only inside.
+
 **Delay (tau_d; Remarks 3.2 and 4.4 carried to Chapter 5).**  With a delay bound tau_d the
 packet answering the report of t_k starts at s_k = t_k + tau_d, when it has surely arrived.
 The controller predicts x^_k = x(s_k) from x(t_k) with the nominal model under what the plant
@@ -82,11 +95,42 @@ and T_0* read as T_0* + tau_d:
 * Theorem 5.2: T_k* <= T_0* - alpha (t_k - t_0) as before, so the last MPC decision comes
   before t_0 + T_0*/alpha and x is in Phi by T_0*/alpha + tau_d (``convergence_bound``).
 
-The constructor refuses (``InputError``, key ``tau_d``) tau_d >= T_0 and 2 tau_d >
-Delta^min at T_k* = T_0*, (1 / L_phi) ln(1 + 2 L_phi (eps - eps_f) / (lambda_min (1 - alpha)
-eps_f)), the smallest Delta_k^min of a run: in case (a) T_k* >= Delta_k^min - tau_d must leave
-tau_d of u* after the last report, T_k* >= tau_d.  With tau_d = 0 every decision is the
+The constructor (or, with L_phi pending, :meth:`~VariableHorizonMPC.calibrate` or the first
+decision) refuses (``InputError``, key ``tau_d``) tau_d >= T_0 and 2 tau_d > Delta^min at
+T_k* = T_0*, (1 / L_phi) ln(1 + 2 L_phi (eps - eps_f) / (lambda_min (1 - alpha) eps_f)), the
+smallest Delta_k^min of a run: in case (a) T_k* >= Delta_k^min - tau_d must leave tau_d of u*
+after the last report, T_k* >= tau_d.  With tau_d = 0 every decision is the
 thesis's, unchanged.
+
+**Estimated states (output feedback).**  Problem 5.1 as printed has no state constraints; this
+implementation imposes [constraints]' X at the OCP's nodes 1..N.  When the reports are
+estimates within e_max (2-norm) of the true states (:meth:`~VariableHorizonMPC.
+set_state_error`), those rows are X shrunk by the ball of radius
+
+    r = e_max g(T_0 + tau_d),
+
+g(tau) a bound of how far two solutions of the nominal model under the same input drift apart
+over tau, relative to their start (:meth:`~VariableHorizonMPC.deviation_growth`: (5.8) with the
+Gronwall-Bellman inequality, as in the proof of Theorem 5.1, gives sqrt(lambda_max(P_f) /
+lambda_min(P_f)) e^{L_phi tau} in the 2-norm; an LTI plant has ||e^{As}|| <= e^{max(mu_2(A), 0)
+s} too, and the smaller is used).  Why T_0 + tau_d: the true state x(t_k) and the estimate x^_k
+receive the same inputs from t_k on, the plant follows u*_k from s_k = t_k + tau_d until the
+next packet starts, at most T_k* later ((5.20), (5.25)), and T_k* <= T_k <= T_0 at every decision
+(T_k = T*_{k-1} - alpha Delta_{k-1} < T*_{k-1}, and a restart uses T_0).  T_0* would be smaller,
+but it is known only after the first OCP, which is solved on the tightened set, and a restart
+may exceed it.  So with w = 0 and the error bound holding, the true state at every node of the
+OCP that u*_k is applied over lies within r of a point of X - B(r): it is in X.  Phi and Phi_f
+shrink by one factor, when needed, until Phi lies inside X - B(r) (the largest such level,
+closed form per row): the estimate is then in X - B(r) when kappa takes over, so the true state
+is in X (r >= e_max); w^_max, w~_max, Delta_k^min and the delay check follow the shrunk epsilon,
+epsilon_f, and T_0* is recomputed on the tightened problem when the strategy was calibrated.
+Not covered: a disturbance (it adds (w / L_phi)(e^{L_phi (theta + tau_d)} - 1) in the
+P_f-norm, which r does not include), the instants between the OCP's nodes (not constrained
+without noise either), kappa's phase after the switch (kappa acts on the estimate; Lemma 5.1
+with the estimation error as a disturbance is not checked), and the runs in which an opted-in
+chance bound fails (probability p over the run).  The conservatism is that of (5.8): with
+L_phi T_0 = 4 the factor is e^4 = 55, and a tightening that empties X (or leaves the origin
+out of it) is refused.
 """
 
 from __future__ import annotations
@@ -94,6 +138,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from abc import abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -101,7 +146,15 @@ import numpy as np
 import scipy.linalg
 from numpy.typing import ArrayLike
 
-from .._validation import Array, choice, in_interval, instance, positive_scalar, symmetric_psd
+from .._validation import (
+    Array,
+    as_vector,
+    choice,
+    in_interval,
+    instance,
+    positive_scalar,
+    symmetric_psd,
+)
 from ..errors import InfeasibleProblem, InputError
 from ..loop.faults import TheoremCheck
 from ..loop.protocol import (
@@ -113,9 +166,16 @@ from ..loop.protocol import (
 )
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
+from ..models.interop import as_model
+from ..numerics.estimation import _log_norm
 from ..numerics.feasibility_thresholds import delta_min, w_tilde_max
+from ..numerics.lipschitz import chapter5_lipschitz, constants_region, outside_region
 from ..numerics.prediction import DensePrediction
-from ..numerics.terminal import TerminalIngredients
+from ..numerics.terminal import (
+    TerminalIngredients,
+    _level_for_constraints,
+    continuous_terminal,
+)
 from ..ocp.nonlinear import ContinuousOCP, OCPSolution
 from .delay import Prediction, SentInputs
 from .dual_mode import DualMode, DualModeStrategy
@@ -147,8 +207,9 @@ class VariableHorizonMPC(DualModeStrategy):
 
     Parameters
     ----------
-    model : LinearModel or NonlinearModel
-        The plant phi(x, u) of (5.1) (not necessarily input-affine).
+    model : LinearModel, NonlinearModel or control.StateSpace
+        The plant phi(x, u) of (5.1) (not necessarily input-affine; a continuous-time
+        python-control ``StateSpace``, :func:`apmpc.from_control`).
     Q, R : array_like
         Stage cost of (5.4).
     T0 : float
@@ -158,13 +219,24 @@ class VariableHorizonMPC(DualModeStrategy):
         so the grid refines as T_k shrinks.
     constraints : Constraints
         Input bounds U (5.10) (and state bounds at the nodes).
-    terminal : TerminalIngredients
+    terminal : TerminalIngredients, optional
         P_f, K and Phi = {x'P_f x <= epsilon^2} (``level`` = epsilon^2), Phi_f (``level_f`` =
-        epsilon_f^2), Lemma 5.1.
+        epsilon_f^2), Lemma 5.1.  Default: Lemma 5.1's, certified
+        (:func:`~apmpc.numerics.terminal.continuous_terminal` with its defaults, decrease 1/2
+        and Phi = {x'Px <= epsilon^2}, the largest certified epsilon, epsilon_f = epsilon / 2).
     alpha : float
-        Horizon shrinking factor, 0 < alpha < 1.
-    L_phi : float
-        Lipschitz constant of phi in the P_f-norm (5.8).
+        Horizon shrinking factor, 0 < alpha < 1 (default 0.8).
+    L_phi : float, optional
+        Lipschitz constant of phi in the P_f-norm (5.8).  Default: bounded soundly
+        (:func:`~apmpc.numerics.lipschitz.chapter5_lipschitz`), ||A||_{P_f} for an LTI plant,
+        else over ``region`` x U, as a scenario file does.
+    region : dict or (x_min, x_max), optional
+        The state box R_x of the bounded L_phi (error coordinates; not needed for an LTI
+        plant).  Default (:func:`~apmpc.numerics.lipschitz.constants_region`): the state
+        bounds, and on states without finite bounds a box around x0 and the target, fixed by
+        :meth:`calibrate` or else at the first decision from its state (the delay check waits
+        for it too).  ``constants()["how"]`` states the box and where it came from; a
+        decision whose state lies outside it is marked ``outside_constants_region``.
     lambda_min : float, optional
         lambda_min(Q^_P), computed from Q, R, K and P_f when not given.
     local_mode, delta_l, local_law
@@ -176,21 +248,28 @@ class VariableHorizonMPC(DualModeStrategy):
         tau_d < T_0 and 2 tau_d <= Delta^min at T_k* = T_0*.
     ocp_options : dict
         Passed to :class:`ContinuousOCP` (substeps, solver, solver_options).
-    provenance : dict, optional
-        How the constants were obtained (L_phi given, or bounded over a region), recorded
-        under ``constants()["how"]``.
+    progress : callable, optional
+        ``progress(message)`` before L_phi is bounded (interval branch and bound).
+
+    Raises
+    ------
+    InputError
+        Key ``region`` for a region that is malformed or does not hold x0, ``tau_d`` for a
+        delay bound the scheme does not keep its guarantee under (at construction, or once
+        L_phi is bounded over the default box).
     """
 
-    def __init__(self, model: LinearModel | NonlinearModel, Q: ArrayLike, R: ArrayLike, *,
-                 T0: float, delta: float, constraints: Constraints,
-                 terminal: TerminalIngredients, alpha: float, L_phi: float,
+    def __init__(self, model: LinearModel | NonlinearModel | Any, Q: ArrayLike, R: ArrayLike,
+                 *, T0: float, delta: float, constraints: Constraints,
+                 terminal: TerminalIngredients | None = None, alpha: float = 0.8,
+                 L_phi: float | None = None, region: Any = None,
                  lambda_min: float | None = None, local_mode: str = "plant",
                  delta_l: float | None = None, local_law: Any = None,
                  parametrization: str = "linear", tau_d: float = 0.0,
                  ocp_options: dict[str, Any] | None = None,
-                 provenance: dict[str, Any] | None = None):
+                 progress: Callable[[str], None] | None = None):
         super().__init__()
-        instance(model, "model", LinearModel | NonlinearModel, "a LinearModel or NonlinearModel")
+        model = as_model(model, who="Algorithms 5.1 and 5.2")
         self.model = model
         self.Q = symmetric_psd(Q, "Q", model.n, definite=True)
         self.R = symmetric_psd(R, "R", model.m, definite=True)
@@ -199,35 +278,99 @@ class VariableHorizonMPC(DualModeStrategy):
         if self.delta > self.T0:
             raise InputError("must not exceed T0", key="delta")
         self.base_interval = self.delta
-        self.provenance = dict(provenance or {"L_phi": "given"})
         self.alpha = in_interval(alpha, "alpha", 0.0, 1.0, closed="()")
-        self.L_phi = positive_scalar(L_phi, "L_phi", allow_zero=True)
+        given_L = None if L_phi is None else positive_scalar(L_phi, "L_phi", allow_zero=True)
+        self.constraints = constraints = self.own_constraints(model, constraints)
+        if terminal is None:                     # Lemma 5.1's (decrease 1/2, x'Px <= eps^2)
+            terminal = continuous_terminal(model, self.Q, self.R, constraints)
         terminal = instance(terminal, "terminal", TerminalIngredients,
                             "apmpc.TerminalIngredients").with_phi_f()
-        self.terminal = terminal
-        self.eps, self.eps_f = math.sqrt(terminal.level), math.sqrt(terminal.level_f)
-        self.dual = DualMode(terminal, local_mode,
-                             delta_l if delta_l is not None else self.delta, local_law)
+        self._set_terminal(terminal, DualMode(terminal, local_mode,
+                                              delta_l if delta_l is not None else self.delta,
+                                              local_law))
         self.lambda_min = (self._lambda_min() if lambda_min is None else
                            positive_scalar(lambda_min, "lambda_min"))
-        self.tau_d = self._check_delay(positive_scalar(tau_d, "tau_d", allow_zero=True))
-        self.constraints = constraints = self.own_constraints(model, constraints)
+        self.tau_d = positive_scalar(tau_d, "tau_d", allow_zero=True)
         self.parametrization = choice(parametrization, "parametrization", ("linear", "hold"))
         self.intervals = max(1, round(self.T0 / self.delta))
-        self.ocp = ContinuousOCP(model, self.Q, self.R, None, horizon=self.T0,
-                                 intervals=self.intervals, constraints=constraints,
-                                 terminal_level=terminal.level_f, terminal_weight=terminal.P,
-                                 parametrization=self.parametrization, **(ocp_options or {}))
+        self._ocp_options = dict(ocp_options or {})
+        self._untightened = terminal             # Phi before any tightening (set_state_error)
+        self.tightening = 0.0
+        self.ocp = self._build_ocp(constraints, terminal)
         self._f = model.casadi_function
         self._prev: _Decision | None = None
         self._calibration: tuple[Array, OCPSolution] | None = None
+        self._calibrated_at: Array | None = None      # the error x0 - x_s calibrated at
         self.T0_star: float | None = None
         self._restarting = False
         self._sent = SentInputs()
         self._predict = Prediction(model)
         self._kappa = False                # the last packet handed the plant to kappa
+        # L_phi (5.8): given, or bounded over the region (pending while the region waits for x0)
+        self.progress = progress
+        self.region_given = region
+        self.region: dict[str, Any] | None = None
+        self.L_phi: float | None = None
+        self.constants_record: dict[str, Any] = {"given": [] if given_L is None else ["L_phi"]}
+        box = constants_region(constraints, terminal, region=region)   # None: waits for x0
+        if given_L is not None:
+            self._settle(given_L)
+        elif isinstance(model, LinearModel):
+            self._bound(None)
+        elif box is not None:
+            self._bound(box)
+        else:
+            self.constants_record["region"] = (
+                "pending: a box around x0 and the target, fixed by calibrate(x0) or the first "
+                "decision")
 
     # ---- constants -------------------------------------------------------------------------
+    @property
+    def pending(self) -> bool:
+        """L_phi waits for the initial state: a box around it is its region
+        (:meth:`calibrate`)."""
+        return self.L_phi is None
+
+    def _bound(self, box: dict[str, Any] | None) -> None:
+        """Bound L_phi over the state box R_x (``box``, from :func:`constants_region`; None for
+        an LTI plant, whose ||A||_{P_f} holds on R^n) and settle it."""
+        if self.progress is not None and box is not None:
+            self.progress("bounding L_phi of (5.8) over the region (interval branch and bound)")
+        computed = chapter5_lipschitz(self.model, self._untightened.P, self.constraints, box)
+        self.region = box
+        self.constants_record |= {
+            "computed": computed,
+            "region": "not needed: an LTI plant, ||A||_(P_f) bounds phi on R^n" if box is None
+            else box["source"]}
+        self._settle(computed["L_phi"])
+
+    def _settle(self, L_phi: float) -> None:
+        """Fix L_phi; then the checks and the tightening that need it: the delay check, and X
+        shrunk by a state error bound set while L_phi was pending."""
+        self.L_phi = L_phi
+        self._check_delay(self.tau_d)
+        if self.state_error > 0:
+            self._tighten()
+
+    def _settle_at(self, e: Array) -> None:
+        """At the initial error state e: bound a pending L_phi over the box around e and the
+        target, or check that a given region holds e."""
+        if self.pending:
+            self._bound(constants_region(self.constraints, self._untightened, x0=e))
+        elif self.region_given is not None:
+            constants_region(self.constraints, self._untightened, region=self.region_given,
+                             x0=e)
+
+    def _outside(self, t: float, x: Array) -> bool:
+        """Whether the error state x lies outside the region of the bounded L_phi (warned
+        about once per run)."""
+        if not outside_region(self.region, x):
+            return False
+        self.warn_once("region", f"the state left the region of L_phi at t = {t:g}: (5.8) is "
+                       "bounded only inside it (constants() \"how\"; the decisions are marked "
+                       "outside_constants_region)")
+        return True
+
     def _lambda_min(self) -> float:
         """lambda_min(P_f^{-1/2} (Q + K'RK) P_f^{-1/2}) (Q alone without a gain K)."""
         K = self.terminal.K
@@ -276,8 +419,25 @@ class VariableHorizonMPC(DualModeStrategy):
     def calibrate(self, x0: ArrayLike) -> float:
         """Solve Problem 5.1 at t_0 from the plant state x0 (its error x0 - x_s about a target;
         with a delay bound, from its prediction x(t_0 + tau_d)) and return T_0* (which fixes
-        w~_max (5.16) and the convergence-time bound T_0*/alpha of Theorem 5.2)."""
-        x0 = self._predicted(0.0, np.asarray(x0, float) - self._x_s)
+        w~_max (5.16) and the convergence-time bound T_0*/alpha of Theorem 5.2).  First, when
+        neither L_phi, ``region`` nor finite state bounds give it, L_phi is bounded over a box
+        around x0 and the target (:func:`~apmpc.numerics.lipschitz.constants_region`; then the
+        delay check); a given region is checked to hold x0.  Without this call the first
+        decision does it from its own state.  The scenario layer calls it while building.
+
+        Raises
+        ------
+        InputError
+            Key ``region`` when a given region does not hold x0, ``tau_d`` when the delay
+            check fails with the L_phi bounded here."""
+        e = as_vector(x0, "x0", self.model.n) - self._x_s
+        self._settle_at(e)
+        return self._calibrate(e)
+
+    def _calibrate(self, error: Array) -> float:
+        """:meth:`calibrate` from the error x0 - x_s."""
+        self._calibrated_at = error.copy()
+        x0 = self._predicted(0.0, error)
         self.ocp.reset()
         sol = self.ocp.solve(x0, horizon=self.T0)
         self.ocp.reset()
@@ -285,6 +445,94 @@ class VariableHorizonMPC(DualModeStrategy):
                                                                  self.terminal.level_f)
         self._calibration = (x0.copy(), sol)
         return self.T0_star
+
+    # ---- output feedback: X tightened by the estimation error -------------------------------
+    def _set_terminal(self, terminal: TerminalIngredients, dual: DualMode) -> None:
+        """Phi, Phi_f (epsilon, epsilon_f) and the dual mode on them."""
+        self.terminal, self.dual = terminal, dual
+        self.eps, self.eps_f = math.sqrt(terminal.level), math.sqrt(terminal.level_f)
+
+    def _build_ocp(self, constraints: Constraints, terminal: TerminalIngredients
+                   ) -> ContinuousOCP:
+        """Problem 5.1 with the state rows of ``constraints`` and the terminal set Phi_f of
+        ``terminal``."""
+        return ContinuousOCP(self.model, self.Q, self.R, None, horizon=self.T0,
+                             intervals=self.intervals, constraints=constraints,
+                             terminal_level=terminal.level_f, terminal_weight=terminal.P,
+                             parametrization=self.parametrization, **self._ocp_options)
+
+    def deviation_growth(self, tau: float) -> float:
+        """g(tau) >= ||x(s) - x'(s)||_2 / ||x(0) - x'(0)||_2 for s <= tau, two solutions of the
+        nominal model under the same input: (5.8) and the Gronwall-Bellman inequality in the
+        P_f-norm give sqrt(lambda_max(P_f) / lambda_min(P_f)) e^{L_phi tau} in the 2-norm; an
+        LTI plant also has ||e^{A s}||_2 <= e^{max(mu_2(A), 0) s} (mu_2 the logarithmic 2-norm),
+        and the smaller of the two is used."""
+        lam = np.linalg.eigvalsh(self.terminal.P)
+        growth = math.sqrt(lam[-1] / lam[0]) * math.exp(self.L_phi * tau)
+        if isinstance(self.model, LinearModel):
+            growth = min(growth, math.exp(max(_log_norm(self.model.A), 0.0) * tau))
+        return growth
+
+    def set_state_error(self, bound: float, estimate: dict[str, Any] | None = None) -> None:
+        """Output feedback (the module docstring's "Estimated states"): Problem 5.1's state
+        rows become X shrunk by the ball of radius r = e_max g(T_0 + tau_d)
+        (:meth:`deviation_growth`, :meth:`~apmpc.models.constraints.Constraints.tightened`;
+        :attr:`tightened_constraints`, :attr:`tightening`), Phi and Phi_f shrink by one
+        factor until Phi lies inside that set, and T_0* is recomputed on the new problem when
+        the strategy was calibrated.  Rebuilt only when r changes.
+
+        Raises
+        ------
+        InputError
+            When the shrunk state set is empty or leaves the origin out (key
+            ``constraints``, as Algorithm 3.1's; the message names the estimator's bound, which
+            with the noise and ``initial_error`` sets e_max), or Problem 5.1 on it is
+            infeasible at the calibrated x0 (key ``T0``).  While L_phi is pending
+            (:attr:`pending`) the tightening waits for it."""
+        super().set_state_error(bound, estimate)
+        if not self.pending:
+            self._tighten()
+
+    def _tighten(self) -> None:
+        """:meth:`set_state_error`'s tightening for :attr:`state_error`, with L_phi known."""
+        X, terminal = self.constraints, self._untightened
+        radius = (self.state_error * self.deviation_growth(self.T0 + self.tau_d)
+                  if X.has_state_constraints else 0.0)
+        if radius == self.tightening:
+            return
+        what = (f"[constraints]' state set shrunk by r = {radius:.4g} (the estimation error "
+                f"bound e_max = {self.state_error:.4g} of [estimator], grown over T_0 + tau_d)")
+        tightened = X
+        if radius > 0:
+            try:
+                tightened = X.tightened(radius)
+                cap, _ = _level_for_constraints(None, terminal.P, tightened)
+            except InputError as exc:
+                raise InputError(f"{what} is empty or leaves the origin out: {exc.message}",
+                                 key="constraints") from None
+            if cap < terminal.level:
+                factor = cap / terminal.level
+                terminal = dataclasses.replace(
+                    terminal, level=cap, level_f=terminal.level_f * factor,
+                    certificate={**terminal.certificate, "shrunk_for_estimation": {
+                        "level": terminal.level, "level_f": terminal.level_f,
+                        "factor": factor, "state_tightening": radius}})
+        self.tightened_constraints = tightened if radius > 0 else None
+        self.tightening = radius
+        d = self.dual
+        self._set_terminal(terminal, DualMode(terminal, d.local_mode, d.delta_l, d.local_law))
+        self._check_delay(self.tau_d)
+        self.ocp = self._build_ocp(tightened, terminal)
+        self._prev, self._calibration = None, None
+        if self._calibrated_at is None:
+            self.T0_star = None
+            return
+        try:
+            self._calibrate(self._calibrated_at)
+        except InfeasibleProblem as exc:
+            raise InputError(f"Problem 5.1 is infeasible at x0 on {what} ({exc}); x0 must "
+                             "reach Phi_f within T0 inside it: try a longer T0, or a smaller "
+                             "estimation error bound", key="T0") from None
 
     def disturbance_bound(self, norm: str) -> float:
         """min(w^_max, w~_max) of Theorem 5.2, as a bound in ``norm`` ("P", "2" or "inf")
@@ -333,6 +581,8 @@ class VariableHorizonMPC(DualModeStrategy):
         self._restarting = True
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
+        if self.pending:
+            self._settle_at(x)
         x_hat = self._predicted(t, x)
         local = self._local(t, x, x_hat)
         if local is not None:
@@ -378,6 +628,10 @@ class VariableHorizonMPC(DualModeStrategy):
         self._prev = _Decision(t, T_star, pred, sol)
         cert |= {"horizon": T_k, "time_to_terminal": T_star, "delta_min": Dmin,
                  "cost": sol.cost, "status": sol.status, "iterations": sol.iterations}
+        if self.tightening > 0:
+            cert["state_tightening"] = self.tightening
+        if self._outside(t, x):
+            cert["outside_constants_region"] = True
         rule = self._next_report(t, T_star, Dmin, pred, cert)
         schedule = self._schedule(sol, T_star)
         start = None
@@ -443,17 +697,19 @@ class VariableHorizonMPC(DualModeStrategy):
                 "intervals": self.intervals, "alpha": self.alpha, "tau_d": self.tau_d,
                 **self._rule_settings(),
                 "parametrization": self.parametrization, **self.dual.settings(),
-                "solver": self.ocp.solver_name, "constraints": self.constraints.as_dict()}
+                "solver": self.ocp.solver_name, "constraints": self.constraints.as_dict(),
+                "state_error": self.state_error, "state_tightening": self.tightening}
 
     def constants(self) -> dict[str, Any]:
         """L_phi, lambda_min, w^_max, w~_max (with tau_d), T_0* and the bound T_0*/alpha
-        (+ tau_d) of Theorem 5.2."""
+        (+ tau_d) of Theorem 5.2, and how L_phi was obtained (``how``: ``given``, the
+        ``computed`` bound with its box, and ``region``, where the box came from)."""
         return {"L_phi": self.L_phi, "lambda_min": self.lambda_min, "epsilon": self.eps,
                 "epsilon_f": self.eps_f, "w_hat_max": self.w_hat_max,
                 "w_tilde_max": self.w_tilde_max, "T0_star": self.T0_star, "tau_d": self.tau_d,
                 "convergence_bound": (None if self.T0_star is None
                                       else self.T0_star / self.alpha + self.tau_d),
-                "how": self.provenance}
+                "how": self.constants_record}
 
     def infeasible_start_hint(self) -> tuple[str, str]:
         return "T0", "x0 must reach Phi_f within T0: try a longer T0"

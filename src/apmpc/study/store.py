@@ -381,8 +381,9 @@ def load_sweep(directory: str | os.PathLike[str]) -> pd.DataFrame:
             return _to_pandas(_parquet(results, pq.read_table))
     if not done:
         if not path.is_dir():
-            raise InputError("no such directory; expected the --out directory of a sweep",
-                             source=str(path))
+            raise InputError("is a file; expected the --out directory of a sweep (or its "
+                             "results.parquet)" if path.exists() else "no such directory; "
+                             "expected the --out directory of a sweep", source=str(path))
         raise InputError("holds no sweep results (results.parquet or parts/)",
                          source=str(path))
     return _to_pandas(rows_table(read_parts(path, total=total), keys, total))

@@ -4,6 +4,8 @@ A sweep file names a scenario and the dotted scenario keys to vary::
 
     name = "loss-study"                     # optional (default: the file's stem)
     scenario = "cart-pendulum.toml"         # relative to this file, example:NAME or thesis:NAME
+    unset = ["estimator", "plant.process_noise"]   # optional: dotted keys (or sections) of
+                                            # the scenario removed in every cell
     [set]                                   # optional: dotted keys set in every cell
     "simulation.duration" = 10.0
     [grid]                                  # full factorial over dotted scenario keys
@@ -33,13 +35,17 @@ list and no ``[random]`` key) or an empty ``[grid]``.  A value repeated in a ``[
 is warned about (:attr:`Sweep.warnings`) and runs once.  A sweep expands to at most
 :data:`MAX_CELLS` cells unless the file sets ``allow_large = true`` at its top level.
 
-**A cell's scenario** is the scenario's table with, in order: ``[set]``; the switch to the
-cell's ``controller.strategy`` if it sweeps one (the scenario's ``[controller]`` keys that the
-new strategy does not take are dropped, :func:`apmpc.scenario.overrides.controller_for`);
-the ``[strategies]`` keys of the cell's strategy; the cell's own keys.  Each cell is a full
-run of that scenario (:meth:`~apmpc.scenario.loading.Scenario.run`), recorded as one row of
-the store (:mod:`apmpc.study.store`); a cell whose scenario is bad input, or whose run raises,
-is a *failed* row with the one-line reason, and the sweep goes on.
+**A cell's scenario** is the scenario's table with, in order: the ``unset`` keys removed
+(and those of ``apmpc sweep --unset``; :func:`~apmpc.scenario.overrides.unset_keys`: a
+removed key that ``[set]``, ``[grid]`` or ``[random]`` also gives, or that lies inside one
+of their keys, is an error, but a given key may sit inside a removed section, which it then
+replaces); ``[set]``; the switch to the cell's ``controller.strategy`` if it sweeps one
+(the scenario's ``[controller]`` keys that the new strategy does not take are dropped,
+:func:`apmpc.scenario.overrides.controller_for`); the ``[strategies]`` keys of the cell's
+strategy; the cell's own keys.  Each cell is a full run of that scenario
+(:meth:`~apmpc.scenario.loading.Scenario.run`), recorded as one row of the store
+(:mod:`apmpc.study.store`); a cell whose scenario is bad input, or whose run raises, is a
+*failed* row with the one-line reason, and the sweep goes on.
 
 **Running** (:func:`run_sweep`).  On Dask distributed by default: a ``LocalCluster`` of
 ``workers`` processes (default ``os.cpu_count()``), one thread each, BLAS limited to one
@@ -85,7 +91,7 @@ from typing import Any
 
 import numpy as np
 
-from .._validation import boolean, positive_int
+from .._validation import boolean, file_path, instance, not_below_a_file, positive_int
 from .._validation import seed as seed_value
 from ..errors import InputError
 from ..scenario import registry
@@ -96,11 +102,11 @@ from ..scenario.loading import (
     _first_line,
     _read,
 )
-from ..scenario.overrides import apply_overrides, check_key
+from ..scenario.overrides import UNSET_OPTION, apply_overrides, check_key, unset_keys
 from . import store
 
-SWEEP_KEYS = ("name", "description", "scenario", "set", "grid", "random", "strategies",
-              "allow_large")
+SWEEP_KEYS = ("name", "description", "scenario", "unset", "set", "grid", "random",
+              "strategies", "allow_large")
 DISTRIBUTIONS = ("box", "uniform", "choice")
 #: The size budget of a sweep: the largest number of cells it may expand to, unless the file
 #: sets ``allow_large = true`` (as ``[simulation] allow_large`` lifts a scenario's budget).
@@ -134,6 +140,9 @@ class Sweep:
     scenario_data: dict[str, Any]
     scenario_base: Path | None
     fixed: dict[str, Any] = field(default_factory=dict)
+    #: The dotted keys removed from the scenario before ``[set]`` (the file's ``unset``, and
+    #: the extra ones :func:`sweep_from_dict` was given).
+    unset: list[str] = field(default_factory=list)
     grid: dict[str, list[Any]] = field(default_factory=dict)
     random: dict[str, dict[str, Any]] = field(default_factory=dict)
     samples: int = 0
@@ -166,8 +175,9 @@ class Sweep:
         return self._cells
 
     def base_data(self) -> dict[str, Any]:
-        """The scenario's table with ``[set]`` applied."""
-        return apply_overrides(self.scenario_data, self.fixed, key="[set]")
+        """The scenario's table with the ``unset`` keys removed and ``[set]`` applied."""
+        return apply_overrides(apply_overrides(self.scenario_data, dict.fromkeys(self.unset),
+                                               key="unset"), self.fixed, key="[set]")
 
     def cell_data(self, cell: Cell) -> dict[str, Any]:
         """The scenario table of one cell (module docstring)."""
@@ -176,11 +186,14 @@ class Sweep:
 
     def manifest(self) -> dict[str, Any]:
         """``cells.json``: the keys, the cells, and a fingerprint of everything a cell's
-        result depends on (the scenario's table, [set], [strategies], every cell's values)."""
+        result depends on (the scenario's table, unset, [set], [strategies], every cell's
+        values)."""
         cells = [{"cell": c.index, "values": c.values} for c in self.cells()]
-        digest = hashlib.sha256(json.dumps(
-            {"scenario": self.scenario_data, "set": self.fixed, "strategies": self.strategies,
-             "cells": cells}, sort_keys=True, default=str).encode()).hexdigest()
+        removed = {"unset": self.unset} if self.unset else {}   # a store made before unset:
+        digest = hashlib.sha256(json.dumps(                      # the same fingerprint
+            {"scenario": self.scenario_data, **removed, "set": self.fixed,
+             "strategies": self.strategies, "cells": cells},
+            sort_keys=True, default=str).encode()).hexdigest()
         return {"sweep": self.source, "name": self.name, "scenario": self.scenario,
                 "keys": self.keys, "total": len(cells), "fingerprint": digest, "cells": cells}
 
@@ -191,6 +204,8 @@ class Sweep:
         if self.description is not None:
             lines.append(f"description = {_toml(self.description)}")
         lines.append(f"scenario = {_toml(self.scenario)}")
+        if self.unset:
+            lines.append(f"unset = {_toml(self.unset)}")
         if self.allow_large:
             lines.append("allow_large = true")
         for title, table in (("set", self.fixed), ("grid", self.grid)):
@@ -242,18 +257,43 @@ def _draw(spec: dict[str, Any], rng: np.random.Generator) -> Any:
 # reading a sweep file
 
 
-def read_sweep(path: str | os.PathLike[str]) -> Sweep:
-    """Read and validate a sweep file (module docstring); InputError names the file and key."""
-    data, source, base = _read(Path(path))
-    return sweep_from_dict(data, source=source, base=base)
+#: Where the shipped sweep files are (``example:NAME`` names NAME.toml there).
+STUDIES_DIR = Path(__file__).resolve().parent.parent / "examples" / "studies"
+
+
+def example_studies() -> dict[str, Path]:
+    """The sweep files shipped with the package: ``{"example:NAME": path}``."""
+    return {f"{EXAMPLE_PREFIX}{p.stem}": p for p in sorted(STUDIES_DIR.glob("*.toml"))}
+
+
+def read_sweep(path: str | os.PathLike[str], *, unset: Iterable[str] = ()) -> Sweep:
+    """Read and validate a sweep file (module docstring): a path, or ``example:NAME`` for one
+    shipped with the package (:func:`example_studies`); InputError names the file and key.
+    ``unset``: as :func:`sweep_from_dict`."""
+    name = file_path(path, "path")
+    if name.startswith(EXAMPLE_PREFIX):
+        shipped = example_studies()
+        if name not in shipped:
+            raise InputError(f"no such example study; expected one of {', '.join(shipped)}",
+                             source=name)
+        data, _, base = _read(shipped[name])
+        return sweep_from_dict(data, source=name, base=base, unset=unset)
+    data, source, base = _read(Path(name))
+    return sweep_from_dict(data, source=source, base=base, unset=unset)
 
 
 def sweep_from_dict(data: dict[str, Any], *, source: str = "<sweep>",
-                    base: Path | None = None) -> Sweep:
+                    base: Path | None = None, unset: Iterable[str] = ()) -> Sweep:
     """Validate a parsed sweep table (``base``: the directory a relative scenario path starts
-    from; None: the current directory)."""
+    from; None: the current directory).  ``unset``: dotted keys removed from the scenario
+    besides the file's ``unset`` list (``apmpc sweep --unset``; its messages name
+    ``--unset``)."""
+    instance(data, "data", dict, "a sweep table (dict of the sweep file's keys)")
+    instance(source, "source", str, "a string (the sweep's name in messages)")
+    if base is not None:
+        base = Path(file_path(base, "base"))
     try:
-        return _sweep(data, source, base)
+        return _sweep(data, source, base, unset)
     except InputError as exc:
         raise exc.located(source=source) from None
 
@@ -288,8 +328,9 @@ def _entries(data: dict[str, Any], section: str, leaf: Callable[[Any], bool]
     is an error naming both spellings."""
     out: dict[str, Any] = {}
     spelled: dict[str, str] = {}
+    table = _table(data, section)
     try:
-        flat = list(_flat(_table(data, section), leaf))
+        flat = list(_flat(table, leaf))
     except InputError as exc:
         raise InputError(exc.message, key=f"[{section}] {exc.key}") from None
     for parts, value in flat:
@@ -328,7 +369,8 @@ def _table(data: dict[str, Any], name: str) -> dict[str, Any]:
     return table
 
 
-def _sweep(data: dict[str, Any], source: str, base: Path | None) -> Sweep:
+def _sweep(data: dict[str, Any], source: str, base: Path | None, extra_unset: Iterable[str]
+           ) -> Sweep:
     _check_keys(data, SWEEP_KEYS, "(top level)")
     name = data.get("name", Path(source).stem)
     if not isinstance(name, str):
@@ -392,6 +434,10 @@ def _sweep(data: dict[str, Any], source: str, base: Path | None) -> Sweep:
             raise InputError(f"is also in [{'grid' if key in grid else 'random'}]; [set] "
                              "gives the keys that are not swept", key=f"[set] {key}")
     _check_nesting(fixed, grid, random)
+    given = {**dict.fromkeys(fixed, "[set]"), **dict.fromkeys(grid, "[grid]"),
+             **dict.fromkeys(random, "[random]")}
+    unset = unset_keys(data.get("unset", []), "unset", given)
+    unset += [k for k in unset_keys(extra_unset, UNSET_OPTION, given) if k not in unset]
     strategies = _table(data, "strategies")
     named: dict[str, str] = {}
     for key, table in strategies.items():
@@ -405,9 +451,11 @@ def _sweep(data: dict[str, Any], source: str, base: Path | None) -> Sweep:
         named[info.name] = key
     allow_large = boolean(data.get("allow_large", False), "allow_large")
     sweep = Sweep(name=name, source=source, scenario=resolved, scenario_data=scenario_data,
-                  scenario_base=scenario_base, fixed=fixed, grid=grid, random=random,
+                  scenario_base=scenario_base, fixed=fixed, unset=unset, grid=grid,
+                  random=random,
                   samples=samples, seed=seed, strategies=strategies, description=description,
                   allow_large=allow_large, warnings=warnings)
+    sweep.base_data()          # a removed or set key through a value that is not a table
     if len(sweep) > MAX_CELLS and not allow_large:
         points = math.prod(len(v) for v in grid.values())
         shape = " x ".join([f"{points} grid points"] * bool(grid)
@@ -516,12 +564,37 @@ def cell_spec(sweep: Sweep, cell: Cell, *, keep_run: bool = False,
             "keep_run": keep_run}
 
 
+#: The entries of a cell's spec (:func:`cell_spec`): the types each holds, and how to say it.
+_SPEC_ENTRIES: dict[str, tuple[type | tuple[type, ...], str]] = {
+    "values": (dict, "a table of the cell's dotted keys"),
+    "data": (dict, "a scenario table"),
+    "strategies": (dict, "a table of [controller] keys per strategy"),
+    "source": (str, "the scenario's name (a string)"),
+    "base": ((str, type(None)), "a directory (a string) or None"),
+}
+
+
+def _check_spec(spec: Any) -> None:
+    """InputError naming the entry unless ``spec`` is a cell's spec as :func:`cell_spec`
+    makes it."""
+    instance(spec, "spec", dict, "a cell's spec (a dict made by cell_spec)")
+    positive_int(spec.get("cell"), "spec['cell']", minimum=0)
+    for name, (kinds, what) in _SPEC_ENTRIES.items():
+        if name not in spec:
+            raise InputError(f"is missing; expected {what} (a spec made by cell_spec)",
+                             key=f"spec[{name!r}]", source="argument")
+        instance(spec[name], f"spec[{name!r}]", kinds, what)
+    boolean(spec.get("keep_run", False), "spec['keep_run']")
+
+
 def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
     """Build and run one cell's scenario; its row for the store (a plain dict).  Every
     exception of the cell (bad input with its one-line message, or anything else) makes a
-    failed row; only a stop request (KeyboardInterrupt) propagates."""
+    failed row; only a stop request (KeyboardInterrupt) propagates, and a ``spec`` that is not
+    one :func:`cell_spec` makes (a missing entry, a wrong type) is an InputError."""
     from ..loop.metrics import transmission_instants
     from ..scenario.loading import scenario_from_dict
+    _check_spec(spec)
     _limit_blas()
     t0 = time.perf_counter()
     data = spec["data"]
@@ -626,10 +699,7 @@ def _prepare(sweep: Sweep, out: Path, resume: bool, outcome: SweepOutcome,
              notice: Callable[[str], None]) -> list[Cell]:
     """Check and set up the store's directory; the cells still to run.  With ``resume``, a
     part that cannot be read is removed and its cell runs again (``notice`` says so)."""
-    blocking = next((p for p in (out, *out.parents) if p.exists()), None)
-    if blocking is not None and not blocking.is_dir():
-        raise InputError(f"{str(blocking)!r} is a file, not a directory" if blocking != out
-                         else f"{str(out)!r} exists and is not a directory", key="--out")
+    not_below_a_file(out, "--out", directory=True)
     try:
         out.mkdir(parents=True, exist_ok=True)
         (out / store.PARTS).mkdir(exist_ok=True)
@@ -647,8 +717,9 @@ def _prepare(sweep: Sweep, out: Path, resume: bool, outcome: SweepOutcome,
                          "--resume to complete it, or another --out", key="--out")
     if old is not None and old.get("fingerprint") != manifest["fingerprint"]:
         raise InputError(f"{str(out)!r} holds another sweep ({old.get('sweep')}, "
-                         f"{old.get('total')} cells): its scenario, [set], [strategies] or "
-                         "cells differ from this one's; give another --out", key="--resume")
+                         f"{old.get('total')} cells): its scenario, unset, [set], "
+                         "[strategies] or cells differ from this one's; give another --out",
+                         key="--resume")
     unreadable: list[tuple[Path, str]] = []
     rows = store.read_parts(out, total=outcome.total, unreadable=unreadable)
     store.write_atomic(out / store.SWEEP_FILE, sweep.to_toml().encode("utf-8"))
@@ -712,6 +783,14 @@ def run_sweep(sweep: Sweep | str | os.PathLike[str], out: str | os.PathLike[str]
         every cell finished until then keeps its part (``resume`` runs the rest).
     """
     t_start = time.perf_counter()
+    instance(sweep, "sweep", (Sweep, str, os.PathLike), "a Sweep (read_sweep) or the path "
+             "of a sweep file")
+    out = file_path(out, "--out")
+    for name, flag in (("serial", serial), ("resume", resume), ("keep_runs", keep_runs)):
+        boolean(flag, name)
+    for name, hook in (("progress", progress), ("stop", stop), ("notice", notice)):
+        if hook is not None:
+            instance(hook, name, Callable, "a function (or None)")
     if not isinstance(sweep, Sweep):
         sweep = read_sweep(sweep)
     if workers is not None and scheduler is not None:
@@ -726,7 +805,7 @@ def run_sweep(sweep: Sweep | str | os.PathLike[str], out: str | os.PathLike[str]
                                   or not re.fullmatch(r"[a-z]+://\S+", scheduler)):
         raise InputError(f"expected the address of a Dask scheduler, tcp://HOST:PORT, got "
                          f"{scheduler!r}", key="--scheduler")
-    if not os.fspath(out).strip():
+    if not out.strip():
         raise InputError("expected a directory, got an empty path (the current directory is "
                          "written as '.')", key="--out")
     out = Path(out)

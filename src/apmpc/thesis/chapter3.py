@@ -10,7 +10,7 @@ import numpy as np
 
 from ..plotting import plot_series
 from ..scenario.thesis_examples import P_F_PRINTED, example
-from . import TargetOptions, TargetResult, register_target
+from . import MATCH_TOLERANCE, TargetOptions, TargetResult, claim, register_target
 from .common import round_or_none, run_table, table_figures, trajectory_target
 
 ALG31 = {"controller.strategy": "multiple-discretizations", "controller.M": 30,
@@ -48,7 +48,8 @@ def _tail_interval(res: Any, after: float) -> float | None:
 
 
 @register_target("table-3.1", "Table 3.1 (Example 3.1, spring-mass-damper): convergence time "
-                              "and transmission instants in [0, 50]")
+                              "and transmission instants in [0, 50]",
+                 seconds=3.6)
 def table_3_1(opts: TargetOptions) -> TargetResult:
     thesis = {"Algorithm 3.1": {"Convergence time": 35.8, "Transmission instants": 12},
               "Periodic (0.1)": {"Convergence time": 29.0, "Transmission instants": 251}}
@@ -71,7 +72,9 @@ def table_3_1(opts: TargetOptions) -> TargetResult:
     return TargetResult("table-3.1", "", "table", results, thesis,
                         settings={"algorithm_3_1": _ex31(0.2, True),
                                   "periodic": _ex31(0.1, False)},
-                        notes=notes, figures=figures, runs=runs)
+                        notes=notes, figures=figures, runs=runs,
+                        reason="periodic MPC damps in 7 s, (3.18) holds 2.2 s intervals; the "
+                               "settings are open")
 
 
 def _ex31_runs(opts: TargetOptions) -> dict[str, Any]:
@@ -80,7 +83,8 @@ def _ex31_runs(opts: TargetOptions) -> dict[str, Any]:
 
 
 @register_target("fig-3.4", "Fig. 3.4 (Example 3.1): state trajectories, Algorithm 3.1 and "
-                            "periodic MPC (delta = 0.1)")
+                            "periodic MPC (delta = 0.1)",
+                 seconds=0.0)
 def fig_3_4(opts: TargetOptions) -> TargetResult:
     return trajectory_target("fig-3.4", _ex31_runs(opts), [0, 1], False, opts,
                               "Fig. 3.4: Example 3.1, Algorithm 3.1 vs periodic", [DELTA_NOTE],
@@ -88,7 +92,8 @@ def fig_3_4(opts: TargetOptions) -> TargetResult:
 
 
 @register_target("fig-3.5", "Fig. 3.5 (Example 3.1): applied inputs, and the transmission "
-                            "interval after t = 6")
+                            "interval after t = 6",
+                 seconds=0.0)
 def fig_3_5(opts: TargetOptions) -> TargetResult:
     runs = _ex31_runs(opts)
     res = trajectory_target("fig-3.5", runs, None, True, opts,
@@ -97,6 +102,8 @@ def fig_3_5(opts: TargetOptions) -> TargetResult:
     res.results["interval after t = 6"] = _tail_interval(runs["Algorithm 3.1"], 6.0)
     res.notes.append("The thesis says the interval is always 3.0 (i_k = M = 30) after t = 6; "
                      "the computed value is the median interval after t = 6.")
+    res.reason = (f"(3.18) binds: the interval after t = 6 is "
+                  f"{res.results['interval after t = 6']:.2g} s, not M delta = 3.0")
     return res
 
 
@@ -122,7 +129,8 @@ SWEEP_NOTE = ("M = 100 is not allowed by (3.3) (M < N_p = T_p / delta = 100); th
 
 
 @register_target("fig-3.6", "Fig. 3.6 (Example 3.1): transmission instants in [0, 300] and "
-                            "mean decision time against M")
+                            "mean decision time against M",
+                 seconds=70.9)
 def fig_3_6(opts: TargetOptions) -> TargetResult:
     data = _sweep("example-3.1", SWEEP_MS, opts)
     figures = []
@@ -138,14 +146,20 @@ def fig_3_6(opts: TargetOptions) -> TargetResult:
     mono = all(b <= a for a, b in itertools.pairwise(tx))
     notes = [SWEEP_NOTE, f"transmissions non-increasing in M: {mono} (the thesis: "
                          "'monotonically decreasing as M is selected larger')."]
+    times = data["decision_time_mean"]
     return TargetResult("fig-3.6", "", "figure", {"Example 3.1": data},
                         {"Example 3.1": "monotonically decreasing transmissions, increasing "
                                         "calculation time (values not printed)"},
-                        notes=notes, figures=figures)
+                        notes=notes, figures=figures, verdict=claim(
+                            mono and times[-1] > times[0],
+                            f"transmissions {'non-increasing' if mono else 'not monotone'} in "
+                            f"M ({tx[0]} to {tx[-1]}), mean decision time "
+                            f"{1e3 * times[0]:.2g} to {1e3 * times[-1]:.2g} ms"))
 
 
 @register_target("table-3.2", "Table 3.2 (Example 3.2, cart-pendulum l = 2): convergence time "
-                              "and transmission instants in [0, 30]")
+                              "and transmission instants in [0, 30]",
+                 seconds=4.2)
 def table_3_2(opts: TargetOptions) -> TargetResult:
     thesis = {"Algorithm 3.1": {"Convergence time": 20.1, "Transmission instants": 15},
               "Periodic (0.1)": {"Convergence time": 17.8, "Transmission instants": 301}}
@@ -167,7 +181,9 @@ def table_3_2(opts: TargetOptions) -> TargetResult:
     return TargetResult("table-3.2", "", "table", results, thesis,
                         settings={"algorithm_3_1": _ex32(True), "periodic": _ex32(False),
                                   "printed_P_f": P_F_PRINTED},
-                        notes=notes, figures=figures, runs=runs)
+                        notes=notes, figures=figures, runs=runs,
+                        reason="printed P_f fails Assumption 3.1 (its row matches); periodic "
+                               "MPC faster (open)")
 
 
 def _ex32_runs(opts: TargetOptions) -> dict[str, Any]:
@@ -176,26 +192,30 @@ def _ex32_runs(opts: TargetOptions) -> dict[str, Any]:
             "Periodic (0.1)": run_table(_ex32(False), opts, "Example 3.2, periodic")}
 
 
-@register_target("fig-3.7", "Fig. 3.7 (Example 3.2): x1 and x2, Algorithm 3.1 and periodic")
+@register_target("fig-3.7", "Fig. 3.7 (Example 3.2): x1 and x2, Algorithm 3.1 and periodic",
+                 seconds=0.0)
 def fig_3_7(opts: TargetOptions) -> TargetResult:
     return trajectory_target("fig-3.7", _ex32_runs(opts), [0, 1], False, opts,
                               "Fig. 3.7: Example 3.2, x1 and x2", [PF_NOTE], {})
 
 
-@register_target("fig-3.8", "Fig. 3.8 (Example 3.2): x3 and x4, Algorithm 3.1 and periodic")
+@register_target("fig-3.8", "Fig. 3.8 (Example 3.2): x3 and x4, Algorithm 3.1 and periodic",
+                 seconds=0.0)
 def fig_3_8(opts: TargetOptions) -> TargetResult:
     return trajectory_target("fig-3.8", _ex32_runs(opts), [2, 3], False, opts,
                               "Fig. 3.8: Example 3.2, x3 and x4", [PF_NOTE], {})
 
 
-@register_target("fig-3.9", "Fig. 3.9 (Example 3.2): applied inputs")
+@register_target("fig-3.9", "Fig. 3.9 (Example 3.2): applied inputs",
+                 seconds=0.0)
 def fig_3_9(opts: TargetOptions) -> TargetResult:
     return trajectory_target("fig-3.9", _ex32_runs(opts), None, True, opts,
                               "Fig. 3.9: Example 3.2, inputs", [PF_NOTE], {})
 
 
 @register_target("fig-3.10", "Fig. 3.10 (Examples 3.1 and 3.2): transmission instants in "
-                             "[0, 300] and mean decision time against M")
+                             "[0, 300] and mean decision time against M",
+                 seconds=55.4)
 def fig_3_10(opts: TargetOptions) -> TargetResult:
     data = {"Example 3.1": _sweep("example-3.1", SWEEP_MS, opts),
             "Example 3.2": _sweep("example-3.2", SWEEP_MS, opts)}
@@ -209,11 +229,20 @@ def fig_3_10(opts: TargetOptions) -> TargetResult:
                                for k, v in data.items()}, path2, xlabel="M",
                     ylabel="mean decision time [ms]")
         figures = [path, path2]
-    tx2 = data["Example 3.2"]["transmissions"]
+    tx1, tx2 = data["Example 3.1"]["transmissions"], data["Example 3.2"]["transmissions"]
+    # "no decrease for M > 30": within the tolerance every comparison with the thesis uses
+    flat = tx2[2] - min(tx2[2:]) <= MATCH_TOLERANCE * tx2[2]
+    never_fewer = all(b >= a for a, b in zip(tx1, tx2, strict=True))
+    equal = [M for M, a, b in zip(SWEEP_MS, tx1, tx2, strict=True) if a == b] or ["none"]
+    decreasing = all(b <= a for a, b in itertools.pairwise(tx1))
     notes = [SWEEP_NOTE,
              f"Example 3.2: transmissions for M > 30: {tx2[3:]}, at M = 30: {tx2[2]} (the "
              "thesis: no decrease for M > 30, more transmissions than Example 3.1 for all M)."]
     return TargetResult("fig-3.10", "", "figure", data,
                         {"Example 3.1": "decreasing in M", "Example 3.2": "larger than "
                          "Example 3.1 for all M, no decrease for M > 30"},
-                        notes=notes, figures=figures)
+                        notes=notes, figures=figures, verdict=claim(
+                            flat and never_fewer and decreasing,
+                            "Example 3.2 " + ("never below" if never_fewer else "below")
+                            + f" Example 3.1 (equal at M = {', '.join(map(str, equal))}), "
+                            f"{tx2[2]} at M = 30, {min(tx2[2:])} beyond"))

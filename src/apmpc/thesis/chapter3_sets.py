@@ -19,7 +19,7 @@ from ..scenario.loading import scenario_from_dict
 from ..scenario.thesis_examples import example
 from ..sets import Polytope
 from ..sets.contractive import lambda_contractive_set
-from . import TargetOptions, TargetResult, register_target
+from . import TargetOptions, TargetResult, claim, register_target
 from .common import round_or_none, run_table, table_figures, trajectory_target
 
 X_NOTE = ("Example 3.4 states no state constraint set X; the box |x1| <= 2, |x2| <= 2, "
@@ -35,7 +35,8 @@ def _example_3_3_sets(lams: tuple[float, ...] = (1.0, 0.9, 0.8)) -> dict[float, 
 
 
 @register_target("fig-3.11", "Fig. 3.11 (Example 3.3): lambda-contractive sets for lambda = "
-                             "1.0, 0.9, 0.8")
+                             "1.0, 0.9, 0.8",
+                 seconds=0.1)
 def fig_3_11(opts: TargetOptions) -> TargetResult:
     if opts.progress:
         opts.progress("Example 3.3, lambda-contractive sets")
@@ -68,11 +69,14 @@ def fig_3_11(opts: TargetOptions) -> TargetResult:
                 "max_iterations": 200, "max_facets": 4000, "lambda_tol": 2e-3}
     return TargetResult("fig-3.11", "", "figure", results,
                         {"sets": "S shrinks as lambda decreases (figure only)"}, notes=notes,
-                        figures=figures, settings=settings)
+                        figures=figures, settings=settings, verdict=claim(
+                            nested, "the sets are " + ("" if nested else "not ") + "nested "
+                            "as lambda decreases, as in the figure"))
 
 
 @register_target("table-3.3", "Table 3.3 / Fig. 3.12: decision variables of Problem 3.1 "
-                              "(N_p = 50) and Problem 3.2 against M")
+                              "(N_p = 50) and Problem 3.2 against M",
+                 seconds=2.0)
 def table_3_3(opts: TargetOptions) -> TargetResult:
     plant = cart_pendulum(l=3.0)
     n, m, N_p, delta = plant.n, plant.m, 50, 0.1
@@ -131,7 +135,8 @@ def _runs_3_4(opts: TargetOptions) -> dict[str, Any]:
 
 
 @register_target("table-3.4", "Table 3.4 (Example 3.4): convergence time and transmission "
-                              "instants in [0, 30], Algorithms 3.2 and 3.1")
+                              "instants in [0, 30], Algorithms 3.2 and 3.1",
+                 seconds=6.7)
 def table_3_4(opts: TargetOptions) -> TargetResult:
     thesis = {"Algorithm 3.2": {"Convergence time": 19.9, "Transmission instants": 118},
               "Algorithm 3.1": {"Convergence time": 20.1, "Transmission instants": 120}}
@@ -147,6 +152,8 @@ def table_3_4(opts: TargetOptions) -> TargetResult:
                             "Table 3.4: Example 3.4")
     return TargetResult("table-3.4", "", "table", results, thesis, notes=notes,
                         figures=figures, runs=runs,
+                        reason="X is not printed (a box is chosen); the Algorithm 3.1 column "
+                               "contradicts Table 3.2",
                         settings={"algorithm_3_2": example("example-3.4"),
                                   "algorithm_3_1": _alg31_for_3_4()})
 
@@ -157,23 +164,27 @@ def _traj(name: str, states: list[int] | None, opts: TargetOptions, title: str
                              [X_NOTE], {})
 
 
-@register_target("fig-3.13", "Fig. 3.13 (Example 3.4): x1 and x2, Algorithms 3.2 and 3.1")
+@register_target("fig-3.13", "Fig. 3.13 (Example 3.4): x1 and x2, Algorithms 3.2 and 3.1",
+                 seconds=0.0)
 def fig_3_13(opts: TargetOptions) -> TargetResult:
     return _traj("fig-3.13", [0, 1], opts, "Fig. 3.13: Example 3.4, x1 and x2")
 
 
-@register_target("fig-3.14", "Fig. 3.14 (Example 3.4): x3 and x4, Algorithms 3.2 and 3.1")
+@register_target("fig-3.14", "Fig. 3.14 (Example 3.4): x3 and x4, Algorithms 3.2 and 3.1",
+                 seconds=0.0)
 def fig_3_14(opts: TargetOptions) -> TargetResult:
     return _traj("fig-3.14", [2, 3], opts, "Fig. 3.14: Example 3.4, x3 and x4")
 
 
-@register_target("fig-3.15", "Fig. 3.15 (Example 3.4): applied inputs, Algorithms 3.2 and 3.1")
+@register_target("fig-3.15", "Fig. 3.15 (Example 3.4): applied inputs, Algorithms 3.2 and 3.1",
+                 seconds=0.0)
 def fig_3_15(opts: TargetOptions) -> TargetResult:
     return _traj("fig-3.15", None, opts, "Fig. 3.15: Example 3.4, inputs")
 
 
 @register_target("table-3.5", "Table 3.5 / Fig. 3.16 (Example 3.4): decision times against M, "
-                              "Algorithms 3.1 and 3.2, measured in one run")
+                              "Algorithms 3.1 and 3.2, measured in one run",
+                 seconds=36.3)
 def table_3_5(opts: TargetOptions) -> TargetResult:
     Ms = [10, 30, 50, 70, 90]
     thesis = {"Algorithm 3.1": dict(zip(map(str, Ms), [1.70, 5.42, 9.55, 13.0, 16.3],
@@ -206,4 +217,6 @@ def table_3_5(opts: TargetOptions) -> TargetResult:
              "values are MATLAB on a 2.4 GHz laptop; see benchmarks/ for careful timings.",
              X_NOTE]
     return TargetResult("table-3.5", "", "table", results, thesis, notes=notes,
-                        figures=figures, settings={"M": Ms})
+                        figures=figures, settings={"M": Ms},
+                        reason="this machine's solver times, not the thesis's MATLAB (compare "
+                               "the trend)")

@@ -27,7 +27,7 @@ from ..numerics.sample_selection import h_x
 from ..plotting import plot_series, plot_vehicle_path
 from ..scenario.loading import scenario_from_dict
 from ..scenario.thesis_examples import ALG_4_2_EX_4_1, ALG_4_2_EX_4_2, example
-from . import TargetOptions, TargetResult, register_target
+from . import MATCH_TOLERANCE, TargetOptions, TargetResult, claim, register_target
 from .common import (
     comparison_figure,
     round_or_none,
@@ -109,7 +109,8 @@ def _ex41(opts: TargetOptions) -> dict[str, Any]:
 
 
 @register_target("table-4.1", "Table 4.1 (Example 4.1, cart-pendulum l = 3): convergence time "
-                              "and transmission instants")
+                              "and transmission instants",
+                 seconds=25.5)
 def table_4_1(opts: TargetOptions) -> TargetResult:
     thesis = {"Algorithm 4.2": {"Convergence time": 16.23, "Transmission instants": 74},
               "Periodic (0.1)": {"Convergence time": 16.24, "Transmission instants": 201},
@@ -163,6 +164,8 @@ def table_4_1(opts: TargetOptions) -> TargetResult:
         "Table 4.1: Example 4.1")
     return TargetResult("table-4.1", "", "table", results, thesis, notes=notes,
                         figures=figures, runs=runs,
+                        reason="local L_J and the check before sending double each interval; "
+                               "201 misfits 0.1",
                         settings={"algorithm_4_2": _alg42("example-4.1", ALG_4_2_EX_4_1),
                                   "periodic": r["periodic_table"], "algorithm_3_1": alg31_t,
                                   "variants": variants})
@@ -176,17 +179,20 @@ def _traj41(name: str, states: list[int] | None, opts: TargetOptions, title: str
                               states, states is None, opts, title, [LOCAL_NOTE], {})
 
 
-@register_target("fig-4.5", "Fig. 4.5 (Example 4.1): x1 and x2, Algorithm 4.2 and periodic")
+@register_target("fig-4.5", "Fig. 4.5 (Example 4.1): x1 and x2, Algorithm 4.2 and periodic",
+                 seconds=0.0)
 def fig_4_5(opts: TargetOptions) -> TargetResult:
     return _traj41("fig-4.5", [0, 1], opts, "Fig. 4.5: Example 4.1, x1 and x2")
 
 
-@register_target("fig-4.6", "Fig. 4.6 (Example 4.1): x3 and x4, Algorithm 4.2 and periodic")
+@register_target("fig-4.6", "Fig. 4.6 (Example 4.1): x3 and x4, Algorithm 4.2 and periodic",
+                 seconds=0.0)
 def fig_4_6(opts: TargetOptions) -> TargetResult:
     return _traj41("fig-4.6", [2, 3], opts, "Fig. 4.6: Example 4.1, x3 and x4")
 
 
-@register_target("fig-4.7", "Fig. 4.7 (Example 4.1): applied inputs")
+@register_target("fig-4.7", "Fig. 4.7 (Example 4.1): applied inputs",
+                 seconds=0.0)
 def fig_4_7(opts: TargetOptions) -> TargetResult:
     return _traj41("fig-4.7", None, opts, "Fig. 4.7: Example 4.1, inputs")
 
@@ -208,7 +214,8 @@ def _converges(delta: float, opts: TargetOptions, sampled_data: bool,
 
 
 @register_target("critical-interval-4.1", "Example 4.1: the largest periodic interval that "
-                                          "still stabilises (the thesis finds about 2.5)")
+                                          "still stabilises (the thesis finds about 2.5)",
+                 seconds=202.6)
 def critical_interval(opts: TargetOptions) -> TargetResult:
     # reading 1: the OCP's grid is delta (T_p / delta intervals, input held on each)
     divisors = [10.0 / n for n in (20, 10, 8, 5, 4, 3, 2)]
@@ -231,8 +238,12 @@ def critical_interval(opts: TargetOptions) -> TargetResult:
              "intervals at 2.5) the critical interval is the thesis's.  Holding u*(t_k) of the "
              "0.1-grid OCP for delta mismatches the model the OCP uses and loses stability much "
              "earlier."]
+    found = max(good) if good else None
     return TargetResult("critical-interval-4.1", "", "figure", results,
-                        {"critical interval": 2.5}, notes=notes)
+                        {"critical interval": 2.5}, notes=notes, verdict=claim(
+                            found is not None and abs(found - 2.5) <= MATCH_TOLERANCE * 2.5,
+                            f"critical interval {found} with the OCP on the delta grid "
+                            "(about 2.5 in the thesis)"))
 
 
 def _ex42(opts: TargetOptions, N: int = 1, duration: float | None = None) -> dict[str, Any]:
@@ -278,6 +289,32 @@ def _printed_note(LJ: tuple[float, float]) -> str:
             f"does not print its L_J, and (4.17) with the printed L_phi gives {LJ[1]:.2g}.")
 
 
+UNTIL_NOTE = ("counted until the convergence time, which is not reached (see 'transmissions "
+              "until entry')")
+
+
+def _stalled(res: Result, local: bool) -> str:
+    """Why a unicycle run does not reach ||chi|| <= 1e-3 (Table 4.2's convergence cells)."""
+    why = ("the unicycle's local controller keeps Phi invariant but cannot remove a lateral "
+           "offset (no smooth feedback can; docs/thesis-notes.md)" if local else
+           "with no local controller the NMPC stalls the same way (a sideways manoeuvre "
+           "costs more than the offset)")
+    return f"||chi|| stays above 1e-3 to t = {res.t[-1]:g} (column final ||chi||): {why}"
+
+
+def _explain_stalls(target: TargetResult, runs: dict[str, Result]) -> None:
+    """The footnotes of the unicycle's convergence cells that are not reached, and the
+    offset each such row keeps to the end (a column "final ||chi||")."""
+    for row, res in runs.items():
+        cells = target.results[row]
+        if cells.get("Convergence time") is None:
+            cells.setdefault("final ||chi||", float(np.linalg.norm(res.x[-1])))
+            target.footnote(row, "Convergence time",
+                            _stalled(res, res.strategy == "adaptive-samples"))
+            if "Transmission instants" in cells and cells["Transmission instants"] is None:
+                target.footnote(row, "Transmission instants", UNTIL_NOTE)
+
+
 def _row_until(res: Result) -> dict[str, Any]:
     conv = res.metrics["convergence_time"]
     entry = res.metrics["terminal_entry_time"]
@@ -288,7 +325,8 @@ def _row_until(res: Result) -> dict[str, Any]:
 
 
 @register_target("table-4.2", "Table 4.2 (Example 4.2, unicycle): convergence time and "
-                              "transmission instants until convergence")
+                              "transmission instants until convergence",
+                 seconds=21.6)
 def table_4_2(opts: TargetOptions) -> TargetResult:
     thesis = {"Algorithm 4.2": {"Convergence time": 8.9, "Transmission instants": 11},
               "Periodic (0.1)": {"Convergence time": 7.2, "Transmission instants": 72}}
@@ -342,19 +380,32 @@ def table_4_2(opts: TargetOptions) -> TargetResult:
                 _alg42("example-4.2", ALG_4_2_EX_4_2), opts, "Example 4.2, Algorithm 4.2"),
             "Algorithm 4.2 [printed constants]": printed}, "Table 4.2: Example 4.2",
             paths=True)
-    return TargetResult("table-4.2", "", "table", results, thesis, notes=notes,
-                        figures=figures, runs={"Algorithm 4.2": r["alg42"],
-                                               "Periodic (0.1)": r["periodic"],
-                                               "Periodic (0.88)": p088,
-                                               "Algorithm 4.2 [global estimate of L_J]":
-                                                   estimate,
-                                               "Algorithm 4.2 [printed (4.24)]": printed_bound},
-                        settings={"algorithm_4_2": _alg42("example-4.2", ALG_4_2_EX_4_2),
-                                  "periodic": example("example-4.2")})
+    out = TargetResult("table-4.2", "", "table", results, thesis, notes=notes,
+                       reason="||chi|| <= 1e-3 is out of reach with the unicycle's local "
+                              "controller (footnotes)",
+                       figures=figures, runs={"Algorithm 4.2": r["alg42"],
+                                              "Periodic (0.1)": r["periodic"],
+                                              "Periodic (0.88)": p088,
+                                              "Algorithm 4.2 [global estimate of L_J]":
+                                                  estimate,
+                                              "Algorithm 4.2 [printed (4.24)]": printed_bound},
+                       settings={"algorithm_4_2": _alg42("example-4.2", ALG_4_2_EX_4_2),
+                                 "periodic": example("example-4.2")})
+    _explain_stalls(out, {**out.runs, "Algorithm 4.2 [printed constants]": printed,
+                          "Algorithm 4.2 [sound constants]": _sound_run(
+                              _alg42("example-4.2", ALG_4_2_EX_4_2), opts,
+                              "Example 4.2, Algorithm 4.2")})
+    p088_chi = results["Periodic (0.88)"]["final ||chi||"]
+    if results["Periodic (0.88)"]["Convergence time"] is None:
+        out.footnote("Periodic (0.88)", "Convergence time",
+                     f"does not converge, as in the thesis (Fig. 4.11): ||chi|| = "
+                     f"{p088_chi:.2g} at t = {p088.t[-1]:g}")
+    return out
 
 
 @register_target("table-4.3", "Table 4.3 (Example 4.2): convergence time and transmission "
-                              "instants in [0, 10] for N = 1 and N = 5")
+                              "instants in [0, 10] for N = 1 and N = 5",
+                 seconds=5.7)
 def table_4_3(opts: TargetOptions) -> TargetResult:
     thesis = {"Algorithm 4.2 (N = 1)": {"Convergence time": 9.7, "Transmission instants": 12},
               "Algorithm 4.2 (N = 5)": {"Convergence time": 9.8, "Transmission instants": 7}}
@@ -373,14 +424,19 @@ def table_4_3(opts: TargetOptions) -> TargetResult:
                 "entry into Phi": round_or_none(res.metrics["terminal_entry_time"])}
     figures = table_figures(opts, "table-4.3", results, thesis, runs,
                             "Table 4.3: Example 4.2", paths=True)
-    return TargetResult("table-4.3", "", "table", results, thesis, figures=figures,
-                        notes=[LOCAL_NOTE, _printed_note(LJ)], runs=runs,
-                        settings={"algorithm_4_2": _alg42("example-4.2", ALG_4_2_EX_4_2),
-                                  "N": [1, 5]})
+    out = TargetResult("table-4.3", "", "table", results, thesis, figures=figures,
+                       notes=[LOCAL_NOTE, _printed_note(LJ)], runs=runs,
+                       reason="||chi|| <= 1e-3 is out of reach (Table 4.2); the local L_J "
+                              "sends fewer packets",
+                       settings={"algorithm_4_2": _alg42("example-4.2", ALG_4_2_EX_4_2),
+                                 "N": [1, 5]})
+    _explain_stalls(out, runs)
+    return out
 
 
 @register_target("fig-4.13", "Fig. 4.13 (Example 4.2): transmission instants in [0, 100] "
-                             "against N = 1..100")
+                             "against N = 1..100",
+                 seconds=280.5)
 def fig_4_13(opts: TargetOptions) -> TargetResult:
     Ns = list(range(1, 101))
     counts = []
@@ -398,4 +454,7 @@ def fig_4_13(opts: TargetOptions) -> TargetResult:
              "(the thesis: it tends to decrease with N)."]
     return TargetResult("fig-4.13", "", "figure", {"N": Ns, "transmissions": counts},
                         {"trend": "fewer transmissions for larger N"}, notes=notes,
-                        figures=figures)
+                        figures=figures, verdict=claim(
+                            counts[-1] < counts[0],
+                            f"{counts[0]} at N = 1, {counts[-1]} at N = 100; the count "
+                            f"increases at {increases} of 99 steps"))

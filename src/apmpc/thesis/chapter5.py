@@ -24,7 +24,7 @@ import numpy as np
 from ..loop.result import Result
 from ..plotting import plot_vehicle_path
 from ..scenario.thesis_examples import ALG_4_2_EX_4_2, example
-from . import TargetOptions, TargetResult, register_target
+from . import TargetOptions, TargetResult, claim, register_target
 from .common import (
     comparison_figure,
     round_or_none,
@@ -55,9 +55,14 @@ def _periodic(opts: TargetOptions, name: str, delta: float, **over: Any) -> Resu
                 **{"controller.period": delta, **over})
 
 
+def _checks(res: Result) -> list[dict[str, Any]]:
+    """Theorem 5.1's check of (5.13) at every MPC decision after the first."""
+    return [d["certificate"]["theorem_5_1"] for d in res.decisions
+            if d["mode"] == "mpc" and "theorem_5_1" in d["certificate"]]
+
+
 def _theorem_5_1(res: Result) -> str:
-    checks = [d["certificate"]["theorem_5_1"] for d in res.decisions
-              if d["mode"] == "mpc" and "theorem_5_1" in d["certificate"]]
+    checks = _checks(res)
     if not checks:
         return "no second decision"
     held = sum(1 for c in checks if c["holds"])
@@ -83,6 +88,25 @@ def _row(res: Result, T0_over_alpha: float, *, until_entry: bool,
     return row
 
 
+def _explain(target: TargetResult) -> None:
+    """The footnotes of Chapter 5's tables: why a check of Theorem 5.1 did not hold (the
+    disturbance against w~_max), and an entry into Phi ("Convergence time") not reached."""
+    for row, res in target.runs.items():
+        cells = target.results.get(row, {})
+        checks = _checks(res)
+        if "Theorem 5.1 holds" in cells and sum(c["holds"] for c in checks) < len(checks):
+            bound = (res.settings.get("disturbance") or {}).get("bound")
+            w = res.constants.get("w_tilde_max")
+            target.footnote(row, "Theorem 5.1 holds", (
+                f"the thesis's disturbance ||w|| <= {bound:g} exceeds w~_max = {w:.2g} of "
+                "(5.16): Theorem 5.1 assumes ||w|| <= w~_max, so (5.13) is not guaranteed"
+                if bound is not None and w is not None and bound > w else
+                "the error exceeded the bound (5.13) with ||w|| <= w~_max"))
+        if "Convergence time" in cells and cells["Convergence time"] is None:
+            target.footnote(row, "Convergence time",
+                            f"x does not enter Phi before t = {res.t[-1]:g}")
+
+
 def _constants_note(res: Result, printed: dict[str, float]) -> str:
     c = res.constants
     parts = [f"{k} = {c[k]:.3g} (thesis {printed[k]:.3g})" if k in printed
@@ -104,7 +128,8 @@ def _ex51(opts: TargetOptions) -> dict[str, Result]:
 
 
 @register_target("table-5.1", "Table 5.1 (Example 5.1, cart-pendulum l = 2, disturbed): entry "
-                              "into Phi and transmission instants in [0, 30]")
+                              "into Phi and transmission instants in [0, 30]",
+                 seconds=11.9)
 def table_5_1(opts: TargetOptions) -> TargetResult:
     thesis = {"Algorithm 5.1": {"T_0/alpha": 12.5, "Convergence time": 7.98,
                                 "Transmission instants": 5},
@@ -122,8 +147,11 @@ def table_5_1(opts: TargetOptions) -> TargetResult:
              "docs/thesis-notes.md: the table gives 5 transmissions for Algorithm 5.1, the text 9.",
              PERIODIC_NOTE]
     figures = table_figures(opts, "table-5.1", results, thesis, runs, "Table 5.1: Example 5.1")
-    return TargetResult("table-5.1", "", "table", results, thesis, notes=notes, runs=runs,
-                        figures=figures)
+    out = TargetResult("table-5.1", "", "table", results, thesis, notes=notes, runs=runs,
+                       figures=figures, reason="R and P_f are not printed: Phi entered "
+                                               "sooner, periodic MPC sends fewer packets")
+    _explain(out)
+    return out
 
 
 def _traj51(name: str, states: list[int] | None, opts: TargetOptions, title: str
@@ -132,17 +160,20 @@ def _traj51(name: str, states: list[int] | None, opts: TargetOptions, title: str
                              [PERIODIC_NOTE], {})
 
 
-@register_target("fig-5.4", "Fig. 5.4 (Example 5.1): x1 and x2, Algorithm 5.1 and periodic")
+@register_target("fig-5.4", "Fig. 5.4 (Example 5.1): x1 and x2, Algorithm 5.1 and periodic",
+                 seconds=0.0)
 def fig_5_4(opts: TargetOptions) -> TargetResult:
     return _traj51("fig-5.4", [0, 1], opts, "Fig. 5.4: Example 5.1, x1 and x2")
 
 
-@register_target("fig-5.5", "Fig. 5.5 (Example 5.1): x3 and x4, Algorithm 5.1 and periodic")
+@register_target("fig-5.5", "Fig. 5.5 (Example 5.1): x3 and x4, Algorithm 5.1 and periodic",
+                 seconds=0.0)
 def fig_5_5(opts: TargetOptions) -> TargetResult:
     return _traj51("fig-5.5", [2, 3], opts, "Fig. 5.5: Example 5.1, x3 and x4")
 
 
-@register_target("fig-5.6", "Fig. 5.6 (Example 5.1): the applied input trajectories u*(t)")
+@register_target("fig-5.6", "Fig. 5.6 (Example 5.1): the applied input trajectories u*(t)",
+                 seconds=0.0)
 def fig_5_6(opts: TargetOptions) -> TargetResult:
     return _traj51("fig-5.6", None, opts, "Fig. 5.6: Example 5.1, inputs")
 
@@ -167,7 +198,8 @@ def _paths(opts: TargetOptions, figures: dict[str, dict[str, Result]]) -> list[s
 
 
 @register_target("table-5.2", "Table 5.2 (Example 5.2, unicycle, disturbed): entry into Phi "
-                              "and transmissions until then; Figs. 5.7-5.9 and 5.11")
+                              "and transmissions until then; Figs. 5.7-5.9 and 5.11",
+                 seconds=9.8)
 def table_5_2(opts: TargetOptions) -> TargetResult:
     thesis = {"Algorithm 5.1": {"Convergence time": 9.0, "Transmission instants": 11},
               "Periodic (0.1)": {"Convergence time": 6.7, "Transmission instants": 67}}
@@ -200,13 +232,18 @@ def table_5_2(opts: TargetOptions) -> TargetResult:
              "docs/thesis-notes.md: the text gives 9 transmissions for Algorithm 5.1, the "
              "table 11.",
              PERIODIC_NOTE]
-    return TargetResult("table-5.2", "", "table", results, thesis, notes=notes,
-                        figures=figures, runs={"Algorithm 5.1": alg, "Periodic (0.1)": p01,
-                                               "Periodic (1.0)": p10})
+    out = TargetResult("table-5.2", "", "table", results, thesis, notes=notes,
+                       figures=figures, runs={"Algorithm 5.1": alg, "Periodic (0.1)": p01,
+                                              "Periodic (1.0)": p10},
+                       reason="|v| <= 2 fixes the entry time; under the thesis's w (5.24) "
+                              "fails at once (open)")
+    _explain(out)
+    return out
 
 
 @register_target("fig-5.10", "Fig. 5.10 (Example 5.2): Algorithm 5.1 under the larger "
-                             "disturbances ||w||_{P_f} <= 6e-3 and 1e-2")
+                             "disturbances ||w||_{P_f} <= 6e-3 and 1e-2",
+                 seconds=4.7)
 def fig_5_10(opts: TargetOptions) -> TargetResult:
     runs = {f"||w|| <= {b:g}": _ex52(opts, **{"disturbance.bound": b, "simulation.duration":
                                               30.0}) for b in (6e-3, 1e-2)}
@@ -218,17 +255,22 @@ def fig_5_10(opts: TargetOptions) -> TargetResult:
                for label, res in runs.items()}
     thesis = {"||w|| <= 0.006": "enters Phi", "||w|| <= 0.01": "does not enter Phi in finite time"}
     figures = _paths(opts, {"fig-5.10": runs})
+    entered = [results[label]["entry into Phi"] is not None for label in runs]
     notes = ["Both bounds exceed w~_max.  A failed OCP (an infeasible horizon) would be "
              "recorded and the strategy would restart from T_0 at the next report (keeping "
              "the run's T_0*); 'failures' counts them.",
              "Transmissions are counted until the entry into Phi, as in Table 5.2 (the report "
              "after the entry, at which the controller switches to kappa, is not counted)."]
     return TargetResult("fig-5.10", "", "figure", results, thesis, notes=notes,
-                        figures=figures, runs=runs)
+                        figures=figures, runs=runs, verdict=claim(
+                            entered == [True, False], "Phi entered for "
+                            + (", ".join(b for e, b in zip(entered, runs, strict=True) if e)
+                               or "neither") + " (the thesis: for ||w|| <= 0.006 only)"))
 
 
 @register_target("table-5.3", "Table 5.3 (Example 5.2, disturbed): Algorithms 5.1, 5.2 and 4.2 "
-                              "(Remark 4.5), entry into Phi and transmissions until then")
+                              "(Remark 4.5), entry into Phi and transmissions until then",
+                 seconds=5.0)
 def table_5_3(opts: TargetOptions) -> TargetResult:
     thesis = {"Algorithm 5.1": {"T_0/alpha": 12.0, "Convergence time": 9.5,
                                 "Transmission instants": 12},
@@ -258,5 +300,9 @@ def table_5_3(opts: TargetOptions) -> TargetResult:
     runs = {"Algorithm 5.1": a51, "Algorithm 5.2": a52, "Algorithm 4.2": a42}
     figures = table_figures(opts, "table-5.3", results, thesis, runs, "Table 5.3: Example 5.2",
                             paths=True)
-    return TargetResult("table-5.3", "", "table", results, thesis, notes=notes,
-                        runs=runs, figures=figures)
+    out = TargetResult("table-5.3", "", "table", results, thesis, notes=notes,
+                       runs=runs, figures=figures,
+                       reason="as Table 5.2; Algorithm 4.2's verified intervals send fewer "
+                              "packets")
+    _explain(out)
+    return out
