@@ -120,7 +120,6 @@ from ..numerics.lipschitz import (
     chapter4_constants,
     constants_region,
     lipschitz_value_function,
-    outside_region,
 )
 from ..numerics.sample_selection import (
     ERROR_BOUNDS,
@@ -331,7 +330,7 @@ class AdaptiveSamples(DualModeStrategy):
             "given": sorted(k for k in CONSTANT_NAMES if constants.get(k) is not None)}
         self.progress = progress
         self.region_given = region
-        self.region: dict[str, Any] | None = None
+        self.region = None
         self.lipschitz: dict[str, float] = {}
         self.sound_L_J: float | None = None
         if all(k in self._given for k in BOUNDED):
@@ -445,16 +444,6 @@ class AdaptiveSamples(DualModeStrategy):
         box = constants_region(self.constraints, self.terminal, x0=e)
         assert box is not None           # with x0 known there is always a box
         self._bound(box)
-
-    def _outside(self, t: float, x: Array) -> bool:
-        """Whether the error state x lies outside the region of the bounded constants (warned
-        about once per run)."""
-        if not outside_region(self.region, x):
-            return False
-        self.warn_once("region", f"the state left the region of the constants at t = {t:g}: "
-                       "L_phi, L_G, L_F and L_Vf are bounded only inside it (constants() "
-                       "\"how\"; the decisions are marked outside_constants_region)")
-        return True
 
     def estimate_L_J(self, sol: OCPSolution, points: int = 21) -> float:
         """An *estimate* of L_J (not a bound): the largest ||grad J*(x)|| over ``points``
@@ -721,7 +710,7 @@ class AdaptiveSamples(DualModeStrategy):
             **info, "stage_integral": integral, "a_priori": a_priori,
             "decrease_check": check, "theorem": _theorem_4_1(check),
             "status": sol.status, "iterations": sol.iterations}
-        if self._outside(t, x):
+        if self.outside_constants_region(t, x, "L_phi, L_G, L_F and L_Vf"):
             cert["outside_constants_region"] = True
         if "floor" in a_priori:
             cert["floor"] = a_priori.pop("floor")     # apply_floor's {requested, applied}

@@ -23,6 +23,7 @@ from .._validation import Array, choice, positive_scalar
 from ..errors import InputError
 from ..loop.protocol import ControlPacket, LocalFeedback, NoReport, ReportAt, SampleAndHold
 from ..loop.strategy import Strategy
+from ..numerics.lipschitz import outside_region
 from ..numerics.terminal import TerminalIngredients
 
 LAW_NAME = "kappa"
@@ -107,6 +108,21 @@ class DualModeStrategy(Strategy):
 
     def fallback(self) -> LocalFeedback:
         return self.dual.fallback(self)
+
+    #: The box {x_min, x_max} the scheme's Lipschitz constants were bounded over (None: they
+    #: hold everywhere, e.g. ||A||_{P_f} of an LTI plant, or are still pending).
+    region: dict[str, Any] | None = None
+
+    def outside_constants_region(self, t: float, x: Array, constants: str) -> bool:
+        """Whether the error state x lies outside :attr:`region`, the box the constants
+        ``constants`` (their names, for the warning) were bounded over; warned about once per
+        run.  The decision is then marked ``outside_constants_region``."""
+        if not outside_region(self.region, x):
+            return False
+        self.warn_once("region", f"the state left the region of {constants} at t = {t:g}: "
+                       "they are bounded only inside it (constants() \"how\"; the decisions "
+                       "are marked outside_constants_region)")
+        return True
 
     def local_packet(self, t: float, x: Array) -> ControlPacket | None:
         """The dual mode's packet when the error x is in Phi (None outside)."""

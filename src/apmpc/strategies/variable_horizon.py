@@ -169,7 +169,7 @@ from ..models.constraints import Constraints
 from ..models.interop import as_model
 from ..numerics.estimation import _log_norm
 from ..numerics.feasibility_thresholds import delta_min, w_tilde_max
-from ..numerics.lipschitz import chapter5_lipschitz, constants_region, outside_region
+from ..numerics.lipschitz import chapter5_lipschitz, constants_region
 from ..numerics.prediction import DensePrediction
 from ..numerics.terminal import (
     TerminalIngredients,
@@ -309,7 +309,7 @@ class VariableHorizonMPC(DualModeStrategy):
         # L_phi (5.8): given, or bounded over the region (pending while the region waits for x0)
         self.progress = progress
         self.region_given = region
-        self.region: dict[str, Any] | None = None
+        self.region = None
         self.L_phi: float | None = None
         self.constants_record: dict[str, Any] = {"given": [] if given_L is None else ["L_phi"]}
         box = constants_region(constraints, terminal, region=region)   # None: waits for x0
@@ -360,16 +360,6 @@ class VariableHorizonMPC(DualModeStrategy):
         elif self.region_given is not None:
             constants_region(self.constraints, self._untightened, region=self.region_given,
                              x0=e)
-
-    def _outside(self, t: float, x: Array) -> bool:
-        """Whether the error state x lies outside the region of the bounded L_phi (warned
-        about once per run)."""
-        if not outside_region(self.region, x):
-            return False
-        self.warn_once("region", f"the state left the region of L_phi at t = {t:g}: (5.8) is "
-                       "bounded only inside it (constants() \"how\"; the decisions are marked "
-                       "outside_constants_region)")
-        return True
 
     def _lambda_min(self) -> float:
         """lambda_min(P_f^{-1/2} (Q + K'RK) P_f^{-1/2}) (Q alone without a gain K)."""
@@ -630,7 +620,7 @@ class VariableHorizonMPC(DualModeStrategy):
                  "cost": sol.cost, "status": sol.status, "iterations": sol.iterations}
         if self.tightening > 0:
             cert["state_tightening"] = self.tightening
-        if self._outside(t, x):
+        if self.outside_constants_region(t, x, "L_phi of (5.8)"):
             cert["outside_constants_region"] = True
         rule = self._next_report(t, T_star, Dmin, pred, cert)
         schedule = self._schedule(sol, T_star)
