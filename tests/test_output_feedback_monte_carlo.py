@@ -87,3 +87,37 @@ def test_the_checked_in_measurement_is_2000_runs_with_no_exceedance_and_no_viola
     assert m["gaussian.true_state_outside_X"] <= k
     for key in ("machine", "command", "wall_time_s", "date_utc"):
         assert m[key]
+
+
+def test_under_delay_and_loss_the_true_state_leaves_x_only_on_a_recorded_fallback() -> None:
+    """The same loop over a channel with delays of 5-20 ms (tau_d = 40 ms, compensated) and 10 %
+    loss each way.  The estimation bound is the plant's own and still holds at every sample.  X
+    is kept by the decisions, not by the fallback: a lost report leaves the plant on its local
+    law (clipped to U, blind to X), and the true state may then leave X.  Each excursion outside X
+    begins in a stretch that the next decision records as run on the fallback (the decisions
+    after it bring the state back), so the loss of the guarantee is never silent."""
+    import numpy as np
+
+    import apmpc
+    data = tool.scenario_table("bounded")
+    left = 0
+    for seed in range(6):
+        data["channel"] = {"delay": [0.005, 0.02], "loss": 0.1, "seed": seed}
+        sc = apmpc.scenario_from_dict(data, source=tool.EXAMPLE, base=tool.EXAMPLES_DIR)
+        assert sc.strategy.tau_d > 0 and sc.strategy.tightening > 0
+        res = sc.run()
+        bound = res.metrics["estimation"]["error_bound"]
+        assert res.metrics["estimation"]["within_bound"] == 1.0, seed
+        assert bound["kind"] == "deterministic"
+        assert res.metrics["theorem_checks"]["violated_no_fault"] == 0, seed
+        lo, hi = sc.strategy.plant_constraints.hard_state_box()
+        out = ((res.x > hi + 1e-9) | (res.x < lo - 1e-9)).any(axis=1)
+        starts = res.t[out & ~np.concatenate(([False], out[:-1]))]   # each excursion's start
+        times = np.array([d["t"] for d in res.decisions])
+        for t in starts:
+            later = np.flatnonzero(times >= t - 1e-9)
+            assert later.size, (seed, t)              # an excursion after the last decision
+            faults = res.decisions[later[0]]["certificate"].get("faults", [])
+            assert "fallback" in faults, (seed, float(t), faults)
+        left += bool(starts.size)
+    assert left > 0          # the loss does reach the fallback here: the test is not vacuous
