@@ -315,7 +315,8 @@ def test_numpy_sum_of_the_hold_times(tmp_path):
 
 def test_codegen_node_writes_the_sources_and_refuses_in_one_line(tmp_path):
     """``apmpc codegen-node``: the sources of a scenario's node; a scenario whose node cannot
-    be generated yet (the EKF at the node) exits 2 with one line naming what is missing."""
+    be generated yet (a named nonlinear local controller at the plant: the unicycle's dual
+    mode) exits 2 with one line naming what is missing."""
     from typer.testing import CliRunner
 
     from apmpc.cli import app
@@ -328,13 +329,14 @@ def test_codegen_node_writes_the_sources_and_refuses_in_one_line(tmp_path):
                  "node_posix.c", "node_board.c", "Makefile"):
         assert (out / name).is_file(), name
     assert "#define APMPC_N 2" in (out / "apmpc_config.h").read_text()
-    ekf = tmp_path / "dc-motor-ekf.toml"
-    ekf.write_text((EXAMPLES_DIR / "dc-motor-encoder.toml").read_text()
-                   .replace('kind = "kalman"', 'kind = "ekf"')
-                   .replace("initial_error = 0.02\n", ""))
-    res = runner.invoke(app, ["codegen-node", str(ekf), "--out", str(out)])
+    dual = tmp_path / "unicycle-dual-mode.toml"
+    dual.write_text((EXAMPLES_DIR / "unicycle-periodic.toml").read_text()
+                    .replace('strategy = "periodic"', 'strategy = "adaptive-samples"\nN = 2\n'
+                             'local_law = "unicycle"\n'
+                             'region = {x_min = [-11, -6, -4], x_max = [11, 6, 4]}'))
+    res = runner.invoke(app, ["codegen-node", str(dual), "--out", str(out)])
     assert res.exit_code == 2
     message = res.output.strip()
-    assert "\n" not in message and message.startswith("error: [estimator] kind:"), message
-    with pytest.raises(InputError, match="EKF"):
-        node_spec(load_scenario(ekf))
+    assert "\n" not in message and message.startswith("error: controller.strategy:"), message
+    with pytest.raises(InputError, match="local controllers at the plant \\(kappa\\)"):
+        node_spec(load_scenario(dual))

@@ -17,7 +17,10 @@ PredictionErrorRule) -- the flash each one adds.
 
 And what each estimator costs (output feedback): the DC motor of dc-motor.toml measuring its
 angle only (dc-motor-encoder.toml) with the steady-state Kalman filter, the time-varying one
-and a Luenberger observer, beside the same node measuring its state (dc-motor.toml).
+and a Luenberger observer, beside the same node measuring its state (dc-motor.toml); and the
+extended Kalman filter (its CasADi-generated RK4 step and Jacobian, ``apmpc_ekf.c``, linked
+in) on the pendulum of pendulum-adaptive-samples.toml measuring its angle only, beside that
+example's node (``examples``), which measures its state.
 
 Target (issue 31): an Algorithm 3.1 node of a 4-state plant in <= 32 KiB of flash and <= 8 KiB
 of RAM (static RAM and stack).
@@ -55,11 +58,17 @@ def measure(sc, spec, directory: Path) -> dict:
 
 
 def estimator_scenarios() -> dict:
-    """The DC motor measured (dc-motor.toml) and through its encoder with each estimator."""
+    """The DC motor measured (dc-motor.toml) and through its encoder with each estimator; the
+    pendulum through its angle with the EKF."""
     import tomllib
 
     from apmpc.scenario.loading import EXAMPLES_DIR, load_scenario, scenario_from_dict
     base = tomllib.loads((EXAMPLES_DIR / "dc-motor-encoder.toml").read_text())
+    pendulum = tomllib.loads((EXAMPLES_DIR / "pendulum-adaptive-samples.toml").read_text())
+    pendulum["plant"]["C"] = [[1.0, 0.0]]
+    pendulum["measurement"] = {"period": 0.01, "noise": {"kind": "uniform", "bound": 0.002,
+                                                         "seed": 2}}
+    pendulum["estimator"] = {"kind": "ekf", "x0": [1.0, 0.0]}
 
     def variant(estimator: dict, drop: tuple[str, ...] = ()):
         data = {k: dict(v) if isinstance(v, dict) else v for k, v in base.items()}
@@ -74,6 +83,8 @@ def estimator_scenarios() -> dict:
         "time-varying Kalman filter": variant({"time_varying": True}),
         "Luenberger observer": variant({"kind": "luenberger", "poles": [0.5, 0.6]},
                                        drop=("process_noise",)),
+        "extended Kalman filter (pendulum-adaptive-samples.toml, angle only)":
+            scenario_from_dict(pendulum, source="pendulum-ekf", base=EXAMPLES_DIR),
     }
 
 
@@ -122,7 +133,8 @@ def main() -> int:
                   f"{estimators[name]['ram']:5d}", flush=True)
     alg31 = examples[ALG31]
     doc = {
-        "what": "apmpc codegen-node on a Cortex-M4F: node_board.c + apmpc_node.c + sha256.c",
+        "what": "apmpc codegen-node on a Cortex-M4F: node_board.c + apmpc_node.c + sha256.c "
+                "(+ apmpc_ekf.c with the EKF)",
         "compiler": version,
         "flags": "-mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16 -Os "
                  "-ffunction-sections -fdata-sections --specs=nano.specs -ffp-contract=off "

@@ -6,10 +6,17 @@ the dimensions n and m, the plans and rules the strategy can emit, the retry pol
 actuator's box U (the saturation of the local law run as fallback), the strategy's local gain
 K (its fallback u = u_s + K (x - x_s)), the largest packet the node must hold, with output
 feedback the sensor and the estimator (:class:`EstimatorSpec`: the steady-state or
-time-varying Kalman filter, a Luenberger observer, or none), and what the POSIX twin of
-``apmpc plant`` writes at the start of its log and compares in its assumption watch.  A
-scenario whose node cannot be generated yet (the EKF, named nonlinear local controllers) is
-refused with one line naming what is missing (:class:`InputError`).
+time-varying Kalman filter, a Luenberger observer, the extended Kalman filter, or none), and
+what the POSIX twin of ``apmpc plant`` writes at the start of its log and compares in its
+assumption watch.  A scenario whose node cannot be generated yet (named nonlinear local
+controllers) is refused with one line naming what is missing (:class:`InputError`).
+
+The EKF's node (:func:`ekf_functions`, CasADi-generated ``apmpc_ekf.c``) propagates x^
+between samples with :data:`EKF_STEPS` classical Runge-Kutta steps per sensor period (Python
+integrates with CVODES, :data:`apmpc.loop.propagation.NONLINEAR_TOLERANCES`: the two agree to
+the integrators' tolerances, not to rounding) and its covariance with the Jacobian
+A = df/dx at the last estimate, F = e^{A h} and W_h of Van Loan's block exponential, as
+:class:`~apmpc.numerics.estimation.ExtendedKalmanFilter`.
 """
 
 from __future__ import annotations
@@ -34,6 +41,7 @@ from ..loop.wire import VERSION as WIRE_VERSION
 from ..loop.wire import encode
 from ..models import LinearModel
 from ..net.secure import MAX_DATAGRAM, VERSION, VERSION_PLANT
+from ..numerics.discretization import van_loan
 from ..numerics.estimation import ExtendedKalmanFilter, KalmanFilter
 from ..scenario.loading import Scenario
 
@@ -64,6 +72,10 @@ MAX_SESSIONS = 8
 """Controller sessions whose replay state the node remembers (the Python plant: 64)."""
 QUEUE = 4
 """Reports the node holds until they are polled."""
+EKF_STEPS = 16
+"""The EKF's Runge-Kutta (RK4) steps per sensor period h (a shorter interval takes
+ceil(16 tau / h) steps): its local error (h/16)^5 ||f^(5)|| / 120 stays far below CVODES's
+tolerances for the examples' sampling (tests/test_c_node_ekf.py measures the difference)."""
 
 
 @dataclass(frozen=True)
@@ -115,25 +127,31 @@ class EstimatorSpec:
 
     Attributes
     ----------
-    kind : {"none", "constant", "kalman"}
+    kind : {"none", "constant", "kalman", "ekf"}
         The measurement y = x + v is the state; a constant gain L (the steady-state Kalman
-        filter, a Luenberger observer); the time-varying Kalman filter.
+        filter, a Luenberger observer); the time-varying Kalman filter (an EKF on an LTI model
+        is one); the extended Kalman filter of a nonlinear model.
     period : float
         The sensor's period h (samples at t_j = j h).
     C, D : ndarray
         y = C x + D u + v (D None: no feedthrough).
     gain : ndarray or None
-        L (n x p): the constant gain (the time-varying filter: its steady-state gain).
+        L (n x p): the constant gain (the time-varying filter: its steady-state gain; None:
+        an EKF, whose gain is computed at every sample).
     x_hat0 : ndarray or None
         The prior x^-_0.
     A, B : ndarray or None
-        The estimator's model, propagated exactly between samples.
+        The estimator's model, propagated exactly between samples (None: the EKF's nonlinear
+        model).
     A_h, W_h : ndarray or None
-        The time-varying filter's e^{A h} and process noise of one period.
+        The time-varying filter's e^{A h} and process noise of one period (the EKF: None,
+        W_h(A) is computed at every sample from W).
     V_P0 : tuple of ndarray or None
-        The time-varying filter's V and P0.
+        The time-varying filter's (and the EKF's) V and P0.
     noise : MeasurementNoise or None
         The sensor's noise (simulated by node_posix.c).
+    W : ndarray or None
+        The EKF's process-noise intensity W ([plant] process_noise).
     """
 
     kind: str
@@ -148,6 +166,7 @@ class EstimatorSpec:
     W_h: np.ndarray | None
     V_P0: tuple[np.ndarray, np.ndarray] | None
     noise: Any = None
+    W: np.ndarray | None = None
 
 
 def _refuse(what: str, key: str) -> InputError:
@@ -226,16 +245,24 @@ def _estimator(sc: Scenario) -> EstimatorSpec | None:
     if est is None:                  # y = x + v reported as the state, sampled local laws
         return EstimatorSpec("none", float(sensor.period), np.eye(sc.model.n), None, None,
                              None, None, None, None, None, None, sensor.noise)
-    if isinstance(est, ExtendedKalmanFilter) or not isinstance(est.model, LinearModel):
-        raise _refuse("the EKF at the node (its Jacobian's matrix exponential at every "
-                      "sample) is not generated; use kind = \"kalman\" or \"luenberger\"",
-                      "[estimator] kind")
     n = est.model.n
     prior = np.zeros(n) if sc.x_hat0 is None else np.asarray(sc.x_hat0, float)
+    C = np.asarray(sensor.C, float)
+    D = None if sensor.D is None else np.asarray(sensor.D, float)
+    if isinstance(est, ExtendedKalmanFilter):
+        h = float(sensor.period)
+        if not isinstance(est.model, LinearModel):
+            return EstimatorSpec("ekf", h, C, D, None, prior, None, None, None, None,
+                                 (est.V, est.P0), sensor.noise, est.W)
+        # on an LTI model the EKF's F_j = e^{A h} is constant: the time-varying filter
+        A = np.asarray(est.model.A, float)
+        A_h, W_h = van_loan(A.T, est.W, h)
+        return EstimatorSpec("kalman", h, C, D, None, prior, A, np.asarray(est.model.B, float),
+                             A_h.T, W_h, (est.V, est.P0), sensor.noise)
+    assert isinstance(est.model, LinearModel)          # Kalman, Luenberger: LTI only
     tv = isinstance(est, KalmanFilter) and est.time_varying
     return EstimatorSpec(
-        "kalman" if tv else "constant", float(sensor.period), np.asarray(sensor.C, float),
-        None if sensor.D is None else np.asarray(sensor.D, float),
+        "kalman" if tv else "constant", float(sensor.period), C, D,
         np.asarray(est.gain if not tv else est.steady_gain, float), prior,
         np.asarray(est.model.A, float), np.asarray(est.model.B, float),
         np.asarray(est.A_h, float) if tv else None, np.asarray(est.W_h, float) if tv else None,
@@ -308,7 +335,7 @@ def _estimator_lines(est: EstimatorSpec | None) -> list[str]:
     """The output-feedback part of ``apmpc_config.h``."""
     lines = ["/* output feedback: the sensor's period h (NAN: the state is measured) and the "
              "estimator", " * (APMPC_EST_*: none, a constant gain, the time-varying Kalman "
-             "filter) */"]
+             "filter, the EKF) */"]
     if est is None:
         return [*lines, "#define APMPC_OUTPUT_FEEDBACK 0", "#define APMPC_SAMPLE_PERIOD NAN",
                 "#define APMPC_ESTIMATOR 0"]
@@ -316,17 +343,29 @@ def _estimator_lines(est: EstimatorSpec | None) -> list[str]:
               f"#define APMPC_ESTIMATOR {_EST_KINDS[est.kind]}"]
     if est.kind == "none":
         return lines
-    assert est.A is not None and est.B is not None and est.x_hat0 is not None
+    assert est.x_hat0 is not None
     lines += [f"#define APMPC_P {est.C.shape[0]}",
-              "/* y = C x + D u + v; the estimator's model x' = A x + B u; the prior x^-_0 */",
+              "/* y = C x + D u + v; the prior x^-_0 */",
               f"#define APMPC_EST_C {_array(est.C)}",
               f"#define APMPC_EST_HAS_D {0 if est.D is None else 1}"]
     if est.D is not None:
         lines.append(f"#define APMPC_EST_D {_array(est.D)}")
-    lines += [f"#define APMPC_EST_A {_array(est.A)}", f"#define APMPC_EST_B {_array(est.B)}",
-              f"#define APMPC_EST_X0 {_array(est.x_hat0)}",
-              "/* the gain L (n x p; the time-varying filter: its steady-state gain) */",
-              f"#define APMPC_EST_GAIN {_array(est.gain)}"]
+    lines.append(f"#define APMPC_EST_X0 {_array(est.x_hat0)}")
+    if est.kind == "ekf":
+        assert est.V_P0 is not None and est.W is not None
+        return [*lines,
+                "/* the EKF: the model x' = f(x, u) and A = df/dx of apmpc_ekf.c, RK4 steps "
+                "per period, W, V, P0 */",
+                f"#define APMPC_EKF_STEPS {EKF_STEPS}",
+                f"#define APMPC_EST_W {_array(est.W)}",
+                f"#define APMPC_EST_V {_array(est.V_P0[0])}",
+                f"#define APMPC_EST_P0 {_array(est.V_P0[1])}"]
+    assert est.A is not None and est.B is not None
+    lines += ["/* the estimator's model x' = A x + B u */",
+              f"#define APMPC_EST_A {_array(est.A)}", f"#define APMPC_EST_B {_array(est.B)}"]
+    if est.gain is not None:
+        lines += ["/* the gain L (n x p; the time-varying filter: its steady-state gain) */",
+                  f"#define APMPC_EST_GAIN {_array(est.gain)}"]
     if est.kind == "kalman":
         assert est.V_P0 is not None
         lines += ["/* the covariance recursion: A_h = e^{A h}, W_h, V, P0 */",
@@ -337,7 +376,7 @@ def _estimator_lines(est: EstimatorSpec | None) -> list[str]:
     return lines
 
 
-_EST_KINDS = {"none": 0, "constant": 1, "kalman": 2}
+_EST_KINDS = {"none": 0, "constant": 1, "kalman": 2, "ekf": 3}
 
 
 def model_function(sc: Scenario) -> ca.Function:
@@ -349,6 +388,28 @@ def model_function(sc: Scenario) -> ca.Function:
     else:
         xdot = model.casadi_function(x, u)
     return ca.Function("apmpc_model_f", [x, u], [xdot], ["x", "u"], ["xdot"])
+
+
+def ekf_functions(sc: Scenario) -> tuple[ca.Function, ca.Function]:
+    """The EKF's CasADi Functions: ``apmpc_ekf_step`` (x, u, s, dt) -> x+, one classical
+    Runge-Kutta step of x' = f(x, u + s t) (the input's ramp slope s; 0 for a hold), and
+    ``apmpc_ekf_jac`` (x, u) -> A = df/dx, the Jacobian of the estimator's model."""
+    assert sc.estimator is not None
+    model = sc.estimator.model
+    x, u = ca.SX.sym("x", model.n), ca.SX.sym("u", model.m)
+    s, dt = ca.SX.sym("s", model.m), ca.SX.sym("dt")
+    f = model.casadi_function
+    k1 = f(x, u)
+    k2 = f(x + dt / 2 * k1, u + dt / 2 * s)
+    k3 = f(x + dt / 2 * k2, u + dt / 2 * s)
+    k4 = f(x + dt * k3, u + dt * s)
+    step = ca.Function("apmpc_ekf_step", [x, u, s, dt],
+                       [ca.densify(x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4))],
+                       ["x", "u", "s", "dt"], ["x_next"])
+    # dense outputs: the C node reads A column-major, structural zeros included
+    jac = ca.Function("apmpc_ekf_jac", [x, u], [ca.densify(ca.jacobian(f(x, u), x))],
+                      ["x", "u"], ["A"])
+    return step, jac
 
 
 def sim_header(sc: Scenario, spec: NodeSpec, f: ca.Function) -> str:
@@ -425,8 +486,25 @@ def generate_node(sc: Scenario, out: str | Path, *, max_payload: int | None = No
     (d / "apmpc_config.h").write_text(config_header(spec), encoding="utf-8")
     f = model_function(sc)
     (d / "apmpc_sim.h").write_text(sim_header(sc, spec, f), encoding="utf-8")
-    gen = ca.CodeGenerator("apmpc_model.c", {"with_header": True, "casadi_real": "double",
-                                             "casadi_int": "long long int"})
+    options: dict[str, Any] = {"with_header": True, "casadi_real": "double",
+                               "casadi_int": "long long int"}
+    gen = ca.CodeGenerator("apmpc_model.c", options)
     gen.add(f)
     gen.generate(str(d) + "/")
+    for name in ("apmpc_ekf.c", "apmpc_ekf.h", "apmpc_ekf_work.h"):
+        (d / name).unlink(missing_ok=True)   # the Makefile links apmpc_ekf.c when it is there
+    if spec.estimator is not None and spec.estimator.kind == "ekf":
+        gen = ca.CodeGenerator("apmpc_ekf.c", {**options, "prefix": "apmpc_ekf_"})
+        step, jac = ekf_functions(sc)
+        for fn in (step, jac):
+            gen.add(fn)
+        gen.generate(str(d) + "/")
+        work = [max(fn.sz_arg() for fn in (step, jac)), max(fn.sz_res() for fn in (step, jac)),
+                max(fn.sz_iw() for fn in (step, jac)), max(fn.sz_w() for fn in (step, jac))]
+        (d / "apmpc_ekf_work.h").write_text(
+            "/* Generated by `apmpc codegen-node`: the work arrays of apmpc_ekf.c. */\n"
+            "#ifndef APMPC_EKF_WORK_H\n#define APMPC_EKF_WORK_H\n"
+            + "".join(f"#define APMPC_EKF_SZ_{name} {max(v, 1)}\n"
+                      for name, v in zip(("ARG", "RES", "IW", "W"), work, strict=True))
+            + "#endif\n", encoding="utf-8")
     return spec

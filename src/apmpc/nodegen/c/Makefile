@@ -10,8 +10,8 @@ NODE_FLAGS = -ffp-contract=off
 ARM_CC ?= arm-none-eabi-gcc
 ARM_FLAGS ?= -mcpu=cortex-m4 -mthumb -mfloat-abi=hard -mfpu=fpv4-sp-d16 -Os -std=c99 \
              -ffunction-sections -fdata-sections -fstack-usage -fcallgraph-info=su --specs=nano.specs
-CORE = apmpc_node.c sha256.c
-HEADERS = apmpc_node.h apmpc_config.h sha256.h
+CORE = apmpc_node.c sha256.c $(wildcard apmpc_ekf.c)
+HEADERS = apmpc_node.h apmpc_config.h sha256.h $(wildcard apmpc_ekf.h apmpc_ekf_work.h)
 
 ifeq ($(ADAPTER),)
 apmpc-node: node_posix.c $(CORE) apmpc_model.c $(HEADERS) apmpc_sim.h

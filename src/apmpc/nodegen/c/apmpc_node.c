@@ -2,6 +2,10 @@
  * format of apmpc.loop.wire and the node of apmpc.loop.plant_node, operation for operation
  * (compile with -ffp-contract=off: a fused multiply-add would change the last bits). */
 #include "apmpc_node.h"
+#if APMPC_ESTIMATOR == APMPC_EST_EKF
+#include "apmpc_ekf.h"
+#include "apmpc_ekf_work.h"
+#endif
 
 #include <math.h>
 #include <string.h>
@@ -934,6 +938,74 @@ static double *expm(double w[7][APMPC_LIFT * APMPC_LIFT], int q)
     return A4;
 }
 
+#if APMPC_ESTIMATOR == APMPC_EST_EKF
+/* x^ from est_t to t under the law planned last: ceil(APMPC_EKF_STEPS tau / h) classical
+ * Runge-Kutta steps of x' = f(x, u(est_t) + s (t' - est_t)) (s: a ramp's slope, else 0),
+ * apmpc_ekf_step of apmpc_ekf.c -- where ObservedDrive integrates with CVODES: the two
+ * agree to the integrators' tolerances, not to rounding */
+static void propagate(apmpc_node *nd, double t)
+{
+    const apmpc_law *law = &nd->law;
+    double tau = t - nd->est_t, u0[APMPC_M], u[APMPC_M], s[APMPC_M], x[APMPC_N], dt;
+    double w[APMPC_EKF_SZ_W];
+    long long int iw[APMPC_EKF_SZ_IW];
+    const double *arg[APMPC_EKF_SZ_ARG];
+    double *res[APMPC_EKF_SZ_RES];
+    int steps = (int)dmax(1.0, ceil(APMPC_EKF_STEPS * tau / APMPC_SAMPLE_PERIOD - 1e-6)), i, k;
+    law_value(law, nd->est_t, nd->x_hat, u0);
+    for (k = 0; k < APMPC_M; ++k)
+        s[k] = law->kind == 1 ? law->slope[k] : 0.0;
+    dt = tau / steps;
+    arg[0] = x;
+    arg[1] = u;
+    arg[2] = s;
+    arg[3] = &dt;
+    res[0] = nd->x_hat;
+    for (i = 0; i < steps; ++i) {
+        memcpy(x, nd->x_hat, sizeof x);
+        for (k = 0; k < APMPC_M; ++k)
+            u[k] = u0[k] + s[k] * (i * dt);
+        apmpc_ekf_step(arg, res, iw, w, 0);
+    }
+}
+
+/* the EKF's F = e^{A h} and W_h = int_0^h e^{A r} W e^{A' r} dr at its last estimate, A =
+ * df/dx (x^_{j-1}, u_{j-1}) of apmpc_ekf_jac: Van Loan's e^{[[-A, W], [0, A']] h}
+ * (apmpc.numerics.discretization.van_loan; F is its lower right block transposed) */
+static void transition(apmpc_node *nd, double *Ah, double *Wh)
+{
+    static const double W[APMPC_N * APMPC_N] = APMPC_EST_W;
+    const double h = APMPC_SAMPLE_PERIOD;
+    double A[APMPC_N * APMPC_N], w[APMPC_EKF_SZ_W], *E, *M = nd->work[0];
+    long long int iw[APMPC_EKF_SZ_IW];
+    const double *arg[APMPC_EKF_SZ_ARG];
+    double *res[APMPC_EKF_SZ_RES];
+    int i, j, k, n = APMPC_N, q = 2 * APMPC_N;
+    arg[0] = nd->x_last;
+    arg[1] = nd->u_last;
+    res[0] = A;                          /* column-major: A[i + j n] = df_i/dx_j */
+    apmpc_ekf_jac(arg, res, iw, w, 0);
+    memset(M, 0, sizeof nd->work[0]);
+    for (i = 0; i < n; ++i)
+        for (j = 0; j < n; ++j) {
+            M[i * q + j] = -A[i + j * n] * h;
+            M[i * q + n + j] = W[i * n + j] * h;
+            M[(n + i) * q + n + j] = A[j + i * n] * h;
+        }
+    E = expm(nd->work, q);
+    for (i = 0; i < n; ++i)              /* G = Phi' E_12, Phi = e^{A' h} */
+        for (j = 0; j < n; ++j) {
+            double g = 0.0;
+            for (k = 0; k < n; ++k)
+                g += E[(n + k) * q + n + i] * E[k * q + n + j];
+            Wh[i * n + j] = g;
+            Ah[i * n + j] = E[(n + j) * q + n + i];
+        }
+    for (i = 0; i < n; ++i)              /* symmetrised */
+        for (j = 0; j < i; ++j)
+            Wh[i * n + j] = Wh[j * n + i] = 0.5 * (Wh[i * n + j] + Wh[j * n + i]);
+}
+#else
 /* x^ from est_t to t under the law planned last: exactly, z(t) = e^{F (t - est_t)} z (the
  * plant and its input generator, apmpc.loop.propagation.LinearPropagator, w = 0) */
 static void propagate(apmpc_node *nd, double t)
@@ -964,6 +1036,7 @@ static void propagate(apmpc_node *nd, double t)
         nd->x_hat[i] = s;
     }
 }
+#endif
 
 /* Estimator.correct at sample j: x^ = x^- + L (y - C x^- - D u) */
 static void correct(apmpc_node *nd, const double *y, const double *u)
@@ -974,8 +1047,12 @@ static void correct(apmpc_node *nd, const double *y, const double *u)
 #endif
     double innov[APMPC_P];
     int i, k;
+#if APMPC_ESTIMATOR >= APMPC_EST_KALMAN
 #if APMPC_ESTIMATOR == APMPC_EST_KALMAN
     static const double Ah[APMPC_N * APMPC_N] = APMPC_EST_A_H, Wh[APMPC_N * APMPC_N] = APMPC_EST_W_H;
+#else
+    double Ah[APMPC_N * APMPC_N], Wh[APMPC_N * APMPC_N];
+#endif
     static const double Vn[APMPC_P * APMPC_P] = APMPC_EST_V;
     double Pp[APMPC_N * APMPC_N], T[APMPC_N * APMPC_N], S[APMPC_P * APMPC_P];
     double CP[APMPC_P * APMPC_N], L[APMPC_N * APMPC_P], G[APMPC_N * APMPC_N];
@@ -984,6 +1061,9 @@ static void correct(apmpc_node *nd, const double *y, const double *u)
         nd->est_first = 0;
         memcpy(Pp, nd->P, sizeof Pp);
     } else {                             /* P^-_j = A_h P A_h' + W_h */
+#if APMPC_ESTIMATOR == APMPC_EST_EKF
+        transition(nd, Ah, Wh);
+#endif
         for (i = 0; i < APMPC_N; ++i)
             for (j = 0; j < APMPC_N; ++j) {
                 double s = 0.0;
@@ -1070,6 +1150,10 @@ static void correct(apmpc_node *nd, const double *y, const double *u)
             s += L[i * APMPC_P + k] * innov[k];
         nd->x_hat[i] += s;
     }
+#if APMPC_ESTIMATOR == APMPC_EST_EKF
+    memcpy(nd->x_last, nd->x_hat, sizeof nd->x_last);
+    memcpy(nd->u_last, u, sizeof nd->u_last);
+#endif
     nd->ledger.sensor_samples++;
 }
 
@@ -1129,7 +1213,7 @@ void node_init(apmpc_node *nd, const uint8_t *key, size_t key_len, int has_plant
         memcpy(nd->x_hat, x_hat0, sizeof nd->x_hat);
     }
     nd->est_first = 1;
-#if APMPC_ESTIMATOR == APMPC_EST_KALMAN
+#if APMPC_ESTIMATOR >= APMPC_EST_KALMAN
     {
         static const double P0[APMPC_N * APMPC_N] = APMPC_EST_P0;
         memcpy(nd->P, P0, sizeof nd->P);

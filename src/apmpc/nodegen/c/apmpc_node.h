@@ -40,7 +40,11 @@
 #define APMPC_EST_NONE 0            /* the state (or y = x + v) is measured */
 #define APMPC_EST_CONSTANT 1        /* a constant gain: steady-state Kalman, Luenberger */
 #define APMPC_EST_KALMAN 2          /* the time-varying Kalman filter (Joseph form) */
-#if APMPC_ESTIMATOR
+#define APMPC_EST_EKF 3             /* the extended Kalman filter (apmpc_ekf.c: RK4, df/dx) */
+#if APMPC_ESTIMATOR == APMPC_EST_EKF
+/* the EKF's Van Loan block [[-A, W], [0, A']] h (2n x 2n) */
+#define APMPC_LIFT (2 * APMPC_N)
+#elif APMPC_ESTIMATOR
 /* the lifted generator of a ramp, z = [x; u; du/dt] (a hold uses its first n + m rows) */
 #define APMPC_LIFT (APMPC_N + 2 * APMPC_M)
 #endif
@@ -201,8 +205,11 @@ typedef struct {
     double x_hat[APMPC_N], est_t;
     uint32_t sample;
     uint8_t est_started, est_first;
-#if APMPC_ESTIMATOR == APMPC_EST_KALMAN
+#if APMPC_ESTIMATOR >= APMPC_EST_KALMAN
     double P[APMPC_N * APMPC_N];    /* the a-posteriori covariance (P0 before sample 0) */
+#endif
+#if APMPC_ESTIMATOR == APMPC_EST_EKF
+    double x_last[APMPC_N], u_last[APMPC_M];   /* the EKF's last x^_{j-1}, u_{j-1} */
 #endif
     double work[7][APMPC_LIFT * APMPC_LIFT];   /* scratch of the matrix exponential */
 #endif
