@@ -46,10 +46,14 @@ RUNS = [
 
 
 def shortened(example: str, duration: float, tmp: Path) -> Path:
-    """The example with ``[simulation] duration`` set."""
+    """The example with ``[simulation] duration`` set, and a noise-free sensor: the node's
+    simulated sensor draws its own noise sequence, not numpy's, so only without noise can its
+    count of transmissions be compared with the simulation's (the estimator with noise is
+    compared in lockstep by tests/test_c_node_estimator.py)."""
     text = (EXAMPLES_DIR / example).read_text(encoding="utf-8")
     text, count = re.subn(r"(?m)^duration\s*=.*$", f"duration = {duration!r}", text)
     assert count == 1
+    text = re.sub(r"(?m)^(noise = \{ kind = \"uniform\", bound = )[0-9.e-]+", r"\g<1>0.0", text)
     path = tmp / example
     path.write_text(text, encoding="utf-8")
     return path
