@@ -101,11 +101,12 @@ def test_compiled_ekf_node_against_apmpc_controller_counts_the_simulated_transmi
     """``apmpc-node`` with the EKF (2 s of the pendulum, angle only) against ``apmpc
     controller`` over UDP sends and receives what the simulated run does.  At a tenth of real
     time: the controller's NLP of Algorithm 4.2 takes longer than the plant waits at full
-    speed."""
+    speed.  The sensor is noise-free: the node draws its own noise sequence, not numpy's, so
+    only then can the counts be compared (the EKF with noise is the lockstep test above)."""
     text = (EXAMPLES_DIR / "pendulum-adaptive-samples.toml").read_text(encoding="utf-8")
     text = (text.replace("[plant]\n", "[plant]\nC = [[1.0, 0.0]]\n")
             .replace("duration = 6.0", "duration = 2.0")
-            + '\n[measurement]\nperiod = 0.01\nnoise = {kind = "uniform", bound = 0.002, '
+            + '\n[measurement]\nperiod = 0.01\nnoise = {kind = "uniform", bound = 0.0, '
               'seed = 2}\n\n[estimator]\nkind = "ekf"\nx0 = [1.0, 0.0]\n')
     shutil.copy(EXAMPLES_DIR / "pendulum.py", tmp_path / "pendulum.py")
     scenario = tmp_path / "pendulum-ekf.toml"
