@@ -2,7 +2,15 @@
 
 Each entry says which ``[controller]`` keys the strategy accepts and how to build it from a
 scenario (:mod:`apmpc.scenario.builders` registers the built-in ones); a new strategy is one
-class in :mod:`apmpc.strategies` plus one :func:`register` call.
+class plus one :class:`StrategyInfo`.  Inside apmpc, :func:`register` adds it; a third-party
+package adds it without touching apmpc, through an entry point of the group
+``apmpc.strategies`` naming the StrategyInfo (or a list of them)::
+
+    [project.entry-points."apmpc.strategies"]
+    my-scheme = "my_package.scheme:INFO"
+
+``apmpc list`` shows where each strategy came from; a plug-in that cannot be loaded is one line
+naming its package and the error, and the others load (:mod:`apmpc._registry`).
 """
 
 from __future__ import annotations
@@ -11,6 +19,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
+from .._registry import BUILT_IN, Registered, Registry
 from .._validation import instance
 from ..errors import InputError
 from ..loop.strategy import Strategy
@@ -44,17 +53,8 @@ class StrategyInfo:
     build: Callable[[BuildContext], Strategy] = field(repr=False)
 
 
-_REGISTRY: dict[str, StrategyInfo] = {}
-
-
-def register(info: StrategyInfo) -> StrategyInfo:
-    """Add a strategy to the registry (one registered under the same name is replaced).
-
-    Raises
-    ------
-    InputError
-        ``info`` is not a StrategyInfo, or one of its fields has the wrong type.
-    """
+def _check(info: StrategyInfo) -> None:
+    """The fields of a StrategyInfo have their types (an InputError naming the field)."""
     instance(info, "info", StrategyInfo, "a StrategyInfo")
     for name, kinds, what in (("name", str, "a string"), ("aliases", tuple, "a tuple of strings"),
                               ("summary", str, "a string"),
@@ -69,20 +69,40 @@ def register(info: StrategyInfo) -> StrategyInfo:
     if not all(isinstance(k, str) for k in info.keys):
         raise InputError(f"expected [controller] key names (strings), got {list(info.keys)!r}",
                          key="info.keys", source="argument")
-    _REGISTRY[info.name] = info
-    return info
+
+
+STRATEGIES: Registry[StrategyInfo] = Registry(
+    "strategy", "apmpc.strategies", StrategyInfo,
+    names=lambda info: (info.name, *info.aliases), check=_check)
+
+
+def register(info: StrategyInfo) -> StrategyInfo:
+    """Add a strategy to the registry (one registered under the same name is replaced).
+
+    Raises
+    ------
+    InputError
+        ``info`` is not a StrategyInfo, or one of its fields has the wrong type.
+    """
+    return STRATEGIES.add(info, BUILT_IN)
 
 
 def available() -> list[StrategyInfo]:
-    """Every registered strategy."""
-    return list(_REGISTRY.values())
+    """Every registered strategy: the built-in ones, then the plug-ins'."""
+    return STRATEGIES.entries()
+
+
+def registered() -> list[Registered[StrategyInfo]]:
+    """Every registered strategy with its origin ("built-in", or the plug-in's package)."""
+    return list(STRATEGIES.registered())
 
 
 def lookup(name: Any, key: str = "[controller] strategy") -> StrategyInfo:
     """The strategy registered under a name or alias."""
-    for info in _REGISTRY.values():
-        if name == info.name or name in info.aliases:
-            return info
+    found = STRATEGIES.find(name)
+    if found is not None:
+        return found.entry
     valid = ", ".join(f"{i.name}" + (f" ({', '.join(i.aliases)})" if i.aliases else "")
-                      for i in _REGISTRY.values())
-    raise InputError(f"unknown strategy {name!r}; valid strategies: {valid}", key=key)
+                      for i in available())
+    broken = "".join(f"; {line}" for line in STRATEGIES.broken)
+    raise InputError(f"unknown strategy {name!r}; valid strategies: {valid}{broken}", key=key)
