@@ -18,7 +18,7 @@ import apmpc
 import apmpc.strategies
 from apmpc.cli import app
 from apmpc.errors import InputError
-from apmpc.models.plants import BUILTIN_PLANTS, unicycle_local_controller
+from apmpc.models.plants import PLANTS, unicycle_local_controller
 from apmpc.numerics.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
 from apmpc.scenario import registry
 from apmpc.scenario.loading import (
@@ -308,8 +308,8 @@ def test_a_built_in_plant_with_a_local_law_is_one_entry(monkeypatch: pytest.Monk
     """The kind of a built-in plant is the model's own, and its local law is found by name."""
     from apmpc.models.plants import BuiltinPlant, builtin_local_laws
     assert builtin_local_laws() == {"unicycle": unicycle_local_controller}
-    monkeypatch.setitem(BUILTIN_PLANTS, "toy", BuiltinPlant(
-        "toy", apmpc.spring_mass_damper, local_law=unicycle_local_controller))
+    monkeypatch.setattr(PLANTS, "_entries", dict(PLANTS._entries))     # restored afterwards
+    PLANTS.add(BuiltinPlant("toy", apmpc.spring_mass_damper, local_law=unicycle_local_controller))
     assert builtin_local_laws() == {"unicycle": unicycle_local_controller,
                                     "toy": unicycle_local_controller}
     text = BASE.replace('kind = "linear"\nA = [[0.0, 1.0], [0.6, -0.3]]\nB = [[0.0], [1.0]]',

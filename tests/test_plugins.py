@@ -1,7 +1,8 @@
-"""Issue "one plug-in shape", item 1, for strategies: a third-party package registers a strategy
-through the entry-point group ``apmpc.strategies``, without touching apmpc, and a scenario runs
-with it from the command line; ``apmpc list`` says where it came from; a broken plug-in is one
-line naming its package and the error, and every other strategy still loads.
+"""Issue "one plug-in shape", item 1, for strategies and plant models: a third-party package
+registers a strategy through the entry-point group ``apmpc.strategies`` and a plant through
+``apmpc.plants``, without touching apmpc, and a scenario runs with them from the command line;
+``apmpc list`` says where each came from; a broken plug-in is one line naming its package and
+the error, and every other entry still loads.
 
 The throw-away plug-in is a package and its ``.dist-info`` (METADATA and entry_points.txt, what
 ``pip install`` would write) in a temporary directory put on ``PYTHONPATH`` of the subprocesses,
@@ -24,6 +25,7 @@ PLUGIN = '''
 """A strategy from outside apmpc: periodic MPC (Problem 3.1) whose period is `periods` times
 the given delta, so that a user can sweep the sampling period by an integer factor."""
 import apmpc
+from apmpc.models.plants import BuiltinPlant
 from apmpc.scenario import StrategyInfo
 
 
@@ -46,6 +48,14 @@ INFO = StrategyInfo(name="stretched-periodic", aliases=("sp",),
                           "tau_d": "delay bound"},
                     build=build)
 NOT_AN_INFO = 42
+
+
+def double_integrator(mass=1.0):
+    """x = (position, velocity), u = force."""
+    return apmpc.LinearModel([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0 / mass]])
+
+
+PLANT = BuiltinPlant("double-integrator", double_integrator)
 '''
 
 
@@ -113,3 +123,24 @@ def test_a_broken_plugin_is_one_line_and_the_rest_loads(tmp_path: Path) -> None:
                for w in warnings)
     for name in ("periodic", "multiple-discretizations", "stretched-periodic"):
         assert any(name in line for line in listed.stdout.splitlines()), name
+
+
+def test_a_plant_model_from_a_third_party_package_is_a_scenario_model(tmp_path: Path) -> None:
+    env = _plugin(tmp_path, """
+        [apmpc.plants]
+        double-integrator = stretchplug:PLANT
+    """)
+    text = (EXAMPLES_DIR / "dc-motor.toml").read_text(encoding="utf-8").replace(
+        'kind = "linear"\nA = [[0.0, 1.0], [0.0, -2.0]]\nB = [[0.0], [4.0]]',
+        'model = "double-integrator"\nparameters = { mass = 0.5 }')
+    assert "double-integrator" in text
+    scenario = tmp_path / "di.toml"
+    scenario.write_text(text, encoding="utf-8")
+    listed = _apmpc(["list"], env, tmp_path)
+    row = next(line for line in listed.stdout.splitlines() if "double-integrator" in line)
+    assert "stretchplug 0.3" in row
+    run = _apmpc(["run", str(scenario), "--json", "run.json", "-q"], env, tmp_path)
+    assert run.returncode == 0, run.stderr
+    result = json.loads((tmp_path / "run.json").read_text())
+    assert result["metrics"]["convergence_time"] is not None
+    assert result["settings"]["plant_kind"]["kind"] == "linear"

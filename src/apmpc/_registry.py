@@ -99,6 +99,18 @@ class Registry(Generic[T]):
         """Every entry."""
         return [r.entry for r in self.registered()]
 
+    def get(self, name: str) -> T:
+        """The entry registered under a name or alias that the caller has checked is one
+        (``choice`` over :meth:`names`); a KeyError otherwise."""
+        found = self.find(name)
+        if found is None:
+            raise KeyError(name)
+        return found.entry
+
+    def names(self) -> tuple[str, ...]:
+        """The names of the entries (not their aliases)."""
+        return tuple(self._names(r.entry)[0] for r in self.registered())
+
     def find(self, name: object) -> Registered[T] | None:
         """The entry registered under a name or alias, or None."""
         for r in self.registered():

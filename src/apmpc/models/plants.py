@@ -1,5 +1,5 @@
 """The plants of the reference thesis, as functions of their physical parameters, and the
-registry of the built-in plants (:data:`BUILTIN_PLANTS`) that scenario files name."""
+registry of the plants (:data:`PLANTS`) that scenario files name."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from .._validation import positive_scalar
+from .._registry import Registry
+from .._validation import instance, positive_scalar
 from .linear import LinearModel
 from .nonlinear import InputAffineModel
 
@@ -119,14 +120,24 @@ class BuiltinPlant:
     local_law: Callable[[], ca.Function] | None = None
 
 
-#: The built-in plants by name; a new one (with its local law, if any) is one entry here.
-BUILTIN_PLANTS: dict[str, BuiltinPlant] = {p.name: p for p in (
-    BuiltinPlant("spring-mass-damper", spring_mass_damper),
-    BuiltinPlant("cart-pendulum", cart_pendulum),
-    BuiltinPlant("unicycle", unicycle, local_law=unicycle_local_controller),
-)}
+def _check_plant(plant: BuiltinPlant) -> None:
+    instance(plant, "plant", BuiltinPlant, "a BuiltinPlant")
+    instance(plant.name, "plant.name", str, "a string")
+    instance(plant.build, "plant.build", Callable, "a function build(**parameters) -> model")
+
+
+#: The plants available by name (``[plant] model = NAME``): the thesis's, and those of
+#: third-party packages registered under the entry-point group ``apmpc.plants`` (a
+#: BuiltinPlant, or a list of them; :mod:`apmpc._registry`).  A new one, with its local law if
+#: it has one, is one entry.
+PLANTS: Registry[BuiltinPlant] = Registry("plant model", "apmpc.plants", BuiltinPlant,
+                                          names=lambda p: (p.name,), check=_check_plant)
+for _plant in (BuiltinPlant("spring-mass-damper", spring_mass_damper),
+               BuiltinPlant("cart-pendulum", cart_pendulum),
+               BuiltinPlant("unicycle", unicycle, local_law=unicycle_local_controller)):
+    PLANTS.add(_plant)
 
 
 def builtin_local_laws() -> dict[str, Callable[[], ca.Function]]:
-    """The built-in nonlinear local laws, by the name of their plant."""
-    return {p.name: p.local_law for p in BUILTIN_PLANTS.values() if p.local_law is not None}
+    """The nonlinear local laws of the registered plants, by the name of their plant."""
+    return {p.name: p.local_law for p in PLANTS.entries() if p.local_law is not None}

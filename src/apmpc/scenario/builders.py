@@ -266,7 +266,7 @@ register(StrategyInfo(
 
 def _local_law(ctx: BuildContext) -> object | None:
     """``local_law``: a built-in nonlinear local controller kappa for the dual mode, named by
-    its plant (:data:`apmpc.models.plants.BUILTIN_PLANTS`)."""
+    its plant (:data:`apmpc.models.plants.PLANTS`)."""
     law = ctx.value("local_law")
     if law is None:
         return None
@@ -279,9 +279,10 @@ def _local_law(ctx: BuildContext) -> object | None:
     return laws[law]()
 
 
-#: What ``local_law`` accepts, for the registered keys.
-_LOCAL_LAW_HELP = ", ".join(f"\"{name}\": the {name}'s local controller"
-                            for name in builtin_local_laws())
+#: What ``local_law`` accepts, for the registered keys (read without loading the plug-ins at
+#: import: a plant plug-in may itself import this package).
+_LOCAL_LAW_HELP = ("the name of a plant with a local controller (apmpc list, plant models: "
+                   "\"unicycle\" built in)")
 
 
 def _build_adaptive_samples(ctx: BuildContext) -> Strategy:

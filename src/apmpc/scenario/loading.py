@@ -67,7 +67,7 @@ from ..models import (
 from ..models.constraints import Constraints
 from ..models.linear import output_matrix
 from ..models.measurement import Sensor
-from ..models.plants import BUILTIN_PLANTS
+from ..models.plants import PLANTS
 from ..numerics.estimation import Estimator
 from ..numerics.targets import SteadyState, steady_state
 from ..numerics.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
@@ -315,13 +315,13 @@ def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | Nonli
     names = {k: plant[k] for k in ("state_names", "input_names", "state_units", "input_units",
                                    "C") if k in plant}
     if "model" in plant:
-        preset = choice(plant["model"], "model", tuple(BUILTIN_PLANTS))
+        preset = choice(plant["model"], "model", PLANTS.names())
         params = plant.get("parameters", {})
         if not isinstance(params, dict):
             raise InputError("expected a table of the model's parameters", key="parameters")
         params = {k: finite_number(v, f"parameters.{k}") for k, v in params.items()}
         try:
-            model = BUILTIN_PLANTS[preset].build(**params)
+            model = PLANTS.get(preset).build(**params)
         except TypeError as exc:
             raise InputError(f"{exc}", key="parameters") from None
         except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
