@@ -34,12 +34,19 @@ interpolated in log2 N between them.  Then the same from the largest N within, t
 run with ``--no-log`` (``no_log``; skipped with ``--no-check``): how much of the cost of a
 report is its log.
 
+``--workers 1,2`` (default): each scenario is measured with the controller run with each
+``--workers`` count in turn (issue 29, part 3: N worker processes behind the one port with
+SO_REUSEPORT); the CPU share and the memory are those of the controller process and its
+workers together (``controller_rss_kib`` counts the pages the workers share copy-on-write in
+each, ``controller_pss_kib`` once), the decision times those of every worker's log.
+``against_n``: median and p99 answer latency per N, one pair of columns per worker count.
+
 Everything goes to 127.0.0.1 only, every load is bounded in count and time.  The machine has 2
 cores shared by this process, the controller and whatever else runs: the numbers are this
 machine's on this day, with their spread; nothing here is asserted.
 
-Run:  ``python benchmarks/controller_capacity.py [--quick] [--max-plants N]``; results go to
-benchmarks/results/controller_capacity.json.
+Run:  ``python benchmarks/controller_capacity.py [--quick] [--max-plants N] [--workers 1,2]``;
+results go to benchmarks/results/controller_capacity.json.
 """
 
 from __future__ import annotations
@@ -90,11 +97,32 @@ def loadavg() -> list[float]:
     return [float(v) for v in Path("/proc/loadavg").read_text().split()[:3]]
 
 
+def children(pid: int) -> list[int]:
+    """The child processes of ``pid`` (the workers of ``apmpc controller --workers``)."""
+    try:
+        return [int(c) for c in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+def pss_kib(pid: int) -> int:
+    """Proportional set size of ``pid`` in KiB (its shared pages divided among the processes
+    that share them: the workers' copy-on-write pages counted once); -1 unknown."""
+    try:
+        for line in Path(f"/proc/{pid}/smaps_rollup").read_text().splitlines():
+            if line.startswith("Pss:"):
+                return int(line.split()[1])
+    except OSError:
+        pass
+    return -1
+
+
 class Controller:
-    """``apmpc controller`` as a subprocess; its stderr goes to a file."""
+    """``apmpc controller`` as a subprocess (with ``--workers``: its worker processes too);
+    its stderr goes to a file."""
 
     def __init__(self, scenario: str, keys: Path, log: Path, max_sessions: int,
-                 no_log: bool = False):
+                 no_log: bool = False, workers: int = 1):
         env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1",
                "PYTHONUNBUFFERED": "1"}
         self.err = log.with_suffix(".stderr")
@@ -103,13 +131,14 @@ class Controller:
                 [sys.executable, "-m", "apmpc", "controller", scenario, "--listen",
                  "127.0.0.1:0", "--key-dir", str(keys), "--max-sessions", str(max_sessions),
                  "--session-timeout", "900", "--idle-timeout", "900", "-q",
+                 "--workers", str(workers),
                  *(["--no-log"] if no_log else ["--log", str(log)])],
                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=fh, env=env)
         deadline = time.monotonic() + 120.0
         while True:
             text = self.err.read_text(errors="replace")
             m = re.search(r"listening\s+on\s+(\S+):(\d+)\s", text)
-            if m:
+            if m and (workers == 1 or len(children(self.proc.pid)) == workers):
                 self.address = (m.group(1), int(m.group(2)))
                 return
             if self.proc.poll() is not None or time.monotonic() > deadline:
@@ -117,12 +146,20 @@ class Controller:
                 raise RuntimeError(f"the controller did not start: {text}")
             time.sleep(0.05)
 
+    def pids(self) -> list[int]:
+        return [self.proc.pid, *children(self.proc.pid)]
+
     def cpu_s(self) -> float:
-        """User + system CPU seconds of the process so far."""
-        return process_cpu_s(self.proc.pid)
+        """User + system CPU seconds of the process and its workers so far."""
+        return sum(process_cpu_s(pid) for pid in self.pids())
 
     def rss_kib(self) -> int:
-        return process_rss_kib(self.proc.pid)
+        """Resident memory of the process and its workers (shared pages counted in each)."""
+        return sum(process_rss_kib(pid) for pid in self.pids())
+
+    def pss_kib(self) -> int:
+        """Proportional set size of the process and its workers (shared pages once)."""
+        return sum(pss_kib(pid) for pid in self.pids())
 
     def stop(self) -> None:
         """SIGINT (the controller writes its 'end' event), then kill after 30 s."""
@@ -130,44 +167,51 @@ class Controller:
 
 
 class LogTail:
-    """The controller's log, read incrementally: the events of interest among the new lines
-    (a line still being written is left for the next read)."""
+    """The controller's logs (one per worker), read incrementally: the events of interest
+    among the new lines (a line still being written is left for the next read)."""
 
     KINDS = ("decision", "session-start", "spare-ready")
 
-    def __init__(self, path: Path):
-        self.path, self.offset = path, 0
-        self.last: dict[str, float] = {}
+    def __init__(self, paths: list[Path]):
+        self.paths = paths
+        self.offset = dict.fromkeys(paths, 0)
+        self.last: dict[Path, dict[str, float]] = {p: {} for p in paths}
 
     def read(self) -> list[dict[str, Any]]:
-        with self.path.open("rb") as fh:
-            fh.seek(self.offset)
-            data = fh.read()
-        end = data.rfind(b"\n") + 1
-        self.offset += end
         out = []
-        for line in data[:end].decode("utf-8").splitlines():
-            if line.startswith(tuple(f'{{"event": "{k}"' for k in self.KINDS)):
-                e = json.loads(line)
-                self.last[e["event"]] = e["wall"]
-                out.append(e)
+        for path in self.paths:
+            if not path.exists():
+                continue
+            with path.open("rb") as fh:
+                fh.seek(self.offset[path])
+                data = fh.read()
+            end = data.rfind(b"\n") + 1
+            self.offset[path] += end
+            for line in data[:end].decode("utf-8").splitlines():
+                if line.startswith(tuple(f'{{"event": "{k}"' for k in self.KINDS)):
+                    e = json.loads(line)
+                    self.last[path][e["event"]] = e["wall"]
+                    out.append(e)
         return out
 
 
 async def spare_built(tail: LogTail, timeout: float) -> float:
-    """Wait until the controller has built the spare strategy for a next session (after the
-    last session took the previous one): its worker thread is idle again.  The wait."""
+    """Wait until every worker of the controller has built the spare strategy for a next
+    session (after its last session took the previous one): its build thread is idle again.
+    The wait."""
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         tail.read()
-        if tail.last.get("spare-ready", -math.inf) > tail.last.get("session-start", math.inf):
+        if all(last.get("spare-ready", -math.inf) > last.get("session-start", -math.inf)
+               or "session-start" not in last for last in tail.last.values()):
             break
         await asyncio.sleep(0.2)
     return time.monotonic() - t0
 
 
 async def capacity(name: str, max_plants: int, seconds: float, windows: int,
-                   tmp: Path, no_log: bool = False, start: int = 1) -> dict[str, Any]:
+                   tmp: Path, no_log: bool = False, start: int = 1,
+                   workers: int = 1) -> dict[str, Any]:
     scenario = SCENARIOS[name]
     sc = load_scenario(scenario)
     delta = float(sc.strategy.base_interval)
@@ -176,12 +220,13 @@ async def capacity(name: str, max_plants: int, seconds: float, windows: int,
     print(f"{LABELS[name]}: delta = {delta:g} s, replaying {replay.t.size} reports of the "
           f"simulated run ({time.perf_counter() - t0:.1f} s to simulate)", flush=True)
     tmp.mkdir(exist_ok=True)
-    keys = tmp / f"keys-{name}"
+    keys = tmp / f"keys-{name}-w{workers}"
     keys.mkdir(mode=0o700)
     ring = [(i, load_key(new_key_file(keys / f"{i}.key"))) for i in range(1, max_plants + 1)]
-    log = tmp / f"controller-{name}.jsonl"
-    ctrl = Controller(scenario, keys, log, max_plants, no_log)
-    tail = LogTail(log) if not no_log else None
+    log = tmp / f"controller-{name}-w{workers}.jsonl"
+    logs = [log] + [log.with_name(f"{log.stem}.w{i}{log.suffix}") for i in range(1, workers)]
+    ctrl = Controller(scenario, keys, log, max_plants, no_log, workers)
+    tail = LogTail(logs) if not no_log else None
     gen = LoadGenerator(sc, ctrl.address, ring, replay=replay, seed=7)
     levels: list[dict[str, Any]] = []
     rss0 = ctrl.rss_kib()
@@ -220,7 +265,8 @@ async def capacity(name: str, max_plants: int, seconds: float, windows: int,
                 "send_lag_p99": float(np.percentile([d for w in got for d in w.send_lag], 99)),
                 "controller_cpu_share": cpu, "loadgen_cpu_share": own,
                 "decision_time": stats(decided),
-                "controller_rss_kib": ctrl.rss_kib(), "loadavg": loadavg(),
+                "controller_rss_kib": ctrl.rss_kib(), "controller_pss_kib": ctrl.pss_kib(),
+                "loadavg": loadavg(),
                 "measured_s": span}
             levels.append(level)
             s = level["latency"]
@@ -236,7 +282,8 @@ async def capacity(name: str, max_plants: int, seconds: float, windows: int,
     finally:
         gen.close()
         ctrl.stop()
-    end = [] if no_log else [json.loads(line) for line in log.read_text().splitlines()
+    end = [] if no_log else [json.loads(line) for path in logs
+                             for line in path.read_text().splitlines()
                              if line.startswith('{"event": "end"')]
     within = [lv["plants"] for lv in levels if lv["latency"]
               and lv["latency"]["p99"] <= delta / 2]
@@ -249,15 +296,28 @@ async def capacity(name: str, max_plants: int, seconds: float, windows: int,
         x0, x1 = math.log2(lo["plants"]), math.log2(hi["plants"])
         frac = (delta / 2 - y0) / (y1 - y0) if y1 > y0 else 1.0
         crossing = 2 ** (x0 + frac * (x1 - x0))
-    return {"scenario": scenario, "label": LABELS[name], "delta": delta,
+    return {"scenario": scenario, "label": LABELS[name], "delta": delta, "workers": workers,
             "threshold_s": delta / 2, "replayed_reports": int(replay.t.size),
             "levels": levels, "controller_rss_kib_start": rss0,
-            "controller_end": end[-1] if end else None,
+            "controller_end": end or None,
             "capacity": {"largest_within": max(within, default=None),
                          "first_beyond": beyond[0]["plants"] if beyond else None,
                          "crossing_estimate": crossing,
                          "note": None if beyond else
                          f"p99 stayed within delta/2 up to --max-plants {max_plants}"}}
+
+
+def against_n(runs: dict[str, dict[str, Any]]) -> list[dict[str, Any]]:
+    """Median and p99 answer latency (ms) per N, one column pair per worker count."""
+    rows: dict[int, dict[str, Any]] = {}
+    for w, run in runs.items():
+        for lv in run["levels"]:
+            row = rows.setdefault(lv["plants"], {"plants": lv["plants"]})
+            lat = lv["latency"]
+            row[f"w{w}_median_ms"] = None if lat is None else 1e3 * lat["median"]
+            row[f"w{w}_p99_ms"] = None if lat is None else 1e3 * lat["p99"]
+            row[f"w{w}_cpu_share"] = lv["controller_cpu_share"]
+    return [rows[n] for n in sorted(rows)]
 
 
 def main() -> None:
@@ -267,31 +327,40 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=None, help="length of a window")
     ap.add_argument("--windows", type=int, default=None, help="windows per level")
     ap.add_argument("--only", choices=sorted(SCENARIOS), default=None)
+    ap.add_argument("--workers", default="1,2",
+                    help="comma-separated worker counts of the controller (--workers), each "
+                         "measured in turn (default 1,2)")
     ap.add_argument("--no-check", action="store_true",
                     help="skip the check without the controller's log")
     args = ap.parse_args()
     max_plants = args.max_plants or (64 if args.quick else 256)
     seconds = args.seconds or (2.0 if args.quick else 4.0)
     windows = args.windows or (2 if args.quick else 3)
+    counts = [int(w) for w in args.workers.split(",")]
     out: dict[str, Any] = {"machine": machine(), "load_before": loadavg(),
                            "settings": {"max_plants": max_plants, "window_s": seconds,
                                         "windows": windows, "answer_timeout_s": 2.0,
-                                        "quick": args.quick}}
+                                        "quick": args.quick, "workers": counts}}
     with tempfile.TemporaryDirectory(prefix="apmpc-capacity-") as tmp:
         for name in ([args.only] if args.only else list(SCENARIOS)):
-            out[name] = asyncio.run(capacity(name, max_plants, seconds, windows, Path(tmp)))
-            cap = out[name]["capacity"]
-            est = cap["crossing_estimate"]
-            print(f"{LABELS[name]}: p99 <= delta/2 up to N = {cap['largest_within']}, beyond "
-                  f"at N = {cap['first_beyond']} (crossing ~ "
-                  f"{'-' if est is None else f'{est:.0f}'})", flush=True)
-            if not args.no_check and cap["largest_within"]:
-                # the same from the last level within, the controller without its log: how
-                # much of the per-report cost is the log
-                print("  the same without the controller's log (--no-log):", flush=True)
-                out[name]["no_log"] = asyncio.run(capacity(
-                    name, max_plants, seconds, windows, Path(tmp) / "no-log", no_log=True,
-                    start=cap["largest_within"]))
+            runs: dict[str, dict[str, Any]] = {}
+            for w in counts:
+                print(f"--workers {w}", flush=True)
+                run = runs[str(w)] = asyncio.run(capacity(name, max_plants, seconds, windows,
+                                                          Path(tmp), workers=w))
+                cap = run["capacity"]
+                est = cap["crossing_estimate"]
+                print(f"{LABELS[name]}, --workers {w}: p99 <= delta/2 up to N = "
+                      f"{cap['largest_within']}, beyond at N = {cap['first_beyond']} "
+                      f"(crossing ~ {'-' if est is None else f'{est:.0f}'})", flush=True)
+                if not args.no_check and cap["largest_within"]:
+                    # the same from the last level within, the controller without its log:
+                    # how much of the per-report cost is the log
+                    print("  the same without the controller's log (--no-log):", flush=True)
+                    run["no_log"] = asyncio.run(capacity(
+                        name, max_plants, seconds, windows, Path(tmp) / "no-log",
+                        no_log=True, start=cap["largest_within"], workers=w))
+            out[name] = {"workers": runs, "against_n": against_n(runs)}
     out["load_after"] = loadavg()
     write_results("controller_capacity", out)
 

@@ -7,7 +7,6 @@ no traceback); 1 a failure at run time (the results computed so far are still wr
 from __future__ import annotations
 
 import contextlib
-import importlib.metadata
 import math
 import numbers
 import os
@@ -31,7 +30,7 @@ from rich.progress import (
 from rich.table import Table
 from rich.text import Text
 
-from ._validation import not_below_a_file
+from . import __version__
 from .errors import InputError
 
 app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
@@ -94,7 +93,9 @@ STDOUT = "-"
 
 
 def _version() -> str:
-    return importlib.metadata.version("apmpc")
+    """The package's version (``apmpc.__version__``, the version of its metadata: without
+    importing importlib.metadata, a tenth of a second of the start-up)."""
+    return __version__
 
 
 def _print_version(value: bool) -> None:
@@ -349,6 +350,7 @@ def _check_writable(path: Path | None, option: str, directory: bool = False,
         raise InputError(f"{text!r} is a directory; expected a file name", key=option)
     parent = path.parent
     if not parent.is_dir():
+        from ._validation import not_below_a_file
         not_below_a_file(path, option)
         raise InputError(f"directory {str(parent)!r} does not exist", key=option)
     existed = path.exists()
@@ -369,6 +371,8 @@ def _check_writable(path: Path | None, option: str, directory: bool = False,
 
 def _check_directory(path: Path, option: str) -> None:
     import tempfile
+
+    from ._validation import not_below_a_file
     not_below_a_file(path, option, directory=True)
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -1066,9 +1070,21 @@ def list_cmd() -> None:
     t.add_column("name")
     t.add_column("aliases")
     t.add_column("what it is")
-    for info in registry.available():
-        t.add_row(info.name, ", ".join(info.aliases), escape(info.summary))
+    t.add_column("from")
+    for r in registry.registered():
+        t.add_row(r.entry.name, ", ".join(r.entry.aliases), escape(r.entry.summary),
+                  escape(r.origin))
     out.print(t)
+    from .models.plants import PLANTS
+    t = Table(title="plant models (\\[plant] model = ...)", header_style="bold")
+    t.add_column("name")
+    t.add_column("local law")
+    t.add_column("from")
+    for p in PLANTS.registered():
+        t.add_row(p.entry.name, "yes" if p.entry.local_law is not None else "", escape(p.origin))
+    out.print(t)
+    for line in (*registry.STRATEGIES.broken, *PLANTS.broken):   # one line each, the rest loads
+        err.print(f"warning: {line}", markup=False, highlight=False, soft_wrap=True)
     t = Table(title="thesis targets", header_style="bold")
     t.add_column("command")
     t.add_column("what it reproduces")
@@ -1519,14 +1535,24 @@ def controller(
             "--session-timeout", help="A plant session that sends nothing for this many "
                                       "seconds expires.")] = 60.0,
         max_sessions: Annotated[int, typer.Option(
-            "--max-sessions", help="Plant sessions served at once (reports of further new "
-                                   "sessions are dropped).")] = 100,
+            "--max-sessions", help="Plant sessions served at once, by all the workers "
+                                   "together (reports of further new sessions are dropped).")
+        ] = 100,
+        workers: Annotated[int, typer.Option(
+            "--workers", help="Worker processes behind the one UDP port (SO_REUSEPORT, Linux: "
+                              "a plant stays on one worker; each writes its own log, "
+                              "LOG.wI.jsonl beside --log, which apmpc summarize reads with "
+                              "it); 0: one per core (1 without SO_REUSEPORT).")] = 1,
         quiet: Annotated[bool, _QUIET] = False) -> None:
     """Serve the scenario's controller over authenticated UDP, to many plants at once (see
     also apmpc plant)."""
     import asyncio
 
+    from ._validation import not_below_a_file
     from .net import ControllerProcess, EventLog, KeyRing, load_key, load_key_dir, parse_address
+    from .net.controller import ControllerWorkers
+    from .net.log import LOG_BATCH, LOG_INTERVAL
+    from .net.transport import reuseport_problem
     from .scenario.loading import load_scenario
     _one_blas_thread()
     try:
@@ -1548,13 +1574,30 @@ def controller(
                              key="--session-timeout")
         if max_sessions < 1:
             raise InputError(f"expected at least 1, got {max_sessions}", key="--max-sessions")
-        sc = load_scenario(scenario)
+        if workers < 0:
+            raise InputError(f"expected 0 (one per core) or more, got {workers}",
+                             key="--workers")
+        why = reuseport_problem()
+        if workers == 0:                  # one per core, where they can share the port
+            workers = 1 if why is not None else (
+                len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                else os.cpu_count() or 1)
+        if workers > 1 and why is not None:
+            raise InputError(f"{why}: {workers} worker processes cannot share one UDP port "
+                             "here; use --workers 1", key="--workers")
+        sc = load_scenario(scenario)      # (and its strategy: before the workers' fork)
         log = _log_path(log, no_log, "controller", sc)
     except InputError as exc:
         _fail_input(exc)
         return
+    if workers > 1:
+        _controller_workers(ControllerWorkers(
+            sc, address, keys, workers=workers, log=log, idle_timeout=idle_timeout,
+            session_timeout=session_timeout, max_sessions=max_sessions,
+            notice=_StatusLine(enabled=False).notice), listen, key_dir, keys)
+        return
     status = _StatusLine(enabled=not quiet)
-    events = EventLog(log)
+    events = EventLog(log, batch=LOG_BATCH, interval=LOG_INTERVAL)
     proc = ControllerProcess(sc, address, keys, log=events, idle_timeout=idle_timeout,
                              session_timeout=session_timeout, max_sessions=max_sessions,
                              status=status, notice=status.notice)
@@ -1590,6 +1633,36 @@ def controller(
         status.close()
         events.close()
     _exit_on_signal(seen)
+
+
+def _controller_workers(pool: Any, listen: str, key_dir: Path | None, keys: Any) -> None:
+    """``apmpc controller --workers N`` (N > 1): bind, say where, run the workers (exit 1
+    when one dies, 130 or 143 on a signal)."""
+    from .net.controller import WorkerDied
+    try:
+        host, port = pool.bind()
+    except OSError as exc:
+        _fail_input(InputError(f"cannot listen on {listen}: {exc.strerror or exc}",
+                               key="--listen"))
+        return
+    sc = pool.scenario
+    err.print(f"controller of {sc.name} ({sc.strategy.name}) listening on {host}:{port}",
+              markup=False, soft_wrap=True)
+    err.print(f"{pool.workers} worker processes on that port (SO_REUSEPORT: each plant stays "
+              "on one)", markup=False, soft_wrap=True)
+    if key_dir is not None:
+        err.print(f"keys of {len(keys.plants)} plants from {key_dir}"
+                  + (", and the shared key" if keys.shared is not None else ""),
+                  markup=False, soft_wrap=True)
+    if pool.log is not None:
+        err.print(f"log: {pool.log} (worker 0; " + ", ".join(pool.share.logs) + " beside it)",
+                  markup=False, soft_wrap=True)
+    try:
+        stopped = pool.run()
+    except WorkerDied as exc:
+        err.print(f"error: {exc}", markup=False, soft_wrap=True)
+        raise typer.Exit(1) from None
+    _exit_on_signal([stopped] if stopped else [])
 
 
 @app.command()
@@ -1630,6 +1703,7 @@ def plant(
     ends with one line saying whether the run kept them."""
     import asyncio
 
+    from ._validation import not_below_a_file
     from .net import EventLog, PlantProcess, load_key, parse_address, parse_plant_id, summarize
     from .scenario.loading import load_callable, load_scenario
     _one_blas_thread()
@@ -1725,6 +1799,7 @@ def summarize(
 ) -> None:
     """Turn the logs of a run over the network into the metrics and plots of a simulated run,
     or list the plant sessions a controller served (--sessions)."""
+    from ._validation import not_below_a_file
     from .net import session_table
     from .net import summarize as summarize_logs
     try:
@@ -1826,6 +1901,7 @@ def loadgen(
     test: every plant reports every base interval, replaying the scenario's simulated run)."""
     import asyncio
 
+    from ._validation import not_below_a_file
     from .net import load_key, load_key_dir, parse_address
     from .net.loadgen import LoadGenerator
     from .scenario.loading import load_scenario

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
 from abc import ABC, abstractmethod
-from typing import Any, Self
+from typing import Any, ClassVar, Self
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -70,6 +71,14 @@ class Strategy(ABC):
     A subclass sets the attributes below in its constructor and implements :meth:`_decide`
     (:meth:`decide` validates the report, calls it, and keeps the last input it scheduled).
     A strategy never sees the plant's state except through :meth:`decide`.
+
+    **Sessions.**  A strategy is an immutable *problem* (its model, cost, constraints,
+    terminal ingredients, matrices, factorisations and solver set-ups, all fixed when it is
+    built: by the constructor, :meth:`steer_to`, :meth:`set_state_error`, :meth:`calibrate`)
+    and a small *per-session state* (warm starts, the last decision, the decrease ledger, the
+    solver workspaces).  :meth:`session` returns a strategy for a new plant session of the same
+    scenario that shares the problem and starts its state afresh; a scheme that declares
+    :attr:`shares_problem` lists its state in :meth:`_new_session_state`.
 
     **Target.**  Every scheme of the thesis regulates to the origin of its model.  A strategy
     built for the problem in the error coordinates e = x - x_s, v = u - u_s of a steady state
@@ -135,6 +144,12 @@ class Strategy(ABC):
     # x_s and u_s as the decisions use them: 0.0 (the origin) until steer_to
     _x_s: Array | float = 0.0
     _u_s: Array | float = 0.0
+    #: Whether :meth:`session` is available: the scheme's :meth:`_new_session_state` re-creates
+    #: every attribute a decision writes (the others are the shared problem).  A scheme
+    #: without it is built anew for every session (:func:`apmpc.net.controller.fresh_strategy`).
+    #: A subclass inherits it: one whose decisions write state of their own extends
+    #: :meth:`_new_session_state` (or sets this False).
+    shares_problem: ClassVar[bool] = False
 
     def __init__(self) -> None:
         self.solves = SolveLog()
@@ -144,6 +159,36 @@ class Strategy(ABC):
         self._fallback: tuple[Array | None, float, Fallback] | None = None
         self._plant_constraints: Constraints | None = None
         self._target_record: dict[str, Any] | None = None
+
+    # ---- sessions ------------------------------------------------------------------------
+    def session(self) -> Self:
+        """A strategy for a new plant session of the same problem: a shallow copy of this one
+        (the matrices, factorisations and set-ups are the same objects) with the per-session
+        state of :meth:`_new_session_state` created afresh, as after :meth:`reset` of a new
+        strategy.  It decides exactly as a strategy built anew would (the same packets for
+        the same reports), whatever this one has decided before or decides meanwhile.
+
+        Raises
+        ------
+        InputError
+            When the scheme does not declare :attr:`shares_problem` (key ``strategy``): build
+            a new strategy instead.
+        """
+        if not self.shares_problem:
+            raise InputError(f"the {self.name} strategy does not share its problem between "
+                             "sessions: build one strategy per session", key="strategy")
+        new = copy.copy(self)
+        new._new_session_state()
+        return new
+
+    def _new_session_state(self) -> None:
+        """Give this copy (:meth:`session`) per-session state of its own, as the constructor
+        left it: new objects, never shared ones reset.  A subclass that declares
+        :attr:`shares_problem` extends it with every attribute its decisions write, calling
+        ``super()._new_session_state()`` first."""
+        self.solves = SolveLog()
+        self._last_u = None
+        self._warnings = {}
 
     @property
     def last_input(self) -> Array | None:

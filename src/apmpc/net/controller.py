@@ -9,9 +9,10 @@ answered with the strategy's failure packet).
 Sessions.  A plant session is the pair (plant id, session) of the envelope (the plant id is
 None for version-1 datagrams, under the shared key).  The first report of a new session opens
 it with a strategy instance and a ledger of its own: the scenario's strategy for the first
-session the process serves, and for every later one a fresh instance built from the scenario
-(:func:`fresh_strategy`) in a worker thread, one build at a time, so that a build (up to
-seconds for Algorithm 3.1) never stalls the other sessions.  ``spares`` fresh instances (default
+session the process serves, and for every later one a fresh instance (:func:`fresh_strategy`:
+a session of the scenario's strategy sharing its problem data, well under a millisecond for the
+linear schemes; the others are still built anew) in a worker thread, one build at a time, so
+that a build never stalls the other sessions.  ``spares`` fresh instances (default
 one) are kept built ahead: a new session takes one and is answered at once, and the worker
 builds the next.  A session that finds none waits for a build: its newest report is held (an
 older one it supersedes is counted as received and stale, as the node counts a reordered
@@ -34,6 +35,11 @@ session's further reports are dropped as "ended-session" (a restarted plant, a n
 served from the initialisation).  A burst of unauthenticated datagrams from one address (a
 plant with another key, most likely), or of datagrams naming a plant id without a key here, is
 told to ``notice`` once per address.
+
+Workers.  :class:`ControllerWorkers` (``apmpc controller --workers N``) runs N such processes
+behind one UDP port with SO_REUSEPORT, forked after the scenario and its strategy are built:
+the kernel keeps each plant's datagrams on one worker, ``max_sessions`` counts the sessions of
+all of them, and each writes its own log, in batches.
 """
 
 from __future__ import annotations
@@ -41,6 +47,10 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import copy
+import multiprocessing
+import os
+import signal
+import socket
 import statistics
 import time
 from collections import OrderedDict, deque
@@ -49,7 +59,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .._validation import instance, positive_int, positive_scalar
+from .._validation import file_path, instance, positive_int, positive_scalar
+from ..errors import InputError
 from ..loop.controller_node import ControllerNode
 from ..loop.ledger import Ledger
 from ..loop.protocol import ControlPacket, StateReport, report_problem
@@ -61,7 +72,7 @@ from ..scenario.loading import (
     Scenario,
     scenario_from_dict,
 )
-from .log import DropLog, EventLog
+from .log import LOG_BATCH, LOG_INTERVAL, DropLog, EventLog
 from .secure import (
     MAX_DATAGRAM,
     UNKNOWN_PLANT,
@@ -70,7 +81,15 @@ from .secure import (
     key_bytes,
     likely_key_mismatch,
 )
-from .transport import Address, Endpoint, address, callback, open_endpoint
+from .transport import (
+    Address,
+    Endpoint,
+    address,
+    callback,
+    open_endpoint,
+    reuseport_problem,
+    reuseport_sockets,
+)
 
 SESSION_TIMEOUT = 60.0
 """Default wall-clock seconds without a report after which a plant session expires."""
@@ -117,9 +136,12 @@ class ControllerStatus:
 
 
 def fresh_strategy(scenario: Scenario) -> Strategy:
-    """A new instance of the scenario's strategy, built from its table as
-    :func:`apmpc.scenario.loading.load_scenario` built the scenario's (the file is not read
-    again: an edit since does not change what a long-running controller serves).
+    """A new instance of the scenario's strategy for a new plant session: a
+    :meth:`~apmpc.loop.strategy.Strategy.session` of the scenario's strategy when it
+    :attr:`~apmpc.loop.strategy.Strategy.shares_problem` (the matrices and set-ups shared, the
+    per-session state new: well under a millisecond), else one built from the scenario's
+    table as :func:`apmpc.scenario.loading.load_scenario` built the scenario's (the file is
+    not read again: an edit since does not change what a long-running controller serves).
 
     Raises
     ------
@@ -127,8 +149,11 @@ def fresh_strategy(scenario: Scenario) -> Strategy:
         ``scenario`` is not a Scenario, or as loading the scenario would (for example a
         dynamics file that is gone).
     """
-    source = instance(scenario, "scenario", Scenario,
-                      "a Scenario (apmpc.scenario.load_scenario)").source
+    scenario = instance(scenario, "scenario", Scenario,
+                        "a Scenario (apmpc.scenario.load_scenario)")
+    if scenario.strategy.shares_problem:
+        return scenario.strategy.session()
+    source = scenario.source
     base: Path | None
     if source.startswith(THESIS_PREFIX):
         base = None
@@ -196,6 +221,16 @@ class ControllerProcess:
     spares : int, optional
         Fresh strategies kept built ahead for new sessions (the scenario's own counts as the
         first; 0: build when a session needs one).
+    sock : socket.socket, optional
+        Serve on this UDP socket, bound already (``listen`` is then its address): one of
+        :func:`apmpc.net.transport.reuseport_sockets`, as a worker of
+        :class:`ControllerWorkers`.
+    share : WorkerShare, optional
+        The shared memory of the workers of one controller (``max_sessions`` then counts
+        the sessions of all of them, and ``idle_timeout`` runs from the last report any of
+        them received).
+    worker : int, optional
+        This worker's index in ``share``.
 
     Raises
     ------
@@ -209,7 +244,9 @@ class ControllerProcess:
                  max_sessions: int = MAX_SESSIONS, max_size: int = MAX_DATAGRAM,
                  status: Callable[[ControllerStatus], None] | None = None,
                  notice: Callable[[str], None] | None = None,
-                 build: Callable[[], Strategy] | None = None, spares: int = 1):
+                 build: Callable[[], Strategy] | None = None, spares: int = 1,
+                 sock: socket.socket | None = None, share: WorkerShare | None = None,
+                 worker: int = 0):
         self.scenario = instance(scenario, "scenario", Scenario,
                                  "a Scenario (apmpc.scenario.load_scenario)")
         self.listen = address(listen, "listen")
@@ -251,6 +288,14 @@ class ControllerProcess:
         self.stopped: str | None = None
         self._bursts: dict[str, OrderedDict[Address, int]] = {
             "unauthenticated": OrderedDict(), UNKNOWN_PLANT: OrderedDict()}
+        self._sock = None if sock is None else instance(sock, "sock", socket.socket,
+                                                         "a bound UDP socket")
+        self.share = None if share is None else instance(share, "share", WorkerShare,
+                                                         "a WorkerShare")
+        self.worker = positive_int(worker, "worker", minimum=0)
+        if self.share is not None and self.worker >= self.share.workers:
+            raise InputError(f"expected a worker index below {self.share.workers}, got "
+                             f"{worker}", key="worker", source="argument")
 
     @property
     def address(self) -> Address:
@@ -290,6 +335,8 @@ class ControllerProcess:
         else:
             self._sessions.move_to_end(key)
         s.last = self._last_activity = now
+        if self.share is not None:
+            self.share.activity[self.worker] = now
         s.peer = self.status.peer = peer
         if s.node is None:                    # its strategy is being built
             self._hold(s, (msg, peer, size, envelope))
@@ -373,10 +420,11 @@ class ControllerProcess:
         old = None
         if plant is not None and (old_key := self._by_plant.get(plant)) is not None:
             old = self._sessions.get(old_key)
-        if old is None and len(self._sessions) >= self.max_sessions:
+        if old is None and not self._take_slot():
             return None
         if old is not None:                   # a restarted plant: its old session goes
             self._close(old, "replaced")
+            self._take_slot(force=True)       # (the slot the old one held)
             self._remember(self._retired, old.key)
             self.status.restarts += 1
             self.log.write("restart", session=session, plant=plant, replaced=old.session,
@@ -398,10 +446,25 @@ class ControllerProcess:
         self._request_builds()
         return s
 
+    def _take_slot(self, force: bool = False) -> bool:
+        """Count a new session against ``max_sessions`` (over all workers with a share);
+        False when as many are served (``force``: count it anyway)."""
+        if self.share is None:
+            return force or len(self._sessions) < self.max_sessions
+        live = self.share.live
+        with live.get_lock():
+            if not force and live.value >= self.max_sessions:
+                return False
+            live.value += 1
+        return True
+
     def _close(self, s: _Session, reason: str) -> None:
         """Forget a session (its books go to the log: ``session-close``)."""
         if self._sessions.pop(s.key, None) is None:
             return
+        if self.share is not None:
+            with self.share.live.get_lock():
+                self.share.live.value -= 1
         self._waiting.pop(s.key, None)
         if s.plant is not None and self._by_plant.get(s.plant) == s.key:
             del self._by_plant[s.plant]
@@ -596,10 +659,10 @@ class ControllerProcess:
         bound (also kept in :attr:`error`, and :attr:`ready` is set either way, so that
         nobody waits for a socket that will never exist)."""
         try:
-            self.endpoint = await open_endpoint(self.keys, self.listen,
-                                                on_message=self._on_report,
-                                                on_drop=self._on_drop, max_size=self.max_size,
-                                                replay_sessions=4 * self._memory)
+            self.endpoint = await open_endpoint(
+                self.keys, None if self._sock is not None else self.listen,
+                on_message=self._on_report, on_drop=self._on_drop, max_size=self.max_size,
+                replay_sessions=4 * self._memory, sock=self._sock)
         except OSError as exc:
             self.error = exc
             self.ready.set()
@@ -609,8 +672,14 @@ class ControllerProcess:
                        strategy=sc.strategy.name, listen=list(self.address),
                        session=self.endpoint.sealer.session,
                        shared_key=self.keys.shared is not None, plants=len(self.keys.plants),
-                       session_timeout=self.session_timeout, max_sessions=self.max_sessions)
+                       session_timeout=self.session_timeout, max_sessions=self.max_sessions,
+                       **({} if self.share is None else {
+                           "worker": self.worker, "workers": self.share.workers,
+                           **({"worker_logs": self.share.logs} if self.worker == 0 else {})}))
+        self.log.flush()                      # (at once: who tails the log sees it serve)
         self._last_activity = time.monotonic()
+        if self.share is not None:
+            self.share.activity[self.worker] = self._last_activity
         self.ready.set()
         return self.address
 
@@ -623,14 +692,19 @@ class ControllerProcess:
         self._task = asyncio.current_task()
         self._last_activity = time.monotonic()
         tick = 0.5 if self.session_timeout is None else min(0.5, self.session_timeout / 4)
+        if self.log.batch > 1:                # the log's lines kept: written on the tick too
+            tick = min(tick, max(self.log.interval, 0.01))
         try:
             while True:
                 now = time.monotonic()
                 self._expire(now)
+                self.log.flush_due()
                 if self.idle_timeout is None:
                     await asyncio.sleep(tick)
                     continue
-                idle = now - self._last_activity
+                last = (self._last_activity if self.share is None
+                        else max(self.share.activity))
+                idle = now - last
                 if idle >= self.idle_timeout:
                     break
                 await asyncio.sleep(min(self.idle_timeout - idle, tick))
@@ -648,6 +722,224 @@ class ControllerProcess:
                            **({"stopped": self.stopped} if self.stopped else {}))
             self.endpoint.close()
         return self.ledger
+
+
+@dataclass(frozen=True, eq=False)
+class WorkerShare:
+    """What the worker processes of one controller share, made before the fork: ``live``,
+    the plant sessions all of them serve (a ``multiprocessing.Value("i")`` with its lock,
+    against ``max_sessions``), and ``activity``, the ``time.monotonic()`` of each worker's
+    last report (a ``multiprocessing.Array("d")``, written by its worker alone: the common
+    ``idle_timeout``); ``logs``: the file names of the logs of workers 1 ... N - 1."""
+
+    workers: int
+    logs: list[str]
+    live: Any
+    activity: Any
+
+
+def worker_log(path: Path, worker: int) -> Path:
+    """The log of worker ``worker``: the --log file for worker 0, ``STEM.wI.SUFFIX`` beside it
+    for the others (``controller.jsonl``, ``controller.w1.jsonl``, ...)."""
+    return path if worker == 0 else path.with_name(f"{path.stem}.w{worker}{path.suffix}")
+
+
+class WorkerDied(RuntimeError):
+    """A worker process of :class:`ControllerWorkers` exited while it was not told to (its
+    message: one line naming it and how)."""
+
+
+_STOP_TEXT = {"SIGINT": "interrupted (SIGINT)", "SIGTERM": "terminated (SIGTERM)"}
+
+
+class ControllerWorkers:
+    """``apmpc controller --workers N``: N worker processes, each a :class:`ControllerProcess`
+    of the scenario, behind one UDP port.
+
+    Sockets.  :meth:`bind` binds N UDP sockets to the port with SO_REUSEPORT
+    (:func:`apmpc.net.transport.reuseport_sockets`) before the fork; worker i serves the i-th.
+    Linux delivers a datagram to the socket that its hash of (source address, source port,
+    destination address, destination port) picks: a plant -- one source address and port --
+    stays on one worker as long as every worker's socket is open (checked on the running
+    kernel by tests/test_controller_workers.py), so its session, its strategy's state and its
+    replay window live in that worker alone, as in one process.  Without SO_REUSEPORT
+    (:func:`apmpc.net.transport.reuseport_problem`: not Linux) there are no workers.
+
+    Problem data.  The scenario, and the strategy it built, are loaded in this process before
+    the fork (start method "fork"): every worker starts from them (their pages shared
+    copy-on-write) and serves its first session with that strategy; a worker builds the
+    strategies of its further sessions itself, in its thread (their build times are logged:
+    ``spare-ready``, ``session-ready``).
+
+    Sessions.  ``max_sessions`` counts the plant sessions of all the workers together (a
+    counter in shared memory, :class:`WorkerShare`); ``idle_timeout`` runs from the last
+    report any worker received; ``session_timeout``, the spares, the ended and replaced
+    sessions and the notices (prefixed "worker I:") are a worker's own.  A restarted plant
+    whose new socket hashes to another worker opens its new session there at once, and its
+    old session (on the first worker, which never sees the new one) is not replaced but
+    expires after ``session_timeout``, holding its slot of ``max_sessions`` until then.
+
+    Logs.  Each worker writes its own log (:func:`worker_log`), in batches (:class:`EventLog`
+    with :data:`apmpc.net.log.LOG_BATCH` lines, :data:`apmpc.net.log.LOG_INTERVAL` s, and at
+    its end or a signal): a worker killed outright loses at most its last ``LOG_BATCH``
+    lines, of at most its last 2 x ``LOG_INTERVAL`` seconds.  Worker 0's start event names
+    the others' files: ``apmpc summarize --controller-log`` of worker 0's file reads them all
+    (:func:`apmpc.net.log.controller_logs`).
+
+    Stopping.  SIGINT or SIGTERM to this process (or to its process group: Ctrl-C) is passed
+    to every worker, which writes its end event; :meth:`run` returns the signal's name.  A
+    worker that exits otherwise (killed, an error) is reported by :class:`WorkerDied`, after
+    the others are stopped with SIGTERM.
+
+    Parameters
+    ----------
+    scenario, listen, key, idle_timeout, session_timeout, max_sessions, max_size, notice,
+    spares
+        As :class:`ControllerProcess` (the status line is not kept: N processes).
+    workers : int
+        Worker processes, at least 1.
+    log : path, optional
+        Worker 0's log (the others' beside it, :func:`worker_log`); None: no logs.
+
+    Raises
+    ------
+    InputError
+        An argument of the wrong type or out of its range.
+    """
+
+    def __init__(self, scenario: Scenario, listen: Address, key: bytes | KeyRing, *,
+                 workers: int, log: str | os.PathLike[str] | None = None,
+                 idle_timeout: float | None = None,
+                 session_timeout: float | None = SESSION_TIMEOUT,
+                 max_sessions: int = MAX_SESSIONS, max_size: int = MAX_DATAGRAM,
+                 notice: Callable[[str], None] | None = None, spares: int = 1):
+        self.scenario = instance(scenario, "scenario", Scenario,
+                                 "a Scenario (apmpc.scenario.load_scenario)")
+        self.listen = address(listen, "listen")
+        self.key = key if isinstance(key, KeyRing) else key_bytes(key, "key")
+        self.workers = positive_int(workers, "workers")
+        self.log = None if log is None else Path(file_path(log, "log"))
+        self.options: dict[str, Any] = {
+            "idle_timeout": (None if idle_timeout is None
+                             else positive_scalar(idle_timeout, "idle_timeout")),
+            "session_timeout": (None if session_timeout is None
+                                else positive_scalar(session_timeout, "session_timeout")),
+            "max_sessions": positive_int(max_sessions, "max_sessions"),
+            "max_size": positive_int(max_size, "max_size"),
+            "spares": positive_int(spares, "spares", minimum=0)}
+        self.notice = callback(notice, "notice")
+        ctx = multiprocessing.get_context("fork") if reuseport_problem() is None else None
+        self._ctx = ctx
+        self.share = WorkerShare(
+            self.workers, [worker_log(self.log, i).name for i in range(1, self.workers)]
+            if self.log is not None else [],
+            ctx.Value("i", 0) if ctx is not None else None,
+            ctx.Array("d", self.workers, lock=False) if ctx is not None else None)
+        self._socks: list[socket.socket] = []
+        self.address: Address | None = None
+
+    def bind(self) -> Address:
+        """Bind the workers' sockets (raises OSError as a single bind would, or when
+        SO_REUSEPORT is missing); the address bound."""
+        self._socks = reuseport_sockets(self.listen, self.workers)
+        host, port = self._socks[0].getsockname()[:2]
+        self.address = (str(host), int(port))
+        return self.address
+
+    def run(self) -> str | None:
+        """Fork the workers and wait for them: the name of the signal that stopped them
+        ("SIGINT", "SIGTERM"), or None (they stopped after ``idle_timeout``).
+
+        Raises
+        ------
+        WorkerDied
+            A worker exited while it was not told to (the others are stopped first).
+        """
+        if not self._socks:
+            self.bind()
+        assert self._ctx is not None
+        stops = {signal.SIGINT, signal.SIGTERM}
+        # the workers start with the signals blocked, until their handlers are in place
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, stops)
+        procs: list[Any] = []
+        seen: list[str] = []
+        try:
+            for i in range(self.workers):
+                proc = self._ctx.Process(target=self._worker, args=(i, mask),
+                                         name=f"apmpc-controller-w{i}")
+                proc.start()
+                procs.append(proc)
+        except BaseException:
+            for proc in procs:
+                proc.kill()
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+            raise
+        finally:
+            for sock in self._socks:            # the workers hold them
+                sock.close()
+        previous = {sig: signal.signal(sig, lambda num, _frame:
+                                       seen.append(signal.Signals(num).name))
+                    for sig in stops}
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        try:
+            return self._watch(procs, seen)
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+
+    def _watch(self, procs: list[Any], seen: list[str]) -> str | None:
+        from multiprocessing.connection import wait
+        died: str | None = None
+        deadline: float | None = None           # set once the workers are told to stop
+        while alive := [p for p in procs if p.exitcode is None]:
+            if deadline is None and (seen or any(p.exitcode not in (None, 0) for p in procs)):
+                if not seen:
+                    p = next(p for p in procs if p.exitcode not in (None, 0))
+                    how = (f"killed by {signal.Signals(-p.exitcode).name}" if p.exitcode < 0
+                           else f"exited with status {p.exitcode}")
+                    died = (f"worker {procs.index(p)} (pid {p.pid}) of the controller died "
+                            f"({how}): the other workers are stopped")
+                sig = signal.SIGINT if seen and seen[0] == "SIGINT" else signal.SIGTERM
+                for q in alive:
+                    os.kill(q.pid, sig)
+                deadline = time.monotonic() + 30.0
+            elif deadline is not None and time.monotonic() > deadline:
+                for q in alive:                 # (its log keeps what it flushed)
+                    q.kill()
+            wait([p.sentinel for p in alive], timeout=0.2)
+        for p in procs:
+            p.join()
+        if died is not None:
+            raise WorkerDied(died)
+        return seen[0] if seen else None
+
+    def _worker(self, i: int, mask: set[signal.Signals]) -> None:
+        """Worker ``i``, in its process: serve the i-th socket until idle or a signal."""
+        for j, sock in enumerate(self._socks):
+            if j != i:
+                sock.close()
+        log = EventLog(None if self.log is None else worker_log(self.log, i),
+                       batch=LOG_BATCH, interval=LOG_INTERVAL)
+        notice = self.notice
+        proc = ControllerProcess(
+            self.scenario, self.address or self.listen, self.key, log=log,
+            notice=None if notice is None else (lambda text: notice(f"worker {i}: {text}")),
+            sock=self._socks[i], share=self.share, worker=i, **self.options)
+
+        async def main() -> None:
+            loop = asyncio.get_running_loop()
+            for name, text in _STOP_TEXT.items():
+                loop.add_signal_handler(getattr(signal, name), proc.stop, text)
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+            await proc.serve()
+
+        try:
+            asyncio.run(main())
+        except asyncio.CancelledError:
+            if proc.stopped is None:
+                raise
+        finally:
+            log.close()
 
 
 def _fmt(peer: Address) -> str:

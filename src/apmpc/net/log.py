@@ -1,8 +1,12 @@
 """The event logs of a run over a real network, and their summary.
 
-Both processes append one JSON object per line, flushed per event, so that a crash loses
-nothing written before it.  Every line has ``event``, ``wall`` (Unix time) and, where it
-applies, ``t`` (the plant's scenario time).  Plant events::
+Both processes append one JSON object per line.  The plant flushes every line, so that a crash
+loses nothing written before it; ``apmpc controller`` batches its lines off the decision path
+(:data:`LOG_BATCH` lines or :data:`LOG_INTERVAL` seconds, and at its end or on a signal), so
+that a crash of the controller (SIGKILL, a segfault) loses at most the last
+:data:`LOG_BATCH` lines and, while its event loop runs, at most the last 2 x
+:data:`LOG_INTERVAL` seconds of events.  Every line has ``event``, ``wall`` (Unix time)
+and, where it applies, ``t`` (the plant's scenario time).  Plant events::
 
     start    scenario, strategy, n, m, x0, duration, time_scale, output_step,
              convergence_radius, Q, R, bounds, targets (the setpoint schedule, or null),
@@ -35,7 +39,10 @@ Controller events (``plant``: the plant id of the session, null for a version-1 
 the shared key; a plant session is the pair plant, session)::
 
     start    scenario, strategy, listen, session, shared_key, plants (the number of plant
-             keys), session_timeout, max_sessions
+             keys), session_timeout, max_sessions[, worker, workers, worker_logs]
+             (worker: this worker process's index of ``workers``, ``apmpc controller
+             --workers``; each writes its own log, worker 0 the --log file, which names the
+             others' files in worker_logs: :func:`controller_logs`)
     session-start session, plant, peer, strategy    (a new plant session; strategy "ready":
                                                      answered at once, "building": its
                                                      strategy is built first)
@@ -94,7 +101,7 @@ from typing import IO, Any
 import numpy as np
 
 from .._json import json_default, sanitize
-from .._validation import file_path
+from .._validation import file_path, positive_int, positive_scalar
 from ..errors import InputError
 from ..loop.ledger import Ledger
 from ..loop.metrics import SoftRows, scheduled_target
@@ -102,14 +109,37 @@ from ..loop.result import Result, build_result
 from ..loop.watch import spread
 from ..numerics.terminal import TerminalIngredients
 
+LOG_BATCH = 512
+"""Lines ``apmpc controller`` keeps before it writes them (:class:`EventLog` ``batch``)."""
+LOG_INTERVAL = 0.25
+"""Seconds after which ``apmpc controller`` writes the lines it keeps (``interval``)."""
+
 
 class EventLog:
-    """A JSON-lines file, one flushed line per event (``path=None``: events are dropped)."""
+    """A JSON-lines file (``path=None``: events are dropped).
 
-    def __init__(self, path: str | os.PathLike[str] | None):
+    Parameters
+    ----------
+    path : path or None
+    batch : int, optional
+        Lines kept before they are written and flushed together (default 1: every line is
+        flushed as it is written).
+    interval : float, optional
+        The lines kept are written at the first event ``interval`` seconds or more after
+        the previous write, or at the first call of :meth:`flush_due` then (a serving loop
+        calls it on its tick).  A process killed without :meth:`close` loses the lines
+        kept: at most ``batch`` - 1, written since the previous write.
+    """
+
+    def __init__(self, path: str | os.PathLike[str] | None, *, batch: int = 1,
+                 interval: float = LOG_INTERVAL):
         self.path = None if path is None else Path(file_path(path, "path"))
+        self.batch = positive_int(batch, "batch")
+        self.interval = positive_scalar(interval, "interval", allow_zero=True)
         self._fh: IO[str] | None = None
         self._closed = False
+        self._lines: list[str] = []
+        self._flushed = time.monotonic()
 
     def write(self, event: str, **fields: Any) -> None:
         """Append an event (the file is created at the first one: a process that fails
@@ -123,12 +153,27 @@ class EventLog:
             line = json.dumps(record, default=json_default, allow_nan=False)
         except ValueError:
             line = json.dumps(sanitize(record), default=json_default, allow_nan=False)
-        self._fh.write(line + "\n")
-        self._fh.flush()
+        self._lines.append(line + "\n")
+        if len(self._lines) >= self.batch or time.monotonic() - self._flushed >= self.interval:
+            self.flush()
+
+    def flush(self) -> None:
+        """Write and flush the lines kept."""
+        self._flushed = time.monotonic()
+        if self._lines and self._fh is not None:
+            self._fh.write("".join(self._lines))
+            self._fh.flush()
+        self._lines.clear()
+
+    def flush_due(self) -> None:
+        """:meth:`flush` if the previous write is ``interval`` seconds old or more."""
+        if self._lines and time.monotonic() - self._flushed >= self.interval:
+            self.flush()
 
     def close(self) -> None:
         self._closed = True
         if self._fh is not None:
+            self.flush()
             self._fh.close()
             self._fh = None
 
@@ -221,6 +266,37 @@ def _paths(value: object, key: str) -> list[str]:
     return [file_path(v, f"{key}[{i}]") for i, v in enumerate(value)]
 
 
+def controller_logs(value: object, key: str = "controller_log") -> list[str]:
+    """Controller log path(s) with the logs of the other worker processes (``apmpc controller
+    --workers N``: worker 0 writes the --log file, whose start event names the others' files,
+    ``worker_logs``, in the same directory), each log once.
+
+    Raises
+    ------
+    InputError
+        ``value`` is not a path or a list of paths, or a worker's log named is missing.
+    """
+    out: list[str] = []
+    seen: set[Path] = set()
+    for path in _paths(value, key):
+        try:
+            with Path(path).open(encoding="utf-8") as fh:
+                first = json.loads(fh.readline())
+        except (OSError, UnicodeDecodeError, ValueError):
+            first = None                     # (read_log says what is wrong with it)
+        names = first.get("worker_logs") if isinstance(first, dict) else None
+        siblings = [str(Path(path).parent / str(n)) for n in names or []]
+        for p in [path, *siblings]:
+            if (real := Path(p).resolve()) in seen:
+                continue
+            if p != path and not Path(p).is_file():
+                raise InputError(f"the log of a worker process of this controller, {p}, is "
+                                 "missing (its start event names it)", key=key, source=path)
+            seen.add(real)
+            out.append(p)
+    return out
+
+
 def _of(events: list[dict[str, Any]], kind: str) -> list[dict[str, Any]]:
     return [e for e in events if e["event"] == kind]
 
@@ -236,8 +312,10 @@ def summarize(plant_log: str | os.PathLike[str],
         The log of ``apmpc plant --log``.
     controller_log : path or sequence of paths, optional
         The log(s) of ``apmpc controller --log`` (several when the controller was restarted
-        during the run): adds the decisions, the OCP solves and the counts the plant cannot
-        know (reports received, packets sent; lost = sent - received in each direction).
+        during the run; with ``--workers``, the --log file stands for the logs of all the
+        workers, :func:`controller_logs`): adds the decisions, the OCP solves and the counts
+        the plant cannot know (reports received, packets sent; lost = sent - received in each
+        direction).
         Only the events of this plant session count (its session and plant id): one
         controller log may serve many plants at once and several plant runs; its drops that
         cannot be attributed to a session (refused before the envelope is authenticated)
@@ -317,10 +395,12 @@ def _summarize(plant_log: str | os.PathLike[str],
     # controller processes that answered (a restarted controller has a new session)
     answered_by = {p["controller_session"] for p in packets if "controller_session" in p}
     restarts = max(len(answered_by) - 1, 0)
-    logs = [] if controller_log is None else _paths(controller_log, "controller_log")
+    logs = [] if controller_log is None else controller_logs(controller_log)
     if logs:
         mine = (start["session"], start.get("plant_id"))
-        per_log = [[e for e in read_log(path) if _of_session(e, *mine)] for path in logs]
+        full = [read_log(path) for path in logs]
+        per_log = [[e for e in evs if _of_session(e, *mine)] for evs in full]
+        cut = [path for path, evs in zip(logs, full, strict=True) if evs[-1]["event"] != "end"]
         restarts = max(restarts, sum(1 for evs in per_log
                                      if any(e["event"] == "report" for e in evs)) - 1)
         ctrl = [e for evs in per_log for e in evs]
@@ -335,6 +415,12 @@ def _summarize(plant_log: str | os.PathLike[str],
         led.ocp_solves = len(solve_times)
         led.reports_lost = led.reports_sent - led.reports_received
         led.packets_lost = led.packets_sent - led.packets_received
+        if led.packets_lost < 0 <= led.reports_lost and cut:
+            notes.append(f"the controller log {cut[0]} ends without an end event (the process "
+                         f"was killed): its last lines (at most {LOG_BATCH}, of its last "
+                         f"{2 * LOG_INTERVAL:g} s) are missing, with {-led.packets_lost} "
+                         "packets the plant received; those count as not lost")
+            led.packets_lost = 0
         if led.reports_lost < 0 or led.packets_lost < 0:
             raise InputError(f"the controller log(s) received {led.reports_received} reports "
                              f"and sent {led.packets_sent} packets of this plant session, the "
@@ -401,7 +487,8 @@ def session_table(controller_log: str | os.PathLike[str]
     ----------
     controller_log : path or sequence of paths
         The log(s) of ``apmpc controller --log`` (several: one process after another, or
-        several processes).
+        several processes; the --log file of ``--workers`` stands for all its workers' logs,
+        :func:`controller_logs`).
 
     Returns
     -------
@@ -421,7 +508,7 @@ def session_table(controller_log: str | os.PathLike[str]
     InputError
         A log cannot be read, or is a plant's log.
     """
-    logs = _paths(controller_log, "controller_log")
+    logs = controller_logs(controller_log)
     rows: dict[tuple[Any, int], dict[str, Any]] = {}
     unattributed: dict[str, int] = {}
     for path in logs:

@@ -17,7 +17,10 @@ not authenticated: answers go to the address an authenticated report came from.
 from __future__ import annotations
 
 import asyncio
+import errno
 import re
+import socket
+import sys
 from collections.abc import Callable
 from typing import Any
 
@@ -178,19 +181,75 @@ class Endpoint(asyncio.DatagramProtocol):
             self.transport.close()
 
 
-async def open_endpoint(key: bytes | KeyRing, local: Address, *,
+async def open_endpoint(key: bytes | KeyRing, local: Address | None, *,
                         on_message: Callable[[Message, Address, int, Envelope], None],
                         on_drop: Callable[..., None] | None = None,
                         max_size: int = MAX_DATAGRAM, plant_id: int | None = None,
-                        replay_sessions: int = 64) -> Endpoint:
+                        replay_sessions: int = 64,
+                        sock: socket.socket | None = None) -> Endpoint:
     """Bind a UDP socket at ``local`` and return its :class:`Endpoint` (the parameters are
-    :class:`Endpoint`'s)."""
+    :class:`Endpoint`'s), or serve on ``sock``, a UDP socket bound already (``local``
+    None; :func:`reuseport_sockets`)."""
     loop = asyncio.get_running_loop()
     _, proto = await loop.create_datagram_endpoint(
         lambda: Endpoint(key, on_message, on_drop=on_drop, max_size=max_size,
                          plant_id=plant_id, replay_sessions=replay_sessions),
-        local_addr=local)
+        **({"local_addr": local} if sock is None else {"sock": sock}))
     return proto
+
+
+def reuseport_problem() -> str | None:
+    """Why this system cannot put several UDP sockets on one port (None: it can): Linux's
+    SO_REUSEPORT, which delivers a datagram to the socket its hash of (source address, source
+    port, destination address, destination port) picks, so that one peer socket's datagrams
+    all reach the same socket while the sockets of the port stay open."""
+    if not sys.platform.startswith("linux"):
+        return (f"SO_REUSEPORT spreads UDP datagrams by their source only on Linux (this is "
+                f"{sys.platform})")
+    if not hasattr(socket, "SO_REUSEPORT"):
+        return "socket.SO_REUSEPORT is not available in this Python"
+    try:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    except OSError as exc:
+        return f"the kernel refuses SO_REUSEPORT ({exc.strerror or exc})"
+    return None
+
+
+def reuseport_sockets(local: Address, count: int) -> list[socket.socket]:
+    """``count`` non-blocking UDP sockets bound to ``local`` with SO_REUSEPORT (port 0: the
+    first picks a free port, the others join it).  A port in use already, even by a group of
+    SO_REUSEPORT sockets of another process, raises OSError (EADDRINUSE) as a single bind
+    would: the address is first bound without SO_REUSEPORT, then released (Linux admits
+    sockets to a group only of the same user).
+
+    Raises
+    ------
+    OSError
+        The address cannot be bound, or SO_REUSEPORT is missing (:func:`reuseport_problem`).
+    """
+    count = positive_int(count, "count")
+    if (why := reuseport_problem()) is not None:
+        raise OSError(errno.ENOPROTOOPT, why)
+    host, port = address(local, "local")
+    family, _, _, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_DGRAM)[0]
+    socks: list[socket.socket] = []
+    try:
+        with socket.socket(family, socket.SOCK_DGRAM) as probe:
+            probe.bind(addr)                  # EADDRINUSE as without the workers
+            if port == 0:
+                addr = probe.getsockname()
+        for _ in range(count):
+            s = socket.socket(family, socket.SOCK_DGRAM)
+            socks.append(s)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+            s.bind(addr)
+            s.setblocking(False)
+    except OSError:
+        for s in socks:
+            s.close()
+        raise
+    return socks
 
 
 def parse_address(text: str, key: str) -> Address:

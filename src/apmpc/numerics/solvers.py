@@ -824,18 +824,23 @@ def solver_class(name: str) -> type[Solver]:
         When ``name`` is not registered or its package is not installed (key ``solver``); the
         message names the installed choices.
     """
-    choices = ", ".join(f'"{s}"' for s in available_solvers())
     cls = SOLVERS.get(name) if isinstance(name, str) else None
     if cls is None:
-        raise InputError(f"unknown solver {name!r}; the installed solvers are {choices}",
-                         key="solver")
+        raise InputError(f"unknown solver {name!r}; the installed solvers are "
+                         f"{_installed_choices()}", key="solver")
     try:
         importlib.import_module(cls.package)
     except ImportError:
         raise InputError(f"solver {name!r} needs the package {cls.package!r}, which is not "
-                         f"installed; the installed solvers are {choices}",
+                         f"installed; the installed solvers are {_installed_choices()}",
                          key="solver") from None
     return cls
+
+
+def _installed_choices() -> str:
+    """The installed solvers, quoted, for a message (looked up only then: finding the
+    packages' specs takes about 3 ms, more than a DAQP set-up of Problem 3.1)."""
+    return ", ".join(f'"{s}"' for s in available_solvers())
 
 
 def make_solver(problem: QP | LP, name: str = DEFAULT_SOLVER,

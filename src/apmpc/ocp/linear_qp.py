@@ -40,6 +40,7 @@ bracketing root search on the decreasing map mu -> x_N(mu)' P_f x_N(mu).
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cached_property
@@ -205,7 +206,28 @@ class SampledDataQP:
         self.solver = solver
         self.solver_options = dict(solver_options or {})
         self._build(sampled, constraints)
+        self._new_session_state()
         self._model = self._new_solver(self._H_scaled)
+
+    def session(self) -> SampledDataQP:
+        """This QP for another plant session: the same data (every matrix of :meth:`_build`,
+        the same arrays), buffers and solver workspaces of its own.  Its solver is set up from
+        the shared scaled matrices at its first solve (a DAQP set-up factorises H, about 1.6 ms
+        for 100 variables and 400 rows; DAQP's Python API cannot share one set-up between two
+        workspaces), so it answers as a QP built anew would, bit for bit."""
+        new = copy.copy(self)
+        new._new_session_state()
+        return new
+
+    def _new_session_state(self) -> None:
+        """What solves write: the buffers of :meth:`_scaled_data`, the solvers (the first set
+        up at the first solve) and the terminal multiplier's warm start."""
+        nv, rows = self._H_scaled.shape[0], self.lo.size
+        y, ends = np.empty(self._G.shape[0]), np.empty(2 * rows)
+        self._y, self._ends = y, ends
+        self._views = (y[:nv], y[nv:nv + 2 * rows], ends[:rows], ends[rows:],
+                       y[nv + 2 * rows:])
+        self._model: Solver | None = None
         self._penalised: Solver | None = None
         self._reach: Solver | None = None
         self._mu_hint = 0.0
@@ -329,23 +351,24 @@ class SampledDataQP:
         self._H_half = 0.5 * self._H_scaled
         self._lo_scaled, self._hi_scaled = self._r * self.lo, self._r * self.hi
         # what a solve computes from x0, as one product y = G x0 (formed once, into a buffer
-        # with fixed views): the scaled linear term d F x0, the shifts -r D x0 of both ends
-        # and Phi_N x0
-        rows = self.lo.size
+        # with fixed views, :meth:`_new_session_state`): the scaled linear term d F x0, the
+        # shifts -r D x0 of both ends and Phi_N x0
         D_scaled = self.D_con * self._r[:, None]
         self._G = np.vstack([self.F * self._d[:, None], -D_scaled, -D_scaled, self.Phi_N])
         self._S_N_scaled = self.S_N * self._d[None, :]      # x_N = this w + Phi_N x0
         self._ends0 = np.concatenate([self._lo_scaled, self._hi_scaled])
         self._f0_scaled = self._d * self.f0
-        y, ends = np.empty(self._G.shape[0]), np.empty(2 * rows)
-        self._y, self._ends = y, ends
-        self._views = (y[:nv], y[nv:nv + 2 * rows], ends[:rows], ends[rows:],
-                       y[nv + 2 * rows:])
 
     @property
     def solver_description(self) -> str:
         """The QP solver in use (for settings records)."""
-        return self._model.description
+        return self._main_solver().description
+
+    def _main_solver(self) -> Solver:
+        """The solver of the QP without (3.9), set up at its first use in a session."""
+        if self._model is None:
+            self._model = self._new_solver(self._H_scaled)
+        return self._model
 
     def _new_solver(self, H_scaled: Array) -> Solver:
         """The (scaled) QP with Hessian ``H_scaled`` and the linear constraints, set up in the
@@ -427,7 +450,8 @@ class SampledDataQP:
         """
         x0 = np.asarray(x0, float)
         f, lo, hi = self._scaled_data(x0)
-        res = self._solve(self._model, f, lo, hi)
+        model = self._main_solver()
+        res = self._solve(model, f, lo, hi)
         w, lam = res.x, res.duals
         solves, mu = 1, 0.0
         level = self.terminal_level
@@ -436,7 +460,7 @@ class SampledDataQP:
         active = bool(level is not None and q > level * (1 + _TERMINAL_RTOL))
         exact = True
         constant = float(x0 @ self.C @ x0)
-        cost = self._objective(w, f, lam if self._model.stationary else None) + constant
+        cost = self._objective(w, f, lam if model.stationary else None) + constant
         if active and cost > cost_cap:
             exact = False
         elif active:
@@ -589,16 +613,31 @@ class SampledDataProblem:
         solver_class(solver)
         self.solver = solver
         self.solver_options = dict(solver_options or {})
-        self._qps: dict[int, SampledDataQP] = {}
+        # the QPs built, shared by every session, and this session's (the first session's
+        # are the built ones themselves, a later session's their :meth:`SampledDataQP.session`)
+        self._built: dict[int, SampledDataQP] = {}
+        self._qps: dict[int, SampledDataQP] = self._built
+
+    def session(self) -> SampledDataProblem:
+        """This problem for another plant session: the same QPs' data (built once for all
+        sessions, when a session first needs a pattern), each with this session's own
+        buffers and solver workspaces (:meth:`SampledDataQP.session`)."""
+        new = copy.copy(self)
+        new._qps = {}
+        return new
 
     def qp(self, pattern: int) -> SampledDataQP:
         """The (cached) QP of sampling pattern i."""
-        if pattern not in self._qps:
-            self._qps[pattern] = SampledDataQP(self.sampled, self.terminal.P, self.terminal.K,
-                                               self.delta, self.N_p, pattern, self.constraints,
-                                               self.terminal.level, self.solver,
-                                               self.solver_options)
-        return self._qps[pattern]
+        qp = self._qps.get(pattern)
+        if qp is None:
+            built = self._built.get(pattern)
+            if built is None:           # (setdefault: one QP even if two threads build it)
+                built = self._built.setdefault(pattern, SampledDataQP(
+                    self.sampled, self.terminal.P, self.terminal.K, self.delta, self.N_p,
+                    pattern, self.constraints, self.terminal.level, self.solver,
+                    self.solver_options))
+            qp = self._qps[pattern] = built if self._qps is self._built else built.session()
+        return qp
 
     def stage_cost(self, x: ArrayLike, u: ArrayLike, pattern: int) -> float:
         """F(x, u, i delta) = [x; u]' Gamma(i delta) [x; u]."""

@@ -149,6 +149,7 @@ class ContractiveSetMPC(Strategy):
     """
 
     name = "contractive-set"
+    shares_problem = True
 
     def __init__(self, model: LinearModel, Q: ArrayLike, R: ArrayLike, *, delta: float,
                  M: int, lam: float, beta2: float = 1.0, gamma2: float = 0.9,
@@ -205,15 +206,8 @@ class ContractiveSetMPC(Strategy):
         self.gamma2_below_lambda = self.gamma2 < self.lam_eff - 1e-12
         steps = [zoh(model.A, model.B, j * self.delta) for j in range(1, self.M + 1)]
         self._single_input = model.m == 1
-        self.lps: list[OneStepLP] = []
-        for i in range(1, self.M + 1):
-            try:
-                self.lps.append(OneStepLP(i, self.S, self.X, self.U, steps,
-                                          rows_x=not self._single_input, solver=solver,
-                                          solver_options=solver_options))
-            except SolverFailure as exc:
-                raise InputError(f"the LP of Problem 3.2 (i = {i}) could not be set up: {exc}",
-                                 key="M") from None
+        self._steps, self._solver = steps, (solver, solver_options)
+        self.lps = self._one_step_lps()
         if self._single_input:
             self._intervals = InputIntervals(self.X, self.U, steps)
             # the S rows of every interval, stacked: one product gives all their bounds
@@ -237,6 +231,30 @@ class ContractiveSetMPC(Strategy):
         super().reset()
         self._decided = False
         self._previous = None
+
+    def _one_step_lps(self) -> list[OneStepLP]:
+        """The LPs of Problem 3.2, i = 1..M, set up in the solver."""
+        solver, options = self._solver
+        lps = []
+        for i in range(1, self.M + 1):
+            try:
+                lps.append(OneStepLP(i, self.S, self.X, self.U, self._steps,
+                                     rows_x=not self._single_input, solver=solver,
+                                     solver_options=options))
+            except SolverFailure as exc:
+                raise InputError(f"the LP of Problem 3.2 (i = {i}) could not be set up: {exc}",
+                                 key="M") from None
+        return lps
+
+    def _new_session_state(self) -> None:
+        """Also the last decision and the LPs of Problem 3.2: S, X, U and the steps are
+        shared, each LP is set up again (its solver's state carries over between solves:
+        DAQP's proximal-point LP answers differently, in the last bits, after other
+        solves)."""
+        super()._new_session_state()
+        self._decided = False
+        self._previous = None
+        self.lps = self._one_step_lps()
 
     def _contracts(self, i: int) -> bool:
         """Lemma 3.4 for the hold i delta: Problem 3.2 for i is feasible at every vertex of S

@@ -160,6 +160,8 @@ class _FeedbackTrigger(Strategy):
     """Shared set-up: K (LQR by default), P from the Lyapunov equation, sigma checked, the
     region Omega_c, the delay compensation and the theorem check."""
 
+    shares_problem = True
+
     def __init__(self, model: LinearModel | Any, Q: ArrayLike, R: ArrayLike, *,
                  K: ArrayLike | None = None, Q_V: ArrayLike | None = None,
                  sigma: float | None = None, check_period: float = 0.01,
@@ -245,6 +247,11 @@ class _FeedbackTrigger(Strategy):
 
     def reset(self) -> None:
         super().reset()
+        self._previous = None
+
+    def _new_session_state(self) -> None:
+        """Also the last decision (its start, predicted state, input and V)."""
+        super()._new_session_state()
         self._previous = None
 
     @property

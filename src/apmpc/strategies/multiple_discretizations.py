@@ -119,6 +119,7 @@ class MultipleDiscretizations(LinearMPCBase):
     """
 
     name = "multiple-discretizations"
+    shares_problem = True
 
     def __init__(self, model: LinearModel, Q: ArrayLike, R: ArrayLike, *, horizon: float,
                  delta: float, M: int, beta: float = 1.0, gamma: float = 0.5,
@@ -228,6 +229,13 @@ class MultipleDiscretizations(LinearMPCBase):
     def reset(self) -> None:
         super().reset()
         self._previous = None
+
+    def _new_session_state(self) -> None:
+        """Also the last decision (t_{k+1}, J_{i_k}*, F, i_k) of (3.17)-(3.18) and the
+        patterns' QPs of this session."""
+        super()._new_session_state()
+        self._previous = None
+        self._set_up_patterns()
 
     # ---- the decision ------------------------------------------------------------------------
     def _qp(self, i: int) -> Any:

@@ -45,6 +45,7 @@ planned, and the certificate's ``faults`` name it.
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping
 from typing import Any
 
@@ -136,6 +137,18 @@ class DelayCompensation:
         self.check.reset()
         self._sent.reset()
 
+    def session(self) -> DelayCompensation:
+        """The same compensation for another plant session: a decrease check, a record of the
+        inputs sent and a prediction of its own, empty (the prediction's cache of hold
+        matrices is keyed by the hold length rounded to 1e-12, so a shared one would answer
+        with the matrices of another session's length, different in the last bits)."""
+        new = copy.copy(self)
+        new.check = copy.copy(self.check)
+        new.check.reset()
+        new._sent = SentInputs()
+        new._predict = Prediction(self._predict.model)
+        return new
+
     def start(self, t: float) -> float:
         """t_k + d delta, when the packet answering the report of t_k starts."""
         return t + self.d * self.delta
@@ -201,6 +214,12 @@ class LinearMPCBase(Strategy):
                                           solver_options=solver_options)
         self.problem.qp(1)
 
+    def _new_session_state(self) -> None:
+        """The QPs of Problem 3.1 with this session's buffers and solver workspaces (their
+        matrices shared, :meth:`SampledDataProblem.session`)."""
+        super()._new_session_state()
+        self.problem = self.problem.session()
+
     def settings(self) -> dict[str, Any]:
         return {"name": self.name, "horizon": self.horizon, "delta": self.delta,
                 "N_p": self.N_p,
@@ -237,6 +256,7 @@ class PeriodicLinearMPC(LinearMPCBase):
     """
 
     name = "periodic"
+    shares_problem = True
 
     def __init__(self, model: LinearModel, Q: ArrayLike, R: ArrayLike, *, horizon: float,
                  delta: float, constraints: Constraints | None = None,
@@ -251,6 +271,11 @@ class PeriodicLinearMPC(LinearMPCBase):
     def reset(self) -> None:
         super().reset()
         self.delay.reset()
+
+    def _new_session_state(self) -> None:
+        """Also the decrease check and the inputs sent (:meth:`DelayCompensation.session`)."""
+        super()._new_session_state()
+        self.delay = self.delay.session()
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
         delay, held = self.delay, self.held_error_input()
