@@ -824,7 +824,11 @@ def test_controller_killed_plant_falls_back_and_loop_resumes(procs, tmp_path, ke
     assert all(r["seq"] in got for r in r2)
     # every report went to the first controller, was lost while none listened, or went to
     # the second
-    seqs1, seqs2 = {r["seq"] for r in of(C1, "report")}, {r["seq"] for r in r2}
+    # (the killed controller's log misses its last batch, at most 0.5 s of events: the reports
+    # it answered in that time are known from the plant's packets of its session)
+    seqs1 = {r["seq"] for r in of(C1, "report")} | {
+        p["reply_to"] for p in packets if p["controller_session"] == c1_start["session"]}
+    seqs2 = {r["seq"] for r in r2}
     lost = {r["seq"] for r in reports if r["seq"] not in seqs1 | seqs2}
     assert {r["seq"] for r in outage} - seqs1 <= lost
     # (a report is logged just after it is sent: allow for a descheduled plant in between)
