@@ -39,7 +39,7 @@ import tomllib
 import pytest
 import test_c_node_estimator as estimator_lockstep
 from test_c_node_lockstep import check_books
-from test_c_node_udp import Controller
+from test_c_node_udp import Controller, events
 
 from apmpc.net import new_key_file, summarize
 from apmpc.nodegen import generate_node, node_spec
@@ -105,6 +105,7 @@ def test_compiled_ekf_node_against_apmpc_controller_counts_the_simulated_transmi
     only then can the counts be compared (the EKF with noise is the lockstep test above)."""
     text = (EXAMPLES_DIR / "pendulum-adaptive-samples.toml").read_text(encoding="utf-8")
     text = (text.replace("[plant]\n", "[plant]\nC = [[1.0, 0.0]]\n")
+            .replace("[controller]\n", "[controller]\ntau_d = 0.08\n")
             .replace("duration = 6.0", "duration = 2.0")
             + '\n[measurement]\nperiod = 0.01\nnoise = {kind = "uniform", bound = 0.0, '
               'seed = 2}\n\n[estimator]\nkind = "ekf"\nx0 = [1.0, 0.0]\n')
@@ -127,8 +128,15 @@ def test_compiled_ekf_node_against_apmpc_controller_counts_the_simulated_transmi
     assert run.returncode == 0, run.stderr
     res = summarize(plog, clog)
     assert res.completed and not res.failures, res.failures
-    if res.ledger.report_retries:
-        pytest.skip(f"the machine stalled the loop: {res.ledger.report_retries} retries")
+    # With tau_d = 0.08 scenario s (800 ms of wall time here) every packet starts 0.08 s after
+    # its report, in the simulation as at the node, as long as it arrives by then (Remark 4.4's
+    # assumption): the counts are then equal.  A packet later than its start is the machine's
+    # stall, outside that assumption: only then is the comparison skipped, with the figures.
+    lateness = max((p["t"] - p["start"] for p in events(plog) if p["event"] == "packet"),
+                   default=0.0)
+    if res.ledger.report_retries or lateness > 1e-9:
+        pytest.skip(f"the machine stalled the loop: {res.ledger.report_retries} retries, "
+                    f"an answer {lateness:.3f} scenario s after its start")
     assert res.ledger.reports_sent == sim.ledger.reports_sent
     assert res.ledger.packets_received == sim.ledger.packets_received
     assert res.metrics["transmissions"] == sim.metrics["transmissions"]
