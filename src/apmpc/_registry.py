@@ -1,5 +1,5 @@
-"""One registry shape for the parts a researcher plugs in (strategies first; issue "one plug-in
-shape").
+"""One registry shape for every part a researcher plugs in: strategies, plant models, channels
+and loss models, MACs, QP/LP and NLP backends.
 
 A :class:`Registry` holds entries of one kind under their names and aliases, each with where it
 came from: ``"built-in"`` for apmpc's own, or the distribution (package and version) of a
@@ -14,14 +14,64 @@ plug-ins from loading.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from importlib.metadata import EntryPoint, entry_points
-from typing import Generic, TypeVar
+from typing import Generic, Protocol, TypeVar
+
+from .errors import InputError
 
 T = TypeVar("T")
 
 BUILT_IN = "built-in"
+
+
+@dataclass(frozen=True)
+class Key:
+    """One key an entry accepts (a scenario key, a solver option, a channel parameter).
+
+    Attributes
+    ----------
+    type : str
+        What the value is ("number", "n x n matrix", "string", ...).
+    default : str
+        Its value when left out ("required" when it must be given, "-" when leaving it out
+        switches the feature off).
+    meaning : str
+        What it sets, in one sentence.
+    unit : str
+        Its unit ("s", "1", ... ; "" when it has none, "of x" / "of u" for the state's and
+        input's own units).
+    symbol : str
+        The thesis's symbol, with the equation or assumption that defines it ("" when none).
+    """
+
+    type: str
+    default: str
+    meaning: str
+    unit: str = ""
+    symbol: str = ""
+
+
+class Described(Protocol):
+    """What every registered entry says about itself: its name, its aliases, one line for
+    ``apmpc list``, and the keys it accepts (each kind adds its own ``build``)."""
+
+    @property
+    def name(self) -> str: ...
+
+    @property
+    def aliases(self) -> tuple[str, ...]: ...
+
+    @property
+    def summary(self) -> str: ...
+
+    @property
+    def keys(self) -> Mapping[str, Key]: ...
+
+
+def _name_and_aliases(entry: object) -> tuple[str, ...]:
+    return (entry.name, *entry.aliases)  # type: ignore[attr-defined]
 
 
 @dataclass(frozen=True)
@@ -48,14 +98,16 @@ class Registry(Generic[T]):
         The entry-point group third-party packages register under ("apmpc.strategies").
     entry_type : type
         The type every entry has.
-    names : callable
-        ``names(entry) -> (name, *aliases)``.
     check : callable
         Validates an entry before it is added (raises :class:`apmpc.InputError`).
+    names : callable, optional
+        ``names(entry) -> (name, *aliases)``; by default the entry's ``name`` and ``aliases``
+        (:class:`Described`).
     """
 
     def __init__(self, kind: str, group: str, entry_type: type[T],
-                 names: Callable[[T], tuple[str, ...]], check: Callable[[T], None]) -> None:
+                 check: Callable[[T], None],
+                 names: Callable[[T], tuple[str, ...]] = _name_and_aliases) -> None:
         self.kind = kind
         self.group = group
         self.entry_type = entry_type
@@ -117,3 +169,15 @@ class Registry(Generic[T]):
             if name in self._names(r.entry):
                 return r
         return None
+
+    def choice(self, name: object, key: str) -> T:
+        """The entry registered under ``name``, or an InputError naming ``key``, the valid
+        names (with their aliases) and any plug-in that could not be loaded."""
+        found = self.find(name)
+        if found is not None:
+            return found.entry
+        valid = ", ".join(
+            names[0] + (f" ({', '.join(names[1:])})" if len(names) > 1 else "")
+            for names in (self._names(r.entry) for r in self.registered()))
+        broken = "".join(f"; {line}" for line in self.broken)
+        raise InputError(f"unknown {self.kind} {name!r}; valid: {valid}{broken}", key=key)

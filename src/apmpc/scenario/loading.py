@@ -74,7 +74,11 @@ from ..numerics.terminal import TerminalIngredients, continuous_terminal, discre
 from ..strategies import Strategy
 from ..strategies.tracking import Segment, Tracking
 from . import registry, schema
+from .channels import build_channels
+from .checks import check_keys as _check_keys
+from .checks import relocated as _relocated
 from .output_feedback import build_sensing
+from .solver_choice import solver_name, solver_options
 
 SECTIONS = ("plant", "constraints", "cost", "terminal", "controller", "disturbance", "channel",
             "simulation", "reference", "measurement", "estimator")
@@ -165,10 +169,6 @@ def scenario_key(parameter: str | None, controller_keys: Collection[str] = ()) -
     return f"{where} {rest}" if where.endswith("]") else f"{where}.{rest}"
 
 
-def _relocated(exc: InputError, key: str) -> InputError:
-    return InputError(exc.message, key=key, source=exc.source)
-
-
 @contextmanager
 def section(name: str) -> Iterator[None]:
     """Prefix keys of the InputErrors raised inside with ``[name]`` (for code that validates
@@ -193,18 +193,6 @@ def parameters(controller_keys: Collection[str] = ()) -> Iterator[None]:
         yield
     except InputError as exc:
         raise _relocated(exc, scenario_key(exc.key, controller_keys)) from None
-
-
-def _check_keys(table: Any, allowed: tuple[str, ...], where: str) -> dict[str, Any]:
-    if table is None:
-        return {}
-    if not isinstance(table, dict):
-        raise InputError(f"expected a table, got {type(table).__name__}", key=where)
-    for key in table:
-        if key not in allowed:
-            raise InputError(f"unknown key {key!r}; valid keys: {', '.join(allowed)}",
-                             key=f"{where} {key}" if where != "(top level)" else key)
-    return table
 
 
 def _check_finite(obj: Any, path: str) -> None:
@@ -369,59 +357,6 @@ def build_model(plant: dict[str, Any], base: Path | None) -> LinearModel | Nonli
 
 # ---------------------------------------------------------------------------------------------
 # [controller] keys shared by several strategies: one rule each, applied by BuildContext.value
-
-
-def solver_name(value: Any, key: str) -> str:
-    """A CasADi nlpsol plugin that is available here."""
-    if not isinstance(value, str) or not value:
-        raise InputError(f"expected the name of a CasADi NLP solver (e.g. \"ipopt\"), got "
-                         f"{value!r}", key=key)
-    try:
-        ok = bool(ca.has_nlpsol(value))
-    except Exception:
-        ok = False
-    if not ok:
-        raise InputError(f"unknown NLP solver {value!r}: CasADi has no nlpsol plugin of that "
-                         "name here (e.g. \"ipopt\")", key=key)
-    return value
-
-
-def solver_options(value: Any, key: str) -> dict[str, Any]:
-    """A table of solver options: names to numbers, strings, booleans or lists of them.
-    Sub-tables are flattened to dotted names ({ipopt = {max_iter = 50}} is "ipopt.max_iter");
-    CasADi checks the names and types when the solver is built."""
-    if not isinstance(value, dict):
-        raise InputError(f"expected a table of solver options, got {value!r}", key=key)
-    flat: dict[str, Any] = {}
-
-    def walk(v: Any, name: str) -> None:
-        where = f"{key}.{name}"
-        if isinstance(v, dict):
-            for k, w in v.items():
-                walk(w, f"{name}.{k}")
-            return
-        if isinstance(v, list):
-            if not all(isinstance(w, bool | int | float | str) for w in v):
-                raise InputError("expected a list of numbers or strings", key=where)
-        elif not isinstance(v, bool | int | float | str):
-            raise InputError(f"expected a number, string or boolean, got {v!r}", key=where)
-        if "." not in name and _is_plugin(name):
-            raise InputError(f"the options of the {name!r} plugin are a table, e.g. "
-                             f"{name} = {{max_iter = 100}}, got {v!r}", key=where)
-        if name in flat:
-            raise InputError("is given twice (as a dotted name and in a sub-table)", key=where)
-        flat[name] = v
-
-    for k, v in value.items():
-        walk(v, str(k))
-    return flat
-
-
-def _is_plugin(name: str) -> bool:
-    try:
-        return bool(ca.has_nlpsol(name))
-    except Exception:
-        return False
 
 
 def _ocp_choice(value: Any, key: str) -> str:
@@ -622,75 +557,6 @@ def build_disturbance(table: dict[str, Any], model: LinearModel | NonlinearModel
                                frequency=positive_scalar(table.get("frequency", 0.5),
                                                          "frequency"),
                                phase=finite_number(table.get("phase", 0.0), "phase"), step=step)
-
-
-def build_channels(table: dict[str, Any], base: Path | None = None
-                   ) -> tuple[Channel, Channel, float | None]:
-    """(uplink, downlink, timeout) of a ``[channel]`` table.
-
-    The keys of ``[channel]`` set both directions, except ``compute_delay`` and
-    ``compute_scale``, which set the downlink only; ``[channel.uplink]`` and
-    ``[channel.downlink]`` override them key by key (``compute_delay`` and ``compute_scale`` in
-    ``[channel.uplink]`` are bad input).  Without a ``seed`` of its own, the uplink's stream is
-    ``[channel] seed`` and the downlink's ``seed + 1``.
-
-    Parameters
-    ----------
-    table : dict
-        The ``[channel]`` table (with its ``uplink`` and ``downlink`` sub-tables).
-    base : Path, optional
-        The directory a relative ``trace`` path starts from (the scenario file's; None: the
-        current directory).
-    """
-    _check_keys(table, CHANNEL_KEYS, "[channel]")
-    downlink_only = ("compute_delay", "compute_scale")     # the controller's computation
-    base_seed = seed(table.get("seed", 0), "seed")
-    links = []
-    for i, direction in enumerate(("uplink", "downlink")):
-        where = f"[channel.{direction}]"
-        sub = _check_keys(table.get(direction), LINK_KEYS, where)
-        common = {k: table[k] for k in LINK_KEYS
-                  if k in table and k != "seed"
-                  and (direction == "downlink" or k not in downlink_only)}
-        if direction == "uplink":
-            for key in downlink_only:
-                if key in sub:
-                    raise InputError("belongs to the downlink (the time between a report's "
-                                     "arrival at the controller and its packet's departure); "
-                                     "give it in [channel] or [channel.downlink]",
-                                     key=f"{where} {key}")
-        spec = {**common, **{k: v for k, v in sub.items() if k != "seed"}}
-
-        def origin(key: str | None, sub: dict[str, Any] = sub, where: str = where) -> str:
-            """Where the key at fault was given; a missing one (a required parameter of the
-            loss model) belongs with loss_model."""
-            if key is None:
-                return where if sub else "[channel]"
-            for given in (key, "loss_model"):
-                if given in sub:
-                    return f"{where} {key}"
-                if given in table:
-                    return f"[channel] {key}"
-            return f"{where} {key}" if sub else f"[channel] {key}"
-
-        try:
-            link_seed = (seed(sub["seed"], "seed") if "seed" in sub
-                         else (base_seed + i) % 2**63)
-            if "trace" in spec:                 # a file name, relative to the scenario's
-                name = spec["trace"]
-                if not isinstance(name, str) or not name:
-                    raise InputError(f"expected the name of a CSV file, got {name!r}",
-                                     key="trace")
-                path = Path(name)
-                spec["trace"] = path if path.is_absolute() or base is None else base / path
-            links.append(Channel(spec.pop("delay", None), spec.pop("loss", None), link_seed,
-                                 **spec))
-        except InputError as exc:
-            raise _relocated(exc, origin(exc.key)) from None
-    timeout = None
-    if "timeout" in table:
-        timeout = positive_scalar(table["timeout"], "timeout")
-    return links[0], links[1], timeout
 
 
 # ---------------------------------------------------------------------------------------------

@@ -13,35 +13,7 @@ unit and symbol of each, and the tests check that it covers every registered key
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
-
-@dataclass(frozen=True)
-class Key:
-    """One key of a scenario section.
-
-    Attributes
-    ----------
-    type : str
-        What the value is ("number", "n x n matrix", "string", ...).
-    default : str
-        Its value when left out ("required" when it must be given, "-" when leaving it out
-        switches the feature off).
-    meaning : str
-        What it sets, in one sentence.
-    unit : str
-        Its unit ("s", "1", ... ; "" when it has none, "of x" / "of u" for the state's and
-        input's own units).
-    symbol : str
-        The thesis's symbol, with the equation or assumption that defines it ("" when none).
-    """
-
-    type: str
-    default: str
-    meaning: str
-    unit: str = ""
-    symbol: str = ""
-
+from .._registry import Key
 
 #: Every section of a scenario file and its keys, in the order of the reference (the top
 #: level's keys under ``""``; ``"reference.steps"`` and ``"measurement.noise"`` are the keys
