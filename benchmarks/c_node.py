@@ -23,6 +23,7 @@ import struct
 import subprocess
 import tempfile
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from _stats import machine, summary, write_results
@@ -34,9 +35,9 @@ from apmpc.loop.plant_node import PlantNode
 from apmpc.loop.sensing import ObservedDrive
 from apmpc.loop.wire import encode
 from apmpc.net.secure import Sealer
-from apmpc.nodegen import generate_node, node_spec
+from apmpc.nodegen import NodeSpec, generate_node, node_spec
 from apmpc.nodegen.host import c_compiler
-from apmpc.scenario.loading import EXAMPLES_DIR, load_scenario
+from apmpc.scenario.loading import EXAMPLES_DIR, Scenario, load_scenario
 
 EPOCH = 1.9e9
 KEY = b"0123456789abcdef0123456789abcdef"
@@ -88,7 +89,7 @@ int main(int argc, char **argv) {
 """
 
 
-def record(example: str, duration: float) -> tuple[bytes, object]:
+def record(example: str, duration: float) -> tuple[bytes, tuple[Scenario, NodeSpec]]:
     """The closed loop of ``example`` as driver records: (0, t, datagram) for a received
     packet, (1, t, x) for a step."""
     sc = load_scenario(EXAMPLES_DIR / example, overrides=[f"simulation.duration={duration}"])
@@ -99,20 +100,22 @@ def record(example: str, duration: float) -> tuple[bytes, object]:
                      sample_period=None if est is None else est.sensor.period)
     ctrl = ControllerNode(sc.strategy, Ledger())
     sealer = Sealer(KEY, session=7)
-    drive = ModelDrive(sc.model, sc.x0, np.asarray(sc.strategy.Q, float),
+    truth = ModelDrive(sc.model, sc.x0, np.asarray(sc.strategy.Q, float),
                        np.asarray(sc.strategy.R, float), sc.output_step, None, {}, sc.reltol)
+    drive: ModelDrive | ObservedDrive = truth
     measured: list[np.ndarray] = []
     if est is not None:                 # the node sees x^; the C node is given y
         correct = est.correct
 
-        def recording(j, x_prior, u, y):
+        def recording(j: int, x_prior: np.ndarray, u: np.ndarray, y: np.ndarray) -> np.ndarray:
             measured.append(np.array(y, float))
             return correct(j, x_prior, u, y)
 
-        est.correct = recording
-        drive = ObservedDrive(drive, est.sensor, est, Ledger(), m=sc.model.m, x_hat0=sc.x_hat0)
+        est.correct = recording         # type: ignore[method-assign]
+        drive = ObservedDrive(truth, est.sensor, est, Ledger(), m=sc.model.m, x_hat0=sc.x_hat0)
     out = bytearray()
-    t, x, law, inbox, used = 0.0, drive.x, None, [], 0
+    inbox: list[bytes] = []
+    t, x, law, used = 0.0, drive.x, None, 0
     reports = [node.initial_report(0.0, x)]
     while True:
         for dg in inbox:
@@ -145,10 +148,11 @@ def main() -> None:
     parser = argparse.ArgumentParser()
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
-    if c_compiler() is None:
-        raise SystemExit("no C compiler")
     repeat = 20 if args.quick else 200
-    results: dict[str, object] = {"machine": machine(), "repeat": repeat}
+    results: dict[str, Any] = {"machine": machine(), "repeat": repeat}
+    cc = c_compiler()
+    if cc is None:
+        raise SystemExit("no C compiler")
     for name, example, duration in (("algorithm-3.1", "cart-pendulum-self-triggered.toml", 10.0),
                                     ("event-triggered", "spring-mass-damper-event-triggered.toml",
                                      5.0),
@@ -159,7 +163,7 @@ def main() -> None:
             generate_node(sc, d, spec=spec)
             (d / "driver.c").write_text(DRIVER)
             (d / "records.bin").write_bytes(recs)
-            subprocess.run([c_compiler(), "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-O2",
+            subprocess.run([cc, "-std=c99", "-D_POSIX_C_SOURCE=200809L", "-O2",
                             "-ffp-contract=off", "-o", str(d / "driver"), str(d / "driver.c"),
                             str(d / "apmpc_node.c"), str(d / "sha256.c"), "-lm"], check=True)
             lines = subprocess.run([str(d / "driver"), str(d / "records.bin"), str(repeat)],
@@ -168,7 +172,7 @@ def main() -> None:
         for what, value in zip(lines[::2], lines[1::2], strict=True):
             times.setdefault(what, []).append(1e-9 * float(value))
         results[name] = {what: summary(v) for what, v in times.items()}
-        for what, v in results[name].items():                   # type: ignore[union-attr]
+        for what, v in results[name].items():
             print(f"{name:16s} node_{what:12s} median {1e6 * v['median']:7.2f} us  p10 "
                   f"{1e6 * v['p10']:6.2f}  p90 {1e6 * v['p90']:6.2f}  max "
                   f"{1e6 * v['max']:7.2f}  n = {v['n']}")

@@ -45,7 +45,7 @@ from _stats import machine, summary, write_results
 from apmpc.scenario.loading import scenario_from_dict
 from apmpc.scenario.thesis_examples import ALG_4_2_EX_4_2, example
 from apmpc.study import load_sweep, run_sweep, sweep_from_dict
-from apmpc.study.sweep import _limit_blas
+from apmpc.study._blas import limit_blas
 
 WALL = ("wall_time_s", "decision_time.", "solve_time.")
 
@@ -149,7 +149,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="N = 1..10 for the speed-up")
     args = ap.parse_args()
-    _limit_blas()               # one BLAS thread here too, as in the engine's cells and workers
+    limit_blas()                # one BLAS thread here too, as in the engine's cells and workers
     Ns = list(range(1, 11 if args.quick else 101))
     with tempfile.TemporaryDirectory(prefix="apmpc-sweep-bench-") as tmp:
         results = {"machine": machine(), "quick": args.quick,

@@ -6,20 +6,20 @@ Kalman filter, a Luenberger observer -- propagated exactly between samples
 
 The C node is given the measurements the Python :class:`~apmpc.loop.sensing.ObservedDrive`
 corrects with (NaN away from the sensor instants: it must find them itself), the same
-datagrams on the same clock.  Between samples Python propagates x^ with scipy's matrix
-exponential (cached per interval) and the C node with its own ([13/13] Pade approximant,
-scaling and squaring), over intervals set at run time by the packets' arrivals: the two
-exponentials agree to rounding, not bit for bit.  So here, instead of bit-identical reports:
+datagrams on the same clock.  Both compute the estimate in one order of IEEE operations (the
+section "the node's arithmetic" of :mod:`apmpc.numerics.estimation`; apmpc_node.c compiled
+with ``-ffp-contract=off``): e^{F tau} of the lifted generator by the same [13/13] Pade
+approximant over intervals set at run time by the packets' arrivals, the gains and A_h, W_h
+from the configuration's exact literals.  So, checked at every step:
 
-* every report has the same envelope, sequence number, time, reason and faults, and its state
-  (the estimate) agrees to ``RTOL`` relative to the estimate's norm;
-* the estimate at every step, and the applied inputs (a sampled local law acts on x^), agree
-  to ``RTOL``; the wake-ups (the sensor instants among them), the fate of every datagram and
-  the books (sensor samples included) are the same.
+* the estimate is the Python node's bit for bit, and every sealed report (the estimate is its
+  state) is the Python node's datagram, byte for byte;
+* the applied inputs (a sampled local law acts on x^) agree to ``RTOL`` relative;
+* the wake-ups (the sensor instants among them), the fate of every datagram and the books
+  (sensor samples included) are the same.
 
-``RTOL`` = 1e-12, what the state-feedback lockstep allows the inputs: the difference measured
-is some 1e-15 (the estimator's error dynamics contract, so rounding does not build up).
-Skipped, with the reason, without a C compiler.
+``RTOL`` = 1e-12, what the state-feedback lockstep allows the inputs (the difference measured
+is 0).  Skipped, with the reason, without a C compiler.
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ from test_c_node_lockstep import EPOCH, KEY, Network, PythonPlant, bad_datagrams
 
 from apmpc.loop.engine import ModelDrive
 from apmpc.loop.sensing import ObservedDrive
-from apmpc.loop.wire import decode
 from apmpc.nodegen import generate_node, node_spec
 from apmpc.nodegen.host import CNode, build, c_compiler
 from apmpc.scenario.loading import EXAMPLES_DIR, scenario_from_dict
@@ -93,7 +92,7 @@ VARIANTS = {
 def lockstep(sc, tmp, *, duration: float, seed: int, loss: float = 0.1
              ) -> tuple[dict, Counter, PythonPlant, ObservedDrive, float, int]:
     """Both nodes over ``duration``; returns the C books, the Python fates, the Python plant,
-    its observed drive, the largest relative difference of the estimates and the steps."""
+    its observed drive, the largest relative difference of the inputs and the steps."""
     spec = node_spec(sc)
     generate_node(sc, tmp, spec=spec)
     lib = build(tmp, "shared")
@@ -134,21 +133,15 @@ def lockstep(sc, tmp, *, duration: float, seed: int, loss: float = 0.1
         u_py, t_py, reports = py.step(t, x_hat)
         u_c, t_c = c.step(t, y if est is not None else x_hat)
         scale = max(1.0, float(np.linalg.norm(x_hat)))
-        diff = 0.0 if est is None else float(np.max(np.abs(c.estimate - x_hat))) / scale
-        worst = max(worst, diff)
-        assert diff <= RTOL, (t, c.estimate, x_hat)
+        if est is not None:
+            assert c.estimate.tobytes() == x_hat.tobytes(), (t, c.estimate, x_hat)
+        worst = max(worst, float(np.max(np.abs(u_c - u_py), initial=0.0)) / scale)
         np.testing.assert_allclose(u_c, u_py, rtol=RTOL, atol=RTOL * scale, err_msg=f"t = {t}")
         t_py = max(min(t_py, drive.next_wake(t)), t)
         assert t_c == pytest.approx(t_py, rel=1e-12, abs=1e-12), t
         for report in reports:
             sealed_c, sealed_py = c.poll(EPOCH + t), py.seal(report, t)
-            assert est is not None or sealed_c == sealed_py, t
-            assert sealed_c is not None and len(sealed_c) == len(sealed_py)
-            assert sealed_c[:28] == sealed_py[:28], t           # the envelope's header
-            got = decode(sealed_c[28:-32])
-            assert (got.seq, got.t, got.reason, got.faults) == \
-                (report.seq, report.t, report.reason, report.faults), t
-            np.testing.assert_allclose(got.x, report.x, rtol=0.0, atol=RTOL * scale)
+            assert sealed_c == sealed_py, (t, report)
             net.send(report)
         assert c.poll(EPOCH + t) is None
         steps += 1
@@ -164,8 +157,8 @@ def lockstep(sc, tmp, *, duration: float, seed: int, loss: float = 0.1
 
 @pytest.mark.parametrize("variant", list(VARIANTS))
 def test_c_estimator_is_the_python_estimator(variant, tmp_path):
-    """The estimate, the reports and the inputs of the C node are the Python node's (to
-    rounding); the same sensor samples, transmissions and drops."""
+    """The estimate and the reports of the C node are the Python node's bit for bit, its inputs
+    to ``RTOL``; the same sensor samples, transmissions and drops."""
     sc = scenario_from_dict(VARIANTS[variant], source=variant, base=EXAMPLES_DIR)
     cled, fates, py, drive, worst, steps = lockstep(sc, tmp_path, duration=1.5, seed=31)
     check_books(cled, fates, py)
@@ -175,5 +168,5 @@ def test_c_estimator_is_the_python_estimator(variant, tmp_path):
         assert cled["sensor_samples"] == py.ledger.sensor_samples == samples
     assert steps >= samples and cled["reports_sent"] >= 3
     assert fates["unauthenticated"] > 0 and fates["replayed"] > 0
-    print(f"{variant}: {steps} steps, {samples} samples, largest relative difference of "
-          f"the estimates {worst:.3g}")
+    print(f"{variant}: {steps} steps, {samples} samples, {cled['reports_sent']} reports "
+          f"bit-identical, largest relative difference of the inputs {worst:.3g}")

@@ -228,12 +228,13 @@ def bad_datagrams(net: Network, plant: PythonPlant, plant_id: int | None, t: flo
 
 
 def run_lockstep(path: Path, duration: float, tmp: Path, *, plant_id: int | None, seed: int,
-                 loss: float = 0.1, every_kind: bool = False, network: type = Network
-                 ) -> tuple[dict, Counter, int, PythonPlant]:
+                 loss: float = 0.1, every_kind: bool = False, network: type = Network,
+                 max_payload: int | None = None) -> tuple[dict, Counter, int, PythonPlant]:
     """Drive both nodes over ``duration`` (``every_kind``: the node generated for every plan
-    and rule; ``network``: who answers the reports)."""
+    and rule; ``network``: who answers the reports; ``max_payload``: the node's packet
+    buffer, default sized from the scenario's first decision)."""
     sc = load_scenario(path)
-    spec = node_spec(sc)
+    spec = node_spec(sc, max_payload=max_payload)
     if every_kind:
         spec = replace(spec, plans=tuple(PLANS), rules=tuple(RULES))
     generate_node(sc, tmp, spec=spec)

@@ -2,12 +2,21 @@
 remaining example scenarios (GridTrajectory with its ramps, PredictionErrorRule (5.24)-(5.25),
 adaptive samples, setpoints of a nonlinear plant), the envelope with a plant id under heavy
 loss, and a node generated for every plan and rule answered with packets of every kind.
-cartpole-adaptive-samples.toml (the strategy of pendulum-adaptive-samples.toml) is left out for
-time: its first decision alone takes 15 s here; it passes in lockstep too.  The harness and
-what is checked: tests/test_c_node_lockstep.py.  Skipped, with the reason, without a C
-compiler."""
+
+cartpole-adaptive-samples.toml (Algorithm 4.2 on a 4-state plant) takes some 15 s per decision
+here, so its controller's answers are replayed from a recorded lockstep run of the same
+scenario, seed and channel (:data:`ANSWERS`, written by ``python
+tests/test_c_node_lockstep_more.py --record``): both nodes get the same packets, which is all
+the lockstep needs of them; a report the recording has no answer for is decided live.  The
+harness and what is checked: tests/test_c_node_lockstep.py.  Skipped, with the reason, without
+a C compiler."""
 
 from __future__ import annotations
+
+import json
+import sys
+import tempfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,8 +33,10 @@ from apmpc.loop.protocol import (
     ReportAt,
     SampleAndHold,
 )
+from apmpc.loop.wire import decode, encode
+from apmpc.nodegen import node_spec
 from apmpc.nodegen.host import c_compiler
-from apmpc.scenario.loading import EXAMPLES_DIR
+from apmpc.scenario.loading import EXAMPLES_DIR, load_scenario
 
 pytestmark = pytest.mark.skipif(c_compiler() is None, reason="no C compiler (cc, gcc, clang)")
 
@@ -129,3 +140,84 @@ def test_every_plan_and_rule_in_lockstep(tmp_path):
     assert {"event", "scheduled", "schedule-end", "retry"} <= reasons, reasons
     assert {"late_packet", "fallback", "retry", "stale_packet"} <= faults, faults
     assert cled["measurements"] > 0 and steps > 100
+
+
+ANSWERS = Path(__file__).with_name("c_node_cartpole_answers.json")
+"""The recorded answers of cartpole-adaptive-samples.toml's controller in its lockstep run."""
+CARTPOLE = {"example": "cartpole-adaptive-samples.toml", "duration": 3.0, "seed": 31}
+
+
+class Replayed(Network):
+    """The scenario's controller, its ``answers`` read from a recording by the report they
+    answer (wire bytes, or None: no packet); a report the recording has no answer for is
+    decided by the controller itself (counted in ``live``)."""
+
+    def __init__(self, sc, plant_id, seed, loss, answers: dict[int, bytes | None]):
+        super().__init__(sc, plant_id, seed, loss)
+        self.answers, self.live = answers, 0
+
+    def decide(self, report, t):
+        if report.seq not in self.answers:
+            self.live += 1
+            return super().decide(report, t)
+        data = self.answers[report.seq]
+        return None if data is None else decode(data)
+
+
+class Recording(Network):
+    """The scenario's controller, its answers kept by the report they answer."""
+
+    def __init__(self, sc, plant_id, seed, loss):
+        super().__init__(sc, plant_id, seed, loss)
+        self.answers: dict[int, str | None] = {}
+
+    def decide(self, report, t):
+        packet = super().decide(report, t)
+        self.answers[report.seq] = None if packet is None else encode(packet).hex()
+        return packet
+
+
+def test_cartpole_adaptive_samples_in_lockstep_on_recorded_answers(tmp_path):
+    """Algorithm 4.2 on the cart-pole: bit-identical reports, the same inputs (1e-12) and the
+    same fate of every datagram, on its controller's recorded answers."""
+    record = json.loads(ANSWERS.read_text(encoding="utf-8"))
+    assert {k: record[k] for k in CARTPOLE} == CARTPOLE
+    answers = {int(k): None if v is None else bytes.fromhex(v)
+               for k, v in record["answers"].items()}
+    nets: list[Replayed] = []
+
+    def network(sc, plant_id, seed, loss):
+        nets.append(Replayed(sc, plant_id, seed, loss, answers))
+        return nets[-1]
+
+    cled, fates, steps, py = run_lockstep(
+        EXAMPLES_DIR / CARTPOLE["example"], CARTPOLE["duration"], tmp_path, plant_id=None,
+        seed=CARTPOLE["seed"], network=network, max_payload=record["max_payload"])
+    check_books(cled, fates, py)
+    assert steps > 10 and cled["reports_sent"] >= 3
+    print(f"cartpole: {steps} steps, {cled['reports_sent']} reports, {nets[0].live} of them "
+          "decided live")
+
+
+def record_cartpole() -> None:
+    """Run the cart-pole's lockstep with its controller deciding live and write the answers
+    to :data:`ANSWERS` (minutes: every decision is an NLP of Algorithm 4.2)."""
+    sc = load_scenario(EXAMPLES_DIR / CARTPOLE["example"])
+    max_payload = node_spec(sc).max_payload
+    nets: list[Recording] = []
+
+    def network(sc, plant_id, seed, loss):
+        nets.append(Recording(sc, plant_id, seed, loss))
+        return nets[-1]
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run_lockstep(EXAMPLES_DIR / CARTPOLE["example"], CARTPOLE["duration"], Path(tmp),
+                     plant_id=None, seed=CARTPOLE["seed"], network=network,
+                     max_payload=max_payload)
+    ANSWERS.write_text(json.dumps({**CARTPOLE, "max_payload": max_payload,
+                                   "answers": nets[0].answers}, indent=1) + "\n",
+                       encoding="utf-8")
+
+
+if __name__ == "__main__" and sys.argv[1:] == ["--record"]:
+    record_cartpole()

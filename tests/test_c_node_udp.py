@@ -43,6 +43,11 @@ RUNS = [
     ("spring-mass-damper-event-triggered.toml", 3.0, 0.2, False),   # timeout 0.01 s = 50 ms
     ("dc-motor-encoder.toml", 2.0, 1.0, False),        # output feedback: the Kalman filter
 ]
+# delay bounds given to runs whose example has none: without one (tau_d = 0) every packet
+# starts at its report, so any answer is late, by the machine's delay, and moves the run off
+# the simulated one; with tau_d the packet starts tau_d after its report at the node as in
+# the simulation, and a later answer is a stall of the machine, skipped with the figures
+TAU_D = {"dc-motor-encoder.toml": 0.05}
 
 
 def shortened(example: str, duration: float, tmp: Path) -> Path:
@@ -54,6 +59,8 @@ def shortened(example: str, duration: float, tmp: Path) -> Path:
     text, count = re.subn(r"(?m)^duration\s*=.*$", f"duration = {duration!r}", text)
     assert count == 1
     text = re.sub(r"(?m)^(noise = \{ kind = \"uniform\", bound = )[0-9.e-]+", r"\g<1>0.0", text)
+    if example in TAU_D:
+        text = text.replace("[controller]\n", f"[controller]\ntau_d = {TAU_D[example]!r}\n", 1)
     path = tmp / example
     path.write_text(text, encoding="utf-8")
     return path

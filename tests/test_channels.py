@@ -15,10 +15,20 @@ import pytest
 from typer.testing import CliRunner
 
 import apmpc
+from apmpc._registry import BUILT_IN
 from apmpc.cli import app
 from apmpc.errors import InputError
 from apmpc.loop.channel import Channel, default_timeout
+from apmpc.loop.channel_models import (
+    CHANNELS,
+    Bernoulli,
+    ConstantDelay,
+    GilbertElliott,
+    TraceModel,
+    UniformDelay,
+)
 from apmpc.loop.plant_node import PlantNode
+from apmpc.scenario import schema
 from apmpc.scenario.loading import EXAMPLES_DIR, build_channels, scenario_from_dict
 
 runner = CliRunner()
@@ -182,7 +192,8 @@ def test_a_scenario_trace_replays_in_the_closed_loop(tmp_path: Path) -> None:
             "channel": {"uplink": {"trace": "up.csv"}}}
     data["simulation"] = {**data["simulation"], "duration": 5.0}
     sc = scenario_from_dict(data, source="s.toml", base=tmp_path / "sub")
-    assert sc.uplink.trace is not None and sc.downlink.trace is None
+    assert isinstance(sc.uplink.loss, TraceModel) and sc.uplink.delay is sc.uplink.loss
+    assert isinstance(sc.downlink.loss, Bernoulli)
     assert sc.uplink.describe()["trace"] == str(tmp_path / "sub" / "up.csv")
     res = sc.run()
     assert res.completed and res.ledger.balanced()
@@ -321,7 +332,8 @@ def test_channel_keys_apply_per_direction() -> None:
     up, down, _ = build_channels({"loss_model": "gilbert-elliott", "p_gb": 0.1, "p_bg": 0.5,
                                   "reorder": False, "compute_delay": 0.01, "seed": 4,
                                   "uplink": {"p_bg": 0.25}})
-    assert (up.p_bg, down.p_bg, up.p_gb, down.p_gb) == (0.25, 0.5, 0.1, 0.1)
+    assert isinstance(up.loss, GilbertElliott) and isinstance(down.loss, GilbertElliott)
+    assert (up.loss.p_bg, down.loss.p_bg, up.loss.p_gb, down.loss.p_gb) == (0.25, 0.5, 0.1, 0.1)
     assert not up.reorder and not down.reorder
     assert (up.compute_delay, down.compute_delay) == (0.0, 0.01)
     assert (up.seed, down.seed) == (4, 5)
@@ -338,6 +350,73 @@ def test_the_bursty_example_runs() -> None:
     assert down["loss_model"] == "gilbert-elliott" and down["compute_delay"] == 0.02
     assert res.settings["uplink"]["compute_delay"] == 0.0
     assert down["stationary_loss"] == pytest.approx(0.03 / 0.28 * 0.6 + 0.25 / 0.28 * 0.01)
+
+
+# --- one class per loss model and per delay model, on a registry ---------------------------
+
+def test_every_built_in_model_is_a_registry_entry_whose_keys_the_schema_lists() -> None:
+    """The built-in loss and delay models are entries of CHANNELS (registered as a plug-in's
+    are), each key they take is a [channel] and a direction-table key of the schema, with a
+    type, a default and a meaning."""
+    builtin = {r.entry.name: r.entry for r in CHANNELS.registered() if r.origin == BUILT_IN}
+    assert builtin.keys() == {"bernoulli", "gilbert-elliott", "trace", "constant", "uniform"}
+    assert {n for n, e in builtin.items() if "loss" in e.roles} == {
+        "bernoulli", "gilbert-elliott", "trace"}
+    assert {n for n, e in builtin.items() if "delay" in e.roles} == {
+        "constant", "uniform", "trace"}
+    for entry in builtin.values():
+        for key, spec in entry.keys.items():
+            assert key in schema.keys("channel") and key in schema.keys("channel.uplink"), key
+            assert spec.type and spec.default and spec.meaning, key
+    assert {"loss_model", "delay_model"} <= set(schema.keys("channel.uplink"))
+
+
+def test_a_channel_of_model_objects_draws_as_the_named_models() -> None:
+    """Channel(loss=GilbertElliott(...), delay=UniformDelay(...)) is the channel that
+    loss_model = "gilbert-elliott" and delay = [d_min, d_max] name: per message the loss model
+    draws first (the transition, then the loss), then the delay model, on one stream."""
+    named = Channel(delay=(0.01, 0.05), loss_model="gilbert-elliott", p_gb=0.2, p_bg=0.4,
+                    loss_good=0.1, loss_bad=0.8, seed=9)
+    composed = Channel(delay=UniformDelay((0.01, 0.05)), seed=9,
+                       loss=GilbertElliott(p_gb=0.2, p_bg=0.4, loss_good=0.1, loss_bad=0.8))
+    assert composed.describe() == named.describe()
+    rng, bad = np.random.default_rng(9), False
+    for k in range(3000):
+        t = 0.01 * k
+        bad = bad != (rng.random() < (0.4 if bad else 0.2))
+        lost = rng.random() < (0.8 if bad else 0.1)
+        d = float(rng.uniform(0.01, 0.05))
+        expected = None if lost else t + d
+        assert named.transmit(t) == composed.transmit(t) == expected
+    with pytest.raises(InputError) as info:
+        Channel(loss=Bernoulli(0.1), loss_model="bernoulli")
+    assert info.value.key == "loss_model"
+
+
+def test_delay_model_names_the_delay_model(tmp_path: Path) -> None:
+    """delay_model is inferred from delay (a number: constant, a pair: uniform, a trace:
+    trace) or named; a named model takes only its own keys, and a trace's losses go with a
+    constant delay when delay_model says so."""
+    up, down, _ = build_channels({"delay_model": "uniform", "delay": [0.02, 0.02],
+                                  "downlink": {"delay_model": "constant", "delay": 0.03}})
+    assert isinstance(up.delay, UniformDelay) and up.transit_max == 0.02
+    assert isinstance(down.delay, ConstantDelay) and down.transit_max == 0.03
+    for table, key, fragment in (
+            ({"delay_model": "uniform", "delay": 0.01}, "[channel] delay", "[d_min, d_max]"),
+            ({"delay_model": "uniform", "delay": [0.0, 0.1], "downlink": {"delay": 0.01}},
+             "[channel.downlink] delay", "[d_min, d_max]"),
+            ({"delay_model": "normal"}, "[channel] delay_model",
+             "unknown delay model 'normal'; valid: trace, constant, uniform"),
+            ({"delay_model": "bernoulli"}, "[channel] delay_model", "unknown delay model"),
+            ({"loss_model": "constant"}, "[channel] loss_model", "unknown loss model"),
+            ({"delay_model": "uniform"}, "[channel] delay", "is required by delay_model")):
+        with pytest.raises(InputError) as info:
+            build_channels(table)
+        assert info.value.key == key and fragment in info.value.message, info.value
+    rows = [(0.0, 0.5, False), (1.0, 0.5, True), (2.0, 0.5, False)]
+    ch = Channel(loss_model="trace", delay_model="constant", trace=rows, delay=0.01)
+    assert isinstance(ch.delay, ConstantDelay) and ch.transit_max == 0.01
+    assert [ch.transmit(t) for t in (0.5, 1.5, 2.5)] == [0.51, None, 2.51]
 
 
 # --- bad input ------------------------------------------------------------------------------
@@ -368,13 +447,14 @@ duration = 1.0
 BAD_CHANNELS = [
     # (description, [channel] lines replacing "delay = 0.01", trace text, fragments)
     ("unknown loss model", 'loss_model = "markov"', None,
-     ["[channel] loss_model", "'bernoulli', 'gilbert-elliott'", "'markov'"]),
+     ["[channel] loss_model", "valid: bernoulli, gilbert-elliott, trace", "'markov'"]),
     ("p_gb above 1", 'loss_model = "gilbert-elliott"\np_gb = 1.5\np_bg = 0.2', None,
      ["[channel] p_gb", "[0, 1]", "1.5"]),
     ("p_bg missing", 'loss_model = "gilbert-elliott"\np_gb = 0.1', None,
      ["[channel] p_bg", "is required"]),
     ("loss with gilbert-elliott", 'loss = 0.1\nloss_model = "gilbert-elliott"\np_gb = 0.1\n'
-     'p_bg = 0.2', None, ["[channel] loss", "loss_good and loss_bad"]),
+     'p_bg = 0.2', None, ["[channel] loss", "loss_model = 'bernoulli'",
+                          "takes p_gb, p_bg, loss_good, loss_bad"]),
     ("never leaves the bad state", 'loss_model = "gilbert-elliott"\np_gb = 0.1\np_bg = 0',
      None, ["[channel] p_bg", "stay in the bad state"]),
     ("p_gb with bernoulli", "p_gb = 0.1", None, ["[channel] p_gb", "gilbert-elliott"]),
@@ -391,7 +471,8 @@ BAD_CHANNELS = [
     ("negative trace delay", 'trace = "t.csv"', "time,delay,lost\n0,-0.01,0\n",
      ["[channel] trace", "row 1", "column 'delay'", ">= 0"]),
     ("trace with a delay", 'delay = 0.01\ntrace = "t.csv"', "time,delay,lost\n0,0.01,0\n",
-     ["[channel] delay", "the trace gives"]),
+     ["[channel] delay", "delay_model = 'constant' or 'uniform'",
+      "the delay model is 'trace'"]),
     ("compute delay in the uplink", "[channel.uplink]\ncompute_delay = 0.01", None,
      ["[channel.uplink] compute_delay", "belongs to the downlink", "[channel.downlink]"]),
     ("compute delay text", 'compute_delay = "slow"', None,

@@ -22,7 +22,9 @@ from typer.testing import CliRunner
 
 import apmpc
 from apmpc import InputError, thesis
-from apmpc.cli import _fmt, _metrics_table, app
+from apmpc.cli import app
+from apmpc.cli.output import fmt_value
+from apmpc.cli.results import metrics_table
 from apmpc.scenario.loading import load_scenario
 
 runner = CliRunner()
@@ -210,13 +212,13 @@ def test_metrics_in_plain_words() -> None:
     metrics = {"transmissions": 1, "convergence_time": None, "mean_interval": None,
                "decision_time": {"mean": None, "median": None, "max": None}}
     console = Console(record=True, width=200)
-    console.print(_metrics_table(metrics, "m"))
+    console.print(metrics_table(metrics, "m"))
     text = console.export_text()
     assert "None" not in text
     assert "not reached" in text and "none" in text
-    assert _fmt({}) == "none"
-    assert _fmt({"bad-mac": 3}) == "bad-mac 3"
-    assert _fmt(np.float64(8.10551)) == "8.106"
+    assert fmt_value({}) == "none"
+    assert fmt_value({"bad-mac": 3}) == "bad-mac 3"
+    assert fmt_value(np.float64(8.10551)) == "8.106"
 
 
 def test_plot_run_uses_the_model_names(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -313,11 +315,11 @@ def test_reproduce_progress_bar_has_elapsed_time_and_eta(monkeypatch: pytest.Mon
     and an ETA of the whole reproduction.  Piped, the lines say the time left."""
     import io
 
-    from apmpc import cli
+    from apmpc.cli import output
     _fake_runs(monkeypatch)
     screen = io.StringIO()
-    monkeypatch.setattr(cli, "err", Console(file=screen, force_terminal=True, width=160,
-                                            color_system=None))
+    monkeypatch.setattr(output, "err", Console(file=screen, force_terminal=True, width=160,
+                                               color_system=None))
     res = runner.invoke(app, ["reproduce", "fake-run-a"])
     assert res.exit_code == 0, res.output
     drawn = screen.getvalue()
@@ -326,16 +328,16 @@ def test_reproduce_progress_bar_has_elapsed_time_and_eta(monkeypatch: pytest.Mon
     # the columns are there, whatever the machine's speed (h:mm:ss)
     assert re.search(r"elapsed \d+:\d\d:\d\d", drawn) and re.search(r"ETA \d+:\d\d:\d\d",
                                                                           drawn)
-    monkeypatch.setattr(cli, "err", Console(file=io.StringIO(), force_terminal=True,
-                                            width=160, color_system=None))
-    screen = cli.err.file
+    monkeypatch.setattr(output, "err", Console(file=io.StringIO(), force_terminal=True,
+                                               width=160, color_system=None))
+    screen = output.err.file
     monkeypatch.setattr(thesis, "targets", lambda: [thesis._TARGETS["fake-run-a"],
                                                     thesis._TARGETS["fake-run-b"]])
     res = runner.invoke(app, ["reproduce", "all"])
     assert res.exit_code == 0, res.output
     assert "target 2 of 2" in screen.getvalue()
     # piped: plain lines, "done in" with the time left after the first of two targets
-    monkeypatch.setattr(cli, "err", cli._console(stderr=True))
+    monkeypatch.setattr(output, "err", output.make_console(stderr=True))
     res = runner.invoke(app, ["reproduce", "all"])
     assert res.exit_code == 0, res.output
     assert "fake-run-a: done in" in res.stderr and "(1 of 2 targets; ETA 0:00:0" in res.stderr
@@ -491,7 +493,7 @@ def test_setpoint_segments_read_one_line_each() -> None:
                 {"t_start": 40.0, "t_end": 80.0, "x_s": [6.000000000000006, 3.0],
                  "convergence_time": None, "terminal_entry_time": 42.47}]
     console = Console(record=True, width=200)
-    console.print(_metrics_table({"transmissions": 22, "segments": segments}, "m"))
+    console.print(metrics_table({"transmissions": 22, "segments": segments}, "m"))
     lines = console.export_text().splitlines()
     assert any("t 0 to 39.99: x_s [4, 2], converged 18.88, in Phi 4.73" in line
                for line in lines)

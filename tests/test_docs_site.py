@@ -46,7 +46,10 @@ def test_api_reference_documents_the_key_objects(site: Path) -> None:
         assert f'id="apmpc.{name}"' in top, name
     simulate = top[top.index('id="apmpc.simulate"'):]
     assert "Run the networked closed loop" in simulate[:20000]
-    assert "Retransmission timeout" in simulate[:20000]          # the Parameters section
+    assert "SimulationOptions" in simulate[:20000]               # the Parameters section
+    loop = _page(site, "api/loop")
+    options = loop[loop.index('id="apmpc.loop.simulation.SimulationOptions"'):]
+    assert "Retransmission timeout" in options[:20000]           # the options, documented
     assert "Algorithm 3.1 (self-triggered MPC via multiple discretizations)" in top
     expected = {
         "api/loop": ("apmpc.loop.simulation.simulate", "apmpc.loop.result.Result",

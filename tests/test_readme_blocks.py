@@ -395,7 +395,7 @@ def test_the_readme_names_only_shipped_examples() -> None:
     study (what `apmpc list` shows)."""
     from apmpc.scenario.loading import example_scenarios
     from apmpc.scenario.network_file import example_networks
-    from apmpc.study.sweep import example_studies
+    from apmpc.study.sweep_file import example_studies
     shipped = {*example_scenarios(), *example_networks(), *example_studies()}
     named = {m for d in DOCUMENTS for b in blocks(d)
              for m in re.findall(r"example:[\w.-]+", b.text)}
@@ -420,7 +420,7 @@ def test_the_shipped_studies_resolve_and_are_listed() -> None:
     from apmpc.cli import app
     from apmpc.errors import InputError
     from apmpc.study import read_sweep
-    from apmpc.study.sweep import example_studies
+    from apmpc.study.sweep_file import example_studies
     assert "example:dc-motor-loss" in example_studies()
     sweep = read_sweep("example:dc-motor-loss")
     assert sweep.name == "dc-motor-loss" and len(list(sweep.cells())) == 12

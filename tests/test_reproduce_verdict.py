@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from apmpc import cli, thesis
-from apmpc.cli import app
+from apmpc import thesis
+from apmpc.cli import app, progress
 from apmpc.loop.ledger import Ledger
 from apmpc.loop.result import Result
 from apmpc.thesis import (
@@ -118,7 +118,7 @@ def test_eta_scales_the_estimates_by_the_pace_so_far(monkeypatch) -> None:
     monkeypatch.setattr(time, "perf_counter", lambda: clock[0])
     targets = [thesis.Target(f"t{k}", "", lambda o: None, seconds=s)
                for k, s in enumerate((10.0, 20.0, 30.0))]
-    bars = cli._Reproduction(targets)
+    bars = progress.Reproduction(targets)
     assert bars.estimate() == 60.0
     bars.start("t0")
     clock[0] += 4.0
@@ -148,7 +148,7 @@ def test_reproduce_ends_with_the_verdict_within_120_columns(tmp_path, monkeypatc
     assert "┃" not in text
     lines = text.rstrip().splitlines()
     head = next(k for k, line in enumerate(lines) if line.startswith("verdict: 2 targets"))
-    assert f"(estimated {cli._clock(sum(t.seconds for t in chosen))})" in lines[head]
+    assert f"(estimated {progress.clock(sum(t.seconds for t in chosen))})" in lines[head]
     assert lines[head + 1].startswith("  table-3.1: differs (")
     assert lines[-1] == f"  values: {tmp_path / 'all.json'}"
     # every cell that reads "not reached" carries a marker whose reason follows the table

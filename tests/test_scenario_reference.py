@@ -16,7 +16,7 @@ import pytest
 import apmpc.scenario.builders  # noqa: F401  (registers the built-in strategies)
 from apmpc.errors import InputError
 from apmpc.models import LinearModel, NonlinearModel
-from apmpc.scenario import loading, output_feedback, registry, schema
+from apmpc.scenario import loading, network_file, output_feedback, registry, schema
 
 REPO = Path(__file__).resolve().parents[1]
 PAGE = REPO / "docs" / "reference" / "scenario.md"
@@ -47,9 +47,10 @@ def test_the_checked_in_reference_is_what_the_tool_generates() -> None:
 
 
 def test_every_key_validation_accepts_is_in_the_reference() -> None:
-    """Each section's keys as loading.py checks them (its key lists), the output-feedback
-    sections' as output_feedback.py checks them, and every registered strategy's
-    ``[controller]`` keys are rows of the page's section for them."""
+    """Each section's keys as validation checks them (its key lists), the output-feedback
+    sections' as output_feedback.py checks them, a network file's as network_file.py checks
+    them, and every registered strategy's ``[controller]`` keys are rows of the page's section
+    for them."""
     text = PAGE.read_text(encoding="utf-8")
     sections = _sections(text, "##")
     checked = {
@@ -64,6 +65,9 @@ def test_every_key_validation_accepts_is_in_the_reference() -> None:
         "[measurement]": output_feedback.MEASUREMENT_KEYS,
         "[measurement] noise": output_feedback.NOISE_KEYS,
         "[estimator]": output_feedback.ESTIMATOR_KEYS,
+        "Network file: top level": network_file.NETWORK_KEYS,
+        "Network file: [channel]": network_file.MEDIUM_KEYS,
+        "Network file: [[loop]]": network_file.LOOP_KEYS,
     }
     for title, keys in checked.items():
         assert title in sections, title
@@ -87,11 +91,33 @@ def test_the_output_feedback_keys_are_the_tables() -> None:
     assert set(output_feedback.ESTIMATOR_KEYS) == set(schema.keys("estimator"))
 
 
-def test_every_registered_controller_key_has_a_type() -> None:
-    """schema.CONTROLLER covers every [controller] key of every registered strategy."""
-    keys = {k for info in registry.available() for k in info.keys}
-    assert keys - set(schema.CONTROLLER) == set()
-    assert set(schema.CONTROLLER) - keys == set(), "a type for a key no strategy takes"
+def test_every_registered_controller_key_has_a_type_a_default_and_a_meaning() -> None:
+    """Each built-in strategy's registry entry carries its [controller] keys' schema: a Key
+    with a type, a default (or "required") and a meaning, which the page shows."""
+    from apmpc._registry import Key
+    text, cell = PAGE.read_text(encoding="utf-8"), _tool()._cell
+    for info in registry.available():
+        for name, key in info.keys.items():
+            assert isinstance(key, Key), (info.name, name)
+            assert key.type and key.default and key.meaning, (info.name, name)
+            if registry.STRATEGIES.find(info.name).origin == "built-in":
+                assert key.type != "see the strategy", (info.name, name)
+                assert f"| `{name}` | {cell(key.type)} | {cell(key.default)} |" in text
+
+
+def test_a_plug_in_may_give_its_keys_meanings_alone() -> None:
+    """A StrategyInfo whose keys map to their meanings (strings) still registers: each
+    becomes a Key whose type and default point to the strategy."""
+    info = registry.StrategyInfo(name="meanings-only", aliases=(), summary="a test entry",
+                                 keys={"horizon": "prediction horizon"},
+                                 build=lambda ctx: None)  # type: ignore[arg-type,return-value]
+    key = info.keys["horizon"]
+    assert (key.type, key.default, key.meaning) == ("see the strategy", "see the meaning",
+                                                    "prediction horizon")
+    with pytest.raises(InputError, match=r"info.keys\['horizon'\]: expected a Key"):
+        registry.register(registry.StrategyInfo(name="bad-keys", aliases=(), summary="x",
+                                                keys={"horizon": 1},  # type: ignore[dict-item]
+                                                build=lambda ctx: None))  # type: ignore
 
 
 def test_the_reference_is_in_the_site_navigation() -> None:

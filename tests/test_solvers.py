@@ -11,7 +11,16 @@ import scipy.sparse as sp
 
 from apmpc.errors import InputError
 from apmpc.numerics.discretization import SampledData
-from apmpc.numerics.solvers import INF, LP, QP, SOLVERS, available_solvers, make_solver
+from apmpc.numerics.solvers import (
+    INF,
+    LP,
+    QP,
+    QP_SOLVERS,
+    DAQPSolver,
+    QPBackend,
+    available_solvers,
+    make_solver,
+)
 from apmpc.numerics.terminal import discrete_terminal
 from apmpc.ocp import SampledDataProblem
 
@@ -192,13 +201,34 @@ def test_crossed_ends_are_infeasible(name):
     assert res.status == "optimal" and np.max(np.abs(res.x - z)) <= 1e-6
 
 
-def test_unknown_solver_names_the_installed_choices():
+def test_unknown_solver_names_the_registered_choices():
     with pytest.raises(InputError) as err:
         make_solver(LP(*random_lp(0)), "cplex")
     assert err.value.key == "solver"
-    for name in INSTALLED:
-        assert f'"{name}"' in err.value.message
-    assert set(INSTALLED) <= set(SOLVERS) and "daqp" in INSTALLED
+    for name in QP_SOLVERS.names():
+        assert name in err.value.message
+    assert set(INSTALLED) <= set(QP_SOLVERS.names()) and "daqp" in INSTALLED
+
+
+def test_a_backend_that_solves_no_lps_refuses_one():
+    """The registry's description says what a backend solves; a QP-only one is refused an LP
+    in one line naming the backends that solve LPs, and still solves a QP."""
+
+    class QPOnlyDAQP(DAQPSolver):
+        name, label = "daqp-qp-only", "DAQP (QPs only)"
+
+    entry = QPBackend(QPOnlyDAQP, "DAQP for QPs only (a test)", lp=False)
+    try:
+        QP_SOLVERS.add(entry)
+        with pytest.raises(InputError) as err:
+            make_solver(LP(*random_lp(0)), "daqp-qp-only")
+        assert err.value.key == "solver" and "solves no LPs" in err.value.message
+        assert '"daqp"' in err.value.message and '"daqp-qp-only"' not in err.value.message
+        H, f, A, lo, hi, lb, ub = random_qp(0)
+        assert make_solver(QP(H, f, A, lo, hi, lb, ub), "daqp-qp-only").solve().status == \
+            "optimal"
+    finally:
+        QP_SOLVERS._entries.pop("daqp-qp-only", None)
 
 
 @pytest.mark.parametrize("name", INSTALLED)
@@ -247,7 +277,7 @@ def test_sampled_data_problem_refuses_an_unknown_solver(example_3_2):
     sd, terminal, cons = example_3_2
     with pytest.raises(InputError) as err:
         SampledDataProblem(sd, terminal, 0.1, 20, cons, solver="nope")
-    assert err.value.key == "solver" and '"daqp"' in err.value.message
+    assert err.value.key == "solver" and "valid: daqp" in err.value.message
 
 
 def test_scenario_selects_the_qp_solver() -> None:

@@ -40,6 +40,7 @@ import sys
 import tempfile
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "measurements" / "c-node-size.json"
@@ -102,7 +103,9 @@ def main() -> int:
         return 1
     version = subprocess.run(["arm-none-eabi-gcc", "--version"], capture_output=True,
                              text=True, check=True).stdout.splitlines()[0]
-    examples, refused, rules = {}, {}, {}
+    examples: dict[str, dict[str, Any]] = {}
+    refused: dict[str, str] = {}
+    rules: dict[str, dict[str, Any]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         for path in sorted(EXAMPLES_DIR.glob("*.toml")):
             sc = load_scenario(path)
@@ -126,7 +129,7 @@ def main() -> int:
         }
         for name, spec in variants.items():
             rules[name] = measure(sc, spec, Path(tmp) / f"variant{len(rules)}")
-        estimators = {}
+        estimators: dict[str, dict[str, Any]] = {}
         for name, sc in estimator_scenarios().items():
             estimators[name] = measure(sc, node_spec(sc), Path(tmp) / f"est{len(estimators)}")
             print(f"{name:45s} flash {estimators[name]['flash']:6d}  RAM "

@@ -1,7 +1,8 @@
 """Write the scenario file reference, docs/reference/scenario.md, from the one table of keys
 (apmpc.scenario.schema, which validation reads) and the strategies' registry (the
-``[controller]`` keys of each strategy).  tests/test_scenario_reference.py checks that the
-checked-in page equals what this prints.
+``[controller]`` keys of each strategy, with their types, defaults and units), and the keys
+of a network file (apmpc.scenario.schema.NETWORK).
+tests/test_scenario_reference.py checks that the checked-in page equals what this prints.
 
     python tools/scenario_reference.py            # rewrite docs/reference/scenario.md
     python tools/scenario_reference.py --check    # exit 1 when the page is out of date
@@ -11,10 +12,11 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 from apmpc.scenario import registry
-from apmpc.scenario.schema import CONTROLLER, SECTIONS, Key
+from apmpc.scenario.schema import NETWORK, SECTIONS, Key
 
 PAGE = Path(__file__).resolve().parents[1] / "docs" / "reference" / "scenario.md"
 
@@ -30,7 +32,8 @@ file, the `[section] key` and what was expected (exit 2).  `apmpc list` shows th
 and the shipped examples (`apmpc run example:NAME`); `docs/design.md` ("Scenario file")
 explains how the keys work together.  In the unit column, "of x" (of u, of y) is the state's
 (input's, output's) own unit, and 1 a dimensionless number.  The symbols are the thesis's, with
-the equation, assumption or remark that defines them.
+the equation, assumption or remark that defines them.  The last three sections are those of a
+network file, whose loops are scenarios.
 """
 
 SECTION_TITLES = {
@@ -48,7 +51,8 @@ SECTION_NOTES = {
     "terminal": "Optional: the terminal ingredients are computed when absent, and checked "
                 "when given.",
     "controller": "`strategy` chooses the scheme; the other keys are the scheme's own, listed "
-                  "below per strategy (the meaning and default are the strategy's).",
+                  "below per strategy (each strategy's registry entry gives their types, "
+                  "defaults and units).",
     "disturbance": "Optional: without it the plant is undisturbed.",
     "channel": "Optional: without it both links are ideal (no delay, no loss).",
     "channel.uplink": "The keys of `[channel]` except `timeout`, each overriding `[channel]` "
@@ -58,6 +62,15 @@ SECTION_NOTES = {
                    "exactly.",
 }
 SKIPPED = ("channel.downlink",)       # documented with channel.uplink
+NETWORK_TITLES = {"": "Network file: top level", "channel": "Network file: [channel]",
+                  "loop": "Network file: [[loop]]"}
+NETWORK_NOTES = {
+    "": "A network file (`apmpc network`, `apmpc capacity`) puts copies of scenarios on one "
+        "shared medium; it is validated like a scenario file.",
+    "channel": "The medium's keys, besides every `[channel]` key of a scenario (the loss "
+               "model, delay, seed), which apply to every loop.",
+    "loop": "One loop and its copies; the scenario's own keys are overridden by these.",
+}
 
 
 def _cell(text: str) -> str:
@@ -70,25 +83,24 @@ def _table(rows: list[list[str]], headers: list[str]) -> list[str]:
     return out
 
 
-def _section(name: str, keys: dict[str, Key]) -> list[str]:
+def _keys(keys: Mapping[str, Key]) -> list[str]:
+    rows = [[f"`{k}`", key.type, key.default, key.unit, key.meaning, key.symbol]
+            for k, key in keys.items()]
+    return [*_table(rows, ["key", "type", "default", "unit", "meaning", "thesis"]), ""]
+
+
+def _section(name: str, keys: Mapping[str, Key]) -> list[str]:
     title = SECTION_TITLES.get(name, f"[{name}]")
     lines = [f"## {title}", ""]
     if name in SECTION_NOTES:
         lines += [SECTION_NOTES[name], ""]
-    rows = [[f"`{k}`", key.type, key.default, key.unit, key.meaning, key.symbol]
-            for k, key in keys.items()]
-    return lines + _table(rows, ["key", "type", "default", "unit", "meaning", "thesis"]) + [""]
+    return lines + _keys(keys)
 
 
 def _strategy(info: registry.StrategyInfo) -> list[str]:
     aliases = f" (alias {', '.join(f'`{a}`' for a in info.aliases)})" if info.aliases else ""
-    lines = [f'### strategy = "{info.name}"{aliases}', "", f"{info.summary}.", ""]
-    rows = []
-    for k, meaning in info.keys.items():
-        key = CONTROLLER[k]
-        rows.append([f"`{k}`", key.type, key.unit, meaning, key.symbol])
-    return lines + _table(rows, ["key", "type", "unit", "meaning (and default)", "thesis"]) \
-        + [""]
+    return [f'### strategy = "{info.name}"{aliases}', "", f"{info.summary}.", "",
+            *_keys(info.keys)]
 
 
 def page() -> str:
@@ -102,6 +114,8 @@ def page() -> str:
             import apmpc.scenario.builders  # noqa: F401  (registers the built-in strategies)
             for info in registry.available():
                 lines += _strategy(info)
+    for name, keys in NETWORK.items():
+        lines += [f"## {NETWORK_TITLES[name]}", "", NETWORK_NOTES[name], "", *_keys(keys)]
     return "\n".join(lines).rstrip() + "\n"
 
 

@@ -10,6 +10,7 @@ import math
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from types import UnionType
 from typing import Any
 
 import numpy as np
@@ -243,7 +244,8 @@ def units(value: object, key: str, size: int) -> list[str]:
     return list(value)
 
 
-def instance(value: object, key: str, kinds: type | tuple[type, ...], what: str) -> Any:
+def instance(value: object, key: str, kinds: type | UnionType | tuple[type, ...], what: str
+             ) -> Any:
     """``value`` when it is one of ``kinds`` (``what`` names them, e.g. "a LinearModel or
     NonlinearModel"); only Python hands over objects, so the source is ``"argument"``."""
     if not isinstance(value, kinds):

@@ -110,6 +110,7 @@ class Tagged(ABC):
 
 
 T = TypeVar("T", bound=Tagged)
+R = TypeVar("R", bound=Tagged)
 
 
 class Registry(Generic[T]):
@@ -171,7 +172,7 @@ class Registry(Generic[T]):
             raise TypeError(f"cannot encode {self.what} {type(part).__name__}")
         return struct.pack("<B", part.wire_tag) + part.encode()
 
-    def decode(self, r: Reader, role: type[T]) -> T:
+    def decode(self, r: Reader, role: type[R]) -> R:
         """Read a tagged part that must be a ``role`` (a subclass of the base, or the base)."""
         (tag,) = r.unpack("<B")
         cls = self._classes.get(tag)

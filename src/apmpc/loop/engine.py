@@ -82,11 +82,15 @@ def numeric_law(fn: Any) -> Callable[[Array], Array]:
 class Drive(Protocol):
     """What the engine propagates: the scenario's model or real hardware."""
 
-    x: Array
     recorder: Recorder
     exact_cost: bool
     """Whether ``recorder.cost`` is the run's exact running cost (the model's drive: yes;
     hardware: no)."""
+
+    @property
+    def x(self) -> Array:
+        """The state the engine last read (read only)."""
+        ...
 
     def next_wake(self, t: float) -> float:
         """The next instant the drive itself must be visited (a sampling instant; inf)."""

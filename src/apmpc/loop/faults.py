@@ -99,7 +99,7 @@ def theorem_counts(certificates: Iterable[Mapping[str, Any]]) -> dict[str, Any] 
     ``held``, ``violated_under_fault``, ``violated_no_fault`` and ``not_checked``; None when no
     decision carries a check (the scheme states none)."""
     counts = {"held": 0, "violated_under_fault": 0, "violated_no_fault": 0, "not_checked": 0}
-    names: list[str] = []
+    names: list[object] = []          # as the certificates carry them (str(None) included)
     for cert in certificates:
         check = cert.get("theorem")
         if not isinstance(check, Mapping):

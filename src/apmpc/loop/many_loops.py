@@ -168,7 +168,9 @@ def run_loops(loops: Sequence[ClosedLoop], medium: Medium, duration: float,
             link = links[msg.loop]
             if msg.outcome != "delivered":
                 link.lost(msg)
-            elif msg.direction == "up":
+                continue
+            assert msg.t_arrival is not None          # the medium sets it on delivery
+            if msg.direction == "up":
                 heapq.heappush(arrivals, (msg.t_arrival, order, msg))
                 order += 1
             else:

@@ -24,6 +24,11 @@ A transmission that ends is then subject to the medium's :class:`~apmpc.loop.cha
 (its loss model and propagation delay): it arrives, or it is lost.  A message still queued at
 the end of the run is counted as dropped.  For every loop, sent = delivered + lost + dropped
 (:meth:`MediumStats.per_loop`).
+
+Each MAC is a subclass of :class:`Medium` and an entry of :data:`MACS` (a :class:`MACInfo`:
+name, summary, the network-file keys it takes and ``build``), registered exactly as a
+third-party package's MACs, which come from the entry-point group ``apmpc.macs``;
+:func:`make_medium` builds one by name.
 """
 
 from __future__ import annotations
@@ -32,19 +37,20 @@ import heapq
 import math
 from abc import ABC, abstractmethod
 from collections import deque
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
 
-from .._validation import positive_int, positive_scalar
+from .._registry import Key, Registry
+from .._validation import instance, positive_int, positive_scalar
 from .._validation import seed as seed_value
 from ..errors import InputError
 from .channel import Channel
 
 Direction = Literal["up", "down"]
 Outcome = Literal["delivered", "lost", "collision", "dropped"]
-MACS = ("tdma", "priority", "csma")
 
 
 @dataclass
@@ -116,14 +122,16 @@ class MediumStats:
             key = {"delivered": "delivered", "lost": "lost", "collision": "collisions",
                    "dropped": "dropped", None: "dropped"}[msg.outcome]
             row[key] += 1
-            if msg.direction == "down" and msg.outcome == "delivered":
-                row["late"] += int(msg.t_arrival > msg.deadline + 1e-9)
-                row["deadline_misses"] += int(msg.t_arrival > msg.expires + 1e-9)
+            arrival = msg.t_arrival
+            if msg.direction == "down" and msg.outcome == "delivered" and arrival is not None:
+                row["late"] += int(arrival > msg.deadline + 1e-9)
+                row["deadline_misses"] += int(arrival > msg.expires + 1e-9)
         return out
 
     def busy_intervals(self) -> list[tuple[float, float]]:
         """(t_start, t_end) of every transmission, collided ones included."""
-        return sorted((m.t_start, m.t_end) for m in self.messages if m.t_start is not None)
+        return sorted((m.t_start, m.t_end) for m in self.messages
+                      if m.t_start is not None and m.t_end is not None)
 
     def utilisation(self, duration: float, bin_width: float = 1.0) -> tuple[np.ndarray,
                                                                              np.ndarray]:
@@ -159,7 +167,7 @@ class MediumStats:
 
     def summary(self, duration: float) -> dict[str, Any]:
         """The channel's statistics of a network run (the JSON's ``channel``)."""
-        delays = [m.queueing_delay for m in self.messages if m.t_start is not None]
+        delays = [d for m in self.messages if (d := m.queueing_delay) is not None]
         t, util = self.utilisation(duration)
         rows = self.per_loop()
         return {
@@ -227,14 +235,16 @@ class Medium(ABC):
         self._enqueue(msg)
         return msg
 
-    def _finish(self, msg: Message, t_start: float, finished: list[Message]) -> None:
-        """``msg`` occupies the medium from ``t_start``; through the channel afterwards."""
+    def _finish(self, msg: Message, t_start: float, finished: list[Message]) -> float:
+        """``msg`` occupies the medium from ``t_start``; through the channel afterwards.
+        Returns the end of its transmission."""
         msg.t_start = t_start
-        msg.t_end = t_start + self.airtime(msg.size)
-        arrival = self.channel.transmit(msg.t_end)
+        msg.t_end = end = t_start + self.airtime(msg.size)
+        arrival = self.channel.transmit(end)
         msg.outcome = "lost" if arrival is None else "delivered"
         msg.t_arrival = arrival
         finished.append(msg)
+        return end
 
     @abstractmethod
     def _enqueue(self, msg: Message) -> None:
@@ -353,9 +363,7 @@ class PriorityMAC(Medium):
             best = min(waiting)
             self._queue.remove(best)
             heapq.heapify(self._queue)
-            msg = best[2]
-            self._finish(msg, start, finished)
-            self._free = msg.t_end
+            self._free = self._finish(best[2], start, finished)
         return finished
 
 
@@ -409,14 +417,15 @@ class CSMA(Medium):
                                                     msg))
                 continue
             if len(group) == 1:
-                self._finish(group[0], at, finished)
-                self._busy_until = group[0].t_end
+                self._busy_until = self._finish(group[0], at, finished)
                 continue
+            ends = []
             for msg in group:                          # a collision: every one is lost
                 msg.t_start, msg.t_end = at, at + self.airtime(msg.size)
+                ends.append(msg.t_end)
                 msg.outcome = "collision"
                 finished.append(msg)
-            self._busy_until = max(m.t_end for m in group)
+            self._busy_until = max(ends)
         return finished
 
     def describe(self) -> dict[str, Any]:
@@ -424,22 +433,119 @@ class CSMA(Medium):
                 "mac_seed": self.seed}
 
 
-def make_medium(mac: str, *, capacity: float, loops: int, slot: float | None = None,
-                window: int = 8, seed: int = 0, channel: Channel | None = None) -> Medium:
-    """The medium of a MAC name (:data:`MACS`).
+@dataclass(frozen=True)
+class MACInfo:
+    """A registered medium access control (an entry of :data:`MACS`).
+
+    Attributes
+    ----------
+    name : str
+        The name a network file's ``[channel] mac`` gives.
+    aliases : tuple of str
+        Other names accepted for it.
+    summary : str
+        One line for ``apmpc list``.
+    keys : mapping of str to Key
+        The ``[channel]`` keys of the network file it takes, with their types, defaults (the
+        default ``"required"`` marks one that must be given), units and meanings.
+    build : callable
+        ``build(capacity, loops, channel, seed, **keys) -> Medium``: ``capacity`` in bytes per
+        second, ``loops`` on the medium, the ``channel`` every transmission goes through after
+        the MAC, the ``seed`` of the MAC's own random stream, and the keys given.
+    """
+
+    name: str
+    aliases: tuple[str, ...]
+    summary: str
+    keys: Mapping[str, Key]
+    build: Callable[..., Medium] = field(repr=False)
+
+
+def _check(entry: MACInfo) -> None:
+    """The fields of a MACInfo have their types (an InputError naming the field)."""
+    instance(entry, "entry", MACInfo, "a MACInfo")
+    fields: tuple[tuple[str, Any, str], ...] = (
+        ("name", str, "a string"), ("aliases", tuple, "a tuple of strings"),
+        ("summary", str, "a string"), ("keys", Mapping, "a mapping of [channel] keys to Key"),
+        ("build", Callable, "a function build(capacity, loops, channel, seed, **keys) -> "
+                            "Medium"))
+    for name, kinds, what in fields:
+        instance(getattr(entry, name), f"entry.{name}", kinds, what)
+    if not all(isinstance(k, str) and isinstance(v, Key) for k, v in entry.keys.items()):
+        raise InputError("expected [channel] key names (strings), each with a Key",
+                         key="entry.keys", source="argument")
+
+
+def _tdma(capacity: float, loops: int, channel: Channel, seed: int, *, slot: float) -> TDMA:
+    return TDMA(capacity, loops, slot, channel)
+
+
+def _priority(capacity: float, loops: int, channel: Channel, seed: int) -> PriorityMAC:
+    return PriorityMAC(capacity, loops, channel)
+
+
+def _csma(capacity: float, loops: int, channel: Channel, seed: int, *, slot: float,
+          window: int = 8) -> CSMA:
+    return CSMA(capacity, loops, slot, window, seed, channel)
+
+
+#: The MACs of a shared medium (a network file's ``[channel] mac``): the built-in ones, and
+#: those of third-party packages registered under the entry-point group ``apmpc.macs`` (a
+#: MACInfo, or a list of them; :mod:`apmpc._registry`).
+MACS: Registry[MACInfo] = Registry("MAC", "apmpc.macs", MACInfo, check=_check)
+_SLOT = "s"
+for _entry in (
+        MACInfo("tdma", (), "time-division: one slot per loop in every frame, first in first "
+                "out per loop; worst-case delay F + s",
+                {"slot": Key("number > 0", "required", "each loop's slot; the frame is F = "
+                             "loops x slot", _SLOT, "s")}, _tdma),
+        MACInfo("priority", (), "one queue, the most urgent message (smallest deadline) first, "
+                "no preemption", {}, _priority),
+        MACInfo("csma", (), "slotted random access with carrier sense; messages starting in "
+                "the same slot collide and are lost",
+                {"slot": Key("number > 0", "required", "the contention slot", _SLOT),
+                 "window": Key("integer >= 1", "8", "backoffs are drawn uniformly from "
+                               "0 .. window - 1 slots")}, _csma),
+):
+    MACS.add(_entry)
+
+
+def mac_keys() -> tuple[str, ...]:
+    """Every key a registered MAC takes, plug-ins' included, in the order of the registry."""
+    return tuple(dict.fromkeys(k for entry in MACS.entries() for k in entry.keys))
+
+
+def make_medium(mac: str, *, capacity: float, loops: int, channel: Channel | None = None,
+                seed: int = 0, **keys: Any) -> Medium:
+    """The medium of a MAC name or alias (:data:`MACS`).
+
+    Parameters
+    ----------
+    mac : str
+        The MAC.
+    capacity : float
+        Bytes per second of scenario time.
+    loops : int
+        Number of loops on it.
+    channel : Channel, optional
+        Loss model and propagation delay after the MAC (default ideal).
+    seed : int
+        Seed of the MAC's own random stream (CSMA's backoffs).
+    **keys
+        The MACs' keys (``slot``, ``window``, a plug-in's): the MAC takes those it has (its
+        entry's ``keys``) and leaves the others, and those given as None.
 
     Raises
     ------
     InputError
-        An unknown MAC (key ``mac``), or no slot for TDMA or CSMA (key ``slot``).
+        An unknown MAC (key ``mac``), or a key the MAC requires missing (``slot`` for TDMA
+        and CSMA).
     """
-    if mac not in MACS:
-        raise InputError(f"unknown MAC {mac!r}; expected one of "
-                         f"{', '.join(repr(m) for m in MACS)}", key="mac")
-    if mac == "priority":
-        return PriorityMAC(capacity, loops, channel)
-    if slot is None:
-        raise InputError(f"the {mac} MAC needs a slot length (seconds)", key="slot")
-    if mac == "tdma":
-        return TDMA(capacity, loops, slot, channel)
-    return CSMA(capacity, loops, slot, window, seed, channel)
+    entry = MACS.choice(mac, "mac")
+    given = {k: v for k, v in keys.items() if k in entry.keys and v is not None}
+    for key, spec in entry.keys.items():
+        if spec.default == "required" and key not in given:
+            unit = f", in {spec.unit}" if spec.unit else ""
+            raise InputError(f"is required by the {entry.name} MAC ({spec.meaning}{unit})",
+                             key=key)
+    return entry.build(capacity, loops, channel or Channel(), seed, **given)

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from .._validation import Array
 from ..models.constraints import Constraints
@@ -110,7 +111,7 @@ def convergence_time(t: Array, x: Array, radius: float) -> float | None:
     return None if last == t.size - 1 else float(t[last + 1])
 
 
-def entry_time(t: Array, x: Array, inside: Callable[[Array], Array]) -> float | None:
+def entry_time(t: Array, x: Array, inside: Callable[[Array], NDArray[Any]]) -> float | None:
     """First sampled time at which ``inside(x)`` holds."""
     if t.size == 0:
         return None
@@ -170,10 +171,11 @@ def scheduled_target(schedule: Sequence[dict[str, Any]]
 
     def inside_at(t: float, x: Array) -> bool | None:
         i = active_index(starts, t)
-        if sets[i] is None:
+        ellipse = sets[i]
+        if ellipse is None:
             return None
         e = np.asarray(x, float) - xs[i]
-        return bool(e @ sets[i][0] @ e <= sets[i][1])
+        return bool(e @ ellipse[0] @ e <= ellipse[1])
 
     return target, inside_at
 
@@ -221,7 +223,7 @@ def segment_metrics(t: Array, x: Array, radius: float, target: Array,
 def compute_metrics(*, t: Array, x: Array, u: Array, cost: float, report_times: Sequence[float],
                     duration: float, radius: float, bounds: dict[str, Any],
                     decision_times: Sequence[float], solve_times: Sequence[float],
-                    ledger: dict[str, int], inside_terminal: Callable[[Array], Array] | None,
+                    ledger: dict[str, int], inside_terminal: Callable[[Array], NDArray[Any]] | None,
                     t0: float = 0.0, target: Target | None = None,
                     inside_at: Callable[[float, Array], bool | None] | None = None,
                     soft: SoftRows | None = None) -> dict[str, Any]:
@@ -252,7 +254,7 @@ def compute_metrics(*, t: Array, x: Array, u: Array, cost: float, report_times: 
         last = segments[-1] if segments else {"convergence_time": None,
                                               "terminal_entry_time": None}
         convergence, entry = last["convergence_time"], last["terminal_entry_time"]
-    metrics = {
+    metrics: dict[str, Any] = {
         "transmissions": len(instants),
         "measurements": int(ledger["measurements"]),
         "ocp_solves": int(ledger["ocp_solves"]),

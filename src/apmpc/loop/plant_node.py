@@ -89,7 +89,20 @@ class _Feedback:
     u_ref: Array | None = None
 
     def __call__(self, x: Array) -> Array:
-        return feedback_value(self.K, self.fn, x, self.x_ref, self.u_ref)
+        if self.fn is not None or self.K is None:
+            return feedback_value(self.K, self.fn, x, self.x_ref, self.u_ref)
+        # u_ref + K (x - x_ref) in the C node's order of operations (a sum from 0.0 in index
+        # order, no BLAS): the same input bit for bit, so the same estimate after it
+        n = x.size
+        e = [float(v) for v in (x if self.x_ref is None else x - self.x_ref)]
+        K = [float(v) for v in np.asarray(self.K, float).ravel()]
+        u = np.empty(len(K) // n)
+        for i in range(u.size):
+            s = 0.0
+            for k in range(n):
+                s += K[i * n + k] * e[k]
+            u[i] = s
+        return u if self.u_ref is None else self.u_ref + u
 
     def law(self) -> Feedback:
         """The continuous law."""

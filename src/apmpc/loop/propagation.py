@@ -31,12 +31,19 @@ NONLINEAR_TOLERANCES = {"abstol": 1e-10, "reltol": 1e-9}
 _CACHE_LIMIT = 20000
 
 
+def _gain(law: InputLaw) -> Array:
+    """K of a linear feedback u = K x (+ c): the laws the exact and the closed-loop propagation
+    lift have one (a plant-side controller ``name`` has ``fn`` instead)."""
+    assert isinstance(law, Feedback) and law.K is not None
+    return law.K
+
+
 def _offset(law: Feedback) -> Array | None:
     """c of a linear feedback with an offset, u = u_ref + K (x - x_ref) = K x + c; None
     without one (u = K x)."""
     if law.x_ref is None and law.u_ref is None:
         return None
-    return law.value(0.0, np.zeros(law.K.shape[1]))   # u_ref - K x_ref
+    return law.value(0.0, np.zeros(_gain(law).shape[1]))   # u_ref - K x_ref
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,7 +112,7 @@ def _grid_points(t0: float, t1: float, step: float) -> Array:
     j1 = math.ceil(t1 / step - 1e-9) - 1
     if j1 < j0:
         return np.empty(0)
-    pts = np.arange(j0, j1 + 1) * step
+    pts = np.arange(j0, j1 + 1, dtype=np.float64) * step
     return pts[(pts > t0 + 1e-12) & (pts < t1 - 1e-12)]
 
 
@@ -146,7 +153,7 @@ class LinearPropagator:
             raise NotImplementedError(f"the exact LTI propagation has no nonlinear local "
                                       f"controller ({law.name!r}); use a linear gain K")
         else:                         # an offset u = u_ref + K (x - x_ref) = K x + c
-            key = ("fb" if _offset(law) is None else "fb+c", law.K.tobytes())
+            key = ("fb" if _offset(law) is None else "fb+c", _gain(law).tobytes())
         if target is not None:
             key = (*key, target.x_s.tobytes(), target.u_s.tobytes())
         if key not in self._systems:
@@ -163,13 +170,13 @@ class LinearPropagator:
                 F[n:n + m, n + m:n + 2 * m] = np.eye(m)
                 Eu = np.eye(p)[n:n + m]
             elif key[0] == "fb":      # z = [x; w], u = K x
-                K = law.K
+                K = _gain(law)
                 p = 2 * n
                 F = np.zeros((p, p))
                 F[:n, :n], F[:n, n:] = A + B @ K, np.eye(n)
                 Eu = np.hstack([K, np.zeros((m, n))])
             else:                     # z = [x; c; w], u = K x + c
-                K = law.K
+                K = _gain(law)
                 p = n + m + n
                 F = np.zeros((p, p))
                 F[:n, :n], F[:n, n:n + m], F[:n, n + m:] = A + B @ K, B, np.eye(n)
@@ -310,10 +317,10 @@ class NonlinearPropagator:
         elif isinstance(law, Feedback):
             c = _offset(law)
             if c is None:
-                p = np.concatenate([law.K.ravel(order="F"), w, [tau], about])
+                p = np.concatenate([_gain(law).ravel(order="F"), w, [tau], about])
                 out = self._closed(x0=xa, p=p)
             else:
-                p = np.concatenate([law.K.ravel(order="F"), c, w, [tau], about])
+                p = np.concatenate([_gain(law).ravel(order="F"), c, w, [tau], about])
                 out = self._closed_offset(x0=xa, p=p)
         else:
             u0 = law.value(ta, xa)

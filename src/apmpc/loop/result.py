@@ -10,7 +10,7 @@ import os
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar, cast
 
 import numpy as np
 
@@ -208,7 +208,7 @@ class Result:
         """
         # the one import upwards, at call time, declared in pyproject.toml's layers contract
         # (ignore_imports): the figure belongs to the plotting layer, the method to the result
-        from ..plotting import plot_run
+        from ..plotting.runs import run_figure as plot_run
         return plot_run(self, path, states=states, inputs=inputs, certificate=certificate,
                         title=title)
 
@@ -341,48 +341,108 @@ class Result:
             title=f"{self.strategy}: {self.scenario}")
 
 
-def build_result(*, scenario: str, strategy: str, t: Array, x: Array, u: Array, cost: float,
-                 report_times: list[float], duration: float, radius: float,
-                 bounds: dict[str, Any], decisions: list[dict[str, Any]],
-                 solve_times: list[float], ledger: Ledger, failures: list[dict[str, Any]],
-                 terminal: dict[str, Any] | None, inside: Callable[[Array], Array] | None,
-                 constants: dict[str, Any], settings: dict[str, Any],
-                 completed: bool, warnings: list[str] | None = None,
-                 interrupted: bool = False, target: Target | None = None,
-                 inside_at: Callable[[float, Array], bool | None] | None = None,
-                 soft: SoftRows | None = None, estimation: dict[str, Any] | None = None,
-                 estimates: dict[str, Array] | None = None,
-                 assumptions: dict[str, Any] | None = None) -> Result:
-    """A :class:`Result` with its metrics, from what a run recorded (the simulator's loop, or
-    the logs of a run over a real network, :func:`apmpc.net.log.summarize`).
+@dataclass(frozen=True, eq=False)
+class RunRecord:
+    """What a run recorded, from which :func:`build_result` makes its :class:`Result`: the
+    simulator's loop (:class:`apmpc.loop.simulation.ClosedLoop`), or the logs of a run over a
+    real network (:func:`apmpc.net.log.summarize`).
 
-    ``target`` and ``inside_at`` (default None: the origin and ``inside``) measure the
-    convergence metrics against a setpoint x_s(t) and its terminal set
-    (:func:`apmpc.loop.metrics.compute_metrics`); ``soft`` records the violation of soft
-    state rows; ``estimation`` (output feedback) becomes ``metrics.estimation`` and
-    ``estimates`` the estimate at the sensor samples; ``assumptions`` (a run over a real
-    network: the plant's :class:`~apmpc.loop.watch.AssumptionWatch` summary) becomes
-    ``metrics.assumptions``."""
-    decision_times = [d["decision_time"] for d in decisions if d.get("failure") is None]
-    metrics = compute_metrics(t=t, x=x, u=u, cost=cost, report_times=report_times,
-                              duration=duration, radius=radius, bounds=bounds,
-                              decision_times=decision_times, solve_times=solve_times,
-                              ledger=ledger.as_dict(), inside_terminal=inside, target=target,
-                              inside_at=inside_at, soft=soft)
-    checks = theorem_counts(d.get("certificate", {}) for d in decisions)
+    Attributes
+    ----------
+    scenario, strategy : str
+        The run's and the strategy's names.
+    t, x, u : ndarray
+        The sampled trajectory (u[j] applied from t[j] on); ``cost`` its recorded cost.
+    report_times : list of float
+        Every instant the plant reported.
+    duration, radius : float
+        The run's end and the convergence radius.
+    bounds : dict
+        ``u_min``, ``u_max``, ``x_min``, ``x_max`` of the constraint-violation metric.
+    decisions, solve_times, ledger, failures
+        The controller's decisions (as dicts), the OCP solve times, the message counts and the
+        failures.
+    terminal, inside
+        The terminal set about the origin (its dict, its membership test; None: none).
+    constants, settings : dict
+        The strategy's constants and the run's settings.
+    completed, interrupted : bool
+        The run reached its end; it was stopped by Ctrl-C or SIGTERM.
+    warnings : list of str, optional
+        The strategy's warnings.
+    target, inside_at : optional
+        Measure the convergence metrics against a setpoint x_s(t) and its terminal set
+        (:func:`apmpc.loop.metrics.compute_metrics`; None: the origin and ``inside``).
+    soft : SoftRows, optional
+        Records the violation of soft state rows.
+    estimation, estimates : dict, optional
+        Output feedback: ``metrics.estimation``, and the estimate at the sensor samples.
+    assumptions : dict, optional
+        A run over a real network: the plant's :class:`~apmpc.loop.watch.AssumptionWatch`
+        summary (``metrics.assumptions``).
+    """
+
+    scenario: str
+    strategy: str
+    t: Array
+    x: Array
+    u: Array
+    cost: float
+    report_times: list[float]
+    duration: float
+    radius: float
+    bounds: dict[str, Any]
+    decisions: list[dict[str, Any]]
+    solve_times: list[float]
+    ledger: Ledger
+    failures: list[dict[str, Any]]
+    terminal: dict[str, Any] | None
+    inside: Callable[[Array], Any] | None
+    constants: dict[str, Any]
+    settings: dict[str, Any]
+    completed: bool
+    warnings: list[str] | None = None
+    interrupted: bool = False
+    target: Target | None = None
+    inside_at: Callable[[float, Array], bool | None] | None = None
+    soft: SoftRows | None = None
+    estimation: dict[str, Any] | None = None
+    estimates: dict[str, Array] | None = None
+    assumptions: dict[str, Any] | None = None
+
+
+_T = TypeVar("_T")
+
+
+def _clean(value: _T) -> _T:
+    """:func:`~apmpc._json.sanitize`, which keeps the kind of ``value`` (a dict, a list)."""
+    return cast(_T, sanitize(value))
+
+
+def build_result(record: RunRecord) -> Result:
+    """A :class:`Result` with its metrics, from what a run recorded (:class:`RunRecord`)."""
+    r = record
+    decision_times = [d["decision_time"] for d in r.decisions if d.get("failure") is None]
+    metrics = compute_metrics(t=r.t, x=r.x, u=r.u, cost=r.cost, report_times=r.report_times,
+                              duration=r.duration, radius=r.radius, bounds=r.bounds,
+                              decision_times=decision_times, solve_times=r.solve_times,
+                              ledger=r.ledger.as_dict(), inside_terminal=r.inside,
+                              target=r.target, inside_at=r.inside_at, soft=r.soft)
+    checks = theorem_counts(d.get("certificate", {}) for d in r.decisions)
     if checks is not None:
         metrics["theorem_checks"] = checks
-    if estimation is not None:
-        metrics["estimation"] = estimation
-    if assumptions is not None:
-        metrics["assumptions"] = assumptions
+    if r.estimation is not None:
+        metrics["estimation"] = r.estimation
+    if r.assumptions is not None:
+        metrics["assumptions"] = r.assumptions
     return Result(
-        scenario=scenario, strategy=strategy, metrics=sanitize(metrics),
-        decisions=sanitize(decisions), t=t, x=x, u=u, report_times=list(report_times),
-        ledger=ledger, failures=sanitize(failures), terminal=sanitize(terminal),
-        constants=sanitize(constants), settings=sanitize(settings), completed=completed,
-        warnings=list(warnings or []), interrupted=interrupted,
-        violation=None if soft is None else soft.violation(x), estimates=estimates)
+        scenario=r.scenario, strategy=r.strategy, metrics=_clean(metrics),
+        decisions=_clean(r.decisions), t=r.t, x=r.x, u=r.u,
+        report_times=list(r.report_times), ledger=r.ledger, failures=_clean(r.failures),
+        terminal=_clean(r.terminal), constants=_clean(r.constants),
+        settings=_clean(r.settings), completed=r.completed, warnings=list(r.warnings or []),
+        interrupted=r.interrupted, violation=None if r.soft is None else r.soft.violation(r.x),
+        estimates=r.estimates)
 
 
 #: The frames' columns that a state or input name may not take (:meth:`Result.names`).

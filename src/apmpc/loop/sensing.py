@@ -9,8 +9,8 @@ the state the plant node measures, evaluates its event rules on and reports -- i
   plant (counted in ``ledger.sensor_samples``) and corrects the estimate
   (:meth:`apmpc.numerics.estimation.Estimator.correct`);
 * between samples the estimate follows the estimator's model under the input the node applies,
-  exactly as the plant itself is propagated (:mod:`apmpc.loop.propagation`, without
-  disturbance).
+  without disturbance (:meth:`apmpc.numerics.estimation.Estimator.predict`: exactly for an LTI
+  model, by fixed Runge-Kutta steps for the EKF's), in the C node's order of operations.
 
 Without an estimator (``[estimator] kind = "none"``, C = I) the node reads the noisy
 measurement y = x + v itself, fresh at every instant it acts.
@@ -26,7 +26,6 @@ continuous law.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -40,8 +39,7 @@ from ..models.measurement import Sensor
 from ..numerics.estimation import ErrorBound, Estimator, run_samples
 from .engine import Drive
 from .ledger import Ledger
-from .propagation import Recorder, make_propagator
-from .protocol import Feedback, InputLaw
+from .protocol import Feedback, InputLaw, Ramp
 from .strategy import Strategy
 
 __all__ = ["EstimateLog", "ObservedDrive", "check_sensing", "inform"]
@@ -170,16 +168,6 @@ def _warn_if_wider_than_X(strategy: Strategy, e_max: float) -> None:
 _EPS = 1e-10
 
 
-class _Discard(Recorder):
-    """A recorder that keeps nothing (the estimate's propagation records no trajectory)."""
-
-    def __init__(self, n: int, m: int):
-        super().__init__(n, m, capacity=1)
-
-    def append(self, t: float, x: Array, u: Array) -> None:
-        return None
-
-
 @dataclass
 class EstimateLog:
     """The estimate at every sensor sample (after its correction) and the true state there."""
@@ -239,9 +227,6 @@ class ObservedDrive:
             self._x = self._measure_state(0.0)
         else:
             estimator.reset()
-            self._prop = make_propagator(estimator.model, np.zeros((n, n)), np.zeros((m, m)),
-                                         math.inf)
-            self._discard = _Discard(n, m)
             prior = np.zeros(n) if x_hat0 is None else np.asarray(x_hat0, float)
             self._x = self._correct(prior, np.zeros(m) if u0 is None else np.asarray(u0, float))
 
@@ -302,8 +287,8 @@ class ObservedDrive:
         law = self._law
         x_hat = self._x
         if law is not None:
-            x_hat = self._prop.advance(self.t, x_hat, t, law, np.zeros(x_hat.size),
-                                       self._discard)
+            x_hat = self.estimator.predict(x_hat, t - self.t, law.value(self.t, x_hat),
+                                           law.slope if isinstance(law, Ramp) else None)
         self.t = t
         if abs(t - (self._j + 1) * self.sensor.period) <= _EPS * max(1.0, t):
             self._j += 1

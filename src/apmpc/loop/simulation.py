@@ -10,6 +10,7 @@ before time moves on.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import Any
 
@@ -17,6 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._validation import Array, as_vector, positive_scalar, symmetric_psd
+from ..errors import InputError
 from ..models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
 from ..models.interop import as_model
 from ..models.measurement import Sensor
@@ -28,73 +30,22 @@ from .ledger import Ledger
 from .metrics import SoftRows
 from .plant_node import PlantNode
 from .propagation import NONLINEAR_TOLERANCES
-from .result import Result, build_result
+from .result import Result, RunRecord, build_result
 from .sensing import ObservedDrive, check_sensing, inform
-from .strategy import Strategy
+from .strategy import Strategy, options_of
 
-__all__ = ["ClosedLoop", "simulate"]
-
-
-def _check_arguments(model: Any, strategy: Any, disturbance: Any, uplink: Any, downlink: Any,
-                     timeout: Any, convergence_radius: Any, reltol: Any, progress: Any) -> None:
-    """simulate()'s arguments, checked before anything runs (InputError, key = the argument)."""
-    from .._validation import in_interval
-    from ..errors import InputError
-    if not isinstance(model, LinearModel | NonlinearModel):
-        raise InputError(f"expected a LinearModel or NonlinearModel, got "
-                         f"{type(model).__name__}", key="model", source="argument")
-    if not isinstance(strategy, Strategy):
-        raise InputError(f"expected an apmpc Strategy, got {type(strategy).__name__}",
-                         key="strategy", source="argument")
-    own = strategy.model
-    if (own.n, own.m) != (model.n, model.m):
-        raise InputError(f"the strategy controls a plant with n = {own.n}, m = {own.m}, but "
-                         f"the model has n = {model.n}, m = {model.m}", key="strategy",
-                         source="argument")
-    strategy.plant_constraints.check_dimensions(model.n, model.m, key="strategy.constraints")
-    if disturbance is not None and not isinstance(disturbance, Disturbance):
-        raise InputError(f"expected an apmpc Disturbance, got {type(disturbance).__name__}",
-                         key="disturbance", source="argument")
-    if disturbance is not None and disturbance.n != model.n:
-        raise InputError(f"acts on {disturbance.n} states, the model has {model.n}",
-                         key="disturbance", source="argument")
-    for name, ch in (("uplink", uplink), ("downlink", downlink)):
-        if ch is not None and not isinstance(ch, Channel):
-            raise InputError(f"expected an apmpc Channel, got {type(ch).__name__}", key=name,
-                             source="argument")
-    if timeout is not None:
-        positive_scalar(timeout, "timeout")
-    positive_scalar(convergence_radius, "convergence_radius")
-    if reltol is not None:
-        in_interval(reltol, "reltol", 1e-15, 1e-3)
-    if progress is not None and not callable(progress):
-        raise InputError("expected a callable progress(t, duration)", key="progress",
-                         source="argument")
+__all__ = ["ClosedLoop", "SimulationOptions", "simulate"]
 
 
-def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayLike,
-             duration: float, *, disturbance: Disturbance | None = None,
-             uplink: Channel | None = None, downlink: Channel | None = None,
-             timeout: float | None = None, output_step: float = 0.01,
-             convergence_radius: float = 1e-3, reltol: float | None = None,
-             Q: ArrayLike | None = None,
-             R: ArrayLike | None = None, bounds: dict[str, Any] | None = None,
-             scenario: str = "", settings: dict[str, Any] | None = None,
-             progress: Callable[[float, float], None] | None = None,
-             strict_start: bool = False, sensor: Sensor | None = None,
-             estimator: Estimator | None = None, x_hat0: ArrayLike | None = None) -> Result:
-    """Run the networked closed loop from ``x0`` over ``[0, duration]``.
+@dataclasses.dataclass(frozen=True)
+class SimulationOptions:
+    """The options of :func:`simulate`, validated once, when they are made (do-mpc's settings,
+    acados's options): ``simulate(model, strategy, x0, duration, disturbance=..., ...)`` makes
+    one from its keywords; ``simulate(..., options=SimulationOptions(...))`` takes one made
+    before (keywords given beside it replace its fields).
 
-    Parameters
+    Attributes
     ----------
-    model : LinearModel or NonlinearModel
-        The true plant (the strategy has its own copy of the model).
-    strategy : Strategy
-        The controller-side scheme.
-    x0 : array_like
-        Initial state x(t_0), t_0 = 0.
-    duration : float
-        End of the run.
     disturbance : Disturbance, optional
         Additive w(t) acting on the true plant (default none).
     uplink, downlink : Channel, optional
@@ -119,6 +70,10 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
     bounds : dict, optional
         ``u_min``, ``u_max``, ``x_min``, ``x_max`` for the constraint-violation metric (default
         the strategy's constraints).
+    scenario : str
+        The run's name in its result (default the model's name).
+    settings : dict, optional
+        Entries added to the result's settings.
     progress : callable, optional
         Called as ``progress(t, duration)`` while the run advances.
     strict_start : bool
@@ -136,6 +91,89 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
     x_hat0 : array_like, optional
         The estimator's prior at t_0 (default zero).
 
+    Raises
+    ------
+    InputError
+        An option of the wrong kind or out of range (key: the option).
+    """
+
+    disturbance: Disturbance | None = None
+    uplink: Channel | None = None
+    downlink: Channel | None = None
+    timeout: float | None = None
+    output_step: float = 0.01
+    convergence_radius: float = 1e-3
+    reltol: float | None = None
+    Q: ArrayLike | None = None
+    R: ArrayLike | None = None
+    bounds: dict[str, Any] | None = None
+    scenario: str = ""
+    settings: dict[str, Any] | None = None
+    progress: Callable[[float, float], None] | None = None
+    strict_start: bool = False
+    sensor: Sensor | None = None
+    estimator: Estimator | None = None
+    x_hat0: ArrayLike | None = None
+
+    def __post_init__(self) -> None:
+        from .._validation import in_interval
+        if self.disturbance is not None and not isinstance(self.disturbance, Disturbance):
+            raise InputError(f"expected an apmpc Disturbance, got "
+                             f"{type(self.disturbance).__name__}", key="disturbance",
+                             source="argument")
+        for name, ch in (("uplink", self.uplink), ("downlink", self.downlink)):
+            if ch is not None and not isinstance(ch, Channel):
+                raise InputError(f"expected an apmpc Channel, got {type(ch).__name__}",
+                                 key=name, source="argument")
+        if self.timeout is not None:
+            positive_scalar(self.timeout, "timeout")
+        positive_scalar(self.convergence_radius, "convergence_radius")
+        if self.reltol is not None:
+            in_interval(self.reltol, "reltol", 1e-15, 1e-3)
+        if self.progress is not None and not callable(self.progress):
+            raise InputError("expected a callable progress(t, duration)", key="progress",
+                             source="argument")
+
+
+def _check_loop(model: Any, strategy: Any) -> None:
+    """The model and the strategy fit each other (InputError, key = the argument)."""
+    if not isinstance(model, LinearModel | NonlinearModel):
+        raise InputError(f"expected a LinearModel or NonlinearModel, got "
+                         f"{type(model).__name__}", key="model", source="argument")
+    if not isinstance(strategy, Strategy):
+        raise InputError(f"expected an apmpc Strategy, got {type(strategy).__name__}",
+                         key="strategy", source="argument")
+    own = strategy.model
+    if (own.n, own.m) != (model.n, model.m):
+        raise InputError(f"the strategy controls a plant with n = {own.n}, m = {own.m}, but "
+                         f"the model has n = {model.n}, m = {model.m}", key="strategy",
+                         source="argument")
+    strategy.plant_constraints.check_dimensions(model.n, model.m, key="strategy.constraints")
+
+
+def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayLike,
+             duration: float, *, options: SimulationOptions | None = None,
+             **keywords: Any) -> Result:
+    """Run the networked closed loop from ``x0`` over ``[0, duration]``.
+
+    Parameters
+    ----------
+    model : LinearModel or NonlinearModel
+        The true plant (the strategy has its own copy of the model).
+    strategy : Strategy
+        The controller-side scheme.
+    x0 : array_like
+        Initial state x(t_0), t_0 = 0.
+    duration : float
+        End of the run.
+    options : SimulationOptions, optional
+        The run's options, made before (default: all defaults).
+    **keywords
+        The options by name (:class:`SimulationOptions`: ``disturbance``, ``uplink``,
+        ``downlink``, ``timeout``, ``output_step``, ``convergence_radius``, ``reltol``, ``Q``,
+        ``R``, ``bounds``, ``scenario``, ``settings``, ``progress``, ``strict_start``,
+        ``sensor``, ``estimator``, ``x_hat0``), replacing those of ``options``.
+
     Returns
     -------
     Result
@@ -144,25 +182,30 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         the exception is listed in ``failures``).
     """
     model = as_model(model, who="simulate")
-    _check_arguments(model, strategy, disturbance, uplink, downlink, timeout, convergence_radius,
-                     reltol, progress)
-    uplink = uplink or Channel()
-    downlink = downlink or Channel()
+    _check_loop(model, strategy)
+    opts = options_of(SimulationOptions, options, keywords, "simulate")
+    if opts.disturbance is not None and opts.disturbance.n != model.n:
+        raise InputError(f"acts on {opts.disturbance.n} states, the model has {model.n}",
+                         key="disturbance", source="argument")
+    uplink = opts.uplink or Channel()
+    downlink = opts.downlink or Channel()
     for channel in {id(uplink): uplink, id(downlink): downlink}.values():
         channel.reset()                   # the same seed gives the same run, every time
+    timeout = opts.timeout
     if timeout is None:
         timeout = retry_timeout(uplink, downlink, strategy,
                                 reliable=uplink.is_ideal and downlink.is_ideal)
     loop = ClosedLoop(
         model, strategy, x0, duration,
         link=lambda controller, ledger: VirtualNetwork(controller, uplink, downlink, ledger),
-        timeout=timeout, disturbance=disturbance, output_step=output_step,
-        convergence_radius=convergence_radius, reltol=reltol, Q=Q, R=R, bounds=bounds,
-        scenario=scenario, strict_start=strict_start,
+        timeout=timeout, disturbance=opts.disturbance, output_step=opts.output_step,
+        convergence_radius=opts.convergence_radius, reltol=opts.reltol, Q=opts.Q, R=opts.R,
+        bounds=opts.bounds, scenario=opts.scenario, strict_start=opts.strict_start,
         settings={"uplink": uplink.describe(), "downlink": downlink.describe(),
-                  **(settings or {})}, sensor=sensor, estimator=estimator, x_hat0=x_hat0)
+                  **(opts.settings or {})}, sensor=opts.sensor, estimator=opts.estimator,
+        x_hat0=opts.x_hat0)
     try:
-        loop.engine.run(progress)
+        loop.engine.run(opts.progress)
     except KeyboardInterrupt as exc:
         loop.interrupted_by(exc)
     except Exception as exc:
@@ -230,7 +273,8 @@ class ClosedLoop:
 
     Notes
     -----
-    The other parameters are :func:`simulate`'s (``timeout`` resolved by the caller).
+    The other parameters are :class:`SimulationOptions`' (``timeout`` resolved by the
+    caller).
     """
 
     def __init__(self, model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayLike,
@@ -333,7 +377,7 @@ class ClosedLoop:
         if isinstance(self.drive, ObservedDrive):
             run_settings.update(self.drive.settings())
             estimation = self.drive.metrics(self.error_bound)
-        result = build_result(
+        result = build_result(RunRecord(
             scenario=self.scenario or model.name, strategy=strategy.name, t=rec.t, x=rec.x,
             u=rec.u, cost=rec.cost, report_times=[r.t for r in plant.reports],
             duration=self.duration, radius=self.convergence_radius, bounds=self.bounds,
@@ -346,7 +390,7 @@ class ClosedLoop:
             warnings=strategy.warnings, interrupted=self.interrupted,
             target=strategy.target_at, inside_at=strategy.in_terminal,
             soft=SoftRows.of(strategy.plant_constraints), estimation=estimation,
-            estimates=None if estimation is None else self._estimates())
+            estimates=None if estimation is None else self._estimates()))
         result.metrics["fallback_time"] = self.fallback_clock.time(self.engine.t)
         return result
 

@@ -1,4 +1,11 @@
-"""The controller-side strategy interface: ``decide(t, x) -> ControlPacket``."""
+"""The controller-side strategy interface: ``decide(t, x) -> ControlPacket``.
+
+:class:`Strategy` is the contract the loop reads; :class:`Problem` the ingredients every scheme
+starts from, validated once; :class:`DelayMixin`, :class:`FloorMixin` and
+:class:`CompositeMixin` the optional parts; :func:`options_of` the one validation path of the
+settings dataclasses (:class:`~apmpc.loop.simulation.SimulationOptions`,
+:class:`~apmpc.strategies.adaptive_samples.AdaptiveSamplesOptions`).
+"""
 
 from __future__ import annotations
 
@@ -7,7 +14,8 @@ import dataclasses
 import math
 import time
 from abc import ABC, abstractmethod
-from typing import Any, ClassVar, Self
+from collections.abc import Sequence
+from typing import Any, ClassVar, Self, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -18,7 +26,35 @@ from ..models import Disturbance, LinearModel, NonlinearModel
 from ..models.constraints import Constraints
 from ..numerics.targets import SteadyState
 from ..numerics.terminal import TerminalIngredients
+from .metrics import active_index
 from .protocol import ControlPacket, Fallback, HoldLast, LocalFeedback, ReportAt, SampleAndHold
+
+_Options = TypeVar("_Options")
+
+
+def options_of(kind: type[_Options], given: _Options | None, keywords: dict[str, Any],
+               who: str) -> _Options:
+    """A settings dataclass of ``kind`` (its fields validated when it is made, once):
+    ``given`` (default: all defaults) with the fields named by ``keywords`` replaced, so that
+    ``who(..., options=kind(...))`` and ``who(..., field=value)`` are one validation path.
+
+    Raises
+    ------
+    TypeError
+        A keyword that names no field (as for any Python function).
+    InputError
+        ``given`` is not a ``kind`` (key ``options``), or a field is bad.
+    """
+    names = {f.name for f in dataclasses.fields(kind)}  # type: ignore[arg-type]
+    unknown = sorted(set(keywords) - names)
+    if unknown:
+        raise TypeError(f"{who}() got an unexpected keyword argument {unknown[0]!r}")
+    if given is None:
+        return kind(**keywords)
+    if not isinstance(given, kind):
+        raise InputError(f"expected apmpc.{kind.__name__}, got {type(given).__name__}",
+                         key="options", source="argument")
+    return dataclasses.replace(given, **keywords) if keywords else given  # type: ignore[type-var]
 
 
 class SolveLog:
@@ -62,15 +98,89 @@ class _Timer:
         self.log.record(time.perf_counter() - self.t0)
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class Problem:
+    """The ingredients every scheme starts from, validated once (:meth:`build`): the model, the
+    stage cost x'Qx + u'Ru, the constraints and, when given, the terminal ingredients
+    (P_f, K, Phi).  A strategy adopts it in its constructor (:meth:`Strategy._adopt`), which
+    sets :attr:`Strategy.model`, :attr:`~Strategy.Q`, :attr:`~Strategy.R`,
+    :attr:`~Strategy.constraints` (and :attr:`~Strategy.terminal`); a scheme whose terminal
+    ingredients default to its own construction computes them from these.
+
+    Attributes
+    ----------
+    model : LinearModel or NonlinearModel
+    Q, R : ndarray
+        Symmetric, positive semi-definite or definite as the scheme asks.
+    constraints : Constraints
+        Checked against the model's sizes (none: unconstrained).
+    terminal : TerminalIngredients or None
+        The terminal ingredients given (None: the scheme's default).
+    """
+
+    model: LinearModel | NonlinearModel
+    Q: Array
+    R: Array
+    constraints: Constraints
+    terminal: TerminalIngredients | None = None
+
+    @classmethod
+    def build(cls, model: Any, Q: ArrayLike, R: ArrayLike,
+              constraints: Constraints | None = None, terminal: TerminalIngredients | None = None,
+              *, who: str, linear: str | None = None, Q_definite: bool = False,
+              R_definite: bool = True) -> Problem:
+        """The checked problem of a strategy.
+
+        Parameters
+        ----------
+        model : LinearModel, NonlinearModel or python-control StateSpace
+            The plant (:func:`apmpc.models.interop.as_model`, ``who`` naming the scheme).
+        Q, R : array_like
+            The stage-cost weights (scalars: multiples of I; vectors: diagonals).
+        constraints : Constraints, optional
+        terminal : TerminalIngredients, optional
+        who : str
+            The scheme, for the messages.
+        linear : str, optional
+            The message refusing a plant that is not a :class:`LinearModel` (None: any plant).
+        Q_definite, R_definite : bool
+            Whether Q and R must be positive definite.
+
+        Raises
+        ------
+        InputError
+            Keys ``model``, ``Q``, ``R``, ``constraints`` or ``terminal``.
+        """
+        from .._validation import instance, symmetric_psd
+        from ..models.interop import as_model
+        plant = as_model(model, who=who)
+        if linear is not None and not isinstance(plant, LinearModel):
+            raise InputError(linear, key="model")
+        Q = symmetric_psd(Q, "Q", plant.n, definite=Q_definite)
+        R = symmetric_psd(R, "R", plant.m, definite=R_definite)
+        if terminal is not None:
+            instance(terminal, "terminal", TerminalIngredients, "apmpc.TerminalIngredients")
+        return cls(plant, Q, R, Strategy.own_constraints(plant, constraints), terminal)
+
+
 class Strategy(ABC):
     """A controller-side scheme with one job: turn a reported state into a ControlPacket.
 
     This class is the whole contract between a strategy and the loop (the simulator, the
     network's plant and controller processes, the scenario layer): they read nothing else.
 
-    A subclass sets the attributes below in its constructor and implements :meth:`_decide`
-    (:meth:`decide` validates the report, calls it, and keeps the last input it scheduled).
-    A strategy never sees the plant's state except through :meth:`decide`.
+    A subclass implements one abstract method, :meth:`_decide` (:meth:`decide` validates the
+    report, calls it, and keeps the last input it scheduled), and sets the attributes below in
+    its constructor: the problem through :meth:`_adopt` of a :class:`Problem` (model, Q, R,
+    constraints, terminal ingredients, validated once by :meth:`Problem.build`), then its own
+    (``base_interval``, ...).  What the loop reads has defaults for regulation to the origin
+    without a theorem of its own; a scheme overrides what its theory states
+    (:meth:`settings`, :meth:`constants`, :meth:`disturbance_bound`, :meth:`calibrate`, ...).
+    The optional mixins add what only some schemes have: :class:`DelayMixin` (delay
+    compensation, tau_d), :class:`FloorMixin` (the floor of self-triggered intervals and its
+    certificate record) and :class:`CompositeMixin` (a strategy made of inner strategies
+    switched by time, setpoint tracking).  A strategy never sees the plant's state except
+    through :meth:`decide`.
 
     **Sessions.**  A strategy is an immutable *problem* (its model, cost, constraints,
     terminal ingredients, matrices, factorisations and solver set-ups, all fixed when it is
@@ -159,6 +269,15 @@ class Strategy(ABC):
         self._fallback: tuple[Array | None, float, Fallback] | None = None
         self._plant_constraints: Constraints | None = None
         self._target_record: dict[str, Any] | None = None
+
+    def _adopt(self, problem: Problem) -> Problem:
+        """Take the problem's model, cost, constraints (and terminal ingredients, when given)
+        as this strategy's (the constructor's prologue)."""
+        self.model, self.Q, self.R = problem.model, problem.Q, problem.R
+        self.constraints = problem.constraints
+        if problem.terminal is not None:
+            self.terminal = problem.terminal
+        return problem
 
     # ---- sessions ------------------------------------------------------------------------
     def session(self) -> Self:
@@ -265,7 +384,7 @@ class Strategy(ABC):
         coordinates."""
         return np.asarray(e, float) + self._x_s
 
-    def local_feedback(self, K: ArrayLike | None, period: float | None = None,
+    def local_feedback(self, K: Array | None, period: float | None = None,
                        duration: float = math.inf, law: str | None = None) -> LocalFeedback:
         """The local controller v = K e (or kappa(e)) at the plant, in plant coordinates:
         u = u_s + K (x - x_s) (:class:`~apmpc.loop.protocol.LocalFeedback` with the offsets
@@ -317,17 +436,6 @@ class Strategy(ABC):
                              key="constraints")
         c.check_dimensions(model.n, model.m)
         return c
-
-    def apply_floor(self, t: float, requested: float) -> tuple[float, dict[str, float] | None]:
-        """A self-triggered interval after the floor :attr:`min_interval`: the interval to use,
-        and the certificate's ``floor`` record {requested, applied} when the floor lengthened
-        it (warned about once per run)."""
-        if requested >= self.min_interval:
-            return requested, None
-        self.warn_once("floor", f"the self-triggered condition admitted only {requested:.3g} s "
-                       f"at t = {t:g}; the floor min_interval = {self.min_interval:g} s was "
-                       "applied (every floored decision is marked in its certificate)")
-        return self.min_interval, {"requested": requested, "applied": self.min_interval}
 
     @property
     def warnings(self) -> list[str]:
@@ -413,11 +521,12 @@ class Strategy(ABC):
         initialisation at the next decision."""
         fb = self.fallback()
         interval = self.base_interval
+        schedule: LocalFeedback | SampleAndHold
         if isinstance(fb, LocalFeedback):
             schedule = dataclasses.replace(fb, duration=interval)
         else:
             u = self.plant_input(self.held_error_input())
-            schedule = SampleAndHold(u[None, :], [interval])
+            schedule = SampleAndHold(u[None, :], np.array([interval]))
         return self._with_target(ControlPacket(
             t=t, schedule=schedule, next_report=ReportAt(t + interval), fallback=fb,
             mode="local", certificate={"failure": True}))
@@ -498,3 +607,207 @@ class Strategy(ABC):
     def constants(self) -> dict[str, Any]:
         """Derived constants the strategy uses (Lipschitz constants, bounds...)."""
         return {}
+
+
+# ---- optional mixins ---------------------------------------------------------------------------
+class DelayMixin(Strategy):
+    """Optional: delay compensation by forward prediction (Remarks 3.2 and 4.4).  A scheme that
+    compensates a delay bound tau_d takes it with :meth:`_take_delay` (validated once) and
+    counts the whole base periods it spans with :meth:`delay_periods`; the prediction itself
+    is :mod:`apmpc.strategies.delay`'s.  A scheme without it has tau_d = 0: the plant applies
+    each packet when it arrives."""
+
+    tau_d: float = 0.0
+
+    def _take_delay(self, tau_d: float) -> float:
+        """Set and return :attr:`tau_d`, a delay bound >= 0 (key ``tau_d``)."""
+        from .._validation import positive_scalar
+        self.tau_d = positive_scalar(tau_d, "tau_d", allow_zero=True)
+        return self.tau_d
+
+    def delay_periods(self, delta: float) -> int:
+        """d = ceil(tau_d / delta), the whole periods delta a packet starts after its report."""
+        return math.ceil(self.tau_d / delta - 1e-9)
+
+
+class FloorMixin(Strategy):
+    """Optional: a floor on self-triggered intervals, :attr:`min_interval`, and the
+    certificate's ``floor`` record of a decision it lengthened (Chapter 2's self-triggered
+    feedback, Algorithms 4.2 and 5.2)."""
+
+    def apply_floor(self, t: float, requested: float) -> tuple[float, dict[str, float] | None]:
+        """A self-triggered interval after the floor :attr:`min_interval`: the interval to use,
+        and the certificate's ``floor`` record {requested, applied} when the floor lengthened
+        it (warned about once per run)."""
+        if requested >= self.min_interval:
+            return requested, None
+        self.warn_once("floor", f"the self-triggered condition admitted only {requested:.3g} s "
+                       f"at t = {t:g}; the floor min_interval = {self.min_interval:g} s was "
+                       "applied (every floored decision is marked in its certificate)")
+        return self.min_interval, {"requested": requested, "applied": self.min_interval}
+
+
+class CompositeMixin(Strategy):
+    """Optional: a strategy composed of parts, inner strategies of which one is active at a
+    time: part i from its start t_i until t_{i+1} (setpoint tracking,
+    :class:`apmpc.strategies.tracking.Tracking`).  The composite answers the contract once for
+    every such scheme, from its parts, instead of each wrapper forwarding it:
+
+    * a report goes to the part active at its time, reset when the run has just moved into it
+      (taking over the input the plant holds, its warnings kept); its packets and failure
+      packets report by the next part's start at the latest (``capped(t_{i+1})``);
+    * the fallback, :attr:`last_input`, the target and the terminal set are the active part's;
+      the target schedule is every part's :meth:`~Strategy.target_entry`;
+    * :meth:`reset`, :meth:`restart`, :meth:`set_state_error`, the warnings and the solve log
+      cover every part; the local laws and the disturbance bound combine theirs; the
+      calibration and the infeasible-start hint are the first part's.
+
+    A subclass calls :meth:`_compose` in its constructor, after its own checks, and keeps its
+    own :meth:`settings` and :meth:`constants` (how it records its parts).
+    """
+
+    inner: list[Strategy]
+
+    def _compose(self, starts: Sequence[float], parts: Sequence[Strategy]) -> None:
+        """Part ``parts[i]`` from ``starts[i]`` (increasing, the first 0; one strategy may be
+        the part of several starts).  The name is the parts' distinct names joined by "+";
+        the base interval and the floor are the parts' smallest, tau_d their largest.
+
+        Raises
+        ------
+        InputError
+            Two parts install different local controllers under one name (key
+            ``segments``).
+        """
+        self._starts = list(starts)
+        self._ends: list[float | None] = [*self._starts[1:], None]  # report by the next start
+        self._parts = list(parts)
+        self.inner = list({id(part): part for part in self._parts}.values())
+        self.base_interval = min(s.base_interval for s in self.inner)
+        self.tau_d = max(s.tau_d for s in self.inner)
+        self.min_interval = min(s.min_interval for s in self.inner)
+        self.name = "+".join(dict.fromkeys(s.name for s in self.inner))
+        self.solves = SolveLog(*(s.solves for s in self.inner))
+        self._laws: dict[str, Any] = {}
+        for inner in self.inner:
+            for name, law in inner.local_laws().items():
+                if self._laws.setdefault(name, law) is not law:
+                    raise InputError(f"two segments install different local controllers "
+                                     f"named {name!r} at the plant", key="segments")
+        self._active: int | None = None
+
+    # ---- the active part -----------------------------------------------------------------
+    def part_index(self, t: float) -> int:
+        """The index of the part active at ``t`` (the last one started by t, to within
+        :data:`~apmpc.loop.protocol.TIME_TOLERANCE`)."""
+        return active_index(self._starts, t)
+
+    def _current(self) -> Strategy:
+        return self._parts[self._active or 0]
+
+    def _enter(self, i: int) -> Strategy:
+        """Part i, reset when the run has just moved into it."""
+        part = self._parts[i]
+        if self._active is not None and i != self._active:
+            for message in part.warnings:          # kept across the reset
+                self.warn_once(message, message)
+            held = self._parts[self._active].last_input
+            part.reset()
+            part.take_over(held)                    # the plant still holds the last input
+        self._active = i
+        return part
+
+    def _capped(self, i: int, packet: ControlPacket) -> ControlPacket:
+        """A packet of part i reporting by the next part's start at the latest."""
+        end = self._ends[i]
+        if end is None:
+            return packet
+        rule = packet.next_report.capped(end)
+        return packet if rule is packet.next_report else \
+            dataclasses.replace(packet, next_report=rule)
+
+    def _decide(self, t: float, x: Array) -> ControlPacket:
+        i = self.part_index(t)
+        return self._capped(i, self._enter(i).decide_checked(t, x))
+
+    def decide_checked(self, t: float, x: Array) -> ControlPacket:
+        """The checked report passed on to the active part, which subtracts its x_s,
+        remembers its input and adds its target to the certificate (the composite has no
+        target and remembers nothing of its own: :attr:`last_input` is the part's)."""
+        return self._decide(t, x)
+
+    def failure_packet(self, t: float, x: Array) -> ControlPacket:
+        """The failure packet of the part active at ``t`` (reporting by the next part's
+        start)."""
+        i = self.part_index(t)
+        return self._capped(i, self._parts[i].failure_packet(t, x))
+
+    def fallback(self) -> Fallback:
+        """The active part's fallback (in plant coordinates)."""
+        return self._current().fallback()
+
+    @property
+    def last_input(self) -> Array | None:
+        """The last input of the active part (plant coordinates)."""
+        return self._current().last_input
+
+    def steer_to(self, target: SteadyState, *, constraints: Constraints | None = None) -> Self:
+        """Refused: the parts are steered to their own steady states."""
+        raise InputError(f"a {type(self).__name__} run steers each segment's strategy to its "
+                         "steady state: give the setpoints as segments", key="target")
+
+    def target_at(self, t: float) -> Array | None:
+        """x_s of the part active at ``t``."""
+        return self._parts[self.part_index(t)].target_at(t)
+
+    def target_schedule(self) -> list[dict[str, Any]]:
+        """Every part's :meth:`~Strategy.target_entry` from its start: x_s, u_s, y and the
+        terminal set around x_s (its Phi)."""
+        return [part.target_entry(t) for t, part in zip(self._starts, self._parts, strict=True)]
+
+    def in_terminal(self, t: float, x: Array) -> bool | None:
+        """Whether x is in the active part's terminal set around its x_s (None when it has
+        none)."""
+        return self._parts[self.part_index(t)].in_terminal(t, x)
+
+    # ---- every part ----------------------------------------------------------------------
+    def reset(self) -> None:
+        super().reset()
+        for inner in self.inner:
+            inner.reset()
+        self._active = None
+
+    def restart(self) -> None:
+        """Every part restarts (the active one from the current error)."""
+        for inner in self.inner:
+            inner.restart()
+        self._active = None
+
+    @property
+    def warnings(self) -> list[str]:
+        """The composite's and every part's warnings, once each, in order."""
+        return list(dict.fromkeys([*super().warnings,
+                                   *(w for inner in self.inner for w in inner.warnings)]))
+
+    def set_state_error(self, bound: float, estimate: dict[str, Any] | None = None) -> None:
+        """Every part takes the estimation error bound."""
+        super().set_state_error(bound, estimate)
+        for inner in self.inner:
+            inner.set_state_error(bound, estimate)
+
+    def local_laws(self) -> dict[str, Any]:
+        """The parts' local controllers (one implementation per name)."""
+        return dict(self._laws)
+
+    def disturbance_bound(self, norm: str) -> float | None:
+        """The smallest of the parts' bounds (None when a part states none)."""
+        bounds = [inner.disturbance_bound(norm) for inner in self.inner]
+        known = [b for b in bounds if b is not None]
+        return min(known) if len(known) == len(bounds) else None
+
+    def calibrate(self, x0: ArrayLike) -> float | None:
+        """The first part's calibration at x0 (its error x0 - x_s)."""
+        return self._parts[0].calibrate(as_vector(x0, "x0", self.model.n))
+
+    def infeasible_start_hint(self) -> tuple[str, str]:
+        return self._parts[0].infeasible_start_hint()

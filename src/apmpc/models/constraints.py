@@ -202,7 +202,7 @@ class Constraints:
             keep = np.isfinite(self.x_min)
             rows.append(-eye[keep])
             rhs.append(-self.x_min[keep])
-        if "X" in self.soft_rows:
+        if "X" in self.soft_rows and self.X is not None:     # (a soft X is a given X)
             rows.append(self.X[0])
             rhs.append(self.X[1])
         return np.vstack(rows), np.concatenate(rhs)

@@ -76,7 +76,7 @@ class Disturbance(ABC):
             return np.empty(0)
         j0 = math.floor(a / self.step + 1e-9) + 1
         j1 = math.ceil(b / self.step - 1e-9) - 1
-        pts = np.arange(j0, j1 + 1) * self.step
+        pts = np.arange(j0, j1 + 1, dtype=np.float64) * self.step
         return pts[(pts > a + 1e-12) & (pts < b - 1e-12)]
 
     def size(self, w: ArrayLike) -> float:
@@ -267,17 +267,14 @@ def worst_case_direction(A_cl: ArrayLike, norm: str = "2", P: ArrayLike | None =
         if n > 12:
             raise InputError("the worst-case direction in the inf-norm is searched over the "
                              "2^n vertices; give a direction for n > 12", key="direction")
-        best, arg = -1.0, None
-        for signs in itertools.product((-1.0, 1.0), repeat=n):
-            v = np.array(signs)
-            val = float(np.max(np.abs(G @ v)))
-            if val > best:
-                best, arg = val, v
-        return arg
+        # the first vertex v of the largest ||G v||_inf
+        return max((np.array(signs) for signs in itertools.product((-1.0, 1.0), repeat=n)),
+                   key=lambda v: float(np.max(np.abs(G @ v))))
     if norm == "2":
         _, _, Vt = np.linalg.svd(G)
         return Vt[0]
     Pm = _check_norm(n, "P", P)
+    assert Pm is not None                            # the weight of norm "P"
     lam, V = np.linalg.eigh(Pm)
     Ph = (V * np.sqrt(lam)) @ V.T
     Phi = (V / np.sqrt(lam)) @ V.T

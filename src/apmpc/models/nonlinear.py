@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Callable
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -31,7 +32,7 @@ def _trace(fn: Callable[..., object], *args: ca.SX) -> object:
         return fn(*args)
 
 
-def _sx(expr: object) -> ca.SX:
+def _sx(expr: Any) -> ca.SX:
     """A returned expression as an SX (a list is stacked, a list of rows is a matrix)."""
     if isinstance(expr, np.ndarray) and expr.dtype == object:
         expr = expr.tolist()

@@ -123,7 +123,9 @@ class BuiltinPlant:
 def _check_plant(plant: BuiltinPlant) -> None:
     instance(plant, "plant", BuiltinPlant, "a BuiltinPlant")
     instance(plant.name, "plant.name", str, "a string")
-    instance(plant.build, "plant.build", Callable, "a function build(**parameters) -> model")
+    # collections.abc.Callable is an ABC isinstance accepts; mypy types it as a special form
+    instance(plant.build, "plant.build", Callable,  # type: ignore[arg-type]
+             "a function build(**parameters) -> model")
 
 
 #: The plants available by name (``[plant] model = NAME``): the thesis's, and those of

@@ -46,16 +46,14 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
-import copy
 import multiprocessing
 import os
 import signal
 import socket
-import statistics
 import time
-from collections import OrderedDict, deque
+from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -66,11 +64,7 @@ from ..loop.ledger import Ledger
 from ..loop.protocol import ControlPacket, StateReport, report_problem
 from ..loop.strategy import Strategy
 from ..scenario.loading import (
-    EXAMPLE_PREFIX,
-    EXAMPLES_DIR,
-    THESIS_PREFIX,
     Scenario,
-    scenario_from_dict,
 )
 from .log import LOG_BATCH, LOG_INTERVAL, DropLog, EventLog
 from .secure import (
@@ -81,6 +75,30 @@ from .secure import (
     key_bytes,
     likely_key_mismatch,
 )
+from .sessions import (
+    KEY_MISMATCH_BURST,
+    MAX_SESSIONS,
+    SESSION_TIMEOUT,
+    ControllerStatus,
+    PlantSession,
+    SessionKey,
+    fresh_strategy,
+    peer_text,
+)
+
+__all__ = [
+    "KEY_MISMATCH_BURST",
+    "MAX_SESSIONS",
+    "SESSION_TIMEOUT",
+    "ControllerProcess",
+    "ControllerStatus",
+    "ControllerWorkers",
+    "SessionKey",
+    "WorkerDied",
+    "WorkerShare",
+    "fresh_strategy",
+    "worker_log",
+]
 from .transport import (
     Address,
     Endpoint,
@@ -90,100 +108,6 @@ from .transport import (
     reuseport_problem,
     reuseport_sockets,
 )
-
-SESSION_TIMEOUT = 60.0
-"""Default wall-clock seconds without a report after which a plant session expires."""
-MAX_SESSIONS = 100
-"""Default largest number of plant sessions served at once."""
-KEY_MISMATCH_BURST = 3
-"""Unauthenticated datagrams from one address that are reported as a likely key mismatch."""
-
-SessionKey = tuple[int | None, int]
-"""(plant id or None, session) of a plant session."""
-
-
-@dataclass
-class ControllerStatus:
-    """What the live status line shows (``ledger``: all sessions together)."""
-
-    ledger: Ledger = field(default_factory=Ledger)
-    decisions: int = 0
-    failures: int = 0
-    dropped: int = 0
-    restarts: int = 0
-    decision_times: deque[float] = field(default_factory=lambda: deque(maxlen=200))
-    peer: Address | None = None
-    dropped_by: dict[str, int] = field(default_factory=dict)
-    sessions: int = 0
-    """Plant sessions served now."""
-    sessions_total: int = 0
-    """Plant sessions opened since the start."""
-    building: int = 0
-    """Sessions waiting for their strategy."""
-
-    def line(self) -> str:
-        med = (f"{statistics.median(self.decision_times) * 1e3:.3g} ms"
-               if self.decision_times else "-")
-        why = ", ".join(f"{k} {v}" for k, v in self.dropped_by.items() if v)
-        live = f"live {self.sessions}" + (f", building {self.building}" if self.building
-                                          else "")
-        return (f"controller reports {self.ledger.reports_received} "
-                f"(stale {self.ledger.reports_stale})  decisions {self.decisions} "
-                f"(failures {self.failures})  median decision {med}  "
-                f"packets {self.ledger.packets_sent}  dropped {self.dropped}"
-                f"{f' ({why})' if why else ''}  "
-                f"plant sessions {self.sessions_total} ({live})")
-
-
-def fresh_strategy(scenario: Scenario) -> Strategy:
-    """A new instance of the scenario's strategy for a new plant session: a
-    :meth:`~apmpc.loop.strategy.Strategy.session` of the scenario's strategy when it
-    :attr:`~apmpc.loop.strategy.Strategy.shares_problem` (the matrices and set-ups shared, the
-    per-session state new: well under a millisecond), else one built from the scenario's
-    table as :func:`apmpc.scenario.loading.load_scenario` built the scenario's (the file is
-    not read again: an edit since does not change what a long-running controller serves).
-
-    Raises
-    ------
-    InputError
-        ``scenario`` is not a Scenario, or as loading the scenario would (for example a
-        dynamics file that is gone).
-    """
-    scenario = instance(scenario, "scenario", Scenario,
-                        "a Scenario (apmpc.scenario.load_scenario)")
-    if scenario.strategy.shares_problem:
-        return scenario.strategy.session()
-    source = scenario.source
-    base: Path | None
-    if source.startswith(THESIS_PREFIX):
-        base = None
-    elif source.startswith(EXAMPLE_PREFIX):
-        base = EXAMPLES_DIR
-    else:
-        base = Path(source).parent
-    return scenario_from_dict(copy.deepcopy(scenario.data), source=source, base=base).strategy
-
-
-@dataclass(eq=False)
-class _Session:
-    """One plant session: its strategy's node (None while the strategy is built), its ledger
-    and counters, the report held while it waits."""
-
-    plant: int | None
-    session: int
-    peer: Address
-    started: float                      # monotonic
-    last: float                         # monotonic, last datagram
-    ledger: Ledger = field(default_factory=Ledger)
-    node: ControllerNode | None = None
-    pending: tuple[StateReport, Address, int, Envelope] | None = None
-    decisions: int = 0
-    failures: int = 0
-    waiting_since: float | None = None
-
-    @property
-    def key(self) -> SessionKey:
-        return self.plant, self.session
 
 
 class ControllerProcess:
@@ -251,7 +175,7 @@ class ControllerProcess:
                                  "a Scenario (apmpc.scenario.load_scenario)")
         self.listen = address(listen, "listen")
         self.key = key if isinstance(key, KeyRing) else key_bytes(key, "key")
-        self.keys = key if isinstance(key, KeyRing) else KeyRing(shared=self.key)
+        self.keys = self.key if isinstance(self.key, KeyRing) else KeyRing(shared=self.key)
         self.log = EventLog(None) if log is None else instance(log, "log", EventLog,
                                                                "an EventLog")
         self.idle_timeout = (None if idle_timeout is None
@@ -266,7 +190,7 @@ class ControllerProcess:
         self.notice_cb = callback(notice, "notice")
         build = callback(build, "build")
         self._build = build if build is not None else (lambda: fresh_strategy(scenario))
-        self._sessions: OrderedDict[SessionKey, _Session] = OrderedDict()   # by activity
+        self._sessions: OrderedDict[SessionKey, PlantSession] = OrderedDict()   # by activity
         self._by_plant: dict[int, SessionKey] = {}
         self._waiting: OrderedDict[SessionKey, None] = OrderedDict()
         self.spares = positive_int(spares, "spares", minimum=0)
@@ -344,7 +268,7 @@ class ControllerProcess:
             return
         self._serve(s, msg, peer, size, envelope)
 
-    def _serve(self, s: _Session, msg: StateReport, peer: Address, size: int,
+    def _serve(self, s: PlantSession, msg: StateReport, peer: Address, size: int,
                envelope: Envelope) -> None:
         """Decide on a report with the session's strategy and answer it."""
         ep = self.endpoint
@@ -383,7 +307,7 @@ class ControllerProcess:
                 ep.send_sealed(datagram, peer)
         self._update()
 
-    def _hold(self, s: _Session, item: tuple[StateReport, Address, int, Envelope]) -> None:
+    def _hold(self, s: PlantSession, item: tuple[StateReport, Address, int, Envelope]) -> None:
         """Keep the newest report of a session waiting for its strategy; the one it
         supersedes is received and stale."""
         old = s.pending
@@ -395,25 +319,25 @@ class ControllerProcess:
         else:
             self._stale(s, item)
 
-    def _stale(self, s: _Session, item: tuple[StateReport, Address, int, Envelope]) -> None:
+    def _stale(self, s: PlantSession, item: tuple[StateReport, Address, int, Envelope]) -> None:
         msg, _peer, size, _env = item
         self._count(s, reports_received=1, bytes_up=size, reports_stale=1)
         self.log.write("report", t=msg.t, seq=msg.seq, session=s.session, plant=s.plant,
                        reason=msg.reason, stale=True, bytes=size, waiting=True)
 
-    def _count(self, s: _Session, **deltas: int) -> None:
+    def _count(self, s: PlantSession, **deltas: int) -> None:
         """Add to the session's ledger and to the process's."""
         for name, d in deltas.items():
             setattr(s.ledger, name, getattr(s.ledger, name) + d)
             setattr(self.ledger, name, getattr(self.ledger, name) + d)
 
-    def _sync(self, s: _Session, before: tuple[int, int]) -> None:
+    def _sync(self, s: PlantSession, before: tuple[int, int]) -> None:
         """Carry what the node counted in the session's ledger to the process's."""
         self.ledger.reports_stale += s.ledger.reports_stale - before[0]
         self.ledger.ocp_solves += s.ledger.ocp_solves - before[1]
 
     # ---- sessions --------------------------------------------------------------------------
-    def _open_session(self, key: SessionKey, peer: Address, now: float) -> _Session | None:
+    def _open_session(self, key: SessionKey, peer: Address, now: float) -> PlantSession | None:
         """A new plant session (replacing its plant id's previous one); None when
         ``max_sessions`` are served."""
         plant, session = key
@@ -429,7 +353,7 @@ class ControllerProcess:
             self.status.restarts += 1
             self.log.write("restart", session=session, plant=plant, replaced=old.session,
                            peer=list(peer))
-        s = _Session(plant, session, peer, now, now)
+        s = PlantSession(plant, session, peer, now, now)
         self._sessions[key] = s
         if plant is not None:
             self._by_plant[plant] = key
@@ -458,7 +382,7 @@ class ControllerProcess:
             live.value += 1
         return True
 
-    def _close(self, s: _Session, reason: str) -> None:
+    def _close(self, s: PlantSession, reason: str) -> None:
         """Forget a session (its books go to the log: ``session-close``)."""
         if self._sessions.pop(s.key, None) is None:
             return
@@ -494,7 +418,7 @@ class ControllerProcess:
         while len(memory) > self._memory:
             memory.popitem(last=False)
 
-    def _end_session(self, s: _Session, peer: Address, msg: StateReport | None,
+    def _end_session(self, s: PlantSession, peer: Address, msg: StateReport | None,
                      error: str, size: int = 0) -> None:
         """The strategy raised what the node does not handle (or could not be built): record
         it, send nothing, and drop the session's further reports (a new plant session starts
@@ -512,7 +436,7 @@ class ControllerProcess:
         self._remember(self._ended, s.key)
         self._close(s, "ended")
         when = f"on the report of t = {msg.t:.6g} " if msg is not None else ""
-        self._notice(f"the strategy failed {when}from {_fmt(peer)} ({error}): that plant "
+        self._notice(f"the strategy failed {when}from {peer_text(peer)} ({error}): that plant "
                      "session is ended, nothing more is sent to it")
         self._update()
 
@@ -568,7 +492,7 @@ class ControllerProcess:
         self._request_builds()
         self._update()
 
-    def _attach(self, s: _Session, strategy: Strategy, seconds: float) -> None:
+    def _attach(self, s: PlantSession, strategy: Strategy, seconds: float) -> None:
         """A waiting session gets its strategy: its held report is answered now."""
         s.node = ControllerNode(strategy, s.ledger)
         waited = time.monotonic() - (s.waiting_since or s.started)
@@ -589,7 +513,7 @@ class ControllerProcess:
             self._limit_noticed = True
             self.log.write("session-limit", peer=list(peer), max_sessions=self.max_sessions)
             self._notice(f"{self.max_sessions} plant sessions are served (--max-sessions): a "
-                         f"new session from {_fmt(peer)} is refused, and so are further new "
+                         f"new session from {peer_text(peer)} is refused, and so are further new "
                          "ones while none expires (dropped as session-limit)")
 
     def stop(self, reason: str = "interrupted") -> None:
@@ -634,7 +558,7 @@ class ControllerProcess:
             else:
                 advice = "does the plant there use the same key file?"
             self.log.write("key-mismatch", peer=list(peer), count=KEY_MISMATCH_BURST)
-            self._notice(f"{KEY_MISMATCH_BURST} unauthenticated datagrams from {_fmt(peer)}: "
+            self._notice(f"{KEY_MISMATCH_BURST} unauthenticated datagrams from {peer_text(peer)}: "
                          f"likely a key mismatch ({advice})")
             return
         rejected = self.endpoint.last_rejected if self.endpoint is not None else None
@@ -647,7 +571,7 @@ class ControllerProcess:
         else:
             what = (f"name plant id {plant}, which has no key here (is {plant}.key in the "
                     "--key-dir?)")
-        self._notice(f"{KEY_MISMATCH_BURST} datagrams from {_fmt(peer)} {what}")
+        self._notice(f"{KEY_MISMATCH_BURST} datagrams from {peer_text(peer)} {what}")
 
     def _update(self) -> None:
         if self.status_cb is not None:
@@ -940,8 +864,3 @@ class ControllerWorkers:
                 raise
         finally:
             log.close()
-
-
-def _fmt(peer: Address) -> str:
-    host, port = peer
-    return f"[{host}]:{port}" if ":" in host else f"{host}:{port}"

@@ -105,7 +105,7 @@ from .._validation import file_path, positive_int, positive_scalar
 from ..errors import InputError
 from ..loop.ledger import Ledger
 from ..loop.metrics import SoftRows, scheduled_target
-from ..loop.result import Result, build_result
+from ..loop.result import Result, RunRecord, build_result
 from ..loop.watch import spread
 from ..numerics.terminal import TerminalIngredients
 
@@ -449,7 +449,7 @@ def _summarize(plant_log: str | os.PathLike[str],
     target = inside_at = None
     if start.get("targets"):             # the setpoints as the plant's log states them
         target, inside_at = scheduled_target(start["targets"])
-    return build_result(
+    return build_result(RunRecord(
         scenario=start["scenario"], strategy=start["strategy"], t=t, x=x, u=u, cost=cost,
         report_times=[r["t"] for r in reports], duration=float(start["duration"]),
         radius=float(start["convergence_radius"]),
@@ -467,7 +467,7 @@ def _summarize(plant_log: str | os.PathLike[str],
         completed=bool(end["completed"]) if end else False, target=target,
         inside_at=inside_at, soft=SoftRows.from_dict(start.get("soft")),
         assumptions=assumptions,
-        warnings=[w["text"] for w in _of(plant, "warning")])
+        warnings=[w["text"] for w in _of(plant, "warning")]))
 
 
 def _of_session(e: dict[str, Any], session: int, plant: int | None) -> bool:

@@ -289,7 +289,7 @@ class Rejected(Exception):
 
 
 def likely_key_mismatch(rejected: Rejected | None, peer: object,
-                        peers: Mapping[tuple[int | None, int], object]) -> bool:
+                        peers: Mapping[tuple[int | None, int | None], object]) -> bool:
     """Whether a rejected datagram from ``peer`` may count towards "likely a key mismatch"
     (module docstring, check 4): its tag failed ("unauthenticated"; a malformed datagram --
     bad magic, version or length -- never does), and it is not garbled: the session it names

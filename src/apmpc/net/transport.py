@@ -133,7 +133,7 @@ class Endpoint(asyncio.DatagramProtocol):
             if envelope is None:
                 self.on_drop(reason, peer, size)
             else:
-                self.on_drop(reason, peer, size, envelope)  # type: ignore[call-arg]
+                self.on_drop(reason, peer, size, envelope)
 
     def seal(self, msg: Message, *, to: Envelope | None = None) -> tuple[bytes, int]:
         """The authenticated datagram of a message and its wire size (what the ledger counts,
@@ -282,4 +282,6 @@ def address(value: object, key: str) -> Address:
 
 def callback(value: object, key: str) -> Callable[..., Any] | None:
     """None or a callable given from Python (a process's ``status``, ``notice``, ...)."""
-    return None if value is None else instance(value, key, Callable, "a callable or None")
+    # collections.abc.Callable is an ABC isinstance accepts; mypy types it as a special form
+    return None if value is None else instance(value, key, Callable,  # type: ignore[arg-type]
+                                               "a callable or None")

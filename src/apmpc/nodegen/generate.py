@@ -11,12 +11,16 @@ what the POSIX twin of ``apmpc plant`` writes at the start of its log and compar
 assumption watch.  A scenario whose node cannot be generated yet (named nonlinear local
 controllers) is refused with one line naming what is missing (:class:`InputError`).
 
-The EKF's node (:func:`ekf_functions`, CasADi-generated ``apmpc_ekf.c``) propagates x^
-between samples with :data:`EKF_STEPS` classical Runge-Kutta steps per sensor period (Python
-integrates with CVODES, :data:`apmpc.loop.propagation.NONLINEAR_TOLERANCES`: the two agree to
-the integrators' tolerances, not to rounding) and its covariance with the Jacobian
-A = df/dx at the last estimate, F = e^{A h} and W_h of Van Loan's block exponential, as
-:class:`~apmpc.numerics.estimation.ExtendedKalmanFilter`.
+The node's estimate is the Python node's bit for bit: both compute it in one order of IEEE
+operations (the section "the node's arithmetic" of :mod:`apmpc.numerics.estimation`, and
+``apmpc_node.c`` compiled with ``-ffp-contract=off``), from what the configuration states as
+literals that read back exactly (the gains, A_h, W_h).  The EKF's node (:func:`ekf_functions`,
+CasADi-generated ``apmpc_ekf.c``) propagates x^ between samples with
+:data:`~apmpc.numerics.node_arithmetic.EKF_STEPS` classical Runge-Kutta steps per sensor period and
+its covariance with the Jacobian A = df/dx at the last estimate, F = e^{A h} and W_h of Van
+Loan's block exponential: the CasADi Functions of
+:class:`~apmpc.numerics.estimation.ExtendedKalmanFilter`, which Python evaluates with CasADi's
+virtual machine and the node runs as their generated C (the same operations).
 """
 
 from __future__ import annotations
@@ -41,8 +45,8 @@ from ..loop.wire import VERSION as WIRE_VERSION
 from ..loop.wire import encode
 from ..models import LinearModel
 from ..net.secure import MAX_DATAGRAM, VERSION, VERSION_PLANT
-from ..numerics.discretization import van_loan
-from ..numerics.estimation import ExtendedKalmanFilter, KalmanFilter
+from ..numerics.estimation import ConstantGain, ExtendedKalmanFilter, KalmanFilter
+from ..numerics.node_arithmetic import EKF_STEPS
 from ..scenario.loading import Scenario
 
 SOURCES = ("apmpc_node.h", "apmpc_node.c", "sha256.h", "sha256.c", "node_posix.c",
@@ -72,10 +76,6 @@ MAX_SESSIONS = 8
 """Controller sessions whose replay state the node remembers (the Python plant: 64)."""
 QUEUE = 4
 """Reports the node holds until they are polled."""
-EKF_STEPS = 16
-"""The EKF's Runge-Kutta (RK4) steps per sensor period h (a shorter interval takes
-ceil(16 tau / h) steps): its local error (h/16)^5 ||f^(5)|| / 120 stays far below CVODES's
-tolerances for the examples' sampling (tests/test_c_node_ekf.py measures the difference)."""
 
 
 @dataclass(frozen=True)
@@ -227,6 +227,7 @@ def node_spec(sc: Scenario, *, max_payload: int | None = None) -> NodeSpec:
              "timeout": timeout, "drive": "model", "node": "c"}
     if estimator is not None:           # as ObservedDrive.settings() states them
         sensor = sc.sensor if sc.estimator is None else sc.estimator.sensor
+        assert sensor is not None
         start["measurement"] = sensor.describe()
         start["estimator"] = ({"kind": "none"} if sc.estimator is None
                               else sc.estimator.describe())
@@ -255,19 +256,20 @@ def _estimator(sc: Scenario) -> EstimatorSpec | None:
             return EstimatorSpec("ekf", h, C, D, None, prior, None, None, None, None,
                                  (est.V, est.P0), sensor.noise, est.W)
         # on an LTI model the EKF's F_j = e^{A h} is constant: the time-varying filter
-        A = np.asarray(est.model.A, float)
-        A_h, W_h = van_loan(A.T, est.W, h)
-        return EstimatorSpec("kalman", h, C, D, None, prior, A, np.asarray(est.model.B, float),
-                             A_h.T, W_h, (est.V, est.P0), sensor.noise)
-    assert isinstance(est.model, LinearModel)          # Kalman, Luenberger: LTI only
-    tv = isinstance(est, KalmanFilter) and est.time_varying
-    return EstimatorSpec(
-        "kalman" if tv else "constant", float(sensor.period), C, D,
-        np.asarray(est.gain if not tv else est.steady_gain, float), prior,
-        np.asarray(est.model.A, float), np.asarray(est.model.B, float),
-        np.asarray(est.A_h, float) if tv else None, np.asarray(est.W_h, float) if tv else None,
-        (np.asarray(est.V, float), np.asarray(est.P0, float)) if tv else None,
-        sensor.noise)
+        assert est.A_h is not None and est.W_h is not None
+        return EstimatorSpec("kalman", h, C, D, None, prior, np.asarray(est.model.A, float),
+                             np.asarray(est.model.B, float), est.A_h, est.W_h,
+                             (est.V, est.P0), sensor.noise)
+    assert isinstance(est, ConstantGain) and isinstance(est.model, LinearModel)  # LTI only
+    A, B = np.asarray(est.model.A, float), np.asarray(est.model.B, float)
+    if isinstance(est, KalmanFilter) and est.time_varying:
+        return EstimatorSpec("kalman", float(sensor.period), C, D,
+                             np.asarray(est.steady_gain, float), prior, A, B,
+                             np.asarray(est.A_h, float), np.asarray(est.W_h, float),
+                             (np.asarray(est.V, float), np.asarray(est.P0, float)),
+                             sensor.noise)
+    return EstimatorSpec("constant", float(sensor.period), C, D, np.asarray(est.gain, float),
+                         prior, A, B, None, None, None, sensor.noise)
 
 
 def _c(v: float) -> str:
@@ -280,7 +282,7 @@ def _c(v: float) -> str:
     return repr(v)
 
 
-def _array(a: np.ndarray | None) -> str:
+def _array(a: Any) -> str:
     return "{" + ", ".join(_c(v) for v in np.asarray(a, float).ravel()) + "}"
 
 
@@ -391,25 +393,14 @@ def model_function(sc: Scenario) -> ca.Function:
 
 
 def ekf_functions(sc: Scenario) -> tuple[ca.Function, ca.Function]:
-    """The EKF's CasADi Functions: ``apmpc_ekf_step`` (x, u, s, dt) -> x+, one classical
-    Runge-Kutta step of x' = f(x, u + s t) (the input's ramp slope s; 0 for a hold), and
-    ``apmpc_ekf_jac`` (x, u) -> A = df/dx, the Jacobian of the estimator's model."""
-    assert sc.estimator is not None
-    model = sc.estimator.model
-    x, u = ca.SX.sym("x", model.n), ca.SX.sym("u", model.m)
-    s, dt = ca.SX.sym("s", model.m), ca.SX.sym("dt")
-    f = model.casadi_function
-    k1 = f(x, u)
-    k2 = f(x + dt / 2 * k1, u + dt / 2 * s)
-    k3 = f(x + dt / 2 * k2, u + dt / 2 * s)
-    k4 = f(x + dt * k3, u + dt * s)
-    step = ca.Function("apmpc_ekf_step", [x, u, s, dt],
-                       [ca.densify(x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4))],
-                       ["x", "u", "s", "dt"], ["x_next"])
-    # dense outputs: the C node reads A column-major, structural zeros included
-    jac = ca.Function("apmpc_ekf_jac", [x, u], [ca.densify(ca.jacobian(f(x, u), x))],
-                      ["x", "u"], ["A"])
-    return step, jac
+    """The EKF's CasADi Functions, those the Python node evaluates
+    (:class:`~apmpc.numerics.estimation.ExtendedKalmanFilter`): ``apmpc_ekf_step``
+    (x, u, s, dt) -> x+, one classical Runge-Kutta step of x' = f(x, u + s t) (the input's
+    ramp slope s; 0 for a hold), and ``apmpc_ekf_jac`` (x, u) -> A = df/dx (dense)."""
+    est = sc.estimator
+    assert isinstance(est, ExtendedKalmanFilter)
+    assert est.step_function is not None and est.jacobian_function is not None
+    return est.step_function, est.jacobian_function
 
 
 def sim_header(sc: Scenario, spec: NodeSpec, f: ca.Function) -> str:

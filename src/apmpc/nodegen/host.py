@@ -142,10 +142,10 @@ class CNode:
     def in_fallback(self) -> bool:
         return bool(self.lib.node_in_fallback(self._mem))
 
-    def ledger(self) -> dict[str, int]:
+    def ledger(self) -> dict[str, Any]:
         """The node's books; ``rx``: what every datagram came to, by name."""
         led = self.lib.node_ledger(self._mem).contents
-        out = {name: int(getattr(led, name)) for name, _ in Ledger._fields_[:-1]}
+        out: dict[str, Any] = {name: int(getattr(led, name)) for name, *_ in Ledger._fields_[:-1]}
         out["rx"] = {name: int(led.rx[j]) for j, name in enumerate(RX_NAMES)}
         return out
 
@@ -246,7 +246,8 @@ def board_size(directory: str | Path) -> dict[str, Any]:
                          text=True, check=True)
     sections = {m.group(1): int(m.group(2))
                 for m in re.finditer(r"^(\.\w+)\s+(\d+)", res.stdout, re.M)}
-    out = {k.lstrip("."): sections.get(k, 0) for k in (".text", ".rodata", ".data", ".bss")}
+    out: dict[str, Any] = {k.lstrip("."): sections.get(k, 0)
+                           for k in (".text", ".rodata", ".data", ".bss")}
     out["flash"] = out["text"] + out["rodata"] + out["data"]
     out["ram"] = out["data"] + out["bss"]
     config = (Path(directory) / "apmpc_config.h").read_text()

@@ -144,7 +144,8 @@ class Weight:
     @classmethod
     def from_P(cls, P: Array) -> Weight:
         n = P.shape[0]
-        S = np.linalg.cholesky(P).T  # upper triangular, S'S = P up to rounding
+        # upper triangular, S'S = P up to rounding
+        S = np.asarray(np.linalg.cholesky(P).T, dtype=np.float64)
         Si = solve_triangular(S, np.eye(n), lower=False)
         lam_min = float(np.linalg.eigvalsh(P)[0])
         res_p = float(np.linalg.norm(P - S.T @ S, 2)) + 4 * (n + 1) * EPS * float(

@@ -2,8 +2,10 @@
 
 The sensor samples y_j = C x(t_j) + D u(t_j) + v_j at t_j = j h (:class:`apmpc.models.
 measurement.Sensor`).  Between samples the plant node propagates its estimate with the model
-under the input it applies (exactly: :mod:`apmpc.loop.sensing`), which gives the prior
-x^-_j; at a sample every estimator here corrects it the same way::
+under the input it applies (:meth:`Estimator.predict`, called by :mod:`apmpc.loop.sensing`:
+exactly for an LTI model, by :data:`EKF_STEPS` Runge-Kutta steps per period for the EKF's
+nonlinear one), which gives the prior x^-_j; at a sample every estimator here corrects it the
+same way::
 
     x^_j = x^-_j + L_j (y_j - C x^-_j - D u_j)                                    (update)
 
@@ -17,6 +19,10 @@ and differs only in the gain L_j:
   (I - L C) A_h);
 * :class:`ExtendedKalmanFilter` (nonlinear f): the recursion of the time-varying Kalman filter
   with A_h replaced by e^{A(x^_{j-1}, u_{j-1}) h}, A = df/dx (CasADi's Jacobian).
+
+The prediction and the correction run in the plant node's arithmetic (the section of that name
+below): one fixed order of IEEE operations, the generated C node's, so that the Python and the
+C node hold the same estimate bit for bit.
 
 A_h = e^{A h}; W_h = int_0^h e^{A s} W e^{A' s} ds is the process noise of one period for the
 design intensity W ([plant] process_noise); V the covariance of v_j.
@@ -76,9 +82,17 @@ from ..errors import InputError
 from ..models import LinearModel, NonlinearModel
 from ..models.measurement import Sensor
 from .discretization import van_loan
+from .node_arithmetic import (
+    EKF_STEPS,
+    covariance_prior,
+    flat,
+    kalman_step,
+    lti_generator,
+    node_expm,
+)
 
-__all__ = ["ErrorBound", "Estimator", "ExtendedKalmanFilter", "KalmanFilter", "Luenberger",
-           "check_observable", "run_samples", "series_norm"]
+__all__ = ["EKF_STEPS", "ErrorBound", "Estimator", "ExtendedKalmanFilter", "KalmanFilter",
+           "Luenberger", "check_observable", "node_expm", "run_samples", "series_norm"]
 
 DEFAULT_PROCESS_NOISE = 1e-2
 """The design intensity W = 1e-2 I when [plant] process_noise is not given."""
@@ -189,8 +203,8 @@ def _norms(S: Array) -> Array:
     if S.shape[0] == 0:
         return np.zeros(0)
     if S.shape[2] == 1:
-        return np.sqrt(np.einsum("kij,kij->k", S, S))
-    return np.linalg.svd(S, compute_uv=False)[:, 0]
+        return np.asarray(np.sqrt(np.einsum("kij,kij->k", S, S)), float)
+    return np.asarray(np.linalg.svd(S, compute_uv=False)[:, 0], float)
 
 
 def _norm(X: Array) -> float:
@@ -242,15 +256,17 @@ class _ErrorRecursion:
         SG = np.zeros((0, n, n))                           # Phi(j, i) G_i, 1 <= i <= min(j, J)
         tail_L = tail_G = 0.0                              # the terms of i > J: powers of M
         P = np.eye(n)                                      # M^{j - J - 1}
-        S_old = None if V is None else gains[0] @ V @ gains[0].T
-        S_new = None if V is None else np.zeros((n, n))
+        S_old = np.zeros((n, n)) if V is None else gains[0] @ V @ gains[0].T
+        S_new = np.zeros((n, n))
         j = 0
         while True:
             own = _norm(T) * e0 + (d_max * float(np.sum(_norms(SG))) if d_max else 0.0) \
                 + (v * float(np.sum(_norms(SL))) if v else 0.0)
             det = own + d_max * tail_G + v * tail_L
-            S = None if V is None else S_old + S_new
-            yield det, S, own, S_old
+            if V is None:
+                yield det, None, own, None
+            else:
+                yield det, S_old + S_new, own, S_old
             j += 1
             Lj = gains[min(j, J)]
             Gj = np.eye(n) - Lj @ C
@@ -315,6 +331,11 @@ class Estimator(ABC):
         sensor.check(model.n, model.m)
         self.model, self.sensor = model, sensor
         self.gain: Array = np.zeros((model.n, sensor.p))
+        self._C = flat(sensor.C)
+        self._D = None if sensor.D is None else flat(sensor.D)
+        self._AB = ((flat(model.A), flat(model.B)) if isinstance(model, LinearModel)
+                    else None)
+        self._transitions: dict[tuple[bool, float], tuple[list[float], int]] = {}
 
     def reset(self) -> None:  # noqa: B027 -- a constant gain has nothing to forget
         """Forget the past (a new run)."""
@@ -323,9 +344,65 @@ class Estimator(ABC):
     def correct(self, j: int, x_prior: Array, u: Array, y: Array) -> Array:
         """x^_j from the prior x^-_j, the input u_j applied at t_j and the measurement y_j."""
 
+    def predict(self, x: Array, tau: float, u: Array, slope: Array | None = None) -> Array:
+        """x^ propagated over ``tau`` under the input u(t) = u + slope (t - t_0) (a hold:
+        ``slope`` None), with the estimator's model and no disturbance; in the node's order of
+        operations (the module's section "the node's arithmetic").
+
+        An LTI model is propagated exactly: z(tau) = e^{F tau} z(0) of the lifted generator
+        (z = [x; u], or [x; u; du/dt] under a ramp), e^{F tau} by :func:`node_expm` (kept per
+        tau: a function of tau alone).  A nonlinear model: :class:`ExtendedKalmanFilter`."""
+        assert self._AB is not None
+        n, m, ramp = self.model.n, self.model.m, slope is not None
+        key = (ramp, float(tau))
+        found = self._transitions.get(key)
+        if found is None:
+            if len(self._transitions) >= 4096:
+                self._transitions.clear()
+            F, q = lti_generator(*self._AB, n, m, float(tau), ramp)
+            found = self._transitions[key] = (node_expm(F, q), q)
+        E, q = found
+        z = [*flat(x), *flat(u), *(flat(slope) if slope is not None else ())]
+        out = np.empty(n)
+        for i in range(n):
+            s = 0.0
+            for k in range(q):
+                s += E[i * q + k] * z[k]
+            out[i] = s
+        return out
+
     def innovation(self, x_prior: Array, u: Array, y: Array) -> Array:
-        """y_j - C x^-_j - D u_j."""
-        return y - self.sensor.output(x_prior, u)
+        """y_j - C x^-_j - D u_j (in the node's order of operations)."""
+        return np.array(self._innovation(flat(x_prior), flat(u), flat(y)))
+
+    def _innovation(self, x: list[float], u: list[float], y: list[float]) -> list[float]:
+        n, m, p = self.model.n, self.model.m, self.sensor.p
+        C, D = self._C, self._D
+        out = []
+        for i in range(p):
+            s = 0.0
+            for k in range(n):
+                s += C[i * n + k] * x[k]
+            if D is not None:
+                d = 0.0
+                for k in range(m):
+                    d += D[i * m + k] * u[k]
+                s += d
+            out.append(y[i] - s)
+        return out
+
+    def _update(self, x_prior: Array, u: Array, y: Array, L: list[float]) -> Array:
+        """x^- + L (y - C x^- - D u), L (n x p) row-major."""
+        x = flat(x_prior)
+        innov = self._innovation(x, flat(u), flat(y))
+        p = self.sensor.p
+        out = np.empty(len(x))
+        for i in range(len(x)):
+            s = 0.0
+            for k in range(p):
+                s += L[i * p + k] * innov[k]
+            out[i] = x[i] + s
+        return out
 
     use_chance_bound: bool = False
     """Whether a chance bound (Gaussian noise) may be used as e_max (:func:`apmpc.loop.sensing.
@@ -380,6 +457,7 @@ class ConstantGain(Estimator):
 
     def _set_gain(self, L: Array) -> None:
         self.gain = L
+        self._L = flat(L)
         self.M = (np.eye(self.model.n) - L @ self.sensor.C) @ self.A_h
         rho = float(np.max(np.abs(np.linalg.eigvals(self.M))))
         if rho >= 1.0:
@@ -387,7 +465,7 @@ class ConstantGain(Estimator):
                              f"{rho:.4g} >= 1)", key="gain")
 
     def correct(self, j: int, x_prior: Array, u: Array, y: Array) -> Array:
-        return x_prior + self.gain @ self.innovation(x_prior, u, y)
+        return self._update(x_prior, u, y, self._L)
 
     def bound_gains(self, samples: int | None = None) -> list[Array]:
         """The gains L_0 .. L_J the error bound follows (L_j = L_J for j >= J): the constant
@@ -416,7 +494,9 @@ class ConstantGain(Estimator):
                     samples: int | None = None) -> ErrorBound:
         """The deterministic (bounded noise) or chance (Gaussian noise) bound of the module
         docstring, from the prior's error bound, between samples included."""
-        A, h, C, n = self.model.A, self.sensor.period, self.sensor.C, self.model.n
+        model = self.model
+        assert isinstance(model, LinearModel)
+        A, h, C, n = model.A, self.sensor.period, self.sensor.C, model.n
         e0, source = self.prior_error(x_hat0, state_box)
         mu = _log_norm(A)
         d_max = w_max * _growth_integral(mu, h)
@@ -431,7 +511,7 @@ class ConstantGain(Estimator):
         lam_inf = 0.0
         if V is not None:
             lam_inf = _lambda_max(sla.solve_discrete_lyapunov(rec.M, rec.L @ V @ rec.L.T))
-        elif v_max > 0:
+        elif v_max is not None and v_max > 0:
             det_steady += series_norm(rec.M, rec.L) * v_max
         steady = det_steady + math.sqrt(lam_inf * c)
 
@@ -509,20 +589,17 @@ class KalmanFilter(ConstantGain):
         self.reset()
 
     def _gain_for(self, P_prior: Array) -> Array:
-        C = self.sensor.C
-        S = C @ P_prior @ C.T + self.V
-        return np.linalg.solve(S, C @ P_prior).T
+        return self._step(flat(P_prior))[0]
+
+    def _step(self, P_prior: list[float]) -> tuple[Array, list[float]]:
+        """(L, P) of a sample from P^- (:func:`kalman_step`, the node's arithmetic)."""
+        n, p = self.model.n, self.sensor.p
+        L, P = kalman_step(P_prior, self._C, flat(self.V), n, p)
+        return np.array(L).reshape(n, p), P
 
     def reset(self) -> None:
         self.P = self.P0.copy()           # the a-posteriori covariance; P^- at j = 0 is P0
         self._first = True
-
-    def prior_covariance(self, F: Array, W_h: Array) -> Array:
-        """P^-_j = F P_{j-1} F' + W_h (P0 at the first sample)."""
-        if self._first:
-            self._first = False
-            return self.P.copy()
-        return F @ self.P @ F.T + W_h
 
     def bound_gains(self, samples: int | None = None) -> list[Array]:
         """The steady-state gain; with ``time_varying`` the gains L_0, L_1, ... of the
@@ -531,32 +608,30 @@ class KalmanFilter(ConstantGain):
         if not self.time_varying:
             return [self.steady_gain]
         limit = 10 ** 5 if samples is None else samples
-        P_prior = self.P0.copy()
+        n, A_h, W_h = self.model.n, flat(self.A_h), flat(self.W_h)
+        P_prior = flat(self.P0)
         gains: list[Array] = []
         for _j in range(limit):
-            L = self._gain_for(P_prior)
+            L, P = self._step(P_prior)
             if gains and np.allclose(L, gains[-1], rtol=1e-13, atol=0.0):
                 return gains
             gains.append(L)
-            P_prior = self.A_h @ self.joseph(P_prior, L) @ self.A_h.T + self.W_h
+            P_prior = covariance_prior(A_h, P, W_h, n)
         if samples is None:
             raise InputError(f"the covariance recursion from P0 does not settle within {limit} "
                              "samples", key="P0")
         return gains
 
-    def joseph(self, P_prior: Array, L: Array) -> Array:
-        """(I - L C) P^- (I - L C)' + L V L'."""
-        G = np.eye(self.model.n) - L @ self.sensor.C
-        return G @ P_prior @ G.T + L @ self.V @ L.T
-
     def correct(self, j: int, x_prior: Array, u: Array, y: Array) -> Array:
         if not self.time_varying:
             return super().correct(j, x_prior, u, y)
-        P_prior = self.prior_covariance(self.A_h, self.W_h)
-        L = self._gain_for(P_prior)
-        self.P = self.joseph(P_prior, L)
-        self.gain = L
-        return x_prior + L @ self.innovation(x_prior, u, y)
+        n = self.model.n
+        P_prior = (flat(self.P) if self._first
+                   else covariance_prior(flat(self.A_h), flat(self.P), flat(self.W_h), n))
+        self._first = False
+        self.gain, P = self._step(P_prior)
+        self.P = np.array(P).reshape(n, n)
+        return self._update(x_prior, u, y, flat(self.gain))
 
     def describe(self) -> dict[str, Any]:
         return {**super().describe(), "time_varying": self.time_varying,
@@ -608,15 +683,28 @@ class Luenberger(ConstantGain):
 
 class ExtendedKalmanFilter(Estimator):
     """The extended Kalman filter: the time-varying Kalman recursion with the sampled Jacobian
-    F_j = e^{A(x^_{j-1}, u_{j-1}) h}, A = df/dx (see the module docstring).  On an LTI plant it
-    is the time-varying :class:`KalmanFilter`.
+    F_j = e^{A(x^_{j-1}, u_{j-1}) h}, A = df/dx (see the module docstring), and W_h(A) of Van
+    Loan's block exponential.  Between samples x^ follows :data:`EKF_STEPS` classical
+    Runge-Kutta steps per period of x' = f(x, u) (:meth:`predict`).  On an LTI plant it is the
+    time-varying :class:`KalmanFilter`: F = e^{A h} and W_h computed once, and x^ propagated
+    exactly.
 
     Parameters
     ----------
     model : NonlinearModel or LinearModel
     sensor : Sensor
     process_noise, V, P0 : optional
-        As for :class:`KalmanFilter` (P0 default: W_h at the origin plus I).
+        As for :class:`KalmanFilter` (P0 default: I).
+
+    Attributes
+    ----------
+    A_h, W_h : ndarray or None
+        An LTI plant's e^{A h} and W_h (None: a nonlinear one).
+    step_function, jacobian_function : casadi.Function or None
+        A nonlinear plant's RK4 step ``apmpc_ekf_step`` (x, u, s, dt) -> x+ of
+        x' = f(x, u + s t) (s the input's slope over the step) and ``apmpc_ekf_jac``
+        (x, u) -> df/dx (dense): the functions the C node is generated from
+        (:mod:`apmpc.nodegen`), evaluated here by CasADi in the same order of operations.
     """
 
     kind = "ekf"
@@ -630,14 +718,15 @@ class ExtendedKalmanFilter(Estimator):
         assert sensor.noise is not None
         V = sensor.noise.covariance() if V is None else symmetric_psd(V, "V", p, definite=False)
         self.V = V + 1e-12 * np.eye(p) * max(1.0, float(np.trace(V)))
+        self.A_h: Array | None = None
+        self.W_h: Array | None = None
+        self.step_function: ca.Function | None = None
+        self.jacobian_function: ca.Function | None = None
         if isinstance(model, LinearModel):
-            A = model.A
-            self._jacobian = lambda x, u: A
+            Phi, self.W_h = van_loan(model.A.T, self.W, sensor.period)
+            self.A_h = Phi.T
         else:
-            xs, us = ca.SX.sym("x", n), ca.SX.sym("u", model.m)
-            jac = ca.Function("df_dx", [xs, us], [ca.jacobian(model.casadi_function(xs, us),
-                                                               xs)])
-            self._jacobian = lambda x, u: np.asarray(jac(x, u), float)
+            self.step_function, self.jacobian_function = _ekf_functions(model)
         self.P0 = (np.eye(n) if P0 is None else symmetric_psd(P0, "P0", n, definite=False))
         self.reset()
 
@@ -645,23 +734,84 @@ class ExtendedKalmanFilter(Estimator):
         self.P = self.P0.copy()
         self._last: tuple[Array, Array] | None = None
 
+    def predict(self, x: Array, tau: float, u: Array, slope: Array | None = None) -> Array:
+        """x^ over ``tau``: exactly for an LTI plant (:meth:`Estimator.predict`); otherwise
+        ceil(EKF_STEPS tau / h) RK4 steps of ``step_function`` (u + s (i dt) at the start of
+        step i, dt = tau / steps)."""
+        if self.step_function is None:
+            return super().predict(x, tau, u, slope)
+        steps = max(1, math.ceil(EKF_STEPS * tau / self.sensor.period - 1e-6))
+        dt = tau / steps
+        u0 = flat(u)
+        s = [0.0] * len(u0) if slope is None else flat(slope)
+        xk: Any = np.asarray(x, float)
+        for i in range(steps):
+            xk = self.step_function(xk, [u0[k] + s[k] * (i * dt) for k in range(len(u0))], s,
+                                    dt)
+        return np.asarray(xk, float).ravel()
+
+    def _transition(self, x: Array, u: Array) -> tuple[list[float], list[float]]:
+        """(F, W_h) at the last estimate: Van Loan's e^{[[-A, W], [0, A']] h} (F: its lower
+        right block transposed; W_h = Phi' E_12, symmetrised), A = df/dx (x, u)."""
+        assert self.jacobian_function is not None
+        n, h = self.model.n, self.sensor.period
+        q = 2 * n
+        A = np.asarray(self.jacobian_function(x, u), float)
+        W = flat(self.W)
+        M = [0.0] * (q * q)
+        for i in range(n):
+            for j in range(n):
+                M[i * q + j] = -float(A[i, j]) * h
+                M[i * q + n + j] = W[i * n + j] * h
+                M[(n + i) * q + n + j] = float(A[j, i]) * h
+        E = node_expm(M, q)
+        F, W_h = [0.0] * (n * n), [0.0] * (n * n)
+        for i in range(n):
+            for j in range(n):
+                g = 0.0
+                for k in range(n):
+                    g += E[(n + k) * q + n + i] * E[k * q + n + j]
+                W_h[i * n + j] = g
+                F[i * n + j] = E[(n + j) * q + n + i]
+        for i in range(n):
+            for j in range(i):
+                W_h[i * n + j] = W_h[j * n + i] = 0.5 * (W_h[i * n + j] + W_h[j * n + i])
+        return F, W_h
+
     def correct(self, j: int, x_prior: Array, u: Array, y: Array) -> Array:
-        h = self.sensor.period
+        n, p = self.model.n, self.sensor.p
         if self._last is None:
-            P_prior = self.P
+            P_prior = flat(self.P)
         else:
-            A = self._jacobian(*self._last)
-            F, W_h = sla.expm(A * h), _discrete_noise(A, self.W, h)
-            P_prior = F @ self.P @ F.T + W_h
-        C = self.sensor.C
-        S = C @ P_prior @ C.T + self.V
-        L = np.linalg.solve(S, C @ P_prior).T
-        G = np.eye(self.model.n) - L @ C
-        self.P = G @ P_prior @ G.T + L @ self.V @ L.T
-        self.gain = L
-        x_post = x_prior + L @ self.innovation(x_prior, u, y)
-        self._last = (x_post, np.asarray(u, float))
+            F, W_h = ((flat(self.A_h), flat(self.W_h))
+                      if self.A_h is not None and self.W_h is not None
+                      else self._transition(*self._last))
+            P_prior = covariance_prior(F, flat(self.P), W_h, n)
+        L, P = kalman_step(P_prior, self._C, flat(self.V), n, p)
+        self.P = np.array(P).reshape(n, n)
+        self.gain = np.array(L).reshape(n, p)
+        x_post = self._update(x_prior, u, y, L)
+        self._last = (x_post, np.array(u, float))
         return x_post
+
+
+def _ekf_functions(model: NonlinearModel) -> tuple[ca.Function, ca.Function]:
+    """The EKF's CasADi Functions (SX): ``apmpc_ekf_step`` (x, u, s, dt) -> x+, one classical
+    Runge-Kutta step of x' = f(x, u + s t), and ``apmpc_ekf_jac`` (x, u) -> A = df/dx."""
+    x, u = ca.SX.sym("x", model.n), ca.SX.sym("u", model.m)
+    s, dt = ca.SX.sym("s", model.m), ca.SX.sym("dt")
+    f = model.casadi_function
+    k1 = f(x, u)
+    k2 = f(x + dt / 2 * k1, u + dt / 2 * s)
+    k3 = f(x + dt / 2 * k2, u + dt / 2 * s)
+    k4 = f(x + dt * k3, u + dt * s)
+    step = ca.Function("apmpc_ekf_step", [x, u, s, dt],
+                       [ca.densify(x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4))],
+                       ["x", "u", "s", "dt"], ["x_next"])
+    # dense: the C node reads A column-major, structural zeros included
+    jac = ca.Function("apmpc_ekf_jac", [x, u], [ca.densify(ca.jacobian(f(x, u), x))],
+                      ["x", "u"], ["A"])
+    return step, jac
 
 
 ESTIMATORS = {"kalman": KalmanFilter, "luenberger": Luenberger, "ekf": ExtendedKalmanFilter}

@@ -243,8 +243,8 @@ def bound_input_gain(model: Any, x_lo: ArrayLike, x_hi: ArrayLike,
     Bound
         ``witness`` is ``x`` (or ``[x; u]`` for a plant that is not input-affine).
     """
-    kw = dict(rel_tol=rel_tol, atol=atol, max_boxes=max_boxes, batch_size=batch_size,
-              samples=samples)
+    kw: dict[str, Any] = dict(rel_tol=rel_tol, atol=atol, max_boxes=max_boxes,
+                              batch_size=batch_size, samples=samples)
     if isinstance(model, LinearModel):
         _box(x_lo, x_hi, model.n, "x")
         return constant_bound(model.B, None, "L_G = ||B||_2 (LTI plant)", "induced 2-norm")
@@ -442,6 +442,8 @@ def chapter4_constants(model: Any, Q: ArrayLike, P: ArrayLike, constraints_or_bo
     """
     n = int(model.n)
     m = int(model.m)
+    x_min: ArrayLike | None
+    x_max: ArrayLike | None
     if isinstance(constraints_or_boxes, Constraints):
         u_min, u_max = constraints_or_boxes.u_min, constraints_or_boxes.u_max
         x_min, x_max = constraints_or_boxes.x_min, constraints_or_boxes.x_max
@@ -459,7 +461,7 @@ def chapter4_constants(model: Any, Q: ArrayLike, P: ArrayLike, constraints_or_bo
     xl, xh = _box(x_min, x_max, n, "x")
     ul, uh = _finite_or_none(u_min, u_max, m)
     T_p = positive_scalar(T_p, "T_p")
-    kw = dict(rel_tol=rel_tol, max_boxes=max_boxes)
+    kw: dict[str, Any] = dict(rel_tol=rel_tol, max_boxes=max_boxes)
     b_phi = lipschitz_phi(model, xl, xh, ul, uh, **kw)
     b_G = bound_input_gain(model, xl, xh, ul, uh, **kw)
     b_F = lipschitz_quadratic(_square(Q, "Q"), xl, xh)

@@ -33,7 +33,7 @@ def uncontrollable_modes(A: ArrayLike, B: ArrayLike, *, continuous: bool = True,
     n = A.shape[0]
     lam, W = linalg.eig(A.T)
     modes = []
-    scale = max(1.0, np.linalg.norm(A), np.linalg.norm(B))
+    scale = max(1.0, float(np.linalg.norm(A)), float(np.linalg.norm(B)))
     for k, lk in enumerate(lam):
         unstable = lk.real >= -tol if continuous else abs(lk) >= 1 - tol
         if not unstable:
@@ -99,7 +99,7 @@ def optimal_gain(P: ArrayLike, A: ArrayLike, B: ArrayLike, R: ArrayLike,
     ``K = -(R + B'PB)^{-1} (B'PA + N')``."""
     P, A, B, R = _arr(P), _arr(A), _arr(B), _arr(R)
     rhs = B.T @ P @ A + (0 if N is None else _arr(N).T)
-    return -np.linalg.solve(R + B.T @ P @ B, rhs)
+    return np.asarray(-np.linalg.solve(R + B.T @ P @ B, rhs), dtype=np.float64)
 
 
 def riccati_residual(P: ArrayLike, A: ArrayLike, B: ArrayLike, Q: ArrayLike, R: ArrayLike,

@@ -15,7 +15,7 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from .._validation import Array
 from ._lazy import lazy
@@ -42,10 +42,10 @@ class DensePrediction:
         fm = f.map(self.t.size)
         self.dx = np.asarray(fm(self.x.T, u.T), float).T
 
-    def _hermite(self, j: int | Array, s: float | Array) -> Array:
+    def _hermite(self, j: int | NDArray[np.integer[Any]], fraction: float | Array) -> Array:
         """The cubic on [t_j, t_{j+1}] at the fractions s in [0, 1] (j and s broadcast)."""
         h = np.asarray(self.t[np.add(j, 1)] - self.t[j], float)[..., None]
-        s = np.asarray(s, float)[..., None]
+        s = np.asarray(fraction, float)[..., None]
         h00 = (1 + 2 * s) * (1 - s) ** 2
         h10 = s * (1 - s) ** 2
         h01 = s * s * (3 - 2 * s)

@@ -14,6 +14,7 @@ inside the shifted constraints, and the thesis's results apply unchanged.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -24,14 +25,16 @@ from ..errors import InputError
 from ..models.constraints import Constraints
 from ..models.linear import EQUILIBRIUM_TOL, LinearModel
 from ..models.nonlinear import NonlinearModel
+from .nlp_solvers import DEFAULT_NLP_SOLVER
 
 #: Relative tolerance of the least-squares residual of the linear target equations: above it,
 #: the reference is unreachable.
 TARGET_RESIDUAL_TOL = 1e-8
 #: Relative margin by which a steady state must lie inside every constraint row.
 INTERIOR_MARGIN = 1e-9
-_IPOPT = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
-          "ipopt.tol": 1e-12, "ipopt.max_iter": 500, "ipopt.bound_relax_factor": 0.0}
+_IPOPT: dict[str, Any] = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
+                          "ipopt.tol": 1e-12, "ipopt.max_iter": 500,
+                          "ipopt.bound_relax_factor": 0.0}
 _POLISH_STEPS = 10
 
 
@@ -273,7 +276,8 @@ def _casadi_target(model: LinearModel | NonlinearModel, req: _Request,
                       np.concatenate([np.zeros(eq.numel()), row_hi])))
     forms.append((0.5 * ca.sumsqr(eq) + 1e-10 * ca.sumsqr(w), rows, row_lo, row_hi))
     for objective, g, lbg, ubg in forms:
-        solver = ca.nlpsol("steady_state", "ipopt", {"x": w, "f": objective, "g": g}, _IPOPT)
+        solver = ca.nlpsol("steady_state", DEFAULT_NLP_SOLVER, {"x": w, "f": objective, "g": g},
+                           _IPOPT)
         try:
             sol = solver(x0=w0, lbx=lbw, ubx=ubw, lbg=lbg, ubg=ubg)
         except RuntimeError:
@@ -286,8 +290,8 @@ def _casadi_target(model: LinearModel | NonlinearModel, req: _Request,
     return None
 
 
-def _variable_bounds(req: _Request, constraints: Constraints | None, xs: ca.SX, us: ca.SX
-                     ) -> tuple[Array, Array, ca.SX, Array, Array]:
+def _variable_bounds(req: _Request, constraints: Constraints | None, xs: ca.SX | ca.DM,
+                     us: ca.SX | ca.DM) -> tuple[Array, Array, ca.SX, Array, Array]:
     """Box bounds of the unknowns (x_s unless given, then u_s unless given) and the polytopic
     rows on them, lo <= rows <= hi."""
     lbw: list[Array] = []

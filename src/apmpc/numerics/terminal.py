@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import eigh
 
 from .._validation import Array, instance, positive_scalar, symmetric_psd
@@ -82,7 +82,7 @@ class TerminalIngredients:
         x = np.asarray(x, float)
         return np.einsum("...i,ij,...j->...", x, self.P, x)
 
-    def contains(self, x: ArrayLike) -> Array:
+    def contains(self, x: ArrayLike) -> NDArray[np.bool_]:
         """x in Phi, for one state or many."""
         return self.value(x) <= self.level * (1 + 1e-9)
 
@@ -158,10 +158,11 @@ def discrete_terminal(model: LinearModel, Q: ArrayLike, R: ArrayLike, delta: flo
     violation is recorded in the certificate (``assumption_3_1`` False), and Theorem 3.1's
     guarantees then do not hold.
     """
-    model = as_model(model, who="discrete_terminal")
-    if not isinstance(model, LinearModel):
+    plant = as_model(model, who="discrete_terminal")
+    if not isinstance(plant, LinearModel):
         raise InputError("the discrete terminal ingredients of Chapter 3 need a linear plant",
                          key="model")
+    model = plant
     n = model.n
     Q = symmetric_psd(Q, "Q", n, definite=False)
     R = symmetric_psd(R, "R", model.m, definite=True)

@@ -95,7 +95,7 @@ def compile_functions(functions: Sequence[ca.Function], options: CodegenOptions
     for fn in functions:
         cg.add(fn)
     source = cg.dump()
-    key = hashlib.sha256("\0".join([_CODE_VERSION, ca.__version__, compiler, *flags,
+    key = hashlib.sha256("\0".join([_CODE_VERSION, ca.__version__, compiler, *flags,  # type: ignore[attr-defined]
                                     source]).encode()).hexdigest()[:24]
     directory = Path(options.cache) if options.cache is not None else default_cache_dir()
     try:
@@ -134,9 +134,9 @@ class FastCall:
         self._out = [np.zeros(fn.nnz_out(i)) for i in range(fn.n_out())]
         self._buf, self._trigger = fn.buffer()
         for i, a in enumerate(self._in):
-            self._buf.set_arg(i, memoryview(a))
+            self._buf.set_arg(i, memoryview(a))  # type: ignore[call-arg,arg-type]
         for i, a in enumerate(self._out):
-            self._buf.set_res(i, memoryview(a))
+            self._buf.set_res(i, memoryview(a))  # type: ignore[call-arg,arg-type]
 
     def __call__(self, **kwargs: Any) -> dict[str, Array]:
         for i, name in enumerate(self.names_in):

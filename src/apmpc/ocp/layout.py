@@ -28,9 +28,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from .._validation import Array
 from ..models.constraints import Constraints
+
+Index = NDArray[np.intp]
 
 
 @dataclass(frozen=True)
@@ -82,9 +85,9 @@ class ShootingLayout:
     nx: int
     nu: int
     nz: int
-    ix: Array
-    iu: Array
-    zidx: Array
+    ix: Index
+    iu: Index
+    zidx: Index
     rows: dict[str, slice]
     ng: int
     lbg: Array
@@ -92,7 +95,7 @@ class ShootingLayout:
     lbx: Array
     ubx: Array
     ns: int
-    isl: Array
+    isl: Index
     soft_H: Array
     soft_h: Array
 
@@ -137,9 +140,9 @@ class ShootingLayout:
         lbg, ubg = np.zeros(r), np.zeros(r)
         if "slope" in rows:
             lbg[rows["slope"]] = -np.inf          # ubg = (K_u h)^2 is set per solve
-        if "U" in rows:
+        if "U" in rows and c.U is not None:
             lbg[rows["U"]], ubg[rows["U"]] = -np.inf, np.tile(c.U[1], nu)
-        if "X" in rows:
+        if "X" in rows and c.X is not None:
             lbg[rows["X"]], ubg[rows["X"]] = -np.inf, np.tile(c.X[1], N)
         if "soft" in rows:
             lbg[rows["soft"]], ubg[rows["soft"]] = -np.inf, np.tile(soft_h, N)

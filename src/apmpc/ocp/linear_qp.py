@@ -60,8 +60,8 @@ from ..numerics.solvers import (
     QP,
     Solver,
     SolverResult,
+    backend,
     make_solver,
-    solver_class,
 )
 
 _TERMINAL_RTOL = 1e-9
@@ -177,7 +177,7 @@ class SampledDataQP:
     terminal_level : float or None
         epsilon of (3.9); None drops the terminal constraint.
     solver : str, optional
-        The QP solver, a name of :data:`apmpc.numerics.solvers.SOLVERS` (default "daqp").
+        The QP solver, a name of :data:`apmpc.numerics.solvers.QP_SOLVERS` (default "daqp").
     solver_options : mapping, optional
         Its own settings (see :mod:`apmpc.numerics.solvers`).
 
@@ -207,7 +207,7 @@ class SampledDataQP:
         self.solver_options = dict(solver_options or {})
         self._build(sampled, constraints)
         self._new_session_state()
-        self._model = self._new_solver(self._H_scaled)
+        self._model: Solver | None = self._new_solver(self._H_scaled)
 
     def session(self) -> SampledDataQP:
         """This QP for another plant session: the same data (every matrix of :meth:`_build`,
@@ -227,7 +227,7 @@ class SampledDataQP:
         self._y, self._ends = y, ends
         self._views = (y[:nv], y[nv:nv + 2 * rows], ends[:rows], ends[rows:],
                        y[nv + 2 * rows:])
-        self._model: Solver | None = None
+        self._model = None
         self._penalised: Solver | None = None
         self._reach: Solver | None = None
         self._mu_hint = 0.0
@@ -272,7 +272,8 @@ class SampledDataQP:
         k = hs.size
         ns = N * k
         self.num_slacks = ns
-        c1, c2 = constraints.soft_penalty_coefficients if ns else (0.0, 0.0)
+        c1, c2 = (constraints.soft_penalty_coefficients if ns and constraints is not None
+                  else (0.0, 0.0))
         pad = np.zeros((nv + ns, nv + ns))
         pad[:nv, :nv] = H + H.T                 # J = 1/2 v'Hv + x0'F'v... with H, F doubled
         pad[nv:, nv:] = c2 * np.eye(ns)
@@ -463,7 +464,7 @@ class SampledDataQP:
         cost = self._objective(w, f, lam if model.stationary else None) + constant
         if active and cost > cost_cap:
             exact = False
-        elif active:
+        elif active and level is not None:
             w, lam, mu, solves_mu = self._terminal_active(x0, f, lo, hi, level, q, w, lam)
             solves += solves_mu
             xN = self.Phi_N @ x0 + self.S_N @ (self._d * w)
@@ -610,8 +611,7 @@ class SampledDataProblem:
         self.delta = delta
         self.N_p = N_p
         self.constraints = constraints
-        solver_class(solver)
-        self.solver = solver
+        self.solver = backend(solver).name
         self.solver_options = dict(solver_options or {})
         # the QPs built, shared by every session, and this session's (the first session's
         # are the built ones themselves, a later session's their :meth:`SampledDataQP.session`)

@@ -24,7 +24,8 @@ How it is solved fast (``benchmarks/ocp_unicycle.py`` has the measurements):
 
 * **Structured derivatives** (:mod:`apmpc.ocp.structured`).  The NLP is separable by interval,
   so its gradient, constraint Jacobian and Lagrangian Hessian are assembled from one interval's
-  exact derivatives; IPOPT gets them as its ``grad_f``, ``jac_g`` and ``hess_lag``.
+  exact derivatives; the solver gets them as its ``grad_f``, ``jac_g`` and ``hess_lag`` (IPOPT
+  and SQP, the backends that take them: :mod:`apmpc.numerics.nlp_solvers`).
 * **Compiled and cached** (``jit=True``, :mod:`apmpc.ocp.codegen`).  These functions are
   compiled to C once and the library is cached on disk
   (:func:`~apmpc.ocp.codegen.default_cache_dir`).  Without a working compiler the same
@@ -34,10 +35,16 @@ How it is solved fast (``benchmarks/ocp_unicycle.py`` has the measurements):
   solve starts IPOPT from that primal-dual point and typically needs 2-5 iterations instead of
   14.
 * **Attempts.**  A solve without multipliers (the first of a loop, or after :meth:`reset`)
-  starts with the adaptive barrier update (``_IPOPT_COLD``: about half the iterations from a
-  poor guess).  An attempt that does not succeed is repeated with IPOPT's defaults from the
-  same primal guess -- the formulation's original behaviour -- so the faster settings never
-  lose a solution the default ones find (``OCPSolution.raw["attempts"]``, ``counters``).
+  starts with the backend's first-attempt options (IPOPT's adaptive barrier update: about half
+  the iterations from a poor guess).  An attempt that does not succeed is repeated with the
+  backend's defaults from the same primal guess -- the formulation's original behaviour -- so
+  the faster settings never lose a solution the default ones find
+  (``OCPSolution.raw["attempts"]``, ``counters``).
+
+The solver is an NLP backend of :data:`apmpc.numerics.nlp_solvers.NLP_SOLVERS` (IPOPT by
+default): its adapter carries the options, the warm start and the meaning of its return status,
+so this module names no solver.  How the OCP is discretised and solved is an
+:class:`OCPSettings`, validated once.
 * The solver and the fine-grid function are called through CasADi's buffer interface on
   numpy arrays (:class:`apmpc.ocp.codegen.FastCall`).
 
@@ -50,67 +57,112 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
 import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array
-from ..errors import InfeasibleProblem, SolverFailure
+from .._validation import Array, choice, positive_int, positive_scalar
+from ..errors import InfeasibleProblem, InputError, SolverFailure
 from ..models.constraints import Constraints
+from ..numerics.nlp_solvers import DEFAULT_NLP_SOLVER, NLPBackend, nlp_backend
 from .codegen import CodegenOptions, FastCalls, compile_functions
 from .layout import ShootingLayout
 from .structured import ShootingInterval, nlp_functions
 from .warm_start import WarmStart
 
-__all__ = ["ContinuousOCP", "Derivatives", "OCPSolution", "Parametrization"]
+__all__ = ["ContinuousOCP", "Derivatives", "OCPSettings", "OCPSolution", "Parametrization"]
 
 Parametrization = Literal["hold", "linear"]
 Derivatives = Literal["structured", "ad"]
 
-_IPOPT_DEFAULTS: dict[str, Any] = {
-    "ipopt.print_level": 0,
-    "ipopt.sb": "yes",
-    "print_time": False,
-    "ipopt.tol": 1e-8,
-    "ipopt.max_iter": 500,
-}
-# IPOPT's own final values are the solution; CasADi need not re-evaluate the gradient of the
-# Lagrangian after the solve (it would need AD of the compiled functions).
-_IPOPT_NO_REEVAL: dict[str, Any] = {
-    "calc_lam_p": False, "calc_lam_x": False, "calc_f": False, "calc_g": False,
-    "no_nlp_grad": True,
-}
-# First attempt of a solve without multipliers: IPOPT's adaptive barrier update needs about
-# half the iterations of the monotone default from a poor guess (the first solve of a closed
-# loop); a failure is repeated with IPOPT's defaults.
-_IPOPT_COLD: dict[str, Any] = {"ipopt.mu_strategy": "adaptive"}
 
+@dataclass(frozen=True)
+class OCPSettings:
+    """How Problem 4.1 is discretised and solved, validated once when made (as do-mpc's settings
+    and acados's options are); :class:`ContinuousOCP` takes one, or its fields as keywords.
 
-def _ipopt_soft(constraints: Constraints) -> dict[str, Any]:
-    """IPOPT's defaults with soft state rows, whose penalty c1 s + (c2 / 2) s^2 has slopes and
-    slack multipliers of the order of c1 (``soft_weight``, 1e4 by default).
+    Attributes
+    ----------
+    horizon : float
+        Default horizon T (a different one may be passed to :meth:`ContinuousOCP.solve`).
+    intervals : int
+        Number N of shooting intervals.
+    parametrization : {"hold", "linear"}
+        Piecewise-constant or piecewise-linear input ("linear" is required by du_max).
+    substeps : int
+        RK4 steps per shooting interval.
+    solver : str
+        The NLP backend, a name of :data:`apmpc.numerics.nlp_solvers.NLP_SOLVERS` ("ipopt",
+        the default, "sqp", a plug-in's) or any other CasADi nlpsol plugin (the generic
+        adapter: CasADi's own derivatives, a primal warm start only).  The structured
+        derivatives and the compiled code are used with a backend that takes them
+        (``structured``), the primal-dual warm start with one that takes multipliers.
+    solver_options : mapping
+        Options passed to ``casadi.nlpsol`` over the backend's quiet defaults; they apply to
+        every attempt (an ``ipopt.mu_strategy`` given here replaces IPOPT's adaptive first
+        attempt).  With soft state rows IPOPT's defaults include ``bound_relax_factor = 0`` and
+        ``nlp_scaling_max_gradient = s_max = 100 max(1, soft_weight)``
+        (:meth:`apmpc.numerics.nlp_solvers.IpoptBackend.options`).
+    derivatives : {"structured", "ad"}
+        "structured" (default): the interval-wise exact derivatives of
+        :mod:`apmpc.ocp.structured`; "ad": CasADi's AD of the whole inlined NLP (the original
+        formulation, slower).  A backend that takes no derivative functions always gets "ad".
+    jit : bool
+        Compile the structured NLP functions to C (default True; cached, see
+        :func:`~apmpc.ocp.codegen.default_cache_dir`).  Falls back silently to CasADi's
+        virtual machine when no compiler is available or compilation fails.
+    jit_flags : tuple of str
+        Compiler flags (default ``("-O2",)``).
+    jit_cache : str or Path, optional
+        Directory of the compiled libraries (default
+        :func:`~apmpc.ocp.codegen.default_cache_dir`).
+    warm_start_duals : bool
+        Warm-start the multipliers too (default True, for a backend that takes them).
+    warm_start_options : mapping
+        Options of warm-started solves, over ``solver_options`` and the backend's (IPOPT's
+        :data:`apmpc.numerics.nlp_solvers.IPOPT_WARM`: warm_start_init_point, adaptive mu,
+        mu_init 1e-6, bound pushes 1e-9).
 
-    * ``bound_relax_factor = 0``: IPOPT relaxes every bound by 1e-8 before it starts, so the
-      slacks would end at s = -1e-8 instead of 0, and the linear term would pay c1 1e-8 per
-      slack for that.
-    * ``nlp_scaling_max_gradient = s_max = 100 max(1, c1)``: by default IPOPT scales an
-      objective whose gradient exceeds 100 down (by about 100 / c1), and relaxes its stopping
-      test when the average multiplier exceeds s_max = 100; both loosened the solve of a soft
-      problem by about c1 / 100 (its inputs up to 9e-5 from the hard optimum with no soft row
-      active, on the pendulum of tests/test_soft_ocp.py).  With them the soft optimum
-      equals the hard one to the hard solve's own accuracy, at about 10 % more iterations on
-      cold solves and up to 70 % on warm-started ones (which had stopped early)."""
-    c1, _ = constraints.soft_penalty_coefficients
-    scale = 100.0 * max(1.0, c1)
-    return {"ipopt.bound_relax_factor": 0.0, "ipopt.nlp_scaling_max_gradient": scale,
-            "ipopt.s_max": scale}
+    Raises
+    ------
+    InputError
+        For a value out of range or an unknown NLP solver (key: the field's name).
+    """
 
-_SUCCESS = {"Solve_Succeeded", "Solved_To_Acceptable_Level"}
-_INFEASIBLE = {"Infeasible_Problem_Detected", "Restoration_Failed"}
+    horizon: float
+    intervals: int
+    parametrization: Parametrization = "hold"
+    substeps: int = 4
+    solver: str = DEFAULT_NLP_SOLVER
+    solver_options: Mapping[str, Any] = field(default_factory=dict)
+    derivatives: Derivatives = "structured"
+    jit: bool = True
+    jit_flags: Sequence[str] = ("-O2",)
+    jit_cache: str | os.PathLike[str] | None = None
+    warm_start_duals: bool = True
+    warm_start_options: Mapping[str, Any] = field(default_factory=dict)
+    backend: NLPBackend = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        backend = nlp_backend(self.solver, "solver")
+        derivatives = choice(self.derivatives, "derivatives", ("structured", "ad"))
+        for name, value in (
+                ("horizon", positive_scalar(self.horizon, "horizon")),
+                ("intervals", positive_int(self.intervals, "intervals")),
+                ("parametrization", choice(self.parametrization, "parametrization",
+                                           ("hold", "linear"))),
+                ("substeps", positive_int(self.substeps, "substeps")),
+                ("solver", backend.name), ("backend", backend),
+                ("solver_options", dict(self.solver_options or {})),
+                ("derivatives", derivatives if backend.structured else "ad"),
+                ("jit", bool(self.jit)), ("jit_flags", tuple(self.jit_flags)),
+                ("warm_start_duals", bool(self.warm_start_duals) and backend.warm is not None),
+                ("warm_start_options", dict(self.warm_start_options or {}))):
+            object.__setattr__(self, name, value)
 
 
 @dataclass
@@ -210,10 +262,6 @@ class ContinuousOCP:
         Stage cost F = x'Qx + u'Ru (4.3).
     P : array_like or None
         Terminal cost V_f = x'Px (None: no terminal cost, as in (5.4)).
-    horizon : float
-        Default horizon T (a different one may be passed to :meth:`solve`).
-    intervals : int
-        Number N of shooting intervals.
     constraints : Constraints, optional
         Input bounds, state bounds (at the nodes 1..N) and the slope bound du_max (K_u) of
         (4.7).  The state rows named in ``constraints.soft_rows`` are soft: they are relaxed
@@ -225,53 +273,26 @@ class ContinuousOCP:
         constraint ((4.6), (5.11)) are always hard.
     terminal_weight, terminal_level : array_like, float, optional
         Terminal constraint x_N' W x_N <= level (W defaults to P).
-    parametrization : {"hold", "linear"}
-        Piecewise-constant or piecewise-linear input ("linear" is required by du_max).
-    substeps : int
-        RK4 steps per shooting interval.
-    solver : str
-        CasADi nlpsol plugin (default "ipopt").  The structured derivatives, the compiled code
-        and the primal-dual warm start are used with IPOPT; another plugin gets the same NLP
-        with CasADi's own derivatives.
-    solver_options : dict, optional
-        Options passed to ``casadi.nlpsol`` (merged with quiet IPOPT defaults); they apply to
-        every attempt (an ``ipopt.mu_strategy`` given here replaces the adaptive first attempt).
-        With soft state rows the defaults include ``ipopt.bound_relax_factor = 0`` (IPOPT's
-        relaxation of the bounds would let the slacks end at -1e-8, below their bound 0) and
-        ``nlp_scaling_max_gradient = s_max = 100 max(1, soft_weight)`` (without them the
-        penalty's slopes loosen IPOPT's stopping test by about soft_weight / 100).
-    derivatives : {"structured", "ad"}
-        "structured" (default): the interval-wise exact derivatives of
-        :mod:`apmpc.ocp.structured`; "ad": CasADi's AD of the whole inlined NLP (the original
-        formulation, slower).
-    jit : bool
-        Compile the structured NLP functions to C (default True; cached, see
-        :func:`~apmpc.ocp.codegen.default_cache_dir`).  Falls back silently to CasADi's
-        virtual machine when no compiler is available or compilation fails (``jit_info`` says why).
-    jit_flags : sequence of str
-        Compiler flags (default ``("-O2",)``).
-    jit_cache : str or Path, optional
-        Directory of the compiled libraries (default
-        :func:`~apmpc.ocp.codegen.default_cache_dir`).  The three ``jit*`` keywords make
-        :attr:`codegen`.
-    warm_start_duals : bool
-        Warm-start the multipliers too (default True): :meth:`warm_start` shifts the previous
-        multipliers and the next solve uses IPOPT's warm-start initialisation.  False: only the
-        primal guess is shifted and IPOPT initialises as for a cold start.
-    warm_start_options : dict, optional
-        IPOPT options of warm-started solves, over ``solver_options`` and
-        :data:`apmpc.ocp.warm_start.IPOPT_WARM` (warm_start_init_point, adaptive mu, mu_init
-        1e-6, bound pushes 1e-9).  The two ``warm_start*`` keywords make
-        :attr:`warm_start_policy`.
+    settings : OCPSettings, optional
+        How the OCP is discretised and solved (:class:`OCPSettings`).
+    **keywords
+        The fields of :class:`OCPSettings` (``horizon``, ``intervals``, ``parametrization``,
+        ``substeps``, ``solver``, ``solver_options``, ``derivatives``, ``jit``, ``jit_flags``,
+        ``jit_cache``, ``warm_start_duals``, ``warm_start_options``), making the settings or
+        replacing those of ``settings``.
 
     Attributes
     ----------
     codegen : CodegenOptions
         The ``jit*`` keywords (:class:`apmpc.ocp.codegen.CodegenOptions`).
+    settings : OCPSettings
+        The settings, validated.
+    backend : NLPBackend
+        The NLP solver's adapter (:mod:`apmpc.numerics.nlp_solvers`).
     warm_start_policy : WarmStart
-        The shift of a solution into the next initial guess and the IPOPT options of the solve
+        The shift of a solution into the next initial guess and the options of the solve
         started from it (:class:`apmpc.ocp.warm_start.WarmStart`; its ``duals`` is False for a
-        solver other than IPOPT).
+        backend that takes no multipliers).
     jit_active : bool
         Whether compiled code is in use.
     jit_info : dict
@@ -281,19 +302,19 @@ class ContinuousOCP:
         Wall time of the construction (including a compilation).
     counters : dict
         Solves, solves started from shifted multipliers ("warm") and attempts repeated with
-        IPOPT's defaults ("fallbacks").
+        the backend's defaults ("fallbacks").
     """
 
-    def __init__(self, model: Any, Q: ArrayLike, R: ArrayLike, P: ArrayLike | None, *,
-                 horizon: float, intervals: int, constraints: Constraints | None = None,
+    def __init__(self, model: Any, Q: ArrayLike, R: ArrayLike, P: ArrayLike | None,
+                 settings: OCPSettings | None = None, *, constraints: Constraints | None = None,
                  terminal_weight: ArrayLike | None = None, terminal_level: float | None = None,
-                 parametrization: Parametrization = "hold", substeps: int = 4,
-                 solver: str = "ipopt", solver_options: dict[str, Any] | None = None,
-                 derivatives: Derivatives = "structured", jit: bool = True,
-                 jit_flags: Sequence[str] = ("-O2",), jit_cache: str | os.PathLike | None = None,
-                 warm_start_duals: bool = True,
-                 warm_start_options: dict[str, Any] | None = None):
+                 **keywords: Any):
         t_build = time.perf_counter()
+        if settings is None:
+            settings = OCPSettings(**keywords)
+        elif keywords:
+            settings = replace(settings, **keywords)
+        self.settings = settings
         if not model.is_linear:
             model.require_equilibrium()
         self.model = model
@@ -301,37 +322,37 @@ class ContinuousOCP:
         self.Q = np.asarray(Q, float)
         self.R = np.asarray(R, float)
         self.P = None if P is None else np.asarray(P, float)
-        self.horizon = float(horizon)
-        self.N = int(intervals)
+        self.horizon = float(settings.horizon)
+        self.N = int(settings.intervals)
         self.constraints = constraints or Constraints(self.n, self.m)
-        if self.constraints.du_max is not None and parametrization != "linear":
-            raise ValueError("a slope bound du_max needs the piecewise-linear parametrization")
-        if derivatives not in ("structured", "ad"):
-            raise ValueError(f"derivatives must be 'structured' or 'ad', got {derivatives!r}")
-        self.parametrization = parametrization
-        self.substeps = int(substeps)
+        if self.constraints.du_max is not None and settings.parametrization != "linear":
+            raise InputError("a slope bound du_max needs the piecewise-linear parametrization",
+                             key="parametrization", source="argument")
+        self.parametrization: Parametrization = settings.parametrization
+        self.substeps = int(settings.substeps)
         self.W = (self.P if terminal_weight is None else np.asarray(terminal_weight, float))
         self.terminal_level = terminal_level
         if terminal_level is not None and self.W is None:
-            raise ValueError("a terminal constraint needs a terminal weight")
-        self.solver_name = solver
-        self.derivatives = derivatives if solver == "ipopt" else "ad"
-        self._user_options = dict(solver_options or {})
-        self._ipopt_defaults = ({**_IPOPT_DEFAULTS, **_ipopt_soft(self.constraints)}
-                                if self.constraints.soft_rows else _IPOPT_DEFAULTS)
-        opts = dict(self._ipopt_defaults) if solver == "ipopt" else {}
-        opts.update(self._user_options)
-        self.solver_options = opts
-        self.codegen = CodegenOptions(enabled=bool(jit), flags=tuple(jit_flags), cache=jit_cache)
+            raise InputError("a terminal constraint needs a terminal weight",
+                             key="terminal_weight", source="argument")
+        self.backend = backend = settings.backend
+        self.solver_name = settings.solver
+        self.derivatives: Derivatives = settings.derivatives
+        self._user_options = dict(settings.solver_options)
+        self._defaults = backend.options(self.constraints)
+        self.solver_options = {**self._defaults, **self._user_options}
+        self.codegen = CodegenOptions(enabled=settings.jit, flags=tuple(settings.jit_flags),
+                                      cache=settings.jit_cache)
         self.jit_active = False
         self.jit_info: dict[str, Any] = {}
         self.counters = {"solves": 0, "warm": 0, "fallbacks": 0}
         self._fast_calls = FastCalls()
-        self._layout = ShootingLayout.build(self.n, self.m, self.N, parametrization == "linear",
-                                            self.constraints, terminal_level)
-        self.warm_start_policy = WarmStart(self._layout,
-                                           duals=bool(warm_start_duals) and solver == "ipopt",
-                                           options=warm_start_options)
+        self._layout = ShootingLayout.build(self.n, self.m, self.N,
+                                            self.parametrization == "linear", self.constraints,
+                                            terminal_level)
+        self.warm_start_policy = WarmStart(self._layout, duals=settings.warm_start_duals,
+                                           base=backend.warm or {},
+                                           options=settings.warm_start_options)
         self._build()
         self._warm: dict[str, Any] | None = None
         self.build_time = time.perf_counter() - t_build
@@ -371,7 +392,7 @@ class ContinuousOCP:
         return ShootingInterval(z=z, h=hs, xe=xk, qe=qk, traj_x=ca.horzcat(*traj_x),
                                 traj_q=ca.horzcat(*traj_q))
 
-    def _functions(self, sym: type) -> dict[str, ca.Function]:
+    def _functions(self, sym: Any) -> dict[str, Any]:
         """nlp (w, p) -> (f, g), grad_f, jac_g, hess_lag (IPOPT's signatures) and fine, from the
         interval's exact derivatives (:func:`apmpc.ocp.structured.nlp_functions`).  ``sym`` is
         ca.MX (a loop over the intervals, for code generation) or ca.SX (everything inlined,
@@ -391,35 +412,36 @@ class ContinuousOCP:
             except Exception as exc:   # no compiler, unwritable cache, ...: run uncompiled
                 self.jit_info = {"error": f"{type(exc).__name__}: {exc}"}
         elif self.codegen.enabled:
-            self.jit_info = {"error": "compiled code needs derivatives='structured' and IPOPT"}
+            self.jit_info = {"error": "compiled code needs derivatives='structured' and a "
+                                      "backend that takes them"}
         if fns is None:
             fns = self._functions(ca.SX)
         self._fine_fn = fns["fine"]
-        user = self._user_options
-        if self.derivatives == "ad":
-            w, p, f, g = fns["_sx"]
-            oracle: Any = {"x": w, "p": p, "f": f, "g": g}
-            self._solver = ca.nlpsol("ocp", self.solver_name, oracle, self.solver_options)
-            self._solver_first = self._solver_warm = None
-            if self.solver_name != "ipopt":
-                return
-            # the other attempts share the derivative functions CasADi generated once
-            derivs = {"grad_f": self._solver.get_function("nlp_grad_f"),
-                      "jac_g": self._solver.get_function("nlp_jac_g")}
-            if self._solver.has_function("nlp_hess_l"):
-                derivs["hess_lag"] = self._solver.get_function("nlp_hess_l")
-        else:
-            oracle = fns["nlp"]
-            derivs = {"grad_f": fns["grad_f"], "jac_g": fns["jac_g"],
-                      "hess_lag": fns["hess_lag"], **_IPOPT_NO_REEVAL}
-            self._solver = ca.nlpsol("ocp", "ipopt", oracle, {**self.solver_options, **derivs})
-        first = {**self._ipopt_defaults, **_IPOPT_COLD, **user}
-        self._solver_first = (ca.nlpsol("ocp_first", "ipopt", oracle, {**first, **derivs})
-                              if first != self.solver_options else None)
-        policy = self.warm_start_policy
-        warm = {**self.solver_options, **policy.options}
-        self._solver_warm = (ca.nlpsol("ocp_warm", "ipopt", oracle, {**warm, **derivs})
-                             if policy.duals else None)
+        backend = self.backend
+        with backend.quiet():
+            if self.derivatives == "ad":
+                w, p, f, g = fns["_sx"]
+                oracle: Any = {"x": w, "p": p, "f": f, "g": g}
+                self._solver = backend.nlpsol("ocp", oracle, self.solver_options)
+                # the other attempts share the derivative functions CasADi generated once
+                derivs = backend.shared_derivatives(self._solver)
+            else:
+                oracle = fns["nlp"]
+                derivs = backend.derivative_options(
+                    {"grad_f": fns["grad_f"], "jac_g": fns["jac_g"], "hess_lag": fns["hess_lag"]})
+                self._solver = backend.nlpsol("ocp", oracle, {**self.solver_options, **derivs})
+            first = (None if backend.first_attempt is None else
+                     {**self._defaults, **backend.first_attempt, **self._user_options})
+            self._solver_first = (backend.nlpsol("ocp_first", oracle, {**first, **derivs})
+                                  if first is not None and first != self.solver_options else None)
+            policy = self.warm_start_policy
+            warm = {**self.solver_options, **policy.options}
+            self._solver_warm = (None if not policy.duals else self._solver
+                                 if warm == self.solver_options else
+                                 backend.nlpsol("ocp_warm", oracle, {**warm, **derivs}))
+            for solver in (self._solver, self._solver_first, self._solver_warm):
+                if solver is not None:      # their buffer interfaces, made where it is quiet
+                    self._fast_calls.get(solver)
 
     @property
     def num_variables(self) -> int:
@@ -499,7 +521,7 @@ class ContinuousOCP:
         if "slope" in lay.rows:
             ubg = ubg.copy()
             c = self.constraints
-            K = c.du_max if c.du_bounds is None else np.tile(c.du_bounds, self.N)
+            K = np.tile(c.du_bounds, self.N) if c.du_bounds is not None else float(c.du_max or 0)
             ubg[lay.rows["slope"]] = (K * T / self.N) ** 2
         args = {"x0": w0, "p": np.concatenate([x0, [T]]), "lbx": lay.lbx, "ubx": lay.ubx,
                 "lbg": lay.lbg, "ubg": ubg}
@@ -520,14 +542,15 @@ class ContinuousOCP:
             iterations += int(stats.get("iter_count", 0))
             solve_time += dt
             status = str(stats.get("return_status", "unknown"))
-            if stats.get("success", False) or status in _SUCCESS:
+            outcome = self.backend.outcome(stats)
+            if outcome == "success":
                 break
             if k + 1 < len(plan):
                 self.counters["fallbacks"] += 1
-        if status in _INFEASIBLE:
+        if outcome == "infeasible":
             raise InfeasibleProblem(f"the OCP has no solution at this state ({status}): the "
                                     f"terminal set may not be reachable within T = {T:g}")
-        if not stats.get("success", False) and status not in _SUCCESS:
+        if outcome != "success":
             raise SolverFailure(f"{self.solver_name} returned '{status}'")
         w = np.asarray(out["x"], float).ravel()
         X, U, S = self._unpack(w)

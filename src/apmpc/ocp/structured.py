@@ -25,7 +25,7 @@ from numpy.typing import ArrayLike
 
 from .._validation import Array
 from ..models.constraints import Constraints
-from .layout import ShootingLayout
+from .layout import Index, ShootingLayout
 
 
 @dataclass(frozen=True)
@@ -57,9 +57,9 @@ class Scatter:
     value vector; the matrix is M @ values with a constant 0/1 matrix M (duplicates add up)."""
 
     def __init__(self) -> None:
-        self.rows: list[Array] = []
-        self.cols: list[Array] = []
-        self.src: list[Array] = []
+        self.rows: list[Index] = []
+        self.cols: list[Index] = []
+        self.src: list[Index] = []
         self.values: list[Any] = []
         self.count = 0
 
@@ -97,8 +97,8 @@ class Scatter:
 
 
 def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraints: Constraints,
-                  P: Array | None, W: Array | None, substeps: int, sym: type
-                  ) -> dict[str, ca.Function]:
+                  P: Array | None, W: Array | None, substeps: int, sym: Any
+                  ) -> dict[str, Any]:
     """The NLP of Problem 4.1 and its derivatives in IPOPT's signatures, from one interval's.
 
     Parameters
@@ -179,13 +179,13 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
         g = [Xm[:, 0] - x0, ca.vec(Xm[:, 1:] - XE)]
         if D is not None:
             g.append(ca.sum1(D * D).T if c.du_bounds is None else ca.vec(D * D))
-        if "U" in rows:
+        if "U" in rows and c.U is not None:
             g.append(ca.vec(ca.mtimes(ca.DM(c.U[0]), Um)))
-        if "X" in rows:
+        if "X" in rows and c.X is not None:
             g.append(ca.vec(ca.mtimes(ca.DM(c.X[0]), Xm[:, 1:])))
         if Sm is not None:                       # H_s x_j - s_j <= h_s
             g.append(ca.vec(ca.mtimes(ca.DM(layout.soft_H), Xm[:, 1:]) - Sm))
-        if "terminal" in rows:
+        if "terminal" in rows and Ws is not None:
             g.append(ca.bilin(ca.DM(Ws), XN, XN))
         return f, ca.vertcat(*g)
 
@@ -196,7 +196,7 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
     nw, ng = layout.num_variables, layout.ng
     zidx, ix, iu, isl = layout.zidx, layout.ix, layout.iu, layout.isl
 
-    def local(sp: ca.Sparsity) -> tuple[Array, Array]:
+    def local(sp: ca.Sparsity) -> tuple[Index, Index]:
         r, cc = sp.get_triplet()
         return np.asarray(r, int), np.asarray(cc, int)
 
@@ -219,14 +219,14 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
     sc.add((r0 + n * np.arange(N)[:, None] + jx_r).ravel(), zidx[:, jx_c].ravel(),
            -ca.vec(JXv))
     sc.add(r0 + np.arange(n * N), ix[1:].ravel(), ca.DM.ones(n * N))
-    if "slope" in rows:
+    if "slope" in rows and D is not None:
         rs = rows["slope"].start + (np.repeat(np.arange(N), m) if c.du_bounds is None
                                     else np.arange(m * N))
         sc.add(rs, iu[1:].ravel(), ca.vec(2 * D))
         sc.add(rs, iu[:-1].ravel(), ca.vec(-2 * D))
     for name, poly, idx in (("U", c.U, iu), ("X", c.X, ix[1:]),
                             ("soft", (layout.soft_H, layout.soft_h), ix[1:])):
-        if name in rows:
+        if name in rows and poly is not None:
             H = np.asarray(poly[0], float)
             hr, hc = np.nonzero(H)
             k = H.shape[0]
@@ -235,7 +235,7 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
                    idx[:, hc].ravel(), ca.DM(np.tile(H[hr, hc], idx.shape[0])))
     if Sm is not None:
         sc.add(rows["soft"].start + np.arange(ns), isl.ravel(), -ca.DM.ones(ns))
-    if "terminal" in rows:
+    if "terminal" in rows and Ws is not None:
         sc.add(np.full(n, rows["terminal"].start), ix[N],
                2 * ca.mtimes(ca.DM(Ws), XN))
     M, sp = sc.matrix((ng, nw))
@@ -262,7 +262,7 @@ def nlp_functions(interval: ShootingInterval, layout: ShootingLayout, constraint
         term = 0
         if Ps is not None:
             term = term + 2 * lam_f * ca.DM(Ps[tr, tc])
-        if "terminal" in rows:
+        if "terminal" in rows and Ws is not None:
             term = term + 2 * lam_g[rows["terminal"].start] * ca.DM(Ws[tr, tc])
         sc.add(ix[N][tr], ix[N][tc], term)
     if Sm is not None:                           # sigma c2 on each slack's diagonal

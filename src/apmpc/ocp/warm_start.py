@@ -4,9 +4,10 @@
 constraints, bounds, slope, polytope, soft-row and terminal constraints) by the elapsed time,
 and on a different horizon (the shrinking horizon of Problem 5.1) resamples them onto the new
 grid; the slacks of the soft state rows are guessed from the shifted states.  The
-solve that starts from that primal-dual point uses IPOPT's warm-start initialisation
-(:data:`IPOPT_WARM`: ``warm_start_init_point``, mu_init = 1e-6 with the adaptive barrier update,
-bound pushes 1e-9) and typically needs 2-5 iterations instead of 14.
+solve that starts from that primal-dual point gets the NLP backend's warm-start options
+(IPOPT's :data:`~apmpc.numerics.nlp_solvers.IPOPT_WARM`: ``warm_start_init_point``,
+mu_init = 1e-6 with the adaptive barrier update, bound pushes 1e-9) and typically needs 2-5
+iterations instead of 14.
 """
 
 from __future__ import annotations
@@ -17,22 +18,14 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .._validation import Array
+from ..numerics.nlp_solvers import IPOPT_WARM
 from .layout import ShootingLayout
 
 if TYPE_CHECKING:
     from .nonlinear import OCPSolution
 
-IPOPT_WARM: dict[str, Any] = {
-    "ipopt.warm_start_init_point": "yes",
-    "ipopt.mu_strategy": "adaptive",
-    "ipopt.mu_init": 1e-6,
-    "ipopt.warm_start_bound_push": 1e-9,
-    "ipopt.warm_start_bound_frac": 1e-9,
-    "ipopt.warm_start_slack_bound_push": 1e-9,
-    "ipopt.warm_start_slack_bound_frac": 1e-9,
-    "ipopt.warm_start_mult_bound_push": 1e-9,
-}
-"""Options of a solve started from a shifted primal-dual solution."""
+#: IPOPT_WARM is also read from here (benchmarks/ocp_unicycle.py).
+__all__ = ["IPOPT_WARM", "WarmStart"]
 
 
 def _shift(values: Array, shift: float, tail: float | None = None, scale: float = 1.0) -> Array:
@@ -69,22 +62,25 @@ class WarmStart:
         Shift the multipliers too (the ``warm_start_duals`` keyword of
         :class:`~apmpc.ocp.nonlinear.ContinuousOCP`); False: only the primal guess is shifted
         and IPOPT initialises as for a cold start.
-    options : dict, optional
-        IPOPT options of warm-started solves over :data:`IPOPT_WARM` (the
-        ``warm_start_options`` keyword).
+    base : mapping, optional
+        The NLP backend's options of warm-started solves
+        (:attr:`apmpc.numerics.nlp_solvers.NLPBackend.warm`).
+    options : mapping, optional
+        Options of warm-started solves over ``base`` (the ``warm_start_options`` setting).
 
     Attributes
     ----------
     duals : bool
     options : dict
-        :data:`IPOPT_WARM` updated with ``options``.
+        ``base`` updated with ``options``.
     """
 
     def __init__(self, layout: ShootingLayout, *, duals: bool,
+                 base: Mapping[str, Any] | None = None,
                  options: Mapping[str, Any] | None = None):
         self.layout = layout
         self.duals = duals
-        self.options: dict[str, Any] = {**IPOPT_WARM, **(options or {})}
+        self.options: dict[str, Any] = {**(base or {}), **(options or {})}
 
     def guess(self, solution: OCPSolution, elapsed: float,
               horizon: float | None = None) -> dict[str, Array]:

@@ -22,9 +22,9 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from ..errors import InputError
-from ..loop.many_loops import NetworkRun
 from ..loop.result import Result
 from . import style
+from .runs import PANEL_HEIGHT, draw_runs, run_labels, transmissions
 from .style import (
     ONE_COLUMN,
     TIME_LABEL,
@@ -40,11 +40,10 @@ from .style import (
 if TYPE_CHECKING:
     from matplotlib.figure import Figure
 
+    from ..loop.many_loops import NetworkRun
+
 __all__ = ["label_runs", "plot_capacity", "plot_comparison", "plot_network", "plot_run",
            "plot_series", "plot_sets", "plot_table", "plot_vehicle_path", "style"]
-
-#: Height of one state or input panel, inches.
-PANEL_HEIGHT = 0.95
 
 
 def plot_run(result: Result, path: str | os.PathLike[str] | None = None, *,
@@ -99,9 +98,7 @@ def label_runs(runs: Mapping[str, Result | Mapping[str, Any]]
     else:
         items = list(runs)
         files = [Path(r) if isinstance(r, str | os.PathLike) else None for r in items]
-        results = [Result.from_json(f) if f is not None else r if isinstance(r, Result)
-                   else Result.from_dict(r, source=f"results[{k}]")
-                   for k, (r, f) in enumerate(zip(items, files, strict=True))]
+        results = [_read_run(r, f"results[{k}]") for k, r in enumerate(items)]
         stems = [f.stem for f in files if f is not None]
         strategies = [r.strategy for r, f in zip(results, files, strict=True) if f is None]
         out = {}
@@ -117,43 +114,12 @@ def label_runs(runs: Mapping[str, Result | Mapping[str, Any]]
     return out
 
 
-def _transmissions(res: Result) -> np.ndarray:
-    """The run's distinct transmission instants within its time span."""
-    tk = np.array(sorted(set(res.report_times)), float)
-    return tk[tk <= res.t[-1] + 1e-9] if res.t.size else tk
+def _read_run(run: Result | Mapping[str, Any] | str | os.PathLike[str], source: str) -> Result:
+    """A run as a Result: a JSON file read, a run result's dict converted, a Result as it is."""
+    if isinstance(run, str | os.PathLike):
+        return Result.from_json(Path(run))
+    return run if isinstance(run, Result) else Result.from_dict(run, source=source)
 
-
-def run_labels(res: Result, state_names: Sequence[str] | None = None,
-               input_names: Sequence[str] | None = None,
-               state_units: Sequence[str] | None = None,
-               input_units: Sequence[str] | None = None) -> tuple[list[str], list[str]]:
-    """The axis labels of a run's states and inputs: the given names and units, else the
-    model's (``settings.state_names``, ``state_units``, ...), else x1.., u1.. without units."""
-    n, m = res.x.shape[1], res.u.shape[1]
-    s = res.settings
-    return (labels(state_names or s.get("state_names"), state_units or s.get("state_units"),
-                   n, "x"),
-            labels(input_names or s.get("input_names"), input_units or s.get("input_units"),
-                   m, "u"))
-
-
-#: The axis label of a certificate value (:meth:`Result.certificate_values`).
-CERTIFICATE_LABELS = {"V": r"$V(x(t_k))$", "gauge": r"$\Psi_S(x(t_k))$",
-                      "cost": r"$J^*(x(t_k))$"}
-
-
-def _certificates(results: Mapping[str, Result], key: str | None
-                  ) -> dict[str, tuple[str, np.ndarray, np.ndarray]]:
-    """Every run's certificate values (label -> key, t, values); none for ``key`` None, or
-    "auto" when no run's certificates carry V, gauge or cost."""
-    if key is None:
-        return {}
-    out = {label: vals for label, res in results.items()
-           if (vals := res.certificate_values(key)) is not None}
-    if not out and key != "auto":
-        raise InputError(f"no decision's certificate carries {key!r} (e.g. V, gauge, cost, "
-                         "or \"auto\")", key="certificate")
-    return out
 
 
 def plot_comparison(results: Mapping[str, Result | Mapping[str, Any]]
@@ -202,69 +168,12 @@ def plot_comparison(results: Mapping[str, Result | Mapping[str, Any]]
     -------
     matplotlib.figure.Figure
     """
-    results = label_runs(results)
-    first = next(iter(results.values()))
-    n, m = first.x.shape[1], first.u.shape[1]
-    for label, res in results.items():
-        if res.x.shape[1] != n or res.u.shape[1] != m:
-            raise InputError(f"cannot overlay runs of different dimensions: {label!r} has "
-                             f"{res.x.shape[1]} states and {res.u.shape[1]} inputs, "
-                             f"{next(iter(results))!r} has {n} and {m}", key="results")
-    idx = list(range(n)) if states is None else list(states)
-    slabels, ulabels = run_labels(first, state_names, input_names, state_units, input_units)
-    inputs_idx = list(range(m)) if inputs else []
-    certs = _certificates(results, certificate)
-    panels = len(idx) + len(inputs_idx) + bool(certs)
-    looks = series_styles(list(results))
-    with paper_style():
-        ratios = [panel_height] * panels + [strip_inches(len(results))]
-        height = sum(ratios) + 0.75 + 0.14 * ((len(results) - 1) // 3)
-        fig = plt.figure(figsize=(width, height), layout="constrained")
-        axes = fig.subplots(panels + 1, 1, sharex=True, height_ratios=ratios, squeeze=False)[:, 0]
-        data, strip = list(axes[:-1]), axes[-1]
-        handles = []
-        for k, (label, res) in enumerate(results.items()):
-            color, ls = looks[label]
-            z = 2.0 + len(results) - k            # the first run on top
-            for a, i in enumerate(idx):
-                (line,) = data[a].plot(res.t, res.x[:, i], color=color, linestyle=ls, zorder=z)
-                if a == 0:
-                    handles.append(line)
-            for b, j in enumerate(inputs_idx):
-                (line,) = data[len(idx) + b].step(res.t, res.u[:, j], where="post",
-                                                  color=color, linestyle=ls, zorder=z)
-                if not idx and b == 0:
-                    handles.append(line)
-            if label in certs:
-                _, tc, vc = certs[label]
-                (line,) = data[-1].plot(tc, vc, color=color, linestyle=ls, marker=".",
-                                        markersize=3.0, zorder=z)
-                if not idx and not inputs_idx:
-                    handles.append(line)
-        for a, i in enumerate(idx):
-            data[a].set_ylabel(slabels[i])
-        for b, j in enumerate(inputs_idx):
-            data[len(idx) + b].set_ylabel(ulabels[j])
-        if certs:
-            keys = {key for key, _, _ in certs.values()}
-            key = keys.pop() if len(keys) == 1 else "certificate"
-            data[-1].set_ylabel(CERTIFICATE_LABELS.get(key, key))
-            values = np.concatenate([v for _, _, v in certs.values()])
-            values = values[np.isfinite(values)]
-            if values.size and np.all(values > 0):
-                data[-1].set_yscale("log")
-        for ax in data:
-            ax.set_gid("data")
-        fig.align_ylabels(data)
-        transmission_strip(strip, [(_transmissions(r), *looks[k]) for k, r in results.items()])
-        strip.set_xlabel(TIME_LABEL)
-        t_end = max(float(r.t[-1]) for r in results.values() if r.t.size) \
-            if any(r.t.size for r in results.values()) else 1.0
-        strip.set_xlim(0.0, t_end)
-        figure_legend(fig, handles, list(results))
-        if title:
-            fig.suptitle(title)
-        if path is not None:
+    fig = draw_runs(label_runs(results), state_names=state_names, input_names=input_names,
+                    state_units=state_units, input_units=input_units, title=title,
+                    states=states, inputs=inputs, certificate=certificate, width=width,
+                    panel_height=panel_height)
+    if path is not None:
+        with paper_style():
             _save(fig, path)
     return fig
 
@@ -506,7 +415,8 @@ def plot_vehicle_path(results: Mapping[str, Result], path: str, *, title: str | 
         ratios = [0.62] * n + [strip_inches(len(results))]
         fig = plt.figure(figsize=(width, sum(ratios) + 0.75 + 0.14 * ((len(results) - 1) // 3)),
                          layout="constrained")
-        left, right = fig.subfigures(1, 2, width_ratios=[1.0, 1.15])
+        # (matplotlib's stubs type subfigures() as one SubFigure or an array of them)
+        left, right = fig.subfigures(1, 2, width_ratios=[1.0, 1.15])  # type: ignore[misc]
         ax = left.subplots()
         axes = right.subplots(n + 1, 1, sharex=True, height_ratios=ratios)
         data, strip = list(axes[:-1]), axes[-1]
@@ -529,7 +439,7 @@ def plot_vehicle_path(results: Mapping[str, Result], path: str, *, title: str | 
             a.set_ylabel(slabels[i])
             a.set_gid("data")
         right.align_ylabels(data)
-        transmission_strip(strip, [(_transmissions(r), *looks[k]) for k, r in results.items()])
+        transmission_strip(strip, [(transmissions(r), *looks[k]) for k, r in results.items()])
         strip.set_xlabel(TIME_LABEL)
         strip.set_xlim(0.0, max(float(r.t[-1]) for r in results.values()))
         figure_legend(fig, handles, list(results))
@@ -609,7 +519,7 @@ def plot_capacity(fits: Mapping[str, int], path: str, *, title: str | None = Non
         _save(fig, path)
 
 
-def _save(fig: Any, path: str) -> None:
+def _save(fig: Any, path: str | os.PathLike[str]) -> None:
     """Write the figure in the format of the file's suffix and free it
     (:func:`apmpc.plotting.style.save`)."""
     style.save(fig, path)

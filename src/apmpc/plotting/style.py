@@ -11,10 +11,11 @@ same colour in every figure (Algorithm 3.1 blue, periodic MPC vermillion, ...).
 from __future__ import annotations
 
 import contextlib
+import os
 import re
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 
@@ -23,6 +24,10 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.colors import to_hex, to_rgb
 from matplotlib.transforms import blended_transform_factory
+from numpy.typing import ArrayLike
+
+if TYPE_CHECKING:
+    from matplotlib.typing import RcKeyType
 
 #: Text widths of a paper, in inches: one column (IEEE 3.5 in) and two columns (7.16 in).
 ONE_COLUMN = 3.5
@@ -59,7 +64,7 @@ TIME_LABEL = "t [s]"
 
 #: rcParams of every figure: serif text (STIX, like Times) at 8 pt, thin lines, light grid,
 #: fonts embedded as TrueType in PDF (editable, accepted by publishers).
-RC: dict[str, Any] = {
+RC: dict[RcKeyType, Any] = {
     "font.family": "serif",
     "font.serif": ["STIXGeneral", "DejaVu Serif"],
     "mathtext.fontset": "stix",
@@ -160,8 +165,8 @@ def series_styles(labels_: Sequence[str]) -> dict[str, tuple[str, Any]]:
     return out
 
 
-def transmission_strip(ax: Any, rows: Sequence[tuple[Sequence[float], str]
-                                                | tuple[Sequence[float], str, Any]], *,
+def transmission_strip(ax: Any, rows: Sequence[tuple[ArrayLike, str]
+                                                | tuple[ArrayLike, str, Any]], *,
                        counts: bool = True) -> None:
     """Draw the transmission instants in their own thin axes ``ax`` (under the data, sharing
     its time axis): one row of ticks per run, top row first, in the run's colour, and the
@@ -219,14 +224,15 @@ def figure_legend(fig: Any, handles: Sequence[Any], labels_: Sequence[str], *,
                       handlelength=2.4, columnspacing=1.4)
 
 
-def figure_format(path: str | Path) -> str:
+def figure_format(path: str | os.PathLike[str]) -> str:
     """The format a figure is written in: the file's suffix (``.png``, ``.pdf``, ``.svg``, or
     another that matplotlib writes); png when there is none."""
     ext = Path(path).suffix.lower().lstrip(".")
     return ext or "png"
 
 
-def save(fig: Any, path: str | Path, *, metadata: Mapping[str, str] | None = None) -> None:
+def save(fig: Any, path: str | os.PathLike[str], *, metadata: Mapping[str, str] | None = None
+         ) -> None:
     """Write ``fig`` in the format of the file's suffix (PNG at 300 dpi) and free it.  The
     bounding box is tight, so legends and marks outside the axes are kept."""
     fmt = figure_format(path)

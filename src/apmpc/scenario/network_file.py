@@ -42,7 +42,7 @@ many at ``apmpc capacity``'s largest count) unless ``allow_large = true``
 (``--allow-large``).
 
 Each copy is the loop's scenario built on its own
-(:func:`~apmpc.scenario.loading.scenario_from_dict` with the overrides), its ``[channel]``
+(:func:`~apmpc.scenario.build.scenario_from_dict` with the overrides), its ``[channel]``
 replaced by the shared medium
 (:mod:`apmpc.loop.medium`).  With ``tau_d = "mac"`` every strategy that compensates a delay
 (Remarks 3.2 and 4.4: the ``tau_d`` key of Algorithms 3.1 and 4.2) gets the TDMA round-trip
@@ -58,6 +58,7 @@ an ideal channel (:func:`loops_fit`, :meth:`Network.references`).
 from __future__ import annotations
 
 import copy
+import functools
 import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -73,34 +74,29 @@ from ..loop.channel import Channel
 from ..loop.controller_node import InitialDecisionFailed
 from ..loop.engine import retry_timeout
 from ..loop.many_loops import NetworkRun, SharedLink, run_loops
-from ..loop.medium import MACS, Medium, make_medium
+from ..loop.medium import MACS, Medium, mac_keys, make_medium
 from ..loop.protocol import StateReport
 from ..loop.simulation import ClosedLoop
 from ..loop.wire import encode
-from . import registry
-from .loading import (
-    CHANNEL_KEYS,
-    EXAMPLE_PREFIX,
-    EXAMPLES_DIR,
-    Scenario,
-    _check_keys,
-    _read,
-    build_channels,
-    scenario_from_dict,
-    section,
-)
+from . import registry, schema
+from .build import Scenario, scenario_from_dict
+from .channels import build_channels, channel_keys
+from .checks import check_keys as _check_keys
+from .checks import section
 from .overrides import apply_overrides, controller_for, unset_keys
+from .read import EXAMPLE_PREFIX, EXAMPLES_DIR
+from .read import read_file as _read
 
 #: The single-loop references of :meth:`Network.references`, by scenario table.
 _REFERENCES: dict[str, dict[str, Any]] = {}
 
-NETWORK_KEYS = ("name", "description", "duration", "allow_large", "channel", "loop",
-                "strategies")
-MEDIUM_KEYS = ("capacity", "mac", "slot", "window", "tau_d")
-LOOP_KEYS = ("scenario", "count", "strategy", "controller", "x0", "jitter", "seed", "unset")
+# The keys of a network file: the schema's (apmpc.scenario.schema.NETWORK).
+NETWORK_KEYS = schema.network_keys("")
+MEDIUM_KEYS = schema.network_keys("channel")
+LOOP_KEYS = schema.network_keys("loop")
 #: Size budget of a network: loops in all (the ``[[loop]]`` counts summed; at ``apmpc
 #: capacity``, its largest count times the ``[[loop]]`` entries), as the scenario's
-#: :data:`~apmpc.scenario.loading.BUDGET`: more are refused unless ``allow_large = true``.
+#: :data:`~apmpc.scenario.sections.BUDGET`: more are refused unless ``allow_large = true``.
 MAX_LOOPS = 1000
 
 
@@ -177,6 +173,9 @@ class Network:
     report_timeout: float | None = None
     """``[channel] timeout``: every loop's report retransmission timeout (None:
     :meth:`timeout`)."""
+    mac_options: dict[str, Any] = field(default_factory=dict)
+    """The ``[channel]`` keys of a plug-in MAC beyond ``slot`` and ``window`` (its entry's
+    ``keys``), passed to its build."""
 
     def medium(self, loops: int, seed: int = 0) -> tuple[Medium, Channel]:
         """The shared medium for ``loops`` loops (its losses and propagation delay those of
@@ -190,7 +189,8 @@ class Network:
         with section("channel"):
             link, down, _ = build_channels(table, self.base)
             return make_medium(self.mac, capacity=self.capacity, loops=loops, slot=self.slot,
-                               window=self.window, seed=link.seed, channel=link), down
+                               window=self.window, seed=link.seed, channel=link,
+                               **self.mac_options), down
 
     def _copy_data(self, entry: LoopEntry, strategy: str | None, tau_d: float
                    ) -> tuple[dict[str, Any], bool]:
@@ -219,7 +219,7 @@ class Network:
                     f"= {tau_d:.4g} s")
         return ("[channel] tau_d", f"expected a smaller delay bound: tau_d = {tau_d:g} s")
 
-    def _x0s(self, entry: LoopEntry, count: int, x0: Sequence[float],
+    def _x0s(self, entry: LoopEntry, count: int, x0: Sequence[float] | np.ndarray,
              seed: int = 0) -> list[np.ndarray]:
         base = np.asarray(x0, float)
         if entry.x0 is not None:
@@ -377,8 +377,7 @@ class Network:
                 self.timeout(sc, medium, len(scenarios))
             loops.append(ClosedLoop(
                 sc.model, sc.strategy, sc.x0, duration,
-                link=lambda controller, ledger, i=i: SharedLink(i, medium, controller, ledger,
-                                                                compute),
+                link=functools.partial(SharedLink, i, medium, compute=compute),
                 timeout=timeout, disturbance=sc.disturbance, output_step=sc.output_step,
                 convergence_radius=sc.convergence_radius, reltol=sc.reltol, scenario=sc.name,
                 strict_start=True, sensor=sc.sensor, estimator=sc.estimator, x_hat0=sc.x_hat0,
@@ -424,7 +423,7 @@ def load_network(path: str | Path) -> Network:
 def _given_twice(table: dict[str, Any], prefix: str = "") -> None:
     """Refuse a quoted dotted key (``"uplink.loss"``) whose dotted spelling (``uplink.loss``,
     or ``loss`` of the sub-table ``[...uplink]``) is given too: TOML keeps both, and one would
-    silently win (the rule of :func:`~apmpc.scenario.loading.solver_options`, "given twice").
+    silently win (the rule of :func:`~apmpc.scenario.solver_choice.solver_options`, "given twice").
     ``prefix``: where ``table`` is ("", "[channel] ", "[[loop]] 1 controller.")."""
     for key, value in table.items():
         if "." in key:
@@ -457,24 +456,23 @@ def _network(data: dict[str, Any], source: str, base: Path | None) -> Network:
     table = data.get("channel")
     if not isinstance(table, dict):
         raise InputError("the shared medium is required: capacity, mac, ...", key="[channel]")
-    _check_keys(table, (*MEDIUM_KEYS, *CHANNEL_KEYS), "[channel]")
+    own = tuple(k for k in mac_keys() if k not in MEDIUM_KEYS)     # a plug-in MAC's keys
+    _check_keys(table, (*MEDIUM_KEYS, *own, *channel_keys()), "[channel]")
     medium_keys = {k: table[k] for k in MEDIUM_KEYS if k in table}
-    rest = {k: v for k, v in table.items() if k not in MEDIUM_KEYS}
+    mac_options = {k: table[k] for k in own if k in table}
+    rest = {k: v for k, v in table.items() if k not in MEDIUM_KEYS and k not in own}
     with section("channel"):
         if "capacity" not in medium_keys:
             raise InputError("is required (bytes per second)", key="capacity")
         capacity = positive_scalar(medium_keys["capacity"], "capacity")
-        mac = medium_keys.get("mac", "priority")
-        if mac not in MACS:
-            raise InputError(f"unknown MAC {mac!r}; expected one of "
-                             f"{', '.join(repr(m) for m in MACS)}", key="mac")
+        mac = MACS.choice(medium_keys.get("mac", "priority"), "mac").name
         slot = (positive_scalar(medium_keys["slot"], "slot") if "slot" in medium_keys
                 else None)
-        if mac in ("tdma", "csma") and slot is None:
-            raise InputError(f"the {mac} MAC needs a slot length (seconds)", key="slot")
         window = positive_int(medium_keys.get("window", 8), "window")
-        tau_d = medium_keys.get("tau_d", "mac" if mac == "tdma" else 0.0)
-        if tau_d == "mac" and mac != "tdma":
+        bound = make_medium(mac, capacity=capacity, loops=1, slot=slot, window=window,
+                            **mac_options).worst_case_delay()     # the MAC's own checks
+        tau_d = medium_keys.get("tau_d", "mac" if bound is not None else 0.0)
+        if tau_d == "mac" and bound is None:
             raise InputError(f"\"mac\" needs a MAC with a worst-case delay (tdma), not {mac}",
                              key="tau_d")
         if tau_d != "mac":
@@ -512,7 +510,7 @@ def _network(data: dict[str, Any], source: str, base: Path | None) -> Network:
     return Network(name=name, source=source, duration=duration, mac=mac, capacity=capacity,
                    slot=slot, window=window, tau_d=tau_d, channel_table=rest, entries=entries,
                    base=base, strategy_keys=strategy_keys, duration_given="duration" in data,
-                   allow_large=allow_large, report_timeout=timeout)
+                   allow_large=allow_large, report_timeout=timeout, mac_options=mac_options)
 
 
 def _entry(i: int, item: Any, base: Path | None, network: str) -> LoopEntry:
@@ -747,8 +745,11 @@ def capacity(network: Network, strategies: Sequence[str], lo: int, hi: int, *,
     The search (:class:`_Search`) goes step by step, all strategies together: at each step
     every strategy still searching gives its next count, and every (strategy, count, seed)
     cell of the step (:func:`capacity_cell`) is handed to ``run_cells`` at once -- the cells
-    are independent, and ``run_cells`` may run them in parallel (the CLI: on Dask); default:
-    one after the other, in this process.
+    are independent, and ``run_cells`` may run them in parallel (the CLI:
+    ``functools.partial(engine.map, capacity_cell)`` of one
+    :class:`apmpc.study.engine.Engine` for the whole search, which starts its workers at the
+    first step where they pay and reuses them for every later count); default: one after the
+    other, in this process.
 
     ``hi`` copies of every ``[[loop]]`` are at most :data:`MAX_LOOPS` loops unless
     ``allow_large`` (``--allow-large``) or the network file's ``allow_large``.

@@ -4,7 +4,7 @@ the cells of a sweep) and the switch of a scenario's strategy (network files, sw
 A dotted key names an entry of the parsed scenario table: ``controller.strategy``,
 ``channel.loss``, ``simulation.x0``, ``channel.uplink.delay`` (missing tables on the way are
 created).  Its first part must be a section of a scenario file (``plant``, ``controller``,
-... :data:`~apmpc.scenario.loading.SECTIONS`) or a top-level key (``name``,
+... :data:`~apmpc.scenario.schema.SECTION_NAMES`) or a top-level key (``name``,
 ``description``); everything else is validated when the scenario is built, with the usual
 one-line messages naming ``[section] key``.
 
@@ -30,7 +30,7 @@ import numpy as np
 from .._validation import instance
 from ..errors import InputError
 from . import registry
-from .loading import TOP_LEVEL
+from .schema import TOP_LEVEL
 
 #: The option the string form ``KEY=VALUE`` comes from (the key of its InputErrors).
 SET_OPTION = "--set"
@@ -241,9 +241,9 @@ def apply_overrides(data: Mapping[str, Any], overrides: Mapping[str, Any] | Sequ
         if parts == ["controller", "strategy"] and value is not None:
             strategy = value
     if strategy is not None or strategy_keys:
-        table = out.get("controller")
-        if table is None or isinstance(table, dict):
-            out["controller"] = controller_for(table, strategy, strategy_keys)
+        current = out.get("controller")
+        if current is None or isinstance(current, dict):
+            out["controller"] = controller_for(current, strategy, strategy_keys)
     for parts, value in items:
         target: Any = out
         for i, part in enumerate(parts[:-1]):

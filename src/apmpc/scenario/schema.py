@@ -1,12 +1,12 @@
 """The keys of a scenario file, one table: for each section, each key's type, default, unit,
 meaning and thesis symbol.
 
-Validation reads its key lists from here (:mod:`apmpc.scenario.loading`: ``PLANT_KEYS =
+Validation reads its key lists from here (:mod:`apmpc.scenario.plant`: ``PLANT_KEYS =
 keys("plant")``, ...), and ``tools/scenario_reference.py`` writes docs/reference/scenario.md
 from the same table, so a key cannot be accepted without being documented.  The
-``[controller]`` keys are the strategies' own (:mod:`apmpc.scenario.registry`: each
-``StrategyInfo.keys`` gives their meanings and defaults); :data:`CONTROLLER` gives the type,
-unit and symbol of each, and the tests check that it covers every registered key.  The
+``[controller]`` keys are the strategies' own: each registry entry
+(:class:`~apmpc.scenario.registry.StrategyInfo`) carries its keys as :class:`Key` values, which
+validation, the strategy switch of the overrides and the reference read.  The
 ``[measurement]`` and ``[estimator]`` keys are validated by
 :mod:`apmpc.scenario.output_feedback`, and the tests check that its lists equal this table's.
 """
@@ -14,6 +14,12 @@ unit and symbol of each, and the tests check that it covers every registered key
 from __future__ import annotations
 
 from .._registry import Key
+
+#: The sections of a scenario file, in the order of the messages that list them.
+SECTION_NAMES = ("plant", "constraints", "cost", "terminal", "controller", "disturbance",
+                 "channel", "simulation", "reference", "measurement", "estimator")
+#: The keys of a scenario file's top level: its name, its description and its sections.
+TOP_LEVEL = ("name", "description", *SECTION_NAMES)
 
 #: Every section of a scenario file and its keys, in the order of the reference (the top
 #: level's keys under ``""``; ``"reference.steps"`` and ``"measurement.noise"`` are the keys
@@ -139,7 +145,11 @@ SECTIONS: dict[str, dict[str, Key]] = {
         "loss": Key("number in [0, 1)", "0", "Bernoulli loss probability per message", "1"),
         "seed": Key("integer in [0, 2^63)", "0", "the uplink's stream (the downlink's: "
                     "seed + 1)"),
-        "loss_model": Key('"bernoulli" | "gilbert-elliott"', '"bernoulli"', "the loss model"),
+        "loss_model": Key('"bernoulli" | "gilbert-elliott" | "trace" | a plug-in\'s',
+                          '"trace" with trace, else "bernoulli"', "the loss model (apmpc list)"),
+        "delay_model": Key('"constant" | "uniform" | "trace" | a plug-in\'s',
+                           '"trace" with trace, "uniform" for [d_min, d_max], else "constant"',
+                           "the delay model (apmpc list)"),
         "p_gb": Key("number in [0, 1]", "required (gilbert-elliott)", "good -> bad "
                     "transition probability per message", "1"),
         "p_bg": Key("number in [0, 1]", "required (gilbert-elliott)", "bad -> good "
@@ -206,62 +216,55 @@ SECTIONS: dict[str, dict[str, Key]] = {
 SECTIONS["channel.uplink"] = SECTIONS["channel.downlink"] = {
     k: v for k, v in SECTIONS["channel"].items() if k not in ("timeout", "uplink", "downlink")}
 
-#: The ``[controller]`` keys of the registered strategies: type, unit and symbol (the meaning
-#: and default of each are the strategy's, in its :class:`~apmpc.scenario.registry.StrategyInfo`).
-CONTROLLER: dict[str, Key] = {k: Key(t, "", "", u, s) for k, (t, u, s) in {
-    "horizon": ("number > 0", "s", "T_p"),
-    "delta": ("number > 0", "s", "delta"),
-    "ocp": ('"sampled-data" | "continuous"', "", ""),
-    "intervals": ("integer >= 1", "", ""),
-    "parametrization": ('"hold" | "linear"', "", ""),
-    "substeps": ("integer >= 1", "", ""),
-    "solver": ("string", "", ""),
-    "solver_options": ("table", "", ""),
-    "apply": ('"hold" | "trajectory"', "", ""),
-    "tau_d": ("number >= 0", "s", "tau_d (Remark 3.2, 4.4)"),
-    "K": ("m x n matrix", "", "K (2.2)"),
-    "Q_V": ("n x n PD matrix", "", ""),
-    "sigma": ("number in (0, 1)", "1", "sigma (2.3), (4.26)"),
-    "check_period": ("number > 0", "s", ""),
-    "max_interval": ("number > 0", "s", ""),
-    "epsilon": ("number >= 0", "of x", ""),
-    "min_interval": ("number >= 0", "s", ""),
-    "M": ("integer >= 1", "", "M (3.11)"),
-    "beta": ("number >= 0", "", "beta (3.17)"),
-    "gamma": ("number in (0, 1]", "1", "gamma (3.18), gamma (Alg. 5.1)"),
-    "selection": ('"bisection" | "scan"', "", ""),
-    "w_max": ("number >= 0", "of x per s", "w_max (Remark 3.3, 4.5)"),
-    "L_v": ("number > 0", "", "L_v (Remark 3.3)"),
-    "lambda": ("number in [0, 1)", "1", "lambda (3.30)"),
-    "beta2": ("number >= 1", "", "beta_2 (3.43)"),
-    "gamma2": ("number in [lambda, 1)", "1", "gamma_2 (3.44)"),
-    "max_iterations": ("integer >= 0", "", ""),
-    "max_facets": ("integer >= 1", "", ""),
-    "set_method": ('"outside-in" | "inside-out"', "", ""),
-    "N": ("integer >= 1", "", "N (4.26)"),
-    "local_mode": ('"plant" | "network"', "", ""),
-    "delta_l": ("number > 0", "s", "delta_l"),
-    "adaptive_K_u": ("boolean", "", "K_u*(t_k) (Remark 4.3)"),
-    "region": ("table {x_min, x_max}", "of x", ""),
-    "L_phi": ("number > 0", "1/s", "L_phi (4.2), (5.8)"),
-    "L_G": ("number > 0", "", "L_G (Assumption 4.1)"),
-    "L_F": ("number > 0", "", "L_F (4.17)"),
-    "L_Vf": ("number > 0", "", "L_Vf (4.17)"),
-    "L_J": ('"local" | "estimate" | "sound" | number > 0', "", "L_J (4.17), (4.26)"),
-    "L_J_factor": ("number > 0", "1", ""),
-    "bisections": ("integer >= 0", "", ""),
-    "margin": ('"local" | "sound"', "", ""),
-    "stretch": ("number >= 1", "1", ""),
-    "error_bound": ('"sharp" | "printed"', "", "h_x (4.24)"),
-    "local_law": ('"unicycle"', "", "kappa"),
-    "grid": ("number > 0", "s", ""),
-    "T0": ("number > 0", "s", "T_0"),
-    "alpha": ("number in (0, 1)", "1", "alpha (T_{k+1} = T_k* - alpha Delta_k)"),
-    "lambda_min": ("number > 0", "", "lambda_min(Q^_P) (Lemma 5.1)"),
-    "period": ("number > 0", "s", ""),
-}.items()}
+#: The keys of a network file (:mod:`apmpc.scenario.network_file`): its top level (``""``),
+#: the medium keys of its ``[channel]`` (besides every ``[channel]`` key of a scenario), and
+#: each ``[[loop]]``.
+NETWORK: dict[str, dict[str, Key]] = {
+    "": {
+        "name": Key("string", "the file's stem", "the network's name in results"),
+        "description": Key("string", "none", "free text, recorded in the result"),
+        "duration": Key("number > 0", "the first loop's scenario duration", "the simulated "
+                        "time", "s"),
+        "allow_large": Key("boolean", "false", "lifts the size budget of the network (its "
+                           "loops, the [[loop]] counts summed)"),
+        "channel": Key("table", "required", "the shared medium"),
+        "loop": Key("list of tables [[loop]]", "required", "the loops on the medium"),
+        "strategies": Key("table of [controller] tables", "none", "[controller] keys for a "
+                          "strategy named by `strategy` or `apmpc capacity --strategies`"),
+    },
+    "channel": {
+        "capacity": Key("number > 0", "required", "the medium's capacity", "bytes per s"),
+        "mac": Key("string: a MAC of `apmpc list`", '"priority"', "the medium access control"),
+        "slot": Key("number > 0", "required (tdma, csma)", "TDMA slot / CSMA contention slot",
+                    "s"),
+        "window": Key("integer >= 1", "8", "CSMA backoff window", "slots"),
+        "tau_d": Key('"mac" | number >= 0', '"mac" for TDMA, else 0', "the strategies' delay "
+                     "bound: the MAC's worst-case round trip, or a number", "s",
+                     "tau_d (Remark 3.2, 4.4)"),
+    },
+    "loop": {
+        "scenario": Key("string: a scenario file or example:NAME", "required", "the loop's "
+                        "scenario, relative to the network file"),
+        "count": Key("integer >= 1", "1", "copies of the loop"),
+        "strategy": Key("string: a name or alias of `apmpc list`", "the scenario's",
+                        "another strategy for these copies"),
+        "controller": Key("table", "none", "[controller] keys over the scenario's"),
+        "x0": Key("list of count lists of n numbers", "none", "one initial state per copy",
+                  "of x", "x(t_0)"),
+        "jitter": Key("number in [0, 1]", "0.1", "without x0: x0 * (1 + jitter u), u uniform in "
+                      "[-1, 1]^n, seeded", "1"),
+        "seed": Key("integer in [0, 2^63)", "the loop's index", "the jitter's seed"),
+        "unset": Key("list of dotted keys", "none", "keys (or sections) of the scenario "
+                     "removed before the loop's own go over it"),
+    },
+}
 
 
 def keys(section: str) -> tuple[str, ...]:
     """The keys of a section, as validation accepts them (``""``: the top level's)."""
     return tuple(SECTIONS[section])
+
+
+def network_keys(section: str) -> tuple[str, ...]:
+    """The keys of a section of a network file (:data:`NETWORK`; ``""``: the top level's)."""
+    return tuple(NETWORK[section])

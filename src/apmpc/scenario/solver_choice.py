@@ -1,5 +1,6 @@
-"""``[controller] solver`` and ``solver_options`` of the nonlinear schemes: a CasADi NLP solver
-and its options table."""
+"""``[controller] solver`` and ``solver_options`` of the nonlinear schemes: an NLP backend of
+:data:`apmpc.numerics.nlp_solvers.NLP_SOLVERS` (or any other CasADi nlpsol plugin, through the
+generic adapter) and its options table."""
 
 from __future__ import annotations
 
@@ -8,21 +9,13 @@ from typing import Any
 import casadi as ca
 
 from ..errors import InputError
+from ..numerics.nlp_solvers import nlp_backend
 
 
 def solver_name(value: Any, key: str) -> str:
-    """A CasADi nlpsol plugin that is available here."""
-    if not isinstance(value, str) or not value:
-        raise InputError(f"expected the name of a CasADi NLP solver (e.g. \"ipopt\"), got "
-                         f"{value!r}", key=key)
-    try:
-        ok = bool(ca.has_nlpsol(value))
-    except Exception:
-        ok = False
-    if not ok:
-        raise InputError(f"unknown NLP solver {value!r}: CasADi has no nlpsol plugin of that "
-                         "name here (e.g. \"ipopt\")", key=key)
-    return value
+    """The name of an NLP backend (``NLP_SOLVERS.choice``, :func:`nlp_backend`): a registered
+    one, or a CasADi nlpsol plugin available here (the generic adapter)."""
+    return nlp_backend(value, key).name
 
 
 def solver_options(value: Any, key: str) -> dict[str, Any]:

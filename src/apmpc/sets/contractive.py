@@ -47,7 +47,7 @@ from numpy.typing import ArrayLike
 
 from ..errors import InputError
 from ..numerics._lazy import lazy
-from ..numerics.solvers import INF, LP, OPTIMAL, Solver, make_solver
+from ..numerics.solvers import DEFAULT_SOLVER, INF, LP, OPTIMAL, Solver, make_solver
 from .polytope import Polytope
 
 linprog = lazy("scipy.optimize", "linprog")
@@ -140,7 +140,7 @@ def contraction_factors(S: Polytope, A: ArrayLike, B: ArrayLike, U: Polytope
     for k, v in enumerate(V):
         hi = np.concatenate([-(S.H @ (A @ v)), U.h])
         if lp is None:
-            lp = make_solver(LP(c, rows, lo, hi, lb, ub), "daqp")
+            lp = make_solver(LP(c, rows, lo, hi, lb, ub), DEFAULT_SOLVER)
         else:
             lp.update(hi=hi)
         res = lp.solve()

@@ -93,7 +93,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, cast
 
 import casadi as ca
 import numpy as np
@@ -107,20 +108,20 @@ from .._validation import (
     instance,
     positive_int,
     positive_scalar,
-    symmetric_psd,
 )
 from ..errors import InfeasibleProblem, InputError, SolverFailure
 from ..loop.faults import TheoremCheck
 from ..loop.propagation import NONLINEAR_TOLERANCES
 from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
+from ..loop.strategy import DelayMixin, FloorMixin, Problem, options_of
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
-from ..models.interop import as_model
 from ..numerics.lipschitz import (
     chapter4_constants,
     constants_region,
     lipschitz_value_function,
 )
+from ..numerics.nlp_solvers import DEFAULT_NLP_SOLVER, nlp_backend
 from ..numerics.sample_selection import (
     ERROR_BOUNDS,
     RHS,
@@ -171,43 +172,16 @@ def _sample_times(deltas: list[float]) -> Array:
     return np.concatenate([[0.0], np.cumsum(deltas)[:-1]])
 
 
-class AdaptiveSamples(DualModeStrategy):
-    """Algorithm 4.2 (self-triggered strategy via adaptive control samples selection).
+@dataclass(frozen=True)
+class AdaptiveSamplesOptions:
+    """The tuning of Algorithm 4.2 (:class:`AdaptiveSamples`), validated once, when it is
+    made: ``AdaptiveSamples(..., N=2, sigma=0.8)`` makes one from its keywords;
+    ``AdaptiveSamples(..., options=AdaptiveSamplesOptions(N=2))`` takes one made before.
+    The checks that need the horizon (the floor below T_p - tau_d) and the local mode's
+    (:class:`~apmpc.strategies.dual_mode.DualMode`) are the strategy's.
 
-    Parameters
+    Attributes
     ----------
-    model : LinearModel, InputAffineModel or control.StateSpace
-        An input-affine plant (4.1): a :class:`~apmpc.models.InputAffineModel` (a
-        :class:`~apmpc.models.NonlinearModel` f(x, u) is refused), a linear one, or a
-        continuous-time python-control ``StateSpace`` (:func:`apmpc.from_control`).
-    Q, R : array_like
-        Stage cost F = x'Qx + u'Ru (4.3).
-    horizon : float
-        T_p.
-    delta : float
-        Grid of the OCP's shooting intervals (the input is linear between grid points).
-    constraints : Constraints
-        Input bounds and the slope bound du_max = K_u of (4.7).
-    terminal : TerminalIngredients, optional
-        V_f = x'Px, Phi = {V_f <= level} (epsilon) and Phi_f = {V_f <= level_f} (epsilon_f,
-        default epsilon / 2), and the local controller: the gain K, or ``local_law`` (a
-        casadi Function x -> u).  Default: Assumption 4.2's, certified
-        (:func:`~apmpc.numerics.terminal.continuous_terminal` with decrease 1 and Chapter 4's
-        Phi = {x'Px <= epsilon}); ingredients certified for less decrease (Lemma 5.1's 1/2)
-        are refused.
-    constants : dict, optional
-        L_phi and L_G of Assumption 4.1, L_F and L_Vf of Lemma 4.1, and ``L_J``:
-        ``"local"`` (default), ``"estimate"``, ``"sound"`` or a positive number (see the
-        module docstring).  Those of L_phi, L_G, L_F, L_Vf not given are bounded soundly over
-        ``region`` (:func:`~apmpc.numerics.lipschitz.chapter4_constants`), as a scenario file
-        does.
-    region : dict or (x_min, x_max), optional
-        The state box R_x of the bounded constants (error coordinates).  Default
-        (:func:`~apmpc.numerics.lipschitz.constants_region`): the state bounds, and on states
-        without finite bounds a box around x0 and the target, fixed by :meth:`calibrate` or
-        else at the first decision from its state.  ``constants()["how"]`` states the box and
-        where it came from; a decision whose state lies outside it is marked
-        ``outside_constants_region``.
     N : int
         Number of samples per packet.
     sigma : float
@@ -216,8 +190,6 @@ class AdaptiveSamples(DualModeStrategy):
         Remark 4.1's two ways of running kappa inside Phi.
     delta_l : float
         Sample-and-hold period of kappa over the network (``local_mode = "network"``).
-    tau_d : float
-        Delay bound of Remark 4.4.
     w_max : float
         Disturbance bound of Remark 4.5 (2-norm).
     adaptive_K_u : bool
@@ -254,6 +226,96 @@ class AdaptiveSamples(DualModeStrategy):
     Raises
     ------
     InputError
+        A field of the wrong kind or out of range (key: the field).
+    """
+
+    N: int = 1
+    sigma: float = 0.9
+    local_mode: str = "plant"
+    delta_l: float | None = None
+    w_max: float = 0.0
+    adaptive_K_u: bool = True
+    local_law: Any = None
+    grid: float = 1e-3
+    min_interval: float = 0.0
+    bisections: int = 2
+    stretch: float = 2.0
+    margin: str = "local"
+    L_J_factor: float = 1.0
+    error_bound: str = "sharp"
+    ocp_options: dict[str, Any] | None = None
+    progress: Callable[[str], None] | None = None
+
+    def __post_init__(self) -> None:
+        checked = {
+            "N": positive_int(self.N, "N"),
+            "sigma": in_interval(self.sigma, "sigma", 0.0, 1.0, closed="()"),
+            "w_max": positive_scalar(self.w_max, "w_max", allow_zero=True),
+            "adaptive_K_u": bool(self.adaptive_K_u),
+            "grid": positive_scalar(self.grid, "grid"),
+            "min_interval": positive_scalar(self.min_interval, "min_interval",
+                                            allow_zero=True),
+            "bisections": positive_int(self.bisections, "bisections", minimum=0),
+            "stretch": in_interval(self.stretch, "stretch", 1.0, 1e12),
+            "margin": choice(self.margin, "margin", ("local", "sound")),
+            "error_bound": choice(self.error_bound, "error_bound", tuple(ERROR_BOUNDS)),
+            "L_J_factor": positive_scalar(self.L_J_factor, "L_J_factor"),
+            "ocp_options": dict(self.ocp_options or {}),
+        }
+        for name, value in checked.items():
+            object.__setattr__(self, name, value)
+
+
+class AdaptiveSamples(DelayMixin, FloorMixin, DualModeStrategy):
+    """Algorithm 4.2 (self-triggered strategy via adaptive control samples selection).
+
+    Parameters
+    ----------
+    model : LinearModel, InputAffineModel or control.StateSpace
+        An input-affine plant (4.1): a :class:`~apmpc.models.InputAffineModel` (a
+        :class:`~apmpc.models.NonlinearModel` f(x, u) is refused), a linear one, or a
+        continuous-time python-control ``StateSpace`` (:func:`apmpc.from_control`).
+    Q, R : array_like
+        Stage cost F = x'Qx + u'Ru (4.3).
+    horizon : float
+        T_p.
+    delta : float
+        Grid of the OCP's shooting intervals (the input is linear between grid points).
+    constraints : Constraints
+        Input bounds and the slope bound du_max = K_u of (4.7).
+    terminal : TerminalIngredients, optional
+        V_f = x'Px, Phi = {V_f <= level} (epsilon) and Phi_f = {V_f <= level_f} (epsilon_f,
+        default epsilon / 2), and the local controller: the gain K, or ``local_law`` (a
+        casadi Function x -> u).  Default: Assumption 4.2's, certified
+        (:func:`~apmpc.numerics.terminal.continuous_terminal` with decrease 1 and Chapter 4's
+        Phi = {x'Px <= epsilon}); ingredients certified for less decrease (Lemma 5.1's 1/2)
+        are refused.
+    constants : dict, optional
+        L_phi and L_G of Assumption 4.1, L_F and L_Vf of Lemma 4.1, and ``L_J``:
+        ``"local"`` (default), ``"estimate"``, ``"sound"`` or a positive number (see the
+        module docstring).  Those of L_phi, L_G, L_F, L_Vf not given are bounded soundly over
+        ``region`` (:func:`~apmpc.numerics.lipschitz.chapter4_constants`), as a scenario file
+        does.
+    region : dict or (x_min, x_max), optional
+        The state box R_x of the bounded constants (error coordinates).  Default
+        (:func:`~apmpc.numerics.lipschitz.constants_region`): the state bounds, and on states
+        without finite bounds a box around x0 and the target, fixed by :meth:`calibrate` or
+        else at the first decision from its state.  ``constants()["how"]`` states the box and
+        where it came from; a decision whose state lies outside it is marked
+        ``outside_constants_region``.
+    tau_d : float
+        Delay bound of Remark 4.4.
+    options : AdaptiveSamplesOptions, optional
+        The tuning of the algorithm, made before (default: all defaults).
+    **keywords
+        The tuning by name (:class:`AdaptiveSamplesOptions`: ``N``, ``sigma``, ``local_mode``,
+        ``delta_l``, ``w_max``, ``adaptive_K_u``, ``local_law``, ``grid``, ``min_interval``,
+        ``bisections``, ``stretch``, ``margin``, ``L_J_factor``, ``error_bound``,
+        ``ocp_options``, ``progress``), replacing those of ``options``.
+
+    Raises
+    ------
+    InputError
         Key ``model.is_input_affine`` for a plant that is not input-affine (naming
         :class:`~apmpc.models.InputAffineModel`), ``model`` for a discrete-time
         ``StateSpace``, ``terminal`` for ingredients certified for less than Assumption 4.2's
@@ -265,37 +327,28 @@ class AdaptiveSamples(DualModeStrategy):
     def __init__(self, model: LinearModel | NonlinearModel | Any, Q: ArrayLike, R: ArrayLike,
                  *, horizon: float, delta: float, constraints: Constraints,
                  terminal: TerminalIngredients | None = None,
-                 constants: dict[str, Any] | None = None, region: Any = None, N: int = 1,
-                 sigma: float = 0.9, local_mode: str = "plant", delta_l: float | None = None,
-                 tau_d: float = 0.0, w_max: float = 0.0, adaptive_K_u: bool = True,
-                 local_law: Any = None, grid: float = 1e-3, min_interval: float = 0.0,
-                 bisections: int = 2, stretch: float = 2.0, margin: str = "local",
-                 L_J_factor: float = 1.0,
-                 error_bound: str = "sharp",
-                 ocp_options: dict[str, Any] | None = None,
-                 progress: Callable[[str], None] | None = None):
+                 constants: dict[str, Any] | None = None, region: Any = None,
+                 tau_d: float = 0.0, options: AdaptiveSamplesOptions | None = None,
+                 **keywords: Any):
         super().__init__()
-        model = as_model(model, who="Algorithm 4.2")
+        problem = self._adopt(Problem.build(model, Q, R, constraints, terminal,
+                                            who="Algorithm 4.2"))
+        model = self.model
         if not model.is_input_affine:
             raise InputError("Algorithm 4.2 needs an input-affine plant x' = f(x) + g(x) u "
                              "(4.1): give it as apmpc.InputAffineModel(f, g, n, m) (a "
                              "NonlinearModel f(x, u) is not known to be affine in u)",
                              key="model.is_input_affine")
-        self.model = model
-        self.Q = symmetric_psd(Q, "Q", model.n, definite=False)
-        self.R = symmetric_psd(R, "R", model.m, definite=True)
         self.horizon = positive_scalar(horizon, "horizon")
         self.delta = positive_scalar(delta, "delta")
-        self.constraints = constraints = self.own_constraints(model, constraints)
+        constraints = self.constraints
         if constraints.du_max is None:
             raise InputError("Algorithm 4.2 needs the slope bound K_u of (4.7)",
                              key="constraints.du_max")
         self.K_u = constraints.du_max
-        if terminal is None:
-            terminal = continuous_terminal(model, self.Q, self.R, constraints, decrease=1.0,
-                                           convention="x'Px <= epsilon")
-        terminal = instance(terminal, "terminal", TerminalIngredients,
-                            "apmpc.TerminalIngredients").with_phi_f()
+        terminal = (problem.terminal or continuous_terminal(
+            model, self.Q, self.R, constraints, decrease=1.0, convention="x'Px <= epsilon")
+        ).with_phi_f()
         decrease = terminal.certificate.get("decrease")
         if decrease is not None and decrease < 1.0:
             raise InputError(f"these terminal ingredients were certified for the decrease "
@@ -304,31 +357,28 @@ class AdaptiveSamples(DualModeStrategy):
                              "decrease=1.0, convention=\"x'Px <= epsilon\"), or leave "
                              "terminal out", key="terminal")
         self.terminal = terminal
-        self.dual = DualMode(terminal, local_mode,
-                             delta_l if delta_l is not None else self.delta, local_law)
-        self.N = positive_int(N, "N")
-        self.sigma = in_interval(sigma, "sigma", 0.0, 1.0, closed="()")
-        self.tau_d = positive_scalar(tau_d, "tau_d", allow_zero=True)
+        o = self.options = options_of(AdaptiveSamplesOptions, options, keywords,
+                                      "AdaptiveSamples")
+        self.dual = DualMode(terminal, o.local_mode,
+                             o.delta_l if o.delta_l is not None else self.delta, o.local_law)
+        self.N, self.sigma = o.N, o.sigma
+        self._take_delay(tau_d)
         if self.tau_d >= self.horizon:
             raise InputError("(4.35) needs tau_d < T_p", key="tau_d")
-        self.w_max = positive_scalar(w_max, "w_max", allow_zero=True)
-        self.adaptive_K_u = bool(adaptive_K_u)
-        self.grid = positive_scalar(grid, "grid")
-        self.min_interval = positive_scalar(min_interval, "min_interval", allow_zero=True)
-        self.bisections = positive_int(bisections, "bisections", minimum=0)
-        self.stretch = in_interval(stretch, "stretch", 1.0, 1e12)
-        self.margin = choice(margin, "margin", ("local", "sound"))
+        self.w_max, self.adaptive_K_u, self.grid = o.w_max, o.adaptive_K_u, o.grid
+        self.min_interval, self.bisections, self.stretch = o.min_interval, o.bisections, \
+            o.stretch
+        self.margin, self.error_bound = o.margin, o.error_bound
         if self.min_interval >= self.horizon - self.tau_d:
             raise InputError(f"expected a floor below T_p - tau_d = "
                              f"{self.horizon - self.tau_d:g}", key="min_interval")
-        self.error_bound = choice(error_bound, "error_bound", tuple(ERROR_BOUNDS))
-        self.factor = SafetyFactor(positive_scalar(L_J_factor, "L_J_factor"))
+        self.factor = SafetyFactor(o.L_J_factor)
         constants = {} if constants is None else instance(
             constants, "constants", dict, "a dict of constants (L_phi, L_G, ...)")
         self._given, self.L_J_method = self._check_constants(constants)
         self.constants_record: dict[str, Any] = {
             "given": sorted(k for k in CONSTANT_NAMES if constants.get(k) is not None)}
-        self.progress = progress
+        self.progress = o.progress
         self.region_given = region
         self.region = None
         self.lipschitz: dict[str, float] = {}
@@ -341,7 +391,7 @@ class AdaptiveSamples(DualModeStrategy):
                 self._bound(box)
         self.base_interval = self.delta
         intervals = round(self.horizon / self.delta)
-        opts = dict(ocp_options or {})
+        opts = dict(o.ocp_options or {})
         self.ocp = ContinuousOCP(model, self.Q, self.R, terminal.P, horizon=self.horizon,
                                  intervals=intervals, constraints=constraints,
                                  terminal_level=terminal.level_f, parametrization="linear",
@@ -349,9 +399,10 @@ class AdaptiveSamples(DualModeStrategy):
         # the same problem for the check before sending, with an iteration budget: a candidate
         # whose solve does not converge within it is rejected, as an infeasible one is
         check_opts = dict(opts)
-        if check_opts.get("solver", "ipopt") == "ipopt":
+        check_limit = nlp_backend(check_opts.get("solver", DEFAULT_NLP_SOLVER)).iteration_limit
+        if check_limit:
             check_opts["solver_options"] = {**dict(check_opts.get("solver_options") or {}),
-                                            "ipopt.max_iter": CHECK_ITERATIONS}
+                                            check_limit: CHECK_ITERATIONS}
         self.check_ocp = ContinuousOCP(model, self.Q, self.R, terminal.P, horizon=self.horizon,
                                        intervals=intervals, constraints=constraints,
                                        terminal_level=terminal.level_f,
@@ -535,7 +586,7 @@ class AdaptiveSamples(DualModeStrategy):
         """R(s, E) of (4.26) for this decision, and what the certificate records of L_J."""
         gamma = self.factor.value
         if self.L_J_method == "local":
-            L_J = self.local_L_J.along(sol.nodes, sol.costates, gamma)
+            L_J = self.local_L_J.along(sol.nodes, cast(Array, sol.costates), gamma)
             info: dict[str, Any] = {"L_J_method": "local", "L_J_factor": gamma,
                                     "curvature": self.local_L_J.curvature}
         else:
@@ -546,7 +597,7 @@ class AdaptiveSamples(DualModeStrategy):
             base = (self._global_L_J if self.L_J_method == "estimate"
                     else self.lipschitz["L_J"])
             scale = gamma if self.L_J_method == "estimate" else 1.0
-            value = scale * base
+            value = scale * cast(float, base)
 
             def L_J(s: Array, E: Array) -> Array:
                 return np.full(np.shape(s), value)
@@ -641,7 +692,7 @@ class AdaptiveSamples(DualModeStrategy):
         else:                 # what Theorem 4.1's proof covers, checked directly as well
             sound_L_J = self.sound_L_J
             sound = iv if self.L_J_method == "sound" else by_rhs(
-                lambda s, E: self.sigma * sol.running_cost(s) / sound_L_J)
+                lambda s, E: self.sigma * sol.running_cost(s) / cast(float, sound_L_J))
             if sound.deltas and sound.total > 0.0:
                 sent, bound, key = sound, "sound L_J (4.17)", sound.total
             else:
@@ -719,7 +770,8 @@ class AdaptiveSamples(DualModeStrategy):
             cert["predicted_state"] = self.plant_state(x)
             durations[-1] += self.tau_d       # held until the next packet starts
         return ControlPacket(t=t, start=start if self.tau_d > 0 else None,
-                             schedule=SampleAndHold(self.plant_input(samples), durations),
+                             schedule=SampleAndHold(self.plant_input(samples),
+                                                    np.array(durations)),
                              next_report=ReportAt(start + total), fallback=self.fallback(),
                              certificate=cert)
 

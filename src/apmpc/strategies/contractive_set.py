@@ -74,21 +74,19 @@ nothing about it.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, in_interval, positive_int, positive_scalar, symmetric_psd
+from .._validation import Array, in_interval, positive_int, positive_scalar
 from ..errors import InfeasibleProblem, InputError, SolverFailure
 from ..loop.faults import TheoremCheck
 from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
-from ..loop.strategy import Strategy
+from ..loop.strategy import DelayMixin, Problem, Strategy
 from ..models import LinearModel
 from ..models.constraints import Constraints
-from ..models.interop import as_model
 from ..numerics.discretization import zoh
 from ..numerics.lqr import lqr
 from ..numerics.solvers import DEFAULT_SOLVER, solver_class
@@ -102,7 +100,7 @@ THEOREM = "Theorem 3.2 (ii): Psi_S decreases"
 _TOL = 1e-8
 
 
-class ContractiveSetMPC(Strategy):
+class ContractiveSetMPC(DelayMixin, Strategy):
     """Algorithm 3.2 (self-triggered MPC via a lambda-contractive set).
 
     Parameters
@@ -149,6 +147,7 @@ class ContractiveSetMPC(Strategy):
     """
 
     name = "contractive-set"
+    model: LinearModel
     shares_problem = True
 
     def __init__(self, model: LinearModel, Q: ArrayLike, R: ArrayLike, *, delta: float,
@@ -159,17 +158,14 @@ class ContractiveSetMPC(Strategy):
                  solver: str = DEFAULT_SOLVER, solver_options: Mapping[str, Any] | None = None,
                  tau_d: float = 0.0):
         super().__init__()
-        model = as_model(model, who="the contractive-set strategy")
-        if not isinstance(model, LinearModel):
-            raise InputError("the contractive-set strategy needs a linear plant", key="model")
-        self.model = model
-        self.Q = symmetric_psd(Q, "Q", model.n, definite=False)
-        self.R = symmetric_psd(R, "R", model.m, definite=True)
+        self._adopt(Problem.build(model, Q, R, constraints, who="the contractive-set strategy",
+                                  linear="the contractive-set strategy needs a linear plant"))
+        model = self.model
         self.delta = positive_scalar(delta, "delta")
         self.base_interval = self.delta
         self.M = positive_int(M, "M")
-        self.tau_d = positive_scalar(tau_d, "tau_d", allow_zero=True)
-        self.d = math.ceil(self.tau_d / self.delta - 1e-9)
+        self._take_delay(tau_d)
+        self.d = self.delay_periods(self.delta)
         if self.d >= self.M:
             raise InputError(f"no pattern satisfies i + ceil(tau_d/delta) <= M = {self.M} "
                              f"(Remark 3.2): tau_d <= {(self.M - 1) * self.delta:g} fits, or "
@@ -180,7 +176,7 @@ class ContractiveSetMPC(Strategy):
         if self.beta2 < 1.0:
             raise InputError(f"must be >= 1, got {self.beta2:g}", key="beta2")
         solver_class(solver)
-        self.constraints = constraints = self.own_constraints(model, constraints)
+        constraints = self.constraints
         Hx, hx = constraints.state_polytope()
         Hu, hu = constraints.input_polytope()
         if hx.size == 0:
@@ -321,7 +317,7 @@ class ContractiveSetMPC(Strategy):
         bound, scale = self._previous
         return TheoremCheck(THEOREM, gx <= bound + _TOL * scale, gx, bound)
 
-    def _held_steps_outside_X(self, x: Array) -> list[int]:
+    def _held_steps_outside_X(self, x: Array) -> list[np.signedinteger[Any]]:
         """The steps j in 1..d at which A_{j delta} x + B_{j delta} u_held leaves X."""
         n = self.model.n
         states = (self._A_held @ x + self._B_held @ self.held_error_input()).reshape(-1, n)
@@ -333,7 +329,7 @@ class ContractiveSetMPC(Strategy):
         start = t + self.d * self.delta
         return ControlPacket(t=t, start=start if self.d else None,
                              schedule=SampleAndHold(self.plant_input(u)[None, :],
-                                                    [(i + self.d) * self.delta]),
+                                                    np.array([(i + self.d) * self.delta])),
                              next_report=ReportAt(start + i * self.delta),
                              fallback=self.fallback(), certificate=cert)
 

@@ -83,6 +83,7 @@ class SentInputs:
         packets = list(self._packets)
         if not packets:
             return [(t0, t1, Hold(np.asarray(held, float)))]
+        assert self._before is not None          # set with the first packet
         out = _clip([(-math.inf, math.inf, Hold(self._before))], t0, min(t1, packets[0][0]))
         for j, (start, schedule) in enumerate(packets):
             until = packets[j + 1][0] if j + 1 < len(packets) else math.inf
@@ -130,16 +131,17 @@ class Prediction:
         else:
             raise TypeError(f"cannot predict under {type(law).__name__}")
         if isinstance(self.model, LinearModel):
-            return self._linear(x, h, u0, slope)
+            return self._linear(self.model, x, h, u0, slope)
         if self._integrator is None:
             self._integrator = self._scaled_integrator()
         p = np.concatenate([u0, slope, [h]])
         return np.asarray(self._integrator(x0=x, p=p)["xf"], float).ravel()
 
-    def _linear(self, x: Array, h: float, u0: Array, slope: Array) -> Array:
+    def _linear(self, model: LinearModel, x: Array, h: float, u0: Array, slope: Array
+                ) -> Array:
         """Exact: a hold by the zero-order-hold matrices (A_h, B_h); a ramp by e^{F h} of
         z = [x; u; du/dt]."""
-        A, B = self.model.A, self.model.B
+        A, B = model.A, model.B
         if not np.any(slope):
             key = round(h, 12)
             if key not in self._holds:

@@ -88,7 +88,7 @@ class DualMode:
             return ControlPacket(t=t, schedule=sched, next_report=NoReport(), fallback=sched,
                                  mode="local", certificate=cert)
         u = owner.plant_input(self.kappa(x))
-        return ControlPacket(t=t, schedule=SampleAndHold(u[None, :], [self.delta_l]),
+        return ControlPacket(t=t, schedule=SampleAndHold(u[None, :], np.array([self.delta_l])),
                              next_report=ReportAt(t + self.delta_l),
                              fallback=self.fallback(owner), mode="local", certificate=cert)
 
@@ -102,6 +102,7 @@ class DualModeStrategy(Strategy):
     to kappa inside Phi at the top of ``decide`` (Algorithms 4.2, 5.1 and 5.2)."""
 
     dual: DualMode
+    terminal: TerminalIngredients
 
     def local_laws(self) -> dict[str, Any]:
         return self.dual.laws()

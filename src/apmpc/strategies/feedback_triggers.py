@@ -90,10 +90,9 @@ from .._validation import Array, in_interval, positive_scalar, symmetric_psd
 from ..errors import InputError
 from ..loop.faults import TheoremCheck
 from ..loop.protocol import ControlPacket, RelativeErrorRule, ReportAt, SampleAndHold
-from ..loop.strategy import Strategy
+from ..loop.strategy import DelayMixin, FloorMixin, Problem, Strategy
 from ..models import LinearModel
 from ..models.constraints import Constraints
-from ..models.interop import as_model
 from ..numerics._lazy import lazy
 from ..numerics.discretization import zoh
 from ..numerics.lqr import lqr, lyap
@@ -156,9 +155,11 @@ def _zoh_grid(model: LinearModel, step: float, count: int) -> tuple[Array, Array
     return A_s, B_s
 
 
-class _FeedbackTrigger(Strategy):
+class _FeedbackTrigger(DelayMixin, Strategy):
     """Shared set-up: K (LQR by default), P from the Lyapunov equation, sigma checked, the
     region Omega_c, the delay compensation and the theorem check."""
+
+    model: LinearModel
 
     shares_problem = True
 
@@ -168,13 +169,10 @@ class _FeedbackTrigger(Strategy):
                  max_interval: float = 10.0, constraints: Constraints | None = None,
                  tau_d: float = 0.0):
         super().__init__()
-        model = as_model(model, who=f"the {self.name} strategy")
-        if not isinstance(model, LinearModel):
-            raise InputError(f"the {self.name} strategy is defined for a linear plant (2.1)",
-                             key="model")
-        self.model = model
-        self.Q = symmetric_psd(Q, "Q", model.n, definite=False)
-        self.R = symmetric_psd(R, "R", model.m, definite=True)
+        self._adopt(Problem.build(
+            model, Q, R, constraints, who=f"the {self.name} strategy",
+            linear=f"the {self.name} strategy is defined for a linear plant (2.1)"))
+        model = self.model
         self.K = lqr(model.A, model.B, self.Q, self.R)[0] if K is None else np.atleast_2d(
             np.asarray(K, float))
         if self.K.shape != (model.m, model.n):
@@ -194,7 +192,6 @@ class _FeedbackTrigger(Strategy):
         self.check_period = positive_scalar(check_period, "check_period")
         self.max_interval = positive_scalar(max_interval, "max_interval")
         self.base_interval = self.check_period
-        self.constraints = self.own_constraints(model, constraints)
         if self.constraints.U is not None:
             raise InputError("sat_U clips each input to [u_min, u_max]: give U as a box "
                              "(u_min, u_max), not as a polytope", key="U")
@@ -208,7 +205,7 @@ class _FeedbackTrigger(Strategy):
         closed = self._A_s + self._B_s @ self.K - np.eye(model.n)
         self.tau_min = self._crossing(np.linalg.norm(closed, 2, axis=(1, 2)) - self.sigma,
                                       lambda s: self._closed_norm(s) - self.sigma)
-        self.tau_d = positive_scalar(tau_d, "tau_d", allow_zero=True)
+        self._take_delay(tau_d)
         if self.tau_d >= self.tau_min:
             raise InputError(f"tau_d = {self.tau_d:g} s is not below tau_min = "
                              f"{self.tau_min:.4g} s, the shortest Gamma(x) (capped by "
@@ -426,7 +423,7 @@ class EventTriggeredFeedback(_FeedbackTrigger):
         hold = self.max_interval + self.check_period + self.tau_d
         u = self.plant_input(v)
         return ControlPacket(t=t, start=start if self.tau_d else None,
-                             schedule=SampleAndHold(u[None, :], [hold]), next_report=rule,
+                             schedule=SampleAndHold(u[None, :], np.array([hold])), next_report=rule,
                              fallback=self.fallback(), certificate=cert), True
 
     def settings(self) -> dict[str, Any]:
@@ -434,7 +431,7 @@ class EventTriggeredFeedback(_FeedbackTrigger):
                 "epsilon": self.epsilon if self.epsilon is not None else "2 state_error"}
 
 
-class SelfTriggeredFeedback(_FeedbackTrigger):
+class SelfTriggeredFeedback(FloorMixin, _FeedbackTrigger):
     """Self-triggered state feedback: t_{k+1} = t_k + Gamma(x_p) (2.4), Gamma(x) being the
     first time at which (2.3) fails along the exact prediction under the clipped input (found
     on a grid of step ``check_period`` and refined by Brent's method to 1e-10); x_p = x(t_k) without
@@ -482,6 +479,6 @@ class SelfTriggeredFeedback(_FeedbackTrigger):
         # reported at t + gamma, the next packet starts at t + gamma + tau_d = start + gamma
         u = self.plant_input(v)
         return ControlPacket(t=t, start=start if self.tau_d else None,
-                             schedule=SampleAndHold(u[None, :], [gamma]),
+                             schedule=SampleAndHold(u[None, :], np.array([gamma])),
                              next_report=ReportAt(t + gamma), fallback=self.fallback(),
                              certificate=cert), floor is None

@@ -69,6 +69,7 @@ from .._validation import Array, choice, in_interval, positive_int, positive_sca
 from ..errors import InfeasibleProblem, InputError, SolverFailure
 from ..loop.faults import TheoremCheck
 from ..loop.protocol import ControlPacket, ReportAt, SampleAndHold
+from ..loop.strategy import DelayMixin
 from ..models import Disturbance, LinearModel
 from ..models.constraints import Constraints
 from ..numerics._lazy import lazy
@@ -83,7 +84,7 @@ quad = lazy("scipy.integrate", "quad")
 _TOL = 1e-9
 
 
-class MultipleDiscretizations(LinearMPCBase):
+class MultipleDiscretizations(DelayMixin, LinearMPCBase):
     """Algorithm 3.1 (self-triggered MPC via multiple discretizations).
 
     Parameters
@@ -132,8 +133,8 @@ class MultipleDiscretizations(LinearMPCBase):
         self.beta = positive_scalar(beta, "beta", allow_zero=True)
         self.gamma = in_interval(gamma, "gamma", 0.0, 1.0, closed="(]")
         self.selection = choice(selection, "selection", ("bisection", "scan"))
-        self.tau_d = positive_scalar(tau_d, "tau_d", allow_zero=True)
-        self.d = math.ceil(self.tau_d / self.delta - 1e-9)
+        self._take_delay(tau_d)
+        self.d = self.delay_periods(self.delta)
         M = positive_int(M, "M")
         largest = self.N_p - 1 - self.d
         if largest < 1:
@@ -243,7 +244,7 @@ class MultipleDiscretizations(LinearMPCBase):
 
     def _set_up_patterns(self) -> None:
         """Set every pattern's QP up once (index i: pattern i), for the decisions."""
-        self._patterns = [None] + [self._qp(i) for i in range(1, self.M + 1)]
+        self._patterns: list[Any] = [None] + [self._qp(i) for i in range(1, self.M + 1)]
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
         x_start = self._A_d @ x + self._B_d @ self.held_error_input() if self.d else x
@@ -332,7 +333,7 @@ class MultipleDiscretizations(LinearMPCBase):
             cert["theorem_3_1_violation"] = J1 - bound
         hold = (i_k + self.d) * self.delta
         return ControlPacket(t=t, start=start if self.d else None,
-                             schedule=SampleAndHold(self.plant_input(u)[None, :], [hold]),
+                             schedule=SampleAndHold(self.plant_input(u)[None, :], np.array([hold])),
                              next_report=ReportAt(t_next), fallback=self.fallback(),
                              certificate=cert)
 

@@ -47,12 +47,12 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Mapping
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, choice, positive_int, positive_scalar, symmetric_psd
+from .._validation import Array, choice, positive_int, positive_scalar
 from ..errors import InputError
 from ..loop.faults import TheoremCheck
 from ..loop.protocol import (
@@ -62,16 +62,16 @@ from ..loop.protocol import (
     ReportAt,
     SampleAndHold,
 )
-from ..loop.strategy import Strategy
+from ..loop.strategy import DelayMixin, Problem, Strategy
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
-from ..models.interop import as_model
 from ..numerics.discretization import SampledData
+from ..numerics.nlp_solvers import DEFAULT_NLP_SOLVER
 from ..numerics.solvers import DEFAULT_SOLVER
 from ..numerics.terminal import TerminalIngredients, continuous_terminal, discrete_terminal
 from ..numerics.value_bounds import DecreaseCheck
 from ..ocp import SampledDataProblem
-from ..ocp.nonlinear import ContinuousOCP, OCPSolution
+from ..ocp.nonlinear import ContinuousOCP, OCPSolution, Parametrization
 from .delay import Prediction, SentInputs, delay_steps
 
 _QP_TOL = 1e-9
@@ -180,7 +180,8 @@ class DelayCompensation:
         return cert
 
     def settings(self) -> dict[str, Any]:
-        out = {"tau_d": self.tau_d, "delay_steps": self.d, "samples_per_packet": self.samples}
+        out: dict[str, Any] = {"tau_d": self.tau_d, "delay_steps": self.d,
+                               "samples_per_packet": self.samples}
         if self.uncovered is not None:
             out["decrease_not_covered"] = self.uncovered
         return out
@@ -190,24 +191,23 @@ class LinearMPCBase(Strategy):
     """What the sampled-data linear schemes share: plant, cost, constraints, terminal
     ingredients (Assumption 3.1) and the QPs of Problem 3.1."""
 
+    model: LinearModel
+
     def __init__(self, model: LinearModel, Q: ArrayLike, R: ArrayLike, *, horizon: float,
                  delta: float, constraints: Constraints | None = None,
                  terminal: TerminalIngredients | None = None, solver: str = DEFAULT_SOLVER,
                  solver_options: Mapping[str, Any] | None = None):
         super().__init__()
-        model = as_model(model, who=f"the {self.name} strategy")
-        if not isinstance(model, LinearModel):
-            raise InputError(f"the {self.name} strategy needs a linear plant", key="model")
-        self.model = model
-        self.Q = symmetric_psd(Q, "Q", model.n, definite=False)
-        self.R = symmetric_psd(R, "R", model.m, definite=True)
+        problem = self._adopt(Problem.build(
+            model, Q, R, constraints, terminal, who=f"the {self.name} strategy",
+            linear=f"the {self.name} strategy needs a linear plant"))
+        model = self.model
         self.delta = positive_scalar(delta, "delta")
         self.horizon = positive_scalar(horizon, "horizon")
         self.N_p = horizon_steps(self.horizon, self.delta)
         self.base_interval = self.delta
-        self.constraints = self.own_constraints(model, constraints)
-        self.terminal = terminal or discrete_terminal(model, self.Q, self.R, self.delta,
-                                                      self.constraints)
+        self.terminal = problem.terminal or discrete_terminal(model, self.Q, self.R, self.delta,
+                                                              self.constraints)
         self.sampled = SampledData(model.A, model.B, self.Q, self.R)
         self.problem = SampledDataProblem(self.sampled, self.terminal, self.delta, self.N_p,
                                           self.constraints, solver=solver,
@@ -228,7 +228,7 @@ class LinearMPCBase(Strategy):
                 "constraints": self.constraints.as_dict()}
 
 
-class PeriodicLinearMPC(LinearMPCBase):
+class PeriodicLinearMPC(DelayMixin, LinearMPCBase):
     """Periodic sampled-data MPC: Problem 3.1 with pattern 1 at every t_k = k delta.
 
     Parameters
@@ -289,7 +289,7 @@ class PeriodicLinearMPC(LinearMPCBase):
         else:
             u = sol.u[:s]
             F = float(sum(self.problem.stage_cost(sol.x[j], u[j], 1) for j in range(s)))
-        durations = [self.delta] * s
+        durations = np.full(s, self.delta)
         cert = {"pattern": 1, "cost": sol.cost, "stage_cost": F,
                 "terminal_value": sol.terminal_value, "terminal_active": sol.terminal_active,
                 **delay.settle(self, t, sol.cost, F, SampleAndHold(u, durations), held)}
@@ -305,7 +305,7 @@ class PeriodicLinearMPC(LinearMPCBase):
         return {**super().settings(), **self.delay.settings()}
 
 
-class PeriodicNonlinearMPC(Strategy):
+class PeriodicNonlinearMPC(DelayMixin, Strategy):
     """Periodic continuous-time MPC: Problem 4.1 solved at every t_k = k delta.
 
     Parameters
@@ -338,32 +338,31 @@ class PeriodicNonlinearMPC(Strategy):
     """
 
     name = "periodic"
+    terminal: TerminalIngredients
 
     def __init__(self, model: LinearModel | NonlinearModel, Q: ArrayLike, R: ArrayLike, *,
                  horizon: float, delta: float, constraints: Constraints | None = None,
                  terminal: TerminalIngredients | None = None, intervals: int | None = None,
                  parametrization: str | None = None, apply: str = "hold", tau_d: float = 0.0,
-                 substeps: int = 4, solver: str = "ipopt",
+                 substeps: int = 4, solver: str = DEFAULT_NLP_SOLVER,
                  solver_options: dict[str, Any] | None = None):
         super().__init__()
-        model = as_model(model, who="periodic MPC")
-        self.model = model
-        self.Q = symmetric_psd(Q, "Q", model.n, definite=False)
-        self.R = symmetric_psd(R, "R", model.m, definite=True)
+        self._adopt(Problem.build(model, Q, R, constraints, terminal, who="periodic MPC"))
+        model = self.model
         self.delta = positive_scalar(delta, "delta")
         self.horizon = positive_scalar(horizon, "horizon")
         self.base_interval = self.delta
-        self.constraints = self.own_constraints(model, constraints)
         self.apply = choice(apply, "apply", ("hold", "trajectory"))
         if terminal is None:
-            terminal = continuous_terminal(model, self.Q, self.R, self.constraints, decrease=1.0,
-                                           convention="x'Px <= epsilon")
-        self.terminal = terminal
+            terminal = self.terminal = continuous_terminal(
+                model, self.Q, self.R, self.constraints, decrease=1.0,
+                convention="x'Px <= epsilon")
         self.intervals = (horizon_steps(self.horizon, self.delta) if intervals is None
                           else positive_int(intervals, "intervals"))
         if parametrization is None:
             parametrization = "linear" if self.constraints.du_max is not None else "hold"
-        self.parametrization = choice(parametrization, "parametrization", ("hold", "linear"))
+        self.parametrization = cast(Parametrization, choice(parametrization, "parametrization",
+                                                            ("hold", "linear")))
         level = terminal.level_f if terminal.level_f is not None else terminal.level
         self.ocp = ContinuousOCP(model, self.Q, self.R, terminal.P, horizon=self.horizon,
                                  intervals=self.intervals, constraints=self.constraints,
@@ -411,9 +410,10 @@ class PeriodicNonlinearMPC(Strategy):
         s = delay.samples
         if self.apply == "hold":
             values = sol.input_at(self.delta * np.arange(s))
-            schedule: SampleAndHold | GridTrajectory = SampleAndHold(values, [self.delta] * s)
+            durations = np.full(s, self.delta)
+            schedule: SampleAndHold | GridTrajectory = SampleAndHold(values, durations)
             sent: SampleAndHold | GridTrajectory = SampleAndHold(self.plant_input(values),
-                                                                 schedule.durations)
+                                                                 durations)
         else:
             values = sol.u if sol.parametrization == "linear" else np.vstack([sol.u, sol.u[-1:]])
             schedule = GridTrajectory(sol.nodes, values, sol.parametrization)

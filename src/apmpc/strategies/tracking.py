@@ -10,7 +10,9 @@ built for the shifted problem and steered to (x_s, u_s)
 a constant setpoint needs nothing more.
 
 :class:`Tracking` runs one such strategy per :class:`Segment` (t_i, x_s, u_s, strategy), for a
-setpoint that changes during the run:
+setpoint that changes during the run; it is a
+:class:`~apmpc.loop.strategy.CompositeMixin` of the segments' strategies, which answers the
+contract from the active one:
 
 * at a report (t, x) it takes the segment active at t (the last with t_i <= t) and passes the
   report to its strategy, steered to the segment's steady state;
@@ -35,18 +37,16 @@ Segments that use different schemes give their distinct names joined by ``"+"``.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, Self
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from .._validation import Array, as_float_array, as_vector, finite_number, instance, symmetric_psd
+from .._validation import Array, as_float_array, as_vector, finite_number, instance
 from ..errors import InputError
-from ..loop.metrics import active_index
-from ..loop.protocol import ControlPacket, Fallback
-from ..loop.strategy import SolveLog, Strategy
+from ..loop.strategy import CompositeMixin, Problem, Strategy
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
 from ..models.interop import as_model
@@ -111,7 +111,7 @@ def _segment(item: Segment | Sequence[Any], index: int) -> Segment:
                    as_vector(u_s, f"{key}.u_s"), strategy, getattr(steady, "y", None))
 
 
-class Tracking(Strategy):
+class Tracking(CompositeMixin):
     """Setpoint tracking with one inner strategy per segment (see the module docstring).
 
     Parameters
@@ -145,26 +145,17 @@ class Tracking(Strategy):
         super().__init__()
         model = as_model(model, who="Tracking")
         self.model = model
-        instance(segments, "segments", list | tuple,
+        instance(segments, "segments", (list, tuple),
                  "a list of Segments or of (t, steady state, strategy)")
         self.segments = [_segment(item, i) for i, item in enumerate(segments)]
         if not self.segments:
             raise InputError("expected at least one segment", key="segments")
         self._check_segments()
-        self._starts = [seg.t for seg in self.segments]
-        self._ends: list[float | None] = [*self._starts[1:], None]   # report by the next start
-        self.inner = list({id(seg.strategy): seg.strategy for seg in self.segments}.values())
         first = self.segments[0].strategy
-        self.Q = symmetric_psd(first.Q if Q is None else Q, "Q", model.n, definite=False)
-        self.R = symmetric_psd(first.R if R is None else R, "R", model.m, definite=False)
-        self.constraints = self.own_constraints(model, constraints)
-        self.base_interval = min(s.base_interval for s in self.inner)
-        self.tau_d = max(s.tau_d for s in self.inner)
-        self.min_interval = min(s.min_interval for s in self.inner)
-        self.name = "+".join(dict.fromkeys(s.name for s in self.inner))
-        self.solves = SolveLog(*(s.solves for s in self.inner))
-        self._laws = self._collect_laws()
-        self._active: int | None = None
+        self._adopt(Problem.build(model, first.Q if Q is None else Q,
+                                  first.R if R is None else R, constraints, who="Tracking",
+                                  R_definite=False))
+        self._compose([seg.t for seg in self.segments], [seg.strategy for seg in self.segments])
         plant = None if constraints is None else self.constraints
         for i, seg in enumerate(self.segments):
             try:
@@ -190,130 +181,6 @@ class Tracking(Strategy):
             if (own.n, own.m) != (n, m):
                 raise InputError(f"the inner strategy controls n = {own.n}, m = {own.m}; the "
                                  f"plant has n = {n}, m = {m}", key=f"{key}.strategy")
-
-    def _collect_laws(self) -> dict[str, Any]:
-        laws: dict[str, Any] = {}
-        for inner in self.inner:
-            for name, law in inner.local_laws().items():
-                if laws.setdefault(name, law) is not law:
-                    raise InputError(f"two segments install different local controllers "
-                                     f"named {name!r} at the plant", key="segments")
-        return laws
-
-    # ---- segments ----------------------------------------------------------------------------
-    def segment_index(self, t: float) -> int:
-        """The index of the segment active at ``t`` (the last one started by t, to within
-        :data:`~apmpc.loop.protocol.TIME_TOLERANCE`)."""
-        return active_index(self._starts, t)
-
-    def target_at(self, t: float) -> Array:
-        """x_s of the segment active at ``t``."""
-        return self.segments[self.segment_index(t)].x_s
-
-    def target_schedule(self) -> list[dict[str, Any]]:
-        """Every segment's :meth:`~apmpc.loop.strategy.Strategy.target_entry`: its start,
-        x_s, u_s, y and terminal set around x_s (its strategy's Phi)."""
-        return [seg.strategy.target_entry(seg.t) for seg in self.segments]
-
-    def in_terminal(self, t: float, x: Array) -> bool | None:
-        """Whether x is in the active segment's terminal set around its x_s (x - x_s in its
-        strategy's Phi; None when it has none)."""
-        return self.segments[self.segment_index(t)].strategy.in_terminal(t, x)
-
-    def _enter(self, i: int) -> Segment:
-        """Segment i, its strategy reset when the run has just moved into it."""
-        seg = self.segments[i]
-        if self._active is not None and i != self._active:
-            for message in seg.strategy.warnings:   # kept across the reset
-                self.warn_once(message, message)
-            held = self.segments[self._active].strategy.last_input
-            seg.strategy.reset()
-            seg.strategy.take_over(held)            # the plant still holds the last input
-        self._active = i
-        return seg
-
-    def _capped(self, i: int, packet: ControlPacket) -> ControlPacket:
-        """A packet of segment i reporting by the next segment's start at the latest."""
-        end = self._ends[i]
-        if end is None:
-            return packet
-        rule = packet.next_report.capped(end)
-        return packet if rule is packet.next_report else replace(packet, next_report=rule)
-
-    def _decide(self, t: float, x: Array) -> ControlPacket:
-        i = self.segment_index(t)
-        return self._capped(i, self._enter(i).strategy.decide_checked(t, x))
-
-    def decide_checked(self, t: float, x: Array) -> ControlPacket:
-        """The checked report passed on to the active segment's strategy, which subtracts its
-        x_s, remembers its input and adds its target to the certificate (the wrapper has no
-        target and remembers nothing of its own: :attr:`last_input` is the segment's)."""
-        return self._decide(t, x)
-
-    def steer_to(self, target: SteadyState, *, constraints: Constraints | None = None) -> Self:
-        """Refused: the segments' strategies are steered to their own steady states."""
-        raise InputError("a Tracking run steers each segment's strategy to its steady state: "
-                         "give the setpoints as segments", key="target")
-
-    @property
-    def last_input(self) -> Array | None:
-        """The last input of the active segment's strategy (plant coordinates)."""
-        return self._current().strategy.last_input
-
-    # ---- the Strategy contract ---------------------------------------------------------------
-    def _current(self) -> Segment:
-        return self.segments[self._active or 0]
-
-    def fallback(self) -> Fallback:
-        """The active segment's fallback (in plant coordinates)."""
-        return self._current().strategy.fallback()
-
-    def failure_packet(self, t: float, x: Array) -> ControlPacket:
-        """The failure packet of the segment active at ``t`` (reporting by the next segment's
-        start)."""
-        i = self.segment_index(t)
-        return self._capped(i, self.segments[i].strategy.failure_packet(t, x))
-
-    def reset(self) -> None:
-        super().reset()
-        for inner in self.inner:
-            inner.reset()
-        self._active = None
-
-    def restart(self) -> None:
-        """Every inner strategy restarts (the active one from the current error)."""
-        for inner in self.inner:
-            inner.restart()
-        self._active = None
-
-    @property
-    def warnings(self) -> list[str]:
-        """The wrapper's and every inner strategy's warnings, once each, in order."""
-        return list(dict.fromkeys([*super().warnings,
-                                   *(w for inner in self.inner for w in inner.warnings)]))
-
-    def local_laws(self) -> dict[str, Any]:
-        """The inner strategies' local controllers (one implementation per name)."""
-        return dict(self._laws)
-
-    def calibrate(self, x0: ArrayLike) -> float | None:
-        """The first segment's calibration at x0 (its error x0 - x_s)."""
-        return self.segments[0].strategy.calibrate(as_vector(x0, "x0", self.model.n))
-
-    def disturbance_bound(self, norm: str) -> float | None:
-        """The smallest of the segments' bounds (None when a segment states none)."""
-        bounds = [inner.disturbance_bound(norm) for inner in self.inner]
-        known = [b for b in bounds if b is not None]
-        return min(known) if len(known) == len(bounds) else None
-
-    def set_state_error(self, bound: float, estimate: dict[str, Any] | None = None) -> None:
-        """Every inner strategy takes the estimation error bound."""
-        super().set_state_error(bound, estimate)
-        for inner in self.inner:
-            inner.set_state_error(bound, estimate)
-
-    def infeasible_start_hint(self) -> tuple[str, str]:
-        return self.segments[0].strategy.infeasible_start_hint()
 
     def settings(self) -> dict[str, Any]:
         """The name and, per segment, its start, target and inner settings."""

@@ -140,7 +140,7 @@ import math
 from abc import abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import scipy.linalg
@@ -151,9 +151,7 @@ from .._validation import (
     as_vector,
     choice,
     in_interval,
-    instance,
     positive_scalar,
-    symmetric_psd,
 )
 from ..errors import InfeasibleProblem, InputError
 from ..loop.faults import TheoremCheck
@@ -164,9 +162,9 @@ from ..loop.protocol import (
     ReportAt,
     SampleAndHold,
 )
+from ..loop.strategy import DelayMixin, FloorMixin, Problem
 from ..models import LinearModel, NonlinearModel
 from ..models.constraints import Constraints
-from ..models.interop import as_model
 from ..numerics.estimation import _log_norm
 from ..numerics.feasibility_thresholds import delta_min, w_tilde_max
 from ..numerics.lipschitz import chapter5_lipschitz, constants_region
@@ -176,7 +174,7 @@ from ..numerics.terminal import (
     _level_for_constraints,
     continuous_terminal,
 )
-from ..ocp.nonlinear import ContinuousOCP, OCPSolution
+from ..ocp.nonlinear import ContinuousOCP, OCPSolution, Parametrization
 from .delay import Prediction, SentInputs
 from .dual_mode import DualMode, DualModeStrategy
 
@@ -199,7 +197,7 @@ class _Decision:
     solution: OCPSolution
 
 
-class VariableHorizonMPC(DualModeStrategy):
+class VariableHorizonMPC(DelayMixin, DualModeStrategy):
     """What Algorithms 5.1 and 5.2 share: Problem 5.1 with the shrinking horizon, T_k*,
     Delta_k^min (5.22) and the constants of Theorem 5.2.  The algorithms differ only in the
     rule for the next report (:meth:`_next_report`): use :class:`IntermittentEventMPC`
@@ -269,10 +267,9 @@ class VariableHorizonMPC(DualModeStrategy):
                  ocp_options: dict[str, Any] | None = None,
                  progress: Callable[[str], None] | None = None):
         super().__init__()
-        model = as_model(model, who="Algorithms 5.1 and 5.2")
-        self.model = model
-        self.Q = symmetric_psd(Q, "Q", model.n, definite=True)
-        self.R = symmetric_psd(R, "R", model.m, definite=True)
+        problem = self._adopt(Problem.build(model, Q, R, constraints, terminal, Q_definite=True,
+                                            who="Algorithms 5.1 and 5.2"))
+        model = self.model
         self.T0 = positive_scalar(T0, "T0")
         self.delta = positive_scalar(delta, "delta")
         if self.delta > self.T0:
@@ -280,18 +277,18 @@ class VariableHorizonMPC(DualModeStrategy):
         self.base_interval = self.delta
         self.alpha = in_interval(alpha, "alpha", 0.0, 1.0, closed="()")
         given_L = None if L_phi is None else positive_scalar(L_phi, "L_phi", allow_zero=True)
-        self.constraints = constraints = self.own_constraints(model, constraints)
-        if terminal is None:                     # Lemma 5.1's (decrease 1/2, x'Px <= eps^2)
-            terminal = continuous_terminal(model, self.Q, self.R, constraints)
-        terminal = instance(terminal, "terminal", TerminalIngredients,
-                            "apmpc.TerminalIngredients").with_phi_f()
+        constraints = self.constraints
+        # Lemma 5.1's by default (decrease 1/2, x'Px <= eps^2)
+        terminal = (problem.terminal or continuous_terminal(model, self.Q, self.R, constraints)
+                    ).with_phi_f()
         self._set_terminal(terminal, DualMode(terminal, local_mode,
                                               delta_l if delta_l is not None else self.delta,
                                               local_law))
         self.lambda_min = (self._lambda_min() if lambda_min is None else
                            positive_scalar(lambda_min, "lambda_min"))
-        self.tau_d = positive_scalar(tau_d, "tau_d", allow_zero=True)
-        self.parametrization = choice(parametrization, "parametrization", ("linear", "hold"))
+        self._take_delay(tau_d)
+        self.parametrization = cast(Parametrization, choice(parametrization, "parametrization",
+                                                            ("linear", "hold")))
         self.intervals = max(1, round(self.T0 / self.delta))
         self._ocp_options = dict(ocp_options or {})
         self._untightened = terminal             # Phi before any tightening (set_state_error)
@@ -330,6 +327,18 @@ class VariableHorizonMPC(DualModeStrategy):
         """L_phi waits for the initial state: a box around it is its region
         (:meth:`calibrate`)."""
         return self.L_phi is None
+
+    @property
+    def _L(self) -> float:
+        """L_phi, for the conditions that are evaluated once it is settled."""
+        assert self.L_phi is not None, "L_phi is pending"
+        return self.L_phi
+
+    @property
+    def _T0(self) -> float:
+        """T_0*, for the conditions that are evaluated once it is known."""
+        assert self.T0_star is not None, "T_0* is not known yet"
+        return self.T0_star
 
     def _bound(self, box: dict[str, Any] | None) -> None:
         """Bound L_phi over the state box R_x (``box``, from :func:`constants_region`; None for
@@ -378,7 +387,13 @@ class VariableHorizonMPC(DualModeStrategy):
         is (after :meth:`calibrate` or the first decision)."""
         if self.T0_star is None:
             return None
-        return w_tilde_max(self.lambda_min, self.L_phi, self.T0_star + self.tau_d, self.alpha,
+        return w_tilde_max(self.lambda_min, self._L, self.T0_star + self.tau_d, self.alpha,
+                           self.eps_f)
+
+    @property
+    def _w_tilde(self) -> float:
+        """:attr:`w_tilde_max`, for the conditions that are evaluated once T_0* is known."""
+        return w_tilde_max(self.lambda_min, self._L, self._T0 + self.tau_d, self.alpha,
                            self.eps_f)
 
     def _check_delay(self, tau_d: float) -> float:
@@ -386,7 +401,7 @@ class VariableHorizonMPC(DualModeStrategy):
         if tau_d == 0:
             return tau_d
         # (5.22) at T_k* = T_0*, the smallest Delta_k^min of a run (independent of T_0*)
-        smallest = delta_min(self.L_phi, self.eps, self.eps_f, self.lambda_min, self.alpha,
+        smallest = delta_min(self._L, self.eps, self.eps_f, self.lambda_min, self.alpha,
                              0.0, 0.0)
         largest = min(smallest / 2.0, self.T0)
         if tau_d >= self.T0 or 2.0 * tau_d > smallest:
@@ -401,9 +416,8 @@ class VariableHorizonMPC(DualModeStrategy):
     def _growth(self, tau: float) -> float:
         """(5.21) over tau from a known state, (w / L_phi)(e^{L_phi tau} - 1), with w Theorem
         5.2's disturbance bound min(w^_max, w~_max(tau_d)) (w^_max before T_0* is known)."""
-        w = self.w_hat_max if self.T0_star is None else min(self.w_hat_max,
-                                                             float(self.w_tilde_max))
-        L = self.L_phi
+        w = self.w_hat_max if self.T0_star is None else min(self.w_hat_max, self._w_tilde)
+        L = self._L
         return w * math.expm1(L * tau) / L if L > 0 else w * tau
 
     def calibrate(self, x0: ArrayLike) -> float:
@@ -432,14 +446,15 @@ class VariableHorizonMPC(DualModeStrategy):
         sol = self.ocp.solve(x0, horizon=self.T0)
         self.ocp.reset()
         self.T0_star = DensePrediction(sol, self._f).first_entry(self.terminal.P,
-                                                                 self.terminal.level_f)
+                                                                 self._level_f)
         self._calibration = (x0.copy(), sol)
         return self.T0_star
 
     # ---- output feedback: X tightened by the estimation error -------------------------------
     def _set_terminal(self, terminal: TerminalIngredients, dual: DualMode) -> None:
         """Phi, Phi_f (epsilon, epsilon_f) and the dual mode on them."""
-        self.terminal, self.dual = terminal, dual
+        assert terminal.level_f is not None          # with_phi_f()
+        self.terminal, self.dual, self._level_f = terminal, dual, terminal.level_f
         self.eps, self.eps_f = math.sqrt(terminal.level), math.sqrt(terminal.level_f)
 
     def _build_ocp(self, constraints: Constraints, terminal: TerminalIngredients
@@ -458,7 +473,7 @@ class VariableHorizonMPC(DualModeStrategy):
         LTI plant also has ||e^{A s}||_2 <= e^{max(mu_2(A), 0) s} (mu_2 the logarithmic 2-norm),
         and the smaller of the two is used."""
         lam = np.linalg.eigvalsh(self.terminal.P)
-        growth = math.sqrt(lam[-1] / lam[0]) * math.exp(self.L_phi * tau)
+        growth = math.sqrt(lam[-1] / lam[0]) * math.exp(self._L * tau)
         if isinstance(self.model, LinearModel):
             growth = min(growth, math.exp(max(_log_norm(self.model.A), 0.0) * tau))
         return growth
@@ -501,6 +516,7 @@ class VariableHorizonMPC(DualModeStrategy):
                 raise InputError(f"{what} is empty or leaves the origin out: {exc.message}",
                                  key="constraints") from None
             if cap < terminal.level:
+                assert terminal.level_f is not None      # with_phi_f()
                 factor = cap / terminal.level
                 terminal = dataclasses.replace(
                     terminal, level=cap, level_f=terminal.level_f * factor,
@@ -530,7 +546,7 @@ class VariableHorizonMPC(DualModeStrategy):
         if self.T0_star is None:
             raise InputError("needs T_0*: calibrate the strategy at x0 first (calibrate(x0))",
                              key="x0")
-        b = min(self.w_hat_max, float(self.w_tilde_max))
+        b = min(self.w_hat_max, self._w_tilde)
         if norm == "P":
             return b
         lam_max = float(np.linalg.eigvalsh(self.terminal.P)[-1])
@@ -539,12 +555,12 @@ class VariableHorizonMPC(DualModeStrategy):
 
     def Delta_min(self, T_star: float) -> float:
         """Delta_k^min of (5.22) for T_k* = T_star."""
-        return delta_min(self.L_phi, self.eps, self.eps_f, self.lambda_min, self.alpha,
-                         float(self.T0_star), T_star)
+        return delta_min(self._L, self.eps, self.eps_f, self.lambda_min, self.alpha,
+                         self._T0, T_star)
 
     def feasibility_threshold(self, T_star: float) -> float:
         """The right-hand side of (5.13), (epsilon - epsilon_f) e^{-L_phi T_k*}."""
-        return (self.eps - self.eps_f) * math.exp(-self.L_phi * T_star)
+        return (self.eps - self.eps_f) * math.exp(-self._L * T_star)
 
     def _predicted(self, t: float, x: Array) -> Array:
         """x^ = x(t + tau_d) from the error x = x(t) under the inputs the plant applies
@@ -605,7 +621,7 @@ class VariableHorizonMPC(DualModeStrategy):
         with self.solves.timed():
             sol = self.ocp.solve(x_hat, horizon=T_k)
         pred = DensePrediction(sol, self._f)
-        T_star = pred.first_entry(self.terminal.P, self.terminal.level_f)
+        T_star = pred.first_entry(self.terminal.P, self._level_f)
         if prev is None and self._restarting and self.T0_star is not None:
             cert |= {"restart": True,
                      "restart_bound": t + self.tau_d + T_star / self.alpha}
@@ -653,7 +669,7 @@ class VariableHorizonMPC(DualModeStrategy):
         sched, rule = local.schedule, local.next_report
         if isinstance(sched, SampleAndHold):     # kappa over the network: report delta_l after
             # the start, hold until the next packet starts tau_d later
-            sched = SampleAndHold(sched.values, [self.dual.delta_l + self.tau_d])
+            sched = SampleAndHold(sched.values, np.array([self.dual.delta_l + self.tau_d]))
             rule = ReportAt(t + self.tau_d + self.dual.delta_l)
         return dataclasses.replace(local, start=t + self.tau_d, schedule=sched,
                                    next_report=rule)
@@ -736,8 +752,8 @@ class IntermittentEventMPC(VariableHorizonMPC):
         lowered by sqrt(lambda_max(P_f)) e_max, so that a check that passes on the estimate also
         passes on the true state.
         """
-        L = self.L_phi
-        w_tilde = float(self.w_tilde_max)                # (5.16) with the run's T_0* + tau_d
+        L = self._L
+        w_tilde = self._w_tilde                          # (5.16) with the run's T_0* + tau_d
         decay = -math.expm1(-L * check)                  # 1 - e^{-L delta}
         w_term = w_tilde * (decay if L >= 1.0 else (decay / L if L > 0.0 else check))
         threshold = self.feasibility_threshold(T_star + self.tau_d + check) - w_term
@@ -780,7 +796,7 @@ class IntermittentEventMPC(VariableHorizonMPC):
         return {"gamma": self.gamma}
 
 
-class SelfTriggeredVariableHorizonMPC(VariableHorizonMPC):
+class SelfTriggeredVariableHorizonMPC(FloorMixin, VariableHorizonMPC):
     """Algorithm 5.2 (self-triggered strategy).
 
     Parameters

@@ -9,6 +9,8 @@ from typing import Any
 
 from distributed import WorkerPlugin
 
+from ._blas import limit_blas
+
 
 class WorkerSetup(WorkerPlugin):
     """One BLAS thread, and SIGINT ignored: a Ctrl-C at the terminal reaches the whole process
@@ -19,7 +21,6 @@ class WorkerSetup(WorkerPlugin):
     idempotent = True
 
     def setup(self, worker: Any) -> None:
-        from .sweep import _limit_blas
-        _limit_blas()
+        limit_blas()
         if threading.current_thread() is threading.main_thread():
             signal.signal(signal.SIGINT, signal.SIG_IGN)

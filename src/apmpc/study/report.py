@@ -254,7 +254,7 @@ def _pareto_figure(ok: pd.DataFrame, keys: Sequence[str], colors: dict[str, str]
             marker={"color": colors[s], "size": 8, "opacity": 0.7},
             text=[text[j] for j in idx], hovertemplate="%{text}<br>transmissions %{x}"
             "<br>cost %{y:.4g}<extra>" + html.escape(s) + "</extra>"))
-        front = [idx[j] for j in pareto_front(tx[idx], cost[idx])]
+        front = [idx[j] for j in pareto_front(tx[idx].tolist(), cost[idx].tolist())]
         fig.add_trace(go.Scatter(
             x=tx[front], y=cost[front], mode="lines+markers", name=f"{s}: Pareto front",
             legendgroup=s, showlegend=True, hoverinfo="skip",
@@ -277,7 +277,8 @@ def _key_figure(ok: pd.DataFrame, key: str, colors: dict[str, str]) -> go.Figure
     for col, metric in ((1, "transmissions"), (2, "convergence_time")):
         values = _column(ok, metric)
         for s in colors:
-            med, lo, hi, xv, note = [], [], [], [], []
+            med: list[float | None] = []
+            lo, hi, xv, note = [], [], [], []
             for lab in order:
                 sel = [j for j in range(len(ok)) if labels[j] == lab
                        and ok["strategy"].iloc[j] == s]

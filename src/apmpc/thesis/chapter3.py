@@ -10,8 +10,9 @@ import numpy as np
 
 from ..plotting import plot_series
 from ..scenario.thesis_examples import P_F_PRINTED, example
-from . import MATCH_TOLERANCE, TargetOptions, TargetResult, claim, register_target
-from .common import round_or_none, run_table, table_figures, trajectory_target
+from .base import MATCH_TOLERANCE, TargetOptions, TargetResult, claim, register_target
+from .common import round_or_none, table_figures, trajectory_target
+from .runs import run_table, run_tables
 
 ALG31 = {"controller.strategy": "multiple-discretizations", "controller.M": 30,
          "controller.beta": 1.0, "controller.gamma": 0.5}
@@ -107,12 +108,21 @@ def fig_3_5(opts: TargetOptions) -> TargetResult:
     return res
 
 
+def _sweep_runs(name: str, Ms: list[int]) -> list[tuple[dict[str, Any], str]]:
+    """The (table, label) of Algorithm 3.1 on example ``name`` over [0, 300] for each M."""
+    return [(example(name, {**ALG31, "controller.M": M, "controller.delta": 0.1,
+                            "controller.selection": "scan", "simulation.duration": 300.0}),
+             f"{name}, Algorithm 3.1, M = {M}, [0, 300]") for M in Ms]
+
+
 def _sweep(name: str, Ms: list[int], opts: TargetOptions) -> dict[str, list[Any]]:
+    return _sweep_data(run_tables(_sweep_runs(name, Ms), opts), Ms)
+
+
+def _sweep_data(runs: list[Any], Ms: list[int]) -> dict[str, list[Any]]:
+    """Transmissions and decision times (mean, std) against M."""
     tx, mean, std = [], [], []
-    for M in Ms:
-        table = example(name, {**ALG31, "controller.M": M, "controller.delta": 0.1,
-                               "controller.selection": "scan", "simulation.duration": 300.0})
-        res = run_table(table, opts, f"{name}, Algorithm 3.1, M = {M}, [0, 300]")
+    for res in runs:
         times = np.array([d["decision_time"] for d in res.decisions])
         tx.append(res.metrics["transmissions"])
         mean.append(float(times.mean()))
@@ -217,8 +227,10 @@ def fig_3_9(opts: TargetOptions) -> TargetResult:
                              "[0, 300] and mean decision time against M",
                  seconds=55.4)
 def fig_3_10(opts: TargetOptions) -> TargetResult:
-    data = {"Example 3.1": _sweep("example-3.1", SWEEP_MS, opts),
-            "Example 3.2": _sweep("example-3.2", SWEEP_MS, opts)}
+    both = run_tables(_sweep_runs("example-3.1", SWEEP_MS)       # both sweeps together
+                      + _sweep_runs("example-3.2", SWEEP_MS), opts)
+    data = {"Example 3.1": _sweep_data(both[:len(SWEEP_MS)], SWEEP_MS),
+            "Example 3.2": _sweep_data(both[len(SWEEP_MS):], SWEEP_MS)}
     figures = []
     if opts.plots is not None:
         path = opts.figure_path("fig-3.10a")
@@ -233,7 +245,8 @@ def fig_3_10(opts: TargetOptions) -> TargetResult:
     # "no decrease for M > 30": within the tolerance every comparison with the thesis uses
     flat = tx2[2] - min(tx2[2:]) <= MATCH_TOLERANCE * tx2[2]
     never_fewer = all(b >= a for a, b in zip(tx1, tx2, strict=True))
-    equal = [M for M, a, b in zip(SWEEP_MS, tx1, tx2, strict=True) if a == b] or ["none"]
+    equal: list[Any] = [M for M, a, b in zip(SWEEP_MS, tx1, tx2, strict=True) if a == b] \
+        or ["none"]
     decreasing = all(b <= a for a, b in itertools.pairwise(tx1))
     notes = [SWEEP_NOTE,
              f"Example 3.2: transmissions for M > 30: {tx2[3:]}, at M = 30: {tx2[2]} (the "

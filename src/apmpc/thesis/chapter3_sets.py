@@ -5,7 +5,6 @@ Figs. 3.13-3.15) and their decision times against M (Table 3.5, Fig. 3.16)."""
 from __future__ import annotations
 
 import itertools
-import time
 from typing import Any
 
 import numpy as np
@@ -15,12 +14,12 @@ from ..numerics.discretization import SampledData, zoh
 from ..numerics.terminal import discrete_terminal
 from ..ocp import SampledDataQP
 from ..plotting import plot_series, plot_sets
-from ..scenario.loading import scenario_from_dict
 from ..scenario.thesis_examples import example
 from ..sets import Polytope
 from ..sets.contractive import lambda_contractive_set
-from . import TargetOptions, TargetResult, claim, register_target
-from .common import round_or_none, run_table, table_figures, trajectory_target
+from .base import TargetOptions, TargetResult, claim, register_target
+from .common import round_or_none, table_figures, trajectory_target
+from .runs import run_table, run_tables
 
 X_NOTE = ("Example 3.4 states no state constraint set X; the box |x1| <= 2, |x2| <= 2, "
           "|x3| <= 0.5, |x4| <= 2 is chosen (compact, contains x0 = (1, 0, 0, 0) in S).")
@@ -86,6 +85,7 @@ def table_3_3(opts: TargetOptions) -> TargetResult:
     Ms = [10, 20, 30, 40, 50]
     thesis = {"Algorithm 3.1": {str(M): 2 * M * N_p - M * M for M in Ms},
               "Algorithm 3.2": {str(M): 2 * M for M in Ms}}
+    assert term.P is not None and term.K is not None
     sizes = {i: SampledDataQP(sd, term.P, term.K, delta, N_p, i, None, None)
              for i in range(1, max(Ms) + 1)}
     condensed = {str(M): sum(sizes[i].num_variables for i in range(1, M + 1)) for M in Ms}
@@ -191,20 +191,14 @@ def table_3_5(opts: TargetOptions) -> TargetResult:
                                         strict=True)),
               "Algorithm 3.2": dict(zip(map(str, Ms), [0.0801, 0.402, 0.815, 1.158, 1.493],
                                         strict=True))}
-    out: dict[str, dict[str, float]] = {"Algorithm 3.1": {}, "Algorithm 3.2": {}}
-    for M in Ms:
-        for label, table in (("Algorithm 3.1", _alg31_for_3_4(M, "scan")),
-                             ("Algorithm 3.2", example("example-3.4", {"controller.M": M}))):
-            if opts.progress:
-                opts.progress(f"Example 3.4, {label}, M = {M}")
-            opts.scenarios[f"Example 3.4, {label}, M = {M}"] = table
-            sc = scenario_from_dict(table, source="<example-3.4>")
-            t0 = time.perf_counter()
-            res = sc.run(progress=opts.run_progress)
-            times = [d["decision_time"] for d in res.decisions]
-            out[label][str(M)] = float(np.mean(times))
-            out[label][f"{M} (wall of the run, s)"] = round(time.perf_counter() - t0, 3)
-    results = {k: {m_: v for m_, v in d.items() if "wall" not in m_} for k, d in out.items()}
+    rows = [(label, M, table) for M in Ms for label, table in (
+        ("Algorithm 3.1", _alg31_for_3_4(M, "scan")),
+        ("Algorithm 3.2", example("example-3.4", {"controller.M": M})))]
+    runs = run_tables([(table, f"Example 3.4, {label}, M = {M}") for label, M, table in rows],
+                      opts)
+    results: dict[str, dict[str, float]] = {"Algorithm 3.1": {}, "Algorithm 3.2": {}}
+    for (label, M, _), res in zip(rows, runs, strict=True):
+        results[label][str(M)] = float(np.mean([d["decision_time"] for d in res.decisions]))
     figures = []
     if opts.plots is not None:
         path = opts.figure_path("fig-3.16")

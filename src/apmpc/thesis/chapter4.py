@@ -27,15 +27,16 @@ from ..numerics.sample_selection import h_x
 from ..plotting import plot_series, plot_vehicle_path
 from ..scenario.loading import scenario_from_dict
 from ..scenario.thesis_examples import ALG_4_2_EX_4_1, ALG_4_2_EX_4_2, example
-from . import MATCH_TOLERANCE, TargetOptions, TargetResult, claim, register_target
+from ..strategies.adaptive_samples import AdaptiveSamples
+from .base import MATCH_TOLERANCE, TargetOptions, TargetResult, claim, register_target
 from .common import (
     comparison_figure,
     round_or_none,
-    run_table,
     table_figures,
     trajectory_target,
     transmissions_until,
 )
+from .runs import prefetch, run_table, run_tables
 
 LOCAL_NOTE = ("Algorithm 4.2 runs with its defaults: L_J local per decision (the largest "
               "||grad J*|| along the prediction to t_k+1 from the OCP's multipliers, plus the "
@@ -121,7 +122,7 @@ def table_4_1(opts: TargetOptions) -> TargetResult:
         "controller.M": 30, "controller.beta": 1.0, "controller.gamma": 0.5,
         "constraints.du_max": None, "terminal.epsilon": 0.01, "terminal.epsilon_f": None})
     alg31 = run_table(alg31_t, opts, "Example 4.1's plant, Algorithm 3.1")
-    variants = {
+    variants: dict[str, dict[str, Any]] = {
         "Algorithm 4.2 [printed epsilon = 0.43, epsilon_f = 0.2]": {
             "terminal.epsilon": 0.43, "terminal.epsilon_f": 0.2},
         "Algorithm 4.2 [global estimate of L_J]": {"controller.L_J": "estimate"},
@@ -197,10 +198,9 @@ def fig_4_7(opts: TargetOptions) -> TargetResult:
     return _traj41("fig-4.7", None, opts, "Fig. 4.7: Example 4.1, inputs")
 
 
-def _converges(delta: float, opts: TargetOptions, sampled_data: bool,
-               duration: float = 60.0) -> bool:
-    """Periodic MPC with interval delta: does ||x(60)|| reach 1e-3 without failures?"""
-    over: dict[str, Any] = {"controller.delta": delta, "simulation.duration": duration,
+def _periodic_41(delta: float, sampled_data: bool) -> tuple[dict[str, Any], str]:
+    """Periodic MPC on Example 4.1 with interval delta over [0, 60]: (table, label)."""
+    over: dict[str, Any] = {"controller.delta": delta, "simulation.duration": 60.0,
                             "simulation.output_step": 0.05}
     if sampled_data:      # the OCP on the delta grid with a held input (T_p / delta intervals)
         over |= {"controller.intervals": round(10.0 / delta),
@@ -209,7 +209,13 @@ def _converges(delta: float, opts: TargetOptions, sampled_data: bool,
     else:                 # the OCP on its 0.1 grid, u*(t_k) held for delta
         over |= {"controller.intervals": 100}
         label = f"Example 4.1, periodic, u*(t_k) held for {delta:g}"
-    res = run_table(example("example-4.1", over), opts, label)
+    return example("example-4.1", over), label
+
+
+def _converges(delta: float, opts: TargetOptions, sampled_data: bool) -> bool:
+    """Periodic MPC with interval delta: does ||x(60)|| reach 1e-3 without failures?"""
+    table, label = _periodic_41(delta, sampled_data)
+    res = run_table(table, opts, label)
     return bool(not res.failures and np.linalg.norm(res.x[-1]) <= 1e-3)
 
 
@@ -219,6 +225,7 @@ def _converges(delta: float, opts: TargetOptions, sampled_data: bool,
 def critical_interval(opts: TargetOptions) -> TargetResult:
     # reading 1: the OCP's grid is delta (T_p / delta intervals, input held on each)
     divisors = [10.0 / n for n in (20, 10, 8, 5, 4, 3, 2)]
+    run_tables([_periodic_41(d, True) for d in divisors], opts)
     sampled = {round(d, 4): _converges(d, opts, True) for d in divisors}
     good = [d for d, ok in sampled.items() if ok]
     # reading 2: the OCP stays on its 0.1 grid and u*(t_k) is held for delta, bisected to 0.02
@@ -226,6 +233,8 @@ def critical_interval(opts: TargetOptions) -> TargetResult:
     held = {}
     while hi - lo > 0.02:
         mid = round(0.5 * (lo + hi), 4)
+        prefetch(_periodic_41(round(0.5 * (a + b), 4), False)[0]   # both possible next steps
+                 for a, b in ((lo, mid), (mid, hi)) if b - a > 0.02)
         held[mid] = _converges(mid, opts, False)
         lo, hi = (mid, hi) if held[mid] else (lo, mid)
     results = {"critical interval (OCP grid = delta)": max(good) if good else None,
@@ -266,6 +275,7 @@ def _implied_LJ() -> tuple[float, float]:
     with the printed L_phi and the sound L_F, L_Vf, for comparison."""
     sc = scenario_from_dict(_alg42("example-4.2", ALG_4_2_EX_4_2), source="<example-4.2>")
     s = sc.strategy
+    assert isinstance(s, AdaptiveSamples)
     t1 = PRINTED_EX_4_2["first transmission"]
     E = float(h_x(t1, s.K_u, PRINTED_EX_4_2["L_G"], PRINTED_EX_4_2["L_phi"]))
     c = s.lipschitz
@@ -439,10 +449,11 @@ def table_4_3(opts: TargetOptions) -> TargetResult:
                  seconds=280.5)
 def fig_4_13(opts: TargetOptions) -> TargetResult:
     Ns = list(range(1, 101))
-    counts = []
-    for N in Ns:
-        res = _ex42(opts, N=N, duration=100.0)["alg42"]
-        counts.append(sum(1 for t in set(res.report_times) if t <= 100.0 + 1e-9))
+    run_table(example("example-4.2"), opts, "Example 4.2, periodic, delta = 0.1")
+    runs = run_tables([(_alg42("example-4.2", ALG_4_2_EX_4_2, **{
+        "controller.N": N, "simulation.duration": 100.0, "simulation.output_step": 0.05}),
+        f"Example 4.2, Algorithm 4.2, N = {N}") for N in Ns], opts)
+    counts = [sum(1 for t in set(res.report_times) if t <= 100.0 + 1e-9) for res in runs]
     figures = []
     if opts.plots is not None:
         path = opts.figure_path("fig-4.13")

@@ -24,15 +24,15 @@ import numpy as np
 from ..loop.result import Result
 from ..plotting import plot_vehicle_path
 from ..scenario.thesis_examples import ALG_4_2_EX_4_2, example
-from . import TargetOptions, TargetResult, claim, register_target
+from .base import TargetOptions, TargetResult, claim, register_target
 from .common import (
     comparison_figure,
     round_or_none,
-    run_table,
     table_figures,
     trajectory_target,
     transmissions_until,
 )
+from .runs import run_table
 
 PERIODIC_NOTE = ("Periodic (delta): Problem 5.1 solved every delta with the same dual mode (the "
                  "thesis does not define its baseline; its 84 transmissions in [0, 30] at 0.1 "
@@ -80,8 +80,9 @@ def _row(res: Result, T0_over_alpha: float, *, until_entry: bool,
     if until_entry:
         row["Transmission instants"] = transmissions_until(res, entry)
     else:
+        assert window is not None, "a window, or until_entry"
         row["Transmission instants"] = sum(1 for t in set(res.report_times)
-                                           if t <= float(window) + 1e-9)
+                                           if t <= window + 1e-9)
         row["until the entry into Phi"] = transmissions_until(res, entry)
     row["OCP solves"] = res.metrics["ocp_solves"]
     row["Theorem 5.1 holds"] = _theorem_5_1(res)
@@ -245,8 +246,9 @@ def table_5_2(opts: TargetOptions) -> TargetResult:
                              "disturbances ||w||_{P_f} <= 6e-3 and 1e-2",
                  seconds=4.7)
 def fig_5_10(opts: TargetOptions) -> TargetResult:
-    runs = {f"||w|| <= {b:g}": _ex52(opts, **{"disturbance.bound": b, "simulation.duration":
-                                              30.0}) for b in (6e-3, 1e-2)}
+    over: list[dict[str, Any]] = [{"disturbance.bound": b, "simulation.duration": 30.0}
+                                  for b in (6e-3, 1e-2)]
+    runs = {f"||w|| <= {o['disturbance.bound']:g}": _ex52(opts, **o) for o in over}
     results = {label: {"entry into Phi": round_or_none(res.metrics["terminal_entry_time"]),
                        "transmissions until then": transmissions_until(
                            res, res.metrics["terminal_entry_time"]),

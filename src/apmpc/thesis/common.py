@@ -2,34 +2,14 @@
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
 import numpy as np
 
 from ..loop.result import Result
 from ..plotting import plot_comparison, plot_table, plot_vehicle_path
-from ..scenario.loading import scenario_from_dict
-from . import TargetOptions, TargetResult
-
-_RUNS: dict[str, Result] = {}
-
-
-def run_table(table: dict[str, Any], opts: TargetOptions, label: str) -> Result:
-    """Build and run a scenario table, reporting progress.  Runs are remembered for the life
-    of the process, so targets that share a run (a table and its figures) compute it once."""
-    key = json.dumps(table, sort_keys=True)
-    name, k = label, 1
-    while name in opts.scenarios and opts.scenarios[name] != table:
-        k += 1
-        name = f"{label} ({k})"
-    opts.scenarios[name] = table
-    if key not in _RUNS:
-        if opts.progress is not None:
-            opts.progress(label)
-        _RUNS[key] = scenario_from_dict(table, source=f"<{table['name']}>").run(
-            progress=opts.run_progress)
-    return _RUNS[key]
+from .base import TargetOptions, TargetResult
+from .runs import run_table  # noqa: F401  (the runs are apmpc.thesis.runs'; kept importable here)
 
 
 def series(res: Result, step: float = 0.05) -> dict[str, list[float]]:

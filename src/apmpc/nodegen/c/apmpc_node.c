@@ -802,7 +802,7 @@ static int accept_window(apmpc_node *nd, uint64_t session, uint64_t seq, double 
 
 /* the payload of an acceptable datagram (offset and length), or a drop reason */
 static int open_envelope(apmpc_node *nd, const uint8_t *buf, size_t len, double wall,
-                         size_t *off, uint64_t *session_out)
+                         size_t *off, uint64_t *session_out, double *sent_out)
 {
     uint64_t session, seq;
     double sent_at;
@@ -837,6 +837,7 @@ static int open_envelope(apmpc_node *nd, const uint8_t *buf, size_t len, double 
     if (sent_at < nd->not_before) return APMPC_DROP_OUT_OF_WINDOW;
     *off = head;
     *session_out = session;
+    *sent_out = sent_at;
     return accept_window(nd, session, seq, sent_at);
 }
 
@@ -888,8 +889,9 @@ static void lu_solve(double *a, double *b, int q, int r)
 }
 
 /* e^{F} of the q x q matrix in w[0] (overwritten), into the returned buffer: scaling and
- * squaring with the [13/13] Pade approximant (Higham 2005, the degree scipy's expm uses for
- * norms above 2.1) -- the same exponential to rounding, not the same bits */
+ * squaring with the [13/13] Pade approximant (Higham 2005) -- apmpc.numerics.node_arithmetic.
+ * node_expm, operation for operation (the estimator's arithmetic below is that module's
+ * "node's arithmetic": the same IEEE operations in the same order, so the same bits) */
 static double *expm(double w[7][APMPC_LIFT * APMPC_LIFT], int q)
 {
     static const double b[14] = {
@@ -941,8 +943,8 @@ static double *expm(double w[7][APMPC_LIFT * APMPC_LIFT], int q)
 #if APMPC_ESTIMATOR == APMPC_EST_EKF
 /* x^ from est_t to t under the law planned last: ceil(APMPC_EKF_STEPS tau / h) classical
  * Runge-Kutta steps of x' = f(x, u(est_t) + s (t' - est_t)) (s: a ramp's slope, else 0),
- * apmpc_ekf_step of apmpc_ekf.c -- where ObservedDrive integrates with CVODES: the two
- * agree to the integrators' tolerances, not to rounding */
+ * apmpc_ekf_step of apmpc_ekf.c (ExtendedKalmanFilter.predict: the CasADi Function this C
+ * is generated from) */
 static void propagate(apmpc_node *nd, double t)
 {
     const apmpc_law *law = &nd->law;
@@ -1226,7 +1228,8 @@ int node_on_datagram(apmpc_node *nd, const uint8_t *buf, size_t len, double t, d
 {
     size_t off = 0;
     uint64_t session = 0;
-    int rc = open_envelope(nd, buf, len, wall, &off, &session), slot, kind;
+    double sent_at = NAN;
+    int rc = open_envelope(nd, buf, len, wall, &off, &session, &sent_at), slot, kind;
     apmpc_packet *pk;
     if (rc == 0) {
         for (slot = 0; slot < 3 && (slot == nd->active || slot == nd->pending); ++slot)
@@ -1256,6 +1259,7 @@ int node_on_datagram(apmpc_node *nd, const uint8_t *buf, size_t len, double t, d
                 nd->received.end = pk->start + pk->length;
                 nd->received.bytes = pk->len;
                 nd->received.session = session;
+                nd->received.sent_at = sent_at;
                 nd->ledger.packets_received++;
                 nd->ledger.bytes_down += pk->len;
                 rc = receive(nd, slot, t) ? APMPC_RX_APPLIED : APMPC_RX_STALE;

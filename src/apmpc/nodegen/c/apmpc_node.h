@@ -164,6 +164,7 @@ typedef struct {
     int32_t reply_to;
     double start, end;
     uint64_t session;           /* the controller's session */
+    double sent_at;             /* when the controller sent it (the envelope's Unix time) */
 } apmpc_received;
 
 typedef struct {

@@ -10,7 +10,10 @@
  * watches the loop's assumptions (apmpc.loop.watch): it warns (one line on stderr, a
  * ``warning`` event) when a round trip exceeds tau_d, a packet arrives after its start or the
  * retries exceed what the channel's loss explains, and says once that the controller does not
- * answer; a fault -- the state diverges (||x - x_s|| over 10 times the run's scale), violates
+ * answer.  It times the controller's share of every exchange (from the report's departure to
+ * the answer's authenticated send time, on this clock: the round trip less the downlink) and
+ * its own steps (one pass of its loop), both against half of tau_d (warned: the controller's;
+ * counted: its own); a fault -- the state diverges (||x - x_s|| over 10 times the run's scale), violates
  * its hard constraints, or the controller is silent for --silence scenario seconds while a
  * report is unanswered -- stops the run (exit 1, one line "stopped: REASON") or, with
  * --on-fault continue, is logged and warned.  With output feedback the simulated sensor
@@ -289,14 +292,19 @@ static int64_t answered = -1;
 /* ---- the assumption watch (apmpc.loop.watch.AssumptionWatch) ---------------------------- */
 #define TOL 1e-10                       /* apmpc.loop.protocol.TIME_TOLERANCE */
 #define RING 256                        /* send times of the newest reports, by seq */
-#define MAX_RTT 65536                   /* round trips whose median and p99 are reported */
+#define MAX_RTT 65536                   /* round trips (controller shares) whose median and p99
+                                           are reported */
+#define STEP_SAMPLES 65536              /* the newest steps whose median and p99 are reported */
+#define COMPUTE_SHARE 0.5               /* apmpc.loop.watch.COMPUTE_SHARE */
 #define MAX_WARNINGS 64
 static double silence = NAN, divergence = 10.0, run_scale;
 static int on_fault_stop = 1;
-static double sent_t[RING], unanswered_since = NAN, last_packet_t = 0.0, fault_t;
+static double sent_t[RING], left_t[RING], unanswered_since = NAN, last_packet_t = 0.0, fault_t;
 static int64_t newest_sent = -1, newest_answer = -1;
 static double rtts[MAX_RTT], max_lateness, fallback_time, last_state_t = NAN;
+static double computes[MAX_RTT], steps_w[STEP_SAMPLES], step_max;
 static uint32_t n_rtt, exchanges, late_packets, reports_w, retries_w, over_rtt, n_warnings;
+static uint32_t n_compute, compute_unmeasured, over_compute, step_count, over_step, warned_compute;
 static int was_fallback, has_fault, no_answer_noticed;
 static double first_report_wall = NAN;
 static char fault_reason[512], warnings[MAX_WARNINGS][512];
@@ -326,10 +334,12 @@ static void say(uint32_t *last, uint32_t count, const char *text)
     notice(text);
 }
 
-static void watch_report(double t, uint32_t seq, int reason)
+/* a report of the state at t left at ``left`` (this clock's scenario time) */
+static void watch_report(double t, uint32_t seq, int reason, double left)
 {
     reports_w++;
     sent_t[seq % RING] = t;
+    left_t[seq % RING] = left;
     newest_sent = seq;
     if (reason == APMPC_RETRY) {        /* more retries than the loss explains */
         double p = 1.0 - (1.0 - APMPC_LOSS_UP) * (1.0 - APMPC_LOSS_DOWN), r = reports_w;
@@ -345,12 +355,45 @@ static void watch_report(double t, uint32_t seq, int reason)
     if (isnan(unanswered_since)) unanswered_since = t;
 }
 
-static void watch_packet(double t, int32_t reply_to, uint32_t seq, double start)
+/* AssumptionWatch._controller_share: the controller's share c of an exchange whose report
+ * left ``span`` before its answer arrived */
+static void controller_share(double c, double span)
+{
+    char text[512];
+    double budget = COMPUTE_SHARE * APMPC_TAU_D;
+    if (!(c >= -TOL && c <= span + TOL)) {     /* the two clocks disagree */
+        compute_unmeasured++;
+        return;
+    }
+    c = fmin(fmax(c, 0.0), span);
+    if (n_compute < MAX_RTT) computes[n_compute++] = c;
+    if (budget > 0 && c > budget * (1 + 1e-9) + TOL) {
+        over_compute++;
+        snprintf(text, sizeof text, "the controller answered %.3g s (scenario time) after the report "
+                 "left, %.3g %% of tau_d = %.3g s, more than the %.3g %% its compute time may take "
+                 "(%" PRIu32 " of %" PRIu32 " exchanges): lower --time-scale, or give the controller a "
+                 "faster machine", c, 100 * c / APMPC_TAU_D, APMPC_TAU_D, 100 * COMPUTE_SHARE,
+                 over_compute, n_compute);
+        say(&warned_compute, over_compute, text);
+    }
+}
+
+/* AssumptionWatch.plant_step: one pass of the loop took ``seconds`` of scenario time */
+static void watch_step(double seconds)
+{
+    steps_w[step_count++ % STEP_SAMPLES] = seconds;
+    step_max = fmax(step_max, seconds);
+    if (APMPC_TAU_D > 0 && seconds > COMPUTE_SHARE * APMPC_TAU_D * (1 + 1e-9) + TOL) over_step++;
+}
+
+/* a packet arrived at t (``arrived`` on this clock), sent by the controller at ``answered`` */
+static void watch_packet(double t, int32_t reply_to, uint32_t seq, double start, double arrived,
+                         double answered_at)
 {
     char text[512];
     last_packet_t = t;
     if (reply_to > newest_answer) {     /* the first answer to this report: a round trip */
-        double rtt = t - sent_t[reply_to % RING];
+        double rtt = t - sent_t[reply_to % RING], left = left_t[reply_to % RING];
         newest_answer = reply_to;
         unanswered_since = newest_answer < newest_sent ? sent_t[(newest_answer + 1) % RING] : NAN;
         exchanges++;
@@ -362,6 +405,7 @@ static void watch_packet(double t, int32_t reply_to, uint32_t seq, double start)
                      "[controller] tau_d", rtt, APMPC_TAU_D, over_rtt, exchanges);
             say(&warned_rtt, over_rtt, text);
         }
+        controller_share(answered_at - left, arrived - left);
     }
     if (t - start > TOL) {
         late_packets++;
@@ -427,12 +471,25 @@ static int cmp_double(const void *a, const void *b)
     return x < y ? -1 : x > y;
 }
 
-/* numpy's quantile (linear) of the sorted round trips */
-static double quantile(double q)
+/* numpy's quantile (linear) of ``count`` sorted times */
+static double quantile(const double *a, uint32_t count, double q)
 {
-    double pos = q * (n_rtt - 1), lo = floor(pos);
+    double pos = q * (count - 1), lo = floor(pos);
     size_t j = (size_t)lo;
-    return j + 1 < n_rtt ? rtts[j] + (rtts[j + 1] - rtts[j]) * (pos - lo) : rtts[j];
+    return j + 1 < count ? a[j] + (a[j + 1] - a[j]) * (pos - lo) : a[j];
+}
+
+/* watch.spread: "median", "p99" and "max" of ``count`` times, sorted here (null: none);
+ * ``top``: the max instead (NAN: theirs) */
+static void log_spread(double *a, uint32_t count, double top)
+{
+    qsort(a, count, sizeof a[0], cmp_double);
+    fputs("\"median\":", logf_);
+    if (count) num(count % 2 ? a[count / 2] : 0.5 * (a[count / 2 - 1] + a[count / 2])); else fputs("null", logf_);
+    fputs(",\"p99\":", logf_);
+    if (count) num(quantile(a, count, 0.99)); else fputs("null", logf_);
+    fputs(",\"max\":", logf_);
+    if (count) num(isnan(top) ? a[count - 1] : top); else fputs("null", logf_);
 }
 
 /* AssumptionWatch.summary: the end event's ``assumptions`` */
@@ -440,20 +497,19 @@ static void log_assumptions(double duration)
 {
     uint32_t j;
     int kept = !warned_rtt && !warned_late && !warned_retries && !has_fault;
-    qsort(rtts, n_rtt, sizeof rtts[0], cmp_double);
+    uint32_t steps = step_count < STEP_SAMPLES ? step_count : STEP_SAMPLES;
     fprintf(logf_, ",\"assumptions\":{\"kept\":%s,\"tau_d\":", kept ? "true" : "false");
     num(APMPC_TAU_D);
-    fputs(",\"round_trip\":{\"median\":", logf_);
-    if (n_rtt) num(n_rtt % 2 ? rtts[n_rtt / 2] : 0.5 * (rtts[n_rtt / 2 - 1] + rtts[n_rtt / 2])); else fputs("null", logf_);
-    fputs(",\"p99\":", logf_);
-    if (n_rtt) num(quantile(0.99)); else fputs("null", logf_);
-    fputs(",\"max\":", logf_);
-    if (n_rtt) num(rtts[n_rtt - 1]); else fputs("null", logf_);
-    /* the C node does not time the controller's share nor its own steps */
-    fprintf(logf_, "},\"compute\":{\"median\":null,\"p99\":null,\"max\":null,\"over_share\":0,\"source\":\"plant\"},"
-            "\"compute_share\":0.5,\"compute_unmeasured\":%" PRIu32 ",\"plant_step\":{\"median\":null,"
-            "\"p99\":null,\"max\":null,\"over_share\":0},\"exchanges\":%" PRIu32 ",\"late_packets\":%" PRIu32
-            ",\"max_lateness\":", exchanges, exchanges, late_packets);
+    fputs(",\"round_trip\":{", logf_);
+    log_spread(rtts, n_rtt, NAN);
+    fputs("},\"compute\":{", logf_);
+    log_spread(computes, n_compute, NAN);
+    fprintf(logf_, ",\"over_share\":%" PRIu32 ",\"source\":\"plant\"},\"compute_share\":", over_compute);
+    num(COMPUTE_SHARE);
+    fprintf(logf_, ",\"compute_unmeasured\":%" PRIu32 ",\"plant_step\":{", compute_unmeasured);
+    log_spread(steps_w, steps, step_max);   /* the largest of all steps, not of the newest */
+    fprintf(logf_, ",\"over_share\":%" PRIu32 "},\"exchanges\":%" PRIu32 ",\"late_packets\":%" PRIu32
+            ",\"max_lateness\":", over_step, exchanges, late_packets);
     num(max_lateness);
     fprintf(logf_, ",\"reports\":%" PRIu32 ",\"retries\":%" PRIu32 ",\"fallback_time\":", reports_w, retries_w);
     num(fallback_time);
@@ -509,7 +565,7 @@ static void send_reports(void)
         if (!node.queued) break;
         check_answered();               /* before another report goes out */
         if (!node_poll_report(&node, buf, sizeof buf, &len, wall())) break;
-        watch_report(r->t, r->seq, r->reason);
+        watch_report(r->t, r->seq, r->reason, now());
         if (logf_) {                    /* logged before it leaves */
             head("report");
             fputs(",\"t\":", logf_); num(r->t);
@@ -526,9 +582,11 @@ static void on_datagram(const uint8_t *buf, size_t len, double t, double arrived
 {
     int rc = node_on_datagram(&node, buf, len, t, wall());
     const apmpc_received *p = &node.received;
+    /* when the controller sent it, on this clock: its authenticated send time (Unix) */
+    double answered_at = arrived - scale * (wall() - p->sent_at);
     if (rc == APMPC_RX_APPLIED || rc == APMPC_RX_STALE) {
         if (p->reply_to > answered) answered = p->reply_to;
-        if (!late) watch_packet(t, p->reply_to, p->seq, p->start);
+        if (!late) watch_packet(t, p->reply_to, p->seq, p->start, arrived, answered_at);
     }
     if (!logf_) return;
     if (rc == APMPC_RX_APPLIED || rc == APMPC_RX_STALE) {
@@ -540,6 +598,8 @@ static void on_datagram(const uint8_t *buf, size_t len, double t, double arrived
         fprintf(logf_, ",\"bytes\":%" PRIu32 ",\"applied\":%s,\"arrived\":", p->bytes,
                 rc == APMPC_RX_APPLIED && !late ? "true" : "false");
         num(arrived);
+        fputs(",\"answered\":", logf_);
+        num(answered_at);
         fprintf(logf_, ",\"controller_session\":%" PRIu64 "%s", p->session, late ? ",\"late\":true" : "");
         tail();
     } else {
@@ -591,7 +651,7 @@ int main(int argc, char **argv)
     int i, completed = 1;
     static uint8_t key[4097], buf[APMPC_MAX_DATAGRAM + 1];
     size_t key_len;
-    double x[APMPC_N] = APMPC_X0, u[APMPC_M], t = 0.0, t_next, max_lag = 0.0;
+    double x[APMPC_N] = APMPC_X0, u[APMPC_M], t = 0.0, t_next, max_lag = 0.0, step;
     double meas[APMPC_MEASURED];
     struct addrinfo hints, *res;
     struct sockaddr_storage local;
@@ -691,6 +751,7 @@ int main(int argc, char **argv)
     grid_next = 0.0;
     t0_mono = mono();
     read_state(0.0, x);
+    step = mono();                      /* the node's own step: a pass of this loop */
     for (;;) {
         size_t got;
         double reached;
@@ -728,7 +789,9 @@ int main(int argc, char **argv)
         }
         if (t >= APMPC_DURATION - 1e-10) break;
         if (t_next > APMPC_DURATION) t_next = APMPC_DURATION;
+        watch_step(scale * (mono() - step));
         got = wait_until(t_next, buf, sizeof buf);
+        step = mono();
         reached = got ? fmin(fmax(now(), t), t_next) : t_next;
         if (!got && now() > t_next && (now() - t_next) / scale > max_lag) max_lag = (now() - t_next) / scale;
         advance(t, reached, x);
