@@ -24,7 +24,7 @@ from apmpc.loop.faults import (
 from apmpc.loop.ledger import Ledger
 from apmpc.loop.plant_node import PlantNode
 from apmpc.loop.protocol import ControlPacket, LocalFeedback, ReportAt, SampleAndHold, StateReport
-from apmpc.loop.strategy import Strategy
+from apmpc.loop.strategy import Strategy, checked_constraints
 
 X0 = np.array([1.0, 0.0])
 
@@ -123,7 +123,7 @@ class _Hold(Strategy):
         super().__init__()
         self.model = apmpc.LinearModel([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]])
         self.Q, self.R = np.eye(2), np.eye(1)
-        self.constraints = self.own_constraints(self.model, None)
+        self.constraints = checked_constraints(self.model, None)
         self.base_interval = 0.1
         self.outside = outside
 

@@ -105,7 +105,7 @@ def test_thermal_scenario_keeps_u_in_0_3_about_its_setpoint(name):
     np.testing.assert_allclose([strategy.constraints.u_min[0], strategy.constraints.u_max[0]],
                                [-2.0, 1.0])
     e0 = scenario.x0 - strategy.target.x
-    assert strategy.plant_input(strategy.K @ e0)[0] > 7.0
+    assert strategy.coords.plant_input(strategy.K @ e0)[0] > 7.0
     res = scenario.run()
     assert res.completed and not res.failures
     plant = strategy.plant_constraints

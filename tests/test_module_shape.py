@@ -77,3 +77,50 @@ def test_no_module_is_over_900_lines() -> None:
     sizes = {str(p.relative_to(PACKAGE)): len(p.read_text(encoding="utf-8").splitlines())
              for p in PACKAGE.rglob("*.py")}
     assert {name: n for name, n in sizes.items() if n > MAX_LINES} == {}
+
+
+#: The only bare ValueErrors left: none is about a caller's argument (those are InputError,
+#: which the command line prints as one line); each is a malformed packet or an invariant
+#: of apmpc's own wiring.
+INTERNAL_VALUE_ERRORS = {
+    "net/transport.py": "an answer for a plant whose key this process does not hold, and a "
+                        "packet longer than the datagram limit (both caught and counted)",
+    "thesis/base.py": "a target asked for a figure path with no plot directory",
+    "loop/faults.py": "fault bits a decoded packet carries that no fault has (a malformed "
+                      "packet, caught by the codec)",
+    "loop/many_loops.py": "a loop wired to another medium than the one it runs on",
+    "loop/plant_node.py": "a packet naming a local law the plant node does not have",
+}
+
+
+def _bare_value_errors() -> dict[str, int]:
+    import ast
+    found: dict[str, int] = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+            exc = node.exc if isinstance(node, ast.Raise) else None
+            if isinstance(exc, ast.Call):
+                exc = exc.func
+            if isinstance(exc, ast.Name) and exc.id == "ValueError":
+                rel = path.relative_to(PACKAGE).as_posix()
+                found[rel] = found.get(rel, 0) + 1
+    return found
+
+
+def test_user_input_raises_input_error_not_a_bare_value_error() -> None:
+    """Issue 28: "bare ValueError for user input becomes InputError".  A new ``raise
+    ValueError`` fails here until it is an InputError or is listed with its reason."""
+    found = _bare_value_errors()
+    assert set(found) <= set(INTERNAL_VALUE_ERRORS), sorted(set(found) - set(INTERNAL_VALUE_ERRORS))
+    assert sum(found.values()) <= 6, found
+
+
+def test_a_bad_polytope_argument_is_one_located_input_error() -> None:
+    from apmpc.errors import InputError
+    from apmpc.sets.polytope import Polytope
+    try:
+        Polytope([[1.0, 0.0]], [1.0, 2.0])
+    except InputError as exc:
+        assert exc.one_line() == "argument: h: expected 1 entries (one per row of H), got 2"
+    else:
+        raise AssertionError("no InputError")

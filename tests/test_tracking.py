@@ -30,7 +30,7 @@ from apmpc.loop.protocol import (
     hold_packet,
     packet_problem,
 )
-from apmpc.loop.strategy import Strategy
+from apmpc.loop.strategy import Strategy, checked_constraints
 
 RNG = np.random.default_rng(20240607)
 N, M = 3, 2
@@ -164,11 +164,11 @@ def test_the_parts_a_steered_strategy_builds() -> None:
     packet, terminal test and constraints of a steered strategy are about the target."""
     steered, regulating = _twin("periodic").steer_to(TARGET), _twin("periodic")
     v, e = RNG.normal(size=(4, M)), RNG.normal(size=N)
-    assert np.array_equal(steered.plant_input(v), v + U_S)
-    assert np.array_equal(steered.plant_state(e), e + X_S)
-    assert np.array_equal(steered.error_input(v + U_S), v + U_S - U_S)
-    assert np.array_equal(regulating.plant_input(v), v)
-    lf, plain = steered.local_feedback(K, 0.07), regulating.local_feedback(K, 0.07)
+    assert np.array_equal(steered.coords.plant_input(v), v + U_S)
+    assert np.array_equal(steered.coords.plant_state(e), e + X_S)
+    assert np.array_equal(steered.coords.error_input(v + U_S), v + U_S - U_S)
+    assert np.array_equal(regulating.coords.plant_input(v), v)
+    lf, plain = steered.coords.local_feedback(K, 0.07), regulating.coords.local_feedback(K, 0.07)
     assert np.array_equal(lf.x_ref, X_S) and np.array_equal(lf.u_ref, U_S)
     assert plain.x_ref is None and plain.u_ref is None and plain.wire_tag == 3
     assert "u_ref + K (x - x_ref)" in lf.describe()
@@ -211,7 +211,7 @@ def _parts() -> list[Any]:
     parts.extend(rule.capped(0.3) for rule in RULES.values())
     parts.append(steered.decide(0.0, X_S + 0.1).next_report)          # (2.3) about x_s
     parts.append(steered.decide(0.0, X_S + 0.1).next_report.capped(0.3))
-    parts.append(steered.local_feedback(None, 0.1, law="sat"))
+    parts.append(steered.coords.local_feedback(None, 0.1, law="sat"))
     parts.append(LocalFeedback(None, 0.1, law="sat", u_ref=U_S))      # one offset only
     parts.append(LocalFeedback(K, None, x_ref=X_S))
     return parts
@@ -496,7 +496,7 @@ class _Recording(Strategy):
         super().__init__()
         self.model = PLANT
         self.Q, self.R = Q, R
-        self.constraints = self.own_constraints(PLANT, None)
+        self.constraints = checked_constraints(PLANT, None)
         self.base_interval = 0.5
         self.resets = 0
         self.seen: list[tuple[float, list[float]]] = []
@@ -512,7 +512,7 @@ class _Recording(Strategy):
         self.seen.append((t, x.tolist()))
         self.held.append(self.held_error_input().tolist())
         self.warn_once("w", f"warned at {t:g}")
-        return hold_packet(t, self.plant_input([-x[0]]), 0.5)
+        return hold_packet(t, self.coords.plant_input([-x[0]]), 0.5)
 
 
 def test_a_new_segment_resets_its_inner_strategy_and_sees_the_error() -> None:

@@ -29,7 +29,14 @@ from typing import TYPE_CHECKING, Any
 __version__ = "0.1.0"
 
 if TYPE_CHECKING:   # what type checkers and the API reference (griffe) read
-    from .errors import ApmpcError, InfeasibleProblem, InputError, SolverFailure
+    from .errors import (
+        ApmpcError,
+        Cancellation,
+        InfeasibleProblem,
+        InputError,
+        SolverFailure,
+        StopRequested,
+    )
     from .loop.channel import Channel
     from .loop.result import Result
     from .loop.simulation import simulate
@@ -72,7 +79,8 @@ if TYPE_CHECKING:   # what type checkers and the API reference (griffe) read
 
 #: The module each public name is imported from on first use (the imports above, at run time).
 _EXPORTS: dict[str, tuple[str, ...]] = {
-    ".errors": ("ApmpcError", "InfeasibleProblem", "InputError", "SolverFailure"),
+    ".errors": ("ApmpcError", "Cancellation", "InfeasibleProblem", "InputError",
+                "SolverFailure", "StopRequested"),
     ".loop.channel": ("Channel",),
     ".loop.result": ("Result",),
     ".loop.simulation": ("simulate",),
@@ -119,6 +127,7 @@ def __dir__() -> list[str]:
 __all__ = [
     "AdaptiveSamples",
     "ApmpcError",
+    "Cancellation",
     "Channel",
     "ConstantDisturbance",
     "Constraints",
@@ -140,6 +149,7 @@ __all__ = [
     "SinusoidDisturbance",
     "SolverFailure",
     "SteadyState",
+    "StopRequested",
     "Strategy",
     "TerminalIngredients",
     "Tracking",

@@ -61,7 +61,8 @@ class SolverFailure(ApmpcError):
 
 
 class StopRequested(KeyboardInterrupt):
-    """Stop the whole job now (Ctrl-C or SIGTERM during ``apmpc reproduce``).
+    """Stop the whole job now (Ctrl-C or SIGTERM during ``apmpc reproduce``, or a
+    :class:`Cancellation` requested).
 
     A plain :class:`KeyboardInterrupt` inside :func:`apmpc.simulate` ends that run and returns
     its partial result (``completed`` False); this subclass is not caught there, so a sequence
@@ -69,21 +70,43 @@ class StopRequested(KeyboardInterrupt):
     """
 
 
-_STOP = threading.Event()
+class Cancellation:
+    """An explicit request to stop a job, passed down to what computes it (no global flag).
 
+    The command line makes one per command (:class:`apmpc.cli.signals.Interrupts`) and
+    requests it on Ctrl-C or SIGTERM; a Python caller makes its own and calls
+    :meth:`request` from any thread.  :func:`apmpc.simulate` (``cancel=``) and
+    :meth:`apmpc.Scenario.run` look at it at every step of the run: once it is requested, the
+    run raises :class:`StopRequested` there, even when a solver swallowed the
+    KeyboardInterrupt that came with the signal; a serial sweep stops its running cell the
+    same way, and submits no more.  Calling it (``cancel()``) tells whether it was
+    requested, so that it serves wherever a ``stop()`` callable is expected.
 
-def request_stop() -> None:
-    """Ask every run of this process to stop (set by the command line on Ctrl-C / SIGTERM
-    during ``apmpc reproduce``); :func:`apmpc.simulate` then re-raises any KeyboardInterrupt
-    instead of returning a partial result, and scenario runs stop at their next step."""
-    _STOP.set()
+    Examples
+    --------
+    >>> import threading
+    >>> cancel = Cancellation()
+    >>> timer = threading.Timer(5.0, cancel.request)     # stop whatever runs after 5 s
+    >>> cancel.requested
+    False
+    """
 
+    def __init__(self) -> None:
+        self._event = threading.Event()
 
-def clear_stop() -> None:
-    """Forget a :func:`request_stop`."""
-    _STOP.clear()
+    def request(self) -> None:
+        """Ask the job to stop (idempotent; safe from a signal handler or another thread)."""
+        self._event.set()
 
+    @property
+    def requested(self) -> bool:
+        """Whether :meth:`request` was called."""
+        return self._event.is_set()
 
-def stop_requested() -> bool:
-    """Whether :func:`request_stop` was called (and not cleared)."""
-    return _STOP.is_set()
+    def check(self) -> None:
+        """Raise :class:`StopRequested` when the job is to stop."""
+        if self._event.is_set():
+            raise StopRequested()
+
+    def __call__(self) -> bool:
+        return self._event.is_set()

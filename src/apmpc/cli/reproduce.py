@@ -173,6 +173,7 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
         try:
             bars = Reproduction(chosen)
             opts.progress, opts.run_progress = bars.running, bars.simulated
+            opts.cancel = signals.cancel
             for tg in chosen:
                 current = tg.name
                 bars.start(tg.name)

@@ -16,6 +16,7 @@ from typing import Any, Self
 
 import typer
 
+from ..errors import Cancellation, StopRequested
 from . import output as ui
 
 #: What the network processes print when a signal ends them (:func:`exit_on_signal`).
@@ -30,19 +31,23 @@ def exit_code(signum: int) -> int:
 class Interrupts:
     """SIGINT and SIGTERM while a command computes: the first one raises ``exc`` in the main
     thread (KeyboardInterrupt: a run stops and keeps its partial result; StopRequested: a
-    reproduction stops at once) and is remembered in ``signum``; the previous handlers are
-    restored at the end."""
+    reproduction stops at once, and ``cancel`` is requested too, so that a run whose solver
+    swallowed the interrupt still stops at its next step) and is remembered in ``signum``;
+    the previous handlers are restored at the end.
+
+    ``cancel`` (:class:`apmpc.errors.Cancellation`) is the command's stop request, passed
+    down to what it computes; there is no process-wide flag."""
 
     def __init__(self, exc: type[KeyboardInterrupt] = KeyboardInterrupt):
         self.exc = exc
         self.signum: int | None = None
+        self.cancel = Cancellation()
         self._old: dict[int, Any] = {}
 
     def _handler(self, signum: int, frame: Any) -> None:
-        from ..errors import StopRequested, request_stop
         self.signum = signum
         if issubclass(self.exc, StopRequested):
-            request_stop()
+            self.cancel.request()
         raise self.exc()
 
     def __enter__(self) -> Self:
@@ -54,11 +59,9 @@ class Interrupts:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        from ..errors import clear_stop
         for sig, old in self._old.items():
             signal.signal(sig, old)
         self._old = {}
-        clear_stop()
 
     @property
     def interrupted(self) -> bool:
@@ -66,18 +69,15 @@ class Interrupts:
 
 
 class SweepStop(Interrupts):
-    """SIGINT / SIGTERM during a sweep: the first asks it to stop (nothing more is submitted,
-    the running cells are cancelled, the finished ones are kept); a second stops at once."""
+    """SIGINT / SIGTERM during a sweep: the first requests ``cancel`` (nothing more is
+    submitted, the running cells are cancelled, the finished ones are kept); a second stops
+    at once."""
 
     def _handler(self, signum: int, frame: Any) -> None:
-        from ..errors import request_stop
         if self.signum is not None:
             raise KeyboardInterrupt()
         self.signum = signum
-        request_stop()
-
-    def __call__(self) -> bool:
-        return self.signum is not None
+        self.cancel.request()
 
 
 def exit_interrupted(what: str, signals: Interrupts) -> None:

@@ -191,7 +191,7 @@ def sweep_command(
                 bar.label = sweep.name
                 outcome = run_sweep(sweep, out_dir, workers=workers, scheduler=scheduler,
                                     serial=serial, resume=resume, keep_runs=keep_runs,
-                                    progress=bar, stop=signals, notice=notice)
+                                    progress=bar, stop=signals.cancel, notice=notice)
             finally:
                 bar.close()
         except InputError as exc:

@@ -18,6 +18,8 @@ from typing import ClassVar, Generic, Self, TypeVar
 
 import numpy as np
 
+from ..errors import InputError
+
 
 class DecodeError(ValueError):
     """The bytes are not a valid message of this protocol version."""
@@ -143,10 +145,12 @@ class Registry(Generic[T]):
             raise TypeError(f"a {self.what} must derive from {self.base.__name__}")
         for tag in cls.wire_tags:
             if not 0 <= tag <= 255:
-                raise ValueError(f"{self.what} tag {tag} is not a byte")
+                raise InputError(f"{self.what} tag {tag} is not a byte",
+                                 key=f"{cls.__name__}.wire_tags", source="argument")
             if self._classes.get(tag, cls) is not cls:
-                raise ValueError(f"{self.what} tag {tag} is taken by "
-                                 f"{self._classes[tag].__name__}")
+                raise InputError(f"{self.what} tag {tag} is taken by "
+                                 f"{self._classes[tag].__name__}",
+                                 key=f"{cls.__name__}.wire_tags", source="argument")
         for tag in cls.wire_tags:
             self._classes[tag] = cls
         return cls

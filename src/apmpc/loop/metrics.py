@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._validation import Array
+from ..errors import InputError
 from ..models.constraints import Constraints
 from .protocol import TIME_TOLERANCE
 
@@ -191,7 +192,8 @@ def target_grid(target: Target, t: Array, n: int) -> Array | None:
     if not callable(target):
         grid = np.asarray(target, float)
         if grid.shape != (t.size, n):
-            raise ValueError(f"expected a target of shape ({t.size}, {n}), got {grid.shape}")
+            raise InputError(f"expected a target of shape ({t.size}, {n}), got {grid.shape}",
+                             key="target", source="argument")
         return grid
     values = [target(float(tj)) for tj in t]
     if all(v is None for v in values):

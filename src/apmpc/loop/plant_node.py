@@ -45,6 +45,7 @@ from typing import cast
 import numpy as np
 
 from .._validation import Array
+from ..errors import InputError
 from .ledger import Ledger
 from .protocol import (
     TIME_TOLERANCE,
@@ -157,7 +158,8 @@ class PlantNode:
                  sample_period: float | None = None,
                  standing_faults: Collection[str] = ()):
         if not (backoff >= 1.0 and max_backoff >= 1.0):
-            raise ValueError("backoff and max_backoff must be at least 1")
+            raise InputError(f"expected at least 1, got {backoff} and {max_backoff}",
+                             key="backoff, max_backoff", source="argument")
         self.local_laws = dict(local_laws or {})
         self.sample_period = sample_period
         self.input_box = input_box

@@ -18,6 +18,7 @@ from typing import Any, Literal, Self
 import numpy as np
 
 from .._validation import Array
+from ..errors import InputError
 from .codec import (
     DecodeError,
     Reader,
@@ -308,7 +309,8 @@ class LocalFeedback(Schedule, Fallback):
 
     def __post_init__(self) -> None:
         if self.K is None and self.law is None:
-            raise ValueError("a local feedback needs a gain K or a named law")
+            raise InputError("a local feedback needs a gain K or a named law", key="K, law",
+                             source="argument")
         if self.K is not None:
             object.__setattr__(self, "K", np.atleast_2d(np.asarray(self.K, float)))
         for name in ("x_ref", "u_ref"):

@@ -139,7 +139,7 @@ def inform(strategy: Strategy, sensor: Sensor | None, estimator: Estimator | Non
     if e_max > 0 and tightened is not None:
         n = strategy.model.n
         start = np.zeros(n) if prior is None else prior
-        gap = tightened.state_violation(start - strategy.plant_state(np.zeros(n)))
+        gap = tightened.state_violation(start - strategy.coords.plant_state(np.zeros(n)))
         if gap > 0:
             raise InputError(f"the prior {start.tolist()} ([estimator] x0) lies {gap:.4g} "
                              "outside [constraints]' state set tightened by the estimation "

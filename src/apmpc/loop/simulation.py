@@ -18,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._validation import Array, as_vector, positive_scalar, symmetric_psd
-from ..errors import InputError
+from ..errors import Cancellation, InputError, StopRequested
 from ..models import Disturbance, LinearModel, NoDisturbance, NonlinearModel
 from ..models.interop import as_model
 from ..models.measurement import Sensor
@@ -90,6 +90,11 @@ class SimulationOptions:
         sensing`).  The result's ``metrics.estimation`` and ``estimation`` hold the error.
     x_hat0 : array_like, optional
         The estimator's prior at t_0 (default zero).
+    cancel : Cancellation, optional
+        The job's stop request (:class:`apmpc.errors.Cancellation`), looked at every step:
+        once requested, the run raises :class:`apmpc.errors.StopRequested` (the whole job
+        stops, not only this run).  A plain KeyboardInterrupt without it ends this run only,
+        which returns its partial result.
 
     Raises
     ------
@@ -114,6 +119,7 @@ class SimulationOptions:
     sensor: Sensor | None = None
     estimator: Estimator | None = None
     x_hat0: ArrayLike | None = None
+    cancel: Cancellation | None = None
 
     def __post_init__(self) -> None:
         from .._validation import in_interval
@@ -133,6 +139,22 @@ class SimulationOptions:
         if self.progress is not None and not callable(self.progress):
             raise InputError("expected a callable progress(t, duration)", key="progress",
                              source="argument")
+        if self.cancel is not None and not isinstance(self.cancel, Cancellation):
+            raise InputError(f"expected an apmpc Cancellation, got "
+                             f"{type(self.cancel).__name__}", key="cancel", source="argument")
+
+    def watched_progress(self) -> Callable[[float, float], None] | None:
+        """``progress`` with the stop request looked at first, at every step (None when
+        there is neither)."""
+        cancel, progress = self.cancel, self.progress
+        if cancel is None:
+            return progress
+
+        def step(t: float, total: float) -> None:
+            cancel.check()
+            if progress is not None:
+                progress(t, total)
+        return step
 
 
 def _check_loop(model: Any, strategy: Any) -> None:
@@ -172,7 +194,7 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
         The options by name (:class:`SimulationOptions`: ``disturbance``, ``uplink``,
         ``downlink``, ``timeout``, ``output_step``, ``convergence_radius``, ``reltol``, ``Q``,
         ``R``, ``bounds``, ``scenario``, ``settings``, ``progress``, ``strict_start``,
-        ``sensor``, ``estimator``, ``x_hat0``), replacing those of ``options``.
+        ``sensor``, ``estimator``, ``x_hat0``, ``cancel``), replacing those of ``options``.
 
     Returns
     -------
@@ -195,17 +217,14 @@ def simulate(model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayL
     if timeout is None:
         timeout = retry_timeout(uplink, downlink, strategy,
                                 reliable=uplink.is_ideal and downlink.is_ideal)
+    settings = {"uplink": uplink.describe(), "downlink": downlink.describe(),
+                **(opts.settings or {})}
     loop = ClosedLoop(
         model, strategy, x0, duration,
         link=lambda controller, ledger: VirtualNetwork(controller, uplink, downlink, ledger),
-        timeout=timeout, disturbance=opts.disturbance, output_step=opts.output_step,
-        convergence_radius=opts.convergence_radius, reltol=opts.reltol, Q=opts.Q, R=opts.R,
-        bounds=opts.bounds, scenario=opts.scenario, strict_start=opts.strict_start,
-        settings={"uplink": uplink.describe(), "downlink": downlink.describe(),
-                  **(opts.settings or {})}, sensor=opts.sensor, estimator=opts.estimator,
-        x_hat0=opts.x_hat0)
+        timeout=timeout, options=dataclasses.replace(opts, settings=settings))
     try:
-        loop.engine.run(opts.progress)
+        loop.engine.run(opts.watched_progress())
     except KeyboardInterrupt as exc:
         loop.interrupted_by(exc)
     except Exception as exc:
@@ -268,36 +287,32 @@ class ClosedLoop:
         ``link(controller_node, ledger)`` -> the :class:`~apmpc.loop.engine.PlantLink` (it
         must also have ``drain()``, which closes the books after the run and returns the
         failures of late decisions).
-    settings : dict, optional
-        Entries added to the result's settings (the channels' descriptions).
-
-    Notes
-    -----
-    The other parameters are :class:`SimulationOptions`' (``timeout`` resolved by the
-    caller).
+    timeout : float
+        The retransmission timeout, resolved by the caller (:func:`retry_timeout`).
+    options : SimulationOptions, optional
+        The run's options: its channels, ``timeout`` and ``progress`` are the caller's to use
+        (the link, the timeout above, the engine's run); every other field applies here.
     """
 
     def __init__(self, model: LinearModel | NonlinearModel, strategy: Strategy, x0: ArrayLike,
                  duration: float, *, link: Callable[[ControllerNode, Ledger], Any],
-                 timeout: float, disturbance: Disturbance | None = None,
-                 output_step: float = 0.01, convergence_radius: float = 1e-3,
-                 reltol: float | None = None, Q: ArrayLike | None = None,
-                 R: ArrayLike | None = None, bounds: dict[str, Any] | None = None,
-                 scenario: str = "", settings: dict[str, Any] | None = None,
-                 strict_start: bool = False, sensor: Sensor | None = None,
-                 estimator: Estimator | None = None, x_hat0: ArrayLike | None = None):
+                 timeout: float, options: SimulationOptions | None = None):
+        opts = options or SimulationOptions()
+        sensor, estimator, x_hat0 = opts.sensor, opts.estimator, opts.x_hat0
         check_sensing(model, sensor, estimator)
         self.model, self.strategy = model, strategy
         self.x0 = as_vector(x0, "x0", model.n).copy()
         self.duration = positive_scalar(duration, "duration")
-        self.output_step = positive_scalar(output_step, "output_step")
-        self.disturbance = disturbance or NoDisturbance(model.n)
+        self.output_step = positive_scalar(opts.output_step, "output_step")
+        self.disturbance = opts.disturbance or NoDisturbance(model.n)
         self.timeout = timeout
-        self.convergence_radius = convergence_radius
-        self.reltol = reltol
-        self.bounds = strategy.plant_constraints.bounds() if bounds is None else bounds
-        self.scenario = scenario
-        self.extra_settings = dict(settings or {})
+        self.convergence_radius = opts.convergence_radius
+        self.reltol = opts.reltol
+        self.bounds = strategy.plant_constraints.bounds() if opts.bounds is None else opts.bounds
+        self.scenario = opts.scenario
+        self.cancel = opts.cancel
+        self.extra_settings = dict(opts.settings or {})
+        Q, R = opts.Q, opts.R
         Qw = symmetric_psd(strategy.Q if Q is None else Q, "Q", model.n, definite=False)
         Rw = symmetric_psd(strategy.R if R is None else R, "R", model.m, definite=False)
         strategy.reset()
@@ -312,10 +327,10 @@ class ClosedLoop:
                                    self.disturbance) else ("disturbance",))
         self.error_bound = inform(strategy, sensor, estimator, self.disturbance,
                                   x_hat0=x_hat0, duration=self.duration)
-        self.controller = ControllerNode(strategy, self.ledger, strict_start=strict_start)
+        self.controller = ControllerNode(strategy, self.ledger, strict_start=opts.strict_start)
         self.link = link(self.controller, self.ledger)
         truth = ModelDrive(model, self.x0.copy(), Qw, Rw, self.output_step, self.disturbance,
-                           laws, reltol, targets=strategy.target_schedule())
+                           laws, self.reltol, targets=strategy.target_schedule())
         self.drive: ModelDrive | ObservedDrive = truth
         if sensor is not None:
             prior = None if x_hat0 is None else as_vector(x_hat0, "x_hat0", model.n)
@@ -331,9 +346,9 @@ class ClosedLoop:
 
     def interrupted_by(self, exc: KeyboardInterrupt) -> None:
         """Ctrl-C or SIGTERM during the run: recorded, the trajectory so far kept (a stop of the
-        whole job, :class:`apmpc.errors.StopRequested`, is raised on)."""
-        from ..errors import StopRequested, stop_requested
-        if isinstance(exc, StopRequested) or stop_requested():  # stop the whole job
+        whole job, :class:`apmpc.errors.StopRequested` or the run's cancellation requested, is
+        raised on)."""
+        if isinstance(exc, StopRequested) or (self.cancel is not None and self.cancel.requested):
             raise exc
         self.completed, self.interrupted = False, True
         self.failures.append({"t": self.engine.t,

@@ -26,6 +26,7 @@ from ..models import Disturbance, LinearModel, NonlinearModel
 from ..models.constraints import Constraints
 from ..numerics.targets import SteadyState
 from ..numerics.terminal import TerminalIngredients
+from .coordinates import ErrorCoordinates
 from .metrics import active_index
 from .protocol import ControlPacket, Fallback, HoldLast, LocalFeedback, ReportAt, SampleAndHold
 
@@ -55,6 +56,24 @@ def options_of(kind: type[_Options], given: _Options | None, keywords: dict[str,
         raise InputError(f"expected apmpc.{kind.__name__}, got {type(given).__name__}",
                          key="options", source="argument")
     return dataclasses.replace(given, **keywords) if keywords else given  # type: ignore[type-var]
+
+
+def checked_constraints(model: Any, constraints: Constraints | None) -> Constraints:
+    """``constraints`` (or none: unconstrained) checked against the model's sizes, for a
+    strategy's constructor (:meth:`Problem.build`, :meth:`Strategy.steer_to`).
+
+    Raises
+    ------
+    InputError
+        Not a :class:`~apmpc.models.constraints.Constraints`, or of other sizes (key
+        ``constraints``).
+    """
+    c = Constraints(model.n, model.m) if constraints is None else constraints
+    if not isinstance(c, Constraints):
+        raise InputError(f"expected apmpc.Constraints, got {type(c).__name__}",
+                         key="constraints")
+    c.check_dimensions(model.n, model.m)
+    return c
 
 
 class SolveLog:
@@ -160,7 +179,7 @@ class Problem:
         R = symmetric_psd(R, "R", plant.m, definite=R_definite)
         if terminal is not None:
             instance(terminal, "terminal", TerminalIngredients, "apmpc.TerminalIngredients")
-        return cls(plant, Q, R, Strategy.own_constraints(plant, constraints), terminal)
+        return cls(plant, Q, R, checked_constraints(plant, constraints), terminal)
 
 
 class Strategy(ABC):
@@ -197,7 +216,8 @@ class Strategy(ABC):
     coordinates, and :meth:`target_at`, :meth:`in_terminal` and :attr:`plant_constraints` state
     the target (the run's metrics are measured against them).  Regulation is the same code with
     x_s = 0, u_s = 0: ``_decide`` receives e = x - x_s and builds its packet with
-    :meth:`plant_input`, :meth:`plant_state` and :meth:`local_feedback`, so a decision with a
+    :attr:`coords` (:class:`~apmpc.loop.coordinates.ErrorCoordinates`: ``plant_input``,
+    ``plant_state``, ``local_feedback``), so a decision with a
     setpoint does exactly the work of one without.
 
     Attributes
@@ -251,9 +271,8 @@ class Strategy(ABC):
     estimate: dict[str, Any] | None = None
     target: SteadyState | None = None
     tightened_constraints: Constraints | None = None
-    # x_s and u_s as the decisions use them: 0.0 (the origin) until steer_to
-    _x_s: Array | float = 0.0
-    _u_s: Array | float = 0.0
+    #: e = x - x_s, v = u - u_s as the decisions use them (the origin until :meth:`steer_to`)
+    coords: ErrorCoordinates = ErrorCoordinates()
     #: Whether :meth:`session` is available: the scheme's :meth:`_new_session_state` re-creates
     #: every attribute a decision writes (the others are the shared problem).  A scheme
     #: without it is built anew for every session (:func:`apmpc.net.controller.fresh_strategy`).
@@ -321,7 +340,7 @@ class Strategy(ABC):
         before the first decision: the plant rests at u_s)."""
         if self._last_u is None:
             return np.zeros(self.model.m)
-        return self.error_input(self._last_u)
+        return self.coords.error_input(self._last_u)
 
     # ---- the target (x_s, u_s) ---------------------------------------------------------------
     def steer_to(self, target: SteadyState, *, constraints: Constraints | None = None) -> Self:
@@ -357,42 +376,18 @@ class Strategy(ABC):
                              f"u_s = {self.target.u.tolist()}: build one strategy per steady "
                              "state", key="target")
         if constraints is not None:
-            constraints = self.own_constraints(self.model, constraints)
-        self.target, self._x_s, self._u_s = target, target.x, target.u
+            constraints = checked_constraints(self.model, constraints)
+        self.target, self.coords = target, ErrorCoordinates(target)
         self._target_record = {"x_s": target.x.tolist(), "u_s": target.u.tolist(),
                                "y": None if target.y is None else target.y.tolist()}
         self._fallback, self._plant_constraints = None, constraints
         return self
 
-    def take_over(self, held: Array | None) -> None:
+    def _take_over(self, held: Array | None) -> None:
         """Take over a plant that holds the input ``held`` (plant coordinates; None: unknown)
         from another strategy: what :meth:`held_error_input` predicts with at the first
-        decision (a setpoint step, :class:`apmpc.strategies.tracking.Tracking`)."""
+        decision (a setpoint step, :class:`CompositeMixin`)."""
         self._last_u = None if held is None else np.asarray(held, float)
-
-    def plant_input(self, v: ArrayLike) -> Array:
-        """u = u_s + v: an input (or rows of inputs) of the shifted problem in plant
-        coordinates."""
-        return np.asarray(v, float) + self._u_s
-
-    def error_input(self, u: ArrayLike) -> Array:
-        """v = u - u_s: a plant input in the error coordinates of the shifted problem."""
-        return np.asarray(u, float) - self._u_s
-
-    def plant_state(self, e: ArrayLike) -> Array:
-        """x = x_s + e: a state (or rows of states) of the shifted problem in plant
-        coordinates."""
-        return np.asarray(e, float) + self._x_s
-
-    def local_feedback(self, K: Array | None, period: float | None = None,
-                       duration: float = math.inf, law: str | None = None) -> LocalFeedback:
-        """The local controller v = K e (or kappa(e)) at the plant, in plant coordinates:
-        u = u_s + K (x - x_s) (:class:`~apmpc.loop.protocol.LocalFeedback` with the offsets
-        x_ref = x_s, u_ref = u_s; none about the origin)."""
-        if self.target is None:
-            return LocalFeedback(K, period, duration, law=law)
-        return LocalFeedback(K, period, duration, law=law, x_ref=self.target.x,
-                             u_ref=self.target.u)
 
     @property
     def plant_constraints(self) -> Constraints:
@@ -427,16 +422,6 @@ class Strategy(ABC):
         applied to a self-triggered interval)."""
         self._warnings.setdefault(key, message)
 
-    @staticmethod
-    def own_constraints(model: Any, constraints: Constraints | None) -> Constraints:
-        """``constraints`` (or none) checked against the model's sizes, for a constructor."""
-        c = Constraints(model.n, model.m) if constraints is None else constraints
-        if not isinstance(c, Constraints):
-            raise InputError(f"expected apmpc.Constraints, got {type(c).__name__}",
-                             key="constraints")
-        c.check_dimensions(model.n, model.m)
-        return c
-
     @property
     def warnings(self) -> list[str]:
         """The warnings recorded since the last :meth:`reset`, in order."""
@@ -462,18 +447,17 @@ class Strategy(ABC):
         n = self.model.n
         if type(x) is np.ndarray and x.dtype == np.float64 and x.shape == (n,) \
                 and math.isfinite(x @ x):      # finite entries (x'x is NaN or inf otherwise)
-            return self.decide_checked(float(t), x.copy())
+            return self._decide_checked(float(t), x.copy())
         state = as_vector(x, "x", n)
         if not np.all(np.isfinite(state)):
             raise InputError(f"expected a finite state, got {state.tolist()}", key="x")
-        return self.decide_checked(float(t), state)
+        return self._decide_checked(float(t), state)
 
-    def decide_checked(self, t: float, x: Array) -> ControlPacket:
+    def _decide_checked(self, t: float, x: Array) -> ControlPacket:
         """:meth:`decide` for a (t, x) already checked: a finite float time and a finite float
-        plant state of the model's size (a wrapper strategy passing on what its own
-        :meth:`decide` checked, :class:`apmpc.strategies.tracking.Tracking`).  ``_decide``
-        sees the error e = x - x_s."""
-        packet = self._decide(t, x - self._x_s)
+        plant state of the model's size (a composite passing on what its own :meth:`decide`
+        checked, :class:`CompositeMixin`).  ``_decide`` sees the error e = x - x_s."""
+        packet = self._decide(t, self.coords.error_state(x))
         self._remember(packet)
         return self._with_target(packet)
 
@@ -492,8 +476,8 @@ class Strategy(ABC):
     def _decide(self, t: float, x: Array) -> ControlPacket:
         """The strategy's decision at a validated time t and error state x = x(t) - x_s (the
         plant state itself about the origin): what :meth:`decide` returns, in plant
-        coordinates (built with :meth:`plant_input`, :meth:`plant_state`,
-        :meth:`local_feedback`)."""
+        coordinates (built with :attr:`coords`: ``plant_input``, ``plant_state``,
+        ``local_feedback``)."""
 
     @property
     def fallback_gain(self) -> Array | None:
@@ -510,8 +494,8 @@ class Strategy(ABC):
         cached = self._fallback
         if cached is None or cached[0] is not K \
                 or cached[1] != self.base_interval:       # one (immutable) object while they hold
-            fallback = (self.local_feedback(K, period=self.base_interval) if K is not None
-                        else HoldLast())
+            fallback = (self.coords.local_feedback(K, period=self.base_interval)
+                        if K is not None else HoldLast())
             cached = self._fallback = (K, self.base_interval, fallback)
         return cached[2]
 
@@ -525,7 +509,7 @@ class Strategy(ABC):
         if isinstance(fb, LocalFeedback):
             schedule = dataclasses.replace(fb, duration=interval)
         else:
-            u = self.plant_input(self.held_error_input())
+            u = self.coords.plant_input(self.held_error_input())
             schedule = SampleAndHold(u[None, :], np.array([interval]))
         return self._with_target(ControlPacket(
             t=t, schedule=schedule, next_report=ReportAt(t + interval), fallback=fb,
@@ -537,7 +521,7 @@ class Strategy(ABC):
         measured against it (:func:`apmpc.loop.metrics.compute_metrics`)."""
         return None if self.target is None else self.target.x
 
-    def target_entry(self, t: float) -> dict[str, Any]:
+    def _target_entry(self, t: float) -> dict[str, Any]:
         """The record of :meth:`target_schedule` for a segment that starts at ``t`` with this
         strategy: ``t``, ``x_s``, ``u_s``, ``y`` and ``terminal`` ({P, level} of Phi around
         x_s, or None)."""
@@ -551,16 +535,18 @@ class Strategy(ABC):
 
     def target_schedule(self) -> list[dict[str, Any]] | None:
         """The setpoints of a run as data, for a record that outlives the strategy (the plant's
-        log over a real network, the run's settings): one :meth:`target_entry` per segment,
+        log over a real network, the run's settings): one :meth:`_target_entry` per segment,
         consistent with :meth:`target_at` and :meth:`in_terminal`.  None: the origin and
         :attr:`terminal`, the regulation problem."""
-        return None if self.target is None else [self.target_entry(0.0)]
+        return None if self.target is None else [self._target_entry(0.0)]
 
     def in_terminal(self, t: float, x: Array) -> bool | None:
         """Whether the plant state ``x`` at time ``t`` is in the terminal set Phi of the
         scheme's target, x - x_s in Phi of :attr:`terminal` (None: the scheme has no terminal
         set)."""
-        return None if self.terminal is None else bool(self.terminal.contains(x - self._x_s))
+        if self.terminal is None:
+            return None
+        return bool(self.terminal.contains(self.coords.error_state(x)))
 
     def calibrate(self, x0: ArrayLike) -> float | None:
         """Fix the run-wide constants at the initial plant state ``x0`` (its error x0 - x_s
@@ -657,7 +643,7 @@ class CompositeMixin(Strategy):
       (taking over the input the plant holds, its warnings kept); its packets and failure
       packets report by the next part's start at the latest (``capped(t_{i+1})``);
     * the fallback, :attr:`last_input`, the target and the terminal set are the active part's;
-      the target schedule is every part's :meth:`~Strategy.target_entry`;
+      the target schedule is every part's :meth:`~Strategy._target_entry`;
     * :meth:`reset`, :meth:`restart`, :meth:`set_state_error`, the warnings and the solve log
       cover every part; the local laws and the disturbance bound combine theirs; the
       calibration and the infeasible-start hint are the first part's.
@@ -713,7 +699,7 @@ class CompositeMixin(Strategy):
                 self.warn_once(message, message)
             held = self._parts[self._active].last_input
             part.reset()
-            part.take_over(held)                    # the plant still holds the last input
+            part._take_over(held)                    # the plant still holds the last input
         self._active = i
         return part
 
@@ -728,9 +714,9 @@ class CompositeMixin(Strategy):
 
     def _decide(self, t: float, x: Array) -> ControlPacket:
         i = self.part_index(t)
-        return self._capped(i, self._enter(i).decide_checked(t, x))
+        return self._capped(i, self._enter(i)._decide_checked(t, x))
 
-    def decide_checked(self, t: float, x: Array) -> ControlPacket:
+    def _decide_checked(self, t: float, x: Array) -> ControlPacket:
         """The checked report passed on to the active part, which subtracts its x_s,
         remembers its input and adds its target to the certificate (the composite has no
         target and remembers nothing of its own: :attr:`last_input` is the part's)."""
@@ -761,9 +747,9 @@ class CompositeMixin(Strategy):
         return self._parts[self.part_index(t)].target_at(t)
 
     def target_schedule(self) -> list[dict[str, Any]]:
-        """Every part's :meth:`~Strategy.target_entry` from its start: x_s, u_s, y and the
+        """Every part's :meth:`~Strategy._target_entry` from its start: x_s, u_s, y and the
         terminal set around x_s (its Phi)."""
-        return [part.target_entry(t) for t, part in zip(self._starts, self._parts, strict=True)]
+        return [part._target_entry(t) for t, part in zip(self._starts, self._parts, strict=True)]
 
     def in_terminal(self, t: float, x: Array) -> bool | None:
         """Whether x is in the active part's terminal set around its x_s (None when it has

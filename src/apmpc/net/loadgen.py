@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .._validation import Array
+from ..errors import InputError
 from ..loop.protocol import ControlPacket, StateReport
 from ..scenario.loading import Scenario
 from .secure import Envelope
@@ -166,7 +167,8 @@ class LoadGenerator:
     async def add(self, count: int) -> list[EmulatedPlant]:
         """Start ``count`` more plants (each opens its socket and starts reporting)."""
         if len(self.plants) + count > len(self.keys):
-            raise ValueError(f"{len(self.plants) + count} plants, but {len(self.keys)} keys")
+            raise InputError(f"{len(self.plants) + count} plants, but {len(self.keys)} keys",
+                             key="count", source="argument")
         new = []
         for _ in range(count):
             i = len(self.plants)

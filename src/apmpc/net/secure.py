@@ -338,7 +338,8 @@ class Sealer:
     def seal(self, payload: bytes, *, sent_at: float | None = None) -> bytes:
         """The datagram of ``payload`` under this sealer's own key and plant id."""
         if self._key is None:
-            raise ValueError("this sealer has no key of its own")
+            raise InputError("this sealer has no key of its own: use seal_with", key="key",
+                             source="argument")
         return self.seal_with(self._key, self.plant_id, payload, sent_at=sent_at)
 
     def seal_with(self, key: bytes, plant_id: int | None, payload: bytes, *,

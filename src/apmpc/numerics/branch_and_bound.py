@@ -184,7 +184,7 @@ def _enclosure_norm_bound(J_lo: np.ndarray, J_hi: np.ndarray, weight: Weight | N
         factor = 1.0
     else:
         if r != c:
-            raise ValueError("the P-norm needs a square matrix")
+            raise InputError("the P-norm needs a square matrix", key="weight", source="argument")
         T_c = weight.S @ J_c @ weight.Si
         gamma = 4 * (r + 1) * EPS
         T_r = (weight.absS @ J_r @ weight.absSi

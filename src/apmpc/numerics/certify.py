@@ -54,6 +54,7 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ..errors import InputError
 from .intervals import interval_eval
 
 __all__ = ["CertifyResult", "DecreaseCondition", "certify_decrease", "largest_certified_level"]
@@ -101,7 +102,7 @@ class CertifyResult:
 def _sym_power(S: np.ndarray, p: float) -> np.ndarray:
     w, V = np.linalg.eigh(0.5 * (S + S.T))
     if np.min(w) <= 0:
-        raise ValueError("matrix is not positive definite")
+        raise InputError("matrix is not positive definite")
     return (V * w**p) @ V.T
 
 
@@ -131,10 +132,10 @@ class DecreaseCondition:
         P = np.asarray(P, float)
         Q_star = np.asarray(Q_star, float)
         if K.shape != (m, n) or P.shape != (n, n) or Q_star.shape != (n, n):
-            raise ValueError(f"expected K {(m, n)}, P and Q_star {(n, n)}; got "
+            raise InputError(f"expected K {(m, n)}, P and Q_star {(n, n)}; got "
                              f"{K.shape}, {P.shape}, {Q_star.shape}")
         if not (np.isfinite(rho) and np.isfinite(c) and 0 < c < rho):
-            raise ValueError(f"need 0 < c < rho, got c={c}, rho={rho}")
+            raise InputError(f"need 0 < c < rho, got c={c}, rho={rho}")
         self.n, self.rho, self.c = n, float(rho), float(c)
         self.target = self.rho - self.c
         self.P = 0.5 * (P + P.T)
@@ -143,20 +144,20 @@ class DecreaseCondition:
         z = ca.SX.sym("z", n)
         xdot = f(z, ca.mtimes(ca.DM(K), z))
         if xdot.numel() != n:
-            raise ValueError(f"f(x, u) must return {n} entries, got {xdot.numel()}")
+            raise InputError(f"f(x, u) must return {n} entries, got {xdot.numel()}")
         xdot = ca.reshape(xdot, n, 1)
         self._f_cl = ca.Function("f_cl", [z], [xdot])
         self._jac = ca.Function("J_cl", [z], [ca.densify(ca.jacobian(xdot, z))])
         f0 = np.asarray(self._f_cl(np.zeros(n))).ravel()
         if np.any(f0 != 0):
-            raise ValueError(f"the origin must be an equilibrium, f(0, 0) = {f0.tolist()}")
+            raise InputError(f"the origin must be an equilibrium, f(0, 0) = {f0.tolist()}")
         self.A_K = np.asarray(self._jac(np.zeros(n)))
 
         try:
             P_mh = _sym_power(self.P, -0.5)
             Qhat_mh = _sym_power(P_mh @ self.Q_star @ P_mh, -0.5)
         except ValueError as exc:
-            raise ValueError("P and Q_star must be symmetric positive definite") from exc
+            raise InputError("P and Q_star must be symmetric positive definite") from exc
         self.H = P_mh @ Qhat_mh
         self.G = self.H.T @ self.P  # = Qhat^{-1/2} P^{1/2}
         self.P_inv = np.linalg.inv(self.P)
@@ -166,7 +167,7 @@ class DecreaseCondition:
         S_K = self._T(self.A_K)  # = -rho I when P solves the Lyapunov equation exactly
         resid = np.linalg.norm(S_K + self.rho * np.eye(n), 2)
         if resid > 1e-6 * max(1.0, self.rho):
-            raise ValueError("P does not solve A_K' P + P A_K = -rho Q* (residual "
+            raise InputError("P does not solve A_K' P + P A_K = -rho Q* (residual "
                              f"{resid:.3g} in the scaled form), with A_K the Jacobian of "
                              "f(x, Kx) at 0")
         lyap = np.linalg.eigvalsh(S_K)[-1] + self.rho
@@ -343,7 +344,7 @@ def certify_decrease(f: ca.Function, K: ArrayLike, P: ArrayLike, Q_star: ArrayLi
         ``ok=True`` only if the inequality is proved on the whole of ``Phi_level``.
     """
     if not (np.isfinite(level) and level >= 0):
-        raise ValueError(f"level must be finite and >= 0, got {level}")
+        raise InputError(f"level must be finite and >= 0, got {level}")
     cond = DecreaseCondition(f, K, P, Q_star, rho, c)
     return _branch_and_bound(cond, float(level), int(max_boxes), int(batch_size))
 
@@ -377,7 +378,7 @@ def largest_certified_level(f: ca.Function, K: ArrayLike, P: ArrayLike, Q_star: 
         certifies.
     """
     if not (np.isfinite(level_max) and level_max > 0):
-        raise ValueError(f"level_max must be finite and > 0, got {level_max}")
+        raise InputError(f"level_max must be finite and > 0, got {level_max}")
     cond = DecreaseCondition(f, K, P, Q_star, rho, c)
 
     def run(level: float) -> CertifyResult:

@@ -27,6 +27,8 @@ import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ..errors import InputError
+
 __all__ = ["TRANSCENDENTAL_ULPS", "interval_eval", "supported_operations"]
 
 TRANSCENDENTAL_ULPS = 8
@@ -348,16 +350,18 @@ def interval_eval(fun: ca.Function, lo: ArrayLike, hi: ArrayLike) -> tuple[np.nd
     if not fun.is_a("SXFunction"):
         raise TypeError("interval_eval needs an SX casadi.Function (use fun.expand())")
     if fun.n_in() != 1 or fun.n_out() != 1:
-        raise ValueError("interval_eval needs a Function with one input and one output")
+        raise InputError("expected a Function with one input and one output", key="fun",
+                         source="argument")
     if not fun.sparsity_in(0).is_dense():
-        raise ValueError("the input of the Function must be dense")
+        raise InputError("expected a Function with a dense input", key="fun", source="argument")
     lo = np.atleast_2d(np.asarray(lo, float))
     hi = np.atleast_2d(np.asarray(hi, float))
     n_in = fun.nnz_in(0)
     if lo.shape != hi.shape or lo.ndim != 2 or lo.shape[1] != n_in:
-        raise ValueError(f"lo and hi must have shape (B, {n_in}); got {lo.shape}, {hi.shape}")
+        raise InputError(f"expected lo and hi of shape (B, {n_in}), got {lo.shape}, {hi.shape}",
+                         key="lo, hi", source="argument")
     if np.any(lo > hi):
-        raise ValueError("every box needs lo <= hi")
+        raise InputError("expected lo <= hi in every box", key="lo, hi", source="argument")
     nb = lo.shape[0]
     sp_out = fun.sparsity_out(0)
     out_index = np.asarray(sp_out.find(), int)

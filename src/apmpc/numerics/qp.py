@@ -161,7 +161,8 @@ class Solver(ABC):
         self.lo = np.array(problem.lo, float)
         self.hi = np.array(problem.hi, float)
         if (problem.lb is None) != (problem.ub is None):
-            raise ValueError("give both bounds lb and ub, or neither")
+            raise InputError("expected both bounds lb and ub, or neither", key="lb, ub",
+                             source="argument")
         self.has_bounds = problem.lb is not None
         n = self.f.size
         self.lb = np.array(problem.lb, float) if self.has_bounds else np.full(n, -np.inf)
@@ -213,9 +214,10 @@ class Solver(ABC):
             For a Hessian of an LP or bounds of a problem set up without them.
         """
         if H is not None and self.is_lp:
-            raise ValueError("an LP has no Hessian to update")
+            raise InputError("an LP has no Hessian to update", key="H", source="argument")
         if (lb is not None or ub is not None) and not self.has_bounds:
-            raise ValueError("the problem was set up without bounds")
+            raise InputError("the problem was set up without bounds", key="lb, ub",
+                             source="argument")
         changed = set()
         if H is not None:
             self.H = H if sp.issparse(H) else np.asarray(H, float)

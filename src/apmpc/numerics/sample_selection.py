@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from ..errors import InputError
 from ._lazy import lazy
 
 brentq = lazy("scipy.optimize", "brentq")
@@ -102,7 +103,7 @@ def optimal_split(tau: float, L_phi: float) -> float:
     - 1): the root of (4.31), found by a bracketing root finder (Lemma 4.5).  For
     L_phi -> 0 the maximiser is tau / 2."""
     if tau <= 0.0:
-        raise ValueError("tau must be positive")
+        raise InputError(f"expected a positive interval, got {tau}", key="tau", source="argument")
     if L_phi * tau < 1e-8:
         return 0.5 * tau
 

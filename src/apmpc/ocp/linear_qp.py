@@ -50,7 +50,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from .._validation import Array
-from ..errors import InfeasibleProblem, SolverFailure
+from ..errors import InfeasibleProblem, InputError, SolverFailure
 from ..models.constraints import Constraints
 from ..numerics.discretization import SampledData
 from ..numerics.solvers import (
@@ -192,7 +192,8 @@ class SampledDataQP:
                  terminal_level: float | None = None, solver: str = DEFAULT_SOLVER,
                  solver_options: Mapping[str, Any] | None = None):
         if not 1 <= pattern <= N_p:
-            raise ValueError(f"pattern must lie in 1..{N_p}, got {pattern}")
+            raise InputError(f"expected a pattern in 1..{N_p}, got {pattern}", key="pattern",
+                             source="argument")
         self.pattern = pattern
         self.delta = delta
         self.N_p = N_p

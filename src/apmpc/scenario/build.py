@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from .._validation import file_path, in_interval, instance
-from ..errors import InputError, StopRequested, stop_requested
+from ..errors import Cancellation, InputError
 from ..loop.channel import Channel
 from ..loop.controller_node import InitialDecisionFailed, InitialInfeasible
 from ..loop.result import Result
@@ -101,18 +101,16 @@ class Scenario:
         kind = "linear" if isinstance(self.model, LinearModel) else "nonlinear"
         return {"kind": kind, "from": plant_kind(self.data.get("plant", {}))[1]}
 
-    def run(self, progress: Callable[[float, float], None] | None = None) -> Result:
+    def run(self, progress: Callable[[float, float], None] | None = None, *,
+            cancel: Cancellation | None = None) -> Result:
         """Simulate the closed loop.  A first decision that fails (infeasible, or a solver
-        failure such as DAQP's or IPOPT's at x0) is bad input: InputError before the run."""
-        strategy = self.strategy
+        failure such as DAQP's or IPOPT's at x0) is bad input: InputError before the run.
 
-        def checked_progress(t: float, total: float) -> None:
-            # a stop requested by a signal also ends a run whose solver swallowed the
-            # KeyboardInterrupt (recorded as a failed decision): at the next step
-            if stop_requested():
-                raise StopRequested()
-            if progress is not None:
-                progress(t, total)
+        ``progress(t, duration)`` is called as the run advances; ``cancel``, the job's stop
+        request (:class:`apmpc.errors.Cancellation`), is looked at every step: once requested,
+        the run raises :class:`apmpc.errors.StopRequested` at its next step, even when a
+        solver swallowed the KeyboardInterrupt that came with the signal."""
+        strategy = self.strategy
 
         try:
             return simulate(self.model, strategy, self.x0, self.duration,
@@ -123,7 +121,7 @@ class Scenario:
                             scenario=self.name,
                             settings={"scenario_file": self.source, "scenario": self.data,
                                       "plant_kind": self.plant_kind()},
-                            progress=checked_progress, strict_start=True,
+                            progress=progress, cancel=cancel, strict_start=True,
                             sensor=self.sensor, estimator=self.estimator, x_hat0=self.x_hat0)
         except InitialDecisionFailed as exc:
             raise self.initial_failure(exc) from None

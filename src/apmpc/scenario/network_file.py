@@ -76,7 +76,7 @@ from ..loop.engine import retry_timeout
 from ..loop.many_loops import NetworkRun, SharedLink, run_loops
 from ..loop.medium import MACS, Medium, mac_keys, make_medium
 from ..loop.protocol import StateReport
-from ..loop.simulation import ClosedLoop
+from ..loop.simulation import ClosedLoop, SimulationOptions
 from ..loop.wire import encode
 from . import registry, schema
 from .build import Scenario, scenario_from_dict
@@ -378,11 +378,13 @@ class Network:
             loops.append(ClosedLoop(
                 sc.model, sc.strategy, sc.x0, duration,
                 link=functools.partial(SharedLink, i, medium, compute=compute),
-                timeout=timeout, disturbance=sc.disturbance, output_step=sc.output_step,
-                convergence_radius=sc.convergence_radius, reltol=sc.reltol, scenario=sc.name,
-                strict_start=True, sensor=sc.sensor, estimator=sc.estimator, x_hat0=sc.x_hat0,
-                settings={"scenario_file": sc.source, "network": self.source,
-                          "medium": medium.describe()}))
+                timeout=timeout, options=SimulationOptions(
+                    disturbance=sc.disturbance, output_step=sc.output_step,
+                    convergence_radius=sc.convergence_radius, reltol=sc.reltol,
+                    scenario=sc.name, strict_start=True, sensor=sc.sensor,
+                    estimator=sc.estimator, x_hat0=sc.x_hat0,
+                    settings={"scenario_file": sc.source, "network": self.source,
+                              "medium": medium.describe()})))
         try:
             with section("channel"):           # a datagram longer than the TDMA slot
                 return run_loops(loops, medium, duration, progress)

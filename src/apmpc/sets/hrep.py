@@ -38,6 +38,7 @@ from scipy.linalg import null_space
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from ..errors import InputError
 from ..numerics._lazy import lazy
 
 linprog = lazy("scipy.optimize", "linprog")
@@ -397,7 +398,7 @@ def _irredundant(Hn: np.ndarray, hn: np.ndarray, method: str,
     ``vertices`` and ``chebyshev``.
     """
     if method not in ("auto", "lp", "qhull"):
-        raise ValueError(f"unknown method {method!r}: expected 'auto', 'lp' or 'qhull'")
+        raise InputError(f"unknown method {method!r}: expected 'auto', 'lp' or 'qhull'")
     _m, n = Hn.shape
     rows = _dedupe(Hn, hn)
     Hd, hd = Hn[rows], hn[rows]
@@ -431,11 +432,11 @@ def _irredundant(Hn: np.ndarray, hn: np.ndarray, method: str,
             cand, V = _minimal_qhull(Hd, hd, c)
         except _Unbounded:
             if method == "qhull":
-                raise ValueError("minimal(method='qhull') needs a bounded polytope") from None
+                raise InputError("minimal(method='qhull') needs a bounded polytope") from None
             V = None
         except _qhull_error() as err:
             if method == "qhull":
-                raise ValueError(f"qhull failed: {err}") from None
+                raise InputError(f"qhull failed: {err}") from None
             V = None
         if V is not None:
             out["rows"] = rows[cand]
@@ -445,7 +446,7 @@ def _irredundant(Hn: np.ndarray, hn: np.ndarray, method: str,
             warnings.warn("qhull redundancy removal failed its verification; finished by LP",
                           RuntimeWarning, stacklevel=3)
     elif method == "qhull":
-        raise ValueError("minimal(method='qhull') needs a bounded, full-dimensional polytope")
+        raise InputError("minimal(method='qhull') needs a bounded, full-dimensional polytope")
     Hd, hd, rows = Hd[cand], hd[cand], rows[cand]
     keep = _minimal_lp(Hd, hd, c if full else None, r if full else 0.0)
     out["rows"] = rows[keep]
@@ -477,12 +478,12 @@ def _vertices_1d(Hn: np.ndarray, hn: np.ndarray) -> np.ndarray:
     up = hn[Hn[:, 0] > 0]
     lo = -hn[Hn[:, 0] < 0]
     if not (up.size and lo.size):
-        raise ValueError("the polytope is unbounded: no V-representation")
+        raise InputError("the polytope is unbounded: no V-representation")
     a, b = float(lo.max()), float(up.min())
     if b < a - REDUNDANCY_TOL * max(1.0, abs(a)):
-        raise ValueError("the polytope is empty: no vertices")
+        raise InputError("the polytope is empty: no vertices")
     if b - a <= _interior_tol(hn):
-        raise ValueError("the polytope is not full-dimensional (a point)")
+        raise InputError("the polytope is not full-dimensional (a point)")
     return np.array([[a], [b]])
 
 
@@ -493,25 +494,25 @@ def _vertices_nd(Hn: np.ndarray, hn: np.ndarray, c: np.ndarray, r: float,
     whether the set is bounded (called only when qhull's result suggests it is not).
     ValueError when the set is empty, unbounded or not full-dimensional."""
     if r < -_interior_tol(hn):
-        raise ValueError("the polytope is empty: no vertices")
+        raise InputError("the polytope is empty: no vertices")
     if r == np.inf:
-        raise ValueError("the polytope is unbounded: no V-representation")
+        raise InputError("the polytope is unbounded: no V-representation")
     if not r > _interior_tol(hn):
-        raise ValueError("the polytope is not full-dimensional (Chebyshev radius "
+        raise InputError("the polytope is not full-dimensional (Chebyshev radius "
                          f"{r:.3g}); vertices need a strictly interior point")
     try:
         V = _hsi(Hn, hn, c).V
     except _qhull_error() as err:
         if not bounded():
-            raise ValueError("the polytope is unbounded: no V-representation") from None
+            raise InputError("the polytope is unbounded: no V-representation") from None
         # Near-degenerate redundant rows are the usual cause: retry on the LP-minimal rows.
         keep = _minimal_lp(Hn, hn, c, r)
         try:
             V = _hsi(Hn[keep], hn[keep], c).V
         except _qhull_error():
-            raise ValueError(f"vertex enumeration failed in qhull: {err}") from None
+            raise InputError(f"vertex enumeration failed in qhull: {err}") from None
     if np.abs(V - c).max() > 1e10 * max(1.0, r) and not bounded():
-        raise ValueError("the polytope is unbounded: no V-representation")
+        raise InputError("the polytope is unbounded: no V-representation")
     return V
 
 

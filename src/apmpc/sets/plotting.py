@@ -6,6 +6,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..errors import InputError
+
 if TYPE_CHECKING:
     from .polytope import Polytope
 
@@ -35,7 +37,8 @@ def plot_polytope(P: Polytope, ax: Any = None, **kwargs: Any) -> Any:
     matplotlib.axes.Axes
     """
     if P.dim != 2:
-        raise ValueError(f"plot needs a 2-D polytope, got dimension {P.dim}")
+        raise InputError(f"expected a 2-D polytope, got dimension {P.dim}", key="P",
+                         source="argument")
     if ax is None:
         import matplotlib.pyplot as plt
 

@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from scipy.linalg import null_space
 
+from ..errors import InputError
 from ..numerics._lazy import lazy
 from .hrep import (
     _LP_OPTIONS,
@@ -98,13 +99,17 @@ class Polytope:
         H = np.array(H, dtype=float)
         h = np.array(h, dtype=float).reshape(-1)
         if H.ndim != 2:
-            raise ValueError(f"H must be a 2-D array (m, n), got shape {H.shape}")
+            raise InputError(f"expected a 2-D array (m, n), got shape {H.shape}", key="H",
+                             source="argument")
         if H.shape[1] < 1:
-            raise ValueError("the dimension n must be at least 1")
+            raise InputError("expected at least one column (the dimension n >= 1)", key="H",
+                             source="argument")
         if h.shape != (H.shape[0],):
-            raise ValueError(f"h must have {H.shape[0]} entries, got {h.size}")
+            raise InputError(f"expected {H.shape[0]} entries (one per row of H), got {h.size}",
+                             key="h", source="argument")
         if not np.all(np.isfinite(H)) or np.any(np.isnan(h)):
-            raise ValueError("H must be finite and h must not contain NaN")
+            raise InputError("expected a finite H and an h without NaN", key="H, h",
+                             source="argument")
         H.setflags(write=False)
         h.setflags(write=False)
         self.H: np.ndarray = H
@@ -133,7 +138,7 @@ class Polytope:
         lo, up = np.broadcast_arrays(np.atleast_1d(np.asarray(lower, float)),
                                      np.atleast_1d(np.asarray(upper, float)))
         if lo.ndim != 1:
-            raise ValueError("lower and upper must be vectors")
+            raise InputError("expected vectors", key="lower, upper", source="argument")
         n = lo.size
         I = np.eye(n)
         H = np.vstack([I[np.isfinite(up)], -I[np.isfinite(lo)]])
@@ -162,7 +167,7 @@ class Polytope:
         if V.ndim == 1:
             V = V[:, None]
         if V.ndim != 2 or V.shape[0] == 0:
-            raise ValueError("V must be a non-empty (N, n) array")
+            raise InputError("expected a non-empty (N, n) array", key="V", source="argument")
         H, h, vertices = _hull_rows(V)
         P = cls(H, h)
         P._minimal = True
@@ -325,7 +330,7 @@ class Polytope:
     def _compute_vertices(self) -> np.ndarray:
         Hn, hn, empty = self._normalised()
         if empty:
-            raise ValueError("the polytope is empty: no vertices")
+            raise InputError("the polytope is empty: no vertices")
         if self.dim == 1:
             return _vertices_1d(Hn, hn)
         c, r = self.chebyshev()
@@ -341,7 +346,7 @@ class Polytope:
         """
         alpha = float(alpha)
         if not alpha >= 0.0:
-            raise ValueError(f"alpha must be >= 0, got {alpha}")
+            raise InputError(f"alpha must be >= 0, got {alpha}")
         out = Polytope(self.H, alpha * self.h)
         if alpha > 0.0:
             out._minimal = self._minimal
@@ -365,7 +370,7 @@ class Polytope:
         """
         M = np.atleast_2d(np.asarray(M, float))
         if M.shape[0] != self.dim:
-            raise ValueError(f"M must have {self.dim} rows, got shape {M.shape}")
+            raise InputError(f"M must have {self.dim} rows, got shape {M.shape}")
         return Polytope(self.H @ M, self.h)
 
     def linear_map(self, M: ArrayLike) -> Polytope:
@@ -384,7 +389,7 @@ class Polytope:
         M = np.atleast_2d(np.asarray(M, float))
         n = self.dim
         if M.shape[1] != n:
-            raise ValueError(f"M must have {n} columns, got shape {M.shape}")
+            raise InputError(f"M must have {n} columns, got shape {M.shape}")
         k = M.shape[0]
         if k == n and np.linalg.cond(M) < 1e12:
             out = Polytope(self.H @ np.linalg.inv(M), self.h)
@@ -442,11 +447,11 @@ class Polytope:
         dims = [int(d) for d in dims]
         n = self.dim
         if not dims or len(set(dims)) != len(dims) or min(dims) < 0 or max(dims) >= n:
-            raise ValueError(f"dims must be distinct coordinates in 0..{n - 1}, got {dims}")
+            raise InputError(f"dims must be distinct coordinates in 0..{n - 1}, got {dims}")
         if method == "vertices":
             return Polytope.from_vertices(self.vertices[:, dims])
         if method != "fourier-motzkin":
-            raise ValueError(f"unknown method {method!r}: expected 'fourier-motzkin' or "
+            raise InputError(f"unknown method {method!r}: expected 'fourier-motzkin' or "
                              "'vertices'")
         if sorted(dims) == list(range(n)):
             return Polytope(self.H[:, dims], self.h).minimal(prune)
@@ -490,7 +495,7 @@ class Polytope:
         single = X.ndim == 1
         X2 = np.atleast_2d(X)
         if X2.ndim != 2 or X2.shape[1] != self.dim:
-            raise ValueError(f"x must have shape ({self.dim},) or (N, {self.dim})")
+            raise InputError(f"x must have shape ({self.dim},) or (N, {self.dim})")
         Hn, hn, empty = self._normalised()
         if empty:
             ok = np.zeros(X2.shape[0], bool)
@@ -555,12 +560,12 @@ class Polytope:
             If 0 is not in the interior of the set.
         """
         if not self.contains_origin_in_interior():
-            raise ValueError("the gauge needs 0 in the interior of the set")
+            raise InputError("the gauge needs 0 in the interior of the set")
         X = np.asarray(x, float)
         single = X.ndim == 1
         X2 = np.atleast_2d(X)
         if X2.ndim != 2 or X2.shape[1] != self.dim:
-            raise ValueError(f"x must have shape ({self.dim},) or (N, {self.dim})")
+            raise InputError(f"x must have shape ({self.dim},) or (N, {self.dim})")
         Hn, hn, _ = self._normalised()
         if Hn.shape[0] == 0:
             g = np.zeros(X2.shape[0])
@@ -598,4 +603,4 @@ class Polytope:
         if not isinstance(other, Polytope):
             raise TypeError(f"expected a Polytope, got {type(other).__name__}")
         if other.dim != self.dim:
-            raise ValueError(f"dimension mismatch: {self.dim} and {other.dim}")
+            raise InputError(f"dimension mismatch: {self.dim} and {other.dim}")

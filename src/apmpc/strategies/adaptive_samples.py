@@ -484,7 +484,7 @@ class AdaptiveSamples(DelayMixin, FloorMixin, DualModeStrategy):
         InputError
             (key ``region``) when a given region does not hold x0, or the constants cannot
             be bounded over the region."""
-        e = as_vector(x0, "x0", self.model.n) - self._x_s
+        e = as_vector(x0, "x0", self.model.n) - self.coords.x_s
         if self.pending:
             self._bound_around(e)
         elif self.region_given is not None:
@@ -576,7 +576,7 @@ class AdaptiveSamples(DelayMixin, FloorMixin, DualModeStrategy):
         held = local.schedule.last_input()
         try:
             sol = self._solve(self._predicted(x, None if held is None
-                                              else self.error_input(held)), t + self.tau_d)
+                                              else self.coords.error_input(held)), t + self.tau_d)
         except (SolverFailure, InfeasibleProblem) as exc:
             self.check.reset()
             return {"holds": None, "reason": f"J* at the entry into Phi not available: {exc}"}
@@ -767,10 +767,10 @@ class AdaptiveSamples(DelayMixin, FloorMixin, DualModeStrategy):
             cert["floor"] = a_priori.pop("floor")     # apply_floor's {requested, applied}
         durations = list(iv.deltas)
         if self.tau_d > 0:
-            cert["predicted_state"] = self.plant_state(x)
+            cert["predicted_state"] = self.coords.plant_state(x)
             durations[-1] += self.tau_d       # held until the next packet starts
         return ControlPacket(t=t, start=start if self.tau_d > 0 else None,
-                             schedule=SampleAndHold(self.plant_input(samples),
+                             schedule=SampleAndHold(self.coords.plant_input(samples),
                                                     np.array(durations)),
                              next_report=ReportAt(start + total), fallback=self.fallback(),
                              certificate=cert)

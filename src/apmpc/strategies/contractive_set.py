@@ -328,7 +328,7 @@ class ContractiveSetMPC(DelayMixin, Strategy):
         packet's start); report at t + (i + d) delta."""
         start = t + self.d * self.delta
         return ControlPacket(t=t, start=start if self.d else None,
-                             schedule=SampleAndHold(self.plant_input(u)[None, :],
+                             schedule=SampleAndHold(self.coords.plant_input(u)[None, :],
                                                     np.array([(i + self.d) * self.delta])),
                              next_report=ReportAt(start + i * self.delta),
                              fallback=self.fallback(), certificate=cert)

@@ -76,7 +76,7 @@ class DualMode:
         """kappa sampled every delta_l at the plant (for schedules that run out), in the plant
         coordinates of ``owner``'s target."""
         K, law = self._law()
-        return owner.local_feedback(K, period=self.delta_l, law=law)
+        return owner.coords.local_feedback(K, period=self.delta_l, law=law)
 
     def packet(self, t: float, x: Array, owner: Strategy) -> ControlPacket:
         """The dual-mode packet at the error x(t_k) - x_s in Phi, in the plant coordinates of
@@ -84,10 +84,10 @@ class DualMode:
         cert = {"local": True, "V_f": float(self.terminal.value(x))}
         if self.local_mode == "plant":
             K, law = self._law()
-            sched = owner.local_feedback(K, None, math.inf, law=law)
+            sched = owner.coords.local_feedback(K, None, math.inf, law=law)
             return ControlPacket(t=t, schedule=sched, next_report=NoReport(), fallback=sched,
                                  mode="local", certificate=cert)
-        u = owner.plant_input(self.kappa(x))
+        u = owner.coords.plant_input(self.kappa(x))
         return ControlPacket(t=t, schedule=SampleAndHold(u[None, :], np.array([self.delta_l])),
                              next_report=ReportAt(t + self.delta_l),
                              fallback=self.fallback(owner), mode="local", certificate=cert)

@@ -281,7 +281,7 @@ class _FeedbackTrigger(DelayMixin, Strategy):
         start = t + self.tau_d
         if self.tau_d > 0:
             cert["V_start"] = V_p
-            cert["x_start"] = self.plant_state(x_p).tolist()
+            cert["x_start"] = self.coords.plant_state(x_p).tolist()
         packet, claims = self._packet(t, start, x_p, v, cert)
         self._previous = (start, x_p, v, V_p if claims else None)
         return packet
@@ -413,7 +413,7 @@ class EventTriggeredFeedback(_FeedbackTrigger):
                 cert: dict[str, Any]) -> tuple[ControlPacket, bool]:
         # (2.3) on e = x - x_s about the predicted start: ||x(t) - x_p|| > sigma_c ||x_p - x_s||
         # + epsilon; the plant checks from the start on
-        rule = RelativeErrorRule(self.plant_state(x_p), self.sigma_check, self.check_period,
+        rule = RelativeErrorRule(self.coords.plant_state(x_p), self.sigma_check, self.check_period,
                                  self.max_interval, epsilon=self.absolute_term,
                                  origin=None if self.target is None else self.target.x)
         cert.update({"sigma": self.sigma, "sigma_check": self.sigma_check,
@@ -421,7 +421,7 @@ class EventTriggeredFeedback(_FeedbackTrigger):
         # the rule fires at the latest at the first check after max_interval; the input lasts
         # until the packet answering that report starts, tau_d later
         hold = self.max_interval + self.check_period + self.tau_d
-        u = self.plant_input(v)
+        u = self.coords.plant_input(v)
         return ControlPacket(t=t, start=start if self.tau_d else None,
                              schedule=SampleAndHold(u[None, :], np.array([hold])), next_report=rule,
                              fallback=self.fallback(), certificate=cert), True
@@ -477,7 +477,7 @@ class SelfTriggeredFeedback(FloorMixin, _FeedbackTrigger):
         if floor is not None:
             cert["floor"] = floor
         # reported at t + gamma, the next packet starts at t + gamma + tau_d = start + gamma
-        u = self.plant_input(v)
+        u = self.coords.plant_input(v)
         return ControlPacket(t=t, start=start if self.tau_d else None,
                              schedule=SampleAndHold(u[None, :], np.array([gamma])),
                              next_report=ReportAt(t + gamma), fallback=self.fallback(),

@@ -333,7 +333,8 @@ class MultipleDiscretizations(DelayMixin, LinearMPCBase):
             cert["theorem_3_1_violation"] = J1 - bound
         hold = (i_k + self.d) * self.delta
         return ControlPacket(t=t, start=start if self.d else None,
-                             schedule=SampleAndHold(self.plant_input(u)[None, :], np.array([hold])),
+                             schedule=SampleAndHold(self.coords.plant_input(u)[None, :],
+                                                    np.array([hold])),
                              next_report=ReportAt(t_next), fallback=self.fallback(),
                              certificate=cert)
 

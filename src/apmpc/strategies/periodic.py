@@ -295,9 +295,9 @@ class PeriodicLinearMPC(DelayMixin, LinearMPCBase):
                 **delay.settle(self, t, sol.cost, F, SampleAndHold(u, durations), held)}
         if delay.d:
             cert["start"] = delay.start(t)
-            cert["predicted_state"] = self.plant_state(x).tolist()
+            cert["predicted_state"] = self.coords.plant_state(x).tolist()
         return ControlPacket(t=t, start=delay.start(t) if delay.d else None,
-                             schedule=SampleAndHold(self.plant_input(u), durations),
+                             schedule=SampleAndHold(self.coords.plant_input(u), durations),
                              next_report=ReportAt(t + s * self.delta), fallback=self.fallback(),
                              certificate=cert)
 
@@ -412,19 +412,19 @@ class PeriodicNonlinearMPC(DelayMixin, Strategy):
             values = sol.input_at(self.delta * np.arange(s))
             durations = np.full(s, self.delta)
             schedule: SampleAndHold | GridTrajectory = SampleAndHold(values, durations)
-            sent: SampleAndHold | GridTrajectory = SampleAndHold(self.plant_input(values),
+            sent: SampleAndHold | GridTrajectory = SampleAndHold(self.coords.plant_input(values),
                                                                  durations)
         else:
             values = sol.u if sol.parametrization == "linear" else np.vstack([sol.u, sol.u[-1:]])
             schedule = GridTrajectory(sol.nodes, values, sol.parametrization)
-            sent = GridTrajectory(sol.nodes, self.plant_input(values), sol.parametrization)
+            sent = GridTrajectory(sol.nodes, self.coords.plant_input(values), sol.parametrization)
         F = float(sol.running_cost(s * self.delta))
         cert = {"cost": sol.cost, "status": sol.status, "iterations": sol.iterations,
                 "terminal_value": float(self.terminal.value(sol.x[-1])), "stage_integral": F,
                 **delay.settle(self, t, sol.cost, F, schedule, held)}
         if delay.d:
             cert["start"] = start
-            cert["predicted_state"] = self.plant_state(x).tolist()
+            cert["predicted_state"] = self.coords.plant_state(x).tolist()
         return ControlPacket(t=t, start=start if delay.d else None, schedule=sent,
                              next_report=ReportAt(t + s * self.delta), fallback=self.fallback(),
                              certificate=cert)

@@ -434,7 +434,7 @@ class VariableHorizonMPC(DelayMixin, DualModeStrategy):
         InputError
             Key ``region`` when a given region does not hold x0, ``tau_d`` when the delay
             check fails with the L_phi bounded here."""
-        e = as_vector(x0, "x0", self.model.n) - self._x_s
+        e = as_vector(x0, "x0", self.model.n) - self.coords.x_s
         self._settle_at(e)
         return self._calibrate(e)
 
@@ -643,7 +643,7 @@ class VariableHorizonMPC(DelayMixin, DualModeStrategy):
         start = None
         if self.tau_d:
             start = t + self.tau_d
-            cert |= {"start": start, "predicted_state": self.plant_state(x_hat).tolist()}
+            cert |= {"start": start, "predicted_state": self.coords.plant_state(x_hat).tolist()}
             self._sent.sent(start, self._error_schedule(schedule), self.held_error_input())
         self._kappa = False
         return ControlPacket(t=t, start=start, schedule=schedule, next_report=rule,
@@ -676,7 +676,7 @@ class VariableHorizonMPC(DelayMixin, DualModeStrategy):
 
     def _error_schedule(self, schedule: GridTrajectory) -> GridTrajectory:
         """A packet's schedule in the error coordinates of the prediction."""
-        return GridTrajectory(schedule.times, self.error_input(schedule.values),
+        return GridTrajectory(schedule.times, self.coords.error_input(schedule.values),
                               schedule.interpolation)
 
     @abstractmethod
@@ -694,7 +694,7 @@ class VariableHorizonMPC(DelayMixin, DualModeStrategy):
         """u*(.) on [0, T_k*] (the OCP's nodes up to T_k* and T_k* itself)."""
         nodes = sol.nodes[sol.nodes < T_star - 1e-12]
         times = np.append(nodes, T_star)
-        return GridTrajectory(times, self.plant_input(np.atleast_2d(sol.input_at(times))),
+        return GridTrajectory(times, self.coords.plant_input(np.atleast_2d(sol.input_at(times))),
                               "linear" if self.parametrization == "linear" else "hold")
 
     # ---- reporting -------------------------------------------------------------------------
@@ -786,8 +786,8 @@ class IntermittentEventMPC(VariableHorizonMPC):
                 return ReportAt(t + T_star)
             threshold = self.event_threshold(T_star, check)
             cert |= {"case": "a", "check_period": check, "checks": M, "threshold": threshold}
-            return PredictionErrorRule(check,
-                                       self.plant_state(pred.at(check * np.arange(1, M + 1))),
+            predicted = pred.at(check * np.arange(1, M + 1))
+            return PredictionErrorRule(check, self.coords.plant_state(predicted),
                                        self.terminal.P, threshold)
         cert["case"] = "b"                                # Algorithm 5.1 (ii)(b)
         return ReportAt(t + T_star if T_star >= tau else t + tau + T_star)

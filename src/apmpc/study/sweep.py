@@ -75,10 +75,11 @@ sweep that ran to its end.  A script that runs a sweep on the LocalCluster needs
 ``if __name__ == "__main__":`` guard (its worker processes are spawned, and import the main
 module).
 
-**Stopping.**  ``stop()`` (polled between cells, and every 50 ms on Dask) ends the sweep
-early: nothing more is submitted, the tasks in flight are cancelled, the cluster is closed, and
-every finished cell is kept (:attr:`SweepOutcome.interrupted`); ``resume=True`` later runs
-only the cells without a row.
+**Stopping.**  ``stop()`` (polled between cells, and every 50 ms on Dask; a
+:class:`~apmpc.errors.Cancellation` is also looked at every step of the cell running in this
+process) ends the sweep early: nothing more is submitted, the tasks in flight are cancelled,
+the cluster is closed, and every finished cell is kept (:attr:`SweepOutcome.interrupted`);
+``resume=True`` later runs only the cells without a row.
 """
 
 from __future__ import annotations
@@ -98,7 +99,7 @@ from typing import Any, cast
 import numpy as np
 
 from .._validation import boolean, file_path, instance, not_below_a_file, positive_int
-from ..errors import InputError
+from ..errors import Cancellation, InputError
 from ..scenario import registry
 from ..scenario.checks import first_line
 from ..scenario.overrides import apply_overrides
@@ -168,11 +169,12 @@ def _check_spec(spec: Any) -> None:
     boolean(spec.get("keep_run", False), "spec['keep_run']")
 
 
-def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
+def run_cell(spec: dict[str, Any], cancel: Cancellation | None = None) -> dict[str, Any]:
     """Build and run one cell's scenario; its row for the store (a plain dict).  Every
     exception of the cell (bad input with its one-line message, or anything else) makes a
-    failed row; only a stop request (KeyboardInterrupt) propagates, and a ``spec`` that is not
-    one :func:`cell_spec` makes (a missing entry, a wrong type) is an InputError."""
+    failed row; only a stop request (KeyboardInterrupt, or ``cancel`` requested: the run
+    stops at its next step) propagates, and a ``spec`` that is not one :func:`cell_spec`
+    makes (a missing entry, a wrong type) is an InputError."""
     from ..loop.metrics import transmission_instants
     from ..scenario.loading import scenario_from_dict
     _check_spec(spec)
@@ -191,7 +193,7 @@ def run_cell(spec: dict[str, Any]) -> dict[str, Any]:
         row["strategy"] = _requested_strategy(data)
         base = None if spec["base"] is None else Path(spec["base"])
         sc = scenario_from_dict(data, source=spec["source"], base=base)
-        result = sc.run()
+        result = sc.run(cancel=cancel)
         if result.interrupted:
             raise KeyboardInterrupt()
         row["scenario"], row["strategy"] = result.scenario, result.strategy
@@ -361,8 +363,10 @@ def run_sweep(sweep: Sweep | str | os.PathLike[str], out: str | os.PathLike[str]
         engine's estimate (:func:`apmpc.study.engine.choose`).
     progress : callable, optional
         ``progress(ok, failed, total)``, at the start and whenever a cell finishes.
-    stop : callable, optional
-        Polled while the sweep runs: True ends it early, keeping the finished cells.
+    stop : callable or Cancellation, optional
+        Polled while the sweep runs: True ends it early, keeping the finished cells.  A
+        :class:`apmpc.errors.Cancellation` also stops the cell running in this process at
+        its next step (a callable is only polled between cells).
     notice : callable, optional
         ``notice(line)`` for each warning as it arises (they are also in
         :attr:`SweepOutcome.warnings`).
@@ -455,11 +459,12 @@ def run_sweep(sweep: Sweep | str | os.PathLike[str], out: str | os.PathLike[str]
 
 def _run_serial(specs: list[dict[str, Any]], record: Callable[[dict[str, Any]], None],
                 stop: Callable[[], bool]) -> bool:
+    cancel = stop if isinstance(stop, Cancellation) else None
     for spec in specs:
         if stop():
             return True
         try:
-            row = run_cell(spec)
+            row = run_cell(spec, cancel)
         except KeyboardInterrupt:
             return True
         record(row)
@@ -475,7 +480,7 @@ def _run_auto(specs: list[dict[str, Any]], record: Callable[[dict[str, Any]], No
             return True
         t0 = time.perf_counter()
         try:
-            row = run_cell(specs[0])
+            row = run_cell(specs[0], stop if isinstance(stop, Cancellation) else None)
         except KeyboardInterrupt:
             return True
         cost = time.perf_counter() - t0

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import Cancellation
 from ..loop.result import Result
 
 
@@ -20,12 +21,16 @@ class TargetOptions:
     format ``format``, "png", "pdf" or "svg").
 
     ``progress(label)`` is called as each run starts, ``run_progress(t, duration)`` during
-    it (the simulated time); ``scenarios`` collects the scenario table of every run of the
-    target, by its label (:func:`run_target` puts them in the result's ``settings``)."""
+    it (the simulated time); ``cancel`` is the job's stop request, which every run of the
+    target looks at each step (:class:`apmpc.errors.Cancellation`: once requested, the target
+    stops with :class:`apmpc.errors.StopRequested`); ``scenarios`` collects the scenario
+    table of every run of the target, by its label (:func:`run_target` puts them in the
+    result's ``settings``)."""
 
     plots: Path | None = None
     progress: Callable[[str], None] | None = None
     run_progress: Callable[[float, float], None] | None = None
+    cancel: Cancellation | None = None
     scenarios: dict[str, Any] = field(default_factory=dict)
     #: the figures' format: a suffix matplotlib writes ("png", "pdf", "svg")
     format: str = "png"

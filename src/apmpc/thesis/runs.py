@@ -148,7 +148,7 @@ def run_table(table: dict[str, Any], opts: TargetOptions, label: str, *,
         opts.progress(label)
     from ..scenario.loading import scenario_from_dict
     result = scenario_from_dict(table, source=f"<{table['name']}>").run(
-        progress=opts.run_progress)
+        progress=opts.run_progress, cancel=opts.cancel)
     with _GUARD:
         _RUNS[key] = result
     return result
