@@ -11,8 +11,9 @@ import pytest
 
 from apmpc.errors import InputError
 from apmpc.loop.medium import CSMA, TDMA, PriorityMAC
+from apmpc.scenario.capacity import capacity, loops_fit
 from apmpc.scenario.loading import EXAMPLES_DIR, load_scenario, scenario_from_dict
-from apmpc.scenario.network_file import _network, capacity, load_network, loops_fit
+from apmpc.scenario.network_file import _network, load_network
 
 NETWORK = EXAMPLES_DIR / "networks" / "ten-motors.toml"
 

@@ -22,8 +22,9 @@ from apmpc.loop.wire import encode
 from apmpc.net import ControllerProcess, EventLog
 from apmpc.net.transport import open_endpoint
 from apmpc.scenario import network_file
+from apmpc.scenario.capacity import capacity
 from apmpc.scenario.loading import CHANNEL_KEYS, EXAMPLES_DIR, load_scenario
-from apmpc.scenario.network_file import MAX_LOOPS, MEDIUM_KEYS, capacity, load_network
+from apmpc.scenario.network_file import MAX_LOOPS, MEDIUM_KEYS, load_network
 
 MOTOR = EXAMPLES_DIR / "dc-motor.toml"
 TEN = EXAMPLES_DIR / "networks" / "ten-motors.toml"

@@ -150,8 +150,9 @@ def capacity_command(
     seed: every loop completes, keeps its constraints, misses no deadline, runs on its fallback
     law at most 10 % of the time and converges within 2x its own convergence time alone on an
     ideal channel (doubling, then bisection over the count; the runs of a step on Dask)."""
-    from ..scenario import network_file
-    from ..scenario.network_file import capacity, capacity_cell, load_network
+    from ..scenario import capacity as fitting
+    from ..scenario.capacity import capacity, capacity_cell
+    from ..scenario.network_file import load_network
     names = [s.strip() for s in strategies.split(",") if s.strip()]
     started: list[tuple[Any, Any]] = []           # (client, cluster), once the first is opened
     activity = Activity("capacity") if not quiet and ui.err.is_terminal else None
@@ -215,9 +216,9 @@ def capacity_command(
                     cluster.close()
     doc = {"name": net.name, "network": net.source, "loops": [lo, hi], "seeds": seeds,
            "channel": {"capacity": net.capacity, "mac": net.mac, "slot": net.slot},
-           "criterion": {"violation": network_file.VIOLATION_TOL,
-                         "fallback_share": network_file.FALLBACK_SHARE,
-                         "slowdown": network_file.SLOWDOWN},
+           "criterion": {"violation": fitting.VIOLATION_TOL,
+                         "fallback_share": fitting.FALLBACK_SHARE,
+                         "slowdown": fitting.SLOWDOWN},
            "strategies": answer}
     title = f"{net.name}: loops that fit ({net.mac}, {net.capacity:g} B/s, {seeds} seeds)"
     from ..plotting import plot_capacity
