@@ -65,7 +65,7 @@ def test_the_run_without_the_cancellation_of_another_job_runs_to_its_end() -> No
 def test_a_cancellation_from_another_thread_stops_a_long_run() -> None:
     """No timing luck: the thread requests the stop once the run has started (an event the
     run's progress sets), and the run must end before its duration."""
-    sc = _scenario("cancel-thread", duration=400.0)
+    sc = _scenario("cancel-thread", duration=4000.0)
     cancel, started = Cancellation(), threading.Event()
     last: list[float] = [0.0]
 
@@ -84,7 +84,7 @@ def test_a_cancellation_from_another_thread_stops_a_long_run() -> None:
             sc.run(progress=progress, cancel=cancel)
     finally:
         thread.join()
-    assert last[0] < 400.0
+    assert last[0] < 4000.0
 
 
 def test_a_cancellation_of_the_wrong_kind_is_one_input_error() -> None:

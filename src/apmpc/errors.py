@@ -73,13 +73,13 @@ class StopRequested(KeyboardInterrupt):
 class Cancellation:
     """An explicit request to stop a job, passed down to what computes it (no global flag).
 
-    The command line makes one per command (:class:`apmpc.cli.signals.Interrupts`) and
+    The command line makes one per command (``apmpc.cli.signals.Interrupts``) and
     requests it on Ctrl-C or SIGTERM; a Python caller makes its own and calls
     :meth:`request` from any thread.  :func:`apmpc.simulate` (``cancel=``) and
-    :meth:`apmpc.Scenario.run` look at it at every step of the run: once it is requested, the
-    run raises :class:`StopRequested` there, even when a solver swallowed the
-    KeyboardInterrupt that came with the signal; a serial sweep stops its running cell the
-    same way, and submits no more.  Calling it (``cancel()``) tells whether it was
+    :meth:`apmpc.scenario.build.Scenario.run` look at it at every step of the run: once it
+    is requested, the run raises :class:`StopRequested` there, even when a solver swallowed
+    the KeyboardInterrupt that came with the signal; a serial sweep stops its running cell
+    the same way, and submits no more.  Calling it (``cancel()``) tells whether it was
     requested, so that it serves wherever a ``stop()`` callable is expected.
 
     Examples
