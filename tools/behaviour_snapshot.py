@@ -33,11 +33,16 @@ TIMING_KEYS = re.compile(
     r"(decision_time|solve_time|wall_time|wall_time_s|seconds|elapsed|"
     r"mean_decision_time|decision_time_mean|decision_time_std|decision_times|solve_times|"
     r"timing|build_time|"
-    r"time_per_decision)"
+    r"time_per_decision|"
+    # whether a contractive set came from the cache (the cache's state when the snapshot was
+    # taken, not what was computed: the first snapshot fills the cache the second one reads)
+    r"from_cache)"
 )
 #: Files whose values at these paths are wall-clock measurements (Table 3.5 is a table of
-#: decision times).
-TIMING_PATHS = {"reproduce_table-3.5.json": re.compile(r"^\.results\.")}
+#: decision times, and its verdict lists the ones that differ from the thesis's).
+TIMING_PATHS = {"reproduce_table-3.5.json": re.compile(r"^\.(results|verdict\.differing)"),
+                # its verdict's reason quotes the mean decision times of the sweep
+                "reproduce_fig-3.6.json": re.compile(r"^\.verdict\.reason$")}
 
 
 def _apmpc(*args: str) -> list[str]:
