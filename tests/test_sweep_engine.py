@@ -118,3 +118,30 @@ def test_two_targets_on_the_workers_give_the_serial_outputs(
         for label, run in a.runs.items():
             np.testing.assert_array_equal(run.x, b.runs[label].x)
             np.testing.assert_array_equal(run.report_times, b.runs[label].report_times)
+
+
+def test_reproduce_all_defaults_to_the_engine_and_one_target_to_this_process(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """``apmpc reproduce all`` runs on the sweep engine unless told otherwise (one worker per
+    core; its rule still keeps short work here), a single target in this process; an explicit
+    ``--workers`` wins."""
+    from typer.testing import CliRunner
+
+    import apmpc.cli.reproduce as command
+    from apmpc.cli import app
+    asked: list[int] = []
+    serial = command._results
+
+    def spy(chosen: Any, opts: Any, workers: int) -> Any:
+        asked.append(workers)
+        return serial(chosen, opts, 1)
+
+    monkeypatch.setattr(command, "_results", spy)
+    monkeypatch.setattr(thesis, "targets", lambda: [thesis.lookup_target("table-3.1")])
+    runner = CliRunner()
+    for args in (["reproduce", "all"], ["reproduce", "table-3.1"],
+                 ["reproduce", "all", "--workers", "1"], ["reproduce", "table-3.1",
+                                                          "--workers", "2"]):
+        res = runner.invoke(app, args)
+        assert res.exit_code == 0, res.output
+    assert asked == [0, 1, 1, 2]

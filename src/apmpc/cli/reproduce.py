@@ -134,11 +134,13 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
               fig_format: Annotated[str, typer.Option(
                   "--format", help="Format of the --plots figures: png, pdf or svg (or another "
                   "that matplotlib writes).")] = "png",
-              workers: Annotated[int, typer.Option(
-                  "--workers", help="Processes that run the targets' runs: 1 (the default) "
-                  "runs everything in this process; N > 1 a local Dask cluster of N, 0 one per "
-                  "core, each shared run computed once, when the engine's rule says the "
-                  "workers pay (apmpc.study.engine); the outputs are the serial path's.")] = 1,
+              workers: Annotated[int | None, typer.Option(
+                  "--workers", show_default=False,
+                  help="Processes that run the targets' runs: 1 runs everything in this "
+                  "process; N > 1 a local Dask cluster of N, 0 one per core, each shared run "
+                  "computed once, when the engine's rule says the workers pay "
+                  "(apmpc.study.engine); the outputs are the serial path's.  Default: 0 for "
+                  "all (one per core), 1 for a single target.")] = None,
               table_format: Annotated[str, typer.Option(
                   "--table-format", help="The tables as tables (plain text when not a "
                   "terminal), markdown, csv or json (one record per computed value; the "
@@ -156,6 +158,8 @@ def reproduce(target: Annotated[str, typer.Argument(help="A thesis target (see a
         check_writable(plots, "--plots", directory=True)
         check_writable(runs, "--runs", directory=True)
         fig_format = figure_format_option(fig_format)
+        if workers is None:          # the whole thesis pays for the workers; one target rarely
+            workers = 0 if target == "all" else 1
         if workers < 0:
             raise InputError(f"expected 1 (this process), N > 1 processes or 0 (one per "
                              f"core), got {workers}", key="--workers")
