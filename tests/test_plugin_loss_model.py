@@ -13,10 +13,10 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import textwrap
 from pathlib import Path
+
+from _plugin_package import apmpc_cli, install_plugin
 
 from apmpc.scenario.loading import EXAMPLES_DIR
 
@@ -83,21 +83,7 @@ NOT_AN_ENTRY = 42
 
 
 def _plugin(tmp_path: Path, entry_points: str) -> dict[str, str]:
-    site = tmp_path / "site"
-    (site / "lossplug").mkdir(parents=True)
-    (site / "lossplug" / "__init__.py").write_text(PLUGIN, encoding="utf-8")
-    dist = site / "lossplug-1.2.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: lossplug\nVersion: 1.2\n",
-                                   encoding="utf-8")
-    (dist / "entry_points.txt").write_text(textwrap.dedent(entry_points), encoding="utf-8")
-    path = os.pathsep.join(p for p in (str(site), os.environ.get("PYTHONPATH")) if p)
-    return {**os.environ, "PYTHONPATH": path, "COLUMNS": "200"}
-
-
-def _apmpc(args: list[str], env: dict[str, str], cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "apmpc", *args], env=env, cwd=cwd,
-                          capture_output=True, text=True, timeout=300, check=False)
+    return install_plugin(tmp_path, "lossplug", "1.2", PLUGIN, entry_points)
 
 
 def _scenario(tmp_path: Path, name: str, channel: str) -> Path:
@@ -121,7 +107,7 @@ def test_a_loss_model_from_a_third_party_package_loses_exactly_its_messages(
     """)
     scenario = _scenario(tmp_path, "motor", '[channel.uplink]\nloss_model = "every-kth"\n'
                          'every = 3')
-    run = _apmpc(["run", str(scenario), "--json", "run.json", "-q",
+    run = apmpc_cli(["run", str(scenario), "--json", "run.json", "-q",
                   "--set", "simulation.duration=3.0"], env, tmp_path)
     assert run.returncode == 0, run.stderr
     result = json.loads((tmp_path / "run.json").read_text())
@@ -132,13 +118,13 @@ def test_a_loss_model_from_a_third_party_package_loses_exactly_its_messages(
     assert sent >= 9
     assert ledger["reports_lost"] == sent // 3
     assert ledger["packets_lost"] == 0
-    bad = _apmpc(["run", str(_scenario(tmp_path, "bad", 'loss_model = "drop-every"\n'
+    bad = apmpc_cli(["run", str(_scenario(tmp_path, "bad", 'loss_model = "drop-every"\n'
                                                           'every = 1')), "-q"], env, tmp_path)
     assert bad.returncode == 2
     assert len(bad.stderr.strip().splitlines()) == 1
     assert "[channel] every" in bad.stderr and "integer >= 2" in bad.stderr
     # without the plug-in installed its key is unknown: one line
-    bare = _apmpc(["run", str(scenario), "-q"], {**os.environ, "COLUMNS": "200"}, tmp_path)
+    bare = apmpc_cli(["run", str(scenario), "-q"], {**os.environ, "COLUMNS": "200"}, tmp_path)
     assert bare.returncode == 2 and len(bare.stderr.strip().splitlines()) == 1
     assert "[channel.uplink] every" in bare.stderr
 
@@ -166,7 +152,7 @@ def test_a_mac_and_a_loss_model_from_a_plugin_run_a_network_file(tmp_path: Path)
         scenario = "{EXAMPLES_DIR / 'dc-motor.toml'}"
         count = 2
     """), encoding="utf-8")
-    run = _apmpc(["network", str(network), "--json", "net.json", "-q"], env, tmp_path)
+    run = apmpc_cli(["network", str(network), "--json", "net.json", "-q"], env, tmp_path)
     assert run.returncode == 0, run.stderr
     doc = json.loads((tmp_path / "net.json").read_text())
     channel = doc["channel"]
@@ -177,7 +163,7 @@ def test_a_mac_and_a_loss_model_from_a_plugin_run_a_network_file(tmp_path: Path)
     # the plug-in MAC's own key reaches its build, and is required
     network.write_text(network.read_text(encoding="utf-8").replace("share = 1.0\n", ""),
                        encoding="utf-8")
-    bad = _apmpc(["network", str(network), "-q"], env, tmp_path)
+    bad = apmpc_cli(["network", str(network), "-q"], env, tmp_path)
     assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
     assert "share" in bad.stderr
 
@@ -194,7 +180,7 @@ def test_a_broken_channel_plugin_is_one_line_and_the_built_in_models_load(
         wrong = lossplug:NOT_AN_ENTRY
         good = lossplug:LOSS
     """)
-    listed = _apmpc(["list"], env, tmp_path)
+    listed = apmpc_cli(["list"], env, tmp_path)
     assert listed.returncode == 0, listed.stderr
     rows = listed.stdout.splitlines()
     assert "lossplug 1.2" in next(line for line in rows if "drop-every" in line)
@@ -202,7 +188,7 @@ def test_a_broken_channel_plugin_is_one_line_and_the_built_in_models_load(
         assert "built-in" in next(line for line in rows if f" {name} " in line), name
     warnings = [line for line in listed.stderr.splitlines() if line.startswith("warning:")]
     assert len(warnings) == 2, listed.stderr
-    typo = _apmpc(["run", str(_scenario(tmp_path, "typo", 'loss_model = "markov"')), "-q"],
+    typo = apmpc_cli(["run", str(_scenario(tmp_path, "typo", 'loss_model = "markov"')), "-q"],
                   env, tmp_path)
     assert typo.returncode == 2
     line = typo.stderr.strip()

@@ -14,15 +14,13 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
-import textwrap
 import tomllib
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pytest
+from _plugin_package import apmpc_cli, install_plugin
 
 from apmpc import Constraints, NonlinearModel
 from apmpc.errors import InputError
@@ -82,21 +80,7 @@ QP_BACKEND = QPBackend(PluggedDAQP, "DAQP under another name (a plug-in)")
 
 
 def _plugin(tmp_path: Path, entry_points: str) -> dict[str, str]:
-    site = tmp_path / "site"
-    (site / "stretchplug").mkdir(parents=True)
-    (site / "stretchplug" / "__init__.py").write_text(PLUGIN, encoding="utf-8")
-    dist = site / "stretchplug-0.3.dist-info"
-    dist.mkdir()
-    (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: stretchplug\nVersion: 0.3\n",
-                                   encoding="utf-8")
-    (dist / "entry_points.txt").write_text(textwrap.dedent(entry_points), encoding="utf-8")
-    path = os.pathsep.join(p for p in (str(site), os.environ.get("PYTHONPATH")) if p)
-    return {**os.environ, "PYTHONPATH": path, "COLUMNS": "200"}
-
-
-def _apmpc(args: list[str], env: dict[str, str], cwd: Path) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "apmpc", *args], env=env, cwd=cwd,
-                          capture_output=True, text=True, timeout=300, check=False)
+    return install_plugin(tmp_path, "stretchplug", "0.3", PLUGIN, entry_points)
 
 
 def test_a_strategy_from_a_third_party_package_runs_a_scenario(tmp_path: Path) -> None:
@@ -109,13 +93,13 @@ def test_a_strategy_from_a_third_party_package_runs_a_scenario(tmp_path: Path) -
     ).replace("M = 10\n", "")
     scenario = tmp_path / "motor.toml"
     scenario.write_text(text, encoding="utf-8")
-    listed = _apmpc(["list"], env, tmp_path)
+    listed = apmpc_cli(["list"], env, tmp_path)
     assert listed.returncode == 0, listed.stderr
     row = next(line for line in listed.stdout.splitlines() if "stretched-periodic" in line)
     assert "stretchplug 0.3" in row and "sp" in row
     assert "built-in" in next(line for line in listed.stdout.splitlines()
                               if "multiple-discretizations" in line)
-    run = _apmpc(["run", str(scenario), "--json", "run.json", "-q"], env, tmp_path)
+    run = apmpc_cli(["run", str(scenario), "--json", "run.json", "-q"], env, tmp_path)
     assert run.returncode == 0, run.stderr
     result = json.loads((tmp_path / "run.json").read_text())
     assert result["strategy"] == "stretched-periodic"
@@ -123,7 +107,7 @@ def test_a_strategy_from_a_third_party_package_runs_a_scenario(tmp_path: Path) -
     assert times[1] - times[0] == pytest.approx(4 * 0.05)     # periods x delta
     assert result["metrics"]["convergence_time"] is not None
     # the same scenario without the plug-in installed: one line naming the strategy
-    bare = _apmpc(["run", str(scenario), "-q"], {**os.environ, "COLUMNS": "200"}, tmp_path)
+    bare = apmpc_cli(["run", str(scenario), "-q"], {**os.environ, "COLUMNS": "200"}, tmp_path)
     assert bare.returncode == 2
     assert "unknown strategy 'stretched-periodic'" in bare.stderr
     assert len(bare.stderr.strip().splitlines()) == 1
@@ -136,7 +120,7 @@ def test_a_broken_plugin_is_one_line_and_the_rest_loads(tmp_path: Path) -> None:
         wrong = stretchplug:NOT_AN_INFO
         good = stretchplug:INFO
     """)
-    listed = _apmpc(["list"], env, tmp_path)
+    listed = apmpc_cli(["list"], env, tmp_path)
     assert listed.returncode == 0, listed.stderr
     warnings = [line for line in listed.stderr.splitlines() if line.startswith("warning:")]
     assert len(warnings) == 2, listed.stderr
@@ -158,10 +142,10 @@ def test_a_plant_model_from_a_third_party_package_is_a_scenario_model(tmp_path: 
     assert "double-integrator" in text
     scenario = tmp_path / "di.toml"
     scenario.write_text(text, encoding="utf-8")
-    listed = _apmpc(["list"], env, tmp_path)
+    listed = apmpc_cli(["list"], env, tmp_path)
     row = next(line for line in listed.stdout.splitlines() if "double-integrator" in line)
     assert "stretchplug 0.3" in row
-    run = _apmpc(["run", str(scenario), "--json", "run.json", "-q"], env, tmp_path)
+    run = apmpc_cli(["run", str(scenario), "--json", "run.json", "-q"], env, tmp_path)
     assert run.returncode == 0, run.stderr
     result = json.loads((tmp_path / "run.json").read_text())
     assert result["metrics"]["convergence_time"] is not None
@@ -178,7 +162,7 @@ def test_a_qp_backend_from_a_third_party_package_solves_problem_3_1(tmp_path: Pa
         broken-qp = stretchplug:NOT_AN_INFO
     """)
     scenario = EXAMPLES_DIR / "dc-motor.toml"
-    run = _apmpc(["run", str(scenario), "--set", "controller.solver=plugged-daqp", "--json",
+    run = apmpc_cli(["run", str(scenario), "--set", "controller.solver=plugged-daqp", "--json",
                   "run.json", "-q"], env, tmp_path)
     assert run.returncode == 0, run.stderr
     plugged = json.loads((tmp_path / "run.json").read_text())
@@ -186,7 +170,7 @@ def test_a_qp_backend_from_a_third_party_package_solves_problem_3_1(tmp_path: Pa
     daqp = scenario_from_dict(tomllib.loads(scenario.read_text("utf-8"))).run()
     assert plugged["metrics"]["transmissions"] == daqp.metrics["transmissions"]
     assert plugged["metrics"]["cost"] == pytest.approx(daqp.metrics["cost"], rel=1e-12)
-    bad = _apmpc(["run", str(scenario), "--set", "controller.solver=cplex", "-q"], env, tmp_path)
+    bad = apmpc_cli(["run", str(scenario), "--set", "controller.solver=cplex", "-q"], env, tmp_path)
     assert bad.returncode == 2
     line, = bad.stderr.strip().splitlines()
     assert "unknown QP/LP solver 'cplex'" in line and "plugged-daqp" in line and "daqp" in line
