@@ -18,7 +18,7 @@ import casadi as ca
 M, m, L, G = 1.0, 0.2, 0.5, 9.81
 
 
-def cartpole(x, u):
+def cartpole(x: ca.SX, u: ca.SX) -> ca.SX:
     """x' = f(x) + g(x) u of the cart-pole, written with CasADi operations."""
     s, c = ca.sin(x[2]), ca.cos(x[2])
     d = M + m * s**2

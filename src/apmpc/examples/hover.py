@@ -13,6 +13,6 @@ import casadi as ca
 M, G, C = 1.5, 9.81, 0.4
 
 
-def hover(x, u):
+def hover(x: ca.SX, u: ca.SX) -> ca.SX:
     """x' = f(x) + g u of the vertical dynamics, written with CasADi operations."""
     return ca.vertcat(x[1], u[0] / M - G - C * x[1] * ca.fabs(x[1]))

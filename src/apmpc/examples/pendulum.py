@@ -12,6 +12,6 @@ import casadi as ca
 M, L, G, B = 1.0, 1.0, 9.81, 0.1
 
 
-def pendulum(x, u):
+def pendulum(x: ca.SX, u: ca.SX) -> ca.SX:
     """x' = f(x) + g u of the upright pendulum, written with CasADi operations."""
     return ca.vertcat(x[1], G / L * ca.sin(x[0]) - B / (M * L**2) * x[1] + u[0] / (M * L**2))

@@ -15,6 +15,6 @@ import casadi as ca
 MU = 0.5
 
 
-def vanderpol(x, u):
+def vanderpol(x: ca.SX, u: ca.SX) -> ca.SX:
     """phi(x, u) of the forced Van der Pol oscillator, written with CasADi operations."""
     return ca.vertcat(x[1], -x[0] + MU * (1 - x[0] ** 2) * x[1] + u[0])

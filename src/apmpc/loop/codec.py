@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import struct
 from abc import ABC, abstractmethod
-from typing import ClassVar, Generic, Self, TypeVar
+from typing import Any, ClassVar, Generic, Self, TypeVar
 
 import numpy as np
 
@@ -63,7 +63,7 @@ class Reader:
         self.pos += size
         return start
 
-    def unpack(self, fmt: str) -> tuple:
+    def unpack(self, fmt: str) -> tuple[Any, ...]:
         """The fields of the :mod:`struct` format ``fmt`` at the current position."""
         return struct.unpack_from(fmt, self.data, self._take(struct.calcsize(fmt)))
 

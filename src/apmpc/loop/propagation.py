@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -133,12 +134,12 @@ class LinearPropagator:
         self.n, self.m = model.n, model.m
         self.Q, self.R = Q, R
         self.output_step = output_step
-        self._systems: dict[tuple, tuple[Array, Array]] = {}
-        self._expm: dict[tuple, Array] = {}
-        self._gram: dict[tuple, tuple[Array, Array]] = {}
+        self._systems: dict[tuple[Any, ...], tuple[Array, Array]] = {}
+        self._expm: dict[tuple[Any, ...], Array] = {}
+        self._gram: dict[tuple[Any, ...], tuple[Array, Array]] = {}
 
     def _system(self, law: InputLaw, target: CostTarget | None
-                ) -> tuple[tuple, Array, Array]:
+                ) -> tuple[tuple[Any, ...], Array, Array]:
         """(key, F, W) of the lifted system z' = F z under ``law`` and its running cost z'Wz.
 
         x = E_x z and u = E_u z, so W = E_x'Q E_x + E_u'R E_u; about a target (x_s, u_s) the
@@ -146,7 +147,7 @@ class LinearPropagator:
         (u - u_s)'R(u - u_s)."""
         n, m = self.n, self.m
         if isinstance(law, Hold):
-            key: tuple = ("hold",)
+            key: tuple[Any, ...] = ("hold",)
         elif isinstance(law, Ramp):
             key = ("ramp",)
         elif law.name is not None:
@@ -193,7 +194,7 @@ class LinearPropagator:
         F, W = self._systems[key]
         return key, F, W
 
-    def _phi(self, key: tuple, F: Array, tau: float) -> Array:
+    def _phi(self, key: tuple[Any, ...], F: Array, tau: float) -> Array:
         k = (key, round(tau, 12))
         out = self._expm.get(k)
         if out is None:
@@ -202,7 +203,7 @@ class LinearPropagator:
                 self._expm[k] = out
         return out
 
-    def _cost(self, key: tuple, F: Array, W: Array, tau: float) -> Array:
+    def _cost(self, key: tuple[Any, ...], F: Array, W: Array, tau: float) -> Array:
         k = (key, round(tau, 12))
         out = self._gram.get(k)
         if out is None:

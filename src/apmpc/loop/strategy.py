@@ -93,7 +93,7 @@ class SolveLog:
     def record(self, seconds: float) -> None:
         self._times.append(seconds)
 
-    def timed(self):
+    def timed(self) -> _Timer:
         """Context manager that records the time of the block it wraps."""
         return _Timer(self)
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 import itertools
 import math
 from abc import ABC, abstractmethod
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -98,7 +99,7 @@ class Disturbance(ABC):
         assert self.P is not None                   # ||w||_2 <= ||w||_P / sqrt(lambda_min(P))
         return float(self.bound) / math.sqrt(float(np.linalg.eigvalsh(self.P)[0]))
 
-    def describe(self) -> dict:
+    def describe(self) -> dict[str, Any]:
         """The settings that define w(t), for results."""
         return {"kind": self.kind, "bound": self.bound, "norm": self.norm, "step": self.step}
 
@@ -191,7 +192,7 @@ class UniformDisturbance(Disturbance):
         b, r = divmod(j, _BLOCK)
         return self._block(b)[r]
 
-    def describe(self) -> dict:
+    def describe(self) -> dict[str, Any]:
         return {**super().describe(), "seed": self.seed}
 
 
@@ -222,7 +223,7 @@ class ConstantDisturbance(Disturbance):
     def cell(self, j: int) -> Array:
         return self.vector
 
-    def describe(self) -> dict:
+    def describe(self) -> dict[str, Any]:
         return {**super().describe(), "vector": self.vector.tolist()}
 
 
@@ -247,7 +248,7 @@ class SinusoidDisturbance(Disturbance):
         t = j * self.step
         return self.bound * math.sin(2 * math.pi * self.frequency * t + self.phase) * self.direction
 
-    def describe(self) -> dict:
+    def describe(self) -> dict[str, Any]:
         return {**super().describe(), "frequency": self.frequency, "phase": self.phase,
                 "direction": self.direction.tolist()}
 

@@ -2,9 +2,10 @@
 UDP datagrams (``apmpc controller``, ``apmpc plant``, ``apmpc summarize``, ``apmpc loadgen``);
 one controller process serves many plants, each with its own key if wanted."""
 
+from ..loop.engine import ModelDrive
 from .controller import ControllerProcess, ControllerStatus, fresh_strategy
 from .log import EventLog, read_log, session_table, summarize
-from .plant import AdapterDrive, ModelDrive, PlantAdapter, PlantProcess, PlantStatus
+from .plant import AdapterDrive, PlantAdapter, PlantProcess, PlantStatus
 from .secure import (
     MAX_DATAGRAM,
     Envelope,

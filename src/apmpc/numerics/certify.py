@@ -49,6 +49,7 @@ the small dense linear algebra (matrix products, ``eigvalsh``, ``svd``).
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -94,7 +95,7 @@ class CertifyResult:
     reason: str
     counterexample: list[float] | None = None
 
-    def as_dict(self) -> dict:
+    def as_dict(self) -> dict[str, Any]:
         """The result as a JSON-ready dictionary."""
         return asdict(self)
 

@@ -23,6 +23,8 @@ Soundness under floating point
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import casadi as ca
 import numpy as np
 from numpy.typing import ArrayLike
@@ -38,6 +40,10 @@ _INF = np.inf
 _TWO_PI = 2.0 * np.pi
 _HALF_PI_UP = np.nextafter(np.pi / 2, np.inf)
 _Interval = tuple[np.ndarray, np.ndarray]
+#: A numpy function of one array (np.exp, np.sin, ...).
+_Ufunc = Callable[[np.ndarray], np.ndarray]
+#: An interval extension of one elementary function.
+_Operation = Callable[[_Interval], _Interval]
 
 
 def _op_names() -> dict[int, str]:
@@ -81,7 +87,8 @@ def _whole_where(mask: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> _Interval:
     return lo, hi
 
 
-def _elementary(fun, lo: np.ndarray, hi: np.ndarray, increasing: bool = True) -> _Interval:
+def _elementary(fun: _Ufunc, lo: np.ndarray, hi: np.ndarray, increasing: bool = True
+                ) -> _Interval:
     """Image of a monotone library function, widened by ``TRANSCENDENTAL_ULPS``."""
     with np.errstate(all="ignore"):
         a, b = fun(lo), fun(hi)
@@ -181,7 +188,7 @@ def _contains_grid(lo: np.ndarray, hi: np.ndarray, offset: float, period: float)
         return offset + k * period <= hi + slack
 
 
-def _periodic(fun, x: _Interval, max_at: float, min_at: float) -> _Interval:
+def _periodic(fun: _Ufunc, x: _Interval, max_at: float, min_at: float) -> _Interval:
     """Image of sin or cos: endpoint values, plus +-1 where an extremum is inside."""
     lo, hi = x
     with np.errstate(all="ignore"):
@@ -209,14 +216,15 @@ def _tan(x: _Interval) -> _Interval:
     return _whole_where(pole, out_lo, out_hi)
 
 
-def _clipped(fun, lim_lo: float, lim_hi: float, increasing: bool = True):
+def _clipped(fun: _Ufunc, lim_lo: float, lim_hi: float, increasing: bool = True
+             ) -> _Operation:
     def op(x: _Interval) -> _Interval:
         lo, hi = _elementary(fun, *x, increasing=increasing)
         return np.clip(lo, lim_lo, lim_hi), np.clip(hi, lim_lo, lim_hi)
     return op
 
 
-def _domain_11(fun, increasing: bool):
+def _domain_11(fun: _Ufunc, increasing: bool) -> _Operation:
     base = _clipped(fun, -_INF, _INF, increasing)
 
     def op(x: _Interval) -> _Interval:

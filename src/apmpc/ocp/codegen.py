@@ -49,7 +49,7 @@ class CodegenOptions:
 
     enabled: bool = True
     flags: tuple[str, ...] = ("-O2",)
-    cache: str | os.PathLike | None = None
+    cache: str | os.PathLike[str] | None = None
 
 
 def default_cache_dir() -> Path:

@@ -63,6 +63,7 @@ from ..numerics.solvers import (
     backend,
     make_solver,
 )
+from ..numerics.terminal import TerminalIngredients
 
 _TERMINAL_RTOL = 1e-9
 
@@ -604,8 +605,8 @@ class SampledDataProblem:
         For an unknown or uninstalled solver (key ``solver``).
     """
 
-    def __init__(self, sampled: SampledData, terminal, delta: float, N_p: int,
-                 constraints: Constraints | None = None, solver: str = DEFAULT_SOLVER,
+    def __init__(self, sampled: SampledData, terminal: TerminalIngredients, delta: float,
+                 N_p: int, constraints: Constraints | None = None, solver: str = DEFAULT_SOLVER,
                  solver_options: Mapping[str, Any] | None = None):
         self.sampled = sampled
         self.terminal = terminal
@@ -633,8 +634,12 @@ class SampledDataProblem:
         if qp is None:
             built = self._built.get(pattern)
             if built is None:           # (setdefault: one QP even if two threads build it)
+                K = self.terminal.K
+                if K is None:
+                    raise InputError("Problem 3.1 is pre-stabilised by the terminal gain K: "
+                                     "give terminal ingredients with K", key="terminal")
                 built = self._built.setdefault(pattern, SampledDataQP(
-                    self.sampled, self.terminal.P, self.terminal.K, self.delta, self.N_p,
+                    self.sampled, self.terminal.P, K, self.delta, self.N_p,
                     pattern, self.constraints, self.terminal.level, self.solver,
                     self.solver_options))
             qp = self._qps[pattern] = built if self._qps is self._built else built.session()

@@ -481,7 +481,8 @@ class ContinuousOCP:
         """Forget the warm start."""
         self._warm = None
 
-    def _call(self, solver: ca.Function, args: dict[str, Any]) -> tuple[dict, dict, float]:
+    def _call(self, solver: ca.Function, args: dict[str, Any]
+              ) -> tuple[dict[str, Any], dict[str, Any], float]:
         fast = self._fast_calls.get(solver)
         t0 = time.perf_counter()
         if fast is not None:

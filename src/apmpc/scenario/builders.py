@@ -100,7 +100,7 @@ def _discrete_delta(ctx: BuildContext) -> float:
     return ctx.value("delta", lambda v, k: sampling_delta(v, k, model), required=True)
 
 
-def contractive_set_options(ctx: BuildContext) -> dict:
+def contractive_set_options(ctx: BuildContext) -> dict[str, Any]:
     """The [controller] keys of the lambda-contractive set (Algorithm 3.2 and `apmpc
     contractive-set` read them with the same rules)."""
     return {

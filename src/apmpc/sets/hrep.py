@@ -168,7 +168,7 @@ class _Hull(NamedTuple):
     V: np.ndarray            # vertices, near-duplicates merged
     rows: np.ndarray         # rows that are vertices of the dual hull (candidate facets)
     raw: np.ndarray          # one intersection point per dual facet (not merged)
-    facets: list             # facets[k]: the rows through raw[k] (dual facet k's vertices)
+    facets: list[Any]        # facets[k]: the rows through raw[k] (dual facet k's vertices)
 
 
 def _hsi(Hn: np.ndarray, hn: np.ndarray, c: np.ndarray) -> _Hull:

@@ -181,11 +181,12 @@ class MultipleDiscretizations(DelayMixin, LinearMPCBase):
                                  key="constraints") from None
         self.tightened_constraints = constraints if radius > 0 else None
         self.tightening = radius
-        if not self._terminal_given:
-            self.terminal = discrete_terminal(self.model, self.Q, self.R, self.delta,
-                                              constraints)
         old = self.problem
-        self.problem = SampledDataProblem(old.sampled, self.terminal, self.delta, self.N_p,
+        terminal = old.terminal                 # the given terminal ingredients, kept
+        if not self._terminal_given:
+            terminal = self.terminal = discrete_terminal(self.model, self.Q, self.R,
+                                                         self.delta, constraints)
+        self.problem = SampledDataProblem(old.sampled, terminal, self.delta, self.N_p,
                                           constraints, solver=old.solver,
                                           solver_options=old.solver_options)
         self._set_up_patterns()

@@ -9,6 +9,8 @@ targets, their runs on an executor when given one (:mod:`apmpc.thesis.runs`).
 
 from __future__ import annotations
 
+from typing import Any
+
 from ..errors import InputError
 from .base import (
     _TARGETS,
@@ -50,7 +52,7 @@ def lookup_target(name: str) -> Target:
     return _TARGETS[name]
 
 
-def _order(name: str) -> tuple:
+def _order(name: str) -> tuple[Any, ...]:
     kind, _, num = name.partition("-")
     parts = tuple(int(p) if p.isdigit() else 0 for p in num.split("."))
     return (parts, kind)
