@@ -36,7 +36,7 @@ from .common import (
     trajectory_target,
     transmissions_until,
 )
-from .runs import prefetch, run_table, run_tables
+from .runs import run_table, run_tables
 
 LOCAL_NOTE = ("Algorithm 4.2 runs with its defaults: L_J local per decision (the largest "
               "||grad J*|| along the prediction to t_k+1 from the OCP's multipliers, plus the "
@@ -233,8 +233,6 @@ def critical_interval(opts: TargetOptions) -> TargetResult:
     held = {}
     while hi - lo > 0.02:
         mid = round(0.5 * (lo + hi), 4)
-        prefetch(_periodic_41(round(0.5 * (a + b), 4), False)[0]   # both possible next steps
-                 for a, b in ((lo, mid), (mid, hi)) if b - a > 0.02)
         held[mid] = _converges(mid, opts, False)
         lo, hi = (mid, hi) if held[mid] else (lo, mid)
     results = {"critical interval (OCP grid = delta)": max(good) if good else None,

@@ -14,9 +14,11 @@ Two passes, so that the outputs are the serial path's:
    for is submitted to the executor (:func:`run_scenario` there) and the thread waits for its
    result.  :func:`run_tables` submits a target's independent runs together (Fig. 4.13's 100,
    the sweeps of Figs. 3.6 and 3.10), at priority 0; a single run, which its target waits for
-   before it can go on (a bisection's next step), at priority 1; :func:`prefetch` submits
-   the runs a target may ask for next (both possible next steps of a bisection) before it
-   waits for the current one.  A run asked for twice is submitted once.  One thread at a
+   before it can go on (a bisection's next step), at priority 1.  A run asked for twice is
+   submitted once.  Nothing is submitted speculatively: a bisection's two possible next
+   steps, submitted while it waits for the current one, cost a run thrown away at every step,
+   and the workers are never idle without them (``apmpc reproduce all`` on 2 workers:
+   126 s without, 155 s median with; the workers busy throughout either way).  One thread at a
    time runs target code (a turn, handed over while a thread waits for a run): the
    parallelism is the executor's, and the targets' own computations (CasADi, the sets) never
    run concurrently.
@@ -83,7 +85,7 @@ def _label(table: dict[str, Any], opts: TargetOptions, label: str) -> None:
     opts.scenarios[name] = table
 
 
-def _submit(key: str, table: dict[str, Any], opts: TargetOptions | None, label: str,
+def _submit(key: str, table: dict[str, Any], opts: TargetOptions, label: str,
             priority: int) -> None:
     executor = getattr(_local, "executor", None)
     if executor is None:
@@ -92,7 +94,7 @@ def _submit(key: str, table: dict[str, Any], opts: TargetOptions | None, label: 
         if key in _RUNS or key in _PENDING:
             return
         _PENDING[key] = executor.submit(run_scenario, table, priority=priority)
-    if opts is not None and opts.progress is not None:
+    if opts.progress is not None:
         opts.progress(label)
 
 
@@ -162,14 +164,6 @@ def run_tables(runs: Iterable[tuple[dict[str, Any], str]], opts: TargetOptions
     for table, label in runs:
         _submit(_key(table), table, opts, label, TOGETHER)
     return [run_table(table, opts, label, priority=TOGETHER) for table, label in runs]
-
-
-def prefetch(tables: Iterable[dict[str, Any]]) -> None:
-    """Submit runs that a target may ask for next (a bisection's two possible next steps)
-    while it waits for the current one, during a prefetch only: they are neither recorded nor
-    reported until the target asks for them (:func:`run_table`), and serially nothing runs."""
-    for table in tables:
-        _submit(_key(table), table, None, "", ALONE)
 
 
 def run_targets(chosen: Iterable[Target], opts: TargetOptions,
