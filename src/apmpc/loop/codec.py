@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import struct
 from abc import ABC, abstractmethod
+from collections.abc import Collection
 from typing import Any, ClassVar, Generic, Self, TypeVar
 
 import numpy as np
@@ -109,6 +110,24 @@ class Tagged(ABC):
     def decode(cls, r: Reader, tag: int) -> Self:
         """Read a body encoded with ``tag`` (one of :attr:`wire_tags`); raises
         :class:`DecodeError` on an invalid one."""
+
+
+class Bodiless:
+    """A part with no fields (a fallback or rule named by its tag alone): an empty body, no
+    problem for any plant, and a fresh instance when decoded."""
+
+    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
+        """None: nothing to check."""
+        return None
+
+    def encode(self) -> bytes:
+        """No body."""
+        return b""
+
+    @classmethod
+    def decode(cls, r: Reader, tag: int) -> Self:
+        """Nothing to read."""
+        return cls()
 
 
 T = TypeVar("T", bound=Tagged)

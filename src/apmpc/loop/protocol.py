@@ -54,6 +54,7 @@ from numpy.typing import ArrayLike
 
 from .._validation import Array
 from .codec import (
+    Bodiless,
     DecodeError,
     Reader,
     Registry,
@@ -245,7 +246,7 @@ class ReportAt(NextReport):
 
 @NEXT_REPORTS.register
 @dataclass(frozen=True)
-class NoReport(NextReport):
+class NoReport(Bodiless, NextReport):
     """Do not report again (the plant runs its local controller with no communication)."""
 
     wire_tags = (2,)
@@ -254,17 +255,6 @@ class NoReport(NextReport):
     def capped(self, t_end: float) -> ReportAt:
         """Report at t_end."""
         return ReportAt(t_end)
-
-    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
-        return None
-
-    def encode(self) -> bytes:
-        """No body."""
-        return b""
-
-    @classmethod
-    def decode(cls, r: Reader, tag: int) -> Self:
-        return cls()
 
 
 @NEXT_REPORTS.register

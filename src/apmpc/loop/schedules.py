@@ -20,6 +20,7 @@ import numpy as np
 from .._validation import Array
 from ..errors import InputError
 from .codec import (
+    Bodiless,
     DecodeError,
     Reader,
     Registry,
@@ -394,7 +395,7 @@ class LocalFeedback(Schedule, Fallback):
 
 @SCHEDULES.register
 @dataclass(frozen=True)
-class HoldLast(Fallback):
+class HoldLast(Bodiless, Fallback):
     """Fallback: keep applying the last input the plant applied."""
 
     wire_tags = (4,)
@@ -403,14 +404,3 @@ class HoldLast(Fallback):
     def length(self) -> float:
         """inf: held until a newer packet arrives."""
         return math.inf
-
-    def problem(self, n: int, m: int, laws: Collection[str] = ()) -> str | None:
-        return None
-
-    def encode(self) -> bytes:
-        """No body."""
-        return b""
-
-    @classmethod
-    def decode(cls, r: Reader, tag: int) -> Self:
-        return cls()

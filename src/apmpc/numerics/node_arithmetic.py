@@ -31,16 +31,24 @@ def flat(a: ArrayLike) -> list[float]:
     return [float(v) for v in np.asarray(a, float).ravel()]
 
 
-def mat_mul(a: list[float], b: list[float], q: int) -> list[float]:
-    """A B of two q x q row-major matrices."""
-    c = [0.0] * (q * q)
-    for i in range(q):
-        row = i * q
-        for j in range(q):
+def mat_mul(a: list[float], b: list[float], rows: int, inner: int, cols: int, *,
+            b_transposed: bool = False) -> list[float]:
+    """A B of a rows x inner A and an inner x cols B (``b_transposed``: B given as its
+    transpose, cols x inner, so that A B' is ``mat_mul(a, b', ...)`` without forming it),
+    row-major; each entry summed from 0.0 in index order, as the C node's loops."""
+    c = [0.0] * (rows * cols)
+    for i in range(rows):
+        row = i * inner
+        for j in range(cols):
             s = 0.0
-            for k in range(q):
-                s += a[row + k] * b[k * q + j]
-            c[row + j] = s
+            if b_transposed:
+                col = j * inner
+                for k in range(inner):
+                    s += a[row + k] * b[col + k]
+            else:
+                for k in range(inner):
+                    s += a[row + k] * b[k * cols + j]
+            c[i * cols + j] = s
     return c
 
 
@@ -88,23 +96,23 @@ def node_expm(F: list[float], q: int) -> list[float]:
         scale *= 0.5
         s += 1
     A = [v * scale for v in A]
-    A2 = mat_mul(A, A, q)
-    A4 = mat_mul(A2, A2, q)
-    A6 = mat_mul(A4, A2, q)
+    A2 = mat_mul(A, A, q, q, q)
+    A4 = mat_mul(A2, A2, q, q, q)
+    A6 = mat_mul(A4, A2, q, q, q)
     T = [b[13] * A6[i] + b[11] * A4[i] + b[9] * A2[i] for i in range(qq)]
     V = [b[12] * A6[i] + b[10] * A4[i] + b[8] * A2[i] for i in range(qq)]
-    U = mat_mul(A6, T, q)
-    T = mat_mul(A6, V, q)
+    U = mat_mul(A6, T, q, q, q)
+    T = mat_mul(A6, V, q, q, q)
     for i in range(qq):
         d = i % (q + 1) == 0
         U[i] += b[7] * A6[i] + b[5] * A4[i] + b[3] * A2[i] + (b[1] if d else 0.0)
         V[i] = T[i] + b[6] * A6[i] + b[4] * A4[i] + b[2] * A2[i] + (b[0] if d else 0.0)
-    T = mat_mul(A, U, q)                    # U = A (...)
+    T = mat_mul(A, U, q, q, q)                    # U = A (...)
     P = [V[i] - T[i] for i in range(qq)]     # (V - U) R = V + U
     R = [V[i] + T[i] for i in range(qq)]
     lu_solve(P, R, q, q)
     for _ in range(s):                       # R^(2^s)
-        R = mat_mul(R, R, q)
+        R = mat_mul(R, R, q, q, q)
     return R
 
 
@@ -129,66 +137,22 @@ def kalman_step(P_prior: list[float], C: list[float], V: list[float], n: int, p:
                  ) -> tuple[list[float], list[float]]:
     """(L, P) at a sample from P^-: L = P^- C' (C P^- C' + V)^{-1} (L n x p) and the Joseph
     form P = (I - L C) P^- (I - L C)' + L V L'."""
-    CP = [0.0] * (p * n)
-    for i in range(p):                       # C P^-
-        for j in range(n):
-            s = 0.0
-            for k in range(n):
-                s += C[i * n + k] * P_prior[k * n + j]
-            CP[i * n + j] = s
-    S = [0.0] * (p * p)
-    for i in range(p):                       # S = C P^- C' + V
-        for j in range(p):
-            s = 0.0
-            for k in range(n):
-                s += CP[i * n + k] * C[j * n + k]
-            S[i * p + j] = s + V[i * p + j]
+    CP = mat_mul(C, P_prior, p, n, n)                           # C P^-
+    CPC = mat_mul(CP, C, p, n, p, b_transposed=True)
+    S = [CPC[i] + V[i] for i in range(p * p)]                   # S = C P^- C' + V
     lu_solve(S, CP, p, n)                   # L' = S^{-1} C P^-
     L = [CP[j * n + i] for i in range(n) for j in range(p)]
-    G = [0.0] * (n * n)
-    for i in range(n):                       # G = I - L C
-        for j in range(n):
-            s = 0.0
-            for k in range(p):
-                s += L[i * p + k] * C[k * n + j]
-            G[i * n + j] = (1.0 if i == j else 0.0) - s
-    T = [0.0] * (n * n)
-    for i in range(n):
-        for j in range(n):
-            s = 0.0
-            for k in range(n):
-                s += G[i * n + k] * P_prior[k * n + j]
-            T[i * n + j] = s
-    P = [0.0] * (n * n)
-    for i in range(n):
-        for j in range(n):
-            s = r = 0.0
-            for k in range(n):
-                s += T[i * n + k] * G[j * n + k]
-            for k in range(p):
-                lv = 0.0
-                for l_ in range(p):
-                    lv += L[i * p + l_] * V[l_ * p + k]
-                r += lv * L[j * p + k]
-            P[i * n + j] = s + r
+    LC = mat_mul(L, C, n, p, n)
+    G = [(1.0 if i % (n + 1) == 0 else 0.0) - LC[i] for i in range(n * n)]   # G = I - L C
+    T = mat_mul(G, P_prior, n, n, n)
+    TG = mat_mul(T, G, n, n, n, b_transposed=True)             # (I - L C) P^- (I - L C)'
+    LVL = mat_mul(mat_mul(L, V, n, p, p), L, n, p, n, b_transposed=True)      # L V L'
+    P = [TG[i] + LVL[i] for i in range(n * n)]
     return L, P
 
 
 def covariance_prior(F: list[float], P: list[float], W_h: list[float], n: int
                       ) -> list[float]:
     """P^- = F P F' + W_h."""
-    T = [0.0] * (n * n)
-    for i in range(n):
-        for j in range(n):
-            s = 0.0
-            for k in range(n):
-                s += F[i * n + k] * P[k * n + j]
-            T[i * n + j] = s
-    out = [0.0] * (n * n)
-    for i in range(n):
-        for j in range(n):
-            s = 0.0
-            for k in range(n):
-                s += T[i * n + k] * F[j * n + k]
-            out[i * n + j] = s + W_h[i * n + j]
-    return out
+    FPF = mat_mul(mat_mul(F, P, n, n, n), F, n, n, n, b_transposed=True)
+    return [FPF[i] + W_h[i] for i in range(n * n)]
