@@ -34,6 +34,12 @@ interpolated in log2 N between them.  Then the same from the largest N within, t
 run with ``--no-log`` (``no_log``; skipped with ``--no-check``): how much of the cost of a
 report is its log.
 
+``--cadence scheme``: each plant reports at the replayed run's own intervals instead (t_{k+1}
+- t_k of its decisions: for Algorithm 3.1 every i_k delta, what its plants send when nothing is
+lost; for periodic MPC still every delta), results in
+benchmarks/results/controller_capacity_scheme.json.  The levels double up to ``--max-plants``
+and end at it (e.g. 256, then 400).
+
 ``--workers 1,2`` (default): each scenario is measured with the controller run with each
 ``--workers`` count in turn (issue 29, part 3: N worker processes behind the one port with
 SO_REUSEPORT); the CPU share and the memory are those of the controller process and its
@@ -45,8 +51,9 @@ Everything goes to 127.0.0.1 only, every load is bounded in count and time.  The
 cores shared by this process, the controller and whatever else runs: the numbers are this
 machine's on this day, with their spread; nothing here is asserted.
 
-Run:  ``python benchmarks/controller_capacity.py [--quick] [--max-plants N] [--workers 1,2]``;
-results go to benchmarks/results/controller_capacity.json.
+Run:  ``python benchmarks/controller_capacity.py [--quick] [--max-plants N] [--workers 1,2]
+[--cadence base|scheme] [--only periodic|alg31]``; results go to
+benchmarks/results/controller_capacity.json (``_scheme`` with the scheme's cadence).
 """
 
 from __future__ import annotations
@@ -75,7 +82,7 @@ from _stats import (
 )
 
 from apmpc.net import load_key, new_key_file
-from apmpc.net.loadgen import LoadGenerator, replay_of
+from apmpc.net.loadgen import CADENCES, LoadGenerator, replay_of
 from apmpc.scenario.loading import load_scenario
 
 SCENARIOS = {"periodic": "example:cart-pendulum-periodic",
@@ -211,7 +218,7 @@ async def spare_built(tail: LogTail, timeout: float) -> float:
 
 async def capacity(name: str, max_plants: int, seconds: float, windows: int,
                    tmp: Path, no_log: bool = False, start: int = 1,
-                   workers: int = 1) -> dict[str, Any]:
+                   workers: int = 1, cadence: str = "base") -> dict[str, Any]:
     scenario = SCENARIOS[name]
     sc = load_scenario(scenario)
     delta = float(sc.strategy.base_interval)
@@ -227,7 +234,7 @@ async def capacity(name: str, max_plants: int, seconds: float, windows: int,
     logs = [log] + [log.with_name(f"{log.stem}.w{i}{log.suffix}") for i in range(1, workers)]
     ctrl = Controller(scenario, keys, log, max_plants, no_log, workers)
     tail = LogTail(logs) if not no_log else None
-    gen = LoadGenerator(sc, ctrl.address, ring, replay=replay, seed=7)
+    gen = LoadGenerator(sc, ctrl.address, ring, replay=replay, seed=7, cadence=cadence)
     levels: list[dict[str, Any]] = []
     rss0 = ctrl.rss_kib()
     try:
@@ -278,7 +285,7 @@ async def capacity(name: str, max_plants: int, seconds: float, windows: int,
                   f"warm-up {warm:.1f} s" if s else f"  N = {n}: no answers", flush=True)
             if s is None or s["p99"] > delta / 2 or unanswered > 0.05 * max(sent, 1):
                 break
-            n *= 2
+            n = n * 2 if n * 2 <= max_plants or n == max_plants else max_plants
     finally:
         gen.close()
         ctrl.stop()
@@ -330,6 +337,10 @@ def main() -> None:
     ap.add_argument("--workers", default="1,2",
                     help="comma-separated worker counts of the controller (--workers), each "
                          "measured in turn (default 1,2)")
+    ap.add_argument("--cadence", choices=CADENCES, default="base",
+                    help="base: every plant reports every delta (default, a worst case for "
+                         "Algorithm 3.1); scheme: at the replayed run's intervals "
+                         "(results/controller_capacity_scheme.json)")
     ap.add_argument("--no-check", action="store_true",
                     help="skip the check without the controller's log")
     args = ap.parse_args()
@@ -340,14 +351,16 @@ def main() -> None:
     out: dict[str, Any] = {"machine": machine(), "load_before": loadavg(),
                            "settings": {"max_plants": max_plants, "window_s": seconds,
                                         "windows": windows, "answer_timeout_s": 2.0,
-                                        "quick": args.quick, "workers": counts}}
+                                        "quick": args.quick, "workers": counts,
+                                        "cadence": args.cadence}}
     with tempfile.TemporaryDirectory(prefix="apmpc-capacity-") as tmp:
         for name in ([args.only] if args.only else list(SCENARIOS)):
             runs: dict[str, dict[str, Any]] = {}
             for w in counts:
                 print(f"--workers {w}", flush=True)
                 run = runs[str(w)] = asyncio.run(capacity(name, max_plants, seconds, windows,
-                                                          Path(tmp), workers=w))
+                                                          Path(tmp), workers=w,
+                                                          cadence=args.cadence))
                 cap = run["capacity"]
                 est = cap["crossing_estimate"]
                 print(f"{LABELS[name]}, --workers {w}: p99 <= delta/2 up to N = "
@@ -359,10 +372,11 @@ def main() -> None:
                     print("  the same without the controller's log (--no-log):", flush=True)
                     run["no_log"] = asyncio.run(capacity(
                         name, max_plants, seconds, windows, Path(tmp) / "no-log",
-                        no_log=True, start=cap["largest_within"], workers=w))
+                        no_log=True, start=cap["largest_within"], workers=w,
+                        cadence=args.cadence))
             out[name] = {"workers": runs, "against_n": against_n(runs)}
     out["load_after"] = loadavg()
-    write_results("controller_capacity", out)
+    write_results("controller_capacity" + ("" if args.cadence == "base" else "_scheme"), out)
 
 
 if __name__ == "__main__":

@@ -340,18 +340,23 @@ def loadgen(
             "--duration", help="Wall seconds measured, after every plant had its first "
                                "answer.")] = 10.0,
         interval: Annotated[float | None, typer.Option(
-            "--interval", help="Wall seconds between two reports of a plant (default the "
-                               "strategy's base interval).")] = None,
+            "--interval", help="Wall seconds between two reports of a plant at the base "
+                               "cadence (default the strategy's base interval).")] = None,
+        cadence: Annotated[str, typer.Option(
+            "--cadence", help="base: every --interval (a worst case for an aperiodic "
+                              "scheme); scheme: the intervals of the replayed run, as "
+                              "plants running the scheme report.")] = "base",
         json_out: Annotated[Path | None, typer.Option("--json", help="Write the measurement "
                                                       "as JSON (- for stdout).")] = None,
         quiet: Annotated[bool, _QUIET] = False) -> None:
     """Emulate many plants against a controller process and time its answers (a capacity
-    test: every plant reports every base interval, replaying the scenario's simulated run)."""
+    test: every plant replays the scenario's simulated run, reporting every base interval or
+    at the scheme's own intervals)."""
     import asyncio
 
     from .._validation import not_below_a_file
     from ..net import load_key, load_key_dir, parse_address
-    from ..net.loadgen import LoadGenerator
+    from ..net.loadgen import CADENCES, LoadGenerator
     from ..scenario.loading import load_scenario
     _one_blas_thread()
     try:
@@ -364,6 +369,12 @@ def loadgen(
         if interval is not None and not (math.isfinite(interval) and interval > 0):
             raise InputError(f"expected a positive number of seconds, got {interval}",
                              key="--interval")
+        if cadence not in CADENCES:
+            raise InputError(f"expected one of {', '.join(CADENCES)}, got {cadence!r}",
+                             key="--cadence")
+        if cadence == "scheme" and interval is not None:
+            raise InputError("sets the base cadence; --cadence scheme takes the intervals "
+                             "of the replayed run", key="--interval")
         not_below_a_file(key_file, "--key-file")
         not_below_a_file(key_dir, "--key-dir")
         keys: list[tuple[int | None, bytes]]
@@ -383,7 +394,7 @@ def loadgen(
         return
 
     async def main() -> dict[str, Any]:
-        gen = LoadGenerator(sc, address, keys, interval=interval)
+        gen = LoadGenerator(sc, address, keys, interval=interval, cadence=cadence)
         try:
             new = await gen.add(plants)
             t0 = time.monotonic()
@@ -392,7 +403,8 @@ def loadgen(
             window = (await gen.measure(duration))[0]
         finally:
             gen.close()
-        return {"plants": plants, "interval": gen.interval, "warm_up_s": warm,
+        return {"plants": plants, "cadence": gen.cadence, "interval": gen.interval,
+                "mean_interval": gen.mean_interval, "warm_up_s": warm,
                 "never_answered": missing, **window.as_dict()}
 
     try:
@@ -407,7 +419,10 @@ def loadgen(
             return "-" if v is None else f"{1e3 * v:.3g} ms"
 
         table_console(json_out).print(
-            f"{plants} plants, a report every {res['interval']:g} s each: answered "
+            f"{plants} plants, "
+            + (f"a report every {res['interval']:g} s each" if cadence == "base" else
+               f"reports at the scheme's intervals (mean {res['mean_interval']:.3g} s)")
+            + f": answered "
             f"{res['answered']}, unanswered {res['unanswered']}; latency median "
             f"{ms_(res['median'])}, p99 {ms_(res['p99'])}, max {ms_(res['max'])} (half the "
             f"interval: {ms_(res['interval'] / 2)}); warm-up {res['warm_up_s']:.3g} s"

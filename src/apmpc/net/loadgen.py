@@ -2,9 +2,12 @@
 with its own socket, session, plant id and key, sending real authenticated datagrams
 (``apmpc loadgen``, ``benchmarks/controller_capacity.py``).
 
-Each emulated plant sends a report every ``interval`` seconds of wall time (default the
-strategy's base interval: the most a plant of this strategy reports when nothing is lost),
-whatever the answers, at its own phase within the interval.  The reports replay the states of
+Each emulated plant sends its reports at its own phase, whatever the answers, at one of two
+cadences: ``"base"`` (the default), a report every ``interval`` seconds of wall time (default
+the strategy's base interval: the most a plant of this strategy reports when nothing is lost,
+a worst case for an aperiodic scheme); ``"scheme"``, the intervals of the replayed run itself
+(t_{k+1} - t_k of its decisions, in wall seconds: what plants running the scheme send when
+nothing is lost, e.g. every i_k delta for Algorithm 3.1).  The reports replay the states of
 the scenario's simulated closed loop at its decisions (``Scenario.run``), in order and
 cyclically from a per-plant starting point, with ``seq`` increasing and ``t`` shifted by a
 constant per cycle, so that a stateful strategy (Algorithm 3.1) sees report times and states
@@ -32,6 +35,8 @@ from .transport import Address, Endpoint, open_endpoint
 
 ANSWER_TIMEOUT = 2.0
 """A report unanswered for this many seconds counts as unanswered."""
+CADENCES = ("base", "scheme")
+"""When an emulated plant reports (module docstring)."""
 
 
 @dataclass
@@ -46,6 +51,16 @@ class Replay:
     def period(self) -> float:
         return float(self.t[-1] - self.t[0]) + float(np.min(np.diff(self.t))
                                                      if self.t.size > 1 else 1.0)
+
+    @property
+    def mean_gap(self) -> float:
+        """The mean interval between two reports (one cycle: ``period`` over its reports)."""
+        return self.period / self.t.size
+
+    def gap(self, seq: int, start: int) -> float:
+        """t of the (``seq`` + 1)-th report less t of the ``seq``-th, of a plant starting at
+        decision ``start``."""
+        return self.report(seq + 1, start).t - self.report(seq, start).t
 
     def report(self, seq: int, start: int) -> StateReport:
         """The ``seq``-th report of a plant starting at decision ``start``."""
@@ -143,7 +158,10 @@ class LoadGenerator:
         One per emulated plant, in the order they are added (None: version 1, the shared
         key).
     interval : float, optional
-        Wall seconds between two reports of a plant (default the strategy's base interval).
+        Wall seconds between two reports of a plant at the ``"base"`` cadence (default the
+        strategy's base interval).
+    cadence : {"base", "scheme"}, optional
+        Every ``interval``, or the replayed run's own intervals (module docstring).
     replay : Replay, optional
         Default :func:`replay_of` the scenario.
     seed : int
@@ -152,15 +170,25 @@ class LoadGenerator:
 
     def __init__(self, scenario: Scenario, controller: Address,
                  keys: Sequence[tuple[int | None, bytes]], *, interval: float | None = None,
-                 replay: Replay | None = None, seed: int = 1):
+                 cadence: str = "base", replay: Replay | None = None, seed: int = 1):
+        if cadence not in CADENCES:
+            raise InputError(f"expected one of {', '.join(CADENCES)}, got {cadence!r}",
+                             key="cadence", source="argument")
+        if cadence == "scheme" and interval is not None:
+            raise InputError("an interval sets the base cadence; the scheme's cadence takes "
+                             "the intervals of the replayed run", key="interval",
+                             source="argument")
         self.scenario = scenario
+        self.cadence = cadence
         self.controller = controller
         self.keys = list(keys)
         self.interval = float(interval or scenario.strategy.base_interval)
         self.replay = replay or replay_of(scenario)
+        #: Mean wall seconds between two reports of a plant.
+        self.mean_interval = self.interval if cadence == "base" else self.replay.mean_gap
         self.plants: list[EmulatedPlant] = []
         self._tasks: list[asyncio.Task[None]] = []
-        self._lag: list[tuple[float, float]] = []            # (deadline, lateness)
+        self._lag: list[tuple[int, float, float]] = []    # (plant, deadline, lateness)
         self._record = False
         self._rng = random.Random(seed)
 
@@ -192,16 +220,17 @@ class LoadGenerator:
                 await asyncio.sleep(deadline - now)
                 now = time.monotonic()
             if self._record:
-                self._lag.append((deadline, now - deadline))
+                self._lag.append((p.index, deadline, now - deadline))
             report = self.replay.report(p.seq, p.start)
             datagram, _ = ep.seal(report)
             p.outstanding[report.seq] = time.monotonic()
             ep.send_sealed(datagram, self.controller)
+            gap = self.interval if self.cadence == "base" else self.replay.gap(p.seq, p.start)
             p.seq += 1
             p.expire(now, ANSWER_TIMEOUT)
-            deadline += self.interval
-            if deadline < now - self.interval:      # far behind: skip, do not burst
-                deadline = now + self.interval
+            deadline += gap
+            if deadline < now - gap:                # far behind: skip, do not burst
+                deadline = now + gap
 
     async def warm_up(self, plants: Sequence[EmulatedPlant], timeout: float) -> int:
         """Wait until each of ``plants`` has had an answer (its session's strategy is built);
@@ -232,7 +261,7 @@ class LoadGenerator:
         for t0, t1 in itertools.pairwise(edges):
             lat = [d for p in self.plants for sent, d in p.samples if t0 <= sent < t1]
             unanswered = sum(1 for p in self.plants for sent in p.unanswered if t0 <= sent < t1)
-            lag = [d for when, d in self._lag if t0 <= when < t1]
+            lag = [d for _, when, d in self._lag if t0 <= when < t1]
             out.append(Window(t1 - t0, len(self.plants), lat, unanswered, lag, 0))
         out[-1].dropped = sum(p.dropped for p in self.plants) - dropped0
         self._set_record(False)

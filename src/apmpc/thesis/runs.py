@@ -18,7 +18,8 @@ Two passes, so that the outputs are the serial path's:
    submitted once.  Nothing is submitted speculatively: a bisection's two possible next
    steps, submitted while it waits for the current one, cost a run thrown away at every step,
    and the workers are never idle without them (``apmpc reproduce all`` on 2 workers:
-   126 s without, 155 s median with; the workers busy throughout either way).  One thread at a
+   115 s median without, 155 s with; the workers busy throughout either way,
+   benchmarks/README.md).  One thread at a
    time runs target code (a turn, handed over while a thread waits for a run): the
    parallelism is the executor's, and the targets' own computations (CasADi, the sets) never
    run concurrently.
