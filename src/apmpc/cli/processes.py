@@ -356,7 +356,7 @@ def loadgen(
 
     from .._validation import not_below_a_file
     from ..net import load_key, load_key_dir, parse_address
-    from ..net.loadgen import CADENCES, LoadGenerator
+    from ..net.loadgen import LoadGenerator, check_cadence
     from ..scenario.loading import load_scenario
     _one_blas_thread()
     try:
@@ -369,12 +369,7 @@ def loadgen(
         if interval is not None and not (math.isfinite(interval) and interval > 0):
             raise InputError(f"expected a positive number of seconds, got {interval}",
                              key="--interval")
-        if cadence not in CADENCES:
-            raise InputError(f"expected one of {', '.join(CADENCES)}, got {cadence!r}",
-                             key="--cadence")
-        if cadence == "scheme" and interval is not None:
-            raise InputError("sets the base cadence; --cadence scheme takes the intervals "
-                             "of the replayed run", key="--interval")
+        check_cadence(cadence, interval, keys=("--cadence", "--interval"), source=None)
         not_below_a_file(key_file, "--key-file")
         not_below_a_file(key_dir, "--key-dir")
         keys: list[tuple[int | None, bytes]]

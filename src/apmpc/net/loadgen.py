@@ -39,6 +39,20 @@ CADENCES = ("base", "scheme")
 """When an emulated plant reports (module docstring)."""
 
 
+def check_cadence(cadence: object, interval: float | None, *, keys: tuple[str, str] = (
+        "cadence", "interval"), source: str | None = "argument") -> str:
+    """``cadence`` if it is one of :data:`CADENCES` and ``interval`` (which sets the base
+    cadence) is not given with the scheme's; else :class:`InputError` naming ``keys[0]`` or
+    ``keys[1]`` (the option names of ``apmpc loadgen``, ``source=None``)."""
+    if cadence not in CADENCES:
+        raise InputError(f"expected one of {', '.join(CADENCES)}, got {cadence!r}",
+                         key=keys[0], source=source)
+    if cadence == "scheme" and interval is not None:
+        raise InputError("sets the base cadence; the scheme's cadence takes the intervals "
+                         "of the replayed run", key=keys[1], source=source)
+    return str(cadence)
+
+
 @dataclass
 class Replay:
     """Report times and states of a closed loop, replayed cyclically (``t`` shifted by
@@ -171,15 +185,8 @@ class LoadGenerator:
     def __init__(self, scenario: Scenario, controller: Address,
                  keys: Sequence[tuple[int | None, bytes]], *, interval: float | None = None,
                  cadence: str = "base", replay: Replay | None = None, seed: int = 1):
-        if cadence not in CADENCES:
-            raise InputError(f"expected one of {', '.join(CADENCES)}, got {cadence!r}",
-                             key="cadence", source="argument")
-        if cadence == "scheme" and interval is not None:
-            raise InputError("an interval sets the base cadence; the scheme's cadence takes "
-                             "the intervals of the replayed run", key="interval",
-                             source="argument")
+        self.cadence = check_cadence(cadence, interval)
         self.scenario = scenario
-        self.cadence = cadence
         self.controller = controller
         self.keys = list(keys)
         self.interval = float(interval or scenario.strategy.base_interval)
@@ -188,7 +195,7 @@ class LoadGenerator:
         self.mean_interval = self.interval if cadence == "base" else self.replay.mean_gap
         self.plants: list[EmulatedPlant] = []
         self._tasks: list[asyncio.Task[None]] = []
-        self._lag: list[tuple[int, float, float]] = []    # (plant, deadline, lateness)
+        self._lag: list[tuple[float, float]] = []            # (deadline, lateness)
         self._record = False
         self._rng = random.Random(seed)
 
@@ -220,7 +227,7 @@ class LoadGenerator:
                 await asyncio.sleep(deadline - now)
                 now = time.monotonic()
             if self._record:
-                self._lag.append((p.index, deadline, now - deadline))
+                self._lag.append((deadline, now - deadline))
             report = self.replay.report(p.seq, p.start)
             datagram, _ = ep.seal(report)
             p.outstanding[report.seq] = time.monotonic()
@@ -261,7 +268,7 @@ class LoadGenerator:
         for t0, t1 in itertools.pairwise(edges):
             lat = [d for p in self.plants for sent, d in p.samples if t0 <= sent < t1]
             unanswered = sum(1 for p in self.plants for sent in p.unanswered if t0 <= sent < t1)
-            lag = [d for _, when, d in self._lag if t0 <= when < t1]
+            lag = [d for when, d in self._lag if t0 <= when < t1]
             out.append(Window(t1 - t0, len(self.plants), lat, unanswered, lag, 0))
         out[-1].dropped = sum(p.dropped for p in self.plants) - dropped0
         self._set_record(False)

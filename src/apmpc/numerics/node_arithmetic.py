@@ -107,7 +107,7 @@ def node_expm(F: list[float], q: int) -> list[float]:
         d = i % (q + 1) == 0
         U[i] += b[7] * A6[i] + b[5] * A4[i] + b[3] * A2[i] + (b[1] if d else 0.0)
         V[i] = T[i] + b[6] * A6[i] + b[4] * A4[i] + b[2] * A2[i] + (b[0] if d else 0.0)
-    T = mat_mul(A, U, q, q, q)                    # U = A (...)
+    T = mat_mul(A, U, q, q, q)              # U = A (...)
     P = [V[i] - T[i] for i in range(qq)]     # (V - U) R = V + U
     R = [V[i] + T[i] for i in range(qq)]
     lu_solve(P, R, q, q)
