@@ -42,6 +42,15 @@ def test_a_wrong_cadence_is_refused(kwargs: dict[str, object], key: str) -> None
     assert err.value.key == key
 
 
+def test_a_run_without_intervals_has_no_schemes_cadence() -> None:
+    """A replay whose decisions all fall at one t (gaps of 0) would send without pause."""
+    sc = load_scenario("example:dc-motor")
+    flat = Replay(np.zeros(3), np.zeros((3, 2)))
+    with pytest.raises(InputError) as err:
+        LoadGenerator(sc, ("127.0.0.1", 9), [(None, KEY)], cadence="scheme", replay=flat)
+    assert err.value.key == "cadence" and "no intervals" in err.value.message
+
+
 @pytest.mark.parametrize(("args", "option"), [
     (["--cadence", "poisson"], "--cadence"),
     (["--cadence", "scheme", "--interval", "0.5"], "--interval"),

@@ -191,6 +191,9 @@ class LoadGenerator:
         self.keys = list(keys)
         self.interval = float(interval or scenario.strategy.base_interval)
         self.replay = replay or replay_of(scenario)
+        if cadence == "scheme" and not self.replay.period > 0:
+            raise InputError("the replayed run's decisions all fall at one time: it has no "
+                             "intervals to report at", key="cadence", source="argument")
         #: Mean wall seconds between two reports of a plant.
         self.mean_interval = self.interval if cadence == "base" else self.replay.mean_gap
         self.plants: list[EmulatedPlant] = []
@@ -223,9 +226,10 @@ class LoadGenerator:
         deadline = time.monotonic() + p.phase
         while True:
             now = time.monotonic()
-            if deadline > now:
-                await asyncio.sleep(deadline - now)
-                now = time.monotonic()
+            # (always awaited: a run with two decisions at one t has a gap of 0, and a send
+            # that never yields would hold the event loop)
+            await asyncio.sleep(max(deadline - now, 0.0))
+            now = time.monotonic()
             if self._record:
                 self._lag.append((deadline, now - deadline))
             report = self.replay.report(p.seq, p.start)
