@@ -17,7 +17,8 @@ the answering packet has been opened and decoded (``time.monotonic``, both in th
 Scenarios: ``example:cart-pendulum-periodic`` (Example 3.2, periodic MPC, N_p = 100) and
 ``example:cart-pendulum-self-triggered`` (Example 3.2, Algorithm 3.1, M = 30, bisection).
 
-For N = 1, 2, 4, 8, ... (``--max-plants``, default 256): the plants beyond the previous level
+For N = 1, 2, 4, 8, ... up to ``--max-plants`` and ending at it (default 256; e.g. 256, then
+400): the plants beyond the previous level
 are added and each waits for its first answer (its session's strategy is built in the
 controller's worker thread, one at a time), then the controller's worker builds the spare
 strategy for a next session; neither is measured (a build competes with the decisions for the
@@ -37,8 +38,7 @@ report is its log.
 ``--cadence scheme``: each plant reports at the replayed run's own intervals instead (t_{k+1}
 - t_k of its decisions: for Algorithm 3.1 every i_k delta, what its plants send when nothing is
 lost; for periodic MPC still every delta), results in
-benchmarks/results/controller_capacity_scheme.json.  The levels double up to ``--max-plants``
-and end at it (e.g. 256, then 400).
+benchmarks/results/controller_capacity_scheme.json.
 
 ``--workers 1,2`` (default): each scenario is measured with the controller run with each
 ``--workers`` count in turn (issue 29, part 3: N worker processes behind the one port with

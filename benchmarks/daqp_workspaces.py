@@ -54,9 +54,10 @@ def record(name: str) -> tuple[dict[int, tuple[Any, ...]], list[tuple[Any, ...]]
 
     def spy(self: Any, f: Any, lo: Any, hi: Any, H: Any = None) -> Any:
         fast = self._model is not None and not (self.is_lp or self.has_bounds)
-        if fast and id(self) not in setups:
+        if fast and id(self) not in setups:     # (the solver kept: its id stays its own)
             setups[id(self)] = (self._dense_H().copy(), self._dense_A().copy(), self.f.copy(),
-                                self._bu.copy(), self._bl.copy(), dict(self._model.settings))
+                                self._bu.copy(), self._bl.copy(), dict(self._model.settings),
+                                self)
         res = original(self, f, lo, hi, H)
         if fast:
             solves.append((id(self), f.copy(), lo.copy(), hi.copy(),
@@ -84,7 +85,7 @@ def replay(setups: dict[int, tuple[Any, ...]], solves: list[tuple[Any, ...]], re
            ) -> tuple[float, int, bool]:
     """(seconds per solve, iterations, every x equal to the recorded one)."""
     models, cold, last = {}, {}, {}
-    for key, (H, A, f, bu, bl, settings) in setups.items():
+    for key, (H, A, f, bu, bl, settings, _) in setups.items():
         m = daqp.Model()
         m.setup(H, f, A, bu, bl, np.zeros(bu.size, dtype=np.intc))
         m.settings = settings
@@ -127,7 +128,8 @@ def main() -> None:
               f"{1e6 * row['carry']['per_solve']['median']:.1f} us, restore "
               f"{1e6 * row['restore']['per_solve']['median']:.1f} us per solve "
               f"(x{row['restore_over_carry']:.2f}); iterations {row['carry']['iterations']} "
-              f"and {row['restore']['iterations']}; restore bit-identical to carry: "
+              f"and {row['restore']['iterations']}; bit-identical to the recorded (carried) "
+              f"solves: carry {row['carry']['bit_identical_to_recorded']}, restore "
               f"{row['restore']['bit_identical_to_recorded']}")
     write_results("daqp_workspaces", {"machine": machine(), "repeats": args.repeats,
                                       "scenarios": rows})

@@ -27,8 +27,8 @@ def test_a_replays_gaps_are_its_intervals_cycle_after_cycle() -> None:
     gaps = [replay.gap(seq, 1) for seq in range(7)]         # from the second decision on
     assert gaps == pytest.approx([0.3, 0.6, 0.1, 0.1, 0.3, 0.6, 0.1])
     assert replay.mean_gap == pytest.approx(np.mean(gaps[:4]))
-    times = [replay.report(seq, 1).t for seq in range(8)]
-    assert np.diff(times) == pytest.approx(gaps)
+    times = [replay.report(seq, 1).t for seq in range(8)]     # t of the run, shifted per cycle
+    assert times == pytest.approx([0.1, 0.4, 1.0, 1.1, 1.2, 1.5, 2.1, 2.2])
 
 
 @pytest.mark.parametrize(("kwargs", "key"), [
@@ -74,7 +74,7 @@ def test_at_the_schemes_cadence_a_plant_reports_no_sooner_than_its_run_did(
     never runs ahead of the wall time since its first report arrived (a report goes out no
     sooner than its run's interval after the one before; 2 s allowed for the first one's
     lateness).  At the base cadence the same plants would send a report every 0.1 s, and t
-    would run ahead by the run's mean interval (over 1 s) less 0.1 s at each."""
+    would run ahead by the run's mean interval (over 0.5 s) less 0.1 s at each."""
     sc = load_scenario(SCENARIO)
     replay = replay_of(sc)
     assert replay.mean_gap > 0.5            # (so that the base cadence would fail the check)

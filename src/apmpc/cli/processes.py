@@ -356,7 +356,7 @@ def loadgen(
 
     from .._validation import not_below_a_file
     from ..net import load_key, load_key_dir, parse_address
-    from ..net.loadgen import LoadGenerator, check_cadence
+    from ..net.loadgen import LoadGenerator, check_cadence, replay_of
     from ..scenario.loading import load_scenario
     _one_blas_thread()
     try:
@@ -384,12 +384,15 @@ def loadgen(
             keys = [(None, shared)] * plants
         check_writable(json_out, "--json")
         sc = load_scenario(scenario)
+        replay = replay_of(sc)
+        check_cadence(cadence, interval, replay, keys=("--cadence", "--interval"), source=None)
     except InputError as exc:
         fail_input(exc)
         return
 
     async def main() -> dict[str, Any]:
-        gen = LoadGenerator(sc, address, keys, interval=interval, cadence=cadence)
+        gen = LoadGenerator(sc, address, keys, interval=interval, cadence=cadence,
+                            replay=replay)
         try:
             new = await gen.add(plants)
             t0 = time.monotonic()

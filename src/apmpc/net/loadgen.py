@@ -39,17 +39,22 @@ CADENCES = ("base", "scheme")
 """When an emulated plant reports (module docstring)."""
 
 
-def check_cadence(cadence: object, interval: float | None, *, keys: tuple[str, str] = (
-        "cadence", "interval"), source: str | None = "argument") -> str:
-    """``cadence`` if it is one of :data:`CADENCES` and ``interval`` (which sets the base
-    cadence) is not given with the scheme's; else :class:`InputError` naming ``keys[0]`` or
-    ``keys[1]`` (the option names of ``apmpc loadgen``, ``source=None``)."""
+def check_cadence(cadence: object, interval: float | None, replay: Replay | None = None, *,
+                  keys: tuple[str, str] = ("cadence", "interval"),
+                  source: str | None = "argument") -> str:
+    """``cadence`` if it is one of :data:`CADENCES`, ``interval`` (which sets the base cadence)
+    is not given with the scheme's, and the scheme's ``replay`` (when given) has intervals;
+    else :class:`InputError` naming ``keys[0]`` or ``keys[1]`` (the option names of ``apmpc
+    loadgen``, ``source=None``)."""
     if cadence not in CADENCES:
         raise InputError(f"expected one of {', '.join(CADENCES)}, got {cadence!r}",
                          key=keys[0], source=source)
     if cadence == "scheme" and interval is not None:
         raise InputError("sets the base cadence; the scheme's cadence takes the intervals "
                          "of the replayed run", key=keys[1], source=source)
+    if cadence == "scheme" and replay is not None and not replay.period > 0:
+        raise InputError("the replayed run's decisions all fall at one time: it has no "
+                         "intervals to report at", key=keys[0], source=source)
     return str(cadence)
 
 
@@ -71,17 +76,21 @@ class Replay:
         """The mean interval between two reports (one cycle: ``period`` over its reports)."""
         return self.period / self.t.size
 
+    def time(self, k: int) -> float:
+        """t of the k-th decision replayed, counted from the first (cycle after cycle)."""
+        i, cycle = k % self.t.size, k // self.t.size
+        return float(self.t[i] - self.t[0]) + cycle * self.period
+
     def gap(self, seq: int, start: int) -> float:
         """t of the (``seq`` + 1)-th report less t of the ``seq``-th, of a plant starting at
         decision ``start``."""
-        return self.report(seq + 1, start).t - self.report(seq, start).t
+        return self.time(start + seq + 1) - self.time(start + seq)
 
     def report(self, seq: int, start: int) -> StateReport:
         """The ``seq``-th report of a plant starting at decision ``start``."""
         k = start + seq
-        i, cycle = k % self.t.size, k // self.t.size
-        return StateReport(seq, float(self.t[i] - self.t[0]) + cycle * self.period,
-                           self.x[i], "initial" if seq == 0 else "scheduled")
+        return StateReport(seq, self.time(k), self.x[k % self.t.size],
+                           "initial" if seq == 0 else "scheduled")
 
 
 def replay_of(scenario: Scenario) -> Replay:
@@ -185,15 +194,13 @@ class LoadGenerator:
     def __init__(self, scenario: Scenario, controller: Address,
                  keys: Sequence[tuple[int | None, bytes]], *, interval: float | None = None,
                  cadence: str = "base", replay: Replay | None = None, seed: int = 1):
-        self.cadence = check_cadence(cadence, interval)
+        check_cadence(cadence, interval)
         self.scenario = scenario
         self.controller = controller
         self.keys = list(keys)
         self.interval = float(interval or scenario.strategy.base_interval)
         self.replay = replay or replay_of(scenario)
-        if cadence == "scheme" and not self.replay.period > 0:
-            raise InputError("the replayed run's decisions all fall at one time: it has no "
-                             "intervals to report at", key="cadence", source="argument")
+        self.cadence = check_cadence(cadence, interval, self.replay)
         #: Mean wall seconds between two reports of a plant.
         self.mean_interval = self.interval if cadence == "base" else self.replay.mean_gap
         self.plants: list[EmulatedPlant] = []
@@ -212,7 +219,7 @@ class LoadGenerator:
             i = len(self.plants)
             plant_id, key = self.keys[i]
             p = EmulatedPlant(i, plant_id, self._rng.randrange(self.replay.t.size),
-                              self._rng.random() * self.interval)
+                              self._rng.random() * self.mean_interval)
             p.endpoint = await open_endpoint(key, ("127.0.0.1", 0), on_message=p.on_message,
                                              on_drop=p.on_drop, plant_id=plant_id)
             self.plants.append(p)
@@ -240,7 +247,7 @@ class LoadGenerator:
             p.seq += 1
             p.expire(now, ANSWER_TIMEOUT)
             deadline += gap
-            if deadline < now - gap:                # far behind: skip, do not burst
+            if deadline < now - max(gap, self.mean_interval):   # far behind: skip, no burst
                 deadline = now + gap
 
     async def warm_up(self, plants: Sequence[EmulatedPlant], timeout: float) -> int:

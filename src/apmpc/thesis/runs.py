@@ -18,9 +18,9 @@ Two passes, so that the outputs are the serial path's:
    submitted once.  Nothing is submitted speculatively: a bisection's two possible next
    steps, submitted while it waits for the current one, cost a run thrown away at every step,
    and the workers are busy throughout without them (``apmpc reproduce all`` on 2 workers:
-   115 s median without them, 155 s with them, benchmarks/README.md).  One thread at a time
-   runs target code (a turn, handed over while a thread waits for a run): the
-   parallelism is the executor's, and the targets' own computations (CasADi, the sets) never
+   115 s median without them, 155 s with them at 67ccc80, benchmarks/README.md).  One
+   thread at a time runs target code (a turn, handed over while a thread waits for a run):
+   the parallelism is the executor's, and the targets' own computations (CasADi, the sets) never
    run concurrently.
 2. *The serial path.*  In :func:`run_targets`' order, once a target's prefetch has ended, it
    runs again in this thread with the caller's options, exactly as without an executor: every
