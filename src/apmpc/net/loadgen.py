@@ -194,7 +194,7 @@ class LoadGenerator:
     def __init__(self, scenario: Scenario, controller: Address,
                  keys: Sequence[tuple[int | None, bytes]], *, interval: float | None = None,
                  cadence: str = "base", replay: Replay | None = None, seed: int = 1):
-        check_cadence(cadence, interval)
+        check_cadence(cadence, interval)        # before replay_of simulates; then with it
         self.scenario = scenario
         self.controller = controller
         self.keys = list(keys)
